@@ -1,0 +1,56 @@
+# dshgs: make demo | make test | make setup | make bench | make waymo-NNN | make davis-SEQ
+PY      ?= python3
+VENV    ?= .venv
+BIN     := $(VENV)/bin
+DSHGS   := $(BIN)/dshgs
+ARTIFACTS ?= artifacts
+WAYMO_ROOT ?= data/waymo/processed/training
+DAVIS_ROOT ?= ../shared/data/davis
+DSHGS_DATA ?= $(abspath ../shared/data)
+PROFILE ?= cpu
+RUN_ARGS ?=
+PYTEST_ARGS ?=
+export DSHGS_DATA
+
+.PHONY: setup demo test bench clean help
+
+help:
+	@echo "make setup      create $(VENV) and install dshgs with dev extras (idempotent)"
+	@echo "make demo       synthesize a demo scene, run every stage on the CPU, export, print the report path"
+	@echo "make test       run the test suite"
+	@echo "make bench      speed-vs-error benchmarks -> bench/results/"
+	@echo "make waymo-016  run on \$$(WAYMO_ROOT)/016 (EmerNeRF layout)"
+	@echo "make davis-dog  run on \$$(DAVIS_ROOT)/dog"
+
+$(VENV)/.installed: pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q -U pip
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	touch $@
+
+setup: $(VENV)/.installed
+
+demo: setup
+	$(DSHGS) synth courtyard --out data/demo/courtyard --frames 24 --size 256x144
+	$(DSHGS) run data/demo/courtyard --name demo --profile $(PROFILE) --artifacts $(ARTIFACTS) $(RUN_ARGS)
+	$(DSHGS) export demo --out out/demo --artifacts $(ARTIFACTS)
+	$(DSHGS) eval out/demo --gt data/demo/courtyard --json out/demo/eval.json
+	@echo "report: $(abspath out/demo/report.html)"
+
+test: setup
+	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+
+bench: setup
+	$(BIN)/python bench/run_all.py
+
+waymo-%: setup
+	$(DSHGS) run $(WAYMO_ROOT)/$* --name waymo-$* --profile $(PROFILE) --artifacts $(ARTIFACTS) $(RUN_ARGS)
+	$(DSHGS) export waymo-$* --out out/waymo-$* --artifacts $(ARTIFACTS)
+
+davis-%: setup
+	$(DSHGS) run $(DAVIS_ROOT)/$* --name davis-$* --profile $(PROFILE) --artifacts $(ARTIFACTS) $(RUN_ARGS)
+	$(DSHGS) export davis-$* --out out/davis-$* --artifacts $(ARTIFACTS)
+	$(DSHGS) eval out/davis-$* --gt $(DAVIS_ROOT)/$* --json out/davis-$*/eval.json
+
+clean:
+	rm -rf out data/demo

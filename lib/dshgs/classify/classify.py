@@ -1,0 +1,247 @@
+"""The dynamic classifier's entry point: instance masks + pair matches -> dynamic instances and
+per-frame dynamic masks (paper §3.1, Eq. 1).
+
+    result = classify_sequence(id_maps, pairs, K, K_known=True, image=load, params={...})
+    result.scores        # per instance: density, ratio, pairs_used, bias_hit, verdict, why
+    result.mask(t)       # bool [H,W] cleaned dynamic mask of frame t
+
+Decision per instance, made once from all its pairs (temporal consistency) and then written to
+every frame it appears in:
+  criterion "density": dynamic iff density_rel < tau_density and not in the bias set
+                       (the paper's Eq. 1, density normalised by the frame's density);
+  criterion "ratio":   dynamic iff ratio < tau_ratio (needs >= min_instance_matches matches,
+                       else "unknown"); the bias set is not needed, low texture does not lower
+                       a ratio;
+  criterion "both":    dynamic iff density_rel < tau_density and (ratio < tau_ratio when there
+                       are enough matches to trust it, else not in the bias set).
+"unknown" instances (never seen by a usable pair, too few matches) are written as static.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..errors import DshgsError
+from .bias import bias_fraction, make_bias
+from .cleanup import clean_mask
+from .degenerate import PairModel, fit_pair_model
+from .density import Observation, aggregate, observe
+
+DEFAULTS: dict = {
+    "criterion": "ratio",        # density | ratio | both
+    "tau_density": 0.3,          # on density_rel (1.0 = as dense as the frame's average)
+    "tau_ratio": 0.5,            # consistent / all matches inside the mask
+    "threshold_px": 1.5,         # inlier threshold of every geometric model, pixels
+    "method": "magsac",          # magsac | ransac
+    "unknown_K": "guess",        # guess (E with focal = 1.2 x max side) | fundamental
+    "min_matches": 30,           # a pair with fewer matches is unusable
+    "homography_explains": 0.9,  # degenerate when H accepts >= this fraction of E's inliers
+    "min_instance_matches": 8,   # pooled matches an instance needs for its ratio to count
+    "sides": "both",             # A (x_A in frame i only, the paper's) | both (also x_B in j)
+    "bias": "lowtex",            # lowtex | onnx | none
+    "bias_model": "",            # ONNX model path when bias=onnx
+    "bias_labels": ["sky", "road"],
+    "bias_hit_frac": 0.5,        # an instance is in the bias set when this fraction of it is
+    "bias_stride": 5,            # compute the bias every N frames (it changes slowly)
+    "hole_px": 64,               # cleanup: fill holes smaller than this (frame pixels)
+    "speck_px": 64,              # cleanup: drop blobs smaller than this
+    "sliver_px": 1,              # cleanup: drop parts thinner than 2 * sliver_px + 1
+    "dilate_px": 0,              # grow the final masks by this radius
+}
+
+
+@dataclass
+class ClassifyResult:
+    """scores: one dict per instance (see module docstring); pairs: one dict per pair (model,
+    reason, counts, seconds); dynamic: ids called dynamic; id_maps: [T,H,W] the input."""
+
+    scores: list[dict]
+    pairs: list[dict]
+    dynamic: set[int]
+    id_maps: Sequence[np.ndarray]
+    params: dict
+    frame_size: tuple[int, int] = (0, 0)  # (W, H) of the frames the matches live in
+    notes: list[str] = field(default_factory=list)
+
+    def raw_mask(self, t: int) -> np.ndarray:
+        """bool [h,w] union of the dynamic instances in frame t, at the id maps' resolution."""
+        ids = np.asarray(self.id_maps[t])
+        if not self.dynamic:
+            return np.zeros(ids.shape, bool)
+        return np.isin(ids, np.fromiter(self.dynamic, np.int64))
+
+    def mask(self, t: int) -> np.ndarray:
+        """bool [H,W] cleaned dynamic mask of frame t at the frames' resolution."""
+        import cv2
+
+        m = self.raw_mask(t)
+        W, H = self.frame_size
+        if (W, H) != (0, 0) and m.shape != (H, W):
+            m = cv2.resize(m.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
+        p = self.params
+        return clean_mask(m, hole_px=int(p["hole_px"]), speck_px=int(p["speck_px"]),
+                          sliver_px=int(p["sliver_px"]), dilate_px=int(p["dilate_px"]))
+
+
+def resolve_params(params: dict | None) -> dict:
+    p = dict(DEFAULTS)
+    for k, v in (params or {}).items():
+        if k not in DEFAULTS:
+            raise DshgsError(f"03_classify: unknown param {k!r}; known: {sorted(DEFAULTS)}")
+        p[k] = v
+    if p["criterion"] not in ("density", "ratio", "both"):
+        raise DshgsError(f"03_classify param criterion={p['criterion']!r}: use density, ratio "
+                         "or both")
+    if p["sides"] not in ("A", "both"):
+        raise DshgsError(f"03_classify param sides={p['sides']!r}: use A or both")
+    if p["unknown_K"] not in ("guess", "fundamental"):
+        raise DshgsError(f"03_classify param unknown_K={p['unknown_K']!r}: use guess or "
+                         "fundamental")
+    return p
+
+
+def decide(d, bias_hit: bool, p: dict) -> tuple[str, str]:
+    """(verdict, why) of one instance from its InstanceDensity `d` and bias hit."""
+    if d.pairs_used == 0:
+        return "unknown", "not seen by any usable pair"
+    crit = p["criterion"]
+    enough = d.n_all >= p["min_instance_matches"]
+    low_d = d.density_rel < p["tau_density"]
+    dens_txt = f"density_rel {d.density_rel:.3f} {'<' if low_d else '>='} {p['tau_density']}"
+    if enough:
+        low_r = d.ratio < p["tau_ratio"]
+        ratio_txt = f"ratio {d.ratio:.2f} {'<' if low_r else '>='} {p['tau_ratio']}"
+    if crit == "density":
+        if low_d and bias_hit:
+            return "static", dens_txt + " but in the bias set"
+        return ("dynamic" if low_d else "static"), dens_txt
+    if crit == "ratio":
+        if not enough:
+            return "unknown", f"only {d.n_all} matches inside (< {p['min_instance_matches']})"
+        return ("dynamic" if low_r else "static"), ratio_txt + f" ({d.n_cons}/{d.n_all})"
+    # both
+    if not low_d:
+        return "static", dens_txt
+    if enough:
+        return ("dynamic" if low_r else "static"), dens_txt + "; " + ratio_txt
+    if bias_hit:
+        return "static", dens_txt + f"; few matches ({d.n_all}) and in the bias set"
+    return "dynamic", dens_txt + f"; few matches ({d.n_all}), not in the bias set"
+
+
+def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: np.ndarray | None,
+                      *, K_known: bool, frame_size: tuple[int, int],
+                      image: Callable[[int], np.ndarray] | None = None,
+                      params: dict | None = None, log: logging.Logger | None = None,
+                      progress=lambda it, **kw: it) -> ClassifyResult:
+    """Classify every instance as dynamic or static.
+
+    id_maps:    T arrays [h,w] of instance ids (uint32, 0 = none), one per frame.
+    pairs:      dicts with i, j (frame indices) and ptsA, ptsB [N,2] float pixels in the
+                frames' resolution (COLMAP convention), as in stage 02's pairs/*.npz.
+    K:          [3,3] intrinsics at the frames' resolution (COLMAP convention), or None.
+    K_known:    False when K is a guess or absent: then E uses a guessed K (focal = 1.2 x
+                max side, logged) or, with unknown_K=fundamental, F is estimated directly.
+    frame_size: (W, H) of the frames.
+    image:      t -> uint8 RGB [H,W,3]; needed for the bias (bias != none).
+    """
+    from .degenerate import guess_K
+
+    log = log or logging.getLogger("dshgs.classify")
+    p = resolve_params(params)
+    W, H = frame_size
+    T = len(id_maps)
+    if T == 0:
+        raise DshgsError("03_classify: 01_sam2 gave no masks (masks/*.exr is empty); re-run 01")
+    h, w = np.asarray(id_maps[0]).shape
+    scale_xy = (w / W, h / H)
+    notes = []
+    if not K_known or K is None:
+        if p["unknown_K"] == "fundamental":
+            K_use = None
+            notes.append("intrinsics unknown: fundamental matrix per pair")
+        else:
+            K_use = guess_K(W, H)
+            notes.append(f"intrinsics unknown: essential matrix with a guessed K "
+                         f"(focal {K_use[0, 0]:.1f} px = 1.2 x max side)")
+    else:
+        K_use = np.asarray(K, np.float64)
+        notes.append(f"intrinsics from the source (focal {K_use[0, 0]:.1f} px)")
+    log.info(notes[-1])
+
+    n_ids = int(max(int(np.asarray(m).max(initial=0)) for m in id_maps)) + 1
+    obs: list[Observation] = []
+    reports = []
+    kinds: dict[str, int] = {}
+    for pr in progress(pairs, total=len(pairs), desc="classify pairs"):
+        t0 = time.perf_counter()
+        i, j = int(pr["i"]), int(pr["j"])
+        if not (0 <= i < T and 0 <= j < T):
+            raise DshgsError(f"03_classify: pair ({i},{j}) refers to a frame outside 0..{T - 1}; "
+                             "02 and 01 ran on different sources, re-run both")
+        ptsA = np.asarray(pr["ptsA"], np.float64).reshape(-1, 2)
+        ptsB = np.asarray(pr["ptsB"], np.float64).reshape(-1, 2)
+        model: PairModel = fit_pair_model(
+            ptsA, ptsB, K_use, threshold_px=float(p["threshold_px"]), method=p["method"],
+            min_matches=int(p["min_matches"]),
+            homography_explains=float(p["homography_explains"]))
+        if model.usable:
+            obs.append(observe(i, (i, j), ptsA, model.consistent, np.asarray(id_maps[i]),
+                               n_ids, scale_xy))
+            if p["sides"] == "both":
+                obs.append(observe(j, (i, j), ptsB, model.consistent, np.asarray(id_maps[j]),
+                                   n_ids, scale_xy))
+        kinds[model.kind] = kinds.get(model.kind, 0) + 1
+        reports.append({"i": i, "j": j, "model": model.kind, "reason": model.reason,
+                        **model.stats, "consistent": int(model.consistent.sum()),
+                        "seconds": time.perf_counter() - t0})
+    summary = ", ".join(f"{v} {k}" for k, v in sorted(kinds.items()))
+    notes.append(f"pairs: {summary}")
+    log.info("pair models: %s", summary)
+    n_h = kinds.get("homography", 0)
+    if n_h and n_h >= 0.5 * len(pairs):
+        msg = (f"degenerate camera motion (fixed camera or pure rotation) in {n_h}/{len(pairs)} "
+               "pairs: classified by homography residual instead of epipolar error")
+        notes.append(msg)
+        log.info(msg)
+    if kinds.get("unusable", 0):
+        msg = f"{kinds['unusable']} pair(s) unusable (too few matches / no model); skipped"
+        notes.append(msg)
+        log.warning(msg)
+
+    all_ids = sorted({int(k) for m in id_maps for k in np.unique(np.asarray(m)) if k != 0})
+    dens = aggregate(obs, all_ids)
+
+    # bias: fraction of each instance inside the bias set, area-weighted over sampled frames
+    bias_frac = np.zeros(n_ids)
+    bias = make_bias(p["bias"], p["bias_model"], list(p["bias_labels"]))
+    if bias is not None:
+        if image is None:
+            raise DshgsError("03_classify: bias needs the frames (give image=...)")
+        hit = np.zeros(n_ids)
+        area = np.zeros(n_ids)
+        for t in range(0, T, max(1, int(p["bias_stride"]))):
+            idm = np.asarray(id_maps[t])
+            a = np.bincount(idm.ravel().astype(np.int64), minlength=n_ids)[:n_ids]
+            hit += bias_fraction(bias(image(t)), idm, n_ids) * a
+            area += a
+        bias_frac = np.where(area > 0, hit / np.maximum(area, 1), 0.0)
+
+    scores, dynamic = [], set()
+    for k in all_ids:
+        d = dens[k]
+        bh = bool(bias_frac[k] >= p["bias_hit_frac"])
+        verdict, why = decide(d, bh, p)
+        if verdict == "dynamic":
+            dynamic.add(k)
+        scores.append({"id": k, "density": d.density, "density_rel": d.density_rel,
+                       "ratio": d.ratio, "pairs_used": d.pairs_used, "matches": d.n_all,
+                       "consistent": d.n_cons, "bias_frac": float(bias_frac[k]),
+                       "bias_hit": bh, "verdict": verdict, "why": why})
+    log.info("instances: %d dynamic of %d (criterion %s)", len(dynamic), len(all_ids),
+             p["criterion"])
+    return ClassifyResult(scores, reports, dynamic, id_maps, p, (W, H), notes)

@@ -1,0 +1,116 @@
+"""Which background motion model explains a frame pair, and which matches it accepts.
+
+A pair is one of:
+  "essential"    a moving camera with parallax: matches are consistent when their Sampson
+                 distance to the epipolar geometry (E with K) is under `threshold_px`;
+  "fundamental"  the same without K (F estimated directly, pixels);
+  "homography"   a fixed camera or a pure rotation (or a planar background): one
+                 homography explains the background, E is ill-posed (any E fits points that do
+                 not move), so matches are consistent when their transfer error
+                 |H x_A - x_B| is under `threshold_px`. This is stricter than the epipolar test
+                 (two constraints per match instead of one), which is why it is used whenever
+                 the homography explains the background as well as the epipolar model does;
+  "unusable"     too few matches, or no model found: the pair contributes nothing.
+
+Limitation shared by every epipolar test: a match that moves along its epipolar line
+(e.g. an object moving parallel to the camera's translation, like a car followed by the
+camera) is consistent with *some* depth and is counted as static. Only the homography path,
+or a depth prior, could see it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..geometry import epipolar as ep
+
+
+@dataclass
+class PairModel:
+    """The background model of one pair.
+
+    kind:       "essential" | "fundamental" | "homography" | "unusable".
+    consistent: bool [N], True where the match agrees with the background model.
+    residual_px: float [N] pixels (Sampson distance, or homography transfer error); inf when
+                unusable.
+    reason:     one line saying why this model was chosen (goes to the log and scores).
+    stats:      small numbers behind the decision (inlier counts, median parallax, ...).
+    """
+
+    kind: str
+    consistent: np.ndarray
+    residual_px: np.ndarray
+    reason: str
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def usable(self) -> bool:
+        return self.kind != "unusable"
+
+
+def guess_K(width: int, height: int, focal_factor: float = 1.2) -> np.ndarray:
+    """K [3,3] for unknown intrinsics: focal = focal_factor x max side, centred principal point
+    (COLMAP convention: (W/2, H/2))."""
+    f = focal_factor * max(width, height)
+    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+
+
+def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
+                   threshold_px: float = 1.5, method: str = "magsac", min_matches: int = 30,
+                   homography_explains: float = 0.9, still_px: float = 0.75,
+                   max_iters: int = 5000) -> PairModel:
+    """Pick the background model of a pair and mark the matches it accepts.
+
+    ptsA, ptsB:  [N,2] pixels (COLMAP convention) in the two frames.
+    K:           [3,3] intrinsics, or None to estimate a fundamental matrix instead.
+    threshold_px: inlier threshold (pixels) of every model.
+    min_matches: fewer matches than this -> "unusable" (nothing is guessed from them).
+    homography_explains: the pair is degenerate (fixed camera / pure rotation) when a
+                 homography accepts at least this fraction of the matches the epipolar model
+                 accepts (then the parallax is too small for E to mean anything).
+    max_iters:   robust solver iterations.
+    still_px:    when the median displacement of the homography's inliers is under this, the
+                 camera did not move at all (reported as "fixed camera").
+    """
+    ptsA = np.asarray(ptsA, np.float64).reshape(-1, 2)
+    ptsB = np.asarray(ptsB, np.float64).reshape(-1, 2)
+    n = len(ptsA)
+    inf = np.full(n, np.inf)
+    none = np.zeros(n, bool)
+    if n < max(min_matches, 8):
+        return PairModel("unusable", none, inf, f"too few matches ({n} < {max(min_matches, 8)})",
+                         {"matches": n})
+
+    if K is not None:
+        E, _ = ep.estimate_essential(ptsA, ptsB, K, threshold_px, method, max_iters=max_iters)
+        F = None if E is None else ep.fundamental_from_essential(E, K)
+        epi_kind = "essential"
+    else:
+        F, _ = ep.estimate_fundamental(ptsA, ptsB, threshold_px, method, max_iters=max_iters)
+        epi_kind = "fundamental"
+    H, _ = ep.estimate_homography(ptsA, ptsB, threshold_px, method, max_iters=max_iters)
+
+    epi_res = ep.sampson_distance(F, ptsA, ptsB) if F is not None else inf
+    h_res = ep.homography_transfer_error(H, ptsA, ptsB) if H is not None else inf
+    epi_in = epi_res < threshold_px
+    h_in = h_res < threshold_px
+    n_epi, n_h = int(epi_in.sum()), int(h_in.sum())
+    disp = np.linalg.norm(ptsB - ptsA, axis=1)
+    still = float(np.median(disp[h_in])) if n_h else float("inf")
+    stats = {"matches": n, "epipolar_inliers": n_epi, "homography_inliers": n_h,
+             "median_motion_px": float(np.median(disp)), "median_h_inlier_motion_px": still}
+
+    if n_epi < 8 and n_h < 8:
+        return PairModel("unusable", none, inf, "no background model found (fewer than 8 inliers)",
+                         stats)
+    if n_h >= homography_explains * max(n_epi, 1) or n_epi < 8:
+        if still < still_px:
+            why = f"fixed camera: homography inliers move {still:.2f} px (median)"
+        else:
+            why = (f"pure rotation or planar background: homography explains {n_h} matches, "
+                   f"epipolar {n_epi}")
+        return PairModel("homography", h_in, h_res, why + "; classifying by homography residual",
+                         stats)
+    return PairModel(epi_kind, epi_in, epi_res,
+                     f"{epi_kind} matrix: {n_epi}/{n} consistent (homography only {n_h})", stats)

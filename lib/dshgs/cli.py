@@ -1,0 +1,231 @@
+"""`dshgs`: the command line.
+
+    dshgs synth courtyard --out data/demo/courtyard      # make a synthetic scene with ground truth
+    dshgs run data/demo/courtyard --name demo            # run every stage (cached, resumable)
+    dshgs status demo                                    # what is cached, and why not
+    dshgs export demo --out out/demo                     # results in the documented layout
+    dshgs eval out/demo --gt data/demo/courtyard         # metrics against ground truth
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+from .errors import DshgsError
+
+DEFAULT_CONFIG = "pipeline.yaml"
+DEFAULT_ARTIFACTS = "artifacts"
+
+
+def _repo_default(name: str) -> str:
+    """`pipeline.yaml`/`artifacts` in the current folder, else beside the installed repo."""
+    if Path(name).exists():
+        return name
+    repo = Path(__file__).resolve().parents[2]
+    return str(repo / name) if (repo / DEFAULT_CONFIG).exists() else name
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="dshgs",
+        description="DS-Hybrid GS: reconstruct a monocular video and split it into a static and a "
+                    "dynamic part. Stages are cached by content: re-running only computes what changed.",
+        epilog="Quick start: `dshgs synth courtyard --out data/demo/courtyard && "
+               "dshgs run data/demo/courtyard --name demo && dshgs export demo --out out/demo`. "
+               "Help per command: dshgs COMMAND --help.",
+    )
+    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = ap.add_subparsers(dest="cmd", metavar="COMMAND")
+
+    def store_args(p):
+        p.add_argument("--config", default=None, help="pipeline.yaml (default: ./pipeline.yaml)")
+        p.add_argument("--artifacts", default=None, help="artifact store folder (default: ./artifacts)")
+
+    r = sub.add_parser("run", help="run the pipeline on a source (cached per stage)",
+                       description="Run every stage on SOURCE: a dataset name from pipeline.yaml, a video "
+                                   "file, a folder of frames, or a scene/DAVIS/Waymo folder.")
+    r.add_argument("source", metavar="SOURCE")
+    r.add_argument("--name", help="name in the store (default: the dataset name or the folder's name)")
+    store_args(r)
+    r.add_argument("--profile", default=None, help="cpu (small, fast; default) or paper (the paper's settings)")
+    r.add_argument("--set", dest="sets", action="append", default=[], metavar="STAGE.KEY=VALUE",
+                   help="override a param, e.g. --set static.iterations=500 or --set source.max_side=480")
+    r.add_argument("--until", metavar="STAGE", help="run up to and including STAGE (05_static or static)")
+    r.add_argument("--only", metavar="STAGE", help="run only STAGE (its inputs must be cached)")
+    r.add_argument("--force", nargs="?", const="all", action="append", metavar="STAGE",
+                   help="recompute STAGE (or everything, without a value) even if cached")
+    r.add_argument("--dry-run", action="store_true", help="print per stage whether and why it would run")
+    r.add_argument("--device", default="auto", help="auto (cuda when available), cpu or cuda")
+    r.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+    s = sub.add_parser("status", help="one row per stage: key, cached or why not, time, outputs")
+    s.add_argument("source", metavar="SOURCE|NAME")
+    s.add_argument("--name")
+    s.add_argument("--profile", default=None)
+    s.add_argument("--set", dest="sets", action="append", default=None, metavar="STAGE.KEY=VALUE")
+    store_args(s)
+
+    e = sub.add_parser("export", help="write the results in the documented export layout")
+    e.add_argument("source", metavar="SOURCE|NAME")
+    e.add_argument("--out", required=True, help="output folder")
+    store_args(e)
+
+    v = sub.add_parser("eval", help="metrics of an export folder against ground truth")
+    v.add_argument("dir", help="an export folder (dshgs export ... --out DIR)")
+    v.add_argument("--gt", required=True, help="ground-truth scene folder (scene layout or DAVIS-like)")
+    v.add_argument("--json", help="also write the metrics to this JSON file")
+
+    y = sub.add_parser("synth", help="make a synthetic scene with exact ground truth")
+    y.add_argument("scene", help="courtyard, still or tripod")
+    y.add_argument("--out", required=True)
+    y.add_argument("--frames", type=int, default=40)
+    y.add_argument("--size", default="256x144", help="WxH")
+    y.add_argument("--seed", type=int, default=0)
+    return ap
+
+
+def _pipeline(args):
+    from .pipeline import load_pipeline
+
+    return load_pipeline(args.config or _repo_default(DEFAULT_CONFIG))
+
+
+def _store(args):
+    from .pipeline import Store
+
+    return Store(args.artifacts or _repo_default(DEFAULT_ARTIFACTS))
+
+
+def _status_rows(p, store) -> list[list[str]]:
+    from .pipeline.runner import SOURCE_STAGE
+
+    rows = []
+    for st in p.steps:
+        folder = SOURCE_STAGE if st.name == "source" else st.name
+        man = store.manifest(p.dataset, folder, st.key) if st.cached else None
+        state = "cached" if st.cached else st.reason
+        if not st.cached and store.is_locked(p.dataset, folder, st.key):
+            state = "running now (locked by another process)"
+        secs = f"{man['wall_seconds']:.1f}s" if man else "-"
+        outs = ", ".join(sorted({f.split('/')[0] for f in man.get("files", {})} - {"manifest.json", "log.txt"})[:6]) if man else ""
+        rows.append([st.name, st.key, state, secs, outs])
+    return rows
+
+
+def _table(rows, header) -> str:
+    widths = [max(len(str(r[i])) for r in rows + [header]) for i in range(len(header))]
+    widths[-1] = min(widths[-1], 60)
+    line = lambda r: "  ".join(str(c)[:60].ljust(w) for c, w in zip(r, widths)).rstrip()
+    return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])
+
+
+def cmd_run(args) -> int:
+    from .pipeline import execute, plan
+    from .pipeline.runner import resolve_device
+
+    pipe, store = _pipeline(args), _store(args)
+    p, src = plan(pipe, args.source, store, name=args.name, profile=args.profile, sets=args.sets,
+                  until=args.until, only=args.only, force=args.force)
+    if args.dry_run:
+        print(f"dataset {p.dataset} ({p.source_path}), profile {p.profile}")
+        rows = [[s.name, s.key, ("would run: " + s.reason) if s.run else
+                 ("cached" if s.cached else f"not selected ({s.reason})")] for s in p.steps]
+        print(_table(rows, ["stage", "key", "plan"]))
+        return 0
+    device = resolve_device(args.device)
+    todo = [s.name for s in p.steps if s.run]
+    logging.getLogger("dshgs").info(
+        f"dataset {p.dataset}: {len(todo)} of {len(p.steps)} steps to run ({', '.join(todo) or 'nothing'}), device {device}")
+    t0 = time.time()
+    execute(p, src, store, device=device, progress=not args.no_progress and sys.stderr.isatty())
+    print(_table(_status_rows(p, store), ["stage", "key", "state", "time", "outputs"]))
+    print(f"done in {time.time() - t0:.1f} s; artifacts in {store.root / p.dataset}")
+    return 0
+
+
+def _plan_for_name(args, pipe, store):
+    """SOURCE or NAME: a name already in the store re-plans with the source and settings of its last run."""
+    from .pipeline import plan
+
+    latest = store.read_latest(args.source) if "/" not in args.source else None
+    if latest and not Path(args.source).exists() and args.source not in pipe.datasets:
+        return plan(pipe, latest["source"], store, name=args.source, profile=latest.get("profile"),
+                    sets=latest.get("sets") or [])[0]
+    return plan(pipe, args.source, store, name=getattr(args, "name", None),
+                profile=getattr(args, "profile", None), sets=getattr(args, "sets", None) or [])[0]
+
+
+def cmd_status(args) -> int:
+    pipe, store = _pipeline(args), _store(args)
+    p = _plan_for_name(args, pipe, store)
+    print(f"dataset {p.dataset} ({p.source_path}), profile {p.profile}")
+    print(_table(_status_rows(p, store), ["stage", "key", "state", "time", "outputs"]))
+    return 0
+
+
+def cmd_export(args) -> int:
+    from .export import export
+
+    pipe, store = _pipeline(args), _store(args)
+    p = _plan_for_name(args, pipe, store)
+    out = export(p, store, Path(args.out))
+    print(f"exported {p.dataset} to {out}")
+    report = out / "report.html"
+    if report.exists():
+        print(f"report: {report.resolve()}")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from .eval.evaluate import evaluate, format_table
+
+    result = evaluate(Path(args.dir), Path(args.gt))
+    print(format_table(result))
+    if args.json:
+        from .pipeline.store import write_json_atomic
+
+        write_json_atomic(Path(args.json), result)
+    return 0
+
+
+def cmd_synth(args) -> int:
+    from .synth import generate
+
+    try:
+        w, h = (int(x) for x in args.size.lower().split("x"))
+    except ValueError:
+        raise DshgsError(f"--size {args.size!r}: expected WxH, e.g. 256x144") from None
+    out = generate(args.scene, Path(args.out), frames=args.frames, size=(w, h), seed=args.seed)
+    print(f"wrote {args.scene} ({args.frames} frames, {w}x{h}) to {out}")
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "status": cmd_status, "export": cmd_export, "eval": cmd_eval,
+            "synth": cmd_synth}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="[dshgs] %(name)s: %(message)s", stream=sys.stderr)
+    if args.cmd is None:
+        ap.print_help()
+        return 2
+    try:
+        return COMMANDS[args.cmd](args)
+    except DshgsError as e:
+        print(f"dshgs {args.cmd}: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"dshgs {args.cmd}: interrupted; re-run the same command to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Shared multi-view geometry (pixels and K in the COLMAP convention everywhere)."""

@@ -1,0 +1,293 @@
+"""Two-view geometry from point matches: essential / fundamental matrices, homographies,
+relative pose and the residuals that decide whether a match fits them.
+
+Conventions (one everywhere, no conversion inside):
+- Points `ptsA`, `ptsB` are [N,2] pixels in the COLMAP convention (the top-left corner of
+  the image is (0, 0), so pixel (row r, col c) has its centre at (c + 0.5, r + 0.5)).
+- K [3,3] is in the same convention (a centred principal point is (W/2, H/2)). Epipolar
+  geometry only needs points and K to agree, so no half-pixel shift appears in here; a
+  source whose K uses the pixel-index convention (OpenCV, KITTI) adds 0.5 to cx, cy at the
+  edge where it is read.
+- Relative pose (R, t) maps camera-A coordinates to camera-B coordinates, x_B = R x_A + t
+  (OpenCV axes), i.e. world_to_camera_B = [R | t] @ world_to_camera_A; |t| = 1 because
+  two views fix the translation only up to scale.
+- E satisfies x_B^T K_B^-T E K_A^-1 x_A = 0 with E = [t]_x R; F = K_B^-T E K_A^-1.
+
+Inliers are decided the same way for every robust method: a match is an inlier when its
+residual under the returned model is below `threshold_px` (Sampson distance for E and F,
+transfer distance |H x_A - x_B| for H), recomputed here rather than taken from the
+solver's mask, so RANSAC and MAGSAC give masks with one meaning. Too few matches or a
+solver that finds nothing gives (None, all-False mask): the caller decides what an
+unusable pair means; nothing is guessed here.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..errors import DshgsError
+
+METHODS = {"magsac": cv2.USAC_MAGSAC, "ransac": cv2.RANSAC, "lmeds": cv2.LMEDS}
+MIN_POINTS = {"essential": 5, "fundamental": 8, "homography": 4}
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _points(pts: np.ndarray, name: str) -> np.ndarray:
+    arr = np.asarray(pts, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise DshgsError(f"{name} must be an [N,2] array of pixel coordinates, got shape "
+                         f"{arr.shape}; pass matches as (x, y) rows")
+    return arr
+
+
+def _pair(ptsA: np.ndarray, ptsB: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    a, b = _points(ptsA, "ptsA"), _points(ptsB, "ptsB")
+    if len(a) != len(b):
+        raise DshgsError(f"ptsA has {len(a)} rows but ptsB has {len(b)}; "
+                         "matches must be given as two arrays of equal length")
+    return a, b
+
+
+def _intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise DshgsError(f"{name} must be a finite [3,3] intrinsic matrix with fx, fy > 0; "
+                         f"got {K.tolist()}")
+    return K
+
+
+def _method(method: str) -> int:
+    try:
+        return METHODS[method]
+    except KeyError:
+        raise DshgsError(f"robust method {method!r} is unknown; use one of "
+                         f"{sorted(METHODS)}") from None
+
+
+def _homogeneous(pts: np.ndarray) -> np.ndarray:
+    return np.c_[pts, np.ones(len(pts))]
+
+
+def normalize_points(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """[N,2] pixels -> [N,2] normalized camera coordinates (x/z, y/z) = K^-1 [u, v, 1]."""
+    pts = _points(pts, "pts")
+    n = _homogeneous(pts) @ np.linalg.inv(_intrinsics(K)).T
+    return n[:, :2] / n[:, 2:3]
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """[3] -> [3,3] cross-product matrix: skew(v) @ w == cross(v, w)."""
+    x, y, z = np.asarray(v, dtype=np.float64).reshape(3)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+# --------------------------------------------------------------------------- models
+
+
+def essential_from_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """E [3,3] = [t]_x R for x_B = R x_A + t (t is normalised to unit length)."""
+    t = np.asarray(t, dtype=np.float64).reshape(3)
+    norm = np.linalg.norm(t)
+    if norm == 0:
+        raise DshgsError("essential_from_pose: t is zero (pure rotation has no essential "
+                         "matrix); use a homography for a camera that only rotates")
+    return skew(t / norm) @ np.asarray(R, dtype=np.float64)
+
+
+def fundamental_from_essential(E: np.ndarray, K: np.ndarray,
+                               K_b: np.ndarray | None = None) -> np.ndarray:
+    """F [3,3] = K_B^-T E K_A^-1 (pixels), scaled so that |F| = 1 (Frobenius).
+
+    K is camera A's intrinsics; K_b camera B's (defaults to K)."""
+    Ka = _intrinsics(K)
+    Kb = Ka if K_b is None else _intrinsics(K_b, "K_b")
+    F = np.linalg.inv(Kb).T @ np.asarray(E, dtype=np.float64) @ np.linalg.inv(Ka)
+    return F / np.linalg.norm(F)
+
+
+def relative_motion(world_to_camera_a: np.ndarray, world_to_camera_b: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(R [3,3], t [3]) with x_B = R x_A + t, from two world_to_camera [4,4] (metric t)."""
+    Ta = np.asarray(world_to_camera_a, dtype=np.float64)
+    Tb = np.asarray(world_to_camera_b, dtype=np.float64)
+    rel = Tb @ np.linalg.inv(Ta)
+    return rel[:3, :3], rel[:3, 3]
+
+
+# --------------------------------------------------------------------------- residuals
+
+
+def sampson_distance(F: np.ndarray, ptsA: np.ndarray, ptsB: np.ndarray) -> np.ndarray:
+    """Sampson distance [N] in pixels of each match to the epipolar geometry F.
+
+    d = |x_B^T F x_A| / sqrt((F x_A)_1^2 + (F x_A)_2^2 + (F^T x_B)_1^2 + (F^T x_B)_2^2),
+    the first-order approximation of the smallest total 2D displacement (both images
+    together) that makes the match satisfy x_B^T F x_A = 0. Invariant to the scale of F.
+    """
+    a, b = _pair(ptsA, ptsB)
+    F = np.asarray(F, dtype=np.float64)
+    ha, hb = _homogeneous(a), _homogeneous(b)
+    Fa = ha @ F.T   # rows: F x_A (epipolar lines in B)
+    Ftb = hb @ F    # rows: F^T x_B (epipolar lines in A)
+    num = np.abs(np.sum(hb * Fa, axis=1))
+    den = np.sqrt(Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Ftb[:, 0] ** 2 + Ftb[:, 1] ** 2)
+    return num / np.maximum(den, 1e-300)
+
+
+def homography_transfer_error(H: np.ndarray, ptsA: np.ndarray, ptsB: np.ndarray
+                              ) -> np.ndarray:
+    """|H x_A - x_B| [N] in pixels (one-sided transfer error into image B).
+
+    A point that H sends to infinity gets +inf."""
+    a, b = _pair(ptsA, ptsB)
+    p = _homogeneous(a) @ np.asarray(H, dtype=np.float64).T
+    w = p[:, 2]
+    out = np.full(len(a), np.inf)
+    ok = np.abs(w) > 1e-12
+    out[ok] = np.linalg.norm(p[ok, :2] / w[ok, None] - b[ok], axis=1)
+    return out
+
+
+def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Angle in degrees of the rotation R_a^T R_b (0 when equal)."""
+    M = np.asarray(R_a, dtype=np.float64).T @ np.asarray(R_b, dtype=np.float64)
+    c = np.clip((np.trace(M) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(c)))
+
+
+def direction_error_deg(t_a: np.ndarray, t_b: np.ndarray) -> float:
+    """Angle in degrees between two translation directions (sign matters: 180 = opposite)."""
+    a = np.asarray(t_a, dtype=np.float64).reshape(3)
+    b = np.asarray(t_b, dtype=np.float64).reshape(3)
+    c = np.dot(a, b) / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-300)
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+# --------------------------------------------------------------------------- estimation
+
+
+def _none(n: int) -> tuple[None, np.ndarray]:
+    return None, np.zeros(n, dtype=bool)
+
+
+def _best_by_inliers(models: np.ndarray, residual) -> tuple[np.ndarray, np.ndarray]:
+    """cv2 may stack several 3x3 solutions; keep the one with the smallest residuals
+    summed over the best half (robust to the outliers the solver already rejected)."""
+    best, best_score, best_res = None, np.inf, None
+    for k in range(models.shape[0] // 3):
+        M = models[3 * k:3 * k + 3]
+        res = residual(M)
+        score = float(np.sum(np.sort(res)[: max(1, len(res) // 2)]))
+        if score < best_score:
+            best, best_score, best_res = M, score, res
+    return best, best_res
+
+
+def estimate_essential(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray,
+                       threshold_px: float = 1.0, method: str = "magsac",
+                       confidence: float = 0.999, max_iters: int = 10000,
+                       K_b: np.ndarray | None = None, seed: int = 0
+                       ) -> tuple[np.ndarray | None, np.ndarray]:
+    """Essential matrix from matches with a robust solver (five-point inside RANSAC/MAGSAC).
+
+    ptsA, ptsB:   [N,2] pixels (COLMAP convention), image A and image B.
+    K:            [3,3] intrinsics of A (and of B unless K_b is given), same convention.
+    threshold_px: inlier threshold in pixels (Sampson distance), also the solver's.
+    method:       "magsac" (cv2.USAC_MAGSAC), "ransac" or "lmeds".
+    seed:         seeds OpenCV's RNG so the result is reproducible.
+
+    Returns (E [3,3] float64 with |E| = sqrt(2), or None; inlier_mask [N] bool, Sampson
+    distance under F = K_B^-T E K_A^-1 below threshold_px). With fewer than 5 matches or
+    no solution: (None, all False).
+    """
+    a, b = _pair(ptsA, ptsB)
+    Ka = _intrinsics(K)
+    Kb = Ka if K_b is None else _intrinsics(K_b, "K_b")
+    flag = _method(method)
+    if len(a) < MIN_POINTS["essential"]:
+        return _none(len(a))
+    # Normalise ourselves so that two different cameras work through one call; the
+    # pixel threshold becomes a normalised one through the mean focal length (as cv2 does).
+    na, nb = normalize_points(a, Ka), normalize_points(b, Kb)
+    focal = float(np.mean([Ka[0, 0], Ka[1, 1], Kb[0, 0], Kb[1, 1]]))
+    cv2.setRNGSeed(int(seed))
+    E, _ = cv2.findEssentialMat(na, nb, np.eye(3), method=flag, prob=float(confidence),
+                                threshold=float(threshold_px) / focal,
+                                maxIters=int(max_iters))
+    if E is None or E.shape[0] < 3 or not np.all(np.isfinite(E)):
+        return _none(len(a))
+
+    def residual(M):
+        return sampson_distance(fundamental_from_essential(M, Ka, Kb), a, b)
+
+    E, res = _best_by_inliers(np.asarray(E, dtype=np.float64), residual)
+    E = E * (np.sqrt(2.0) / np.linalg.norm(E))
+    return E, res < threshold_px
+
+
+def estimate_fundamental(ptsA: np.ndarray, ptsB: np.ndarray, threshold_px: float = 1.0,
+                         method: str = "magsac", confidence: float = 0.999,
+                         max_iters: int = 10000, seed: int = 0
+                         ) -> tuple[np.ndarray | None, np.ndarray]:
+    """Fundamental matrix (x_B^T F x_A = 0, pixels) for uncalibrated cameras.
+
+    Same arguments and return as `estimate_essential` without K; F has |F| = 1.
+    Needs 8 matches."""
+    a, b = _pair(ptsA, ptsB)
+    flag = _method(method)
+    if len(a) < MIN_POINTS["fundamental"]:
+        return _none(len(a))
+    cv2.setRNGSeed(int(seed))
+    F, _ = cv2.findFundamentalMat(a, b, flag, float(threshold_px), float(confidence),
+                                  int(max_iters))
+    if F is None or F.shape[0] < 3 or not np.all(np.isfinite(F)):
+        return _none(len(a))
+    F, res = _best_by_inliers(np.asarray(F, dtype=np.float64),
+                              lambda M: sampson_distance(M, a, b))
+    return F / np.linalg.norm(F), res < threshold_px
+
+
+def estimate_homography(ptsA: np.ndarray, ptsB: np.ndarray, threshold_px: float = 2.0,
+                        method: str = "magsac", confidence: float = 0.999,
+                        max_iters: int = 10000, seed: int = 0
+                        ) -> tuple[np.ndarray | None, np.ndarray]:
+    """Homography H [3,3] (x_B ~ H x_A, pixels; H[2,2] = 1) for a plane or a camera that
+    only rotates. inlier_mask: |H x_A - x_B| < threshold_px. Needs 4 matches."""
+    a, b = _pair(ptsA, ptsB)
+    flag = _method(method)
+    if len(a) < MIN_POINTS["homography"]:
+        return _none(len(a))
+    cv2.setRNGSeed(int(seed))
+    H, _ = cv2.findHomography(a, b, flag, float(threshold_px), maxIters=int(max_iters),
+                              confidence=float(confidence))
+    if H is None or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
+        return _none(len(a))
+    H = np.asarray(H, dtype=np.float64) / H[2, 2]
+    return H, homography_transfer_error(H, a, b) < threshold_px
+
+
+def relative_pose(E: np.ndarray, ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray,
+                  inliers: np.ndarray | None = None, K_b: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Decompose E into the one of its four (R, t) that puts the matches in front of both
+    cameras (cv2.recoverPose's cheirality test).
+
+    inliers: optional [N] bool, matches to use (e.g. the mask of `estimate_essential`).
+    Returns (R [3,3], t [3] unit, inliers [N] bool: the used matches that pass the
+    cheirality test), with x_B = R x_A + t.
+    """
+    a, b = _pair(ptsA, ptsB)
+    Ka = _intrinsics(K)
+    Kb = Ka if K_b is None else _intrinsics(K_b, "K_b")
+    use = np.ones(len(a), dtype=bool) if inliers is None else np.asarray(inliers, bool)
+    if use.shape != (len(a),):
+        raise DshgsError(f"inliers must be a [N] bool mask with N = {len(a)}, "
+                         f"got shape {use.shape}")
+    na, nb = normalize_points(a, Ka), normalize_points(b, Kb)
+    mask = use.astype(np.uint8).reshape(-1, 1)
+    _, R, t, mask = cv2.recoverPose(np.asarray(E, dtype=np.float64), na, nb, np.eye(3),
+                                    mask=mask)
+    t = t.reshape(3)
+    return R, t / max(np.linalg.norm(t), 1e-300), mask.reshape(-1) > 0

@@ -1,0 +1,260 @@
+"""`classical` mask backend: object-sized regions from an over-segmentation, tracked by overlap.
+
+No weights. Per frame:
+  1. SLIC superpixels (opencv-contrib ximgproc) on the CIE-Lab image.
+  2. Agglomerative merging over the superpixel adjacency graph: the cheapest pair merges first,
+     cost = Lab colour distance of the two means + `edge_weight` x mean gradient along the shared
+     boundary + `temporal_weight` when the pair carried different ids in the previous frame
+     (after warping it with the background motion). Tiny regions are merged first (half cost)
+     so nothing below `min_region_area` survives. Merging stops at `max_cost` or when
+     `target_regions` remain.
+  3. Ids: the previous id map is warped into this frame with the background homography (ORB +
+     RANSAC, identity when that fails); a region takes the previous id that covers most of it when
+     that covers > `match_frac` of its area, else a new id.
+
+Why the temporal term: merging the same superpixels in the same way every frame keeps regions (and
+so ids) stable; a region that is really two differently coloured things still splits, because
+colour and edge costs are unchanged by it.
+"""
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, asdict
+
+import cv2
+import numpy as np
+
+from ..errors import DshgsError
+from .common import MaskResult, check_frames
+
+
+@dataclass
+class ClassicalConfig:
+    region_size: int = 14         # SLIC superpixel side, px (at the working resolution)
+    ruler: float = 12.0           # SLIC compactness
+    target_regions: int = 24      # stop merging when this many regions remain
+    max_cost: float = 14.0        # ... or when the cheapest merge costs more than this
+    edge_weight: float = 60.0     # weight of the mean boundary gradient (gradient in [0,1] units)
+    temporal_weight: float = 8.0  # extra cost to merge superpixels that had different ids
+    min_region_area: float = 0.004  # fraction of the frame; smaller regions are merged away
+    match_frac: float = 0.5       # fraction of a region the previous id must cover to be kept
+    orb_features: int = 1500
+
+
+def _lab(img: np.ndarray) -> np.ndarray:
+    """uint8 RGB [H,W,3] -> float32 Lab [H,W,3] with L in [0,100]."""
+    return cv2.cvtColor(img.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
+
+
+def _gradient(lab: np.ndarray) -> np.ndarray:
+    """Colour gradient magnitude [H,W] float32, roughly in [0,1] (Lab channel units / 100)."""
+    g = np.zeros(lab.shape[:2], np.float32)
+    for c in range(3):
+        gx = cv2.Sobel(lab[..., c], cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(lab[..., c], cv2.CV_32F, 0, 1, ksize=3)
+        g += gx * gx + gy * gy
+    return np.sqrt(g) / 800.0
+
+
+def superpixels(lab: np.ndarray, cfg: ClassicalConfig) -> np.ndarray:
+    """SLIC labels [H,W] int32 in 0..n-1."""
+    slic = cv2.ximgproc.createSuperpixelSLIC(lab, algorithm=cv2.ximgproc.SLICO,
+                                             region_size=cfg.region_size, ruler=cfg.ruler)
+    slic.iterate(5)
+    slic.enforceLabelConnectivity(max(4, cfg.region_size ** 2 // 4))
+    lab_ids = slic.getLabels().astype(np.int64)
+    _, inv = np.unique(lab_ids, return_inverse=True)
+    return inv.reshape(lab_ids.shape).astype(np.int32)
+
+
+def _adjacency(sp: np.ndarray, grad: np.ndarray, n: int):
+    """Pairs (a<b) of touching superpixels with boundary length and summed boundary gradient."""
+    a = np.concatenate([sp[:, :-1].ravel(), sp[:-1, :].ravel()])
+    b = np.concatenate([sp[:, 1:].ravel(), sp[1:, :].ravel()])
+    g = np.concatenate([np.maximum(grad[:, :-1], grad[:, 1:]).ravel(),
+                        np.maximum(grad[:-1, :], grad[1:, :]).ravel()])
+    m = a != b
+    a, b, g = a[m], b[m], g[m]
+    lo, hi = np.minimum(a, b).astype(np.int64), np.maximum(a, b).astype(np.int64)
+    key = lo * n + hi
+    uk, inv = np.unique(key, return_inverse=True)
+    length = np.bincount(inv).astype(np.float64)
+    gsum = np.bincount(inv, weights=g)
+    return uk // n, uk % n, length, gsum
+
+
+def merge_regions(lab: np.ndarray, sp: np.ndarray, prior: np.ndarray | None,
+                  cfg: ClassicalConfig) -> np.ndarray:
+    """Group superpixels into regions. prior: int [n] previous id per superpixel (0 = none).
+
+    Returns region labels [H,W] int32 in 0..R-1."""
+    n = int(sp.max()) + 1
+    h, w = sp.shape
+    flat = sp.ravel()
+    cnt = np.bincount(flat, minlength=n).astype(np.float64)
+    sums = np.stack([np.bincount(flat, weights=lab[..., c].ravel(), minlength=n) for c in range(3)], 1)
+    grad = _gradient(lab)
+    ea, eb, elen, egrad = _adjacency(sp, grad, n)
+    min_area = cfg.min_region_area * h * w
+
+    parent = np.arange(n)
+    adj: list[dict[int, list[float]]] = [dict() for _ in range(n)]
+    for a, b, ln, gs in zip(ea.tolist(), eb.tolist(), elen.tolist(), egrad.tolist()):
+        adj[a][b] = [ln, gs]
+        adj[b][a] = [ln, gs]
+    pid = prior.copy() if prior is not None else np.zeros(n, np.int64)
+    version = np.zeros(n, np.int64)
+
+    def cost(a: int, b: int) -> float:
+        ln, gs = adj[a][b]
+        d = float(np.linalg.norm(sums[a] / cnt[a] - sums[b] / cnt[b]))
+        c = d + cfg.edge_weight * gs / ln
+        if pid[a] != pid[b] and pid[a] > 0 and pid[b] > 0:
+            c += cfg.temporal_weight
+        if min(cnt[a], cnt[b]) < min_area:
+            c *= 0.5
+            c -= 1e3  # tiny regions always merge, the smallest-cost neighbour first
+        return c
+
+    heap = [(cost(a, b), a, b, 0, 0) for a, b in zip(ea.tolist(), eb.tolist())]
+    heapq.heapify(heap)
+    alive = n
+    while heap and alive > cfg.target_regions:
+        c, a, b, va, vb = heapq.heappop(heap)
+        if parent[a] != a or parent[b] != b or version[a] != va or version[b] != vb:
+            continue
+        if c > cfg.max_cost:
+            break
+        # merge b into a (keep the larger as representative: fewer dict moves)
+        if cnt[b] > cnt[a]:
+            a, b = b, a
+        parent[b] = a
+        cnt[a] += cnt[b]
+        sums[a] += sums[b]
+        if pid[a] != pid[b]:  # keep the id that covers more (cheap approximation: larger part)
+            pid[a] = pid[a] if pid[a] > 0 else pid[b]
+        for nb, (ln, gs) in adj[b].items():
+            if nb == a:
+                continue
+            del adj[nb][b]
+            if nb in adj[a]:
+                adj[a][nb][0] += ln
+                adj[a][nb][1] += gs
+            else:
+                adj[a][nb] = [ln, gs]
+            adj[nb][a] = adj[a][nb]
+        del adj[a][b]
+        adj[b] = {}
+        alive -= 1
+        version[a] += 1
+        for nb in adj[a]:
+            heapq.heappush(heap, (cost(a, nb), a, nb, version[a], version[nb]))
+    # resolve roots
+    root = parent.copy()
+    while True:
+        nxt = root[root]
+        if np.array_equal(nxt, root):
+            break
+        root = nxt
+    _, compact = np.unique(root, return_inverse=True)
+    return compact[sp].astype(np.int32)
+
+
+def background_homography(prev_gray: np.ndarray, gray: np.ndarray, orb) -> np.ndarray | None:
+    """3x3 homography mapping prev pixels to current pixels, or None when matching fails."""
+    k1, d1 = orb.detectAndCompute(prev_gray, None)
+    k2, d2 = orb.detectAndCompute(gray, None)
+    if d1 is None or d2 is None or len(k1) < 8 or len(k2) < 8:
+        return None
+    matches = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(d1, d2)
+    if len(matches) < 12:
+        return None
+    p1 = np.float32([k1[m.queryIdx].pt for m in matches])
+    p2 = np.float32([k2[m.trainIdx].pt for m in matches])
+    H, inl = cv2.findHomography(p1, p2, cv2.RANSAC, 3.0)
+    if H is None or inl.sum() < 10:
+        return None
+    return H
+
+
+def _warp_ids(ids: np.ndarray, H: np.ndarray | None) -> np.ndarray:
+    if H is None:
+        return ids
+    h, w = ids.shape
+    return cv2.warpPerspective(ids.astype(np.float32), H, (w, h), flags=cv2.INTER_NEAREST,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.int64)
+
+
+def _majority(labels: np.ndarray, values: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per label 0..n-1: the most frequent non-zero value and the fraction of the label it covers."""
+    lab = labels.ravel().astype(np.int64)
+    val = values.ravel().astype(np.int64)
+    area = np.bincount(lab, minlength=n).astype(np.float64)
+    m = val > 0
+    if not m.any():
+        return np.zeros(n, np.int64), np.zeros(n)
+    uv, vinv = np.unique(val[m], return_inverse=True)
+    key = lab[m] * len(uv) + vinv
+    uk, c = np.unique(key, return_counts=True)
+    best = np.zeros(n, np.int64)
+    bestc = np.zeros(n)
+    order = np.argsort(c, kind="stable")  # ascending: the last write per label is its max
+    ul = uk[order] // len(uv)
+    best[ul] = uv[uk[order] % len(uv)]
+    bestc[ul] = c[order]
+    return best, bestc / np.maximum(area, 1)
+
+
+class ClassicalBackend:
+    """Tracked over-segmentation. `run(frames)` -> MaskResult (see common.py)."""
+
+    name = "classical"
+
+    def __init__(self, **conf):
+        known = ClassicalConfig.__dataclass_fields__
+        bad = [k for k in conf if k not in known]
+        if bad:
+            raise DshgsError(f"classical backend: unknown param(s) {bad}; known: {sorted(known)}")
+        self.cfg = ClassicalConfig(**conf)
+
+    def run(self, frames: list[np.ndarray], progress=lambda it, **kw: it, log=None) -> MaskResult:
+        """frames: list of uint8 RGB [H,W,3] (same size). Returns ids [T,H,W] uint32."""
+        check_frames(frames)
+        cfg = self.cfg
+        orb = cv2.ORB_create(cfg.orb_features)
+        T = len(frames)
+        h, w = frames[0].shape[:2]
+        ids = np.zeros((T, h, w), np.uint32)
+        next_id = 1
+        prev_ids = None
+        prev_gray = None
+        for t in progress(range(T), total=T, desc="classical masks"):
+            img = frames[t]
+            gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+            if int(gray.max()) - int(gray.min()) < 3:  # flat frame: nothing to segment
+                ids[t] = 0
+                prev_ids, prev_gray = ids[t].astype(np.int64), gray
+                continue
+            lab = _lab(img)
+            sp = superpixels(lab, cfg)
+            n_sp = int(sp.max()) + 1
+            warped = None
+            prior = None
+            if prev_ids is not None and prev_ids.any():
+                H = background_homography(prev_gray, gray, orb)
+                warped = _warp_ids(prev_ids, H)
+                prior, _ = _majority(sp, warped, n_sp)
+            reg = merge_regions(lab, sp, prior, cfg)
+            R = int(reg.max()) + 1
+            out = np.zeros(R, np.int64)
+            if warped is not None:
+                best, frac = _majority(reg, warped, R)
+                keep = frac > cfg.match_frac
+                out[keep] = best[keep]
+            for r in np.nonzero(out == 0)[0]:
+                out[r] = next_id
+                next_id += 1
+            cur = out[reg]
+            ids[t] = cur.astype(np.uint32)
+            prev_ids, prev_gray = cur, gray
+        return MaskResult.from_ids(ids, backend=self.name, config=asdict(cfg))

@@ -1,0 +1,57 @@
+"""Which backend `auto` picks, and the per-backend config taken from the stage params."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+from ..errors import DshgsError
+
+
+def sam2_available(params: dict) -> bool:
+    """True when the official `sam2` package imports and a checkpoint is configured."""
+    return bool(params.get("sam2_checkpoint")) and importlib.util.find_spec("sam2") is not None
+
+
+def pick_backend(params: dict) -> tuple[str, str]:
+    """Return (backend name, why) for params["backend"] in auto|sam2|sam2-onnx|classical."""
+    b = params.get("backend", "auto")
+    if b != "auto":
+        return b, f"backend={b} was asked for"
+    if sam2_available(params):
+        return "sam2", "auto: the sam2 package imports and sam2_checkpoint is set"
+    if params.get("onnx_encoder") and params.get("onnx_decoder"):
+        return "sam2-onnx", "auto: onnx_encoder and onnx_decoder are set"
+    why = []
+    if not params.get("sam2_checkpoint"):
+        why.append("sam2_checkpoint is not set")
+    elif importlib.util.find_spec("sam2") is None:
+        why.append("the sam2 package is not installed (pip install -e '.[sam2]')")
+    if not (params.get("onnx_encoder") and params.get("onnx_decoder")):
+        why.append("onnx_encoder/onnx_decoder are not set")
+    return "classical", "auto: " + "; ".join(why) + " -> classical (no weights)"
+
+
+def backend_conf(name: str, p: dict) -> dict:
+    """The keyword config for get_backend(name, **conf) from the stage params."""
+    amg = {k: p[k] for k in ("points_per_side", "points_per_batch", "crop_n_layers", "pred_iou_thresh",
+                             "stability_score_thresh", "stability_score_offset", "box_nms_thresh",
+                             "min_region_area") if k in p}
+    track = {k: p[k] for k in ("reseed_every", "merge_iou") if k in p}
+    if name == "classical":
+        conf = {k[len("classical_"):]: v for k, v in p.items() if k.startswith("classical_")}
+        if "min_region_area" in p:
+            conf["min_region_area"] = p["min_region_area"]
+        return conf
+    if name == "sam2-onnx":
+        for k in ("onnx_encoder", "onnx_decoder"):
+            if not p.get(k):
+                raise DshgsError(f"01_sam2.{k} is not set; give the path of the exported ONNX file "
+                                 "(tools/export_sam2_onnx.py) or use backend=classical")
+        return {"encoder": Path(p["onnx_encoder"]), "decoder": Path(p["onnx_decoder"]), **amg, **track}
+    if name == "sam2":
+        for k in ("sam2_checkpoint", "sam2_config"):
+            if not p.get(k):
+                raise DshgsError(f"01_sam2.{k} is not set; give a local SAM2 checkpoint path and its config "
+                                 "name (e.g. configs/sam2.1/sam2.1_hiera_t.yaml), or use backend=classical")
+        return {"checkpoint": Path(p["sam2_checkpoint"]), "config": p["sam2_config"], **amg, **track}
+    raise DshgsError(f"01_sam2.backend: unknown backend {name!r}; use auto|sam2|sam2-onnx|classical")

@@ -1,0 +1,64 @@
+"""Load a stage folder's `stage.py` by path (folder names start with digits, so they are
+not importable as modules) and hash its code."""
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+from typing import Any, Callable
+
+from ..errors import DshgsError
+
+
+@dataclass
+class StageModule:
+    name: str
+    folder: Path
+    version: int
+    inputs: list[str]
+    outputs: list[str]
+    params: dict[str, Any]
+    run: Callable
+    code_hash: str
+    module: ModuleType
+    checkpoint_every: int = 0
+
+
+def hash_folder(folder: Path) -> str:
+    """sha256 over every source file of a stage folder (names and bytes), caches excluded."""
+    h = hashlib.sha256()
+    for p in sorted(folder.rglob("*")):
+        if p.is_dir() or "__pycache__" in p.parts or p.suffix in {".pyc", ".pyo"}:
+            continue
+        h.update(p.relative_to(folder).as_posix().encode() + b"\0")
+        h.update(p.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def load_stage(folder: Path) -> StageModule:
+    folder = Path(folder)
+    file = folder / "stage.py"
+    mod_name = f"dshgs_stage_{folder.name}_{hashlib.sha1(str(folder.resolve()).encode()).hexdigest()[:8]}"
+    spec = importlib.util.spec_from_file_location(mod_name, file)
+    if spec is None or spec.loader is None:
+        raise DshgsError(f"{file}: cannot load stage module")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[mod_name] = module
+    try:
+        spec.loader.exec_module(module)
+    except DshgsError:
+        raise
+    except Exception as e:  # a broken stage file is a developer error: name it
+        raise DshgsError(f"{file}: failed to import ({type(e).__name__}: {e})") from e
+    missing = [a for a in ("VERSION", "INPUTS", "OUTPUTS", "PARAMS", "run") if not hasattr(module, a)]
+    if missing:
+        raise DshgsError(f"{file}: missing {', '.join(missing)} (see lib/dshgs/stage.py for the stage contract)")
+    return StageModule(
+        name=folder.name, folder=folder, version=int(module.VERSION), inputs=list(module.INPUTS),
+        outputs=list(module.OUTPUTS), params=dict(module.PARAMS), run=module.run,
+        code_hash=hash_folder(folder), module=module,
+        checkpoint_every=int(getattr(module, "CHECKPOINT_EVERY", 0)),
+    )

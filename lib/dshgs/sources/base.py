@@ -1,0 +1,222 @@
+"""What every source shares: options, frame selection, resizing with exact intrinsics.
+
+Conventions (the whole package): frames are uint8 [H,W,3] RGB after selection and
+resize; K [3,3] float64 is in COLMAP's pixel convention (the top-left pixel's centre is
+(0.5, 0.5)); world_to_camera [4,4] float64 uses OpenCV camera axes (x right, y down,
+z forward).
+"""
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+import cv2
+import numpy as np
+
+from ..errors import DshgsError
+from ..io import read_image
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
+
+
+@dataclass
+class SourceOptions:
+    """Options every source understands (`--set source.KEY=VALUE`).
+
+    start, end, stride: frames kept are indices range(start, end, stride) of the source's
+        own frame order (end=None: to the last frame; an end past the last is clipped).
+    max_side: if set, frames are resized (cv2.INTER_AREA) so the longer side is at most
+        max_side pixels; K is scaled by exactly the same per-axis factors.
+    camera: which camera of a multi-camera layout (Waymo: 0 = front).
+    """
+
+    start: int = 0
+    end: int | None = None
+    stride: int = 1
+    max_side: int | None = None
+    camera: int = 0
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any] | None) -> "SourceOptions":
+        d = dict(d or {})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise DshgsError(f"unknown source option(s) {', '.join(unknown)}; "
+                             f"known: {', '.join(sorted(known))}")
+        opts = cls(**d)
+        opts.validate()
+        return opts
+
+    def validate(self) -> None:
+        def _int(name, value, minimum, allow_none=False):
+            if value is None and allow_none:
+                return
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+                raise DshgsError(f"source.{name}={value!r} must be an integer >= {minimum}"
+                                 + (" or null" if allow_none else ""))
+
+        _int("start", self.start, 0)
+        _int("end", self.end, 1, allow_none=True)
+        _int("stride", self.stride, 1)
+        _int("max_side", self.max_side, 2, allow_none=True)
+        _int("camera", self.camera, 0)
+        if self.end is not None and self.end <= self.start:
+            raise DshgsError(f"source.end={self.end} must be greater than "
+                             f"source.start={self.start}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def natural_key(name: str) -> list:
+    """Sort key so that 'f2.png' < 'f10.png' (digit runs compare as numbers)."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def list_images(folder: Path) -> list[Path]:
+    """PNG/JPEG files directly in `folder`, naturally sorted (hidden files skipped)."""
+    return sorted((p for p in folder.iterdir()
+                   if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS
+                   and not p.name.startswith(".")),
+                  key=lambda p: natural_key(p.name))
+
+
+def select(n: int, options: SourceOptions, where: Path) -> list[int]:
+    """Indices of the frames kept by start/end/stride out of `n`; needs at least 2."""
+    if n == 0:
+        raise DshgsError(f"{where} has no frames; point SOURCE at a video, a folder of "
+                         "PNG/JPEG frames or a known layout")
+    if n == 1:
+        raise DshgsError(f"{where} has only 1 frame; at least 2 frames are needed")
+    if options.start >= n:
+        raise DshgsError(f"source.start={options.start} is past the last frame of {where} "
+                         f"({n} frames); lower it")
+    idx = list(range(n))[options.start:options.end:options.stride]
+    if len(idx) < 2:
+        raise DshgsError(f"source.start/end/stride ({options.start}/{options.end}/"
+                         f"{options.stride}) keep {len(idx)} of the {n} frames of {where}; "
+                         "at least 2 frames are needed")
+    return idx
+
+
+def resized_size(width: int, height: int, max_side: int | None) -> tuple[int, int]:
+    """(width, height) after limiting the longer side to max_side (never enlarges)."""
+    if max_side is None or max(width, height) <= max_side:
+        return width, height
+    s = max_side / max(width, height)
+    # floor(x + 0.5): round half up, so the longer side lands on max_side exactly.
+    return (max(1, int(math.floor(width * s + 0.5))), max(1, int(math.floor(height * s + 0.5))))
+
+
+def scale_K(K: np.ndarray, old_size: tuple[int, int], new_size: tuple[int, int]) -> np.ndarray:
+    """K' = diag(sx, sy, 1) @ K with s = new/old per axis.
+
+    Exact in the COLMAP convention: the image rectangle [0,W]x[0,H] maps onto
+    [0,W']x[0,H'] by x' = sx*x, so every projected point scales the same way.
+    """
+    sx = new_size[0] / old_size[0]
+    sy = new_size[1] / old_size[1]
+    return np.diag([sx, sy, 1.0]) @ np.asarray(K, np.float64)
+
+
+def guess_K(width: int, height: int) -> np.ndarray:
+    """A plausible K when the source has none: f = 1.2 * max(W,H), centred principal point."""
+    f = 1.2 * max(width, height)
+    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+
+
+def resize_frame(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize [H,W,C] to size=(W,H) with INTER_AREA (the right filter to shrink)."""
+    if (img.shape[1], img.shape[0]) == size:
+        return img
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file, from its header when possible (fast)."""
+    try:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            return im.size
+    except Exception:
+        img = read_image(path)  # raises a DshgsError naming the file if unreadable
+        return img.shape[1], img.shape[0]
+
+
+def check_same_size(files: list[Path]) -> tuple[int, int]:
+    """(width, height) shared by all files; DshgsError naming the first that differs."""
+    size = image_size(files[0])
+    for f in files[1:]:
+        s = image_size(f)
+        if s != size:
+            raise DshgsError(f"{f} is {s[0]}x{s[1]} but {files[0].name} is {size[0]}x{size[1]}; "
+                             "all frames must share one resolution")
+    return size
+
+
+class Source:
+    """A sequence of frames plus what the input itself knows about its camera.
+
+    Attributes (set by subclasses):
+      kind            "video", "frames", "scene", "davis" or "waymo".
+      root            the SOURCE path.
+      options         the SourceOptions applied.
+      frame_names     [T] names of the kept frames in the source's own numbering.
+      native_size     (width, height) of the files before resize.
+      width, height   size of what read_frame returns.
+      fps             frames per second of the kept sequence (fps / stride), or None.
+      K               [3,3] float64 for the resized frames, or None if unknown.
+      world_to_camera [T] of [4,4] float64 when the INPUT carries poses (Waymo ego
+                      poses), else None. Ground truth is never exposed here.
+    """
+
+    kind: str = "?"
+
+    def __init__(self, root: Path, options: SourceOptions):
+        self.root = Path(root)
+        self.options = options
+        self.frame_names: list[str] = []
+        self.native_size: tuple[int, int] = (0, 0)
+        self.fps: float | None = None
+        self.K: np.ndarray | None = None
+        self.world_to_camera: list[np.ndarray] | None = None
+
+    # size after resize, derived once native_size is known
+    def _set_native_size(self, size: tuple[int, int]) -> None:
+        self.native_size = size
+        self.width, self.height = resized_size(size[0], size[1], self.options.max_side)
+
+    def _set_native_K(self, K: np.ndarray) -> None:
+        self.K = scale_K(K, self.native_size, (self.width, self.height))
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.frame_names)
+
+    def read_frame(self, i: int) -> np.ndarray:
+        """Frame i (0-based among the kept frames) as uint8 [height,width,3] RGB."""
+        raise NotImplementedError
+
+    def files_for_hash(self) -> list[Path]:
+        """Every input file the kept frames (and K / poses) depend on."""
+        raise NotImplementedError
+
+    def _check_index(self, i: int) -> None:
+        if not 0 <= i < self.num_frames:
+            raise IndexError(f"frame {i} out of range (0..{self.num_frames - 1})")
+
+    def _finish(self, img: np.ndarray, where: Path) -> np.ndarray:
+        if (img.shape[1], img.shape[0]) != self.native_size:
+            w, h = self.native_size
+            raise DshgsError(f"{where} is {img.shape[1]}x{img.shape[0]} but the other frames "
+                             f"are {w}x{h}; all frames must share one resolution")
+        return resize_frame(img, (self.width, self.height))
+
+    def __repr__(self) -> str:
+        return (f"<{type(self).__name__} kind={self.kind} root={self.root} "
+                f"frames={self.num_frames} {self.width}x{self.height}>")

@@ -1,0 +1,164 @@
+"""The ray caster: one frame of a SceneSpec, with and without its moving objects.
+
+All rays of a frame are cast at once (vectorised numpy, float64). Each pixel gets
+S x S supersamples (antialiasing) plus one ray through its centre (depth).
+
+The frame is built *from* the background: every sample starts with the colour it has
+in the static scene, and only samples that see a moving object, or that a moving
+object shades from the light, are re-shaded. So outside `mask | shadow` the frame
+equals the background bit for bit, by construction.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import box_surface, intersect_box, intersect_plane, pixel_rays, plane_uv
+from .scenes import Box, Plane, SceneSpec
+
+# Shadow rays start this far (metres) off the surface, along its normal, so a surface
+# does not shadow itself.
+SHADOW_BIAS = 1e-4
+
+
+@dataclass
+class FrameRender:
+    """One rendered frame; all arrays [H,W,...], row-major like images.
+
+    rgb, background: float32 [H,W,3] in [0,1]; background has no moving objects and
+        no shadows of them.
+    mask:   bool [H,W], a moving object is seen by at least one supersample.
+    shadow: bool [H,W], at least one supersample sees the static scene where a moving
+        object blocks the light (and nothing static already does).
+    depth:  float32 [H,W], z-depth (metres) of the frame at the pixel centre.
+    background_depth: float32 [H,W], the same for the static scene.
+    """
+
+    rgb: np.ndarray
+    background: np.ndarray
+    mask: np.ndarray
+    shadow: np.ndarray
+    depth: np.ndarray
+    background_depth: np.ndarray
+
+
+def subsample_offsets(per_side: int) -> np.ndarray:
+    """[per_side**2, 2] offsets inside a pixel of a regular grid of supersamples."""
+    g = (np.arange(per_side) + 0.5) / per_side
+    return np.stack(np.meshgrid(g, g, indexing="xy"), axis=-1).reshape(-1, 2)
+
+
+def render_frame(spec: SceneSpec, index: int, samples_per_side: int = 2) -> FrameRender:
+    """Render frame `index` of `spec` (see FrameRender)."""
+    H, W = spec.height, spec.width
+    S = samples_per_side * samples_per_side
+    offsets = np.concatenate([subsample_offsets(samples_per_side), [[0.5, 0.5]]])
+    origin, dirs = pixel_rays(spec.K, spec.world_to_camera[index], W, H, offsets)
+    dirs = dirs.reshape(H * W, S + 1, 3)
+    sample_dirs = dirs[:, :S].reshape(-1, 3)
+    centre_dirs = dirs[:, S]
+    light = spec.light
+    statics: list[Plane | Box] = [*spec.planes, *spec.static_boxes]
+    static_poses = [None] * len(spec.planes) + [b.pose(index) for b in spec.static_boxes]
+    mover_poses = [m.pose(index) for m in spec.movers]
+
+    # --- static scene (the background) ---------------------------------------------
+    t_static, id_static = _nearest(statics, static_poses, origin, sample_dirs)
+    points = origin + t_static[:, None] * sample_dirs
+    albedo, normal = _surface(statics, static_poses, id_static, points)
+    ndotl = np.maximum(normal @ light, 0.0)
+    lit_static = ~_blocked(points, normal, light, spec.static_boxes, index, ndotl > 0)
+    background = albedo * (spec.ambient + spec.diffuse * (ndotl * lit_static))[:, None]
+    frame = background.copy()
+
+    # --- moving objects: samples that see one -------------------------------------
+    covered = np.zeros(len(sample_dirs), dtype=bool)
+    shadowed = np.zeros(len(sample_dirs), dtype=bool)
+    if spec.movers:
+        t_mover, id_mover = _nearest(spec.movers, mover_poses, origin, sample_dirs)
+        covered = t_mover < t_static
+        if covered.any():
+            m_dirs = sample_dirs[covered]
+            m_points = origin + t_mover[covered][:, None] * m_dirs
+            m_albedo, m_normal = _surface(spec.movers, mover_poses, id_mover[covered],
+                                          m_points)
+            m_ndotl = np.maximum(m_normal @ light, 0.0)
+            m_lit = ~_blocked(m_points, m_normal, light,
+                              [*spec.static_boxes, *spec.movers], index, m_ndotl > 0)
+            frame[covered] = m_albedo * (spec.ambient + spec.diffuse * m_ndotl * m_lit)[:, None]
+        # --- static samples that a moving object shades from the light --------------
+        candidates = ~covered & lit_static & (ndotl > 0)
+        shadowed = _blocked(points, normal, light, spec.movers, index, candidates)
+        frame[shadowed] = albedo[shadowed] * spec.ambient
+
+    # --- depth at pixel centres ------------------------------------------------------
+    bg_depth, _ = _nearest(statics, static_poses, origin, centre_dirs)
+    depth = bg_depth
+    if spec.movers:
+        depth = np.minimum(bg_depth, _nearest(spec.movers, mover_poses, origin, centre_dirs)[0])
+
+    def image(samples: np.ndarray) -> np.ndarray:
+        return np.clip(samples.reshape(H, W, S, 3).mean(axis=2), 0.0, 1.0).astype(np.float32)
+
+    return FrameRender(rgb=image(frame), background=image(background),
+                       mask=covered.reshape(H, W, S).any(axis=2),
+                       shadow=shadowed.reshape(H, W, S).any(axis=2),
+                       depth=depth.reshape(H, W).astype(np.float32),
+                       background_depth=bg_depth.reshape(H, W).astype(np.float32))
+
+
+def _intersect(prim: Plane | Box, pose: np.ndarray | None, origins: np.ndarray,
+               dirs: np.ndarray) -> np.ndarray:
+    if isinstance(prim, Plane):
+        return intersect_plane(origins, dirs, prim.point, prim.normal)
+    return intersect_box(origins, dirs, pose, prim.half)
+
+
+def _nearest(prims: list, poses: list, origin: np.ndarray, dirs: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest hit t [N] (inf: none) and the index [N] (-1: none) of the primitive hit."""
+    best_t = np.full(len(dirs), np.inf)
+    best_id = np.full(len(dirs), -1, dtype=np.int64)
+    for k, (prim, pose) in enumerate(zip(prims, poses)):
+        t = _intersect(prim, pose, origin, dirs)
+        closer = t < best_t
+        best_t[closer] = t[closer]
+        best_id[closer] = k
+    return best_t, best_id
+
+
+def _surface(prims: list, poses: list, ids: np.ndarray, points: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Albedo [N,3] and unit normal [N,3] at `points` [N,3] lying on prims[ids].
+
+    A point that hit nothing (id -1; only an exactly vertical ray can) is black.
+    """
+    albedo = np.zeros_like(points)
+    normal = np.zeros_like(points)
+    for k, (prim, pose) in enumerate(zip(prims, poses)):
+        sel = ids == k
+        if not sel.any():
+            continue
+        if isinstance(prim, Plane):
+            n = np.broadcast_to(prim.normal, (int(sel.sum()), 3))
+            uv = plane_uv(points[sel], prim.point, prim.u_axis, prim.v_axis)
+        else:
+            n, uv = box_surface(points[sel], pose, prim.half)
+        normal[sel] = n
+        albedo[sel] = prim.texture.albedo(uv)
+    return albedo, normal
+
+
+def _blocked(points: np.ndarray, normal: np.ndarray, light: np.ndarray, blockers: list[Box],
+             index: int, where: np.ndarray) -> np.ndarray:
+    """bool [N]: `where` and a box in `blockers` lies between the point and the light."""
+    blocked = np.zeros(len(points), dtype=bool)
+    if not blockers or not where.any():
+        return blocked
+    origins = points[where] + SHADOW_BIAS * normal[where]
+    hit = np.zeros(len(origins), dtype=bool)
+    for box in blockers:
+        hit |= np.isfinite(intersect_box(origins, light, box.pose(index), box.half))
+    blocked[where] = hit
+    return blocked

@@ -1,0 +1,178 @@
+"""The synthetic scenes: geometry, textures, light, and the camera and object paths.
+
+World frame: x right, y forward (away from the starting camera), z up, metres; the
+ground is z = 0. The courtyard is a room 16 m wide (x in [-8, 8]) and 30 m deep
+(y in [-16, 14]) with textured ground and four walls (open to the sky, but every
+ray that is not exactly vertical hits a wall), three static boxes, and, depending
+on the scene, up to two moving boxes.
+
+Motion is a function of the path parameter s in [0, 1] (s = i / (frames - 1)), so a
+scene with fewer frames samples the same paths more coarsely. The seed draws the
+textures and colours only; geometry and motion are fixed by the scene name.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import DshgsError
+from .geometry import intrinsics, look_at, yaw_pose
+from .textures import LATTICE, Texture, random_texture
+
+SCENES = ("courtyard", "still", "tripod")
+FPS = 10.0
+HFOV_DEG = 60.0
+# Direction *towards* the light (world, unit): high on the left, slightly behind the
+# camera, so shadows fall to the right of the objects where the camera sees them.
+LIGHT = np.array([-0.7, -0.3, 0.75]) / np.linalg.norm([-0.7, -0.3, 0.75])
+AMBIENT = 0.3  # radiance = albedo * (AMBIENT + DIFFUSE * max(n . light, 0) * lit)
+DIFFUSE = 0.8
+
+
+@dataclass
+class Plane:
+    """An infinite textured plane: points p with (p - point) . normal = 0.
+
+    normal [3] faces into the room (towards the camera); u_axis, v_axis [3] span the
+    plane and define texture coordinates (metres from `point`).
+    """
+
+    name: str
+    point: np.ndarray
+    normal: np.ndarray
+    u_axis: np.ndarray
+    v_axis: np.ndarray
+    texture: Texture
+
+
+@dataclass
+class Box:
+    """A textured oriented box, |p_local| <= half, with a pose per frame.
+
+    half [3]: half extents (metres). poses [F,4,4]: object_to_world per frame (a static
+    box has F = 1, the same pose in every frame). The texture is in the box frame,
+    so it moves rigidly with the box.
+    """
+
+    name: str
+    half: np.ndarray
+    poses: np.ndarray
+    texture: Texture
+    moving: bool = False
+
+    def pose(self, frame: int) -> np.ndarray:
+        return self.poses[0] if len(self.poses) == 1 else self.poses[frame]
+
+
+@dataclass
+class SceneSpec:
+    """Everything needed to render every frame of a scene.
+
+    K [3,3] (COLMAP pixel convention); world_to_camera [F,4,4] (OpenCV axes);
+    light [3] unit direction towards the light (world).
+    """
+
+    name: str
+    seed: int
+    width: int
+    height: int
+    fps: float
+    K: np.ndarray
+    world_to_camera: np.ndarray
+    light: np.ndarray
+    ambient: float
+    diffuse: float
+    planes: list[Plane]
+    static_boxes: list[Box]
+    movers: list[Box] = field(default_factory=list)
+
+    @property
+    def frames(self) -> int:
+        return len(self.world_to_camera)
+
+
+def build_scene(name: str, frames: int = 40, size: tuple[int, int] = (256, 144),
+                seed: int = 0) -> SceneSpec:
+    """The scene `name` (one of SCENES) with `frames` frames of size (width, height)."""
+    if name not in SCENES:
+        raise DshgsError(f"synth: unknown scene {name!r}; use one of {', '.join(SCENES)}")
+    if int(frames) < 1:
+        raise DshgsError(f"synth: --frames must be at least 1, got {frames}")
+    width, height = (int(size[0]), int(size[1]))
+    if width < 2 or height < 2:
+        raise DshgsError(f"synth: --size must be at least 2x2, got {width}x{height}")
+    frames = int(frames)
+    s = np.linspace(0.0, 1.0, frames) if frames > 1 else np.zeros(1)
+
+    rng = np.random.default_rng([int(seed), 20240601])
+    table = rng.uniform(0.0, 1.0, size=(LATTICE, LATTICE))
+    planes = _room(rng, table)
+    static_boxes = _static_boxes(rng, table)
+    movers = {"courtyard": _movers(rng, table, s, count=2),
+              "still": [],
+              "tripod": _movers(rng, table, s, count=1)}[name]
+    if name == "tripod":
+        w2c = np.repeat(look_at([0.0, -6.0, 1.6], [0.0, 3.0, 0.7])[None], frames, axis=0)
+    else:
+        w2c = np.stack([_courtyard_camera(si) for si in s])
+    return SceneSpec(name=name, seed=int(seed), width=width, height=height, fps=FPS,
+                     K=intrinsics(width, height, HFOV_DEG), world_to_camera=w2c,
+                     light=LIGHT.copy(), ambient=AMBIENT, diffuse=DIFFUSE, planes=planes,
+                     static_boxes=static_boxes, movers=movers)
+
+
+def _courtyard_camera(s: float) -> np.ndarray:
+    """Sideways (5 m) and forward (2 m) dolly with a little bob, looking at a target
+    that itself pans, so the view both translates (parallax) and rotates (~30 deg yaw)."""
+    eye = np.array([-2.5 + 5.0 * s, -7.0 + 2.0 * s, 1.6 + 0.1 * np.sin(2 * np.pi * s)])
+    target = np.array([-0.4 + 0.8 * s, 3.0, 0.7])
+    return look_at(eye, target)
+
+
+def _room(rng: np.random.Generator, table: np.ndarray) -> list[Plane]:
+    x, y, z = np.eye(3)
+    specs = [  # name, point, inward normal, u axis, v axis, pattern, cell
+        ("ground", [0, 0, 0], z, x, y, "tiles", 0.5),
+        ("wall_back", [0, 14, 0], -y, x, z, "bricks", 0.6),
+        ("wall_left", [-8, 0, 0], x, y, z, "bricks", 0.5),
+        ("wall_right", [8, 0, 0], -x, y, z, "stripes", 0.35),
+        ("wall_front", [0, -16, 0], y, x, z, "tiles", 0.6),
+    ]
+    return [Plane(name, np.asarray(p, float), n, u, v,
+                  random_texture(rng, table, kind=kind, cell=cell))
+            for name, p, n, u, v, kind, cell in specs]
+
+
+def _static_boxes(rng: np.random.Generator, table: np.ndarray) -> list[Box]:
+    specs = [  # name, centre (x, y), half extents, yaw
+        ("crate", (-3.3, 3.0), (0.7, 0.7, 0.7), 0.35),
+        ("block", (4.2, 8.5), (1.0, 0.8, 1.3), -0.25),
+        ("pillar", (-1.5, 10.0), (0.45, 0.45, 2.0), 0.1),
+    ]
+    boxes = []
+    for name, (cx, cy), half, yaw in specs:
+        pose = yaw_pose(np.array([cx, cy, half[2]]), yaw)[None]
+        boxes.append(Box(name, np.asarray(half, float), pose, random_texture(rng, table)))
+    return boxes
+
+
+def _movers(rng: np.random.Generator, table: np.ndarray, s: np.ndarray, count: int
+            ) -> list[Box]:
+    """Moving boxes on the ground. Textures are drawn for both in every scene so that a
+    scene's static textures do not depend on how many movers it has."""
+    slider_tex = random_texture(rng, table, kind="tiles", cell=0.3, hue=0.0)   # red
+    orbiter_tex = random_texture(rng, table, kind="stripes", cell=0.2, hue=0.6)  # blue
+    # slider: slides diagonally across the foreground, turning slowly
+    slider_half = np.array([0.5, 0.5, 0.45])
+    slider = np.stack([yaw_pose(np.array([-3.0 + 4.5 * si, 1.5 * si, slider_half[2]]),
+                                0.3 + 0.5 * si) for si in s])
+    # orbiter: drives three quarters of a circle in the middle ground, facing along it
+    orbiter_half = np.array([0.55, 0.35, 0.6])
+    theta = -0.5 * np.pi + 1.5 * np.pi * s
+    orbiter = np.stack([yaw_pose(np.array([1.0 + 1.6 * np.cos(t), 4.5 + 1.6 * np.sin(t),
+                                           orbiter_half[2]]), t + 0.5 * np.pi)
+                        for t in theta])
+    movers = [Box("slider", slider_half, slider, slider_tex, moving=True),
+              Box("orbiter", orbiter_half, orbiter, orbiter_tex, moving=True)]
+    return movers[:count]

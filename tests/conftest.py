@@ -1,0 +1,30 @@
+"""Shared fixtures. Data tests read DSHGS_DATA (default ../shared/data beside the repo)."""
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = Path(os.environ.get("DSHGS_DATA", REPO.parent / "shared" / "data"))
+
+
+def data_path(*parts: str) -> Path:
+    """A path under the shared data folder, or skip the test with the reason."""
+    p = DATA.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"{p} absent: set DSHGS_DATA to the shared data folder (../shared/data) to run this test")
+    return p
+
+
+@pytest.fixture
+def tiny_frames(tmp_path) -> Path:
+    """A folder of 3 small RGB PNG frames."""
+    import cv2
+
+    d = tmp_path / "frames_in"
+    d.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        cv2.imwrite(str(d / f"{i:05d}.png"), rng.integers(0, 255, (24, 32, 3), dtype=np.uint8))
+    return d

@@ -1,0 +1,72 @@
+"""Semantic bias: a tiny ONNX model built here, and the weights-free low-texture stand-in."""
+import json
+
+import numpy as np
+import pytest
+
+from dshgs.classify.bias import LowTextureBias, OnnxSemanticBias, bias_fraction
+from dshgs.errors import DshgsError
+
+onnx = pytest.importorskip("onnx")
+
+
+def _tiny_model(path):
+    """1x1 conv: class 0 ("sky") scores blue - red, class 1 ("other") red - blue."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    w = np.array([[-1, 0, 1], [1, 0, -1]], np.float32).reshape(2, 3, 1, 1)
+    graph = helper.make_graph(
+        [helper.make_node("Conv", ["image", "w"], ["scores"])], "tiny",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, ["N", 3, "H", "W"])],
+        [helper.make_tensor_value_info("scores", TensorProto.FLOAT, ["N", 2, "H", "W"])],
+        [numpy_helper.from_array(w, "w")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+    model.ir_version = 8
+    helper.set_model_props(model, {"labels": json.dumps(["sky", "other"])})
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return path
+
+
+def _sky_over_red(h=16, w=32, sky_rows=6):
+    img = np.zeros((h, w, 3), np.uint8)
+    img[:sky_rows] = (20, 40, 220)
+    img[sky_rows:] = (200, 30, 10)
+    return img
+
+
+def test_onnx_bias_by_name_and_by_index(tmp_path):
+    path = _tiny_model(tmp_path / "tiny.onnx")
+    img = _sky_over_red()
+    expect = np.zeros((16, 32), bool)
+    expect[:6] = True
+    by_name = OnnxSemanticBias(path, ["sky"], size=(32, 16))
+    assert np.array_equal(by_name(img), expect)
+    by_index = OnnxSemanticBias(path, [1], size=(32, 16))
+    assert np.array_equal(by_index(img), ~expect)
+    with pytest.raises(DshgsError, match="road"):
+        OnnxSemanticBias(path, ["road"])
+    with pytest.raises(DshgsError, match="not found"):
+        OnnxSemanticBias(tmp_path / "missing.onnx", ["sky"])
+
+
+def test_bias_fraction_per_instance():
+    ids = np.zeros((16, 32), np.uint32)
+    ids[:8, :16] = 1  # 6 of its 8 rows are sky
+    ids[8:, 16:] = 2
+    sky = np.zeros((16, 32), bool)
+    sky[:6] = True
+    f = bias_fraction(sky, ids, 3)
+    assert f[1] == pytest.approx(6 / 8) and f[2] == 0.0
+
+
+def test_low_texture_stand_in_keeps_flat_regions_touching_top_or_bottom():
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (90, 120, 3)).astype(np.uint8)  # textured everywhere
+    img[:25] = 180   # flat "sky", touches the top
+    img[70:] = 90    # flat "road", touches the bottom
+    img[40:55, 40:80] = 128  # flat patch in the middle: not a bias region
+    b = LowTextureBias(grad_thr=0.02, window=7)(img)
+    assert b[:15].mean() > 0.95 and b[80:].mean() > 0.95
+    assert b[45:50, 50:70].sum() == 0
+    assert b[35:60].mean() < 0.05

@@ -1,0 +1,84 @@
+"""Eq. 1 on hand-made matches and masks: exact densities, ratios and verdicts."""
+import numpy as np
+import pytest
+
+from dshgs.classify import aggregate, decide, observe, resolve_params
+from dshgs.classify.density import ids_at
+
+
+def _id_map():
+    m = np.zeros((10, 10), np.uint32)
+    m[0:5, 0:5] = 1  # area 25
+    m[5:10, 5:10] = 2  # area 25
+    return m
+
+
+def _pts(rows_cols):
+    # pixel centres in the COLMAP convention: (col + 0.5, row + 0.5)
+    return np.array([[c + 0.5, r + 0.5] for r, c in rows_cols], np.float64)
+
+
+def test_ids_at_uses_floor_of_colmap_coordinates_and_drops_outside():
+    m = _id_map()
+    pts = np.array([[4.99, 4.99], [5.0, 5.0], [0.0, 0.0], [-0.01, 3], [10.0, 9.5], [9.99, 9.99]])
+    assert ids_at(pts, m).tolist() == [1, 2, 1, 0, 0, 2]
+    # a half-resolution id map: frame pixel (x, y) -> mask pixel (x/2, y/2)
+    half = m[::2, ::2]
+    assert ids_at(np.array([[3.0, 3.0], [8.0, 8.0], [9.0, 1.0]]), half, (0.5, 0.5)).tolist() == [1, 2, 0]
+
+
+def test_density_and_ratio_exact_over_two_pairs():
+    m = _id_map()
+    # pair (0,1): inst 1 has 5 matches (3 consistent), inst 2 has 4 (1 consistent), bg 2 (2)
+    pA = _pts([(0, 0), (1, 1), (2, 2), (3, 3), (4, 4), (5, 5), (6, 6), (7, 7), (8, 8),
+               (0, 9), (9, 0)])
+    cA = np.array([1, 1, 1, 0, 0, 1, 0, 0, 0, 1, 1], bool)
+    # pair (1,2): inst 1: 2 matches (2 consistent), inst 2: 2 (0 consistent)
+    pB = _pts([(0, 1), (1, 0), (9, 9), (8, 9)])
+    cB = np.array([1, 1, 0, 0], bool)
+    obs = [observe(0, (0, 1), pA, cA, m, 3), observe(1, (1, 2), pB, cB, m, 3)]
+    assert obs[0].frame_density == pytest.approx(6 / 100)
+    assert obs[1].frame_density == pytest.approx(2 / 100)
+    d = aggregate(obs, [1, 2])
+    # Eq. 1: mean over pairs of consistent-in-mask / area
+    assert d[1].density == pytest.approx((3 / 25 + 2 / 25) / 2)
+    assert d[2].density == pytest.approx((1 / 25 + 0 / 25) / 2)
+    assert d[1].density_rel == pytest.approx(((3 / 25) / 0.06 + (2 / 25) / 0.02) / 2)
+    assert d[2].density_rel == pytest.approx(((1 / 25) / 0.06 + 0.0) / 2)
+    # ratio pooled over pairs
+    assert d[1].ratio == pytest.approx(5 / 7)
+    assert d[2].ratio == pytest.approx(1 / 6)
+    assert (d[1].pairs_used, d[1].n_all, d[1].n_cons) == (2, 7, 5)
+
+
+def test_instance_absent_from_a_frame_is_averaged_over_the_pairs_where_it_is_seen():
+    m0 = _id_map()
+    m1 = _id_map()
+    m1[m1 == 2] = 0  # instance 2 not seen in frame 1
+    p = _pts([(6, 6), (7, 7)])
+    c = np.array([1, 0], bool)
+    obs = [observe(0, (0, 1), p, c, m0, 3), observe(1, (1, 2), p, c, m1, 3)]
+    d = aggregate(obs, [2])[2]
+    assert d.pairs_used == 1
+    assert d.density == pytest.approx(1 / 25)  # not (1/25 + 0) / 2
+
+
+def test_verdicts_per_criterion():
+    from dshgs.classify.density import InstanceDensity
+
+    moving = InstanceDensity(1, 0.001, 0.05, 0.1, 4, 40, 4)
+    textureless = InstanceDensity(2, 0.0001, 0.01, 1.0, 4, 3, 3)  # few matches, all fine
+    textured_static = InstanceDensity(3, 0.02, 1.2, 0.95, 4, 400, 380)
+    for crit, expect in {
+        "density": ["dynamic", "dynamic", "static"],
+        "ratio": ["dynamic", "unknown", "static"],
+        "both": ["dynamic", "dynamic", "static"],
+    }.items():
+        p = resolve_params({"criterion": crit})
+        got = [decide(d, False, p)[0] for d in (moving, textureless, textured_static)]
+        assert got == expect, crit
+    # the bias set rescues the textureless region under density and both
+    for crit in ("density", "both"):
+        assert decide(textureless, True, resolve_params({"criterion": crit}))[0] == "static"
+    assert decide(InstanceDensity(4, np.nan, np.nan, np.nan, 0, 0, 0), False,
+                  resolve_params({}))[0] == "unknown"

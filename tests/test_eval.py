@@ -128,6 +128,10 @@ def test_boundary_f_shifted_square_by_hand():
     assert boundary_prf(shift1, gt, bound_th=1) == pytest.approx((1.0, 1.0, 1.0))
     # shift 2, tolerance 1: 5 of 8 matched each way -> F = 5/8
     assert boundary_prf(shift2, gt, bound_th=1) == pytest.approx((0.625, 0.625, 0.625))
+    # diagonal shift, tolerance 1: the disk is a cross, so only the far corner of each ring
+    # (reachable diagonally only) is unmatched -> 7/8 each way
+    diag = square(6, 6, 2, 4, 2, 4)
+    assert boundary_prf(diag, gt, bound_th=1) == pytest.approx((0.875, 0.875, 0.875))
     # default 0.008 x diagonal (8.49 px) rounds up to 1 px on a 6x6 image
     assert boundary_tolerance_px((6, 6)) == 1
     assert boundary_f(shift2, gt) == pytest.approx(0.625)
@@ -235,6 +239,23 @@ def test_pose_errors_two_degree_rotation_and_unregistered():
     assert pe["rot_err_deg_max"] == pytest.approx(2.0, abs=1e-9)
     assert pe["ate"] < 1e-10
     assert pe["per_frame_rot_err_deg"][3] is None and pe["per_frame_rot_err_deg"][0] == pytest.approx(2.0)
+    # aligning by orientations absorbs part of the random per-camera offsets, never adds
+    assert 0.5 < pe["rot_err_deg_orient"] <= 2.0 + 1e-9
+
+
+def test_pose_errors_centre_noise_does_not_pose_as_rotation_error():
+    # A nearly straight track (3% lateral bow) with exact rotations and noisy centres: the
+    # Sim3 rotation about the track is tilted by the noise, so the orientations align instead.
+    rng = np.random.default_rng(8)
+    xs = np.linspace(0, 6, 12)
+    gt = [w2c(random_rotation(rng), (x, 0.03 * x * (6 - x), 0.0)) for x in xs]
+    est = apply_sim3(gt, 0.3, random_rotation(rng), np.array([1.0, 2.0, 3.0]))
+    for p in est:
+        p[:3, 3] += rng.normal(scale=0.002, size=3)  # centre noise only
+    pe = pose_errors(est, gt)
+    assert pe["rot_align"] == "orientation" and pe["rot_err_deg"] < 1e-9
+    assert pe["rot_err_deg_sim3"] > 0.3 and pe["sim3_rot_sigma_deg"] > 0.3
+    assert 0 < pe["ate_rel"] < 0.01
 
 
 def test_pose_errors_ate_by_hand():
@@ -276,6 +297,12 @@ def test_pose_errors_degenerate_cases_give_nulls():
     assert pe["rot_align"] == "orientation"
     assert pe["rot_err_deg"] < 1e-6 and pe["ate"] < 1e-10
     assert pe["ate_rel"] < 1e-10
+    # estimated centres all in one place while the GT moves: no Sim3, no ATE
+    gt = trajectory(rng, 5)
+    est = [w2c(p[:3, :3], (1.0, 1.0, 1.0)) for p in gt]
+    pe = pose_errors(est, gt)
+    assert pe["ate"] is None and "degenerate" in pe["reason"]
+    assert pe["rot_align"] == "orientation" and pe["rot_err_deg"] < 1e-6
     with pytest.raises(DshgsError):
         pose_errors([np.eye(4)], [np.eye(4), np.eye(4)])
 
@@ -408,3 +435,60 @@ def test_evaluate_errors_name_the_folder(tmp_path):
     (tmp_path / "empty" / "frames").mkdir(parents=True)
     with pytest.raises(DshgsError, match="empty"):
         evaluate(tmp_path, tmp_path / "empty")
+
+
+def test_evaluate_identical_render_is_inf_and_json_stays_strict(scene, tmp_path):
+    gt, ex, frames, _ = scene
+    for i in range(N):
+        write_png(ex / "render" / f"{i:05d}.png", frames[i])
+    r = evaluate(ex, gt)
+    assert r["render"]["psnr"] == math.inf and r["render"]["ssim"] == pytest.approx(1.0, abs=1e-12)
+    back = json.loads((write_json(r, tmp_path / "e.json")).read_text(), parse_constant=pytest.fail)
+    assert back["render"]["psnr"] == "inf"
+    assert "inf dB" in format_table(r)
+
+
+def test_evaluate_gt_mask_of_wrong_size_is_named(scene):
+    gt, ex, _, _ = scene
+    bad = gt / "masks" / "00002.png"
+    write_png(bad, np.zeros((H + 1, W), np.uint8))
+    with pytest.raises(DshgsError, match="00002.png"):
+        evaluate(ex, gt)
+
+
+def _tiny_onnx(path: Path, spatial) -> Path:
+    """A stand-in 'LPIPS' model: mean over N,C,H,W of (in0 - in1) * [1, 0, 0] per channel."""
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper, numpy_helper
+
+    shape = [1, 3, *spatial]
+    w = numpy_helper.from_array(np.array([1, 0, 0], np.float32).reshape(1, 3, 1, 1), "w")
+    graph = helper.make_graph(
+        [helper.make_node("Sub", ["in0", "in1"], ["d"]), helper.make_node("Mul", ["d", "w"], ["dw"]),
+         helper.make_node("ReduceMean", ["dw"], ["out"], keepdims=0)],
+        "tiny", [helper.make_tensor_value_info("in0", TensorProto.FLOAT, shape),
+                 helper.make_tensor_value_info("in1", TensorProto.FLOAT, shape)],
+        [helper.make_tensor_value_info("out", TensorProto.FLOAT, [])], initializer=[w])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+    model.ir_version = 8
+    onnx.save(model, str(path))
+    return path
+
+
+def test_lpips_onnx_plumbing(scene, tmp_path):
+    from dshgs.eval.lpips import LpipsOnnx
+
+    a = np.zeros((H, W, 3))
+    b = np.zeros((H, W, 3))
+    b[:, :, 0] = 0.25  # red only: [-1,1] scaling gives a difference of -0.5 in channel 0 of 3
+    dyn = LpipsOnnx(_tiny_onnx(tmp_path / "dyn.onnx", ["H", "W"]))
+    assert dyn(a, b) == pytest.approx(-0.5 / 3, abs=1e-7)
+    assert dyn(a[:, :, ::-1], b[:, :, ::-1]) == pytest.approx(0.0, abs=1e-7)  # channel order matters
+    fixed = LpipsOnnx(_tiny_onnx(tmp_path / "fixed.onnx", [8, 8]))  # images resized to 8x8
+    assert fixed(a, b) == pytest.approx(-0.5 / 3, abs=1e-7)
+    gt, ex, _, _ = scene
+    assert evaluate(ex, gt)["render"]["lpips"] is None
+    r = evaluate(ex, gt, lpips_onnx=tmp_path / "dyn.onnx")
+    assert r["render"]["lpips"] == pytest.approx(2 * 5 / 255 / 3, abs=1e-6)  # in0 = render = frame + 5/255
+    with pytest.raises(DshgsError, match="missing.onnx"):
+        LpipsOnnx(tmp_path / "missing.onnx")

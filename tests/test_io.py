@@ -151,7 +151,8 @@ def test_jpeg_without_end_marker_is_caught_by_the_marker_check(tmp_path):
     assert data.endswith(b"\xff\xd9")
     bad = tmp_path / "noeoi.jpg"
     bad.write_bytes(data[:-2])
-    with pytest.raises(DshgsError, match=r"noeoi\.jpg.*truncated"):
+    with pytest.raises(DshgsError,
+                       match=r"noeoi\.jpg is truncated \(JPEG has no end-of-image marker\)"):
         io.read_image(bad)
 
 

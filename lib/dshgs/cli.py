@@ -79,6 +79,25 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("dir", help="an export folder (dshgs export ... --out DIR)")
     v.add_argument("--gt", required=True, help="ground-truth scene folder (scene layout or DAVIS-like)")
     v.add_argument("--json", help="also write the metrics to this JSON file")
+    v.add_argument("--lpips", help="an LPIPS ONNX file (LPIPS is null without one)")
+
+    b = sub.add_parser("submit", help="submit the pipeline of one or more sources to SLURM (or local subprocesses)",
+                       description="One job per stage that is not cached, chained with afterok; resources per "
+                                   "stage from pipeline.yaml `resources`, overridable here. Resubmitting skips "
+                                   "what finished.")
+    b.add_argument("sources", nargs="+", metavar="SOURCE")
+    store_args(b)
+    b.add_argument("--executor", choices=["slurm", "local"], required=True)
+    b.add_argument("--profile", default=None)
+    b.add_argument("--set", dest="sets", action="append", default=[], metavar="STAGE.KEY=VALUE")
+    b.add_argument("--partition")
+    b.add_argument("--account")
+    b.add_argument("--gpus-per-job", type=int, help="GPUs for the stages that use one (default from pipeline.yaml)")
+    b.add_argument("--cpus", type=int, help="CPUs per job (default per stage from pipeline.yaml)")
+    b.add_argument("--mem-gb", type=int)
+    b.add_argument("--timeout-min", type=int)
+    b.add_argument("--device", default="auto")
+    b.add_argument("--wait", action="store_true", help="wait until every job finished and report")
 
     y = sub.add_parser("synth", help="make a synthetic scene with exact ground truth")
     y.add_argument("scene", help="courtyard, still or tripod")
@@ -161,10 +180,31 @@ def _plan_for_name(args, pipe, store):
 
 
 def cmd_status(args) -> int:
+    from .cluster.submit import job_state, read_jobs
+
     pipe, store = _pipeline(args), _store(args)
     p = _plan_for_name(args, pipe, store)
     print(f"dataset {p.dataset} ({p.source_path}), profile {p.profile}")
-    print(_table(_status_rows(p, store), ["stage", "key", "state", "time", "outputs"]))
+    rows = _status_rows(p, store)
+    jobs = read_jobs(store, p.dataset)
+    failures = []
+    if jobs:
+        for row in rows:
+            rec = jobs.get(row[0])
+            if rec and rec["key"] == row[1]:
+                st = job_state(store, p.dataset, rec)
+                row.insert(3, f"{rec['executor']} {rec['job_id']} {st['state']}")
+                if st["state"] in ("FAILED", "DIED", "BLOCKED"):
+                    failures.append((row[0], rec, st))
+            else:
+                row.insert(3, "-")
+        print(_table(rows, ["stage", "key", "state", "job", "time", "outputs"]))
+    else:
+        print(_table(rows, ["stage", "key", "state", "time", "outputs"]))
+    for stage, rec, st in failures:
+        print(f"\n{stage}: job {rec['job_id']} {st['state']}; stderr tail:\n{st.get('stderr', '')}")
+        print(f"resubmit: dshgs submit {p.source_path} --executor {rec['executor']} (finished stages are skipped)"
+              f"\n  or run it here: {rec['resubmit']}")
     return 0
 
 
@@ -182,15 +222,31 @@ def cmd_export(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    from .eval.evaluate import evaluate, format_table
+    from .eval.evaluate import eval_command
 
-    result = evaluate(Path(args.dir), Path(args.gt))
-    print(format_table(result))
-    if args.json:
-        from .pipeline.store import write_json_atomic
-
-        write_json_atomic(Path(args.json), result)
+    eval_command(Path(args.dir), Path(args.gt), Path(args.json) if args.json else None,
+                 lpips_onnx=Path(args.lpips) if args.lpips else None)
     return 0
+
+
+def cmd_submit(args) -> int:
+    from .cluster.submit import job_state, submit, wait_for
+
+    config = args.config or _repo_default(DEFAULT_CONFIG)
+    artifacts = args.artifacts or _repo_default(DEFAULT_ARTIFACTS)
+    overrides = {"partition": args.partition, "account": args.account, "gpus": args.gpus_per_job,
+                 "cpus": args.cpus, "mem_gb": args.mem_gb, "timeout_min": args.timeout_min}
+    recs = submit(args.sources, executor=args.executor, config=config, artifacts=artifacts, profile=args.profile,
+                  sets=args.sets, overrides=overrides, device=args.device, wait=args.wait)
+    store = _store(args)
+    rows, failed = [], 0
+    for ds, jobs in recs.items():
+        for r in jobs:
+            st = job_state(store, ds, r)
+            failed += st["state"] in ("FAILED", "DIED", "BLOCKED")
+            rows.append([ds, r["stage"], r["job_id"], st["state"], r["key"]])
+    print(_table(rows, ["dataset", "stage", "job", "state", "key"]) if rows else "everything is cached; nothing submitted")
+    return 1 if failed and (args.wait or args.executor == "local") else 0
 
 
 def cmd_synth(args) -> int:
@@ -206,7 +262,7 @@ def cmd_synth(args) -> int:
 
 
 COMMANDS = {"run": cmd_run, "status": cmd_status, "export": cmd_export, "eval": cmd_eval,
-            "synth": cmd_synth}
+            "synth": cmd_synth, "submit": cmd_submit}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -174,7 +174,8 @@ def _encode(path: Path, bgr: np.ndarray) -> bytes:
 
 
 def write_image(path: PathLike, img: np.ndarray) -> None:
-    """Write RGB uint8 [H,W,3] (or float [H,W,3] in [0,1], or gray [H,W]) as PNG/JPEG, atomically."""
+    """Write RGB uint8 [H,W,3] (or float [H,W,3] in [0,1], or gray [H,W]) as PNG/JPEG,
+    atomically (JPEG quality 95)."""
     path = Path(path)
     img = _to_uint8(np.asarray(img))
     if img.ndim == 3 and img.shape[2] == 3:

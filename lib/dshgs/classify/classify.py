@@ -35,7 +35,9 @@ DEFAULTS: dict = {
     "criterion": "ratio",        # density | ratio | both
     "tau_density": 0.3,          # on density_rel (1.0 = as dense as the frame's average)
     "tau_ratio": 0.5,            # consistent / all matches inside the mask
-    "threshold_px": 1.5,         # inlier threshold of every geometric model, pixels
+    "threshold_px": 1.5,         # inlier threshold of every geometric model, pixels (max)
+    "adaptive_k": 3.0,           # final threshold = k x inlier noise, in [min_threshold_px,
+    "min_threshold_px": 0.3,     #   threshold_px]; 0 = keep threshold_px
     "method": "magsac",          # magsac | ransac
     "unknown_K": "guess",        # guess (E with focal = 1.2 x max side) | fundamental
     "min_matches": 30,           # a pair with fewer matches is unusable
@@ -188,7 +190,8 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
         model: PairModel = fit_pair_model(
             ptsA, ptsB, K_use, threshold_px=float(p["threshold_px"]), method=p["method"],
             min_matches=int(p["min_matches"]),
-            homography_explains=float(p["homography_explains"]))
+            homography_explains=float(p["homography_explains"]),
+            adaptive_k=float(p["adaptive_k"]), min_threshold_px=float(p["min_threshold_px"]))
         if model.usable:
             obs.append(observe(i, (i, j), ptsA, model.consistent, np.asarray(id_maps[i]),
                                n_ids, scale_xy))

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from ..geometry import epipolar as ep
@@ -56,19 +57,50 @@ def guess_K(width: int, height: int, focal_factor: float = 1.2) -> np.ndarray:
     return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
 
 
+def _safe(fn, *args, **kw):
+    """Run an estimator; OpenCV's minimal solvers assert on exactly degenerate input (e.g. a
+    fixed camera: every match has zero motion), which means "no model" here."""
+    try:
+        return fn(*args, **kw)
+    except cv2.error:
+        return None, None
+
+
+def _refine(M, ptsA, ptsB, threshold_px, fit, to_F):
+    """One local re-fit on the inliers (least median of squares): RANSAC and MAGSAC both
+    return, now and then, a model that keeps only ~90 % of the true inliers under a tight
+    threshold; re-fitting on their inliers recovers them. Kept only when it accepts more."""
+    if M is None:
+        return None
+    inl = ep.sampson_distance(to_F(M), ptsA, ptsB) < threshold_px
+    if inl.sum() < 16:
+        return M
+    M2 = fit(ptsA[inl], ptsB[inl])
+    if M2 is None:
+        return M
+    inl2 = ep.sampson_distance(to_F(M2), ptsA, ptsB) < threshold_px
+    return M2 if inl2.sum() > inl.sum() else M
+
+
 def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
                    threshold_px: float = 1.5, method: str = "magsac", min_matches: int = 30,
                    homography_explains: float = 0.9, still_px: float = 0.75,
-                   max_iters: int = 5000) -> PairModel:
+                   min_parallax_px: float = 1.0, adaptive_k: float = 3.0,
+                   min_threshold_px: float = 0.3, max_iters: int = 5000) -> PairModel:
     """Pick the background model of a pair and mark the matches it accepts.
 
     ptsA, ptsB:  [N,2] pixels (COLMAP convention) in the two frames.
     K:           [3,3] intrinsics, or None to estimate a fundamental matrix instead.
-    threshold_px: inlier threshold (pixels) of every model.
+    threshold_px: inlier threshold (pixels) of every model while fitting (the largest).
     min_matches: fewer matches than this -> "unusable" (nothing is guessed from them).
     homography_explains: the pair is degenerate (fixed camera / pure rotation) when a
                  homography accepts at least this fraction of the matches the epipolar model
                  accepts (then the parallax is too small for E to mean anything).
+    min_parallax_px: the pair is degenerate when the median displacement of the epipolar
+                 inliers, after removing the rotation recovered from E, is under this.
+    adaptive_k, min_threshold_px: the final consistency threshold is adaptive_k x the noise
+                 of the inliers (see `_tight`), within [min_threshold_px, threshold_px];
+                 adaptive_k = 0 keeps threshold_px.
     max_iters:   robust solver iterations.
     still_px:    when the median displacement of the homography's inliers is under this, the
                  camera did not move at all (reported as "fixed camera").
@@ -83,13 +115,22 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
                          {"matches": n})
 
     if K is not None:
-        E, _ = ep.estimate_essential(ptsA, ptsB, K, threshold_px, method, max_iters=max_iters)
+        E, _ = _safe(ep.estimate_essential, ptsA, ptsB, K, threshold_px, method,
+                     max_iters=max_iters)
+        E = _refine(E, ptsA, ptsB, threshold_px,
+                    lambda a, b: _safe(ep.estimate_essential, a, b, K, threshold_px, "lmeds")[0],
+                    lambda M: ep.fundamental_from_essential(M, K))
         F = None if E is None else ep.fundamental_from_essential(E, K)
         epi_kind = "essential"
     else:
-        F, _ = ep.estimate_fundamental(ptsA, ptsB, threshold_px, method, max_iters=max_iters)
+        F, _ = _safe(ep.estimate_fundamental, ptsA, ptsB, threshold_px, method,
+                     max_iters=max_iters)
+        F = _refine(F, ptsA, ptsB, threshold_px,
+                    lambda a, b: _safe(ep.estimate_fundamental, a, b, threshold_px, "lmeds")[0],
+                    lambda M: M)
         epi_kind = "fundamental"
-    H, _ = ep.estimate_homography(ptsA, ptsB, threshold_px, method, max_iters=max_iters)
+    H, _ = _safe(ep.estimate_homography, ptsA, ptsB, threshold_px, method,
+                 max_iters=max_iters)
 
     epi_res = ep.sampson_distance(F, ptsA, ptsB) if F is not None else inf
     h_res = ep.homography_transfer_error(H, ptsA, ptsB) if H is not None else inf
@@ -104,13 +145,50 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
     if n_epi < 8 and n_h < 8:
         return PairModel("unusable", none, inf, "no background model found (fewer than 8 inliers)",
                          stats)
-    if n_h >= homography_explains * max(n_epi, 1) or n_epi < 8:
+    # Parallax left after removing the camera's rotation: a fixed or purely rotating camera
+    # leaves none, and then E is ill-posed (any translation fits the background, so E can
+    # also absorb a coherently moving object). Needs K (the rotation comes from E).
+    parallax = float("inf")
+    if K is not None and E is not None and n_epi >= 8:
+        try:
+            R, _, _ = ep.relative_pose(E, ptsA, ptsB, K, inliers=epi_in)
+        except cv2.error:
+            R = np.eye(3)
+        Hr = K @ R @ np.linalg.inv(K)  # the homography of the rotation alone
+        parallax = float(np.median(ep.homography_transfer_error(Hr, ptsA[epi_in], ptsB[epi_in])))
+    stats["median_parallax_px"] = parallax
+    if parallax < min_parallax_px or n_h >= homography_explains * max(n_epi, 1) or n_epi < 8:
         if still < still_px:
             why = f"fixed camera: homography inliers move {still:.2f} px (median)"
+        elif parallax < min_parallax_px:
+            why = f"pure rotation: median parallax {parallax:.2f} px after removing the rotation"
         else:
-            why = (f"pure rotation or planar background: homography explains {n_h} matches, "
+            why = (f"planar background: homography explains {n_h} matches, "
                    f"epipolar {n_epi}")
-        return PairModel("homography", h_in, h_res, why + "; classifying by homography residual",
-                         stats)
-    return PairModel(epi_kind, epi_in, epi_res,
-                     f"{epi_kind} matrix: {n_epi}/{n} consistent (homography only {n_h})", stats)
+        thr = _tight(h_res, h_in, adaptive_k, min_threshold_px, threshold_px)
+        stats["threshold_px"] = thr
+        return PairModel("homography", h_res < thr, h_res,
+                         why + f"; classifying by homography residual < {thr:.2f} px", stats)
+    thr = _tight(epi_res, epi_in, adaptive_k, min_threshold_px, threshold_px)
+    if thr < threshold_px:  # re-fit on the matches the tighter threshold keeps
+        to_F = (lambda M: ep.fundamental_from_essential(M, K)) if K is not None else (lambda M: M)
+        fit = ((lambda a, b: _safe(ep.estimate_essential, a, b, K, thr, "lmeds")[0])
+               if K is not None else
+               (lambda a, b: _safe(ep.estimate_fundamental, a, b, thr, "lmeds")[0]))
+        M2 = _refine(E if K is not None else F, ptsA, ptsB, thr, fit, to_F)
+        epi_res = ep.sampson_distance(to_F(M2), ptsA, ptsB)
+    stats["threshold_px"] = thr
+    cons = epi_res < thr
+    return PairModel(epi_kind, cons, epi_res,
+                     f"{epi_kind} matrix: {int(cons.sum())}/{n} consistent under {thr:.2f} px "
+                     f"(homography {n_h}, parallax {parallax:.1f} px)", stats)
+
+
+def _tight(res: np.ndarray, inliers: np.ndarray, k: float, lo: float, hi: float) -> float:
+    """Inlier threshold from the inliers' own noise: k sigma, sigma estimated from their
+    median residual (|N(0, s)| has median 0.6745 s), clipped to [lo, hi]. A loose fixed
+    threshold lets a slowly moving object pass; the matcher's noise sets the scale."""
+    if k <= 0 or inliers.sum() < 8:
+        return hi
+    sigma = float(np.median(res[inliers])) / 0.6745
+    return float(np.clip(k * sigma, lo, hi))

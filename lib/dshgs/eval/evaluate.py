@@ -20,9 +20,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from ..errors import DshgsError
-from .metrics import boundary_f, boundary_tolerance_px, jaccard, psnr, ssim
+from .metrics import boundary_f, boundary_tolerance_px, jaccard, psnr, ssim, ssim_from_map, ssim_map
+from .lpips import LpipsOnnx
 from .pose import pose_errors
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
@@ -158,21 +160,34 @@ def _fit(pred: np.ndarray, gt_hw: tuple[int, int], is_mask: bool, what: str, not
     return cv2.resize(pred, (w, h), interpolation=cv2.INTER_AREA)
 
 
+def _gt_part(path: Path | None, frame_hw: tuple[int, int], reader):
+    """A GT mask/background read with `reader`, checked against its frame's [H,W]."""
+    if path is None:
+        return None
+    arr = reader(path)
+    if arr.shape[:2] != frame_hw:
+        raise DshgsError(f"{path}: {arr.shape[1]}x{arr.shape[0]} but its frame is {frame_hw[1]}x{frame_hw[0]}; "
+                         "ground-truth masks and backgrounds must match the frames' size")
+    return arr
+
+
 # --------------------------------------------------------------------------- evaluate
-def evaluate(run_dir: Path, gt_dir: Path) -> dict:
+def evaluate(run_dir: Path, gt_dir: Path, lpips_onnx: Path | None = None, progress: bool = False) -> dict:
     """Metrics of the export `run_dir` against the ground-truth scene `gt_dir`.
 
     Returns a dict (see interfaces.md "dshgs eval output"):
       masks:      J (mean IoU), F (mean DAVIS boundary F), frames, bound_px
       foreground: J, F, frames of the foreground layer's alpha > 0.5 against GT masks
-      background: psnr, ssim (vs GT background, all pixels), psnr_static, ssim_static (GT
+      background: psnr, ssim, lpips (vs GT background, all pixels), psnr_static, ssim_static (GT
                   mask == 0 only), psnr_static_input, ssim_static_input (vs the GT frames on
                   GT static pixels: usable without a GT background, e.g. DAVIS), frames
-      render:     psnr, ssim vs the GT frames, frames
+      render:     psnr, ssim, lpips vs the GT frames, frames
+                  (lpips only with `lpips_onnx`, an LPIPS ONNX export; see dshgs.eval.lpips)
       pose:       see `pose_errors` (per-frame lists moved to per_frame)
       counts:     dynamic_objects, static_gaussians, dynamic_gaussians from summary.json
       per_frame:  {"frame": GT stems, metric name: list with None where not evaluated}
       notes:      what was missing, resized or mismatched
+    progress: show a tqdm bar over frames (stderr).
     Raises DshgsError when gt_dir or run_dir is missing or gt_dir has no frames.
     """
     run_dir, gt_dir = Path(run_dir), Path(gt_dir)
@@ -187,6 +202,9 @@ def evaluate(run_dir: Path, gt_dir: Path) -> dict:
 
     n = len(gt_frames)
     notes: list[str] = []
+    lpips = LpipsOnnx(lpips_onnx) if lpips_onnx is not None else None
+    if lpips is None:
+        notes.append("LPIPS not computed: no LPIPS ONNX model given (lpips figures are null)")
     resize_notes: set[str] = set()
     gt_masks = _pair_by_stem(gt_frames, list_images(gt_dir / "masks"))
     gt_bgs = _pair_by_stem(gt_frames, list_images(gt_dir / "background"))
@@ -211,15 +229,14 @@ def evaluate(run_dir: Path, gt_dir: Path) -> dict:
         "J", "F", "foreground_J", "foreground_F",
         "background_psnr", "background_ssim", "background_psnr_static", "background_ssim_static",
         "background_psnr_static_input", "background_ssim_static_input",
-        "render_psnr", "render_ssim")}
+        "background_lpips", "render_psnr", "render_ssim", "render_lpips")}
     pf["frame"] = [p.stem for p in gt_frames]
     bound_px = None
     fg_without_alpha = False
 
-    for i in range(n):
-        needs_frame = pr_render[i] is not None or (pr_bgs[i] is not None and gt_masks[i] is not None)
-        frame = read_image(gt_frames[i]) if needs_frame else None
-        gmask = read_mask(gt_masks[i]) if gt_masks[i] is not None else None
+    for i in tqdm(range(n), desc="eval", unit="frame", disable=not progress):
+        frame = read_image(gt_frames[i])
+        gmask = _gt_part(gt_masks[i], frame.shape[:2], read_mask)
 
         if gmask is not None and pr_masks[i] is not None:
             pm = _fit(read_mask(pr_masks[i]), gmask.shape, True, "masks", resize_notes)
@@ -235,13 +252,15 @@ def evaluate(run_dir: Path, gt_dir: Path) -> dict:
         if pr_bgs[i] is not None and (gt_bgs[i] is not None or gmask is not None):
             bg = read_image(pr_bgs[i])
             if gt_bgs[i] is not None:
-                gbg = read_image(gt_bgs[i])
+                gbg = _gt_part(gt_bgs[i], frame.shape[:2], read_image)
                 bg_fit = _fit(bg, gbg.shape[:2], False, "background", resize_notes)
-                pf["background_psnr"][i], pf["background_ssim"][i] = psnr(bg_fit, gbg), ssim(bg_fit, gbg)
+                smap = ssim_map(bg_fit, gbg)
+                pf["background_psnr"][i], pf["background_ssim"][i] = psnr(bg_fit, gbg), ssim_from_map(smap)
+                if lpips is not None:
+                    pf["background_lpips"][i] = lpips(bg_fit, gbg)
                 if gmask is not None:
-                    static = ~gmask
-                    pf["background_psnr_static"][i] = psnr(bg_fit, gbg, static)
-                    pf["background_ssim_static"][i] = ssim(bg_fit, gbg, static)
+                    pf["background_psnr_static"][i] = psnr(bg_fit, gbg, ~gmask)
+                    pf["background_ssim_static"][i] = ssim_from_map(smap, ~gmask)
             if gmask is not None:
                 bg_fit = _fit(bg, frame.shape[:2], False, "background", resize_notes)
                 pf["background_psnr_static_input"][i] = psnr(bg_fit, frame, ~gmask)
@@ -249,6 +268,8 @@ def evaluate(run_dir: Path, gt_dir: Path) -> dict:
         if pr_render[i] is not None:
             rd = _fit(read_image(pr_render[i]), frame.shape[:2], False, "render", resize_notes)
             pf["render_psnr"][i], pf["render_ssim"][i] = psnr(rd, frame), ssim(rd, frame)
+            if lpips is not None:
+                pf["render_lpips"][i] = lpips(rd, frame)
 
     if fg_without_alpha:
         notes.append("export foreground/ images have no alpha channel: foreground figures are null")
@@ -265,6 +286,7 @@ def evaluate(run_dir: Path, gt_dir: Path) -> dict:
                        "frames": count("foreground_J")},
         "background": {
             "psnr": _mean(pf["background_psnr"]), "ssim": _mean(pf["background_ssim"]),
+            "lpips": _mean(pf["background_lpips"]),
             "psnr_static": _mean(pf["background_psnr_static"]),
             "ssim_static": _mean(pf["background_ssim_static"]),
             "psnr_static_input": _mean(pf["background_psnr_static_input"]),
@@ -272,7 +294,7 @@ def evaluate(run_dir: Path, gt_dir: Path) -> dict:
             "frames": count("background_psnr"),
         },
         "render": {"psnr": _mean(pf["render_psnr"]), "ssim": _mean(pf["render_ssim"]),
-                   "frames": count("render_psnr")},
+                   "lpips": _mean(pf["render_lpips"]), "frames": count("render_psnr")},
         "pose": _pose_section(run_dir, gt_dir, gt_frames, pf, notes),
         "counts": _counts_section(run_dir, notes),
         "per_frame": pf,
@@ -282,30 +304,30 @@ def evaluate(run_dir: Path, gt_dir: Path) -> dict:
 
 
 def _pose_section(run_dir: Path, gt_dir: Path, gt_frames: list[Path], pf: dict, notes: list) -> dict:
+    """pose_errors of the export's cameras.json against the GT's, frame i to GT frame i."""
     n = len(gt_frames)
-    pf["rot_err_deg"], pf["centre_err"] = [None] * n, [None] * n
-    empty = {"rot_err_deg": None, "ate": None, "ate_rel": None, "registered": 0, "frames": 0}
     gt_cams = _camera_poses(gt_dir / "cameras.json")
     est_cams = _camera_poses(run_dir / "cameras.json")
+    gt_poses, est_poses = [None] * n, [None] * n
     if gt_cams is None:
         notes.append(f"no ground-truth cameras ({gt_dir / 'cameras.json'}): pose figures are null")
-        return empty
+    else:
+        stems = {s: p for s, p in gt_cams if s is not None}
+        if len(stems) == len(gt_cams) and all(f.stem in stems for f in gt_frames):
+            gt_poses = [stems[f.stem] for f in gt_frames]
+        else:
+            gt_poses = [gt_cams[i][1] if i < len(gt_cams) else None for i in range(n)]
     if est_cams is None:
         notes.append("export has no cameras.json: pose figures are null")
-        return {**empty, "frames": sum(p is not None for _, p in gt_cams)}
-    stems = {s: p for s, p in gt_cams if s is not None}
-    if len(stems) == len(gt_cams) and all(f.stem in stems for f in gt_frames):
-        gt_poses = [stems[f.stem] for f in gt_frames]
     else:
-        gt_poses = [gt_cams[i][1] if i < len(gt_cams) else None for i in range(n)]
-    if len(est_cams) != n:
-        notes.append(f"export cameras.json has {len(est_cams)} frames, ground truth {n}: matched by index")
-    est_poses = [est_cams[i][1] if i < len(est_cams) else None for i in range(n)]
+        if len(est_cams) != n:
+            notes.append(f"export cameras.json has {len(est_cams)} frames, ground truth {n}: matched by index")
+        est_poses = [est_cams[i][1] if i < len(est_cams) else None for i in range(n)]
     pe = pose_errors(est_poses, gt_poses)
     pf["rot_err_deg"] = pe.pop("per_frame_rot_err_deg")
     pf["centre_err"] = pe.pop("per_frame_centre_err")
     reason = pe.pop("reason")
-    if reason:
+    if reason and gt_cams is not None and est_cams is not None:
         notes.append(f"pose: {reason}")
     return pe
 
@@ -343,14 +365,20 @@ def format_table(result: dict) -> str:
         ("foreground J (alpha>0.5)", _fmt(fg.get("J")), f"{fg.get('frames', 0)} frames"),
         ("background PSNR", _fmt(bg.get("psnr"), " dB", 2), f"{bg.get('frames', 0)} frames"),
         ("background SSIM", _fmt(bg.get("ssim")), ""),
+        ("background LPIPS", _fmt(bg.get("lpips")), ""),
         ("background PSNR static", _fmt(bg.get("psnr_static"), " dB", 2), "GT mask == 0"),
         ("background SSIM static", _fmt(bg.get("ssim_static")), "GT mask == 0"),
         ("background PSNR static vs input", _fmt(bg.get("psnr_static_input"), " dB", 2), ""),
         ("render PSNR", _fmt(rd.get("psnr"), " dB", 2), f"{rd.get('frames', 0)} frames"),
         ("render SSIM", _fmt(rd.get("ssim")), ""),
+        ("render LPIPS", _fmt(rd.get("lpips")), ""),
         ("pose rotation error", _fmt(po.get("rot_err_deg"), " deg", 3),
          f"aligned by {po['rot_align']}" if po.get("rot_align") else ""),
-        ("pose ATE", _fmt(po.get("ate"), "", 5), ""),
+        ("pose rotation error, Sim3 rotation", _fmt(po.get("rot_err_deg_sim3"), " deg", 3),
+         f"Sim3 rotation 1-sigma {_fmt(po.get('sim3_rot_sigma_deg'), ' deg', 3)}"
+         if po.get("sim3_rot_sigma_deg") is not None else ""),
+        ("pose rotation error, by orientations", _fmt(po.get("rot_err_deg_orient"), " deg", 3), ""),
+        ("pose ATE", _fmt(po.get("ate"), "", 5), "GT units, after Sim3"),
         ("pose ATE / trajectory length", _fmt(po.get("ate_rel"), "", 5), ""),
         ("pose registered", f"{po.get('registered', 0)}/{po.get('frames', 0)}", ""),
         ("dynamic objects", _fmt(co.get("dynamic_objects")), ""),
@@ -388,9 +416,10 @@ def write_json(result: dict, path: Path) -> Path:
     return path
 
 
-def eval_command(run_dir: Path, gt_dir: Path, json_path: Path | None = None) -> dict:
+def eval_command(run_dir: Path, gt_dir: Path, json_path: Path | None = None,
+                 lpips_onnx: Path | None = None) -> dict:
     """What `dshgs eval DIR --gt SCENE_DIR [--json FILE]` does: evaluate, print the table, write JSON."""
-    result = evaluate(run_dir, gt_dir)
+    result = evaluate(run_dir, gt_dir, lpips_onnx, progress=True)
     print(format_table(result))
     if json_path is not None:
         write_json(result, json_path)

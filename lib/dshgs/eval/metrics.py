@@ -202,7 +202,7 @@ def ssim_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return out[r : h - r, r : w - r]
 
     maps = []
-    for c in range(x.shape[2]):
+    for c in range(x.shape[2]):  # per plane: faster than one multi-channel pass here
         xc, yc = np.ascontiguousarray(x[:, :, c]), np.ascontiguousarray(y[:, :, c])
         mx, my = blur(xc), blur(yc)
         vx = blur(xc * xc) - mx * mx
@@ -220,13 +220,19 @@ def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float 
     With a mask, the map is averaged over the mask pixels that lie at least 5 pixels
     from the border; None when there are none.
     """
-    s = ssim_map(a, b)
+    return ssim_from_map(ssim_map(a, b), mask)
+
+
+def ssim_from_map(smap: np.ndarray, mask: np.ndarray | None = None) -> float | None:
+    """Mean of an `ssim_map` [H-10, W-10], over the [H,W] `mask`'s pixels if given (None if none).
+
+    Lets one map serve the all-pixel and the masked figure.
+    """
     if mask is None:
-        return float(s.mean())
-    h, w = np.asarray(a).shape[:2]
-    m = _pixel_mask(mask, (h, w), "ssim mask")
+        return float(smap.mean())
     r = SSIM_RADIUS
-    m = m[r : h - r, r : w - r]
+    h, w = smap.shape[0] + 2 * r, smap.shape[1] + 2 * r
+    m = _pixel_mask(mask, (h, w), "ssim mask")[r : h - r, r : w - r]
     if not m.any():
         return None
-    return float(s[m].mean())
+    return float(smap[m].mean())

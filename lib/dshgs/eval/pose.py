@@ -4,6 +4,9 @@ Poses are `world_to_camera` 4x4 matrices in OpenCV axes; a camera's centre is
 c = -R^T t. The estimated world is mapped onto the ground-truth one by the Sim3
 (s, R, t) with c_gt ~= s R c_est + t (Umeyama 1991), fitted on the camera centres of
 the registered frames. An estimated camera then has the aligned rotation R_est R^T.
+Where the centres do not pin that rotation down (a nearly straight or a fixed camera
+path, or centre noise large against the path's spread), the rotation error is taken
+after aligning the orientations themselves instead, and the output says which.
 """
 from __future__ import annotations
 
@@ -16,7 +19,12 @@ from ..errors import DshgsError
 # A trajectory whose centres spread less than this fraction along their second
 # principal axis is treated as a line: the Sim3 rotation about that line is then
 # not determined by the centres, so rotations are aligned by the orientations.
-COLLINEAR_RATIO = 1e-3
+COLLINEAR_RATIO = 1e-2
+# The Sim3 rotation is only used for the rotation error when the centres pin it down to
+# better than this (1-sigma, from the centre residuals and the GT spread): on a nearly
+# straight trajectory a centre error of 0.15% of its length tilted it by 2 degrees
+# (measured on the synth courtyard scene), which is not a rotation error of the cameras.
+SIM3_ROT_TOL_DEG = 0.05
 
 
 def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -84,14 +92,18 @@ def pose_errors(est_world_to_camera: list, gt_world_to_camera: list) -> dict:
       ate:          RMSE of ||s R c_est + t - c_gt|| over registered frames (GT units).
       ate_rel:      ate / GT trajectory length (sum of distances between consecutive GT centres).
       registered:   frames with both an estimate and a GT pose; frames: frames with a GT pose.
-      rot_align:    "sim3" (rotation of the Sim3), or "orientation" when the GT centres are
-                    collinear (the Sim3 rotation about the line is then undetermined) or
-                    coincide: the rotation best mapping the estimated orientations onto the GT
-                    ones (chordal L2) is used instead.
+      rot_align:    "sim3": the rotation of the Sim3, used when the centres determine it to
+                    better than SIM3_ROT_TOL_DEG (sim3_rot_sigma_deg, a 1-sigma estimate from
+                    the centre residuals and the GT spread); "orientation" otherwise (GT
+                    centres nearly collinear or coincident, degenerate estimate, or centre
+                    noise that would tilt the Sim3): the rotation best mapping the estimated
+                    orientations onto the GT ones (chordal L2), which needs no centres.
+      rot_err_deg_sim3, rot_err_deg_orient: the mean error under each alignment (None
+                    where that alignment is undefined), both reported whichever is chosen.
       per_frame_rot_err_deg, per_frame_centre_err: lists (None where not registered).
       reason:       why figures are None, else None.
     Fewer than 3 registered frames -> every figure None. GT centres that coincide (a fixed
-    camera) -> ate and ate_rel None (no scale to align), rotation by orientation.
+    camera) or estimated centres without spread -> ate and ate_rel None, rotation by orientation.
     """
     if len(est_world_to_camera) != len(gt_world_to_camera):
         raise DshgsError(
@@ -101,6 +113,7 @@ def pose_errors(est_world_to_camera: list, gt_world_to_camera: list) -> dict:
     n = len(gt_world_to_camera)
     out: dict = {
         "rot_err_deg": None, "rot_err_deg_median": None, "rot_err_deg_max": None,
+        "rot_err_deg_sim3": None, "rot_err_deg_orient": None, "sim3_rot_sigma_deg": None,
         "ate": None, "ate_rel": None, "sim3_scale": None, "rot_align": None,
         "registered": 0, "frames": 0,
         "per_frame_rot_err_deg": [None] * n, "per_frame_centre_err": [None] * n,
@@ -124,38 +137,46 @@ def pose_errors(est_world_to_camera: list, gt_world_to_camera: list) -> dict:
     gt_static = sv_gt[0] <= 1e-9 * spread_ref
     collinear = gt_static or sv_gt[1] <= COLLINEAR_RATIO * sv_gt[0]
 
-    r_align = None
-    if not gt_static:
+    r_sim3 = None
+    if gt_static:
+        out["reason"] = "ground-truth camera centres coincide (fixed camera): ATE is undefined"
+    else:
         try:
-            s, r_align, t = umeyama_sim3(c_est, c_gt)
+            s, r, t = umeyama_sim3(c_est, c_gt)
         except DshgsError as err:
-            out["reason"] = f"estimated camera centres are degenerate ({err})"
-            r_align = None
+            out["reason"] = f"estimated camera centres are degenerate ({err}): ATE is undefined"
         else:
-            if s <= 0 or not np.isfinite(s):
-                out["reason"] = "Sim3 alignment is degenerate (estimated centres do not span the trajectory)"
-                r_align = None
-            else:
-                d = np.linalg.norm(c_est @ (s * r_align).T + t - c_gt, axis=1)
+            if s > 0 and np.isfinite(s):
+                d = np.linalg.norm(c_est @ (s * r).T + t - c_gt, axis=1)
                 out["ate"] = float(np.sqrt(np.mean(d * d)))
                 out["ate_rel"] = out["ate"] / length if length > 0 else None
                 out["sim3_scale"] = s
                 for k, i in enumerate(idx):
                     out["per_frame_centre_err"][i] = float(d[k])
-    else:
-        out["reason"] = "ground-truth camera centres coincide (fixed camera): ATE is undefined"
+                r_sim3 = r
+                # 1-sigma of the Sim3 rotation about its weakest axis (the first principal
+                # axis of the GT centres, held by the spread along the other two), with the
+                # per-axis centre noise estimated from the residuals (7 dof for the Sim3).
+                noise = math.sqrt(float((d * d).sum()) / (3 * max(len(idx) - 7, 1)))
+                lateral = math.hypot(sv_gt[1], sv_gt[2])
+                out["sim3_rot_sigma_deg"] = (math.degrees(noise / lateral) if lateral > 0 else math.inf)
+            else:
+                out["reason"] = "Sim3 alignment is degenerate (estimated centres do not span the trajectory)"
 
-    if out["ate"] is None and not gt_static:
-        return out  # estimate degenerate: no honest rotation alignment either
-
-    if collinear:
-        # argmax_Ra sum tr(R_gt^T R_est Ra^T) = proj_SO3(sum R_gt^T R_est)
-        m = sum(gt[i][0].T @ est[i][0] for i in idx)
-        r_align = _project_so3(m)
-        out["rot_align"] = "orientation"
-    else:
+    # argmax_Ra sum tr(R_gt^T R_est Ra^T) = proj_SO3(sum R_gt^T R_est): needs rotations only
+    r_orient = _project_so3(sum(gt[i][0].T @ est[i][0] for i in idx))
+    errs_orient = [rotation_angle_deg(est[i][0] @ r_orient.T, gt[i][0]) for i in idx]
+    out["rot_err_deg_orient"] = float(np.mean(errs_orient))
+    errs_sim3 = None
+    if r_sim3 is not None and not collinear:
+        errs_sim3 = [rotation_angle_deg(est[i][0] @ r_sim3.T, gt[i][0]) for i in idx]
+        out["rot_err_deg_sim3"] = float(np.mean(errs_sim3))
+    if errs_sim3 is not None and out["sim3_rot_sigma_deg"] <= SIM3_ROT_TOL_DEG:
+        errs = errs_sim3
         out["rot_align"] = "sim3"
-    errs = [rotation_angle_deg(est[i][0] @ r_align.T, gt[i][0]) for i in idx]
+    else:
+        errs = errs_orient
+        out["rot_align"] = "orientation"
     for k, i in enumerate(idx):
         out["per_frame_rot_err_deg"][i] = errs[k]
     out["rot_err_deg"] = float(np.mean(errs))

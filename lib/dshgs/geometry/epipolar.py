@@ -29,6 +29,7 @@ from ..errors import DshgsError
 
 METHODS = {"magsac": cv2.USAC_MAGSAC, "ransac": cv2.RANSAC, "lmeds": cv2.LMEDS}
 MIN_POINTS = {"essential": 5, "fundamental": 8, "homography": 4}
+REFINE_POINTS = 1500  # matches used by the least-squares polish of E
 
 
 # --------------------------------------------------------------------------- helpers
@@ -119,6 +120,14 @@ def relative_motion(world_to_camera_a: np.ndarray, world_to_camera_b: np.ndarray
 # --------------------------------------------------------------------------- residuals
 
 
+def _signed_sampson(F: np.ndarray, ha: np.ndarray, hb: np.ndarray) -> np.ndarray:
+    Fa = ha @ F.T   # rows: F x_A (epipolar lines in B)
+    Ftb = hb @ F    # rows: F^T x_B (epipolar lines in A)
+    num = np.einsum("ij,ij->i", hb, Fa)
+    den = np.sqrt(Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Ftb[:, 0] ** 2 + Ftb[:, 1] ** 2)
+    return num / np.maximum(den, 1e-300)
+
+
 def sampson_distance(F: np.ndarray, ptsA: np.ndarray, ptsB: np.ndarray) -> np.ndarray:
     """Sampson distance [N] in pixels of each match to the epipolar geometry F.
 
@@ -127,13 +136,8 @@ def sampson_distance(F: np.ndarray, ptsA: np.ndarray, ptsB: np.ndarray) -> np.nd
     together) that makes the match satisfy x_B^T F x_A = 0. Invariant to the scale of F.
     """
     a, b = _pair(ptsA, ptsB)
-    F = np.asarray(F, dtype=np.float64)
-    ha, hb = _homogeneous(a), _homogeneous(b)
-    Fa = ha @ F.T   # rows: F x_A (epipolar lines in B)
-    Ftb = hb @ F    # rows: F^T x_B (epipolar lines in A)
-    num = np.abs(np.sum(hb * Fa, axis=1))
-    den = np.sqrt(Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Ftb[:, 0] ** 2 + Ftb[:, 1] ** 2)
-    return num / np.maximum(den, 1e-300)
+    return np.abs(_signed_sampson(np.asarray(F, dtype=np.float64), _homogeneous(a),
+                                  _homogeneous(b)))
 
 
 def homography_transfer_error(H: np.ndarray, ptsA: np.ndarray, ptsB: np.ndarray
@@ -188,15 +192,17 @@ def _best_by_inliers(models: np.ndarray, residual) -> tuple[np.ndarray, np.ndarr
 def estimate_essential(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray,
                        threshold_px: float = 1.0, method: str = "magsac",
                        confidence: float = 0.999, max_iters: int = 10000,
-                       K_b: np.ndarray | None = None, seed: int = 0
+                       K_b: np.ndarray | None = None, seed: int = 0, refine: bool = True
                        ) -> tuple[np.ndarray | None, np.ndarray]:
-    """Essential matrix from matches with a robust solver (five-point inside RANSAC/MAGSAC).
+    """Essential matrix from matches with a robust solver (five-point inside RANSAC/MAGSAC),
+    then (refine=True) a least-squares polish of (R, t) on the inliers.
 
     ptsA, ptsB:   [N,2] pixels (COLMAP convention), image A and image B.
     K:            [3,3] intrinsics of A (and of B unless K_b is given), same convention.
     threshold_px: inlier threshold in pixels (Sampson distance), also the solver's.
     method:       "magsac" (cv2.USAC_MAGSAC), "ransac" or "lmeds".
     seed:         seeds OpenCV's RNG so the result is reproducible.
+    refine:       polish with `refine_relative_pose` (kept only if no inlier is lost).
 
     Returns (E [3,3] float64 with |E| = sqrt(2), or None; inlier_mask [N] bool, Sampson
     distance under F = K_B^-T E K_A^-1 below threshold_px). With fewer than 5 matches or
@@ -223,8 +229,25 @@ def estimate_essential(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray,
         return sampson_distance(fundamental_from_essential(M, Ka, Kb), a, b)
 
     E, res = _best_by_inliers(np.asarray(E, dtype=np.float64), residual)
+    inl = res < threshold_px
+    # Polish the minimal-sample model on its inliers (twice: the inlier set can grow).
+    # Up to REFINE_POINTS of them, evenly spread, are enough for 5 parameters.
+    R = t = None
+    for _ in range(2 if refine else 0):
+        if inl.sum() < MIN_POINTS["essential"]:
+            break
+        idx = np.flatnonzero(inl)
+        idx = idx[np.linspace(0, len(idx) - 1, min(len(idx), REFINE_POINTS)).astype(int)]
+        if R is None:
+            R, t, _ = relative_pose(E, a[idx], b[idx], Ka, K_b=Kb)
+        R, t = refine_relative_pose(R, t, a[idx], b[idx], Ka, Kb)
+        E_ref = essential_from_pose(R, t)
+        res_ref = residual(E_ref)
+        if np.sum(res_ref < threshold_px) < inl.sum():
+            break  # never trade inliers for a lower least-squares cost
+        E, inl = E_ref, res_ref < threshold_px
     E = E * (np.sqrt(2.0) / np.linalg.norm(E))
-    return E, res < threshold_px
+    return E, inl
 
 
 def estimate_fundamental(ptsA: np.ndarray, ptsB: np.ndarray, threshold_px: float = 1.0,
@@ -291,3 +314,67 @@ def relative_pose(E: np.ndarray, ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarr
                                     mask=mask)
     t = t.reshape(3)
     return R, t / max(np.linalg.norm(t), 1e-300), mask.reshape(-1) > 0
+
+
+def refine_relative_pose(R: np.ndarray, t: np.ndarray, ptsA: np.ndarray, ptsB: np.ndarray,
+                         K: np.ndarray, K_b: np.ndarray | None = None, iters: int = 10,
+                         huber_px: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Levenberg-Marquardt on the 5 degrees of freedom of (R, t direction) minimising the
+    Huber loss (scale `huber_px`) of the Sampson distances (pixels) of the given matches,
+    which should be the inliers (the Huber loss keeps the few wrong ones near the
+    threshold from pulling the fit).
+
+    The robust solvers return a model fitted to a minimal sample (OpenCV's RANSAC and
+    MAGSAC do not polish it), which on clean data is off by tenths of a degree; this is
+    the least-squares polish. Returns (R [3,3], t [3] unit)."""
+    a, b = _pair(ptsA, ptsB)
+    Ka = _intrinsics(K)
+    Kb = Ka if K_b is None else _intrinsics(K_b, "K_b")
+    ha, hb = _homogeneous(a), _homogeneous(b)
+    Kai, Kbi_T = np.linalg.inv(Ka), np.linalg.inv(Kb).T
+    R0 = np.asarray(R, np.float64)
+    t0 = np.asarray(t, np.float64).reshape(3)
+    t0 = t0 / np.linalg.norm(t0)
+
+    def model(x, R0, t0, basis):
+        dR, _ = cv2.Rodrigues(x[:3].reshape(3, 1))
+        tt = t0 + basis @ x[3:]
+        return R0 @ dR, tt / np.linalg.norm(tt)
+
+    def residual(x, R0, t0, basis):
+        Rx, tx = model(x, R0, t0, basis)
+        return _signed_sampson(Kbi_T @ skew(tx) @ Rx @ Kai, ha, hb)
+
+    def cost(r):  # Huber
+        q = np.abs(r)
+        return float(np.sum(np.where(q <= huber_px, 0.5 * q * q, huber_px * (q - 0.5 * huber_px))))
+
+    lam = 1e-3
+    for _ in range(int(iters)):
+        # tangent basis of the unit sphere at t0
+        basis = np.linalg.svd(t0.reshape(1, 3))[2][1:].T  # [3,2], orthogonal to t0
+        x0 = np.zeros(5)
+        raw0 = residual(x0, R0, t0, basis)
+        cost0 = cost(raw0)
+        # IRLS: Huber weights from the current residuals, fixed for this step
+        sw = np.sqrt(np.minimum(1.0, huber_px / np.maximum(np.abs(raw0), 1e-300)))
+        r0 = sw * raw0
+        J = np.empty((len(r0), 5))
+        for k in range(5):
+            step = np.zeros(5)
+            step[k] = 1e-7
+            J[:, k] = sw * (residual(step, R0, t0, basis)
+                            - residual(-step, R0, t0, basis)) / 2e-7
+        JtJ, Jtr = J.T @ J, J.T @ r0
+        improved = False
+        for _ in range(10):
+            dx = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), -Jtr)
+            if cost(residual(dx, R0, t0, basis)) < cost0:
+                R0, t0 = model(dx, R0, t0, basis)
+                lam = max(lam / 10, 1e-9)
+                improved = True
+                break
+            lam *= 10
+        if not improved or np.linalg.norm(dx) < 1e-12:
+            break
+    return R0, t0

@@ -10,7 +10,8 @@ No weights. Per frame:
      `target_regions` remain.
   3. Ids: the previous id map is warped into this frame with the background homography (ORB +
      RANSAC, identity when that fails); a region takes the previous id that covers most of it when
-     that covers > `match_frac` of its area, else a new id.
+     that covers > `match_frac` of its area, else a new id; each previous id goes to one region at
+     most (the one whose area it covers most).
 
 Why the temporal term: merging the same superpixels in the same way every frame keeps regions (and
 so ids) stable; a region that is really two differently coloured things still splits, because
@@ -19,6 +20,7 @@ colour and edge costs are unchanged by it.
 from __future__ import annotations
 
 import heapq
+from math import sqrt
 from dataclasses import dataclass, asdict
 
 import cv2
@@ -38,7 +40,8 @@ class ClassicalConfig:
     temporal_weight: float = 8.0  # extra cost to merge superpixels that had different ids
     min_region_area: float = 0.004  # fraction of the frame; smaller regions are merged away
     match_frac: float = 0.5       # fraction of a region the previous id must cover to be kept
-    orb_features: int = 1500
+    orb_features: int = 1000
+    motion_weight: float = 3.0    # cost per px of difference in motion relative to the background
 
 
 def _lab(img: np.ndarray) -> np.ndarray:
@@ -83,9 +86,24 @@ def _adjacency(sp: np.ndarray, grad: np.ndarray, n: int):
     return uk // n, uk % n, length, gsum
 
 
+def motion_residual(gray: np.ndarray, other: np.ndarray, H: np.ndarray | None, dis) -> np.ndarray:
+    """[H,W,2] float32: dense flow gray->other (DIS) minus the flow the background homography H
+    (gray pixels -> other pixels) predicts; ~0 on the static background, the object's own motion on
+    a moving object. Zero when H is None (no reliable background motion)."""
+    h, w = gray.shape
+    if H is None:
+        return np.zeros((h, w, 2), np.float32)
+    flow = dis.calc(gray, other, None)
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    pts = np.stack([xs, ys], -1).reshape(-1, 1, 2)
+    bg = cv2.perspectiveTransform(pts, H).reshape(h, w, 2) - pts.reshape(h, w, 2)
+    return (flow - bg).astype(np.float32)
+
+
 def merge_regions(lab: np.ndarray, sp: np.ndarray, prior: np.ndarray | None,
-                  cfg: ClassicalConfig) -> np.ndarray:
-    """Group superpixels into regions. prior: int [n] previous id per superpixel (0 = none).
+                  cfg: ClassicalConfig, motion: np.ndarray | None = None) -> np.ndarray:
+    """Group superpixels into regions. prior: int [n] previous id per superpixel (0 = none);
+    motion: [H,W,2] motion relative to the background (px) or None.
 
     Returns region labels [H,W] int32 in 0..R-1."""
     n = int(sp.max()) + 1
@@ -93,27 +111,39 @@ def merge_regions(lab: np.ndarray, sp: np.ndarray, prior: np.ndarray | None,
     flat = sp.ravel()
     cnt = np.bincount(flat, minlength=n).astype(np.float64)
     sums = np.stack([np.bincount(flat, weights=lab[..., c].ravel(), minlength=n) for c in range(3)], 1)
+    if motion is not None and cfg.motion_weight > 0:
+        msum = np.stack([np.bincount(flat, weights=motion[..., c].ravel(), minlength=n) for c in range(2)], 1)
+    else:
+        msum = np.zeros((n, 2))
     grad = _gradient(lab)
     ea, eb, elen, egrad = _adjacency(sp, grad, n)
     min_area = cfg.min_region_area * h * w
 
-    parent = np.arange(n)
+    parent = list(range(n))
     adj: list[dict[int, list[float]]] = [dict() for _ in range(n)]
     for a, b, ln, gs in zip(ea.tolist(), eb.tolist(), elen.tolist(), egrad.tolist()):
         adj[a][b] = [ln, gs]
         adj[b][a] = [ln, gs]
     pid = prior.copy() if prior is not None else np.zeros(n, np.int64)
-    version = np.zeros(n, np.int64)
+    version = [0] * n
+
+    # plain Python lists: the merge loop is scalar code, numpy indexing would dominate it
+    S = sums.tolist()
+    Mo = msum.tolist()
+    C = cnt.tolist()
+    P = pid.tolist()
+    ew, tw, mw = cfg.edge_weight, cfg.temporal_weight, cfg.motion_weight
 
     def cost(a: int, b: int) -> float:
         ln, gs = adj[a][b]
-        d = float(np.linalg.norm(sums[a] / cnt[a] - sums[b] / cnt[b]))
-        c = d + cfg.edge_weight * gs / ln
-        if pid[a] != pid[b] and pid[a] > 0 and pid[b] > 0:
-            c += cfg.temporal_weight
-        if min(cnt[a], cnt[b]) < min_area:
-            c *= 0.5
-            c -= 1e3  # tiny regions always merge, the smallest-cost neighbour first
+        ca, cb = C[a], C[b]
+        sa, sb, ma, mb = S[a], S[b], Mo[a], Mo[b]
+        d = sqrt((sa[0] / ca - sb[0] / cb) ** 2 + (sa[1] / ca - sb[1] / cb) ** 2 + (sa[2] / ca - sb[2] / cb) ** 2)
+        c = d + ew * gs / ln + mw * sqrt((ma[0] / ca - mb[0] / cb) ** 2 + (ma[1] / ca - mb[1] / cb) ** 2)
+        if P[a] != P[b] and P[a] > 0 and P[b] > 0:
+            c += tw
+        if min(ca, cb) < min_area:
+            c = 0.5 * c - 1e3  # tiny regions always merge, into their cheapest neighbour first
         return c
 
     heap = [(cost(a, b), a, b, 0, 0) for a, b in zip(ea.tolist(), eb.tolist())]
@@ -126,13 +156,14 @@ def merge_regions(lab: np.ndarray, sp: np.ndarray, prior: np.ndarray | None,
         if c > cfg.max_cost:
             break
         # merge b into a (keep the larger as representative: fewer dict moves)
-        if cnt[b] > cnt[a]:
+        if C[b] > C[a]:
             a, b = b, a
         parent[b] = a
-        cnt[a] += cnt[b]
-        sums[a] += sums[b]
-        if pid[a] != pid[b]:  # keep the id that covers more (cheap approximation: larger part)
-            pid[a] = pid[a] if pid[a] > 0 else pid[b]
+        C[a] += C[b]
+        S[a] = [x + y for x, y in zip(S[a], S[b])]
+        Mo[a] = [x + y for x, y in zip(Mo[a], Mo[b])]
+        if P[a] != P[b]:  # keep the larger part's previous id (cheap approximation of the majority)
+            P[a] = P[a] if P[a] > 0 else P[b]
         for nb, (ln, gs) in adj[b].items():
             if nb == a:
                 continue
@@ -150,7 +181,7 @@ def merge_regions(lab: np.ndarray, sp: np.ndarray, prior: np.ndarray | None,
         for nb in adj[a]:
             heapq.heappush(heap, (cost(a, nb), a, nb, version[a], version[nb]))
     # resolve roots
-    root = parent.copy()
+    root = np.array(parent)
     while True:
         nxt = root[root]
         if np.array_equal(nxt, root):
@@ -160,10 +191,10 @@ def merge_regions(lab: np.ndarray, sp: np.ndarray, prior: np.ndarray | None,
     return compact[sp].astype(np.int32)
 
 
-def background_homography(prev_gray: np.ndarray, gray: np.ndarray, orb) -> np.ndarray | None:
-    """3x3 homography mapping prev pixels to current pixels, or None when matching fails."""
-    k1, d1 = orb.detectAndCompute(prev_gray, None)
-    k2, d2 = orb.detectAndCompute(gray, None)
+def background_homography(f1: tuple, f2: tuple) -> np.ndarray | None:
+    """3x3 homography mapping image-1 pixels to image-2 pixels from ORB (keypoints, descriptors)
+    of each, or None when matching fails."""
+    (k1, d1), (k2, d2) = f1, f2
     if d1 is None or d2 is None or len(k1) < 8 or len(k2) < 8:
         return None
     matches = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(d1, d2)
@@ -222,6 +253,15 @@ class ClassicalBackend:
         check_frames(frames)
         cfg = self.cfg
         orb = cv2.ORB_create(cfg.orb_features)
+        dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
+        grays = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
+        feats: dict[int, tuple] = {}
+
+        def orb_of(i):
+            if i not in feats:
+                feats.clear() if len(feats) > 3 else None
+                feats[i] = orb.detectAndCompute(grays[i], None)
+            return feats[i]
         T = len(frames)
         h, w = frames[0].shape[:2]
         ids = np.zeros((T, h, w), np.uint32)
@@ -230,7 +270,7 @@ class ClassicalBackend:
         prev_gray = None
         for t in progress(range(T), total=T, desc="classical masks"):
             img = frames[t]
-            gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+            gray = grays[t]
             if int(gray.max()) - int(gray.min()) < 3:  # flat frame: nothing to segment
                 ids[t] = 0
                 prev_ids, prev_gray = ids[t].astype(np.int64), gray
@@ -240,17 +280,35 @@ class ClassicalBackend:
             n_sp = int(sp.max()) + 1
             warped = None
             prior = None
+            H = None
+            if t > 0:
+                H = background_homography(orb_of(t - 1), orb_of(t))  # prev -> current
+            motion = None
+            if cfg.motion_weight > 0:
+                nb = t - 1 if t > 0 else t + 1
+                Hn = background_homography(orb_of(t), orb_of(nb)) if t == 0 else (
+                    np.linalg.inv(H) if H is not None else None)  # current -> neighbour
+                motion = motion_residual(gray, grays[nb], Hn, dis)
             if prev_ids is not None and prev_ids.any():
-                H = background_homography(prev_gray, gray, orb)
                 warped = _warp_ids(prev_ids, H)
                 prior, _ = _majority(sp, warped, n_sp)
-            reg = merge_regions(lab, sp, prior, cfg)
+            reg = merge_regions(lab, sp, prior, cfg, motion)
             R = int(reg.max()) + 1
             out = np.zeros(R, np.int64)
+            taken: set[int] = set()
             if warped is not None:
                 best, frac = _majority(reg, warped, R)
                 keep = frac > cfg.match_frac
-                out[keep] = best[keep]
+                # one region per previous id (the one it covers most): a background region that
+                # slides under an object's old place must not inherit the object's id
+                area = np.bincount(reg.ravel(), minlength=R)
+                score = np.where(keep, frac * area, -1.0)
+                for r in np.argsort(-score, kind="stable"):
+                    if score[r] < 0:
+                        break
+                    if best[r] not in taken:
+                        out[r] = best[r]
+                        taken.add(best[r])
             for r in np.nonzero(out == 0)[0]:
                 out[r] = next_id
                 next_id += 1

@@ -123,8 +123,9 @@ class OnnxPredictor:
         Bm, M = masks.shape[:2]
         if masks.shape[2:] != (h, w):
             flat = masks.reshape(Bm * M, *masks.shape[2:]).transpose(1, 2, 0)
-            chunks = [cv2.resize(flat[..., i:i + 256], (w, h), interpolation=cv2.INTER_LINEAR)
-                      for i in range(0, flat.shape[-1], 256)]  # cv2 handles <= 512 channels
+            chunks = [cv2.resize(np.ascontiguousarray(flat[..., i:i + 64]), (w, h),
+                                 interpolation=cv2.INTER_LINEAR)
+                      for i in range(0, flat.shape[-1], 64)]  # cv2 takes <= 128 channels
             flat = np.concatenate([c.reshape(h, w, -1) for c in chunks], -1)
             masks = flat.transpose(2, 0, 1).reshape(Bm, M, h, w)
         return masks.astype(np.float32), iou.astype(np.float32)

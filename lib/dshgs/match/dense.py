@@ -37,15 +37,18 @@ class DenseFlowMatcher:
     sample_thresh: certainties above it count as 1 when sampling (RoMa's rule).
     preset:      DIS preset, "ultrafast" | "fast" | "medium".
     warp_side:   max side of the stored low-resolution warp grid.
+    pad:         pixels of replicated border added around both images for the flow
+                 (0 = none, the default; see flow_and_certainty).
     seed:        seed of the sampling when `match` is given none (each call starts afresh,
                  so a pair's matches do not depend on which pairs came before)."""
 
-    max_side: int = 640
+    max_side: int = 1024
     num_matches: int = 5000
-    fb_sigma: float = 0.5
+    fb_sigma: float = 0.25
     sample_thresh: float = 0.05
     preset: str = "medium"
     warp_side: int = 128
+    pad: int = 0
     seed: int = 0
     name: str = "dense"
     dense: bool = True
@@ -63,9 +66,21 @@ class DenseFlowMatcher:
         """Forward flow [h,w,2] (pixel index units, A -> B) and its certainty [h,w] in [0,1].
 
         Both images must have the same size (the matching resolution)."""
-        fwd = self._dis.calc(gray_a, gray_b, None)
-        bwd = self._dis.calc(gray_b, gray_a, None)
         h, w = gray_a.shape
+        p = int(self.pad)
+        if p > 0:
+            # DIS is unreliable within ~a coarse patch of the image border (on a zoom pair:
+            # 72% of the bottom rows off by > 1 px, 1% with 32 px of replicated border).
+            # Off by default: on KITTI the padding made border matches certain but wrong
+            # (streaks of replicated pixels), while without it the FB check drops them.
+            def padded(g):
+                return cv2.copyMakeBorder(g, p, p, p, p, cv2.BORDER_REPLICATE)
+            fwd = self._dis.calc(padded(gray_a), padded(gray_b), None)[p:p + h, p:p + w]
+            bwd = self._dis.calc(padded(gray_b), padded(gray_a), None)[p:p + h, p:p + w]
+        else:
+            fwd = self._dis.calc(gray_a, gray_b, None)
+            bwd = self._dis.calc(gray_b, gray_a, None)
+        fwd, bwd = np.ascontiguousarray(fwd), np.ascontiguousarray(bwd)
         gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         tx, ty = gx + fwd[..., 0], gy + fwd[..., 1]
         back = cv2.remap(bwd, tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

@@ -24,7 +24,7 @@ class SiftMatcher:
     nfeatures:   SIFT keypoints per image (0 = OpenCV's unlimited).
     certainty of a match = 1 - d1/d2 (0 for an ambiguous one, 1 for a unique one)."""
 
-    max_side: int = 640
+    max_side: int = 1024
     ratio: float = 0.8
     num_matches: int = 5000
     nfeatures: int = 8000
@@ -32,7 +32,10 @@ class SiftMatcher:
     dense: bool = False
 
     def __post_init__(self):
-        self._sift = cv2.SIFT_create(nfeatures=int(self.nfeatures))
+        # enable_precise_upscale: without it OpenCV's first (2x upsampled) octave shifts every
+        # keypoint by +0.25 px (measured on Gaussian blobs), a bias that does not cancel
+        # under zoom.
+        self._sift = cv2.SIFT_create(nfeatures=int(self.nfeatures), enable_precise_upscale=True)
 
     def features(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(keypoints [K,2] float64 COLMAP pixels at full resolution, RootSIFT [K,128])."""

@@ -44,9 +44,11 @@ def quat_to_rotmat(quats: Tensor) -> Tensor:
 
 
 def covariance_from_quat_scale(quats: Tensor, scales: Tensor) -> Tensor:
-    """Sigma = R S S^T R^T, [N,3,3], from quats [N,4] (wxyz) and scales [N,3] (std devs)."""
+    """Sigma = R S S^T R^T, [N,3,3], from quats [N,4] (wxyz) and scales [N,3] (std devs).
+
+    Written with broadcasting instead of batched 3x3 matmuls, which are slow on the CPU."""
     M = quat_to_rotmat(quats) * scales[..., None, :]
-    return M @ M.transpose(-1, -2)
+    return (M[..., :, None, :] * M[..., None, :, :]).sum(-1)
 
 
 @dataclass
@@ -81,15 +83,15 @@ def project(
     R = viewmats[:, :3, :3]
     t = viewmats[:, :3, 3]
     means_c = torch.einsum("cij,nj->cni", R, means) + t[:, None, :]  # [C,N,3]
-    covars_c = torch.einsum("cij,njk,clk->cnil", R, covars, R)  # [C,N,3,3]
+    # symmetrise so that the gradient w.r.t. a user-given covariance is symmetric too
+    covars = 0.5 * (covars + covars.transpose(-1, -2))
+    covars = torch.where(torch.isfinite(covars), covars, torch.zeros_like(covars))
 
     x, y, z = means_c.unbind(-1)
     in_depth = (z > near_plane) & (z < far_plane) & torch.isfinite(means_c).all(-1)
     z_safe = torch.where(in_depth, z, torch.ones_like(z))
     x_safe = torch.where(in_depth, x, torch.zeros_like(x))
     y_safe = torch.where(in_depth, y, torch.zeros_like(y))
-    ok_cov = in_depth[..., None, None] & torch.isfinite(covars_c)
-    covars_c = torch.where(ok_cov, covars_c, torch.zeros_like(covars_c))
 
     fx = Ks[:, 0, 0, None]
     fy = Ks[:, 1, 1, None]
@@ -104,16 +106,22 @@ def project(
     inv_z = 1.0 / z_safe
     tx = z_safe * torch.maximum(torch.minimum(x_safe * inv_z, lim_x_pos), -lim_x_neg)
     ty = z_safe * torch.maximum(torch.minimum(y_safe * inv_z, lim_y_pos), -lim_y_neg)
-    O = torch.zeros_like(z_safe)
-    J = torch.stack(
-        [fx * inv_z, O, -fx * tx * inv_z * inv_z, O, fy * inv_z, -fy * ty * inv_z * inv_z], -1
-    ).reshape(z.shape + (2, 3))
-    cov2d = J @ covars_c @ J.transpose(-1, -2)  # [C,N,2,2]
+    # rows of T = J R (the Jacobian J = [[fx/z, 0, -fx tx/z^2], [0, fy/z, -fy ty/z^2]]),
+    # so that cov2d = T Sigma T^T, all by broadcasting (no batched 3x3 matmuls)
+    j00, j02 = fx * inv_z, -fx * tx * inv_z * inv_z
+    j11, j12 = fy * inv_z, -fy * ty * inv_z * inv_z
+    T0 = j00[..., None] * R[:, None, 0, :] + j02[..., None] * R[:, None, 2, :]  # [C,N,3]
+    T1 = j11[..., None] * R[:, None, 1, :] + j12[..., None] * R[:, None, 2, :]
+    S_T0 = (covars[None] * T0[..., None, :]).sum(-1)  # Sigma T0, [C,N,3]
+    S_T1 = (covars[None] * T1[..., None, :]).sum(-1)
+    cov00 = (T0 * S_T0).sum(-1)
+    cov11 = (T1 * S_T1).sum(-1)
+    cov01 = (T1 * S_T0).sum(-1)
     means2d = torch.stack([fx * x_safe * inv_z + cx, fy * y_safe * inv_z + cy], -1)
 
-    c00 = cov2d[..., 0, 0] + eps2d
-    c11 = cov2d[..., 1, 1] + eps2d
-    c01 = 0.5 * (cov2d[..., 0, 1] + cov2d[..., 1, 0])
+    c00 = cov00 + eps2d
+    c11 = cov11 + eps2d
+    c01 = cov01
     det = c00 * c11 - c01 * c01
     ok = in_depth & torch.isfinite(det) & (det > 0) & torch.isfinite(means2d).all(-1)
     ok = ok & torch.isfinite(c00) & torch.isfinite(c11)

@@ -55,7 +55,8 @@ class SourceOptions:
         def _int(name, value, minimum, allow_none=False):
             if value is None and allow_none:
                 return
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+            is_int = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+            if not is_int or value < minimum:
                 raise DshgsError(f"source.{name}={value!r} must be an integer >= {minimum}"
                                  + (" or null" if allow_none else ""))
 

@@ -18,8 +18,11 @@ from ..io import write_image, write_json
 from .base import Source, guess_K
 
 
-def ingest(source: Source, out_dir: Path, progress: bool = True) -> Path:
-    """Write the frames, camera.json and source.json of `source` into `out_dir`; returns it."""
+def ingest(source: Source, out_dir: Path, progress: bool = True) -> dict:
+    """Write the frames, camera.json and source.json of `source` into `out_dir`.
+
+    Returns small counts for the artifact's manifest: kind, frames, width, height, K_source.
+    """
     from tqdm.auto import tqdm
 
     out_dir = Path(out_dir)
@@ -50,4 +53,5 @@ def ingest(source: Source, out_dir: Path, progress: bool = True) -> Path:
         "num_frames": source.num_frames,
         "native_size": list(source.native_size),
     })
-    return out_dir
+    return {"kind": source.kind, "frames": source.num_frames, "width": source.width,
+            "height": source.height, "K_source": K_source}

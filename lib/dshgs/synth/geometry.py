@@ -7,6 +7,8 @@ camera-frame z of 1, so a primary ray's parameter t *is* the hit's z-depth.
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 # Hits closer than this (metres) are ignored: shadow rays start on a surface.
@@ -56,13 +58,26 @@ def pixel_rays(K: np.ndarray, world_to_camera: np.ndarray, width: int, height: i
     Returns origin [3] (the camera centre, world) and directions [H*W*S, 3] (world,
     camera-frame z = 1), ordered pixel-major (row, column, sample).
     """
+    d_cam = _camera_directions(tuple(np.asarray(K, float).ravel()), int(width), int(height),
+                               tuple(np.asarray(offsets, float).ravel()))
+    rot = world_to_camera[:3, :3]
+    origin = -rot.T @ world_to_camera[:3, 3]
+    # (rot.T @ d)^T for every row; einsum, not BLAS, whose threads thrash on a busy
+    # machine for this tall-thin product (measured 7x slower under load)
+    return origin, np.einsum("nj,jk->nk", d_cam, rot)
+
+
+@functools.lru_cache(maxsize=8)
+def _camera_directions(K: tuple, width: int, height: int, offsets: tuple) -> np.ndarray:
+    """Camera-frame directions [H*W*S, 3] with z = 1 (cached: the same for every frame)."""
+    K = np.asarray(K).reshape(3, 3)
+    offsets = np.asarray(offsets).reshape(-1, 2)
     ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
     u = (xs[:, :, None] + offsets[None, None, :, 0]).reshape(-1)
     v = (ys[:, :, None] + offsets[None, None, :, 1]).reshape(-1)
     d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], 1)
-    rot = world_to_camera[:3, :3]
-    origin = -rot.T @ world_to_camera[:3, 3]
-    return origin, d_cam @ rot  # (rot.T @ d)^T for every row
+    d_cam.flags.writeable = False
+    return d_cam
 
 
 def intersect_plane(origins: np.ndarray, dirs: np.ndarray, point: np.ndarray,
@@ -78,7 +93,7 @@ def intersect_plane(origins: np.ndarray, dirs: np.ndarray, point: np.ndarray,
 
 
 def intersect_box(origins: np.ndarray, dirs: np.ndarray, object_to_world: np.ndarray,
-                  half: np.ndarray) -> np.ndarray:
+                  half: np.ndarray, candidates: np.ndarray | None = None) -> np.ndarray:
     """Ray parameter t [N] of the entry into an oriented box; inf where the ray misses.
 
     The box is |p_local| <= half [3] in the frame of object_to_world [4,4].
@@ -86,26 +101,32 @@ def intersect_box(origins: np.ndarray, dirs: np.ndarray, object_to_world: np.nda
     start inside the box (never the case for cameras or shadow rays, which start on
     an outside surface) count as misses.
 
-    A bounding-sphere test picks the few rays that may hit; only those get the slab
-    test, done in the box frame.
+    Only the rays that may hit get the slab test (done in the box frame):
+    `candidates` (int indices [M] into N, a superset of the hits, e.g. from
+    camera_ray_candidates / parallel_ray_candidates), or else those that pass a
+    bounding-sphere test here.
     """
     origins = np.asarray(origins, dtype=np.float64)
     dirs = np.asarray(dirs, dtype=np.float64)
-    n = len(dirs) if dirs.ndim == 2 else len(origins)
     center = object_to_world[:3, 3]
-    radius2 = float(half @ half)
-    w = center - origins  # [3] or [N,3]: ray origin to box centre
-    cols = lambda a: (a[..., 0], a[..., 1], a[..., 2])  # noqa: E731 (per-axis 1-D views)
-    wx, wy, wz = cols(w)
-    dx, dy, dz = cols(dirs)
-    wd = wx * dx + wy * dy + wz * dz
-    dd = dx * dx + dy * dy + dz * dz
-    ww = wx * wx + wy * wy + wz * wz
-    # squared distance from centre to the ray's line is ww - wd^2/dd; the sphere must
-    # also not lie wholly behind the origin (wd > -r |d|)
-    near = (ww * dd - wd * wd <= radius2 * dd) & (wd > -np.sqrt(radius2 * dd))
+    n = len(dirs) if dirs.ndim == 2 else len(origins)
+    if candidates is None:
+        radius2 = float(half @ half)
+        w = center - origins  # [3] or [N,3]: ray origin to box centre
+        if dirs.ndim == 2:  # one origin, many directions (camera rays)
+            wd = dirs @ w
+            ww = float(w @ w)
+            dd = np.einsum("ij,ij->i", dirs, dirs)
+        else:  # many origins, one direction (shadow rays)
+            wd = w @ dirs
+            ww = np.einsum("ij,ij->i", w, w)
+            dd = float(dirs @ dirs)
+        # squared distance from centre to the ray's line is ww - wd^2/dd; the sphere
+        # must also not lie wholly behind the origin (wd > -r |d|)
+        candidates = np.flatnonzero((ww * dd - wd * wd <= radius2 * dd)
+                                    & (wd > -np.sqrt(radius2 * dd)))
     t = np.full(n, np.inf)
-    idx = np.flatnonzero(np.broadcast_to(near, (n,)))
+    idx = candidates
     if len(idx) == 0:
         return t
     o = origins[idx] if origins.ndim == 2 else origins
@@ -126,6 +147,34 @@ def intersect_box(origins: np.ndarray, dirs: np.ndarray, object_to_world: np.nda
     hit = (t_far >= t_near) & (t_near > T_MIN)
     t[idx] = np.where(hit, t_near, np.inf)
     return t
+
+
+def camera_ray_candidates(origin: np.ndarray, unit_dirs: np.ndarray, center: np.ndarray,
+                          radius: float) -> np.ndarray:
+    """Indices of rays from one origin [3] along unit_dirs [N,3] that pass within
+    `radius` of `center` [3] (and not wholly behind the origin)."""
+    w = center - origin
+    wd = unit_dirs @ w
+    return np.flatnonzero((float(w @ w) - wd * wd <= radius * radius) & (wd > -radius))
+
+
+def parallel_frame(direction: np.ndarray) -> np.ndarray:
+    """[3,3] orthonormal rows (e1, e2, unit direction): coordinates for parallel rays."""
+    d = direction / np.linalg.norm(direction)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(d, helper)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(d, e1), d])
+
+
+def parallel_ray_candidates(coords: np.ndarray, frame: np.ndarray, center: np.ndarray,
+                            radius: float) -> np.ndarray:
+    """Indices of parallel rays that pass within `radius` of `center` [3] ahead of their
+    origins. coords [3,N] = parallel_frame(direction) @ origins.T (computed once for
+    all boxes): the ray lines are points in the (e1, e2) plane."""
+    c = frame @ center
+    near = (coords[0] - c[0]) ** 2 + (coords[1] - c[1]) ** 2 <= radius * radius
+    return np.flatnonzero(near & (coords[2] < c[2] + radius))
 
 
 def box_surface(points: np.ndarray, object_to_world: np.ndarray, half: np.ndarray

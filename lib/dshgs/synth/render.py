@@ -1,7 +1,9 @@
 """The ray caster: one frame of a SceneSpec, with and without its moving objects.
 
-All rays of a frame are cast at once (vectorised numpy, float64). Each pixel gets
-S x S supersamples (antialiasing) plus one ray through its centre (depth).
+Rays are cast together (vectorised numpy, float64, in cache-sized chunks of pixels),
+with per-primitive plane and slab intersections. Each pixel gets S x S supersamples
+(antialiasing) plus one ray through its centre (depth). Shading is Lambertian with
+ambient; shadow rays go towards the directional light and only boxes cast shadows.
 
 The frame is built *from* the background: every sample starts with the colour it has
 in the static scene, and only samples that see a moving object, or that a moving
@@ -14,12 +16,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import box_surface, intersect_box, intersect_plane, pixel_rays, plane_uv
+from .geometry import (box_surface, camera_ray_candidates, intersect_box, intersect_plane,
+                       parallel_frame, parallel_ray_candidates, pixel_rays, plane_uv)
 from .scenes import Box, Plane, SceneSpec
 
 # Shadow rays start this far (metres) off the surface, along its normal, so a surface
 # does not shadow itself.
 SHADOW_BIAS = 1e-4
+CHUNK_RAYS = 16384
 
 
 @dataclass
@@ -56,47 +60,12 @@ def render_frame(spec: SceneSpec, index: int, samples_per_side: int = 2) -> Fram
     offsets = np.concatenate([subsample_offsets(samples_per_side), [[0.5, 0.5]]])
     origin, dirs = pixel_rays(spec.K, spec.world_to_camera[index], W, H, offsets)
     dirs = dirs.reshape(H * W, S + 1, 3)
-    sample_dirs = dirs[:, :S].reshape(-1, 3)
-    centre_dirs = dirs[:, S]
-    light = spec.light
-    statics: list[Plane | Box] = [*spec.planes, *spec.static_boxes]
-    static_poses = [None] * len(spec.planes) + [b.pose(index) for b in spec.static_boxes]
-    mover_poses = [m.pose(index) for m in spec.movers]
-
-    # --- static scene (the background) ---------------------------------------------
-    t_static, id_static = _nearest(statics, static_poses, origin, sample_dirs)
-    points = origin + t_static[:, None] * sample_dirs
-    albedo, normal = _surface(statics, static_poses, id_static, points)
-    ndotl = np.maximum(normal @ light, 0.0)
-    lit_static = ~_blocked(points, normal, light, spec.static_boxes, index, ndotl > 0)
-    background = albedo * (spec.ambient + spec.diffuse * (ndotl * lit_static))[:, None]
-    frame = background.copy()
-
-    # --- moving objects: samples that see one -------------------------------------
-    covered = np.zeros(len(sample_dirs), dtype=bool)
-    shadowed = np.zeros(len(sample_dirs), dtype=bool)
-    if spec.movers:
-        t_mover, id_mover = _nearest(spec.movers, mover_poses, origin, sample_dirs)
-        covered = t_mover < t_static
-        if covered.any():
-            m_dirs = sample_dirs[covered]
-            m_points = origin + t_mover[covered][:, None] * m_dirs
-            m_albedo, m_normal = _surface(spec.movers, mover_poses, id_mover[covered],
-                                          m_points)
-            m_ndotl = np.maximum(m_normal @ light, 0.0)
-            m_lit = ~_blocked(m_points, m_normal, light,
-                              [*spec.static_boxes, *spec.movers], index, m_ndotl > 0)
-            frame[covered] = m_albedo * (spec.ambient + spec.diffuse * m_ndotl * m_lit)[:, None]
-        # --- static samples that a moving object shades from the light --------------
-        candidates = ~covered & lit_static & (ndotl > 0)
-        shadowed = _blocked(points, normal, light, spec.movers, index, candidates)
-        frame[shadowed] = albedo[shadowed] * spec.ambient
-
-    # --- depth at pixel centres ------------------------------------------------------
-    bg_depth, _ = _nearest(statics, static_poses, origin, centre_dirs)
-    depth = bg_depth
-    if spec.movers:
-        depth = np.minimum(bg_depth, _nearest(spec.movers, mover_poses, origin, centre_dirs)[0])
+    # Rays go through in chunks of whole pixels: numpy is several times faster when
+    # its temporaries stay in the CPU cache (~16k rays; measured 3.5x on the noise).
+    chunk = max(1, CHUNK_RAYS // (S + 1))
+    parts = [_render_rays(spec, index, origin, dirs[i:i + chunk]) for i in range(0, H * W, chunk)]
+    frame, background, covered, shadowed, depth, bg_depth = (
+        np.concatenate([p[k] for p in parts]) for k in range(6))
 
     def image(samples: np.ndarray) -> np.ndarray:
         return np.clip(samples.reshape(H, W, S, 3).mean(axis=2), 0.0, 1.0).astype(np.float32)
@@ -108,20 +77,77 @@ def render_frame(spec: SceneSpec, index: int, samples_per_side: int = 2) -> Fram
                        background_depth=bg_depth.reshape(H, W).astype(np.float32))
 
 
-def _intersect(prim: Plane | Box, pose: np.ndarray | None, origins: np.ndarray,
-               dirs: np.ndarray) -> np.ndarray:
-    if isinstance(prim, Plane):
-        return intersect_plane(origins, dirs, prim.point, prim.normal)
-    return intersect_box(origins, dirs, pose, prim.half)
+def _render_rays(spec: SceneSpec, index: int, origin: np.ndarray, dirs: np.ndarray
+                 ) -> tuple[np.ndarray, ...]:
+    """Shade the rays of P pixels from `origin` [3]: dirs [P,S+1,3] holds each pixel's S
+    supersample directions, then its centre direction (used for depth only).
+
+    Returns, for the N = P*S supersamples: frame [N,3], background [N,3], covered [N]
+    (sees a moving object), shadowed [N] (a moving object shades it); and for the P
+    centres: depth [P], background depth [P].
+    """
+    P, S = dirs.shape[0], dirs.shape[1] - 1
+    light = spec.light
+    statics: list[Plane | Box] = [*spec.planes, *spec.static_boxes]
+    static_poses = [None] * len(spec.planes) + [b.pose(index) for b in spec.static_boxes]
+    mover_poses = [m.pose(index) for m in spec.movers]
+    sample_dirs = dirs[:, :S].reshape(-1, 3)
+
+    # --- static scene (the background); centre rays ride along for depth -------------
+    t_all, id_all = _nearest(statics, static_poses, origin, dirs.reshape(-1, 3))
+    t_all, id_all = t_all.reshape(P, S + 1), id_all.reshape(P, S + 1)
+    t_static, id_static = t_all[:, :S].ravel(), id_all[:, :S].ravel()
+    bg_depth = t_all[:, S]
+    points = origin + t_static[:, None] * sample_dirs
+    albedo, normal = _surface(statics, static_poses, id_static, points)
+    ndotl = np.maximum(normal @ light, 0.0)
+    # one pass of shadow rays answers both: does a static box / a moving box block?
+    blocked_by = _blocked(points, normal, light, [spec.static_boxes, spec.movers], index,
+                          ndotl > 0)
+    lit_static = ~blocked_by[0]
+    background = albedo * (spec.ambient + spec.diffuse * (ndotl * lit_static))[:, None]
+    frame = background.copy()
+    covered = np.zeros(len(sample_dirs), dtype=bool)
+    shadowed = np.zeros(len(sample_dirs), dtype=bool)
+    depth = bg_depth
+    if not spec.movers:
+        return frame, background, covered, shadowed, depth, bg_depth
+
+    # --- moving objects: samples that see one ---------------------------------------
+    t_all, id_all = _nearest(spec.movers, mover_poses, origin, dirs.reshape(-1, 3))
+    t_all, id_all = t_all.reshape(P, S + 1), id_all.reshape(P, S + 1)
+    t_mover, id_mover = t_all[:, :S].ravel(), id_all[:, :S].ravel()
+    depth = np.minimum(bg_depth, t_all[:, S])
+    covered = t_mover < t_static
+    if covered.any():
+        m_dirs = sample_dirs[covered]
+        m_points = origin + t_mover[covered][:, None] * m_dirs
+        m_albedo, m_normal = _surface(spec.movers, mover_poses, id_mover[covered], m_points)
+        m_ndotl = np.maximum(m_normal @ light, 0.0)
+        m_lit = ~_blocked(m_points, m_normal, light, [[*spec.static_boxes, *spec.movers]],
+                          index, m_ndotl > 0)[0]
+        frame[covered] = m_albedo * (spec.ambient + spec.diffuse * m_ndotl * m_lit)[:, None]
+    # --- static samples, otherwise lit, that a moving object shades from the light -----
+    shadowed = blocked_by[1] & ~covered & lit_static
+    frame[shadowed] = albedo[shadowed] * spec.ambient
+    return frame, background, covered, shadowed, depth, bg_depth
 
 
 def _nearest(prims: list, poses: list, origin: np.ndarray, dirs: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest hit t [N] (inf: none) and the index [N] (-1: none) of the primitive hit."""
+    """Nearest hit t [N] (inf: none) and the index [N] (-1: none) of the primitive hit,
+    for rays from one origin [3] along dirs [N,3]."""
     best_t = np.full(len(dirs), np.inf)
     best_id = np.full(len(dirs), -1, dtype=np.int64)
+    unit = None
     for k, (prim, pose) in enumerate(zip(prims, poses)):
-        t = _intersect(prim, pose, origin, dirs)
+        if isinstance(prim, Plane):
+            t = intersect_plane(origin, dirs, prim.point, prim.normal)
+        else:
+            if unit is None:
+                unit = dirs / np.sqrt(np.einsum("ij,ij->i", dirs, dirs))[:, None]
+            idx = camera_ray_candidates(origin, unit, pose[:3, 3], float(np.linalg.norm(prim.half)))
+            t = intersect_box(origin, dirs, pose, prim.half, candidates=idx)
         closer = t < best_t
         best_t[closer] = t[closer]
         best_id[closer] = k
@@ -150,15 +176,22 @@ def _surface(prims: list, poses: list, ids: np.ndarray, points: np.ndarray
     return albedo, normal
 
 
-def _blocked(points: np.ndarray, normal: np.ndarray, light: np.ndarray, blockers: list[Box],
-             index: int, where: np.ndarray) -> np.ndarray:
-    """bool [N]: `where` and a box in `blockers` lies between the point and the light."""
-    blocked = np.zeros(len(points), dtype=bool)
-    if not blockers or not where.any():
-        return blocked
+def _blocked(points: np.ndarray, normal: np.ndarray, light: np.ndarray,
+             groups: list[list[Box]], index: int, where: np.ndarray) -> list[np.ndarray]:
+    """Per group of boxes, bool [N]: `where` and a box of the group lies between the
+    point and the light (frame `index`'s poses)."""
+    out = [np.zeros(len(points), dtype=bool) for _ in groups]
+    if not where.any():
+        return out
     origins = points[where] + SHADOW_BIAS * normal[where]
-    hit = np.zeros(len(origins), dtype=bool)
-    for box in blockers:
-        hit |= np.isfinite(intersect_box(origins, light, box.pose(index), box.half))
-    blocked[where] = hit
-    return blocked
+    frame = parallel_frame(light)
+    coords = np.ascontiguousarray(np.einsum("kj,nj->kn", frame, origins))
+    for blocked, blockers in zip(out, groups):
+        hit = np.zeros(len(origins), dtype=bool)
+        for box in blockers:
+            pose = box.pose(index)
+            idx = parallel_ray_candidates(coords, frame, pose[:3, 3],
+                                          float(np.linalg.norm(box.half)))
+            hit |= np.isfinite(intersect_box(origins, light, pose, box.half, candidates=idx))
+        blocked[where] = hit
+    return out

@@ -23,11 +23,12 @@ from .textures import LATTICE, Texture, random_texture
 SCENES = ("courtyard", "still", "tripod")
 FPS = 10.0
 HFOV_DEG = 60.0
-# Direction *towards* the light (world, unit): high on the left, slightly behind the
-# camera, so shadows fall to the right of the objects where the camera sees them.
-LIGHT = np.array([-0.7, -0.3, 0.75]) / np.linalg.norm([-0.7, -0.3, 0.75])
-AMBIENT = 0.3  # radiance = albedo * (AMBIENT + DIFFUSE * max(n . light, 0) * lit)
-DIFFUSE = 0.8
+# Direction *towards* the light (world, unit): 35 degrees up on the left, a little
+# behind the camera, so shadows fall to the right of the objects (about 1.3 times
+# their height long), beside them in the view instead of hidden behind them.
+LIGHT = np.array([-0.8, -0.15, 0.6]) / np.linalg.norm([-0.8, -0.15, 0.6])
+AMBIENT = 0.45  # radiance = albedo * (AMBIENT + DIFFUSE * max(n . light, 0) * lit)
+DIFFUSE = 0.9
 
 
 @dataclass
@@ -113,7 +114,8 @@ def build_scene(name: str, frames: int = 40, size: tuple[int, int] = (256, 144),
               "still": [],
               "tripod": _movers(rng, table, s, count=1)}[name]
     if name == "tripod":
-        w2c = np.repeat(look_at([0.0, -6.0, 1.6], [0.0, 3.0, 0.7])[None], frames, axis=0)
+        # centred on the slider's path so it stays in view from start to end
+        w2c = np.repeat(look_at([-0.75, -6.5, 1.6], [-0.75, 3.0, 0.7])[None], frames, axis=0)
     else:
         w2c = np.stack([_courtyard_camera(si) for si in s])
     return SceneSpec(name=name, seed=int(seed), width=width, height=height, fps=FPS,
@@ -159,8 +161,11 @@ def _static_boxes(rng: np.random.Generator, table: np.ndarray) -> list[Box]:
 
 def _movers(rng: np.random.Generator, table: np.ndarray, s: np.ndarray, count: int
             ) -> list[Box]:
-    """Moving boxes on the ground. Textures are drawn for both in every scene so that a
-    scene's static textures do not depend on how many movers it has."""
+    """Moving boxes on the ground, the first `count` of (slider, orbiter).
+
+    Drawn after the static textures, so those are the same whatever the scene; both
+    textures are drawn so the slider looks the same in `courtyard` and `tripod`.
+    """
     slider_tex = random_texture(rng, table, kind="tiles", cell=0.3, hue=0.0)   # red
     orbiter_tex = random_texture(rng, table, kind="stripes", cell=0.2, hue=0.6)  # blue
     # slider: slides diagonally across the foreground, turning slowly

@@ -4,9 +4,9 @@ A texture maps surface coordinates `uv [N,2]` (metres, in the surface's own fram
 so a texture moves rigidly with its object) to an albedo `[N,3]` in [0,1].
 
 The hard-edged pattern (tiles with grout, bricks with mortar, or stripes of random
-brightness) gives SIFT corners to find; the value noise (finest cell 3 cm, about one
-pixel at 7 m for a 256-wide 60-degree view) gives photometric fitting gradients
-everywhere, not only at pattern edges.
+brightness) gives SIFT corners to find; the value noise (five octaves, the finest
+about 6 cm, 2-3 pixels at 5 m for a 256-wide 60-degree view) gives photometric
+fitting gradients everywhere, not only at pattern edges.
 """
 from __future__ import annotations
 
@@ -39,6 +39,9 @@ class Texture:
     table: np.ndarray
     offset: np.ndarray
 
+    def __post_init__(self) -> None:
+        self._flat = padded_lattice(self.table)
+
     def describe(self) -> dict:
         """JSON-friendly summary (the lattice itself is reproducible from the seed)."""
         return {"kind": self.kind, "color_a": self.color_a.tolist(),
@@ -49,9 +52,11 @@ class Texture:
         """Albedo [N,3] in [0,1] at surface coordinates uv [N,2] (metres)."""
         u = uv[:, 0] + self.offset[0]
         v = uv[:, 1] + self.offset[1]
-        n = fbm(self.table, u / self.noise_cell, v / self.noise_cell, octaves=6)
+        n = fbm(self._flat, u / self.noise_cell, v / self.noise_cell, octaves=5)
         base = self.color_a[None, :] + (self.color_b - self.color_a)[None, :] * n[:, None]
-        return base * pattern(self.kind, self.table, u / self.cell, v / self.cell)[:, None]
+        shade = pattern(self.kind, self._flat, u / self.cell, v / self.cell)
+        shade *= spots(self._flat, u / (1.2 * self.cell), v / (1.2 * self.cell))
+        return base * shade[:, None]
 
 
 def random_texture(rng: np.random.Generator, table: np.ndarray, kind: str | None = None,
@@ -73,7 +78,7 @@ def random_texture(rng: np.random.Generator, table: np.ndarray, kind: str | None
     # color_b: darker and hue-shifted, so the noise shows in every channel
     shift = float(rng.uniform(-0.08, 0.08))
     color_b = _hsv((_rgb_hue(color_a) + shift) % 1.0, float(rng.uniform(0.3, 0.7)),
-                   float(rng.uniform(0.25, 0.45)))
+                   float(rng.uniform(0.33, 0.58)))
     return Texture(kind=kind, color_a=color_a, color_b=color_b, cell=cell,
                    noise_cell=float(rng.uniform(0.8, 1.2)), table=table,
                    offset=rng.uniform(0, LATTICE * 0.5, size=2))
@@ -82,30 +87,42 @@ def random_texture(rng: np.random.Generator, table: np.ndarray, kind: str | None
 def value_noise(table: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Smooth value noise [N] in [0,1]: the lattice bilinearly blended with smoothstep.
 
-    u, v [N] are in lattice cells; integer points take the table's values.
+    table: [LATTICE, LATTICE] or, faster, `padded_lattice(table)`. u, v [N] are in
+    lattice cells; integer points (i, j) take table[i mod LATTICE, j mod LATTICE].
     """
+    flat = table if table.ndim == 1 else padded_lattice(table)
     iu = np.floor(u)
     iv = np.floor(v)
     fu = u - iu
     fv = v - iv
     fu = fu * fu * (3.0 - 2.0 * fu)
     fv = fv * fv * (3.0 - 2.0 * fv)
-    i0 = iu.astype(np.int64) & (LATTICE - 1)
-    j0 = iv.astype(np.int64) & (LATTICE - 1)
-    i1 = (i0 + 1) & (LATTICE - 1)
-    j1 = (j0 + 1) & (LATTICE - 1)
-    top = table[i0, j0] + (table[i1, j0] - table[i0, j0]) * fu
-    bottom = table[i0, j1] + (table[i1, j1] - table[i0, j1]) * fu
+    # one flat gather per corner; the padding holds the wrapped row/column i+1, j+1
+    k = (iu.astype(np.int64) & (LATTICE - 1)) * (LATTICE + 1) + (iv.astype(np.int64)
+                                                                  & (LATTICE - 1))
+    v00 = flat.take(k)
+    v10 = flat.take(k + (LATTICE + 1))
+    v01 = flat.take(k + 1)
+    v11 = flat.take(k + (LATTICE + 2))
+    top = v00 + (v10 - v00) * fu
+    bottom = v01 + (v11 - v01) * fu
     return top + (bottom - top) * fv
 
 
-def fbm(table: np.ndarray, u: np.ndarray, v: np.ndarray, octaves: int = 6,
+def padded_lattice(table: np.ndarray) -> np.ndarray:
+    """[(LATTICE+1)**2] flat copy of table [LATTICE, LATTICE] with a wrapped extra row
+    and column, so that value_noise needs no modulo for the i+1, j+1 corners."""
+    return np.pad(table, ((0, 1), (0, 1)), mode="wrap").ravel()
+
+
+def fbm(table: np.ndarray, u: np.ndarray, v: np.ndarray, octaves: int = 5,
         persistence: float = 0.7) -> np.ndarray:
     """Fractal sum of `octaves` value-noise octaves [N] in [0,1].
 
-    Each octave doubles the frequency; persistence 0.7 (not the usual 0.5) keeps the
-    fine octaves strong enough to be seen after 2x2 supersampling. Octaves are
-    rotated against each other so lattice axes do not line up into a grid.
+    table as in value_noise. Each octave doubles the frequency; persistence 0.7 (not
+    the usual 0.5) keeps the fine octaves strong enough to be seen after 2x2
+    supersampling. Octaves are rotated against each other so lattice axes do not
+    line up into a grid.
     """
     total = np.zeros_like(u)
     weight_sum = 0.0
@@ -119,25 +136,50 @@ def fbm(table: np.ndarray, u: np.ndarray, v: np.ndarray, octaves: int = 6,
     return total / weight_sum
 
 
-def pattern(kind: str, table: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Brightness factor [N] in (0,1] of a hard-edged pattern; u, v in pattern cells."""
+def pattern(kind: str, flat: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Brightness factor [N] in (0,1] of a hard-edged pattern; u, v in pattern cells.
+
+    flat: `padded_lattice(table)`, whose values give each cell its brightness.
+    """
     if kind == "tiles":
-        return _cells(table, u, v, line=0.06)
+        return _cells(flat, u, v, line=0.06)
     if kind == "bricks":
         row = np.floor(v * 2.0)  # bricks are half as tall as long
-        return _cells(table, u + 0.5 * (row % 2), v * 2.0, line=0.07)
+        return _cells(flat, u + 0.5 * (row % 2), v * 2.0, line=0.07)
     if kind == "stripes":
         k = np.floor(u + 0.35 * v).astype(np.int64)
-        return 0.45 + 0.55 * table[(k * 7 + 3) & (LATTICE - 1), 101]
+        return 0.45 + 0.55 * flat.take(((k * 7 + 3) & (LATTICE - 1)) * (LATTICE + 1) + 101)
     raise ValueError(f"unknown texture kind {kind!r}; use one of {KINDS}")
 
 
-def _cells(table: np.ndarray, u: np.ndarray, v: np.ndarray, line: float) -> np.ndarray:
+def spots(flat: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Brightness factor [N]: one disc of random place, size and tone per cell.
+
+    u, v in spot cells; the spot grid is turned 0.6 rad against the pattern so they do
+    not line up. Blobs of varied size are what SIFT's detector responds to best, and
+    their random layout makes descriptors distinctive where grout grids repeat.
+    """
+    c, s = np.cos(0.6), np.sin(0.6)
+    u, v = c * u - s * v + 0.37, s * u + c * v + 0.71
+    iu = np.floor(u)
+    iv = np.floor(v)
+    k = (((iu.astype(np.int64) * 11 + 29) & (LATTICE - 1)) * (LATTICE + 1)
+         + ((iv.astype(np.int64) * 5 + 17) & (LATTICE - 1)))
+    cu = 0.25 + 0.5 * flat.take(k)
+    cv = 0.25 + 0.5 * flat.take(k + 1)
+    radius = 0.1 + 0.25 * flat.take(k + 2)
+    tone = 0.35 + 1.0 * flat.take(k + 3)  # darker or lighter than the surface
+    inside = (u - iu - cu) ** 2 + (v - iv - cv) ** 2 < radius * radius
+    return np.where(inside, tone, 1.0)
+
+
+def _cells(flat: np.ndarray, u: np.ndarray, v: np.ndarray, line: float) -> np.ndarray:
     """Cells of random brightness separated by dark lines `line` cells wide."""
     iu = np.floor(u)
     iv = np.floor(v)
-    brightness = 0.55 + 0.45 * table[(iu.astype(np.int64) * 7 + 3) & (LATTICE - 1),
-                                     (iv.astype(np.int64) * 13 + 5) & (LATTICE - 1)]
+    k = (((iu.astype(np.int64) * 7 + 3) & (LATTICE - 1)) * (LATTICE + 1)
+         + ((iv.astype(np.int64) * 13 + 5) & (LATTICE - 1)))
+    brightness = 0.55 + 0.45 * flat.take(k)
     on_line = ((u - iu) < line) | ((v - iv) < line)
     return np.where(on_line, 0.3, brightness)
 

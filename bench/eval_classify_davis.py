@@ -1,0 +1,132 @@
+"""Stage 03 on the 8 DAVIS clips: 01 (classical masks) -> 02 (classical matches) -> 03, run as
+library functions; J and F of the dynamic masks against the DAVIS ground truth, per clip and
+mean, with per-pair timing. Writes bench/results/classify_davis.json.
+
+    .venv/bin/python bench/eval_classify_davis.py [--clips a,b] [--set criterion=density ...]
+        [--cache DIR] [--matcher dense|sift] [--delta 3] [--max-side 480]
+
+Stage 01/02 outputs are cached under --cache (default /tmp/dshgs_bench_classify) so that
+classifier settings can be compared without recomputing them.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dshgs.classify import classify_sequence
+from dshgs.eval.metrics import boundary_f, jaccard
+from dshgs.masks import get_backend, load_frames
+
+CLIPS = ["blackswan", "bmx-trees", "breakdance", "camel", "car-roundabout", "car-shadow", "dog",
+         "horsejump-high"]
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def data_root() -> Path:
+    return Path(os.environ.get("DSHGS_DATA", ROOT.parent / "shared" / "data")) / "davis"
+
+
+def _matcher(name: str):
+    if name == "dense":
+        from dshgs.match.dense import DenseFlowMatcher
+        return DenseFlowMatcher()
+    from dshgs.match.sift import SiftMatcher
+    return SiftMatcher()
+
+
+def upstream(clip: str, cache: Path, matcher: str, delta: int, max_side: int) -> dict:
+    """Stage 01 id maps and stage 02 pairs for one clip (cached)."""
+    path = cache / f"{clip}_{matcher}_d{delta}_s{max_side}.npz"
+    frames = load_frames(sorted((data_root() / clip / "frames").glob("*.jpg")))
+    if path.is_file():
+        z = np.load(path, allow_pickle=True)
+        return {"frames": frames, "ids": z["ids"], "pairs": list(z["pairs"]),
+                "t_masks": float(z["t_masks"]), "t_match": z["t_match"].tolist()}
+    t0 = time.perf_counter()
+    small = load_frames(sorted((data_root() / clip / "frames").glob("*.jpg")), max_side)
+    ids = get_backend("classical").run(small).ids
+    t_masks = time.perf_counter() - t0
+    m = _matcher(matcher)
+    pairs, t_match = [], []
+    for i in range(len(frames) - delta):
+        t0 = time.perf_counter()
+        r = m.match(frames[i], frames[i + delta], seed=i)
+        t_match.append(time.perf_counter() - t0)
+        pairs.append({"i": i, "j": i + delta, "ptsA": r.ptsA, "ptsB": r.ptsB})
+    cache.mkdir(parents=True, exist_ok=True)
+    np.savez(path, ids=ids, pairs=np.array(pairs, dtype=object), t_masks=t_masks,
+             t_match=np.array(t_match))
+    return {"frames": frames, "ids": ids, "pairs": pairs, "t_masks": t_masks, "t_match": t_match}
+
+
+def evaluate(clip: str, up: dict, params: dict, log) -> dict:
+    frames = up["frames"]
+    H, W = frames[0].shape[:2]
+    t0 = time.perf_counter()
+    res = classify_sequence(list(up["ids"]), up["pairs"], None, K_known=False,
+                            frame_size=(W, H), image=lambda t: frames[t], params=params, log=log)
+    t_cls = time.perf_counter() - t0
+    gts = sorted((data_root() / clip / "masks").glob("*.png"))
+    J, F, per_frame = [], [], []
+    for t, g in enumerate(gts):
+        gt = cv2.imread(str(g), cv2.IMREAD_GRAYSCALE) > 127
+        pred = res.mask(t)
+        J.append(jaccard(pred, gt))
+        F.append(boundary_f(pred, gt))
+        per_frame.append(round(J[-1], 3))
+    models = [p["model"] for p in res.pairs]
+    return {"J": float(np.mean(J)), "F": float(np.mean(F)), "frames": len(gts),
+            "J_per_frame": per_frame,
+            "instances": len(res.scores), "dynamic_instances": len(res.dynamic),
+            "pair_models": {k: models.count(k) for k in sorted(set(models))},
+            "notes": res.notes,
+            "seconds_per_pair_classify": float(np.mean([p["seconds"] for p in res.pairs])),
+            "seconds_classify_total": t_cls,
+            "seconds_per_pair_match": float(np.mean(up["t_match"])),
+            "seconds_masks_total": up["t_masks"],
+            "dynamic": [s for s in res.scores if s["verdict"] == "dynamic"][:20]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--clips", default=",".join(CLIPS))
+    ap.add_argument("--set", nargs="*", default=[], help="classifier params key=value")
+    ap.add_argument("--cache", default="/tmp/dshgs_bench_classify")
+    ap.add_argument("--matcher", default="dense")
+    ap.add_argument("--delta", type=int, default=3)
+    ap.add_argument("--max-side", type=int, default=480)
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "classify_davis.json"))
+    a = ap.parse_args()
+    if not data_root().is_dir():
+        raise SystemExit(f"no DAVIS data at {data_root()} (set DSHGS_DATA)")
+    params = {}
+    for kv in a.set:
+        k, v = kv.split("=", 1)
+        params[k] = json.loads(v) if v[:1] in "0123456789-[{" or v in ("true", "false") else v
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    log = logging.getLogger("bench")
+    out = {"matcher": a.matcher, "delta": a.delta, "mask_max_side": a.max_side,
+           "params": params, "clips": {}}
+    for clip in a.clips.split(","):
+        up = upstream(clip, Path(a.cache), a.matcher, a.delta, a.max_side)
+        r = evaluate(clip, up, params, log)
+        out["clips"][clip] = r
+        print(f"{clip:16s} J {r['J']:.3f} F {r['F']:.3f} dyn {r['dynamic_instances']}/"
+              f"{r['instances']} models {r['pair_models']} "
+              f"{1000 * r['seconds_per_pair_classify']:.0f} ms/pair", flush=True)
+    out["mean"] = {"J": float(np.mean([c["J"] for c in out["clips"].values()])),
+                   "F": float(np.mean([c["F"] for c in out["clips"].values()]))}
+    print(f"{'mean':16s} J {out['mean']['J']:.3f} F {out['mean']['F']:.3f}")
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()

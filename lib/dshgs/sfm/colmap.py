@@ -1,0 +1,151 @@
+"""pycolmap steps: SIFT extraction (with masks), matching, and incremental or global mapping.
+
+Every function takes the COLMAP database path and plain options, runs on the CPU, and
+returns what it made; none of them decides anything (that is `pipeline.py`'s job).
+Image names are the frame file names ("00000.png"); the image folder is the source's
+frames/ folder, read in place.
+"""
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+
+import pycolmap
+
+from .camera import CameraSpec
+
+MATCHERS = ("auto", "sequential", "exhaustive")
+MAPPERS = ("incremental", "global")
+# A clip this short is matched exhaustively under matcher "auto": every pair costs little
+# and non-neighbouring frames then help to close the loop.
+EXHAUSTIVE_MAX_FRAMES = 40
+
+
+@contextlib.contextmanager
+def quiet(level: int = 1):
+    """Only let COLMAP's glog messages of `level` and above through (1 = WARNING)."""
+    old = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = level
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = old
+
+
+def extract(database: Path, image_dir: Path, image_names: list[str], spec: CameraSpec,
+            mask_dir: Path | None, max_num_features: int, num_threads: int) -> None:
+    """SIFT features of `image_names` (in `image_dir`) into a new database, one shared camera.
+
+    mask_dir: COLMAP masks (`<name>.png`, 0 = ignore) or None for no masks.
+    """
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = spec.model
+    reader.camera_params = spec.params_string()
+    if mask_dir is not None:
+        reader.mask_path = str(mask_dir)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = num_threads
+    extraction.use_gpu = False
+    extraction.sift.max_num_features = int(max_num_features)
+    with quiet():
+        pycolmap.extract_features(str(database), str(image_dir), image_names=list(image_names),
+                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                  extraction_options=extraction, device=pycolmap.Device.cpu)
+    if not spec.known:
+        # COLMAP treats a camera with camera_params as calibrated (prior focal length) and
+        # would verify pairs with an essential matrix; a guessed K must not be trusted so.
+        db = pycolmap.Database.open(str(database))
+        try:
+            for cam in db.read_all_cameras():
+                cam.has_prior_focal_length = False
+                db.update_camera(cam)
+        finally:
+            db.close()
+
+
+def resolve_matcher(matcher: str, num_frames: int) -> str:
+    """"auto" -> exhaustive for clips of at most EXHAUSTIVE_MAX_FRAMES frames, else sequential."""
+    if matcher == "auto":
+        return "exhaustive" if num_frames <= EXHAUSTIVE_MAX_FRAMES else "sequential"
+    return matcher
+
+
+def match(database: Path, matcher: str, overlap: int, num_threads: int, seed: int) -> None:
+    """Match and geometrically verify image pairs. matcher: "sequential" (each frame with
+    its `overlap` successors, plus quadratic-spaced ones; no loop detection: it needs a
+    vocabulary tree) or "exhaustive" (all pairs)."""
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = num_threads
+    matching.use_gpu = False
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = seed
+    with quiet():
+        if matcher == "sequential":
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = int(overlap)
+            pairing.quadratic_overlap = True
+            pairing.loop_detection = False
+            pycolmap.match_sequential(str(database), matching_options=matching, pairing_options=pairing,
+                                      verification_options=verification, device=pycolmap.Device.cpu)
+        elif matcher == "exhaustive":
+            pycolmap.match_exhaustive(str(database), matching_options=matching,
+                                      verification_options=verification, device=pycolmap.Device.cpu)
+        else:
+            raise ValueError(f"unknown matcher {matcher!r}")
+
+
+def _incremental_options(spec: CameraSpec, num_threads: int, seed: int, min_model_size: int
+                         ) -> pycolmap.IncrementalPipelineOptions:
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = num_threads
+    opts.random_seed = seed
+    opts.multiple_models = True  # disconnected parts become separate models; we keep the largest
+    opts.min_model_size = int(min_model_size)
+    opts.extract_colors = True
+    opts.ba_refine_focal_length = spec.refine
+    opts.ba_refine_extra_params = spec.refine
+    opts.ba_refine_principal_point = False
+    opts.mapper.abs_pose_refine_focal_length = spec.refine
+    opts.mapper.abs_pose_refine_extra_params = spec.refine
+    opts.mapper.random_seed = seed
+    opts.triangulation.random_seed = seed
+    return opts
+
+
+def map_incremental(database: Path, image_dir: Path, out_dir: Path, spec: CameraSpec, num_threads: int,
+                    seed: int, min_model_size: int) -> list[pycolmap.Reconstruction]:
+    """Incremental SfM (COLMAP mapper); the models found, largest (most images) first."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    opts = _incremental_options(spec, num_threads, seed, min_model_size)
+    with quiet():
+        models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir), opts)
+    return sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
+
+
+def map_global(database: Path, image_dir: Path, out_dir: Path, spec: CameraSpec, num_threads: int,
+               seed: int, min_model_size: int) -> list[pycolmap.Reconstruction]:
+    """Global SfM (GLOMAP: rotation averaging, global positioning, bundle adjustment)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    opts = pycolmap.GlobalPipelineOptions()
+    opts.num_threads = num_threads
+    opts.random_seed = seed
+    opts.multiple_models = True
+    opts.min_model_size = int(min_model_size)
+    opts.mapper.num_threads = num_threads
+    opts.mapper.random_seed = seed
+    opts.mapper.global_positioning.use_gpu = False
+    opts.mapper.bundle_adjustment.ceres.use_gpu = False
+    opts.mapper.bundle_adjustment.refine_focal_length = spec.refine
+    opts.mapper.bundle_adjustment.refine_extra_params = spec.refine
+    opts.mapper.bundle_adjustment.refine_principal_point = False
+    with quiet():
+        models = pycolmap.global_mapping(str(database), str(image_dir), str(out_dir), opts)
+    return sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
+
+
+def image_ids_by_name(database: Path) -> dict[str, int]:
+    db = pycolmap.Database.open(str(database))
+    try:
+        return {im.name: im.image_id for im in db.read_all_images()}
+    finally:
+        db.close()

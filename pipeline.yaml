@@ -1,0 +1,45 @@
+# The DS-Hybrid GS pipeline: the DAG (stage -> the stages it needs), each stage's default
+# params (every param and its meaning is in stages/NN_name/README.md), resources for the
+# cluster, profiles and named datasets. Unknown keys, stages or params are errors.
+version: 1
+default_profile: cpu
+
+source:                 # options of the input (also --set source.KEY=VALUE)
+  max_side: 480         # resize so the longer side is at most this (intrinsics scaled to match)
+  stride: 1
+
+stages:
+  01_sam2:
+    needs: [source]
+    params:
+      backend: auto     # auto | sam2 | sam2-onnx | classical (auto falls back to classical without weights)
+      points_per_side: 16
+    resources: {cpus: 2, mem_gb: 8, gpus: 0, timeout_min: 60}
+  02_roma:
+    needs: [source]
+    params:
+      backend: auto     # auto | roma | classical
+    resources: {cpus: 2, mem_gb: 8, gpus: 0, timeout_min: 60}
+  03_classify:
+    needs: [source, 01_sam2, 02_roma]
+    params:
+      tau_density: 0.01 # the paper's density threshold τ
+    resources: {cpus: 2, mem_gb: 4, gpus: 0, timeout_min: 30}
+  04_sfm:
+    needs: [source, 03_classify]
+    resources: {cpus: 4, mem_gb: 8, gpus: 0, timeout_min: 120}
+
+profiles:
+  cpu: {}               # small and fast: what this repository's CPU-only CI and demo run
+  paper:                # the paper's settings (§3.1, §3.3)
+    01_sam2: {points_per_side: 64, points_per_batch: 128, crop_n_layers: 1}
+
+datasets:
+  waymo-016: {path: "${WAYMO_ROOT:-data/waymo/processed/training}/016", description: "NOTR dynamic-32 scene 016"}
+  waymo-021: {path: "${WAYMO_ROOT:-data/waymo/processed/training}/021"}
+  waymo-031: {path: "${WAYMO_ROOT:-data/waymo/processed/training}/031"}
+  waymo-053: {path: "${WAYMO_ROOT:-data/waymo/processed/training}/053"}
+  waymo-084: {path: "${WAYMO_ROOT:-data/waymo/processed/training}/084"}
+  davis-dog: {path: "${DAVIS_ROOT:-../shared/data/davis}/dog"}
+  davis-car-shadow: {path: "${DAVIS_ROOT:-../shared/data/davis}/car-shadow"}
+  fox: {path: "${DSHGS_DATA:-../shared/data}/fox", params: {source: {max_side: 480}}}

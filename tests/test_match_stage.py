@@ -1,0 +1,99 @@
+"""stages/02_roma run on a tiny source written by the test: files, formats, params."""
+import json
+import logging
+
+import cv2
+import numpy as np
+import pytest
+
+from dshgs.errors import DshgsError
+from dshgs.match import read_pair
+from dshgs.pipeline.loader import load_stage
+from dshgs.stage import Context
+
+from conftest import REPO
+
+STAGE = load_stage(REPO / "stages" / "02_roma")
+
+
+def make_source(tmp_path, frames=7, step=(2, 1), size=(120, 90)):
+    """Frames of one texture shifted by `step` px per frame: frame t matches frame s at
+    x + (s - t) * step exactly."""
+    w, h = size
+    rng = np.random.default_rng(0)
+    base = rng.uniform(0, 1, (h // 3 + 20, w // 3 + 20, 3)).astype(np.float32)
+    big = cv2.GaussianBlur(cv2.resize(base, (3 * base.shape[1], 3 * base.shape[0]),
+                                      interpolation=cv2.INTER_CUBIC), (0, 0), 1.0)
+    big = (np.clip(big, 0, 1) * 255).astype(np.uint8)
+    src = tmp_path / "source"
+    (src / "frames").mkdir(parents=True)
+    for t in range(frames):
+        x0, y0 = 40 - t * step[0], 30 - t * step[1]
+        cv2.imwrite(str(src / "frames" / f"{t:05d}.png"), big[y0:y0 + h, x0:x0 + w, ::-1])
+    K = [[100.0, 0, w / 2], [0, 100.0, h / 2], [0, 0, 1]]
+    (src / "camera.json").write_text(json.dumps({"width": w, "height": h, "fps": 10.0, "K": K,
+                                                 "K_source": "guess", "world_to_camera": None}))
+    return src
+
+
+def run(tmp_path, src, **params):
+    p = dict(STAGE.params)
+    p.update(params)
+    out = tmp_path / "out"
+    out.mkdir(exist_ok=True)
+    ctx = Context(out=out, inputs={"source": src}, params=p, show_progress=False,
+                  log=logging.getLogger("test.02_roma"))
+    return STAGE.run(ctx), out
+
+
+def test_params_schema():
+    assert STAGE.inputs == ["source"]
+    assert set(STAGE.outputs) == {"pairs/", "pairs.json", "matches.png"}
+    assert STAGE.params["backend"] == "auto" and STAGE.params["roma_weights"] == ""
+    assert isinstance(STAGE.params["fb_sigma"], float) and isinstance(STAGE.params["delta"], int)
+
+
+@pytest.mark.parametrize("mode", ["dense", "sparse"])
+def test_stage_writes_pairs_in_the_agreed_format(tmp_path, mode):
+    src = make_source(tmp_path)
+    counts, out = run(tmp_path, src, mode=mode, delta=3, stride=2, num_matches=800)
+    info = json.loads((out / "pairs.json").read_text())
+    assert info["pairs"] == [[0, 3], [2, 5]] and info["delta"] == 3 and info["stride"] == 2
+    assert info["backend"] == ("dense" if mode == "dense" else "sift")
+    assert counts["pairs"] == 2 and counts["backend"] == info["backend"]
+    assert sorted(p.name for p in (out / "pairs").iterdir()) == ["00000_00003.npz",
+                                                                 "00002_00005.npz"]
+    assert (out / "matches.png").stat().st_size > 0
+    for name, (i, j) in [("00000_00003.npz", (0, 3)), ("00002_00005.npz", (2, 5))]:
+        res, i2, j2 = read_pair(out / "pairs" / name)
+        assert (i2, j2) == (i, j)
+        assert res.ptsA.dtype == np.float32 and res.certainty.dtype == np.float32
+        assert len(res) >= (700 if mode == "dense" else 20)
+        d = res.ptsB - res.ptsA - np.array([2.0, 1.0]) * (j - i)
+        assert np.median(np.linalg.norm(d, axis=1)) < 0.2
+        z = np.load(out / "pairs" / name)
+        if mode == "dense":
+            assert z["warp"].shape == (90, 120, 2) and z["warp_certainty"].shape == (90, 120)
+        else:
+            assert "warp" not in z.files
+
+
+def test_stage_is_deterministic_and_clamps_delta(tmp_path, caplog):
+    src = make_source(tmp_path, frames=4)
+    caplog.set_level(logging.INFO, logger="test.02_roma")
+    counts, out = run(tmp_path, src, delta=10, num_matches=300)
+    assert counts["delta"] == 3 and counts["pairs"] == 1
+    assert "using delta=3" in caplog.text and "matcher dense" in caplog.text
+    a = np.load(out / "pairs" / "00000_00003.npz")["ptsA"]
+    (tmp_path / "again").mkdir()
+    _, out2 = run(tmp_path / "again", src, delta=10, num_matches=300)
+    np.testing.assert_array_equal(np.load(out2 / "pairs" / "00000_00003.npz")["ptsA"], a)
+
+
+def test_stage_errors(tmp_path):
+    src = make_source(tmp_path, frames=1)
+    with pytest.raises(DshgsError, match="at least 2"):
+        run(tmp_path, src)
+    src2 = make_source(tmp_path / "b", frames=3)
+    with pytest.raises(DshgsError, match="roma_weights is not set"):
+        run(tmp_path / "b", src2, backend="roma")

@@ -20,7 +20,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dshgs.classify import classify_sequence
+from types import SimpleNamespace
+
+from dshgs.classify import ClassifyResult, classify_sequence, decide
 from dshgs.eval.metrics import boundary_f, jaccard
 from dshgs.masks import get_backend, load_frames
 
@@ -82,8 +84,22 @@ def evaluate(clip: str, up: dict, params: dict, log) -> dict:
         F.append(boundary_f(pred, gt))
         per_frame.append(round(J[-1], 3))
     models = [p["model"] for p in res.pairs]
+    # the same pair fits, decided by each criterion (decisions are cheap, fits are not)
+    by_crit = {}
+    for crit in ("density", "ratio", "both"):
+        pc = dict(res.params, criterion=crit)
+        dyn = set()
+        for s in res.scores:
+            d = SimpleNamespace(pairs_used=s["pairs_used"], n_all=s["matches"],
+                                n_cons=s["consistent"], density_rel=s["density_rel"],
+                                ratio=s["ratio"])
+            if decide(d, s["bias_hit"], pc)[0] == "dynamic":
+                dyn.add(s["id"])
+        alt = ClassifyResult(res.scores, res.pairs, dyn, res.id_maps, pc, res.frame_size)
+        by_crit[crit] = float(np.mean([jaccard(alt.mask(t), cv2.imread(str(g), 0) > 127)
+                                       for t, g in enumerate(gts)]))
     return {"J": float(np.mean(J)), "F": float(np.mean(F)), "frames": len(gts),
-            "J_per_frame": per_frame,
+            "J_by_criterion": by_crit, "J_per_frame": per_frame,
             "instances": len(res.scores), "dynamic_instances": len(res.dynamic),
             "pair_models": {k: models.count(k) for k in sorted(set(models))},
             "notes": res.notes,
@@ -120,10 +136,16 @@ def main() -> None:
         out["clips"][clip] = r
         print(f"{clip:16s} J {r['J']:.3f} F {r['F']:.3f} dyn {r['dynamic_instances']}/"
               f"{r['instances']} models {r['pair_models']} "
-              f"{1000 * r['seconds_per_pair_classify']:.0f} ms/pair", flush=True)
+              f"{1000 * r['seconds_per_pair_classify']:.0f} ms/pair "
+              f"J by criterion {json.dumps({k: round(v, 3) for k, v in r['J_by_criterion'].items()})}",
+              flush=True)
     out["mean"] = {"J": float(np.mean([c["J"] for c in out["clips"].values()])),
-                   "F": float(np.mean([c["F"] for c in out["clips"].values()]))}
-    print(f"{'mean':16s} J {out['mean']['J']:.3f} F {out['mean']['F']:.3f}")
+                   "F": float(np.mean([c["F"] for c in out["clips"].values()])),
+                   "J_by_criterion": {k: float(np.mean([c["J_by_criterion"][k]
+                                                         for c in out["clips"].values()]))
+                                      for k in ("density", "ratio", "both")}}
+    print(f"{'mean':16s} J {out['mean']['J']:.3f} F {out['mean']['F']:.3f} "
+          f"J by criterion {out['mean']['J_by_criterion']}")
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(out, indent=1))
 

@@ -82,3 +82,18 @@ def test_verdicts_per_criterion():
         assert decide(textureless, True, resolve_params({"criterion": crit}))[0] == "static"
     assert decide(InstanceDensity(4, np.nan, np.nan, np.nan, 0, 0, 0), False,
                   resolve_params({}))[0] == "unknown"
+
+
+def test_ratio_upper_bound_is_the_wilson_bound():
+    from dshgs.classify.classify import ratio_upper
+
+    assert ratio_upper(0, 4, 2.0) == pytest.approx(0.5)  # (0 + 4/8 + 2*sqrt(4/64)) / (1 + 1)
+    assert ratio_upper(4, 40, 2.0) == pytest.approx((0.15 + 2 * np.sqrt(0.0025 * 0.9 + 4 / 6400))
+                                                    / 1.1)
+    assert ratio_upper(3, 10, 0.0) == pytest.approx(0.3)
+    # 22 of 51 consistent (0.43) is not significantly under 0.5; 220 of 510 is
+    p = resolve_params({"criterion": "ratio", "tau_ratio": 0.5})
+    from dshgs.classify.density import InstanceDensity
+
+    assert decide(InstanceDensity(1, 0.0, 0.0, 22 / 51, 2, 51, 22), False, p)[0] == "static"
+    assert decide(InstanceDensity(1, 0.0, 0.0, 0.3, 2, 510, 153), False, p)[0] == "dynamic"

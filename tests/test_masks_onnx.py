@@ -54,7 +54,7 @@ def test_amg_returns_exactly_the_objects(models):
 
 def test_amg_with_crop_layer_finds_the_same_objects(models):
     pred = OnnxPredictor(*models)
-    cfg = AmgConfig(points_per_side=16, points_per_batch=128, crop_n_layers=1, min_region_area=0.001)
+    cfg = AmgConfig(points_per_side=10, points_per_batch=128, crop_n_layers=1, min_region_area=0.001)
     out = generate(pred, scene(OBJS), cfg)
     assert len(out) == 3
     for o in out:

@@ -167,7 +167,8 @@ def test_dense_zoom_matches_and_warp(max_side):
     # A's right and bottom margins leave image B (x s > 320): almost no certainty there
     # (a few cells where the flow latches onto something inside B and is consistent both
     # ways: the forward-backward check cannot see those)
-    out = (s * g[..., 0] > 326) | (s * g[..., 1] > 246)
+    margin = 6 * 320 / (max_side or 320)  # 6 px at the matching resolution
+    out = (s * g[..., 0] > 320 + margin) | (s * g[..., 1] > 240 + margin)
     assert np.percentile(res.warp_certainty[out], 95) < 0.1
     assert res.warp_certainty[out].mean() < 0.05
     leaving = (s * res.ptsA[:, 0] > 323) | (s * res.ptsA[:, 1] > 243)

@@ -173,6 +173,10 @@ def test_tripod_camera_is_fixed_and_one_object_moves(scenes):
     assert len([b for b in meta["boxes"] if b["moving"]]) == 1
     masks = [_load(scene, "masks", i) > 0 for i in range(FRAMES)]
     assert all(m.sum() > 100 for m in masks)
+    # the same slider as in the courtyard: same texture, same path
+    court = json.loads((scenes["courtyard"] / "scene.json").read_text())
+    slider = [b for b in court["boxes"] if b["name"] == "slider"][0]
+    assert [b for b in meta["boxes"] if b["moving"]][0] == slider
     inter = (masks[0] & masks[-1]).sum()
     union = (masks[0] | masks[-1]).sum()
     assert inter / union < 0.5, "the object should move across the view"
@@ -341,6 +345,8 @@ def test_output_folder_rules(tmp_path):
         generate("garden", tmp_path / "x")
     with pytest.raises(DshgsError, match="frames"):
         generate("still", tmp_path / "x", frames=0)
+    with pytest.raises(DshgsError, match="seed"):
+        generate("still", tmp_path / "x", seed=-1)
     with pytest.raises(DshgsError, match="size"):
         generate("still", tmp_path / "x", size=(0, 10))
     assert not (tmp_path / "x").exists()

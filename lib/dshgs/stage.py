@@ -8,6 +8,10 @@ A stage folder `stages/NN_name/stage.py` declares, at module level:
     PARAMS = {"backend": "auto", "max_side": 480}   # every param and its default (type schema)
 
     def run(ctx: Context) -> dict: ...   # writes into ctx.out, returns small counts for the manifest
+    def check_params(params) -> None: ...  # optional: ranges/combinations, raise DshgsError
+
+Import heavy libraries (torch, pycolmap, ...) inside `run`: every CLI command loads every
+stage module, and that must stay cheap.
 
 The runner hashes the stage folder, VERSION, the resolved params and the input keys
 into the cache key, runs `run` in a temporary work folder and renames it into place

@@ -43,6 +43,7 @@ DEFAULTS: dict = {
     "min_matches": 30,           # a pair with fewer matches is unusable
     "homography_explains": 0.9,  # degenerate when H accepts >= this fraction of E's inliers
     "min_instance_matches": 8,   # pooled matches an instance needs for its ratio to count
+    "ratio_z": 2.0,              # ratio test on the Wilson upper bound at z sigmas (0 = off)
     "sides": "both",             # A (x_A in frame i only, the paper's) | both (also x_B in j)
     "bias": "lowtex",            # lowtex | onnx | none
     "bias_model": "",            # ONNX model path when bias=onnx
@@ -106,6 +107,20 @@ def resolve_params(params: dict | None) -> dict:
     return p
 
 
+def ratio_upper(k: float, n: float, z: float) -> float:
+    """Wilson score upper bound of a proportion k/n at z standard deviations: a ratio only
+    counts as low when it is low beyond the chance of a few matches (small regions)."""
+    if n <= 0:
+        return 1.0
+    if z <= 0:
+        return k / n
+    phat = k / n
+    den = 1 + z * z / n
+    centre = phat + z * z / (2 * n)
+    half = z * np.sqrt(phat * (1 - phat) / n + z * z / (4 * n * n))
+    return float((centre + half) / den)
+
+
 def decide(d, bias_hit: bool, p: dict) -> tuple[str, str]:
     """(verdict, why) of one instance from its InstanceDensity `d` and bias hit."""
     if d.pairs_used == 0:
@@ -115,8 +130,10 @@ def decide(d, bias_hit: bool, p: dict) -> tuple[str, str]:
     low_d = d.density_rel < p["tau_density"]
     dens_txt = f"density_rel {d.density_rel:.3f} {'<' if low_d else '>='} {p['tau_density']}"
     if enough:
-        low_r = d.ratio < p["tau_ratio"]
-        ratio_txt = f"ratio {d.ratio:.2f} {'<' if low_r else '>='} {p['tau_ratio']}"
+        ub = ratio_upper(d.n_cons, d.n_all, float(p["ratio_z"]))
+        low_r = ub < p["tau_ratio"]
+        ratio_txt = (f"ratio {d.ratio:.2f} (upper bound {ub:.2f}) "
+                     f"{'<' if low_r else '>='} {p['tau_ratio']}")
     if crit == "density":
         if low_d and bias_hit:
             return "static", dens_txt + " but in the bias set"

@@ -8,10 +8,10 @@ No weights. Per frame:
      (after warping it with the background motion). Tiny regions are merged first (half cost)
      so nothing below `min_region_area` survives. Merging stops at `max_cost` or when
      `target_regions` remain.
-  3. Ids: the previous id map is warped into this frame with the background homography (ORB +
-     RANSAC, identity when that fails); a region takes the previous id that covers most of it when
-     that covers > `match_frac` of its area, else a new id; each previous id goes to one region at
-     most (the one whose area it covers most).
+  3. Ids: the previous id map is pulled into this frame along the dense flow (DIS) from this
+     frame to the previous one, so moving objects carry their id to where they went (the
+     background homography from ORB + RANSAC is used when the flow is off); a region takes the previous id that covers most of it when
+     that covers > `match_frac` of its area, else a new id.
 
 Why the temporal term: merging the same superpixels in the same way every frame keeps regions (and
 so ids) stable; a region that is really two differently coloured things still splits, because
@@ -40,7 +40,9 @@ class ClassicalConfig:
     temporal_weight: float = 8.0  # extra cost to merge superpixels that had different ids
     min_region_area: float = 0.004  # fraction of the frame; smaller regions are merged away
     match_frac: float = 0.5       # fraction of a region the previous id must cover to be kept
+    join_colour: float = 12.0     # Lab distance under which a second region may share a carried id
     orb_features: int = 1000
+    track_by_flow: bool = True    # carry ids along the dense flow (else along the homography)
     motion_weight: float = 3.0    # cost per px of difference in motion relative to the background
 
 
@@ -86,14 +88,13 @@ def _adjacency(sp: np.ndarray, grad: np.ndarray, n: int):
     return uk // n, uk % n, length, gsum
 
 
-def motion_residual(gray: np.ndarray, other: np.ndarray, H: np.ndarray | None, dis) -> np.ndarray:
-    """[H,W,2] float32: dense flow gray->other (DIS) minus the flow the background homography H
-    (gray pixels -> other pixels) predicts; ~0 on the static background, the object's own motion on
+def motion_residual(flow: np.ndarray, H: np.ndarray | None) -> np.ndarray:
+    """[H,W,2] float32: dense flow [H,W,2] (this frame -> another, px) minus the flow the background
+    homography H (same direction) predicts; ~0 on the static background, the object's own motion on
     a moving object. Zero when H is None (no reliable background motion)."""
-    h, w = gray.shape
+    h, w = flow.shape[:2]
     if H is None:
         return np.zeros((h, w, 2), np.float32)
-    flow = dis.calc(gray, other, None)
     xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     pts = np.stack([xs, ys], -1).reshape(-1, 1, 2)
     bg = cv2.perspectiveTransform(pts, H).reshape(h, w, 2) - pts.reshape(h, w, 2)
@@ -208,6 +209,14 @@ def background_homography(f1: tuple, f2: tuple) -> np.ndarray | None:
     return H
 
 
+def _pull_ids(ids: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """ids of the previous frame at the pixels this frame's flow (this -> previous) points to."""
+    h, w = ids.shape
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    return cv2.remap(ids.astype(np.float32), xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_NEAREST,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.int64)
+
+
 def _warp_ids(ids: np.ndarray, H: np.ndarray | None) -> np.ndarray:
     if H is None:
         return ids
@@ -283,32 +292,36 @@ class ClassicalBackend:
             H = None
             if t > 0:
                 H = background_homography(orb_of(t - 1), orb_of(t))  # prev -> current
-            motion = None
-            if cfg.motion_weight > 0:
-                nb = t - 1 if t > 0 else t + 1
-                Hn = background_homography(orb_of(t), orb_of(nb)) if t == 0 else (
-                    np.linalg.inv(H) if H is not None else None)  # current -> neighbour
-                motion = motion_residual(gray, grays[nb], Hn, dis)
+            nb = t - 1 if t > 0 else t + 1
+            flow = dis.calc(gray, grays[nb], None)  # this frame -> neighbour, px
+            Hn = background_homography(orb_of(t), orb_of(nb)) if t == 0 else (
+                np.linalg.inv(H) if H is not None else None)  # this frame -> neighbour
+            motion = motion_residual(flow, Hn) if cfg.motion_weight > 0 else None
             if prev_ids is not None and prev_ids.any():
-                warped = _warp_ids(prev_ids, H)
+                warped = _pull_ids(prev_ids, flow) if cfg.track_by_flow else _warp_ids(prev_ids, H)
                 prior, _ = _majority(sp, warped, n_sp)
             reg = merge_regions(lab, sp, prior, cfg, motion)
             R = int(reg.max()) + 1
             out = np.zeros(R, np.int64)
-            taken: set[int] = set()
             if warped is not None:
                 best, frac = _majority(reg, warped, R)
                 keep = frac > cfg.match_frac
-                # one region per previous id (the one it covers most): a background region that
-                # slides under an object's old place must not inherit the object's id
-                area = np.bincount(reg.ravel(), minlength=R)
-                score = np.where(keep, frac * area, -1.0)
-                for r in np.argsort(-score, kind="stable"):
-                    if score[r] < 0:
-                        break
-                    if best[r] not in taken:
-                        out[r] = best[r]
-                        taken.add(best[r])
+                # each previous id goes to the region it covers most; further regions join it only
+                # when their colour matches that region (a piece of background uncovered behind a
+                # moving object gets the object's id from the flow, but not its colour)
+                area = np.bincount(reg.ravel(), minlength=R).astype(np.float64)
+                mean = np.stack([np.bincount(reg.ravel(), weights=lab[..., c].ravel(), minlength=R)
+                                 for c in range(3)], 1) / np.maximum(area, 1)[:, None]
+                primary: dict[int, int] = {}
+                for r in np.argsort(-(frac * area), kind="stable"):
+                    if not keep[r]:
+                        continue
+                    p = int(best[r])
+                    if p not in primary:
+                        primary[p] = r
+                        out[r] = p
+                    elif np.linalg.norm(mean[r] - mean[primary[p]]) < cfg.join_colour:
+                        out[r] = p
             for r in np.nonzero(out == 0)[0]:
                 out[r] = next_id
                 next_id += 1

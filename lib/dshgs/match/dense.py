@@ -39,6 +39,10 @@ class DenseFlowMatcher:
     warp_side:   max side of the stored low-resolution warp grid.
     pad:         pixels of replicated border added around both images for the flow
                  (0 = none, the default; see flow_and_certainty).
+    finest_scale: DIS's finest pyramid level of the patch search (0 = full resolution);
+                 -1 = auto: 0 up to 640 px (on a 256x144 synthetic scene it cut matches
+                 off by > 3 px from 3.0% to 1.1%), the preset's 1 above (same accuracy on
+                 KITTI at 1024 px, 2.5x faster).
     seed:        seed of the sampling when `match` is given none (each call starts afresh,
                  so a pair's matches do not depend on which pairs came before)."""
 
@@ -49,6 +53,7 @@ class DenseFlowMatcher:
     preset: str = "medium"
     warp_side: int = 128
     pad: int = 0
+    finest_scale: int = -1
     seed: int = 0
     name: str = "dense"
     dense: bool = True
@@ -67,6 +72,8 @@ class DenseFlowMatcher:
 
         Both images must have the same size (the matching resolution)."""
         h, w = gray_a.shape
+        fs = self.finest_scale if self.finest_scale >= 0 else (0 if max(h, w) <= 640 else 1)
+        self._dis.setFinestScale(int(fs))
         p = int(self.pad)
         if p > 0:
             # DIS is unreliable within ~a coarse patch of the image border (on a zoom pair:

@@ -97,6 +97,9 @@ class Pipeline:
             stage, key, value = parse_set(item)
             full = self._checked_stage(stage, "--set")
             out[full][key] = self._checked_value(full, key, value, f"--set {item}", out)
+        for name, spec in self.stages.items():  # ranges and combinations, the stage's own rules
+            if spec.module.check_params is not None:
+                spec.module.check_params(out[name])
         return out
 
     def _checked_stage(self, stage: str, where: str) -> str:

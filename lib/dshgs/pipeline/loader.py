@@ -25,6 +25,7 @@ class StageModule:
     code_hash: str
     module: ModuleType
     checkpoint_every: int = 0
+    check_params: Callable | None = None  # optional `check_params(params)`: ranges, raises DshgsError
 
 
 def hash_folder(folder: Path) -> str:
@@ -61,4 +62,5 @@ def load_stage(folder: Path) -> StageModule:
         outputs=list(module.OUTPUTS), params=dict(module.PARAMS), run=module.run,
         code_hash=hash_folder(folder), module=module,
         checkpoint_every=int(getattr(module, "CHECKPOINT_EVERY", 0)),
+        check_params=getattr(module, "check_params", None),
     )

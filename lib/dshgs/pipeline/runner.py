@@ -6,6 +6,7 @@ the steps that need it, each under a per-key lock, in a work folder renamed into
 """
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import re
@@ -295,6 +296,9 @@ def _run_step(p: Plan, s: Step, src, store: Store, keys: dict, device: str, prog
             raise DshgsError(f"{s.name}: {e}") from e
         if isinstance(e, (KeyboardInterrupt, SystemExit)):
             raise
+        if isinstance(e, OSError) and e.errno == errno.ENOSPC:
+            raise DshgsError(f"{s.name}: no space left on device while writing {work}; free space or pass "
+                             f"--artifacts DIR on a larger disk (nothing was marked complete)") from e
         detail = traceback.format_exc(limit=-3)
         (work / "error.txt").write_text(detail)
         raise DshgsError(f"{s.name} failed: {type(e).__name__}: {e} (traceback in {work / 'error.txt'})") from e

@@ -9,7 +9,6 @@ from torch import Tensor
 from ..errors import DshgsError
 from ..gaussians.sh import eval_sh, num_sh_bases
 from . import cpu
-from .projection import covariance_from_quat_scale, project
 
 RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
 BACKENDS = ("auto", "cpu", "gsplat")
@@ -126,10 +125,11 @@ def rasterize(
                                  render_mode, eps2d)
 
     dtype = means.dtype
+    impl = cpu.implementation(means.device)
     if covars is None:
-        covars = covariance_from_quat_scale(quats, scales)
-    proj = project(means, covars, opacities, viewmats, Ks, int(width), int(height),
-                   near_plane, far_plane, eps2d)
+        covars = cpu.covariance(quats.to(dtype), scales.to(dtype), impl)
+    proj = cpu.project(means, covars, opacities.to(dtype), viewmats.to(dtype), Ks.to(dtype),
+                       int(width), int(height), near_plane, far_plane, eps2d, impl)
 
     if sh_degree is not None:
         campos = torch.linalg.inv(viewmats.detach())[:, :3, 3]  # [C,3]
@@ -147,7 +147,6 @@ def rasterize(
     means2d = proj.means2d
     if means2d.requires_grad:
         means2d.retain_grad()
-    impl = cpu.implementation(means.device)
     out, alphas = cpu.composite(means2d, proj.conics, feats.contiguous(), op.contiguous(),
                                 proj.radii, proj.depths, int(width), int(height), impl=impl)
     out = _finish(out, alphas, backgrounds, render_mode)

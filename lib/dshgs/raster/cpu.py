@@ -14,6 +14,7 @@ from torch import Tensor
 
 from ..errors import DshgsError
 from . import composite_torch, cpu_ext
+from .projection import Projected
 
 
 class _CompositeCpp(torch.autograd.Function):
@@ -49,6 +50,72 @@ class _CompositeCpp(torch.autograd.Function):
             g_render.to(means2d.dtype).contiguous(),
             g_alpha[..., 0].to(means2d.dtype).contiguous(), width, height)
         return gm, gc, gcol, go, None, None, None, None
+
+
+class _ProjectCpp(torch.autograd.Function):
+    """means [N,3], covars [N,3,3] -> means2d [C,N,2], conics [C,N,3], depths [C,N], radii."""
+
+    @staticmethod
+    def forward(ctx, means, covars, opacities, viewmats, Ks, width, height, near, far, eps2d):
+        ext = cpu_ext.load()
+        means, covars = means.contiguous(), covars.contiguous()
+        viewmats = viewmats.detach().to(means.dtype).contiguous()
+        Ks = Ks.detach().to(means.dtype).contiguous()
+        means2d, conics, depths, radii = ext.project_forward(
+            means, covars, opacities.detach().to(means.dtype).contiguous(), viewmats, Ks,
+            width, height, near, far, eps2d)
+        ctx.save_for_backward(means, covars, viewmats, Ks)
+        ctx.args = (width, height, near, far, eps2d)
+        ctx.mark_non_differentiable(radii)
+        return means2d, conics, depths, radii
+
+    @staticmethod
+    def backward(ctx, g_means2d, g_conics, g_depths, _g_radii):
+        means, covars, viewmats, Ks = ctx.saved_tensors
+        C, N = viewmats.shape[0], means.shape[0]
+        z = lambda *s: torch.zeros(*s, dtype=means.dtype)  # noqa: E731
+        g_means2d = z(C, N, 2) if g_means2d is None else g_means2d
+        g_conics = z(C, N, 3) if g_conics is None else g_conics
+        g_depths = z(C, N) if g_depths is None else g_depths
+        gm, gc = cpu_ext.load().project_backward(means, covars, viewmats, Ks, *ctx.args,
+                                                 g_means2d, g_conics, g_depths)
+        return gm, gc, None, None, None, None, None, None, None, None
+
+
+class _CovarCpp(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, quats, scales):
+        quats, scales = quats.contiguous(), scales.contiguous()
+        ctx.save_for_backward(quats, scales)
+        return cpu_ext.load().covar_forward(quats, scales)
+
+    @staticmethod
+    def backward(ctx, g):
+        quats, scales = ctx.saved_tensors
+        gq, gs = cpu_ext.load().covar_backward(quats, scales, g.contiguous())
+        return gq, gs
+
+
+def covariance(quats: Tensor, scales: Tensor, impl: str) -> Tensor:
+    """[N,3,3] covariances from quats [N,4] (wxyz) and scales [N,3]."""
+    if impl == "cpp":
+        return _CovarCpp.apply(quats, scales.to(quats.dtype))
+    from .projection import covariance_from_quat_scale
+    return covariance_from_quat_scale(quats, scales)
+
+
+def project(means, covars, opacities, viewmats, Ks, width, height, near, far, eps2d, impl):
+    """Projection for the cpu backend; the compiled one unless cameras need gradients."""
+    if impl == "cpp" and not (viewmats.requires_grad or Ks.requires_grad):
+        op = opacities if opacities.dim() == 2 else opacities[None].expand(viewmats.shape[0], -1)
+        means2d, conics, depths, radii = _ProjectCpp.apply(
+            means, covars.to(means.dtype), op, viewmats, Ks, int(width), int(height),
+            float(near), float(far), float(eps2d))
+        return Projected(means2d=means2d, conics=conics, depths=depths, radii=radii,
+                         valid=(radii > 0).all(-1), means_cam=None)
+    from .projection import project as project_torch
+    return project_torch(means, covars, opacities, viewmats, Ks, width, height, near, far,
+                         eps2d)
 
 
 def implementation(device: torch.device) -> str:

@@ -20,7 +20,9 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <numeric>
+#include <type_traits>
 #include <vector>
 
 #ifdef _OPENMP
@@ -66,6 +68,29 @@ inline void pixel_range(double centre, double r, int size, int& lo, int& hi) {
     lo = static_cast<int>(a);
     hi = static_cast<int>(b);
 }
+
+// exp for the compositing loops. float: Cephes-style range reduction and a degree-6
+// polynomial, relative error ~2e-7 (float's own rounding is 6e-8), several times faster
+// than libm's expf on this path; double: std::exp. Inputs here are <= 0.
+inline float fast_exp(float x) {
+    if (x < -87.0f) return 0.0f;
+    const float n = std::nearbyint(x * 1.44269504088896341f);
+    float r = x - n * 0.693359375f;
+    r = r - n * -2.12194440e-4f;
+    float p = 1.9875691500E-4f;
+    p = p * r + 1.3981999507E-3f;
+    p = p * r + 8.3334519073E-3f;
+    p = p * r + 4.1665795894E-2f;
+    p = p * r + 1.6666665459E-1f;
+    p = p * r + 5.0000001201E-1f;
+    p = p * r * r + r + 1.0f;
+    int32_t bits;
+    std::memcpy(&bits, &p, 4);
+    bits += static_cast<int32_t>(n) << 23;
+    std::memcpy(&p, &bits, 4);
+    return p;
+}
+inline double fast_exp(double x) { return std::exp(x); }
 
 struct Binning {
     std::vector<int64_t> offsets;  // [C * n_tiles + 1]
@@ -121,11 +146,12 @@ Binning bin_gaussians(const scalar_t* means2d, const int32_t* radii, const scala
     return out;
 }
 
-template <typename scalar_t>
+template <typename scalar_t, int DC>
 void forward_impl(const scalar_t* means2d, const scalar_t* conics, const scalar_t* colors,
                   const scalar_t* opacities, const int32_t* radii, const int64_t* offsets,
-                  const int32_t* ids, int64_t C, int64_t N, int64_t D, int W, int H,
+                  const int32_t* ids, int64_t C, int64_t N, int64_t D_rt, int W, int H,
                   scalar_t* render, scalar_t* T_final, int32_t* last_out) {
+    const int64_t D = DC > 0 ? DC : D_rt;  // compile-time channel count where known
     const int tiles_x = (W + TILE - 1) / TILE;
     const int tiles_y = (H + TILE - 1) / TILE;
     const int64_t n_tiles = static_cast<int64_t>(tiles_x) * tiles_y;
@@ -174,7 +200,7 @@ void forward_impl(const scalar_t* means2d, const scalar_t* conics, const scalar_
                         const scalar_t power =
                             scalar_t(-0.5) * (a * dx * dx + cc * dy * dy) - b * dx * dy;
                         if (power > 0 || power < power_lo) continue;
-                        const scalar_t alpha = std::min(scalar_t(ALPHA_MAX), op * std::exp(power));
+                        const scalar_t alpha = std::min(scalar_t(ALPHA_MAX), op * fast_exp(power));
                         if (alpha < scalar_t(ALPHA_MIN)) continue;
                         const scalar_t test_T = T[p] * (scalar_t(1) - alpha);
                         if (test_T < scalar_t(T_MIN)) {
@@ -203,13 +229,14 @@ void forward_impl(const scalar_t* means2d, const scalar_t* conics, const scalar_
     }
 }
 
-template <typename scalar_t>
+template <typename scalar_t, int DC>
 void backward_impl(const scalar_t* means2d, const scalar_t* conics, const scalar_t* colors,
                    const scalar_t* opacities, const int32_t* radii, const int64_t* offsets,
                    const int32_t* ids, const scalar_t* T_final, const int32_t* last_in,
                    const scalar_t* g_render, const scalar_t* g_alpha, int64_t C, int64_t N,
-                   int64_t D, int W, int H, scalar_t* g_means2d, scalar_t* g_conics,
+                   int64_t D_rt, int W, int H, scalar_t* g_means2d, scalar_t* g_conics,
                    scalar_t* g_colors, scalar_t* g_opac) {
+    const int64_t D = DC > 0 ? DC : D_rt;
     const int tiles_x = (W + TILE - 1) / TILE;
     const int tiles_y = (H + TILE - 1) / TILE;
     const int64_t n_tiles = static_cast<int64_t>(tiles_x) * tiles_y;
@@ -273,7 +300,7 @@ void backward_impl(const scalar_t* means2d, const scalar_t* conics, const scalar
                         const scalar_t power =
                             scalar_t(-0.5) * (a * dx * dx + cc * dy * dy) - b * dx * dy;
                         if (power > 0 || power < power_lo) continue;
-                        const scalar_t Gv = std::exp(power);
+                        const scalar_t Gv = fast_exp(power);
                         const scalar_t raw = op * Gv;
                         const scalar_t alpha = std::min(scalar_t(ALPHA_MAX), raw);
                         if (alpha < scalar_t(ALPHA_MIN)) continue;
@@ -375,12 +402,18 @@ std::vector<torch::Tensor> forward(torch::Tensor means2d, torch::Tensor conics,
                                    torch::kInt64).clone();
         flat_ids = torch::from_blob(bins.ids.data(), {(int64_t)bins.ids.size()}, torch::kInt32)
                        .clone();
-        forward_impl<scalar_t>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(),
-                               colors.data_ptr<scalar_t>(), opacities.data_ptr<scalar_t>(),
-                               radii.data_ptr<int32_t>(), offsets.data_ptr<int64_t>(),
-                               flat_ids.data_ptr<int32_t>(), C, N, D, W, H,
-                               render.data_ptr<scalar_t>(), T_final.data_ptr<scalar_t>(),
-                               last.data_ptr<int32_t>());
+        auto run = [&](auto dc) {
+            forward_impl<scalar_t, decltype(dc)::value>(
+                means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(),
+                colors.data_ptr<scalar_t>(), opacities.data_ptr<scalar_t>(),
+                radii.data_ptr<int32_t>(), offsets.data_ptr<int64_t>(),
+                flat_ids.data_ptr<int32_t>(), C, N, D, W, H, render.data_ptr<scalar_t>(),
+                T_final.data_ptr<scalar_t>(), last.data_ptr<int32_t>());
+        };
+        if (D == 3) run(std::integral_constant<int, 3>());
+        else if (D == 4) run(std::integral_constant<int, 4>());
+        else if (D == 1) run(std::integral_constant<int, 1>());
+        else run(std::integral_constant<int, 0>());
     });
     return {render, T_final, last, offsets, flat_ids};
 }
@@ -402,19 +435,360 @@ std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics,
     auto gcol = torch::zeros_like(colors);
     auto go = torch::zeros_like(opacities);
     AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "dshgs_raster_backward", [&] {
-        backward_impl<scalar_t>(
-            means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(),
-            colors.data_ptr<scalar_t>(), opacities.data_ptr<scalar_t>(),
-            radii.data_ptr<int32_t>(), offsets.data_ptr<int64_t>(), flat_ids.data_ptr<int32_t>(),
-            T_final.data_ptr<scalar_t>(), last.data_ptr<int32_t>(),
-            g_render.data_ptr<scalar_t>(), g_alpha.data_ptr<scalar_t>(), C, N, D, W, H,
-            gm.data_ptr<scalar_t>(), gc.data_ptr<scalar_t>(), gcol.data_ptr<scalar_t>(),
-            go.data_ptr<scalar_t>());
+        auto run = [&](auto dc) {
+            backward_impl<scalar_t, decltype(dc)::value>(
+                means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(),
+                colors.data_ptr<scalar_t>(), opacities.data_ptr<scalar_t>(),
+                radii.data_ptr<int32_t>(), offsets.data_ptr<int64_t>(),
+                flat_ids.data_ptr<int32_t>(), T_final.data_ptr<scalar_t>(),
+                last.data_ptr<int32_t>(), g_render.data_ptr<scalar_t>(),
+                g_alpha.data_ptr<scalar_t>(), C, N, D, W, H, gm.data_ptr<scalar_t>(),
+                gc.data_ptr<scalar_t>(), gcol.data_ptr<scalar_t>(), go.data_ptr<scalar_t>());
+        };
+        if (D == 3) run(std::integral_constant<int, 3>());
+        else if (D == 4) run(std::integral_constant<int, 4>());
+        else if (D == 1) run(std::integral_constant<int, 1>());
+        else run(std::integral_constant<int, 0>());
     });
     return {gm, gc, gcol, go};
+}
+
+
+// ---------------------------------------------------------------------------------
+// Projection (gsplat's fully_fused_projection, pinhole) and covariance from
+// quaternion/scale, each with a hand-written backward. Same maths as projection.py.
+// ---------------------------------------------------------------------------------
+namespace {
+
+template <typename scalar_t>
+struct Cam {
+    scalar_t R[9], t[3], fx, fy, cx, cy, lxp, lxn, lyp, lyn;
+};
+
+template <typename scalar_t>
+Cam<scalar_t> load_cam(const scalar_t* vm, const scalar_t* K, int W, int H) {
+    Cam<scalar_t> c;
+    for (int i = 0; i < 3; ++i) {
+        for (int j = 0; j < 3; ++j) c.R[3 * i + j] = vm[4 * i + j];
+        c.t[i] = vm[4 * i + 3];
+    }
+    c.fx = K[0]; c.fy = K[4]; c.cx = K[2]; c.cy = K[5];
+    const scalar_t tanx = scalar_t(0.5) * W / c.fx, tany = scalar_t(0.5) * H / c.fy;
+    c.lxp = (W - c.cx) / c.fx + scalar_t(0.3) * tanx;
+    c.lxn = c.cx / c.fx + scalar_t(0.3) * tanx;
+    c.lyp = (H - c.cy) / c.fy + scalar_t(0.3) * tany;
+    c.lyn = c.cy / c.fy + scalar_t(0.3) * tany;
+    return c;
+}
+
+// Everything the forward computes for one (camera, Gaussian), reused by the backward.
+template <typename scalar_t>
+struct ProjState {
+    bool in_depth = false, ok = false;
+    scalar_t p[3], S[9], Sc[9], rz, tx, ty, J00, J02, J11, J12, Q00, Q01, Q11, a, b, d;
+    bool clamp_x = false, clamp_y = false;
+    scalar_t Lx = 0, Ly = 0;
+};
+
+template <typename scalar_t>
+inline bool finite(scalar_t v) { return std::isfinite(static_cast<double>(v)); }
+
+template <typename scalar_t>
+ProjState<scalar_t> project_one(const Cam<scalar_t>& cam, const scalar_t* m, const scalar_t* cov,
+                                scalar_t near, scalar_t far, scalar_t eps2d) {
+    ProjState<scalar_t> s;
+    const scalar_t* R = cam.R;
+    bool fin = true;
+    for (int i = 0; i < 3; ++i) {
+        s.p[i] = R[3 * i] * m[0] + R[3 * i + 1] * m[1] + R[3 * i + 2] * m[2] + cam.t[i];
+        fin = fin && finite(s.p[i]);
+    }
+    s.in_depth = fin && s.p[2] > near && s.p[2] < far;
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) {
+            scalar_t v = scalar_t(0.5) * (cov[3 * i + j] + cov[3 * j + i]);
+            s.S[3 * i + j] = finite(v) ? v : scalar_t(0);
+        }
+    if (!s.in_depth) return s;
+    // Sc = R S R^T
+    scalar_t RS[9];
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j)
+            RS[3 * i + j] = R[3 * i] * s.S[j] + R[3 * i + 1] * s.S[3 + j] + R[3 * i + 2] * s.S[6 + j];
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j)
+            s.Sc[3 * i + j] = RS[3 * i] * R[3 * j] + RS[3 * i + 1] * R[3 * j + 1] + RS[3 * i + 2] * R[3 * j + 2];
+    const scalar_t x = s.p[0], y = s.p[1], z = s.p[2];
+    s.rz = scalar_t(1) / z;
+    scalar_t xr = x * s.rz, yr = y * s.rz;
+    if (xr > cam.lxp) { s.clamp_x = true; s.Lx = cam.lxp; }
+    else if (xr < -cam.lxn) { s.clamp_x = true; s.Lx = -cam.lxn; }
+    if (yr > cam.lyp) { s.clamp_y = true; s.Ly = cam.lyp; }
+    else if (yr < -cam.lyn) { s.clamp_y = true; s.Ly = -cam.lyn; }
+    s.tx = s.clamp_x ? z * s.Lx : x;
+    s.ty = s.clamp_y ? z * s.Ly : y;
+    const scalar_t rz2 = s.rz * s.rz;
+    s.J00 = cam.fx * s.rz; s.J02 = -cam.fx * s.tx * rz2;
+    s.J11 = cam.fy * s.rz; s.J12 = -cam.fy * s.ty * rz2;
+    const scalar_t* C = s.Sc;
+    const scalar_t c00 = s.J00 * s.J00 * C[0] + 2 * s.J00 * s.J02 * C[2] + s.J02 * s.J02 * C[8];
+    const scalar_t c01 = s.J00 * s.J11 * C[1] + s.J00 * s.J12 * C[2] + s.J02 * s.J11 * C[5] + s.J02 * s.J12 * C[8];
+    const scalar_t c11 = s.J11 * s.J11 * C[4] + 2 * s.J11 * s.J12 * C[5] + s.J12 * s.J12 * C[8];
+    s.a = c00 + eps2d; s.b = c01; s.d = c11 + eps2d;
+    const scalar_t det = s.a * s.d - s.b * s.b;
+    s.ok = finite(det) && det > 0 && finite(s.a) && finite(s.d);
+    if (s.ok) {
+        s.Q00 = s.d / det; s.Q01 = -s.b / det; s.Q11 = s.a / det;
+        s.ok = finite(s.Q00) && finite(s.Q01) && finite(s.Q11);
+    }
+    return s;
+}
+
+}  // namespace
+
+// means [N,3], covars [N,3,3], opacities [C,N], viewmats [C,4,4], Ks [C,3,3] ->
+// means2d [C,N,2], conics [C,N,3], depths [C,N], radii [C,N,2] int32.
+std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor covars,
+                                           torch::Tensor opacities, torch::Tensor viewmats,
+                                           torch::Tensor Ks, int64_t width, int64_t height,
+                                           double near, double far, double eps2d) {
+    const int nthr = num_threads();
+    const int64_t N = means.size(0), C = viewmats.size(0);
+    const int W = static_cast<int>(width), H = static_cast<int>(height);
+    auto opts = means.options();
+    auto means2d = torch::empty({C, N, 2}, opts);
+    auto conics = torch::empty({C, N, 3}, opts);
+    auto depths = torch::empty({C, N}, opts);
+    auto radii = torch::zeros({C, N, 2}, opts.dtype(torch::kInt32));
+    AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "dshgs_project_forward", [&] {
+        const scalar_t* mp = means.data_ptr<scalar_t>();
+        const scalar_t* cp = covars.data_ptr<scalar_t>();
+        const scalar_t* op = opacities.data_ptr<scalar_t>();
+        const scalar_t* vp = viewmats.data_ptr<scalar_t>();
+        const scalar_t* kp = Ks.data_ptr<scalar_t>();
+        scalar_t* m2 = means2d.data_ptr<scalar_t>();
+        scalar_t* cn = conics.data_ptr<scalar_t>();
+        scalar_t* dp = depths.data_ptr<scalar_t>();
+        int32_t* rp = radii.data_ptr<int32_t>();
+        for (int64_t c = 0; c < C; ++c) {
+            const Cam<scalar_t> cam = load_cam<scalar_t>(vp + 16 * c, kp + 9 * c, W, H);
+_Pragma("omp parallel for num_threads(nthr) schedule(static)")
+            for (int64_t n = 0; n < N; ++n) {
+                const int64_t k = c * N + n;
+                auto s = project_one<scalar_t>(cam, mp + 3 * n, cp + 9 * n, near, far, eps2d);
+                dp[k] = s.p[2];
+                if (s.in_depth) {
+                    m2[2 * k] = cam.fx * s.p[0] * s.rz + cam.cx;
+                    m2[2 * k + 1] = cam.fy * s.p[1] * s.rz + cam.cy;
+                } else {
+                    m2[2 * k] = cam.cx;
+                    m2[2 * k + 1] = cam.cy;
+                }
+                if (s.ok) {
+                    cn[3 * k] = s.Q00; cn[3 * k + 1] = s.Q01; cn[3 * k + 2] = s.Q11;
+                } else {
+                    cn[3 * k] = 1; cn[3 * k + 1] = 0; cn[3 * k + 2] = 1;
+                }
+                const double o = op[k];
+                if (!s.ok || !(o >= ALPHA_MIN)) continue;
+                const double extend = std::min(3.33, std::sqrt(2.0 * std::log(o / ALPHA_MIN)));
+                const double rx = std::ceil(extend * std::sqrt(static_cast<double>(s.a)));
+                const double ry = std::ceil(extend * std::sqrt(static_cast<double>(s.d)));
+                const double u = m2[2 * k], v = m2[2 * k + 1];
+                if (!(rx > 0 && ry > 0) || !std::isfinite(u) || !std::isfinite(v)) continue;
+                if (!(u + rx > 0 && u - rx < W && v + ry > 0 && v - ry < H)) continue;
+                rp[2 * k] = static_cast<int32_t>(std::min(rx, 1073741824.0));
+                rp[2 * k + 1] = static_cast<int32_t>(std::min(ry, 1073741824.0));
+            }
+        }
+    });
+    return {means2d, conics, depths, radii};
+}
+
+// Gradients of means [N,3] and covars [N,3,3] given those of means2d, conics, depths.
+std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor covars,
+                                            torch::Tensor viewmats, torch::Tensor Ks,
+                                            int64_t width, int64_t height, double near,
+                                            double far, double eps2d, torch::Tensor g_means2d,
+                                            torch::Tensor g_conics, torch::Tensor g_depths) {
+    const int nthr = num_threads();
+    const int64_t N = means.size(0), C = viewmats.size(0);
+    const int W = static_cast<int>(width), H = static_cast<int>(height);
+    auto g_means = torch::zeros_like(means);
+    auto g_covars = torch::zeros_like(covars);
+    g_means2d = g_means2d.contiguous();
+    g_conics = g_conics.contiguous();
+    g_depths = g_depths.contiguous();
+    AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "dshgs_project_backward", [&] {
+        const scalar_t* mp = means.data_ptr<scalar_t>();
+        const scalar_t* cp = covars.data_ptr<scalar_t>();
+        const scalar_t* vp = viewmats.data_ptr<scalar_t>();
+        const scalar_t* kp = Ks.data_ptr<scalar_t>();
+        const scalar_t* gm2 = g_means2d.data_ptr<scalar_t>();
+        const scalar_t* gcn = g_conics.data_ptr<scalar_t>();
+        const scalar_t* gd = g_depths.data_ptr<scalar_t>();
+        scalar_t* gm = g_means.data_ptr<scalar_t>();
+        scalar_t* gS = g_covars.data_ptr<scalar_t>();
+        std::vector<Cam<scalar_t>> cams;
+        for (int64_t c = 0; c < C; ++c) cams.push_back(load_cam<scalar_t>(vp + 16 * c, kp + 9 * c, W, H));
+_Pragma("omp parallel for num_threads(nthr) schedule(static)")
+        for (int64_t n = 0; n < N; ++n) {
+            for (int64_t c = 0; c < C; ++c) {
+                const int64_t k = c * N + n;
+                const Cam<scalar_t>& cam = cams[c];
+                auto s = project_one<scalar_t>(cam, mp + 3 * n, cp + 9 * n, near, far, eps2d);
+                const scalar_t* R = cam.R;
+                scalar_t gp[3] = {0, 0, gd[k]};
+                if (s.in_depth) {
+                    const scalar_t x = s.p[0], y = s.p[1], rz = s.rz, rz2 = rz * rz;
+                    const scalar_t gu = gm2[2 * k], gv = gm2[2 * k + 1];
+                    gp[0] += gu * cam.fx * rz;
+                    gp[1] += gv * cam.fy * rz;
+                    gp[2] -= (gu * cam.fx * x + gv * cam.fy * y) * rz2;
+                }
+                if (s.ok) {
+                    const scalar_t ga = gcn[3 * k], gb = gcn[3 * k + 1], gc = gcn[3 * k + 2];
+                    const scalar_t Q00 = s.Q00, Q01 = s.Q01, Q11 = s.Q11;
+                    // conic = inverse([[a, b], [b, d]])
+                    const scalar_t g_a = -ga * Q00 * Q00 - gb * Q01 * Q00 - gc * Q01 * Q01;
+                    const scalar_t g_d = -ga * Q01 * Q01 - gb * Q01 * Q11 - gc * Q11 * Q11;
+                    const scalar_t g_b = -2 * ga * Q00 * Q01 - gb * (Q00 * Q11 + Q01 * Q01) -
+                                         2 * gc * Q11 * Q01;
+                    // cov2 = J Sc J^T, G = dL/dcov2 as a symmetric matrix
+                    const scalar_t G00 = g_a, G01 = scalar_t(0.5) * g_b, G11 = g_d;
+                    const scalar_t J[6] = {s.J00, 0, s.J02, 0, s.J11, s.J12};
+                    // GJ = G J (2x3); dL/dSc = J^T G J; dL/dJ = 2 G J Sc
+                    scalar_t GJ[6];
+                    for (int j = 0; j < 3; ++j) {
+                        GJ[j] = G00 * J[j] + G01 * J[3 + j];
+                        GJ[3 + j] = G01 * J[j] + G11 * J[3 + j];
+                    }
+                    scalar_t gSc[9];
+                    for (int i = 0; i < 3; ++i)
+                        for (int j = 0; j < 3; ++j) gSc[3 * i + j] = J[i] * GJ[j] + J[3 + i] * GJ[3 + j];
+                    scalar_t gJ[6];
+                    for (int i = 0; i < 2; ++i)
+                        for (int j = 0; j < 3; ++j)
+                            gJ[3 * i + j] = 2 * (GJ[3 * i] * s.Sc[j] + GJ[3 * i + 1] * s.Sc[3 + j] +
+                                                 GJ[3 * i + 2] * s.Sc[6 + j]);
+                    const scalar_t rz = s.rz, rz2 = rz * rz, rz3 = rz2 * rz;
+                    const scalar_t g_tx = gJ[2] * (-cam.fx * rz2);
+                    const scalar_t g_ty = gJ[5] * (-cam.fy * rz2);
+                    gp[2] += gJ[0] * (-cam.fx * rz2) + gJ[2] * (2 * cam.fx * s.tx * rz3) +
+                             gJ[4] * (-cam.fy * rz2) + gJ[5] * (2 * cam.fy * s.ty * rz3);
+                    if (s.clamp_x) gp[2] += g_tx * s.Lx; else gp[0] += g_tx;
+                    if (s.clamp_y) gp[2] += g_ty * s.Ly; else gp[1] += g_ty;
+                    // dL/dS = R^T gSc R (symmetric)
+                    scalar_t tmp[9];
+                    for (int i = 0; i < 3; ++i)
+                        for (int j = 0; j < 3; ++j)
+                            tmp[3 * i + j] = gSc[3 * i] * R[j] + gSc[3 * i + 1] * R[3 + j] + gSc[3 * i + 2] * R[6 + j];
+                    for (int i = 0; i < 3; ++i)
+                        for (int j = 0; j < 3; ++j)
+                            gS[9 * n + 3 * i + j] += R[i] * tmp[j] + R[3 + i] * tmp[3 + j] + R[6 + i] * tmp[6 + j];
+                }
+                for (int j = 0; j < 3; ++j)
+                    gm[3 * n + j] += R[j] * gp[0] + R[3 + j] * gp[1] + R[6 + j] * gp[2];
+            }
+        }
+    });
+    return {g_means, g_covars};
+}
+
+// quats [N,4] (wxyz, any norm), scales [N,3] -> covars [N,3,3] = R S S^T R^T.
+namespace {
+template <typename scalar_t>
+inline void quat_rot(const scalar_t* q, scalar_t* qn, scalar_t& inv_n, bool& clamped, scalar_t* R) {
+    const scalar_t n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
+    clamped = !(n2 >= scalar_t(1e-24));
+    inv_n = clamped ? scalar_t(1e12) : scalar_t(1) / std::sqrt(n2);
+    for (int i = 0; i < 4; ++i) qn[i] = q[i] * inv_n;
+    const scalar_t w = qn[0], x = qn[1], y = qn[2], z = qn[3];
+    R[0] = 1 - 2 * (y * y + z * z); R[1] = 2 * (x * y - w * z); R[2] = 2 * (x * z + w * y);
+    R[3] = 2 * (x * y + w * z); R[4] = 1 - 2 * (x * x + z * z); R[5] = 2 * (y * z - w * x);
+    R[6] = 2 * (x * z - w * y); R[7] = 2 * (y * z + w * x); R[8] = 1 - 2 * (x * x + y * y);
+}
+}  // namespace
+
+torch::Tensor covar_forward(torch::Tensor quats, torch::Tensor scales) {
+    const int nthr = num_threads();
+    const int64_t N = quats.size(0);
+    auto out = torch::empty({N, 3, 3}, quats.options());
+    AT_DISPATCH_FLOATING_TYPES(quats.scalar_type(), "dshgs_covar_forward", [&] {
+        const scalar_t* qp = quats.data_ptr<scalar_t>();
+        const scalar_t* sp = scales.data_ptr<scalar_t>();
+        scalar_t* o = out.data_ptr<scalar_t>();
+_Pragma("omp parallel for num_threads(nthr) schedule(static)")
+        for (int64_t n = 0; n < N; ++n) {
+            scalar_t qn[4], R[9], inv_n;
+            bool cl;
+            quat_rot(qp + 4 * n, qn, inv_n, cl, R);
+            scalar_t M[9];
+            for (int i = 0; i < 3; ++i)
+                for (int j = 0; j < 3; ++j) M[3 * i + j] = R[3 * i + j] * sp[3 * n + j];
+            for (int i = 0; i < 3; ++i)
+                for (int j = 0; j < 3; ++j)
+                    o[9 * n + 3 * i + j] = M[3 * i] * M[3 * j] + M[3 * i + 1] * M[3 * j + 1] + M[3 * i + 2] * M[3 * j + 2];
+        }
+    });
+    return out;
+}
+
+std::vector<torch::Tensor> covar_backward(torch::Tensor quats, torch::Tensor scales,
+                                          torch::Tensor g_covars) {
+    const int nthr = num_threads();
+    const int64_t N = quats.size(0);
+    auto gq = torch::zeros_like(quats);
+    auto gs = torch::zeros_like(scales);
+    g_covars = g_covars.contiguous();
+    AT_DISPATCH_FLOATING_TYPES(quats.scalar_type(), "dshgs_covar_backward", [&] {
+        const scalar_t* qp = quats.data_ptr<scalar_t>();
+        const scalar_t* sp = scales.data_ptr<scalar_t>();
+        const scalar_t* g = g_covars.data_ptr<scalar_t>();
+        scalar_t* gqp = gq.data_ptr<scalar_t>();
+        scalar_t* gsp = gs.data_ptr<scalar_t>();
+_Pragma("omp parallel for num_threads(nthr) schedule(static)")
+        for (int64_t n = 0; n < N; ++n) {
+            scalar_t qn[4], R[9], inv_n;
+            bool cl;
+            quat_rot(qp + 4 * n, qn, inv_n, cl, R);
+            const scalar_t* s = sp + 3 * n;
+            const scalar_t* Gs = g + 9 * n;
+            scalar_t G[9];  // symmetric part: Sigma = M M^T, dL/dM = (G + G^T) M
+            for (int i = 0; i < 3; ++i)
+                for (int j = 0; j < 3; ++j) G[3 * i + j] = Gs[3 * i + j] + Gs[3 * j + i];
+            scalar_t M[9], GM[9], GR[9];
+            for (int i = 0; i < 3; ++i)
+                for (int j = 0; j < 3; ++j) M[3 * i + j] = R[3 * i + j] * s[j];
+            for (int i = 0; i < 3; ++i)
+                for (int j = 0; j < 3; ++j)
+                    GM[3 * i + j] = G[3 * i] * M[j] + G[3 * i + 1] * M[3 + j] + G[3 * i + 2] * M[6 + j];
+            for (int j = 0; j < 3; ++j) {
+                gsp[3 * n + j] = GM[j] * R[j] + GM[3 + j] * R[3 + j] + GM[6 + j] * R[6 + j];
+                for (int i = 0; i < 3; ++i) GR[3 * i + j] = GM[3 * i + j] * s[j];
+            }
+            const scalar_t w = qn[0], x = qn[1], y = qn[2], z = qn[3];
+            scalar_t gn[4];
+            gn[0] = 2 * (-z * GR[1] + y * GR[2] + z * GR[3] - x * GR[5] - y * GR[6] + x * GR[7]);
+            gn[1] = 2 * (y * GR[1] + z * GR[2] + y * GR[3] - 2 * x * GR[4] - w * GR[5] + z * GR[6] + w * GR[7] - 2 * x * GR[8]);
+            gn[2] = 2 * (-2 * y * GR[0] + x * GR[1] + w * GR[2] + x * GR[3] + z * GR[5] - w * GR[6] + z * GR[7] - 2 * y * GR[8]);
+            gn[3] = 2 * (-2 * z * GR[0] - w * GR[1] + x * GR[2] + w * GR[3] - 2 * z * GR[4] + y * GR[5] + x * GR[6] + y * GR[7]);
+            if (cl) {
+                for (int i = 0; i < 4; ++i) gqp[4 * n + i] = gn[i] * inv_n;
+            } else {
+                const scalar_t dot = qn[0] * gn[0] + qn[1] * gn[1] + qn[2] * gn[2] + qn[3] * gn[3];
+                for (int i = 0; i < 4; ++i) gqp[4 * n + i] = (gn[i] - qn[i] * dot) * inv_n;
+            }
+        }
+    });
+    return {gq, gs};
 }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
     m.def("forward", &forward, "tile-based Gaussian compositing (forward)");
     m.def("backward", &backward, "tile-based Gaussian compositing (backward)");
+    m.def("project_forward", &project_forward, "EWA projection (forward)");
+    m.def("project_backward", &project_backward, "EWA projection (backward)");
+    m.def("covar_forward", &covar_forward, "covariance from quaternion and scale (forward)");
+    m.def("covar_backward", &covar_backward, "covariance from quaternion and scale (backward)");
 }

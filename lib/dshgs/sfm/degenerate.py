@@ -28,6 +28,8 @@ import cv2
 import numpy as np
 import pycolmap
 
+# Pixel thresholds are for frames of at most REFERENCE_SIDE pixels; larger frames scale them.
+REFERENCE_SIDE = 640
 FIXED_PX = 1.0          # median match displacement below this: the pair did not move
 HOMOGRAPHY_PX = 1.5     # a match "explained" by H when its transfer error is below this
 ROTATION_SHARE = 0.92   # a moving pair is rotation-like when H explains this share of matches
@@ -93,21 +95,29 @@ def _points(matches: _Matches, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
     return matches.xy[i][m[:, 0]], matches.xy[j][m[:, 1]]
 
 
-def _inliers_F(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """bool [n]: matches a fundamental matrix keeps (1 px); all False when none is found."""
+def pixel_scale(size: tuple[int, int]) -> float:
+    """Factor for the pixel thresholds: 1 up to REFERENCE_SIDE, then proportional."""
+    return max(1.0, max(size) / REFERENCE_SIDE)
+
+
+def _inliers_F(x1: np.ndarray, x2: np.ndarray, px: float) -> np.ndarray:
+    """bool [n]: matches a fundamental matrix keeps (px pixels); all False when none is found."""
     if len(x1) < 8:
         return np.zeros(len(x1), bool)
-    F, mask = cv2.findFundamentalMat(x1, x2, cv2.USAC_MAGSAC, 1.0, 0.999, 10000)
+    F, mask = cv2.findFundamentalMat(x1, x2, cv2.USAC_MAGSAC, px, 0.999, 10000)
     if F is None or mask is None:
         return np.zeros(len(x1), bool)
     return mask.ravel().astype(bool)
 
 
-def _homography(x1: np.ndarray, x2: np.ndarray) -> np.ndarray | None:
+def _homography(x1: np.ndarray, x2: np.ndarray, px: float) -> tuple[np.ndarray | None, np.ndarray]:
+    """Robust H with x2 ~ H x1 and its inlier mask [n] (threshold px pixels)."""
     if len(x1) < 8:
-        return None
-    H, _ = cv2.findHomography(x1, x2, cv2.USAC_MAGSAC, HOMOGRAPHY_PX, maxIters=10000, confidence=0.999)
-    return H
+        return None, np.zeros(len(x1), bool)
+    H, mask = cv2.findHomography(x1, x2, cv2.USAC_MAGSAC, px, maxIters=10000, confidence=0.999)
+    if H is None or mask is None:
+        return None, np.zeros(len(x1), bool)
+    return H, mask.ravel().astype(bool)
 
 
 def transfer_error(H: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
@@ -135,21 +145,24 @@ def _wide_pairs(matches: _Matches, n: int) -> list[tuple[int, int]]:
     return sorted({by_frame[k] for k in frames})
 
 
-def analyse_motion(database: Path, image_names: list[str]) -> MotionReport:
-    """Classify the camera motion of a matched database (see the module docstring)."""
+def analyse_motion(database: Path, image_names: list[str], size: tuple[int, int]) -> MotionReport:
+    """Classify the camera motion of a matched database (see the module docstring).
+    size: the frames' (W, H), which scales the pixel thresholds."""
+    scale = pixel_scale(size)
+    fixed_px, h_px = FIXED_PX * scale, HOMOGRAPHY_PX * scale
     matches = _read_matches(database, image_names)
     pairs = []
     for i, j in _wide_pairs(matches, len(image_names)):
         x1, x2 = _points(matches, i, j)
         disp = float(np.median(np.linalg.norm(x2 - x1, axis=1)))
-        if disp < FIXED_PX:
+        if disp < fixed_px:
             pairs.append(PairMotion(i, j, len(x1), disp, None, "static"))
             continue
-        inl = _inliers_F(x1, x2)
+        inl = _inliers_F(x1, x2, scale)
         if inl.sum() < MIN_MATCHES:
             continue
-        H = _homography(x1[inl], x2[inl])
-        share = 0.0 if H is None else float((transfer_error(H, x1[inl], x2[inl]) < HOMOGRAPHY_PX).mean())
+        H, _ = _homography(x1[inl], x2[inl], h_px)
+        share = 0.0 if H is None else float((transfer_error(H, x1[inl], x2[inl]) < h_px).mean())
         pairs.append(PairMotion(i, j, len(x1), disp, share,
                                 "rotation" if share >= ROTATION_SHARE else "parallax"))
     if len(pairs) < 2:
@@ -158,7 +171,7 @@ def analyse_motion(database: Path, image_names: list[str]) -> MotionReport:
     rot = sum(p.kind == "rotation" for p in pairs) / len(pairs)
     if static >= DECISIVE_SHARE:
         verdict, why = "fixed", (f"{static:.0%} of {len(pairs)} wide frame pairs move less than "
-                                 f"{FIXED_PX} px: the camera does not move")
+                                 f"{fixed_px:.1f} px: the camera does not move")
     elif static + rot >= DECISIVE_SHARE:
         verdict, why = "rotation", (f"one homography explains >= {ROTATION_SHARE:.0%} of the matches in "
                                     f"{static + rot:.0%} of {len(pairs)} wide frame pairs: the camera "
@@ -187,17 +200,18 @@ def _normalised(H: np.ndarray, K: np.ndarray) -> np.ndarray:
     return M / np.cbrt(det)
 
 
-def pair_homographies(database: Path, image_names: list[str], max_gap: int = ROTATION_MAX_GAP
-                      ) -> dict[tuple[int, int], np.ndarray]:
+def pair_homographies(database: Path, image_names: list[str], size: tuple[int, int],
+                      max_gap: int = ROTATION_MAX_GAP) -> dict[tuple[int, int], np.ndarray]:
     """Robust homography x_j ~ H x_i [3,3] for matched pairs (i < j) at most `max_gap` apart."""
+    h_px = HOMOGRAPHY_PX * pixel_scale(size)
     matches = _read_matches(database, image_names)
     out = {}
     for (i, j), m in matches.pairs.items():
         if j - i > max_gap or len(m) < MIN_MATCHES:
             continue
         x1, x2 = _points(matches, i, j)
-        H, mask = cv2.findHomography(x1, x2, cv2.USAC_MAGSAC, HOMOGRAPHY_PX, maxIters=10000, confidence=0.999)
-        if H is not None and mask is not None and mask.sum() >= MIN_MATCHES:
+        H, inl = _homography(x1, x2, h_px)
+        if H is not None and inl.sum() >= MIN_MATCHES:
             out[(i, j)] = H
     return out
 

@@ -162,15 +162,19 @@ def _surface(prims: list, poses: list, ids: np.ndarray, points: np.ndarray
     """
     albedo = np.zeros_like(points)
     normal = np.zeros_like(points)
+    # group the points by primitive with one sort instead of a mask per primitive
+    order = np.argsort(ids, kind="stable")
+    bounds = np.searchsorted(ids[order], np.arange(-1, len(prims) + 1))
     for k, (prim, pose) in enumerate(zip(prims, poses)):
-        sel = ids == k
-        if not sel.any():
+        sel = order[bounds[k + 1]:bounds[k + 2]]
+        if len(sel) == 0:
             continue
+        p = points[sel]
         if isinstance(prim, Plane):
-            n = np.broadcast_to(prim.normal, (int(sel.sum()), 3))
-            uv = plane_uv(points[sel], prim.point, prim.u_axis, prim.v_axis)
+            n = np.broadcast_to(prim.normal, (len(sel), 3))
+            uv = plane_uv(p, prim.point, prim.u_axis, prim.v_axis)
         else:
-            n, uv = box_surface(points[sel], pose, prim.half)
+            n, uv = box_surface(p, pose, prim.half)
         normal[sel] = n
         albedo[sel] = prim.texture.albedo(uv)
     return albedo, normal

@@ -103,6 +103,8 @@ def build_scene(name: str, frames: int = 40, size: tuple[int, int] = (256, 144),
     width, height = (int(size[0]), int(size[1]))
     if width < 2 or height < 2:
         raise DshgsError(f"synth: --size must be at least 2x2, got {width}x{height}")
+    if int(seed) < 0:
+        raise DshgsError(f"synth: --seed must be 0 or more, got {seed}")
     frames = int(frames)
     s = np.linspace(0.0, 1.0, frames) if frames > 1 else np.zeros(1)
 
@@ -110,9 +112,7 @@ def build_scene(name: str, frames: int = 40, size: tuple[int, int] = (256, 144),
     table = rng.uniform(0.0, 1.0, size=(LATTICE, LATTICE))
     planes = _room(rng, table)
     static_boxes = _static_boxes(rng, table)
-    movers = {"courtyard": _movers(rng, table, s, count=2),
-              "still": [],
-              "tripod": _movers(rng, table, s, count=1)}[name]
+    movers = _movers(rng, table, s, count={"courtyard": 2, "still": 0, "tripod": 1}[name])
     if name == "tripod":
         # centred on the slider's path so it stays in view from start to end
         w2c = np.repeat(look_at([-0.75, -6.5, 1.6], [-0.75, 3.0, 0.7])[None], frames, axis=0)

@@ -1,0 +1,104 @@
+"""Rendering the layers of the hybrid scene through the core rasterizer, one camera at a time.
+
+- `render_dynamic`: the 4D Gaussians sliced at time t (culled where p(t) < 0.05), giving
+  the premultiplied dynamic colour C_dyn [H,W,3] and its alpha A_dyn [H,W,1].
+- `render_static`: the frozen 3D layer, colour and expected depth (camera z).
+- `render_joint`: static and sliced dynamic Gaussians in one depth-sorted rasterization;
+  an extra colour channel (1 for dynamic Gaussians, 0 for static ones) composites to the
+  share of each pixel that dynamic Gaussians paint, which stands in for A_dyn.
+- `composite`: the paper's Eq. 7, I = C_dyn + (1 - A_dyn) I_static.
+
+Colours are evaluated here from SH towards the camera centre (3DGS: max(SH + 0.5, 0)),
+so both layers share one rule and the joint mode can carry the extra channel.
+Cameras: viewmat [4,4] world_to_camera in the Gaussians' frame, K [3,3] COLMAP convention.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ..gaussians.sh import degree_from_bases, eval_sh
+from ..raster import rasterize
+from .model import Gaussians4D
+from .static_layer import StaticLayer
+
+
+def camera_center(viewmat: Tensor) -> Tensor:
+    """Camera centre [3] of a world_to_camera [4,4]: -R^T t."""
+    R, t = viewmat[:3, :3], viewmat[:3, 3]
+    return -(R.transpose(0, 1) @ t)
+
+
+def shade(sh: Tensor, means: Tensor, center: Tensor) -> Tensor:
+    """Colours [N,3] of SH coefficients sh [N,K,3] seen from `center` [3]."""
+    deg = degree_from_bases(sh.shape[1])
+    return torch.clamp_min(eval_sh(deg, sh, means - center) + 0.5, 0.0)
+
+
+def _raster(means, covars, opacities, colors, viewmat, K, width, height, backend, mode="RGB"):
+    return rasterize(means, None, None, opacities, colors, viewmat[None], K[None], width,
+                     height, covars=covars, render_mode=mode, backend=backend)
+
+
+def render_dynamic(model: Gaussians4D, t: float, viewmat: Tensor, K: Tensor, width: int,
+                   height: int, backend: str = "auto") -> dict:
+    """{"color" [H,W,3] premultiplied C_dyn, "alpha" [H,W,1], "means2d" [1,M,2] (grad
+    retained), "radii" [M,2], "index" [M] into the model}."""
+    s = model.at_time(t)
+    dev = viewmat.device
+    if s["index"].numel() == 0:
+        z = torch.zeros(height, width, 3, device=dev)
+        return {"color": z, "alpha": z[..., :1], "means2d": None,
+                "radii": torch.zeros(0, 2, dtype=torch.int32), "index": s["index"]}
+    colors = shade(s["sh"], s["means"], camera_center(viewmat))
+    img, alpha, meta = _raster(s["means"], s["covars"], s["opacities"], colors, viewmat, K,
+                               width, height, backend)
+    return {"color": img[0], "alpha": alpha[0], "means2d": meta["means2d"],
+            "radii": meta["radii"][0], "index": s["index"]}
+
+
+@torch.no_grad()
+def render_static(layer: StaticLayer, viewmat: Tensor, K: Tensor, width: int, height: int,
+                  backend: str = "auto") -> dict:
+    """{"color" [H,W,3] (over black), "alpha" [H,W,1], "depth" [H,W] expected camera z
+    (0 where alpha < 1e-3)}; no gradients."""
+    dev = viewmat.device
+    if len(layer) == 0:
+        z = torch.zeros(height, width, 3, device=dev)
+        return {"color": z, "alpha": z[..., :1], "depth": z[..., 0]}
+    colors = shade(layer.sh, layer.means, camera_center(viewmat))
+    out, alpha, _ = _raster(layer.means, layer.covars, layer.opacities, colors, viewmat, K,
+                            width, height, backend, mode="RGB+ED")
+    depth = torch.where(alpha[0, ..., 0] > 1e-3, out[0, ..., 3], torch.zeros_like(alpha[0, ..., 0]))
+    return {"color": out[0, ..., :3], "alpha": alpha[0], "depth": depth}
+
+
+def render_joint(model: Gaussians4D, t: float, layer: StaticLayer, viewmat: Tensor, K: Tensor,
+                 width: int, height: int, backend: str = "auto") -> dict:
+    """Static + sliced dynamic Gaussians, depth-sorted together.
+
+    {"color" [H,W,3] the full image (over black), "alpha" [H,W,1] its alpha,
+    "dyn_share" [H,W,1] the part of the pixel painted by dynamic Gaussians, "means2d"
+    [1,M,2] (grad retained; the dynamic ones are the first M), "radii" [M,2], "index" [M]}.
+    """
+    s = model.at_time(t)
+    center = camera_center(viewmat)
+    m = s["index"].numel()
+    with torch.no_grad():
+        st_cov = layer.covars
+        st_col = shade(layer.sh, layer.means, center)
+    dyn_col = shade(s["sh"], s["means"], center) if m else st_col[:0]
+    one = lambda n, v: torch.full((n, 1), v, device=st_col.device)  # noqa: E731
+    colors = torch.cat([torch.cat([dyn_col, one(m, 1.0)], 1),
+                        torch.cat([st_col, one(len(layer), 0.0)], 1)])
+    means = torch.cat([s["means"], layer.means])
+    covars = torch.cat([s["covars"], st_cov])
+    opac = torch.cat([s["opacities"], layer.opacities])
+    img, alpha, meta = _raster(means, covars, opac, colors, viewmat, K, width, height, backend)
+    return {"color": img[0, ..., :3], "alpha": alpha[0], "dyn_share": img[0, ..., 3:4],
+            "means2d": meta["means2d"], "radii": meta["radii"][0, :m], "index": s["index"]}
+
+
+def composite(c_dyn: Tensor, a_dyn: Tensor, i_static: Tensor) -> Tensor:
+    """Eq. 7: I = C_dyn + (1 - A_dyn) I_static ([H,W,3], premultiplied C_dyn)."""
+    return c_dyn + (1.0 - a_dyn) * i_static

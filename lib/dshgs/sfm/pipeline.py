@@ -1,0 +1,413 @@
+"""Stage 04's decisions: masks -> features -> matches -> (motion check) -> poses and points.
+
+    result = reconstruct(frames, camera, params, work_dir, dynamic_dir, log)
+    counts = write_outputs(result, out_dir)
+
+Modes (registration.json "mode"):
+  incremental / global  COLMAP estimated the poses (the default path);
+  known                 the source's poses were kept and points triangulated;
+  fixed                 the camera does not move: one shared pose, points from a depth guess;
+  rotation              the camera only rotates: rotation-only poses, points from a depth guess.
+Failures raise DshgsError with what to try; several models keep the largest (logged,
+with the frames left out). Nothing is silently accepted: every decision is logged and
+recorded in registration.json ("warnings", "motion", "models").
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from .. import io
+from ..errors import DshgsError
+from . import colmap, degenerate
+from .camera import CAMERA_MODELS, CameraSpec, K_of, camera_spec, describe
+from .known_poses import triangulate_known
+from .masks import dilate, keypoints_on_masked_pixels, write_colmap_masks
+from .model import points_and_colors, poses_by_name, reconstruction_with_poses, reprojection_report
+from .normalize import scene_normalization
+from .plot import plot_trajectory
+
+DEFAULTS = {
+    "matcher": "auto",            # auto | sequential | exhaustive (auto: exhaustive up to 40 frames)
+    "overlap": 10,                # sequential matcher: successors matched per frame
+    "mapper": "incremental",      # incremental | global
+    "camera_model": "auto",       # auto (PINHOLE if K is known, else SIMPLE_RADIAL) or a COLMAP model
+    "refine_intrinsics": False,   # refine a known K too (a guessed K is always refined)
+    "poses": "auto",              # auto | estimate | known (auto: known when the source has poses)
+    "max_num_features": 4096,     # SIFT features per frame
+    "mask_dilate_px": 4,          # grow the dynamic masks by this many pixels before masking
+    "min_registered_fraction": 0.5,   # fewer registered frames than this share: error
+    "degenerate": "auto",         # auto (detect) | off | fixed | rotation (force that outcome)
+    "depth_guess": 1.0,           # depth of the points when nothing can be triangulated (world units)
+    "max_guess_points": 20000,    # points made from the depth guess
+    "num_threads": 2,
+    "seed": 0,
+}
+_CHOICES = {"matcher": colmap.MATCHERS, "mapper": colmap.MAPPERS, "camera_model": CAMERA_MODELS,
+            "poses": ("auto", "estimate", "known"), "degenerate": ("auto", "off", "fixed", "rotation")}
+
+
+@dataclass
+class SfmResult:
+    """What stage 04 found. world_to_camera: per input frame a [4,4] or None (unregistered)."""
+
+    mode: str
+    reconstruction: pycolmap.Reconstruction
+    world_to_camera: list[np.ndarray | None]
+    frame_files: list[str]
+    size: tuple[int, int]
+    fps: float
+    registration: dict = field(default_factory=dict)
+    normalization: dict = field(default_factory=dict)
+
+
+def check_params(params: dict) -> dict:
+    """Defaults filled in, choices checked (DshgsError names the bad key)."""
+    p = {**DEFAULTS, **params}
+    for key, allowed in _CHOICES.items():
+        if p[key] not in allowed:
+            raise DshgsError(f"04_sfm param {key}={p[key]!r} is not one of {', '.join(allowed)}; "
+                             f"set it with --set sfm.{key}=...")
+    if not 0.0 <= float(p["min_registered_fraction"]) <= 1.0:
+        raise DshgsError("04_sfm param min_registered_fraction must be in [0, 1]")
+    if float(p["depth_guess"]) <= 0:
+        raise DshgsError("04_sfm param depth_guess must be positive (world units)")
+    return p
+
+
+def _source_poses(camera: dict, n: int) -> list[np.ndarray | None] | None:
+    poses = camera.get("world_to_camera")
+    if poses is None:
+        return None
+    if len(poses) != n:
+        raise DshgsError(f"source camera.json has {len(poses)} world_to_camera entries for {n} frames; "
+                         "re-ingest the source")
+    return [None if T is None else np.asarray(T, np.float64) for T in poses]
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    return io.read_image(path)
+
+
+def _static_mask(dynamic_dir: Path | None, index: int, dilate_px: int) -> np.ndarray | None:
+    """bool [H,W] True where frame `index` is static (None: no masks, all static)."""
+    if dynamic_dir is None:
+        return None
+    return ~dilate(io.read_mask(Path(dynamic_dir) / f"{index:05d}.png"), dilate_px)
+
+
+def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
+                dynamic_dir: Path | None = None, log: logging.Logger | None = None) -> SfmResult:
+    """Run stage 04 on `frames` (RGB PNGs of one folder, in order) with the source `camera`
+    dict; `work` is a scratch folder (database, masks); dynamic_dir holds 03_classify's
+    masks/ (None: nothing is dynamic)."""
+    log = log or logging.getLogger("dshgs.sfm")
+    p = check_params(params)
+    if not frames:
+        raise DshgsError("04_sfm: the source has no frames (source/frames/*.png); re-ingest it")
+    image_dir = frames[0].parent
+    names = [f.name for f in frames]
+    n = len(names)
+    first = cv2.imread(str(frames[0]), cv2.IMREAD_UNCHANGED)
+    if first is None:
+        raise DshgsError(f"04_sfm: cannot read frame {frames[0]}; re-ingest the source")
+    size = (first.shape[1], first.shape[0])
+    if size != (int(camera["width"]), int(camera["height"])):
+        raise DshgsError(f"04_sfm: frames are {size[0]}x{size[1]} but camera.json says "
+                         f"{camera['width']}x{camera['height']}; re-ingest the source")
+    spec = camera_spec(camera, p["camera_model"], p["refine_intrinsics"])
+    log.info("04_sfm: %d frames %dx%d, camera %s %s (%s K, %s)", n, size[0], size[1], spec.model,
+             [round(v, 2) for v in spec.params], "known" if spec.known else "guessed",
+             "refined" if spec.refine else "fixed")
+    source_poses = _source_poses(camera, n)
+    use_known = p["poses"] == "known" or (p["poses"] == "auto" and source_poses is not None)
+    if use_known and source_poses is None:
+        raise DshgsError("04_sfm poses=known but the source camera.json has no world_to_camera; "
+                         "use --set sfm.poses=estimate")
+    warnings: list[str] = []
+    timings: dict[str, float] = {}
+    reg: dict = {"frames_total": n, "matcher": None, "mapper": None, "warnings": warnings,
+                 "timings_s": timings, "motion": None, "models": None, "against_source_poses": None}
+
+    # --- masks: no keypoint may land on a moving object
+    work.mkdir(parents=True, exist_ok=True)
+    mask_dir = None
+    if dynamic_dir is not None:
+        mask_dir = work / "colmap_masks"
+        fractions = write_colmap_masks(dynamic_dir, names, size, mask_dir, int(p["mask_dilate_px"]))
+        log.info("04_sfm: masking dynamic pixels (dilated %d px): %.1f%% of pixels on average, "
+                 "%.1f%% at most", p["mask_dilate_px"], 100 * np.mean(fractions), 100 * np.max(fractions))
+        reg["masks"] = {"used": True, "dilate_px": int(p["mask_dilate_px"]),
+                        "mean_ignored_fraction": float(np.mean(fractions)),
+                        "max_ignored_fraction": float(np.max(fractions))}
+    else:
+        log.info("04_sfm: no 03_classify input; nothing is treated as dynamic")
+        reg["masks"] = {"used": False}
+
+    # --- features and matches
+    database = work / "database.db"
+    t0 = time.perf_counter()
+    colmap.extract(database, image_dir, names, spec, mask_dir, p["max_num_features"], p["num_threads"])
+    timings["extract"] = time.perf_counter() - t0
+    if mask_dir is not None:
+        leaked = keypoints_on_masked_pixels(database, mask_dir)
+        reg["masks"]["keypoints_on_masked_pixels"] = int(sum(leaked.values()))
+        if sum(leaked.values()):
+            raise DshgsError(f"04_sfm: COLMAP kept {sum(leaked.values())} keypoints on masked pixels "
+                             f"(e.g. {max(leaked, key=leaked.get)}); the mask files were not applied; "
+                             "report this with the pycolmap version")
+    matcher = colmap.resolve_matcher(p["matcher"], n)
+    reg["matcher"] = matcher
+    t0 = time.perf_counter()
+    colmap.match(database, matcher, p["overlap"], p["num_threads"], p["seed"])
+    timings["match"] = time.perf_counter() - t0
+    log.info("04_sfm: features %.1fs, %s matching %.1fs", timings["extract"], matcher, timings["match"])
+
+    if use_known:
+        return _known(frames, names, size, camera, spec, source_poses, database, image_dir, work, p, reg, log)
+
+    # --- is there parallax at all?
+    verdict = p["degenerate"]
+    motion = None
+    if p["degenerate"] in ("auto", "off"):
+        t0 = time.perf_counter()
+        motion = degenerate.analyse_motion(database, names, size)
+        timings["motion"] = time.perf_counter() - t0
+        reg["motion"] = motion.to_json()
+        log.info("04_sfm: camera motion %s: %s", motion.verdict, motion.why)
+        verdict = motion.verdict if p["degenerate"] == "auto" else "general"
+    else:
+        log.info("04_sfm: degenerate=%s forced by the params", verdict)
+    if verdict in ("fixed", "rotation"):
+        return _degenerate(verdict, frames, names, size, camera, spec, database, dynamic_dir, p, reg, log)
+
+    # --- structure from motion
+    t0 = time.perf_counter()
+    mapper = colmap.map_incremental if p["mapper"] == "incremental" else colmap.map_global
+    min_model = min(10, max(3, n // 2))
+    models = mapper(database, image_dir, work / "sparse", spec, p["num_threads"], p["seed"], min_model)
+    timings["map"] = time.perf_counter() - t0
+    reg["mapper"] = p["mapper"]
+    reg["models"] = [{"registered": m.num_reg_images(), "points": m.num_points3D()} for m in models]
+    log.info("04_sfm: %s mapping %.1fs: %d model(s) %s", p["mapper"], timings["map"], len(models),
+             [m.num_reg_images() for m in models])
+    best = models[0] if models else None
+    registered = best.num_reg_images() if best is not None else 0
+    if registered < max(2, float(p["min_registered_fraction"]) * n):
+        rotation_like = motion is not None and motion.static_share + motion.rotation_share >= 0.5
+        if rotation_like and p["degenerate"] == "auto":
+            msg = (f"SfM registered only {registered}/{n} frames and {motion.static_share + motion.rotation_share:.0%} "
+                   "of the frame pairs look like a camera that rotates in place: falling back to "
+                   "rotation-only poses (points from a depth guess)")
+            log.warning("04_sfm: %s", msg)
+            warnings.append(msg)
+            reg["fallback_from"] = {"mapper": p["mapper"], "registered": registered}
+            return _degenerate("rotation", frames, names, size, camera, spec, database, dynamic_dir, p, reg, log)
+        raise DshgsError(
+            f"04_sfm registered only {registered}/{n} frames (min_registered_fraction="
+            f"{p['min_registered_fraction']}); try --set sfm.matcher=exhaustive, a larger "
+            f"sfm.max_num_features (now {p['max_num_features']}), sfm.mapper="
+            f"{'global' if p['mapper'] == 'incremental' else 'incremental'}, check that the 03_classify "
+            "masks leave enough static scene, or sfm.degenerate=rotation if the camera only pans")
+    if len(models) > 1:
+        msg = (f"{len(models)} disconnected models {[m.num_reg_images() for m in models]}; "
+               f"kept the largest ({registered} frames)")
+        log.warning("04_sfm: %s", msg)
+        warnings.append(msg)
+    poses = poses_by_name(best)
+    w2c = [poses.get(name) for name in names]
+    missing = [names[i] for i in range(n) if w2c[i] is None]
+    if missing:
+        msg = f"{len(missing)} frame(s) not registered: {', '.join(missing[:20])}{' ...' if len(missing) > 20 else ''}"
+        log.warning("04_sfm: %s", msg)
+        warnings.append(msg)
+    result = _finish(p["mapper"], "triangulation", best, w2c, frames, size, camera, spec, reg, log)
+    if source_poses is not None:
+        result.registration["against_source_poses"] = _pose_errors(w2c, source_poses)
+        log.info("04_sfm: against the source's poses: %s", result.registration["against_source_poses"])
+    return result
+
+
+def _pose_errors(est: list, ref: list) -> dict:
+    from ..eval.pose import pose_errors
+
+    errors = pose_errors(est, ref)
+    return {k: v for k, v in errors.items() if not k.startswith("per_frame")}
+
+
+def _known(frames, names, size, camera, spec: CameraSpec, source_poses, database, image_dir, work, p, reg, log):
+    given = {name: T for name, T in zip(names, source_poses) if T is not None}
+    log.info("04_sfm: poses from the source for %d/%d frames; triangulating points only", len(given), len(names))
+    t0 = time.perf_counter()
+    rec = triangulate_known(database, image_dir, work / "triangulated", spec, given, p["num_threads"], p["seed"])
+    reg["timings_s"]["map"] = time.perf_counter() - t0
+    reg["mapper"] = "triangulate_points"
+    w2c = [given.get(name) for name in names]
+    if rec.num_points3D() == 0:
+        raise DshgsError("04_sfm poses=known: no point could be triangulated with the source's poses; "
+                         "check camera.json world_to_camera (OpenCV axes, world-to-camera) or use "
+                         "--set sfm.poses=estimate")
+    return _finish("known", "triangulation", rec, w2c, frames, size, camera, spec, reg, log)
+
+
+def _degenerate(verdict, frames, names, size, camera, spec: CameraSpec, database, dynamic_dir, p, reg, log):
+    n = len(names)
+    K = K_of(spec.colmap_camera())
+    t0 = time.perf_counter()
+    if verdict == "fixed":
+        rotations: list[np.ndarray | None] = [np.eye(3)] * n
+        keyframes = sorted({0, n // 2, n - 1})
+        focal_note = "the focal length cannot be estimated without motion"
+    else:
+        Hs = degenerate.pair_homographies(database, names, size)
+        if not spec.known:
+            f, trusted = degenerate.self_calibrate_focal(list(Hs.values()), K)
+            focal_note = (f"focal length self-calibrated from the rotations: {f:.1f} px" if trusted else
+                          f"rotations too small to self-calibrate; focal length stays the guess {f:.1f} px")
+            K[0, 0] = K[1, 1] = f
+        else:
+            focal_note = "focal length from the source"
+        rotations = degenerate.chain_rotations(Hs, K, n)
+        placed = [i for i in range(n) if rotations[i] is not None]
+        keyframes = placed[:: max(1, len(placed) // 8)] if placed else []
+    log.info("04_sfm: %s", focal_note)
+    cam = _camera_with_K(spec, K)
+    w2c = [None if R is None else _pose(R) for R in rotations]
+    registered = sum(T is not None for T in w2c)
+    if registered < max(2, float(p["min_registered_fraction"]) * n):
+        raise DshgsError(f"04_sfm: the camera looks like it rotates in place, but only {registered}/{n} "
+                         "frames could be linked by homographies; try --set sfm.matcher=exhaustive or "
+                         "sfm.degenerate=off")
+    # Points: a depth guess, merged over a few keyframes (fixed: per pixel, the first keyframe
+    # where the pixel is static, so moving objects do not leave holes).
+    depth = float(p["depth_guess"])
+    if verdict == "fixed":
+        img, ok = None, None
+        for k in keyframes:
+            rgb, st = _read_rgb(frames[k]), _static_mask(dynamic_dir, k, int(p["mask_dilate_px"]))
+            st = np.ones(rgb.shape[:2], bool) if st is None else st
+            if img is None:
+                img, ok = rgb.copy(), st.copy()
+            else:
+                fill = st & ~ok
+                img[fill] = rgb[fill]
+                ok |= st
+        groups = degenerate.depth_guess_points([img], [ok], K, [np.eye(3)], depth, int(p["max_guess_points"]))
+        obs_frames = [0]
+    else:
+        imgs = [_read_rgb(frames[k]) for k in keyframes]
+        static = [_static_mask(dynamic_dir, k, int(p["mask_dilate_px"])) for k in keyframes]
+        groups = degenerate.depth_guess_points(imgs, static, K, [rotations[k] for k in keyframes], depth,
+                                               int(p["max_guess_points"]))
+        obs_frames = keyframes
+    rec = reconstruction_with_poses(database, cam, {names[i]: T for i, T in enumerate(w2c) if T is not None})
+    _add_guess_points(rec, [names[k] for k in obs_frames], groups)
+    reg["timings_s"]["map"] = time.perf_counter() - t0
+    msg = (f"camera {'does not move' if verdict == 'fixed' else 'only rotates'}: "
+           f"{'one shared pose for every frame' if verdict == 'fixed' else 'rotation-only poses'}; "
+           f"the {rec.num_points3D()} points are NOT triangulated but placed at depth_guess={depth} "
+           f"({focal_note})")
+    log.warning("04_sfm: %s", msg)
+    reg["warnings"].append(msg)
+    reg["mapper"] = verdict
+    return _finish(verdict, "depth_guess", rec, w2c, frames, size, camera, spec, reg, log)
+
+
+def _pose(R: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    return T
+
+
+def _camera_with_K(spec: CameraSpec, K: np.ndarray) -> pycolmap.Camera:
+    """The spec's camera with focal length and principal point from K (distortion 0)."""
+    cam = spec.colmap_camera()
+    params = np.array(cam.params, np.float64)
+    fi = list(cam.focal_length_idxs())
+    pi = list(cam.principal_point_idxs())
+    if len(fi) == 1:
+        params[fi[0]] = 0.5 * (K[0, 0] + K[1, 1])
+    else:
+        params[fi[0]], params[fi[1]] = K[0, 0], K[1, 1]
+    params[pi[0]], params[pi[1]] = K[0, 2], K[1, 2]
+    cam.params = params
+    return cam
+
+
+def _add_guess_points(rec: pycolmap.Reconstruction, image_names: list[str], groups) -> None:
+    """Give each image its grid points as points2D and add one single-observation 3D point each."""
+    by_name = {im.name: im.image_id for im in rec.images.values()}
+    for name, (xy, xyz, rgb) in zip(image_names, groups):
+        image_id = by_name[name]
+        image = rec.images[image_id]
+        image.points2D = pycolmap.Point2DList([pycolmap.Point2D(q) for q in xy])
+        for k in range(len(xy)):
+            rec.add_point3D(xyz[k], pycolmap.Track([pycolmap.TrackElement(image_id, k)]), rgb[k])
+
+
+def _finish(mode, points_from, rec, w2c, frames, size, camera, spec, reg, log) -> SfmResult:
+    n = len(frames)
+    registered = sum(T is not None for T in w2c)
+    summary, per_image = reprojection_report(rec)
+    cam = next(iter(rec.cameras.values()))
+    reg.update({"mode": mode, "points_from": points_from, "registered": registered,
+                "registered_fraction": registered / n,
+                "missing": [f"frames/{frames[i].name}" for i in range(n) if w2c[i] is None],
+                "camera": {**describe(cam), "K_source": camera.get("K_source"), "refined": spec.refine},
+                **summary})
+    reg["frames"] = [{"file": f"frames/{f.name}", "registered": w2c[i] is not None,
+                      **per_image.get(f.name, {"observations": 0, "reprojection_error_px_mean": None,
+                                               "reprojection_error_px_median": None})}
+                     for i, f in enumerate(frames)]
+    err = summary["reprojection_error_px"]["mean"]
+    if points_from == "triangulation":
+        if err is not None and err > 2.0:
+            msg = f"mean reprojection error {err:.2f} px is high (> 2 px): the poses may be poor"
+            log.warning("04_sfm: %s", msg)
+            reg["warnings"].append(msg)
+        if summary["num_points"] < 100:
+            msg = f"only {summary['num_points']} 3D points: the Gaussian stages get a thin initialisation"
+            log.warning("04_sfm: %s", msg)
+            reg["warnings"].append(msg)
+    points, _ = points_and_colors(rec)
+    centers = np.array([-T[:3, :3].T @ T[:3, 3] for T in w2c if T is not None]).reshape(-1, 3)
+    norm = scene_normalization(centers, points)
+    log.info("04_sfm: %s, %d/%d frames registered, %d points, reprojection error %s px", mode, registered, n,
+             summary["num_points"], "n/a" if err is None else f"{err:.3f}")
+    return SfmResult(mode=mode, reconstruction=rec, world_to_camera=w2c,
+                     frame_files=[f"frames/{f.name}" for f in frames], size=size,
+                     fps=float(camera.get("fps") or 0.0), registration=reg, normalization=norm)
+
+
+def cameras_json(result: SfmResult) -> dict:
+    """The scene layout's cameras.json for every input frame (world_to_camera null when
+    unregistered); K from the recovered camera, plus its full COLMAP model."""
+    cam = next(iter(result.reconstruction.cameras.values()))
+    return {"width": result.size[0], "height": result.size[1], "fps": result.fps, "K": K_of(cam).tolist(),
+            "colmap_camera": {"model": cam.model.name, "params": [float(v) for v in cam.params]},
+            "frames": [{"file": f, "world_to_camera": None if T is None else T.tolist()}
+                       for f, T in zip(result.frame_files, result.world_to_camera)]}
+
+
+def write_outputs(result: SfmResult, out: Path) -> dict:
+    """Write sparse/, cameras.json, normalization.json, registration.json, trajectory.png
+    into `out`; return the counts for the manifest."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    io.write_colmap(out / "sparse", result.reconstruction)
+    io.write_json(out / "cameras.json", cameras_json(result))
+    io.write_json(out / "normalization.json", result.normalization)
+    io.write_json(out / "registration.json", result.registration)
+    points, colors = points_and_colors(result.reconstruction)
+    reg = result.registration
+    title = (f"04_sfm {result.mode}: {reg['registered']}/{reg['frames_total']} frames, "
+             f"{len(points)} points{' (depth guess)' if reg['points_from'] == 'depth_guess' else ''}")
+    plot_trajectory(out / "trajectory.png", result.world_to_camera, points, colors, title)
+    return {"registered": int(reg["registered"]), "frames": int(reg["frames_total"]),
+            "points": int(len(points))}

@@ -1,0 +1,78 @@
+"""What stage 05 trains on: frames, static-pixel weights and the SfM point cloud.
+
+Frames come in as RGB 8-bit PNGs, masks as 0/255 dynamic masks (03_classify); both are
+brought to the training size here. A pixel is supervised ("static", weight 1) only when
+no dynamic pixel of the full-size mask, dilated by `dilate_px`, falls inside it: at a
+reduced size a pixel that is partly dynamic carries some of the moving object's colour
+and would teach the static model a ghost.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor
+
+from .. import io
+from ..errors import DshgsError
+
+
+def load_frames(paths: list[Path], ids: list[int], width: int, height: int) -> Tensor:
+    """Frames `ids` of `paths` as float32 [C,H,W,3] in [0,1], resized (area) to width x height."""
+    out = []
+    for i in ids:
+        img = io.read_image(paths[i])
+        if img.shape[1] != width or img.shape[0] != height:
+            img = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
+        out.append(torch.from_numpy(img.astype(np.float32) / 255.0))
+    return torch.stack(out)
+
+
+def dynamic_mask(mask_dir: Path | None, index: int, full_size: tuple[int, int]) -> np.ndarray:
+    """bool [H,W] dynamic mask of frame `index` at full size (width, height); all False
+    when `mask_dir` is None or holds no file for this frame (nothing moves there)."""
+    w, h = full_size
+    if mask_dir is None:
+        return np.zeros((h, w), bool)
+    f = Path(mask_dir) / f"{index:05d}.png"
+    if not f.is_file():
+        return np.zeros((h, w), bool)
+    m = io.read_mask(f)
+    if m.shape != (h, w):
+        raise DshgsError(f"{f}: mask is {m.shape[1]}x{m.shape[0]} but frames are {w}x{h}; "
+                         "re-run 03_classify on this source")
+    return m
+
+
+def static_weights(mask_dir: Path | None, ids: list[int], full_size: tuple[int, int],
+                   width: int, height: int, dilate_px: int = 0) -> tuple[Tensor, list[float]]:
+    """Static weights float32 [C,H,W] (1 = supervised) at width x height, and the dynamic
+    fraction (after dilation, at full size) of each frame."""
+    kernel = None
+    if dilate_px > 0:
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1))
+    out, fractions = [], []
+    for i in ids:
+        dyn = dynamic_mask(mask_dir, i, full_size).astype(np.uint8)
+        if kernel is not None and dyn.any():
+            dyn = cv2.dilate(dyn, kernel)
+        fractions.append(float(dyn.mean()))
+        if dyn.shape != (height, width):
+            # INTER_AREA averages: any dynamic pixel inside a low-res pixel makes it > 0.
+            dyn = cv2.resize(dyn.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA)
+        out.append(torch.from_numpy((dyn <= 0).astype(np.float32)))
+    return torch.stack(out), fractions
+
+
+def load_points(sparse_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """xyz [M,3] float64 (world units) and rgb [M,3] uint8 of a COLMAP sparse model."""
+    rec = io.read_colmap(sparse_dir)
+    ids = sorted(rec.points3D.keys())  # a fixed order: the init must not depend on dict order
+    if not ids:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    xyz = np.array([rec.points3D[i].xyz for i in ids], np.float64)
+    rgb = np.array([rec.points3D[i].color for i in ids], np.uint8)
+    keep = np.all(np.isfinite(xyz), axis=1)
+    return xyz[keep], rgb[keep]

@@ -1,0 +1,367 @@
+"""Stage 06 training: 4D Gaussians for what moves, over a frozen static layer (paper §3.2-3.3).
+
+hybrid (default): the static model of stage 05 is frozen (no gradients) and rendered
+once per frame (I_static); the 4D Gaussians start under the dynamic masks only, and the
+image is the paper's Eq. 7, I = C_dyn + (1 - A_dyn) I_static (composite="alpha"), or one
+depth-sorted rasterization of static and dynamic Gaussians together (composite="joint").
+Loss: (1 - lambda) L1 + lambda D-SSIM on the full frame, plus the background loss
+    L_bg = mean over pixels outside the dynamic masks of -log(1 - min(A_dyn, bg_alpha_max)),
+weighted by bg_weight, so the dynamic layer stays empty where nothing moves. Densify/prune
+on the sliced 2D gradients (densify.py); prune Gaussians never visible at any frame; at
+`demote_at` of the schedule, demote time-invariant 4D Gaussians to the static layer
+(demote.py) and go on training against the updated I_static. An optional retraining pass
+(§3.2) trains `retrain_iters` more steps, without densification, with the background
+loss weight multiplied by `retrain_bg_scale`.
+
+all4d (baseline, plain 4DGS): no static model, every pixel dynamic, 4D Gaussians from the
+SfM points at random times, black behind them, no background loss, no demotion.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, fields
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..errors import DshgsError
+from ..gaussians4d.demote import DemoteConfig, time_invariant, to_static
+from ..gaussians4d.densify import Densifier4D, DensifyConfig, select_gaussians, visible_somewhen
+from ..gaussians4d.init import MaskInitConfig, points_from_masks, points_from_sfm
+from ..gaussians4d.model import PARAM_NAMES, Gaussians4D
+from ..gaussians4d.render import composite, render_dynamic, render_joint, render_static
+from ..gaussians4d.static_layer import StaticLayer
+from .dynamic_data import DynamicScene
+from .losses import photometric_loss
+
+MODES = ("hybrid", "all4d")
+COMPOSITES = ("alpha", "joint")
+
+
+@dataclass
+class DynamicConfig:
+    """Every stage-06 param (stages/06_dynamic/README.md explains each)."""
+    mode: str = "hybrid"
+    composite: str = "alpha"
+    iterations: int = 1200
+    ssim_lambda: float = 0.2
+    bg_weight: float = 0.05
+    bg_alpha_max: float = 0.99
+    retrain_iters: int = 0
+    retrain_bg_scale: float = 4.0
+    sh_degree: int = 1
+    time_degree: int = 1
+    max_side: int = 0
+    init_points_per_frame: int = 300
+    init_pixels_per_point: float = 2.0
+    init_opacity: float = 0.5
+    init_time_std_frames: float = 1.0
+    all4d_time_std: float = 0.45
+    lr_means: float = 1.6e-4
+    lr_means_final: float = 1.6e-6
+    lr_time: float = 1.6e-3
+    lr_scales: float = 5e-3
+    lr_quats: float = 1e-3
+    lr_opacity: float = 5e-2
+    lr_sh: float = 2.5e-3
+    refine_start: int = 100
+    refine_stop: int = 900
+    refine_every: int = 100
+    grad2d: float = 2e-4
+    grow_scale3d: float = 0.01
+    prune_opacity: float = 0.005
+    prune_scale3d: float = 0.1
+    max_gaussians: int = 20000
+    demote: bool = True
+    demote_at: float = 0.75
+    demote_time_scale: float = 1.0
+    demote_motion: float = 0.5
+    min_dynamic_pixels: int = 1
+    log_every: int = 10
+    seed: int = 0
+    backend: str = "auto"
+
+    @classmethod
+    def from_params(cls, params: dict) -> "DynamicConfig":
+        names = {f.name for f in fields(cls)}
+        cfg = cls(**{k: v for k, v in params.items() if k in names})
+        if cfg.mode not in MODES:
+            raise DshgsError(f"06_dynamic.mode={cfg.mode!r}; use one of {MODES}")
+        if cfg.composite not in COMPOSITES:
+            raise DshgsError(f"06_dynamic.composite={cfg.composite!r}; use one of {COMPOSITES}")
+        if not 0 <= cfg.sh_degree <= 3:
+            raise DshgsError(f"06_dynamic.sh_degree={cfg.sh_degree}; use 0..3")
+        if cfg.time_degree < 0:
+            raise DshgsError(f"06_dynamic.time_degree={cfg.time_degree}; use >= 0")
+        return cfg
+
+    def densify(self) -> DensifyConfig:
+        return DensifyConfig(self.refine_start, self.refine_stop, self.refine_every, self.grad2d,
+                             self.grow_scale3d, self.prune_opacity, self.prune_scale3d,
+                             self.max_gaussians)
+
+
+@dataclass
+class DynamicResult:
+    model: Gaussians4D
+    demoted: StaticLayer                      # 3D Gaussians demoted from the 4D layer
+    curves: dict = field(default_factory=dict)
+    stats: dict = field(default_factory=dict)
+
+
+def scene_extent(scene: DynamicScene, static_depth_median: float | None) -> float:
+    """3DGS's extent: 1.1 x the camera centres' radius; for a (nearly) fixed camera, half
+    the median static depth (or 1) instead."""
+    ids = scene.train_ids()
+    centers = torch.linalg.inv(scene.viewmats[ids].double())[:, :3, 3]
+    radius = float((centers - centers.mean(0)).norm(dim=-1).max()) if len(ids) else 0.0
+    floor = 0.5 * static_depth_median if static_depth_median else 0.5
+    return max(1.1 * radius, floor)
+
+
+def _optimizer(model: Gaussians4D, cfg: DynamicConfig, extent: float) -> torch.optim.Adam:
+    lrs = {"means": cfg.lr_means * extent, "times": cfg.lr_time, "log_scales": cfg.lr_scales, "q_left": cfg.lr_quats,
+           "q_right": cfg.lr_quats, "opacity_logits": cfg.lr_opacity, "sh": cfg.lr_sh}
+    model.requires_grad_(True)
+    return torch.optim.Adam([{"params": [model.params[k]], "lr": lrs[k], "name": k}
+                             for k in PARAM_NAMES], eps=1e-15)
+
+
+def _step_lrs(opt: torch.optim.Adam, model: Gaussians4D, cfg: DynamicConfig, extent: float,
+              step: int, total: int) -> None:
+    """The position rate decays exponentially to lr_means_final (3DGS); the others are fixed."""
+    f = min(step / max(total, 1), 1.0)
+    lr = math.exp((1 - f) * math.log(cfg.lr_means * extent) + f * math.log(cfg.lr_means_final * extent))
+    for g in opt.param_groups:
+        if g["name"] == "means":
+            g["lr"] = lr
+
+
+def _initial_model(scene: DynamicScene, cfg: DynamicConfig, static_depth: list | None,
+                   log) -> Gaussians4D:
+    if cfg.mode == "all4d":
+        if scene.sfm_xyz is not None and len(scene.sfm_xyz) > 0:
+            pts = points_from_sfm(scene.sfm_xyz, scene.sfm_rgb, seed=cfg.seed)
+            log.info("06_dynamic: all4d init from %d SfM points at random times", len(pts["xyz"]))
+        else:
+            masks = [np.ones((scene.height, scene.width), bool) for _ in range(scene.n_frames)]
+            depth = _camera_distance(scene)
+            pts = points_from_masks(masks, [None] * scene.n_frames, _images(scene),
+                                    scene.viewmats.numpy(), scene.K.numpy().astype(np.float64),
+                                    scene.times.numpy(), _mask_cfg(cfg, fallback_depth=depth),
+                                    seed=cfg.seed)
+            log.info("06_dynamic: all4d without SfM points: %d pixel samples at depth %.3g",
+                     len(pts["xyz"]), depth)
+        time_std = cfg.all4d_time_std
+    else:
+        masks = [scene.masks[i].numpy() if bool(scene.registered[i]) else
+                 np.zeros((scene.height, scene.width), bool) for i in range(scene.n_frames)]
+        pts = points_from_masks(masks, static_depth, _images(scene), scene.viewmats.numpy(),
+                                scene.K.numpy().astype(np.float64), scene.times.numpy(),
+                                _mask_cfg(cfg, fallback_depth=_camera_distance(scene)), seed=cfg.seed)
+        dt = 1.0 / max(scene.n_frames - 1, 1)
+        time_std = cfg.init_time_std_frames * dt
+        log.info("06_dynamic: %d initial 4D Gaussians under the dynamic masks of %d frames",
+                 len(pts["xyz"]), int(sum(m.any() for m in masks)))
+    return Gaussians4D.from_points(
+        torch.as_tensor(pts["xyz"], dtype=torch.float32), torch.as_tensor(pts["t"], dtype=torch.float32),
+        torch.as_tensor(pts["rgb"], dtype=torch.float32),
+        torch.as_tensor(pts["spacing"], dtype=torch.float32), time_std, opacity=cfg.init_opacity,
+        sh_degree=cfg.sh_degree, time_degree=cfg.time_degree)
+
+
+def _mask_cfg(cfg: DynamicConfig, fallback_depth: float) -> MaskInitConfig:
+    return MaskInitConfig(points_per_frame=cfg.init_points_per_frame,
+                          pixels_per_point=cfg.init_pixels_per_point, fallback_depth=fallback_depth)
+
+
+def _images(scene: DynamicScene) -> list[np.ndarray]:
+    return [scene.images[i].numpy() for i in range(scene.n_frames)]
+
+
+def _camera_distance(scene: DynamicScene) -> float:
+    """Median distance of the camera centres from the origin of the normalised frame (where
+    the scene is): a depth guess when nothing better exists."""
+    c = torch.linalg.inv(scene.viewmats.double())[:, :3, 3]
+    d = float(c.norm(dim=-1).median())
+    return d if d > 1e-3 else 1.0
+
+
+@torch.no_grad()
+def static_renders(layer: StaticLayer | None, scene: DynamicScene, backend: str,
+                   width: int | None = None, height: int | None = None) -> tuple[Tensor, Tensor]:
+    """I_static [F,H,W,3] and expected depth [F,H,W] of every frame (zeros without a layer)."""
+    w, h = width or scene.width, height or scene.height
+    K = scene.K_at(w, h)
+    F = scene.n_frames
+    if layer is None or len(layer) == 0:
+        return torch.zeros(F, h, w, 3), torch.zeros(F, h, w)
+    cols, depths = [], []
+    for i in range(F):
+        r = render_static(layer, scene.viewmats[i], K, w, h, backend)
+        cols.append(r["color"].clamp(0, 1))
+        depths.append(r["depth"])
+    return torch.stack(cols), torch.stack(depths)
+
+
+def background_loss(a_dyn: Tensor, mask: Tensor, alpha_max: float) -> Tensor:
+    """mean over pixels outside `mask` [H,W] of -log(1 - min(A_dyn, alpha_max)); 0 if none."""
+    outside = ~mask
+    if not bool(outside.any()):
+        return a_dyn.sum() * 0.0
+    a = a_dyn[..., 0][outside].clamp(0.0, alpha_max)
+    return -torch.log1p(-a).mean()
+
+
+def _psnr(a: Tensor, b: Tensor) -> float:
+    mse = float(((a.detach() - b) ** 2).mean())
+    return 10 * math.log10(1.0 / max(mse, 1e-12))
+
+
+def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicConfig,
+                  log, progress=None, checkpoint=None) -> DynamicResult:
+    """Train the dynamic layer; see the module docstring. `progress(iterable, total, desc)`
+    wraps the step loop (a tqdm); `checkpoint` is the runner's Checkpoint (or None)."""
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    ids = scene.train_ids()
+    if not ids:
+        raise DshgsError("06_dynamic: no registered frame to train on; check 04_sfm's log")
+    hybrid = cfg.mode == "hybrid"
+    if hybrid and static is None:
+        raise DshgsError("06_dynamic: mode=hybrid needs the 05_static model; or set mode=all4d")
+    layer = static if hybrid else None
+    demoted = StaticLayer.empty(cfg.sh_degree)
+    t_start = time.perf_counter()
+
+    i_static, depth = static_renders(layer, scene, cfg.backend)
+    depth_list = [d.numpy() for d in depth] if hybrid else None
+    med = float(depth[depth > 0].median()) if hybrid and bool((depth > 0).any()) else None
+    extent = scene_extent(scene, med)
+    log.info("06_dynamic: scene extent %.3g (normalised units)", extent)
+
+    total = cfg.iterations + max(cfg.retrain_iters, 0)
+    start_step = 0
+    resumed = checkpoint.load() if checkpoint is not None else None
+    if resumed is not None:
+        state, start_step = resumed
+        model = Gaussians4D.from_state_dict(state["model"])
+        demoted = StaticLayer.from_arrays(state["demoted"])
+        gen.set_state(state["gen"])
+        log.info("06_dynamic: resumed at step %d with %d 4D Gaussians", start_step, len(model))
+    else:
+        model = _initial_model(scene, cfg, depth_list, log)
+    n_init = len(model) if resumed is None else int(state["stats"]["initial"])
+    opt = _optimizer(model, cfg, extent)
+    densifier = Densifier4D(cfg.densify(), extent)
+    densifier.reset(len(model), model.device)
+    curves = {"step": [], "loss": [], "l_bg": [], "psnr": [], "gaussians": [], "seconds": []}
+    stats = {"initial": n_init, "demoted": 0, "pruned_never_visible": 0, "refinements": []}
+    if resumed is not None:
+        opt.load_state_dict(state["opt"])
+        densifier.load_state_dict(state["densifier"])
+        curves, stats = state["curves"], state["stats"]
+    full_static = layer.cat(demoted) if (layer is not None and len(demoted)) else layer
+    if len(demoted):
+        i_static, _ = static_renders(full_static, scene, cfg.backend)
+
+    times = scene.times
+    demote_step = int(cfg.demote_at * cfg.iterations) if (hybrid and cfg.demote) else -1
+    ones = torch.ones(scene.height, scene.width)
+    order: list[int] = []
+    steps = range(start_step, total)
+    bar = progress(steps, total=total - start_step, desc="06_dynamic") if progress else steps
+    for step in bar:
+        if len(model) == 0:
+            log.info("06_dynamic: no 4D Gaussian left at step %d; stopping", step)
+            break
+        if not order:
+            order = [ids[j] for j in torch.randperm(len(ids), generator=gen).tolist()]
+        i = order.pop()
+        t = float(times[i])
+        _step_lrs(opt, model, cfg, extent, step, cfg.iterations)
+        if cfg.composite == "joint" and full_static is not None and len(full_static):
+            r = render_joint(model, t, full_static, scene.viewmats[i], scene.K, scene.width,
+                             scene.height, cfg.backend)
+            pred, a_dyn = r["color"], r["dyn_share"]
+        else:
+            r = render_dynamic(model, t, scene.viewmats[i], scene.K, scene.width, scene.height,
+                               cfg.backend)
+            pred, a_dyn = composite(r["color"], r["alpha"], i_static[i]), r["alpha"]
+        gt = scene.images[i]
+        loss, _ = photometric_loss(pred, gt, ones, cfg.ssim_lambda)
+        l_bg = torch.zeros(())
+        w_bg = cfg.bg_weight * (cfg.retrain_bg_scale if step >= cfg.iterations else 1.0)
+        if hybrid and w_bg > 0:
+            l_bg = background_loss(a_dyn, scene.masks[i], cfg.bg_alpha_max)
+            loss = loss + w_bg * l_bg
+        if r["means2d"] is None or not loss.requires_grad:
+            continue
+        loss.backward()
+        m = r["index"].numel()
+        g2d = r["means2d"].grad[0, :m] if r["means2d"].grad is not None else None
+        if step < cfg.iterations:
+            densifier.accumulate(g2d, r["radii"], r["index"], scene.width, scene.height)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+
+        if step < cfg.iterations and densifier.due(step):
+            info = densifier.refine(model, opt, times)
+            info["step"], info["gaussians"] = step, len(model)
+            stats["refinements"].append(info)
+        if step == demote_step:
+            demoted, full_static, i_static = _demote(model, opt, demoted, layer, scene, cfg,
+                                                     stats, log)
+            densifier.reset(len(model), model.device)
+        if step % cfg.log_every == 0 or step == total - 1:
+            curves["step"].append(step)
+            curves["loss"].append(float(loss.detach()))
+            curves["l_bg"].append(float(l_bg.detach()))
+            curves["psnr"].append(_psnr(pred, gt))
+            curves["gaussians"].append(len(model))
+            curves["seconds"].append(time.perf_counter() - t_start)
+            if hasattr(bar, "set_postfix"):
+                bar.set_postfix(loss=f"{curves['loss'][-1]:.4f}", psnr=f"{curves['psnr'][-1]:.2f}",
+                                n=len(model))
+        if checkpoint is not None and checkpoint.due(step + 1):
+            checkpoint.save({"model": model.state_dict(), "opt": opt.state_dict(),
+                             "densifier": densifier.state_dict(), "gen": gen.get_state(),
+                             "demoted": _layer_arrays(demoted), "curves": curves,
+                             "stats": stats}, step + 1)
+
+    # never-visible Gaussians cost parameters and render nothing
+    with torch.no_grad():
+        seen = visible_somewhen(model, times)
+        if not bool(seen.all()):
+            stats["pruned_never_visible"] += int((~seen).sum())
+            select_gaussians(model, None, torch.nonzero(seen).flatten())
+    model.requires_grad_(False)
+    stats["train_seconds"] = time.perf_counter() - t_start
+    stats["final"] = len(model)
+    stats["extent"] = extent
+    return DynamicResult(model, demoted, curves, stats)
+
+
+def _demote(model, opt, demoted, layer, scene, cfg, stats, log):
+    dcfg = DemoteConfig(cfg.demote_time_scale, 0.5, cfg.demote_motion)
+    mask = time_invariant(model, scene.times, dcfg)
+    n = int(mask.sum())
+    if n:
+        demoted = demoted.cat(to_static(model, torch.nonzero(mask).flatten(), scene.times))
+        select_gaussians(model, opt, torch.nonzero(~mask).flatten())
+        log.info("06_dynamic: demoted %d time-invariant 4D Gaussians to 3D", n)
+    stats["demoted"] += n
+    full = layer.cat(demoted) if len(demoted) else layer
+    i_static, _ = static_renders(full, scene, cfg.backend)
+    return demoted, full, i_static
+
+
+def _layer_arrays(layer: StaticLayer) -> dict:
+    return {"means": layer.means, "log_scales": layer.log_scales, "quats": layer.quats,
+            "opacity_logits": layer.opacity_logits, "sh": layer.sh}
+
+
+def config_dict(cfg: DynamicConfig) -> dict:
+    return asdict(cfg)

@@ -1,0 +1,113 @@
+"""Photometric losses on static pixels only (paper §3.3): masked L1 and masked D-SSIM.
+
+A pixel outside the static mask neither helps nor hurts: it gets zero weight in the L1
+mean, and it is left out of the local SSIM statistics of its neighbours (normalised
+convolution: every window mean is taken over the static pixels of the window only), so
+the loss, and every gradient, is the same whatever the masked pixels hold, in the
+ground truth and in the render. With an all-ones mask, `masked_ssim_map` is the usual
+SSIM (11x11 Gaussian window, sigma 1.5, C1 = 0.01^2, C2 = 0.03^2) on interior pixels;
+near the border it averages over the part of the window inside the image instead of
+padding with zeros as 3DGS does.
+
+Images are float [H,W,3] (or [B,H,W,3]) in [0,1]; masks (weights) [H,W] (or [B,H,W])
+in [0,1], 1 = static (supervised).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+SSIM_SIGMA = 1.5
+SSIM_RADIUS = 5
+SSIM_C1 = 0.01 ** 2
+SSIM_C2 = 0.03 ** 2
+# Windows holding less static weight than this (as a fraction of the full window) give
+# no SSIM term: their statistics would rest on one or two pixels.
+MIN_WINDOW_WEIGHT = 0.05
+
+
+def _as_batch(img: Tensor, weight: Tensor) -> tuple[Tensor, Tensor]:
+    """[B,3,H,W] images and [B,1,H,W] weights from [H,W,3] / [B,H,W,3] and [H,W] / [B,H,W]."""
+    if img.dim() == 3:
+        img = img[None]
+    if weight.dim() == 2:
+        weight = weight[None]
+    return img.permute(0, 3, 1, 2), weight[:, None].to(img.dtype)
+
+
+def _window(dtype: torch.dtype, device: torch.device) -> Tensor:
+    x = torch.arange(-SSIM_RADIUS, SSIM_RADIUS + 1, dtype=torch.float64)
+    w = torch.exp(-(x * x) / (2 * SSIM_SIGMA ** 2))
+    return (w / w.sum()).to(dtype=dtype, device=device)
+
+
+def _blur(x: Tensor, w1: Tensor) -> Tensor:
+    """Separable Gaussian blur of [B,C,H,W] with zero padding (the 'same' size)."""
+    c = x.shape[1]
+    kx = w1.view(1, 1, 1, -1).expand(c, 1, 1, -1)
+    ky = w1.view(1, 1, -1, 1).expand(c, 1, -1, 1)
+    x = F.conv2d(x, kx, padding=(0, SSIM_RADIUS), groups=c)
+    return F.conv2d(x, ky, padding=(SSIM_RADIUS, 0), groups=c)
+
+
+def masked_ssim_map(pred: Tensor, gt: Tensor, weight: Tensor) -> tuple[Tensor, Tensor]:
+    """SSIM map over static pixels, and where it is defined.
+
+    pred, gt [H,W,3] or [B,H,W,3]; weight [H,W] or [B,H,W] (1 = static).
+    Returns (ssim [B,H,W] averaged over channels, valid [B,H,W] float: the pixel is static
+    and its window holds at least MIN_WINDOW_WEIGHT of static weight).
+    """
+    x, m = _as_batch(pred, weight)
+    y, _ = _as_batch(gt, weight)
+    w1 = _window(x.dtype, x.device)
+    norm = _blur(m, w1)                      # static weight in each window, [B,1,H,W]
+    inv = 1.0 / norm.clamp_min(1e-6)
+    mx = _blur(m * x, w1) * inv
+    my = _blur(m * y, w1) * inv
+    vx = _blur(m * x * x, w1) * inv - mx * mx
+    vy = _blur(m * y * y, w1) * inv - my * my
+    cxy = _blur(m * x * y, w1) * inv - mx * my
+    num = (2 * mx * my + SSIM_C1) * (2 * cxy + SSIM_C2)
+    den = (mx * mx + my * my + SSIM_C1) * (vx + vy + SSIM_C2)
+    smap = (num / den).mean(1)
+    valid = (m[:, 0] > 0) & (norm[:, 0] >= MIN_WINDOW_WEIGHT)
+    return smap, valid.to(x.dtype) * m[:, 0]
+
+
+def masked_l1(pred: Tensor, gt: Tensor, weight: Tensor) -> Tensor:
+    """Mean |pred - gt| over static pixels (and channels); 0 when nothing is static."""
+    x, m = _as_batch(pred, weight)
+    y, _ = _as_batch(gt, weight)
+    per_pixel = (x - y).abs().mean(1, keepdim=True)
+    return (per_pixel * m).sum() / m.sum().clamp_min(1e-12)
+
+
+def masked_dssim(pred: Tensor, gt: Tensor, weight: Tensor) -> Tensor:
+    """1 - mean SSIM over static pixels (3DGS's D-SSIM term, without the /2)."""
+    smap, valid = masked_ssim_map(pred, gt, weight)
+    return 1.0 - (smap * valid).sum() / valid.sum().clamp_min(1e-12)
+
+
+def photometric_loss(pred: Tensor, gt: Tensor, weight: Tensor,
+                     ssim_lambda: float = 0.2) -> tuple[Tensor, dict[str, float]]:
+    """(1 - lambda) L1 + lambda D-SSIM on static pixels (3DGS; the paper's Eq. 8 with the
+    weights in 3DGS's order). Returns the loss and its parts as floats (for the log)."""
+    l1 = masked_l1(pred, gt, weight)
+    if ssim_lambda > 0:
+        dssim = masked_dssim(pred, gt, weight)
+        loss = (1.0 - ssim_lambda) * l1 + ssim_lambda * dssim
+        d = float(dssim.detach())
+    else:
+        loss, d = l1, math.nan
+    return loss, {"l1": float(l1.detach()), "dssim": d}
+
+
+def masked_psnr(pred: Tensor, gt: Tensor, weight: Tensor) -> float:
+    """PSNR (dB) over static pixels, for the progress bar: 10 log10(1 / MSE)."""
+    x, m = _as_batch(pred.detach(), weight)
+    y, _ = _as_batch(gt, weight)
+    mse = (((x - y) ** 2).mean(1, keepdim=True) * m).sum() / m.sum().clamp_min(1e-12)
+    return float(10.0 * torch.log10(1.0 / mse.clamp_min(1e-12)))

@@ -28,7 +28,7 @@ from dshgs.train.cameras import read_normalization
 from dshgs.train.ground_truth import backproject, masks_from_scene, sfm_from_scene, source_from_scene
 
 
-def static_from_scene(scene: Path, sfm: Path, out: Path, pixel_stride: int = 3,
+def static_from_scene(scene: Path, sfm: Path, out: Path, pixel_stride: int = 3, pixel_scale: float = 0.6,
                       finetune_iters: int = 0, seed: int = 0) -> Path:
     """out/static.ply from the GT depth and background of `scene`, in 04's normalised frame."""
     from dshgs.raster import rasterize
@@ -52,7 +52,7 @@ def static_from_scene(scene: Path, sfm: Path, out: Path, pixel_stride: int = 3,
         pix = np.stack([cols, rows], 1)
         xyz.append(backproject(depth, K, f["world_to_camera"], pix))
         rgb.append(bg[rows, cols])
-        spacing.append(depth[rows, cols] / K[0, 0] * pixel_stride * 0.6)
+        spacing.append(depth[rows, cols] / K[0, 0] * pixel_scale)
     xyz = norm.apply(np.concatenate(xyz)).astype(np.float32)
     rgb = np.concatenate(rgb)
     s = (np.concatenate(spacing) * norm.scale).astype(np.float32)
@@ -98,7 +98,7 @@ def _finetune(scene, norm, cams, means, log_scales, quats, logits, sh, iters, se
 
 
 def make_inputs(root: Path, scene: str = "courtyard", frames: int = 12,
-                size: tuple[int, int] = (128, 72), seed: int = 0, pixel_stride: int = 3,
+                size: tuple[int, int] = (128, 72), seed: int = 0, pixel_stride: int = 3, pixel_scale: float = 0.6,
                 finetune_iters: int = 0) -> dict[str, Path]:
     from dshgs.synth import generate
 
@@ -107,6 +107,6 @@ def make_inputs(root: Path, scene: str = "courtyard", frames: int = 12,
     src = source_from_scene(sc, root / "source")
     cls = masks_from_scene(sc, root / "03_classify")
     sfm = sfm_from_scene(sc, root / "04_sfm", n_points=3000, seed=seed)
-    st = static_from_scene(sc, sfm, root / "05_static", pixel_stride=pixel_stride,
+    st = static_from_scene(sc, sfm, root / "05_static", pixel_stride=pixel_stride, pixel_scale=pixel_scale,
                            finetune_iters=finetune_iters, seed=seed)
     return {"scene": sc, "source": src, "03_classify": cls, "04_sfm": sfm, "05_static": st}

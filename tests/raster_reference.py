@@ -70,7 +70,7 @@ def render_reference(means, quats, scales, opacities, colors, viewmat, K, W, H,
     cn = conic[order]
     power = -0.5 * (cn[None, :, 0, 0] * d[..., 0] ** 2 + cn[None, :, 1, 1] * d[..., 1] ** 2) \
         - cn[None, :, 0, 1] * d[..., 0] * d[..., 1]
-    raw = opacities[order][None, :] * torch.exp(torch.clamp(power, max=0.0))
+    raw = opacities[order][None, :] * torch.exp(torch.clamp(power, min=-60.0, max=0.0))  # no denormals (slow)
     alpha = torch.clamp(raw, max=0.99)
     keep = (power <= 0) & (alpha >= ALPHA_MIN)
     alpha = torch.where(keep, alpha, torch.zeros_like(alpha))

@@ -92,7 +92,7 @@ def test_ratio_upper_bound_is_the_wilson_bound():
                                                     / 1.1)
     assert ratio_upper(3, 10, 0.0) == pytest.approx(0.3)
     # 22 of 51 consistent (0.43) is not significantly under 0.5; 220 of 510 is
-    p = resolve_params({"criterion": "ratio", "tau_ratio": 0.5})
+    p = resolve_params({"criterion": "ratio", "tau_ratio": 0.5, "ratio_z": 2.0})
     from dshgs.classify.density import InstanceDensity
 
     assert decide(InstanceDensity(1, 0.0, 0.0, 22 / 51, 2, 51, 22), False, p)[0] == "static"

@@ -33,6 +33,11 @@ def _png(path, h=40, w=60, seed=0):
 
 def _offset(img, k):
     return np.clip(img.astype(np.int32) + k, 0, 255).astype(np.uint8)
+
+def _gt(ctx, sub, t):
+    """The scene's ground-truth file of ingested frame t (through the source's frame names,
+    so a strided source reads the right frames)."""
+    return Path(ctx.params["scene"]) / sub / (Path(ctx.camera["frame_names"][t]).stem + ".png")
 '''
 
 STAGES = {
@@ -53,9 +58,8 @@ def run(ctx):
 '''),
     "03_classify": ('["source", "01_sam2", "02_roma"]', '{"scene": "", "tau_density": 0.01, "densities_png": True}', '''
 def run(ctx):
-    scene = Path(ctx.params["scene"])
     for t, f in enumerate(ctx.frames):
-        io.write_mask(ctx.out / "masks" / f"{t:05d}.png", io.read_mask(scene / "masks" / f.name))
+        io.write_mask(ctx.out / "masks" / f"{t:05d}.png", io.read_mask(_gt(ctx, "masks", t)))
     tau = ctx.params["tau_density"]
     inst = [
         {"id": 1, "density": 1e-4, "density_rel": 0.002, "ratio": 0.05, "pairs_used": 5, "matches": 40,
@@ -82,6 +86,9 @@ def run(ctx):
 def run(ctx):
     import pycolmap
     cams = io.read_json(Path(ctx.params["scene"]) / "cameras.json")
+    by_stem = {Path(fr["file"]).stem: fr for fr in cams["frames"]}
+    cams["frames"] = [dict(by_stem[Path(n).stem], file=f"frames/{t:05d}.png")
+                      for t, n in enumerate(ctx.camera["frame_names"])]
     cams["frames"][ctx.params["null_frame"]]["world_to_camera"] = None
     io.write_json(ctx.out / "cameras.json", cams)
     io.write_colmap(ctx.out / "sparse", pycolmap.Reconstruction())
@@ -94,9 +101,8 @@ def run(ctx):
 '''),
     "05_static": ('["source", "03_classify", "04_sfm"]', '{"scene": "", "n": 123}', '''
 def run(ctx):
-    scene = Path(ctx.params["scene"])
     for t, f in enumerate(ctx.frames):
-        io.write_image(ctx.out / "renders" / f"{t:05d}.png", _offset(io.read_image(scene / "background" / f.name), 9))
+        io.write_image(ctx.out / "renders" / f"{t:05d}.png", _offset(io.read_image(_gt(ctx, "background", t)), 9))
     n = ctx.params["n"]
     props = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
              "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
@@ -115,14 +121,13 @@ def run(ctx):
 '''),
     "06_dynamic": ('["source", "03_classify", "04_sfm", "05_static"]', '{"scene": "", "moving": True, "n": 45}', '''
 def run(ctx):
-    scene = Path(ctx.params["scene"])
     moving = ctx.params["moving"]
     for t, f in enumerate(ctx.frames):
         frame = io.read_image(f)
         io.write_image(ctx.out / "render" / f"{t:05d}.png", _offset(frame, 3))
-        io.write_image(ctx.out / "background" / f"{t:05d}.png", _offset(io.read_image(scene / "background" / f.name), 6))
+        io.write_image(ctx.out / "background" / f"{t:05d}.png", _offset(io.read_image(_gt(ctx, "background", t)), 6))
         if moving:
-            alpha = np.where(io.read_mask(scene / "masks" / f.name), 255, 0).astype(np.uint8)
+            alpha = np.where(io.read_mask(_gt(ctx, "masks", t)), 255, 0).astype(np.uint8)
             io.write_rgba(ctx.out / "foreground" / f"{t:05d}.png", np.dstack([frame, alpha]))
             io.write_mask(ctx.out / "alpha" / f"{t:05d}.png", alpha > 0)
     if moving:
@@ -164,6 +169,33 @@ def run_fake(pipeline_yaml: Path, scene: Path, store: Store, name: str = "fake",
     p, src = plan(load_pipeline(pipeline_yaml), str(scene), store, name=name, **kw)
     execute(p, src, store, progress=False)
     return p
+
+
+_BUILT: dict = {}
+
+
+def built(tmp_path_factory, name: str = "full", **kw):
+    """(plan, store, export folder, scene) of a fake run, built once per test session and
+    variant: "full" (every stage), "partial" (until 03_classify), or any name with plan kwargs."""
+    if "world" not in _BUILT:
+        root = tmp_path_factory.mktemp("fake-world")
+        scene = make_scene(root / "scene")
+        _BUILT["world"] = (root, scene, write_fake_pipeline(root / "pipe", scene))
+    root, scene, pipe = _BUILT["world"]
+    if name not in _BUILT:
+        from dshgs.export import export
+
+        kw = {"partial": {"until": "03_classify"}}.get(name, kw)
+        store = Store(root / f"art-{name}")
+        p = run_fake(pipe, scene, store, **kw)
+        _BUILT[name] = (p, store, export(p, store, root / f"out-{name}"), scene)
+    return _BUILT[name]
+
+
+def world(tmp_path_factory):
+    """(root, scene, pipeline.yaml) shared by the session."""
+    built(tmp_path_factory)
+    return _BUILT["world"]
 
 
 def plan_only(pipeline_yaml: Path, scene: Path, store: Store, name: str = "fake", **kw):

@@ -129,9 +129,11 @@ def test_sift_zoom_by_two_recovers_exact_scale_about_the_corner(max_side):
 
 def test_sift_ratio_and_cap():
     A, B = texture(seed=2), shift(texture(seed=2), 7, -4)
-    loose = make_matcher("sift", ratio=1.0, num_matches=0).match(A, B)
-    strict = make_matcher("sift", ratio=0.6, num_matches=0).match(A, B)
-    capped = make_matcher("sift", ratio=1.0, num_matches=25).match(A, B)
+    base = make_matcher("sift")
+    fa, fb = base.features(A), base.features(B)  # the tests only change the matching
+    loose = make_matcher("sift", ratio=1.0, num_matches=0).match_features(fa, fb)
+    strict = make_matcher("sift", ratio=0.6, num_matches=0).match_features(fa, fb)
+    capped = make_matcher("sift", ratio=1.0, num_matches=25).match_features(fa, fb)
     assert len(strict) < len(loose)
     assert len(capped) == 25 and capped.certainty.min() >= np.sort(loose.certainty)[-25] - 1e-6
     d = strict.ptsB - strict.ptsA - [7, -4]

@@ -14,11 +14,11 @@ under the final name.
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
 import secrets
 import shutil
-import tempfile
 import zipfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -100,6 +100,9 @@ _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _JPEG_MAGIC = b"\xff\xd8"
 
 
+_TAIL = 4096  # bytes at the end of a file that hold its end marker (with padding)
+
+
 def _check_complete(data: bytes, path: Path) -> None:
     """Raise if a PNG lacks its IEND chunk or a JPEG its EOI marker (a truncated file).
 
@@ -108,14 +111,38 @@ def _check_complete(data: bytes, path: Path) -> None:
     data (0xFF is byte-stuffed there), so finding it near the end is reliable; a little
     trailing padding after the marker is tolerated.
     """
-    if data.startswith(_PNG_MAGIC):
-        if b"IEND" not in data[-64:]:
+    _check_ends(data[:8], data[-_TAIL:], path)
+
+
+def _check_ends(head: bytes, tail: bytes, path: Path) -> None:
+    if head.startswith(_PNG_MAGIC):
+        if b"IEND" not in tail[-64:]:
             raise DshgsError(f"image {path} is truncated (PNG has no IEND chunk); "
                              "re-export or re-download it")
-    elif data.startswith(_JPEG_MAGIC):
-        if b"\xff\xd9" not in data[-4096:]:
+    elif head.startswith(_JPEG_MAGIC):
+        if b"\xff\xd9" not in tail:
             raise DshgsError(f"image {path} is truncated (JPEG has no end-of-image marker); "
                              "re-export or re-download it")
+
+
+def check_image_complete(path: PathLike) -> None:
+    """Cheap check (reads 8 + 4096 bytes) that an image file exists, is not empty and is
+    not truncated (PNG IEND / JPEG EOI present). Sources call it for every frame when they
+    open, so a bad frame is refused before anything is written to the artifact store."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+            size = f.seek(0, os.SEEK_END)
+            f.seek(max(0, size - _TAIL))
+            tail = f.read()
+    except FileNotFoundError:
+        raise DshgsError(f"image {path} does not exist; check the path") from None
+    except OSError as e:
+        raise DshgsError(f"cannot read image {path}: {e.strerror}; check its permissions") from None
+    if not head:
+        raise DshgsError(f"image {path} is empty (0 bytes); re-export or remove it")
+    _check_ends(head, tail, path)
 
 
 def _to_uint8(img: np.ndarray) -> np.ndarray:
@@ -269,7 +296,12 @@ def write_exr(path: PathLike, channels: Mapping[str, np.ndarray]) -> None:
         exr_channels[name] = OpenEXR.Channel(np.ascontiguousarray(arr))
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with atomic_write(path) as tmp:
-        OpenEXR.File(header, exr_channels).write(str(tmp))
+        try:
+            OpenEXR.File(header, exr_channels).write(str(tmp))
+        except RuntimeError as e:  # OpenEXR reports a full disk as a RuntimeError
+            if "No space left on device" in str(e):
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path)) from e
+            raise
 
 
 def read_exr(path: PathLike) -> dict[str, np.ndarray]:
@@ -388,7 +420,14 @@ def write_colmap(path: PathLike, reconstruction) -> None:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    # Not tempfile.mkdtemp: its 0700 mode would survive the rename (see atomic_write).
+    while True:
+        tmp = path.parent / f".{path.name}.{secrets.token_hex(4)}.tmp"
+        try:
+            tmp.mkdir()
+            break
+        except FileExistsError:
+            continue
     try:
         reconstruction.write(str(tmp))
         if path.exists():

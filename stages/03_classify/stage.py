@@ -2,20 +2,28 @@
 instance mask, decided once per instance, written as a dynamic mask per frame."""
 from __future__ import annotations
 
-import numpy as np
+from dshgs.classify.params import DEFAULTS
+from dshgs.classify.params import check_params as _check
 
-from dshgs import io
-from dshgs.classify import DEFAULTS, classify_sequence
-from dshgs.classify.artifacts import read_id_maps, read_pairs, write_result
-from dshgs.errors import DshgsError
-
-VERSION = 1
+VERSION = 2
 INPUTS = ["source", "01_sam2", "02_roma"]
 OUTPUTS = ["masks/", "scores.json", "pairs.json", "densities.png"]
-PARAMS = dict(DEFAULTS)  # every param and its default: see lib/dshgs/classify/classify.py
+PARAMS = dict(DEFAULTS)  # every param and its default: see lib/dshgs/classify/params.py
+
+
+def check_params(params: dict) -> None:
+    """Ranges and choices (tau_density, tau_ratio in (0, 1), ...): DshgsError naming the param."""
+    _check(params)
 
 
 def run(ctx) -> dict:
+    import numpy as np  # heavy imports here: every CLI command loads this module
+
+    from dshgs import io
+    from dshgs.classify import classify_sequence
+    from dshgs.classify.artifacts import read_id_maps, read_pairs, write_result
+    from dshgs.errors import DshgsError
+
     frames = ctx.frames
     cam = ctx.camera
     id_maps = read_id_maps(ctx.inputs["01_sam2"])

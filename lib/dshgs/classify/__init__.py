@@ -1,7 +1,22 @@
-"""Stage 03: which instances move (paper §3.1, Eq. 1). Entry: `classify_sequence`."""
-from .classify import DEFAULTS, ClassifyResult, classify_sequence, decide, resolve_params
-from .degenerate import PairModel, fit_pair_model, guess_K
-from .density import Observation, aggregate, observe
+"""Stage 03: which instances move (paper §3.1, Eq. 1). Entry: `classify_sequence`.
 
-__all__ = ["DEFAULTS", "ClassifyResult", "classify_sequence", "decide", "resolve_params",
-           "PairModel", "fit_pair_model", "guess_K", "Observation", "aggregate", "observe"]
+Names are loaded on first use, so that `from dshgs.classify.params import ...` (what the
+stage module needs at load time) does not import numpy/OpenCV."""
+from __future__ import annotations
+
+from importlib import import_module
+
+_WHERE = {
+    "DEFAULTS": "params", "check_params": "params", "resolve_params": "params",
+    "ClassifyResult": "classify", "classify_sequence": "classify", "decide": "classify",
+    "PairModel": "degenerate", "fit_pair_model": "degenerate", "guess_K": "degenerate",
+    "Observation": "density", "aggregate": "density", "observe": "density",
+}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        return getattr(import_module(f".{_WHERE[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

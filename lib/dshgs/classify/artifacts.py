@@ -41,9 +41,27 @@ def read_pairs(folder: Path) -> list[dict]:
     return pairs
 
 
+def json_safe(obj):
+    """A copy of `obj` (dicts, lists, numbers) with every non-finite float (nan, inf: an
+    undefined ratio, an unmeasured parallax) as None, written as JSON null; numpy scalars
+    become Python numbers."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, (np.bool_, bool)):
+        return bool(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    return obj
+
+
 def write_result(result: ClassifyResult, out: Path, frames: int, progress=lambda it, **kw: it
                  ) -> dict:
-    """masks/{t:05d}.png (0/255 uint8 [H,W]), scores.json, pairs.json, densities.png.
+    """masks/{t:05d}.png (0/255 uint8 [H,W]), scores.json, pairs.json (undefined numbers as
+    null), densities.png.
     Returns counts for the manifest."""
     out = Path(out)
     (out / "masks").mkdir(parents=True, exist_ok=True)
@@ -52,10 +70,11 @@ def write_result(result: ClassifyResult, out: Path, frames: int, progress=lambda
         m = result.mask(t)
         dyn_px += int(m.sum())
         io.write_mask(out / "masks" / f"{t:05d}.png", m)
-    io.write_json(out / "scores.json", {"criterion": result.params["criterion"],
-                                        "params": result.params, "notes": result.notes,
-                                        "instances": result.scores})
-    io.write_json(out / "pairs.json", {"pairs": result.pairs})
+    io.write_json(out / "scores.json", json_safe({"criterion": result.params["criterion"],
+                                                  "params": result.params,
+                                                  "notes": result.notes,
+                                                  "instances": result.scores}))
+    io.write_json(out / "pairs.json", json_safe({"pairs": result.pairs}))
     plot_densities(result.scores, result.params, out / "densities.png")
     models = [p["model"] for p in result.pairs]
     return {"instances": len(result.scores), "dynamic_instances": len(result.dynamic),

@@ -30,32 +30,7 @@ from .bias import bias_fraction, make_bias
 from .cleanup import clean_mask
 from .degenerate import PairModel, fit_pair_model
 from .density import Observation, aggregate, observe
-
-DEFAULTS: dict = {
-    "criterion": "ratio",        # density | ratio | both
-    "tau_density": 0.3,          # on density_rel (1.0 = as dense as the frame's average)
-    "tau_ratio": 0.5,            # consistent / all matches inside the mask
-    "threshold_px": 1.5,         # inlier threshold of every geometric model, pixels (max)
-    "adaptive_k": 3.0,           # final threshold = k x inlier noise, in [min_threshold_px,
-    "min_threshold_px": 0.3,     #   threshold_px]; 0 = keep threshold_px
-    "method": "magsac",          # magsac | ransac
-    "unknown_K": "guess",        # guess (E with focal = 1.2 x max side) | fundamental
-    "min_matches": 30,           # a pair with fewer matches is unusable
-    "homography_explains": 0.9,  # degenerate when H accepts >= this fraction of E's inliers
-    "min_instance_matches": 8,   # pooled matches an instance needs for its ratio to count
-    "ratio_z": 2.0,              # ratio test on the Wilson upper bound at z sigmas (0 = off)
-    "sides": "both",             # A (x_A in frame i only, the paper's) | both (also x_B in j)
-    "bias": "lowtex",            # lowtex | onnx | none
-    "bias_model": "",            # ONNX model path when bias=onnx
-    "bias_labels": ["sky", "road"],
-    "bias_hit_frac": 0.5,        # an instance is in the bias set when this fraction of it is
-    "bias_stride": 5,            # compute the bias every N frames (it changes slowly)
-    "hole_px": 64,               # cleanup: fill holes smaller than this (frame pixels)
-    "speck_px": 64,              # cleanup: drop blobs smaller than this
-    "sliver_px": 1,              # cleanup: drop parts thinner than 2 * sliver_px + 1
-    "dilate_px": 0,              # grow the final masks by this radius
-}
-
+from .params import DEFAULTS, check_params, resolve_params  # noqa: F401 (re-exported)
 
 @dataclass
 class ClassifyResult:
@@ -69,9 +44,13 @@ class ClassifyResult:
     params: dict
     frame_size: tuple[int, int] = (0, 0)  # (W, H) of the frames the matches live in
     notes: list[str] = field(default_factory=list)
+    fine: list | None = None  # candidates=fine: bool [h,w] per frame (see fine.py)
 
     def raw_mask(self, t: int) -> np.ndarray:
-        """bool [h,w] union of the dynamic instances in frame t, at the id maps' resolution."""
+        """bool [h,w] dynamic pixels of frame t at the id maps' resolution: the union of the
+        dynamic instances, or (candidates=fine) of the dynamic fine candidates."""
+        if self.fine is not None:
+            return self.fine[t]
         ids = np.asarray(self.id_maps[t])
         if not self.dynamic:
             return np.zeros(ids.shape, bool)
@@ -88,23 +67,6 @@ class ClassifyResult:
         p = self.params
         return clean_mask(m, hole_px=int(p["hole_px"]), speck_px=int(p["speck_px"]),
                           sliver_px=int(p["sliver_px"]), dilate_px=int(p["dilate_px"]))
-
-
-def resolve_params(params: dict | None) -> dict:
-    p = dict(DEFAULTS)
-    for k, v in (params or {}).items():
-        if k not in DEFAULTS:
-            raise DshgsError(f"03_classify: unknown param {k!r}; known: {sorted(DEFAULTS)}")
-        p[k] = v
-    if p["criterion"] not in ("density", "ratio", "both"):
-        raise DshgsError(f"03_classify param criterion={p['criterion']!r}: use density, ratio "
-                         "or both")
-    if p["sides"] not in ("A", "both"):
-        raise DshgsError(f"03_classify param sides={p['sides']!r}: use A or both")
-    if p["unknown_K"] not in ("guess", "fundamental"):
-        raise DshgsError(f"03_classify param unknown_K={p['unknown_K']!r}: use guess or "
-                         "fundamental")
-    return p
 
 
 def ratio_upper(k: float, n: float, z: float) -> float:
@@ -194,6 +156,7 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
 
     n_ids = int(max(int(np.asarray(m).max(initial=0)) for m in id_maps)) + 1
     obs: list[Observation] = []
+    sides: list[list] = [[] for _ in range(T)]  # per frame: (points, consistent) of each side
     reports = []
     kinds: dict[str, int] = {}
     for pr in progress(pairs, total=len(pairs), desc="classify pairs"):
@@ -212,9 +175,11 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
         if model.usable:
             obs.append(observe(i, (i, j), ptsA, model.consistent, np.asarray(id_maps[i]),
                                n_ids, scale_xy))
+            sides[i].append((ptsA, model.consistent))
             if p["sides"] == "both":
                 obs.append(observe(j, (i, j), ptsB, model.consistent, np.asarray(id_maps[j]),
                                    n_ids, scale_xy))
+                sides[j].append((ptsB, model.consistent))
         kinds[model.kind] = kinds.get(model.kind, 0) + 1
         reports.append({"i": i, "j": j, "model": model.kind, "reason": model.reason,
                         **model.stats, "consistent": int(model.consistent.sum()),
@@ -251,17 +216,36 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
             area += a
         bias_frac = np.where(area > 0, hit / np.maximum(area, 1), 0.0)
 
+    fine = None
+    if p["candidates"] == "fine":
+        from .fine import fine_masks
+
+        if image is None:
+            raise DshgsError("03_classify: candidates=fine needs the frames (give image=...)")
+        fine, dyn_area, inst_area = fine_masks(
+            id_maps, sides, n_ids, image, scale_xy, superpixel_px=int(p["superpixel_px"]),
+            window=int(p["window"]), shrink=float(p["shrink"]), tau_ratio=float(p["tau_ratio"]))
+        notes.append(f"fine candidates: superpixels of {p['superpixel_px']} px inside each "
+                     f"instance, ratio shrunk towards the instance's over +-{p['window']} frames")
+
     scores, dynamic = [], set()
     for k in all_ids:
         d = dens[k]
         bh = bool(bias_frac[k] >= p["bias_hit_frac"])
-        verdict, why = decide(d, bh, p)
+        row = {"id": k, "density": d.density, "density_rel": d.density_rel,
+               "ratio": d.ratio, "pairs_used": d.pairs_used, "matches": d.n_all,
+               "consistent": d.n_cons, "bias_frac": float(bias_frac[k]), "bias_hit": bh}
+        if fine is None:
+            verdict, why = decide(d, bh, p)
+        else:  # the instance's verdict summarises its fine candidates (the masks use those)
+            frac = float(dyn_area[k] / max(inst_area[k], 1))
+            row["dynamic_frac"] = frac
+            verdict = "dynamic" if frac >= 0.5 else ("static" if d.pairs_used else "unknown")
+            why = (f"{100 * frac:.0f}% of its pixels in dynamic fine candidates (ratio < "
+                   f"{p['tau_ratio']}); whole-track ratio {d.ratio:.2f} ({d.n_cons}/{d.n_all})")
         if verdict == "dynamic":
             dynamic.add(k)
-        scores.append({"id": k, "density": d.density, "density_rel": d.density_rel,
-                       "ratio": d.ratio, "pairs_used": d.pairs_used, "matches": d.n_all,
-                       "consistent": d.n_cons, "bias_frac": float(bias_frac[k]),
-                       "bias_hit": bh, "verdict": verdict, "why": why})
-    log.info("instances: %d dynamic of %d (criterion %s)", len(dynamic), len(all_ids),
-             p["criterion"])
-    return ClassifyResult(scores, reports, dynamic, id_maps, p, (W, H), notes)
+        scores.append({**row, "verdict": verdict, "why": why})
+    log.info("instances: %d dynamic of %d (criterion %s, candidates %s)", len(dynamic),
+             len(all_ids), p["criterion"], p["candidates"])
+    return ClassifyResult(scores, reports, dynamic, id_maps, p, (W, H), notes, fine)

@@ -12,6 +12,7 @@ export or the complete new one.
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 from pathlib import Path
 
@@ -40,7 +41,7 @@ def export(p: Plan, store: Store, out: Path, report: bool = True) -> Path:
     if out.is_symlink() or (out.exists() and not out.is_dir()):
         raise DshgsError(f"--out {out}: exists and is not a folder; pass a folder path")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-export")
+    tmp = out.with_name(f".{out.name}.tmp-export-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     try:
@@ -75,6 +76,7 @@ def _copy_items(p: Plan, store: Store, tmp: Path) -> tuple[dict, dict]:
                 continue
             if src.is_dir():
                 shutil.copytree(src, tmp / item)
+                _open_permissions(tmp / item)
             else:
                 shutil.copy2(src, tmp / item)
             exported[item] = f"{stage}/{rel}"
@@ -82,6 +84,15 @@ def _copy_items(p: Plan, store: Store, tmp: Path) -> tuple[dict, dict]:
         else:
             missing[item] = "; ".join(why)
     return exported, missing
+
+
+def _open_permissions(folder: Path) -> None:
+    """Folders made with mkdtemp are private (0700); an export is for reading: give every
+    copied folder the usual umask permissions."""
+    umask = os.umask(0)
+    os.umask(umask)
+    for d in [folder, *(p for p in folder.rglob("*") if p.is_dir())]:
+        os.chmod(d, 0o777 & ~umask)
 
 
 def _replace(tmp: Path, out: Path) -> None:

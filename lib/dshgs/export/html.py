@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 THUMB_WIDTH = 320  # px: decomposition thumbnails are at most this wide
+THUMB_MIN_WIDTH = 160  # px: smaller images are enlarged (nearest) to at least this
 
 
 def esc(v) -> str:
@@ -70,24 +71,27 @@ def img_file(path: Path, alt: str, max_width: int | None = None) -> str:
     if max_width:
         img = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if img is not None and img.shape[1] > max_width:
-            return img_array(img, alt, max_width, bgr=True, fmt_ext=".png")
+            return img_array(img, alt, max_width, bgr=True, fmt_ext=".png", cls="art")
     mime = "image/png" if path.suffix.lower() == ".png" else "image/jpeg"
-    return img_data(path.read_bytes(), mime, alt)
+    return img_data(path.read_bytes(), mime, alt, cls="art")
 
 
 def img_array(img: np.ndarray, alt: str, max_width: int = THUMB_WIDTH, bgr: bool = False,
-              fmt_ext: str = ".jpg") -> str:
+              fmt_ext: str = ".jpg", cls: str = "") -> str:
     """uint8 [H,W,3] (RGB unless bgr) inline, downscaled (area) to at most max_width."""
     if not bgr:
         img = img[:, :, ::-1]
     if img.shape[1] > max_width:
         h = max(1, round(img.shape[0] * max_width / img.shape[1]))
         img = cv2.resize(img, (max_width, h), interpolation=cv2.INTER_AREA)
+    elif img.shape[1] < THUMB_MIN_WIDTH:  # a tiny frame: enlarge by a whole factor, pixels stay sharp
+        k = -(-THUMB_MIN_WIDTH // img.shape[1])
+        img = cv2.resize(img, (img.shape[1] * k, img.shape[0] * k), interpolation=cv2.INTER_NEAREST)
     params = [cv2.IMWRITE_JPEG_QUALITY, 88] if fmt_ext == ".jpg" else []
     ok, buf = cv2.imencode(fmt_ext, np.ascontiguousarray(img), params)
     if not ok:
         raise ValueError(f"cannot encode an image for {alt!r}")
-    return img_data(buf.tobytes(), "image/jpeg" if fmt_ext == ".jpg" else "image/png", alt)
+    return img_data(buf.tobytes(), "image/jpeg" if fmt_ext == ".jpg" else "image/png", alt, cls=cls)
 
 
 STYLE = """
@@ -112,6 +116,7 @@ td.num{text-align:right}
 .warn .w{color:#e65100}
 .ok{color:#2e7d32}
 img.plot{max-width:100%;height:auto}
+img.art{max-width:min(100%,900px);max-height:560px;width:auto;height:auto;display:block;margin:4px 0}
 .small{font-size:12px;color:#555}
 """
 

@@ -22,7 +22,7 @@ def _figure(w: float, h: float):
 
 def to_png(fig) -> bytes:
     buf = _io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
+    fig.savefig(buf, format="png")
     return buf.getvalue()
 
 

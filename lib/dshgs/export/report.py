@@ -37,6 +37,7 @@ log = logging.getLogger("dshgs.export")
 SAMPLED_FRAMES = 4
 MAX_INSTANCE_ROWS = 40
 MAX_LOG_WARNINGS = 15  # per stage
+MAX_LISTED = 8  # unknown instances / flagged notes listed one by one before a summary line
 # words in a stage's notes that mark a degenerate or degraded case worth a warning
 NOTE_WORDS = re.compile(r"degenerate|unusable|guess|fallback|falls back|fewer than|too few|failed|"
                         r"no model|skipp|fundamental|not registered|unregistered", re.I)
@@ -135,9 +136,11 @@ def _overview(r: _Report) -> str:
         parts.append(f"<p>Stages that have not run: {esc('; '.join(todo))}.</p>")
     exported = summary.get("exported") or {}
     miss = summary.get("missing") or {}
-    ex_rows = [[k, v, ""] for k, v in exported.items()] + [[k, "absent", v] for k, v in miss.items()]
-    if ex_rows:
+    if miss:
+        ex_rows = [[k, v, ""] for k, v in exported.items()] + [[k, "absent", v] for k, v in miss.items()]
         parts.append("<h3>Export contents</h3>" + table(["item", "from", "why absent"], ex_rows))
+    elif exported:
+        parts.append("<h3>Export contents</h3>" + table(["item", "from"], [[k, v] for k, v in exported.items()]))
     return "\n".join(parts)
 
 
@@ -269,8 +272,9 @@ def _classify(r: _Report) -> str:
         backend = inst.get("backend") if isinstance(inst, dict) else None
         ninst = len(inst.get("instances", [])) if isinstance(inst, dict) else None
         parts.append(f"<p>backend <b>{esc(backend or 'n/a')}</b>, {fmt(ninst)} instances.</p>")
-        if backend == "classical":
-            r.warn("01_sam2", "used the classical (weights-free) mask backend: no SAM2 weights were found")
+        if backend and not str(backend).lower().startswith("sam2"):
+            r.warn("01_sam2", f"instance masks from the '{backend}' backend, not SAM2 (the paper's): configure "
+                              "SAM2 weights (stages/01_sam2/README.md) for the paper's masks")
         if (a01 / "contact_sheet.png").is_file():
             parts.append(img_file(a01 / "contact_sheet.png", "01_sam2 contact sheet", max_width=1200))
     # 02: matches
@@ -284,8 +288,9 @@ def _classify(r: _Report) -> str:
         parts.append(f"<p>backend <b>{esc(backend or 'n/a')}</b>, {len(pairs)} pairs"
                      + (f", delta {esc(pj.get('delta'))}, stride {esc(pj.get('stride'))}" if isinstance(pj, dict) and "delta" in pj else "")
                      + ".</p>")
-        if backend == "classical":
-            r.warn("02_roma", "used the classical matcher: no RoMa weights were found")
+        if backend and str(backend).lower() != "roma":
+            r.warn("02_roma", f"matches from the '{backend}' matcher, not RoMa (the paper's): configure RoMa "
+                              "weights (stages/02_roma/README.md) for the paper's matches")
         if (a02 / "matches.png").is_file():
             parts.append(img_file(a02 / "matches.png", "02_roma matches", max_width=1200))
     # 03: densities against tau
@@ -319,15 +324,21 @@ def _classify(r: _Report) -> str:
         parts.append(table(cols, rows))
         if len(ordered) > MAX_INSTANCE_ROWS:
             parts.append(f"<p class=\"small\">{len(ordered) - MAX_INSTANCE_ROWS} more instances in scores.json.</p>")
-        for x in instances:
-            if x.get("verdict") == "unknown":
-                r.warn("03_classify", f"instance {x.get('id')}: verdict unknown ({x.get('why') or 'no reason given'}); written as static")
+        unknown = [x for x in instances if x.get("verdict") == "unknown"]
+        for x in unknown[:MAX_LISTED]:
+            r.warn("03_classify", f"instance {x.get('id')}: verdict unknown ({x.get('why') or 'no reason given'}); "
+                                  "written as static")
+        if len(unknown) > MAX_LISTED:
+            rest = ", ".join(str(x.get("id")) for x in unknown[MAX_LISTED:])
+            r.warn("03_classify", f"{len(unknown) - MAX_LISTED} more instances with verdict unknown (ids {rest})")
     else:
         parts.append(missing("scores.json lists no instances"))
     if isinstance(scores, dict):
-        for note in scores.get("notes") or []:
-            if isinstance(note, str) and NOTE_WORDS.search(note):
-                r.warn("03_classify", note)
+        flagged = [n for n in scores.get("notes") or [] if isinstance(n, str) and NOTE_WORDS.search(n)]
+        for note in flagged[:MAX_LISTED]:
+            r.warn("03_classify", note)
+        if len(flagged) > MAX_LISTED:
+            r.warn("03_classify", f"{len(flagged) - MAX_LISTED} more such notes in scores.json")
     pairs = read_json_or_none(a03 / "pairs.json")
     models = [q.get("model") for q in (pairs.get("pairs", []) if isinstance(pairs, dict) else []) if isinstance(q, dict)]
     if models:
@@ -494,9 +505,9 @@ def _evaluation(r: _Report, enabled: bool) -> str:
     notes = res.get("notes") or []
     if notes:
         parts.append("<p class=\"small\">" + "<br>".join(esc(n) for n in notes) + "</p>")
-    parts.append(f"<p class=\"small\">Ground truth from {esc(r.p.source_path)}, aligned with the ingested frames; "
-                 f"`dshgs eval {esc(r.out.name)} --gt SCENE_DIR` gives the same figures when the run kept every "
-                 "frame.</p>")
+    parts.append(f"<p class=\"small\">Ground truth from {esc(r.p.source_path)}, aligned with the ingested frames "
+                 "(the source's start/end/stride and size); <code>dshgs eval DIR --gt SCENE_DIR</code> gives the same "
+                 "figures when the run kept every frame.</p>")
     return "\n".join(parts)
 
 

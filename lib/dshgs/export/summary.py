@@ -68,7 +68,8 @@ def summary(p: Plan, store: Store, exported: dict, out_dir: Path | None = None,
                           "counts": (man or {}).get("result", {})}
     return {"dataset": p.dataset, "source": str(p.source_path), "profile": p.profile, "sets": p.sets,
             "exported": exported, "missing": missing or {}, "stages": stages,
-            "counts": counts(p, store, out_dir), "videos": videos or {}, "time": time.time()}
+            "counts": counts(p, store, out_dir), "videos": videos or {}, "time": time.time(),
+            "date": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
 
 def counts(p: Plan, store: Store, out_dir: Path | None) -> dict:

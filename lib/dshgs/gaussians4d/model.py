@@ -145,7 +145,7 @@ class Gaussians4D:
     def to_npz(self) -> dict[str, np.ndarray]:
         """The dynamic.npz arrays (see stages/06_dynamic/README.md)."""
         p = {k: self.params[k].detach().cpu().float().numpy() for k in PARAM_NAMES}
-        return {"means4d": means4d(p), "scales4d": p["log_scales"], "q_left": p["q_left"],
+        return {"means4d": np.concatenate([p["means"], p["times"][:, None]], 1), "scales4d": p["log_scales"], "q_left": p["q_left"],
                 "q_right": p["q_right"], "opacity": p["opacity_logits"], "sh": p["sh"],
                 "sh_degree": np.int32(self.sh_degree), "time_degree": np.int32(self.time_degree),
                 "time_period": np.float32(self.time_period)}

@@ -79,8 +79,9 @@ def write_ply(path: Path, means: np.ndarray, log_scales: np.ndarray, quats: np.n
     """Write a 3DGS PLY (atomically). sh [N,K,3]; the other arrays as in `read_ply`."""
     means = np.asarray(means, np.float32).reshape(-1, 3)
     n = means.shape[0]
-    sh = np.asarray(sh, np.float32).reshape(n, -1, 3)
-    k = sh.shape[1]
+    sh = np.asarray(sh, np.float32)
+    k = sh.shape[1] if sh.ndim == 3 else sh.size // max(3 * n, 1)
+    sh = sh.reshape(n, k, 3)
     rest = sh[:, 1:, :].transpose(0, 2, 1).reshape(n, 3 * (k - 1))
     cols = [means, np.zeros((n, 3), np.float32), sh[:, 0, :], rest,
             np.asarray(opacity_logits, np.float32).reshape(n, 1),

@@ -176,14 +176,15 @@ def _none(n: int) -> tuple[None, np.ndarray]:
     return None, np.zeros(n, dtype=bool)
 
 
-def _best_by_inliers(models: np.ndarray, residual) -> tuple[np.ndarray, np.ndarray]:
-    """cv2 may stack several 3x3 solutions; keep the one with the smallest residuals
-    summed over the best half (robust to the outliers the solver already rejected)."""
+def _best_model(models: np.ndarray, residual, threshold_px: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """cv2 may stack several 3x3 solutions; keep the one with the best MSAC score
+    (sum of min(r^2, threshold^2)), i.e. most inliers, then smallest inlier residuals."""
     best, best_score, best_res = None, np.inf, None
     for k in range(models.shape[0] // 3):
         M = models[3 * k:3 * k + 3]
         res = residual(M)
-        score = float(np.sum(np.sort(res)[: max(1, len(res) // 2)]))
+        score = float(np.sum(np.minimum(res, threshold_px) ** 2))
         if score < best_score:
             best, best_score, best_res = M, score, res
     return best, best_res
@@ -228,7 +229,7 @@ def estimate_essential(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray,
     def residual(M):
         return sampson_distance(fundamental_from_essential(M, Ka, Kb), a, b)
 
-    E, res = _best_by_inliers(np.asarray(E, dtype=np.float64), residual)
+    E, res = _best_model(np.asarray(E, dtype=np.float64), residual, threshold_px)
     inl = res < threshold_px
     # Polish the minimal-sample model on its inliers (twice: the inlier set can grow).
     # Up to REFINE_POINTS of them, evenly spread, are enough for 5 parameters.
@@ -267,8 +268,8 @@ def estimate_fundamental(ptsA: np.ndarray, ptsB: np.ndarray, threshold_px: float
                                   int(max_iters))
     if F is None or F.shape[0] < 3 or not np.all(np.isfinite(F)):
         return _none(len(a))
-    F, res = _best_by_inliers(np.asarray(F, dtype=np.float64),
-                              lambda M: sampson_distance(M, a, b))
+    F, res = _best_model(np.asarray(F, dtype=np.float64),
+                         lambda M: sampson_distance(M, a, b), threshold_px)
     return F / np.linalg.norm(F), res < threshold_px
 
 

@@ -21,6 +21,7 @@ from .loader import StageModule, load_stage
 
 SOURCE = "source"
 SOURCE_PARAMS = {"start": 0, "end": None, "stride": 1, "max_side": None, "camera": 0}
+SOURCE_TYPES = {"end": 100, "max_side": 480}  # the type (and an example) of the params whose default is None
 TOP_KEYS = {"version", "stages", "source", "profiles", "datasets", "default_profile"}
 STAGE_KEYS = {"needs", "params", "resources"}
 RESOURCE_KEYS = {"cpus", "mem_gb", "gpus", "timeout_min", "partition", "account"}
@@ -113,7 +114,8 @@ class Pipeline:
         schema = SOURCE_PARAMS if stage == SOURCE else self.stages[stage].module.params
         if key not in schema:
             raise DshgsError(f"{where}: {stage} has no param {key!r}; its params: {', '.join(sorted(schema))}")
-        return coerce(value, schema[key], f"{where}: {stage}.{key}")
+        default = SOURCE_TYPES.get(key, schema[key]) if stage == SOURCE else schema[key]
+        return coerce(value, default, f"{where}: {stage}.{key}")
 
 
 def coerce(value: Any, default: Any, where: str) -> Any:
@@ -205,7 +207,7 @@ def load_pipeline(path: str | Path) -> Pipeline:
     for k, v in source_params.items():
         if k not in SOURCE_PARAMS:
             raise DshgsError(f"{path}: source has unknown param {k!r}; allowed: {', '.join(SOURCE_PARAMS)}")
-        source_params[k] = coerce(v, SOURCE_PARAMS[k], f"{path}: source.{k}")
+        source_params[k] = coerce(v, SOURCE_TYPES.get(k, SOURCE_PARAMS[k]), f"{path}: source.{k}")
     profiles = _require_mapping(raw.get("profiles"), "profiles", path) or {"cpu": {}}
     for p, layer in profiles.items():
         profiles[p] = _require_mapping(layer, f"profiles.{p}", path)

@@ -244,7 +244,8 @@ def execute(p: Plan, src, store: Store, *, device: str = "cpu", progress: bool =
     keys = {s.name: s.key for s in p.steps}
     record = store.read_latest(p.dataset) or {}
     record.update(source=str(Path(p.source_path).resolve()), config=str(p.pipeline.path.resolve()),
-                  profile=p.profile, sets=p.sets, keys=keys)
+                  profile=p.profile, sets=p.sets, keys=keys, started=time.time(), finished=None)
+    store.write_latest(p.dataset, record)  # now, so status/export by NAME work during and after a failed run
     for s in p.steps:
         if not s.run:
             continue
@@ -299,9 +300,13 @@ def _run_step(p: Plan, s: Step, src, store: Store, keys: dict, device: str, prog
         if isinstance(e, OSError) and e.errno == errno.ENOSPC:
             raise DshgsError(f"{s.name}: no space left on device while writing {work}; free space or pass "
                              f"--artifacts DIR on a larger disk (nothing was marked complete)") from e
-        detail = traceback.format_exc(limit=-3)
-        (work / "error.txt").write_text(detail)
-        raise DshgsError(f"{s.name} failed: {type(e).__name__}: {e} (traceback in {work / 'error.txt'})") from e
+        detail = traceback.format_exc()  # whole: the deepest frames alone rarely say which stage line
+        try:
+            (work / "error.txt").write_text(detail)
+            where = f"traceback in {work / 'error.txt'}"
+        except OSError:  # e.g. the disk is full: the one-line error must still come out
+            where = "error.txt could not be written"
+        raise DshgsError(f"{s.name} failed: {type(e).__name__}: {e} ({where})") from e
     s.seconds = time.time() - t0
     slog.info(f"done in {s.seconds:.1f} s, peak {mem.peak:.0f} MiB")
     slog.removeHandler(handler)

@@ -274,7 +274,14 @@ class Checkpoint:
 
         self.dir.mkdir(parents=True, exist_ok=True)
         tmp = self.dir / f".ckpt.{os.getpid()}.tmp"
-        torch.save({"step": int(step), "state": state}, tmp)
+        try:
+            torch.save({"step": int(step), "state": state}, tmp)
+        except RuntimeError as e:  # torch reports a full disk as "unexpected pos ..."
+            full = _nearly_full(self.dir)
+            tmp.unlink(missing_ok=True)
+            if full:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp)) from e
+            raise
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, self.dir / "ckpt.pt")
@@ -309,6 +316,15 @@ def write_json_atomic(path: Path, obj: Any) -> None:
         if e.errno == errno.ENOSPC:
             raise DshgsError(f"{path}: no space left on device; free space or pass --artifacts DIR") from None
         raise
+
+
+def _nearly_full(path: Path, margin: int = 1 << 20) -> bool:
+    """Less than `margin` bytes free for us on the file system of `path`."""
+    try:
+        st = os.statvfs(path)
+    except OSError:
+        return False
+    return st.f_bavail * st.f_frsize < margin
 
 
 def _fsync_dir(path: Path) -> None:

@@ -5,14 +5,13 @@ Same rules as `cpu_kernel.cpp` (see there), vectorised over tiles: the (tile, Ga
 intersections are sorted by tile then depth, tiles are grouped into chunks of similar
 list length, and each chunk is composited in windows of its depth-sorted lists with the
 transmittance (and a "done" flag) carried from window to window. Every window runs
-under activation checkpointing, so memory stays bounded by one window (about
+under activation checkpointing (`_Recompute`), so memory stays bounded by one window (about
 `max_pairs` pixel-Gaussian pairs) for any number of Gaussians; the backward is autograd.
 """
 from __future__ import annotations
 
 import torch
 from torch import Tensor
-from torch.utils.checkpoint import checkpoint
 
 TILE = 16
 ALPHA_MIN = 1.0 / 255.0
@@ -77,7 +76,9 @@ def _window(T0, done, px, py, u, v, a, b, c, op, col, valid):
     dx = u[:, None, :] - px[:, :, None]  # [t,P,L]
     dy = v[:, None, :] - py[:, :, None]
     power = -0.5 * (a[:, None, :] * dx * dx + c[:, None, :] * dy * dy) - b[:, None, :] * dx * dy
-    alpha = (op[:, None, :] * torch.exp(power.clamp(max=0.0))).clamp(max=ALPHA_MAX)
+    # the floor keeps exp out of the denormal range (100x slower arithmetic); any power
+    # below about -5.6 is skipped by the 1/255 rule anyway
+    alpha = (op[:, None, :] * torch.exp(power.clamp(min=-60.0, max=0.0))).clamp(max=ALPHA_MAX)
     keep = (power <= 0) & (alpha >= ALPHA_MIN) & valid[:, None, :]
     alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
     one_m = 1.0 - alpha
@@ -91,6 +92,31 @@ def _window(T0, done, px, py, u, v, a, b, c, op, col, valid):
     T = T0 * prod[..., -1]
     done = done | (T_after[..., -1] < T_MIN)
     return colour, T, done
+
+
+class _Recompute(torch.autograd.Function):
+    """Activation checkpointing for `_window`: keep only its inputs, recompute in the
+    backward. (torch.utils.checkpoint does the same but costs seconds on first use.)"""
+
+    @staticmethod
+    def forward(ctx, *args):
+        ctx.save_for_backward(*args)
+        with torch.no_grad():
+            colour, T, done = _window(*args)
+        ctx.mark_non_differentiable(done)
+        return colour, T, done
+
+    @staticmethod
+    def backward(ctx, g_colour, g_T, _g_done):
+        args = ctx.saved_tensors
+        with torch.enable_grad():
+            inp = [a.detach().requires_grad_(a.is_floating_point() and need)
+                   for a, need in zip(args, ctx.needs_input_grad)]
+            colour, T, _ = _window(*inp)
+            wrt = [a for a in inp if a.requires_grad]
+            grads = iter(torch.autograd.grad((colour, T), wrt, (g_colour, g_T),
+                                             allow_unused=True)) if wrt else iter(())
+        return tuple(next(grads) if a.requires_grad else None for a in inp)
 
 
 def composite(
@@ -152,7 +178,7 @@ def composite(
             args = (T, done, px, py, mu[..., 0], mu[..., 1], cn[..., 0], cn[..., 1], cn[..., 2],
                     opf[g], colf[g], valid)
             if torch.is_grad_enabled():
-                colour, T, done = checkpoint(_window, *args, use_reentrant=False)
+                colour, T, done = _Recompute.apply(*args)
             else:
                 colour, T, done = _window(*args)
             acc = acc + colour

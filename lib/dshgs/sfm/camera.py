@@ -1,9 +1,10 @@
 """The one shared COLMAP camera of a source, and which of its parameters may change.
 
 The source's `camera.json` gives K [3,3] (COLMAP pixel convention, which pycolmap uses
-natively) and says whether K is known (`K_source == "source"`) or a guess. A known K
-becomes a PINHOLE camera kept fixed unless `refine_intrinsics`; a guessed K seeds a
-SIMPLE_RADIAL camera whose focal length and distortion bundle adjustment refines.
+natively), optionally OpenCV distortion [k1,k2,p1,p2,k3], and says whether K is known
+(`K_source == "source"`) or a guess. A known K becomes a PINHOLE camera (OPENCV /
+FULL_OPENCV when it has distortion) kept fixed unless `refine_intrinsics`; a guessed K
+seeds a SIMPLE_RADIAL camera whose focal length and distortion bundle adjustment refines.
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ _FROM_K = {
     "SIMPLE_RADIAL": lambda fx, fy, cx, cy: [0.5 * (fx + fy), cx, cy, 0.0],
     "RADIAL": lambda fx, fy, cx, cy: [0.5 * (fx + fy), cx, cy, 0.0, 0.0],
     "OPENCV": lambda fx, fy, cx, cy: [fx, fy, cx, cy, 0.0, 0.0, 0.0, 0.0],
+    "FULL_OPENCV": lambda fx, fy, cx, cy: [fx, fy, cx, cy] + [0.0] * 8,
 }
 CAMERA_MODELS = ("auto",) + tuple(_FROM_K)
 
@@ -70,9 +72,29 @@ def camera_spec(camera: dict, model: str = "auto", refine_intrinsics: bool = Fal
     else:  # same guess as COLMAP's default and dshgs.sources.base.guess_K
         f = 1.2 * max(width, height)
         K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+    # OpenCV's [k1, k2, p1, p2, k3] of a known camera (e.g. Waymo), when the source has it.
+    dist = np.zeros(5)
+    if known and camera.get("distortion") is not None:
+        d = np.asarray(camera["distortion"], np.float64).ravel()
+        if d.size > 5 or not np.all(np.isfinite(d)):
+            raise DshgsError("source camera.json: distortion must be up to 5 finite numbers "
+                             "[k1, k2, p1, p2, k3]; re-ingest the source")
+        dist[:d.size] = d
     if model == "auto":
-        model = "PINHOLE" if known else "SIMPLE_RADIAL"
+        if not known:
+            model = "SIMPLE_RADIAL"
+        elif not dist.any():
+            model = "PINHOLE"
+        else:
+            model = "FULL_OPENCV" if dist[4] != 0 else "OPENCV"
     params = _FROM_K[model](K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    if model in ("OPENCV", "FULL_OPENCV"):
+        params[4:8] = dist[:4]              # k1 k2 p1 p2 (same order in both models)
+        if model == "FULL_OPENCV":
+            params[8] = dist[4]             # k3
+    elif dist.any():
+        raise DshgsError(f"04_sfm: camera_model={model} cannot hold the source's distortion "
+                         f"{dist.tolist()}; use camera_model=auto (OPENCV) or FULL_OPENCV")
     return CameraSpec(model=model, params=tuple(float(p) for p in params), width=width,
                       height=height, known=known, refine=bool(refine_intrinsics) or not known)
 

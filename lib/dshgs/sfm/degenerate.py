@@ -24,7 +24,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pycolmap
 
@@ -100,24 +99,32 @@ def pixel_scale(size: tuple[int, int]) -> float:
     return max(1.0, max(size) / REFERENCE_SIDE)
 
 
+def _ransac(px: float) -> pycolmap.RANSACOptions:
+    opts = pycolmap.RANSACOptions()
+    opts.max_error = float(px)
+    opts.random_seed = 0          # deterministic verdicts
+    opts.max_num_trials = 10000
+    return opts
+
+
 def _inliers_F(x1: np.ndarray, x2: np.ndarray, px: float) -> np.ndarray:
     """bool [n]: matches a fundamental matrix keeps (px pixels); all False when none is found."""
     if len(x1) < 8:
         return np.zeros(len(x1), bool)
-    F, mask = cv2.findFundamentalMat(x1, x2, cv2.USAC_MAGSAC, px, 0.999, 10000)
-    if F is None or mask is None:
+    res = pycolmap.estimate_fundamental_matrix(x1, x2, _ransac(px))
+    if res is None:
         return np.zeros(len(x1), bool)
-    return mask.ravel().astype(bool)
+    return np.asarray(res["inlier_mask"], bool).ravel()
 
 
 def _homography(x1: np.ndarray, x2: np.ndarray, px: float) -> tuple[np.ndarray | None, np.ndarray]:
     """Robust H with x2 ~ H x1 and its inlier mask [n] (threshold px pixels)."""
     if len(x1) < 8:
         return None, np.zeros(len(x1), bool)
-    H, mask = cv2.findHomography(x1, x2, cv2.USAC_MAGSAC, px, maxIters=10000, confidence=0.999)
-    if H is None or mask is None:
+    res = pycolmap.estimate_homography_matrix(x1, x2, _ransac(px))
+    if res is None:
         return None, np.zeros(len(x1), bool)
-    return H, mask.ravel().astype(bool)
+    return np.asarray(res["H"], np.float64), np.asarray(res["inlier_mask"], bool).ravel()
 
 
 def transfer_error(H: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
@@ -266,13 +273,13 @@ def depth_guess_points(images: list[np.ndarray], static: list[np.ndarray | None]
 
     images: RGB uint8 [H,W,3] of the frames that give points; static: bool [H,W] (True =
     static pixel; None = all static); rotations: their world_to_camera rotations.
-    Each frame contributes a regular grid of its static pixels, back-projected to depth
-    `depth` (so the points lie on the plane z = depth of that camera).
+    Each frame contributes a regular grid of its static pixels, back-projected to distance
+    `depth` from the centre (a sphere, so that the keyframes of a rotating camera agree).
     Returns per frame (xy [n,2] pixel centres, xyz [n,3] world, rgb [n,3] uint8).
     """
     H, W = images[0].shape[:2]
     per_frame = max(1, max_points // max(len(images), 1))
-    stride = max(1, int(np.sqrt(H * W / per_frame)))
+    stride = max(1, int(np.ceil(np.sqrt(H * W / per_frame))))
     u, v = np.meshgrid(np.arange(stride // 2, W, stride), np.arange(stride // 2, H, stride))
     u, v = u.ravel(), v.ravel()
     Kinv = np.linalg.inv(K)
@@ -281,7 +288,8 @@ def depth_guess_points(images: list[np.ndarray], static: list[np.ndarray | None]
         keep = np.ones(len(u), bool) if ok is None else ok[v, u]
         uu, vv = u[keep], v[keep]
         xy = np.c_[uu + 0.5, vv + 0.5].astype(np.float64)      # COLMAP pixel centres
-        rays = np.c_[xy, np.ones(len(xy))] @ Kinv.T              # z = 1 in the camera
+        rays = np.c_[xy, np.ones(len(xy))] @ Kinv.T
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
         xyz = (depth * rays) @ R                                  # R^T x, as rows
         out.append((xy, xyz, img[vv, uu].astype(np.uint8)))
     return out

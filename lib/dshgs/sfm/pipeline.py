@@ -15,6 +15,7 @@ recorded in registration.json ("warnings", "motion", "models").
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,7 +47,7 @@ DEFAULTS = {
     "degenerate": "auto",         # auto (detect) | off | fixed | rotation (force that outcome)
     "depth_guess": 1.0,           # depth of the points when nothing can be triangulated (world units)
     "max_guess_points": 20000,    # points made from the depth guess
-    "num_threads": 2,
+    "num_threads": 0,             # COLMAP threads; 0: the CPUs this process may use
     "seed": 0,
 }
 _CHOICES = {"matcher": colmap.MATCHERS, "mapper": colmap.MAPPERS, "camera_model": CAMERA_MODELS,
@@ -62,7 +63,7 @@ class SfmResult:
     world_to_camera: list[np.ndarray | None]
     frame_files: list[str]
     size: tuple[int, int]
-    fps: float
+    fps: float | None
     registration: dict = field(default_factory=dict)
     normalization: dict = field(default_factory=dict)
 
@@ -78,6 +79,8 @@ def check_params(params: dict) -> dict:
         raise DshgsError("04_sfm param min_registered_fraction must be in [0, 1]")
     if float(p["depth_guess"]) <= 0:
         raise DshgsError("04_sfm param depth_guess must be positive (world units)")
+    if int(p["num_threads"]) <= 0:
+        p["num_threads"] = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return p
 
 
@@ -215,12 +218,16 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
             f"sfm.max_num_features (now {p['max_num_features']}), sfm.mapper="
             f"{'global' if p['mapper'] == 'incremental' else 'incremental'}, check that the 03_classify "
             "masks leave enough static scene, or sfm.degenerate=rotation if the camera only pans")
-    if len(models) > 1:
-        msg = (f"{len(models)} disconnected models {[m.num_reg_images() for m in models]}; "
-               f"kept the largest ({registered} frames)")
-        log.warning("04_sfm: %s", msg)
-        warnings.append(msg)
     poses = poses_by_name(best)
+    if len(models) > 1:
+        # Models whose frames the largest one also holds are COLMAP's duplicates, not news.
+        elsewhere = sorted({im.name for m in models[1:] for im in m.images.values() if im.has_pose} - set(poses))
+        msg = (f"{len(models)} models {[m.num_reg_images() for m in models]}; kept the largest "
+               f"({registered} frames)" + (f"; frames only in the others: {', '.join(elsewhere[:20])}"
+                                           if elsewhere else ""))
+        (log.warning if elsewhere else log.info)("04_sfm: %s", msg)
+        if elsewhere:
+            warnings.append(msg)
     w2c = [poses.get(name) for name in names]
     missing = [names[i] for i in range(n) if w2c[i] is None]
     if missing:
@@ -382,7 +389,7 @@ def _finish(mode, points_from, rec, w2c, frames, size, camera, spec, reg, log) -
              summary["num_points"], "n/a" if err is None else f"{err:.3f}")
     return SfmResult(mode=mode, reconstruction=rec, world_to_camera=w2c,
                      frame_files=[f"frames/{f.name}" for f in frames], size=size,
-                     fps=float(camera.get("fps") or 0.0), registration=reg, normalization=norm)
+                     fps=camera.get("fps"), registration=reg, normalization=norm)
 
 
 def cameras_json(result: SfmResult) -> dict:

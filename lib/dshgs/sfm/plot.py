@@ -39,19 +39,21 @@ def plot_trajectory(path: Path, world_to_camera: list[np.ndarray | None], points
         C = np.array([-T[:3, :3].T @ T[:3, 3] for T in poses])
         D = np.array([T[2, :3] for T in poses])
         c2, d2 = C @ B.T, D @ B.T
+        lo, hi = c2.min(axis=0), c2.max(axis=0)
         if len(points):
             rng = np.random.default_rng(0)
             sel = rng.choice(len(points), min(len(points), MAX_POINTS), replace=False)
             p2 = points[sel] @ B.T
             # Frame the cameras and the bulk of the points, not far outliers.
-            lo = np.minimum(np.percentile(p2, 2, axis=0), c2.min(axis=0))
-            hi = np.maximum(np.percentile(p2, 98, axis=0), c2.max(axis=0))
-            pad = 0.08 * float(np.max(hi - lo) + 1e-9)
-            ax.set_xlim(lo[0] - pad, hi[0] + pad)
-            ax.set_ylim(lo[1] - pad, hi[1] + pad)
+            lo = np.minimum(np.percentile(p2, 2, axis=0), lo)
+            hi = np.maximum(np.percentile(p2, 98, axis=0), hi)
             ax.scatter(p2[:, 0], p2[:, 1], s=1.5, c=colors[sel] / 255.0, linewidths=0, alpha=0.8)
-        span = float(np.ptp(c2, axis=0).max()) if len(c2) > 1 else 1.0
-        arrow = 0.04 * (span if span > 1e-9 else 1.0)
+        extent = float(np.max(hi - lo))
+        extent = extent if extent > 1e-9 else 1.0
+        centre, half = 0.5 * (lo + hi), 0.5 * extent * 1.1   # square view: equal axes
+        ax.set_xlim(centre[0] - half, centre[0] + half)
+        ax.set_ylim(centre[1] - half, centre[1] + half)
+        arrow = 0.04 * extent
         ax.plot(c2[:, 0], c2[:, 1], "-", color="crimson", lw=1.2, label=f"cameras ({len(poses)})")
         ax.quiver(c2[:, 0], c2[:, 1], d2[:, 0] * arrow, d2[:, 1] * arrow, color="crimson",
                   angles="xy", scale_units="xy", scale=1, width=0.003)
@@ -60,7 +62,7 @@ def plot_trajectory(path: Path, world_to_camera: list[np.ndarray | None], points
     missing = len(world_to_camera) - len(poses)
     if missing:
         ax.plot([], [], " ", label=f"{missing} frame(s) not registered")
-    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("right")
     ax.set_ylabel("forward")
     ax.set_title(title, fontsize=10)

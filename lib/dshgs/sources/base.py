@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from ..errors import DshgsError
-from ..io import read_image
+from ..io import check_image_complete, read_image
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
 
@@ -150,9 +150,13 @@ def image_size(path: Path) -> tuple[int, int]:
 
 
 def check_same_size(files: list[Path]) -> tuple[int, int]:
-    """(width, height) shared by all files; DshgsError naming the first that differs."""
+    """(width, height) shared by all files; DshgsError naming the first that differs,
+    or the first that is empty or truncated (checked here, when the source opens, so a
+    bad frame never gets as far as the artifact store)."""
+    check_image_complete(files[0])
     size = image_size(files[0])
     for f in files[1:]:
+        check_image_complete(f)
         s = image_size(f)
         if s != size:
             raise DshgsError(f"{f} is {s[0]}x{s[1]} but {files[0].name} is {size[0]}x{size[1]}; "

@@ -20,13 +20,13 @@ from ..errors import DshgsError
 
 
 def load_frames(paths: list[Path], ids: list[int], width: int, height: int) -> Tensor:
-    """Frames `ids` of `paths` as float32 [C,H,W,3] in [0,1], resized (area) to width x height."""
+    """Frames `ids` of `paths` as uint8 [C,H,W,3] RGB, resized (area) to width x height."""
     out = []
     for i in ids:
         img = io.read_image(paths[i])
         if img.shape[1] != width or img.shape[0] != height:
             img = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
-        out.append(torch.from_numpy(img.astype(np.float32) / 255.0))
+        out.append(torch.from_numpy(np.ascontiguousarray(img)))
     return torch.stack(out)
 
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 SSIM_SIGMA = 1.5
@@ -44,13 +43,28 @@ def _window(dtype: torch.dtype, device: torch.device) -> Tensor:
     return (w / w.sum()).to(dtype=dtype, device=device)
 
 
-def _blur(x: Tensor, w1: Tensor) -> Tensor:
-    """Separable Gaussian blur of [B,C,H,W] with zero padding (the 'same' size)."""
-    c = x.shape[1]
-    kx = w1.view(1, 1, 1, -1).expand(c, 1, 1, -1)
-    ky = w1.view(1, 1, -1, 1).expand(c, 1, -1, 1)
-    x = F.conv2d(x, kx, padding=(0, SSIM_RADIUS), groups=c)
-    return F.conv2d(x, ky, padding=(SSIM_RADIUS, 0), groups=c)
+_BANDS: dict = {}
+
+
+def _band(n: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """[n,n] symmetric banded matrix B with B[i,j] = w[j-i]: x @ B blurs the last axis with
+    zero padding (cached per size; on the CPU two matmuls beat depthwise conv2d)."""
+    key = (n, dtype, device)
+    if key not in _BANDS:
+        w = _window(torch.float64, torch.device("cpu"))
+        i = torch.arange(n)
+        d = i[None, :] - i[:, None]
+        inside = d.abs() <= SSIM_RADIUS
+        B = torch.zeros(n, n, dtype=torch.float64)
+        B[inside] = w[(d + SSIM_RADIUS)[inside]]
+        _BANDS[key] = B.to(dtype=dtype, device=device)
+    return _BANDS[key]
+
+
+def _blur(x: Tensor) -> Tensor:
+    """Separable 11x11 Gaussian blur of [..., H, W] with zero padding (the 'same' size)."""
+    h, w = x.shape[-2:]
+    return _band(h, x.dtype, x.device) @ x @ _band(w, x.dtype, x.device)
 
 
 def masked_ssim_map(pred: Tensor, gt: Tensor, weight: Tensor) -> tuple[Tensor, Tensor]:
@@ -62,14 +76,15 @@ def masked_ssim_map(pred: Tensor, gt: Tensor, weight: Tensor) -> tuple[Tensor, T
     """
     x, m = _as_batch(pred, weight)
     y, _ = _as_batch(gt, weight)
-    w1 = _window(x.dtype, x.device)
-    norm = _blur(m, w1)                      # static weight in each window, [B,1,H,W]
+    norm = _blur(m)                          # static weight in each window, [B,1,H,W]
     inv = 1.0 / norm.clamp_min(1e-6)
-    mx = _blur(m * x, w1) * inv
-    my = _blur(m * y, w1) * inv
-    vx = _blur(m * x * x, w1) * inv - mx * mx
-    vy = _blur(m * y * y, w1) * inv - my * my
-    cxy = _blur(m * x * y, w1) * inv - mx * my
+    mx_, my_ = m * x, m * y
+    # one blur for all five statistics: [B,15,H,W]
+    stats = _blur(torch.cat([mx_, my_, mx_ * x, my_ * y, mx_ * y], 1)) * inv
+    mx, my, sxx, syy, sxy = stats.split(x.shape[1], 1)
+    vx = sxx - mx * mx
+    vy = syy - my * my
+    cxy = sxy - mx * my
     num = (2 * mx * my + SSIM_C1) * (2 * cxy + SSIM_C2)
     den = (mx * mx + my * my + SSIM_C1) * (vx + vy + SSIM_C2)
     smap = (num / den).mean(1)

@@ -1,0 +1,107 @@
+"""Finer mask candidates for Eq. 1: superpixels inside each instance, judged per frame.
+
+Why: the weights-free instance masks of stage 01 drift (one id covers the object in some
+frames and background in others) and merge an object with the background next to it, so one
+verdict per instance track is wrong for part of it (oracle J of per-instance verdicts on the
+classical DAVIS masks: 0.52). Here a candidate is, in frame t, the part of instance k that
+falls in one SLIC superpixel (it never crosses an instance boundary nor a colour edge). Its
+matches (every pair side that tests frame t) are few, so its ratio is shrunk towards the
+ratio of its instance pooled over the frames t - window .. t + window (the instance's own
+Eq. 1 ratio, made local in time so that a drifting id is judged where it is now):
+
+    ratio_c = (consistent_c + shrink * ratio_k(t)) / (all_c + shrink)
+
+and the candidate is dynamic when ratio_c < tau_ratio. An instance with no match in the
+window has ratio_k = 1 (static: nothing is called dynamic without evidence).
+The decision still comes only from the background model's verdict on matches (epipolar or,
+in degenerate pairs, homography), aggregated per mask as in Eq. 1; the superpixels only
+choose the masks.
+"""
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+
+from .density import ids_at
+
+
+def superpixels(image: np.ndarray, size: int) -> np.ndarray:
+    """SLIC (ximgproc, SLICO) labels [h,w] int32 of an RGB uint8 image, superpixel side `size`."""
+    lab = cv2.cvtColor(image, cv2.COLOR_RGB2Lab)
+    slic = cv2.ximgproc.createSuperpixelSLIC(lab, algorithm=cv2.ximgproc.SLICO,
+                                             region_size=int(size), ruler=10.0)
+    slic.iterate(4)
+    slic.enforceLabelConnectivity(max(4, int(size) ** 2 // 4))
+    return slic.getLabels().astype(np.int32)
+
+
+def window_ratio(n_all: np.ndarray, n_cons: np.ndarray, window: int) -> np.ndarray:
+    """[T,K] per-frame counts -> [T,K] ratio pooled over frames t-window..t+window
+    (1.0 where the window holds no match: static unless shown otherwise)."""
+    def pooled(a):
+        c = np.cumsum(np.pad(a, ((1, 0), (0, 0))), axis=0)
+        T = a.shape[0]
+        lo = np.clip(np.arange(T) - window, 0, T)
+        hi = np.clip(np.arange(T) + window + 1, 0, T)
+        return c[hi] - c[lo]
+    A, C = pooled(n_all), pooled(n_cons)
+    return np.where(A > 0, C / np.maximum(A, 1), 1.0)
+
+
+def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
+               image: Callable[[int], np.ndarray], scale_xy: tuple[float, float], *,
+               superpixel_px: int, window: int, shrink: float, tau_ratio: float
+               ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Dynamic masks from fine candidates.
+
+    id_maps: T arrays [h,w] (instance ids); sides[t]: list of (points [N,2] frame pixels,
+    consistent [N] bool) of every usable pair side that tests frame t; image(t): RGB uint8
+    (any size: resized to [h,w]); scale_xy: id-map pixels per frame pixel.
+    Returns (masks: T bool [h,w], dyn_area [K] dynamic pixels per instance over the video,
+    area [K] pixels per instance over the video).
+    """
+    T = len(id_maps)
+    n_all = np.zeros((T, n_ids))
+    n_cons = np.zeros((T, n_ids))
+    for t in range(T):
+        idm = np.asarray(id_maps[t])
+        for pts, cons in sides[t]:
+            k = ids_at(pts, idm, scale_xy)
+            n_all[t] += np.bincount(k, minlength=n_ids)[:n_ids]
+            n_cons[t] += np.bincount(k[cons], minlength=n_ids)[:n_ids]
+    prior = window_ratio(n_all, n_cons, int(window))
+    masks, dyn_area, area = [], np.zeros(n_ids), np.zeros(n_ids)
+    for t in range(T):
+        idm = np.asarray(id_maps[t]).astype(np.int64)
+        h, w = idm.shape
+        img = image(t)
+        if img.shape[:2] != (h, w):
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+        sp = superpixels(img, superpixel_px).astype(np.int64)
+        _, cand = np.unique(sp * n_ids + idm, return_inverse=True)
+        cand = cand.reshape(h, w)
+        C = int(cand.max()) + 1
+        inst = np.zeros(C, np.int64)
+        inst[cand.ravel()] = idm.ravel()
+        ca, cc = np.zeros(C), np.zeros(C)
+        for pts, cons in sides[t]:
+            c = ids_at(pts, cand, scale_xy)  # label 0 outside the image: counted, harmless
+            ok = _inside(pts, (w, h), scale_xy)
+            ca += np.bincount(c[ok], minlength=C)[:C]
+            cc += np.bincount(c[ok & cons], minlength=C)[:C]
+        r = (cc + shrink * prior[t, inst]) / (ca + shrink) if shrink > 0 else \
+            np.where(ca > 0, cc / np.maximum(ca, 1), prior[t, inst])
+        dyn = (r < tau_ratio) & (inst > 0)
+        m = dyn[cand]
+        masks.append(m)
+        area += np.bincount(idm.ravel(), minlength=n_ids)[:n_ids]
+        dyn_area += np.bincount(idm[m], minlength=n_ids)[:n_ids]
+    return masks, dyn_area, area
+
+
+def _inside(pts: np.ndarray, wh: tuple[int, int], scale_xy) -> np.ndarray:
+    col = np.floor(pts[:, 0] * scale_xy[0])
+    row = np.floor(pts[:, 1] * scale_xy[1])
+    return (col >= 0) & (col < wh[0]) & (row >= 0) & (row < wh[1])

@@ -1,0 +1,127 @@
+"""Stage 06 outputs: renders of every frame at full size, the model files and metrics.
+
+    render/00000.png      composite I = C_dyn + (1 - A_dyn) I_static (RGB 8-bit)
+    background/00000.png  I_static: the static layer (05's model plus the demoted Gaussians)
+    foreground/00000.png  RGBA 8-bit: colour C_dyn / A_dyn (un-premultiplied; 0 where
+                          A_dyn < 1/255), alpha A_dyn
+    alpha/00000.png       A_dyn as 8-bit gray
+    dynamic.npz           the 4D Gaussians (fields in stages/06_dynamic/README.md)
+    static_demoted.ply    3DGS PLY of the Gaussians demoted to 3D (possibly 0 vertices)
+    checkpoint.pt         {"model": Gaussians4D.state_dict(), "demoted": arrays, "config",
+                          "normalization", "n_frames"}
+    metrics.json, curves.json
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .. import io
+from ..eval.metrics import psnr as np_psnr
+from ..eval.metrics import ssim as np_ssim
+from ..gaussians4d.model import Gaussians4D
+from ..gaussians4d.render import composite, render_dynamic
+from ..gaussians4d.slicing import CULL_THRESHOLD
+from ..gaussians4d.static_layer import StaticLayer
+from .dynamic_data import DynamicScene
+
+NPZ_FORMAT = 1
+
+
+def _u8(img: torch.Tensor) -> np.ndarray:
+    return (img.clamp(0, 1).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
+
+
+@torch.no_grad()
+def render_all(model: Gaussians4D, static_full: StaticLayer | None, scene: DynamicScene,
+               backend: str, progress=None):
+    """Yield (i, composite [H,W,3], i_static, c_dyn, a_dyn [H,W,1]) at full size, per frame."""
+    from .dynamic import static_renders  # circular at import time otherwise
+
+    w, h = scene.full_width, scene.full_height
+    K = scene.K_at(w, h)
+    i_static, _ = static_renders(static_full, scene, backend, w, h)
+    frames = range(scene.n_frames)
+    for i in (progress(frames, total=len(frames), desc="06 render") if progress else frames):
+        r = render_dynamic(model, float(scene.times[i]), scene.viewmats[i], K, w, h, backend)
+        c, a = r["color"].clamp_min(0), r["alpha"].clamp(0, 1)
+        yield i, composite(c, a, i_static[i]).clamp(0, 1), i_static[i], c, a
+
+
+def write_frames(out: Path, model: Gaussians4D, static_full: StaticLayer | None,
+                 scene: DynamicScene, frames: list[Path], backend: str, progress=None) -> dict:
+    """Write render/, background/, foreground/, alpha/; return full-size metrics vs frames."""
+    for sub in ("render", "background", "foreground", "alpha"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    per = {"psnr": [], "ssim": [], "psnr_dynamic": [], "psnr_static": []}
+    for i, img, bg, c, a in render_all(model, static_full, scene, backend, progress):
+        name = f"{i:05d}.png"
+        io.write_image(out / "render" / name, _u8(img))
+        io.write_image(out / "background" / name, _u8(bg))
+        fg = torch.where(a > 1.0 / 255, c / a.clamp_min(1e-6), torch.zeros_like(c))
+        io.write_rgba(out / "foreground" / name, np.concatenate([_u8(fg), _u8(a)], -1))
+        io.write_image(out / "alpha" / name, _u8(a[..., 0]))
+        gt = io.read_image(frames[i]).astype(np.float64) / 255.0
+        rend = _u8(img).astype(np.float64) / 255.0  # what was written, as `dshgs eval` reads it
+        mask = _full_mask(scene, i, gt.shape[:2])
+        per["psnr"].append(np_psnr(rend, gt))
+        per["ssim"].append(np_ssim(rend, gt))
+        per["psnr_dynamic"].append(np_psnr(rend, gt, mask) if mask.any() else None)
+        per["psnr_static"].append(np_psnr(rend, gt, ~mask) if (~mask).any() else None)
+    def mean(v):
+        v = [min(x, 100.0) for x in v if x is not None]  # identical images: inf -> 100 dB
+        return float(np.mean(v)) if v else None
+    return {"psnr": mean(per["psnr"]), "ssim": mean(per["ssim"]),
+            "psnr_dynamic": mean(per["psnr_dynamic"]), "psnr_static": mean(per["psnr_static"]),
+            "per_frame": per}
+
+
+def _full_mask(scene: DynamicScene, i: int, hw: tuple[int, int]) -> np.ndarray:
+    """The dynamic mask of frame i at full size (nearest-neighbour from the training size)."""
+    import cv2
+
+    m = scene.masks[i].numpy().astype(np.uint8)
+    if m.shape != hw:
+        m = cv2.resize(m, (hw[1], hw[0]), interpolation=cv2.INTER_NEAREST)
+    return m.astype(bool)
+
+
+def npz_arrays(model: Gaussians4D, scene: DynamicScene, mode: str) -> dict:
+    """dynamic.npz content: the model (see Gaussians4D.to_npz) plus how to read it."""
+    d = model.to_npz()
+    d.update({
+        "format": np.int32(NPZ_FORMAT),
+        "mode": np.array(mode),
+        "n_frames": np.int32(scene.n_frames),
+        "t0_frame": np.int32(0),
+        "t1_frame": np.int32(max(scene.n_frames - 1, 0)),
+        "cull_threshold": np.float32(CULL_THRESHOLD),
+        "coords": np.array("normalized"),
+        "norm_center": np.asarray(scene.norm.center, np.float64),
+        "norm_scale": np.float64(scene.norm.scale),
+    })
+    return d
+
+
+def empty_npz(n_frames: int, norm, sh_degree: int, time_degree: int, mode: str) -> dict:
+    """A valid dynamic.npz with no Gaussians (nothing moves)."""
+    from ..gaussians4d.sh4d import num_coefficients
+
+    d = Gaussians4D.empty(sh_degree, time_degree).to_npz()
+    assert d["sh"].shape[1:] == (num_coefficients(sh_degree, time_degree), 3)
+    d.update({"format": np.int32(NPZ_FORMAT), "mode": np.array(mode),
+              "n_frames": np.int32(n_frames), "t0_frame": np.int32(0),
+              "t1_frame": np.int32(max(n_frames - 1, 0)),
+              "cull_threshold": np.float32(CULL_THRESHOLD), "coords": np.array("normalized"),
+              "norm_center": np.asarray(norm.center, np.float64),
+              "norm_scale": np.float64(norm.scale)})
+    return d
+
+
+def finite_or_none(x):
+    if x is None:
+        return None
+    return float(x) if math.isfinite(float(x)) else None

@@ -1,0 +1,74 @@
+"""Stage 06 from its inputs to its artifact folder (stages/06_dynamic/stage.py calls this)."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import torch
+
+from .. import io
+from ..gaussians4d.model import Gaussians4D
+from ..gaussians4d.static_layer import StaticLayer, load_static
+from .dynamic import DynamicConfig, DynamicResult, config_dict, train_dynamic, _layer_arrays
+from .dynamic_data import load_scene
+from .dynamic_outputs import empty_npz, npz_arrays, write_frames
+
+
+def run_dynamic(frames: list[Path], inputs: dict[str, Path], out: Path, params: dict, log,
+                progress=None, checkpoint=None) -> dict:
+    """Train (or skip, when nothing moves) and write every output; returns the counts."""
+    torch.set_num_threads(min(torch.get_num_threads(), 2)) if not torch.cuda.is_available() else None
+    cfg = DynamicConfig.from_params(params)
+    hybrid = cfg.mode == "hybrid"
+    mask_dir = Path(inputs["03_classify"]) / "masks" if hybrid else None
+    t0 = time.perf_counter()
+    scene = load_scene(frames, mask_dir, Path(inputs["04_sfm"]), cfg.max_side)
+    static = load_static(Path(inputs["05_static"])) if hybrid else None
+    if static is not None:
+        log.info("06_dynamic: frozen static layer of %d Gaussians", len(static))
+
+    dyn_px = int(scene.masks[scene.registered].sum()) if hybrid else scene.masks.numel()
+    if hybrid and dyn_px < max(cfg.min_dynamic_pixels, 1):
+        log.info("06_dynamic: no dynamic pixel in any registered frame (03 found nothing "
+                 "moving): no 4D Gaussians, no training")
+        model = Gaussians4D.empty(cfg.sh_degree, cfg.time_degree)
+        result = DynamicResult(model, StaticLayer.empty(cfg.sh_degree), {},
+                               {"initial": 0, "final": 0, "demoted": 0, "pruned_never_visible": 0,
+                                "train_seconds": 0.0, "refinements": [], "skipped": True})
+        npz = empty_npz(scene.n_frames, scene.norm, cfg.sh_degree, cfg.time_degree, cfg.mode)
+    else:
+        result = train_dynamic(scene, static, cfg, log, progress, checkpoint)
+        result.stats["skipped"] = False
+        npz = npz_arrays(result.model, scene, cfg.mode)
+
+    model, demoted = result.model, result.demoted
+    static_full = static
+    if static is not None and len(demoted):
+        static_full = static.cat(demoted)
+    io.write_npz(out / "dynamic.npz", npz)
+    demoted.write_ply(out / "static_demoted.ply")
+    torch.save({"model": model.state_dict(), "demoted": _layer_arrays(demoted),
+                "config": config_dict(cfg), "normalization": scene.norm.to_json(),
+                "n_frames": scene.n_frames}, out / "checkpoint.pt")
+    metrics = write_frames(out, model, static_full, scene, frames, cfg.backend, progress)
+    stats = result.stats
+    metrics.update({
+        "mode": cfg.mode, "composite": cfg.composite,
+        "dynamic_gaussians": len(model), "initial_gaussians": stats.get("initial", 0),
+        "demoted_gaussians": stats.get("demoted", 0),
+        "pruned_never_visible": stats.get("pruned_never_visible", 0),
+        "static_gaussians": len(static_full) if static_full is not None else 0,
+        "parameter_bytes": model.parameter_bytes(),
+        "train_seconds": float(stats.get("train_seconds", 0.0)),
+        "stage_seconds": time.perf_counter() - t0,
+        "trained": not stats.get("skipped", False),
+        "train_size": [scene.width, scene.height],
+        "refinements": stats.get("refinements", []),
+    })
+    io.write_json(out / "metrics.json", metrics)
+    io.write_json(out / "curves.json", result.curves)
+    return {"dynamic_gaussians": len(model), "demoted_gaussians": int(stats.get("demoted", 0)),
+            "static_gaussians": metrics["static_gaussians"],
+            "psnr": round(metrics["psnr"], 3) if metrics["psnr"] is not None else None,
+            "train_seconds": round(metrics["train_seconds"], 2),
+            "parameter_bytes": metrics["parameter_bytes"]}

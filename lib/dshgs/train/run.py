@@ -1,0 +1,155 @@
+"""Stage 05 end to end: read the upstream artifacts, train, write every output.
+
+    run_static(frames, sfm_dir, mask_dir, out, params, checkpoint, progress, log, device) -> counts
+
+Inputs: the source frames (RGB PNG paths, in order), 04_sfm (cameras.json,
+normalization.json, sparse/), 03_classify/masks (0/255 dynamic masks; None or a missing
+file = nothing moves). Outputs (see stages/05_static/README.md): checkpoint.pt, static.ply,
+renders/, alphas/, metrics.json, curves.json, curves.png.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+import torch
+
+from .. import io
+from ..errors import DshgsError
+from .cameras import Normalization, load_cameras, read_normalization
+from .data import dynamic_mask, load_frames, load_points, static_weights
+from .outputs import frame_metrics, plot_curves, summarize, world_model
+from .static import (TrainConfig, TrainData, eval_background, render_frames, split_holdout,
+                     train_static)
+
+# Stage params that are not TrainConfig fields.
+STAGE_PARAMS = {"holdout_every": 8, "mask_dilate_px": 2, "render_scale": 1.0, "checkpoint_every": 500}
+
+
+def _normalization(sfm_dir: Path, cams_json: Path, n_frames: int, xyz: np.ndarray, log) -> Normalization:
+    f = sfm_dir / "normalization.json"
+    if f.is_file():
+        return read_normalization(f)
+    from ..sfm.normalize import scene_normalization
+    from .cameras import read_cameras_json
+
+    _, _, _, poses = read_cameras_json(cams_json, n_frames)
+    centers = np.array([np.linalg.inv(T)[:3, 3] for T in poses if T is not None])
+    d = scene_normalization(centers, xyz)
+    if log:
+        log.info(f"05_static: {f} missing; normalising with centre {d['center']} scale {d['scale']:.4g} "
+                 "computed from the cameras and points")
+    return Normalization(np.asarray(d["center"], np.float64), float(d["scale"]))
+
+
+def train_size(width: int, height: int, render_scale: float) -> tuple[int, int]:
+    """Training resolution: the frames' size times render_scale (at least 16 px a side)."""
+    if not 0 < render_scale <= 1:
+        raise DshgsError(f"05_static.render_scale={render_scale}: use a value in (0, 1]")
+    return max(16, int(round(width * render_scale))), max(16, int(round(height * render_scale)))
+
+
+def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Path,
+               params: dict[str, Any], checkpoint=None, progress: Callable | None = None,
+               log=None, device: str = "cpu") -> dict:
+    """Train the static model and write the outputs into `out`; return the manifest counts."""
+    t0 = time.perf_counter()
+    sfm_dir, out = Path(sfm_dir), Path(out)
+    cfg = TrainConfig.from_params(params)
+    p = {**STAGE_PARAMS, **{k: v for k, v in params.items() if k in STAGE_PARAMS}}
+    n = len(frames)
+    if n == 0:
+        raise DshgsError("05_static: the source has no frames; re-run the source step")
+    cams_json = sfm_dir / "cameras.json"
+    xyz, rgb = load_points(sfm_dir / "sparse")
+    norm = _normalization(sfm_dir, cams_json, n, xyz, log)
+    cams = load_cameras(cams_json, norm, n)
+    first = io.read_image(frames[cams.frame_ids[0]])
+    if first.shape[:2] != (cams.full_height, cams.full_width):
+        raise DshgsError(f"{cams_json} is for {cams.full_width}x{cams.full_height} frames but "
+                         f"{frames[cams.frame_ids[0]]} is {first.shape[1]}x{first.shape[0]}; "
+                         "re-run 04_sfm on this source")
+    unregistered = [i for i in range(n) if i not in set(cams.frame_ids)]
+    if unregistered and log:
+        log.info(f"05_static: {len(unregistered)} of {n} frames have no camera and get no render: "
+                 f"{unregistered[:10]}{' ...' if len(unregistered) > 10 else ''}")
+    if mask_dir is not None and not Path(mask_dir).is_dir():
+        mask_dir = None
+    if mask_dir is None and log:
+        log.info("05_static: no dynamic masks; every pixel is supervised")
+
+    Wt, Ht = train_size(cams.full_width, cams.full_height, float(p["render_scale"]))
+    tcams = cams.at_size(Wt, Ht)
+    full = (cams.full_width, cams.full_height)
+    images = load_frames(frames, cams.frame_ids, Wt, Ht)
+    weights, dyn_frac = static_weights(mask_dir, cams.frame_ids, full, Wt, Ht, int(p["mask_dilate_px"]))
+    train, hold = split_holdout(cams.frame_ids, int(p["holdout_every"]))
+    data = TrainData(images, weights.bool(), tcams, train, hold)
+    if log:
+        log.info(f"05_static: {len(xyz)} SfM points, {len(train)} training and {len(hold)} held-out "
+                 f"frames at {Wt}x{Ht}, mean dynamic fraction {np.mean(dyn_frac):.3f}")
+
+    res = train_static(data, norm.apply(xyz), rgb, cfg, checkpoint=checkpoint, progress=progress,
+                       log=log, device=device)
+    model = res.model
+
+    # -- outputs ---------------------------------------------------------------------------
+    with io.atomic_write(out / "checkpoint.pt") as tmp:
+        torch.save({"model": model.state(), "normalization": norm.to_json(), "frame": "normalised",
+                    "step": res.steps, "config": asdict(cfg), "frame_ids": list(cams.frame_ids)}, tmp)
+    from ..gaussians.ply import save_ply
+
+    save_ply(out / "static.ply", world_model(model, norm))
+
+    bg = eval_background(cfg.background)
+    split_of = {k: "holdout" for k in hold}
+    kernel = None
+    if int(p["mask_dilate_px"]) > 0:
+        r = int(p["mask_dilate_px"])
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    per_frame = []
+    it = range(len(cams.frame_ids))
+    for k in (progress(it, total=len(it), desc="05_static renders") if progress else it):
+        i = cams.frame_ids[k]
+        img, alpha = render_frames(model, cams, [k], cfg.sh_degree, bg)
+        img_np = img[0].numpy()
+        io.write_image(out / "renders" / f"{i:05d}.png", img_np)
+        io.write_image(out / "alphas" / f"{i:05d}.png", alpha[0].numpy())
+        frame = io.read_image(frames[i]).astype(np.float32) / 255.0
+        dyn = dynamic_mask(mask_dir, i, full).astype(np.uint8)
+        if kernel is not None and dyn.any():
+            dyn = cv2.dilate(dyn, kernel)
+        m = frame_metrics(img_np, frame, dyn == 0)
+        small, _ = render_frames(model, tcams, [k], cfg.sh_degree, bg) if (Wt, Ht) != full else (img, None)
+        ms = frame_metrics(small[0].numpy(), data.image(k).numpy(), data.weight(k).numpy() > 0)
+        per_frame.append({"frame": i, "split": split_of.get(k, "train"), **m,
+                          "psnr_train_size": ms["psnr"], "ssim_train_size": ms["ssim"]})
+
+    def block(split: str) -> dict:
+        fr = [f for f in per_frame if f["split"] == split]
+        return {"frames": len(fr), "psnr": summarize(fr, "psnr"), "ssim": summarize(fr, "ssim"),
+                "psnr_train_size": summarize(fr, "psnr_train_size"),
+                "ssim_train_size": summarize(fr, "ssim_train_size")}
+
+    metrics = {
+        "train": block("train"), "holdout": block("holdout"), "gaussians": len(model),
+        "steps": res.steps, "resumed_from": res.resumed_from,
+        "train_wall_seconds": round(res.wall_seconds, 2),
+        "wall_seconds": round(time.perf_counter() - t0, 2),
+        "frame_size": [cams.full_width, cams.full_height], "train_size": [Wt, Ht],
+        "registered": len(cams.frame_ids), "unregistered": unregistered,
+        "sfm_points": int(len(xyz)), "normalization": norm.to_json(),
+        "mean_dynamic_fraction": round(float(np.mean(dyn_frac)), 5),
+        "config": asdict(cfg), "stage_params": p, "frames": per_frame,
+    }
+    io.write_json(out / "metrics.json", metrics)
+    io.write_json(out / "curves.json", res.curves)
+    plot_curves(out / "curves.png", res.curves)
+    head = metrics["holdout"] if hold else metrics["train"]
+    return {"static_gaussians": len(model), "psnr": head["psnr"], "ssim": head["ssim"],
+            "train_psnr": metrics["train"]["psnr"], "renders": len(per_frame),
+            "unregistered": len(unregistered), "steps": res.steps}

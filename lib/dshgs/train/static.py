@@ -1,0 +1,301 @@
+"""Static 3D Gaussian splatting on static pixels only (paper §3.3).
+
+One frame per step in a seeded random order (a fresh permutation of the training frames
+every epoch), loss (1 - lambda) L1 + lambda D-SSIM on the static pixels of that frame
+(`losses.py`), one Adam per parameter group with the 3DGS learning rates (means' rate
+decays log-linearly to 1/100), and gsplat's default densification strategy. Masked pixels
+give no gradient, so the screen-space gradients that drive densification come from
+static pixels only.
+
+Everything lives in the normalised scene frame (`cameras.Normalization`), where the
+scene's radius is about 1: `extent` (default 1.0) plays the part of 3DGS's
+"cameras_extent" for the means' learning rate and the clone/split/prune size thresholds.
+
+Deterministic for a seed: torch's global RNG (used by splits) is seeded and saved in
+checkpoints; the frame order and the random backgrounds come from per-epoch / per-step
+generators, so a resumed run draws the same numbers as an uninterrupted one.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..errors import DshgsError
+from ..gaussians.model import GaussianModel
+from ..gaussians.strategy import DefaultStrategy
+from .cameras import Cameras
+from .losses import masked_psnr, photometric_loss
+
+BACKGROUNDS = ("random", "black", "white")
+
+
+@dataclass
+class TrainConfig:
+    """Training knobs (the stage's params of the same names; see stages/05_static/README.md)."""
+    iterations: int = 1500
+    ssim_lambda: float = 0.2
+    sh_degree: int = 1
+    sh_increase_every: int = 250    # raise the SH degree in use by one every this many steps
+    extent: float = 1.0             # scene radius in normalised units (lr and size thresholds)
+    init_opacity: float = 0.1
+    random_init: int = 0            # random points added to the SfM ones (uniform in [-1,1]^3)
+    densify_start: int = 100
+    densify_stop: int = 1000        # last step that clones/splits/prunes
+    densify_every: int = 100
+    densify_grad: float = 2e-4      # mean screen-space gradient (NDC) that triggers growth
+    opacity_reset_every: int = 0    # 0 = never (3DGS: 3000); short runs have no time to recover
+    prune_opacity: float = 0.005
+    max_gaussians: int = 30000
+    background: str = "random"      # training background: random | black | white
+    seed: int = 0
+    eval_every: int = 100           # held-out PSNR for the curves every this many steps (0 = off)
+
+    @classmethod
+    def from_params(cls, params: dict) -> "TrainConfig":
+        names = {f.name for f in fields(cls)}
+        cfg = cls(**{k: type(getattr(cls, k))(v) for k, v in params.items() if k in names})
+        if cfg.background not in BACKGROUNDS:
+            raise DshgsError(f"05_static.background={cfg.background!r}: use one of {BACKGROUNDS}")
+        if not 0 <= cfg.sh_degree <= 3:
+            raise DshgsError(f"05_static.sh_degree={cfg.sh_degree}: use 0..3")
+        if cfg.iterations < 1:
+            raise DshgsError(f"05_static.iterations={cfg.iterations}: use at least 1")
+        return cfg
+
+
+@dataclass
+class TrainData:
+    """What a training run sees, all at the training size.
+
+    images [C,H,W,3] (uint8, or float in [0,1]) and weights [C,H,W] (bool or float,
+    1 = static pixel) of the registered frames, in `cams` order; train / holdout: indices
+    into them. uint8/bool keep a long sequence small; one frame at a time is made float.
+    """
+    images: Tensor
+    weights: Tensor
+    cams: Cameras
+    train: list[int]
+    holdout: list[int]
+
+    def image(self, k: int, device: torch.device | str = "cpu") -> Tensor:
+        """float32 [H,W,3] in [0,1]."""
+        img = self.images[k].to(device)
+        return img.float() / 255.0 if img.dtype == torch.uint8 else img.float()
+
+    def weight(self, k: int, device: torch.device | str = "cpu") -> Tensor:
+        """float32 [H,W], 1 = static."""
+        return self.weights[k].to(device).float()
+
+
+@dataclass
+class TrainResult:
+    model: GaussianModel
+    steps: int
+    wall_seconds: float           # training time (the evaluation for the curves excluded)
+    curves: dict[str, list]       # see `_new_curves`
+    resumed_from: int | None      # the step a checkpoint brought the run to, if any
+
+
+def split_holdout(frame_ids: list[int], every: int) -> tuple[list[int], list[int]]:
+    """(train, holdout) positions into `frame_ids`: frames whose index is a multiple of
+    `every` are held out (the mip-NeRF 360 / 3DGS rule); none when every <= 0 or when that
+    would leave fewer than 2 training frames."""
+    if every <= 0:
+        return list(range(len(frame_ids))), []
+    hold = [k for k, i in enumerate(frame_ids) if i % every == 0]
+    train = [k for k in range(len(frame_ids)) if k not in set(hold)]
+    if len(train) < 2:
+        return list(range(len(frame_ids))), []
+    return train, hold
+
+
+def background_color(kind: str, step: int, seed: int) -> Tensor:
+    """[3] float32 background of `step` (random: uniform, from a generator seeded by the step)."""
+    if kind == "black":
+        return torch.zeros(3)
+    if kind == "white":
+        return torch.ones(3)
+    g = torch.Generator().manual_seed(_mix(seed, step, 0xB6))
+    return torch.rand(3, generator=g)
+
+
+def eval_background(kind: str) -> Tensor:
+    """Renders outside training: white for a white-trained model, else black."""
+    return torch.ones(3) if kind == "white" else torch.zeros(3)
+
+
+def frame_at(step: int, train: list[int], seed: int) -> int:
+    """The training frame of `step`: a permutation of `train` per epoch, seeded by (seed, epoch)."""
+    n = len(train)
+    epoch, k = divmod(step, n)
+    g = torch.Generator().manual_seed(_mix(seed, epoch, 0x0F))
+    return train[int(torch.randperm(n, generator=g)[k])]
+
+
+def _mix(seed: int, n: int, salt: int) -> int:
+    return (seed * 1_000_003 + n * 7919 + salt) % (2 ** 63)
+
+
+def initial_model(points: np.ndarray, colors: np.ndarray, cfg: TrainConfig,
+                  log=None) -> GaussianModel:
+    """Gaussians at the (normalised) points [M,3] with colours uint8 [M,3], plus
+    `random_init` random grey points; random ones only (5000) when there are < 100 points.
+    More points than max_gaussians are subsampled (seeded)."""
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    col = np.asarray(colors, np.uint8).reshape(-1, 3)
+    rng = np.random.default_rng(cfg.seed)
+    n_random = cfg.random_init
+    if len(pts) < 100 and n_random == 0:
+        n_random = 5000
+        if log:
+            log.info(f"05_static: only {len(pts)} SfM points; adding {n_random} random ones in the unit cube")
+    if n_random > 0:
+        pts = np.concatenate([pts, rng.uniform(-1, 1, (n_random, 3))])
+        col = np.concatenate([col, np.full((n_random, 3), 128, np.uint8)])
+    if len(pts) > cfg.max_gaussians:
+        keep = np.sort(rng.choice(len(pts), cfg.max_gaussians, replace=False))
+        if log:
+            log.info(f"05_static: {len(pts)} initial points > max_gaussians; keeping {len(keep)}")
+        pts, col = pts[keep], col[keep]
+    return GaussianModel.from_points(torch.from_numpy(pts).float(), torch.from_numpy(col),
+                                     sh_degree=cfg.sh_degree, init_opacity=cfg.init_opacity)
+
+
+def make_strategy(cfg: TrainConfig) -> DefaultStrategy:
+    return DefaultStrategy(prune_opa=cfg.prune_opacity, grow_grad2d=cfg.densify_grad,
+                           refine_start_iter=cfg.densify_start,
+                           refine_stop_iter=cfg.densify_stop + 1,
+                           refine_every=cfg.densify_every,
+                           reset_every=cfg.opacity_reset_every if cfg.opacity_reset_every > 0 else 1 << 62,
+                           cap_max=cfg.max_gaussians)
+
+
+def _new_curves() -> dict[str, list]:
+    # per step: step, wall (s, training time so far), loss, psnr (training frame, static px);
+    # per evaluation: eval_step, eval_wall, eval_psnr (mean over held-out frames), n_gaussians.
+    return {k: [] for k in ("step", "wall", "loss", "psnr", "eval_step", "eval_wall",
+                            "eval_psnr", "eval_gaussians")}
+
+
+@torch.no_grad()
+def render_frames(model: GaussianModel, cams: Cameras, positions: list[int], sh_degree: int,
+                  background: Tensor) -> tuple[Tensor, Tensor]:
+    """Render cameras `positions` of `cams` one by one: colours [n,H,W,3] clamped to [0,1],
+    alphas [n,H,W]."""
+    dev = model.means.device
+    cols, alps = [], []
+    for k in positions:
+        c, a, _ = model.render(cams.viewmats[k:k + 1].to(dev), cams.Ks[k:k + 1].to(dev),
+                               cams.width, cams.height, sh_degree=sh_degree,
+                               backgrounds=background.to(dev)[None])
+        cols.append(c[0].clamp(0, 1).cpu())
+        alps.append(a[0, ..., 0].cpu())
+    if not cols:
+        return torch.zeros(0, cams.height, cams.width, 3), torch.zeros(0, cams.height, cams.width)
+    return torch.stack(cols), torch.stack(alps)
+
+
+def _holdout_psnr(model, data: TrainData, sh_degree: int, bg: Tensor) -> float:
+    psnrs = []
+    for k in data.holdout:
+        img, _ = render_frames(model, data.cams, [k], sh_degree, bg)
+        w = data.weight(k)
+        if float(w.sum()) > 0:
+            psnrs.append(masked_psnr(img[0], data.image(k), w))
+    return float(np.mean(psnrs)) if psnrs else math.nan
+
+
+def _state(model, optimizers, sstate, curves, wall) -> dict[str, Any]:
+    """A checkpoint: tensors and plain types only (torch.load(weights_only=True))."""
+    return {"model": model.state(),
+            "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
+            "strategy": {k: (v.detach().cpu() if isinstance(v, Tensor) else v) for k, v in sstate.items()},
+            "rng": torch.get_rng_state(), "curves": curves, "wall": float(wall)}
+
+
+def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: TrainConfig,
+                 checkpoint=None, progress: Callable | None = None, log=None,
+                 device: str | torch.device = "cpu",
+                 stop_after: int | None = None) -> TrainResult:
+    """Train the static model. points [M,3] normalised, colors uint8 [M,3].
+
+    checkpoint: the runner's Checkpoint (due/save/load) or None; a saved state is resumed.
+    progress: like ctx.progress (iterable, total, desc) -> tqdm. stop_after: return after
+    this many steps in total (for tests that simulate a kill).
+    """
+    if not data.train:
+        raise DshgsError("05_static: no training frame (every registered frame is held out)")
+    device = torch.device(device)
+    torch.manual_seed(cfg.seed)
+    strategy = make_strategy(cfg)
+    start, resumed, wall, curves = 0, None, 0.0, _new_curves()
+    loaded = checkpoint.load() if checkpoint is not None else None
+    if loaded is not None:
+        state, start = loaded
+        model = GaussianModel.from_state(state["model"]).to(device)
+        optimizers = model.make_optimizers(cfg.extent)
+        for k, sd in state["optimizers"].items():
+            optimizers[k].load_state_dict(sd)
+        sstate = {k: (v.to(device) if isinstance(v, Tensor) else v) for k, v in state["strategy"].items()}
+        torch.set_rng_state(state["rng"])
+        curves, wall, resumed = state["curves"], float(state["wall"]), start
+        if log:
+            log.info(f"05_static: resuming at step {start} with {len(model)} Gaussians")
+    else:
+        model = initial_model(points, colors, cfg, log).to(device)
+        optimizers = model.make_optimizers(cfg.extent)
+        sstate = strategy.initialize_state(scene_scale=cfg.extent)
+    viewmats, Ks = data.cams.viewmats.to(device), data.cams.Ks.to(device)
+    W, H = data.cams.width, data.cams.height
+    end = cfg.iterations if stop_after is None else min(cfg.iterations, stop_after)
+
+    steps = range(start, end)
+    bar = progress(steps, total=len(steps), desc="05_static") if progress else steps
+    t_last = time.perf_counter()
+    recent: list[float] = []
+    for step in bar:
+        k = frame_at(step, data.train, cfg.seed)
+        GaussianModel.set_means_lr(optimizers, GaussianModel.means_lr(step, cfg.iterations, cfg.extent))
+        deg = GaussianModel.sh_degree_at(step, cfg.sh_degree, max(cfg.sh_increase_every, 1))
+        bg = background_color(cfg.background, step, cfg.seed).to(device)
+        render, _, meta = model.render(viewmats[k:k + 1], Ks[k:k + 1], W, H, sh_degree=deg,
+                                       backgrounds=bg[None])
+        strategy.step_pre_backward(model.params, optimizers, sstate, step, meta)
+        gt, wk = data.image(k, device), data.weight(k, device)
+        loss, parts = photometric_loss(render[0], gt, wk, cfg.ssim_lambda)
+        loss.backward()
+        for opt in optimizers.values():
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+        strategy.step_post_backward(model.params, optimizers, sstate, step, meta)
+
+        now = time.perf_counter()
+        wall += now - t_last
+        psnr = masked_psnr(render[0], gt, wk)
+        curves["step"].append(step + 1)
+        curves["wall"].append(round(wall, 4))
+        curves["loss"].append(float(loss.detach()))
+        curves["psnr"].append(psnr)
+        recent = (recent + [psnr])[-20:]
+        done = step + 1
+        if cfg.eval_every > 0 and data.holdout and (done % cfg.eval_every == 0 or done == cfg.iterations):
+            curves["eval_step"].append(done)
+            curves["eval_wall"].append(round(wall, 4))
+            curves["eval_psnr"].append(_holdout_psnr(model, data, deg, eval_background(cfg.background)))
+            curves["eval_gaussians"].append(len(model))
+        if hasattr(bar, "set_postfix") and (done % 10 == 0 or done == end):
+            bar.set_postfix(loss=f"{curves['loss'][-1]:.4f}", psnr=f"{np.mean(recent):.2f}", n=len(model))
+        if checkpoint is not None and checkpoint.due(done) and done < cfg.iterations:
+            checkpoint.save(_state(model, optimizers, sstate, curves, wall), done)
+        t_last = time.perf_counter()
+    return TrainResult(model, end, wall, curves, resumed)
+
+
+def config_dict(cfg: TrainConfig) -> dict:
+    return asdict(cfg)

@@ -1,0 +1,252 @@
+"""`dshgs export` on a pipeline of fake stages (tests/test_export_fakes.py) that write the
+agreed artifact formats from a synthetic scene's ground truth with known errors: the
+export layout is exact, files are the stages' own, summary counts and `dshgs eval` of the
+export give the known figures, partial runs export what exists, the write is atomic."""
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import test_export_fakes as F
+from dshgs.errors import DshgsError
+from dshgs.eval.evaluate import evaluate
+from dshgs.export import export
+from dshgs.export.artifacts import artifact_of
+from dshgs.export.videos import encode_video
+from dshgs.pipeline import Store
+
+LAYOUT = {"masks", "background", "foreground", "render", "cameras.json", "static.ply", "dynamic.npz",
+          "colmap", "videos", "summary.json", "report.html"}
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    return F.world(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def full(tmp_path_factory):
+    return F.built(tmp_path_factory, "full")
+
+
+def _frames(scene: Path) -> list[Path]:
+    return sorted((scene / "frames").glob("*.png"))
+
+
+def test_layout_is_exact_and_files_are_the_stages(full):
+    p, store, out, scene = full
+    assert {q.name for q in out.iterdir()} == LAYOUT
+    names = [f"{i:05d}.png" for i in range(F.FRAMES)]
+    for sub in ("masks", "background", "foreground", "render"):
+        assert sorted(q.name for q in (out / sub).iterdir()) == names, sub
+    assert {"cameras.bin", "images.bin", "points3D.bin"} <= {q.name for q in (out / "colmap").iterdir()}
+    assert sorted(q.name for q in (out / "videos").iterdir()) == [
+        "background.mp4", "foreground.mp4", "input.mp4", "render.mp4"]
+    a = {s: artifact_of(p, store, s) for s in ("03_classify", "04_sfm", "05_static", "06_dynamic")}
+    same = [("masks/00002.png", a["03_classify"] / "masks/00002.png"),
+            ("background/00004.png", a["06_dynamic"] / "background/00004.png"),
+            ("foreground/00001.png", a["06_dynamic"] / "foreground/00001.png"),
+            ("render/00000.png", a["06_dynamic"] / "render/00000.png"),
+            ("cameras.json", a["04_sfm"] / "cameras.json"),
+            ("static.ply", a["05_static"] / "static.ply"),
+            ("dynamic.npz", a["06_dynamic"] / "dynamic.npz"),
+            ("colmap/images.bin", a["04_sfm"] / "sparse/images.bin")]
+    for rel, src in same:
+        assert (out / rel).read_bytes() == src.read_bytes(), rel
+    # every exported folder is readable by others (io.write_colmap's mkdtemp makes 0700)
+    assert (out / "colmap").stat().st_mode & 0o055 == 0o055
+    assert not list(out.parent.glob(f".{out.name}.*")), "temporary export folders left behind"
+
+
+def test_summary_counts_and_stage_records(full):
+    p, store, out, scene = full
+    s = json.loads((out / "summary.json").read_text())
+    assert s["counts"] == {"masks": 6, "instances": 4, "dynamic_objects": 2, "frames": 6,
+                           "registered_frames": 5, "static_gaussians": F.N_STATIC,
+                           "dynamic_gaussians": F.N_DYNAMIC, "psnr": 28.25, "psnr_static": 30.5,
+                           "psnr_dynamic": 28.25}
+    assert s["dataset"] == "fake" and s["missing"] == {}
+    assert s["exported"]["background"] == "06_dynamic/background"
+    assert s["exported"]["render"] == "06_dynamic/render"
+    for step in p.steps:
+        rec = s["stages"][step.name]
+        man = store.manifest(p.dataset, step.folder_name, step.key)
+        assert rec["key"] == step.key and rec["cached"] is True
+        assert rec["wall_seconds"] == man["wall_seconds"] and rec["peak_rss_mb"] == man["peak_rss_mb"] > 0
+        assert rec["counts"] == man["result"]
+    codec = "h264" if shutil.which("ffmpeg") else "mp4v"
+    assert {k: v["codec"] for k, v in s["videos"].items()} == dict.fromkeys(
+        ["input", "render", "background", "foreground"], codec)
+
+
+def _psnr_of_offset(files: list[Path], k: int) -> float:
+    """Mean per-frame PSNR of clip(img + k) against img, in float64 (what the fakes write)."""
+    vals = []
+    for f in files:
+        img = cv2.imread(str(f), cv2.IMREAD_COLOR).astype(np.float64)
+        mse = np.mean((np.clip(img + k, 0, 255) - img) ** 2) / 255.0 ** 2
+        vals.append(10 * np.log10(1 / mse))
+    return float(np.mean(vals))
+
+
+def test_dshgs_eval_on_the_export_gives_the_known_figures(full):
+    p, store, out, scene = full
+    res = evaluate(out, scene)
+    assert res["masks"]["J"] == 1.0 and res["masks"]["F"] == 1.0 and res["masks"]["frames"] == 6
+    assert res["foreground"]["J"] == 1.0 and res["foreground"]["frames"] == 6
+    bg = _psnr_of_offset(sorted((scene / "background").glob("*.png")), F.BG_OFFSET)
+    assert res["background"]["psnr"] == pytest.approx(bg, abs=1e-6)
+    assert bg == pytest.approx(20 * np.log10(255 / F.BG_OFFSET), abs=0.05)  # nearly no clipping
+    assert res["render"]["psnr"] == pytest.approx(_psnr_of_offset(_frames(scene), F.RENDER_OFFSET), abs=1e-6)
+    pose = res["pose"]
+    assert pose["registered"] == 5 and pose["frames"] == 6
+    assert pose["rot_err_deg"] < 1e-6 and pose["ate"] < 1e-6
+    assert res["counts"] == {"dynamic_objects": 2, "static_gaussians": F.N_STATIC, "dynamic_gaussians": F.N_DYNAMIC}
+
+
+def _read_video(path: Path) -> list[np.ndarray]:
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        frames.append(img)
+    cap.release()
+    return frames
+
+
+def test_videos_hold_every_frame_in_the_right_colours(full):
+    p, store, out, scene = full
+    src = _frames(scene)
+    for name, files in (("input", src), ("render", sorted((out / "render").glob("*.png")))):
+        dec = _read_video(out / "videos" / f"{name}.mp4")
+        assert len(dec) == F.FRAMES, name
+        assert dec[0].shape == (64, 96, 3)
+        for i in (0, F.FRAMES - 1):  # a BGR/RGB swap would be off by far more than codec error
+            ref = cv2.imread(str(files[i]), cv2.IMREAD_COLOR).astype(np.float64)
+            assert np.abs(dec[i].astype(np.float64) - ref).mean() < 8, (name, i)
+    fg = _read_video(out / "videos" / "foreground.mp4")
+    rgba = cv2.imread(str(out / "foreground" / "00000.png"), cv2.IMREAD_UNCHANGED)
+    transparent = rgba[..., 3] == 0
+    assert transparent.mean() > 0.5 and np.abs(fg[0][transparent].astype(float) - 128).mean() < 6
+
+
+@pytest.mark.parametrize("ffmpeg", [True, False])
+def test_encode_video_odd_size(tmp_path, monkeypatch, ffmpeg):
+    if ffmpeg and not shutil.which("ffmpeg"):
+        pytest.skip("ffmpeg not on PATH (CI installs it with apt); the OpenCV path is tested below")
+    if not ffmpeg:
+        monkeypatch.setattr("dshgs.export.videos.shutil.which", lambda name: None)
+    rng = np.random.default_rng(0)
+    files = []
+    for i in range(3):
+        img = np.zeros((21, 33, 3), np.uint8)
+        img[:, :, i] = 200  # pure B, G, R frames: a channel swap cannot pass
+        img += rng.integers(0, 20, img.shape, dtype=np.uint8)
+        files.append(tmp_path / f"{i:05d}.png")
+        cv2.imwrite(str(files[-1]), img)
+    info = encode_video(files, tmp_path / "v.mp4", fps=5.0)
+    assert info["codec"] == ("h264" if ffmpeg else "mp4v") and info["frames"] == 3
+    dec = _read_video(tmp_path / "v.mp4")
+    assert len(dec) == 3
+    if ffmpeg:
+        assert dec[0].shape[:2] == (22, 34)  # padded to even for yuv420p
+    for i, img in enumerate(dec):
+        centre = img[5:15, 8:24].reshape(-1, 3).mean(axis=0)
+        assert int(np.argmax(centre)) == i and centre[i] > 150
+
+
+def test_nothing_moves_exports_no_foreground_and_no_dynamic(world, tmp_path):
+    root, scene, pipe = world
+    store = Store(tmp_path / "art")
+    p = F.run_fake(pipe, scene, store, sets=["06_dynamic.moving=false"])
+    out = export(p, store, tmp_path / "out")
+    assert {q.name for q in out.iterdir()} == LAYOUT - {"foreground", "dynamic.npz"}
+    assert sorted(q.name for q in (out / "videos").iterdir()) == ["background.mp4", "input.mp4", "render.mp4"]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["counts"]["dynamic_gaussians"] == 0 and s["counts"]["static_gaussians"] == F.N_STATIC
+    assert "wrote no foreground" in s["missing"]["foreground"]
+    assert "Nothing moves" in (out / "report.html").read_text()
+
+
+def test_until_classify_exports_masks_and_says_what_has_not_run(tmp_path_factory):
+    p, store, out, scene = F.built(tmp_path_factory, "partial")
+    assert {q.name for q in out.iterdir()} == {"masks", "videos", "summary.json", "report.html"}
+    assert [q.name for q in (out / "videos").iterdir()] == ["input.mp4"]
+    s = json.loads((out / "summary.json").read_text())
+    c = s["counts"]
+    assert (c["masks"], c["dynamic_objects"], c["instances"]) == (6, 2, 4)
+    assert c["registered_frames"] is None and c["static_gaussians"] is None and c["psnr"] is None
+    assert c["dynamic_gaussians"] is None  # 06 has not run: unknown, not 0
+    assert s["missing"]["cameras.json"].startswith("stage 04_sfm has not run")
+    assert s["stages"]["05_static"]["cached"] is False and s["stages"]["05_static"]["wall_seconds"] is None
+    html = (out / "report.html").read_text()
+    for stage in ("04_sfm", "05_static", "06_dynamic"):
+        assert f"stage {stage} has not run" in html
+    res = evaluate(out, scene)
+    assert res["masks"]["J"] == 1.0 and res["render"]["psnr"] is None and res["pose"]["registered"] == 0
+
+
+def test_until_static_takes_background_and_render_from_05(world, tmp_path):
+    root, scene, pipe = world
+    store = Store(tmp_path / "art")
+    p = F.run_fake(pipe, scene, store, until="05_static")
+    out = export(p, store, tmp_path / "out", report=False)
+    assert {q.name for q in out.iterdir()} == LAYOUT - {"foreground", "dynamic.npz", "report.html"}
+    renders = artifact_of(p, store, "05_static") / "renders"
+    for sub in ("background", "render"):
+        assert (out / sub / "00003.png").read_bytes() == (renders / "00003.png").read_bytes()
+    s = json.loads((out / "summary.json").read_text())
+    assert s["exported"]["background"] == "05_static/renders"
+    assert s["counts"]["psnr"] == 30.5 and s["counts"]["dynamic_gaussians"] is None
+    res = evaluate(out, scene)
+    bg = _psnr_of_offset(sorted((scene / "background").glob("*.png")), F.STATIC_OFFSET)
+    assert res["background"]["psnr"] == pytest.approx(bg, abs=1e-6)
+
+
+def test_nothing_run_is_an_error(world, tmp_path):
+    root, scene, pipe = world
+    store = Store(tmp_path / "art")
+    p = F.plan_only(pipe, scene, store)
+    with pytest.raises(DshgsError, match="nothing has run yet"):
+        export(p, store, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_export_replaces_atomically_and_keeps_the_old_on_failure(full, tmp_path, monkeypatch):
+    p, store, _, scene = full
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "stale.txt").write_text("old export")
+    export(p, store, out, report=False)
+    assert not (out / "stale.txt").exists() and (out / "summary.json").is_file()
+    assert not (out / "report.html").exists()
+    before = (out / "summary.json").read_bytes()
+
+    def boom(*a, **k):
+        raise RuntimeError("report exploded")
+
+    monkeypatch.setattr("dshgs.export.report.write_report", boom)
+    with pytest.raises(RuntimeError, match="report exploded"):
+        export(p, store, out)
+    assert (out / "summary.json").read_bytes() == before  # the old export is untouched
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["out"]  # no temporary folder left
+    (tmp_path / "file").write_text("")
+    with pytest.raises(DshgsError, match="not a folder"):
+        export(p, store, tmp_path / "file")
+
+
+def test_cli_export_by_name(full, tmp_path, capsys):
+    from dshgs.cli import main
+
+    p, store, _, scene = full
+    rc = main(["export", "fake", "--out", str(tmp_path / "cli"), "--artifacts", str(store.root),
+               "--config", str(p.pipeline.path)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert f"report: {(tmp_path / 'cli' / 'report.html').resolve()}" in printed
+    assert {q.name for q in (tmp_path / "cli").iterdir()} == LAYOUT

@@ -1,0 +1,143 @@
+"""Stage 04 end to end on a dshgs.synth courtyard (moving camera, two moving boxes), with the
+ground-truth dynamic masks standing in for stage 03: every frame registered, poses within
+0.5 degree / 1% ATE of the truth after Sim3, and no 3D point on a moving object."""
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from dshgs import io
+from dshgs.eval.pose import pose_errors
+from dshgs.sfm import colmap
+from dshgs.sfm.camera import camera_spec
+from dshgs.sfm.masks import keypoints_on_masked_pixels, write_colmap_masks
+from dshgs.stage import Context
+
+synth = pytest.importorskip("dshgs.synth", reason="dshgs.synth (the scene generator) is not installed")
+
+ROOT = Path(__file__).resolve().parents[1]
+FRAMES, SIZE = 20, (256, 144)
+
+
+def _stage():
+    spec = importlib.util.spec_from_file_location("stage04", ROOT / "stages/04_sfm/stage.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def make_source(scene: Path, src: Path, K_source: str = "guess", poses: bool = False) -> Path:
+    """A stage-04 source folder for a synth scene: its frames, and a camera.json with the
+    pipeline's guessed K (or the true K), never the ground-truth poses unless `poses`."""
+    gt = io.read_json(scene / "cameras.json")
+    W, H = gt["width"], gt["height"]
+    f = 1.2 * max(W, H)
+    K = gt["K"] if K_source == "source" else [[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]]
+    (src / "frames").mkdir(parents=True)
+    for p in sorted((scene / "frames").glob("*.png")):
+        (src / "frames" / p.name).symlink_to(p)
+    io.write_json(src / "camera.json", {
+        "width": W, "height": H, "fps": gt["fps"], "K": K, "K_source": K_source,
+        "world_to_camera": [fr["world_to_camera"] for fr in gt["frames"]] if poses else None})
+    return src
+
+
+@pytest.fixture(scope="module")
+def courtyard(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sfm_courtyard")
+    scene = synth.generate("courtyard", root / "scene", frames=FRAMES, size=SIZE, seed=0, progress=False)
+    src = make_source(scene, root / "source")
+    m03 = root / "03_classify"
+    m03.mkdir()
+    (m03 / "masks").symlink_to(scene / "masks", target_is_directory=True)
+    out = root / "04_sfm"
+    stage = _stage()
+    ctx = Context(out=out, inputs={"source": src, "03_classify": m03}, params=dict(stage.PARAMS),
+                  show_progress=False)
+    counts = stage.run(ctx)
+    return {"scene": scene, "src": src, "out": out, "counts": counts, "stage": stage}
+
+
+def test_every_frame_registered_and_poses_match_ground_truth(courtyard):
+    out, scene = courtyard["out"], courtyard["scene"]
+    assert courtyard["counts"]["registered"] == FRAMES and courtyard["counts"]["frames"] == FRAMES
+    est = io.read_json(out / "cameras.json")
+    gt = io.read_json(scene / "cameras.json")
+    assert [f["file"] for f in est["frames"]] == [f"frames/{i:05d}.png" for i in range(FRAMES)]
+    err = pose_errors([f["world_to_camera"] for f in est["frames"]],
+                      [f["world_to_camera"] for f in gt["frames"]])
+    assert err["registered"] == FRAMES
+    assert err["rot_err_deg"] < 0.5 and err["rot_err_deg_max"] < 1.0
+    assert err["ate_rel"] < 0.01
+    # The guessed focal length (1.2 * 256 = 307 px) was refined to the true one (222 px).
+    assert est["K"][0][0] == pytest.approx(gt["K"][0][0], rel=0.02)
+    assert est["K"][0][2] == gt["K"][0][2] and est["K"][1][2] == gt["K"][1][2]
+
+
+def test_no_3d_point_comes_from_a_moving_object(courtyard):
+    rec = io.read_colmap(courtyard["out"] / "sparse")
+    assert rec.num_points3D() > 300
+    masks = {p.name: io.read_mask(p) for p in (courtyard["scene"] / "masks").glob("*.png")}
+    assert sum(m.sum() for m in masks.values()) > 0.05 * FRAMES * SIZE[0] * SIZE[1]  # movers are big
+    on_movers = 0
+    for p in rec.points3D.values():
+        for el in p.track.elements:
+            im = rec.images[el.image_id]
+            uv = im.project_point(p.xyz)
+            m = masks[im.name]
+            c, r = int(np.floor(uv[0])), int(np.floor(uv[1]))
+            on_movers += bool(0 <= r < m.shape[0] and 0 <= c < m.shape[1] and m[r, c])
+    assert on_movers == 0
+    reg = io.read_json(courtyard["out"] / "registration.json")
+    assert reg["masks"]["used"] and reg["masks"]["keypoints_on_masked_pixels"] == 0
+
+
+def test_without_masks_keypoints_do_land_on_the_movers(courtyard, tmp_path):
+    """The check above can fail: unmasked SIFT finds many keypoints on the boxes."""
+    scene = courtyard["scene"]
+    names = [f"{i:05d}.png" for i in range(FRAMES)][:4]
+    spec = camera_spec(io.read_json(courtyard["src"] / "camera.json"))
+    check = tmp_path / "gt_masks"
+    write_colmap_masks(scene / "masks", names, SIZE, check, dilate_px=0)
+    colmap.extract(tmp_path / "plain.db", scene / "frames", names, spec, None, 4096, 2)
+    assert sum(keypoints_on_masked_pixels(tmp_path / "plain.db", check).values()) > 50
+
+
+def test_outputs_follow_the_agreed_formats(courtyard):
+    out = courtyard["out"]
+    for name in courtyard["stage"].OUTPUTS:
+        assert (out / name).exists(), name
+    rec = io.read_colmap(out / "sparse")
+    assert rec.num_reg_images() == FRAMES and len(rec.cameras) == 1
+    cams = io.read_json(out / "cameras.json")
+    assert (cams["width"], cams["height"]) == SIZE
+    assert cams["colmap_camera"]["model"] == "SIMPLE_RADIAL"
+    # cameras.json and the binary model agree on every pose (OpenCV world_to_camera).
+    for fr in cams["frames"]:
+        im = rec.find_image_with_name(Path(fr["file"]).name)
+        T = np.asarray(fr["world_to_camera"])
+        assert T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1])
+        np.testing.assert_allclose(T[:3], im.cam_from_world().matrix(), atol=1e-12)
+    # normalization puts every camera and the bulk of the points in the unit sphere
+    norm = io.read_json(out / "normalization.json")
+    c, s = np.array(norm["center"]), norm["scale"]
+    centres = np.array([im.projection_center() for im in rec.images.values()])
+    assert np.linalg.norm((centres - c) * s, axis=1).max() <= 1.0 + 1e-9
+    pts = np.array([p.xyz for p in rec.points3D.values()])
+    assert (np.linalg.norm((pts - c) * s, axis=1) <= 1.0 + 1e-9).mean() > 0.95
+    reg = io.read_json(out / "registration.json")
+    assert reg["mode"] == "incremental" and reg["points_from"] == "triangulation"
+    assert reg["registered"] == FRAMES and reg["missing"] == []
+    assert reg["matcher"] == "exhaustive" and reg["motion"]["verdict"] == "general"
+    assert 0 < reg["reprojection_error_px"]["mean"] < 1.0
+    assert reg["num_points"] == rec.num_points3D()
+    assert all(f["registered"] and f["observations"] > 20 for f in reg["frames"])
+    assert set(reg["timings_s"]) >= {"extract", "match", "map"}
+    img = cv2.imread(str(out / "trajectory.png"))
+    assert img is not None and img.shape[0] >= 400

@@ -1,0 +1,236 @@
+"""Stage 04 pieces against exact references: camera, masks, motion verdicts on a hand-made
+COLMAP database, rotation recovery from homographies, depth-guess points, normalisation."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from dshgs.errors import DshgsError
+from dshgs.sfm import check_params
+from dshgs.sfm import degenerate as dg
+from dshgs.sfm.camera import K_of, camera_spec
+from dshgs.sfm.masks import colmap_mask_path, dilate, write_colmap_masks
+from dshgs.sfm.normalize import scene_normalization
+from dshgs.sfm.plot import plot_trajectory, top_down_basis
+
+K_TRUE = np.array([[300.0, 0, 160.0], [0, 300.0, 120.0], [0, 0, 1.0]])
+SIZE = (320, 240)
+
+
+def _rot(axis: str, deg: float) -> np.ndarray:
+    return cv2.Rodrigues(np.radians(deg) * np.eye(3)["xyz".index(axis)])[0]
+
+
+def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(Ra @ Rb.T) - 1) / 2, -1, 1))))
+
+
+# --------------------------------------------------------------------------- camera
+
+def test_camera_spec_known_guess_and_distortion():
+    cam = {"width": 320, "height": 240, "K": K_TRUE.tolist(), "K_source": "source"}
+    known = camera_spec(cam)
+    assert (known.model, known.known, known.refine) == ("PINHOLE", True, False)
+    assert known.params == (300.0, 300.0, 160.0, 120.0)
+    np.testing.assert_allclose(K_of(known.colmap_camera()), K_TRUE)
+    assert camera_spec(cam, refine_intrinsics=True).refine
+
+    guess = camera_spec({**cam, "K_source": "guess"})
+    assert (guess.model, guess.known, guess.refine) == ("SIMPLE_RADIAL", False, True)
+    assert guess.params == (300.0, 160.0, 120.0, 0.0)
+    # no K at all: COLMAP's own guess, 1.2 * the longer side
+    assert camera_spec({"width": 320, "height": 240, "K": None}).params[0] == pytest.approx(384.0)
+
+    dist = camera_spec({**cam, "distortion": [0.1, -0.02, 0.001, 0.002, 0.0]})
+    assert dist.model == "OPENCV" and dist.params[4:] == (0.1, -0.02, 0.001, 0.002)
+    full = camera_spec({**cam, "distortion": [0.1, -0.02, 0.001, 0.002, 0.003]})
+    assert full.model == "FULL_OPENCV" and full.params[8] == 0.003
+    with pytest.raises(DshgsError, match="cannot hold"):
+        camera_spec({**cam, "distortion": [0.1, 0, 0, 0, 0]}, model="PINHOLE")
+    with pytest.raises(DshgsError, match="camera_model"):
+        camera_spec(cam, model="FISHEYE")
+
+
+def test_check_params_names_the_key():
+    assert check_params({})["matcher"] == "auto"
+    with pytest.raises(DshgsError, match="matcher"):
+        check_params({"matcher": "vocab"})
+    with pytest.raises(DshgsError, match="depth_guess"):
+        check_params({"depth_guess": 0.0})
+    assert check_params({"num_threads": 0})["num_threads"] >= 1
+
+
+# --------------------------------------------------------------------------- masks
+
+def test_colmap_masks_are_inverted_dilated_and_named_like_colmap(tmp_path):
+    dyn = tmp_path / "dyn"
+    dyn.mkdir()
+    m = np.zeros((40, 60), np.uint8)
+    m[20, 30] = 255
+    cv2.imwrite(str(dyn / "00000.png"), m)
+    cv2.imwrite(str(dyn / "00001.png"), np.zeros_like(m))
+    out = tmp_path / "colmap"
+    fr = write_colmap_masks(dyn, ["a.png", "b.png"], (60, 40), out, dilate_px=3)
+    assert colmap_mask_path(out, "a.png").name == "a.png.png"
+    got = cv2.imread(str(out / "a.png.png"), cv2.IMREAD_GRAYSCALE)
+    yy, xx = np.mgrid[:40, :60]
+    r2 = (xx - 30) ** 2 + (yy - 20) ** 2
+    ignored = got == 0
+    assert ignored[r2 <= 9].all()          # the whole disc of radius 3 is ignored ...
+    assert not ignored[r2 > 10].any()      # ... and nothing beyond its digital rim
+    assert fr[0] == pytest.approx(ignored.mean()) and fr[1] == 0.0
+    assert set(np.unique(cv2.imread(str(out / "b.png.png"), 0))) == {255}
+    with pytest.raises(DshgsError, match="missing"):
+        write_colmap_masks(dyn, ["a.png", "b.png", "c.png"], (60, 40), out, 3)
+    with pytest.raises(DshgsError, match="re-run 03_classify"):
+        write_colmap_masks(dyn, ["a.png"], (61, 40), out, 3)
+    assert dilate(np.zeros((5, 5), bool), 0).sum() == 0
+
+
+# --------------------------------------------------------------------------- motion verdicts
+
+def _points(rng, n):
+    return np.c_[rng.uniform(-4, 4, n), rng.uniform(-3, 3, n), rng.uniform(4, 12, n)]
+
+
+def _project(X, R, t):
+    x = (X @ R.T + t) @ K_TRUE.T
+    return x[:, :2] / x[:, 2:3]
+
+
+def _database(tmp_path, motion: str, n: int = 8, seed: int = 0):
+    """A COLMAP database with exact keypoints of 400 points (+0.2 px noise) and 10% wrong
+    matches, for cameras that stay put, rotate about their centre, or translate."""
+    rng = np.random.default_rng(seed)
+    X = _points(rng, 400)
+    poses = []
+    for i in range(n):
+        if motion == "fixed":
+            R, t = np.eye(3), np.zeros(3)
+        elif motion == "rotation":
+            R, t = _rot("y", 2.5 * i) @ _rot("x", 0.6 * i), np.zeros(3)
+        else:
+            R, t = _rot("y", -1.0 * i), np.array([-0.25 * i, 0.02 * i, 0.05 * i])
+        poses.append((R, t))
+    path = tmp_path / f"{motion}.db"
+    db = pycolmap.Database.open(str(path))
+    cid = db.write_camera(pycolmap.Camera(model="PINHOLE", width=SIZE[0], height=SIZE[1],
+                                          params=[300.0, 300.0, 160.0, 120.0]))
+    ids = []
+    for i, (R, t) in enumerate(poses):
+        iid = db.write_image(pycolmap.Image(name=f"{i:05d}.png", camera_id=cid))
+        ids.append(iid)
+        xy = _project(X, R, t) + rng.normal(0, 0.2, (len(X), 2))
+        db.write_keypoints(iid, xy.astype(np.float32))
+    for i in range(n):
+        for j in range(i + 1, n):
+            m = np.c_[np.arange(len(X)), np.arange(len(X))]
+            wrong = rng.choice(len(X), len(X) // 10, replace=False)
+            m[wrong, 1] = rng.permutation(m[wrong, 1])
+            db.write_matches(ids[i], ids[j], m.astype(np.uint32))
+    db.close()
+    return path, [f"{i:05d}.png" for i in range(n)], [R for R, _ in poses]
+
+
+@pytest.mark.parametrize("motion,verdict", [("fixed", "fixed"), ("rotation", "rotation"),
+                                            ("translation", "general")])
+def test_motion_verdicts(tmp_path, motion, verdict):
+    path, names, _ = _database(tmp_path, motion)
+    rep = dg.analyse_motion(path, names, SIZE)
+    assert rep.verdict == verdict, rep.why
+    assert len(rep.pairs) >= 4
+    json.dumps(rep.to_json())  # registration.json must be able to hold it
+    if motion == "translation":
+        assert max(p.homography_share for p in rep.pairs) < dg.ROTATION_SHARE
+
+
+def test_rotations_and_focal_from_homographies(tmp_path):
+    path, names, R_true = _database(tmp_path, "rotation", n=8)
+    Hs = dg.pair_homographies(path, names, SIZE)
+    assert (0, 1) in Hs and (0, 3) in Hs and (0, 4) not in Hs  # at most ROTATION_MAX_GAP apart
+    guess = K_TRUE.copy()
+    guess[0, 0] = guess[1, 1] = 1.2 * max(SIZE)
+    f, trusted = dg.self_calibrate_focal(list(Hs.values()), guess)
+    assert trusted and f == pytest.approx(300.0, rel=0.01)
+    R = dg.chain_rotations(Hs, K_TRUE, len(names))
+    for i in range(len(names)):
+        # frame 0 is the identity, so these are directly comparable
+        assert _angle_deg(R[i], R_true[i] @ R_true[0].T) < 0.1
+
+
+def test_self_calibration_on_exact_homographies_and_its_refusal():
+    Hs = [K_TRUE @ _rot("y", 4.0 * k) @ _rot("x", 1.5 * k) @ np.linalg.inv(K_TRUE) for k in (1, 2, 3)]
+    guess = K_TRUE.copy()
+    guess[0, 0] = guess[1, 1] = 500.0
+    f, trusted = dg.self_calibrate_focal(Hs, guess)
+    assert trusted and f == pytest.approx(300.0, rel=2e-3)
+    # No rotation at all: every focal length fits, so the guess stays.
+    f, trusted = dg.self_calibrate_focal([np.eye(3)], guess)
+    assert not trusted and f == 500.0
+
+
+def test_chain_rotations_is_exact_on_exact_homographies():
+    R_true = [_rot("y", 3.0 * i) @ _rot("z", 0.5 * i) for i in range(5)]
+    Hs = {(i, j): K_TRUE @ R_true[j] @ R_true[i].T @ np.linalg.inv(K_TRUE)
+          for i in range(5) for j in range(i + 1, min(5, i + 4))}
+    del Hs[(2, 3)]  # frame 3 still links through frames 0 and 1
+    R = dg.chain_rotations(Hs, K_TRUE, 6)
+    for i in range(5):
+        np.testing.assert_allclose(R[i], R_true[i] @ R_true[0].T, atol=1e-9)
+    assert R[5] is None  # nothing links frame 5
+
+
+def test_transfer_error_is_exact():
+    H = np.array([[1.0, 0, 2.0], [0, 1.0, -1.0], [0, 0, 1.0]])
+    x1 = np.array([[0.0, 0.0], [10.0, 5.0]])
+    x2 = np.array([[2.0, -1.0], [15.0, 4.0]])
+    np.testing.assert_allclose(dg.transfer_error(H, x1, x2), [0.0, 3.0])
+
+
+def test_depth_guess_points_reproject_and_respect_masks():
+    img = np.random.default_rng(0).integers(0, 255, (24, 32, 3), dtype=np.uint8)
+    static = np.ones((24, 32), bool)
+    static[:, :16] = False
+    K = np.array([[40.0, 0, 16.0], [0, 40.0, 12.0], [0, 0, 1.0]])
+    R = _rot("y", 20.0)
+    (xy, xyz, rgb), = dg.depth_guess_points([img], [static], K, [R], depth=2.5, max_points=200)
+    assert len(xy) > 0 and np.all(xy[:, 0] >= 16.5)          # only static pixels
+    np.testing.assert_allclose(np.linalg.norm(xyz, axis=1), 2.5)  # on the sphere of radius depth
+    cam = xyz @ R.T
+    proj = cam @ K.T
+    np.testing.assert_allclose(proj[:, :2] / proj[:, 2:3], xy, atol=1e-9)
+    cols, rows = (xy - 0.5).astype(int).T
+    np.testing.assert_array_equal(rgb, img[rows, cols])
+
+
+# --------------------------------------------------------------------------- normalisation, plot
+
+def test_scene_normalization_bounds_cameras_and_most_points():
+    rng = np.random.default_rng(0)
+    C = np.c_[np.linspace(-1, 1, 10), np.zeros(10), np.zeros(10)] + [5.0, 2.0, -3.0]
+    P = rng.normal([5.0, 2.0, 2.0], 1.0, (1000, 3))
+    P[0] = [1e4, 0, 0]  # one far-off SfM outlier must not shrink the scene
+    n = scene_normalization(C, P)
+    c, s = np.array(n["center"]), n["scale"]
+    assert np.linalg.norm((C - c) * s, axis=1).max() <= 1.0 + 1e-12
+    inside = np.linalg.norm((P - c) * s, axis=1) <= 1.0 + 1e-12
+    assert inside.mean() >= 0.96 and not inside[0]
+    assert s > 0.05
+    assert scene_normalization(np.zeros((3, 3)), np.zeros((0, 3))) == {"center": [0.0, 0.0, 0.0], "scale": 1.0}
+
+
+def test_top_down_basis_and_plot(tmp_path):
+    # OpenCV cameras looking along +x with y down = world -z: the ground is the x-y plane.
+    R = np.array([[0, -1.0, 0], [0, 0, -1.0], [1.0, 0, 0]])
+    T = np.eye(4)
+    T[:3, :3] = R
+    B = top_down_basis([T, T])
+    np.testing.assert_allclose(B, [[0, -1.0, 0], [1.0, 0, 0]], atol=1e-12)
+    path = tmp_path / "t.png"
+    plot_trajectory(path, [T, None, T], np.zeros((5, 3)), np.zeros((5, 3), np.uint8), "t")
+    img = cv2.imread(str(path))
+    assert img is not None and img.shape[0] > 100

@@ -12,7 +12,7 @@ RUN_ARGS ?=
 PYTEST_ARGS ?=
 export DSHGS_DATA
 
-.PHONY: setup demo test bench clean help
+.PHONY: setup kernel demo test bench clean help
 
 help:
 	@echo "make setup      create $(VENV) and install dshgs with dev extras (idempotent)"
@@ -28,7 +28,11 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	touch $@
 
-setup: $(VENV)/.installed
+# the compiled CPU rasterizer (built once into ~/.cache/dshgs; rebuilt when its source changes)
+kernel: $(VENV)/.installed
+	$(BIN)/python -c "from dshgs.raster import cpu_ext; m = cpu_ext.load(); print('CPU rasterizer:', 'compiled kernel' if m else 'PyTorch fallback (' + str(cpu_ext.failure_reason()) + ')')"
+
+setup: $(VENV)/.installed kernel
 
 demo: setup
 	$(DSHGS) synth courtyard --out data/demo/courtyard --frames 24 --size 256x144

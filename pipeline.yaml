@@ -28,11 +28,24 @@ stages:
   04_sfm:
     needs: [source, 03_classify]
     resources: {cpus: 4, mem_gb: 8, gpus: 0, timeout_min: 120}
+  05_static:
+    needs: [source, 03_classify, 04_sfm]
+    params:
+      iterations: 1500  # cpu profile; the paper trains 10k (general) / 30k (street)
+    resources: {cpus: 4, mem_gb: 16, gpus: 1, timeout_min: 240}
+  06_dynamic:
+    needs: [source, 03_classify, 04_sfm, 05_static]
+    params:
+      mode: hybrid      # hybrid (frozen static 3DGS + 4D Gaussians) | all4d (plain 4DGS baseline)
+      iterations: 1200
+    resources: {cpus: 4, mem_gb: 16, gpus: 1, timeout_min: 240}
 
 profiles:
   cpu: {}               # small and fast: what this repository's CPU-only CI and demo run
   paper:                # the paper's settings (§3.1, §3.3)
     01_sam2: {points_per_side: 64, points_per_batch: 128, crop_n_layers: 1}
+    05_static: {iterations: 10000}
+    06_dynamic: {iterations: 10000}
 
 datasets:
   waymo-016: {path: "${WAYMO_ROOT:-data/waymo/processed/training}/016", description: "NOTR dynamic-32 scene 016"}

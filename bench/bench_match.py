@@ -241,7 +241,7 @@ def _r(v, nd=4):
 
 def table(res) -> str:
     lines = ["| backend | KITTI rot err (deg) | KITTI t err (deg) | KITTI pairs/s | synth median px"
-             " | synth outliers >3px | pairs F inliers (sacre/toronto) | DAVIS ordered (all pairs) |",
+             " | synth outliers >3px | pairs F inliers (sacre/toronto) | DAVIS ordered, d3 |",
              "|---|---|---|---|---|---|---|---|"]
     names = set()
     for sec in ("kitti", "synth"):
@@ -256,7 +256,7 @@ def table(res) -> str:
         pr = res.get("pairs", {})
         inl = "/".join(str(pr.get(sc, {}).get(n, {}).get("inliers_F_2px", "-"))
                        for sc in ("sacre_coeur", "toronto"))
-        dv = res.get("davis", {}).get("configs", {}).get(f"{n} d5", {})
+        dv = res.get("davis", {}).get("configs", {}).get(f"{n} d3", {})
         lines.append(f"| {n} | {rot} | {te} | {k.get('pairs_per_second')} | "
                      f"{s.get('median_reproj_px')} | {s.get('outliers_gt3px')} | {inl} | "
                      f"{dv.get('mean_ordered_all')} |")
@@ -278,8 +278,8 @@ def main(argv=None) -> Path:
     if "pairs" not in args.skip:
         res["pairs"] = bench_pairs(names)
     if "davis" not in args.skip:
-        configs = {f"{n} d5": (n, c, 5) for n, c in names.items()}
-        configs.update({"dense d2": ("dense", {}, 2), "dense d10": ("dense", {}, 10)})
+        configs = {f"{n} d3": (n, c, 3) for n, c in names.items()}
+        configs.update({f"dense d{d}": ("dense", {}, d) for d in (2, 5, 10)})
         res["davis"] = bench_davis(configs)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=1))

@@ -55,7 +55,7 @@ def time_ours(leaves, vm, K, W, H, repeats):
         (out.sum() + alpha.sum()).backward()
         best_wall = min(best_wall, time.perf_counter() - t0)
         best_cpu = min(best_cpu, time.process_time() - c0)
-        info = {"backend": meta["backend"], "mean_alpha": float(alpha.mean())}
+        info = {"backend": meta["backend"], "mean_alpha": float(alpha.detach().mean())}
     return best_wall * 1e3, best_cpu * 1e3, info
 
 
@@ -82,7 +82,8 @@ def main() -> Path:
     from dshgs.raster.projection import covariance_from_quat_scale, project
 
     cpu_ext.load()  # compile outside the timings
-    cases = [(10_000, 128)] if args.quick else [(10_000, 128), (10_000, 256), (100_000, 128), (100_000, 256)]
+    cases = [(1_000, 128), (10_000, 128)] if args.quick else \
+        [(1_000, 128), (10_000, 128), (10_000, 256), (100_000, 128), (100_000, 256)]
     rows = []
     for N, S in cases:
         leaves, vm, K = scene(N, S, S)
@@ -93,7 +94,7 @@ def main() -> Path:
                "mean_radius_px": float(p.radii[p.valid].float().mean())}
         leaves = [t.requires_grad_() for t in leaves]
         for impl in ("cpp", "torch"):
-            if impl == "torch" and N * S * S > 10_000 * 128 * 128 * 4 and not os.environ.get("BENCH_ALL"):
+            if impl == "torch" and N * S * S > 10_000 * 128 * 128 and not os.environ.get("BENCH_ALL"):
                 continue  # the fallback is minutes here; BENCH_ALL=1 to run it anyway
             os.environ["DSHGS_RASTER"] = impl
             reps = args.repeats if impl == "cpp" else 1
@@ -102,7 +103,7 @@ def main() -> Path:
             print(f"N={N:>6} {S}x{S} {info['backend']:>9}: {wall:8.1f} ms wall, {cpu:8.1f} ms cpu",
                   flush=True)
         os.environ.pop("DSHGS_RASTER", None)
-        if N * S * S <= 10_000 * 128 * 128:  # dense reference: O(N * pixels) memory
+        if N * S * S <= 1_000 * 128 * 128:  # dense reference: O(N * pixels) memory
             wall, cpu = time_reference(leaves, vm, K, S, S)
             row["dense_reference_f64"] = {"fwd_bwd_ms": round(wall, 1), "cpu_ms": round(cpu, 1)}
             print(f"N={N:>6} {S}x{S} dense f64: {wall:8.1f} ms wall", flush=True)

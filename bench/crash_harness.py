@@ -27,9 +27,11 @@ process, then runs the CLI:
     python bench/crash_harness.py --child '{"stage": "01_sam2", "event": "replace", "n": 3,
                                             "when": "before"}' -- run SOURCE --artifacts DIR ...
 Events: "replace" (the n-th os.replace of the stage, when "before" or "after" it runs; n<0
-counts from the stage's last), "time" (`seconds` after the stage starts), "count" (no
-kill; write per-stage counts to spec["record"]). Stage "end" is the work after the last
-stage (latest.json, the digest cache).
+counts from the stage's last), "manifest" / "rename" (the os.replace that puts the
+manifest in place / renames the work folder into place, before or after it), "time"
+(`seconds` after the stage starts), "latest" (the `nth` rename of latest.json, which
+`execute` writes when it starts and when it ends), "count" (no kill; write per-stage counts
+to spec["record"]), "none". Stage "end" is the work outside any stage.
 """
 from __future__ import annotations
 
@@ -134,7 +136,7 @@ def child(spec: dict, argv: list[str]) -> int:
     from dshgs.cli import main
     from dshgs.pipeline import runner
 
-    state = {"stage": None, "n": 0, "t0": 0.0}
+    state = {"stage": "end", "n": 0, "t0": time.time()}  # "end": outside any stage
     counts: dict[str, dict] = {}
 
     def die() -> None:
@@ -144,7 +146,7 @@ def child(spec: dict, argv: list[str]) -> int:
         return spec.get("stage") == state["stage"]
 
     def enter(stage: str) -> None:
-        if state["stage"] is not None:
+        if state["stage"] != "end":
             counts.setdefault(state["stage"], {})["seconds"] = time.time() - state["t0"]
         state.update(stage=stage, n=0, t0=time.time())
         counts.setdefault(stage, {"replace": 0})
@@ -168,13 +170,19 @@ def child(spec: dict, argv: list[str]) -> int:
 
     def replace(src, dst, *a, **kw):
         st = state["stage"]
-        if st is not None:
-            state["n"] += 1
-            counts.setdefault(st, {"replace": 0})["replace"] = state["n"]
+        state["n"] += 1
+        counts.setdefault(st, {"replace": 0})["replace"] = state["n"]
         n = spec.get("n", 0)
         if n < 0 and total:
             n = total + 1 + n
-        hit = targeted() and spec["event"] == "replace" and state["n"] == n
+        ev = spec["event"]
+        if Path(dst).name == "latest.json":
+            state["latest"] = state.get("latest", 0) + 1
+        hit = (ev == "latest" and Path(dst).name == "latest.json" and state["latest"] == spec.get("nth", 1)) or \
+            targeted() and (
+            (ev == "replace" and state["n"] == n)
+            or (ev == "rename" and Path(src).name.startswith(".work-"))  # the artifact's rename into place
+            or (ev == "manifest" and Path(dst).name == MANIFEST))
         if hit and spec.get("when") == "before":
             die()
         r = real_replace(src, dst, *a, **kw)
@@ -227,48 +235,119 @@ def run_child(spec: dict, cli_args: list[str], env: dict | None = None, timeout:
     if timer is not None:
         timer.cancel()
     return {"rc": rc, "killed": rc == -signal.SIGKILL, "seconds": round(time.time() - t0, 2),
-            "tail": "\n".join(lines[-6:])}
+            "tail": "\n".join(lines[-6:]), "lines": lines}
 
 
 def stage_files(root: Path, dataset: str) -> dict[str, dict]:
-    """{stage folder: {"key", "files": {rel: sha256}}} of the keys in latest.json."""
+    """{stage folder: {"key", "dir", "files": {rel: sha256}}} of the keys in latest.json."""
     latest = json.loads((root / dataset / "latest.json").read_text())
     out = {}
     for name, key in latest["keys"].items():
         folder = "00_source" if name == "source" else name
-        man = json.loads((root / dataset / folder / key / MANIFEST).read_text())
-        out[folder] = {"key": key, "files": {r: i["sha256"] for r, i in man["files"].items() if r != "log.txt"}}
+        d = root / dataset / folder / key
+        if not (d / MANIFEST).is_file():
+            continue  # not run (--until) or failed
+        man = json.loads((d / MANIFEST).read_text())
+        out[folder] = {"key": key, "dir": str(d),
+                       "files": {r: i["sha256"] for r, i in man["files"].items() if r != "log.txt"}}
     return out
 
 
-def compare_stages(ref: dict, other: dict) -> dict[str, dict]:
-    """Per stage: same key, and which files differ (by sha256)."""
+TIMING_KEYS = ("seconds", "timings_s", "timings", "wall_seconds", "elapsed", "pairs_per_second")
+
+
+def _strip_timings(o):
+    if isinstance(o, dict):
+        return {k: _strip_timings(v) for k, v in o.items()
+                if not (k in TIMING_KEYS or k.endswith("_seconds") or k.endswith("_per_second"))}
+    if isinstance(o, list):
+        return [_strip_timings(v) for v in o]
+    return o
+
+
+def _colmap_summary(folder: Path) -> dict:
+    """A COLMAP model by image *name* (ids are numbering only): poses, 2D points, 3D points."""
+    import numpy as np
+    import pycolmap
+
+    r = pycolmap.Reconstruction(str(folder))
+    images = {}
+    for im in r.images.values():
+        m = im.cam_from_world().matrix() if callable(im.cam_from_world) else im.cam_from_world.matrix()
+        images[im.name] = (np.round(np.asarray(m), 9).tolist(), [p.xy.tolist() for p in im.points2D],
+                           [p.has_point3D() for p in im.points2D], r.cameras[im.camera_id].params.tolist())
+    pts = sorted(np.round(np.asarray(p.xyz), 9).tolist() for p in r.points3D.values())
+    return {"images": images, "points3D": pts}
+
+
+def equivalent(a: Path, b: Path) -> str | None:
+    """Why two differing files mean the same (timings aside, COLMAP ids, PNG metadata), or None."""
+    try:
+        if a.suffix == ".json":
+            if _strip_timings(json.loads(a.read_text())) == _strip_timings(json.loads(b.read_text())):
+                return "equal apart from timings"
+        elif a.suffix == ".bin" and (a.parent / "cameras.bin").is_file():
+            if _colmap_summary(a.parent) == _colmap_summary(b.parent):
+                return "the same COLMAP model, images numbered in another order"
+        elif a.suffix == ".png":
+            import cv2
+            import numpy as np
+
+            x, y = cv2.imread(str(a), cv2.IMREAD_UNCHANGED), cv2.imread(str(b), cv2.IMREAD_UNCHANGED)
+            if x is not None and y is not None and x.shape == y.shape and np.array_equal(x, y):
+                return "same pixels"
+    except Exception:  # a comparison helper: unexplained means "differs", never a crash here
+        return None
+    return None
+
+
+def compare_stages(ref: dict, other: dict, tolerant: set[str] = frozenset(),
+                   tolerance: dict | None = None) -> dict[str, dict]:
+    """Per stage: same key; bitwise; every differing file explained by `equivalent`, or (for
+    "stage/file" in `tolerant`: files two uninterrupted runs already disagree on) within
+    `tolerance` of the reference; "ok" when all of it holds."""
     out = {}
     for stage, a in ref.items():
         b = other.get(stage)
         if b is None:
-            out[stage] = {"same_key": False, "differs": ["<missing>"]}
+            out[stage] = {"same_key": False, "bitwise": False, "ok": False, "differs": {"<stage>": "missing"}}
             continue
-        differs = sorted(r for r in set(a["files"]) | set(b["files"]) if a["files"].get(r) != b["files"].get(r))
-        out[stage] = {"same_key": a["key"] == b["key"], "bitwise": not differs, "differs": differs}
+        differs = {}
+        for rel in sorted(set(a["files"]) | set(b["files"])):
+            if a["files"].get(rel) == b["files"].get(rel):
+                continue
+            if rel not in a["files"] or rel not in b["files"]:
+                differs[rel] = "only in one"
+                continue
+            fa, fb = Path(a["dir"]) / rel, Path(b["dir"]) / rel
+            why = equivalent(fa, fb)
+            if why is None and f"{stage}/{rel}" in tolerant and tolerance:
+                d = _numeric_diff(fa, fb)
+                if d and d.get("psnr_db", 1e9) >= tolerance["psnr_db"] and d.get("rel_l2", 0.0) <= tolerance["rel_l2"]:
+                    why = f"within tolerance {d}"
+            differs[rel] = why or "DIFFERS"
+        out[stage] = {"same_key": a["key"] == b["key"], "bitwise": not differs,
+                      "ok": a["key"] == b["key"] and all(v != "DIFFERS" and v != "only in one" for v in differs.values()),
+                      "differs": differs}
     return out
 
 
+# Training stages (not bitwise reproducible on their own) must land this close to the
+# reference: images (renders) >= 30 dB PSNR apart, arrays within 5 % relative L2.
+TOLERANCE = {"psnr_db": 30.0, "rel_l2": 0.05}
 # Export items that hold timings or encoder metadata: not compared bitwise.
 EXPORT_NOT_COMPARED = ("summary.json", "report.html", "videos/")
 
 
 def compare_exports(a: Path, b: Path, tolerance: dict | None = None) -> dict:
-    """File by file: {"equal": [...], "differs": {rel: detail}, "skipped": [...]} ; with
-    `tolerance` {"psnr_db": x, "rel_l2": y}, differing images/arrays within it count as
-    "close" instead."""
-    import numpy as np
-
+    """File by file: counts of "equal" (bytes) and "skipped" (timings), and {rel: why} for
+    "equivalent" (see `equivalent`), "close" (within `tolerance` {"psnr_db", "rel_l2"}) and
+    "differs"."""
     files_a = {p.relative_to(a).as_posix() for p in a.rglob("*") if p.is_file()}
     files_b = {p.relative_to(b).as_posix() for p in b.rglob("*") if p.is_file()}
-    res: dict = {"equal": 0, "close": {}, "differs": {}, "skipped": 0}
+    res: dict = {"equal": 0, "skipped": 0, "equivalent": {}, "close": {}, "differs": {}}
     for rel in sorted(files_a | files_b):
-        if rel.startswith(EXPORT_NOT_COMPARED) or rel.endswith(".html"):
+        if rel.startswith(EXPORT_NOT_COMPARED):
             res["skipped"] += 1
             continue
         if rel not in files_a or rel not in files_b:
@@ -277,11 +356,14 @@ def compare_exports(a: Path, b: Path, tolerance: dict | None = None) -> dict:
         if _sha256(a / rel) == _sha256(b / rel):
             res["equal"] += 1
             continue
+        why = equivalent(a / rel, b / rel)
+        if why:
+            res["equivalent"][rel] = why
+            continue
         detail = _numeric_diff(a / rel, b / rel)
         ok = tolerance and detail and (detail.get("psnr_db", 1e9) >= tolerance["psnr_db"]
                                        and detail.get("rel_l2", 0.0) <= tolerance["rel_l2"])
         (res["close"] if ok else res["differs"])[rel] = detail or "bytes differ"
-    _ = np
     return res
 
 
@@ -324,7 +406,7 @@ def plan_kills(counts: dict, order: list[str], n_kills: int, external_every: int
     stages = [s for s in order if s in counts]
     weight = {s: 1.0 + counts[s].get("replace", 0) ** 0.5 + 2 * counts[s].get("seconds", 0.0) ** 0.5
               for s in stages}
-    per = {s: 2 for s in stages}
+    per = {s: 3 if s == "end" else 2 for s in stages}
     while sum(per.values()) < n_kills:
         s = max((s for s in stages if s != "end"), key=lambda s: weight[s] / per[s])
         per[s] += 1
@@ -333,11 +415,13 @@ def plan_kills(counts: dict, order: list[str], n_kills: int, external_every: int
     for s in stages:
         R = counts[s].get("replace", 0)
         secs = counts[s].get("seconds", 0.0)
-        if s == "end":  # latest.json: just before and just after its rename
-            specs += [{"stage": s, "event": "replace", "n": R, "when": w, "total": R} for w in ("before", "after")]
+        if s == "end":  # latest.json, written when the run starts and when it ends
+            specs += [{"stage": s, "event": "latest", "nth": 1, "when": "before"},
+                      {"stage": s, "event": "latest", "nth": 2, "when": "before"},
+                      {"stage": s, "event": "latest", "nth": 2, "when": "after"}]
             continue
-        # the rename of the work folder is the one before the digest cache save (the last)
-        rename = max(1, R - 1)
+        # renames before the manifest's: frames, masks, JSON files written atomically by the stage
+        rename = max(1, R - 2)
         spread = per[s] - 2
         for i in range(spread):
             k += 1
@@ -347,9 +431,12 @@ def plan_kills(counts: dict, order: list[str], n_kills: int, external_every: int
             elif i % 2 == 0 and secs > 0.1:
                 specs.append({"stage": s, "event": "time", "seconds": round(frac * secs * 0.8, 3)})
             else:
-                n = max(1, min(rename - 1, int(round(frac * (rename - 1)))))
-                specs.append({"stage": s, "event": "replace", "n": n, "when": "before", "total": R})
-        specs += [{"stage": s, "event": "replace", "n": rename, "when": w, "total": R} for w in ("before", "after")]
+                if rename >= 2:
+                    n = max(1, min(rename, int(round(frac * rename))))
+                    specs.append({"stage": s, "event": "replace", "n": n, "when": "before", "total": R})
+                else:
+                    specs.append({"stage": s, "event": "manifest", "when": "before"})
+        specs += [{"stage": s, "event": "rename", "when": w} for w in ("before", "after")]
     return specs
 
 
@@ -402,9 +489,15 @@ def main() -> None:
         subprocess.run([sys.executable, "-m", "dshgs.cli", "synth", args.scene, "--out", str(scene),
                         "--frames", str(args.frames), "--size", args.size], check=True, cwd=ROOT)
     env = dict(os.environ, PYTHONHASHSEED="0")
+    # a snapshot of pipeline.yaml and stages/: edits to the repository while the harness runs
+    # (other people's work) must not change the cache keys between its runs
+    config = work / "config" / "pipeline.yaml"
+    shutil.rmtree(config.parent, ignore_errors=True)
+    shutil.copytree(ROOT / "stages", config.parent / "stages", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy2(ROOT / "pipeline.yaml", config)
 
     def cli_args(store: Path) -> list[str]:
-        a = ["run", str(scene), "--name", "crash", "--config", str(ROOT / "pipeline.yaml"),
+        a = ["run", str(scene), "--name", "crash", "--config", str(config),
              "--artifacts", str(store), "--no-progress", "--device", "cpu"]
         for s in args.sets:
             a += ["--set", s]
@@ -435,19 +528,25 @@ def main() -> None:
                  "store_problems_after_kills": sum(len(k["problems"]) for k in chain["kills"]),
                  "artifacts_lost": sum(len(k["lost"]) for k in chain["kills"]),
                  "final_rc": chain["final"]["rc"], "final_problems": chain["problems"]}
-    if not ref_failure and chain["final"]["rc"] == 0:
-        a, b, c = stage_files(ref, "crash"), stage_files(ref2, "crash") if r2["rc"] == 0 else None, \
-            stage_files(crashed, "crash")
+    if chain["final"]["rc"] == 0 and (work / "ref" / "crash" / "latest.json").is_file():
+        a, c = stage_files(ref, "crash"), stage_files(crashed, "crash")
+        b = stage_files(ref2, "crash") if r2["rc"] == 0 else None
         repro = compare_stages(a, b) if b else {}
-        out["reproducible_stages"] = {s: v["bitwise"] for s, v in repro.items()}
-        out["crashed_vs_reference"] = compare_stages(a, c)
+        out["reproducible"] = {s: ("bitwise" if v["bitwise"] else "equivalent" if v["ok"] else
+                                   "differs: " + ", ".join(f for f, w in v["differs"].items() if w == "DIFFERS"))
+                               for s, v in repro.items()}
+        out["not_bitwise_why"] = {s: v["differs"] for s, v in repro.items() if not v["bitwise"]}
+        tolerant = {f"{s}/{f}" for s, v in repro.items() for f, w in v["differs"].items() if w == "DIFFERS"}
+        out["tolerance"] = TOLERANCE
+        out["crashed_vs_reference"] = compare_stages(a, c, tolerant=tolerant, tolerance=TOLERANCE)
+        out["all_stages_match"] = all(v["ok"] for v in out["crashed_vs_reference"].values())
         for d in (ref, crashed):
             subprocess.run([sys.executable, "-m", "dshgs.cli", "export", "crash", "--out", str(work / f"export-{d.name}"),
-                            "--config", str(ROOT / "pipeline.yaml"), "--artifacts", str(d)],
+                            "--config", str(config), "--artifacts", str(d)],
                            capture_output=True, cwd=ROOT)
         if (work / "export-ref").is_dir() and (work / "export-crashed").is_dir():
             out["export_comparison"] = compare_exports(work / "export-ref", work / "export-crashed",
-                                                       tolerance={"psnr_db": 30.0, "rel_l2": 0.05})
+                                                       tolerance=TOLERANCE)
     out["kills"] = chain["kills"]
     out["seconds"] = round(time.time() - t0, 1)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -10,8 +10,9 @@ and returns a dict of those paths.
 
 The static model is not trained by stage 05 (so stage 06's tests do not depend on it): every
 `pixel_stride`-th static pixel of every frame (outside the GT masks) becomes one small
-isotropic Gaussian at its GT depth with the GT background colour, in the normalised frame,
-then `finetune_iters` steps of masked L1 on static pixels refine colours and opacities.
+isotropic Gaussian at its GT depth with the GT background colour, then `finetune_iters`
+steps of masked L1 on static pixels refine colours, opacities and scales (in 04's
+normalised frame); static.ply is written in world units, as stage 05 writes it.
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ import torch
 
 from dshgs import io
 from dshgs.gaussians.sh import rgb_to_sh
-from dshgs.gaussians4d import ply3d
+from dshgs.gaussians4d.static_layer import StaticLayer
 from dshgs.train.cameras import read_normalization
 from dshgs.train.ground_truth import backproject, masks_from_scene, sfm_from_scene, source_from_scene
 
@@ -67,8 +68,8 @@ def static_from_scene(scene: Path, sfm: Path, out: Path, pixel_stride: int = 3, 
         _finetune(scene, norm, cams, means, log_scales, quats, logits, sh, finetune_iters, seed,
                   rasterize)
     out.mkdir(parents=True, exist_ok=True)
-    ply3d.write_ply(out / "static.ply", means.numpy(), log_scales.numpy(), quats.numpy(),
-                    logits.numpy(), sh.numpy())
+    # world units, as stage 05 writes its static.ply
+    StaticLayer(means, log_scales, quats, logits, sh).write_ply(out / "static.ply", norm)
     return out
 
 
@@ -80,7 +81,7 @@ def _finetune(scene, norm, cams, means, log_scales, quats, logits, sh, iters, se
                      dtype=torch.float32)
     K = torch.tensor(cams["K"], dtype=torch.float32)
     params = [p.requires_grad_(True) for p in (sh, logits, log_scales)]
-    opt = torch.optim.Adam([{"params": [sh], "lr": 5e-3}, {"params": [logits], "lr": 5e-2},
+    opt = torch.optim.Adam([{"params": [sh], "lr": 2e-2}, {"params": [logits], "lr": 5e-2},
                             {"params": [log_scales], "lr": 5e-3}])
     g = torch.Generator().manual_seed(seed)
     W, H = int(cams["width"]), int(cams["height"])

@@ -127,3 +127,98 @@ def tmpfs(path: Path, size: str, readonly: bool = False):
 
 def remount(path: Path, opts: str) -> None:
     subprocess.run(["mount", "-o", f"remount,{opts}", str(path)], check=True, capture_output=True)
+
+
+# --------------------------------------------------------------------------- finite values
+
+def _ply_vertices(path: Path):
+    """The vertex table of a binary little-endian PLY as a numpy structured array."""
+    data = path.read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii").splitlines()
+    types = {"float": "<f4", "float32": "<f4", "double": "<f8", "uchar": "u1", "uint8": "u1", "int": "<i4",
+             "int32": "<i4", "uint": "<u4", "uint32": "<u4", "short": "<i2", "ushort": "<u2"}
+    n, fields, in_vertex = 0, [], False
+    for line in header:
+        parts = line.split()
+        if parts[:2] == ["element", "vertex"]:
+            n, in_vertex = int(parts[2]), True
+        elif parts[:1] == ["element"]:
+            in_vertex = False
+        elif parts[:1] == ["property"] and in_vertex:
+            fields.append((parts[-1], types[parts[1]]))
+    return np.frombuffer(data, dtype=np.dtype(fields), count=n, offset=end)
+
+
+def nonfinite(root: Path) -> list[str]:
+    """Every NaN/Inf in the numeric files under `root` (NPZ, NPY, EXR, JSON, PLY, PT, COLMAP
+    models), as "file: what"; [] when all is finite."""
+    import json as _json
+
+    bad: list[str] = []
+    root = Path(root)
+
+    def check(name, arr):
+        arr = np.asarray(arr)
+        if arr.dtype.names:
+            for f in arr.dtype.names:
+                check(f"{name}.{f}", arr[f])
+        elif np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.complexfloating):
+            n = int(arr.size - np.count_nonzero(np.isfinite(arr)))
+            if n:
+                bad.append(f"{name}: {n} non-finite")
+
+    def reject(token):
+        raise ValueError(token)
+
+    for p in sorted(root.rglob("*")):
+        if not p.is_file():
+            continue
+        rel = p.relative_to(root).as_posix()
+        try:
+            if p.suffix == ".npz":
+                with np.load(p, allow_pickle=False) as z:
+                    for k in z.files:
+                        check(f"{rel}[{k}]", z[k])
+            elif p.suffix == ".npy":
+                check(rel, np.load(p, allow_pickle=False))
+            elif p.suffix == ".exr":
+                from dshgs import io
+
+                for k, v in io.read_exr(p).items():
+                    check(f"{rel}[{k}]", v)
+            elif p.suffix == ".json":
+                try:
+                    _json.loads(p.read_text(), parse_constant=reject)
+                except ValueError as e:
+                    bad.append(f"{rel}: {e}")
+            elif p.suffix == ".ply":
+                check(rel, _ply_vertices(p))
+            elif p.suffix == ".pt":
+                import torch
+
+                def walk(name, o):
+                    if isinstance(o, torch.Tensor):
+                        if o.is_floating_point() and not bool(torch.isfinite(o).all()):
+                            bad.append(f"{name}: non-finite")
+                    elif isinstance(o, dict):
+                        for k, v in o.items():
+                            walk(f"{name}.{k}", v)
+                    elif isinstance(o, (list, tuple)):
+                        for i, v in enumerate(o):
+                            walk(f"{name}[{i}]", v)
+                    elif isinstance(o, float) and not np.isfinite(o):
+                        bad.append(f"{name}: non-finite")
+
+                walk(rel, torch.load(p, map_location="cpu", weights_only=True))
+            elif p.name == "points3D.bin":
+                import pycolmap
+
+                r = pycolmap.Reconstruction(str(p.parent))
+                check(f"{rel}[xyz]", np.array([pt.xyz for pt in r.points3D.values()]).reshape(-1, 3))
+                for im in r.images.values():
+                    m = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
+                    check(f"{rel}[pose {im.name}]", m.matrix())
+        except Exception as e:  # unreadable is a finding too
+            bad.append(f"{rel}: unreadable ({type(e).__name__}: {e})")
+    return bad

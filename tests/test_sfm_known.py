@@ -70,10 +70,11 @@ def test_known_poses_are_kept_and_points_sit_on_the_true_surfaces(scene):
     assert np.median(rel) < 0.01 and np.percentile(rel, 90) < 0.05
 
 
-def test_estimated_poses_are_reported_against_the_source_poses(scene):
-    counts, out = _run(scene, "estimate", poses="estimate")
+@pytest.mark.parametrize("mapper", ["incremental", "global"])
+def test_estimated_poses_are_reported_against_the_source_poses(scene, mapper):
+    counts, out = _run(scene, f"estimate_{mapper}", poses="estimate", mapper=mapper)
     reg = io.read_json(out / "registration.json")
-    assert reg["mode"] == "incremental" and counts["registered"] == FRAMES
+    assert reg["mode"] == mapper and counts["registered"] == FRAMES
     against = reg["against_source_poses"]
     assert against["registered"] == FRAMES and against["rot_err_deg"] < 1.0 and against["ate_rel"] < 0.02
     assert "per_frame_rot_err_deg" not in against

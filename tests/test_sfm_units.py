@@ -146,12 +146,15 @@ def test_motion_verdicts(tmp_path, motion, verdict):
     json.dumps(rep.to_json())  # registration.json must be able to hold it
     if motion == "translation":
         assert max(p.homography_share for p in rep.pairs) < dg.ROTATION_SHARE
+    assert rep.suggests_rotation() == (motion != "translation")
 
 
 def test_rotations_and_focal_from_homographies(tmp_path):
     path, names, R_true = _database(tmp_path, "rotation", n=8)
-    Hs = dg.pair_homographies(path, names, SIZE)
-    assert (0, 1) in Hs and (0, 3) in Hs and (0, 4) not in Hs  # at most ROTATION_MAX_GAP apart
+    near = dg.pair_homographies(path, names, SIZE, max_gap=3)
+    assert (0, 1) in near and (0, 3) in near and (0, 4) not in near
+    Hs = dg.pair_homographies(path, names, SIZE)   # ROTATION_MAX_GAP >= 7: every pair here
+    assert len(Hs) == 8 * 7 // 2
     guess = K_TRUE.copy()
     guess[0, 0] = guess[1, 1] = 1.2 * max(SIZE)
     f, trusted = dg.self_calibrate_focal(list(Hs.values()), guess)

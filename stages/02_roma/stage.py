@@ -22,7 +22,7 @@ OUTPUTS = ["pairs/", "pairs.json", "matches.png"]
 PARAMS = {
     "backend": "auto",        # auto | roma | classical (auto: roma when romatch + weights)
     "mode": "dense",          # classical: dense (DIS flow, FB certainty) | sparse (SIFT)
-    "delta": 5,               # Δt: a pair is (t, t + delta)
+    "delta": 3,               # Δt: a pair is (t, t + delta); 3 measured best on DAVIS
     "stride": 1,              # a pair starts every `stride` frames
     "num_matches": 5000,      # per pair: drawn by certainty (dense, roma); at most (sparse)
     "ratio": 0.8,             # sparse: Lowe's ratio test

@@ -66,6 +66,9 @@ def _safe(fn, *args, **kw):
         return None, None
 
 
+REFIT_POINTS = 800  # inliers (evenly spread) of the LMedS re-fit: LMedS cost grows with N
+
+
 def _refine(M, ptsA, ptsB, threshold_px, fit, to_F):
     """One local re-fit on the inliers (least median of squares): RANSAC and MAGSAC both
     return, now and then, a model that keeps only ~90 % of the true inliers under a tight
@@ -75,7 +78,9 @@ def _refine(M, ptsA, ptsB, threshold_px, fit, to_F):
     inl = ep.sampson_distance(to_F(M), ptsA, ptsB) < threshold_px
     if inl.sum() < 16:
         return M
-    M2 = fit(ptsA[inl], ptsB[inl])
+    sub = np.flatnonzero(inl)
+    sub = sub[np.linspace(0, len(sub) - 1, min(len(sub), REFIT_POINTS)).astype(int)]
+    M2 = fit(ptsA[sub], ptsB[sub])
     if M2 is None:
         return M
     inl2 = ep.sampson_distance(to_F(M2), ptsA, ptsB) < threshold_px
@@ -86,7 +91,8 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
                    threshold_px: float = 1.5, method: str = "magsac", min_matches: int = 30,
                    homography_explains: float = 0.9, still_px: float = 0.75,
                    min_parallax_px: float = 1.0, adaptive_k: float = 3.0,
-                   min_threshold_px: float = 0.3, max_iters: int = 5000) -> PairModel:
+                   min_threshold_px: float = 0.3, max_iters: int = 5000,
+                   fit_points: int = 2000) -> PairModel:
     """Pick the background model of a pair and mark the matches it accepts.
 
     ptsA, ptsB:  [N,2] pixels (COLMAP convention) in the two frames.
@@ -102,6 +108,9 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
                  of the inliers (see `_tight`), within [min_threshold_px, threshold_px];
                  adaptive_k = 0 keeps threshold_px.
     max_iters:   robust solver iterations.
+    fit_points:  the models are fitted on at most this many matches (evenly spread over the
+                 list, which the samplers draw in random order); every match is then judged
+                 by its residual. 5000 dense matches cost ~4x the time for the same model.
     still_px:    when the median displacement of the homography's inliers is under this, the
                  camera did not move at all (reported as "fixed camera").
     """
@@ -114,11 +123,16 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
         return PairModel("unusable", none, inf, f"too few matches ({n} < {max(min_matches, 8)})",
                          {"matches": n})
 
+    allA, allB = ptsA, ptsB
+    if n > fit_points > 0:
+        sub = np.linspace(0, n - 1, fit_points).astype(int)
+        ptsA, ptsB = ptsA[sub], ptsB[sub]
     if K is not None:
         E, _ = _safe(ep.estimate_essential, ptsA, ptsB, K, threshold_px, method,
                      max_iters=max_iters)
         E = _refine(E, ptsA, ptsB, threshold_px,
-                    lambda a, b: _safe(ep.estimate_essential, a, b, K, threshold_px, "lmeds")[0],
+                    lambda a, b: _safe(ep.estimate_essential, a, b, K, threshold_px, "lmeds",
+                                                refine=False)[0],
                     lambda M: ep.fundamental_from_essential(M, K))
         F = None if E is None else ep.fundamental_from_essential(E, K)
         epi_kind = "essential"
@@ -131,6 +145,7 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
         epi_kind = "fundamental"
     H, _ = _safe(ep.estimate_homography, ptsA, ptsB, threshold_px, method,
                  max_iters=max_iters)
+    ptsA, ptsB = allA, allB  # from here on: every match
 
     epi_res = ep.sampson_distance(F, ptsA, ptsB) if F is not None else inf
     h_res = ep.homography_transfer_error(H, ptsA, ptsB) if H is not None else inf
@@ -172,7 +187,8 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
     thr = _tight(epi_res, epi_in, adaptive_k, min_threshold_px, threshold_px)
     if thr < threshold_px:  # re-fit on the matches the tighter threshold keeps
         to_F = (lambda M: ep.fundamental_from_essential(M, K)) if K is not None else (lambda M: M)
-        fit = ((lambda a, b: _safe(ep.estimate_essential, a, b, K, thr, "lmeds")[0])
+        fit = ((lambda a, b: _safe(ep.estimate_essential, a, b, K, thr, "lmeds",
+                                            refine=False)[0])
                if K is not None else
                (lambda a, b: _safe(ep.estimate_fundamental, a, b, thr, "lmeds")[0]))
         M2 = _refine(E if K is not None else F, ptsA, ptsB, thr, fit, to_F)

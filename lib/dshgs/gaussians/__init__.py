@@ -1,0 +1,8 @@
+"""3D Gaussians: model and optimisers (`model`), SH (`sh`), densification (`strategy`),
+3DGS PLY files (`ply`)."""
+from .model import GaussianModel, knn_mean_distance, load_checkpoint, save_checkpoint
+from .ply import load_ply, save_ply
+from .strategy import DefaultStrategy
+
+__all__ = ["GaussianModel", "knn_mean_distance", "load_checkpoint", "save_checkpoint",
+           "load_ply", "save_ply", "DefaultStrategy"]

@@ -7,7 +7,7 @@
     init.py          samples under the dynamic masks (hybrid) or SfM points (all4d)
     densify.py       3DGS densification/pruning on the sliced 2D gradients, count cap
     demote.py        time-invariant 4D Gaussians -> 3D Gaussians of the static layer
-    static_layer.py  the frozen static 3D layer (PLY in/out)
+    static_layer.py  the frozen static 3D layer (05's checkpoint or PLY in, PLY out)
     render.py        dynamic, static and joint rendering through dshgs.raster; Eq. 7
 """
 from .model import PARAM_NAMES, Gaussians4D

@@ -1,11 +1,17 @@
 """The frozen static layer: 3D Gaussians from stage 05 (plus demoted 4D ones), no gradients.
 
-Held activated for rendering: means [N,3], covars [N,3,3], opacities [N] in [0,1],
-sh [N,K,3] of degree `sh_degree`; and raw (log scales, wxyz quats, opacity logits) for
-writing it back as a 3DGS PLY.
+Held in the normalised frame stage 05 trained in (x_norm = (x - center) * scale), raw:
+means [N,3], log_scales [N,3], quats [N,4] wxyz, opacity_logits [N], sh [N,K,3].
+
+Reading 05_static: checkpoint.pt when it holds the model in the normalised frame
+({"model": GaussianModel.state(), "frame": "normalised", "normalization", "config"}), so
+the normalisation (and the background colour) 05 really used come with it; else
+static.ply, which 05 writes in world units, normalised here with 04's normalization.json.
+PLYs written here (static_demoted.ply) are in world units too, like static.ply.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,10 +19,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .. import io
 from ..errors import DshgsError
 from ..gaussians.sh import degree_from_bases, num_sh_bases
 from ..raster.projection import covariance_from_quat_scale
-from . import ply3d
 
 
 @dataclass
@@ -52,15 +58,57 @@ class StaticLayer:
     def from_arrays(cls, d: dict) -> "StaticLayer":
         t = {k: torch.as_tensor(np.asarray(d[k]), dtype=torch.float32)
              for k in ("means", "log_scales", "quats", "opacity_logits", "sh")}
-        return cls(t["means"], t["log_scales"], t["quats"], t["opacity_logits"].reshape(-1), t["sh"])
+        n = t["means"].shape[0]
+        return cls(t["means"].reshape(n, 3), t["log_scales"].reshape(n, 3),
+                   t["quats"].reshape(n, 4), t["opacity_logits"].reshape(n),
+                   t["sh"].reshape(n, -1, 3))
+
+    def arrays(self) -> dict[str, Tensor]:
+        return {"means": self.means, "log_scales": self.log_scales, "quats": self.quats,
+                "opacity_logits": self.opacity_logits, "sh": self.sh}
 
     @classmethod
-    def from_ply(cls, path: Path) -> "StaticLayer":
-        return cls.from_arrays(ply3d.read_ply(path))
+    def from_gaussian_params(cls, p: dict) -> "StaticLayer":
+        """From dshgs.gaussians.GaussianModel params (means, quats, scales (log),
+        opacities (logit), sh0 [N,1,3], shN [N,K-1,3])."""
+        sh = torch.cat([p["sh0"], p["shN"]], 1)
+        return cls(p["means"].detach().float(), p["scales"].detach().float(),
+                   p["quats"].detach().float(), p["opacities"].detach().float(),
+                   sh.detach().float())
 
-    def write_ply(self, path: Path) -> None:
-        ply3d.write_ply(path, self.means.numpy(), self.log_scales.numpy(), self.quats.numpy(),
-                        self.opacity_logits.numpy(), self.sh.numpy())
+    def to_gaussian_model(self):
+        from ..gaussians.model import GaussianModel
+
+        return GaussianModel({"means": self.means, "quats": self.quats, "scales": self.log_scales,
+                              "opacities": self.opacity_logits, "sh0": self.sh[:, :1],
+                              "shN": self.sh[:, 1:]}, self.sh_degree)
+
+    def transformed(self, center: np.ndarray, scale: float) -> "StaticLayer":
+        """x -> (x - center) * scale (log-scales + log(scale)); with the inverse arguments
+        (see `to_world`) it undoes a normalisation."""
+        c = torch.as_tensor(np.asarray(center), dtype=torch.float32)
+        return StaticLayer((self.means - c) * scale, self.log_scales + math.log(scale),
+                           self.quats.clone(), self.opacity_logits.clone(), self.sh.clone())
+
+    def to_world(self, norm) -> "StaticLayer":
+        """Normalised -> world units (x / scale + center)."""
+        p = StaticLayer(self.means / norm.scale + torch.as_tensor(norm.center, dtype=torch.float32),
+                        self.log_scales - math.log(norm.scale), self.quats.clone(),
+                        self.opacity_logits.clone(), self.sh.clone())
+        return p
+
+    def write_ply(self, path: Path, norm) -> None:
+        """A 3DGS PLY in world units (like 05's static.ply)."""
+        from ..gaussians.ply import property_names, save_ply
+
+        if len(self) == 0:  # save_ply cannot reshape 0 rows; the header alone is a valid PLY
+            names = property_names(3 * (self.sh.shape[1] - 1))
+            header = ["ply", "format binary_little_endian 1.0", "element vertex 0"]
+            header += [f"property float {n}" for n in names] + ["end_header"]
+            with io.atomic_write(path) as tmp:
+                Path(tmp).write_bytes(("\n".join(header) + "\n").encode("ascii"))
+            return
+        save_ply(path, self.to_world(norm).to_gaussian_model())
 
     def with_sh_bases(self, k: int) -> Tensor:
         """sh padded with zeros (or truncated) to k coefficients [N,k,3]."""
@@ -77,17 +125,47 @@ class StaticLayer:
                            torch.cat([self.opacity_logits, other.opacity_logits]),
                            torch.cat([self.with_sh_bases(k), other.with_sh_bases(k)]))
 
-    def to(self, device) -> "StaticLayer":
-        return StaticLayer(*(x.to(device) for x in (self.means, self.log_scales, self.quats,
-                                                    self.opacity_logits, self.sh)))
+
+@dataclass
+class LoadedStatic:
+    layer: StaticLayer        # normalised frame
+    background: Tensor        # [3] the colour 05 renders behind its Gaussians
+    normalization: dict | None  # what 05 used ({"center", "scale"}), when its checkpoint says
+    source: str               # "checkpoint.pt" | "static.ply"
 
 
-def load_static(folder: Path) -> StaticLayer:
-    """The static model of a 05_static artifact: static.ply (3DGS PLY)."""
-    ply = Path(folder) / "static.ply"
+def load_static(folder: Path, norm) -> LoadedStatic:
+    """The 05_static model in the normalised frame of `norm` (04's normalization.json) or,
+    from its checkpoint, the normalisation it was trained in."""
+    folder = Path(folder)
+    ck = folder / "checkpoint.pt"
+    if ck.is_file():
+        try:
+            blob = torch.load(ck, map_location="cpu", weights_only=True)
+        except Exception as e:  # noqa: BLE001 - an unreadable checkpoint falls back to the PLY
+            blob = {"error": str(e)}
+        if isinstance(blob, dict) and blob.get("frame") == "normalised" and "model" in blob:
+            layer = StaticLayer.from_gaussian_params(blob["model"]["params"])
+            bg_kind = (blob.get("config") or {}).get("background", "black")
+            return LoadedStatic(_check(layer, ck), _background(bg_kind),
+                                blob.get("normalization"), "checkpoint.pt")
+    ply = folder / "static.ply"
     if not ply.is_file():
-        raise DshgsError(f"{ply}: missing; stage 06 needs 05_static's static.ply, re-run 05_static")
-    layer = StaticLayer.from_ply(ply)
-    if not torch.isfinite(layer.means).all():
-        raise DshgsError(f"{ply}: non-finite Gaussian positions; re-run 05_static")
+        raise DshgsError(f"{folder}: neither checkpoint.pt (normalised frame) nor static.ply; "
+                         "re-run 05_static")
+    from ..gaussians.ply import load_ply
+
+    model = load_ply(ply)
+    layer = StaticLayer.from_gaussian_params(dict(model.params.items()))
+    layer = layer.transformed(norm.center, norm.scale)
+    return LoadedStatic(_check(layer, ply), torch.zeros(3), None, "static.ply")
+
+
+def _background(kind: str) -> Tensor:
+    return torch.ones(3) if kind == "white" else torch.zeros(3)
+
+
+def _check(layer: StaticLayer, path: Path) -> StaticLayer:
+    if not (torch.isfinite(layer.means).all() and torch.isfinite(layer.log_scales).all()):
+        raise DshgsError(f"{path}: non-finite Gaussian parameters; re-run 05_static")
     return layer

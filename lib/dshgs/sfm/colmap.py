@@ -124,8 +124,17 @@ def map_incremental(database: Path, image_dir: Path, out_dir: Path, spec: Camera
 
 def map_global(database: Path, image_dir: Path, out_dir: Path, spec: CameraSpec, num_threads: int,
                seed: int, min_model_size: int) -> list[pycolmap.Reconstruction]:
-    """Global SfM (GLOMAP: rotation averaging, global positioning, bundle adjustment)."""
+    """Global SfM (GLOMAP: rotation averaging, global positioning, bundle adjustment).
+
+    With a guessed K the view graph is calibrated first (focal lengths from the fundamental
+    matrices, pairs upgraded to calibrated in the database), as COLMAP advises: the global
+    mapper relies on focal-length priors."""
     out_dir.mkdir(parents=True, exist_ok=True)
+    if not spec.known:
+        calib = pycolmap.ViewGraphCalibrationOptions()
+        calib.random_seed = seed
+        with quiet():
+            pycolmap.calibrate_view_graph(str(database), calib)
     opts = pycolmap.GlobalPipelineOptions()
     opts.num_threads = num_threads
     opts.random_seed = seed

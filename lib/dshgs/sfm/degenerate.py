@@ -33,6 +33,9 @@ FIXED_PX = 1.0          # median match displacement below this: the pair did not
 HOMOGRAPHY_PX = 1.5     # a match "explained" by H when its transfer error is below this
 ROTATION_SHARE = 0.92   # a moving pair is rotation-like when H explains this share of matches
 DECISIVE_SHARE = 0.8    # share of analysed pairs needed to call the sequence fixed / rotating
+# After SfM itself failed, a median homography share this high is reason enough to fall
+# back to rotation-only poses (panning shots with some distortion or a little translation).
+FALLBACK_SHARE = 0.85
 MIN_MATCHES = 20        # pairs with fewer raw matches are not analysed
 MAX_PAIRS = 60          # analysed pairs, spread over the sequence
 
@@ -53,7 +56,13 @@ class MotionReport:
     pairs: list[PairMotion] = field(default_factory=list)
     static_share: float = 0.0
     rotation_share: float = 0.0  # rotation-like pairs over analysed pairs
+    median_homography_share: float | None = None  # over the moving pairs
     why: str = ""
+
+    def suggests_rotation(self) -> bool:
+        """Weaker evidence, for the fallback once SfM has failed."""
+        return (self.static_share + self.rotation_share >= 0.5
+                or (self.median_homography_share or 0.0) >= FALLBACK_SHARE)
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -176,6 +185,8 @@ def analyse_motion(database: Path, image_names: list[str], size: tuple[int, int]
         return MotionReport("unknown", pairs, why=f"only {len(pairs)} frame pairs have {MIN_MATCHES}+ matches")
     static = sum(p.kind == "static" for p in pairs) / len(pairs)
     rot = sum(p.kind == "rotation" for p in pairs) / len(pairs)
+    shares = [p.homography_share for p in pairs if p.homography_share is not None]
+    median_share = float(np.median(shares)) if shares else None
     if static >= DECISIVE_SHARE:
         verdict, why = "fixed", (f"{static:.0%} of {len(pairs)} wide frame pairs move less than "
                                  f"{fixed_px:.1f} px: the camera does not move")
@@ -185,12 +196,16 @@ def analyse_motion(database: Path, image_names: list[str], size: tuple[int, int]
                                     "rotates in place (or films a plane)")
     else:
         verdict, why = "general", f"{1 - static - rot:.0%} of {len(pairs)} wide frame pairs show parallax"
-    return MotionReport(verdict, pairs, static_share=static, rotation_share=rot, why=why)
+    return MotionReport(verdict, pairs, static_share=static, rotation_share=rot,
+                        median_homography_share=median_share, why=why)
 
 
 # --------------------------------------------------------------------------- outcomes
 
-ROTATION_MAX_GAP = 3    # relative rotations come from pairs at most this many frames apart
+# Relative rotations come from pairs at most this many frames apart (the sequential
+# matcher's default overlap): wide pairs constrain the focal length and cut the drift
+# (tennis: 16 px instead of 21 px off the reference homography after 23 frames vs gap 3).
+ROTATION_MAX_GAP = 10
 
 
 def _so3(M: np.ndarray) -> np.ndarray:
@@ -208,8 +223,10 @@ def _normalised(H: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def pair_homographies(database: Path, image_names: list[str], size: tuple[int, int],
-                      max_gap: int = ROTATION_MAX_GAP) -> dict[tuple[int, int], np.ndarray]:
-    """Robust homography x_j ~ H x_i [3,3] for matched pairs (i < j) at most `max_gap` apart."""
+                      max_gap: int | None = None) -> dict[tuple[int, int], np.ndarray]:
+    """Robust homography x_j ~ H x_i [3,3] for matched pairs (i < j) at most `max_gap`
+    (default ROTATION_MAX_GAP) apart."""
+    max_gap = ROTATION_MAX_GAP if max_gap is None else max_gap
     h_px = HOMOGRAPHY_PX * pixel_scale(size)
     matches = _read_matches(database, image_names)
     out = {}

@@ -193,7 +193,7 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
     # --- structure from motion
     t0 = time.perf_counter()
     mapper = colmap.map_incremental if p["mapper"] == "incremental" else colmap.map_global
-    min_model = min(10, max(3, n // 2))
+    min_model = min(10, max(3, n // 5))  # smaller models are COLMAP's debris, not parts of the scene
     models = mapper(database, image_dir, work / "sparse", spec, p["num_threads"], p["seed"], min_model)
     timings["map"] = time.perf_counter() - t0
     reg["mapper"] = p["mapper"]
@@ -203,11 +203,12 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
     best = models[0] if models else None
     registered = best.num_reg_images() if best is not None else 0
     if registered < max(2, float(p["min_registered_fraction"]) * n):
-        rotation_like = motion is not None and motion.static_share + motion.rotation_share >= 0.5
-        if rotation_like and p["degenerate"] == "auto":
-            msg = (f"SfM registered only {registered}/{n} frames and {motion.static_share + motion.rotation_share:.0%} "
-                   "of the frame pairs look like a camera that rotates in place: falling back to "
-                   "rotation-only poses (points from a depth guess)")
+        if motion is not None and motion.suggests_rotation() and p["degenerate"] == "auto":
+            msg = (f"SfM registered only {registered}/{n} frames and the matches look like a camera "
+                   f"that rotates in place (one homography explains a median "
+                   f"{motion.median_homography_share or 0:.0%} of them; {motion.static_share + motion.rotation_share:.0%} "
+                   "of the pairs are static or rotation-like): falling back to rotation-only poses "
+                   "(points from a depth guess); set sfm.degenerate=off to get the error instead")
             log.warning("04_sfm: %s", msg)
             warnings.append(msg)
             reg["fallback_from"] = {"mapper": p["mapper"], "registered": registered}

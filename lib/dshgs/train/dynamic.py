@@ -192,16 +192,18 @@ def _camera_distance(scene: DynamicScene) -> float:
 @torch.no_grad()
 def static_renders(layer: StaticLayer | None, scene: DynamicScene, backend: str,
                    width: int | None = None, height: int | None = None) -> tuple[Tensor, Tensor]:
-    """I_static [F,H,W,3] and expected depth [F,H,W] of every frame (zeros without a layer)."""
+    """I_static [F,H,W,3] (over scene.background) and expected depth [F,H,W] (0 = none)
+    of every frame; the background colour alone without a layer."""
     w, h = width or scene.width, height or scene.height
     K = scene.K_at(w, h)
     F = scene.n_frames
+    bg = scene.background.reshape(1, 1, 3)
     if layer is None or len(layer) == 0:
-        return torch.zeros(F, h, w, 3), torch.zeros(F, h, w)
+        return bg.expand(F, h, w, 3).clone(), torch.zeros(F, h, w)
     cols, depths = [], []
     for i in range(F):
         r = render_static(layer, scene.viewmats[i], K, w, h, backend)
-        cols.append(r["color"].clamp(0, 1))
+        cols.append((r["color"] + (1 - r["alpha"]) * bg).clamp(0, 1))
         depths.append(r["depth"])
     return torch.stack(cols), torch.stack(depths)
 
@@ -285,7 +287,8 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         if cfg.composite == "joint" and full_static is not None and len(full_static):
             r = render_joint(model, t, full_static, scene.viewmats[i], scene.K, scene.width,
                              scene.height, cfg.backend)
-            pred, a_dyn = r["color"], r["dyn_share"]
+            pred = r["color"] + (1 - r["alpha"]) * scene.background
+            a_dyn = r["dyn_share"]
         else:
             r = render_dynamic(model, t, scene.viewmats[i], scene.K, scene.width, scene.height,
                                cfg.backend)
@@ -328,7 +331,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         if checkpoint is not None and checkpoint.due(step + 1):
             checkpoint.save({"model": model.state_dict(), "opt": opt.state_dict(),
                              "densifier": densifier.state_dict(), "gen": gen.get_state(),
-                             "demoted": _layer_arrays(demoted), "curves": curves,
+                             "demoted": demoted.arrays(), "curves": curves,
                              "stats": stats}, step + 1)
 
     # never-visible Gaussians cost parameters and render nothing
@@ -356,11 +359,6 @@ def _demote(model, opt, demoted, layer, scene, cfg, stats, log):
     full = layer.cat(demoted) if len(demoted) else layer
     i_static, _ = static_renders(full, scene, cfg.backend)
     return demoted, full, i_static
-
-
-def _layer_arrays(layer: StaticLayer) -> dict:
-    return {"means": layer.means, "log_scales": layer.log_scales, "quats": layer.quats,
-            "opacity_logits": layer.opacity_logits, "sh": layer.sh}
 
 
 def config_dict(cfg: DynamicConfig) -> dict:

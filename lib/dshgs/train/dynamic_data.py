@@ -6,7 +6,7 @@ nearest registered frame's camera and is left out of training.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -16,8 +16,9 @@ from torch import Tensor
 
 from ..errors import DshgsError
 from ..gaussians4d.slicing import frame_times
+from .. import io
 from .cameras import Normalization, load_cameras, read_normalization
-from .data import dynamic_mask, load_frames, load_points
+from .data import dynamic_mask, load_points
 
 
 @dataclass
@@ -43,6 +44,7 @@ class DynamicScene:
     norm: Normalization
     sfm_xyz: np.ndarray | None = None  # [M,3] normalised
     sfm_rgb: np.ndarray | None = None  # [M,3] uint8
+    background: Tensor = field(default_factory=lambda: torch.zeros(3))  # behind every Gaussian
 
     @property
     def n_frames(self) -> int:
@@ -65,15 +67,31 @@ def training_size(width: int, height: int, max_side: int) -> tuple[int, int]:
     return max(1, round(width * s)), max(1, round(height * s))
 
 
+def load_images(paths: list[Path], width: int, height: int) -> Tensor:
+    """float32 [F,H,W,3] in [0,1], resized (area) to width x height."""
+    out = []
+    for p in paths:
+        img = io.read_image(p)
+        if img.shape[1] != width or img.shape[0] != height:
+            img = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
+        out.append(torch.from_numpy(img.astype(np.float32) / 255.0))
+    return torch.stack(out)
+
+
 def load_scene(frames: list[Path], mask_dir: Path | None, sfm_dir: Path,
-               max_side: int = 0) -> DynamicScene:
+               max_side: int = 0, normalization: dict | None = None) -> DynamicScene:
     """Frames (ctx.frames), 03's masks/ folder (or None: nothing marked dynamic) and the
-    04_sfm folder (cameras.json, normalization.json, optional sparse/)."""
+    04_sfm folder (cameras.json, normalization.json, optional sparse/). `normalization`
+    ({"center", "scale"}) overrides 04's normalization.json (the one 05 trained in)."""
     sfm_dir = Path(sfm_dir)
     n = len(frames)
     if n == 0:
         raise DshgsError("source has no frames; re-run the source step")
-    norm = read_normalization(sfm_dir / "normalization.json")
+    if normalization is not None:
+        norm = Normalization(np.asarray(normalization["center"], np.float64).reshape(3),
+                             float(normalization["scale"]))
+    else:
+        norm = read_normalization(sfm_dir / "normalization.json")
     cams = load_cameras(sfm_dir / "cameras.json", norm, n)
     first = cv2.imread(str(frames[0]))
     if first is None:
@@ -82,7 +100,7 @@ def load_scene(frames: list[Path], mask_dir: Path | None, sfm_dir: Path,
         raise DshgsError(f"{sfm_dir / 'cameras.json'} is {cams.full_width}x{cams.full_height} but "
                          f"frames are {first.shape[1]}x{first.shape[0]}; re-run 04_sfm on this source")
     w, h = training_size(cams.full_width, cams.full_height, max_side)
-    images = load_frames(frames, list(range(n)), w, h)
+    images = load_images(frames, w, h)
     masks = []
     for i in range(n):
         m = dynamic_mask(mask_dir, i, (cams.full_width, cams.full_height)).astype(np.float32)

@@ -4,14 +4,20 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from .. import io
 from ..gaussians4d.model import Gaussians4D
 from ..gaussians4d.static_layer import StaticLayer, load_static
-from .dynamic import DynamicConfig, DynamicResult, config_dict, train_dynamic, _layer_arrays
+from .dynamic import DynamicConfig, DynamicResult, config_dict, train_dynamic
 from .dynamic_data import load_scene
 from .dynamic_outputs import empty_npz, npz_arrays, write_frames
+
+
+def _same_norm(d: dict, norm) -> bool:
+    return (np.allclose(np.asarray(d["center"], np.float64), norm.center, rtol=0, atol=1e-9)
+            and abs(float(d["scale"]) - norm.scale) <= 1e-9 * norm.scale)
 
 
 def run_dynamic(frames: list[Path], inputs: dict[str, Path], out: Path, params: dict, log,
@@ -22,10 +28,19 @@ def run_dynamic(frames: list[Path], inputs: dict[str, Path], out: Path, params: 
     hybrid = cfg.mode == "hybrid"
     mask_dir = Path(inputs["03_classify"]) / "masks" if hybrid else None
     t0 = time.perf_counter()
-    scene = load_scene(frames, mask_dir, Path(inputs["04_sfm"]), cfg.max_side)
-    static = load_static(Path(inputs["05_static"])) if hybrid else None
-    if static is not None:
-        log.info("06_dynamic: frozen static layer of %d Gaussians", len(static))
+    sfm = Path(inputs["04_sfm"])
+    scene = load_scene(frames, mask_dir, sfm, cfg.max_side)
+    static = None
+    if hybrid:
+        loaded = load_static(Path(inputs["05_static"]), scene.norm)
+        if loaded.normalization is not None and not _same_norm(loaded.normalization, scene.norm):
+            log.info("06_dynamic: 05_static was trained with normalisation %s (not 04's); using it",
+                     loaded.normalization)
+            scene = load_scene(frames, mask_dir, sfm, cfg.max_side, loaded.normalization)
+        static = loaded.layer
+        scene.background = loaded.background
+        log.info("06_dynamic: frozen static layer of %d Gaussians from 05's %s", len(static),
+                 loaded.source)
 
     dyn_px = int(scene.masks[scene.registered].sum()) if hybrid else scene.masks.numel()
     if hybrid and dyn_px < max(cfg.min_dynamic_pixels, 1):
@@ -46,8 +61,8 @@ def run_dynamic(frames: list[Path], inputs: dict[str, Path], out: Path, params: 
     if static is not None and len(demoted):
         static_full = static.cat(demoted)
     io.write_npz(out / "dynamic.npz", npz)
-    demoted.write_ply(out / "static_demoted.ply")
-    torch.save({"model": model.state_dict(), "demoted": _layer_arrays(demoted),
+    demoted.write_ply(out / "static_demoted.ply", scene.norm)
+    torch.save({"model": model.state_dict(), "demoted": demoted.arrays(),
                 "config": config_dict(cfg), "normalization": scene.norm.to_json(),
                 "n_frames": scene.n_frames}, out / "checkpoint.pt")
     metrics = write_frames(out, model, static_full, scene, frames, cfg.backend, progress)

@@ -102,3 +102,41 @@ def sfm_from_scene(scene: Path, out: Path, n_points: int = 4000, seed: int = 0,
     io.write_json(out / "normalization.json", scene_normalization(centers, xyz))
     write_points_model(out / "sparse", xyz, rgb, W, H, K)
     return out
+
+
+def inside_moving_boxes(points: np.ndarray, scene_json: Path, shrink: float = 0.85) -> np.ndarray:
+    """bool [M]: world points [M,3] inside any pose of any moving box of a synth scene
+    (its swept volume), each box shrunk to `shrink` of its half extents so that the static
+    surfaces it touches (the ground under it) do not count."""
+    d = io.read_json(scene_json)
+    pts = np.asarray(points, np.float64)
+    inside = np.zeros(len(pts), bool)
+    for box in d["boxes"]:
+        if not box["moving"]:
+            continue
+        half = np.asarray(box["half_extents"], np.float64) * shrink
+        for T in np.asarray(box["object_to_world"], np.float64):
+            Ti = np.linalg.inv(T)
+            local = pts @ Ti[:3, :3].T + Ti[:3, 3]
+            inside |= np.all(np.abs(local) <= half, axis=1)
+    return inside
+
+
+def swept_volume(scene_json: Path, shrink: float = 0.85, samples: int = 200_000,
+                 seed: int = 0) -> float:
+    """Volume (world units^3) of the union of the shrunk moving-box poses (Monte Carlo)."""
+    d = io.read_json(scene_json)
+    corners = []
+    for box in d["boxes"]:
+        if not box["moving"]:
+            continue
+        half = np.asarray(box["half_extents"]) * shrink
+        c = np.array(np.meshgrid(*[[-h, h] for h in half])).reshape(3, -1).T
+        for T in np.asarray(box["object_to_world"], np.float64):
+            corners.append(c @ T[:3, :3].T + T[:3, 3])
+    if not corners:
+        return 0.0
+    corners = np.concatenate(corners)
+    lo, hi = corners.min(0), corners.max(0)
+    pts = np.random.default_rng(seed).uniform(lo, hi, (samples, 3))
+    return float(np.prod(hi - lo) * inside_moving_boxes(pts, scene_json, shrink).mean())

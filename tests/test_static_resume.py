@@ -1,0 +1,87 @@
+"""Stage 05 resumes: a run killed after a checkpoint and started again ends where an
+uninterrupted run ends (bit for bit on one thread), densification state included."""
+import numpy as np
+import pytest
+import torch
+
+from dshgs.pipeline.store import Checkpoint
+
+W, H, FRAMES = 64, 36, 12
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    synth = pytest.importorskip("dshgs.synth")
+    from dshgs.train.cameras import load_cameras, read_normalization
+    from dshgs.train.data import load_frames, load_points, static_weights
+    from dshgs.train.ground_truth import sfm_from_scene
+    from dshgs.train.static import TrainData, split_holdout
+
+    root = tmp_path_factory.mktemp("resume")
+    scene = synth.generate("courtyard", root / "scene", frames=FRAMES, size=(W, H), seed=1)
+    sfm = sfm_from_scene(scene, root / "04", n_points=1500, seed=0)
+    norm = read_normalization(sfm / "normalization.json")
+    frames = sorted((scene / "frames").glob("*.png"))
+    cams = load_cameras(sfm / "cameras.json", norm, FRAMES)
+    images = load_frames(frames, cams.frame_ids, W, H)
+    weights, _ = static_weights(scene / "masks", cams.frame_ids, (W, H), W, H, 1)
+    train, hold = split_holdout(cams.frame_ids, 8)
+    xyz, rgb = load_points(sfm / "sparse")
+    return TrainData(images, weights.bool(), cams, train, hold), norm.apply(xyz), rgb
+
+
+def _cfg():
+    from dshgs.train.static import TrainConfig
+
+    # densify at 40, 60, 80 and reset opacities at 70: the checkpoint at 50 must carry the
+    # gradient statistics, the Adam moments and the RNG that splits draw from.
+    return TrainConfig(iterations=100, densify_start=20, densify_stop=90, densify_every=20,
+                       densify_grad=1e-4, opacity_reset_every=70, sh_degree=1,
+                       sh_increase_every=30, eval_every=50, seed=3)
+
+
+def test_resumed_run_matches_uninterrupted(small, tmp_path):
+    from dshgs.train.static import train_static
+
+    torch.set_num_threads(1)
+    data, xyz, rgb = small
+    full = train_static(data, xyz, rgb, _cfg())
+
+    ck = Checkpoint(tmp_path / "work", every=25)
+    part = train_static(data, xyz, rgb, _cfg(), checkpoint=ck, stop_after=62)  # "killed" at 62
+    assert part.steps == 62 and ck.load()[1] == 50
+    resumed = train_static(data, xyz, rgb, _cfg(), checkpoint=Checkpoint(tmp_path / "work", every=25))
+    assert resumed.resumed_from == 50 and resumed.steps == 100
+
+    a, b = full.model.params, resumed.model.params
+    assert len(full.model) == len(resumed.model) != 1500   # densification happened
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert full.curves["loss"] == resumed.curves["loss"]
+    assert full.curves["eval_psnr"] == resumed.curves["eval_psnr"]
+    # the wall clock continues across the restart instead of starting from zero
+    assert resumed.curves["wall"][-1] > resumed.curves["wall"][49] > 0
+
+
+def test_same_seed_same_model_other_seed_differs(small):
+    from dshgs.train.static import TrainConfig, train_static
+
+    torch.set_num_threads(1)
+    data, xyz, rgb = small
+    cfg = dict(iterations=30, densify_start=10, densify_every=10, densify_stop=25, densify_grad=1e-4)
+    a = train_static(data, xyz, rgb, TrainConfig(**cfg, seed=0)).model
+    b = train_static(data, xyz, rgb, TrainConfig(**cfg, seed=0)).model
+    c = train_static(data, xyz, rgb, TrainConfig(**cfg, seed=1)).model
+    assert len(a) == len(b) and torch.equal(a.means, b.means)
+    assert len(a) != len(c) or not torch.equal(a.means, c.means)
+
+
+def test_frame_order_is_a_permutation_per_epoch():
+    from dshgs.train.static import frame_at
+
+    train = [1, 2, 3, 5, 6, 7]
+    for epoch in range(3):
+        seen = [frame_at(epoch * 6 + k, train, seed=0) for k in range(6)]
+        assert sorted(seen) == train
+    assert [frame_at(k, train, 0) for k in range(12)] != [frame_at(k, train, 1) for k in range(12)]
+    assert np.std([frame_at(k, train, 0) for k in range(6)]) > 0

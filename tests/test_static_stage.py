@@ -1,0 +1,105 @@
+"""Stage 05 end to end on a `dshgs synth still` scene, with 04_sfm made from ground truth
+(GT cameras, points back-projected from the GT depth) so that it does not depend on 04."""
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dshgs import io
+from dshgs.stage import Context
+
+ROOT = Path(__file__).resolve().parents[1]
+W, H, FRAMES = 128, 72, 24
+ITERS = 300
+
+
+def _stage():
+    spec = importlib.util.spec_from_file_location("stage05", ROOT / "stages/05_static/stage.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def still(tmp_path_factory):
+    synth = pytest.importorskip("dshgs.synth")
+    from dshgs.train.ground_truth import masks_from_scene, sfm_from_scene, source_from_scene
+
+    root = tmp_path_factory.mktemp("still")
+    scene = synth.generate("still", root / "scene", frames=FRAMES, size=(W, H), seed=0)
+    src = source_from_scene(scene, root / "source")
+    cls = masks_from_scene(scene, root / "03")
+    sfm = sfm_from_scene(scene, root / "04", n_points=20000, seed=0)
+    # frame 5 unregistered, as SfM sometimes leaves a frame out
+    cams = json.loads((sfm / "cameras.json").read_text())
+    cams["frames"][5]["world_to_camera"] = None
+    (sfm / "cameras.json").write_text(json.dumps(cams))
+    return scene, src, cls, sfm
+
+
+def test_still_scene_trains_to_a_clean_static_model(still, tmp_path):
+    torch.set_num_threads(1)  # deterministic, and faster than 2 on a busy 2-core machine
+    scene, src, cls, sfm = still
+    stage = _stage()
+    params = dict(stage.PARAMS, iterations=ITERS, densify_start=100, densify_stop=250,
+                  max_gaussians=30000, sh_degree=0, eval_every=100, checkpoint_every=0)
+    ctx = Context(out=tmp_path / "out", inputs={"source": src, "03_classify": cls, "04_sfm": sfm},
+                  params=params, show_progress=False)
+    ctx.out.mkdir()
+    counts = stage.run(ctx)
+    out = ctx.out
+    m = json.loads((out / "metrics.json").read_text())
+
+    # held-out frames 0, 8, 16 (every 8th), never trained on; measured 27.0 dB, SSIM 0.81 here at 300
+    # steps (28.1 dB at 800, where 128x72 plateaus: bench/bench_static.py has the cpu
+    # profile's >= 30 dB at 256x144)
+    assert m["holdout"]["frames"] == 3
+    assert m["holdout"]["psnr"] >= 26.0, m["holdout"]
+    assert m["holdout"]["ssim"] >= 0.78, m["holdout"]
+    assert m["train"]["psnr"] >= 26.0, m["train"]
+    assert counts["psnr"] == m["holdout"]["psnr"]
+    assert counts["static_gaussians"] == m["gaussians"] > 20000   # densified beyond the init
+    assert m["unregistered"] == [5] and counts["renders"] == FRAMES - 1
+
+    # renders at every registered frame, at the frame size, match the frames
+    files = sorted(p.name for p in (out / "renders").glob("*.png"))
+    assert files == [f"{i:05d}.png" for i in range(FRAMES) if i != 5]
+    r = io.read_image(out / "renders" / "00008.png").astype(np.float32) / 255
+    f = io.read_image(src / "frames" / "00008.png").astype(np.float32) / 255
+    assert r.shape == (H, W, 3)
+    assert 10 * np.log10(1 / np.mean((r - f) ** 2)) >= 26.0
+    assert io.read_image(out / "alphas" / "00008.png").min() >= 250   # opaque background layer
+
+    # curves: held-out PSNR rises during training
+    c = json.loads((out / "curves.json").read_text())
+    assert len(c["step"]) == ITERS and c["eval_step"] == [100, 200, 300]
+    assert c["eval_psnr"][-1] > c["eval_psnr"][0] + 1.0
+    assert (out / "curves.png").stat().st_size > 1000
+
+    # static.ply is the checkpoint's model in world units
+    from dshgs.gaussians.model import GaussianModel
+    from dshgs.gaussians.ply import load_ply
+
+    ply = load_ply(out / "static.ply")
+    ck = torch.load(out / "checkpoint.pt", weights_only=True)
+    model = GaussianModel.from_state(ck["model"])
+    norm = ck["normalization"]
+    world = model.means.detach().double() / norm["scale"] + torch.tensor(norm["center"]).double()
+    assert len(ply) == len(model)
+    assert torch.allclose(ply.means.double(), world, atol=1e-4)
+    assert torch.allclose(ply.scales.double(), model.scales.detach().double() / norm["scale"], rtol=1e-4)
+    # world-unit Gaussians sit on the GT surfaces: their depth in frame 8 is the GT depth
+    T = np.asarray(json.loads((scene / "cameras.json").read_text())["frames"][8]["world_to_camera"])
+    K = np.asarray(json.loads((scene / "cameras.json").read_text())["K"])
+    X = ply.means.detach().double().numpy()
+    op = ply.opacities.detach().numpy()
+    cam = X @ T[:3, :3].T + T[:3, 3]
+    uv = cam[:, :2] / cam[:, 2:] @ K[:2, :2].T + K[:2, 2]
+    ok = (cam[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H) & (op > 0.5)
+    depth = np.load(scene / "depth" / "00008.npy")
+    gt = depth[uv[ok, 1].astype(int), uv[ok, 0].astype(int)]
+    rel = np.abs(cam[ok, 2] - gt) / gt
+    assert ok.sum() > 1000 and np.median(rel) < 0.02, (ok.sum(), np.median(rel))

@@ -24,7 +24,6 @@ machine are noisy (other jobs run beside it); they never decide a test.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import platform
@@ -78,7 +77,7 @@ def _points_on_movers(rec: pycolmap.Reconstruction, masks_dir: Path) -> int:
 
 
 def _synth_source(scene: Path, src: Path, K_source: str = "guess") -> Path:
-    from test_sfm_synth import make_source
+    from sfm_testscene import make_source
 
     return make_source(scene, src, K_source=K_source)
 

@@ -7,7 +7,8 @@
     root/scene/cameras.json           ground truth (scene layout: OpenCV world_to_camera, COLMAP K)
     root/source/frames -> the same frames, root/source/camera.json (what stage 04 reads)
 
-and returns (source_dir, scene_dir). `motion` is "orbit" (translation with parallax),
+and returns (source_dir, scene_dir). `make_source(scene, src)` makes a stage-04 source
+folder for any scene folder (e.g. a dshgs.synth one). `motion` is "orbit" (translation with parallax),
 "fixed" (camera never moves) or "rotate" (pure rotation about the camera centre).
 It exists so the tests do not depend on `dshgs.synth`, and because no synth scene
 rotates in place.
@@ -183,3 +184,20 @@ def make_scene(root: Path, motion: str = "orbit", frames: int = 16, size: tuple[
            "world_to_camera": None}
     (source / "camera.json").write_text(json.dumps(cam))
     return source, scene
+
+
+def make_source(scene: Path, src: Path, K_source: str = "guess", poses: bool = False) -> Path:
+    """A stage-04 source folder for a scene folder: its frames (symlinked), and a camera.json
+    with the pipeline's guessed K (f = 1.2 * the longer side) or, for K_source "source", the
+    true K; the ground-truth poses only when `poses` (a source with known cameras)."""
+    gt = json.loads((scene / "cameras.json").read_text())
+    W, H = gt["width"], gt["height"]
+    f = 1.2 * max(W, H)
+    K = gt["K"] if K_source == "source" else [[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]]
+    (src / "frames").mkdir(parents=True)
+    for p in sorted((scene / "frames").glob("*.png")):
+        (src / "frames" / p.name).symlink_to(p)
+    cam = {"width": W, "height": H, "fps": gt["fps"], "K": K, "K_source": K_source,
+           "world_to_camera": [fr["world_to_camera"] for fr in gt["frames"]] if poses else None}
+    (src / "camera.json").write_text(json.dumps(cam))
+    return src

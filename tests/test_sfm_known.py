@@ -13,7 +13,7 @@ from dshgs import io
 from dshgs.stage import Context
 
 synth = pytest.importorskip("dshgs.synth", reason="dshgs.synth (the scene generator) is not installed")
-from test_sfm_synth import make_source  # noqa: E402
+from sfm_testscene import make_source  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 FRAMES = 12

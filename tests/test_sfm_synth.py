@@ -4,12 +4,10 @@ ground-truth dynamic masks standing in for stage 03: every frame registered, pos
 from __future__ import annotations
 
 import importlib.util
-import json
 from pathlib import Path
 
 import cv2
 import numpy as np
-import pycolmap
 import pytest
 
 from dshgs import io
@@ -18,6 +16,8 @@ from dshgs.sfm import colmap
 from dshgs.sfm.camera import camera_spec
 from dshgs.sfm.masks import keypoints_on_masked_pixels, write_colmap_masks
 from dshgs.stage import Context
+
+from sfm_testscene import make_source
 
 synth = pytest.importorskip("dshgs.synth", reason="dshgs.synth (the scene generator) is not installed")
 
@@ -30,22 +30,6 @@ def _stage():
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
-
-
-def make_source(scene: Path, src: Path, K_source: str = "guess", poses: bool = False) -> Path:
-    """A stage-04 source folder for a synth scene: its frames, and a camera.json with the
-    pipeline's guessed K (or the true K), never the ground-truth poses unless `poses`."""
-    gt = io.read_json(scene / "cameras.json")
-    W, H = gt["width"], gt["height"]
-    f = 1.2 * max(W, H)
-    K = gt["K"] if K_source == "source" else [[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]]
-    (src / "frames").mkdir(parents=True)
-    for p in sorted((scene / "frames").glob("*.png")):
-        (src / "frames" / p.name).symlink_to(p)
-    io.write_json(src / "camera.json", {
-        "width": W, "height": H, "fps": gt["fps"], "K": K, "K_source": K_source,
-        "world_to_camera": [fr["world_to_camera"] for fr in gt["frames"]] if poses else None})
-    return src
 
 
 @pytest.fixture(scope="module")

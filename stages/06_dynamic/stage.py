@@ -24,6 +24,7 @@ PARAMS = {
     "init_pixels_per_point": 2.0,
     "init_opacity": 0.5,
     "init_time_std_frames": 1.0,
+    "init_velocity": True,
     "all4d_time_std": 0.45,
     "lr_means": 1.6e-4,
     "lr_means_final": 1.6e-6,
@@ -48,6 +49,7 @@ PARAMS = {
     "log_every": 10,
     "seed": 0,
     "backend": "auto",
+    "threads": 1,
 }
 
 
@@ -56,4 +58,4 @@ def run(ctx) -> dict:
 
     return run_dynamic(ctx.frames, ctx.inputs, ctx.out, ctx.params, ctx.log,
                        progress=ctx.progress if ctx.show_progress else None,
-                       checkpoint=ctx.checkpoint)
+                       checkpoint=ctx.checkpoint, device=ctx.device)

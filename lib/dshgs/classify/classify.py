@@ -217,14 +217,15 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
         bias_frac = np.where(area > 0, hit / np.maximum(area, 1), 0.0)
 
     fine = None
-    if p["candidates"] == "fine":
+    if p["candidates"] in ("fine", "union"):
         from .fine import fine_masks
 
         if image is None:
             raise DshgsError("03_classify: candidates=fine needs the frames (give image=...)")
         fine, dyn_area, inst_area = fine_masks(
             id_maps, sides, n_ids, image, scale_xy, superpixel_px=int(p["superpixel_px"]),
-            window=int(p["window"]), shrink=float(p["shrink"]), tau_ratio=float(p["tau_ratio"]))
+            window=int(p["window"]), shrink=float(p["shrink"]), tau_ratio=float(p["tau_ratio"]),
+            gate=float(p["fine_gate"]))
         notes.append(f"fine candidates: superpixels of {p['superpixel_px']} px inside each "
                      f"instance, ratio shrunk towards the instance's over +-{p['window']} frames")
 
@@ -237,6 +238,10 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
                "consistent": d.n_cons, "bias_frac": float(bias_frac[k]), "bias_hit": bh}
         if fine is None:
             verdict, why = decide(d, bh, p)
+        elif p["candidates"] == "union" and decide(d, bh, p)[0] == "dynamic":
+            verdict, why = decide(d, bh, p)
+            row["dynamic_frac"] = 1.0
+            why += " (whole track; union with the fine candidates)"
         else:  # the instance's verdict summarises its fine candidates (the masks use those)
             frac = float(dyn_area[k] / max(inst_area[k], 1))
             row["dynamic_frac"] = frac
@@ -248,4 +253,7 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
         scores.append({**row, "verdict": verdict, "why": why})
     log.info("instances: %d dynamic of %d (criterion %s, candidates %s)", len(dynamic),
              len(all_ids), p["criterion"], p["candidates"])
+    if fine is not None and p["candidates"] == "union" and dynamic:
+        dyn_ids = np.fromiter(dynamic, np.int64)
+        fine = [f | np.isin(np.asarray(m), dyn_ids) for f, m in zip(fine, id_maps)]
     return ClassifyResult(scores, reports, dynamic, id_maps, p, (W, H), notes, fine)

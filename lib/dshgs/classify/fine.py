@@ -11,7 +11,9 @@ Eq. 1 ratio, made local in time so that a drifting id is judged where it is now)
 
     ratio_c = (consistent_c + shrink * ratio_k(t)) / (all_c + shrink)
 
-and the candidate is dynamic when ratio_c < tau_ratio. An instance with no match in the
+and the candidate is dynamic when ratio_c < tau_ratio and its instance's windowed ratio is
+under `gate` (a few inconsistent matches at a textureless or border spot of an instance that
+is static everywhere else do not make a moving part). An instance with no match in the
 window has ratio_k = 1 (static: nothing is called dynamic without evidence).
 The decision still comes only from the background model's verdict on matches (epipolar or,
 in degenerate pairs, homography), aggregated per mask as in Eq. 1; the superpixels only
@@ -52,8 +54,8 @@ def window_ratio(n_all: np.ndarray, n_cons: np.ndarray, window: int) -> np.ndarr
 
 def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
                image: Callable[[int], np.ndarray], scale_xy: tuple[float, float], *,
-               superpixel_px: int, window: int, shrink: float, tau_ratio: float
-               ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+               superpixel_px: int, window: int, shrink: float, tau_ratio: float,
+               gate: float = 1.0) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
     """Dynamic masks from fine candidates.
 
     id_maps: T arrays [h,w] (instance ids); sides[t]: list of (points [N,2] frame pixels,
@@ -93,7 +95,7 @@ def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
             cc += np.bincount(c[ok & cons], minlength=C)[:C]
         r = (cc + shrink * prior[t, inst]) / (ca + shrink) if shrink > 0 else \
             np.where(ca > 0, cc / np.maximum(ca, 1), prior[t, inst])
-        dyn = (r < tau_ratio) & (inst > 0)
+        dyn = (r < tau_ratio) & (inst > 0) & (prior[t, inst] < gate)
         m = dyn[cand]
         masks.append(m)
         area += np.bincount(idm.ravel(), minlength=n_ids)[:n_ids]

@@ -25,6 +25,7 @@ DEFAULTS: dict = {
     "superpixel_px": 16,         # fine: SLIC superpixel side (pixels of the id maps)
     "window": 4,                 # fine: frames either side pooled into an instance's ratio
     "shrink": 10.0,              # fine: weight (in matches) of the instance ratio prior
+    "fine_gate": 0.9,            # fine: only instances whose windowed ratio is under this
     "bias": "lowtex",            # lowtex | onnx | none
     "bias_model": "",            # ONNX model path when bias=onnx
     "bias_labels": ["sky", "road"],
@@ -38,7 +39,7 @@ DEFAULTS: dict = {
 
 _CHOICES = {"criterion": ("density", "ratio", "both"), "sides": ("A", "both"),
             "unknown_K": ("guess", "fundamental"), "method": ("magsac", "ransac"),
-            "candidates": ("instances", "fine"), "bias": ("lowtex", "onnx", "none")}
+            "candidates": ("instances", "fine", "union"), "bias": ("lowtex", "onnx", "none")}
 
 
 def check_params(params: dict) -> None:
@@ -48,6 +49,8 @@ def check_params(params: dict) -> None:
     for k, choices in _CHOICES.items():
         if k in p and p[k] not in choices:
             raise DshgsError(f"03_classify param {k}={p[k]!r}: use one of {', '.join(choices)}")
+    if "fine_gate" in p and not 0.0 < float(p["fine_gate"]) <= 1.0:
+        raise DshgsError(f"03_classify param fine_gate={p['fine_gate']!r} must be in (0, 1]")
     for k in ("tau_density", "tau_ratio", "homography_explains"):
         if k in p and not (isinstance(p[k], (int, float)) and 0.0 < float(p[k]) < 1.0):
             raise DshgsError(f"03_classify param {k}={p[k]!r} is out of range: it must be a "

@@ -40,21 +40,26 @@ class DensifyConfig:
 class Densifier4D:
     """Accumulates screen-space gradients and edits the model + optimiser."""
 
-    def __init__(self, cfg: DensifyConfig, scene_extent: float):
+    def __init__(self, cfg: DensifyConfig, scene_extent: float, seed: int = 0):
         self.cfg = cfg
         self.extent = float(scene_extent)
         self.grad_sum = torch.zeros(0)
         self.count = torch.zeros(0)
+        # split samples come from this (CPU) generator: deterministic, and resumable
+        self.gen = torch.Generator().manual_seed(seed)
 
     def reset(self, n: int, device: torch.device) -> None:
         self.grad_sum = torch.zeros(n, device=device)
         self.count = torch.zeros(n, device=device)
 
     def state_dict(self) -> dict:
-        return {"grad_sum": self.grad_sum.cpu(), "count": self.count.cpu()}
+        return {"grad_sum": self.grad_sum.cpu(), "count": self.count.cpu(),
+                "gen": self.gen.get_state()}
 
     def load_state_dict(self, d: dict) -> None:
-        self.grad_sum, self.count = d["grad_sum"], d["count"]
+        dev = self.grad_sum.device
+        self.grad_sum, self.count = d["grad_sum"].to(dev), d["count"].to(dev)
+        self.gen.set_state(d["gen"])
 
     @torch.no_grad()
     def accumulate(self, grad2d: Tensor | None, radii: Tensor, index: Tensor, width: int,
@@ -96,7 +101,7 @@ class Densifier4D:
 
         new = {}
         if clone_idx.numel() or split_idx.numel():
-            new = _grown(model, clone_idx, split_idx)
+            new = _grown(model, clone_idx, split_idx, self.gen)
             # a split Gaussian is replaced by its two samples: shrink the original too
             if split_idx.numel():
                 ls = model.params["log_scales"].detach().clone()
@@ -139,7 +144,8 @@ def visible_somewhen(model: Gaussians4D, times: Tensor,
     return (model.marginals(times.to(model.device)) >= cull).any(1)
 
 
-def _grown(model: Gaussians4D, clone_idx: Tensor, split_idx: Tensor) -> dict[str, Tensor]:
+def _grown(model: Gaussians4D, clone_idx: Tensor, split_idx: Tensor,
+           gen: torch.Generator) -> dict[str, Tensor]:
     """Parameters of the new Gaussians: copies of clone_idx, and for split_idx the second
     of two samples of each (the first replaces the original, under key _first_sample)."""
     p = {k: model.params[k].detach() for k in PARAM_NAMES}
@@ -148,7 +154,7 @@ def _grown(model: Gaussians4D, clone_idx: Tensor, split_idx: Tensor) -> dict[str
     if split_idx.numel():
         L = slicing.scale_rotation_4d(p["log_scales"][split_idx], p["q_left"][split_idx],
                                       p["q_right"][split_idx])
-        z = torch.randn(2, split_idx.numel(), 4, device=L.device)
+        z = torch.randn(2, split_idx.numel(), 4, generator=gen).to(L.device)
         samples = means4d(p)[split_idx][None] + (L[None] * z[..., None, :]).sum(-1)
         first = samples[0]
         second = {k: p[k][split_idx] for k in PARAM_NAMES}

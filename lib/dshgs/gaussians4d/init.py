@@ -58,7 +58,8 @@ def points_from_masks(masks: list[np.ndarray], static_depth: list[np.ndarray | N
     """
     rng = np.random.default_rng(seed)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.ring_px + 1, 2 * cfg.ring_px + 1))
-    out = {k: [] for k in ("xyz", "t", "rgb", "depth", "spacing", "frame")}
+    out = {k: [] for k in ("xyz", "t", "rgb", "depth", "spacing", "frame", "component")}
+    n_components = 0
     f_mean = 0.5 * (K[0, 0] + K[1, 1])
     for i, mask in enumerate(masks):
         area = int(mask.sum())
@@ -90,10 +91,57 @@ def points_from_masks(masks: list[np.ndarray], static_depth: list[np.ndarray | N
         out["depth"].append(z)
         out["spacing"].append(z / f_mean * np.sqrt(area / n))
         out["frame"].append(np.full(n, i))
+        out["component"].append(n_components + labels[rows, cols] - 1)
+        n_components += n_comp - 1
     if not out["xyz"]:
         return {"xyz": np.zeros((0, 3)), "t": np.zeros(0), "rgb": np.zeros((0, 3)),
-                "depth": np.zeros(0), "spacing": np.zeros(0), "frame": np.zeros(0, np.int64)}
+                "depth": np.zeros(0), "spacing": np.zeros(0), "frame": np.zeros(0, np.int64),
+                "component": np.zeros(0, np.int64)}
     return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def component_velocities(pts: dict, times: np.ndarray, max_gap: int = 2) -> np.ndarray:
+    """A velocity [M,3] (world units per unit of normalised time) for every sample: that of
+    its mask component, from the 3D centroids of the components in nearby frames.
+
+    Each component (connected part of one frame's mask) is matched to the nearest
+    component centroid in the closest earlier and later frame with samples (at most
+    `max_gap` frames away, and nearer than twice the component's own spread plus the
+    other's); the velocity is the central (or one-sided) difference of the centroids.
+    A component with no match gets 0: it is then left to the optimiser."""
+    comp = pts["component"]
+    m = len(comp)
+    if m == 0:
+        return np.zeros((0, 3))
+    ids = np.unique(comp)
+    cen = {c: pts["xyz"][comp == c].mean(0) for c in ids}
+    spread = {c: float(np.linalg.norm(pts["xyz"][comp == c].std(0))) for c in ids}
+    frame_of = {c: int(pts["frame"][comp == c][0]) for c in ids}
+    by_frame: dict[int, list] = {}
+    for c in ids:
+        by_frame.setdefault(frame_of[c], []).append(c)
+    frames = sorted(by_frame)
+
+    def match(c, f):
+        best, dist = None, np.inf
+        for o in by_frame.get(f, []):
+            d = float(np.linalg.norm(cen[o] - cen[c]))
+            if d < dist:
+                best, dist = o, d
+        ok = best is not None and dist <= 2.0 * (spread[c] + spread[best])
+        return best if ok else None
+
+    vel = {}
+    for c in ids:
+        f = frame_of[c]
+        k = frames.index(f)
+        prev = next((match(c, g) for g in frames[max(0, k - 1):k][::-1] if f - g <= max_gap), None)
+        nxt = next((match(c, g) for g in frames[k + 1:k + 2] if g - f <= max_gap), None)
+        a = prev if prev is not None else c
+        b = nxt if nxt is not None else c
+        dt = float(times[frame_of[b]] - times[frame_of[a]])
+        vel[c] = (cen[b] - cen[a]) / dt if dt > 0 else np.zeros(3)
+    return np.stack([vel[c] for c in comp])
 
 
 def knn_spacing(xyz: np.ndarray, k: int = 3, chunk: int = 2048) -> np.ndarray:

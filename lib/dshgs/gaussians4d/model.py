@@ -55,10 +55,13 @@ class Gaussians4D:
     @classmethod
     def from_points(cls, xyz: Tensor, t: Tensor, rgb: Tensor, spatial_std: Tensor | float,
                     time_std: Tensor | float, opacity: float = 0.1, sh_degree: int = 1,
-                    time_degree: int = 0, time_period: float = 1.0) -> "Gaussians4D":
-        """One isotropic, axis-aligned 4D Gaussian per point: xyz [N,3], t [N] (normalised),
-        rgb [N,3] in [0,1], spatial_std [N] or float (world units), time_std [N] or float
-        (normalised time). Identity rotations: no motion until the optimiser tilts them."""
+                    time_degree: int = 0, time_period: float = 1.0,
+                    velocity: Tensor | None = None) -> "Gaussians4D":
+        """One 4D Gaussian per point: xyz [N,3], t [N] (normalised), rgb [N,3] in [0,1],
+        spatial_std [N] or float (world units), time_std [N] or float (normalised time).
+        Without `velocity`: axis-aligned, identity rotations (no motion until the optimiser
+        tilts them); with velocity [N,3]: sheared so the slice moves with it
+        (slicing.moving_gaussian), still isotropic std spatial_std at every t."""
         xyz = torch.as_tensor(xyz, dtype=torch.float32)
         n = xyz.shape[0]
         dev = xyz.device
@@ -68,11 +71,15 @@ class Gaussians4D:
         log_scales = torch.stack([s, s, s, st], -1).clamp_min(1e-8).log()
         ident = torch.zeros(n, 4, device=dev)
         ident[:, 0] = 1.0
+        q_left, q_right = ident.clone(), ident.clone()
+        if velocity is not None and n:
+            log_scales, q_left, q_right = slicing.moving_gaussian(
+                s.clamp_min(1e-8), st.clamp_min(1e-8), torch.as_tensor(velocity, dtype=torch.float32, device=dev))
         kc = sh4d.num_coefficients(sh_degree, time_degree)
         sh = torch.zeros(n, kc, 3, device=dev)
         sh[:, 0] = sh4d.rgb_to_dc(torch.as_tensor(rgb, dtype=torch.float32, device=dev))
         params = {"means": xyz.clone(), "times": t.clone(), "log_scales": log_scales,
-                  "q_left": ident.clone(), "q_right": ident.clone(),
+                  "q_left": q_left, "q_right": q_right,
                   "opacity_logits": torch.full((n,), _logit(opacity), device=dev), "sh": sh}
         return cls(params, sh_degree, time_degree, time_period)
 
@@ -87,6 +94,10 @@ class Gaussians4D:
     @property
     def opacities(self) -> Tensor:
         return torch.sigmoid(self.params["opacity_logits"])
+
+    def to(self, device) -> "Gaussians4D":
+        return Gaussians4D({k: v.detach().to(device) for k, v in self.params.items()},
+                           self.sh_degree, self.time_degree, self.time_period, dict(self.extra))
 
     def requires_grad_(self, flag: bool = True) -> "Gaussians4D":
         for k in PARAM_NAMES:

@@ -126,3 +126,45 @@ def frame_times(n_frames: int) -> Tensor:
     if n_frames <= 1:
         return torch.zeros(max(n_frames, 0))
     return torch.arange(n_frames, dtype=torch.float32) / (n_frames - 1)
+
+
+def quaternions_from_rotation_4d(R: Tensor) -> tuple[Tensor, Tensor]:
+    """(q_l, q_r) [N,4] unit quaternions with rotation_4d(q_l, q_r) = R [N,4,4] (R in SO(4)).
+
+    The 16 products M_l(e_k) M_r(e_l) of the unit-quaternion basis are an orthogonal basis
+    of 4x4 matrices (each of squared Frobenius norm 4), and R = M_l(a) M_r(b) has the
+    coordinates C_kl = a_k b_l there; a is C's largest column normalised, b = C^T a.
+    (q_l, q_r) and (-q_l, -q_r) give the same R; q_l is returned with a_k >= 0 on the
+    component of largest magnitude.
+    """
+    eye = torch.eye(4, dtype=R.dtype, device=R.device)
+    basis = (left_matrix(eye)[:, None, :, :, None] * right_matrix(eye)[None, :, None, :, :]).sum(-2)
+    C = (basis[None] * R[:, None, None]).sum((-1, -2)) / 4.0  # [N,4,4]
+    col = C.norm(dim=1).argmax(-1)  # the column of C with the largest norm
+    a = C[torch.arange(R.shape[0]), :, col]
+    a = a / a.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    b = (C * a[..., None]).sum(1)
+    b = b / b.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return a, b
+
+
+def moving_gaussian(spatial_std: Tensor, time_std: Tensor, vel: Tensor
+                    ) -> tuple[Tensor, Tensor, Tensor]:
+    """(log_scales [N,4], q_l, q_r) of 4D Gaussians that slice to an isotropic 3D Gaussian
+    of std spatial_std [N] moving with velocity vel [N,3] (units per unit of normalised
+    time), with marginal std time_std [N]:
+        Sigma = [[s^2 I + st^2 v v^T, st^2 v], [st^2 v^T, st^2]],
+    so Sigma_xyz,t / Sigma_tt = v, Sigma|t = s^2 I and Sigma_tt = st^2."""
+    s2, st2 = spatial_std.double() ** 2, time_std.double() ** 2
+    v = vel.double()
+    n = v.shape[0]
+    cov = torch.zeros(n, 4, 4, dtype=torch.float64, device=v.device)
+    cov[:, :3, :3] = s2[:, None, None] * torch.eye(3, dtype=torch.float64, device=v.device) \
+        + st2[:, None, None] * v[:, :, None] * v[:, None, :]
+    cov[:, :3, 3] = cov[:, 3, :3] = st2[:, None] * v
+    cov[:, 3, 3] = st2
+    evals, Q = torch.linalg.eigh(cov)
+    Q[:, :, 0] *= torch.sign(torch.linalg.det(Q))[:, None]  # a proper rotation
+    ql, qr = quaternions_from_rotation_4d(Q)
+    log_scales = 0.5 * evals.clamp_min(1e-30).log()
+    return log_scales.float(), ql.float(), qr.float()

@@ -110,6 +110,10 @@ class StaticLayer:
             return
         save_ply(path, self.to_world(norm).to_gaussian_model())
 
+    def to(self, device) -> "StaticLayer":
+        return StaticLayer(*(x.to(device) for x in (self.means, self.log_scales, self.quats,
+                                                    self.opacity_logits, self.sh)))
+
     def with_sh_bases(self, k: int) -> Tensor:
         """sh padded with zeros (or truncated) to k coefficients [N,k,3]."""
         have = self.sh.shape[1]

@@ -269,6 +269,8 @@ def _run_step(p: Plan, s: Step, src, store: Store, keys: dict, device: str, prog
     folder = s.folder_name
     work, resumed = store.prepare_work(p.dataset, folder, s.key)
     slog = logging.getLogger(f"dshgs.{s.name}")
+    if slog.getEffectiveLevel() > logging.INFO:  # log.txt is part of the artifact: complete whoever calls us
+        slog.setLevel(logging.INFO)
     handler = logging.FileHandler(work / "log.txt")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     slog.addHandler(handler)

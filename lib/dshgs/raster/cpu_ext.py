@@ -1,8 +1,8 @@
 """Build-on-first-use loader for the compiled CPU compositor (`cpu_kernel.cpp`).
 
 The kernel is compiled with torch's cpp_extension (system g++ and the `ninja` wheel)
-into ~/.cache/dshgs/torch_extensions/<name>, where <name> carries a hash of the source
-and of the torch version, so an edit or a torch upgrade rebuilds instead of loading a
+into ~/.cache/dshgs/torch_extensions/<name>, where <name> carries a hash of the source,
+the compiler flags, the CPU model and flags, and the torch and Python versions, so an edit or a torch upgrade rebuilds instead of loading a
 stale module. Set DSHGS_CACHE to move the cache. `load()` returns None (and logs why,
 once) when compiling is impossible; callers then use the pure-PyTorch compositor.
 """
@@ -28,12 +28,32 @@ def cache_dir() -> Path:
     return root / "torch_extensions"
 
 
+# -march=native: the float32 compositor is written for vector units (AVX2 here), and the
+# build is per machine anyway. -ffp-contract=fast lets the compiler use FMA.
+CFLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fopenmp", "-fno-math-errno"]
+
+
+def _cpu_id() -> bytes:
+    """The CPU model and feature flags: a -march=native build must not be loaded from a
+    cache shared with a different CPU (e.g. a home directory on a cluster)."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text(errors="replace").splitlines()
+    except OSError:
+        import platform
+
+        return platform.processor().encode() + platform.machine().encode()
+    keep = [ln for ln in lines if ln.split(":")[0].strip() in ("model name", "flags", "Features")]
+    return "\n".join(sorted(set(keep))).encode()
+
+
 def _module_name() -> str:
     import torch
 
     h = hashlib.sha1(_SOURCE.read_bytes())
     h.update(torch.__version__.encode())
     h.update(sys.version.encode())
+    h.update(" ".join(CFLAGS).encode())
+    h.update(_cpu_id())
     return f"dshgs_raster_cpu_{h.hexdigest()[:12]}"
 
 
@@ -73,7 +93,7 @@ def load():
             _module = cpp_extension.load(
                 name=name,
                 sources=[str(_SOURCE)],
-                extra_cflags=["-O3", "-fopenmp", "-fno-math-errno"],
+                extra_cflags=CFLAGS,
                 extra_ldflags=["-fopenmp"],
                 build_directory=str(build_dir),
                 verbose=False,

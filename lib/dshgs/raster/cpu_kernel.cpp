@@ -24,9 +24,17 @@
 #include <numeric>
 #include <type_traits>
 #include <vector>
+#include <chrono>
+#include <cstdio>
+static long g_cnt[4];
+#include <time.h>
+static double now_ms(){timespec ts; clock_gettime(CLOCK_THREAD_CPUTIME_ID,&ts); return ts.tv_sec*1e3+ts.tv_nsec*1e-6;}
 
 #ifdef _OPENMP
 #include <omp.h>
+#endif
+#ifdef __AVX__
+#include <immintrin.h>
 #endif
 
 namespace {
@@ -358,6 +366,359 @@ void backward_impl(const scalar_t* means2d, const scalar_t* conics, const scalar
     }
 }
 
+// ---------------------------------------------------------------------------------
+// float32 compositing, SIMD over pixels. The same rules and maths as the scalar code
+// above, laid out for vector units: a tile's 16 x 16 pixels are 32 vectors of 8 lanes
+// (two per row), and for each Gaussian every vector of its box rows is evaluated at
+// once, with masks in place of the scalar code's branches (outside the box, power > 0,
+// alpha < 1/255, pixel already stopped, the transmittance stop). A vector is skipped
+// when none of its lanes can contribute, and the tile stops when all its pixels have.
+// Written with GCC/Clang vector extensions, so it compiles to AVX2 under
+// -march=native and to narrower units elsewhere.
+// ---------------------------------------------------------------------------------
+typedef float v8f __attribute__((vector_size(32)));
+typedef int32_t v8i __attribute__((vector_size(32)));
+constexpr int LANES = 8;
+constexpr int VPR = TILE / LANES;            // vectors per tile row
+constexpr int TILE_VEC = TILE_PIX / LANES;   // vectors per tile
+
+inline v8f splat(float a) { return v8f{} + a; }
+inline v8i splati(int32_t a) { return v8i{} + a; }
+inline v8f select(v8i m, v8f a, v8f b) { return m ? a : b; }
+inline v8i select(v8i m, v8i a, v8i b) { return m ? a : b; }
+
+inline int lane_bits(v8i m) {
+#ifdef __AVX__
+    return _mm256_movemask_ps(reinterpret_cast<__m256>(m));
+#else
+    int bits = 0;
+    for (int l = 0; l < LANES; ++l) bits |= (m[l] < 0) << l;
+    return bits;
+#endif
+}
+inline bool any(v8i m) { return lane_bits(m) != 0; }
+
+inline float hsum(v8f v) {
+    // fixed pairwise order: deterministic and a little more accurate than a chain
+    const float s0 = (v[0] + v[4]) + (v[2] + v[6]);
+    const float s1 = (v[1] + v[5]) + (v[3] + v[7]);
+    return s0 + s1;
+}
+
+// The scalar fast_exp's polynomial, lane-wise. Round-to-nearest by the 1.5 * 2^23
+// trick. Inputs are clamped to [-16, 0] first: every lane below -5.55 (alpha < 1/255 for
+// any opacity <= 1) is masked off by the callers, and the clamp keeps those lanes from
+// producing denormals, which cost ~100 cycles each on some CPUs.
+inline v8f vexp(v8f x) {
+    x = select(x < -16.0f, splat(-16.0f), x);
+    x = select(x > 0.0f, splat(0.0f), x);
+    const v8f n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
+    v8f r = x - n * 0.693359375f;
+    r = r - n * -2.12194440e-4f;
+    v8f p = splat(1.9875691500E-4f);
+    p = p * r + 1.3981999507E-3f;
+    p = p * r + 8.3334519073E-3f;
+    p = p * r + 4.1665795894E-2f;
+    p = p * r + 1.6666665459E-1f;
+    p = p * r + 5.0000001201E-1f;
+    p = p * r * r + r + 1.0f;
+    const v8i bits = reinterpret_cast<v8i>(p) + (__builtin_convertvector(n, v8i) << 23);
+    return reinterpret_cast<v8f>(bits);
+}
+
+// Per (camera, Gaussian) constants of the compositing loops, computed once per call
+// instead of once per (tile, Gaussian) pair.
+struct GRec {
+    float u, v, A, B, Cq, op, power_lo;  // power = A dx^2 + B dx dy + Cq dy^2
+    int32_t x0, x1, y0, y1;              // pixel box (inclusive), clipped to the image
+};
+
+std::vector<GRec> make_records(const float* means2d, const float* conics, const float* opac,
+                               const int32_t* radii, int64_t CN, int W, int H, int nt) {
+    std::vector<GRec> rec(CN);
+#pragma omp parallel for num_threads(nt) schedule(static)
+    for (int64_t k = 0; k < CN; ++k) {
+        GRec& g = rec[k];
+        g.u = means2d[2 * k];
+        g.v = means2d[2 * k + 1];
+        g.A = -0.5f * conics[3 * k];
+        g.B = -conics[3 * k + 1];
+        g.Cq = -0.5f * conics[3 * k + 2];
+        g.op = opac[k];
+        if (!(radii[2 * k] > 0 && radii[2 * k + 1] > 0)) {
+            g.x0 = g.y0 = 1;
+            g.x1 = g.y1 = 0;
+            g.power_lo = 0;
+            continue;
+        }
+        // the scalar code's cheap pre-test bound, same expression
+        g.power_lo = std::log(float(ALPHA_MIN) / g.op) - 1e-3f;
+        pixel_range(g.u, radii[2 * k], W, g.x0, g.x1);
+        pixel_range(g.v, radii[2 * k + 1], H, g.y0, g.y1);
+    }
+    return rec;
+}
+
+// Bit q set for each vector q = 2 * row + half of the tile that the box (tile-relative rows
+// ry0..ry1, halves h0..h1) touches.
+inline uint32_t box_vectors(int ry0, int ry1, int h0, int h1) {
+    static_assert(VPR == 2, "two vectors per tile row");
+    const uint64_t rows = ((uint64_t(1) << (2 * (ry1 + 1))) - 1) & ~((uint64_t(1) << (2 * ry0)) - 1);
+    const uint32_t halves = h0 != h1 ? 0xFFFFFFFFu : (h0 == 0 ? 0x55555555u : 0xAAAAAAAAu);
+    return static_cast<uint32_t>(rows) & halves;
+}
+
+struct TileGeom {
+    int X0, Y0, X1, Y1;
+    v8f px[VPR];  // pixel-centre x of each lane, per half row
+    v8i xi[VPR];  // pixel index x of each lane
+    TileGeom(int tile, int tiles_x, int W, int H) {
+        X0 = (tile % tiles_x) * TILE;
+        Y0 = (tile / tiles_x) * TILE;
+        X1 = std::min(X0 + TILE, W);
+        Y1 = std::min(Y0 + TILE, H);
+        for (int h = 0; h < VPR; ++h)
+            for (int l = 0; l < LANES; ++l) {
+                xi[h][l] = X0 + h * LANES + l;
+                px[h][l] = float(X0 + h * LANES + l) + 0.5f;
+            }
+    }
+};
+
+template <int D>
+void forward_simd(const float* means2d, const float* conics, const float* colors,
+                  const float* opacities, const int32_t* radii, const int64_t* offsets,
+                  const int32_t* ids, int64_t C, int64_t N, int W, int H, float* render,
+                  float* T_final, int32_t* last_out) {
+    const int tiles_x = (W + TILE - 1) / TILE;
+    const int tiles_y = (H + TILE - 1) / TILE;
+    const int64_t n_tiles = static_cast<int64_t>(tiles_x) * tiles_y;
+    const int64_t total = C * n_tiles;
+    const int nt = num_threads();
+    double t0 = now_ms(); g_cnt[0]=g_cnt[1]=0;
+    const std::vector<GRec> rec = make_records(means2d, conics, opacities, radii, C * N, W, H, nt);
+    if (getenv("RPROF")) fprintf(stderr, "rec %.2f ms\n", now_ms() - t0);
+    struct P { double t0; ~P(){ if (getenv("RPROF")) fprintf(stderr, "fwd composite %.2f ms evals %ld pass %ld\n", now_ms()-t0, g_cnt[0], g_cnt[1]);} } prof{now_ms()};
+#pragma omp parallel num_threads(nt)
+    {
+        v8f T[TILE_VEC], acc[D][TILE_VEC];
+        v8i last[TILE_VEC], done[TILE_VEC];
+#pragma omp for schedule(dynamic, 1)
+        for (int64_t t = 0; t < total; ++t) {
+            const int64_t c = t / n_tiles;
+            const TileGeom tg(static_cast<int>(t % n_tiles), tiles_x, W, H);
+            const int npix = (tg.X1 - tg.X0) * (tg.Y1 - tg.Y0);
+            // Lanes outside the image start "done" (but are not counted in n_done), so
+            // that a vector is skipped as soon as its pixels inside the image are done.
+            uint32_t vec_done = 0;  // bit q: every lane of vector q is done
+            for (int q = 0; q < TILE_VEC; ++q) {
+                T[q] = splat(1.0f);
+                for (int ch = 0; ch < D; ++ch) acc[ch][q] = splat(0.0f);
+                last[q] = splati(0);
+                const int y = tg.Y0 + q / VPR;
+                done[q] = (tg.xi[q % VPR] >= tg.X1) | splati(y >= tg.Y1 ? -1 : 0);
+                if (lane_bits(done[q]) == 0xFF) vec_done |= 1u << q;
+            }
+            int n_done = 0;
+            const int64_t start = offsets[t], end = offsets[t + 1];
+            for (int64_t i = start; i < end && n_done < npix; ++i) {
+                const int64_t k = c * N + ids[i];
+                const GRec& g = rec[k];
+                const int x0 = std::max(g.x0, tg.X0), x1 = std::min(g.x1, tg.X1 - 1);
+                const int y0 = std::max(g.y0, tg.Y0), y1 = std::min(g.y1, tg.Y1 - 1);
+                if (x0 > x1 || y0 > y1) continue;
+                const int h0 = (x0 - tg.X0) / LANES, h1 = (x1 - tg.X0) / LANES;
+                const v8i vx0 = splati(x0), vx1 = splati(x1);
+                const v8i j1 = splati(static_cast<int32_t>(i - start + 1));
+                const float* col = colors + k * D;
+                uint32_t live = box_vectors(y0 - tg.Y0, y1 - tg.Y0, h0, h1) & ~vec_done;
+                for (; live; live &= live - 1) {
+                    const int q = __builtin_ctz(live), h = q % VPR;
+                    const float dy = g.v - (float(tg.Y0 + q / VPR) + 0.5f);
+                    const float rb = g.B * dy, rc = g.Cq * dy * dy;
+                    {
+                        const v8f dx = g.u - tg.px[h];
+                        const v8f power = (g.A * dx + rb) * dx + rc;
+                        v8i ok = ~done[q] & (tg.xi[h] >= vx0) & (tg.xi[h] <= vx1) &
+                                 (power <= 0.0f) & (power >= g.power_lo);
+                        g_cnt[0]++;
+                        if (!any(ok)) continue;
+                        g_cnt[1]++;
+                        v8f alpha = g.op * vexp(power);
+                        alpha = select(alpha > float(ALPHA_MAX), splat(float(ALPHA_MAX)), alpha);
+                        ok &= alpha >= float(ALPHA_MIN);
+                        const v8f Tq = T[q];
+                        const v8f test_T = Tq * (1.0f - alpha);
+                        const v8i stop = ok & (test_T < float(T_MIN));
+                        const v8i add = ok & ~stop;
+                        if (const int sb = lane_bits(stop)) {
+                            done[q] |= stop;
+                            n_done += __builtin_popcount(sb);
+                            if (lane_bits(done[q]) == 0xFF) vec_done |= 1u << q;
+                        }
+                        const v8f w = select(add, alpha * Tq, splat(0.0f));
+                        for (int ch = 0; ch < D; ++ch) acc[ch][q] += w * col[ch];
+                        T[q] = select(add, test_T, Tq);
+                        last[q] = select(add, j1, last[q]);
+                    }
+                }
+            }
+            for (int y = tg.Y0; y < tg.Y1; ++y) {
+                for (int x = tg.X0; x < tg.X1; ++x) {
+                    const int q = (y - tg.Y0) * VPR + (x - tg.X0) / LANES, l = (x - tg.X0) % LANES;
+                    const int64_t o = (c * H + y) * static_cast<int64_t>(W) + x;
+                    T_final[o] = T[q][l];
+                    last_out[o] = last[q][l];
+                    for (int ch = 0; ch < D; ++ch) render[o * D + ch] = acc[ch][q][l];
+                }
+            }
+        }
+    }
+}
+
+template <int D>
+void backward_simd(const float* means2d, const float* conics, const float* colors,
+                   const float* opacities, const int32_t* radii, const int64_t* offsets,
+                   const int32_t* ids, const float* T_final, const int32_t* last_in,
+                   const float* g_render, const float* g_alpha, int64_t C, int64_t N, int W,
+                   int H, float* g_means2d, float* g_conics, float* g_colors, float* g_opac) {
+    const int tiles_x = (W + TILE - 1) / TILE;
+    const int tiles_y = (H + TILE - 1) / TILE;
+    const int64_t n_tiles = static_cast<int64_t>(tiles_x) * tiles_y;
+    const int64_t total = C * n_tiles;
+    const int nt = num_threads();
+    constexpr int G = 6 + D;  // per Gaussian: mean2d (2), conic (3), opacity (1), colour (D)
+    const int64_t CN = C * N;
+    const std::vector<GRec> rec = make_records(means2d, conics, opacities, radii, CN, W, H, nt);
+    std::vector<float> buf(static_cast<size_t>(nt) * CN * G, 0.0f);
+#pragma omp parallel num_threads(nt)
+    {
+        v8f T[TILE_VEC], Tf[TILE_VEC], ga[TILE_VEC], la[TILE_VEC];
+        v8f acc[D][TILE_VEC], lc[D][TILE_VEC], gp[D][TILE_VEC];
+        v8i last[TILE_VEC];
+        float* mybuf = buf.data() + static_cast<size_t>(thread_id()) * CN * G;
+#pragma omp for schedule(dynamic, 1)
+        for (int64_t t = 0; t < total; ++t) {
+            const int64_t c = t / n_tiles;
+            const TileGeom tg(static_cast<int>(t % n_tiles), tiles_x, W, H);
+            for (int q = 0; q < TILE_VEC; ++q) {
+                T[q] = Tf[q] = splat(1.0f);
+                ga[q] = la[q] = splat(0.0f);
+                last[q] = splati(0);  // lanes outside the image never take part
+                for (int ch = 0; ch < D; ++ch) acc[ch][q] = lc[ch][q] = gp[ch][q] = splat(0.0f);
+            }
+            int32_t max_last = 0;
+            for (int y = tg.Y0; y < tg.Y1; ++y) {
+                for (int x = tg.X0; x < tg.X1; ++x) {
+                    const int q = (y - tg.Y0) * VPR + (x - tg.X0) / LANES, l = (x - tg.X0) % LANES;
+                    const int64_t o = (c * H + y) * static_cast<int64_t>(W) + x;
+                    T[q][l] = Tf[q][l] = T_final[o];
+                    last[q][l] = last_in[o];
+                    max_last = std::max(max_last, last_in[o]);
+                    ga[q][l] = g_alpha[o];
+                    for (int ch = 0; ch < D; ++ch) gp[ch][q][l] = g_render[o * D + ch];
+                }
+            }
+            // A vector joins the walk once j falls below the largest `last` of its lanes.
+            int32_t vmax[TILE_VEC], order[TILE_VEC];
+            for (int q = 0; q < TILE_VEC; ++q) {
+                vmax[q] = 0;
+                for (int l = 0; l < LANES; ++l) vmax[q] = std::max(vmax[q], last[q][l]);
+                order[q] = q;
+            }
+            std::sort(order, order + TILE_VEC, [&](int p, int r) { return vmax[p] > vmax[r]; });
+            uint32_t joined = 0;
+            int n_joined = 0;
+            const int64_t start = offsets[t];
+            for (int32_t j = max_last - 1; j >= 0; --j) {
+                while (n_joined < TILE_VEC && vmax[order[n_joined]] > j)
+                    joined |= 1u << order[n_joined++];
+                const int64_t k = c * N + ids[start + j];
+                const GRec& g = rec[k];
+                const int x0 = std::max(g.x0, tg.X0), x1 = std::min(g.x1, tg.X1 - 1);
+                const int y0 = std::max(g.y0, tg.Y0), y1 = std::min(g.y1, tg.Y1 - 1);
+                if (x0 > x1 || y0 > y1) continue;
+                const int h0 = (x0 - tg.X0) / LANES, h1 = (x1 - tg.X0) / LANES;
+                const v8i vx0 = splati(x0), vx1 = splati(x1), vj = splati(j);
+                const float a = -2.0f * g.A, b = -g.B, cc = -2.0f * g.Cq;
+                float col[D];
+                for (int ch = 0; ch < D; ++ch) col[ch] = colors[k * D + ch];
+                v8f s_u{}, s_v{}, s_a{}, s_b{}, s_c{}, s_o{}, s_col[D];
+                for (int ch = 0; ch < D; ++ch) s_col[ch] = splat(0.0f);
+                bool touched = false;
+                uint32_t live = box_vectors(y0 - tg.Y0, y1 - tg.Y0, h0, h1) & joined;
+                for (; live; live &= live - 1) {
+                    const int q = __builtin_ctz(live), h = q % VPR;
+                    const float dy = g.v - (float(tg.Y0 + q / VPR) + 0.5f);
+                    const float rb = g.B * dy, rc = g.Cq * dy * dy;
+                    {
+                        const v8f dx = g.u - tg.px[h];
+                        const v8f power = (g.A * dx + rb) * dx + rc;
+                        v8i ok = (vj < last[q]) & (tg.xi[h] >= vx0) & (tg.xi[h] <= vx1) &
+                                 (power <= 0.0f) & (power >= g.power_lo);
+                        if (!any(ok)) continue;
+                        const v8f Gv = vexp(power);
+                        const v8f raw = g.op * Gv;
+                        const v8f alpha =
+                            select(raw > float(ALPHA_MAX), splat(float(ALPHA_MAX)), raw);
+                        ok &= alpha >= float(ALPHA_MIN);
+                        if (!any(ok)) continue;
+                        touched = true;
+                        const v8f one_m = 1.0f - alpha;
+                        const v8f Tn = select(ok, T[q] / one_m, T[q]);
+                        T[q] = Tn;
+                        const v8f w = alpha * Tn;
+                        const v8f lq = la[q];
+                        v8f dL = splat(0.0f);
+                        for (int ch = 0; ch < D; ++ch) {
+                            const v8f an = lq * lc[ch][q] + (1.0f - lq) * acc[ch][q];
+                            acc[ch][q] = select(ok, an, acc[ch][q]);
+                            lc[ch][q] = select(ok, splat(col[ch]), lc[ch][q]);
+                            dL += (col[ch] - an) * gp[ch][q];
+                            s_col[ch] += select(ok, w * gp[ch][q], splat(0.0f));
+                        }
+                        dL = dL * Tn + Tf[q] / one_m * ga[q];
+                        la[q] = select(ok, alpha, lq);
+                        const v8i m2 = ok & (raw <= float(ALPHA_MAX));
+                        const v8f dpow = select(m2, g.op * Gv * dL, splat(0.0f));
+                        s_u -= dpow * (a * dx + b * dy);
+                        s_v -= dpow * (b * dx + cc * dy);
+                        s_a -= 0.5f * dpow * dx * dx;
+                        s_b -= dpow * dx * dy;
+                        s_c -= 0.5f * dpow * (dy * dy);
+                        s_o += select(m2, Gv * dL, splat(0.0f));
+                    }
+                }
+                if (touched) {
+                    float* dst = mybuf + k * G;
+                    dst[0] += hsum(s_u);
+                    dst[1] += hsum(s_v);
+                    dst[2] += hsum(s_a);
+                    dst[3] += hsum(s_b);
+                    dst[4] += hsum(s_c);
+                    dst[5] += hsum(s_o);
+                    for (int ch = 0; ch < D; ++ch) dst[6 + ch] += hsum(s_col[ch]);
+                }
+            }
+        }
+    }
+    // Fixed-order reduction over thread buffers.
+    for (int64_t k = 0; k < CN; ++k) {
+        float s[G] = {};
+        for (int th = 0; th < nt; ++th) {
+            const float* src = buf.data() + (static_cast<size_t>(th) * CN + k) * G;
+            for (int e = 0; e < G; ++e) s[e] += src[e];
+        }
+        g_means2d[2 * k] = s[0];
+        g_means2d[2 * k + 1] = s[1];
+        g_conics[3 * k] = s[2];
+        g_conics[3 * k + 1] = s[3];
+        g_conics[3 * k + 2] = s[4];
+        g_opac[k] = s[5];
+        for (int ch = 0; ch < D; ++ch) g_colors[k * D + ch] = s[6 + ch];
+    }
+}
+
 void check_inputs(const torch::Tensor& means2d, const torch::Tensor& conics,
                   const torch::Tensor& colors, const torch::Tensor& opacities,
                   const torch::Tensor& radii) {
@@ -395,13 +756,28 @@ std::vector<torch::Tensor> forward(torch::Tensor means2d, torch::Tensor conics,
     auto last = torch::zeros({C, H, W}, opts.dtype(torch::kInt32));
     torch::Tensor offsets, flat_ids;
     AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "dshgs_raster_forward", [&] {
+        double tb0 = now_ms();
         Binning bins = bin_gaussians<scalar_t>(means2d.data_ptr<scalar_t>(),
                                                radii.data_ptr<int32_t>(),
                                                depths.data_ptr<scalar_t>(), C, N, W, H);
+        if (getenv("RPROF")) fprintf(stderr, "bin %.2f ms\n", now_ms() - tb0);
         offsets = torch::from_blob(bins.offsets.data(), {(int64_t)bins.offsets.size()},
                                    torch::kInt64).clone();
         flat_ids = torch::from_blob(bins.ids.data(), {(int64_t)bins.ids.size()}, torch::kInt32)
                        .clone();
+        if constexpr (std::is_same<scalar_t, float>::value) {
+            auto simd = [&](auto dc) {
+                forward_simd<decltype(dc)::value>(
+                    means2d.data_ptr<float>(), conics.data_ptr<float>(), colors.data_ptr<float>(),
+                    opacities.data_ptr<float>(), radii.data_ptr<int32_t>(),
+                    offsets.data_ptr<int64_t>(), flat_ids.data_ptr<int32_t>(), C, N, W, H,
+                    render.data_ptr<float>(), T_final.data_ptr<float>(), last.data_ptr<int32_t>());
+            };
+            if (D == 3) return simd(std::integral_constant<int, 3>());
+            if (D == 4) return simd(std::integral_constant<int, 4>());
+            if (D == 1) return simd(std::integral_constant<int, 1>());
+            if (D == 5) return simd(std::integral_constant<int, 5>());
+        }
         auto run = [&](auto dc) {
             forward_impl<scalar_t, decltype(dc)::value>(
                 means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(),
@@ -435,6 +811,22 @@ std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics,
     auto gcol = torch::zeros_like(colors);
     auto go = torch::zeros_like(opacities);
     AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "dshgs_raster_backward", [&] {
+        if constexpr (std::is_same<scalar_t, float>::value) {
+            auto simd = [&](auto dc) {
+                backward_simd<decltype(dc)::value>(
+                    means2d.data_ptr<float>(), conics.data_ptr<float>(), colors.data_ptr<float>(),
+                    opacities.data_ptr<float>(), radii.data_ptr<int32_t>(),
+                    offsets.data_ptr<int64_t>(), flat_ids.data_ptr<int32_t>(),
+                    T_final.data_ptr<float>(), last.data_ptr<int32_t>(),
+                    g_render.data_ptr<float>(), g_alpha.data_ptr<float>(), C, N, W, H,
+                    gm.data_ptr<float>(), gc.data_ptr<float>(), gcol.data_ptr<float>(),
+                    go.data_ptr<float>());
+            };
+            if (D == 3) return simd(std::integral_constant<int, 3>());
+            if (D == 4) return simd(std::integral_constant<int, 4>());
+            if (D == 1) return simd(std::integral_constant<int, 1>());
+            if (D == 5) return simd(std::integral_constant<int, 5>());
+        }
         auto run = [&](auto dc) {
             backward_impl<scalar_t, decltype(dc)::value>(
                 means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(),

@@ -94,7 +94,7 @@ def match(database: Path, matcher: str, overlap: int, num_threads: int, seed: in
             raise ValueError(f"unknown matcher {matcher!r}")
 
 
-def _incremental_options(spec: CameraSpec, num_threads: int, seed: int, min_model_size: int
+def incremental_options(spec: CameraSpec, num_threads: int, seed: int, min_model_size: int
                          ) -> pycolmap.IncrementalPipelineOptions:
     opts = pycolmap.IncrementalPipelineOptions()
     opts.num_threads = num_threads
@@ -116,7 +116,7 @@ def map_incremental(database: Path, image_dir: Path, out_dir: Path, spec: Camera
                     seed: int, min_model_size: int) -> list[pycolmap.Reconstruction]:
     """Incremental SfM (COLMAP mapper); the models found, largest (most images) first."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    opts = _incremental_options(spec, num_threads, seed, min_model_size)
+    opts = incremental_options(spec, num_threads, seed, min_model_size)
     with quiet():
         models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir), opts)
     return sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)

@@ -11,7 +11,7 @@ import numpy as np
 import pycolmap
 
 from .camera import CameraSpec
-from .colmap import _incremental_options, quiet
+from .colmap import incremental_options, quiet
 from .model import reconstruction_with_poses
 
 
@@ -21,7 +21,7 @@ def triangulate_known(database: Path, image_dir: Path, work_dir: Path, spec: Cam
     """A model with the given poses (by image name) and points triangulated from the matches."""
     work_dir.mkdir(parents=True, exist_ok=True)
     rec = reconstruction_with_poses(database, spec.colmap_camera(), world_to_camera)
-    opts = _incremental_options(spec, num_threads, seed, min_model_size=1)
+    opts = incremental_options(spec, num_threads, seed, min_model_size=1)
     with quiet():
         return pycolmap.triangulate_points(rec, str(database), str(image_dir), str(work_dir),
                                            clear_points=True, options=opts,

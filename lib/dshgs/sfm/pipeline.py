@@ -246,7 +246,9 @@ def _pose_errors(est: list, ref: list) -> dict:
     from ..eval.pose import pose_errors
 
     errors = pose_errors(est, ref)
-    return {k: v for k, v in errors.items() if not k.startswith("per_frame")}
+    # JSON has no inf/nan (e.g. an undetermined Sim3 rotation sigma): those become null.
+    return {k: (None if isinstance(v, float) and not np.isfinite(v) else v)
+            for k, v in errors.items() if not k.startswith("per_frame")}
 
 
 def _known(frames, names, size, camera, spec: CameraSpec, source_poses, database, image_dir, work, p, reg, log):

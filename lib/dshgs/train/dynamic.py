@@ -29,7 +29,8 @@ from torch import Tensor
 from ..errors import DshgsError
 from ..gaussians4d.demote import DemoteConfig, time_invariant, to_static
 from ..gaussians4d.densify import Densifier4D, DensifyConfig, select_gaussians, visible_somewhen
-from ..gaussians4d.init import MaskInitConfig, points_from_masks, points_from_sfm
+from ..gaussians4d.init import (MaskInitConfig, component_velocities, points_from_masks,
+                                points_from_sfm)
 from ..gaussians4d.model import PARAM_NAMES, Gaussians4D
 from ..gaussians4d.render import composite, render_dynamic, render_joint, render_static
 from ..gaussians4d.static_layer import StaticLayer
@@ -58,6 +59,7 @@ class DynamicConfig:
     init_pixels_per_point: float = 2.0
     init_opacity: float = 0.5
     init_time_std_frames: float = 1.0
+    init_velocity: bool = True
     all4d_time_std: float = 0.45
     lr_means: float = 1.6e-4
     lr_means_final: float = 1.6e-6
@@ -82,6 +84,7 @@ class DynamicConfig:
     log_every: int = 10
     seed: int = 0
     backend: str = "auto"
+    threads: int = 1
 
     @classmethod
     def from_params(cls, params: dict) -> "DynamicConfig":
@@ -141,6 +144,7 @@ def _step_lrs(opt: torch.optim.Adam, model: Gaussians4D, cfg: DynamicConfig, ext
 
 def _initial_model(scene: DynamicScene, cfg: DynamicConfig, static_depth: list | None,
                    log) -> Gaussians4D:
+    velocity = None
     if cfg.mode == "all4d":
         if scene.sfm_xyz is not None and len(scene.sfm_xyz) > 0:
             pts = points_from_sfm(scene.sfm_xyz, scene.sfm_rgb, seed=cfg.seed)
@@ -163,13 +167,16 @@ def _initial_model(scene: DynamicScene, cfg: DynamicConfig, static_depth: list |
                                 _mask_cfg(cfg, fallback_depth=_camera_distance(scene)), seed=cfg.seed)
         dt = 1.0 / max(scene.n_frames - 1, 1)
         time_std = cfg.init_time_std_frames * dt
-        log.info("06_dynamic: %d initial 4D Gaussians under the dynamic masks of %d frames",
-                 len(pts["xyz"]), int(sum(m.any() for m in masks)))
+        if cfg.init_velocity:
+            velocity = torch.as_tensor(component_velocities(pts, scene.times.numpy()), dtype=torch.float32)
+        log.info("06_dynamic: %d initial 4D Gaussians under the dynamic masks of %d frames%s",
+                 len(pts["xyz"]), int(sum(m.any() for m in masks)),
+                 ", moving with their mask component" if cfg.init_velocity else "")
     return Gaussians4D.from_points(
         torch.as_tensor(pts["xyz"], dtype=torch.float32), torch.as_tensor(pts["t"], dtype=torch.float32),
         torch.as_tensor(pts["rgb"], dtype=torch.float32),
         torch.as_tensor(pts["spacing"], dtype=torch.float32), time_std, opacity=cfg.init_opacity,
-        sh_degree=cfg.sh_degree, time_degree=cfg.time_degree)
+        sh_degree=cfg.sh_degree, time_degree=cfg.time_degree, velocity=velocity)
 
 
 def _mask_cfg(cfg: DynamicConfig, fallback_depth: float) -> MaskInitConfig:
@@ -195,14 +202,15 @@ def static_renders(layer: StaticLayer | None, scene: DynamicScene, backend: str,
     """I_static [F,H,W,3] (over scene.background) and expected depth [F,H,W] (0 = none)
     of every frame; the background colour alone without a layer."""
     w, h = width or scene.width, height or scene.height
-    K = scene.K_at(w, h)
+    dev = layer.means.device if layer is not None else torch.device("cpu")
+    K = scene.K_at(w, h).to(dev)
     F = scene.n_frames
-    bg = scene.background.reshape(1, 1, 3)
+    bg = scene.background.reshape(1, 1, 3).to(dev)
     if layer is None or len(layer) == 0:
-        return bg.expand(F, h, w, 3).clone(), torch.zeros(F, h, w)
+        return bg.expand(F, h, w, 3).clone(), torch.zeros(F, h, w, device=dev)
     cols, depths = [], []
     for i in range(F):
-        r = render_static(layer, scene.viewmats[i], K, w, h, backend)
+        r = render_static(layer, scene.viewmats[i].to(dev), K, w, h, backend)
         cols.append((r["color"] + (1 - r["alpha"]) * bg).clamp(0, 1))
         depths.append(r["depth"])
     return torch.stack(cols), torch.stack(depths)
@@ -223,9 +231,12 @@ def _psnr(a: Tensor, b: Tensor) -> float:
 
 
 def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicConfig,
-                  log, progress=None, checkpoint=None) -> DynamicResult:
+                  log, progress=None, checkpoint=None, device: str = "cpu") -> DynamicResult:
     """Train the dynamic layer; see the module docstring. `progress(iterable, total, desc)`
-    wraps the step loop (a tqdm); `checkpoint` is the runner's Checkpoint (or None)."""
+    wraps the step loop (a tqdm); `checkpoint` is the runner's Checkpoint (or None);
+    `device` "cpu" or "cuda" (the scene stays on the CPU, one frame at a time goes over).
+    The returned model and demoted layer are on the CPU."""
+    dev = torch.device(device)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     ids = scene.train_ids()
@@ -234,12 +245,12 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     hybrid = cfg.mode == "hybrid"
     if hybrid and static is None:
         raise DshgsError("06_dynamic: mode=hybrid needs the 05_static model; or set mode=all4d")
-    layer = static if hybrid else None
-    demoted = StaticLayer.empty(cfg.sh_degree)
+    layer = static.to(dev) if (hybrid and static is not None) else None
+    demoted = StaticLayer.empty(cfg.sh_degree).to(dev)
     t_start = time.perf_counter()
 
     i_static, depth = static_renders(layer, scene, cfg.backend)
-    depth_list = [d.numpy() for d in depth] if hybrid else None
+    depth_list = [d.cpu().numpy() for d in depth] if hybrid else None
     med = float(depth[depth > 0].median()) if hybrid and bool((depth > 0).any()) else None
     extent = scene_extent(scene, med)
     log.info("06_dynamic: scene extent %.3g (normalised units)", extent)
@@ -249,15 +260,15 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     resumed = checkpoint.load() if checkpoint is not None else None
     if resumed is not None:
         state, start_step = resumed
-        model = Gaussians4D.from_state_dict(state["model"])
-        demoted = StaticLayer.from_arrays(state["demoted"])
+        model = Gaussians4D.from_state_dict(state["model"]).to(dev)
+        demoted = StaticLayer.from_arrays(state["demoted"]).to(dev)
         gen.set_state(state["gen"])
         log.info("06_dynamic: resumed at step %d with %d 4D Gaussians", start_step, len(model))
     else:
-        model = _initial_model(scene, cfg, depth_list, log)
+        model = _initial_model(scene, cfg, depth_list, log).to(dev)
     n_init = len(model) if resumed is None else int(state["stats"]["initial"])
     opt = _optimizer(model, cfg, extent)
-    densifier = Densifier4D(cfg.densify(), extent)
+    densifier = Densifier4D(cfg.densify(), extent, seed=cfg.seed)
     densifier.reset(len(model), model.device)
     curves = {"step": [], "loss": [], "l_bg": [], "psnr": [], "gaussians": [], "seconds": []}
     stats = {"initial": n_init, "demoted": 0, "pruned_never_visible": 0, "refinements": []}
@@ -269,9 +280,11 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     if len(demoted):
         i_static, _ = static_renders(full_static, scene, cfg.backend)
 
-    times = scene.times
+    times = scene.times.to(dev)
+    Kt = scene.K.to(dev)
+    bg = scene.background.to(dev)
     demote_step = int(cfg.demote_at * cfg.iterations) if (hybrid and cfg.demote) else -1
-    ones = torch.ones(scene.height, scene.width)
+    ones = torch.ones(scene.height, scene.width, device=dev)
     order: list[int] = []
     steps = range(start_step, total)
     bar = progress(steps, total=total - start_step, desc="06_dynamic") if progress else steps
@@ -282,23 +295,22 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         if not order:
             order = [ids[j] for j in torch.randperm(len(ids), generator=gen).tolist()]
         i = order.pop()
-        t = float(times[i])
+        t = float(scene.times[i])
+        V = scene.viewmats[i].to(dev)
         _step_lrs(opt, model, cfg, extent, step, cfg.iterations)
         if cfg.composite == "joint" and full_static is not None and len(full_static):
-            r = render_joint(model, t, full_static, scene.viewmats[i], scene.K, scene.width,
-                             scene.height, cfg.backend)
-            pred = r["color"] + (1 - r["alpha"]) * scene.background
+            r = render_joint(model, t, full_static, V, Kt, scene.width, scene.height, cfg.backend)
+            pred = r["color"] + (1 - r["alpha"]) * bg
             a_dyn = r["dyn_share"]
         else:
-            r = render_dynamic(model, t, scene.viewmats[i], scene.K, scene.width, scene.height,
-                               cfg.backend)
+            r = render_dynamic(model, t, V, Kt, scene.width, scene.height, cfg.backend)
             pred, a_dyn = composite(r["color"], r["alpha"], i_static[i]), r["alpha"]
-        gt = scene.images[i]
+        gt = scene.images[i].to(dev)
         loss, _ = photometric_loss(pred, gt, ones, cfg.ssim_lambda)
-        l_bg = torch.zeros(())
+        l_bg = torch.zeros((), device=dev)
         w_bg = cfg.bg_weight * (cfg.retrain_bg_scale if step >= cfg.iterations else 1.0)
         if hybrid and w_bg > 0:
-            l_bg = background_loss(a_dyn, scene.masks[i], cfg.bg_alpha_max)
+            l_bg = background_loss(a_dyn, scene.masks[i].to(dev), cfg.bg_alpha_max)
             loss = loss + w_bg * l_bg
         if r["means2d"] is None or not loss.requires_grad:
             continue
@@ -344,15 +356,16 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     stats["train_seconds"] = time.perf_counter() - t_start
     stats["final"] = len(model)
     stats["extent"] = extent
-    return DynamicResult(model, demoted, curves, stats)
+    return DynamicResult(model.to("cpu"), demoted.to("cpu"), curves, stats)
 
 
 def _demote(model, opt, demoted, layer, scene, cfg, stats, log):
     dcfg = DemoteConfig(cfg.demote_time_scale, 0.5, cfg.demote_motion)
-    mask = time_invariant(model, scene.times, dcfg)
+    times = scene.times.to(model.device)
+    mask = time_invariant(model, times, dcfg)
     n = int(mask.sum())
     if n:
-        demoted = demoted.cat(to_static(model, torch.nonzero(mask).flatten(), scene.times))
+        demoted = demoted.cat(to_static(model, torch.nonzero(mask).flatten(), times))
         select_gaussians(model, opt, torch.nonzero(~mask).flatten())
         log.info("06_dynamic: demoted %d time-invariant 4D Gaussians to 3D", n)
     stats["demoted"] += n

@@ -37,27 +37,33 @@ def _u8(img: torch.Tensor) -> np.ndarray:
 
 @torch.no_grad()
 def render_all(model: Gaussians4D, static_full: StaticLayer | None, scene: DynamicScene,
-               backend: str, progress=None):
-    """Yield (i, composite [H,W,3], i_static, c_dyn, a_dyn [H,W,1]) at full size, per frame."""
+               backend: str, progress=None, device: str = "cpu"):
+    """Yield (i, composite [H,W,3], i_static, c_dyn, a_dyn [H,W,1]) at full size, per frame
+    (CPU tensors; rendered on `device`)."""
     from .dynamic import static_renders  # circular at import time otherwise
 
+    dev = torch.device(device)
     w, h = scene.full_width, scene.full_height
-    K = scene.K_at(w, h)
-    i_static, _ = static_renders(static_full, scene, backend, w, h)
+    K = scene.K_at(w, h).to(dev)
+    model = model.to(dev)
+    i_static, _ = static_renders(static_full.to(dev) if static_full is not None else None,
+                                 scene, backend, w, h)
     frames = range(scene.n_frames)
     for i in (progress(frames, total=len(frames), desc="06 render") if progress else frames):
-        r = render_dynamic(model, float(scene.times[i]), scene.viewmats[i], K, w, h, backend)
+        r = render_dynamic(model, float(scene.times[i]), scene.viewmats[i].to(dev), K, w, h, backend)
         c, a = r["color"].clamp_min(0), r["alpha"].clamp(0, 1)
-        yield i, composite(c, a, i_static[i]).clamp(0, 1), i_static[i], c, a
+        bg = i_static[i].to(dev)
+        yield i, composite(c, a, bg).clamp(0, 1).cpu(), bg.cpu(), c.cpu(), a.cpu()
 
 
 def write_frames(out: Path, model: Gaussians4D, static_full: StaticLayer | None,
-                 scene: DynamicScene, frames: list[Path], backend: str, progress=None) -> dict:
+                 scene: DynamicScene, frames: list[Path], backend: str, progress=None,
+                 device: str = "cpu") -> dict:
     """Write render/, background/, foreground/, alpha/; return full-size metrics vs frames."""
     for sub in ("render", "background", "foreground", "alpha"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     per = {"psnr": [], "ssim": [], "psnr_dynamic": [], "psnr_static": []}
-    for i, img, bg, c, a in render_all(model, static_full, scene, backend, progress):
+    for i, img, bg, c, a in render_all(model, static_full, scene, backend, progress, device):
         name = f"{i:05d}.png"
         io.write_image(out / "render" / name, _u8(img))
         io.write_image(out / "background" / name, _u8(bg))

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -20,13 +21,35 @@ def _same_norm(d: dict, norm) -> bool:
             and abs(float(d["scale"]) - norm.scale) <= 1e-9 * norm.scale)
 
 
+@contextmanager
+def cpu_threads(n: int):
+    """torch intra-op threads set to n inside the block (restored after). One thread is the
+    default on the CPU: the tensors here are small (thousands of Gaussians), so extra
+    threads mostly add synchronisation, which is ruinous on a shared, loaded machine
+    (measured: 8x slower per step with 2 threads at load 12 on 2 cores)."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(max(1, n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 def run_dynamic(frames: list[Path], inputs: dict[str, Path], out: Path, params: dict, log,
-                progress=None, checkpoint=None) -> dict:
-    """Train (or skip, when nothing moves) and write every output; returns the counts."""
-    torch.set_num_threads(min(torch.get_num_threads(), 2)) if not torch.cuda.is_available() else None
+                progress=None, checkpoint=None, device: str = "cpu") -> dict:
+    """Train (or skip, when nothing moves) and write every output; returns the counts.
+    device: "cpu" or "cuda" (the runner's ctx.device; "auto" means cuda when available)."""
     cfg = DynamicConfig.from_params(params)
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    with cpu_threads(cfg.threads):
+        return _run(frames, inputs, out, cfg, log, progress, checkpoint, device)
+
+
+def _run(frames, inputs, out, cfg, log, progress, checkpoint, device) -> dict:
     hybrid = cfg.mode == "hybrid"
-    mask_dir = Path(inputs["03_classify"]) / "masks" if hybrid else None
+    # all4d trains without masks; they are read anyway for the metrics inside/outside them
+    mask_dir = Path(inputs["03_classify"]) / "masks" if "03_classify" in inputs else None
     t0 = time.perf_counter()
     sfm = Path(inputs["04_sfm"])
     scene = load_scene(frames, mask_dir, sfm, cfg.max_side)
@@ -52,7 +75,7 @@ def run_dynamic(frames: list[Path], inputs: dict[str, Path], out: Path, params: 
                                 "train_seconds": 0.0, "refinements": [], "skipped": True})
         npz = empty_npz(scene.n_frames, scene.norm, cfg.sh_degree, cfg.time_degree, cfg.mode)
     else:
-        result = train_dynamic(scene, static, cfg, log, progress, checkpoint)
+        result = train_dynamic(scene, static, cfg, log, progress, checkpoint, device)
         result.stats["skipped"] = False
         npz = npz_arrays(result.model, scene, cfg.mode)
 
@@ -65,7 +88,7 @@ def run_dynamic(frames: list[Path], inputs: dict[str, Path], out: Path, params: 
     torch.save({"model": model.state_dict(), "demoted": demoted.arrays(),
                 "config": config_dict(cfg), "normalization": scene.norm.to_json(),
                 "n_frames": scene.n_frames}, out / "checkpoint.pt")
-    metrics = write_frames(out, model, static_full, scene, frames, cfg.backend, progress)
+    metrics = write_frames(out, model, static_full, scene, frames, cfg.backend, progress, device)
     stats = result.stats
     metrics.update({
         "mode": cfg.mode, "composite": cfg.composite,

@@ -10,6 +10,8 @@ DSHGS_DATA ?= $(abspath ../shared/data)
 PROFILE ?= cpu
 RUN_ARGS ?=
 PYTEST_ARGS ?=
+# two workers on two cores; a file's tests stay on one worker (module fixtures such as the SLURM cluster)
+PYTEST_WORKERS ?= -n 2 --dist loadfile
 export DSHGS_DATA
 
 .PHONY: setup kernel demo test bench clean help
@@ -42,7 +44,7 @@ demo: setup
 	@echo "report: $(abspath out/demo/report.html)"
 
 test: setup
-	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q $(PYTEST_WORKERS) $(PYTEST_ARGS)
 
 bench: setup
 	$(BIN)/python bench/run_all.py

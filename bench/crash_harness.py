@@ -142,6 +142,11 @@ def child(spec: dict, argv: list[str]) -> int:
     def die() -> None:
         os.kill(os.getpid(), signal.SIGKILL)
 
+    def timed_die() -> None:
+        if state["stage"] == spec.get("stage"):
+            print("crash_harness: timer fired", file=sys.stderr, flush=True)
+            die()
+
     def targeted() -> bool:
         return spec.get("stage") == state["stage"]
 
@@ -151,7 +156,7 @@ def child(spec: dict, argv: list[str]) -> int:
         state.update(stage=stage, n=0, t0=time.time())
         counts.setdefault(stage, {"replace": 0})
         if targeted() and spec["event"] == "time" and stage != "end":
-            t = threading.Timer(float(spec["seconds"]), die)
+            t = threading.Timer(float(spec["seconds"]), timed_die)
             t.daemon = True
             t.start()
 
@@ -181,6 +186,8 @@ def child(spec: dict, argv: list[str]) -> int:
         hit = (ev == "latest" and Path(dst).name == "latest.json" and state["latest"] == spec.get("nth", 1)) or \
             targeted() and (
             (ev == "replace" and state["n"] == n)
+            # a timed kill that has not fired yet fires at the latest when the stage would complete
+            or (ev in ("time", "external") and Path(src).name.startswith(".work-") and spec.get("when") == "before")
             or (ev == "rename" and Path(src).name.startswith(".work-"))  # the artifact's rename into place
             or (ev == "manifest" and Path(dst).name == MANIFEST))
         if hit and spec.get("when") == "before":
@@ -214,13 +221,18 @@ def run_child(spec: dict, cli_args: list[str], env: dict | None = None, timeout:
                             cwd=str(ROOT))
     lines: list[str] = []
     timer = None
+    fired = {"ext": False}
+
+    def kill() -> None:
+        fired["ext"] = True
+        proc.send_signal(signal.SIGKILL)
 
     def reader() -> None:
         nonlocal timer
         for line in proc.stdout:
             lines.append(line.rstrip("\n"))
             if external and timer is None and f"dshgs.{external[0]}: running" in line:
-                timer = threading.Timer(external[1], lambda: proc.send_signal(signal.SIGKILL))
+                timer = threading.Timer(external[1], kill)
                 timer.daemon = True
                 timer.start()
 
@@ -234,8 +246,9 @@ def run_child(spec: dict, cli_args: list[str], env: dict | None = None, timeout:
     th.join(5)
     if timer is not None:
         timer.cancel()
+    timer_fired = fired["ext"] or any(line.startswith("crash_harness: timer fired") for line in lines)
     return {"rc": rc, "killed": rc == -signal.SIGKILL, "seconds": round(time.time() - t0, 2),
-            "tail": "\n".join(lines[-6:]), "lines": lines}
+            "tail": "\n".join(lines[-6:]), "lines": lines, "timer_fired": timer_fired}
 
 
 def stage_files(root: Path, dataset: str) -> dict[str, dict]:
@@ -253,7 +266,8 @@ def stage_files(root: Path, dataset: str) -> dict[str, dict]:
     return out
 
 
-TIMING_KEYS = ("seconds", "timings_s", "timings", "wall_seconds", "elapsed", "pairs_per_second")
+TIMING_KEYS = ("seconds", "timings_s", "timings", "wall_seconds", "elapsed", "pairs_per_second", "wall",
+               "eval_wall", "train_wall")
 
 
 def _strip_timings(o):
@@ -301,11 +315,36 @@ def equivalent(a: Path, b: Path) -> str | None:
     return None
 
 
-def compare_stages(ref: dict, other: dict, tolerant: set[str] = frozenset(),
-                   tolerance: dict | None = None) -> dict[str, dict]:
-    """Per stage: same key; bitwise; every differing file explained by `equivalent`, or (for
-    "stage/file" in `tolerant`: files two uninterrupted runs already disagree on) within
-    `tolerance` of the reference; "ok" when all of it holds."""
+# Files two uninterrupted runs already disagree on (training on the CPU: float32 sums in
+# thread order, then threshold decisions such as densification) must be as close to the
+# reference after the crashes as a second clean run is: images at least min(40 dB, the
+# clean runs' PSNR - 3 dB); arrays (PLY, NPZ, checkpoints, JSON numbers) within
+# max(1e-3, 3 x the clean runs') relative L2; a different array length (Gaussian count) only
+# where the clean runs differ in it too, by at most 25 %.
+TOLERANCE = {"psnr_db": 40.0, "psnr_drop_db": 3.0, "rel_l2": 1e-3, "times": 3.0, "count_frac": 0.25}
+
+
+def within(d: dict | None, run_to_run: dict | None) -> bool:
+    """Is a crashed-vs-reference difference `d` (from _numeric_diff) as small as the
+    difference between two uninterrupted runs (`run_to_run`), by TOLERANCE?"""
+    if not d or "error" in d:
+        return False
+    r = run_to_run if isinstance(run_to_run, dict) else {}
+    if "psnr_db" in d:
+        floor = min(TOLERANCE["psnr_db"], r.get("psnr_db", 1e9) - TOLERANCE["psnr_drop_db"])
+        return d["psnr_db"] >= floor
+    if "rel_l2" in d:
+        return d["rel_l2"] <= max(TOLERANCE["rel_l2"], TOLERANCE["times"] * r.get("rel_l2", 0.0))
+    if "shapes" in d:  # e.g. a different Gaussian count: allowed where two clean runs differ too
+        na, nb = d["shapes"][0][0], d["shapes"][1][0]
+        return "shapes" in r and abs(na - nb) <= TOLERANCE["count_frac"] * max(na, 1)
+    return False
+
+
+def compare_stages(ref: dict, other: dict, run_to_run: dict | None = None) -> dict[str, dict]:
+    """Per stage: same key; bitwise; every differing file explained by `equivalent` or, for
+    a file two uninterrupted runs already disagree on ("stage/file" in `run_to_run`, with
+    their difference), `within` that; "ok" when all of it holds."""
     out = {}
     for stage, a in ref.items():
         b = other.get(stage)
@@ -321,28 +360,25 @@ def compare_stages(ref: dict, other: dict, tolerant: set[str] = frozenset(),
                 continue
             fa, fb = Path(a["dir"]) / rel, Path(b["dir"]) / rel
             why = equivalent(fa, fb)
-            if why is None and f"{stage}/{rel}" in tolerant and tolerance:
+            if why is None and run_to_run is not None and f"{stage}/{rel}" in run_to_run:
                 d = _numeric_diff(fa, fb)
-                if d and d.get("psnr_db", 1e9) >= tolerance["psnr_db"] and d.get("rel_l2", 0.0) <= tolerance["rel_l2"]:
-                    why = f"within tolerance {d}"
+                if within(d, run_to_run[f"{stage}/{rel}"]):
+                    why = f"within tolerance: {d} (two clean runs: {run_to_run[f'{stage}/{rel}']})"
             differs[rel] = why or "DIFFERS"
         out[stage] = {"same_key": a["key"] == b["key"], "bitwise": not differs,
-                      "ok": a["key"] == b["key"] and all(v != "DIFFERS" and v != "only in one" for v in differs.values()),
+                      "ok": a["key"] == b["key"] and all(v not in ("DIFFERS", "only in one") for v in differs.values()),
                       "differs": differs}
     return out
 
 
-# Training stages (not bitwise reproducible on their own) must land this close to the
-# reference: images (renders) >= 30 dB PSNR apart, arrays within 5 % relative L2.
-TOLERANCE = {"psnr_db": 30.0, "rel_l2": 0.05}
 # Export items that hold timings or encoder metadata: not compared bitwise.
 EXPORT_NOT_COMPARED = ("summary.json", "report.html", "videos/")
 
 
 def compare_exports(a: Path, b: Path, tolerance: dict | None = None) -> dict:
     """File by file: counts of "equal" (bytes) and "skipped" (timings), and {rel: why} for
-    "equivalent" (see `equivalent`), "close" (within `tolerance` {"psnr_db", "rel_l2"}) and
-    "differs"."""
+    "equivalent" (see `equivalent`), "close" (`within` the run-to-run difference that
+    `tolerance` {rel: diff} gives for the file) and "differs"."""
     files_a = {p.relative_to(a).as_posix() for p in a.rglob("*") if p.is_file()}
     files_b = {p.relative_to(b).as_posix() for p in b.rglob("*") if p.is_file()}
     res: dict = {"equal": 0, "skipped": 0, "equivalent": {}, "close": {}, "differs": {}}
@@ -361,8 +397,7 @@ def compare_exports(a: Path, b: Path, tolerance: dict | None = None) -> dict:
             res["equivalent"][rel] = why
             continue
         detail = _numeric_diff(a / rel, b / rel)
-        ok = tolerance and detail and (detail.get("psnr_db", 1e9) >= tolerance["psnr_db"]
-                                       and detail.get("rel_l2", 0.0) <= tolerance["rel_l2"])
+        ok = tolerance is not None and rel in tolerance and within(detail, tolerance[rel])
         (res["close"] if ok else res["differs"])[rel] = detail or "bytes differ"
     return res
 
@@ -381,18 +416,69 @@ def _numeric_diff(a: Path, b: Path) -> dict | None:
             mse = float(np.mean((x - y) ** 2))
             return {"psnr_db": 99.0 if mse == 0 else float(-10 * np.log10(mse)),
                     "max_abs": float(np.abs(x - y).max())}
-        if a.suffix == ".npz":
-            za, zb = np.load(a), np.load(b)
-            worst = 0.0
-            for k in za.files:
-                u, v = za[k].astype(np.float64), zb[k].astype(np.float64)
+        if a.suffix in (".npz", ".ply", ".pt", ".json"):
+            xa, xb = _arrays(a), _arrays(b)
+            if set(xa) != set(xb):
+                return {"fields": sorted(set(xa) ^ set(xb))[:5]}
+            worst, where = 0.0, None
+            for k in xa:
+                u, v = xa[k], xb[k]
                 if u.shape != v.shape:
-                    return {"shape_of": k}
-                worst = max(worst, float(np.linalg.norm(u - v) / max(np.linalg.norm(u), 1e-12)))
-            return {"rel_l2": worst}
+                    return {"shape_of": k, "shapes": [list(u.shape), list(v.shape)]}
+                d = float(np.linalg.norm(u - v) / max(np.linalg.norm(u), 1e-12))
+                if d > worst:
+                    worst, where = d, k
+            return {"rel_l2": worst, "worst": where}
     except Exception as e:  # a comparison helper: report, do not crash the harness
         return {"error": f"{type(e).__name__}: {e}"}
     return None
+
+
+def _arrays(path: Path) -> dict:
+    """Every numeric array of an NPZ / PLY (per vertex property) / torch checkpoint / JSON
+    (per path to a number list or number), float64."""
+    import numpy as np
+
+    out: dict = {}
+
+    def walk(name, o):
+        if hasattr(o, "detach"):  # a torch tensor
+            o = o.detach().cpu().numpy()
+        if isinstance(o, np.ndarray) and o.dtype.kind in "fiub":
+            out[name] = o.astype(np.float64)
+        elif isinstance(o, bool) or o is None or isinstance(o, str):
+            return
+        elif isinstance(o, (int, float)):
+            out[name] = np.array([float(o)])
+        elif isinstance(o, dict):
+            for k, v in o.items():
+                if not (k in TIMING_KEYS or str(k).endswith(("_seconds", "_per_second"))):
+                    walk(f"{name}.{k}", v)
+        elif isinstance(o, (list, tuple)):
+            if o and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in o):
+                out[name] = np.asarray(o, np.float64)
+            else:
+                for i, v in enumerate(o):
+                    walk(f"{name}[{i}]", v)
+
+    if path.suffix == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            for k in z.files:
+                walk(k, z[k])
+    elif path.suffix == ".ply":
+        sys.path.insert(0, str(ROOT / "tests"))
+        from reliability_helpers import _ply_vertices
+
+        v = _ply_vertices(path)
+        for f in v.dtype.names:
+            walk(f, np.asarray(v[f]))
+    elif path.suffix == ".pt":
+        import torch
+
+        walk("", torch.load(path, map_location="cpu", weights_only=True))
+    elif path.suffix == ".json":
+        walk("", json.loads(path.read_text()))
+    return out
 
 
 def plan_kills(counts: dict, order: list[str], n_kills: int, external_every: int = 4) -> list[dict]:
@@ -406,7 +492,7 @@ def plan_kills(counts: dict, order: list[str], n_kills: int, external_every: int
     stages = [s for s in order if s in counts]
     weight = {s: 1.0 + counts[s].get("replace", 0) ** 0.5 + 2 * counts[s].get("seconds", 0.0) ** 0.5
               for s in stages}
-    per = {s: 3 if s == "end" else 2 for s in stages}
+    per = {s: 3 for s in stages}  # "end": its 3 fixed points; a stage: one inside it + the 2 at its rename
     while sum(per.values()) < n_kills:
         s = max((s for s in stages if s != "end"), key=lambda s: weight[s] / per[s])
         per[s] += 1
@@ -428,8 +514,8 @@ def plan_kills(counts: dict, order: list[str], n_kills: int, external_every: int
             frac = (i + 1) / (spread + 1)
             if k % external_every == 0 and secs > 1.0:
                 specs.append({"stage": s, "event": "external", "seconds": round(frac * secs * 0.5, 3)})
-            elif i % 2 == 0 and secs > 0.1:
-                specs.append({"stage": s, "event": "time", "seconds": round(frac * secs * 0.8, 3)})
+            elif i % 2 == 0 and secs > 0.3:
+                specs.append({"stage": s, "event": "time", "seconds": round(frac * secs * 0.6, 3)})
             else:
                 if rename >= 2:
                     n = max(1, min(rename, int(round(frac * rename))))
@@ -448,20 +534,59 @@ def crash_chain(specs: list[dict], cli_args: list[str], store: Path, env: dict |
     before = complete_artifacts(store)
     for spec in specs:
         ext = (spec["stage"], spec["seconds"]) if spec["event"] == "external" else None
-        child_spec = {"event": "none"} if ext else spec
+        # timed kills fall back to the stage's rename, so every kill lands inside its stage
+        child_spec = dict(spec, when="before") if spec["event"] in ("time", "external") else spec
         r = run_child(child_spec, cli_args, env=env, external=ext)
         after = complete_artifacts(store)
         problems = check_store(store)
         lost = nothing_lost(before, after)
         new = sorted("/".join(k[1:]) for k in set(after) - set(before))
         results.append({"spec": spec, "killed": r["killed"], "rc": r["rc"], "seconds": r["seconds"],
+                        "fallback_at_rename": r["killed"] and spec["event"] in ("time", "external")
+                        and not r.get("timer_fired"),
                         "problems": problems, "lost": lost, "completed_now": new,
+                        "resumed_checkpoint": any("resuming from checkpoint" in ln for ln in r["lines"]),
                         **({} if r["killed"] or r["rc"] == 0 else {"tail": r["tail"]})})
         log(f"  kill {spec}: {'killed' if r['killed'] else 'rc=' + str(r['rc'])}, "
             f"{len(problems)} problems, {len(lost)} lost, completed {new}")
         before = after
     final = run_child({"event": "none"}, cli_args, env=env)
     return {"kills": results, "final": final, "problems": check_store(store)}
+
+
+def compare_runs(work: Path, env: dict, config: Path) -> dict:
+    """The final comparison of the stores ref, ref2 (a second clean run) and crashed in `work`."""
+    ref, ref2, crashed = work / "ref", work / "ref2", work / "crashed"
+    out: dict = {}
+    if not (ref / "crash" / "latest.json").is_file():
+        return {"comparison": "no reference run"}
+    a, c = stage_files(ref, "crash"), stage_files(crashed, "crash")
+    b = stage_files(ref2, "crash") if (ref2 / "crash" / "latest.json").is_file() else None
+    repro = compare_stages(a, b) if b else {}
+    out["reproducible"] = {s: ("bitwise" if v["bitwise"] else "equivalent" if v["ok"] else
+                               f"differs: {sum(w == 'DIFFERS' for w in v['differs'].values())} files")
+                           for s, v in repro.items()}
+    out["not_bitwise_why"] = {s: dict(v["differs"]) for s, v in repro.items() if not v["bitwise"]}
+    r2r = {f"{s}/{f}": _numeric_diff(Path(a[s]["dir"]) / f, Path(b[s]["dir"]) / f)
+           for s, v in repro.items() for f, w in v["differs"].items() if w == "DIFFERS"} if b else {}
+    out["run_to_run_differences"] = r2r
+    out["tolerance"] = TOLERANCE
+    out["crashed_vs_reference"] = compare_stages(a, c, run_to_run=r2r)
+    out["all_stages_match"] = all(v["ok"] for v in out["crashed_vs_reference"].values())
+    exports = {}
+    for d in (ref, ref2, crashed):
+        e = work / f"export-{d.name}"
+        shutil.rmtree(e, ignore_errors=True)
+        subprocess.run([sys.executable, "-m", "dshgs.cli", "export", "crash", "--out", str(e),
+                        "--config", str(config), "--artifacts", str(d)], capture_output=True, cwd=ROOT, env=env)
+        exports[d.name] = e
+    if all(e.is_dir() for e in exports.values()):
+        clean = compare_exports(exports["ref"], exports["ref2"])
+        r2r_export = {**clean["differs"], **clean["close"]}
+        out["export_run_to_run"] = {k: (v if isinstance(v, int) else len(v)) for k, v in clean.items()}
+        out["export_comparison"] = compare_exports(exports["ref"], exports["crashed"], tolerance=r2r_export)
+        out["export_matches"] = not out["export_comparison"]["differs"]
+    return out
 
 
 def main() -> None:
@@ -475,10 +600,21 @@ def main() -> None:
                     help="extra --set for every run (e.g. tiny training iterations)")
     ap.add_argument("--work", default=None, help="scratch folder (default: a temporary one)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "reliability.json"))
+    ap.add_argument("--compare-only", action="store_true",
+                    help="redo only the final comparison of an earlier run's --work folder (updates --out)")
     args, rest = ap.parse_known_args()
     if args.child is not None:
         argv = rest[1:] if rest[:1] == ["--"] else rest
         sys.exit(child(json.loads(args.child), argv))
+    if args.compare_only:
+        work = Path(args.work)
+        snap = work / "snapshot"
+        env = dict(os.environ, PYTHONHASHSEED="0", PYTHONPATH=str(snap / "lib"))
+        out = json.loads(Path(args.out).read_text()) if Path(args.out).is_file() else {}
+        out.update(compare_runs(work, env, snap / "pipeline.yaml"))
+        Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+        print(json.dumps({k: v for k, v in out.items() if k not in ("kills", "counts")}, indent=1)[:6000])
+        return
 
     import tempfile
 
@@ -488,13 +624,16 @@ def main() -> None:
     if not scene.exists():
         subprocess.run([sys.executable, "-m", "dshgs.cli", "synth", args.scene, "--out", str(scene),
                         "--frames", str(args.frames), "--size", args.size], check=True, cwd=ROOT)
-    env = dict(os.environ, PYTHONHASHSEED="0")
-    # a snapshot of pipeline.yaml and stages/: edits to the repository while the harness runs
-    # (other people's work) must not change the cache keys between its runs
-    config = work / "config" / "pipeline.yaml"
-    shutil.rmtree(config.parent, ignore_errors=True)
-    shutil.copytree(ROOT / "stages", config.parent / "stages", ignore=shutil.ignore_patterns("__pycache__"))
+    # a snapshot of the package, pipeline.yaml and stages/: edits to the repository while the
+    # harness runs (other people's work) must not change keys or results between its runs
+    snap = work / "snapshot"
+    shutil.rmtree(snap, ignore_errors=True)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
+    shutil.copytree(ROOT / "lib" / "dshgs", snap / "lib" / "dshgs", ignore=ignore)
+    shutil.copytree(ROOT / "stages", snap / "stages", ignore=ignore)
+    config = snap / "pipeline.yaml"
     shutil.copy2(ROOT / "pipeline.yaml", config)
+    env = dict(os.environ, PYTHONHASHSEED="0", PYTHONPATH=str(snap / "lib"))
 
     def cli_args(store: Path) -> list[str]:
         a = ["run", str(scene), "--name", "crash", "--config", str(config),
@@ -527,26 +666,11 @@ def main() -> None:
                  "kill_points": len(specs), "killed": sum(k["killed"] for k in chain["kills"]),
                  "store_problems_after_kills": sum(len(k["problems"]) for k in chain["kills"]),
                  "artifacts_lost": sum(len(k["lost"]) for k in chain["kills"]),
+                 "runs_resumed_from_checkpoint": sum(k["resumed_checkpoint"] for k in chain["kills"]),
+                 "timed_kills_that_fell_back_to_the_rename": sum(bool(k["fallback_at_rename"]) for k in chain["kills"]),
                  "final_rc": chain["final"]["rc"], "final_problems": chain["problems"]}
-    if chain["final"]["rc"] == 0 and (work / "ref" / "crash" / "latest.json").is_file():
-        a, c = stage_files(ref, "crash"), stage_files(crashed, "crash")
-        b = stage_files(ref2, "crash") if r2["rc"] == 0 else None
-        repro = compare_stages(a, b) if b else {}
-        out["reproducible"] = {s: ("bitwise" if v["bitwise"] else "equivalent" if v["ok"] else
-                                   "differs: " + ", ".join(f for f, w in v["differs"].items() if w == "DIFFERS"))
-                               for s, v in repro.items()}
-        out["not_bitwise_why"] = {s: v["differs"] for s, v in repro.items() if not v["bitwise"]}
-        tolerant = {f"{s}/{f}" for s, v in repro.items() for f, w in v["differs"].items() if w == "DIFFERS"}
-        out["tolerance"] = TOLERANCE
-        out["crashed_vs_reference"] = compare_stages(a, c, tolerant=tolerant, tolerance=TOLERANCE)
-        out["all_stages_match"] = all(v["ok"] for v in out["crashed_vs_reference"].values())
-        for d in (ref, crashed):
-            subprocess.run([sys.executable, "-m", "dshgs.cli", "export", "crash", "--out", str(work / f"export-{d.name}"),
-                            "--config", str(config), "--artifacts", str(d)],
-                           capture_output=True, cwd=ROOT)
-        if (work / "export-ref").is_dir() and (work / "export-crashed").is_dir():
-            out["export_comparison"] = compare_exports(work / "export-ref", work / "export-crashed",
-                                                       tolerance=TOLERANCE)
+    if chain["final"]["rc"] == 0:
+        out.update(compare_runs(work, env, config))
     out["kills"] = chain["kills"]
     out["seconds"] = round(time.time() - t0, 1)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -7,7 +7,6 @@ one-line contract in a subprocess."""
 from __future__ import annotations
 
 import errno
-import json
 import os
 import subprocess
 from pathlib import Path
@@ -395,9 +394,12 @@ def test_full_disk_during_ingest_then_resume(tmp_path, capsys):
         assert len(got) == 6 and all(np.array_equal(a, b) for a, b in zip(got, want))
 
 
-def test_full_disk_during_a_stage_writing_exr(tmp_path, capsys):
-    """The disk fills inside 01_sam2 (EXR id maps, written by OpenEXR, whose error is a
-    RuntimeError): still one line that says what to do; the finished source stays sound."""
+@pytest.mark.parametrize("room_kib", [0, 4, 8])
+def test_full_disk_during_a_stage_writing_exr(tmp_path, capsys, room_kib):
+    """The disk fills as 01_sam2 starts (0: no room for latest.json; 4: none for log.txt
+    after its first line, where logging used to print tracebacks) or inside it (8: the EXR id
+    maps, whose OpenEXR error is a RuntimeError): one line that says what to do, and the
+    finished source stays sound."""
     import contextlib
 
     from dshgs.synth import generate
@@ -409,9 +411,10 @@ def test_full_disk_during_a_stage_writing_exr(tmp_path, capsys):
         rc, _, lines = run(capsys, scene, art, "--until", "source")
         assert rc == 0, lines
         used = int(subprocess.run(["du", "-sk", str(art)], capture_output=True, text=True).stdout.split()[0])
-        remount(art, f"size={used + 8}k")
+        remount(art, f"size={used + room_kib}k")
         before = complete_artifacts(art)
-        assert_one_line_error(run(capsys, scene, art, "--until", "sam2"), "01_sam2", "no space left", "--artifacts")
+        assert_one_line_error(run(capsys, scene, art, "--until", "sam2"), "latest.json" if room_kib == 0 else "01_sam2",
+                              "no space left", "--artifacts")
         assert complete_artifacts(art) == before and check_store(art) == []
         remount(art, "size=8m")
         rc, _, lines = run(capsys, scene, art, "--until", "sam2")
@@ -545,4 +548,3 @@ def test_errors_survive_a_real_subprocess(tmp_path):
     lines = [x for x in r.stderr.splitlines() if not x.startswith("[dshgs]")]
     assert r.returncode == 1 and len(lines) == 1 and "00001.png" in lines[0] and "Traceback" not in r.stderr
     assert not (tmp_path / "art").exists()
-    json.dumps(lines)  # printable

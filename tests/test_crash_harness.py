@@ -49,7 +49,7 @@ def test_toy_pipeline_survives_kills_everywhere(tmp_path, tiny_frames):
             "--no-progress", "--device", "cpu", *TOY_SETS]
     specs = [
         {"stage": "source", "event": "replace", "n": 2, "when": "before"},  # a frame's temp file, not renamed
-        {"stage": "01_count", "event": "time", "seconds": 0.2},  # inside the stage's work
+        {"stage": "01_count", "event": "time", "seconds": 0.2, "when": "before"},  # in its sleep, else at its rename
         {"stage": "01_count", "event": "rename", "when": "after"},  # complete; digest cache not saved
         {"stage": "03_slow", "event": "replace", "n": 3, "when": "after"},  # mid-loop, 3 checkpoints saved
         {"stage": "03_slow", "event": "replace", "n": 2, "when": "before"},  # a torn checkpoint, resumed run

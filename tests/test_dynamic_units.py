@@ -230,3 +230,78 @@ def test_marginal_multiplies_opacity_and_culls_below_threshold():
     p = math.exp(-0.5 * 2 ** 2)
     assert s["index"].tolist() == [0, 1]
     assert torch.allclose(s["opacities"], torch.tensor([0.8 * p, 0.8 * p]), rtol=1e-5)
+
+
+def test_component_velocities_follow_a_moving_mask():
+    from dshgs.gaussians4d.init import component_velocities
+
+    h, w = 40, 80
+    Kn = np.array([[50.0, 0, 40], [0, 50.0, 20], [0, 0, 1]])
+    F = 5
+    times = np.linspace(0, 1, F)
+    masks, depth = [], []
+    for i in range(F):  # a square sliding right by 4 px per frame at depth 5 in front of 5.0
+        m = np.zeros((h, w), bool)
+        m[10:20, 10 + 4 * i:20 + 4 * i] = True
+        masks.append(m)
+        depth.append(np.full((h, w), 5.0))
+    imgs = [np.zeros((h, w, 3), np.float32)] * F
+    cfg = MaskInitConfig(points_per_frame=100, pixels_per_point=1.0)
+    pts = points_from_masks(masks, depth, imgs, np.stack([np.eye(4)] * F), Kn, times, cfg)
+    vel = component_velocities(pts, times)
+    # 4 px per frame at depth 4.9 (0.98 x 5), focal 50, frames 0.25 apart: 1.568 units / time
+    expect = 4 * 4.9 / 50 / 0.25
+    np.testing.assert_allclose(vel[:, 0], expect, rtol=0.15)
+    assert np.abs(vel[:, 1:]).max() < 0.15 * expect
+
+
+def test_training_resumes_from_a_checkpoint_to_the_same_model(tmp_path):
+    """Kill a run after its checkpoint at step 10, resume it: the same model as a run that
+    was never interrupted (one thread: the CPU path is deterministic)."""
+    import logging
+
+    from dshgs.pipeline.store import Checkpoint
+    from dshgs.train.dynamic import train_dynamic
+    from dshgs.train.dynamic_data import DynamicScene
+    from dshgs.train.cameras import Normalization
+
+    F, h, w = 4, 24, 32
+    Kn = torch.tensor([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]])
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand(F, h, w, 3, generator=g) * 0.2
+    masks = torch.zeros(F, h, w, dtype=torch.bool)
+    for i in range(F):
+        masks[i, 8:16, 6 + 3 * i:14 + 3 * i] = True
+        images[i][masks[i]] = torch.tensor([0.9, 0.3, 0.1])
+    wall = StaticLayer(torch.cat([torch.rand(400, 2, generator=g) * 4 - 2, torch.full((400, 1), 4.0)], 1),
+                       torch.full((400, 3), math.log(0.08)), torch.tensor([[1.0, 0, 0, 0]]).repeat(400, 1),
+                       torch.full((400,), 2.0), (torch.rand(400, 1, 3, generator=g) - 0.5))
+    scene = DynamicScene(images, masks, torch.eye(4).repeat(F, 1, 1), torch.ones(F, dtype=torch.bool),
+                         Kn, w, h, w, h, Kn.clone(), torch.linspace(0, 1, F),
+                         Normalization(np.zeros(3), 1.0))
+    cfg = DynamicConfig(iterations=24, refine_start=5, refine_every=5, refine_stop=20,
+                        demote_at=0.5, init_points_per_frame=30, log_every=4)
+    log = logging.getLogger("test")
+    ref = train_dynamic(scene, wall, cfg, log)
+
+    class Killed(Exception):
+        pass
+
+    def dies_after(n):
+        def progress(it, total=None, desc=None):
+            for k, x in enumerate(it):
+                if k == n:
+                    raise Killed
+                yield x
+        return progress
+
+    ck = Checkpoint(tmp_path, every=10)  # mid-epoch (4 frames): the frame order must be restored
+    with pytest.raises(Killed):
+        train_dynamic(scene, wall, cfg, log, progress=dies_after(13), checkpoint=ck)
+    assert ck.load()[1] == 10
+    res = train_dynamic(scene, wall, cfg, log, checkpoint=ck)
+    assert len(res.model) == len(ref.model) > 0
+    for k in PARAM_NAMES:
+        assert torch.allclose(res.model.params[k], ref.model.params[k], atol=1e-6), k
+    assert res.curves["step"] == ref.curves["step"]
+    assert np.allclose(res.curves["loss"], ref.curves["loss"], atol=1e-6)

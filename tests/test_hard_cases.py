@@ -138,14 +138,16 @@ def results(tmp_path_factory):
         except DshgsError as e:
             error = str(e)
         logs = {}
-        for d in sorted((root / "art" / case).glob("*/*/log.txt")) + sorted((root / "art" / case).glob("*/.work-*/log.txt")):
+        ds = root / "art" / case
+        for d in sorted(ds.glob("*/*/log.txt")) + sorted(ds.glob("*/.work-*/log.txt")):
             logs.setdefault(d.parent.parent.name, "")
             logs[d.parent.parent.name] += d.read_text()
         failed = next((s.name for s in p.steps if not s.cached), None) if error else None
         out[case] = {"error": error, "stage": failed, "art": root / "art", "facts": facts, "logs": logs,
                      "pipeline_stages": list(pipe.stages),
-                     "repro": f"pytest tests/test_hard_cases.py -k {case}  (scene: tests/test_hard_cases.py build('{case}'),"
-                              f" {FRAMES} frames {SIZE[0]}x{SIZE[1]}, --set {' --set '.join(tiny_sets(pipe))})"}
+                     "repro": f"pytest tests/test_hard_cases.py -k {case}  (scene: build('{case}') in "
+                              f"tests/test_hard_cases.py, {FRAMES} frames {SIZE[0]}x{SIZE[1]}, "
+                              f"--set {' --set '.join(tiny_sets(pipe))})"}
         print(f"hard case {case}: {'completed' if error is None else 'stopped in ' + str(failed) + ': ' + error}")
     return out
 

@@ -9,8 +9,8 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
-from pathlib import Path
 
 import pytest
 
@@ -47,8 +47,8 @@ def test_two_runs_of_the_real_pipeline_compute_every_key_once(tmp_path, tripod):
     assert sorted(k[1] for k in arts) == ["00_source", "01_sam2", "02_roma", "03_classify"]  # one key each
     assert check_store(art) == []
     # both end with the same table of keys, all cached
-    tables = [sorted(line.split()[:3] for line in o.splitlines() if re.match(r"^(source|0\d_\S+)\s+[0-9a-f]{16}\s", line))
-              for o in outs]
+    row = re.compile(r"^(source|0\d_\S+)\s+[0-9a-f]{16}\s")
+    tables = [sorted(line.split()[:3] for line in o.splitlines() if row.match(line)) for o in outs]
     assert tables[0] == tables[1] and len(tables[0]) >= 4, tables
     for row in tables[0]:
         if row[0] in ("source", "01_sam2", "02_roma", "03_classify"):
@@ -133,4 +133,31 @@ def test_concurrent_runs_with_different_params_share_the_unchanged_stages(tmp_pa
     results = sorted(json.loads((art / "toy" / "03_slow" / k / "result.json").read_text())["sum"]
                      for (_, s, k) in complete_artifacts(art) if s == "03_slow")
     assert results == [6 * (1 + 2 + 3), 6 * (1 + 2 + 3 + 4)]
+    assert check_store(art) == []
+
+
+def test_a_waiting_run_takes_over_when_the_lock_holder_is_killed(tmp_path, tiny_frames):
+    """B waits on A's lock; A is SIGKILLed mid-stage: the kernel drops A's flock, B computes
+    the stage itself (from A's checkpoint where there is one) and finishes correctly."""
+    art = tmp_path / "art"
+    args = ["run", tiny_frames, "--name", "toy", "--config", TOY, "--artifacts", art, "--no-progress",
+            "--device", "cpu", "--set", "slow.steps=30", "--set", "slow.sleep=0.1"]
+    a = _popen(args)
+    ckpt = art / "toy" / "03_slow"
+    _wait_for(lambda: bool(list(ckpt.glob(".work-*/.checkpoint/ckpt.pt"))), what="03_slow to checkpoint")
+    b = _popen(args)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(b.stdout), daemon=True)
+    reader.start()
+    _wait_for(lambda: any("another process is computing" in ln for ln in lines), what="B to wait on the lock")
+    a.send_signal(signal.SIGKILL)
+    a.wait()
+    b.wait(timeout=300)
+    reader.join(10)
+    out = "".join(lines)
+    assert b.returncode == 0, out
+    assert "resuming from checkpoint" in out, out
+    res = [json.loads((art / "toy" / "03_slow" / k / "result.json").read_text())
+           for (_, s, k) in complete_artifacts(art) if s == "03_slow"]
+    assert len(res) == 1 and res[0]["sum"] == 6 * sum(range(1, 31)) and res[0]["resumed_from"] > 0
     assert check_store(art) == []

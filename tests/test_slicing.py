@@ -200,3 +200,31 @@ def test_rotmat_to_quat_roundtrip():
     R = quat_to_rotmat(q)
     back = rotmat_to_quat(R)
     assert torch.allclose(back, q, atol=1e-10)
+
+
+def test_left_right_quaternions_recovered_from_a_4d_rotation():
+    g = torch.Generator().manual_seed(9)
+    a = torch.randn(200, 4, generator=g, dtype=torch.float64)
+    b = torch.randn(200, 4, generator=g, dtype=torch.float64)
+    R = slicing.rotation_4d(a, b)
+    ql, qr = slicing.quaternions_from_rotation_4d(R)
+    assert torch.allclose(slicing.rotation_4d(ql, qr), R, atol=1e-12)
+    an = a / a.norm(dim=-1, keepdim=True)
+    sign = torch.sign((ql * an).sum(-1, keepdim=True))  # (q_l, q_r) ~ (-q_l, -q_r)
+    assert torch.allclose(ql, sign * an, atol=1e-10)
+
+
+def test_moving_gaussian_slices_to_a_fixed_size_gaussian_moving_with_the_velocity():
+    g = torch.Generator().manual_seed(10)
+    n = 40
+    s = torch.rand(n, generator=g, dtype=torch.float64) * 0.1 + 0.01
+    st = torch.rand(n, generator=g, dtype=torch.float64) * 0.3 + 0.02
+    v = torch.randn(n, 3, generator=g, dtype=torch.float64) * 2
+    ls, ql, qr = slicing.moving_gaussian(s, st, v)
+    mu = torch.randn(n, 4, generator=g, dtype=torch.float64)
+    for t in (-0.5, 0.1, 0.9):
+        m, c, p = slicing.slice_at(mu, ls.double(), ql.double(), qr.double(), t)
+        ref_m = mu[:, :3] + v * (t - mu[:, 3:4])
+        assert torch.allclose(m, ref_m, rtol=1e-5, atol=1e-5)
+        assert torch.allclose(c, torch.diag_embed(s[:, None].expand(n, 3) ** 2), rtol=1e-4, atol=1e-9)
+        assert torch.allclose(p, torch.exp(-0.5 * (t - mu[:, 3]) ** 2 / st ** 2), rtol=1e-4)

@@ -85,3 +85,58 @@ def test_frame_order_is_a_permutation_per_epoch():
         assert sorted(seen) == train
     assert [frame_at(k, train, 0) for k in range(12)] != [frame_at(k, train, 1) for k in range(12)]
     assert np.std([frame_at(k, train, 0) for k in range(6)]) > 0
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_stage_killed_and_rerun_reaches_the_same_metrics(tmp_path):
+    """Through the stage and the runner's Checkpoint: kill during training, run again."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    from dshgs.stage import Context
+    from dshgs.train.ground_truth import masks_from_scene, sfm_from_scene, source_from_scene
+
+    synth = pytest.importorskip("dshgs.synth")
+    torch.set_num_threads(1)
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("stage05", root / "stages/05_static/stage.py")
+    stage = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(stage)
+    scene = synth.generate("courtyard", tmp_path / "scene", frames=10, size=(W, H), seed=2)
+    inputs = {"source": source_from_scene(scene, tmp_path / "src"),
+              "03_classify": masks_from_scene(scene, tmp_path / "03"),
+              "04_sfm": sfm_from_scene(scene, tmp_path / "04", n_points=1000)}
+    params = dict(stage.PARAMS, iterations=80, densify_start=20, densify_every=20,
+                  densify_stop=70, checkpoint_every=30, eval_every=40, sh_degree=0)
+
+    class Killable(Context):
+        kill_at = None
+
+        def progress(self, iterable, total=None, desc=None):
+            for n, x in enumerate(iterable):
+                if desc == "05_static" and self.kill_at is not None and n == self.kill_at:
+                    raise _Killed
+                yield x
+
+    def ctx(out, kill_at=None):
+        c = Killable(out=out, inputs=inputs, params=params, show_progress=False,
+                     checkpoint=Checkpoint(out, every=params["checkpoint_every"]))
+        c.kill_at = kill_at
+        out.mkdir(exist_ok=True)
+        return c
+
+    ref = stage.run(ctx(tmp_path / "a"))
+    with pytest.raises(_Killed):
+        stage.run(ctx(tmp_path / "b", kill_at=45))   # dies at step 45, checkpoint at 30
+    again = stage.run(ctx(tmp_path / "b"))
+    ma = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    mb = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert mb["resumed_from"] == 30 and ma["resumed_from"] is None
+    assert ref == again
+    for k in ("train", "holdout", "gaussians", "steps"):
+        assert ma[k] == mb[k], k
+    assert [f["psnr"] for f in ma["frames"]] == [f["psnr"] for f in mb["frames"]]

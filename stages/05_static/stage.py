@@ -27,7 +27,7 @@ PARAMS = {
     "densify_grad": 0.0002,
     "opacity_reset_every": 0,
     "prune_opacity": 0.005,
-    "max_gaussians": 30000,
+    "max_gaussians": 60000,
     "background": "random",
     "seed": 0,
     "eval_every": 100,

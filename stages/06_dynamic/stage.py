@@ -41,15 +41,18 @@ PARAMS = {
     "prune_opacity": 0.005,
     "prune_scale3d": 0.1,
     "max_gaussians": 20000,
+    "gaussians_per_dynamic_pixel": 0.25,
     "demote": True,
     "demote_at": 0.75,
     "demote_time_scale": 1.0,
     "demote_motion": 0.5,
     "min_dynamic_pixels": 1,
     "log_every": 10,
+    "holdout_every": 0,
     "seed": 0,
     "backend": "auto",
     "threads": 1,
+    "checkpoint_every": 300,   # steps between resumable checkpoints (the runner reads it)
 }
 
 

@@ -14,14 +14,14 @@ DEFAULTS: dict = {
     "method": "magsac",          # magsac | ransac
     "unknown_K": "guess",        # guess (E with focal = 1.2 x max side) | fundamental
     "min_matches": 30,           # a pair with fewer matches is unusable
-    "homography_explains": 0.9,  # degenerate when H accepts >= this fraction of E's inliers
+    "homography_explains": 0.6,  # degenerate when H accepts >= this fraction of E's inliers
     "min_instance_matches": 8,   # pooled matches an instance needs for its ratio to count
     "ratio_z": 0.0,              # ratio test on the Wilson upper bound at z sigmas (0 = off)
     "sides": "both",             # A (x_A in frame i only, the paper's) | both (also x_B in j)
     # candidates: "instances" = one verdict per stage-01 instance over its whole track;
     # "fine" = per frame, superpixels inside each instance, each judged by its own matches
     # shrunk towards its instance's ratio over a window of frames (see fine.py)
-    "candidates": "instances",
+    "candidates": "union",
     "superpixel_px": 16,         # fine: SLIC superpixel side (pixels of the id maps)
     "window": 4,                 # fine: frames either side pooled into an instance's ratio
     "shrink": 10.0,              # fine: weight (in matches) of the instance ratio prior

@@ -154,7 +154,8 @@ def moving_gaussian(spatial_std: Tensor, time_std: Tensor, vel: Tensor
     of std spatial_std [N] moving with velocity vel [N,3] (units per unit of normalised
     time), with marginal std time_std [N]:
         Sigma = [[s^2 I + st^2 v v^T, st^2 v], [st^2 v^T, st^2]],
-    so Sigma_xyz,t / Sigma_tt = v, Sigma|t = s^2 I and Sigma_tt = st^2."""
+    so Sigma_xyz,t / Sigma_tt = v, Sigma|t = s^2 I and Sigma_tt = st^2. Built in float64
+    (the eigendecomposition of a sheared covariance), returned in spatial_std's dtype."""
     s2, st2 = spatial_std.double() ** 2, time_std.double() ** 2
     v = vel.double()
     n = v.shape[0]
@@ -167,4 +168,5 @@ def moving_gaussian(spatial_std: Tensor, time_std: Tensor, vel: Tensor
     Q[:, :, 0] *= torch.sign(torch.linalg.det(Q))[:, None]  # a proper rotation
     ql, qr = quaternions_from_rotation_4d(Q)
     log_scales = 0.5 * evals.clamp_min(1e-30).log()
-    return log_scales.float(), ql.float(), qr.float()
+    dt = spatial_std.dtype
+    return log_scales.to(dt), ql.to(dt), qr.to(dt)

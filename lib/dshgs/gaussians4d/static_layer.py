@@ -59,13 +59,16 @@ class StaticLayer:
         t = {k: torch.as_tensor(np.asarray(d[k]), dtype=torch.float32)
              for k in ("means", "log_scales", "quats", "opacity_logits", "sh")}
         n = t["means"].shape[0]
+        sh = t["sh"]
+        sh = sh if sh.dim() == 3 else sh.reshape(n, -1, 3)
         return cls(t["means"].reshape(n, 3), t["log_scales"].reshape(n, 3),
-                   t["quats"].reshape(n, 4), t["opacity_logits"].reshape(n),
-                   t["sh"].reshape(n, -1, 3))
+                   t["quats"].reshape(n, 4), t["opacity_logits"].reshape(n), sh)
 
     def arrays(self) -> dict[str, Tensor]:
-        return {"means": self.means, "log_scales": self.log_scales, "quats": self.quats,
-                "opacity_logits": self.opacity_logits, "sh": self.sh}
+        """CPU copies of the raw parameters (for checkpoints)."""
+        return {k: v.detach().cpu().clone() for k, v in (
+            ("means", self.means), ("log_scales", self.log_scales), ("quats", self.quats),
+            ("opacity_logits", self.opacity_logits), ("sh", self.sh))}
 
     @classmethod
     def from_gaussian_params(cls, p: dict) -> "StaticLayer":

@@ -11,6 +11,7 @@ import logging
 import os
 import re
 import socket
+import sys
 import threading
 import time
 import traceback
@@ -178,6 +179,28 @@ def _why_not(store: Store, dataset: str, folder: str, params: dict, ins: dict,
     return "; ".join(why)
 
 
+class _StageLog(logging.FileHandler):
+    """A stage's log.txt. A write error (a full disk) is remembered in `failed` instead of
+    printed as logging's traceback, so the user still gets the one-line error."""
+
+    failed: BaseException | None = None
+
+    def handleError(self, record) -> None:
+        self.failed = sys.exc_info()[1]
+
+    def close(self) -> None:
+        try:
+            super().close()
+        except OSError as e:  # the final flush of a full disk
+            self.failed = e
+            stream, self.stream = self.stream, None
+            if stream is not None:
+                try:
+                    stream.close()
+                except OSError:
+                    pass
+
+
 class _PeakRSS:
     """Samples this process's resident memory while a stage runs (MiB)."""
 
@@ -271,7 +294,7 @@ def _run_step(p: Plan, s: Step, src, store: Store, keys: dict, device: str, prog
     slog = logging.getLogger(f"dshgs.{s.name}")
     if slog.getEffectiveLevel() > logging.INFO:  # log.txt is part of the artifact: complete whoever calls us
         slog.setLevel(logging.INFO)
-    handler = logging.FileHandler(work / "log.txt")
+    handler = _StageLog(work / "log.txt")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     slog.addHandler(handler)
     slog.info(f"running ({s.reason}) key={s.key}" + (" resuming from checkpoint" if resumed else ""))
@@ -313,6 +336,9 @@ def _run_step(p: Plan, s: Step, src, store: Store, keys: dict, device: str, prog
     slog.info(f"done in {s.seconds:.1f} s, peak {mem.peak:.0f} MiB")
     slog.removeHandler(handler)
     handler.close()
+    if getattr(handler.failed, "errno", None) == errno.ENOSPC:  # log.txt is incomplete: not a complete artifact
+        raise DshgsError(f"{s.name}: no space left on device while writing {work / 'log.txt'}; free space or "
+                         f"pass --artifacts DIR on a larger disk (nothing was marked complete)")
     manifest = {
         "stage": s.name, "key": s.key, "dataset": p.dataset, "input_keys": s.input_keys,
         "params": s.params, "version": SOURCE_VERSION if spec is None else spec.module.version,

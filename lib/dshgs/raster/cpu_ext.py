@@ -2,9 +2,10 @@
 
 The kernel is compiled with torch's cpp_extension (system g++ and the `ninja` wheel)
 into ~/.cache/dshgs/torch_extensions/<name>, where <name> carries a hash of the source,
-the compiler flags, the CPU model and flags, and the torch and Python versions, so an edit or a torch upgrade rebuilds instead of loading a
-stale module. Set DSHGS_CACHE to move the cache. `load()` returns None (and logs why,
-once) when compiling is impossible; callers then use the pure-PyTorch compositor.
+the compiler flags, the CPU model and flags, and the torch and Python versions, so an
+edit, another CPU or a torch upgrade rebuilds instead of loading a stale module. Set
+DSHGS_CACHE to move the cache. `load()` returns None (and logs why, once) when compiling
+is impossible; callers then use the pure-PyTorch compositor.
 """
 from __future__ import annotations
 

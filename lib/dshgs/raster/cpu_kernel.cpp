@@ -23,12 +23,8 @@
 #include <cstring>
 #include <numeric>
 #include <type_traits>
+#include <utility>
 #include <vector>
-#include <chrono>
-#include <cstdio>
-static long g_cnt[4];
-#include <time.h>
-static double now_ms(){timespec ts; clock_gettime(CLOCK_THREAD_CPUTIME_ID,&ts); return ts.tv_sec*1e3+ts.tv_nsec*1e-6;}
 
 #ifdef _OPENMP
 #include <omp.h>
@@ -122,9 +118,13 @@ Binning bin_gaussians(const scalar_t* means2d, const int32_t* radii, const scala
             const int64_t k = c * N + g;
             if (radii[2 * k] > 0 && radii[2 * k + 1] > 0) order.push_back(static_cast<int32_t>(g));
         }
+        // Sort (depth, index) pairs: ties keep index order, as a stable sort would, and
+        // sorting plain pairs is several times faster than an indirect comparison.
         const scalar_t* d = depths + c * N;
-        std::stable_sort(order.begin(), order.end(),
-                         [d](int32_t i, int32_t j) { return d[i] < d[j]; });
+        std::vector<std::pair<scalar_t, int32_t>> keyed(order.size());
+        for (size_t i = 0; i < order.size(); ++i) keyed[i] = {d[order[i]], order[i]};
+        std::sort(keyed.begin(), keyed.end());
+        for (size_t i = 0; i < order.size(); ++i) order[i] = keyed[i].second;
         int64_t* cnt = out.offsets.data() + 1 + c * n_tiles;
         for (int32_t g : order) {
             const int64_t k = c * N + g;
@@ -495,10 +495,7 @@ void forward_simd(const float* means2d, const float* conics, const float* colors
     const int64_t n_tiles = static_cast<int64_t>(tiles_x) * tiles_y;
     const int64_t total = C * n_tiles;
     const int nt = num_threads();
-    double t0 = now_ms(); g_cnt[0]=g_cnt[1]=0;
     const std::vector<GRec> rec = make_records(means2d, conics, opacities, radii, C * N, W, H, nt);
-    if (getenv("RPROF")) fprintf(stderr, "rec %.2f ms\n", now_ms() - t0);
-    struct P { double t0; ~P(){ if (getenv("RPROF")) fprintf(stderr, "fwd composite %.2f ms evals %ld pass %ld\n", now_ms()-t0, g_cnt[0], g_cnt[1]);} } prof{now_ms()};
 #pragma omp parallel num_threads(nt)
     {
         v8f T[TILE_VEC], acc[D][TILE_VEC];
@@ -528,7 +525,8 @@ void forward_simd(const float* means2d, const float* conics, const float* colors
                 const int y0 = std::max(g.y0, tg.Y0), y1 = std::min(g.y1, tg.Y1 - 1);
                 if (x0 > x1 || y0 > y1) continue;
                 const int h0 = (x0 - tg.X0) / LANES, h1 = (x1 - tg.X0) / LANES;
-                const v8i vx0 = splati(x0), vx1 = splati(x1);
+                const v8i inbox[VPR] = {(tg.xi[0] >= x0) & (tg.xi[0] <= x1),
+                                        (tg.xi[1] >= x0) & (tg.xi[1] <= x1)};
                 const v8i j1 = splati(static_cast<int32_t>(i - start + 1));
                 const float* col = colors + k * D;
                 uint32_t live = box_vectors(y0 - tg.Y0, y1 - tg.Y0, h0, h1) & ~vec_done;
@@ -539,11 +537,8 @@ void forward_simd(const float* means2d, const float* conics, const float* colors
                     {
                         const v8f dx = g.u - tg.px[h];
                         const v8f power = (g.A * dx + rb) * dx + rc;
-                        v8i ok = ~done[q] & (tg.xi[h] >= vx0) & (tg.xi[h] <= vx1) &
-                                 (power <= 0.0f) & (power >= g.power_lo);
-                        g_cnt[0]++;
+                        v8i ok = ~done[q] & inbox[h] & (power <= 0.0f) & (power >= g.power_lo);
                         if (!any(ok)) continue;
-                        g_cnt[1]++;
                         v8f alpha = g.op * vexp(power);
                         alpha = select(alpha > float(ALPHA_MAX), splat(float(ALPHA_MAX)), alpha);
                         ok &= alpha >= float(ALPHA_MIN);
@@ -551,11 +546,10 @@ void forward_simd(const float* means2d, const float* conics, const float* colors
                         const v8f test_T = Tq * (1.0f - alpha);
                         const v8i stop = ok & (test_T < float(T_MIN));
                         const v8i add = ok & ~stop;
-                        if (const int sb = lane_bits(stop)) {
-                            done[q] |= stop;
-                            n_done += __builtin_popcount(sb);
-                            if (lane_bits(done[q]) == 0xFF) vec_done |= 1u << q;
-                        }
+                        // branch-free: a stop is rare and unpredictable
+                        done[q] |= stop;
+                        n_done += __builtin_popcount(lane_bits(stop));
+                        vec_done |= uint32_t(lane_bits(done[q]) == 0xFF) << q;
                         const v8f w = select(add, alpha * Tq, splat(0.0f));
                         for (int ch = 0; ch < D; ++ch) acc[ch][q] += w * col[ch];
                         T[q] = select(add, test_T, Tq);
@@ -639,7 +633,9 @@ void backward_simd(const float* means2d, const float* conics, const float* color
                 const int y0 = std::max(g.y0, tg.Y0), y1 = std::min(g.y1, tg.Y1 - 1);
                 if (x0 > x1 || y0 > y1) continue;
                 const int h0 = (x0 - tg.X0) / LANES, h1 = (x1 - tg.X0) / LANES;
-                const v8i vx0 = splati(x0), vx1 = splati(x1), vj = splati(j);
+                const v8i inbox[VPR] = {(tg.xi[0] >= x0) & (tg.xi[0] <= x1),
+                                        (tg.xi[1] >= x0) & (tg.xi[1] <= x1)};
+                const v8i vj = splati(j);
                 const float a = -2.0f * g.A, b = -g.B, cc = -2.0f * g.Cq;
                 float col[D];
                 for (int ch = 0; ch < D; ++ch) col[ch] = colors[k * D + ch];
@@ -654,8 +650,7 @@ void backward_simd(const float* means2d, const float* conics, const float* color
                     {
                         const v8f dx = g.u - tg.px[h];
                         const v8f power = (g.A * dx + rb) * dx + rc;
-                        v8i ok = (vj < last[q]) & (tg.xi[h] >= vx0) & (tg.xi[h] <= vx1) &
-                                 (power <= 0.0f) & (power >= g.power_lo);
+                        v8i ok = (vj < last[q]) & inbox[h] & (power <= 0.0f) & (power >= g.power_lo);
                         if (!any(ok)) continue;
                         const v8f Gv = vexp(power);
                         const v8f raw = g.op * Gv;
@@ -664,8 +659,8 @@ void backward_simd(const float* means2d, const float* conics, const float* color
                         ok &= alpha >= float(ALPHA_MIN);
                         if (!any(ok)) continue;
                         touched = true;
-                        const v8f one_m = 1.0f - alpha;
-                        const v8f Tn = select(ok, T[q] / one_m, T[q]);
+                        const v8f inv_one_m = 1.0f / (1.0f - alpha);  // one division, used twice
+                        const v8f Tn = select(ok, T[q] * inv_one_m, T[q]);
                         T[q] = Tn;
                         const v8f w = alpha * Tn;
                         const v8f lq = la[q];
@@ -677,7 +672,7 @@ void backward_simd(const float* means2d, const float* conics, const float* color
                             dL += (col[ch] - an) * gp[ch][q];
                             s_col[ch] += select(ok, w * gp[ch][q], splat(0.0f));
                         }
-                        dL = dL * Tn + Tf[q] / one_m * ga[q];
+                        dL = dL * Tn + Tf[q] * inv_one_m * ga[q];
                         la[q] = select(ok, alpha, lq);
                         const v8i m2 = ok & (raw <= float(ALPHA_MAX));
                         const v8f dpow = select(m2, g.op * Gv * dL, splat(0.0f));
@@ -756,11 +751,9 @@ std::vector<torch::Tensor> forward(torch::Tensor means2d, torch::Tensor conics,
     auto last = torch::zeros({C, H, W}, opts.dtype(torch::kInt32));
     torch::Tensor offsets, flat_ids;
     AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "dshgs_raster_forward", [&] {
-        double tb0 = now_ms();
         Binning bins = bin_gaussians<scalar_t>(means2d.data_ptr<scalar_t>(),
                                                radii.data_ptr<int32_t>(),
                                                depths.data_ptr<scalar_t>(), C, N, W, H);
-        if (getenv("RPROF")) fprintf(stderr, "bin %.2f ms\n", now_ms() - tb0);
         offsets = torch::from_blob(bins.offsets.data(), {(int64_t)bins.offsets.size()},
                                    torch::kInt64).clone();
         flat_ids = torch::from_blob(bins.ids.data(), {(int64_t)bins.ids.size()}, torch::kInt32)

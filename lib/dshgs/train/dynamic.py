@@ -76,15 +76,18 @@ class DynamicConfig:
     prune_opacity: float = 0.005
     prune_scale3d: float = 0.1
     max_gaussians: int = 20000
+    gaussians_per_dynamic_pixel: float = 0.25
     demote: bool = True
     demote_at: float = 0.75
     demote_time_scale: float = 1.0
     demote_motion: float = 0.5
     min_dynamic_pixels: int = 1
     log_every: int = 10
+    holdout_every: int = 0
     seed: int = 0
     backend: str = "auto"
     threads: int = 1
+    checkpoint_every: int = 300
 
     @classmethod
     def from_params(cls, params: dict) -> "DynamicConfig":
@@ -100,10 +103,10 @@ class DynamicConfig:
             raise DshgsError(f"06_dynamic.time_degree={cfg.time_degree}; use >= 0")
         return cfg
 
-    def densify(self) -> DensifyConfig:
+    def densify(self, cap: int | None = None) -> DensifyConfig:
         return DensifyConfig(self.refine_start, self.refine_stop, self.refine_every, self.grad2d,
                              self.grow_scale3d, self.prune_opacity, self.prune_scale3d,
-                             self.max_gaussians)
+                             self.max_gaussians if cap is None else int(cap))
 
 
 @dataclass
@@ -122,6 +125,28 @@ def scene_extent(scene: DynamicScene, static_depth_median: float | None) -> floa
     radius = float((centers - centers.mean(0)).norm(dim=-1).max()) if len(ids) else 0.0
     floor = 0.5 * static_depth_median if static_depth_median else 0.5
     return max(1.1 * radius, floor)
+
+
+def training_frames(scene: DynamicScene, holdout_every: int) -> list[int]:
+    """Registered frames to train on: all, or without those whose index is a multiple of
+    holdout_every (kept for evaluation), unless that leaves fewer than 2."""
+    ids = scene.train_ids()
+    if holdout_every <= 0:
+        return ids
+    keep = [i for i in ids if i % holdout_every != 0]
+    return keep if len(keep) >= 2 else ids
+
+
+def gaussian_budget(scene: DynamicScene, ids: list[int], cfg: DynamicConfig, n_init: int) -> int:
+    """The 4D Gaussian cap: gaussians_per_dynamic_pixel x the dynamic pixels of the training
+    frames (every pixel in all4d), at least the initial count, at most max_gaussians.
+    Model only what the scene needs: a small moving object gets a small dynamic layer."""
+    if cfg.mode == "all4d":
+        area = len(ids) * scene.width * scene.height
+    else:
+        area = int(scene.masks[ids].sum())
+    want = int(math.ceil(cfg.gaussians_per_dynamic_pixel * area))
+    return int(min(cfg.max_gaussians, max(want, n_init)))
 
 
 def _optimizer(model: Gaussians4D, cfg: DynamicConfig, extent: float) -> torch.optim.Adam:
@@ -239,7 +264,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     dev = torch.device(device)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
-    ids = scene.train_ids()
+    ids = training_frames(scene, cfg.holdout_every)
     if not ids:
         raise DshgsError("06_dynamic: no registered frame to train on; check 04_sfm's log")
     hybrid = cfg.mode == "hybrid"
@@ -268,7 +293,10 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         model = _initial_model(scene, cfg, depth_list, log).to(dev)
     n_init = len(model) if resumed is None else int(state["stats"]["initial"])
     opt = _optimizer(model, cfg, extent)
-    densifier = Densifier4D(cfg.densify(), extent, seed=cfg.seed)
+    cap = gaussian_budget(scene, ids, cfg, n_init)
+    log.info("06_dynamic: at most %d 4D Gaussians (%.2f per dynamic pixel of the training frames, "
+             "max_gaussians %d)", cap, cfg.gaussians_per_dynamic_pixel, cfg.max_gaussians)
+    densifier = Densifier4D(cfg.densify(cap), extent, seed=cfg.seed)
     densifier.reset(len(model), model.device)
     curves = {"step": [], "loss": [], "l_bg": [], "psnr": [], "gaussians": [], "seconds": []}
     stats = {"initial": n_init, "demoted": 0, "pruned_never_visible": 0, "refinements": []}
@@ -285,7 +313,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     bg = scene.background.to(dev)
     demote_step = int(cfg.demote_at * cfg.iterations) if (hybrid and cfg.demote) else -1
     ones = torch.ones(scene.height, scene.width, device=dev)
-    order: list[int] = []
+    order: list[int] = list(state.get("order", [])) if resumed is not None else []
     steps = range(start_step, total)
     bar = progress(steps, total=total - start_step, desc="06_dynamic") if progress else steps
     for step in bar:
@@ -344,7 +372,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
             checkpoint.save({"model": model.state_dict(), "opt": opt.state_dict(),
                              "densifier": densifier.state_dict(), "gen": gen.get_state(),
                              "demoted": demoted.arrays(), "curves": curves,
-                             "stats": stats}, step + 1)
+                             "stats": stats, "order": list(order)}, step + 1)
 
     # never-visible Gaussians cost parameters and render nothing
     with torch.no_grad():
@@ -356,6 +384,8 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     stats["train_seconds"] = time.perf_counter() - t_start
     stats["final"] = len(model)
     stats["extent"] = extent
+    stats["budget"] = cap
+    stats["train_frames"] = list(ids)
     return DynamicResult(model.to("cpu"), demoted.to("cpu"), curves, stats)
 
 

@@ -58,8 +58,9 @@ def render_all(model: Gaussians4D, static_full: StaticLayer | None, scene: Dynam
 
 def write_frames(out: Path, model: Gaussians4D, static_full: StaticLayer | None,
                  scene: DynamicScene, frames: list[Path], backend: str, progress=None,
-                 device: str = "cpu") -> dict:
-    """Write render/, background/, foreground/, alpha/; return full-size metrics vs frames."""
+                 device: str = "cpu", train_ids: list[int] | None = None) -> dict:
+    """Write render/, background/, foreground/, alpha/; return full-size metrics vs frames
+    (all frames, and split into trained / held-out frames when `train_ids` is given)."""
     for sub in ("render", "background", "foreground", "alpha"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     per = {"psnr": [], "ssim": [], "psnr_dynamic": [], "psnr_static": []}
@@ -77,12 +78,22 @@ def write_frames(out: Path, model: Gaussians4D, static_full: StaticLayer | None,
         per["ssim"].append(np_ssim(rend, gt))
         per["psnr_dynamic"].append(np_psnr(rend, gt, mask) if mask.any() else None)
         per["psnr_static"].append(np_psnr(rend, gt, ~mask) if (~mask).any() else None)
-    def mean(v):
-        v = [min(x, 100.0) for x in v if x is not None]  # identical images: inf -> 100 dB
+
+    def mean(v, which=None):
+        v = [min(x, 100.0) for k, x in enumerate(v)  # identical images: inf -> 100 dB
+             if x is not None and (which is None or k in which)]
         return float(np.mean(v)) if v else None
-    return {"psnr": mean(per["psnr"]), "ssim": mean(per["ssim"]),
-            "psnr_dynamic": mean(per["psnr_dynamic"]), "psnr_static": mean(per["psnr_static"]),
-            "per_frame": per}
+    out = {"psnr": mean(per["psnr"]), "ssim": mean(per["ssim"]),
+           "psnr_dynamic": mean(per["psnr_dynamic"]), "psnr_static": mean(per["psnr_static"])}
+    trained = set(range(scene.n_frames)) if train_ids is None else set(train_ids)
+    held = set(range(scene.n_frames)) - trained
+    for name, which in (("train", trained), ("holdout", held)):
+        out[name] = {"frames": len(which), "psnr": mean(per["psnr"], which),
+                     "ssim": mean(per["ssim"], which),
+                     "psnr_dynamic": mean(per["psnr_dynamic"], which),
+                     "psnr_static": mean(per["psnr_static"], which)}
+    out["per_frame"] = per
+    return out
 
 
 def _full_mask(scene: DynamicScene, i: int, hw: tuple[int, int]) -> np.ndarray:

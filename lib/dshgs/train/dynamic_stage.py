@@ -88,7 +88,8 @@ def _run(frames, inputs, out, cfg, log, progress, checkpoint, device) -> dict:
     torch.save({"model": model.state_dict(), "demoted": demoted.arrays(),
                 "config": config_dict(cfg), "normalization": scene.norm.to_json(),
                 "n_frames": scene.n_frames}, out / "checkpoint.pt")
-    metrics = write_frames(out, model, static_full, scene, frames, cfg.backend, progress, device)
+    metrics = write_frames(out, model, static_full, scene, frames, cfg.backend, progress, device,
+                           result.stats.get("train_frames"))
     stats = result.stats
     metrics.update({
         "mode": cfg.mode, "composite": cfg.composite,
@@ -101,6 +102,7 @@ def _run(frames, inputs, out, cfg, log, progress, checkpoint, device) -> dict:
         "stage_seconds": time.perf_counter() - t0,
         "trained": not stats.get("skipped", False),
         "train_size": [scene.width, scene.height],
+        "gaussian_budget": stats.get("budget"),
         "refinements": stats.get("refinements", []),
     })
     io.write_json(out / "metrics.json", metrics)

@@ -51,7 +51,7 @@ class TrainConfig:
     densify_grad: float = 2e-4      # mean screen-space gradient (NDC) that triggers growth
     opacity_reset_every: int = 0    # 0 = never (3DGS: 3000); short runs have no time to recover
     prune_opacity: float = 0.005
-    max_gaussians: int = 30000
+    max_gaussians: int = 60000
     background: str = "random"      # training background: random | black | white
     seed: int = 0
     eval_every: int = 100           # held-out PSNR for the curves every this many steps (0 = off)
@@ -216,7 +216,9 @@ def _state(model, optimizers, sstate, curves, wall) -> dict[str, Any]:
     return {"model": model.state(),
             "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
             "strategy": {k: (v.detach().cpu() if isinstance(v, Tensor) else v) for k, v in sstate.items()},
-            "rng": torch.get_rng_state(), "curves": curves, "wall": float(wall)}
+            "rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state() if torch.cuda.is_initialized() else None,
+            "curves": curves, "wall": float(wall)}
 
 
 def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: TrainConfig,
@@ -244,6 +246,8 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: T
             optimizers[k].load_state_dict(sd)
         sstate = {k: (v.to(device) if isinstance(v, Tensor) else v) for k, v in state["strategy"].items()}
         torch.set_rng_state(state["rng"])
+        if state.get("cuda_rng") is not None and device.type == "cuda":
+            torch.cuda.set_rng_state(state["cuda_rng"])
         curves, wall, resumed = state["curves"], float(state["wall"]), start
         if log:
             log.info(f"05_static: resuming at step {start} with {len(model)} Gaussians")

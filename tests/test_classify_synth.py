@@ -1,0 +1,42 @@
+"""Stage 01 (classical) -> 02 (dense DIS) -> 03 (defaults) on small `dshgs.synth` scenes:
+J of the dynamic masks against the exact ground truth, and not one dynamic pixel on the
+still scene. 256x144, 24 frames, pairs (t, t+2) every 2nd frame (the smallest setting at
+which the classical masks hold up: at 128x72 or with 12 frames the still scene gets
+border/occlusion slivers, see stages/03_classify/README.md)."""
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+synth = pytest.importorskip("dshgs.synth")
+
+from dshgs.classify import classify_sequence  # noqa: E402
+from dshgs.eval.metrics import jaccard  # noqa: E402
+from dshgs.masks import get_backend, load_frames  # noqa: E402
+from dshgs.match.dense import DenseFlowMatcher  # noqa: E402
+
+
+def _run(scene, tmp_path):
+    d = synth.generate(scene, tmp_path / scene, frames=24, size=(256, 144), seed=0)
+    imgs = load_frames(sorted((d / "frames").glob("*.png")))
+    cam = json.loads((d / "cameras.json").read_text())
+    ids = get_backend("classical").run(imgs).ids
+    m = DenseFlowMatcher()
+    pairs = []
+    for i in range(0, len(imgs) - 2, 2):
+        r = m.match(imgs[i], imgs[i + 2], seed=i)
+        pairs.append({"i": i, "j": i + 2, "ptsA": r.ptsA, "ptsB": r.ptsB})
+    res = classify_sequence(list(ids), pairs, np.array(cam["K"]), K_known=True,
+                            frame_size=(cam["width"], cam["height"]), image=lambda t: imgs[t])
+    gts = [cv2.imread(str(d / "masks" / f"{t:05d}.png"), cv2.IMREAD_GRAYSCALE) > 127
+           for t in range(len(imgs))]
+    preds = [res.mask(t) for t in range(len(imgs))]
+    return float(np.mean([jaccard(p, g) for p, g in zip(preds, gts)])), sum(int(p.sum()) for p in preds)
+
+
+def test_courtyard_movers_found_and_still_scene_untouched(tmp_path):
+    J, _ = _run("courtyard", tmp_path)
+    assert J >= 0.55, f"courtyard J {J:.3f} (measured 0.63 with these settings)"
+    _, dyn = _run("still", tmp_path)
+    assert dyn == 0, f"{dyn} dynamic pixels on the still scene"

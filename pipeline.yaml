@@ -44,7 +44,9 @@ profiles:
   cpu: {}               # small and fast: what this repository's CPU-only CI and demo run
   paper:                # the paper's settings (§3.1, §3.3)
     01_sam2: {points_per_side: 64, points_per_batch: 128, crop_n_layers: 1}
-    05_static: {iterations: 10000}
+    02_roma: {backend: auto}       # RoMa when its weights are configured (roma_weights, dinov2_weights)
+    05_static: {iterations: 10000, sh_degree: 3, sh_increase_every: 1000, densify_start: 500, densify_stop: 5000,
+                opacity_reset_every: 3000, max_gaussians: 3000000, checkpoint_every: 1000, eval_every: 500}
     06_dynamic: {iterations: 10000}
 
 datasets:

@@ -9,7 +9,9 @@ defaults). Then stage 06 in three variants on the same inputs:
   all4d         plain 4DGS: no static model, every pixel dynamic, SfM-point init
 each evaluated with `dshgs eval` (render PSNR vs frames, background PSNR vs the GT
 background, foreground J = IoU of A_dyn > 0.5 with the GT masks), plus 4D Gaussian
-counts, parameter bytes (4D and 3D) and training seconds. The issue's bar: render PSNR
+counts, parameter bytes (4D and 3D) and training seconds; and hybrid-ho8 / all4d-ho8,
+which hold every 8th frame out of stage 06's training (stage 05 holds out the same
+frames), for the PSNR on frames neither layer was trained on. The issue's bar: render PSNR
 >= 30 dB, background PSNR >= 28 dB, J >= 0.7 for the hybrid; the hybrid should use far
 fewer 4D Gaussians (aim 5x) than all4d at equal or better PSNR.
 
@@ -35,7 +37,10 @@ ROOT = Path(__file__).resolve().parents[1]
 BENCH_TIMEOUT_S = 5400
 VARIANTS = {"hybrid": {"mode": "hybrid", "composite": "alpha"},
             "hybrid-joint": {"mode": "hybrid", "composite": "joint"},
-            "all4d": {"mode": "all4d", "composite": "alpha"}}
+            "all4d": {"mode": "all4d", "composite": "alpha"},
+            # every 8th frame held out of 06's training too (05 holds out the same frames)
+            "hybrid-ho8": {"mode": "hybrid", "composite": "alpha", "holdout_every": 8},
+            "all4d-ho8": {"mode": "all4d", "composite": "alpha", "holdout_every": 8}}
 
 
 def _stage(name: str):
@@ -99,6 +104,8 @@ def run_variant(inputs: dict, out: Path, params: dict, log) -> dict:
         "background_psnr_static": r["background"]["psnr_static"],
         "foreground_J": r["foreground"]["J"], "foreground_F": r["foreground"]["F"],
         "psnr_dynamic_pixels": m["psnr_dynamic"], "psnr_static_pixels": m["psnr_static"],
+        "train_frames": m.get("train"), "holdout_frames": m.get("holdout"),
+        "gaussian_budget": m.get("gaussian_budget"),
         "static_parameter_bytes_est": int(n_static * k_static * 4),
     }
 
@@ -143,7 +150,12 @@ def main(argv=None) -> int:
         hy, a4 = results["hybrid"], results["all4d"]
         summary = {"gaussian_ratio_all4d_over_hybrid": a4["dynamic_gaussians"] / max(hy["dynamic_gaussians"], 1),
                    "bytes_ratio_all4d_over_hybrid": a4["dynamic_parameter_bytes"] / max(hy["dynamic_parameter_bytes"], 1),
-                   "psnr_hybrid_minus_all4d": hy["render_psnr"] - a4["render_psnr"]}
+                   "psnr_hybrid_minus_all4d": hy["render_psnr"] - a4["render_psnr"],
+                   "train_seconds_ratio_all4d_over_hybrid": a4["train_seconds"] / max(hy["train_seconds"], 1e-9)}
+    if "hybrid-ho8" in results and "all4d-ho8" in results:
+        h, a = results["hybrid-ho8"]["holdout_frames"], results["all4d-ho8"]["holdout_frames"]
+        summary["holdout_psnr_hybrid"] = h["psnr"]
+        summary["holdout_psnr_all4d"] = a["psnr"]
     hy = results.get("hybrid")
     bar = None
     if hy:
@@ -156,11 +168,14 @@ def main(argv=None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(doc, indent=2, default=float) + "\n")
     print(f"\n{case}, {args.iterations} iterations; stage 05: {inputs['static_counts']}\n")
-    print("| variant | render PSNR | background PSNR | J (A_dyn>0.5) | 4D Gaussians | 4D bytes | demoted | train s |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| variant | render PSNR (all / trained / held-out frames) | in masks | background PSNR "
+          "| J (A_dyn>0.5) | 4D Gaussians | 4D bytes | demoted | train s |")
+    print("|---|---|---|---|---|---|---|---|---|")
     fmt = lambda v, d=2: "-" if v is None else f"{v:.{d}f}"  # noqa: E731
     for name, r in results.items():
-        print(f"| {name} | {fmt(r['render_psnr'])} | {fmt(r['background_psnr'])} | {fmt(r['foreground_J'], 3)} "
+        tr, ho = r["train_frames"] or {}, r["holdout_frames"] or {}
+        print(f"| {name} | {fmt(r['render_psnr'])} / {fmt(tr.get('psnr'))} / {fmt(ho.get('psnr'))} "
+              f"| {fmt(r['psnr_dynamic_pixels'])} | {fmt(r['background_psnr'])} | {fmt(r['foreground_J'], 3)} "
               f"| {r['dynamic_gaussians']} | {r['dynamic_parameter_bytes']} | {r['demoted_gaussians']} "
               f"| {r['train_seconds']:.0f} |")
     if summary:

@@ -92,7 +92,8 @@ def test_courtyard_hybrid_decomposes_and_reconstructs(courtyard, tmp_path):
     ck = torch.load(tmp_path / "out" / "checkpoint.pt", map_location="cpu", weights_only=True)
     assert ck["model"]["params"]["means"].shape == (n, 3)
     curves = io.read_json(tmp_path / "out" / "curves.json")
-    assert curves["psnr"][-1] > curves["psnr"][0] + 2.0, curves["psnr"][::5]
+    first, last = np.mean(curves["loss"][:3]), np.mean(curves["loss"][-5:])  # one random frame each
+    assert last < 0.85 * first, curves["loss"][::5]
 
 
 def test_courtyard_all4d_baseline_runs_without_static_model(courtyard, tmp_path):

@@ -23,7 +23,7 @@ def dshgs(*args):
 @pytest.mark.slow
 def test_synth_run_export_eval(tmp_path):
     scene, art, out = tmp_path / "scene", tmp_path / "artifacts", tmp_path / "export"
-    dshgs("synth", "courtyard", "--out", scene, "--frames", 12, "--size", "128x72")
+    dshgs("synth", "courtyard", "--out", scene, "--frames", 16, "--size", "256x144")
     dshgs("run", scene, "--name", "e2e", "--artifacts", art, "--no-progress", *FAST)
     r = dshgs("run", scene, "--name", "e2e", "--artifacts", art, "--dry-run", *FAST)
     assert "would run" not in r.stdout, r.stdout  # a second run computes nothing
@@ -31,12 +31,12 @@ def test_synth_run_export_eval(tmp_path):
     for item in ("masks", "background", "render", "cameras.json", "static.ply", "colmap/cameras.bin",
                  "colmap/images.bin", "colmap/points3D.bin", "summary.json", "report.html", "videos/input.mp4"):
         assert (out / item).exists(), item
-    assert len(list((out / "masks").glob("*.png"))) == 12 and len(list((out / "render").glob("*.png"))) == 12
+    assert len(list((out / "masks").glob("*.png"))) == 16 and len(list((out / "render").glob("*.png"))) == 16
     header = (out / "static.ply").read_bytes()[:2000].decode("latin-1")
     assert "property float f_dc_0" in header and "property float rot_3" in header
     dshgs("eval", out, "--gt", scene, "--json", tmp_path / "eval.json")
     ev = json.loads((tmp_path / "eval.json").read_text())
-    assert ev["pose"]["registered"] == 12 and ev["pose"]["rot_err_deg"] < 2.0
+    assert ev["pose"]["registered"] == 16 and ev["pose"]["rot_err_deg"] < 2.0
     assert ev["render"]["psnr"] > 18.0
-    assert ev["masks"]["frames"] == 12 and 0.0 <= ev["masks"]["J"] <= 1.0
+    assert ev["masks"]["frames"] == 16 and 0.0 <= ev["masks"]["J"] <= 1.0
     assert ev["counts"]["static_gaussians"] > 0

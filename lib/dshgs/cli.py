@@ -16,7 +16,12 @@ import sys
 import time
 from pathlib import Path
 
-from .errors import DshgsError
+# OpenMP threads that spin-wait at barriers cost far more than they gain on a small or
+# oversubscribed machine (measured: 2 spinning threads 5x the CPU of 1); must be set before
+# torch loads libgomp. A user's own setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from .errors import DshgsError  # noqa: E402
 
 DEFAULT_CONFIG = "pipeline.yaml"
 DEFAULT_ARTIFACTS = "artifacts"

@@ -38,6 +38,30 @@ PARAMS = {
 }
 
 
+def check_params(params: dict) -> None:
+    """Ranges the types cannot say (cheap: called for every command)."""
+    from dshgs.errors import DshgsError
+
+    def bad(key, want):
+        raise DshgsError(f"05_static.{key}={params[key]!r}: {want}")
+
+    if params["iterations"] < 1:
+        bad("iterations", "use at least 1")
+    if params["background"] not in ("random", "black", "white"):
+        bad("background", "use random, black or white")
+    if not 0 <= params["sh_degree"] <= 3:
+        bad("sh_degree", "use 0..3")
+    if not 0 < params["render_scale"] <= 1:
+        bad("render_scale", "use a value in (0, 1]")
+    if not 0 <= params["ssim_lambda"] <= 1:
+        bad("ssim_lambda", "use a value in [0, 1]")
+    for key in ("holdout_every", "mask_dilate_px", "checkpoint_every", "eval_every", "random_init"):
+        if params[key] < 0:
+            bad(key, "use 0 or more")
+    if params["max_gaussians"] < 1 or params["densify_every"] < 1:
+        bad("max_gaussians" if params["max_gaussians"] < 1 else "densify_every", "use at least 1")
+
+
 def run(ctx) -> dict:
     from dshgs.train.run import run_static
 

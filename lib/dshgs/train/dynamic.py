@@ -56,7 +56,7 @@ class DynamicConfig:
     time_degree: int = 1
     max_side: int = 0
     init_points_per_frame: int = 300
-    init_pixels_per_point: float = 2.0
+    init_pixels_per_point: float = 4.0
     init_opacity: float = 0.5
     init_time_std_frames: float = 1.0
     init_velocity: bool = True
@@ -76,7 +76,7 @@ class DynamicConfig:
     prune_opacity: float = 0.005
     prune_scale3d: float = 0.1
     max_gaussians: int = 20000
-    gaussians_per_dynamic_pixel: float = 0.25
+    gaussians_per_dynamic_pixel: float = 0.5
     demote: bool = True
     demote_at: float = 0.75
     demote_time_scale: float = 1.0

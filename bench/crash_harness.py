@@ -1,8 +1,9 @@
 """Crash at any moment: SIGKILL `dshgs run` at many points, re-run, compare with an
 uninterrupted run.
 
-    python bench/crash_harness.py                       # tripod 128x72, 8 frames, >= 24 kills
-    python bench/crash_harness.py --scene courtyard --size 256x144 --frames 24 --kills 30
+    python bench/crash_harness.py                       # tripod 96x54, 8 frames, 30 kills (~20 min)
+    python bench/crash_harness.py --scene courtyard --size 256x144 --frames 24 --kills 40
+    python bench/crash_harness.py --compare-only --work DIR   # redo the comparison of a finished run
 
 What it does, on a small synthetic scene and the real pipeline.yaml:
   1. an uninterrupted reference run (in child mode "count", which records how many
@@ -49,6 +50,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 MANIFEST = "manifest.json"
+BENCH_TIMEOUT_S = 3600  # bench/run_all.py: about 20 minutes on a busy 2-core machine
+# training short enough for 30 kills, long enough to checkpoint (05) and densify (05, 06)
+TINY_TRAINING = ("static.iterations=30", "static.checkpoint_every=10", "static.densify_start=10",
+                 "static.densify_every=10", "static.eval_every=10", "static.max_gaussians=3000",
+                 "dynamic.iterations=20", "dynamic.refine_start=5", "dynamic.refine_every=5",
+                 "dynamic.refine_stop=15", "dynamic.max_gaussians=2000")
 
 
 # --------------------------------------------------------------------------- invariants
@@ -554,6 +561,22 @@ def crash_chain(specs: list[dict], cli_args: list[str], store: Path, env: dict |
     return {"kills": results, "final": final, "problems": check_store(store)}
 
 
+def table_rows(out: dict) -> list[dict]:
+    """bench/README.md's table rows: the whole chain, and what matched per stage."""
+    sc = out["scene"]
+    case = f"synth {sc['name']} {sc['size']} x{sc['frames']}, {out['kill_points']} SIGKILLs"
+    rows = [{"stage": "runner", "backend": "sigkill+resume", "case": case, "seconds": out.get("seconds"),
+             "metric": "artifacts lost", "value": out["artifacts_lost"],
+             "notes": f"{out['killed']}/{out['kill_points']} kills landed, {out['store_problems_after_kills']} store "
+                      f"problems, final run rc {out['final_rc']}, all stages match: {out.get('all_stages_match')}, "
+                      f"export matches: {out.get('export_matches')}"}]
+    for stage, v in (out.get("crashed_vs_reference") or {}).items():
+        rows.append({"stage": stage, "backend": "sigkill+resume", "case": case, "metric": "matches reference",
+                     "value": int(bool(v["ok"])), "notes": ("bitwise" if v["bitwise"] else
+                                                             f"reproducible: {out['reproducible'].get(stage)}")})
+    return rows
+
+
 def compare_runs(work: Path, env: dict, config: Path) -> dict:
     """The final comparison of the stores ref, ref2 (a second clean run) and crashed in `work`."""
     ref, ref2, crashed = work / "ref", work / "ref2", work / "crashed"
@@ -594,10 +617,10 @@ def main() -> None:
     ap.add_argument("--child", help=argparse.SUPPRESS)
     ap.add_argument("--scene", default="tripod")
     ap.add_argument("--frames", type=int, default=8)
-    ap.add_argument("--size", default="128x72")
-    ap.add_argument("--kills", type=int, default=24)
-    ap.add_argument("--set", dest="sets", action="append", default=[],
-                    help="extra --set for every run (e.g. tiny training iterations)")
+    ap.add_argument("--size", default="96x54")
+    ap.add_argument("--kills", type=int, default=30)
+    ap.add_argument("--set", dest="sets", action="append", default=None,
+                    help="--set for every run (default: TINY_TRAINING, a few checkpointed iterations)")
     ap.add_argument("--work", default=None, help="scratch folder (default: a temporary one)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "reliability.json"))
     ap.add_argument("--compare-only", action="store_true",
@@ -612,12 +635,16 @@ def main() -> None:
         env = dict(os.environ, PYTHONHASHSEED="0", PYTHONPATH=str(snap / "lib"))
         out = json.loads(Path(args.out).read_text()) if Path(args.out).is_file() else {}
         out.update(compare_runs(work, env, snap / "pipeline.yaml"))
+        if "scene" in out:
+            out["table_rows"] = table_rows(out)
         Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
         print(json.dumps({k: v for k, v in out.items() if k not in ("kills", "counts")}, indent=1)[:6000])
         return
 
     import tempfile
 
+    if args.sets is None:
+        args.sets = list(TINY_TRAINING)
     work = Path(args.work or tempfile.mkdtemp(prefix="dshgs-crash-"))
     work.mkdir(parents=True, exist_ok=True)
     scene = work / "scene"
@@ -661,7 +688,8 @@ def main() -> None:
     print(f"{len(specs)} kill points over {order}")
     chain = crash_chain(specs, cli_args(crashed), crashed, env=env)
 
-    out: dict = {"scene": {"name": args.scene, "frames": args.frames, "size": args.size}, "sets": args.sets,
+    out: dict = {"command": "python bench/crash_harness.py " + " ".join(sys.argv[1:]),
+                 "scene": {"name": args.scene, "frames": args.frames, "size": args.size}, "sets": args.sets,
                  "stages_run": ran, "reference_failure": ref_failure, "counts": counts,
                  "kill_points": len(specs), "killed": sum(k["killed"] for k in chain["kills"]),
                  "store_problems_after_kills": sum(len(k["problems"]) for k in chain["kills"]),
@@ -673,6 +701,7 @@ def main() -> None:
         out.update(compare_runs(work, env, config))
     out["kills"] = chain["kills"]
     out["seconds"] = round(time.time() - t0, 1)
+    out["table_rows"] = table_rows(out)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(json.dumps({k: v for k, v in out.items() if k not in ("kills", "counts")}, indent=1))

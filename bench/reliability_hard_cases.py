@@ -19,10 +19,24 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
+SHORT_TRAINING = ("static.iterations=100", "static.densify_start=20", "static.densify_every=20",
+                  "static.eval_every=50", "dynamic.iterations=60", "dynamic.refine_start=10",
+                  "dynamic.refine_every=10", "dynamic.refine_stop=50")
 
 # log lines worth quoting: what a stage decided about a degenerate input
 NOTEWORTHY = re.compile(r"degenerate|fixed|does not move|no dynamic|nothing|fewer than|unknown|only \d+|"
                         r"dynamic of|blank|registered|warning", re.I)
+
+
+def table_rows(out: dict) -> list[dict]:
+    """bench/README.md's table rows: one per case."""
+    rows = []
+    for case, r in out["cases"].items():
+        rows.append({"stage": "pipeline", "backend": "hard case", "case": f"{case} {out['size']} x{out['frames']}",
+                     "seconds": r["seconds"], "metric": "non-finite values", "value": len(r["nonfinite"]),
+                     "notes": "completed" if r["completed"] else f"stopped in {r['stopped_in']} (one-line error)"
+                     if not r["unexpected_exception"] else f"CRASHED in {r['stopped_in']}"})
+    return rows
 
 
 def main() -> None:
@@ -31,7 +45,7 @@ def main() -> None:
     ap.add_argument("--size", default="256x144")
     ap.add_argument("--cases", default="textureless,fast_object,half_frame,still,tripod,motion_blur")
     ap.add_argument("--set", dest="sets", action="append", default=None,
-                    help="params for every case (default: short training, 200 + 150 iterations)")
+                    help="params for every case (default: SHORT_TRAINING, 100 + 60 iterations)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "reliability_hard_cases.json"))
     args = ap.parse_args()
 
@@ -46,8 +60,7 @@ def main() -> None:
     w, h = (int(v) for v in args.size.split("x"))
     pipe = load_pipeline(ROOT / "pipeline.yaml")
     sets = args.sets if args.sets is not None else [
-        s for s in ("static.iterations=200", "dynamic.iterations=150")
-        if s.split(".")[0] in {spec.short for spec in pipe.stages.values()}]
+        s for s in SHORT_TRAINING if s.split(".")[0] in {spec.short for spec in pipe.stages.values()}]
     results = {}
     with tempfile.TemporaryDirectory(prefix="dshgs-hard-") as tmp:
         for case in args.cases.split(","):
@@ -75,10 +88,12 @@ def main() -> None:
                 "gt_dynamic_fraction_max": round(max(facts["dynamic_fraction"]), 3),
                 "degenerate_notes": notes, "seconds": round(time.time() - t0, 1)}
             print(f"{case}: {'completed' if error is None else 'stopped: ' + error} ({results[case]['seconds']} s)")
-    out = {"frames": args.frames, "size": args.size, "sets": sets, "cases": results,
+    out = {"command": "python bench/reliability_hard_cases.py " + " ".join(sys.argv[1:]),
+           "frames": args.frames, "size": args.size, "sets": sets, "cases": results,
            "completed": sum(r["completed"] for r in results.values()),
            "unexpected_exceptions": sum(r["unexpected_exception"] for r in results.values()),
            "nonfinite_files": sum(len(r["nonfinite"]) for r in results.values())}
+    out["table_rows"] = table_rows(out)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(f"wrote {args.out}")

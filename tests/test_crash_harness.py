@@ -1,7 +1,8 @@
 """Crash at any moment, short version (bench/crash_harness.py is the long one): `dshgs run`
 in a subprocess is SIGKILLed at chosen points, re-run, killed again, ...; after every kill
 no folder under a key name lacks a sound manifest and nothing complete was lost, and the
-final results equal an uninterrupted run's, bitwise."""
+final results equal an uninterrupted run's, bitwise (03_classify: equal apart from the
+seconds it records)."""
 from __future__ import annotations
 
 import json

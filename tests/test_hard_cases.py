@@ -203,12 +203,12 @@ EXPECTED = {
     "tripod": "complete",
     "fast_object": "complete",
     "textureless": "either",  # almost no texture: nothing for SfM to register; a clear stop is right
-    "half_frame": "fixed camera, a moving box over half the frame (64x36): 03_classify calls it static "
-                  "(0 dynamic of 21 instances) and 04_sfm stops with 'camera motion unknown: only 0 frame pairs "
-                  "have 20+ matches' instead of finding the fixed camera; owners: classify, sfm",
-    "still": "04_sfm registers 0/6 frames of a small moving-camera scene (64x36, 'only 0 frame pairs have "
-             "20+ matches'); owner: sfm (the courtyard needs about 256x144 and 24 frames today)",
-    "motion_blur": "04_sfm registers 0/6 frames of a small moving-camera scene (64x36); owner: sfm",
+    "half_frame": "at 64x36: 03_classify calls the box over half the frame static (0 dynamic of 21) and 04_sfm "
+                  "stops with 'camera motion unknown: only 0 frame pairs have 20+ matches' instead of finding "
+                  "the fixed camera (at 256x144 it completes, as 'rotation'); owners: classify, sfm",
+    "still": "at 64x36 04_sfm finds no frame pair with 20+ matches and registers 0/6 frames (it completes at "
+             "256x144 x 24 frames: bench/results/reliability_hard_cases.json); owner: sfm",
+    "motion_blur": "at 64x36 04_sfm registers 0/6 frames (it completes at 256x144 x 24 frames); owner: sfm",
 }
 
 

@@ -161,8 +161,8 @@ def cmd_run(args) -> int:
                  ("cached" if s.cached else f"not selected ({s.reason})")] for s in p.steps]
         print(_table(rows, ["stage", "key", "plan"]))
         return 0
-    device = resolve_device(args.device)
     todo = [s.name for s in p.steps if s.run]
+    device = resolve_device(args.device) if todo else "cpu"  # no torch import when all is cached
     logging.getLogger("dshgs").info(
         f"dataset {p.dataset}: {len(todo)} of {len(p.steps)} steps to run ({', '.join(todo) or 'nothing'}), device {device}")
     t0 = time.time()

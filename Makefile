@@ -9,6 +9,9 @@ DAVIS_ROOT ?= ../shared/data/davis
 DSHGS_DATA ?= $(abspath ../shared/data)
 PROFILE ?= cpu
 RUN_ARGS ?=
+# the demo: a small synth scene and short training, so it ends in a few minutes on 2 CPU cores
+DEMO_FRAMES ?= 16
+DEMO_SETS ?= --set static.iterations=600 --set dynamic.iterations=500
 PYTEST_ARGS ?=
 # two workers on two cores; a file's tests stay on one worker (module fixtures such as the SLURM cluster)
 PYTEST_WORKERS ?= -n 2 --dist loadfile
@@ -37,8 +40,8 @@ kernel: $(VENV)/.installed
 setup: $(VENV)/.installed kernel
 
 demo: setup
-	$(DSHGS) synth courtyard --out data/demo/courtyard --frames 24 --size 256x144
-	$(DSHGS) run data/demo/courtyard --name demo --profile $(PROFILE) --artifacts $(ARTIFACTS) $(RUN_ARGS)
+	$(DSHGS) synth courtyard --out data/demo/courtyard --frames $(DEMO_FRAMES) --size 256x144
+	$(DSHGS) run data/demo/courtyard --name demo --profile $(PROFILE) --artifacts $(ARTIFACTS) $(DEMO_SETS) $(RUN_ARGS)
 	$(DSHGS) export demo --out out/demo --artifacts $(ARTIFACTS)
 	$(DSHGS) eval out/demo --gt data/demo/courtyard --json out/demo/eval.json
 	@echo "report: $(abspath out/demo/report.html)"

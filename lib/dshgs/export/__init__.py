@@ -19,7 +19,7 @@ from pathlib import Path
 from ..errors import DshgsError
 from ..pipeline.runner import Plan
 from ..pipeline.store import Store, write_json_atomic
-from .artifacts import ITEMS, artifact_of, not_run_reason, source_dir
+from .artifacts import ITEMS, artifact_of, not_run_reason, source_dir, step_of
 from .summary import summary
 from .videos import write_videos
 
@@ -63,7 +63,13 @@ def export(p: Plan, store: Store, out: Path, report: bool = True) -> Path:
 def _copy_items(p: Plan, store: Store, tmp: Path) -> tuple[dict, dict]:
     """Copy ITEMS into `tmp`; returns (exported {item: "stage/rel"}, missing {item: why})."""
     exported, missing = {}, {}
+    dyn = step_of(p, "06_dynamic")
+    man = store.manifest(p.dataset, "06_dynamic", dyn.key) if dyn is not None and dyn.cached else None
+    nothing_moves = man is not None and (man.get("result") or {}).get("dynamic_gaussians") == 0
     for item, candidates in ITEMS.items():
+        if nothing_moves and item in ("foreground", "dynamic.npz"):  # interfaces.md: absent when nothing moves
+            missing[item] = "nothing moves: 06_dynamic has no 4D Gaussians"
+            continue
         why = []
         for stage, rel in candidates:
             art = artifact_of(p, store, stage)

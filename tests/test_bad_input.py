@@ -475,9 +475,6 @@ def test_nan_and_inf_in_an_exr_are_refused_naming_file_and_channel(tmp_path):
     assert io.check_finite(ok, "x") is ok
 
 
-@pytest.mark.xfail(strict=False, reason="dshgs/classify/artifacts.py read_id_maps casts any EXR 'id' channel "
-                                         "with astype(uint32): a float channel holding NaN becomes id 0 silently "
-                                         "(owner: classify; fix: refuse a non-uint32 'id' channel)")
 def test_nan_in_an_id_map_exr_is_refused_by_the_reader(tmp_path):
     from dshgs import io
     from dshgs.classify.artifacts import read_id_maps

@@ -21,7 +21,10 @@ def read_id_maps(folder: Path) -> list[np.ndarray]:
         ch = io.read_exr(p)
         if "id" not in ch:
             raise DshgsError(f"{p} has no 'id' channel (has {sorted(ch)}); re-run stage 01_sam2")
-        out.append(ch["id"].astype(np.uint32))
+        if ch["id"].dtype != np.uint32:  # a float channel could hide NaN, which would cast to id 0
+            raise DshgsError(f"{p}: 'id' channel is {ch['id'].dtype}, expected UINT (uint32) instance ids; "
+                             f"re-run stage 01_sam2")
+        out.append(ch["id"])
     return out
 
 

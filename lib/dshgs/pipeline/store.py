@@ -150,7 +150,7 @@ class Store:
     def quarantine(self, dataset: str, stage: str, key: str) -> Path:
         """Move a damaged artifact aside so it is recomputed, keeping it for inspection."""
         src = self.artifact(dataset, stage, key)
-        dst = src.with_name(f".corrupt-{key}-{int(time.time())}")
+        dst = src.with_name(f".corrupt-{key}-{time.time_ns()}-{os.getpid()}")  # unique even within a second
         os.replace(src, dst)
         return dst
 

@@ -1,16 +1,14 @@
 """Stage 03 end to end on hand-made stage 01/02 artifacts: formats, verdicts, degenerate log."""
-import importlib.util
 import json
 import logging
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dshgs import io
 from dshgs.stage import Context
+from stage_module import stage_module
 
-ROOT = Path(__file__).resolve().parents[1]
 W, H = 160, 120
 K = np.array([[150.0, 0, W / 2], [0, 150.0, H / 2], [0, 0, 1]])
 MOVER = (slice(40, 80), slice(60, 110))   # rows, cols of instance 2
@@ -18,10 +16,7 @@ STILL = (slice(5, 35), slice(5, 60))      # instance 1
 
 
 def _stage():
-    spec = importlib.util.spec_from_file_location("stage03", ROOT / "stages/03_classify/stage.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return stage_module("03_classify")
 
 
 def _world(seed, n=1500):

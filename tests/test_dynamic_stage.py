@@ -8,7 +8,6 @@ IoU >= 0.7) with stage 05's own trainer, and hybrid against all4d.
 """
 from __future__ import annotations
 
-import importlib.util
 import logging
 from pathlib import Path
 
@@ -21,16 +20,13 @@ from dshgs.eval.evaluate import evaluate
 from dshgs.stage import Context
 
 from dynamic_testscene import make_inputs
+from stage_module import stage_module
 
-REPO = Path(__file__).resolve().parents[1]
 torch.set_num_threads(1)
 
 
 def _stage():
-    s = importlib.util.spec_from_file_location("stage06", REPO / "stages/06_dynamic/stage.py")
-    m = importlib.util.module_from_spec(s)
-    s.loader.exec_module(m)
-    return m
+    return stage_module("06_dynamic")
 
 
 def _run(inputs: dict, out: Path, **params) -> tuple[dict, dict]:

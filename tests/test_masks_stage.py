@@ -1,7 +1,6 @@
 """Stage 01 end to end on a tiny source folder: outputs, formats, bad input."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -14,16 +13,13 @@ from dshgs import io
 from dshgs.errors import DshgsError
 from dshgs.stage import Context
 
-ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).parent))
 from test_masks_classical import pan_scene  # noqa: E402
+from stage_module import stage_module
 
 
 def load_stage():
-    spec = importlib.util.spec_from_file_location("stage01", ROOT / "stages" / "01_sam2" / "stage.py")
-    m = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(m)
-    return m
+    return stage_module("01_sam2")
 
 
 def source(tmp, frames):

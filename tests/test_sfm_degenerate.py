@@ -2,7 +2,6 @@
 that only rotates (tests/sfm_testscene.py), and too few registered frames (an error)."""
 from __future__ import annotations
 
-import importlib.util
 import logging
 from pathlib import Path
 
@@ -15,15 +14,12 @@ from dshgs.eval.pose import pose_errors
 from dshgs.stage import Context
 
 from sfm_testscene import make_scene, make_source
+from stage_module import stage_module
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _stage():
-    spec = importlib.util.spec_from_file_location("stage04", ROOT / "stages/04_sfm/stage.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return stage_module("04_sfm")
 
 
 def _run(src: Path, out: Path, masks: Path | None = None, **params):

@@ -2,7 +2,6 @@
 the poses of its transforms.json (camera-to-world, OpenGL axes)."""
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +13,8 @@ from dshgs.sources import ingest, open_source
 from dshgs.stage import Context
 
 from conftest import data_path
+from stage_module import stage_module
 
-ROOT = Path(__file__).resolve().parents[1]
 # OpenGL camera axes (x right, y up, z back) -> OpenCV (x right, y down, z forward)
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -35,9 +34,7 @@ def test_fox_registers_45_of_50_with_median_rotation_error_under_2_degrees(tmp_p
     ingest(open_source(fox / "images", {"max_side": 480}), src, progress=False)
     cam = io.read_json(src / "camera.json")
     assert cam["K_source"] == "guess" and max(cam["width"], cam["height"]) == 480
-    spec = importlib.util.spec_from_file_location("stage04", ROOT / "stages/04_sfm/stage.py")
-    stage = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(stage)
+    stage = stage_module("04_sfm")
     counts = stage.run(Context(out=tmp_path / "out", inputs={"source": src}, params=dict(stage.PARAMS),
                                show_progress=False))
     assert counts["frames"] == 50 and counts["registered"] >= 45

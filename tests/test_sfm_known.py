@@ -3,7 +3,6 @@ triangulated where the ground-truth depth says the surface is; poses=estimate re
 its error against them."""
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -14,16 +13,13 @@ from dshgs.stage import Context
 
 synth = pytest.importorskip("dshgs.synth", reason="dshgs.synth (the scene generator) is not installed")
 from sfm_testscene import make_source  # noqa: E402
+from stage_module import stage_module
 
-ROOT = Path(__file__).resolve().parents[1]
 FRAMES = 12
 
 
 def _stage():
-    spec = importlib.util.spec_from_file_location("stage04", ROOT / "stages/04_sfm/stage.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return stage_module("04_sfm")
 
 
 @pytest.fixture(scope="module")

@@ -2,17 +2,15 @@
 give two models; the largest is kept and the other clip's frames are listed as missing."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import pytest
 
 from dshgs import io
 from dshgs.stage import Context
+from stage_module import stage_module
 
 synth = pytest.importorskip("dshgs.synth", reason="dshgs.synth (the scene generator) is not installed")
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_two_disconnected_clips_keep_the_larger_model_and_list_the_rest(tmp_path):
@@ -26,9 +24,7 @@ def test_two_disconnected_clips_keep_the_larger_model_and_list_the_rest(tmp_path
     gt = io.read_json(a / "cameras.json")
     io.write_json(src / "camera.json", {"width": 256, "height": 144, "fps": 10, "K": gt["K"],
                                         "K_source": "source", "world_to_camera": None})
-    spec = importlib.util.spec_from_file_location("stage04", ROOT / "stages/04_sfm/stage.py")
-    stage = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(stage)
+    stage = stage_module("04_sfm")
     counts = stage.run(Context(out=tmp_path / "out", inputs={"source": src}, params=dict(stage.PARAMS),
                                show_progress=False))
     reg = io.read_json(tmp_path / "out" / "registration.json")

@@ -3,7 +3,6 @@ ground-truth dynamic masks standing in for stage 03: every frame registered, pos
 0.5 degree / 1% ATE of the truth after Sim3, and no 3D point on a moving object."""
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import cv2
@@ -18,18 +17,15 @@ from dshgs.sfm.masks import keypoints_on_masked_pixels, write_colmap_masks
 from dshgs.stage import Context
 
 from sfm_testscene import make_source
+from stage_module import stage_module
 
 synth = pytest.importorskip("dshgs.synth", reason="dshgs.synth (the scene generator) is not installed")
 
-ROOT = Path(__file__).resolve().parents[1]
 FRAMES, SIZE = 20, (256, 144)
 
 
 def _stage():
-    spec = importlib.util.spec_from_file_location("stage04", ROOT / "stages/04_sfm/stage.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return stage_module("04_sfm")
 
 
 @pytest.fixture(scope="module")

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from dshgs.pipeline.store import Checkpoint
+from stage_module import stage_module
 
 W, H, FRAMES = 64, 36, 12
 
@@ -93,19 +94,14 @@ class _Killed(Exception):
 
 def test_stage_killed_and_rerun_reaches_the_same_metrics(tmp_path):
     """Through the stage and the runner's Checkpoint: kill during training, run again."""
-    import importlib.util
     import json
-    from pathlib import Path
 
     from dshgs.stage import Context
     from dshgs.train.ground_truth import masks_from_scene, sfm_from_scene, source_from_scene
 
     synth = pytest.importorskip("dshgs.synth")
     torch.set_num_threads(1)
-    root = Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("stage05", root / "stages/05_static/stage.py")
-    stage = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(stage)
+    stage = stage_module("05_static")
     scene = synth.generate("courtyard", tmp_path / "scene", frames=10, size=(W, H), seed=2)
     inputs = {"source": source_from_scene(scene, tmp_path / "src"),
               "03_classify": masks_from_scene(scene, tmp_path / "03"),

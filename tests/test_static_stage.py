@@ -1,8 +1,6 @@
 """Stage 05 end to end on a `dshgs synth still` scene, with 04_sfm made from ground truth
 (GT cameras, points back-projected from the GT depth) so that it does not depend on 04."""
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,17 +8,14 @@ import torch
 
 from dshgs import io
 from dshgs.stage import Context
+from stage_module import stage_module
 
-ROOT = Path(__file__).resolve().parents[1]
 W, H, FRAMES = 128, 72, 24
 ITERS = 300
 
 
 def _stage():
-    spec = importlib.util.spec_from_file_location("stage05", ROOT / "stages/05_static/stage.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return stage_module("05_static")
 
 
 @pytest.fixture(scope="module")

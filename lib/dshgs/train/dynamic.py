@@ -104,9 +104,11 @@ class DynamicConfig:
         return cfg
 
     def densify(self, cap: int | None = None) -> DensifyConfig:
-        return DensifyConfig(self.refine_start, self.refine_stop, self.refine_every, self.grad2d,
-                             self.grow_scale3d, self.prune_opacity, self.prune_scale3d,
-                             self.max_gaussians if cap is None else int(cap))
+        """The densification fields, by name (the flat params carry the same names)."""
+        cfg = DensifyConfig(**{f.name: getattr(self, f.name) for f in fields(DensifyConfig)})
+        if cap is not None:
+            cfg.max_gaussians = int(cap)
+        return cfg
 
 
 @dataclass

@@ -3,7 +3,9 @@ library functions; J and F of the dynamic masks against the DAVIS ground truth, 
 mean, with per-pair timing. Writes bench/results/classify_davis.json.
 
     .venv/bin/python bench/eval_classify_davis.py [--clips a,b] [--set criterion=density ...]
-        [--cache DIR] [--matcher dense|sift] [--delta 3] [--max-side 480]
+        [--cache DIR] [--matcher dense|dense-direct|sift] [--delta auto|3] [--max-side 480]
+
+--delta auto chooses each clip's Δt as stage 02 does by default (dshgs.match.delta).
 
 Stage 01/02 outputs are cached under --cache (default /tmp/dshgs_bench_classify) so that
 classifier settings can be compared without recomputing them.
@@ -36,32 +38,42 @@ def data_root() -> Path:
 
 
 def _matcher(name: str):
-    if name == "dense":
+    if name in ("dense", "dense-direct"):  # dense = stage 02's default (chained flows)
         from dshgs.match.dense import DenseFlowMatcher
-        return DenseFlowMatcher()
+        return DenseFlowMatcher(chain=name == "dense")
     from dshgs.match.sift import SiftMatcher
     return SiftMatcher()
 
 
 def upstream(clip: str, cache: Path, matcher: str, delta: int, max_side: int) -> dict:
     """Stage 01 id maps and stage 02 pairs for one clip (cached)."""
-    path = cache / f"{clip}_{matcher}_d{delta}_s{max_side}.npz"
+    tag = {"dense": "densechain", "dense-direct": "dense"}.get(matcher, matcher)
+    path = cache / f"{clip}_{tag}_d{delta}_s{max_side}.npz"
     frames = load_frames(sorted((data_root() / clip / "frames").glob("*.jpg")))
     if path.is_file():
         z = np.load(path, allow_pickle=True)
         return {"frames": frames, "ids": z["ids"], "pairs": list(z["pairs"]),
                 "t_masks": float(z["t_masks"]), "t_match": z["t_match"].tolist()}
     t0 = time.perf_counter()
-    small = load_frames(sorted((data_root() / clip / "frames").glob("*.jpg")), max_side)
-    ids = get_backend("classical").run(small).ids
-    t_masks = time.perf_counter() - t0
+    other = sorted(cache.glob(f"{clip}_*_d*_s{max_side}.npz"))
+    if other:  # the masks do not depend on delta: reuse them
+        z = np.load(other[0], allow_pickle=True)
+        ids, t_masks = z["ids"], float(z["t_masks"])
+    else:
+        small = load_frames(sorted((data_root() / clip / "frames").glob("*.jpg")), max_side)
+        ids = get_backend("classical").run(small).ids
+        t_masks = time.perf_counter() - t0
     m = _matcher(matcher)
     pairs, t_match = [], []
     for i in range(len(frames) - delta):
         t0 = time.perf_counter()
-        r = m.match(frames[i], frames[i + delta], seed=i)
+        if hasattr(m, "match_in_sequence"):  # as stage 02 calls it (chained flows)
+            r = m.match_in_sequence(i, i + delta, lambda t: frames[t], seed=i)
+        else:
+            r = m.match(frames[i], frames[i + delta], seed=i)
         t_match.append(time.perf_counter() - t0)
-        pairs.append({"i": i, "j": i + delta, "ptsA": r.ptsA, "ptsB": r.ptsB})
+        pairs.append({"i": i, "j": i + delta, "ptsA": r.ptsA, "ptsB": r.ptsB,
+                      "certainty": r.certainty})
     cache.mkdir(parents=True, exist_ok=True)
     np.savez(path, ids=ids, pairs=np.array(pairs, dtype=object), t_masks=t_masks,
              t_match=np.array(t_match))
@@ -116,7 +128,7 @@ def main() -> None:
     ap.add_argument("--set", nargs="*", default=[], help="classifier params key=value")
     ap.add_argument("--cache", default="/tmp/dshgs_bench_classify")
     ap.add_argument("--matcher", default="dense")
-    ap.add_argument("--delta", type=int, default=3)
+    ap.add_argument("--delta", default="auto", help="auto (stage 02's default) or an integer")
     ap.add_argument("--max-side", type=int, default=480)
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "classify_davis.json"))
     a = ap.parse_args()
@@ -130,9 +142,18 @@ def main() -> None:
     log = logging.getLogger("bench")
     out = {"matcher": a.matcher, "delta": a.delta, "mask_max_side": a.max_side,
            "params": params, "clips": {}}
+    deltas = {}
     for clip in a.clips.split(","):
-        up = upstream(clip, Path(a.cache), a.matcher, a.delta, a.max_side)
+        delta = a.delta
+        if delta == "auto":
+            from dshgs.match.delta import choose_delta
+            frames = load_frames(sorted((data_root() / clip / "frames").glob("*.jpg")))
+            delta, step = choose_delta(len(frames), lambda t: frames[t])
+            print(f"{clip}: motion {100 * step:.2f}% of the side per frame -> delta {delta}")
+        deltas[clip] = int(delta)
+        up = upstream(clip, Path(a.cache), a.matcher, int(delta), a.max_side)
         r = evaluate(clip, up, params, log)
+        r["delta"] = int(delta)
         out["clips"][clip] = r
         print(f"{clip:16s} J {r['J']:.3f} F {r['F']:.3f} dyn {r['dynamic_instances']}/"
               f"{r['instances']} models {r['pair_models']} "

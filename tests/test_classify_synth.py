@@ -1,6 +1,7 @@
-"""Stage 01 (classical) -> 02 (dense DIS) -> 03 (defaults) on small `dshgs.synth` scenes:
-J of the dynamic masks against the exact ground truth, and not one dynamic pixel on the
-still scene. 256x144, 24 frames, pairs (t, t+2) every 2nd frame (the smallest setting at
+"""Stage 01 (classical) -> 02 (dense DIS, chained) -> 03 (defaults, intrinsics unknown as
+in a casual video: self-calibrated focal) on small `dshgs.synth` scenes: J of the dynamic
+masks against the exact ground truth, and not one dynamic pixel on the still scene.
+256x144, 24 frames, pairs (t, t+2) every 2nd frame (the smallest setting at
 which the classical masks hold up: at 128x72 or with 12 frames the still scene gets
 border/occlusion slivers, see stages/03_classify/README.md)."""
 import json
@@ -25,10 +26,14 @@ def _run(scene, tmp_path):
     m = DenseFlowMatcher()
     pairs = []
     for i in range(0, len(imgs) - 2, 2):
-        r = m.match(imgs[i], imgs[i + 2], seed=i)
-        pairs.append({"i": i, "j": i + 2, "ptsA": r.ptsA, "ptsB": r.ptsB})
-    res = classify_sequence(list(ids), pairs, np.array(cam["K"]), K_known=True,
+        r = m.match_in_sequence(i, i + 2, lambda t: imgs[t], seed=i)
+        pairs.append({"i": i, "j": i + 2, "ptsA": r.ptsA, "ptsB": r.ptsB,
+                      "certainty": r.certainty})
+    res = classify_sequence(list(ids), pairs, None, K_known=False,
                             frame_size=(cam["width"], cam["height"]), image=lambda t: imgs[t])
+    if scene == "courtyard":  # the self-calibrated focal is within 15 % of the true one
+        assert res.focal["focal"] is not None
+        assert abs(res.focal["focal"] / cam["K"][0][0] - 1) < 0.15, res.focal
     gts = [cv2.imread(str(d / "masks" / f"{t:05d}.png"), cv2.IMREAD_GRAYSCALE) > 127
            for t in range(len(imgs))]
     preds = [res.mask(t) for t in range(len(imgs))]
@@ -37,6 +42,6 @@ def _run(scene, tmp_path):
 
 def test_courtyard_movers_found_and_still_scene_untouched(tmp_path):
     J, _ = _run("courtyard", tmp_path)
-    assert J >= 0.55, f"courtyard J {J:.3f} (measured 0.63 with these settings)"
+    assert J >= 0.68, f"courtyard J {J:.3f} (measured 0.744 with these settings)"
     _, dyn = _run("still", tmp_path)
     assert dyn == 0, f"{dyn} dynamic pixels on the still scene"

@@ -235,3 +235,41 @@ def test_draw_matches_shapes():
     c = int(np.round(10.5 * 8 - 0.5))
     assert tuple(pic[c, c]) == (0, 255, 60)
     assert tuple(pic[c + 5, c + 5]) != (0, 255, 60)
+
+
+# --------------------------------------------------------------------------- chained flow
+
+
+def _shifting_video(frames=6, step=(7, 3), size=(160, 120)):
+    """Frames cut from one texture, moving `step` px per frame: frame t matches frame s at
+    x + (s - t) * step exactly (integer crops, no resampling)."""
+    w, h = size
+    big = texture(h + frames * abs(step[1]) + 20, w + frames * abs(step[0]) + 20, seed=3)
+    out = []
+    for t in range(frames):
+        x0, y0 = 10 + frames * step[0] - t * step[0], 10 + frames * step[1] - t * step[1]
+        out.append(np.ascontiguousarray(big[y0:y0 + h, x0:x0 + w]))
+    return out
+
+
+def test_chained_flow_is_exact_and_shares_its_steps():
+    from dshgs.match.dense import DenseFlowMatcher
+
+    video = _shifting_video()
+    m = DenseFlowMatcher(num_matches=1500, chain=True)
+    calls = []
+    flow = m._flow
+    m._flow = lambda a, b: calls.append(1) or flow(a, b)
+    for i in range(len(video) - 3):  # pairs (0,3) (1,4) (2,5): steps 0..4, each both ways
+        r = m.match_in_sequence(i, i + 3, lambda t: video[t], seed=i)
+        err = np.linalg.norm(r.ptsB - r.ptsA - 3 * np.array([7.0, 3.0]), axis=1)
+        sure = r.certainty > 0.5
+        assert sure.mean() > 0.6 and np.median(err[sure]) < 0.1 and np.percentile(err[sure], 95) < 0.5
+        # a chain leaving the image is never certain: points whose true match is outside B
+        outside = (r.ptsA[:, 0] + 21 > 160) | (r.ptsA[:, 1] + 9 > 120)
+        assert not (sure & outside).any()
+    assert len(calls) == 2 * 5  # 5 consecutive steps x 2 directions, none recomputed
+    direct = DenseFlowMatcher(num_matches=1500, chain=False)
+    a = direct.match_in_sequence(0, 3, lambda t: video[t], seed=0)
+    b = direct.match(video[0], video[3], seed=0)
+    np.testing.assert_array_equal(a.ptsB, b.ptsB)  # chain=False is the plain pair match

@@ -50,7 +50,36 @@ def test_params_schema():
     assert STAGE.inputs == ["source"]
     assert set(STAGE.outputs) == {"pairs/", "pairs.json", "matches.png"}
     assert STAGE.params["backend"] == "auto" and STAGE.params["roma_weights"] == ""
-    assert isinstance(STAGE.params["fb_sigma"], float) and isinstance(STAGE.params["delta"], int)
+    assert isinstance(STAGE.params["fb_sigma"], float) and STAGE.params["delta"] == "auto"
+
+
+def test_delta_auto_follows_the_image_motion(tmp_path, caplog):
+    """The source shifts sqrt(2^2 + 1) = 2.24 px per frame on a 120 px side (1.86 %): a target
+    of 4 % of the side is round(4 / 1.86) = 2 frames, 8 % is 4, and delta_max caps it."""
+    src = make_source(tmp_path, frames=7)
+    caplog.set_level(logging.INFO, logger="test.02_roma")
+    counts, out = run(tmp_path, src, delta="auto", delta_target=0.04, num_matches=300)
+    assert abs(counts["motion_per_frame"] - np.hypot(2, 1) / 120) < 0.002
+    assert counts["delta"] == 2 and json.loads((out / "pairs.json").read_text())["delta"] == 2
+    assert "delta auto" in caplog.text and "-> delta=2" in caplog.text
+    (tmp_path / "b").mkdir()
+    assert run(tmp_path / "b", src, delta="auto", delta_target=0.08, num_matches=300)[0]["delta"] == 4
+    (tmp_path / "c").mkdir()
+    assert run(tmp_path / "c", src, delta="auto", delta_target=0.08, delta_max=3,
+               num_matches=300)[0]["delta"] == 3
+
+
+def test_delta_auto_on_a_still_camera_takes_delta_max(tmp_path):
+    src = make_source(tmp_path, frames=5, step=(0, 0))
+    counts, _ = run(tmp_path, src, delta="auto", delta_max=3, num_matches=300)
+    assert counts["motion_per_frame"] < 1e-3 and counts["delta"] == 3
+
+
+@pytest.mark.parametrize("bad", [{"delta": 0}, {"delta": "fast"}, {"delta": 1.5},
+                                 {"delta_target": 0.0}, {"delta_max": 0}])
+def test_delta_params_are_checked(bad):
+    with pytest.raises(DshgsError, match="02_roma param delta"):
+        STAGE.check_params({**STAGE.params, **bad})
 
 
 @pytest.mark.parametrize("mode", ["dense", "sparse"])

@@ -45,6 +45,7 @@ class ClassifyResult:
     frame_size: tuple[int, int] = (0, 0)  # (W, H) of the frames the matches live in
     notes: list[str] = field(default_factory=list)
     fine: list | None = None  # candidates=fine: bool [h,w] per frame (see fine.py)
+    focal: dict | None = None  # unknown_K=self: the self-calibration (see focal.py)
 
     def raw_mask(self, t: int) -> np.ndarray:
         """bool [h,w] dynamic pixels of frame t at the id maps' resolution: the union of the
@@ -81,6 +82,17 @@ def ratio_upper(k: float, n: float, z: float) -> float:
     centre = phat + z * z / (2 * n)
     half = z * np.sqrt(phat * (1 - phat) / n + z * z / (4 * n * n))
     return float((centre + half) / den)
+
+
+def scaled_threshold(threshold_px: float, side: float, floor_px: float, W: int, H: int) -> float:
+    """The models' inlier threshold at these frames: `threshold_px` is given for a frame whose
+    longer side is `side` and scales with the frames' longer side, so one scene gives the same
+    decisions at any resolution (parallax and object motion scale with the image; a fixed
+    pixel threshold lets a homography "explain" a small image's 3D background). Never under
+    the matcher's noise floor `floor_px`; side 0 keeps `threshold_px`."""
+    if side <= 0 or max(W, H) <= 0:
+        return threshold_px
+    return max(threshold_px * max(W, H) / side, floor_px)
 
 
 def decide(d, bias_hit: bool, p: dict) -> tuple[str, str]:
@@ -141,18 +153,38 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
     h, w = np.asarray(id_maps[0]).shape
     scale_xy = (w / W, h / H)
     notes = []
+    thr_px = scaled_threshold(float(p["threshold_px"]), float(p["threshold_side"]),
+                              float(p["min_threshold_px"]), W, H)
+    focal_info = None
     if not K_known or K is None:
         if p["unknown_K"] == "fundamental":
             K_use = None
             notes.append("intrinsics unknown: fundamental matrix per pair")
         else:
             K_use = guess_K(W, H)
-            notes.append(f"intrinsics unknown: essential matrix with a guessed K "
-                         f"(focal {K_use[0, 0]:.1f} px = 1.2 x max side)")
+            how = f"a guessed K (focal {K_use[0, 0]:.1f} px = 1.2 x max side)"
+            if p["unknown_K"] == "self":
+                from .focal import self_calibrate
+
+                focal_info = self_calibrate([(pr["ptsA"], pr["ptsB"]) for pr in pairs], W, H,
+                                            thr_px)
+                if focal_info.focal is not None:
+                    K_use = np.array([[focal_info.focal, 0, W / 2], [0, focal_info.focal, H / 2],
+                                      [0, 0, 1.0]])
+                    how = (f"a self-calibrated focal {focal_info.focal:.1f} px "
+                           f"({focal_info.reason})")
+                else:
+                    how += f"; self-calibration said nothing: {focal_info.reason}"
+            notes.append(f"intrinsics unknown: essential matrix with {how}")
     else:
         K_use = np.asarray(K, np.float64)
         notes.append(f"intrinsics from the source (focal {K_use[0, 0]:.1f} px)")
     log.info(notes[-1])
+
+    if thr_px != float(p["threshold_px"]):
+        notes.append(f"inlier threshold {thr_px:.2f} px ({p['threshold_px']} px at a longer side "
+                     f"of {p['threshold_side']}, scaled to {max(W, H)})")
+        log.info(notes[-1])
 
     n_ids = int(max(int(np.asarray(m).max(initial=0)) for m in id_maps)) + 1
     obs: list[Observation] = []
@@ -167,11 +199,20 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
                              "02 and 01 ran on different sources, re-run both")
         ptsA = np.asarray(pr["ptsA"], np.float64).reshape(-1, 2)
         ptsB = np.asarray(pr["ptsB"], np.float64).reshape(-1, 2)
+        cert = pr.get("certainty")
+        if cert is not None and float(p["min_certainty"]) > 0:
+            # a match its matcher doubts (forward-backward disagreement, occlusion) is no
+            # evidence of motion: on the synth courtyard half the static matches off by
+            # > 1 px have certainty < 0.5, against 3 % of the good ones
+            keep = np.asarray(cert, np.float64).reshape(-1) >= float(p["min_certainty"])
+            if len(keep) == len(ptsA):
+                ptsA, ptsB = ptsA[keep], ptsB[keep]
         model: PairModel = fit_pair_model(
-            ptsA, ptsB, K_use, threshold_px=float(p["threshold_px"]), method=p["method"],
+            ptsA, ptsB, K_use, threshold_px=thr_px, method=p["method"],
             min_matches=int(p["min_matches"]),
             homography_explains=float(p["homography_explains"]),
-            adaptive_k=float(p["adaptive_k"]), min_threshold_px=float(p["min_threshold_px"]))
+            adaptive_k=float(p["adaptive_k"]), min_threshold_px=float(p["min_threshold_px"]),
+            max_threshold_px=float(p["threshold_px"]))
         if model.usable:
             obs.append(observe(i, (i, j), ptsA, model.consistent, np.asarray(id_maps[i]),
                                n_ids, scale_xy))
@@ -256,4 +297,5 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
     if fine is not None and p["candidates"] == "union" and dynamic:
         dyn_ids = np.fromiter(dynamic, np.int64)
         fine = [f | np.isin(np.asarray(m), dyn_ids) for f, m in zip(fine, id_maps)]
-    return ClassifyResult(scores, reports, dynamic, id_maps, p, (W, H), notes, fine)
+    return ClassifyResult(scores, reports, dynamic, id_maps, p, (W, H), notes, fine,
+                          focal=None if focal_info is None else vars(focal_info))

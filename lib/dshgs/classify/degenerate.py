@@ -92,7 +92,7 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
                    homography_explains: float = 0.9, still_px: float = 0.75,
                    min_parallax_px: float = 1.0, adaptive_k: float = 3.0,
                    min_threshold_px: float = 0.3, max_iters: int = 5000,
-                   fit_points: int = 2000) -> PairModel:
+                   fit_points: int = 2000, max_threshold_px: float | None = None) -> PairModel:
     """Pick the background model of a pair and mark the matches it accepts.
 
     ptsA, ptsB:  [N,2] pixels (COLMAP convention) in the two frames.
@@ -107,6 +107,9 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
     adaptive_k, min_threshold_px: the final consistency threshold is adaptive_k x the noise
                  of the inliers (see `_tight`), within [min_threshold_px, threshold_px];
                  adaptive_k = 0 keeps threshold_px.
+    max_threshold_px: the adaptive threshold's upper bound (default threshold_px). The
+                 matcher's noise is in pixels whatever the image size, so a caller that
+                 scales threshold_px down for small frames keeps this at the unscaled value.
     max_iters:   robust solver iterations.
     fit_points:  the models are fitted on at most this many matches (evenly spread over the
                  list, which the samplers draw in random order); every match is then judged
@@ -180,12 +183,14 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
         else:
             why = (f"planar background: homography explains {n_h} matches, "
                    f"epipolar {n_epi}")
-        thr = _tight(h_res, h_in, adaptive_k, min_threshold_px, threshold_px)
+        hi = threshold_px if max_threshold_px is None else max(max_threshold_px, threshold_px)
+        thr = _tight(h_res, h_in, adaptive_k, min_threshold_px, hi)
         stats["threshold_px"] = thr
         return PairModel("homography", h_res < thr, h_res,
                          why + f"; classifying by homography residual < {thr:.2f} px", stats)
-    thr = _tight(epi_res, epi_in, adaptive_k, min_threshold_px, threshold_px)
-    if thr < threshold_px:  # re-fit on the matches the tighter threshold keeps
+    hi = threshold_px if max_threshold_px is None else max(max_threshold_px, threshold_px)
+    thr = _tight(epi_res, epi_in, adaptive_k, min_threshold_px, hi)
+    if thr != threshold_px:  # re-fit on the matches the adapted threshold keeps
         to_F = (lambda M: ep.fundamental_from_essential(M, K)) if K is not None else (lambda M: M)
         fit = ((lambda a, b: _safe(ep.estimate_essential, a, b, K, thr, "lmeds",
                                             refine=False)[0])

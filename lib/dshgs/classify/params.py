@@ -8,11 +8,15 @@ DEFAULTS: dict = {
     "criterion": "ratio",        # density | ratio | both
     "tau_density": 0.3,          # on density_rel (1.0 = as dense as the frame's average)
     "tau_ratio": 0.5,            # consistent / all matches inside the mask
-    "threshold_px": 1.5,         # inlier threshold of every geometric model, pixels (max)
+    "threshold_px": 1.5,         # inlier threshold of every geometric model (max), pixels of a
+    "threshold_side": 854,       #   frame whose longer side is threshold_side (DAVIS 480p);
+                                 #   scaled with the frames' longer side (0 = never scale)
     "adaptive_k": 3.0,           # final threshold = k x inlier noise, in [min_threshold_px,
     "min_threshold_px": 0.3,     #   threshold_px]; 0 = keep threshold_px
     "method": "magsac",          # magsac | ransac
-    "unknown_K": "guess",        # guess (E with focal = 1.2 x max side) | fundamental
+    "unknown_K": "self",         # self (E with a self-calibrated focal, else the guess) |
+                                 # guess (E with focal = 1.2 x max side) | fundamental
+    "min_certainty": 0.5,        # matches under this certainty (02's) are not used
     "min_matches": 30,           # a pair with fewer matches is unusable
     "homography_explains": 0.6,  # degenerate when H accepts >= this fraction of E's inliers
     "min_instance_matches": 8,   # pooled matches an instance needs for its ratio to count
@@ -38,7 +42,7 @@ DEFAULTS: dict = {
 }
 
 _CHOICES = {"criterion": ("density", "ratio", "both"), "sides": ("A", "both"),
-            "unknown_K": ("guess", "fundamental"), "method": ("magsac", "ransac"),
+            "unknown_K": ("self", "guess", "fundamental"), "method": ("magsac", "ransac"),
             "candidates": ("instances", "fine", "union"), "bias": ("lowtex", "onnx", "none")}
 
 
@@ -49,6 +53,9 @@ def check_params(params: dict) -> None:
     for k, choices in _CHOICES.items():
         if k in p and p[k] not in choices:
             raise DshgsError(f"03_classify param {k}={p[k]!r}: use one of {', '.join(choices)}")
+    if "min_certainty" in p and not 0.0 <= float(p["min_certainty"]) < 1.0:
+        raise DshgsError(f"03_classify param min_certainty={p['min_certainty']!r} must be in "
+                         "[0, 1) (0 = use every match)")
     if "fine_gate" in p and not 0.0 < float(p["fine_gate"]) <= 1.0:
         raise DshgsError(f"03_classify param fine_gate={p['fine_gate']!r} must be in (0, 1]")
     for k in ("tau_density", "tau_ratio", "homography_explains"):
@@ -59,7 +66,7 @@ def check_params(params: dict) -> None:
         if k in p and not float(p[k]) > 0:
             raise DshgsError(f"03_classify param {k}={p[k]!r} must be > 0")
     for k in ("adaptive_k", "min_threshold_px", "ratio_z", "shrink", "window", "hole_px",
-              "speck_px", "sliver_px", "dilate_px", "min_instance_matches"):
+              "speck_px", "sliver_px", "dilate_px", "min_instance_matches", "threshold_side"):
         if k in p and float(p[k]) < 0:
             raise DshgsError(f"03_classify param {k}={p[k]!r} must be >= 0")
     if "threshold_px" in p and "min_threshold_px" in p and \

@@ -10,10 +10,20 @@ large rotations and fast objects fail (certainty then drops, or worse, the flow 
 smoothly wrong and consistent both ways); in textureless areas the flow is interpolated,
 so a match there is a guess that happens to be consistent; matches are on a pixel lattice
 of the matching resolution (accuracy ~ a fraction of a pixel at that resolution).
+
+Frames far apart in a video (Δt > 1): `match_in_sequence` composes the flows of consecutive
+frames (t -> t+1 -> ... -> t+Δt, and back) instead of asking DIS for one large
+displacement. Each step is small, so DIS's gross failures at large motion (coherent wrong
+flow on repeated texture, which reads as "dynamic" downstream) mostly vanish: on the synth
+courtyard (256x144, Δt 3) static pixels off by > 3 px fall from 25 % to 2 %, and each step
+is computed once and shared by the Δt pairs that span it (the same DIS calls as direct).
+A pixel whose chain leaves the image, or is occluded on the way (forward-backward
+disagreement of the composed flows), gets a low certainty as in the direct case.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -44,7 +54,9 @@ class DenseFlowMatcher:
                  off by > 3 px from 3.0% to 1.1%), the preset's 1 above (same accuracy on
                  KITTI at 1024 px, 2.5x faster).
     seed:        seed of the sampling when `match` is given none (each call starts afresh,
-                 so a pair's matches do not depend on which pairs came before)."""
+                 so a pair's matches do not depend on which pairs came before).
+    chain:       match_in_sequence composes the flows of consecutive frames (module docstring);
+                 False = one DIS call per direction as in `match`."""
 
     max_side: int = 1024
     num_matches: int = 5000
@@ -55,8 +67,10 @@ class DenseFlowMatcher:
     pad: int = 0
     finest_scale: int = -1
     seed: int = 0
+    chain: bool = True
     name: str = "dense"
     dense: bool = True
+    _steps: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         if self.preset not in PRESETS:
@@ -66,11 +80,8 @@ class DenseFlowMatcher:
                              f"{sorted(PRESETS)}")
         self._dis = cv2.DISOpticalFlow_create(PRESETS[self.preset])
 
-    def flow_and_certainty(self, gray_a: np.ndarray, gray_b: np.ndarray
-                           ) -> tuple[np.ndarray, np.ndarray]:
-        """Forward flow [h,w,2] (pixel index units, A -> B) and its certainty [h,w] in [0,1].
-
-        Both images must have the same size (the matching resolution)."""
+    def _flow(self, gray_a: np.ndarray, gray_b: np.ndarray) -> np.ndarray:
+        """DIS flow [h,w,2] A -> B (pixel index units) at the matching resolution."""
         h, w = gray_a.shape
         fs = self.finest_scale if self.finest_scale >= 0 else (0 if max(h, w) <= 640 else 1)
         self._dis.setFinestScale(int(fs))
@@ -82,12 +93,22 @@ class DenseFlowMatcher:
             # (streaks of replicated pixels), while without it the FB check drops them.
             def padded(g):
                 return cv2.copyMakeBorder(g, p, p, p, p, cv2.BORDER_REPLICATE)
-            fwd = self._dis.calc(padded(gray_a), padded(gray_b), None)[p:p + h, p:p + w]
-            bwd = self._dis.calc(padded(gray_b), padded(gray_a), None)[p:p + h, p:p + w]
-        else:
-            fwd = self._dis.calc(gray_a, gray_b, None)
-            bwd = self._dis.calc(gray_b, gray_a, None)
-        fwd, bwd = np.ascontiguousarray(fwd), np.ascontiguousarray(bwd)
+            return np.ascontiguousarray(
+                self._dis.calc(padded(gray_a), padded(gray_b), None)[p:p + h, p:p + w])
+        return np.ascontiguousarray(self._dis.calc(gray_a, gray_b, None))
+
+    def flow_and_certainty(self, gray_a: np.ndarray, gray_b: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray]:
+        """Forward flow [h,w,2] (pixel index units, A -> B) and its certainty [h,w] in [0,1].
+
+        Both images must have the same size (the matching resolution)."""
+        return self._certainty(self._flow(gray_a, gray_b), self._flow(gray_b, gray_a))
+
+    def _certainty(self, fwd: np.ndarray, bwd: np.ndarray, lost: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """(fwd, certainty [h,w]) from the forward-backward error; `lost` [h,w] bool marks
+        pixels whose chain left the image on the way (certainty 0)."""
+        h, w = fwd.shape[:2]
         gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         tx, ty = gx + fwd[..., 0], gy + fwd[..., 1]
         back = cv2.remap(bwd, tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
@@ -97,11 +118,56 @@ class DenseFlowMatcher:
         # match there at all, whatever the flow says.
         inside = (tx >= -0.5) & (tx < w - 0.5) & (ty >= -0.5) & (ty < h - 0.5)
         cert[~inside] = 0.0
+        if lost is not None:
+            cert[lost] = 0.0
         return fwd, cert.astype(np.float32)
+
+    def _step(self, t: int, forward: bool, gray: Callable[[int], np.ndarray]) -> np.ndarray:
+        """Flow t -> t+1 (forward) or t+1 -> t, computed once per matcher and kept while
+        later pairs may need it (match_in_sequence drops the steps before its i)."""
+        key = (t, forward)
+        if key not in self._steps:
+            a, b = (gray(t), gray(t + 1)) if forward else (gray(t + 1), gray(t))
+            self._steps[key] = self._flow(a, b)
+        return self._steps[key]
+
+    @staticmethod
+    def _compose(flows: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """(flow [h,w,2] of the chain, lost [h,w] bool: the chain left the image)."""
+        h, w = flows[0].shape[:2]
+        gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        total = flows[0].copy()
+        lost = np.zeros((h, w), bool)
+        for f in flows[1:]:
+            tx, ty = gx + total[..., 0], gy + total[..., 1]
+            lost |= (tx < -0.5) | (tx >= w - 0.5) | (ty < -0.5) | (ty >= h - 0.5)
+            total += cv2.remap(f, tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return total, lost
+
+    def match_in_sequence(self, i: int, j: int, image: Callable[[int], np.ndarray],
+                          seed: int | None = None) -> MatchResult:
+        """Matches between frames i < j of one video (image: t -> [H,W,3], every frame the
+        same size): with `chain` and j > i + 1 the flows of the frames between are composed
+        (module docstring); otherwise the same as match(image(i), image(j))."""
+        if not self.chain or j <= i + 1:
+            return self.match(image(i), image(j), seed=seed)
+        for key in [k for k in self._steps if k[0] < i]:  # pairs come in order of i
+            del self._steps[key]
+        small: dict[int, np.ndarray] = {}
+
+        def gray(t: int) -> np.ndarray:
+            if t not in small:
+                small[t] = to_gray(resize_max_side(to_uint8_rgb(image(t)), self.max_side)[0])
+            return small[t]
+
+        fwd, lost_f = self._compose([self._step(t, True, gray) for t in range(i, j)])
+        bwd, lost_b = self._compose([self._step(t, False, gray) for t in range(j - 1, i - 1, -1)])
+        flow, cert = self._certainty(fwd, bwd, lost_f)
+        a = to_uint8_rgb(image(i))
+        return self._result(flow, cert, a.shape[:2], a.shape[:2], seed)
 
     def match(self, imageA: np.ndarray, imageB: np.ndarray, seed: int | None = None
               ) -> MatchResult:
-        rng = np.random.default_rng(self.seed if seed is None else seed)
         a, b = to_uint8_rgb(imageA), to_uint8_rgb(imageB)
         H, W = a.shape[:2]
         Hb, Wb = b.shape[:2]
@@ -110,9 +176,18 @@ class DenseFlowMatcher:
         # full resolution is then per axis.
         sb = cv2.resize(b, (sa.shape[1], sa.shape[0]), interpolation=cv2.INTER_AREA) \
             if b.shape[:2] != sa.shape[:2] else b
-        sbx, sby = sa.shape[1] / Wb, sa.shape[0] / Hb
         flow, cert = self.flow_and_certainty(to_gray(sa), to_gray(sb))
+        return self._result(flow, cert, (H, W), (Hb, Wb), seed)
+
+    def _result(self, flow: np.ndarray, cert: np.ndarray, size_a: tuple[int, int],
+                size_b: tuple[int, int], seed: int | None) -> MatchResult:
+        """Sampled matches and the low-resolution warp from a flow [h,w,2] at the matching
+        resolution; size_a, size_b = (H, W) of the full-resolution images."""
+        rng = np.random.default_rng(self.seed if seed is None else seed)
+        (H, W), (Hb, Wb) = size_a, size_b
         h, w = cert.shape
+        sx, sy = w / W, h / H
+        sbx, sby = w / Wb, h / Hb
 
         idx = sample_by_certainty(cert, self.num_matches, rng, self.sample_thresh)
         r, c = np.divmod(idx, w)

@@ -119,8 +119,11 @@ class Pipeline:
 
 
 def coerce(value: Any, default: Any, where: str) -> Any:
-    """Check `value` against the type of `default` (the schema). Ints pass as floats."""
+    """Check `value` against the type of `default` (the schema). Ints pass as floats; a param
+    whose default is "auto" also takes a number (the stage's check_params checks its range)."""
     if default is None or value is None:
+        return value
+    if default == "auto" and isinstance(value, (int, float)) and not isinstance(value, bool):
         return value
     if isinstance(default, bool):
         if isinstance(value, bool):

@@ -1,0 +1,56 @@
+"""Choosing Δt from the video itself: the frame interval whose image motion is a set fraction
+of the frame.
+
+Why: the epipolar test needs enough motion between the two frames (a moving object's residual
+grows with Δt) but the matcher fails beyond some motion (large displacements on repeated
+texture give coherent wrong matches that read as "dynamic"). A fixed Δt cannot serve a slow
+hand-held clip and a fast drive at once; the motion per frame, measured once, can.
+
+    delta, step = choose_delta(T, image, target_frac=0.03, delta_max=5)
+
+`step` is the median optical-flow magnitude between consecutive frames as a fraction of the
+longer side (median over every pixel of a few probe pairs, DIS flow at 256 px); delta =
+round(target_frac / step), clipped to [1, delta_max] and to T - 1. A fixed camera (step ~ 0)
+gets delta_max: its background never moves, so only the object's motion grows with Δt.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+PROBE_SIDE = 256  # px: the probe flow's working size (motion is measured relative to the side)
+
+
+def motion_per_frame(T: int, image: Callable[[int], np.ndarray], probes: int = 6) -> float:
+    """Median |flow| between frames t and t+1 over `probes` evenly spaced t, as a fraction of
+    the longer side. image: t -> uint8 RGB [H,W,3]."""
+    import cv2
+
+    if T < 2:
+        return 0.0
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+
+    def gray(im: np.ndarray) -> np.ndarray:
+        h, w = im.shape[:2]
+        s = PROBE_SIDE / max(h, w)
+        small = cv2.resize(im, (max(1, round(w * s)), max(1, round(h * s))),
+                           interpolation=cv2.INTER_AREA) if s < 1 else im
+        return cv2.cvtColor(small, cv2.COLOR_RGB2GRAY) if small.ndim == 3 else small
+
+    steps = []
+    for t in np.unique(np.linspace(0, T - 2, min(probes, T - 1)).round().astype(int)):
+        a, b = gray(image(int(t))), gray(image(int(t) + 1))
+        flow = dis.calc(a, b, None)
+        steps.append(float(np.median(np.linalg.norm(flow, axis=2))) / max(a.shape))
+    return float(np.median(steps))
+
+
+def choose_delta(T: int, image: Callable[[int], np.ndarray], target_frac: float = 0.03,
+                 delta_max: int = 5, probes: int = 6) -> tuple[int, float]:
+    """(delta, step): the interval whose median motion is closest to `target_frac` of the
+    longer side (see the module docstring)."""
+    step = motion_per_frame(T, image, probes)
+    hi = max(1, min(int(delta_max), T - 1))
+    delta = hi if step <= 1e-9 else int(np.clip(round(target_frac / step), 1, hi))
+    return delta, step

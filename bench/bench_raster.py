@@ -110,7 +110,7 @@ def time_kernels(leaves, vm, K, W, H, repeats):
     args = (p.means2d.contiguous(), p.conics.contiguous(), leaves[4].detach()[None].contiguous(),
             leaves[3].detach()[None].contiguous(), p.radii.to(torch.int32).contiguous(),
             p.depths.contiguous())
-    render, T_final, last, offsets, ids = ext.forward(*args, W, H)
+    render, T_final, last, offsets, ids, _ = ext.forward(*args, W, H)
     g_render, g_alpha = torch.ones_like(render), torch.ones_like(T_final)
     fwd, bwd = [], []
     n = torch.get_num_threads()

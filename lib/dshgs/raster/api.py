@@ -126,10 +126,10 @@ def rasterize(
 
     dtype = means.dtype
     impl = cpu.implementation(means.device)
-    if covars is None:
-        covars = cpu.covariance(quats.to(dtype), scales.to(dtype), impl)
     proj = cpu.project(means, covars, opacities.to(dtype), viewmats.to(dtype), Ks.to(dtype),
-                       int(width), int(height), near_plane, far_plane, eps2d, impl)
+                       int(width), int(height), near_plane, far_plane, eps2d, impl,
+                       quats=None if quats is None else quats.to(dtype),
+                       scales=None if scales is None else scales.to(dtype))
 
     if sh_degree is not None:
         campos = torch.linalg.inv(viewmats.detach())[:, :3, 3]  # [C,3]

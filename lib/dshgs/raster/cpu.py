@@ -25,13 +25,11 @@ class _CompositeCpp(torch.autograd.Function):
             t.contiguous() for t in (means2d, conics, colors, opacities))
         radii = radii.to(torch.int32).contiguous()
         depths = depths.detach().to(means2d.dtype).contiguous()
-        render, T_final, last, offsets, flat_ids = ext.forward(
+        render, T_final, last, offsets, flat_ids, alpha = ext.forward(
             means2d, conics, colors, opacities, radii, depths, width, height)
         ctx.save_for_backward(means2d, conics, colors, opacities, radii, offsets, flat_ids,
                               T_final, last)
         ctx.size = (width, height)
-        ctx.mark_non_differentiable(last)
-        alpha = (1.0 - T_final)[..., None]
         return render, alpha
 
     @staticmethod
@@ -53,7 +51,8 @@ class _CompositeCpp(torch.autograd.Function):
 
 
 class _ProjectCpp(torch.autograd.Function):
-    """means [N,3], covars [N,3,3] -> means2d [C,N,2], conics [C,N,3], depths [C,N], radii."""
+    """means [N,3], covars [N,3,3] -> means2d [C,N,2], conics [C,N,3], depths [C,N], radii,
+    visible [C,N]."""
 
     @staticmethod
     def forward(ctx, means, covars, opacities, viewmats, Ks, width, height, near, far, eps2d):
@@ -61,25 +60,62 @@ class _ProjectCpp(torch.autograd.Function):
         means, covars = means.contiguous(), covars.contiguous()
         viewmats = viewmats.detach().to(means.dtype).contiguous()
         Ks = Ks.detach().to(means.dtype).contiguous()
-        means2d, conics, depths, radii = ext.project_forward(
+        means2d, conics, depths, radii, visible = ext.project_forward(
             means, covars, opacities.detach().to(means.dtype).contiguous(), viewmats, Ks,
             width, height, near, far, eps2d)
         ctx.save_for_backward(means, covars, viewmats, Ks)
         ctx.args = (width, height, near, far, eps2d)
-        ctx.mark_non_differentiable(radii)
-        return means2d, conics, depths, radii
+        ctx.mark_non_differentiable(radii, visible)
+        return means2d, conics, depths, radii, visible
 
     @staticmethod
-    def backward(ctx, g_means2d, g_conics, g_depths, _g_radii):
+    def backward(ctx, g_means2d, g_conics, g_depths, _g_radii, _g_visible):
         means, covars, viewmats, Ks = ctx.saved_tensors
-        C, N = viewmats.shape[0], means.shape[0]
-        z = lambda *s: torch.zeros(*s, dtype=means.dtype)  # noqa: E731
-        g_means2d = z(C, N, 2) if g_means2d is None else g_means2d
-        g_conics = z(C, N, 3) if g_conics is None else g_conics
-        g_depths = z(C, N) if g_depths is None else g_depths
-        gm, gc = cpu_ext.load().project_backward(means, covars, viewmats, Ks, *ctx.args,
-                                                 g_means2d, g_conics, g_depths)
+        gm, gc = _project_backward(means, covars, viewmats, Ks, ctx.args, g_means2d, g_conics,
+                                   g_depths)
         return gm, gc, None, None, None, None, None, None, None, None
+
+
+class _QuatProjectCpp(torch.autograd.Function):
+    """_CovarCpp then _ProjectCpp as one autograd node: means [N,3], quats [N,4],
+    scales [N,3] -> what _ProjectCpp returns. One node instead of two saves the per-node
+    overhead, which is a few percent of a small scene's step."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, opacities, viewmats, Ks, width, height, near, far,
+                eps2d):
+        ext = cpu_ext.load()
+        means, quats, scales = means.contiguous(), quats.contiguous(), scales.contiguous()
+        covars = ext.covar_forward(quats, scales)
+        viewmats = viewmats.detach().to(means.dtype).contiguous()
+        Ks = Ks.detach().to(means.dtype).contiguous()
+        means2d, conics, depths, radii, visible = ext.project_forward(
+            means, covars, opacities.detach().to(means.dtype).contiguous(), viewmats, Ks,
+            width, height, near, far, eps2d)
+        ctx.save_for_backward(means, quats, scales, covars, viewmats, Ks)
+        ctx.args = (width, height, near, far, eps2d)
+        ctx.mark_non_differentiable(radii, visible)
+        return means2d, conics, depths, radii, visible
+
+    @staticmethod
+    def backward(ctx, g_means2d, g_conics, g_depths, _g_radii, _g_visible):
+        means, quats, scales, covars, viewmats, Ks = ctx.saved_tensors
+        gm, gcov = _project_backward(means, covars, viewmats, Ks, ctx.args, g_means2d,
+                                     g_conics, g_depths)
+        gq = gs = None
+        if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
+            gq, gs = cpu_ext.load().covar_backward(quats, scales, gcov)
+        return gm, gq, gs, None, None, None, None, None, None, None, None
+
+
+def _project_backward(means, covars, viewmats, Ks, args, g_means2d, g_conics, g_depths):
+    C, N = viewmats.shape[0], means.shape[0]
+    z = lambda *s: torch.zeros(*s, dtype=means.dtype)  # noqa: E731
+    g_means2d = z(C, N, 2) if g_means2d is None else g_means2d
+    g_conics = z(C, N, 3) if g_conics is None else g_conics
+    g_depths = z(C, N) if g_depths is None else g_depths
+    return cpu_ext.load().project_backward(means, covars, viewmats, Ks, *args, g_means2d,
+                                           g_conics, g_depths)
 
 
 class _CovarCpp(torch.autograd.Function):
@@ -104,15 +140,24 @@ def covariance(quats: Tensor, scales: Tensor, impl: str) -> Tensor:
     return covariance_from_quat_scale(quats, scales)
 
 
-def project(means, covars, opacities, viewmats, Ks, width, height, near, far, eps2d, impl):
-    """Projection for the cpu backend; the compiled one unless cameras need gradients."""
+def project(means, covars, opacities, viewmats, Ks, width, height, near, far, eps2d, impl,
+            quats=None, scales=None):
+    """Projection for the cpu backend; the compiled one unless cameras need gradients.
+
+    Give `covars`, or `quats` and `scales` (then the compiled path computes the covariances
+    inside the same autograd node)."""
     if impl == "cpp" and not (viewmats.requires_grad or Ks.requires_grad):
         op = opacities if opacities.dim() == 2 else opacities[None].expand(viewmats.shape[0], -1)
-        means2d, conics, depths, radii = _ProjectCpp.apply(
-            means, covars.to(means.dtype), op, viewmats, Ks, int(width), int(height),
-            float(near), float(far), float(eps2d))
+        args = (op, viewmats, Ks, int(width), int(height), float(near), float(far), float(eps2d))
+        if covars is None:
+            out = _QuatProjectCpp.apply(means, quats.to(means.dtype), scales.to(means.dtype), *args)
+        else:
+            out = _ProjectCpp.apply(means, covars.to(means.dtype), *args)
+        means2d, conics, depths, radii, visible = out
         return Projected(means2d=means2d, conics=conics, depths=depths, radii=radii,
-                         valid=(radii > 0).all(-1), means_cam=None)
+                         valid=visible, means_cam=None)
+    if covars is None:
+        covars = covariance(quats, scales, impl)
     from .projection import project as project_torch
     return project_torch(means, covars, opacities, viewmats, Ks, width, height, near, far,
                          eps2d)

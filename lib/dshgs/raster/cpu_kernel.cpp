@@ -15,9 +15,14 @@
 // the tile, which on a CPU is much cheaper than walking the whole list per pixel.
 // Gradients are accumulated per thread and reduced in a fixed order, so results are
 // deterministic for a given thread count.
+//
+// The file also holds the projection and the covariance from quaternion and scale (both
+// with hand-written backwards), which run 8 Gaussians per vector for float32. Only the
+// PyTorch glue at the bottom touches torch; everything above it is plain C++.
 #include <torch/extension.h>
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -101,6 +106,75 @@ struct Binning {
     std::vector<int32_t> ids;      // [M] camera-local Gaussian index, depth-sorted per tile
 };
 
+// An order-preserving unsigned key for a float: a < b (as floats) <=> key(a) < key(b);
+// -0 and +0 share a key (they compare equal), NaN sorts last.
+inline uint32_t depth_key(float d) {
+    if (d != d) return 0xFFFFFFFFu;
+    d += 0.0f;  // -0 -> +0
+    uint32_t u;
+    std::memcpy(&u, &d, 4);
+    return (u & 0x80000000u) ? ~u : (u | 0x80000000u);
+}
+
+// Sorts `order` by `key`, ties in input order (so, for indices given in increasing
+// order, the order std::sort gives on (depth, index) pairs): an LSD radix sort, three
+// stable passes of 11 bits, all histograms counted in one read, and a digit that every
+// key shares skipped (depths in a narrow range share their top bits); several times
+// faster than a comparison sort at these sizes.
+inline void radix_sort(std::vector<uint32_t>& key, std::vector<int32_t>& order) {
+    constexpr int BITS = 11, PASSES = 3, BUCKETS = 1 << BITS;
+    const size_t n = order.size();
+    if (n < 2) return;
+    static thread_local std::vector<uint32_t> key2;
+    static thread_local std::vector<int32_t> tmp;
+    if (key2.size() < n) {
+        key2.resize(n);
+        tmp.resize(n);
+    }
+    std::vector<uint32_t> count(PASSES * BUCKETS, 0);
+    for (size_t i = 0; i < n; ++i) {
+        const uint32_t k = key[i];
+        for (int d = 0; d < PASSES; ++d) ++count[d * BUCKETS + ((k >> (d * BITS)) & (BUCKETS - 1))];
+    }
+    uint32_t* src_k = key.data();
+    int32_t* src_o = order.data();
+    uint32_t* dst_k = key2.data();
+    int32_t* dst_o = tmp.data();
+    for (int d = 0; d < PASSES; ++d) {
+        uint32_t* c = count.data() + d * BUCKETS;
+        const int shift = d * BITS;
+        if (c[(src_k[0] >> shift) & (BUCKETS - 1)] == n) continue;  // one bucket: nothing moves
+        uint32_t sum = 0;
+        for (int b = 0; b < BUCKETS; ++b) {
+            const uint32_t v = c[b];
+            c[b] = sum;
+            sum += v;
+        }
+        for (size_t i = 0; i < n; ++i) {
+            const uint32_t dst = c[(src_k[i] >> shift) & (BUCKETS - 1)]++;
+            dst_k[dst] = src_k[i];
+            dst_o[dst] = src_o[i];
+        }
+        std::swap(src_k, dst_k);
+        std::swap(src_o, dst_o);
+    }
+    if (src_o != order.data()) std::copy(src_o, src_o + n, order.data());
+}
+
+template <typename scalar_t>
+void sort_by_depth(std::vector<int32_t>& order, std::vector<scalar_t>& depth) {
+    if constexpr (std::is_same<scalar_t, float>::value) {
+        std::vector<uint32_t> key(order.size());
+        for (size_t i = 0; i < order.size(); ++i) key[i] = depth_key(depth[i]);
+        radix_sort(key, order);
+    } else {
+        std::vector<std::pair<scalar_t, int32_t>> keyed(order.size());
+        for (size_t i = 0; i < order.size(); ++i) keyed[i] = {depth[i], order[i]};
+        std::sort(keyed.begin(), keyed.end());
+        for (size_t i = 0; i < order.size(); ++i) order[i] = keyed[i].second;
+    }
+}
+
 template <typename scalar_t>
 Binning bin_gaussians(const scalar_t* means2d, const int32_t* radii, const scalar_t* depths,
                       int64_t C, int64_t N, int W, int H) {
@@ -109,47 +183,70 @@ Binning bin_gaussians(const scalar_t* means2d, const int32_t* radii, const scala
     const int64_t n_tiles = static_cast<int64_t>(tiles_x) * tiles_y;
     Binning out;
     out.offsets.assign(C * n_tiles + 1, 0);
-    std::vector<std::vector<int32_t>> orders(C);
-    // Depth-sort once per camera; binning in that order leaves every tile list sorted.
+    // Tile range (x0, x1, y0, y1) of every Gaussian, found and counted in index order
+    // (sequential reads); the fill reads it in depth order.
+    static thread_local std::vector<std::array<int16_t, 4>> rect;  // reused: no page faults
+    if (static_cast<int64_t>(rect.size()) < N) rect.resize(N);
+    std::vector<int32_t> order;
+    std::vector<scalar_t> depth;
+    order.reserve(N);
+    depth.reserve(N);
+    std::vector<int64_t> pos(n_tiles);
     for (int64_t c = 0; c < C; ++c) {
-        std::vector<int32_t>& order = orders[c];
-        order.reserve(N);
+        order.clear();
+        depth.clear();
+        int64_t* cnt = out.offsets.data() + 1 + c * n_tiles;  // counts, then ends
         for (int64_t g = 0; g < N; ++g) {
             const int64_t k = c * N + g;
-            if (radii[2 * k] > 0 && radii[2 * k + 1] > 0) order.push_back(static_cast<int32_t>(g));
+            if (!(radii[2 * k] > 0 && radii[2 * k + 1] > 0)) continue;
+            int x0, x1, y0, y1;
+            pixel_range(means2d[2 * k], radii[2 * k], W, x0, x1);
+            pixel_range(means2d[2 * k + 1], radii[2 * k + 1], H, y0, y1);
+            if (x0 > x1 || y0 > y1) continue;
+            x0 /= TILE; x1 /= TILE; y0 /= TILE; y1 /= TILE;
+            rect[g] = {int16_t(x0), int16_t(x1), int16_t(y0), int16_t(y1)};
+            const int w = x1 - x0, h = y1 - y0;
+            if (w <= 1 && h <= 1) {  // up to 2 x 2 tiles (most): branch-free
+                const int t = y0 * tiles_x + x0, dy = h * tiles_x;
+                cnt[t] += 1;
+                cnt[t + w] += w;
+                cnt[t + dy] += h;
+                cnt[t + dy + w] += w & h;
+            } else {
+                for (int ty = y0; ty <= y1; ++ty)
+                    for (int tx = x0; tx <= x1; ++tx) cnt[ty * tiles_x + tx] += 1;
+            }
+            order.push_back(static_cast<int32_t>(g));
+            depth.push_back(depths[k]);
         }
-        // Sort (depth, index) pairs: ties keep index order, as a stable sort would, and
-        // sorting plain pairs is several times faster than an indirect comparison.
-        const scalar_t* d = depths + c * N;
-        std::vector<std::pair<scalar_t, int32_t>> keyed(order.size());
-        for (size_t i = 0; i < order.size(); ++i) keyed[i] = {d[order[i]], order[i]};
-        std::sort(keyed.begin(), keyed.end());
-        for (size_t i = 0; i < order.size(); ++i) order[i] = keyed[i].second;
-        int64_t* cnt = out.offsets.data() + 1 + c * n_tiles;
+        // Depth-sort once per camera; binning in that order leaves every tile list sorted.
+        sort_by_depth(order, depth);
+        for (int64_t t = 0; t < n_tiles; ++t) {
+            pos[t] = cnt[t - 1];  // this tile's start: the previous tile's end
+            cnt[t] += cnt[t - 1];
+        }
+        const int64_t spare = cnt[n_tiles - 1];  // a write-off slot past the camera's end
+        out.ids.resize(spare + 1);
+        int32_t* ids = out.ids.data();
+        int64_t* p = pos.data();
         for (int32_t g : order) {
-            const int64_t k = c * N + g;
-            int x0, x1, y0, y1;
-            pixel_range(means2d[2 * k], radii[2 * k], W, x0, x1);
-            pixel_range(means2d[2 * k + 1], radii[2 * k + 1], H, y0, y1);
-            if (x0 > x1 || y0 > y1) continue;
-            for (int ty = y0 / TILE; ty <= y1 / TILE; ++ty)
-                for (int tx = x0 / TILE; tx <= x1 / TILE; ++tx) cnt[ty * tiles_x + tx] += 1;
+            const std::array<int16_t, 4> r = rect[g];
+            const int w = r[1] - r[0], h = r[3] - r[2];
+            if (w <= 1 && h <= 1) {  // branch-free, as in the count
+                const int t = r[2] * tiles_x + r[0], dy = h * tiles_x;
+                ids[p[t]++] = g;
+                ids[w ? p[t + w] : spare] = g;
+                p[t + w] += w;
+                ids[h ? p[t + dy] : spare] = g;
+                p[t + dy] += h;
+                ids[(w & h) ? p[t + dy + w] : spare] = g;
+                p[t + dy + w] += w & h;
+            } else {
+                for (int ty = r[2]; ty <= r[3]; ++ty)
+                    for (int tx = r[0]; tx <= r[1]; ++tx) ids[p[ty * tiles_x + tx]++] = g;
+            }
         }
-    }
-    for (size_t i = 1; i < out.offsets.size(); ++i) out.offsets[i] += out.offsets[i - 1];
-    out.ids.resize(out.offsets.back());
-    std::vector<int64_t> pos(out.offsets.begin(), out.offsets.end() - 1);
-    for (int64_t c = 0; c < C; ++c) {
-        for (int32_t g : orders[c]) {
-            const int64_t k = c * N + g;
-            int x0, x1, y0, y1;
-            pixel_range(means2d[2 * k], radii[2 * k], W, x0, x1);
-            pixel_range(means2d[2 * k + 1], radii[2 * k + 1], H, y0, y1);
-            if (x0 > x1 || y0 > y1) continue;
-            for (int ty = y0 / TILE; ty <= y1 / TILE; ++ty)
-                for (int tx = x0 / TILE; tx <= x1 / TILE; ++tx)
-                    out.ids[pos[c * n_tiles + ty * tiles_x + tx]++] = g;
-        }
+        out.ids.pop_back();
     }
     return out;
 }
@@ -373,6 +470,10 @@ void backward_impl(const scalar_t* means2d, const scalar_t* conics, const scalar
 // once, with masks in place of the scalar code's branches (outside the box, power > 0,
 // alpha < 1/255, pixel already stopped, the transmittance stop). A vector is skipped
 // when none of its lanes can contribute, and the tile stops when all its pixels have.
+// The loops are bound by the latency of each vector's dependency chain (exp, then the
+// compositing), not by arithmetic: vectors are therefore evaluated in groups whose
+// statements are interleaved (vexp_n), after a cheap first pass that drops the vectors
+// of the box where no lane can pass.
 // Written with GCC/Clang vector extensions, so it compiles to AVX2 under
 // -march=native and to narrower units elsewhere.
 // ---------------------------------------------------------------------------------
@@ -381,11 +482,39 @@ typedef int32_t v8i __attribute__((vector_size(32)));
 constexpr int LANES = 8;
 constexpr int VPR = TILE / LANES;            // vectors per tile row
 constexpr int TILE_VEC = TILE_PIX / LANES;   // vectors per tile
+// Vectors evaluated together in the compositing loops (see vexp_n), measured best on
+// Zen 1 / AVX2: the forward groups up to 4 (a shorter group takes a shorter variant), the
+// backward 4 or 2 (padded with a scratch vector whose lanes are all off).
+#ifndef FWD_GROUP
+#define FWD_GROUP 4
+#endif
+#ifndef BWD_GROUP
+#define BWD_GROUP 4
+#endif
+#ifndef PREFETCH
+#define PREFETCH 4  // list entries ahead
+#endif
 
 inline v8f splat(float a) { return v8f{} + a; }
 inline v8i splati(int32_t a) { return v8i{} + a; }
+// Lane-wise m ? a : b. Every mask here is a comparison result (all bits set or clear),
+// so a blend on the sign bit suffices; the generic `m ? a : b` tests m != 0 and costs
+// extra instructions.
+#ifdef __AVX__
+inline v8f select(v8i m, v8f a, v8f b) {
+    return reinterpret_cast<v8f>(_mm256_blendv_ps(reinterpret_cast<__m256>(b),
+                                                  reinterpret_cast<__m256>(a),
+                                                  reinterpret_cast<__m256>(m)));
+}
+inline v8i select(v8i m, v8i a, v8i b) {
+    return reinterpret_cast<v8i>(select(m, reinterpret_cast<v8f>(a), reinterpret_cast<v8f>(b)));
+}
+#else
 inline v8f select(v8i m, v8f a, v8f b) { return m ? a : b; }
 inline v8i select(v8i m, v8i a, v8i b) { return m ? a : b; }
+#endif
+// Lane-wise m ? a : 0.
+inline v8f keep(v8i m, v8f a) { return reinterpret_cast<v8f>(m & reinterpret_cast<v8i>(a)); }
 
 inline int lane_bits(v8i m) {
 #ifdef __AVX__
@@ -405,25 +534,51 @@ inline float hsum(v8f v) {
     return s0 + s1;
 }
 
-// The scalar fast_exp's polynomial, lane-wise. Round-to-nearest by the 1.5 * 2^23
-// trick. Inputs are clamped to [-16, 0] first: every lane below -5.55 (alpha < 1/255 for
-// any opacity <= 1) is masked off by the callers, and the clamp keeps those lanes from
+// exp of NV vectors, lane-wise: the scalar fast_exp's range reduction (round-to-nearest
+// by the 1.5 * 2^23 trick) and polynomial, the polynomial evaluated in Estrin's form
+// (shorter dependency chains than Horner's, same accuracy: relative error below 1e-7 on
+// [-16, 0]). Each step is written for all NV vectors at once, so that their independent
+// chains are interleaved in program order: out-of-order execution cannot look far enough
+// ahead to overlap them otherwise, and the compositing loops are bound by this latency.
+// Inputs are clamped to [-16, 0] first: every lane below -5.55 (alpha < 1/255 for any
+// opacity <= 1) is masked off by the callers, and the clamp keeps those lanes from
 // producing denormals, which cost ~100 cycles each on some CPUs.
-inline v8f vexp(v8f x) {
-    x = select(x < -16.0f, splat(-16.0f), x);
-    x = select(x > 0.0f, splat(0.0f), x);
-    const v8f n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
-    v8f r = x - n * 0.693359375f;
-    r = r - n * -2.12194440e-4f;
-    v8f p = splat(1.9875691500E-4f);
-    p = p * r + 1.3981999507E-3f;
-    p = p * r + 8.3334519073E-3f;
-    p = p * r + 4.1665795894E-2f;
-    p = p * r + 1.6666665459E-1f;
-    p = p * r + 5.0000001201E-1f;
-    p = p * r * r + r + 1.0f;
-    const v8i bits = reinterpret_cast<v8i>(p) + (__builtin_convertvector(n, v8i) << 23);
-    return reinterpret_cast<v8f>(bits);
+template <int NV>
+inline void vexp_n(v8f* x) {
+    v8f n[NV], r[NV], p[NV];
+#pragma GCC unroll 8
+    for (int s = 0; s < NV; ++s) {
+        x[s] = select(x[s] < -16.0f, splat(-16.0f), x[s]);
+        x[s] = select(x[s] > 0.0f, splat(0.0f), x[s]);
+    }
+#pragma GCC unroll 8
+    for (int s = 0; s < NV; ++s) n[s] = (x[s] * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
+#pragma GCC unroll 8
+    for (int s = 0; s < NV; ++s) r[s] = x[s] - n[s] * 0.693359375f;
+#pragma GCC unroll 8
+    for (int s = 0; s < NV; ++s) r[s] = r[s] - n[s] * -2.12194440e-4f;
+#pragma GCC unroll 8
+    for (int s = 0; s < NV; ++s) {
+        const v8f r2 = r[s] * r[s];
+        const v8f e54 = r[s] * 1.9875691500E-4f + 1.3981999507E-3f;
+        const v8f e32 = r[s] * 8.3334519073E-3f + 4.1665795894E-2f;
+        const v8f e10 = r[s] * 1.6666665459E-1f + 5.0000001201E-1f;
+        p[s] = (e54 * r2 + e32) * r2 + e10;
+        p[s] = p[s] * r2 + r[s] + 1.0f;
+    }
+#pragma GCC unroll 8
+    for (int s = 0; s < NV; ++s)
+        x[s] = reinterpret_cast<v8f>(reinterpret_cast<v8i>(p[s]) +
+                                     (__builtin_convertvector(n[s], v8i) << 23));
+}
+
+// Calls f(std::integral_constant<int, n>()) for a run-time n in 1..MAXN.
+template <int MAXN, typename F>
+inline void dispatch_group(int n, F&& f) {
+    if constexpr (MAXN >= 1) {
+        if (n == MAXN) return f(std::integral_constant<int, MAXN>());
+        dispatch_group<MAXN - 1>(n, f);
+    }
 }
 
 // Per (camera, Gaussian) constants of the compositing loops, computed once per call
@@ -498,15 +653,14 @@ void forward_simd(const float* means2d, const float* conics, const float* colors
     const std::vector<GRec> rec = make_records(means2d, conics, opacities, radii, C * N, W, H, nt);
 #pragma omp parallel num_threads(nt)
     {
-        v8f T[TILE_VEC], acc[D][TILE_VEC];
-        v8i last[TILE_VEC], done[TILE_VEC];
+        v8f T[TILE_VEC], acc[D][TILE_VEC], pw[TILE_VEC];  // pw: each vector's power
+        v8i last[TILE_VEC], done[TILE_VEC], okv[TILE_VEC];  // okv: the cheap tests' lanes
 #pragma omp for schedule(dynamic, 1)
         for (int64_t t = 0; t < total; ++t) {
             const int64_t c = t / n_tiles;
             const TileGeom tg(static_cast<int>(t % n_tiles), tiles_x, W, H);
-            const int npix = (tg.X1 - tg.X0) * (tg.Y1 - tg.Y0);
-            // Lanes outside the image start "done" (but are not counted in n_done), so
-            // that a vector is skipped as soon as its pixels inside the image are done.
+            // Lanes outside the image start "done", so that a vector is skipped as soon as
+            // its pixels inside the image are done, and the tile stops when all are.
             uint32_t vec_done = 0;  // bit q: every lane of vector q is done
             for (int q = 0; q < TILE_VEC; ++q) {
                 T[q] = splat(1.0f);
@@ -516,9 +670,15 @@ void forward_simd(const float* means2d, const float* conics, const float* colors
                 done[q] = (tg.xi[q % VPR] >= tg.X1) | splati(y >= tg.Y1 ? -1 : 0);
                 if (lane_bits(done[q]) == 0xFF) vec_done |= 1u << q;
             }
-            int n_done = 0;
             const int64_t start = offsets[t], end = offsets[t + 1];
-            for (int64_t i = start; i < end && n_done < npix; ++i) {
+            for (int64_t i = start; i < end && vec_done != 0xFFFFFFFFu; ++i) {
+                // The lists are in depth order, so records are read at random: with many
+                // Gaussians they are out of cache, and fetching ahead hides the misses.
+                if (i + PREFETCH < end) {
+                    const int64_t kp = c * N + ids[i + PREFETCH];
+                    __builtin_prefetch(&rec[kp]);
+                    __builtin_prefetch(colors + kp * D);
+                }
                 const int64_t k = c * N + ids[i];
                 const GRec& g = rec[k];
                 const int x0 = std::max(g.x0, tg.X0), x1 = std::min(g.x1, tg.X1 - 1);
@@ -529,32 +689,61 @@ void forward_simd(const float* means2d, const float* conics, const float* colors
                                         (tg.xi[1] >= x0) & (tg.xi[1] <= x1)};
                 const v8i j1 = splati(static_cast<int32_t>(i - start + 1));
                 const float* col = colors + k * D;
-                uint32_t live = box_vectors(y0 - tg.Y0, y1 - tg.Y0, h0, h1) & ~vec_done;
-                for (; live; live &= live - 1) {
+                // Two passes over the vectors of the box. The first evaluates the cheap
+                // tests (inside the box, not done, power in [power_lo, 0]) for every vector
+                // and keeps those where a lane passes; the second evaluates exp and the
+                // compositing for those, NV at a time and each statement over all NV: a
+                // vector is a long chain of dependent operations (exp alone is ~10 deep),
+                // and interleaving independent chains in program order hides their latency,
+                // which otherwise bounds this loop (out-of-order execution cannot look far
+                // enough ahead to overlap them).
+                uint32_t pass = 0;
+                for (uint32_t live = box_vectors(y0 - tg.Y0, y1 - tg.Y0, h0, h1) & ~vec_done;
+                     live; live &= live - 1) {
                     const int q = __builtin_ctz(live), h = q % VPR;
                     const float dy = g.v - (float(tg.Y0 + q / VPR) + 0.5f);
                     const float rb = g.B * dy, rc = g.Cq * dy * dy;
-                    {
-                        const v8f dx = g.u - tg.px[h];
-                        const v8f power = (g.A * dx + rb) * dx + rc;
-                        v8i ok = ~done[q] & inbox[h] & (power <= 0.0f) & (power >= g.power_lo);
-                        if (!any(ok)) continue;
-                        v8f alpha = g.op * vexp(power);
-                        alpha = select(alpha > float(ALPHA_MAX), splat(float(ALPHA_MAX)), alpha);
-                        ok &= alpha >= float(ALPHA_MIN);
-                        const v8f Tq = T[q];
-                        const v8f test_T = Tq * (1.0f - alpha);
-                        const v8i stop = ok & (test_T < float(T_MIN));
-                        const v8i add = ok & ~stop;
-                        // branch-free: a stop is rare and unpredictable
-                        done[q] |= stop;
-                        n_done += __builtin_popcount(lane_bits(stop));
-                        vec_done |= uint32_t(lane_bits(done[q]) == 0xFF) << q;
-                        const v8f w = select(add, alpha * Tq, splat(0.0f));
-                        for (int ch = 0; ch < D; ++ch) acc[ch][q] += w * col[ch];
-                        T[q] = select(add, test_T, Tq);
-                        last[q] = select(add, j1, last[q]);
+                    const v8f dx = g.u - tg.px[h];
+                    const v8f power = (g.A * dx + rb) * dx + rc;
+                    const v8i ok = ~done[q] & inbox[h] & (power <= 0.0f) & (power >= g.power_lo);
+                    pw[q] = power;
+                    okv[q] = ok;
+                    pass |= uint32_t(any(ok)) << q;
+                }
+                auto eval = [&](const int* qs, auto nv) {
+                    constexpr int NV = decltype(nv)::value;
+                    v8f alpha[NV], Tq[NV], test_T[NV];
+                    v8i ok[NV], stop[NV], add[NV];
+#pragma GCC unroll 8
+                    for (int s = 0; s < NV; ++s) alpha[s] = pw[qs[s]];
+                    vexp_n<NV>(alpha);
+#pragma GCC unroll 8
+                    for (int s = 0; s < NV; ++s) {
+                        alpha[s] = g.op * alpha[s];
+                        alpha[s] = select(alpha[s] > float(ALPHA_MAX), splat(float(ALPHA_MAX)), alpha[s]);
+                        ok[s] = okv[qs[s]] & (alpha[s] >= float(ALPHA_MIN));
+                        Tq[s] = T[qs[s]];
+                        test_T[s] = Tq[s] * (1.0f - alpha[s]);
+                        stop[s] = ok[s] & (test_T[s] < float(T_MIN));
+                        add[s] = ok[s] & ~stop[s];
                     }
+#pragma GCC unroll 8
+                    for (int s = 0; s < NV; ++s) {
+                        const int q = qs[s];
+                        // branch-free: a stop is rare and unpredictable
+                        done[q] |= stop[s];
+                        vec_done |= uint32_t(lane_bits(done[q]) == 0xFF) << q;
+                        const v8f w = keep(add[s], alpha[s] * Tq[s]);
+                        for (int ch = 0; ch < D; ++ch) acc[ch][q] += w * col[ch];
+                        T[q] = select(add[s], test_T[s], Tq[s]);
+                        last[q] = select(add[s], j1, last[q]);
+                    }
+                };
+                int qs[FWD_GROUP];
+                while (pass) {
+                    int n = 0;
+                    for (; n < FWD_GROUP && pass; ++n, pass &= pass - 1) qs[n] = __builtin_ctz(pass);
+                    dispatch_group<FWD_GROUP>(n, [&](auto nv) { eval(qs, nv); });
                 }
             }
             for (int y = tg.Y0; y < tg.Y1; ++y) {
@@ -587,9 +776,14 @@ void backward_simd(const float* means2d, const float* conics, const float* color
     std::vector<float> buf(static_cast<size_t>(nt) * CN * G, 0.0f);
 #pragma omp parallel num_threads(nt)
     {
-        v8f T[TILE_VEC], Tf[TILE_VEC], ga[TILE_VEC], la[TILE_VEC];
-        v8f acc[D][TILE_VEC], lc[D][TILE_VEC], gp[D][TILE_VEC];
-        v8i last[TILE_VEC];
+        // index TILE_VEC is a scratch vector with every lane off (pads a group of NV)
+        v8f T[TILE_VEC + 1], Tf[TILE_VEC + 1], ga[TILE_VEC + 1], la[TILE_VEC + 1];
+        v8f acc[D][TILE_VEC + 1], lc[D][TILE_VEC + 1], gp[D][TILE_VEC + 1];
+        v8f pw[TILE_VEC + 1];
+        v8i last[TILE_VEC + 1], okv[TILE_VEC + 1];
+        T[TILE_VEC] = Tf[TILE_VEC] = ga[TILE_VEC] = la[TILE_VEC] = pw[TILE_VEC] = splat(0.0f);
+        for (int ch = 0; ch < D; ++ch) acc[ch][TILE_VEC] = lc[ch][TILE_VEC] = gp[ch][TILE_VEC] = splat(0.0f);
+        last[TILE_VEC] = okv[TILE_VEC] = splati(0);
         float* mybuf = buf.data() + static_cast<size_t>(thread_id()) * CN * G;
 #pragma omp for schedule(dynamic, 1)
         for (int64_t t = 0; t < total; ++t) {
@@ -627,6 +821,12 @@ void backward_simd(const float* means2d, const float* conics, const float* color
             for (int32_t j = max_last - 1; j >= 0; --j) {
                 while (n_joined < TILE_VEC && vmax[order[n_joined]] > j)
                     joined |= 1u << order[n_joined++];
+                if (j >= PREFETCH) {  // as in the forward, and the gradient row too
+                    const int64_t kp = c * N + ids[start + j - PREFETCH];
+                    __builtin_prefetch(&rec[kp]);
+                    __builtin_prefetch(colors + kp * D);
+                    __builtin_prefetch(mybuf + kp * G, 1);
+                }
                 const int64_t k = c * N + ids[start + j];
                 const GRec& g = rec[k];
                 const int x0 = std::max(g.x0, tg.X0), x1 = std::min(g.x1, tg.X1 - 1);
@@ -639,58 +839,107 @@ void backward_simd(const float* means2d, const float* conics, const float* color
                 const float a = -2.0f * g.A, b = -g.B, cc = -2.0f * g.Cq;
                 float col[D];
                 for (int ch = 0; ch < D; ++ch) col[ch] = colors[k * D + ch];
-                v8f s_u{}, s_v{}, s_a{}, s_b{}, s_c{}, s_o{}, s_col[D];
+                v8f m_x{}, m_y{}, m_xx{}, m_xy{}, m_yy{}, s_o{}, s_col[D];
                 for (int ch = 0; ch < D; ++ch) s_col[ch] = splat(0.0f);
                 bool touched = false;
-                uint32_t live = box_vectors(y0 - tg.Y0, y1 - tg.Y0, h0, h1) & joined;
-                for (; live; live &= live - 1) {
+                // Two passes, as in forward_simd: the cheap tests for every vector of the
+                // box first, then exp and the gradients for those where a lane passes, NV
+                // at a time. The accumulators s_* take the vectors in increasing q.
+                uint32_t pass = 0;
+                for (uint32_t live = box_vectors(y0 - tg.Y0, y1 - tg.Y0, h0, h1) & joined; live;
+                     live &= live - 1) {
                     const int q = __builtin_ctz(live), h = q % VPR;
                     const float dy = g.v - (float(tg.Y0 + q / VPR) + 0.5f);
                     const float rb = g.B * dy, rc = g.Cq * dy * dy;
-                    {
-                        const v8f dx = g.u - tg.px[h];
-                        const v8f power = (g.A * dx + rb) * dx + rc;
-                        v8i ok = (vj < last[q]) & inbox[h] & (power <= 0.0f) & (power >= g.power_lo);
-                        if (!any(ok)) continue;
-                        const v8f Gv = vexp(power);
-                        const v8f raw = g.op * Gv;
-                        const v8f alpha =
-                            select(raw > float(ALPHA_MAX), splat(float(ALPHA_MAX)), raw);
-                        ok &= alpha >= float(ALPHA_MIN);
-                        if (!any(ok)) continue;
-                        touched = true;
-                        const v8f inv_one_m = 1.0f / (1.0f - alpha);  // one division, used twice
-                        const v8f Tn = select(ok, T[q] * inv_one_m, T[q]);
-                        T[q] = Tn;
-                        const v8f w = alpha * Tn;
-                        const v8f lq = la[q];
-                        v8f dL = splat(0.0f);
-                        for (int ch = 0; ch < D; ++ch) {
-                            const v8f an = lq * lc[ch][q] + (1.0f - lq) * acc[ch][q];
-                            acc[ch][q] = select(ok, an, acc[ch][q]);
-                            lc[ch][q] = select(ok, splat(col[ch]), lc[ch][q]);
-                            dL += (col[ch] - an) * gp[ch][q];
-                            s_col[ch] += select(ok, w * gp[ch][q], splat(0.0f));
-                        }
-                        dL = dL * Tn + Tf[q] * inv_one_m * ga[q];
-                        la[q] = select(ok, alpha, lq);
-                        const v8i m2 = ok & (raw <= float(ALPHA_MAX));
-                        const v8f dpow = select(m2, g.op * Gv * dL, splat(0.0f));
-                        s_u -= dpow * (a * dx + b * dy);
-                        s_v -= dpow * (b * dx + cc * dy);
-                        s_a -= 0.5f * dpow * dx * dx;
-                        s_b -= dpow * dx * dy;
-                        s_c -= 0.5f * dpow * (dy * dy);
-                        s_o += select(m2, Gv * dL, splat(0.0f));
+                    const v8f dx = g.u - tg.px[h];
+                    const v8f power = (g.A * dx + rb) * dx + rc;
+                    const v8i ok = (vj < last[q]) & inbox[h] & (power <= 0.0f) & (power >= g.power_lo);
+                    pw[q] = power;
+                    okv[q] = ok;
+                    pass |= uint32_t(any(ok)) << q;
+                }
+                // Per vector the row offset dy is one number, so the sums over lanes that
+                // the gradients of the mean and the conic need are kept as five moments of
+                // dpow = dL/dpower: sum dpow dx, dpow dy, dpow dx^2, dpow dx dy, dpow dy^2
+                // (m_x, m_y, m_xx, m_xy, m_yy), combined with the conic after the sum.
+                auto eval = [&](const int* qs, auto nv) {
+                    constexpr int NV = decltype(nv)::value;
+                    v8f Gv[NV], raw[NV], alpha[NV];
+                    v8i ok[NV];
+#pragma GCC unroll 8
+                    for (int s = 0; s < NV; ++s) Gv[s] = pw[qs[s]];
+                    vexp_n<NV>(Gv);
+                    int any_ok = 0;
+#pragma GCC unroll 8
+                    for (int s = 0; s < NV; ++s) {
+                        raw[s] = g.op * Gv[s];
+                        alpha[s] = select(raw[s] > float(ALPHA_MAX), splat(float(ALPHA_MAX)), raw[s]);
+                        ok[s] = okv[qs[s]] & (alpha[s] >= float(ALPHA_MIN));
+                        any_ok |= lane_bits(ok[s]);
                     }
+                    if (!any_ok) return;
+                    touched = true;
+                    v8f inv_one_m[NV], Tn[NV], w[NV], dL[NV];
+#pragma GCC unroll 8
+                    for (int s = 0; s < NV; ++s) {
+                        const int q = qs[s];
+                        inv_one_m[s] = 1.0f / (1.0f - alpha[s]);  // one division, used twice
+                        Tn[s] = select(ok[s], T[q] * inv_one_m[s], T[q]);
+                        T[q] = Tn[s];
+                        w[s] = keep(ok[s], alpha[s] * Tn[s]);
+                    }
+#pragma GCC unroll 8
+                    for (int s = 0; s < NV; ++s) {
+                        const int q = qs[s];
+                        const v8f lq = la[q];
+                        dL[s] = splat(0.0f);
+                        for (int ch = 0; ch < D; ++ch) {
+                            // colour behind this Gaussian: lq lc + (1 - lq) acc
+                            const v8f an = acc[ch][q] + lq * (lc[ch][q] - acc[ch][q]);
+                            acc[ch][q] = select(ok[s], an, acc[ch][q]);
+                            lc[ch][q] = select(ok[s], splat(col[ch]), lc[ch][q]);
+                            dL[s] += (col[ch] - an) * gp[ch][q];
+                            s_col[ch] += w[s] * gp[ch][q];
+                        }
+                        dL[s] = dL[s] * Tn[s] + Tf[q] * inv_one_m[s] * ga[q];
+                        la[q] = select(ok[s], alpha[s], lq);
+                    }
+#pragma GCC unroll 8
+                    for (int s = 0; s < NV; ++s) {
+                        const int q = qs[s], h = q % VPR;
+                        const float dy = g.v - (float(tg.Y0 + q / VPR) + 0.5f);
+                        const v8f dx = g.u - tg.px[h];
+                        // the 0.99 clamp passes no gradient
+                        const v8f dLm = keep(ok[s] & (raw[s] <= float(ALPHA_MAX)), dL[s]);
+                        const v8f dpow = raw[s] * dLm;
+                        const v8f t = dpow * dx;
+                        m_x += t;
+                        m_xx += t * dx;
+                        m_xy += t * dy;
+                        m_y += dpow * dy;
+                        m_yy += dpow * (dy * dy);
+                        s_o += Gv[s] * dLm;
+                    }
+                };
+                int qs[BWD_GROUP];
+                while (pass) {
+                    int n = 0;
+                    for (; n < BWD_GROUP && pass; ++n, pass &= pass - 1) qs[n] = __builtin_ctz(pass);
+                    // a half group when few vectors are left (small Gaussians)
+                    const bool half = n <= BWD_GROUP / 2;
+                    for (; n < BWD_GROUP; ++n) qs[n] = TILE_VEC;  // pad with the scratch vector
+                    if (half) eval(qs, std::integral_constant<int, BWD_GROUP / 2>());
+                    else eval(qs, std::integral_constant<int, BWD_GROUP>());
                 }
                 if (touched) {
+                    // power = -0.5 (a dx^2 + cc dy^2) - b dx dy, dx = u - px, dy = v - py
+                    const float mx = hsum(m_x), my = hsum(m_y);
                     float* dst = mybuf + k * G;
-                    dst[0] += hsum(s_u);
-                    dst[1] += hsum(s_v);
-                    dst[2] += hsum(s_a);
-                    dst[3] += hsum(s_b);
-                    dst[4] += hsum(s_c);
+                    dst[0] -= a * mx + b * my;
+                    dst[1] -= b * mx + cc * my;
+                    dst[2] -= 0.5f * hsum(m_xx);
+                    dst[3] -= hsum(m_xy);
+                    dst[4] -= 0.5f * hsum(m_yy);
                     dst[5] += hsum(s_o);
                     for (int ch = 0; ch < D; ++ch) dst[6 + ch] += hsum(s_col[ch]);
                 }
@@ -714,6 +963,374 @@ void backward_simd(const float* means2d, const float* conics, const float* color
     }
 }
 
+
+template <typename scalar_t>
+struct Cam {
+    scalar_t R[9], t[3], fx, fy, cx, cy, lxp, lxn, lyp, lyn;
+};
+
+template <typename scalar_t>
+Cam<scalar_t> load_cam(const scalar_t* vm, const scalar_t* K, int W, int H) {
+    Cam<scalar_t> c;
+    for (int i = 0; i < 3; ++i) {
+        for (int j = 0; j < 3; ++j) c.R[3 * i + j] = vm[4 * i + j];
+        c.t[i] = vm[4 * i + 3];
+    }
+    c.fx = K[0]; c.fy = K[4]; c.cx = K[2]; c.cy = K[5];
+    const scalar_t tanx = scalar_t(0.5) * W / c.fx, tany = scalar_t(0.5) * H / c.fy;
+    c.lxp = (W - c.cx) / c.fx + scalar_t(0.3) * tanx;
+    c.lxn = c.cx / c.fx + scalar_t(0.3) * tanx;
+    c.lyp = (H - c.cy) / c.fy + scalar_t(0.3) * tany;
+    c.lyn = c.cy / c.fy + scalar_t(0.3) * tany;
+    return c;
+}
+
+// The projection and covariance maths is written once for a value type V that is a scalar
+// (float, double) or 8 float lanes (v8f), so that float32 runs 8 Gaussians per vector and
+// float64 one at a time through the same expressions (the same bits for float, lane by
+// lane). It is branch-free: every lane computes every step on safe stand-in values, and
+// masks (bool or v8i) pick the results, as the PyTorch projection does.
+template <typename V> struct Lane { using S = V; using M = bool; };
+template <> struct Lane<v8f> { using S = float; using M = v8i; };
+
+inline bool m_and(bool a, bool b) { return a && b; }
+inline v8i m_and(v8i a, v8i b) { return a & b; }
+inline bool m_or(bool a, bool b) { return a || b; }
+inline v8i m_or(v8i a, v8i b) { return a | b; }
+inline bool m_not(bool a) { return !a; }
+inline v8i m_not(v8i a) { return ~a; }
+inline float sel(bool m, float a, float b) { return m ? a : b; }
+inline double sel(bool m, double a, double b) { return m ? a : b; }
+inline v8f sel(v8i m, v8f a, v8f b) { return select(m, a, b); }
+inline bool is_finite(float v) { return std::isfinite(v); }
+inline bool is_finite(double v) { return std::isfinite(v); }
+inline v8i is_finite(v8f v) {
+    return (reinterpret_cast<v8i>(v) & 0x7f800000) != 0x7f800000;  // exponent not all ones
+}
+template <typename V> inline V bc(typename Lane<V>::S x) { return V{} + x; }  // broadcast
+inline float vsqrt(float x) { return std::sqrt(x); }
+inline double vsqrt(double x) { return std::sqrt(x); }
+#ifdef __AVX__
+inline v8f vsqrt(v8f x) { return reinterpret_cast<v8f>(_mm256_sqrt_ps(reinterpret_cast<__m256>(x))); }
+#else
+inline v8f vsqrt(v8f x) { for (int l = 0; l < LANES; ++l) x[l] = std::sqrt(x[l]); return x; }
+#endif
+
+// Everything the forward computes for one (camera, Gaussian) or 8 of them, reused by the
+// backward.
+template <typename V>
+struct ProjState {
+    using M = typename Lane<V>::M;
+    M in_depth, ok, clamp_x, clamp_y;
+    V p[3], Sc[9], rz, tx, ty, J00, J02, J11, J12, Q00, Q01, Q11, a, b, d, Lx, Ly;
+};
+
+template <typename V>
+ProjState<V> project_one(const Cam<typename Lane<V>::S>& cam, const V* m, const V* cov,
+                         typename Lane<V>::S near, typename Lane<V>::S far,
+                         typename Lane<V>::S eps2d) {
+    using S = typename Lane<V>::S;
+    ProjState<V> s;
+    const S* R = cam.R;
+    auto fin = is_finite(V{});  // all lanes set
+    for (int i = 0; i < 3; ++i) {
+        s.p[i] = R[3 * i] * m[0] + R[3 * i + 1] * m[1] + R[3 * i + 2] * m[2] + cam.t[i];
+        fin = m_and(fin, is_finite(s.p[i]));
+    }
+    s.in_depth = m_and(fin, m_and(s.p[2] > near, s.p[2] < far));
+    V Sm[9];
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) {
+            const V v = S(0.5) * (cov[3 * i + j] + cov[3 * j + i]);
+            Sm[3 * i + j] = sel(is_finite(v), v, V{});
+        }
+    // Sc = R S R^T
+    V RS[9];
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j)
+            RS[3 * i + j] = R[3 * i] * Sm[j] + R[3 * i + 1] * Sm[3 + j] + R[3 * i + 2] * Sm[6 + j];
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j)
+            s.Sc[3 * i + j] = RS[3 * i] * R[3 * j] + RS[3 * i + 1] * R[3 * j + 1] + RS[3 * i + 2] * R[3 * j + 2];
+    // outside (near, far) or not finite: stand-in values, never used
+    const V x = sel(s.in_depth, s.p[0], V{}), y = sel(s.in_depth, s.p[1], V{});
+    const V z = sel(s.in_depth, s.p[2], bc<V>(1));
+    s.rz = S(1) / z;
+    const V xr = x * s.rz, yr = y * s.rz;
+    const auto xhi = xr > cam.lxp, xlo = xr < -cam.lxn, yhi = yr > cam.lyp, ylo = yr < -cam.lyn;
+    s.clamp_x = m_or(xhi, xlo);
+    s.clamp_y = m_or(yhi, ylo);
+    s.Lx = sel(xhi, bc<V>(cam.lxp), sel(xlo, bc<V>(-cam.lxn), V{}));
+    s.Ly = sel(yhi, bc<V>(cam.lyp), sel(ylo, bc<V>(-cam.lyn), V{}));
+    s.tx = sel(s.clamp_x, z * s.Lx, x);
+    s.ty = sel(s.clamp_y, z * s.Ly, y);
+    const V rz2 = s.rz * s.rz;
+    s.J00 = cam.fx * s.rz; s.J02 = -cam.fx * s.tx * rz2;
+    s.J11 = cam.fy * s.rz; s.J12 = -cam.fy * s.ty * rz2;
+    const V* C = s.Sc;
+    const V c00 = s.J00 * s.J00 * C[0] + S(2) * s.J00 * s.J02 * C[2] + s.J02 * s.J02 * C[8];
+    const V c01 = s.J00 * s.J11 * C[1] + s.J00 * s.J12 * C[2] + s.J02 * s.J11 * C[5] + s.J02 * s.J12 * C[8];
+    const V c11 = s.J11 * s.J11 * C[4] + S(2) * s.J11 * s.J12 * C[5] + s.J12 * s.J12 * C[8];
+    s.a = c00 + eps2d; s.b = c01; s.d = c11 + eps2d;
+    const V det = s.a * s.d - s.b * s.b;
+    s.ok = m_and(m_and(s.in_depth, is_finite(det)),
+                 m_and(det > S(0), m_and(is_finite(s.a), is_finite(s.d))));
+    const V det_s = sel(s.ok, det, bc<V>(1));
+    s.Q00 = s.d / det_s; s.Q01 = -s.b / det_s; s.Q11 = s.a / det_s;
+    s.ok = m_and(s.ok, m_and(is_finite(s.Q00), m_and(is_finite(s.Q01), is_finite(s.Q11))));
+    return s;
+}
+
+// Gradients of the mean [3] and covariance [9] of one (or 8) Gaussians from those of
+// means2d (gu, gv), conics (gcn[3]) and depth (gd), added to gm and gS.
+template <typename V>
+void project_one_backward(const Cam<typename Lane<V>::S>& cam, const ProjState<V>& s, V gu,
+                          V gv, const V* gcn, V gd, V* gm, V* gS) {
+    using S = typename Lane<V>::S;
+    const S* R = cam.R;
+    V gp[3] = {V{}, V{}, V{} + gd};
+    {
+        const V x = s.p[0], y = s.p[1], rz = s.rz, rz2 = rz * rz;
+        gp[0] = sel(s.in_depth, gp[0] + gu * cam.fx * rz, gp[0]);
+        gp[1] = sel(s.in_depth, gp[1] + gv * cam.fy * rz, gp[1]);
+        gp[2] = sel(s.in_depth, gp[2] - (gu * cam.fx * x + gv * cam.fy * y) * rz2, gp[2]);
+    }
+    {
+        const V ga = gcn[0], gb = gcn[1], gc = gcn[2];
+        const V Q00 = s.Q00, Q01 = s.Q01, Q11 = s.Q11;
+        // conic = inverse([[a, b], [b, d]])
+        const V g_a = -ga * Q00 * Q00 - gb * Q01 * Q00 - gc * Q01 * Q01;
+        const V g_d = -ga * Q01 * Q01 - gb * Q01 * Q11 - gc * Q11 * Q11;
+        const V g_b = S(-2) * ga * Q00 * Q01 - gb * (Q00 * Q11 + Q01 * Q01) - S(2) * gc * Q11 * Q01;
+        // cov2 = J Sc J^T, G = dL/dcov2 as a symmetric matrix
+        const V G00 = g_a, G01 = S(0.5) * g_b, G11 = g_d;
+        const V J[6] = {s.J00, V{}, s.J02, V{}, s.J11, s.J12};
+        // GJ = G J (2x3); dL/dSc = J^T G J; dL/dJ = 2 G J Sc
+        V GJ[6];
+        for (int j = 0; j < 3; ++j) {
+            GJ[j] = G00 * J[j] + G01 * J[3 + j];
+            GJ[3 + j] = G01 * J[j] + G11 * J[3 + j];
+        }
+        V gSc[9];
+        for (int i = 0; i < 3; ++i)
+            for (int j = 0; j < 3; ++j) gSc[3 * i + j] = J[i] * GJ[j] + J[3 + i] * GJ[3 + j];
+        V gJ[6];
+        for (int i = 0; i < 2; ++i)
+            for (int j = 0; j < 3; ++j)
+                gJ[3 * i + j] = S(2) * (GJ[3 * i] * s.Sc[j] + GJ[3 * i + 1] * s.Sc[3 + j] +
+                                        GJ[3 * i + 2] * s.Sc[6 + j]);
+        const V rz = s.rz, rz2 = rz * rz, rz3 = rz2 * rz;
+        const V g_tx = gJ[2] * (-cam.fx * rz2);
+        const V g_ty = gJ[5] * (-cam.fy * rz2);
+        V gp2 = gp[2] + (gJ[0] * (-cam.fx * rz2) + gJ[2] * (S(2) * cam.fx * s.tx * rz3) +
+                         gJ[4] * (-cam.fy * rz2) + gJ[5] * (S(2) * cam.fy * s.ty * rz3));
+        gp2 = sel(s.clamp_x, gp2 + g_tx * s.Lx, gp2);
+        const V gp0 = sel(s.clamp_x, gp[0], gp[0] + g_tx);
+        gp2 = sel(s.clamp_y, gp2 + g_ty * s.Ly, gp2);
+        const V gp1 = sel(s.clamp_y, gp[1], gp[1] + g_ty);
+        gp[0] = sel(s.ok, gp0, gp[0]);
+        gp[1] = sel(s.ok, gp1, gp[1]);
+        gp[2] = sel(s.ok, gp2, gp[2]);
+        // dL/dS = R^T gSc R (symmetric)
+        V tmp[9];
+        for (int i = 0; i < 3; ++i)
+            for (int j = 0; j < 3; ++j)
+                tmp[3 * i + j] = gSc[3 * i] * R[j] + gSc[3 * i + 1] * R[3 + j] + gSc[3 * i + 2] * R[6 + j];
+        for (int i = 0; i < 3; ++i)
+            for (int j = 0; j < 3; ++j)
+                gS[3 * i + j] = sel(s.ok, gS[3 * i + j] + (R[i] * tmp[j] + R[3 + i] * tmp[3 + j] +
+                                                           R[6 + i] * tmp[6 + j]),
+                                    gS[3 * i + j]);
+    }
+    for (int j = 0; j < 3; ++j) gm[j] = gm[j] + (R[j] * gp[0] + R[3 + j] * gp[1] + R[6 + j] * gp[2]);
+}
+
+// Loads field `off` of records of `stride` values for Gaussians n0.. (cnt of them; the
+// other lanes get `pad`), and the reverse.
+template <typename V>
+inline V load_lanes(const typename Lane<V>::S* p, int64_t stride, int64_t off, int cnt, float pad = 0) {
+    if constexpr (std::is_same<V, v8f>::value) {
+        V v = splat(pad);
+        for (int l = 0; l < cnt; ++l) v[l] = p[l * stride + off];
+        return v;
+    } else {
+        return p[off];
+    }
+}
+template <typename V>
+inline void store_lanes(typename Lane<V>::S* p, int64_t stride, int64_t off, int cnt, const V& v) {
+    if constexpr (std::is_same<V, v8f>::value) {
+        for (int l = 0; l < cnt; ++l) p[l * stride + off] = v[l];
+    } else {
+        p[off] = v;
+    }
+}
+template <typename V> inline typename Lane<V>::S lane(const V& v, int l) {
+    if constexpr (std::is_same<V, v8f>::value) return v[l]; else return v;
+}
+template <typename M> inline bool lane_m(const M& m, int l) {
+    if constexpr (std::is_same<M, v8i>::value) return m[l] != 0; else return m;
+}
+
+// means [N,3], covars [N,9], opacities [C,N], cameras -> means2d [C,N,2], conics [C,N,3],
+// depths [C,N], radii [C,N,2] (zero-initialised by the caller).
+template <typename scalar_t>
+void project_forward_cpu(const scalar_t* mp, const scalar_t* cp, const scalar_t* op,
+                         const scalar_t* vp, const scalar_t* kp, int64_t C, int64_t N, int W,
+                         int H, scalar_t near, scalar_t far, scalar_t eps2d, scalar_t* m2,
+                         scalar_t* cn, scalar_t* dp, int32_t* rp, int nthr) {
+    using V = typename std::conditional<std::is_same<scalar_t, float>::value, v8f, double>::type;
+    constexpr int L = std::is_same<V, v8f>::value ? LANES : 1;
+    for (int64_t c = 0; c < C; ++c) {
+        const Cam<scalar_t> cam = load_cam<scalar_t>(vp + 16 * c, kp + 9 * c, W, H);
+#pragma omp parallel for num_threads(nthr) schedule(static)
+        for (int64_t n0 = 0; n0 < N; n0 += L) {
+            const int cnt = static_cast<int>(std::min<int64_t>(L, N - n0));
+            V m[3], cov[9];
+            for (int i = 0; i < 3; ++i) m[i] = load_lanes<V>(mp + 3 * n0, 3, i, cnt);
+            for (int i = 0; i < 9; ++i) cov[i] = load_lanes<V>(cp + 9 * n0, 9, i, cnt);
+            const ProjState<V> s = project_one<V>(cam, m, cov, near, far, eps2d);
+            const int64_t k0 = c * N + n0;
+            store_lanes<V>(dp + k0, 1, 0, cnt, s.p[2]);
+            const V u = sel(s.in_depth, cam.fx * s.p[0] * s.rz + cam.cx, bc<V>(cam.cx));
+            const V v = sel(s.in_depth, cam.fy * s.p[1] * s.rz + cam.cy, bc<V>(cam.cy));
+            store_lanes<V>(m2 + 2 * k0, 2, 0, cnt, u);
+            store_lanes<V>(m2 + 2 * k0, 2, 1, cnt, v);
+            store_lanes<V>(cn + 3 * k0, 3, 0, cnt, sel(s.ok, s.Q00, bc<V>(1)));
+            store_lanes<V>(cn + 3 * k0, 3, 1, cnt, sel(s.ok, s.Q01, V{}));
+            store_lanes<V>(cn + 3 * k0, 3, 2, cnt, sel(s.ok, s.Q11, bc<V>(1)));
+            // The opacity-aware box, in double, lane by lane; the logs first, as a batch of
+            // independent calls (one chain per lane would serialise them).
+            double log_o[L];
+            for (int l = 0; l < cnt; ++l) {
+                const double o = op[k0 + l];
+                log_o[l] = o >= ALPHA_MIN ? std::log(o / ALPHA_MIN) : 0.0;
+            }
+            for (int l = 0; l < cnt; ++l) {
+                const int64_t k = k0 + l;
+                const double o = op[k];
+                if (!lane_m(s.ok, l) || !(o >= ALPHA_MIN)) continue;
+                const double extend = std::min(3.33, std::sqrt(2.0 * log_o[l]));
+                const double rx = std::ceil(extend * std::sqrt(static_cast<double>(lane(s.a, l))));
+                const double ry = std::ceil(extend * std::sqrt(static_cast<double>(lane(s.d, l))));
+                const double uu = m2[2 * k], vv = m2[2 * k + 1];
+                if (!(rx > 0 && ry > 0) || !std::isfinite(uu) || !std::isfinite(vv)) continue;
+                if (!(uu + rx > 0 && uu - rx < W && vv + ry > 0 && vv - ry < H)) continue;
+                rp[2 * k] = static_cast<int32_t>(std::min(rx, 1073741824.0));
+                rp[2 * k + 1] = static_cast<int32_t>(std::min(ry, 1073741824.0));
+            }
+        }
+    }
+}
+
+// Gradients of means [N,3] and covars [N,9] (written, not added) from those of means2d
+// [C,N,2], conics [C,N,3] and depths [C,N].
+template <typename scalar_t>
+void project_backward_cpu(const scalar_t* mp, const scalar_t* cp, const scalar_t* vp,
+                          const scalar_t* kp, int64_t C, int64_t N, int W, int H,
+                          scalar_t near, scalar_t far, scalar_t eps2d, const scalar_t* gm2,
+                          const scalar_t* gcn, const scalar_t* gd, scalar_t* gm, scalar_t* gS,
+                          int nthr) {
+    using V = typename std::conditional<std::is_same<scalar_t, float>::value, v8f, double>::type;
+    constexpr int L = std::is_same<V, v8f>::value ? LANES : 1;
+    std::vector<Cam<scalar_t>> cams;
+    for (int64_t c = 0; c < C; ++c) cams.push_back(load_cam<scalar_t>(vp + 16 * c, kp + 9 * c, W, H));
+#pragma omp parallel for num_threads(nthr) schedule(static)
+    for (int64_t n0 = 0; n0 < N; n0 += L) {
+        const int cnt = static_cast<int>(std::min<int64_t>(L, N - n0));
+        V m[3], cov[9], g_m[3] = {}, g_S[9] = {};
+        for (int i = 0; i < 3; ++i) m[i] = load_lanes<V>(mp + 3 * n0, 3, i, cnt);
+        for (int i = 0; i < 9; ++i) cov[i] = load_lanes<V>(cp + 9 * n0, 9, i, cnt);
+        for (int64_t c = 0; c < C; ++c) {
+            const int64_t k0 = c * N + n0;
+            const ProjState<V> s = project_one<V>(cams[c], m, cov, near, far, eps2d);
+            const V gu = load_lanes<V>(gm2 + 2 * k0, 2, 0, cnt), gv = load_lanes<V>(gm2 + 2 * k0, 2, 1, cnt);
+            V gc[3];
+            for (int i = 0; i < 3; ++i) gc[i] = load_lanes<V>(gcn + 3 * k0, 3, i, cnt);
+            project_one_backward<V>(cams[c], s, gu, gv, gc, load_lanes<V>(gd + k0, 1, 0, cnt), g_m, g_S);
+        }
+        for (int i = 0; i < 3; ++i) store_lanes<V>(gm + 3 * n0, 3, i, cnt, g_m[i]);
+        for (int i = 0; i < 9; ++i) store_lanes<V>(gS + 9 * n0, 9, i, cnt, g_S[i]);
+    }
+}
+
+// Rotation from a quaternion (w, x, y, z) of any norm; norms below 1e-12 count as 1e-12.
+template <typename V>
+inline void quat_rot(const V* q, V* qn, V& inv_n, typename Lane<V>::M& clamped, V* R) {
+    using S = typename Lane<V>::S;
+    const V n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
+    clamped = m_not(n2 >= S(1e-24));
+    inv_n = sel(clamped, bc<V>(S(1e12)), S(1) / vsqrt(sel(clamped, bc<V>(1), n2)));
+    for (int i = 0; i < 4; ++i) qn[i] = q[i] * inv_n;
+    const V w = qn[0], x = qn[1], y = qn[2], z = qn[3];
+    R[0] = S(1) - S(2) * (y * y + z * z); R[1] = S(2) * (x * y - w * z); R[2] = S(2) * (x * z + w * y);
+    R[3] = S(2) * (x * y + w * z); R[4] = S(1) - S(2) * (x * x + z * z); R[5] = S(2) * (y * z - w * x);
+    R[6] = S(2) * (x * z - w * y); R[7] = S(2) * (y * z + w * x); R[8] = S(1) - S(2) * (x * x + y * y);
+}
+
+// quats [N,4] (wxyz, any norm), scales [N,3] -> covars [N,9] = R S S^T R^T.
+template <typename scalar_t>
+void covar_forward_cpu(const scalar_t* qp, const scalar_t* sp, int64_t N, scalar_t* o, int nthr) {
+    using V = typename std::conditional<std::is_same<scalar_t, float>::value, v8f, double>::type;
+    constexpr int L = std::is_same<V, v8f>::value ? LANES : 1;
+#pragma omp parallel for num_threads(nthr) schedule(static)
+    for (int64_t n0 = 0; n0 < N; n0 += L) {
+        const int cnt = static_cast<int>(std::min<int64_t>(L, N - n0));
+        V q[4], sc[3], qn[4], R[9], inv_n;
+        typename Lane<V>::M cl;
+        for (int i = 0; i < 4; ++i) q[i] = load_lanes<V>(qp + 4 * n0, 4, i, cnt, 1.0f);
+        for (int i = 0; i < 3; ++i) sc[i] = load_lanes<V>(sp + 3 * n0, 3, i, cnt);
+        quat_rot<V>(q, qn, inv_n, cl, R);
+        V M[9];
+        for (int i = 0; i < 3; ++i)
+            for (int j = 0; j < 3; ++j) M[3 * i + j] = R[3 * i + j] * sc[j];
+        for (int i = 0; i < 3; ++i)
+            for (int j = 0; j < 3; ++j)
+                store_lanes<V>(o + 9 * n0, 9, 3 * i + j, cnt,
+                               M[3 * i] * M[3 * j] + M[3 * i + 1] * M[3 * j + 1] + M[3 * i + 2] * M[3 * j + 2]);
+    }
+}
+
+template <typename scalar_t>
+void covar_backward_cpu(const scalar_t* qp, const scalar_t* sp, const scalar_t* g, int64_t N,
+                        scalar_t* gqp, scalar_t* gsp, int nthr) {
+    using V = typename std::conditional<std::is_same<scalar_t, float>::value, v8f, double>::type;
+    using S = scalar_t;
+    constexpr int L = std::is_same<V, v8f>::value ? LANES : 1;
+#pragma omp parallel for num_threads(nthr) schedule(static)
+    for (int64_t n0 = 0; n0 < N; n0 += L) {
+        const int cnt = static_cast<int>(std::min<int64_t>(L, N - n0));
+        V q[4], s[3], Gs[9], qn[4], R[9], inv_n;
+        typename Lane<V>::M cl;
+        for (int i = 0; i < 4; ++i) q[i] = load_lanes<V>(qp + 4 * n0, 4, i, cnt, 1.0f);
+        for (int i = 0; i < 3; ++i) s[i] = load_lanes<V>(sp + 3 * n0, 3, i, cnt);
+        for (int i = 0; i < 9; ++i) Gs[i] = load_lanes<V>(g + 9 * n0, 9, i, cnt);
+        quat_rot<V>(q, qn, inv_n, cl, R);
+        V G[9];  // symmetric part: Sigma = M M^T, dL/dM = (G + G^T) M
+        for (int i = 0; i < 3; ++i)
+            for (int j = 0; j < 3; ++j) G[3 * i + j] = Gs[3 * i + j] + Gs[3 * j + i];
+        V M[9], GM[9], GR[9];
+        for (int i = 0; i < 3; ++i)
+            for (int j = 0; j < 3; ++j) M[3 * i + j] = R[3 * i + j] * s[j];
+        for (int i = 0; i < 3; ++i)
+            for (int j = 0; j < 3; ++j)
+                GM[3 * i + j] = G[3 * i] * M[j] + G[3 * i + 1] * M[3 + j] + G[3 * i + 2] * M[6 + j];
+        for (int j = 0; j < 3; ++j) {
+            store_lanes<V>(gsp + 3 * n0, 3, j, cnt, GM[j] * R[j] + GM[3 + j] * R[3 + j] + GM[6 + j] * R[6 + j]);
+            for (int i = 0; i < 3; ++i) GR[3 * i + j] = GM[3 * i + j] * s[j];
+        }
+        const V w = qn[0], x = qn[1], y = qn[2], z = qn[3];
+        V gn[4];
+        gn[0] = S(2) * (-z * GR[1] + y * GR[2] + z * GR[3] - x * GR[5] - y * GR[6] + x * GR[7]);
+        gn[1] = S(2) * (y * GR[1] + z * GR[2] + y * GR[3] - S(2) * x * GR[4] - w * GR[5] + z * GR[6] + w * GR[7] - S(2) * x * GR[8]);
+        gn[2] = S(2) * (S(-2) * y * GR[0] + x * GR[1] + w * GR[2] + x * GR[3] + z * GR[5] - w * GR[6] + z * GR[7] - S(2) * y * GR[8]);
+        gn[3] = S(2) * (S(-2) * z * GR[0] - w * GR[1] + x * GR[2] + w * GR[3] - S(2) * z * GR[4] + y * GR[5] + x * GR[6] + y * GR[7]);
+        const V dot = qn[0] * gn[0] + qn[1] * gn[1] + qn[2] * gn[2] + qn[3] * gn[3];
+        for (int i = 0; i < 4; ++i)
+            store_lanes<V>(gqp + 4 * n0, 4, i, cnt, sel(cl, gn[i] * inv_n, (gn[i] - qn[i] * dot) * inv_n));
+    }
+}
+
 void check_inputs(const torch::Tensor& means2d, const torch::Tensor& conics,
                   const torch::Tensor& colors, const torch::Tensor& opacities,
                   const torch::Tensor& radii) {
@@ -734,9 +1351,17 @@ void check_inputs(const torch::Tensor& means2d, const torch::Tensor& conics,
 
 }  // namespace
 
+// A tensor that takes over a vector's storage (no copy).
+template <typename T>
+torch::Tensor adopt(std::vector<T>&& v, torch::ScalarType type) {
+    auto* owner = new std::vector<T>(std::move(v));
+    return torch::from_blob(owner->data(), {static_cast<int64_t>(owner->size())},
+                            [owner](void*) { delete owner; }, torch::TensorOptions().dtype(type));
+}
+
 // Returns render [C,H,W,D], T_final [C,H,W], last [C,H,W] int32 (1 + index in the tile
 // list of the last Gaussian that contributed), tile_offsets [C*n_tiles+1] int64,
-// flat_ids [M] int32.
+// flat_ids [M] int32, alpha [C,H,W,1] = 1 - T_final.
 std::vector<torch::Tensor> forward(torch::Tensor means2d, torch::Tensor conics,
                                    torch::Tensor colors, torch::Tensor opacities,
                                    torch::Tensor radii, torch::Tensor depths, int64_t width,
@@ -745,19 +1370,27 @@ std::vector<torch::Tensor> forward(torch::Tensor means2d, torch::Tensor conics,
     TORCH_CHECK(depths.is_contiguous() && depths.dim() == 2, "depths must be contiguous [C,N]");
     const int64_t C = means2d.size(0), N = means2d.size(1), D = colors.size(2);
     const int W = static_cast<int>(width), H = static_cast<int>(height);
+    TORCH_CHECK(width > 0 && height > 0 && width / TILE < 32768 && height / TILE < 32768,
+                "image size must be positive and below 524288 pixels a side");
     auto opts = means2d.options();
-    auto render = torch::zeros({C, H, W, D}, opts);
-    auto T_final = torch::ones({C, H, W}, opts);
-    auto last = torch::zeros({C, H, W}, opts.dtype(torch::kInt32));
+    // every pixel is written by the kernels
+    auto render = torch::empty({C, H, W, D}, opts);
+    auto T_final = torch::empty({C, H, W}, opts);
+    auto last = torch::empty({C, H, W}, opts.dtype(torch::kInt32));
+    auto alpha = torch::empty({C, H, W, 1}, opts);
     torch::Tensor offsets, flat_ids;
     AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "dshgs_raster_forward", [&] {
         Binning bins = bin_gaussians<scalar_t>(means2d.data_ptr<scalar_t>(),
                                                radii.data_ptr<int32_t>(),
                                                depths.data_ptr<scalar_t>(), C, N, W, H);
-        offsets = torch::from_blob(bins.offsets.data(), {(int64_t)bins.offsets.size()},
-                                   torch::kInt64).clone();
-        flat_ids = torch::from_blob(bins.ids.data(), {(int64_t)bins.ids.size()}, torch::kInt32)
-                       .clone();
+        offsets = adopt(std::move(bins.offsets), torch::kInt64);
+        flat_ids = adopt(std::move(bins.ids), torch::kInt32);
+        const int64_t n_pix = C * H * static_cast<int64_t>(W);
+        auto finish = [&] {
+            const scalar_t* T = T_final.data_ptr<scalar_t>();
+            scalar_t* a = alpha.data_ptr<scalar_t>();
+            for (int64_t i = 0; i < n_pix; ++i) a[i] = scalar_t(1) - T[i];
+        };
         if constexpr (std::is_same<scalar_t, float>::value) {
             auto simd = [&](auto dc) {
                 forward_simd<decltype(dc)::value>(
@@ -765,6 +1398,7 @@ std::vector<torch::Tensor> forward(torch::Tensor means2d, torch::Tensor conics,
                     opacities.data_ptr<float>(), radii.data_ptr<int32_t>(),
                     offsets.data_ptr<int64_t>(), flat_ids.data_ptr<int32_t>(), C, N, W, H,
                     render.data_ptr<float>(), T_final.data_ptr<float>(), last.data_ptr<int32_t>());
+                finish();
             };
             if (D == 3) return simd(std::integral_constant<int, 3>());
             if (D == 4) return simd(std::integral_constant<int, 4>());
@@ -783,8 +1417,9 @@ std::vector<torch::Tensor> forward(torch::Tensor means2d, torch::Tensor conics,
         else if (D == 4) run(std::integral_constant<int, 4>());
         else if (D == 1) run(std::integral_constant<int, 1>());
         else run(std::integral_constant<int, 0>());
+        finish();
     });
-    return {render, T_final, last, offsets, flat_ids};
+    return {render, T_final, last, offsets, flat_ids, alpha};
 }
 
 // Returns grads of means2d [C,N,2], conics [C,N,3], colors [C,N,D], opacities [C,N].
@@ -799,10 +1434,12 @@ std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics,
     const int W = static_cast<int>(width), H = static_cast<int>(height);
     g_render = g_render.contiguous();
     g_alpha = g_alpha.contiguous();
-    auto gm = torch::zeros_like(means2d);
-    auto gc = torch::zeros_like(conics);
-    auto gcol = torch::zeros_like(colors);
-    auto go = torch::zeros_like(opacities);
+    // written in full, except the scalar code's colour gradients, which it adds to
+    auto gm = torch::empty_like(means2d);
+    auto gc = torch::empty_like(conics);
+    const bool simd = means2d.scalar_type() == torch::kFloat && D >= 1 && D <= 5;
+    auto gcol = simd ? torch::empty_like(colors) : torch::zeros_like(colors);
+    auto go = torch::empty_like(opacities);
     AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "dshgs_raster_backward", [&] {
         if constexpr (std::is_same<scalar_t, float>::value) {
             auto simd = [&](auto dc) {
@@ -843,151 +1480,33 @@ std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics,
 // Projection (gsplat's fully_fused_projection, pinhole) and covariance from
 // quaternion/scale, each with a hand-written backward. Same maths as projection.py.
 // ---------------------------------------------------------------------------------
-namespace {
-
-template <typename scalar_t>
-struct Cam {
-    scalar_t R[9], t[3], fx, fy, cx, cy, lxp, lxn, lyp, lyn;
-};
-
-template <typename scalar_t>
-Cam<scalar_t> load_cam(const scalar_t* vm, const scalar_t* K, int W, int H) {
-    Cam<scalar_t> c;
-    for (int i = 0; i < 3; ++i) {
-        for (int j = 0; j < 3; ++j) c.R[3 * i + j] = vm[4 * i + j];
-        c.t[i] = vm[4 * i + 3];
-    }
-    c.fx = K[0]; c.fy = K[4]; c.cx = K[2]; c.cy = K[5];
-    const scalar_t tanx = scalar_t(0.5) * W / c.fx, tany = scalar_t(0.5) * H / c.fy;
-    c.lxp = (W - c.cx) / c.fx + scalar_t(0.3) * tanx;
-    c.lxn = c.cx / c.fx + scalar_t(0.3) * tanx;
-    c.lyp = (H - c.cy) / c.fy + scalar_t(0.3) * tany;
-    c.lyn = c.cy / c.fy + scalar_t(0.3) * tany;
-    return c;
-}
-
-// Everything the forward computes for one (camera, Gaussian), reused by the backward.
-template <typename scalar_t>
-struct ProjState {
-    bool in_depth = false, ok = false;
-    scalar_t p[3], S[9], Sc[9], rz, tx, ty, J00, J02, J11, J12, Q00, Q01, Q11, a, b, d;
-    bool clamp_x = false, clamp_y = false;
-    scalar_t Lx = 0, Ly = 0;
-};
-
-template <typename scalar_t>
-inline bool finite(scalar_t v) { return std::isfinite(static_cast<double>(v)); }
-
-template <typename scalar_t>
-ProjState<scalar_t> project_one(const Cam<scalar_t>& cam, const scalar_t* m, const scalar_t* cov,
-                                scalar_t near, scalar_t far, scalar_t eps2d) {
-    ProjState<scalar_t> s;
-    const scalar_t* R = cam.R;
-    bool fin = true;
-    for (int i = 0; i < 3; ++i) {
-        s.p[i] = R[3 * i] * m[0] + R[3 * i + 1] * m[1] + R[3 * i + 2] * m[2] + cam.t[i];
-        fin = fin && finite(s.p[i]);
-    }
-    s.in_depth = fin && s.p[2] > near && s.p[2] < far;
-    for (int i = 0; i < 3; ++i)
-        for (int j = 0; j < 3; ++j) {
-            scalar_t v = scalar_t(0.5) * (cov[3 * i + j] + cov[3 * j + i]);
-            s.S[3 * i + j] = finite(v) ? v : scalar_t(0);
-        }
-    if (!s.in_depth) return s;
-    // Sc = R S R^T
-    scalar_t RS[9];
-    for (int i = 0; i < 3; ++i)
-        for (int j = 0; j < 3; ++j)
-            RS[3 * i + j] = R[3 * i] * s.S[j] + R[3 * i + 1] * s.S[3 + j] + R[3 * i + 2] * s.S[6 + j];
-    for (int i = 0; i < 3; ++i)
-        for (int j = 0; j < 3; ++j)
-            s.Sc[3 * i + j] = RS[3 * i] * R[3 * j] + RS[3 * i + 1] * R[3 * j + 1] + RS[3 * i + 2] * R[3 * j + 2];
-    const scalar_t x = s.p[0], y = s.p[1], z = s.p[2];
-    s.rz = scalar_t(1) / z;
-    scalar_t xr = x * s.rz, yr = y * s.rz;
-    if (xr > cam.lxp) { s.clamp_x = true; s.Lx = cam.lxp; }
-    else if (xr < -cam.lxn) { s.clamp_x = true; s.Lx = -cam.lxn; }
-    if (yr > cam.lyp) { s.clamp_y = true; s.Ly = cam.lyp; }
-    else if (yr < -cam.lyn) { s.clamp_y = true; s.Ly = -cam.lyn; }
-    s.tx = s.clamp_x ? z * s.Lx : x;
-    s.ty = s.clamp_y ? z * s.Ly : y;
-    const scalar_t rz2 = s.rz * s.rz;
-    s.J00 = cam.fx * s.rz; s.J02 = -cam.fx * s.tx * rz2;
-    s.J11 = cam.fy * s.rz; s.J12 = -cam.fy * s.ty * rz2;
-    const scalar_t* C = s.Sc;
-    const scalar_t c00 = s.J00 * s.J00 * C[0] + 2 * s.J00 * s.J02 * C[2] + s.J02 * s.J02 * C[8];
-    const scalar_t c01 = s.J00 * s.J11 * C[1] + s.J00 * s.J12 * C[2] + s.J02 * s.J11 * C[5] + s.J02 * s.J12 * C[8];
-    const scalar_t c11 = s.J11 * s.J11 * C[4] + 2 * s.J11 * s.J12 * C[5] + s.J12 * s.J12 * C[8];
-    s.a = c00 + eps2d; s.b = c01; s.d = c11 + eps2d;
-    const scalar_t det = s.a * s.d - s.b * s.b;
-    s.ok = finite(det) && det > 0 && finite(s.a) && finite(s.d);
-    if (s.ok) {
-        s.Q00 = s.d / det; s.Q01 = -s.b / det; s.Q11 = s.a / det;
-        s.ok = finite(s.Q00) && finite(s.Q01) && finite(s.Q11);
-    }
-    return s;
-}
-
-}  // namespace
 
 // means [N,3], covars [N,3,3], opacities [C,N], viewmats [C,4,4], Ks [C,3,3] ->
-// means2d [C,N,2], conics [C,N,3], depths [C,N], radii [C,N,2] int32.
+// means2d [C,N,2], conics [C,N,3], depths [C,N], radii [C,N,2] int32, visible [C,N] bool
+// (radii > 0).
 std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor covars,
                                            torch::Tensor opacities, torch::Tensor viewmats,
                                            torch::Tensor Ks, int64_t width, int64_t height,
                                            double near, double far, double eps2d) {
-    const int nthr = num_threads();
     const int64_t N = means.size(0), C = viewmats.size(0);
-    const int W = static_cast<int>(width), H = static_cast<int>(height);
     auto opts = means.options();
     auto means2d = torch::empty({C, N, 2}, opts);
     auto conics = torch::empty({C, N, 3}, opts);
     auto depths = torch::empty({C, N}, opts);
     auto radii = torch::zeros({C, N, 2}, opts.dtype(torch::kInt32));
     AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "dshgs_project_forward", [&] {
-        const scalar_t* mp = means.data_ptr<scalar_t>();
-        const scalar_t* cp = covars.data_ptr<scalar_t>();
-        const scalar_t* op = opacities.data_ptr<scalar_t>();
-        const scalar_t* vp = viewmats.data_ptr<scalar_t>();
-        const scalar_t* kp = Ks.data_ptr<scalar_t>();
-        scalar_t* m2 = means2d.data_ptr<scalar_t>();
-        scalar_t* cn = conics.data_ptr<scalar_t>();
-        scalar_t* dp = depths.data_ptr<scalar_t>();
-        int32_t* rp = radii.data_ptr<int32_t>();
-        for (int64_t c = 0; c < C; ++c) {
-            const Cam<scalar_t> cam = load_cam<scalar_t>(vp + 16 * c, kp + 9 * c, W, H);
-_Pragma("omp parallel for num_threads(nthr) schedule(static)")
-            for (int64_t n = 0; n < N; ++n) {
-                const int64_t k = c * N + n;
-                auto s = project_one<scalar_t>(cam, mp + 3 * n, cp + 9 * n, near, far, eps2d);
-                dp[k] = s.p[2];
-                if (s.in_depth) {
-                    m2[2 * k] = cam.fx * s.p[0] * s.rz + cam.cx;
-                    m2[2 * k + 1] = cam.fy * s.p[1] * s.rz + cam.cy;
-                } else {
-                    m2[2 * k] = cam.cx;
-                    m2[2 * k + 1] = cam.cy;
-                }
-                if (s.ok) {
-                    cn[3 * k] = s.Q00; cn[3 * k + 1] = s.Q01; cn[3 * k + 2] = s.Q11;
-                } else {
-                    cn[3 * k] = 1; cn[3 * k + 1] = 0; cn[3 * k + 2] = 1;
-                }
-                const double o = op[k];
-                if (!s.ok || !(o >= ALPHA_MIN)) continue;
-                const double extend = std::min(3.33, std::sqrt(2.0 * std::log(o / ALPHA_MIN)));
-                const double rx = std::ceil(extend * std::sqrt(static_cast<double>(s.a)));
-                const double ry = std::ceil(extend * std::sqrt(static_cast<double>(s.d)));
-                const double u = m2[2 * k], v = m2[2 * k + 1];
-                if (!(rx > 0 && ry > 0) || !std::isfinite(u) || !std::isfinite(v)) continue;
-                if (!(u + rx > 0 && u - rx < W && v + ry > 0 && v - ry < H)) continue;
-                rp[2 * k] = static_cast<int32_t>(std::min(rx, 1073741824.0));
-                rp[2 * k + 1] = static_cast<int32_t>(std::min(ry, 1073741824.0));
-            }
-        }
+        project_forward_cpu<scalar_t>(
+            means.data_ptr<scalar_t>(), covars.data_ptr<scalar_t>(), opacities.data_ptr<scalar_t>(),
+            viewmats.data_ptr<scalar_t>(), Ks.data_ptr<scalar_t>(), C, N, static_cast<int>(width),
+            static_cast<int>(height), static_cast<scalar_t>(near), static_cast<scalar_t>(far),
+            static_cast<scalar_t>(eps2d), means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(),
+            depths.data_ptr<scalar_t>(), radii.data_ptr<int32_t>(), num_threads());
     });
-    return {means2d, conics, depths, radii};
+    auto visible = torch::empty({C, N}, opts.dtype(torch::kBool));
+    const int32_t* rp = radii.data_ptr<int32_t>();
+    bool* vis = visible.data_ptr<bool>();
+    for (int64_t k = 0; k < C * N; ++k) vis[k] = rp[2 * k] > 0 && rp[2 * k + 1] > 0;
+    return {means2d, conics, depths, radii, visible};
 }
 
 // Gradients of means [N,3] and covars [N,3,3] given those of means2d, conics, depths.
@@ -996,175 +1515,45 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor c
                                             int64_t width, int64_t height, double near,
                                             double far, double eps2d, torch::Tensor g_means2d,
                                             torch::Tensor g_conics, torch::Tensor g_depths) {
-    const int nthr = num_threads();
     const int64_t N = means.size(0), C = viewmats.size(0);
-    const int W = static_cast<int>(width), H = static_cast<int>(height);
-    auto g_means = torch::zeros_like(means);
-    auto g_covars = torch::zeros_like(covars);
+    auto g_means = torch::empty_like(means);
+    auto g_covars = torch::empty_like(covars);
     g_means2d = g_means2d.contiguous();
     g_conics = g_conics.contiguous();
     g_depths = g_depths.contiguous();
     AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "dshgs_project_backward", [&] {
-        const scalar_t* mp = means.data_ptr<scalar_t>();
-        const scalar_t* cp = covars.data_ptr<scalar_t>();
-        const scalar_t* vp = viewmats.data_ptr<scalar_t>();
-        const scalar_t* kp = Ks.data_ptr<scalar_t>();
-        const scalar_t* gm2 = g_means2d.data_ptr<scalar_t>();
-        const scalar_t* gcn = g_conics.data_ptr<scalar_t>();
-        const scalar_t* gd = g_depths.data_ptr<scalar_t>();
-        scalar_t* gm = g_means.data_ptr<scalar_t>();
-        scalar_t* gS = g_covars.data_ptr<scalar_t>();
-        std::vector<Cam<scalar_t>> cams;
-        for (int64_t c = 0; c < C; ++c) cams.push_back(load_cam<scalar_t>(vp + 16 * c, kp + 9 * c, W, H));
-_Pragma("omp parallel for num_threads(nthr) schedule(static)")
-        for (int64_t n = 0; n < N; ++n) {
-            for (int64_t c = 0; c < C; ++c) {
-                const int64_t k = c * N + n;
-                const Cam<scalar_t>& cam = cams[c];
-                auto s = project_one<scalar_t>(cam, mp + 3 * n, cp + 9 * n, near, far, eps2d);
-                const scalar_t* R = cam.R;
-                scalar_t gp[3] = {0, 0, gd[k]};
-                if (s.in_depth) {
-                    const scalar_t x = s.p[0], y = s.p[1], rz = s.rz, rz2 = rz * rz;
-                    const scalar_t gu = gm2[2 * k], gv = gm2[2 * k + 1];
-                    gp[0] += gu * cam.fx * rz;
-                    gp[1] += gv * cam.fy * rz;
-                    gp[2] -= (gu * cam.fx * x + gv * cam.fy * y) * rz2;
-                }
-                if (s.ok) {
-                    const scalar_t ga = gcn[3 * k], gb = gcn[3 * k + 1], gc = gcn[3 * k + 2];
-                    const scalar_t Q00 = s.Q00, Q01 = s.Q01, Q11 = s.Q11;
-                    // conic = inverse([[a, b], [b, d]])
-                    const scalar_t g_a = -ga * Q00 * Q00 - gb * Q01 * Q00 - gc * Q01 * Q01;
-                    const scalar_t g_d = -ga * Q01 * Q01 - gb * Q01 * Q11 - gc * Q11 * Q11;
-                    const scalar_t g_b = -2 * ga * Q00 * Q01 - gb * (Q00 * Q11 + Q01 * Q01) -
-                                         2 * gc * Q11 * Q01;
-                    // cov2 = J Sc J^T, G = dL/dcov2 as a symmetric matrix
-                    const scalar_t G00 = g_a, G01 = scalar_t(0.5) * g_b, G11 = g_d;
-                    const scalar_t J[6] = {s.J00, 0, s.J02, 0, s.J11, s.J12};
-                    // GJ = G J (2x3); dL/dSc = J^T G J; dL/dJ = 2 G J Sc
-                    scalar_t GJ[6];
-                    for (int j = 0; j < 3; ++j) {
-                        GJ[j] = G00 * J[j] + G01 * J[3 + j];
-                        GJ[3 + j] = G01 * J[j] + G11 * J[3 + j];
-                    }
-                    scalar_t gSc[9];
-                    for (int i = 0; i < 3; ++i)
-                        for (int j = 0; j < 3; ++j) gSc[3 * i + j] = J[i] * GJ[j] + J[3 + i] * GJ[3 + j];
-                    scalar_t gJ[6];
-                    for (int i = 0; i < 2; ++i)
-                        for (int j = 0; j < 3; ++j)
-                            gJ[3 * i + j] = 2 * (GJ[3 * i] * s.Sc[j] + GJ[3 * i + 1] * s.Sc[3 + j] +
-                                                 GJ[3 * i + 2] * s.Sc[6 + j]);
-                    const scalar_t rz = s.rz, rz2 = rz * rz, rz3 = rz2 * rz;
-                    const scalar_t g_tx = gJ[2] * (-cam.fx * rz2);
-                    const scalar_t g_ty = gJ[5] * (-cam.fy * rz2);
-                    gp[2] += gJ[0] * (-cam.fx * rz2) + gJ[2] * (2 * cam.fx * s.tx * rz3) +
-                             gJ[4] * (-cam.fy * rz2) + gJ[5] * (2 * cam.fy * s.ty * rz3);
-                    if (s.clamp_x) gp[2] += g_tx * s.Lx; else gp[0] += g_tx;
-                    if (s.clamp_y) gp[2] += g_ty * s.Ly; else gp[1] += g_ty;
-                    // dL/dS = R^T gSc R (symmetric)
-                    scalar_t tmp[9];
-                    for (int i = 0; i < 3; ++i)
-                        for (int j = 0; j < 3; ++j)
-                            tmp[3 * i + j] = gSc[3 * i] * R[j] + gSc[3 * i + 1] * R[3 + j] + gSc[3 * i + 2] * R[6 + j];
-                    for (int i = 0; i < 3; ++i)
-                        for (int j = 0; j < 3; ++j)
-                            gS[9 * n + 3 * i + j] += R[i] * tmp[j] + R[3 + i] * tmp[3 + j] + R[6 + i] * tmp[6 + j];
-                }
-                for (int j = 0; j < 3; ++j)
-                    gm[3 * n + j] += R[j] * gp[0] + R[3 + j] * gp[1] + R[6 + j] * gp[2];
-            }
-        }
+        project_backward_cpu<scalar_t>(
+            means.data_ptr<scalar_t>(), covars.data_ptr<scalar_t>(), viewmats.data_ptr<scalar_t>(),
+            Ks.data_ptr<scalar_t>(), C, N, static_cast<int>(width), static_cast<int>(height),
+            static_cast<scalar_t>(near), static_cast<scalar_t>(far), static_cast<scalar_t>(eps2d),
+            g_means2d.data_ptr<scalar_t>(), g_conics.data_ptr<scalar_t>(),
+            g_depths.data_ptr<scalar_t>(), g_means.data_ptr<scalar_t>(),
+            g_covars.data_ptr<scalar_t>(), num_threads());
     });
     return {g_means, g_covars};
 }
 
 // quats [N,4] (wxyz, any norm), scales [N,3] -> covars [N,3,3] = R S S^T R^T.
-namespace {
-template <typename scalar_t>
-inline void quat_rot(const scalar_t* q, scalar_t* qn, scalar_t& inv_n, bool& clamped, scalar_t* R) {
-    const scalar_t n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
-    clamped = !(n2 >= scalar_t(1e-24));
-    inv_n = clamped ? scalar_t(1e12) : scalar_t(1) / std::sqrt(n2);
-    for (int i = 0; i < 4; ++i) qn[i] = q[i] * inv_n;
-    const scalar_t w = qn[0], x = qn[1], y = qn[2], z = qn[3];
-    R[0] = 1 - 2 * (y * y + z * z); R[1] = 2 * (x * y - w * z); R[2] = 2 * (x * z + w * y);
-    R[3] = 2 * (x * y + w * z); R[4] = 1 - 2 * (x * x + z * z); R[5] = 2 * (y * z - w * x);
-    R[6] = 2 * (x * z - w * y); R[7] = 2 * (y * z + w * x); R[8] = 1 - 2 * (x * x + y * y);
-}
-}  // namespace
-
 torch::Tensor covar_forward(torch::Tensor quats, torch::Tensor scales) {
-    const int nthr = num_threads();
     const int64_t N = quats.size(0);
     auto out = torch::empty({N, 3, 3}, quats.options());
     AT_DISPATCH_FLOATING_TYPES(quats.scalar_type(), "dshgs_covar_forward", [&] {
-        const scalar_t* qp = quats.data_ptr<scalar_t>();
-        const scalar_t* sp = scales.data_ptr<scalar_t>();
-        scalar_t* o = out.data_ptr<scalar_t>();
-_Pragma("omp parallel for num_threads(nthr) schedule(static)")
-        for (int64_t n = 0; n < N; ++n) {
-            scalar_t qn[4], R[9], inv_n;
-            bool cl;
-            quat_rot(qp + 4 * n, qn, inv_n, cl, R);
-            scalar_t M[9];
-            for (int i = 0; i < 3; ++i)
-                for (int j = 0; j < 3; ++j) M[3 * i + j] = R[3 * i + j] * sp[3 * n + j];
-            for (int i = 0; i < 3; ++i)
-                for (int j = 0; j < 3; ++j)
-                    o[9 * n + 3 * i + j] = M[3 * i] * M[3 * j] + M[3 * i + 1] * M[3 * j + 1] + M[3 * i + 2] * M[3 * j + 2];
-        }
+        covar_forward_cpu<scalar_t>(quats.data_ptr<scalar_t>(), scales.data_ptr<scalar_t>(), N,
+                                    out.data_ptr<scalar_t>(), num_threads());
     });
     return out;
 }
 
 std::vector<torch::Tensor> covar_backward(torch::Tensor quats, torch::Tensor scales,
                                           torch::Tensor g_covars) {
-    const int nthr = num_threads();
     const int64_t N = quats.size(0);
-    auto gq = torch::zeros_like(quats);
-    auto gs = torch::zeros_like(scales);
+    auto gq = torch::empty_like(quats);
+    auto gs = torch::empty_like(scales);
     g_covars = g_covars.contiguous();
     AT_DISPATCH_FLOATING_TYPES(quats.scalar_type(), "dshgs_covar_backward", [&] {
-        const scalar_t* qp = quats.data_ptr<scalar_t>();
-        const scalar_t* sp = scales.data_ptr<scalar_t>();
-        const scalar_t* g = g_covars.data_ptr<scalar_t>();
-        scalar_t* gqp = gq.data_ptr<scalar_t>();
-        scalar_t* gsp = gs.data_ptr<scalar_t>();
-_Pragma("omp parallel for num_threads(nthr) schedule(static)")
-        for (int64_t n = 0; n < N; ++n) {
-            scalar_t qn[4], R[9], inv_n;
-            bool cl;
-            quat_rot(qp + 4 * n, qn, inv_n, cl, R);
-            const scalar_t* s = sp + 3 * n;
-            const scalar_t* Gs = g + 9 * n;
-            scalar_t G[9];  // symmetric part: Sigma = M M^T, dL/dM = (G + G^T) M
-            for (int i = 0; i < 3; ++i)
-                for (int j = 0; j < 3; ++j) G[3 * i + j] = Gs[3 * i + j] + Gs[3 * j + i];
-            scalar_t M[9], GM[9], GR[9];
-            for (int i = 0; i < 3; ++i)
-                for (int j = 0; j < 3; ++j) M[3 * i + j] = R[3 * i + j] * s[j];
-            for (int i = 0; i < 3; ++i)
-                for (int j = 0; j < 3; ++j)
-                    GM[3 * i + j] = G[3 * i] * M[j] + G[3 * i + 1] * M[3 + j] + G[3 * i + 2] * M[6 + j];
-            for (int j = 0; j < 3; ++j) {
-                gsp[3 * n + j] = GM[j] * R[j] + GM[3 + j] * R[3 + j] + GM[6 + j] * R[6 + j];
-                for (int i = 0; i < 3; ++i) GR[3 * i + j] = GM[3 * i + j] * s[j];
-            }
-            const scalar_t w = qn[0], x = qn[1], y = qn[2], z = qn[3];
-            scalar_t gn[4];
-            gn[0] = 2 * (-z * GR[1] + y * GR[2] + z * GR[3] - x * GR[5] - y * GR[6] + x * GR[7]);
-            gn[1] = 2 * (y * GR[1] + z * GR[2] + y * GR[3] - 2 * x * GR[4] - w * GR[5] + z * GR[6] + w * GR[7] - 2 * x * GR[8]);
-            gn[2] = 2 * (-2 * y * GR[0] + x * GR[1] + w * GR[2] + x * GR[3] + z * GR[5] - w * GR[6] + z * GR[7] - 2 * y * GR[8]);
-            gn[3] = 2 * (-2 * z * GR[0] - w * GR[1] + x * GR[2] + w * GR[3] - 2 * z * GR[4] + y * GR[5] + x * GR[6] + y * GR[7]);
-            if (cl) {
-                for (int i = 0; i < 4; ++i) gqp[4 * n + i] = gn[i] * inv_n;
-            } else {
-                const scalar_t dot = qn[0] * gn[0] + qn[1] * gn[1] + qn[2] * gn[2] + qn[3] * gn[3];
-                for (int i = 0; i < 4; ++i) gqp[4 * n + i] = (gn[i] - qn[i] * dot) * inv_n;
-            }
-        }
+        covar_backward_cpu<scalar_t>(quats.data_ptr<scalar_t>(), scales.data_ptr<scalar_t>(),
+                                     g_covars.data_ptr<scalar_t>(), N, gq.data_ptr<scalar_t>(),
+                                     gs.data_ptr<scalar_t>(), num_threads());
     });
     return {gq, gs};
 }

@@ -46,16 +46,17 @@ def _matcher(name: str):
 
 
 def upstream(clip: str, cache: Path, matcher: str, delta: int, max_side: int) -> dict:
-    """Stage 01 id maps and stage 02 pairs for one clip (cached)."""
+    """Stage 01 id maps and stage 02 pairs for one clip (cached), both on the frames at
+    `max_side` as the pipeline's source (max_side 480 by default) gives them."""
     tag = {"dense": "densechain", "dense-direct": "dense"}.get(matcher, matcher)
-    path = cache / f"{clip}_{tag}_d{delta}_s{max_side}.npz"
-    frames = load_frames(sorted((data_root() / clip / "frames").glob("*.jpg")))
+    path = cache / f"{clip}_{tag}_d{delta}_s{max_side}_m{max_side}.npz"
+    frames = load_frames(sorted((data_root() / clip / "frames").glob("*.jpg")), max_side)
     if path.is_file():
         z = np.load(path, allow_pickle=True)
         return {"frames": frames, "ids": z["ids"], "pairs": list(z["pairs"]),
                 "t_masks": float(z["t_masks"]), "t_match": z["t_match"].tolist()}
     t0 = time.perf_counter()
-    other = sorted(cache.glob(f"{clip}_*_d*_s{max_side}.npz"))
+    other = sorted(cache.glob(f"{clip}_*_d*_s{max_side}*.npz"))
     if other:  # the masks do not depend on delta: reuse them
         z = np.load(other[0], allow_pickle=True)
         ids, t_masks = z["ids"], float(z["t_masks"])
@@ -89,9 +90,13 @@ def evaluate(clip: str, up: dict, params: dict, log) -> dict:
     t_cls = time.perf_counter() - t0
     gts = sorted((data_root() / clip / "masks").glob("*.png"))
     J, F, per_frame = [], [], []
+
+    def full(m: np.ndarray, gt: np.ndarray) -> np.ndarray:  # prediction at the GT's size
+        return cv2.resize(m.astype(np.uint8), gt.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+
     for t, g in enumerate(gts):
         gt = cv2.imread(str(g), cv2.IMREAD_GRAYSCALE) > 127
-        pred = res.mask(t)
+        pred = full(res.mask(t), gt)
         J.append(jaccard(pred, gt))
         F.append(boundary_f(pred, gt))
         per_frame.append(round(J[-1], 3))
@@ -108,8 +113,8 @@ def evaluate(clip: str, up: dict, params: dict, log) -> dict:
             if decide(d, s["bias_hit"], pc)[0] == "dynamic":
                 dyn.add(s["id"])
         alt = ClassifyResult(res.scores, res.pairs, dyn, res.id_maps, pc, res.frame_size)
-        by_crit[crit] = float(np.mean([jaccard(alt.mask(t), cv2.imread(str(g), 0) > 127)
-                                       for t, g in enumerate(gts)]))
+        by_crit[crit] = float(np.mean([jaccard(full(alt.mask(t), gt), gt) for t, gt in
+                                       enumerate(cv2.imread(str(g), 0) > 127 for g in gts)]))
     return {"J": float(np.mean(J)), "F": float(np.mean(F)), "frames": len(gts),
             "J_by_criterion": by_crit, "J_per_frame": per_frame,
             "instances": len(res.scores), "dynamic_instances": len(res.dynamic),
@@ -147,7 +152,8 @@ def main() -> None:
         delta = a.delta
         if delta == "auto":
             from dshgs.match.delta import choose_delta
-            frames = load_frames(sorted((data_root() / clip / "frames").glob("*.jpg")))
+            frames = load_frames(sorted((data_root() / clip / "frames").glob("*.jpg")),
+                                 a.max_side)
             delta, step = choose_delta(len(frames), lambda t: frames[t])
             print(f"{clip}: motion {100 * step:.2f}% of the side per frame -> delta {delta}")
         deltas[clip] = int(delta)

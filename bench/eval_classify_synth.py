@@ -1,8 +1,11 @@
-"""Stage 03 on `dshgs.synth` scenes (courtyard, still, tripod): classical masks -> dense
-classical matches -> classifier, J against the exact ground-truth masks and the number of
-dynamic pixels. Writes bench/results/classify_synth.json.
+"""Stage 03 on `dshgs.synth` scenes (courtyard, still, tripod) as the pipeline runs it:
+classical masks -> dense classical matches (chained flows, Δt auto unless --delta) ->
+classifier with the intrinsics unknown (self-calibrated focal; --true-K to pass the
+scene's K), J against the exact ground-truth masks and the number of dynamic pixels.
+Writes bench/results/classify_synth.json.
 
-    .venv/bin/python bench/eval_classify_synth.py [--frames 24] [--delta 2] [--set k=v ...]
+    .venv/bin/python bench/eval_classify_synth.py [--frames 24] [--delta auto|2] [--true-K]
+        [--set k=v ...]
 """
 from __future__ import annotations
 
@@ -17,26 +20,33 @@ import numpy as np
 from dshgs.classify import classify_sequence
 from dshgs.eval.metrics import jaccard
 from dshgs.masks import get_backend, load_frames
+from dshgs.match.delta import choose_delta
 from dshgs.match.dense import DenseFlowMatcher
 from dshgs.synth import generate
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run(scene: str, work: Path, frames: int, delta: int, params: dict) -> dict:
-    d = work / scene
+def run(scene: str, work: Path, frames: int, delta, params: dict, true_K: bool = False,
+        size=(256, 144)) -> dict:
+    d = work / f"{scene}_{frames}_{size[0]}x{size[1]}"
     if not (d / "cameras.json").is_file():
-        generate(scene, d, frames=frames, size=(256, 144), seed=0)
+        generate(scene, d, frames=frames, size=size, seed=0)
     imgs = load_frames(sorted((d / "frames").glob("*.png")))
     cam = json.loads((d / "cameras.json").read_text())
     ids = get_backend("classical").run(imgs).ids
+    step = None
+    if delta == "auto":
+        delta, step = choose_delta(len(imgs), lambda t: imgs[t])
     m = DenseFlowMatcher()
     pairs = []
     for i in range(len(imgs) - delta):
-        r = m.match(imgs[i], imgs[i + delta], seed=i)
-        pairs.append({"i": i, "j": i + delta, "ptsA": r.ptsA, "ptsB": r.ptsB})
+        r = m.match_in_sequence(i, i + delta, lambda t: imgs[t], seed=i)
+        pairs.append({"i": i, "j": i + delta, "ptsA": r.ptsA, "ptsB": r.ptsB,
+                      "certainty": r.certainty})
     t0 = time.perf_counter()
-    res = classify_sequence(list(ids), pairs, np.array(cam["K"]), K_known=True,
+    res = classify_sequence(list(ids), pairs, np.array(cam["K"]) if true_K else None,
+                            K_known=true_K,
                             frame_size=(cam["width"], cam["height"]),
                             image=lambda t: imgs[t], params=params)
     dt = time.perf_counter() - t0
@@ -46,7 +56,9 @@ def run(scene: str, work: Path, frames: int, delta: int, params: dict) -> dict:
         p = res.mask(t)
         dyn += int(p.sum())
         J.append(jaccard(p, gt))
-    return {"J": float(np.mean(J)), "dynamic_px": dyn, "notes": res.notes,
+    return {"J": float(np.mean(J)), "dynamic_px": dyn, "notes": res.notes, "delta": int(delta),
+            "motion_per_frame": step, "true_focal": cam["K"][0][0],
+            "focal": None if res.focal is None else res.focal["focal"],
             "dynamic_instances": len(res.dynamic), "instances": len(res.scores),
             "seconds_per_pair_classify": dt / max(len(pairs), 1)}
 
@@ -54,19 +66,33 @@ def run(scene: str, work: Path, frames: int, delta: int, params: dict) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=24)
-    ap.add_argument("--delta", type=int, default=2)
+    ap.add_argument("--delta", default="auto")
+    ap.add_argument("--true-K", action="store_true")
+    ap.add_argument("--sizes", default="256x144", help="comma-separated WxH")
     ap.add_argument("--work", default="/tmp/dshgs_bench_synth")
     ap.add_argument("--set", nargs="*", default=[])
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "classify_synth.json"))
     a = ap.parse_args()
     params = {k: json.loads(v) if v[:1] in "0123456789-[" else v
               for k, v in (kv.split("=", 1) for kv in a.set)}
-    out = {"params": params, "frames": a.frames, "delta": a.delta, "scenes": {}}
-    for scene in ("courtyard", "still", "tripod"):
-        r = run(scene, Path(a.work), a.frames, a.delta, params)
-        out["scenes"][scene] = r
-        print(f"{scene:10s} J {r['J']:.3f} dynamic px {r['dynamic_px']} "
-              f"({r['dynamic_instances']}/{r['instances']}) {r['notes'][1:]}", flush=True)
+    delta = a.delta if a.delta == "auto" else int(a.delta)
+    out = {"what": __doc__.splitlines()[0], "params": params, "frames": a.frames,
+           "delta": a.delta, "true_K": a.true_K, "scenes": {}, "table_rows": []}
+    for size in a.sizes.split(","):
+        wh = tuple(int(v) for v in size.split("x"))
+        for scene in ("courtyard", "still", "tripod"):
+            r = run(scene, Path(a.work), a.frames, delta, params, a.true_K, wh)
+            out["scenes"][f"{scene}_{size}"] = r
+            out["table_rows"].append({
+                "stage": "03_classify", "backend": "classical",
+                "case": f"synth {scene} {size} x{a.frames} (delta {r['delta']}, "
+                        f"{'true K' if a.true_K else 'K unknown'})",
+                "seconds": round(r["seconds_per_pair_classify"], 4), "metric": "J",
+                "value": round(r["J"], 3), "notes": f"{r['dynamic_px']} dynamic px",
+                "device": "cpu"})
+            print(f"{scene:10s} {size} J {r['J']:.3f} dynamic px {r['dynamic_px']} delta "
+                  f"{r['delta']} focal {r['focal']} (true {r['true_focal']:.1f}) "
+                  f"({r['dynamic_instances']}/{r['instances']})", flush=True)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(out, indent=1))
 

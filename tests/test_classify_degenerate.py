@@ -64,3 +64,23 @@ def test_too_few_matches_is_unusable_not_guessed():
     a, b, _ = _scene(_yaw(2.0), np.array([0.4, 0.0, 0.0]), n=12)
     m = fit_pair_model(a, b, K, min_matches=30)
     assert m.kind == "unusable" and not m.consistent.any() and "too few" in m.reason
+
+
+def test_parallax_quantile_tolerates_static_parallax_on_homography_pairs():
+    """A small translation in a deep scene, forced onto the homography path: the static
+    parallax (median 1.1 px, 90th percentile 2.5 px here) fails the default threshold for a
+    quarter of the static matches; under parallax_quantile the threshold follows 1.5 x the
+    70th percentile of all residuals (2.3 px), so 89 % pass, and a 25 px mover still not."""
+    a, b, rng = _scene(_yaw(3.0), np.array([0.05, 0.0, 0.0]), n=600)
+    b = b + rng.normal(0, 0.1, b.shape)
+    movers = np.arange(0, 600, 10)
+    b[movers] += np.array([20.0, 15.0])
+    kw = dict(threshold_px=1.5, homography_explains=0.01)  # force the homography path
+    plain = fit_pair_model(a, b, K, **kw)
+    tol = fit_pair_model(a, b, K, parallax_quantile=0.7, **kw)
+    static = np.setdiff1d(np.arange(600), movers)
+    assert plain.kind == tol.kind == "homography"
+    h = tol.residual_px[np.isfinite(tol.residual_px)]
+    assert abs(tol.stats["threshold_px"] - 1.5 * np.quantile(h, 0.7)) < 1e-9
+    assert plain.consistent[static].mean() < 0.8 and tol.consistent[static].mean() > 0.85
+    assert tol.consistent[movers].sum() == 0

@@ -97,3 +97,15 @@ def test_ratio_upper_bound_is_the_wilson_bound():
 
     assert decide(InstanceDensity(1, 0.0, 0.0, 22 / 51, 2, 51, 22), False, p)[0] == "static"
     assert decide(InstanceDensity(1, 0.0, 0.0, 0.3, 2, 510, 153), False, p)[0] == "dynamic"
+
+
+def test_low_ratio_pools_the_least_consistent_observations():
+    from dshgs.classify.density import low_ratio
+
+    n_all = np.array([10, 20, 30, 40.0])
+    n_cons = np.array([9, 2, 30, 20.0])          # ratios 0.9, 0.1, 1.0, 0.5
+    assert low_ratio(n_all, n_cons, 1.0) == (61.0, 100.0)      # plain pooled ratio
+    # lowest first: 0.1 (20 matches), 0.5 (40): 60 >= 50 % of 100 -> (2 + 20) / 60
+    assert low_ratio(n_all, n_cons, 0.5) == (22.0, 60.0)
+    assert low_ratio(n_all, n_cons, 0.1) == (2.0, 20.0)       # one observation at least
+    assert low_ratio(np.array([0, 5.0]), np.array([0, 5.0]), 0.5) == (5.0, 5.0)

@@ -212,7 +212,9 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
             min_matches=int(p["min_matches"]),
             homography_explains=float(p["homography_explains"]),
             adaptive_k=float(p["adaptive_k"]), min_threshold_px=float(p["min_threshold_px"]),
-            max_threshold_px=float(p["threshold_px"]))
+            max_threshold_px=float(p["threshold_px"]),
+            parallax_quantile=float(p["parallax_quantile"]),
+            parallax_factor=float(p["parallax_factor"]))
         if model.usable:
             obs.append(observe(i, (i, j), ptsA, model.consistent, np.asarray(id_maps[i]),
                                n_ids, scale_xy))
@@ -240,7 +242,7 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
         log.warning(msg)
 
     all_ids = sorted({int(k) for m in id_maps for k in np.unique(np.asarray(m)) if k != 0})
-    dens = aggregate(obs, all_ids)
+    dens = aggregate(obs, all_ids, float(p["ratio_quantile"]))
 
     # bias: fraction of each instance inside the bias set, area-weighted over sampled frames
     bias_frac = np.zeros(n_ids)

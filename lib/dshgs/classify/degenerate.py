@@ -92,7 +92,8 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
                    homography_explains: float = 0.9, still_px: float = 0.75,
                    min_parallax_px: float = 1.0, adaptive_k: float = 3.0,
                    min_threshold_px: float = 0.3, max_iters: int = 5000,
-                   fit_points: int = 2000, max_threshold_px: float | None = None) -> PairModel:
+                   fit_points: int = 2000, max_threshold_px: float | None = None,
+                   parallax_quantile: float = 0.0, parallax_factor: float = 1.5) -> PairModel:
     """Pick the background model of a pair and mark the matches it accepts.
 
     ptsA, ptsB:  [N,2] pixels (COLMAP convention) in the two frames.
@@ -185,6 +186,12 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
                    f"epipolar {n_epi}")
         hi = threshold_px if max_threshold_px is None else max(max_threshold_px, threshold_px)
         thr = _tight(h_res, h_in, adaptive_k, min_threshold_px, hi)
+        if parallax_quantile > 0 and np.isfinite(h_res).any():
+            # the homography leaves the static scene's parallax as residual (a camera that
+            # translates a little in a 3D scene): tolerate the residual level of most of
+            # the frame, so that only what moves unlike most of it stands out
+            thr = max(thr, parallax_factor * float(np.quantile(h_res[np.isfinite(h_res)],
+                                                               parallax_quantile)))
         stats["threshold_px"] = thr
         return PairModel("homography", h_res < thr, h_res,
                          why + f"; classifying by homography residual < {thr:.2f} px", stats)

@@ -100,20 +100,48 @@ class InstanceDensity:
     per_pair: list = field(default_factory=list)
 
 
-def aggregate(observations: list[Observation], ids: list[int]) -> dict[int, InstanceDensity]:
-    """Average every instance's per-pair densities over the pairs where it is seen (area > 0)."""
+def low_ratio(n_all: np.ndarray, n_cons: np.ndarray, quantile: float) -> tuple[float, float]:
+    """(consistent, all) pooled over the observations with the lowest ratios that hold
+    `quantile` of the matches (1 = every observation, the plain pooled ratio).
+
+    Why: an object moving along the epipolar lines for part of the clip (its motion
+    parallel to the camera's for a few frames) is consistent in those pairs and
+    inconsistent in the others; pooling all pairs averages its evidence away, while a
+    static instance is consistent in (nearly) every pair, so its lowest-ratio half is still
+    high. Observations are added whole, lowest ratio first, until they hold the quantile."""
+    n_all = np.asarray(n_all, np.float64)
+    n_cons = np.asarray(n_cons, np.float64)
+    if quantile >= 1.0 or n_all.sum() <= 0:
+        return float(n_cons.sum()), float(n_all.sum())
+    seen = n_all > 0
+    n_all, n_cons = n_all[seen], n_cons[seen]
+    order = np.argsort(n_cons / n_all, kind="stable")
+    cum = np.cumsum(n_all[order])
+    last = int(np.searchsorted(cum, quantile * cum[-1]))  # first index reaching the quantile
+    take = order[: last + 1]
+    return float(n_cons[take].sum()), float(n_all[take].sum())
+
+
+def aggregate(observations: list[Observation], ids: list[int], quantile: float = 1.0
+              ) -> dict[int, InstanceDensity]:
+    """Average every instance's per-pair densities over the pairs where it is seen (area > 0);
+    its ratio pools the observations with the lowest ratios that hold `quantile` of its
+    matches (see low_ratio; 1 = all)."""
     out = {}
     for k in ids:
         dens, rel, n_all, n_cons, per = [], [], 0.0, 0.0, []
+        alls, conss = [], []
         for ob in observations:
             if k >= len(ob.area) or ob.area[k] <= 0:
                 continue
             d = ob.n_cons[k] / ob.area[k]
             dens.append(d)
             rel.append(d / ob.frame_density if ob.frame_density > 0 else 0.0)
-            n_all += ob.n_all[k]
-            n_cons += ob.n_cons[k]
+            alls.append(ob.n_all[k])
+            conss.append(ob.n_cons[k])
             per.append((ob.pair[0], ob.pair[1], ob.frame, float(d)))
+        if alls:
+            n_cons, n_all = low_ratio(np.array(alls), np.array(conss), quantile)
         out[k] = InstanceDensity(
             id=k,
             density=float(np.mean(dens)) if dens else float("nan"),

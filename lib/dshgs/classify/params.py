@@ -19,7 +19,11 @@ DEFAULTS: dict = {
     "min_certainty": 0.5,        # matches under this certainty (02's) are not used
     "min_matches": 30,           # a pair with fewer matches is unusable
     "homography_explains": 0.6,  # degenerate when H accepts >= this fraction of E's inliers
+    "parallax_quantile": 0.0,    # homography pairs: threshold >= parallax_factor x this
+    "parallax_factor": 1.5,      #   quantile of all residuals (static parallax; 0 = off)
     "min_instance_matches": 8,   # pooled matches an instance needs for its ratio to count
+    "ratio_quantile": 1.0,       # an instance's ratio pools its lowest-ratio pairs holding
+                                 #   this fraction of its matches (1 = all; density.low_ratio)
     "ratio_z": 0.0,              # ratio test on the Wilson upper bound at z sigmas (0 = off)
     "sides": "both",             # A (x_A in frame i only, the paper's) | both (also x_B in j)
     # candidates: "instances" = one verdict per stage-01 instance over its whole track;
@@ -56,6 +60,9 @@ def check_params(params: dict) -> None:
     if "min_certainty" in p and not 0.0 <= float(p["min_certainty"]) < 1.0:
         raise DshgsError(f"03_classify param min_certainty={p['min_certainty']!r} must be in "
                          "[0, 1) (0 = use every match)")
+    if "ratio_quantile" in p and not 0.0 < float(p["ratio_quantile"]) <= 1.0:
+        raise DshgsError(f"03_classify param ratio_quantile={p['ratio_quantile']!r} must be in "
+                         "(0, 1] (1 = pool every pair)")
     if "fine_gate" in p and not 0.0 < float(p["fine_gate"]) <= 1.0:
         raise DshgsError(f"03_classify param fine_gate={p['fine_gate']!r} must be in (0, 1]")
     for k in ("tau_density", "tau_ratio", "homography_explains"):

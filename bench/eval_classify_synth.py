@@ -65,7 +65,7 @@ def run(scene: str, work: Path, frames: int, delta, params: dict, true_K: bool =
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=24)
+    ap.add_argument("--frames", default="16,24", help="comma-separated frame counts")
     ap.add_argument("--delta", default="auto")
     ap.add_argument("--true-K", action="store_true")
     ap.add_argument("--sizes", default="256x144", help="comma-separated WxH")
@@ -78,19 +78,19 @@ def main() -> None:
     delta = a.delta if a.delta == "auto" else int(a.delta)
     out = {"what": __doc__.splitlines()[0], "params": params, "frames": a.frames,
            "delta": a.delta, "true_K": a.true_K, "scenes": {}, "table_rows": []}
-    for size in a.sizes.split(","):
+    for size, frames in [(s, int(f)) for s in a.sizes.split(",") for f in a.frames.split(",")]:
         wh = tuple(int(v) for v in size.split("x"))
         for scene in ("courtyard", "still", "tripod"):
-            r = run(scene, Path(a.work), a.frames, delta, params, a.true_K, wh)
-            out["scenes"][f"{scene}_{size}"] = r
+            r = run(scene, Path(a.work), frames, delta, params, a.true_K, wh)
+            out["scenes"][f"{scene}_{size}_x{frames}"] = r
             out["table_rows"].append({
                 "stage": "03_classify", "backend": "classical",
-                "case": f"synth {scene} {size} x{a.frames} (delta {r['delta']}, "
+                "case": f"synth {scene} {size} x{frames} (delta {r['delta']}, "
                         f"{'true K' if a.true_K else 'K unknown'})",
                 "seconds": round(r["seconds_per_pair_classify"], 4), "metric": "J",
                 "value": round(r["J"], 3), "notes": f"{r['dynamic_px']} dynamic px",
                 "device": "cpu"})
-            print(f"{scene:10s} {size} J {r['J']:.3f} dynamic px {r['dynamic_px']} delta "
+            print(f"{scene:10s} {size} x{frames} J {r['J']:.3f} dynamic px {r['dynamic_px']} delta "
                   f"{r['delta']} focal {r['focal']} (true {r['true_focal']:.1f}) "
                   f"({r['dynamic_instances']}/{r['instances']})", flush=True)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)

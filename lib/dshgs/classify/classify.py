@@ -189,6 +189,7 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
     n_ids = int(max(int(np.asarray(m).max(initial=0)) for m in id_maps)) + 1
     obs: list[Observation] = []
     sides: list[list] = [[] for _ in range(T)]  # per frame: (points, consistent) of each side
+    links = []  # (i, j, ptsA, ptsB) of the usable pairs, for propagate
     reports = []
     kinds: dict[str, int] = {}
     for pr in progress(pairs, total=len(pairs), desc="classify pairs"):
@@ -219,6 +220,7 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
             obs.append(observe(i, (i, j), ptsA, model.consistent, np.asarray(id_maps[i]),
                                n_ids, scale_xy))
             sides[i].append((ptsA, model.consistent))
+            links.append((i, j, ptsA, ptsB))
             if p["sides"] == "both":
                 obs.append(observe(j, (i, j), ptsB, model.consistent, np.asarray(id_maps[j]),
                                    n_ids, scale_xy))
@@ -299,5 +301,13 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
     if fine is not None and p["candidates"] == "union" and dynamic:
         dyn_ids = np.fromiter(dynamic, np.int64)
         fine = [f | np.isin(np.asarray(m), dyn_ids) for f, m in zip(fine, id_maps)]
+    if p["propagate"] and links and (dynamic or fine is not None):
+        from .propagate import propagate
+
+        base = fine if fine is not None else [
+            np.isin(np.asarray(m), np.fromiter(dynamic, np.int64)) for m in id_maps]
+        fine, added = propagate(base, links, id_maps, scale_xy)
+        notes.append(f"propagation along the matches: {added} (frame, instance) regions added")
+        log.info(notes[-1])
     return ClassifyResult(scores, reports, dynamic, id_maps, p, (W, H), notes, fine,
                           focal=None if focal_info is None else vars(focal_info))

@@ -34,6 +34,8 @@ DEFAULTS: dict = {
     "window": 4,                 # fine: frames either side pooled into an instance's ratio
     "shrink": 10.0,              # fine: weight (in matches) of the instance ratio prior
     "fine_gate": 0.9,            # fine: only instances whose windowed ratio is under this
+    "propagate": True,           # carry dynamic labels along the matches into the frames
+                                 #   where an instance looked static (propagate.py)
     "bias": "lowtex",            # lowtex | onnx | none
     "bias_model": "",            # ONNX model path when bias=onnx
     "bias_labels": ["sky", "road"],

@@ -96,14 +96,29 @@ def bench_synth(names, delta=5, frames=40):
         K = np.asarray(cams["K"])
         T = [np.asarray(f["world_to_camera"]) for f in cams["frames"]]
         out = {"scene": f"courtyard {frames} frames 256x144", "delta": delta, "backends": {}}
-        for name, conf in names.items():
-            m = make_matcher(name, **conf)
+        variants = dict(names)
+        if "dense" in names:  # stage 02's default for delta > 1: consecutive flows composed
+            variants["dense-chained"] = {**names["dense"], "chain": True}
+            variants["dense"] = {**names["dense"], "chain": False}
+        frame_cache: dict[int, np.ndarray] = {}
+
+        def frame(t: int) -> np.ndarray:
+            if t not in frame_cache:
+                frame_cache[t] = io.read_image(scene / "frames" / f"{t:05d}.png")
+            return frame_cache[t]
+
+        for name, conf in variants.items():
+            m = make_matcher(name.split("-")[0], **conf)
             errs, dyn_off, dyn_n, n, secs = [], [], 0, [], []
             for i in range(0, frames - delta, 3):
                 j = i + delta
-                A = io.read_image(scene / "frames" / f"{i:05d}.png")
-                B = io.read_image(scene / "frames" / f"{j:05d}.png")
-                res, s = timed(m, A, B, seed=i)
+                A, B = frame(i), frame(j)
+                if name == "dense-chained":
+                    t0 = time.perf_counter()
+                    res = m.match_in_sequence(i, j, frame, seed=i)
+                    s = time.perf_counter() - t0
+                else:
+                    res, s = timed(m, A, B, seed=i)
                 secs.append(s)
                 n.append(len(res))
                 true_b, valid = reproject(res.ptsA, np.load(scene / "depth" / f"{i:05d}.npy"), K,

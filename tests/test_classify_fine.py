@@ -40,11 +40,53 @@ def test_fine_masks_split_a_drifting_instance_by_its_own_matches():
     img = np.zeros((h, w, 3), np.uint8)
     img[:, :40] = (200, 30, 30)   # a colour edge where the mover ends: superpixels follow it
     img[:, 40:] = (30, 30, 200)
-    masks, dyn_area, area = fine_masks([ids], [[(pts, cons)]], 2, lambda t: img, (1.0, 1.0),
+    masks, dyn_area, area, _, _ = fine_masks([ids], [[(pts, cons)]], 2, lambda t: img, (1.0, 1.0),
                                        superpixel_px=10, window=0, shrink=2.0, tau_ratio=0.5)
     m = masks[0]
     assert m[:, :40].all() and not m[:, 40:].any()
     assert dyn_area[1] == 40 * h and area[1] == w * h
+
+
+def test_union_keeps_a_straddling_instance_s_static_superpixels_static():
+    """Instance 1 (the top half) straddles a colour edge: left of it a mover (matches 4 px
+    across the epipolar lines), right of it static background with 5 % bad matches;
+    instance 2 (the bottom half) is static. Instance 1's whole track is dynamic (ratio
+    ~0.3), so union adds it; the superpixels right of the edge have many matches, ~95 %
+    consistent, and union_static_ratio 0.85 keeps them static (1.01 = off: all of it)."""
+    from dshgs.classify import classify_sequence
+
+    h, w, f, edge = 60, 120, 100.0, 80
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    ids = np.full((h, w), 2, np.uint32)
+    ids[: h // 2] = 1
+    img = np.zeros((h, w, 3), np.uint8)
+    img[:, :edge] = (200, 30, 30)
+    img[:, edge:] = (30, 30, 200)
+    pairs = []
+    for i in range(2):
+        n = 3000
+        a = np.c_[rng.uniform(0, w, n), rng.uniform(0, h, n)]
+        z = rng.uniform(3.0, 8.0, n)
+        X = np.c_[(a - K[:2, 2]) / f * z[:, None], z] + [0.3, 0.0, 0.0]  # sideways camera
+        b = X[:, :2] / X[:, 2:3] * f + K[:2, 2] + rng.normal(0, 0.05, a.shape)
+        top = a[:, 1] < h // 2
+        mover = top & (a[:, 0] < edge)
+        bad = top & ~mover & (rng.uniform(size=n) < 0.05)
+        b[mover | bad] += [0.0, 4.0]
+        pairs.append({"i": i, "j": i + 1, "ptsA": a, "ptsB": b})
+    base = {"bias": "none", "candidates": "union", "superpixel_px": 10, "propagate": False}
+    kw = dict(K_known=True, frame_size=(w, h), image=lambda t: img)
+    res = classify_sequence([ids] * 3, pairs, K, params=base, **kw)
+    assert res.pairs[0]["model"] == "essential" and res.dynamic == {1}
+    for t in range(3):
+        m = res.raw_mask(t)[: h // 2]
+        # (the mover's points land up to 10 px right of the edge in frame 1: the camera moves)
+        assert m[:, : edge - 6].mean() > 0.95 and m[:, edge + 12:].mean() < 0.05, t
+        assert not res.raw_mask(t)[h // 2:].any()
+    off = classify_sequence([ids] * 3, pairs, K, params={**base, "union_static_ratio": 1.01},
+                            **kw)
+    assert all(off.raw_mask(t)[: h // 2].all() for t in range(3))
 
 
 def test_fine_masks_shrink_towards_the_instance_ratio():

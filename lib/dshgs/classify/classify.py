@@ -267,10 +267,10 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
 
         if image is None:
             raise DshgsError("03_classify: candidates=fine needs the frames (give image=...)")
-        fine, dyn_area, inst_area = fine_masks(
+        fine, dyn_area, inst_area, _, sure_static = fine_masks(
             id_maps, sides, n_ids, image, scale_xy, superpixel_px=int(p["superpixel_px"]),
             window=int(p["window"]), shrink=float(p["shrink"]), tau_ratio=float(p["tau_ratio"]),
-            gate=float(p["fine_gate"]))
+            gate=float(p["fine_gate"]), static_ratio=float(p["union_static_ratio"]))
         notes.append(f"fine candidates: superpixels of {p['superpixel_px']} px inside each "
                      f"instance, ratio shrunk towards the instance's over +-{p['window']} frames")
 
@@ -299,8 +299,11 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
     log.info("instances: %d dynamic of %d (criterion %s, candidates %s)", len(dynamic),
              len(all_ids), p["criterion"], p["candidates"])
     if fine is not None and p["candidates"] == "union" and dynamic:
+        # a whole track joins its frames, except its superpixels whose own matches say they
+        # are static (an instance straddling a mover and the road next to it: the road part)
         dyn_ids = np.fromiter(dynamic, np.int64)
-        fine = [f | np.isin(np.asarray(m), dyn_ids) for f, m in zip(fine, id_maps)]
+        fine = [f | (np.isin(np.asarray(m), dyn_ids) & ~sure)
+                for f, m, sure in zip(fine, id_maps, sure_static)]
     if p["propagate"] and links and (dynamic or fine is not None):
         from .propagate import propagate
 

@@ -55,14 +55,18 @@ def window_ratio(n_all: np.ndarray, n_cons: np.ndarray, window: int) -> np.ndarr
 def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
                image: Callable[[int], np.ndarray], scale_xy: tuple[float, float], *,
                superpixel_px: int, window: int, shrink: float, tau_ratio: float,
-               gate: float = 1.0) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+               gate: float = 1.0, static_ratio: float = 1.01, static_matches: int = 5
+               ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
     """Dynamic masks from fine candidates.
 
     id_maps: T arrays [h,w] (instance ids); sides[t]: list of (points [N,2] frame pixels,
     consistent [N] bool) of every usable pair side that tests frame t; image(t): RGB uint8
     (any size: resized to [h,w]); scale_xy: id-map pixels per frame pixel.
     Returns (masks: T bool [h,w], dyn_area [K] dynamic pixels per instance over the video,
-    area [K] pixels per instance over the video).
+    area [K] pixels per instance over the video, ratio [T,K] each instance's ratio pooled
+    over frames t +- window, static: T bool [h,w] candidates whose own matches (at least
+    static_matches) are at least static_ratio consistent: clearly static whatever their
+    instance says).
     """
     T = len(id_maps)
     n_all = np.zeros((T, n_ids))
@@ -74,7 +78,7 @@ def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
             n_all[t] += np.bincount(k, minlength=n_ids)[:n_ids]
             n_cons[t] += np.bincount(k[cons], minlength=n_ids)[:n_ids]
     prior = window_ratio(n_all, n_cons, int(window))
-    masks, dyn_area, area = [], np.zeros(n_ids), np.zeros(n_ids)
+    masks, dyn_area, area, static = [], np.zeros(n_ids), np.zeros(n_ids), []
     for t in range(T):
         idm = np.asarray(id_maps[t]).astype(np.int64)
         h, w = idm.shape
@@ -98,9 +102,11 @@ def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
         dyn = (r < tau_ratio) & (inst > 0) & (prior[t, inst] < gate)
         m = dyn[cand]
         masks.append(m)
+        sure = (ca >= static_matches) & (cc >= static_ratio * np.maximum(ca, 1))
+        static.append(sure[cand])
         area += np.bincount(idm.ravel(), minlength=n_ids)[:n_ids]
         dyn_area += np.bincount(idm[m], minlength=n_ids)[:n_ids]
-    return masks, dyn_area, area
+    return masks, dyn_area, area, prior, static
 
 
 def _inside(pts: np.ndarray, wh: tuple[int, int], scale_xy) -> np.ndarray:

@@ -30,6 +30,8 @@ DEFAULTS: dict = {
     # "fine" = per frame, superpixels inside each instance, each judged by its own matches
     # shrunk towards its instance's ratio over a window of frames (see fine.py)
     "candidates": "union",
+    "union_static_ratio": 0.85,  # union: superpixels whose own matches (>= 5) are at least
+                                 #   this consistent stay static (> 1 = off)
     "superpixel_px": 16,         # fine: SLIC superpixel side (pixels of the id maps)
     "window": 4,                 # fine: frames either side pooled into an instance's ratio
     "shrink": 10.0,              # fine: weight (in matches) of the instance ratio prior
@@ -65,6 +67,9 @@ def check_params(params: dict) -> None:
     if "ratio_quantile" in p and not 0.0 < float(p["ratio_quantile"]) <= 1.0:
         raise DshgsError(f"03_classify param ratio_quantile={p['ratio_quantile']!r} must be in "
                          "(0, 1] (1 = pool every pair)")
+    if "union_static_ratio" in p and not float(p["union_static_ratio"]) > 0.0:
+        raise DshgsError(f"03_classify param union_static_ratio={p['union_static_ratio']!r} must "
+                         "be > 0 (above 1 = off)")
     if "fine_gate" in p and not 0.0 < float(p["fine_gate"]) <= 1.0:
         raise DshgsError(f"03_classify param fine_gate={p['fine_gate']!r} must be in (0, 1]")
     for k in ("tau_density", "tau_ratio", "homography_explains"):

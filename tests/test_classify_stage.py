@@ -52,6 +52,12 @@ def _make(tmp_path, motion: str, frames=4, delta=1):
         col, row = np.floor(a[:, 0]).astype(int), np.floor(a[:, 1]).astype(int)
         on_mover = (row >= 40) & (row < 80) & (col >= 60) & (col < 110)
         b[on_mover] += np.array([0.0, 6.0])  # across the (horizontal) epipolar lines
+        # the mover stays in its mask and hides what is behind it (as a real object does):
+        # no mover match leaves the mask, no background match lands in it
+        cb, rb = np.floor(b[:, 0]).astype(int), np.floor(b[:, 1]).astype(int)
+        lands = (rb >= 40) & (rb < 80) & (cb >= 60) & (cb < 110)
+        keep = np.where(on_mover, lands, ~lands)
+        a, b = a[keep], b[keep]
         io.write_npz(m02 / "pairs" / f"{i:05d}_{i + delta:05d}.npz",
                      {"ptsA": a.astype(np.float32), "ptsB": b.astype(np.float32),
                       "certainty": np.ones(len(a), np.float32), "i": i, "j": i + delta})

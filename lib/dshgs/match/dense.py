@@ -149,8 +149,8 @@ class DenseFlowMatcher:
         """Matches between frames i < j of one video (image: t -> [H,W,3], every frame the
         same size): with `chain` and j > i + 1 the flows of the frames between are composed
         (module docstring); otherwise the same as match(image(i), image(j))."""
-        if not self.chain or j <= i + 1:
-            return self.match(image(i), image(j), seed=seed)
+        if not self.chain or j <= i + 1 or image(i).shape != image(j).shape:
+            return self.match(image(i), image(j), seed=seed)  # (frames of one size only)
         for key in [k for k in self._steps if k[0] < i]:  # pairs come in order of i
             del self._steps[key]
         small: dict[int, np.ndarray] = {}

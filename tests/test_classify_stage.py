@@ -83,6 +83,7 @@ def test_stage_writes_the_mover_and_nothing_else(tmp_path, caplog, motion):
         assert m.shape == (H, W) and np.array_equal(m, expect), t
     scores = json.loads((out / "scores.json").read_text())
     by_id = {s["id"]: s for s in scores["instances"]}
+    assert scores["focal_self_calibration"] is None  # K comes from the source here
     assert by_id[2]["verdict"] == "dynamic" and by_id[1]["verdict"] == "static"
     # some mover matches land on their epipolar line by chance (lines converge to a FOE)
     assert by_id[2]["ratio"] < 0.2 and by_id[1]["ratio"] > 0.95

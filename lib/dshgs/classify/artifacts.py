@@ -76,6 +76,7 @@ def write_result(result: ClassifyResult, out: Path, frames: int, progress=lambda
     io.write_json(out / "scores.json", json_safe({"criterion": result.params["criterion"],
                                                   "params": result.params,
                                                   "notes": result.notes,
+                                                  "focal_self_calibration": result.focal,
                                                   "instances": result.scores}))
     io.write_json(out / "pairs.json", json_safe({"pairs": result.pairs}))
     plot_densities(result.scores, result.params, out / "densities.png")
@@ -83,4 +84,5 @@ def write_result(result: ClassifyResult, out: Path, frames: int, progress=lambda
     return {"instances": len(result.scores), "dynamic_instances": len(result.dynamic),
             "dynamic_px_per_frame": dyn_px / max(frames, 1),
             "pairs": len(models), "pairs_homography": models.count("homography"),
-            "pairs_unusable": models.count("unusable")}
+            "pairs_unusable": models.count("unusable"),
+            "focal_self_calibrated": None if not result.focal else result.focal["focal"]}

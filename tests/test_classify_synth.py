@@ -1,9 +1,8 @@
 """Stage 01 (classical) -> 02 (dense DIS, chained) -> 03 (defaults, intrinsics unknown as
 in a casual video: self-calibrated focal) on small `dshgs.synth` scenes: J of the dynamic
 masks against the exact ground truth, and not one dynamic pixel on the still scene.
-256x144, 24 frames, pairs (t, t+2) every 2nd frame (the smallest setting at
-which the classical masks hold up: at 128x72 or with 12 frames the still scene gets
-border/occlusion slivers, see stages/03_classify/README.md)."""
+256x144, 24 frames, pairs (t, t+2) every 2nd frame (smaller scenes are measured by
+bench/eval_classify_synth.py, see stages/03_classify/README.md)."""
 import json
 
 import cv2

@@ -30,3 +30,15 @@ def tiny_frames(tmp_path) -> Path:
     for i in range(3):
         cv2.imwrite(str(d / f"{i:05d}.png"), rng.integers(0, 255, (24, 32, 3), dtype=np.uint8))
     return d
+
+
+@pytest.fixture
+def one_thread():
+    """torch on one thread for the test (small tensors: one thread is faster, and far
+    faster on a loaded machine); the previous count is restored after."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -309,7 +309,7 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
 
         base = fine if fine is not None else [
             np.isin(np.asarray(m), np.fromiter(dynamic, np.int64)) for m in id_maps]
-        fine, added = propagate(base, links, id_maps, scale_xy)
+        fine, added = propagate(base, links, id_maps, scale_xy, n_ids=n_ids)
         notes.append(f"propagation along the matches: {added} (frame, instance) regions added")
         log.info(notes[-1])
     return ClassifyResult(scores, reports, dynamic, id_maps, p, (W, H), notes, fine,

@@ -161,6 +161,7 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
     stats = {"matches": n, "epipolar_inliers": n_epi, "homography_inliers": n_h,
              "median_motion_px": float(np.median(disp)), "median_h_inlier_motion_px": still}
 
+    hi = threshold_px if max_threshold_px is None else max(max_threshold_px, threshold_px)
     if n_epi < 8 and n_h < 8:
         return PairModel("unusable", none, inf, "no background model found (fewer than 8 inliers)",
                          stats)
@@ -184,7 +185,6 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
         else:
             why = (f"planar background: homography explains {n_h} matches, "
                    f"epipolar {n_epi}")
-        hi = threshold_px if max_threshold_px is None else max(max_threshold_px, threshold_px)
         thr = _tight(h_res, h_in, adaptive_k, min_threshold_px, hi)
         if parallax_quantile > 0 and np.isfinite(h_res).any():
             # the homography leaves the static scene's parallax as residual (a camera that
@@ -195,7 +195,6 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
         stats["threshold_px"] = thr
         return PairModel("homography", h_res < thr, h_res,
                          why + f"; classifying by homography residual < {thr:.2f} px", stats)
-    hi = threshold_px if max_threshold_px is None else max(max_threshold_px, threshold_px)
     thr = _tight(epi_res, epi_in, adaptive_k, min_threshold_px, hi)
     if thr != threshold_px:  # re-fit on the matches the adapted threshold keeps
         to_F = (lambda M: ep.fundamental_from_essential(M, K)) if K is not None else (lambda M: M)

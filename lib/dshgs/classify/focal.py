@@ -78,7 +78,7 @@ def self_calibrate(pairs: list[tuple[np.ndarray, np.ndarray]], width: int, heigh
                           threshold_px) for f in grid])
     cost = np.convolve(np.pad(raw, 1, mode="edge"), np.ones(3) / 3, mode="valid")
     i = int(np.argmin(cost))
-    rng = float(cost.max() - cost.min())
+    spread = float(cost.max() - cost.min())
     base = dict(grid=[round(float(g), 2) for g in grid], cost=[round(float(c), 5) for c in cost],
                 pairs=len(probe))
     if i in (0, len(cost) - 1):
@@ -88,7 +88,8 @@ def self_calibrate(pairs: list[tuple[np.ndarray, np.ndarray]], width: int, heigh
     # a real minimum stands out of the curve's range (moving objects and bad matches add a
     # constant cost to every focal) or, on a curve that turns down again at the far end,
     # out of its own level
-    if rng <= 1e-6 or (ends - cost[i] < min_prominence * rng and ends < min_contrast * cost[i]):
+    if spread <= 1e-6 or (ends - cost[i] < min_prominence * spread
+                          and ends < min_contrast * cost[i]):
         return FocalEstimate(None, "the fit hardly depends on the focal (too little parallax)",
                              **base)
     # parabola through the three smoothed costs around the minimum, in log focal

@@ -26,14 +26,17 @@ from .density import ids_at
 
 def propagate(masks: Sequence[np.ndarray], links: Sequence[tuple[int, int, np.ndarray, np.ndarray]],
               id_maps: Sequence[np.ndarray], scale_xy: tuple[float, float],
-              min_votes: int = 8, min_frac: float = 0.5) -> tuple[list[np.ndarray], int]:
+              min_votes: int = 8, min_frac: float = 0.5, n_ids: int | None = None
+              ) -> tuple[list[np.ndarray], int]:
     """(new masks, number of (frame, instance) regions added).
 
     masks:   T bool [h,w] dynamic masks at the id maps' resolution.
     links:   (i, j, ptsA [N,2], ptsB [N,2]) matches between frames i and j, frame pixels.
-    id_maps: T [h,w] instance ids; scale_xy: mask pixels per frame pixel."""
+    id_maps: T [h,w] instance ids; scale_xy: mask pixels per frame pixel; n_ids: max id + 1
+    (found from the id maps when not given)."""
     T = len(masks)
-    n_ids = int(max(int(np.asarray(m).max(initial=0)) for m in id_maps)) + 1
+    if n_ids is None:
+        n_ids = int(max(int(np.asarray(m).max(initial=0)) for m in id_maps)) + 1
     votes = [np.zeros(n_ids) for _ in range(T)]
     dyn_votes = [np.zeros(n_ids) for _ in range(T)]
     for i, j, a, b in links:

@@ -27,16 +27,14 @@ def motion_per_frame(T: int, image: Callable[[int], np.ndarray], probes: int = 6
     the longer side. image: t -> uint8 RGB [H,W,3]."""
     import cv2
 
+    from .base import resize_max_side, to_gray, to_uint8_rgb
+
     if T < 2:
         return 0.0
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
 
     def gray(im: np.ndarray) -> np.ndarray:
-        h, w = im.shape[:2]
-        s = PROBE_SIDE / max(h, w)
-        small = cv2.resize(im, (max(1, round(w * s)), max(1, round(h * s))),
-                           interpolation=cv2.INTER_AREA) if s < 1 else im
-        return cv2.cvtColor(small, cv2.COLOR_RGB2GRAY) if small.ndim == 3 else small
+        return to_gray(resize_max_side(to_uint8_rgb(im), PROBE_SIDE)[0])
 
     steps = []
     for t in np.unique(np.linspace(0, T - 2, min(probes, T - 1)).round().astype(int)):

@@ -71,6 +71,7 @@ class DenseFlowMatcher:
     name: str = "dense"
     dense: bool = True
     _steps: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    _grays: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         if self.preset not in PRESETS:
@@ -151,20 +152,22 @@ class DenseFlowMatcher:
         (module docstring); otherwise the same as match(image(i), image(j))."""
         if not self.chain or j <= i + 1 or image(i).shape != image(j).shape:
             return self.match(image(i), image(j), seed=seed)  # (frames of one size only)
-        for key in [k for k in self._steps if k[0] < i]:  # pairs come in order of i
-            del self._steps[key]
-        small: dict[int, np.ndarray] = {}
+        # pairs come in order of i: the steps and frames before i are not needed again
+        for cache in (self._steps, self._grays):
+            for key in [k for k in cache if (k[0] if isinstance(k, tuple) else k) < i]:
+                del cache[key]
 
-        def gray(t: int) -> np.ndarray:
-            if t not in small:
-                small[t] = to_gray(resize_max_side(to_uint8_rgb(image(t)), self.max_side)[0])
-            return small[t]
+        def gray(t: int) -> np.ndarray:  # each frame converted once, shared by its two steps
+            if t not in self._grays:
+                self._grays[t] = to_gray(resize_max_side(to_uint8_rgb(image(t)),
+                                                         self.max_side)[0])
+            return self._grays[t]
 
-        fwd, lost_f = self._compose([self._step(t, True, gray) for t in range(i, j)])
-        bwd, lost_b = self._compose([self._step(t, False, gray) for t in range(j - 1, i - 1, -1)])
-        flow, cert = self._certainty(fwd, bwd, lost_f)
-        a = to_uint8_rgb(image(i))
-        return self._result(flow, cert, a.shape[:2], a.shape[:2], seed)
+        fwd, lost = self._compose([self._step(t, True, gray) for t in range(i, j)])
+        bwd, _ = self._compose([self._step(t, False, gray) for t in range(j - 1, i - 1, -1)])
+        flow, cert = self._certainty(fwd, bwd, lost)
+        size = image(i).shape[:2]
+        return self._result(flow, cert, size, size, seed)
 
     def match(self, imageA: np.ndarray, imageB: np.ndarray, seed: int | None = None
               ) -> MatchResult:

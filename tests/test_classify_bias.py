@@ -70,3 +70,31 @@ def test_low_texture_stand_in_keeps_flat_regions_touching_top_or_bottom():
     assert b[:15].mean() > 0.95 and b[80:].mean() > 0.95
     assert b[45:50, 50:70].sum() == 0
     assert b[35:60].mean() < 0.05
+
+
+def test_low_texture_bias_finds_flat_sky_and_says_nothing_on_a_blurred_frame():
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (60, 80, 3)).astype(np.uint8)  # texture everywhere ...
+    img[:20] = (90, 140, 230)                                   # ... but a flat sky band
+    bias = LowTextureBias(max_cover=0.6)
+    sky = bias(img)
+    assert sky[:12].mean() > 0.95 and sky[30:].mean() == 0.0
+    flat = np.full((60, 80, 3), 128, np.uint8)  # textureless everywhere (blur, darkness)
+    assert not bias(flat).any()
+    assert LowTextureBias(max_cover=1.0)(flat).all()
+
+
+def test_the_bias_set_vetoes_a_low_ratio_unless_turned_off():
+    from types import SimpleNamespace
+
+    from dshgs.classify import decide
+    from dshgs.classify.params import resolve_params
+
+    d = SimpleNamespace(pairs_used=4, n_all=200, n_cons=20, density_rel=0.1, ratio=0.1)
+    p = resolve_params({"criterion": "ratio"})
+    assert decide(d, False, p)[0] == "dynamic"
+    verdict, why = decide(d, True, p)
+    assert verdict == "static" and "bias set" in why
+    assert decide(d, True, {**p, "bias_veto": False})[0] == "dynamic"
+    with pytest.raises(DshgsError, match="bias_quantile"):
+        resolve_params({"bias_quantile": 1.5})

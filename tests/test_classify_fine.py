@@ -75,7 +75,8 @@ def test_union_keeps_a_straddling_instance_s_static_superpixels_static():
         bad = top & ~mover & (rng.uniform(size=n) < 0.05)
         b[mover | bad] += [0.0, 4.0]
         pairs.append({"i": i, "j": i + 1, "ptsA": a, "ptsB": b})
-    base = {"bias": "none", "candidates": "union", "superpixel_px": 10, "propagate": False}
+    base = {"bias": "none", "candidates": "union", "superpixel_px": 10, "propagate": False,
+            "refine": "none"}
     kw = dict(K_known=True, frame_size=(w, h), image=lambda t: img)
     res = classify_sequence([ids] * 3, pairs, K, params=base, **kw)
     assert res.pairs[0]["model"] == "essential" and res.dynamic == {1}

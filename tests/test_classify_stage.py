@@ -71,8 +71,9 @@ def test_stage_writes_the_mover_and_nothing_else(tmp_path, caplog, motion):
     stage = _stage()
     out = tmp_path / "out"
     out.mkdir()
-    ctx = Context(out=out, inputs=_make(tmp_path, motion), params=dict(stage.PARAMS),
-                  show_progress=False)
+    # noise frames have no colour edges to redraw the masks along: refine off
+    ctx = Context(out=out, inputs=_make(tmp_path, motion),
+                  params=dict(stage.PARAMS, refine="none"), show_progress=False)
     with caplog.at_level(logging.INFO):
         counts = stage.run(ctx)
     assert counts["dynamic_instances"] == 1 and counts["instances"] == 2

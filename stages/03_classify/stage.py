@@ -5,7 +5,7 @@ from __future__ import annotations
 from dshgs.classify.params import DEFAULTS
 from dshgs.classify.params import check_params as _check
 
-VERSION = 2
+VERSION = 3
 INPUTS = ["source", "01_sam2", "02_roma"]
 OUTPUTS = ["masks/", "scores.json", "pairs.json", "densities.png"]
 PARAMS = dict(DEFAULTS)  # every param and its default: see lib/dshgs/classify/params.py

@@ -115,6 +115,8 @@ def decide(d, bias_hit: bool, p: dict) -> tuple[str, str]:
     if crit == "ratio":
         if not enough:
             return "unknown", f"only {d.n_all} matches inside (< {p['min_instance_matches']})"
+        if low_r and bias_hit and p["bias_veto"]:
+            return "static", ratio_txt + f" ({d.n_cons}/{d.n_all}) but in the bias set"
         return ("dynamic" if low_r else "static"), ratio_txt + f" ({d.n_cons}/{d.n_all})"
     # both
     if not low_d:
@@ -124,6 +126,34 @@ def decide(d, bias_hit: bool, p: dict) -> tuple[str, str]:
     if bias_hit:
         return "static", dens_txt + f"; few matches ({d.n_all}) and in the bias set"
     return "dynamic", dens_txt + f"; few matches ({d.n_all}), not in the bias set"
+
+
+def _refine_masks(fine, dynamic, id_maps, image, p, frame_size, progress) -> list[np.ndarray]:
+    """Each frame's dynamic mask (fine candidates, else the dynamic instances) redrawn along
+    colour edges (refine.py), at the id maps' resolution; radii scale like threshold_px."""
+    import cv2
+
+    from .refine import grabcut_refine
+
+    if image is None:
+        raise DshgsError("03_classify: refine=grabcut needs the frames (give image=...)")
+    dyn_ids = np.fromiter(dynamic, np.int64) if dynamic else np.zeros(0, np.int64)
+    h, w = np.asarray(id_maps[0]).shape
+    W, H = frame_size
+    side = float(p["threshold_side"])
+    scale = max(h, w) / side if side > 0 else 1.0
+    sure = int(round(float(p["refine_sure_px"]) * scale))
+    band = max(1, int(round(float(p["refine_band_px"]) * scale)))
+    out = []
+    for t in progress(range(len(id_maps)), total=len(id_maps), desc="refine masks"):
+        m = fine[t] if fine is not None else np.isin(np.asarray(id_maps[t]), dyn_ids)
+        if m.any():
+            img = np.asarray(image(t))[..., :3]
+            if img.shape[:2] != (h, w):
+                img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+            m = grabcut_refine(m, img, sure_px=sure, band_px=band)
+        out.append(m)
+    return out
 
 
 def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: np.ndarray | None,
@@ -252,14 +282,18 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
     if bias is not None:
         if image is None:
             raise DshgsError("03_classify: bias needs the frames (give image=...)")
-        hit = np.zeros(n_ids)
-        area = np.zeros(n_ids)
+        fracs = []  # per sampled frame: [n_ids] fraction in the bias set, NaN where absent
         for t in range(0, T, max(1, int(p["bias_stride"]))):
             idm = np.asarray(id_maps[t])
-            a = np.bincount(idm.ravel().astype(np.int64), minlength=n_ids)[:n_ids]
-            hit += bias_fraction(bias(image(t)), idm, n_ids) * a
-            area += a
-        bias_frac = np.where(area > 0, hit / np.maximum(area, 1), 0.0)
+            present = np.bincount(idm.ravel().astype(np.int64), minlength=n_ids)[:n_ids] > 0
+            fracs.append(np.where(present, bias_fraction(bias(image(t)), idm, n_ids), np.nan))
+        # a low quantile over the frames: sky, road and water are in the bias set in every
+        # frame; an object only while it passes in front of a textureless wall
+        fr = np.stack(fracs)
+        seen = np.isfinite(fr).any(0)
+        bias_frac = np.zeros(n_ids)
+        if seen.any():
+            bias_frac[seen] = np.nanquantile(fr[:, seen], float(p["bias_quantile"]), axis=0)
 
     fine = None
     if p["candidates"] in ("fine", "union"):
@@ -293,6 +327,8 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
             verdict = "dynamic" if frac >= 0.5 else ("static" if d.pairs_used else "unknown")
             why = (f"{100 * frac:.0f}% of its pixels in dynamic fine candidates (ratio < "
                    f"{p['tau_ratio']}); whole-track ratio {d.ratio:.2f} ({d.n_cons}/{d.n_all})")
+        if verdict == "dynamic" and bh and p["bias_veto"]:
+            verdict, why = "static", why + "; in the bias set, so static"
         if verdict == "dynamic":
             dynamic.add(k)
         scores.append({**row, "verdict": verdict, "why": why})
@@ -311,6 +347,16 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
             np.isin(np.asarray(m), np.fromiter(dynamic, np.int64)) for m in id_maps]
         fine, added = propagate(base, links, id_maps, scale_xy, n_ids=n_ids)
         notes.append(f"propagation along the matches: {added} (frame, instance) regions added")
+        log.info(notes[-1])
+    biased = np.flatnonzero(bias_frac >= p["bias_hit_frac"])
+    if fine is not None and p["bias_veto"] and len(biased):
+        # the semantic bias set (sky, road, water...) is never dynamic, whatever its matches
+        # say (paper §3.1): its superpixels leave the fine candidates too
+        fine = [f & ~np.isin(np.asarray(m), biased) for f, m in zip(fine, id_maps)]
+    if p["refine"] == "grabcut" and (dynamic or fine is not None):
+        fine = _refine_masks(fine, dynamic, id_maps, image, p, (W, H), progress)
+        notes.append(f"masks redrawn by GrabCut (core {p['refine_sure_px']} px, band "
+                     f"{p['refine_band_px']} px at a longer side of {p['threshold_side']})")
         log.info(notes[-1])
     return ClassifyResult(scores, reports, dynamic, id_maps, p, (W, H), notes, fine,
                           focal=None if focal_info is None else vars(focal_info))

@@ -38,10 +38,17 @@ DEFAULTS: dict = {
     "fine_gate": 0.9,            # fine: only instances whose windowed ratio is under this
     "propagate": True,           # carry dynamic labels along the matches into the frames
                                  #   where an instance looked static (propagate.py)
+    "refine": "grabcut",         # grabcut: redraw each frame's mask along colour edges inside
+                                 #   a band (refine.py) | none: the instances' own edges
+    "refine_sure_px": 14,        # grabcut: the mask eroded by this stays dynamic, and
+    "refine_band_px": 18,        #   pixels farther than this stay static (px at a longer
+                                 #   side of threshold_side, scaled like threshold_px)
     "bias": "lowtex",            # lowtex | onnx | none
     "bias_model": "",            # ONNX model path when bias=onnx
     "bias_labels": ["sky", "road"],
-    "bias_hit_frac": 0.5,        # an instance is in the bias set when this fraction of it is
+    "bias_veto": True,           # the bias set is never dynamic, whatever the criterion
+    "bias_hit_frac": 0.7,        # an instance is in the bias set when this fraction of it is
+    "bias_quantile": 0.5,        #   ... in this quantile of the sampled frames where it is seen
     "bias_stride": 5,            # compute the bias every N frames (it changes slowly)
     "hole_px": 64,               # cleanup: fill holes smaller than this (frame pixels)
     "speck_px": 64,              # cleanup: drop blobs smaller than this
@@ -51,7 +58,8 @@ DEFAULTS: dict = {
 
 _CHOICES = {"criterion": ("density", "ratio", "both"), "sides": ("A", "both"),
             "unknown_K": ("self", "guess", "fundamental"), "method": ("magsac", "ransac"),
-            "candidates": ("instances", "fine", "union"), "bias": ("lowtex", "onnx", "none")}
+            "candidates": ("instances", "fine", "union"), "bias": ("lowtex", "onnx", "none"),
+            "refine": ("grabcut", "none")}
 
 
 def check_params(params: dict) -> None:
@@ -70,6 +78,9 @@ def check_params(params: dict) -> None:
     if "union_static_ratio" in p and not float(p["union_static_ratio"]) > 0.0:
         raise DshgsError(f"03_classify param union_static_ratio={p['union_static_ratio']!r} must "
                          "be > 0 (above 1 = off)")
+    if "bias_quantile" in p and not 0.0 <= float(p["bias_quantile"]) <= 1.0:
+        raise DshgsError(f"03_classify param bias_quantile={p['bias_quantile']!r} must be in "
+                         "[0, 1] (0.5 = the median frame)")
     if "fine_gate" in p and not 0.0 < float(p["fine_gate"]) <= 1.0:
         raise DshgsError(f"03_classify param fine_gate={p['fine_gate']!r} must be in (0, 1]")
     for k in ("tau_density", "tau_ratio", "homography_explains"):
@@ -80,7 +91,8 @@ def check_params(params: dict) -> None:
         if k in p and not float(p[k]) > 0:
             raise DshgsError(f"03_classify param {k}={p[k]!r} must be > 0")
     for k in ("adaptive_k", "min_threshold_px", "ratio_z", "shrink", "window", "hole_px",
-              "speck_px", "sliver_px", "dilate_px", "min_instance_matches", "threshold_side"):
+              "speck_px", "sliver_px", "dilate_px", "min_instance_matches", "threshold_side",
+              "refine_sure_px", "refine_band_px"):
         if k in p and float(p[k]) < 0:
             raise DshgsError(f"03_classify param {k}={p[k]!r} must be >= 0")
     if "threshold_px" in p and "min_threshold_px" in p and \

@@ -41,6 +41,6 @@ def _run(scene, tmp_path):
 
 def test_courtyard_movers_found_and_still_scene_untouched(tmp_path):
     J, _ = _run("courtyard", tmp_path)
-    assert J >= 0.72, f"courtyard J {J:.3f} (measured 0.773 with these settings)"
+    assert J >= 0.80, f"courtyard J {J:.3f} (measured 0.857 with these settings)"
     _, dyn = _run("still", tmp_path)
     assert dyn == 0, f"{dyn} dynamic pixels on the still scene"

@@ -40,7 +40,7 @@ def test_fine_masks_split_a_drifting_instance_by_its_own_matches():
     img = np.zeros((h, w, 3), np.uint8)
     img[:, :40] = (200, 30, 30)   # a colour edge where the mover ends: superpixels follow it
     img[:, 40:] = (30, 30, 200)
-    masks, dyn_area, area, _, _ = fine_masks([ids], [[(pts, cons)]], 2, lambda t: img, (1.0, 1.0),
+    masks, dyn_area, area, _ = fine_masks([ids], [[(pts, cons)]], 2, lambda t: img, (1.0, 1.0),
                                        superpixel_px=10, window=0, shrink=2.0, tau_ratio=0.5)
     m = masks[0]
     assert m[:, :40].all() and not m[:, 40:].any()

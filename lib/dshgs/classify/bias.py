@@ -30,15 +30,12 @@ class LowTextureBias:
     max_cover: a frame whose low-texture regions cover more than this fraction of it says
                nothing (empty bias): it is blurred (a fast camera) or dark, and then objects
                are as textureless as sky or road.
-    min_span:  ... and span at least this fraction of the image's width: sky, road and water
-               stretch across the frame, a textureless object (a white dog, a car's door)
-               that touches the bottom border does not.
     """
 
     def __init__(self, grad_thr: float = 0.02, window: int = 15, min_frac: float = 0.02,
-                 min_span: float = 0.0, max_cover: float = 0.6):
+                 max_cover: float = 0.6):
         self.grad_thr, self.window, self.min_frac = grad_thr, window, min_frac
-        self.min_span, self.max_cover = min_span, max_cover
+        self.max_cover = max_cover
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
@@ -52,8 +49,7 @@ class LowTextureBias:
         border = set(np.unique(lab[0])) | set(np.unique(lab[-1]))
         keep = np.zeros(n, bool)
         for k in border:
-            if k != 0 and stats[k, cv2.CC_STAT_AREA] >= self.min_frac * h * w and \
-                    stats[k, cv2.CC_STAT_WIDTH] >= self.min_span * w:
+            if k != 0 and stats[k, cv2.CC_STAT_AREA] >= self.min_frac * h * w:
                 keep[k] = True
         out = keep[lab]
         if out.mean() > self.max_cover:

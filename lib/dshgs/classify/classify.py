@@ -52,10 +52,7 @@ class ClassifyResult:
         dynamic instances, or (candidates=fine) of the dynamic fine candidates."""
         if self.fine is not None:
             return self.fine[t]
-        ids = np.asarray(self.id_maps[t])
-        if not self.dynamic:
-            return np.zeros(ids.shape, bool)
-        return np.isin(ids, np.fromiter(self.dynamic, np.int64))
+        return instance_mask(self.id_maps[t], np.fromiter(self.dynamic, np.int64))
 
     def mask(self, t: int) -> np.ndarray:
         """bool [H,W] cleaned dynamic mask of frame t at the frames' resolution."""
@@ -68,6 +65,11 @@ class ClassifyResult:
         p = self.params
         return clean_mask(m, hole_px=int(p["hole_px"]), speck_px=int(p["speck_px"]),
                           sliver_px=int(p["sliver_px"]), dilate_px=int(p["dilate_px"]))
+
+
+def instance_mask(id_map: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """bool [h,w]: the pixels of `id_map` whose instance id is in `ids` (int64 array)."""
+    return np.isin(np.asarray(id_map), ids)
 
 
 def ratio_upper(k: float, n: float, z: float) -> float:
@@ -96,7 +98,16 @@ def scaled_threshold(threshold_px: float, side: float, floor_px: float, W: int, 
 
 
 def decide(d, bias_hit: bool, p: dict) -> tuple[str, str]:
-    """(verdict, why) of one instance from its InstanceDensity `d` and bias hit."""
+    """(verdict, why) of one instance from its InstanceDensity `d` and bias hit. With
+    `bias_veto` the bias set is never dynamic, whatever the criterion (paper §3.1)."""
+    verdict, why = _decide(d, bias_hit, p)
+    if verdict == "dynamic" and bias_hit and p["bias_veto"]:
+        return "static", why + "; in the bias set, so static"
+    return verdict, why
+
+
+def _decide(d, bias_hit: bool, p: dict) -> tuple[str, str]:
+    """decide() before the bias veto."""
     if d.pairs_used == 0:
         return "unknown", "not seen by any usable pair"
     crit = p["criterion"]
@@ -115,8 +126,6 @@ def decide(d, bias_hit: bool, p: dict) -> tuple[str, str]:
     if crit == "ratio":
         if not enough:
             return "unknown", f"only {d.n_all} matches inside (< {p['min_instance_matches']})"
-        if low_r and bias_hit and p["bias_veto"]:
-            return "static", ratio_txt + f" ({d.n_cons}/{d.n_all}) but in the bias set"
         return ("dynamic" if low_r else "static"), ratio_txt + f" ({d.n_cons}/{d.n_all})"
     # both
     if not low_d:
@@ -128,25 +137,22 @@ def decide(d, bias_hit: bool, p: dict) -> tuple[str, str]:
     return "dynamic", dens_txt + f"; few matches ({d.n_all}), not in the bias set"
 
 
-def _refine_masks(fine, dynamic, id_maps, image, p, frame_size, progress) -> list[np.ndarray]:
-    """Each frame's dynamic mask (fine candidates, else the dynamic instances) redrawn along
-    colour edges (refine.py), at the id maps' resolution; radii scale like threshold_px."""
+def _refine_masks(masks, id_maps, image, p, progress) -> list[np.ndarray]:
+    """Each frame's dynamic mask redrawn along colour edges (refine.py), at the id maps'
+    resolution; the radii scale with it like threshold_px."""
     import cv2
 
     from .refine import grabcut_refine
 
     if image is None:
         raise DshgsError("03_classify: refine=grabcut needs the frames (give image=...)")
-    dyn_ids = np.fromiter(dynamic, np.int64) if dynamic else np.zeros(0, np.int64)
     h, w = np.asarray(id_maps[0]).shape
-    W, H = frame_size
     side = float(p["threshold_side"])
-    scale = max(h, w) / side if side > 0 else 1.0
-    sure = int(round(float(p["refine_sure_px"]) * scale))
-    band = max(1, int(round(float(p["refine_band_px"]) * scale)))
+    sure = int(round(scaled_threshold(float(p["refine_sure_px"]), side, 0.0, w, h)))
+    band = max(1, int(round(scaled_threshold(float(p["refine_band_px"]), side, 0.0, w, h))))
     out = []
     for t in progress(range(len(id_maps)), total=len(id_maps), desc="refine masks"):
-        m = fine[t] if fine is not None else np.isin(np.asarray(id_maps[t]), dyn_ids)
+        m = masks[t]
         if m.any():
             img = np.asarray(image(t))[..., :3]
             if img.shape[:2] != (h, w):
@@ -276,7 +282,7 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
     all_ids = sorted({int(k) for m in id_maps for k in np.unique(np.asarray(m)) if k != 0})
     dens = aggregate(obs, all_ids, float(p["ratio_quantile"]))
 
-    # bias: fraction of each instance inside the bias set, area-weighted over sampled frames
+    # bias: fraction of each instance inside the bias set (a quantile over sampled frames)
     bias_frac = np.zeros(n_ids)
     bias = make_bias(p["bias"], p["bias_model"], list(p["bias_labels"]))
     if bias is not None:
@@ -295,13 +301,15 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
         if seen.any():
             bias_frac[seen] = np.nanquantile(fr[:, seen], float(p["bias_quantile"]), axis=0)
 
+    bias_hit = bias_frac >= p["bias_hit_frac"]
+
     fine = None
     if p["candidates"] in ("fine", "union"):
         from .fine import fine_masks
 
         if image is None:
             raise DshgsError("03_classify: candidates=fine needs the frames (give image=...)")
-        fine, dyn_area, inst_area, _, sure_static = fine_masks(
+        fine, dyn_area, inst_area, sure_static = fine_masks(
             id_maps, sides, n_ids, image, scale_xy, superpixel_px=int(p["superpixel_px"]),
             window=int(p["window"]), shrink=float(p["shrink"]), tau_ratio=float(p["tau_ratio"]),
             gate=float(p["fine_gate"]), static_ratio=float(p["union_static_ratio"]))
@@ -311,50 +319,48 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
     scores, dynamic = [], set()
     for k in all_ids:
         d = dens[k]
-        bh = bool(bias_frac[k] >= p["bias_hit_frac"])
+        bh = bool(bias_hit[k])
         row = {"id": k, "density": d.density, "density_rel": d.density_rel,
                "ratio": d.ratio, "pairs_used": d.pairs_used, "matches": d.n_all,
                "consistent": d.n_cons, "bias_frac": float(bias_frac[k]), "bias_hit": bh}
-        if fine is None:
-            verdict, why = decide(d, bh, p)
-        elif p["candidates"] == "union" and decide(d, bh, p)[0] == "dynamic":
-            verdict, why = decide(d, bh, p)
+        verdict, why = decide(d, bh, p)
+        if fine is not None and p["candidates"] == "union" and verdict == "dynamic":
             row["dynamic_frac"] = 1.0
             why += " (whole track; union with the fine candidates)"
-        else:  # the instance's verdict summarises its fine candidates (the masks use those)
+        elif fine is not None:  # the verdict summarises its fine candidates (the masks use those)
             frac = float(dyn_area[k] / max(inst_area[k], 1))
             row["dynamic_frac"] = frac
             verdict = "dynamic" if frac >= 0.5 else ("static" if d.pairs_used else "unknown")
             why = (f"{100 * frac:.0f}% of its pixels in dynamic fine candidates (ratio < "
                    f"{p['tau_ratio']}); whole-track ratio {d.ratio:.2f} ({d.n_cons}/{d.n_all})")
-        if verdict == "dynamic" and bh and p["bias_veto"]:
-            verdict, why = "static", why + "; in the bias set, so static"
+            if verdict == "dynamic" and bh and p["bias_veto"]:
+                verdict, why = "static", why + "; in the bias set, so static"
         if verdict == "dynamic":
             dynamic.add(k)
         scores.append({**row, "verdict": verdict, "why": why})
     log.info("instances: %d dynamic of %d (criterion %s, candidates %s)", len(dynamic),
              len(all_ids), p["criterion"], p["candidates"])
+    dyn_ids = np.fromiter(dynamic, np.int64)
     if fine is not None and p["candidates"] == "union" and dynamic:
         # a whole track joins its frames, except its superpixels whose own matches say they
         # are static (an instance straddling a mover and the road next to it: the road part)
-        dyn_ids = np.fromiter(dynamic, np.int64)
-        fine = [f | (np.isin(np.asarray(m), dyn_ids) & ~sure)
+        fine = [f | (instance_mask(m, dyn_ids) & ~sure)
                 for f, m, sure in zip(fine, id_maps, sure_static)]
     if p["propagate"] and links and (dynamic or fine is not None):
         from .propagate import propagate
 
-        base = fine if fine is not None else [
-            np.isin(np.asarray(m), np.fromiter(dynamic, np.int64)) for m in id_maps]
+        base = fine if fine is not None else [instance_mask(m, dyn_ids) for m in id_maps]
         fine, added = propagate(base, links, id_maps, scale_xy, n_ids=n_ids)
         notes.append(f"propagation along the matches: {added} (frame, instance) regions added")
         log.info(notes[-1])
-    biased = np.flatnonzero(bias_frac >= p["bias_hit_frac"])
-    if fine is not None and p["bias_veto"] and len(biased):
+    if fine is not None and p["bias_veto"] and bias_hit.any():
         # the semantic bias set (sky, road, water...) is never dynamic, whatever its matches
         # say (paper §3.1): its superpixels leave the fine candidates too
-        fine = [f & ~np.isin(np.asarray(m), biased) for f, m in zip(fine, id_maps)]
+        biased = np.flatnonzero(bias_hit)
+        fine = [f & ~instance_mask(m, biased) for f, m in zip(fine, id_maps)]
     if p["refine"] == "grabcut" and (dynamic or fine is not None):
-        fine = _refine_masks(fine, dynamic, id_maps, image, p, (W, H), progress)
+        masks = fine if fine is not None else [instance_mask(m, dyn_ids) for m in id_maps]
+        fine = _refine_masks(masks, id_maps, image, p, progress)
         notes.append(f"masks redrawn by GrabCut (core {p['refine_sure_px']} px, band "
                      f"{p['refine_band_px']} px at a longer side of {p['threshold_side']})")
         log.info(notes[-1])

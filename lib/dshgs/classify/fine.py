@@ -56,15 +56,14 @@ def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
                image: Callable[[int], np.ndarray], scale_xy: tuple[float, float], *,
                superpixel_px: int, window: int, shrink: float, tau_ratio: float,
                gate: float = 1.0, static_ratio: float = 1.01, static_matches: int = 5
-               ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+               ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, list[np.ndarray]]:
     """Dynamic masks from fine candidates.
 
     id_maps: T arrays [h,w] (instance ids); sides[t]: list of (points [N,2] frame pixels,
     consistent [N] bool) of every usable pair side that tests frame t; image(t): RGB uint8
     (any size: resized to [h,w]); scale_xy: id-map pixels per frame pixel.
     Returns (masks: T bool [h,w], dyn_area [K] dynamic pixels per instance over the video,
-    area [K] pixels per instance over the video, ratio [T,K] each instance's ratio pooled
-    over frames t +- window, static: T bool [h,w] candidates whose own matches (at least
+    area [K] pixels per instance over the video, static: T bool [h,w] candidates whose own matches (at least
     static_matches) are at least static_ratio consistent: clearly static whatever their
     instance says).
     """
@@ -106,7 +105,7 @@ def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
         static.append(sure[cand])
         area += np.bincount(idm.ravel(), minlength=n_ids)[:n_ids]
         dyn_area += np.bincount(idm[m], minlength=n_ids)[:n_ids]
-    return masks, dyn_area, area, prior, static
+    return masks, dyn_area, area, static
 
 
 def _inside(pts: np.ndarray, wh: tuple[int, int], scale_xy) -> np.ndarray:

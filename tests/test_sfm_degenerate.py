@@ -39,7 +39,8 @@ def test_fixed_camera_gets_one_shared_pose_and_depth_guess_points(tmp_path, capl
     src = make_source(scene, tmp_path / "source")
     with caplog.at_level(logging.INFO, logger="dshgs.stage"):
         counts = _run(src, tmp_path / "out", masks=scene / "masks", depth_guess=3.0)
-    assert counts == {"registered": 8, "frames": 8, "points": counts["points"]} and counts["points"] > 1000
+    assert (counts["registered"], counts["frames"]) == (8, 8) and counts["points"] > 1000
+    assert counts["deterministic"] is True and set(counts["timings_s"]) >= {"extract", "match", "map"}
     reg = io.read_json(tmp_path / "out" / "registration.json")
     assert reg["mode"] == "fixed" and reg["points_from"] == "depth_guess"
     assert reg["motion"]["verdict"] == "fixed" and reg["motion"]["static_share"] == 1.0

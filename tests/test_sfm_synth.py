@@ -118,6 +118,8 @@ def test_outputs_follow_the_agreed_formats(courtyard):
     assert 0 < reg["reprojection_error_px"]["mean"] < 1.0
     assert reg["num_points"] == rec.num_points3D()
     assert all(f["registered"] and f["observations"] > 20 for f in reg["frames"])
-    assert set(reg["timings_s"]) >= {"extract", "match", "map"}
+    assert "timings_s" not in reg   # timings live in the manifest: the file is reproducible
+    assert set(courtyard["counts"]["timings_s"]) >= {"extract", "match", "map"}
+    assert courtyard["counts"]["deterministic"] is True and reg["determinism"]["num_threads"] == 1
     img = cv2.imread(str(out / "trajectory.png"))
     assert img is not None and img.shape[0] >= 400

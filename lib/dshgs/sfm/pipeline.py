@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,11 +48,20 @@ DEFAULTS = {
     "degenerate": "auto",         # auto (detect) | off | fixed | rotation (force that outcome)
     "depth_guess": 1.0,           # depth of the points when nothing can be triangulated (world units)
     "max_guess_points": 20000,    # points made from the depth guess
+    "mapper_retries": 3,          # too few frames registered: retry with the next seeds, then the other mapper
     "num_threads": 0,             # COLMAP threads; 0: the CPUs this process may use
+    "deterministic": "auto",      # auto | on | off: on = one thread and fixed seeds, byte-identical
+                                  # models for the same input (auto: on up to DETERMINISTIC_MAX_FRAMES)
     "seed": 0,
 }
+# COLMAP's threads race in bundle adjustment (Ceres sums residual blocks in thread order) and
+# in which pairs a matching block verifies first, so two multi-threaded runs differ in the last
+# bits and, near a threshold, in which frames register. Single-threaded, a clip this short costs
+# at most tens of seconds more; longer clips default to the CPUs' speed.
+DETERMINISTIC_MAX_FRAMES = 150
 _CHOICES = {"matcher": colmap.MATCHERS, "mapper": colmap.MAPPERS, "camera_model": CAMERA_MODELS,
-            "poses": ("auto", "estimate", "known"), "degenerate": ("auto", "off", "fixed", "rotation")}
+            "poses": ("auto", "estimate", "known"), "degenerate": ("auto", "off", "fixed", "rotation"),
+            "deterministic": ("auto", "on", "off")}
 
 
 @dataclass
@@ -79,9 +89,24 @@ def check_params(params: dict) -> dict:
         raise DshgsError("04_sfm param min_registered_fraction must be in [0, 1]")
     if float(p["depth_guess"]) <= 0:
         raise DshgsError("04_sfm param depth_guess must be positive (world units)")
+    if int(p["mapper_retries"]) < 0:
+        raise DshgsError("04_sfm param mapper_retries must be >= 0 (0: one mapping attempt, no retry)")
     if int(p["num_threads"]) <= 0:
         p["num_threads"] = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return p
+
+
+def resolve_determinism(p: dict, num_frames: int) -> dict:
+    """Decide whether this run is deterministic and pin COLMAP to it: one thread everywhere
+    and the global seed set (RANSAC, mapper and triangulation also take `seed` explicitly).
+    Returns the record that goes to registration.json and the manifest."""
+    on = p["deterministic"] == "on" or (p["deterministic"] == "auto" and num_frames <= DETERMINISTIC_MAX_FRAMES)
+    if on:
+        p["num_threads"] = 1
+        pycolmap.set_random_seed(int(p["seed"]))
+    why = (f"deterministic={p['deterministic']}" if p["deterministic"] != "auto" else
+           f"auto: {num_frames} frames {'<=' if on else '>'} {DETERMINISTIC_MAX_FRAMES}")
+    return {"deterministic": on, "num_threads": int(p["num_threads"]), "seed": int(p["seed"]), "why": why}
 
 
 def _source_poses(camera: dict, n: int) -> list[np.ndarray | None] | None:
@@ -125,6 +150,10 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
         raise DshgsError(f"04_sfm: frames are {size[0]}x{size[1]} but camera.json says "
                          f"{camera['width']}x{camera['height']}; re-ingest the source")
     spec = camera_spec(camera, p["camera_model"], p["refine_intrinsics"])
+    determinism = resolve_determinism(p, n)
+    log.info("04_sfm: %s run, %d COLMAP thread(s), seed %d (%s)",
+             "deterministic" if determinism["deterministic"] else "multi-threaded (not bit-reproducible)",
+             determinism["num_threads"], determinism["seed"], determinism["why"])
     log.info("04_sfm: %d frames %dx%d, camera %s %s (%s K, %s)", n, size[0], size[1], spec.model,
              [round(v, 2) for v in spec.params], "known" if spec.known else "guessed",
              "refined" if spec.refine else "fixed")
@@ -135,7 +164,7 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
                          "use --set sfm.poses=estimate")
     warnings: list[str] = []
     timings: dict[str, float] = {}
-    reg: dict = {"frames_total": n, "matcher": None, "mapper": None, "warnings": warnings,
+    reg: dict = {"frames_total": n, "determinism": determinism, "matcher": None, "mapper": None, "warnings": warnings,
                  "timings_s": timings, "motion": None, "models": None, "against_source_poses": None}
 
     # --- masks: no keypoint may land on a moving object
@@ -192,17 +221,17 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
 
     # --- structure from motion
     t0 = time.perf_counter()
-    mapper = colmap.map_incremental if p["mapper"] == "incremental" else colmap.map_global
     min_model = min(10, max(3, n // 5))  # smaller models are COLMAP's debris, not parts of the scene
-    models = mapper(database, image_dir, work / "sparse", spec, p["num_threads"], p["seed"], min_model)
+    need = max(2, float(p["min_registered_fraction"]) * n)
+    mapper_used, models = _map_with_retries(p, need, database, image_dir, work, spec, min_model, reg, log)
     timings["map"] = time.perf_counter() - t0
-    reg["mapper"] = p["mapper"]
+    reg["mapper"] = mapper_used
     reg["models"] = [{"registered": m.num_reg_images(), "points": m.num_points3D()} for m in models]
-    log.info("04_sfm: %s mapping %.1fs: %d model(s) %s", p["mapper"], timings["map"], len(models),
+    log.info("04_sfm: %s mapping %.1fs: %d model(s) %s", mapper_used, timings["map"], len(models),
              [m.num_reg_images() for m in models])
     best = models[0] if models else None
     registered = best.num_reg_images() if best is not None else 0
-    if registered < max(2, float(p["min_registered_fraction"]) * n):
+    if registered < need:
         if motion is not None and motion.suggests_rotation() and p["degenerate"] == "auto":
             msg = (f"SfM registered only {registered}/{n} frames and the matches look like a camera "
                    f"that rotates in place (one homography explains a median "
@@ -235,11 +264,53 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
         msg = f"{len(missing)} frame(s) not registered: {', '.join(missing[:20])}{' ...' if len(missing) > 20 else ''}"
         log.warning("04_sfm: %s", msg)
         warnings.append(msg)
-    result = _finish(p["mapper"], "triangulation", best, w2c, frames, size, camera, spec, reg, log)
+    result = _finish(mapper_used, "triangulation", best, w2c, frames, size, camera, spec, reg, log)
     if source_poses is not None:
         result.registration["against_source_poses"] = _pose_errors(w2c, source_poses)
         log.info("04_sfm: against the source's poses: %s", result.registration["against_source_poses"])
     return result
+
+
+def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, work: Path, spec: CameraSpec,
+                      min_model: int, reg: dict, log) -> tuple[str, list]:
+    """Map; while the largest model has fewer than `need` frames, try again: the same mapper
+    with the next seeds (the incremental mapper's initial pair and RANSAC draws decide whether
+    a thin clip is linked into one model or broken into pieces), then the other mapper. Each
+    attempt is seeded, so the ladder is as reproducible as one run. Keeps the attempt with
+    the most registered frames; every attempt is logged and listed in registration.json."""
+    other = "global" if p["mapper"] == "incremental" else "incremental"
+    retries, seed0 = int(p["mapper_retries"]), int(p["seed"])
+    ladder = [(p["mapper"], seed0 + k) for k in range(max(1, retries))] + ([(other, seed0)] if retries else [])
+    attempts: list[dict] = []
+    best: tuple[str, list] | None = None
+    for k, (mapper, seed) in enumerate(ladder):
+        t0 = time.perf_counter()
+        db = database
+        if mapper == "global" and not spec.known:
+            # view-graph calibration rewrites the database; later attempts must see the original
+            db = work / f"database_{k}.db"
+            shutil.copyfile(database, db)
+        fn = colmap.map_incremental if mapper == "incremental" else colmap.map_global
+        models = fn(db, image_dir, work / f"sparse_{k}", spec, p["num_threads"], seed, min_model)
+        got = models[0].num_reg_images() if models else 0
+        attempts.append({"mapper": mapper, "seed": seed, "registered": got, "models": len(models),
+                         "seconds": round(time.perf_counter() - t0, 2)})
+        if best is None or got > (best[1][0].num_reg_images() if best[1] else 0):
+            best = (mapper, models)
+        if got >= need:
+            break
+        if k + 1 < len(ladder):
+            log.warning("04_sfm: %s mapper (seed %d) registered %d frames (< %.0f needed); trying %s (seed %d)",
+                        mapper, seed, got, need, *ladder[k + 1])
+    if len(attempts) > 1:
+        msg = ("mapping retried: " + "; ".join(f"{a['mapper']} seed {a['seed']}: {a['registered']} frames"
+                                                for a in attempts) + f"; kept {best[0]}")
+        log.warning("04_sfm: %s", msg)
+        reg["warnings"].append(msg)
+    reg["mapping_attempts"] = [{k: v for k, v in a.items() if k != "seconds"} for a in attempts]
+    for k, a in enumerate(attempts):
+        reg["timings_s"][f"map_attempt_{k}"] = a["seconds"]
+    return best
 
 
 def _pose_errors(est: list, ref: list) -> dict:
@@ -413,11 +484,14 @@ def write_outputs(result: SfmResult, out: Path) -> dict:
     io.write_colmap(out / "sparse", result.reconstruction)
     io.write_json(out / "cameras.json", cameras_json(result))
     io.write_json(out / "normalization.json", result.normalization)
-    io.write_json(out / "registration.json", result.registration)
+    # Timings go to the manifest (the returned counts), not into registration.json: a
+    # deterministic run then writes byte-identical files.
+    io.write_json(out / "registration.json", {k: v for k, v in result.registration.items() if k != "timings_s"})
     points, colors = points_and_colors(result.reconstruction)
     reg = result.registration
     title = (f"04_sfm {result.mode}: {reg['registered']}/{reg['frames_total']} frames, "
              f"{len(points)} points{' (depth guess)' if reg['points_from'] == 'depth_guess' else ''}")
     plot_trajectory(out / "trajectory.png", result.world_to_camera, points, colors, title)
     return {"registered": int(reg["registered"]), "frames": int(reg["frames_total"]),
-            "points": int(len(points))}
+            "points": int(len(points)), "deterministic": bool(reg["determinism"]["deterministic"]),
+            "timings_s": {k: round(float(v), 3) for k, v in reg["timings_s"].items()}}

@@ -68,7 +68,8 @@ def test_summary_counts_and_stage_records(full):
                            "registered_frames": 5, "static_gaussians": F.N_STATIC,
                            "dynamic_gaussians": F.N_DYNAMIC, "psnr": 28.25, "psnr_static": 30.5,
                            "psnr_dynamic": 28.25}
-    assert s["dataset"] == "fake" and s["missing"] == {}
+    # the fake 04 writes an empty model: no COLMAP project / transforms.json to derive
+    assert s["dataset"] == "fake" and s["missing"] == {"colmap/sparse/0": "04_sfm's model has no registered image"}
     assert s["exported"]["background"] == "06_dynamic/background"
     assert s["exported"]["render"] == "06_dynamic/render"
     for step in p.steps:

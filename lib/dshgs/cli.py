@@ -78,6 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("export", help="write the results in the documented export layout")
     e.add_argument("source", metavar="SOURCE|NAME")
     e.add_argument("--out", required=True, help="output folder")
+    e.add_argument("--sliced", action="store_true",
+                   help="also write sliced/00000.ply ...: one standard 3DGS PLY per frame (static + dynamic at that time)")
     store_args(e)
 
     v = sub.add_parser("eval", help="metrics of an export folder against ground truth")
@@ -218,7 +220,7 @@ def cmd_export(args) -> int:
 
     pipe, store = _pipeline(args), _store(args)
     p = _plan_for_name(args, pipe, store)
-    out = export(p, store, Path(args.out))
+    out = export(p, store, Path(args.out), sliced=args.sliced)
     print(f"exported {p.dataset} to {out}")
     report = out / "report.html"
     if report.exists():

@@ -5,7 +5,10 @@
 
 Each export item comes from one stage's artifact (ITEMS: the first candidate present wins);
 an item whose stage has not run (or, for the foreground, found nothing dynamic) is simply
-absent, and summary.json's "exported" / "missing" say which. Everything is written into a
+absent, and summary.json's "exported" / "missing" say which. Then the items other tools
+open are derived from them (`tools.py`): static.ply merged with 06's demoted Gaussians,
+dynamic.npz in world units, colmap/sparse/0 + colmap/images (undistorted, PINHOLE) +
+colmap/masks, transforms.json, and with `sliced=True` sliced/00000.ply per frame. Everything is written into a
 temporary sibling folder and renamed onto `out` at the end, so `out` is either the old
 export or the complete new one.
 """
@@ -21,6 +24,7 @@ from ..pipeline.runner import Plan
 from ..pipeline.store import Store, write_json_atomic
 from .artifacts import ITEMS, artifact_of, not_run_reason, source_dir, step_of
 from .summary import summary
+from .tools import derive_tool_items
 from .videos import write_videos
 
 log = logging.getLogger("dshgs.export")
@@ -28,10 +32,13 @@ log = logging.getLogger("dshgs.export")
 __all__ = ["ITEMS", "export", "summary", "write_videos"]
 
 
-def export(p: Plan, store: Store, out: Path, report: bool = True) -> Path:
+def export(p: Plan, store: Store, out: Path, report: bool = True, sliced: bool = False,
+           novel_views: bool = True) -> Path:
     """Copy every available result of plan `p` into `out` (the export layout); return `out`.
 
     report: also write report.html (dshgs.export.report.write_report).
+    sliced: also write sliced/00000.ply ..., one static + dynamic 3DGS PLY per frame.
+    novel_views: also render the short novel-view clips of videos/ (dshgs.novelview).
     Raises DshgsError when no stage of the plan has run yet.
     """
     if not any(s.cached for s in p.steps if s.name != "source"):
@@ -46,6 +53,7 @@ def export(p: Plan, store: Store, out: Path, report: bool = True) -> Path:
     tmp.mkdir()
     try:
         exported, missing = _copy_items(p, store, tmp)
+        derive_tool_items(p, store, tmp, exported, missing, sliced=sliced)
         videos = write_videos(tmp, source_dir(p, store), exported)
         write_json_atomic(tmp / "summary.json", summary(p, store, exported, out_dir=tmp,
                                                         missing=missing, videos=videos))

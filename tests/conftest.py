@@ -3,6 +3,11 @@ import os
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch: see lib/dshgs/cli.py
+# One thread per test process (torch, our kernel, OpenMP; subprocesses inherit it): two xdist
+# workers on two cores are the parallelism, and one thread makes training and COLMAP
+# bit-reproducible, so no test passes or fails with the machine's load. The threaded paths
+# are tested on purpose where it matters (test_raster_reference, test_sfm_determinism).
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
 import pytest

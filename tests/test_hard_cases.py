@@ -124,7 +124,7 @@ def results(tmp_path_factory):
     from dshgs.errors import DshgsError
     from dshgs.pipeline import Store, execute, load_pipeline, plan
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)  # deterministic training (conftest), and faster on a loaded machine
     pipe = load_pipeline(PIPELINE)
     out = {}
     for case in CASES:

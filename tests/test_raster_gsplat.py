@@ -5,7 +5,7 @@ we at 0.99, as 3DGS) and Gaussians whose boxes stay inside the image (gsplat cli
 to the image size)."""
 from __future__ import annotations
 
-import time
+import os
 
 import pytest
 import torch
@@ -18,7 +18,7 @@ cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA (no 
 @cuda
 def test_cpu_matches_gsplat():
     pytest.importorskip("gsplat", reason="gsplat not installed (pip install -e '.[gpu]')")
-    g = torch.Generator().manual_seed(int(time.time()) % 100000)
+    g = torch.Generator().manual_seed(int(os.environ.get("DSHGS_RASTER_SEED", "20261216")) % 100000)
     N, W, H = 300, 64, 48
     means = torch.randn(N, 3, generator=g) * 0.4 + torch.tensor([0, 0, 3.0])
     quats = torch.randn(N, 4, generator=g)

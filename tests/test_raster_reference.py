@@ -7,7 +7,7 @@ there.
 """
 from __future__ import annotations
 
-import time
+import os
 
 import pytest
 import torch
@@ -62,7 +62,9 @@ def rel(a, b):
 
 def run_case(dtype, use_sh=False, use_covars=False, mode="RGB", min_margin=None, seed=None):
     """Renders with ours and the reference; returns (errors dict, seed)."""
-    base = int(time.time_ns() % 2**31) if seed is None else seed
+    # A fixed seed, so a failure reproduces and a pass cannot depend on the clock;
+    # DSHGS_RASTER_SEED=N explores other scenes (the message names the seed that failed).
+    base = int(os.environ.get("DSHGS_RASTER_SEED", "20261216")) if seed is None else seed
     if min_margin is None:  # float32 decides thresholds to ~1e-6 relative
         min_margin = 2e-5 if dtype == torch.float32 else 1e-9
     for attempt in range(30):
@@ -164,3 +166,28 @@ def test_background_and_pixel_centre_convention(impl):
     # colour + (1 - alpha) * background
     assert torch.allclose(out[0, ..., 2], 1.0 - alpha[0, ..., 0], atol=1e-6)
     assert out[0, 0, 0, 2] == pytest.approx(1.0) and alpha[0, 0, 0, 0] == 0
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_threaded_kernel_agrees_with_one_thread(threads):
+    """The suite runs on one thread (conftest: deterministic); the threaded path is checked
+    here on purpose: each tile is composited by one thread (forward bit-identical), and the
+    backward's per-thread gradient buffers only change the order of float32 sums."""
+    if cpu_ext.load() is None:
+        pytest.fail(f"compiled kernel did not build: {cpu_ext.failure_reason()}")
+    sc = random_scene(11, N=400, C=2)
+    names = ("means", "quats", "scales", "opacities", "colors")
+    results = []
+    for nt in (1, threads):
+        torch.set_num_threads(nt)
+        leaves = {k: sc[k].float().clone().requires_grad_() for k in names}
+        out, alpha, meta = rasterize(*(leaves[k] for k in names), sc["viewmats"].float(), sc["Ks"].float(),
+                                     W, H, backend="cpu")
+        assert meta["backend"] == "cpu-cpp"
+        (out.square().sum() + alpha.sum()).backward()
+        results.append((out.detach(), alpha.detach(), {k: v.grad for k, v in leaves.items()}))
+    (o1, a1, g1), (o2, a2, g2) = results
+    assert torch.equal(o1, o2) and torch.equal(a1, a2)
+    for k in names:
+        assert g1[k].abs().sum() > 0, k
+        assert rel(g2[k], g1[k]) < 1e-5, (k, rel(g2[k], g1[k]))

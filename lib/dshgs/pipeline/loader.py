@@ -1,5 +1,5 @@
 """Load a stage folder's `stage.py` by path (folder names start with digits, so they are
-not importable as modules) and hash its code."""
+not importable as modules) and hash the code it runs (`codehash.py`)."""
 from __future__ import annotations
 
 import hashlib
@@ -11,6 +11,7 @@ from types import ModuleType
 from typing import Any, Callable
 
 from ..errors import DshgsError
+from .codehash import code_digest, code_files
 
 
 @dataclass
@@ -22,21 +23,11 @@ class StageModule:
     outputs: list[str]
     params: dict[str, Any]
     run: Callable
-    code_hash: str
+    code_hash: str  # code_digest(code_files): the stage folder's sources and every dshgs file they run
     module: ModuleType
     checkpoint_every: int = 0
     check_params: Callable | None = None  # optional `check_params(params)`: ranges, raises DshgsError
-
-
-def hash_folder(folder: Path) -> str:
-    """sha256 over every source file of a stage folder (names and bytes), caches excluded."""
-    h = hashlib.sha256()
-    for p in sorted(folder.rglob("*")):
-        if p.is_dir() or "__pycache__" in p.parts or p.suffix in {".pyc", ".pyo"}:
-            continue
-        h.update(p.relative_to(folder).as_posix().encode() + b"\0")
-        h.update(p.read_bytes() + b"\0")
-    return h.hexdigest()
+    code_files: dict[str, str] | None = None  # {label: sha256} behind code_hash (names what changed)
 
 
 def load_stage(folder: Path) -> StageModule:
@@ -57,10 +48,11 @@ def load_stage(folder: Path) -> StageModule:
     missing = [a for a in ("VERSION", "INPUTS", "OUTPUTS", "PARAMS", "run") if not hasattr(module, a)]
     if missing:
         raise DshgsError(f"{file}: missing {', '.join(missing)} (see lib/dshgs/stage.py for the stage contract)")
+    files = code_files(folder)
     return StageModule(
         name=folder.name, folder=folder, version=int(module.VERSION), inputs=list(module.INPUTS),
         outputs=list(module.OUTPUTS), params=dict(module.PARAMS), run=module.run,
-        code_hash=hash_folder(folder), module=module,
+        code_hash=code_digest(files), module=module, code_files=files,
         checkpoint_every=int(getattr(module, "CHECKPOINT_EVERY", 0)),
         check_params=getattr(module, "check_params", None),
     )

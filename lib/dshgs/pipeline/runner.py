@@ -22,6 +22,7 @@ from typing import Any
 
 from ..errors import DshgsError
 from ..stage import Context
+from .codehash import changed_files
 from .config import SOURCE, Pipeline
 from .store import Checkpoint, Store, check_dataset_name, make_key
 
@@ -116,7 +117,8 @@ def plan(pipeline: Pipeline, source: str, store: Store, *, name: str | None = No
         k = make_key(sname, spec.module.code_hash, spec.module.version, params[sname], ins)
         keys[sname] = k
         steps.append(_step(store, dataset, sname, k, params[sname], ins,
-                           code=spec.module.code_hash, version=spec.module.version))
+                           code=spec.module.code_hash, version=spec.module.version,
+                           code_files=spec.module.code_files))
     # selection
     names = [s.name for s in steps]
     if only:
@@ -146,18 +148,19 @@ def plan(pipeline: Pipeline, source: str, store: Store, *, name: str | None = No
 
 
 def _step(store: Store, dataset: str, name: str, key: str, params: dict, ins: dict,
-          code: str | None, version: int) -> Step:
+          code: str | None, version: int, code_files: dict | None = None) -> Step:
     folder = SOURCE_STAGE if name == SOURCE else name
     if (store.artifact(dataset, folder, key)).is_dir():
         problems = store.verify(dataset, folder, key)
         if not problems:
             return Step(name, key, params, ins, True, "cached")
         return Step(name, key, params, ins, False, "damaged: " + "; ".join(problems[:3]))
-    return Step(name, key, params, ins, False, _why_not(store, dataset, folder, params, ins, code, version))
+    return Step(name, key, params, ins, False,
+                _why_not(store, dataset, folder, params, ins, code, version, code_files))
 
 
 def _why_not(store: Store, dataset: str, folder: str, params: dict, ins: dict,
-             code: str | None, version: int) -> str:
+             code: str | None, version: int, code_files: dict | None = None) -> str:
     last = store.latest_artifact(dataset, folder)
     if last is None:
         return "no artifact yet"
@@ -165,7 +168,9 @@ def _why_not(store: Store, dataset: str, folder: str, params: dict, ins: dict,
     if last.get("version") != version:
         why.append(f"version {last.get('version')} -> {version}")
     elif code is not None and last.get("code_hash") != code:
-        why.append("stage code changed")
+        changed = changed_files(last.get("code_files"), code_files or {}) if last.get("code_files") else []
+        why.append("code changed: " + ", ".join(changed[:3]) + (f" (+{len(changed) - 3} more)" if len(changed) > 3 else "")
+                   if changed else "stage code changed")
     diff = sorted(k for k in set(params) | set(last.get("params", {}))
                   if params.get(k) != last.get("params", {}).get(k))
     if diff:
@@ -343,6 +348,7 @@ def _run_step(p: Plan, s: Step, src, store: Store, keys: dict, device: str, prog
         "stage": s.name, "key": s.key, "dataset": p.dataset, "input_keys": s.input_keys,
         "params": s.params, "version": SOURCE_VERSION if spec is None else spec.module.version,
         "code_hash": None if spec is None else spec.module.code_hash,
+        "code_files": None if spec is None else spec.module.code_files,
         "outputs": [] if spec is None else spec.module.outputs,
         "result": result, "wall_seconds": round(s.seconds, 3), "peak_rss_mb": round(mem.peak, 1),
         "resumed": resumed, "device": device, "host": socket.gethostname(), "pid": os.getpid(),

@@ -7,9 +7,8 @@ import json
 
 import cv2
 import numpy as np
-import pytest
 
-synth = pytest.importorskip("dshgs.synth")
+from dshgs import synth
 
 from dshgs.classify import classify_sequence  # noqa: E402
 from dshgs.eval.metrics import jaccard  # noqa: E402

@@ -198,7 +198,7 @@ def test_the_logs_say_what_was_degenerate(results, case):
 
 
 # per case: "complete" (must run every stage), "either" (a clear stop is as right as finishing),
-# or the reason it does not complete yet (xfail, strict=False, until the owner fixes it)
+# or the reason it does not complete yet (xfail, strict: a fix turns it red until EXPECTED says so)
 EXPECTED = {
     "tripod": "complete",
     "fast_object": "complete",
@@ -218,8 +218,9 @@ def test_runs_to_completion(results, case, request):
     r = results[case]
     if want == "either" and r["error"]:
         return  # test_a_stop_is_a_clear_one_line_error holds it to the one-line rule
-    if want not in ("complete", "either") and r["error"]:
-        request.applymarker(pytest.mark.xfail(strict=False, reason=want))
+    if want not in ("complete", "either"):
+        # strict: the day the case completes, this fails and EXPECTED must say "complete"
+        request.applymarker(pytest.mark.xfail(strict=True, reason=want))
     assert r["error"] is None, f"{case} stopped in {r['stage']}: {r['error']}\nrepro: {r['repro']}"
     stages = {k[1] for k in complete_artifacts(r["art"])}
     assert stages == {"00_source", *r["pipeline_stages"]}, stages

@@ -63,7 +63,7 @@ def test_wide_baseline_pair_sift():
 
 
 def test_synth_static_matches_reproject_under_one_pixel(tmp_path):
-    synth = pytest.importorskip("dshgs.synth", reason="dshgs.synth is not available")
+    from dshgs import synth
     out = synth.generate("courtyard", tmp_path / "court", frames=12, size=(192, 108), seed=0,
                          progress=False)
     cams = json.loads((out / "cameras.json").read_text())

@@ -34,7 +34,7 @@ def _run(src: Path, out: Path, masks: Path | None = None, **params):
 
 
 def test_fixed_camera_gets_one_shared_pose_and_depth_guess_points(tmp_path, caplog):
-    synth = pytest.importorskip("dshgs.synth", reason="dshgs.synth is not installed")
+    from dshgs import synth
     scene = synth.generate("tripod", tmp_path / "scene", frames=8, size=(256, 144), seed=0, progress=False)
     src = make_source(scene, tmp_path / "source")
     with caplog.at_level(logging.INFO, logger="dshgs.stage"):

@@ -11,7 +11,7 @@ import pytest
 from dshgs import io
 from dshgs.stage import Context
 
-synth = pytest.importorskip("dshgs.synth", reason="dshgs.synth (the scene generator) is not installed")
+from dshgs import synth
 from sfm_testscene import make_source  # noqa: E402
 from stage_module import stage_module
 

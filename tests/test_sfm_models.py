@@ -3,13 +3,12 @@ give two models; the largest is kept and the other clip's frames are listed as m
 from __future__ import annotations
 
 
-import pytest
 
 from dshgs import io
 from dshgs.stage import Context
 from stage_module import stage_module
 
-synth = pytest.importorskip("dshgs.synth", reason="dshgs.synth (the scene generator) is not installed")
+from dshgs import synth
 
 
 

@@ -19,7 +19,7 @@ from dshgs.stage import Context
 from sfm_testscene import make_source
 from stage_module import stage_module
 
-synth = pytest.importorskip("dshgs.synth", reason="dshgs.synth (the scene generator) is not installed")
+from dshgs import synth
 
 FRAMES, SIZE = 20, (256, 144)
 

@@ -18,7 +18,7 @@ ITERS = 240
 
 @pytest.fixture(scope="module")
 def courtyard(tmp_path_factory):
-    synth = pytest.importorskip("dshgs.synth")
+    from dshgs import synth
     from dshgs.train.ground_truth import sfm_from_scene
 
     root = tmp_path_factory.mktemp("courtyard")

@@ -12,7 +12,7 @@ W, H, FRAMES = 64, 36, 12
 
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
-    synth = pytest.importorskip("dshgs.synth")
+    from dshgs import synth
     from dshgs.train.cameras import load_cameras, read_normalization
     from dshgs.train.data import load_frames, load_points, static_weights
     from dshgs.train.ground_truth import sfm_from_scene
@@ -99,7 +99,7 @@ def test_stage_killed_and_rerun_reaches_the_same_metrics(tmp_path):
     from dshgs.stage import Context
     from dshgs.train.ground_truth import masks_from_scene, sfm_from_scene, source_from_scene
 
-    synth = pytest.importorskip("dshgs.synth")
+    from dshgs import synth
     torch.set_num_threads(1)
     stage = stage_module("05_static")
     scene = synth.generate("courtyard", tmp_path / "scene", frames=10, size=(W, H), seed=2)

@@ -20,7 +20,7 @@ def _stage():
 
 @pytest.fixture(scope="module")
 def still(tmp_path_factory):
-    synth = pytest.importorskip("dshgs.synth")
+    from dshgs import synth
     from dshgs.train.ground_truth import masks_from_scene, sfm_from_scene, source_from_scene
 
     root = tmp_path_factory.mktemp("still")

@@ -8,10 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dshgs import io
+from dshgs import io, synth
 from dshgs.stage import Context
 
-from dshgs import synth
 from sfm_testscene import make_source  # noqa: E402
 from stage_module import stage_module
 

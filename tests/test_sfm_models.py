@@ -3,13 +3,9 @@ give two models; the largest is kept and the other clip's frames are listed as m
 from __future__ import annotations
 
 
-
-from dshgs import io
+from dshgs import io, synth
 from dshgs.stage import Context
 from stage_module import stage_module
-
-from dshgs import synth
-
 
 
 def test_two_disconnected_clips_keep_the_larger_model_and_list_the_rest(tmp_path):

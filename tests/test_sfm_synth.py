@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from dshgs import io
+from dshgs import io, synth
 from dshgs.eval.pose import pose_errors
 from dshgs.sfm import colmap
 from dshgs.sfm.camera import camera_spec
@@ -19,7 +19,6 @@ from dshgs.stage import Context
 from sfm_testscene import make_source
 from stage_module import stage_module
 
-from dshgs import synth
 
 FRAMES, SIZE = 20, (256, 144)
 

@@ -10,7 +10,7 @@ matcher adds 0.5 once, where it leaves OpenCV.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Callable, Protocol
 
 import cv2
 import numpy as np
@@ -61,6 +61,20 @@ class Matcher(Protocol):
         """imageA, imageB: [H,W,3] RGB uint8 (or float in [0,1]); seed: for backends that
         sample (None = the backend's own seed)."""
         ...
+
+    def match_in_sequence(self, i: int, j: int, image: Callable[[int], np.ndarray],
+                          seed: int | None = None) -> MatchResult:
+        """Frames i < j of one video (image: t -> [H,W,3]); a backend that can use the frames
+        between (dense: chained flows) overrides PairMatcher's match(image(i), image(j))."""
+        ...
+
+
+class PairMatcher:
+    """Mixin for backends that see two frames only: a sequence pair is a plain pair."""
+
+    def match_in_sequence(self, i: int, j: int, image: Callable[[int], np.ndarray],
+                          seed: int | None = None) -> MatchResult:
+        return self.match(image(i), image(j), seed=seed)
 
 
 # --------------------------------------------------------------------------- images

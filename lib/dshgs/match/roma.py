@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DshgsError
-from .base import MatchResult, grid_centres, grid_shape, to_uint8_rgb
+from .base import MatchResult, PairMatcher, grid_centres, grid_shape, to_uint8_rgb
 
 ROMA_URL = "https://github.com/Parskatt/storage/releases/download/romatch/roma_outdoor.pth"
 DINOV2_URL = "https://dl.fbaipublicfiles.com/dinov2/dinov2_vitl14/dinov2_vitl14_pretrain.pth"
@@ -66,7 +66,7 @@ def _accepted(fn, **kwargs) -> dict:
 
 
 @dataclass
-class RomaMatcher:
+class RomaMatcher(PairMatcher):
     """roma_weights, dinov2_weights: local .pth files (required).
     num_matches: matches drawn per pair by RoMa's own `sample()` (certainty-thresholded
                  and balanced by a kernel density estimate).

@@ -13,11 +13,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .base import MatchResult, resize_max_side, to_gray, to_uint8_rgb
+from .base import MatchResult, PairMatcher, resize_max_side, to_gray, to_uint8_rgb
 
 
 @dataclass
-class SiftMatcher:
+class SiftMatcher(PairMatcher):
     """max_side:    images are downscaled so that max(H, W) <= max_side (0 = full size).
     ratio:       Lowe's ratio test: keep a match when d1 / d2 < ratio.
     num_matches: keep at most this many (the most certain first); 0 = all.

@@ -1,0 +1,92 @@
+"""Stage 02's entry point: match every pair (t, t + Δt) of a clip and write the pair files.
+
+    counts = match_sequence(frames, K, conf, out, device=..., log=..., progress=...)
+
+Formats: stages/02_roma/README.md and pairs.py.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .. import io
+from ..errors import DshgsError
+from ..geometry import epipolar
+from . import make_matcher, pair_filename, pairs_for, resolve_backend, write_pair
+from .config import MatchConfig
+from .viz import draw_matches
+
+
+def match_sequence(frames: list[Path], K: np.ndarray | None, conf: MatchConfig, out: Path, *,
+                   device: str = "cpu", log: logging.Logger | None = None,
+                   progress: Callable | None = None) -> dict:
+    """Writes out/pairs/*.npz, pairs.json and matches.png; returns the manifest counts.
+    K: the source's intrinsics (for the picture's epipolar check), or None."""
+    log = log or logging.getLogger("dshgs.match")
+    progress = progress or (lambda it, total=None, desc=None: it)
+    T = len(frames)
+    if T < 2:
+        raise DshgsError(f"{frames[0].parent if frames else 'source/frames'} holds {T} frame(s); stage 02 "
+                         "needs at least 2 (check the source's start/end/stride)")
+    cache: dict[int, np.ndarray] = {}
+
+    def image(t: int) -> np.ndarray:
+        if t not in cache:
+            cache[t] = io.read_image(frames[t])
+        return cache[t]
+
+    step = None
+    if conf.delta == "auto":
+        from .delta import choose_delta
+
+        delta, step = choose_delta(T, image, float(conf.delta_target), int(conf.delta_max))
+        cache.clear()
+        log.info("02_roma: delta auto: the camera image moves %.2f%% of the frame per frame "
+                 "(median probe flow) -> delta=%d (target %.1f%%, at most %d)", 100 * step,
+                 delta, 100 * float(conf.delta_target), int(conf.delta_max))
+    else:
+        delta = int(conf.delta)
+    if delta >= T:
+        log.warning("02_roma: delta=%d but only %d frames; using delta=%d", delta, T, T - 1)
+        delta = T - 1
+    pairs = pairs_for(T, delta, int(conf.stride))
+    name, why = resolve_backend(conf.backend, conf.mode, conf.roma_weights, conf.dinov2_weights)
+    log.info("02_roma: matcher %s (%s); %d pairs, delta=%d, stride=%d", name, why, len(pairs), delta, conf.stride)
+    matcher = make_matcher(name, **conf.matcher_conf(name, device))
+
+    (out / "pairs").mkdir(parents=True, exist_ok=True)
+    counts, show = [], len(pairs) // 2
+    t0 = time.perf_counter()
+    for k, (i, j) in enumerate(progress(pairs, total=len(pairs), desc="02_roma match")):
+        for old in [t for t in cache if t < i]:  # pairs come in order of i: drop the past
+            del cache[old]
+        res = matcher.match_in_sequence(i, j, image, seed=int(conf.seed) + i)
+        write_pair(out / "pairs" / pair_filename(i, j), res, i, j)
+        counts.append(len(res))
+        if k == show:
+            _picture(out / "matches.png", image(i), image(j), res, i, j, K, log)
+    seconds = time.perf_counter() - t0
+    if min(counts) < 8:
+        few = [pairs[k] for k, c in enumerate(counts) if c < 8]
+        log.warning("02_roma: %d pair(s) with fewer than 8 matches (e.g. %s): textureless "
+                    "or too different frames; the classifier will skip them", len(few), few[0])
+    io.write_json(out / "pairs.json", {
+        "backend": name, "pairs": [[i, j] for i, j in pairs], "delta": delta, "motion_per_frame": step,
+        "stride": int(conf.stride), "num_matches": counts})
+    return {"backend": name, "pairs": len(pairs), "delta": delta, "motion_per_frame": step,
+            "matches_per_pair": float(np.mean(counts)), "pairs_per_second": len(pairs) / max(seconds, 1e-9)}
+
+
+def _picture(path: Path, a: np.ndarray, b: np.ndarray, res, i: int, j: int, K, log) -> None:
+    """matches.png of the middle pair, green = consistent with the essential matrix of
+    the source's K (a guess when K_source says so), red = not; says the inlier ratio."""
+    inliers = None
+    if K is not None and len(res) >= 5:
+        _, inliers = epipolar.estimate_essential(res.ptsA, res.ptsB, np.asarray(K), 1.0)
+        log.info("02_roma: pair (%d, %d): %d matches, %.0f%% consistent with one essential matrix (1 px)",
+                 i, j, len(res), 100 * inliers.mean())
+    io.write_image(path, draw_matches(a, b, res, inliers=inliers))

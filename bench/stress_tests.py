@@ -24,13 +24,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH_TIMEOUT_S = 7200
-# SfM (COLMAP's threads), and training on the CPU kernel (per-thread gradient buffers)
+# SfM (COLMAP's threads) and training on the CPU kernel (per-thread gradient buffers)
 DEFAULT_TESTS = [
-    "tests/test_sfm_models.py",
-    "tests/test_sfm_determinism.py",
-    "tests/test_sfm_degenerate.py",
-    "tests/test_static_resume.py",
-    "tests/test_dynamic_units.py",
+    "tests/test_sfm_models.py",        # the test that once failed under load (6/14 frames registered)
+    "tests/test_sfm_determinism.py",   # byte-identical models from two runs
+    "tests/test_static_resume.py",     # training on the CPU kernel, killed and resumed
 ]
 
 
@@ -65,6 +63,25 @@ def _round(tests: list[str], workers: int, timeout: float) -> dict[str, dict]:
         return out
 
 
+def _write(args, tally, rounds, t0) -> dict:
+    out = {
+        "what": "SfM and training tests run repeatedly under pytest -n 2 with background CPU load",
+        "date": time.strftime("%Y-%m-%d %H:%M"), "host": platform.node(), "cpus": os.cpu_count(),
+        "rounds": len(rounds), "rounds_asked": args.rounds, "workers": args.workers, "background_load_processes": args.load,
+        "tests": args.tests, "seconds": round(time.time() - t0, 1),
+        "all_passed_every_round": all(e["passed"] + e["skipped"] == len(rounds) for e in tally.values()),
+        "per_test": tally, "per_round": rounds,
+        "table_rows": [{"stage": "tests", "backend": "stress", "case": f"{len(tally)} SfM/training tests x "
+                        f"{len(rounds)} rounds, -n {args.workers}, +{args.load} busy process",
+                        "seconds": round(time.time() - t0, 1), "metric": "tests passing every round",
+                        "value": sum(e["passed"] + e["skipped"] == len(rounds) for e in tally.values()),
+                        "notes": f"of {len(tally)}"}],
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=20)
@@ -95,29 +112,16 @@ def main() -> None:
                     e["first_failure"] = f"round {k}: {r['message']}"
             bad = sum(r["outcome"] not in ("passed", "skipped") for r in res.values())
             rounds.append({"round": k, "seconds": round(time.time() - t, 1), "tests": len(res), "not_passed": bad})
+            _write(args, tally, rounds, t0)  # results so far: a long run stopped early still reports
             print(f"round {k + 1}/{args.rounds}: {len(res)} tests, {bad} not passed, {time.time() - t:.0f} s",
                   flush=True)
     finally:
         stop.set()
         for b in burners:
             b.join(timeout=5)
-    out = {
-        "what": "SfM and training tests run repeatedly under pytest -n 2 with background CPU load",
-        "date": time.strftime("%Y-%m-%d %H:%M"), "host": platform.node(), "cpus": os.cpu_count(),
-        "rounds": args.rounds, "workers": args.workers, "background_load_processes": args.load,
-        "tests": args.tests, "seconds": round(time.time() - t0, 1),
-        "all_passed_every_round": all(e["passed"] + e["skipped"] == args.rounds for e in tally.values()),
-        "per_test": tally, "per_round": rounds,
-        "table_rows": [{"stage": "tests", "backend": "stress", "case": f"{len(tally)} SfM/training tests x "
-                        f"{args.rounds} rounds, -n {args.workers}, +{args.load} busy process",
-                        "seconds": round(time.time() - t0, 1), "metric": "tests passing every round",
-                        "value": sum(e["passed"] + e["skipped"] == args.rounds for e in tally.values()),
-                        "notes": f"of {len(tally)}"}],
-    }
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
-    print(f"{sum(e['passed'] + e['skipped'] == args.rounds for e in tally.values())}/{len(tally)} tests passed "
-          f"every round; {args.out}")
+    out = _write(args, tally, rounds, t0)
+    print(f"{sum(e['passed'] + e['skipped'] == len(rounds) for e in tally.values())}/{len(tally)} tests passed "
+          f"every one of {len(rounds)} rounds; {args.out}")
 
 
 if __name__ == "__main__":

@@ -17,9 +17,10 @@ BEGIN, END = "<!-- params:begin -->", "<!-- params:end -->"
 
 def configs() -> dict[str, type]:
     """Stage folder -> its typed config class (the stages that have one)."""
+    from dshgs.masks.config import MasksConfig
     from dshgs.match.config import MatchConfig
 
-    return {"02_roma": MatchConfig}
+    return {"01_sam2": MasksConfig, "02_roma": MatchConfig}
 
 
 def render(readme: str, table: str) -> str:

@@ -1,0 +1,36 @@
+"""Stage 01's params, typed (defaults, one-line docs, ranges). Imports nothing heavy: the
+stage module loads it for every CLI command."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..params import param
+
+
+@dataclass
+class MasksConfig:
+    backend: str = param("auto", "`auto`: SAM2 when its package and checkpoint are there, else SAM2-ONNX when "
+                         "both ONNX files are set, else classical (no weights)",
+                         choices=("auto", "sam2", "sam2-onnx", "classical"))
+    points_per_side: int = param(16, "automatic mask generation (sam2, sam2-onnx): prompt grid side; the paper "
+                                 "uses 64", lo=1)
+    points_per_batch: int = param(128, "prompts per decoder batch", lo=1)
+    crop_n_layers: int = param(1, "extra crop layers of the automatic mask generator", lo=0)
+    pred_iou_thresh: float = param(0.8, "keep masks whose predicted IoU is at least this", lo=0, hi=1)
+    stability_score_thresh: float = param(0.95, "keep masks at least this stable under threshold shifts", lo=0, hi=1)
+    stability_score_offset: float = param(1.0, "logit offset of the stability score", lo=0)
+    box_nms_thresh: float = param(0.7, "box IoU above which the lower-scored mask is dropped", lo=0, hi=1)
+    min_region_area: float = param(0.004, "fraction of the frame; smaller regions and holes are cleaned up",
+                                   lo=0, hi=1)
+    reseed_every: int = param(20, "frames between automatic re-seeding (new objects); 0 = first frame only", lo=0)
+    merge_iou: float = param(0.5, "a re-seeded mask with IoU above this with a tracked one keeps its id",
+                             lo=0, hi=1)
+    sam2_checkpoint: str = param("", "local SAM2 checkpoint (.pt); empty = not configured (never downloaded)")
+    sam2_config: str = param("", "its config name, e.g. configs/sam2.1/sam2.1_hiera_t.yaml")
+    onnx_encoder: str = param("", "exported SAM2 image encoder (tools/export_sam2_onnx.py)")
+    onnx_decoder: str = param("", "exported SAM2 prompt decoder")
+    classical_region_size: int = param(14, "classical: SLIC superpixel side (px at the working resolution)", lo=2)
+    classical_target_regions: int = param(24, "classical: stop merging when this many regions remain", lo=1)
+    classical_max_cost: float = param(14.0, "classical: ... or when the cheapest merge costs more than this", lo=0)
+    classical_edge_weight: float = param(60.0, "classical: weight of the mean boundary gradient (gradient in [0,1] units)", lo=0)
+    classical_temporal_weight: float = param(8.0, "classical: extra cost to merge superpixels that had different ids", lo=0)

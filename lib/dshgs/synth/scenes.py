@@ -9,6 +9,13 @@ on the scene, up to two moving boxes.
 Motion is a function of the path parameter s in [0, 1] (s = i / (frames - 1)), so a
 scene with fewer frames samples the same paths more coarsely. The seed draws the
 textures and colours only; geometry and motion are fixed by the scene name.
+
+Hard cases for the motion classifier (motion-notes.md), same room and light:
+  parallel  the courtyard's camera (dolly and pan); a box slides exactly along the camera's
+            horizontal travel at half its speed, so every frame pair sees it move along its
+            epipolar lines (a two-view test cannot see it); the orbiter moves as usual.
+  parallax  the camera dollies sideways without turning, 2.5 m past two small static blocks
+            ("rocks") that sweep across the view (strong parallax); only the orbiter moves.
 """
 from __future__ import annotations
 
@@ -20,7 +27,7 @@ from ..errors import DshgsError
 from .geometry import intrinsics, look_at, yaw_pose
 from .textures import LATTICE, Texture, random_texture
 
-SCENES = ("courtyard", "still", "tripod")
+SCENES = ("courtyard", "still", "tripod", "parallel", "parallax")
 FPS = 10.0
 HFOV_DEG = 60.0
 # Direction *towards* the light (world, unit): 35 degrees up on the left, a little
@@ -112,8 +119,16 @@ def build_scene(name: str, frames: int = 40, size: tuple[int, int] = (256, 144),
     table = rng.uniform(0.0, 1.0, size=(LATTICE, LATTICE))
     planes = _room(rng, table)
     static_boxes = _static_boxes(rng, table)
-    movers = _movers(rng, table, s, count={"courtyard": 2, "still": 0, "tripod": 1}[name])
-    if name == "tripod":
+    movers = _movers(rng, table, s, count={"courtyard": 2, "still": 0, "tripod": 1,
+                                           "parallel": 2, "parallax": 2}[name])
+    if name == "parallel":
+        movers = [_parallel_mover(rng, table, s), movers[1]]
+    elif name == "parallax":
+        movers = movers[1:]
+        static_boxes = static_boxes + _rocks(rng, table)
+    if name == "parallax":
+        w2c = np.stack([_dolly_camera(si) for si in s])
+    elif name == "tripod":
         # centred on the slider's path so it stays in view from start to end
         w2c = np.repeat(look_at([-0.75, -6.5, 1.6], [-0.75, 3.0, 0.7])[None], frames, axis=0)
     else:
@@ -130,6 +145,35 @@ def _courtyard_camera(s: float) -> np.ndarray:
     eye = np.array([-2.5 + 5.0 * s, -7.0 + 2.0 * s, 1.6 + 0.1 * np.sin(2 * np.pi * s)])
     target = np.array([-0.4 + 0.8 * s, 3.0, 0.7])
     return look_at(eye, target)
+
+
+def _parallel_mover(rng: np.random.Generator, table: np.ndarray, s: np.ndarray) -> Box:
+    """A box sliding along the courtyard camera's horizontal travel (eye from (-2.5, -7) to
+    (2.5, -5)) at half its speed, 6 m ahead of it, without turning: its motion lies in
+    the epipolar planes of every pair (up to the camera's 0.1 m bob)."""
+    tex = random_texture(rng, table, kind="tiles", cell=0.25, hue=0.1)  # orange
+    half = np.array([0.6, 0.5, 0.5])
+    start = np.array([-3.0, -1.0])
+    travel = 0.5 * np.array([5.0, 2.0])  # half the camera's horizontal displacement
+    yaw = float(np.arctan2(travel[1], travel[0]))
+    poses = np.stack([yaw_pose(np.array([*(start + travel * si), half[2]]), yaw) for si in s])
+    return Box("parallel_box", half, poses, tex, moving=True)
+
+
+def _rocks(rng: np.random.Generator, table: np.ndarray) -> list[Box]:
+    """Two small static blocks 2.5-3 m in front of the dolly's path (parallax scene)."""
+    specs = [("rock_left", (-1.3, -4.3), (0.35, 0.3, 0.55), 0.4),
+             ("rock_right", (1.1, -4.5), (0.3, 0.35, 0.7), -0.3)]
+    return [Box(name, np.asarray(half, float),
+                yaw_pose(np.array([cx, cy, half[2]]), yaw)[None],
+                random_texture(rng, table, kind="bricks", cell=0.12))
+            for name, (cx, cy), half, yaw in specs]
+
+
+def _dolly_camera(s: float) -> np.ndarray:
+    """Sideways dolly (4 m along x), looking straight ahead and a little down, no turn."""
+    eye = np.array([-2.0 + 4.0 * s, -7.0, 1.3])
+    return look_at(eye, eye + np.array([0.0, 10.0, -0.6]))
 
 
 def _room(rng: np.random.Generator, table: np.ndarray) -> list[Plane]:

@@ -1,0 +1,105 @@
+"""Multi-view triangulation of many tracks at once, in float64: DLT, then Gauss-Newton on the
+reprojection error.
+
+    fit = triangulate(rays, valid, world_to_camera, focal_px)
+    fit.residual_px [N,L]   reprojection error of each observation (pixels, NaN if absent)
+    fit.depth [N,L]         z of the point in each camera (negative: behind it)
+    fit.angle [N]           angle between the first and last viewing rays (radians)
+
+`rays` are normalised image coordinates (x/z, y/z of the camera ray: pixels undistorted by
+the camera model), so the residual is exact for any camera model up to the focal scaling.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class TrackFit:
+    """X [N,3] world points (inf where the DLT put it at infinity); residual_px, depth [N,L]
+    (NaN where absent); rms_px [N] over the track's observations; angle [N] radians;
+    at_infinity [N] bool."""
+
+    X: np.ndarray
+    residual_px: np.ndarray
+    depth: np.ndarray
+    rms_px: np.ndarray
+    angle: np.ndarray
+    at_infinity: np.ndarray
+
+
+def triangulate(rays: np.ndarray, valid: np.ndarray, R: np.ndarray, t: np.ndarray,
+                focal_px: float, iterations: int = 5) -> TrackFit:
+    """rays [N,L,2] normalised coordinates; valid [N,L] bool; R [N,L,3,3], t [N,L,3] the
+    world_to_camera of each observation's frame; focal_px converts normalised residuals to
+    pixels. Every track needs >= 2 valid observations."""
+    rays = np.where(valid[..., None], rays, 0.0).astype(np.float64)
+    P = np.concatenate([R, t[..., None]], axis=-1)  # [N,L,3,4]
+    # DLT: u p3 - p1 = 0, v p3 - p2 = 0 per observation, rows normalised for conditioning
+    A = np.concatenate([rays[..., 0:1] * P[..., 2, :] - P[..., 0, :],
+                        rays[..., 1:2] * P[..., 2, :] - P[..., 1, :]], axis=1)  # [N,2L,4]
+    v2 = np.concatenate([valid, valid], axis=1)
+    norm = np.linalg.norm(A, axis=-1, keepdims=True)
+    A = np.where(v2[..., None], A / np.maximum(norm, 1e-12), 0.0)
+    _, _, Vh = np.linalg.svd(A)
+    Xh = Vh[:, -1, :]  # [N,4]
+    scale = np.linalg.norm(Xh[:, :3], axis=1)
+    at_inf = np.abs(Xh[:, 3]) < 1e-9 * np.maximum(scale, 1e-300)
+    X = np.where(at_inf[:, None], np.inf, Xh[:, :3] / np.where(at_inf, 1.0, Xh[:, 3])[:, None])
+    fin = ~at_inf
+    for _ in range(iterations if fin.any() else 0):
+        X[fin] = _gauss_newton_step(X[fin], rays[fin], valid[fin], R[fin], t[fin])
+    # residuals: finite points in Euclidean form, points at infinity by their direction
+    Xc = np.where(fin[:, None, None], np.einsum("nlij,nj->nli", R, np.where(fin[:, None], X, 0.0))
+                  + t, np.einsum("nlij,nj->nli", R, Xh[:, :3]))
+    z = Xc[..., 2]
+    proj = Xc[..., :2] / np.where(np.abs(z) < 1e-300, 1e-300, z)[..., None]
+    res = np.linalg.norm(proj - rays, axis=-1) * float(focal_px)
+    res = np.where(valid, res, np.nan)
+    depth = np.where(valid & fin[:, None], z, np.where(valid, np.inf, np.nan))
+    n = valid.sum(1)
+    rms = np.sqrt(np.nansum(res ** 2, axis=1) / np.maximum(n, 1))
+    return TrackFit(X, res, depth, rms, _ray_angle(rays, valid, R), at_inf)
+
+
+def _gauss_newton_step(X, rays, valid, R, t):
+    """One damped Gauss-Newton step of sum |proj(R X + t) - ray|^2 over the valid views."""
+    Xc = np.einsum("nlij,nj->nli", R, X) + t
+    z = Xc[..., 2]
+    zs = np.where(np.abs(z) < 1e-12, 1e-12, z)
+    proj = Xc[..., :2] / zs[..., None]
+    r = np.where(valid[..., None], proj - rays, 0.0)  # [N,L,2]
+    # d proj / d Xc = [[1/z, 0, -x/z^2], [0, 1/z, -y/z^2]]
+    dP = np.zeros(Xc.shape[:2] + (2, 3))
+    dP[..., 0, 0] = 1 / zs
+    dP[..., 1, 1] = 1 / zs
+    dP[..., 0, 2] = -Xc[..., 0] / zs ** 2
+    dP[..., 1, 2] = -Xc[..., 1] / zs ** 2
+    J = np.einsum("nlab,nlbc->nlac", dP, R) * valid[..., None, None]
+    JtJ = np.einsum("nlai,nlaj->nij", J, J)
+    Jtr = np.einsum("nlai,nla->ni", J, r)
+    damp = 1e-9 * np.trace(JtJ, axis1=1, axis2=2)[:, None, None] * np.eye(3)
+    try:
+        dx = np.linalg.solve(JtJ + damp, -Jtr[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        return X
+    new = X + dx
+    ok = np.isfinite(new).all(1)
+    return np.where(ok[:, None], new, X)
+
+
+def _ray_angle(rays, valid, R) -> np.ndarray:
+    """Angle between the world directions of each track's first and last valid rays."""
+    N, L = valid.shape
+    first = np.argmax(valid, axis=1)
+    last = L - 1 - np.argmax(valid[:, ::-1], axis=1)
+    idx = np.arange(N)
+
+    def world_ray(k):
+        d = np.concatenate([rays[idx, k], np.ones((N, 1))], axis=1)
+        return np.einsum("nji,nj->ni", R[idx, k], d)  # R^T d
+
+    a, b = world_ray(first), world_ray(last)
+    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.einsum("ni,ni->n", a, b))

@@ -1,0 +1,283 @@
+"""The multi-view motion test: every region checked against the reconstructed static scene.
+
+    report = verify_regions(tracks, poses, camera, points, point_regions, first_dynamic, params)
+    report.rows        one dict per region: tracks, the fraction failing each test, verdict,
+                       decided_by and the numbers behind it
+    report.noise       the matcher's noise measured on this clip's static tracks
+
+Stage 03's two-view test cannot see motion along the epipolar lines (motion-notes.md). With
+the poses of a first SfM, each track (>= 3 frames, tracks.py) is triangulated from all its
+frames (triangulate.py) and asked three questions that need no appearance model:
+
+  reprojection  its RMS reprojection error exceeds what static points show in this clip:
+                threshold = median + k x 1.4826 MAD of the RMS of the reference tracks (those
+                outside stage 03's masks), per track length. Principled, not fitted: it is
+                the matcher's own noise on this clip, whatever the resolution or backend.
+  cheirality    the point triangulates behind the cameras: inverse depth rho < -z sigma_rho.
+  depth order   it lies behind the static surface it is seen against: rho < rho_static -
+                z sigma_rho, with rho_static the nearest SfM point in its pixel cell (points
+                observed on the region itself excluded). A point "at infinity" (rho = 0) in
+                front of a static wall fails this too.
+sigma_rho, the inverse-depth uncertainty, is sqrt(2) x noise angle / effective baseline
+(baseline between the track's first and last cameras, perpendicular to the ray): a track
+seen along the direction of travel (no parallax) can fail neither depth test.
+
+A region (stage 01 instance) is dynamic when at least `dynamic_frac` of its tracks fail a
+test, static when at most `static_frac` do (and it has `min_tracks` tracks), otherwise the
+first pass stands. `decided_by` names the test that failed most often.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .tracks import Tracks
+from .triangulate import triangulate
+
+VERIFY_DEFAULTS = {
+    "verify": True,              # the multi-view test after a first SfM (off in --profile paper)
+    "verify_regions": "fine",    # fine: stage 03's fine candidates (superpixel x instance) |
+                                 #   instances: one verdict per stage-01 instance track
+    "verify_track_len": 5,       # observations per track (chained pairs + 1), >= 3
+    "verify_per_start": 1500,    # tracks seeded per pair
+    "verify_noise_k": 5.0,       # reprojection threshold: median + k x 1.4826 MAD (static tracks)
+    "verify_z": 3.0,             # depth tests: sigmas of inverse depth a violation must exceed
+    "verify_min_tracks": 20,     # a region needs this many tracks for any verdict
+    "verify_dynamic_frac": 0.5,  # dynamic when at least this fraction of its tracks fails
+    "verify_static_frac": 0.2,   # static when at most this fraction fails
+    "verify_cell_frac": 0.005,   # static depth cells: this fraction of the longer side (>= 2 px)
+    "verify_remap_change": 0.05,  # re-run SfM when the masks changed by this share of pixels
+                                  #   (of the first pass's dynamic pixels, at least 0.1 % of all)
+}
+
+
+def check_verify_params(p: dict) -> None:
+    from ..errors import DshgsError
+
+    if "verify_regions" in p and p["verify_regions"] not in ("fine", "instances"):
+        raise DshgsError(f"04_sfm param verify_regions={p['verify_regions']!r}: use fine or "
+                         "instances")
+    if "verify_track_len" in p and int(p["verify_track_len"]) < 3:
+        raise DshgsError("04_sfm param verify_track_len must be >= 3 (a track of 2 frames is the "
+                         "two-view test of stage 03)")
+    for k in ("verify_dynamic_frac", "verify_static_frac"):
+        if k in p and not 0.0 <= float(p[k]) <= 1.0:
+            raise DshgsError(f"04_sfm param {k} must be in [0, 1]")
+    if float(p.get("verify_static_frac", 0)) >= float(p.get("verify_dynamic_frac", 1)):
+        raise DshgsError("04_sfm params: verify_static_frac must be below verify_dynamic_frac")
+    for k in ("verify_noise_k", "verify_z", "verify_min_tracks", "verify_per_start",
+              "verify_cell_frac", "verify_remap_change"):
+        if k in p and float(p[k]) < 0:
+            raise DshgsError(f"04_sfm param {k} must be >= 0")
+
+
+@dataclass
+class VerifyReport:
+    """rows: per region; noise: the reference statistics; counts: totals. Per judged track
+    (for the fine candidates): xy [N,L,2], valid [N,L], fails [N] (any test failed)."""
+
+    rows: list[dict]
+    noise: dict
+    counts: dict = field(default_factory=dict)
+    xy: np.ndarray | None = None
+    frame: np.ndarray | None = None
+    valid: np.ndarray | None = None
+    fails: np.ndarray | None = None
+
+    def verdicts(self) -> dict[int, str]:
+        return {r["id"]: r["verdict"] for r in self.rows}
+
+
+def _robust_threshold(x: np.ndarray, k: float) -> tuple[float, float, float]:
+    med = float(np.median(x))
+    mad = float(np.median(np.abs(x - med))) * 1.4826
+    return med, mad, med + k * mad
+
+
+def _project_points(points: np.ndarray, T: np.ndarray, K: np.ndarray, size):
+    """(u, v, inverse depth) of the points in front of camera T inside the frame."""
+    W, H = size
+    Xc = points @ T[:3, :3].T + T[:3, 3]
+    z = Xc[:, 2]
+    ok = z > 1e-9
+    u = np.full(len(z), -1.0)
+    v = np.full(len(z), -1.0)
+    u[ok] = K[0, 0] * Xc[ok, 0] / z[ok] + K[0, 2]
+    v[ok] = K[1, 1] * Xc[ok, 1] / z[ok] + K[1, 2]
+    ok &= (u >= 0) & (v >= 0) & (u < W) & (v < H)
+    return u[ok], v[ok], 1.0 / z[ok], ok
+
+
+def static_inverse_depth(u, v, rho, qx, qy, cell: float, reach: int) -> np.ndarray:
+    """The inverse depth of the static surface behind query pixels (qx, qy): per cell of
+    `cell` px the nearest point (largest rho: the visible surface there), then the farthest
+    of those over the (2 reach + 1)^2 cells around the query (the weakest claim that the
+    query lies behind the static scene). NaN where no point is near."""
+    if len(u) == 0 or len(qx) == 0:
+        return np.full(len(qx), np.nan)
+    x0, y0 = min(u.min(), qx.min()), min(v.min(), qy.min())
+    cx, cy = ((u - x0) // cell).astype(int), ((v - y0) // cell).astype(int)
+    gw, gh = int(max(cx.max(), ((qx - x0) // cell).max())) + 1, \
+        int(max(cy.max(), ((qy - y0) // cell).max())) + 1
+    grid = np.full(gh * gw, -np.inf)
+    np.maximum.at(grid, cy * gw + cx, rho)
+    grid = grid.reshape(gh, gw)
+    grid[np.isinf(grid)] = np.inf  # empty cells do not count in the minimum
+    pad = np.pad(grid, reach, constant_values=np.inf)
+    low = np.full((gh, gw), np.inf)
+    for dy in range(2 * reach + 1):
+        for dx in range(2 * reach + 1):
+            low = np.minimum(low, pad[dy:dy + gh, dx:dx + gw])
+    q = low[((qy - y0) // cell).astype(int), ((qx - x0) // cell).astype(int)]
+    return np.where(np.isfinite(q), q, np.nan)
+
+
+def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points: np.ndarray,
+                   point_region: np.ndarray, first_dynamic: np.ndarray, size: tuple[int, int],
+                   params: dict) -> VerifyReport:
+    """tracks: chained tracks (tracks.py); poses: frame -> world_to_camera [4,4] of the
+    registered frames; camera: the pycolmap Camera of the model (undistorts pixels);
+    points [M,3] static SfM points and point_region [M] the instance most of each point's
+    observations fall on (0: none); first_dynamic [N] bool: the track starts inside stage
+    03's mask (such tracks are not noise references); size (W, H)."""
+    p = {**VERIFY_DEFAULTS, **params}
+    W, H = size
+    # observations in unregistered frames are dropped; a track needs >= 3 left
+    reg = np.zeros(int(max(max(poses, default=0), tracks.frame.max(initial=0))) + 1, bool)
+    reg[list(poses)] = True
+    valid = (tracks.frame >= 0) & reg[np.maximum(tracks.frame, 0)]
+    keep = (valid.sum(1) >= 3) & (tracks.region > 0)
+    counts = {"tracks_chained": int(len(tracks)), "tracks_used": int(keep.sum()),
+              "mean_length": float(valid[keep].sum(1).mean()) if keep.any() else 0.0}
+    if not keep.any():
+        return VerifyReport([], {"why": "no track of >= 3 registered frames"}, counts)
+    xy, fr, valid = tracks.xy[keep], tracks.frame[keep], valid[keep]
+    region, first_dyn = tracks.region[keep], first_dynamic[keep]
+    N, L = valid.shape
+    rays = np.zeros((N, L, 2))
+    rays[valid] = np.asarray(camera.cam_from_img(xy[valid].reshape(-1, 2)), np.float64)
+    Ts = np.stack([poses.get(int(f), np.eye(4)) for f in range(len(reg))])
+    T = Ts[np.maximum(fr, 0)]
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    focal = float(np.mean(np.asarray(camera.calibration_matrix())[[0, 1], [0, 1]]))
+    fit = triangulate(rays, valid, R, t, focal)
+    n_obs = valid.sum(1)
+
+    # --- the matcher's noise on this clip: reference tracks outside stage 03's masks
+    ref = ~first_dyn & np.isfinite(fit.rms_px)
+    if ref.sum() < 50:  # too little background outside the masks: every track is a reference
+        ref = np.isfinite(fit.rms_px)
+    k = float(p["verify_noise_k"])
+    med, mad, thr_all = _robust_threshold(fit.rms_px[ref], k)
+    thr = np.full(N, thr_all)
+    per_len = {}
+    for n in np.unique(n_obs):
+        sel = ref & (n_obs == n)
+        if sel.sum() >= 50:
+            m_, d_, t_ = _robust_threshold(fit.rms_px[sel], k)
+            thr[n_obs == n] = t_
+            per_len[int(n)] = {"reference_tracks": int(sel.sum()), "median_px": m_,
+                               "mad_px": d_, "threshold_px": t_}
+    noise = {"reference_tracks": int(ref.sum()), "median_rms_px": med, "mad_px": mad,
+             "threshold_px": thr_all, "k": k, "per_length": per_len,
+             "reference_outlier_rate": float(np.mean(fit.rms_px[ref] > thr[ref]))}
+    fails_rep = fit.rms_px > thr
+
+    # --- inverse depth and its uncertainty
+    idx = np.arange(N)
+    first = np.argmax(valid, axis=1)
+    last = L - 1 - np.argmax(valid[:, ::-1], axis=1)
+    C = -np.einsum("nlji,nlj->nli", R, t)  # camera centres
+    base = C[idx, last] - C[idx, first]
+    ray0 = np.einsum("nji,nj->ni", R[idx, first],
+                     np.concatenate([rays[idx, first], np.ones((N, 1))], 1))
+    ray0 /= np.linalg.norm(ray0, axis=1, keepdims=True)
+    b_perp = np.linalg.norm(np.cross(base, ray0), axis=1)  # |B| sin(angle to the ray)
+    sigma_ang = np.sqrt(2.0) * med / focal
+    sigma_rho = sigma_ang / np.maximum(b_perp, 1e-12)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rho = np.where(valid, 1.0 / fit.depth, np.nan)  # depth inf (at infinity) -> 0
+    z = float(p["verify_z"])
+    rho_med = np.nanmedian(np.where(valid, rho, np.nan), axis=1)
+    fails_cheir = rho_med < -z * sigma_rho
+
+    # --- depth order against the static points, per observation; a region's own SfM
+    # points (a mover COLMAP kept, triangulated at its wrong static depth) are left out
+    cell = max(2.0, float(p["verify_cell_frac"]) * max(W, H))
+    K = np.asarray(camera.calibration_matrix(), np.float64)
+    behind = np.zeros((N, L), bool)
+    tested = np.zeros((N, L), bool)
+    if len(points):
+        for f, Tf in poses.items():
+            sel = valid & (fr == f)
+            if not sel.any():
+                continue
+            u, v, rs, ok = _project_points(points, Tf, K, size)
+            tag = point_region[ok]
+            n_i, l_i = np.nonzero(sel)
+            for k_id in np.unique(region[n_i]):
+                m = region[n_i] == k_id
+                a_, b_ = n_i[m], l_i[m]
+                qx, qy = xy[a_, b_, 0], xy[a_, b_, 1]
+                pad = 3 * cell
+                near = (tag != k_id) & (u > qx.min() - pad) & (u < qx.max() + pad) & \
+                    (v > qy.min() - pad) & (v < qy.max() + pad)
+                r_s = static_inverse_depth(u[near], v[near], rs[near], qx, qy, cell, 1)
+                t_ok = np.isfinite(r_s)
+                tested[a_[t_ok], b_[t_ok]] = True
+                behind[a_[t_ok], b_[t_ok]] = rho[a_[t_ok], b_[t_ok]] < \
+                    r_s[t_ok] - z * sigma_rho[a_[t_ok]]
+    n_tested = tested.sum(1)
+    # a track is behind the static scene when most of its tested observations are
+    depth_ok = n_tested > 0
+    fails_depth = depth_ok & (behind.sum(1) * 2 > n_tested)
+
+    # cheirality can only be judged with a baseline: sigma_rho finite and small enough
+    cheir_ok = np.isfinite(sigma_rho) & (b_perp > 0)
+    fails = fails_rep | fails_cheir | fails_depth
+    rows = []
+    min_tracks = int(p["verify_min_tracks"])
+    dyn_frac, sta_frac = float(p["verify_dynamic_frac"]), float(p["verify_static_frac"])
+    for k_id in np.unique(region):
+        s = region == k_id
+        n = int(s.sum())
+        # each test's failure rate among the tracks it can judge (the depth test needs a
+        # static point near the track); a test that judged too few tracks has no rate
+        tests = {}
+        for name, fail, can in (("reprojection", fails_rep, np.ones(N, bool)),
+                                ("cheirality", fails_cheir, cheir_ok),
+                                ("depth_order", fails_depth, depth_ok)):
+            m = int((s & can).sum())
+            tests[name] = (float(fail[s & can].mean()) if m >= min_tracks else None, m)
+        rated = {k: v[0] for k, v in tests.items() if v[0] is not None}
+        by = max(rated, key=rated.get) if rated else "none"
+        worst = rated.get(by, 0.0)
+        row = {"id": int(k_id), "tracks": n, "fail_frac": float(fails[s].mean()),
+               **{f"fail_{k}": v[0] for k, v in tests.items()},
+               **{f"judged_{k}": v[1] for k, v in tests.items()},
+               "median_rms_px": float(np.median(fit.rms_px[s])),
+               "median_angle_deg": float(np.degrees(np.median(fit.angle[s]))),
+               "first_pass_dynamic_frac": float(first_dyn[s].mean())}
+        if n < min_tracks:
+            row.update(verdict="undecided", decided_by="none",
+                       why=f"{n} tracks (< {min_tracks})")
+        elif worst >= dyn_frac:
+            row.update(verdict="dynamic", decided_by=by,
+                       why=f"{by}: {100 * worst:.0f}% of {tests[by][1]} tracks fail "
+                           f"(>= {100 * dyn_frac:.0f}%)")
+        elif worst <= sta_frac:
+            row.update(verdict="static", decided_by="all",
+                       why=f"every test passes: at most {100 * worst:.0f}% of the tracks fail "
+                           f"({', '.join(f'{k} {tests[k][1]}' for k in rated)} judged)")
+        else:
+            row.update(verdict="undecided", decided_by="none",
+                       why=f"{by}: {100 * worst:.0f}% of the tracks fail, between the static "
+                           "and dynamic fractions: the first pass stands")
+        rows.append(row)
+    counts.update({v: sum(r["verdict"] == v for r in rows)
+                   for v in ("dynamic", "static", "undecided")})
+    counts["tracks_failing"] = {"reprojection": int(fails_rep.sum()),
+                                "cheirality": int(fails_cheir.sum()),
+                                "depth_order": int(fails_depth.sum())}
+    return VerifyReport(rows, noise, counts, xy, fr, valid, fails)

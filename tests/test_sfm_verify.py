@@ -1,0 +1,160 @@
+"""The multi-view motion test of stage 04 (tracks, triangulation, per-region verdicts) against
+exact geometry: cameras and points made here, the answers known in closed form."""
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+import pytest
+
+from dshgs.sfm.tracks import Tracks, chain_tracks
+from dshgs.sfm.triangulate import triangulate
+from dshgs.sfm.verify import verify_regions
+
+W, H, F = 320, 240, 300.0
+K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
+
+
+def _camera() -> pycolmap.Camera:
+    return pycolmap.Camera(model="PINHOLE", width=W, height=H, params=[F, F, W / 2, H / 2])
+
+
+def _w2c(eye: np.ndarray, yaw: float = 0.0) -> np.ndarray:
+    """Camera at `eye` looking along +z (world = OpenCV axes), turned by `yaw` about y."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.array([[c, 0, -s], [0, 1, 0], [s, 0, c]])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ eye
+    return T
+
+
+def _project(T: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    Xc = X @ T[:3, :3].T + T[:3, 3]
+    return Xc[:, :2] / Xc[:, 2:3] * F + K[:2, 2], Xc[:, 2]
+
+
+def _poses(n: int, step=(0.2, 0.0, 0.0), yaw_step: float = 0.01) -> dict[int, np.ndarray]:
+    return {t: _w2c(np.asarray(step) * t, yaw_step * t) for t in range(n)}
+
+
+def test_triangulate_exact_static_point_and_behind_and_moving():
+    poses = _poses(5)
+    rng = np.random.default_rng(0)
+    X = rng.uniform([-2, -1, 4], [2, 1, 9], size=(50, 3))
+    obs = np.stack([_project(poses[t], X)[0] for t in range(5)], axis=1)  # [N,5,2]
+    rays = (obs - K[:2, 2]) / F
+    Ts = np.stack([poses[t] for t in range(5)])[None].repeat(len(X), 0)
+    valid = np.ones((len(X), 5), bool)
+    fit = triangulate(rays, valid, Ts[..., :3, :3], Ts[..., :3, 3], F)
+    np.testing.assert_allclose(fit.X, X, rtol=1e-9, atol=1e-9)
+    assert np.nanmax(fit.residual_px) < 1e-7
+    z_ref = np.stack([_project(poses[t], X)[1] for t in range(5)], axis=1)
+    np.testing.assert_allclose(fit.depth, z_ref, rtol=1e-9)
+    # a point behind the cameras: its rays diverge; DLT + Gauss-Newton put it at negative depth
+    Xb = np.array([[0.3, 0.1, -6.0]])
+    ob = np.stack([_project(poses[t], Xb)[0] for t in range(5)], axis=1)
+    fb = triangulate((ob - K[:2, 2]) / F, valid[:1], Ts[:1, :, :3, :3], Ts[:1, :, :3, 3], F)
+    assert (fb.depth < 0).all() and fb.rms_px[0] < 1e-6
+    # a point moving across the view (not along the epipolar lines): pixels of residual
+    Xm = np.stack([X[0] + np.array([0.0, 0.15 * t, 0.0]) for t in range(5)])
+    om = np.stack([_project(poses[t], Xm[t:t + 1])[0][0] for t in range(5)])[None]
+    fm = triangulate((om - K[:2, 2]) / F, valid[:1], Ts[:1, :, :3, :3], Ts[:1, :, :3, 3], F)
+    assert fm.rms_px[0] > 2.0
+
+
+def test_chain_tracks_follows_a_known_flow_and_stops_at_instances():
+    """Frames t -> t+1 shift every pixel by (3, 1) px; the left half of each frame is
+    instance 1, the right half instance 2. A track goes on exactly along the flow and ends
+    when it would cross into the other instance."""
+    T = 5
+    ids = np.zeros((H, W), np.uint32)
+    ids[:, : W // 2], ids[:, W // 2:] = 1, 2
+    id_maps = [ids] * T
+    rng = np.random.default_rng(1)
+    pairs = []
+    for t in range(T - 1):
+        a = rng.uniform([0, 0], [W, H], size=(6000, 2))
+        pairs.append({"i": t, "j": t + 1, "ptsA": a, "ptsB": a + [3.0, 1.0],
+                      "certainty": np.ones(len(a))})
+    tr = chain_tracks(pairs, id_maps, (W, H), max_len=5, per_start=500, radius_px=4.0)
+    full = tr.length == 5
+    # the 500 tracks from frame 0: a neighbour within 4 px 3 times (p ~ 0.98^3), minus the
+    # ones that cross the instance boundary or leave the frame (~ 12 px of 320 and 240)
+    assert 300 < full.sum() <= 500
+    steps = np.diff(tr.xy[full], axis=1)
+    np.testing.assert_allclose(steps, np.broadcast_to([3.0, 1.0], steps.shape), atol=1e-9)
+    # no track leaves its instance
+    xs = tr.xy[..., 0]
+    inst = np.where(np.isnan(xs), 0, np.where(xs < W // 2, 1, 2))
+    assert ((inst == tr.region[:, None]) | (inst == 0)).all()
+
+
+def _tracks_of(trajectories: dict[int, np.ndarray], poses, noise_px, rng) -> Tracks:
+    """Tracks of region id -> world points [N,L,3] over frames 0..L-1, with pixel noise."""
+    xs, fs, rs = [], [], []
+    for rid, P in trajectories.items():
+        N, L, _ = P.shape
+        xy = np.stack([_project(poses[t], P[:, t])[0] for t in range(L)], axis=1)
+        xs.append(xy + rng.normal(0, noise_px, xy.shape))
+        fs.append(np.broadcast_to(np.arange(L), (N, L)))
+        rs.append(np.full(N, rid))
+    return Tracks(np.concatenate(xs), np.concatenate(fs).copy(), np.concatenate(rs))
+
+
+@pytest.mark.parametrize("noise_px", [0.2, 0.5])
+def test_verify_regions_three_kinds_of_region(noise_px):
+    """Camera dollies along x with a slow pan. Region 1: static background wall at z = 12
+    (the noise reference); region 2: a box moving exactly along the camera's travel at half
+    its speed (every pair epipolar-consistent: k = 2 puts its static interpretation behind
+    the wall); region 3: a box moving up (reprojection); region 4: a static near box."""
+    L = 5
+    poses = _poses(L, step=(0.3, 0, 0), yaw_step=0.0)
+    rng = np.random.default_rng(2)
+
+    def static(lo, hi, n):
+        P = rng.uniform(lo, hi, size=(n, 3))
+        return np.repeat(P[:, None], L, axis=1)
+
+    wall = static([-6, -3, 12], [6, 3, 12.2], 600)
+    par0 = rng.uniform([-0.8, -0.5, 7.0], [0.8, 0.5, 7.6], size=(150, 3))
+    par = np.stack([par0 + [0.15 * t, 0, 0] for t in range(L)], axis=1)  # half the camera speed
+    up0 = rng.uniform([-2.5, -0.5, 6.0], [-1.5, 0.5, 6.5], size=(150, 3))
+    up = np.stack([up0 + [0, -0.1 * t, 0] for t in range(L)], axis=1)
+    near = static([1.5, 0.2, 3.0], [2.2, 0.8, 3.4], 150)
+    # the wall behind the near box is hidden there: no track of it in those frames
+    hidden = np.zeros(len(wall), bool)
+    for t in range(L):
+        box, _ = _project(poses[t], near[:, 0])
+        w_xy, _ = _project(poses[t], wall[:, 0])
+        hidden |= ((w_xy >= box.min(0) - 2) & (w_xy <= box.max(0) + 2)).all(1)
+    wall = wall[~hidden]
+    tracks = _tracks_of({1: wall, 2: par, 3: up, 4: near}, poses, noise_px, rng)
+    points = np.concatenate([wall[:, 0], near[:, 0]])
+    tags = np.r_[np.ones(len(wall), np.int64), np.full(len(near), 4)]
+    first_dyn = np.isin(tracks.region, [3])  # what a two-view test would have found
+    rep = verify_regions(tracks, poses, _camera(), points, tags, first_dyn, (W, H), {})
+    rows = {r["id"]: r for r in rep.rows}
+    # the noise comes out as the noise put in (RMS over 5 views, 3 dof: ~ sqrt(7/10) sigma
+    # per coordinate, sqrt(2) per point)
+    assert 0.5 * noise_px < rep.noise["median_rms_px"] < 1.6 * noise_px
+    assert rows[1]["verdict"] == "static" and rows[4]["verdict"] == "static"
+    assert rows[2]["verdict"] == "dynamic" and rows[2]["decided_by"] == "depth_order"
+    assert rows[2]["fail_reprojection"] < 0.2  # the degenerate mover fits a static point
+    assert rows[3]["verdict"] == "dynamic" and rows[3]["decided_by"] == "reprojection"
+
+
+def test_verify_regions_cheirality_of_a_mover_faster_than_the_camera():
+    """A box moving along the camera's travel at twice its speed: k = -1, its static
+    interpretation lies behind the cameras."""
+    L = 5
+    poses = _poses(L, step=(0.3, 0, 0), yaw_step=0.0)
+    rng = np.random.default_rng(3)
+    wall = np.repeat(rng.uniform([-6, -3, 12], [6, 3, 12.2], size=(400, 3))[:, None], L, 1)
+    f0 = rng.uniform([-0.8, -0.5, 6.0], [0.8, 0.5, 6.5], size=(150, 3))
+    fast = np.stack([f0 + [0.6 * t, 0, 0] for t in range(L)], axis=1)
+    tracks = _tracks_of({1: wall, 2: fast}, poses, 0.2, rng)
+    rep = verify_regions(tracks, poses, _camera(), np.zeros((0, 3)), np.zeros(0, np.int64),
+                         np.zeros(len(tracks), bool), (W, H), {})
+    rows = {r["id"]: r for r in rep.rows}
+    assert rows[2]["verdict"] == "dynamic" and rows[2]["decided_by"] == "cheirality"
+    assert rows[1]["verdict"] == "static"

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from dshgs import io
-from dshgs.gaussians.sh import rgb_to_sh
+from dshgs.raster.sh import rgb_to_sh
 from dshgs.gaussians4d.static_layer import StaticLayer
 from dshgs.train.cameras import read_normalization
 from dshgs.train.ground_truth import backproject, masks_from_scene, sfm_from_scene, source_from_scene

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from dshgs.gaussians import sh as shmod
+from dshgs.raster import sh as shmod
 from dshgs.gaussians.model import GaussianModel, knn_mean_distance, load_checkpoint, save_checkpoint
 
 

@@ -12,7 +12,7 @@ import os
 import pytest
 import torch
 
-from dshgs.gaussians.sh import eval_sh
+from dshgs.raster.sh import eval_sh
 from dshgs.raster import cpu_ext, rasterize
 from raster_reference import project_one, quat_scale_covar, render_reference
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from dshgs.gaussians.sh import eval_sh
+from dshgs.raster.sh import eval_sh
 from dshgs.gaussians4d import sh4d, slicing
 from dshgs.gaussians4d.demote import rotmat_to_quat
 from dshgs.raster.projection import quat_to_rotmat

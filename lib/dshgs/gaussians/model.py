@@ -17,7 +17,7 @@ import torch
 from torch import Tensor
 
 from ..errors import DshgsError
-from .sh import num_sh_bases, rgb_to_sh
+from ..raster.sh import num_sh_bases, rgb_to_sh
 
 # 3DGS learning rates (Kerbl et al. 2023, arguments/__init__.py)
 LR_MEANS_INIT = 1.6e-4

@@ -19,7 +19,7 @@ import torch
 
 from ..errors import DshgsError
 from .model import GaussianModel
-from .sh import degree_from_bases
+from ..raster.sh import degree_from_bases
 
 
 def property_names(n_rest: int) -> list[str]:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ..gaussians.sh import num_sh_bases
+from ..raster.sh import num_sh_bases
 from . import sh4d, slicing
 from .model import Gaussians4D, means4d
 from .static_layer import StaticLayer

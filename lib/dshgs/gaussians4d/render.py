@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..gaussians.sh import degree_from_bases, eval_sh
+from ..raster.sh import degree_from_bases, eval_sh
 from ..raster import rasterize
 from .model import Gaussians4D
 from .static_layer import StaticLayer

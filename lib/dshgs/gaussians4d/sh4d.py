@@ -17,7 +17,7 @@ import math
 import torch
 from torch import Tensor
 
-from ..gaussians.sh import C0, num_sh_bases
+from ..raster.sh import C0, num_sh_bases
 
 
 def num_coefficients(sh_degree: int, time_degree: int) -> int:

@@ -21,7 +21,7 @@ from torch import Tensor
 
 from .. import io
 from ..errors import DshgsError
-from ..gaussians.sh import degree_from_bases, num_sh_bases
+from ..raster.sh import degree_from_bases, num_sh_bases
 from ..raster.projection import covariance_from_quat_scale
 
 

@@ -7,7 +7,7 @@ import torch
 from torch import Tensor
 
 from ..errors import DshgsError
-from ..gaussians.sh import eval_sh, num_sh_bases
+from .sh import eval_sh, num_sh_bases
 from . import cpu
 
 RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")

@@ -1,6 +1,6 @@
 """`dshgs eval`: score an export folder against a ground-truth scene folder.
 
-Export (`dshgs export`, interfaces.md "Export layout"): masks/, background/, render/,
+Export (`dshgs export`, README "Data layouts": export layout): masks/, background/, render/,
 foreground/ (RGBA), cameras.json, summary.json. Ground truth: the scene layout
 (frames/, masks/, background/, cameras.json; all but frames/ optional) or a DAVIS-like
 folder (frames/*.jpg + masks/*.png). Export frame i is GT frame i in sorted (natural)
@@ -175,7 +175,7 @@ def _gt_part(path: Path | None, frame_hw: tuple[int, int], reader):
 def evaluate(run_dir: Path, gt_dir: Path, lpips_onnx: Path | None = None, progress: bool = False) -> dict:
     """Metrics of the export `run_dir` against the ground-truth scene `gt_dir`.
 
-    Returns a dict (see interfaces.md "dshgs eval output"):
+    Returns a dict (README "`dshgs eval` output"):
       masks:      J (mean IoU), F (mean DAVIS boundary F), frames, bound_px
       foreground: J, F, frames of the foreground layer's alpha > 0.5 against GT masks
       background: psnr, ssim, lpips (vs GT background, all pixels), psnr_static, ssim_static (GT

@@ -8,7 +8,7 @@ OUT/shadows/00000.png     0/255: a moving object's shadow darkens the static sce
                           (outside masks | shadows, frames == background exactly)
 OUT/depth/00000.npy       float32 [H,W], metric z-depth of the frame at pixel centres
 OUT/cameras.json          {"width","height","fps","K","frames":[{"file","world_to_camera"}]}
-                          OpenCV axes, COLMAP pixel convention (see interfaces.md)
+                          OpenCV axes, COLMAP pixel convention (README "Data layouts")
 OUT/scene.json            generator, scene, seed, light, primitives and per-frame
                           object_to_world of every box (see `scene_description`)
 ```

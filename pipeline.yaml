@@ -22,8 +22,10 @@ stages:
     resources: {cpus: 2, mem_gb: 8, gpus: 0, timeout_min: 60}
   03_classify:
     needs: [source, 01_sam2, 02_roma]
-    params:
-      tau_density: 0.01 # the paper's density threshold τ
+    params:             # the defaults and their meaning: stages/03_classify/README.md
+      criterion: ratio  # ratio: a region is dynamic when the share of its matches consistent with
+                        # the pairs' epipolar geometry is under tau_ratio (0.5); density: the paper's
+                        # Eq. 1, its consistent-match density relative to the frame's under tau_density
     resources: {cpus: 2, mem_gb: 4, gpus: 0, timeout_min: 30}
   04_sfm:
     needs: [source, 03_classify]

@@ -201,7 +201,7 @@ CONFIG_CASES = {
                       ["points_per_sid", "unknown param", "points_per_side"]),
     "wrong_type_int": (_sub("points_per_side: 16", "points_per_side: many"),
                        ["points_per_side", "must be int", "'many'"]),
-    "wrong_type_float": (_sub("tau_density: 0.01", "tau_density: low"), ["tau_density", "must be float"]),
+    "wrong_type_float": (_sub("criterion: ratio  #", "tau_ratio: low  #"), ["tau_ratio", "must be float"]),
     "wrong_type_bool_for_int": (_sub("points_per_side: 16", "points_per_side: true"),
                                 ["points_per_side", "must be int"]),
     "wrong_type_source": (_sub("max_side: 480", "max_side: big"), ["source.max_side", "must be"]),

@@ -11,6 +11,12 @@ Formats and conventions:
 
 Every writer goes through `atomic_write`, so a crash never leaves a half-written file
 under the final name.
+
+Readers check what a file declares before allocating for it: an image or EXR over
+`max_image_pixels()` (env DSHGS_MAX_IMAGE_PIXELS, default 2^28 = 268 MP; an 8K frame is
+33 MP), an NPZ array larger than its stored bytes or over `max_array_bytes()` (env
+DSHGS_MAX_ARRAY_BYTES, default 8 GiB), a COLMAP .bin whose counts overrun the file: each is
+a one-line DshgsError naming the file, never a decoder's traceback or a huge allocation.
 """
 from __future__ import annotations
 
@@ -19,7 +25,9 @@ import json
 import os
 import secrets
 import shutil
+import struct
 import zipfile
+import zlib
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator, Mapping
@@ -156,14 +164,84 @@ def _to_uint8(img: np.ndarray) -> np.ndarray:
     raise TypeError(f"unsupported image dtype {img.dtype}")
 
 
+def max_image_pixels() -> int:
+    """The most pixels an image or EXR may declare (env DSHGS_MAX_IMAGE_PIXELS)."""
+    return _env_int("DSHGS_MAX_IMAGE_PIXELS", 1 << 28)
+
+
+def max_array_bytes() -> int:
+    """The most bytes one NPZ array may declare (env DSHGS_MAX_ARRAY_BYTES)."""
+    return _env_int("DSHGS_MAX_ARRAY_BYTES", 8 << 30)
+
+
+def _env_int(name: str, default: int) -> int:
+    value = os.environ.get(name, "")
+    try:
+        return int(value) if value.strip() else default
+    except ValueError:
+        raise DshgsError(f"environment variable {name}={value!r} must be an integer; fix or unset it") from None
+
+
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def declared_image_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) a PNG (IHDR) or JPEG (first SOF marker) header declares, read
+    without decoding; None for other formats or a header too damaged to say."""
+    if data.startswith(_PNG_MAGIC):
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            return None
+        w, h = struct.unpack(">II", data[16:24])
+        return w, h
+    if data.startswith(_JPEG_MAGIC):
+        i = 2
+        while i + 4 <= len(data):
+            if data[i] != 0xFF:
+                return None
+            marker = data[i + 1]
+            if marker == 0xFF:  # fill byte
+                i += 1
+                continue
+            if marker in (0x01, 0xD8) or 0xD0 <= marker <= 0xD7:
+                i += 2
+                continue
+            if marker in _JPEG_SOF:
+                if i + 9 > len(data):
+                    return None
+                h, w = struct.unpack(">HH", data[i + 5:i + 9])
+                return w, h
+            i += 2 + struct.unpack(">H", data[i + 2:i + 4])[0]
+    return None
+
+
+def check_declared_size(width: int, height: int, path: PathLike, what: str = "image") -> None:
+    """Refuse a size that is empty or over max_image_pixels(), before anything is allocated."""
+    if width <= 0 or height <= 0:
+        raise DshgsError(f"{what} {path} declares an empty size {width}x{height}; the file is damaged, "
+                         "re-export it")
+    limit = max_image_pixels()
+    if width * height > limit:
+        raise DshgsError(f"{what} {path} declares {width}x{height} pixels ({width * height / 1e6:.0f} MP), "
+                         f"over the {limit / 1e6:.0f} MP limit; downscale it, or raise DSHGS_MAX_IMAGE_PIXELS "
+                         "if it is real")
+
+
 def _decode(path: PathLike) -> np.ndarray:
-    """Decode an image file as stored (any depth/channel count); errors name the file."""
+    """Decode an image file as stored (any depth/channel count); errors name the file.
+    The size the header declares is checked against the limit before decoding."""
     path = Path(path)
     data = _read_bytes(path, "image")
     if not data:
         raise DshgsError(f"image {path} is empty (0 bytes); re-export or remove it")
     _check_complete(data, path)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    size = declared_image_size(data)
+    if size is not None:
+        check_declared_size(*size, path)
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as e:  # OpenCV's own limits (CV_IO_MAX_IMAGE_PIXELS) and decoder asserts
+        detail = (str(e).strip().splitlines() or [""])[-1][:120]
+        raise DshgsError(f"image {path} cannot be decoded ({detail}); re-export it as PNG or JPEG") from None
     if img is None:
         raise DshgsError(f"image {path} cannot be decoded (corrupt, truncated or not an "
                          "image); re-export it as PNG or JPEG")
@@ -312,6 +390,13 @@ def read_exr(path: PathLike) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise DshgsError(f"EXR {path} does not exist; check the path")
     try:
+        window = OpenEXR.File(str(path), header_only=True).header()["dataWindow"]
+        (x0, y0), (x1, y1) = (int(v) for v in window[0]), (int(v) for v in window[1])
+    except Exception as e:  # noqa: BLE001 - OpenEXR raises RuntimeError/ValueError/KeyError variously
+        raise DshgsError(f"EXR {path} is corrupt or truncated (its header cannot be read: "
+                         f"{type(e).__name__}); re-create it") from None
+    check_declared_size(x1 - x0 + 1, y1 - y0 + 1, path, what="EXR")
+    try:
         f = OpenEXR.File(str(path), separate_channels=True)
         out = {name: np.array(ch.pixels, copy=True) for name, ch in f.channels().items()}
     except Exception as e:  # OpenEXR raises RuntimeError/ValueError/IndexError variously
@@ -356,11 +441,37 @@ def read_npz(path: PathLike) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise DshgsError(f"NPZ {path} does not exist; check the path")
     try:
+        _check_npz_sizes(path)
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
+    except DshgsError:
+        raise
+    except (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError, KeyError, struct.error,
+            NotImplementedError, MemoryError, TypeError) as e:
         raise DshgsError(f"NPZ {path} is corrupt or truncated ({type(e).__name__}: {e}); "
                          "re-create it") from e
+
+
+def _check_npz_sizes(path: Path) -> None:
+    """Each member's declared array must fit in the bytes it stores and under
+    max_array_bytes(): numpy would allocate the declared size first."""
+    limit = max_array_bytes()
+    with zipfile.ZipFile(path) as zf:
+        for info in zf.infolist():
+            if not info.filename.endswith(".npy"):
+                continue
+            with zf.open(info) as member:
+                version = np.lib.format.read_magic(member)
+                read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                        else np.lib.format.read_array_header_2_0)
+                shape, _, dtype = read(member)
+            if any(int(d) < 0 for d in shape):
+                raise DshgsError(f"NPZ {path}: array {info.filename[:-4]!r} declares shape {shape}; re-create it")
+            need = int(np.prod(shape, dtype=object)) * dtype.itemsize
+            if need > info.file_size or need > limit:
+                raise DshgsError(f"NPZ {path}: array {info.filename[:-4]!r} declares shape {shape} "
+                                 f"({need} bytes) but stores {info.file_size} bytes (limit {limit}); "
+                                 "the file is damaged, re-create it")
 
 
 def _json_default(o: Any):
@@ -389,6 +500,22 @@ def read_json(path: PathLike) -> Any:
     except json.JSONDecodeError as e:
         raise DshgsError(f"JSON {path} is invalid at line {e.lineno} column {e.colno}: "
                          f"{e.msg}; fix or re-create it") from e
+    except RecursionError:
+        raise DshgsError(f"JSON {path} is nested too deeply to be data; re-create it") from None
+
+
+def read_json_record(path: PathLike, max_bytes: int = 64 << 20) -> dict | None:
+    """A small JSON object the pipeline wrote itself (a manifest, latest.json), or None when
+    it is missing, not a regular file (a FIFO would block, /dev/zero never ends), larger
+    than `max_bytes`, not UTF-8 JSON, or not an object: the caller treats it as absent."""
+    path = Path(path)
+    try:
+        if not path.is_file() or path.stat().st_size > max_bytes:
+            return None
+        obj = json.loads(path.read_bytes().decode("utf-8"))
+    except (OSError, ValueError, RecursionError):  # UnicodeDecodeError and JSONDecodeError are ValueErrors
+        return None
+    return obj if isinstance(obj, dict) else None
 
 
 # --------------------------------------------------------------------------- COLMAP
@@ -405,11 +532,118 @@ def read_colmap(path: PathLike):
     if not any((path / f"cameras.{ext}").is_file() for ext in ("bin", "txt")):
         raise DshgsError(f"{path} is not a COLMAP model (no cameras.bin or cameras.txt); "
                          "point at the folder holding cameras/images/points3D")
+    check_colmap_files(path)
     try:
         return pycolmap.Reconstruction(str(path))
     except Exception as e:  # pycolmap raises ValueError/IndexError/RuntimeError variously
         raise DshgsError(f"COLMAP model {path} is corrupt or incomplete "
                          f"({type(e).__name__}: {e}); re-create it") from e
+
+
+COLMAP_FILES = ("cameras", "images", "points3D", "rigs", "frames")
+
+
+def check_colmap_files(folder: Path) -> None:
+    """Walk a COLMAP model's files before pycolmap reads them: every one present is a
+    regular file (a FIFO would block the reader), and in the .bin files every count and
+    length fits in the bytes that follow (pycolmap trusts them: an empty or garbage file
+    can make it loop or allocate for a very long time)."""
+    for name in COLMAP_FILES:
+        for ext in ("bin", "txt"):
+            f = folder / f"{name}.{ext}"
+            if (f.exists() or f.is_symlink()) and not f.is_file():
+                raise DshgsError(f"COLMAP model file {f} is not a regular file; re-create the model")
+    bins = {n: folder / f"{n}.bin" for n in COLMAP_FILES if (folder / f"{n}.bin").is_file()}
+    for name, f in bins.items():
+        data = _read_bytes(f, "COLMAP model file")
+        try:
+            _COLMAP_WALK[name](data)
+        except (struct.error, IndexError, ValueError) as e:
+            raise DshgsError(f"COLMAP model file {f} is corrupt or truncated ({e}); re-create the model "
+                             "(re-run 04_sfm)") from None
+
+
+class _Reader:
+    """Little-endian fields of a COLMAP .bin, each read checked against the end."""
+
+    def __init__(self, data: bytes):
+        self.data, self.pos = data, 0
+
+    def take(self, fmt: str):
+        size = struct.calcsize("<" + fmt)
+        if self.pos + size > len(self.data):
+            raise ValueError(f"ends at byte {len(self.data)} inside a record")
+        out = struct.unpack_from("<" + fmt, self.data, self.pos)
+        self.pos += size
+        return out
+
+    def skip(self, count: int, size: int) -> None:
+        if count < 0 or self.pos + count * size > len(self.data):
+            raise ValueError(f"declares {count} entries of {size} bytes at byte {self.pos}, past its end "
+                             f"({len(self.data)} bytes)")
+        self.pos += count * size
+
+    def count(self, min_record: int) -> int:
+        n = self.take("Q")[0]
+        self.skip(n, min_record)  # the cheapest record must fit: no loop over a huge count
+        self.pos -= n * min_record
+        return n
+
+
+def _colmap_num_params(model_id: int) -> int:
+    import pycolmap
+
+    try:
+        model = pycolmap.CameraModelId(model_id)
+        create = getattr(pycolmap.Camera, "create_from_model_id", None) or pycolmap.Camera.create
+        return len(create(1, model, 1.0, 1, 1).params)
+    except Exception:  # noqa: BLE001 - pycolmap raises ValueError/TypeError for an unknown id
+        raise ValueError(f"unknown camera model id {model_id}") from None
+
+
+def _walk_cameras(data: bytes) -> None:
+    r = _Reader(data)
+    for _ in range(r.count(24)):
+        _, model, _, _ = r.take("iiQQ")
+        r.skip(_colmap_num_params(model), 8)
+
+
+def _walk_images(data: bytes) -> None:
+    r = _Reader(data)
+    for _ in range(r.count(73)):
+        r.take("I7dI")
+        end = data.find(b"\0", r.pos)
+        if end < 0:
+            raise ValueError("an image name has no terminating NUL")
+        r.pos = end + 1
+        r.skip(r.take("Q")[0], 24)
+
+
+def _walk_points(data: bytes) -> None:
+    r = _Reader(data)
+    for _ in range(r.count(51)):
+        r.take("Q3d3Bd")
+        r.skip(r.take("Q")[0], 8)
+
+
+def _walk_rigs(data: bytes) -> None:
+    r = _Reader(data)
+    for _ in range(r.count(16)):
+        _, sensors, _, _ = r.take("IIiI")
+        for _ in range(max(0, sensors - 1)):
+            if r.take("iIB")[2]:
+                r.skip(7, 8)
+
+
+def _walk_frames(data: bytes) -> None:
+    r = _Reader(data)
+    for _ in range(r.count(68)):
+        r.take("II7d")
+        r.skip(r.take("I")[0], 16)
+
+
+_COLMAP_WALK = {"cameras": _walk_cameras, "images": _walk_images, "points3D": _walk_points,
+                "rigs": _walk_rigs, "frames": _walk_frames}
 
 
 def write_colmap(path: PathLike, reconstruction) -> None:

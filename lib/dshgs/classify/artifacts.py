@@ -7,6 +7,7 @@ import numpy as np
 
 from .. import io
 from ..errors import DshgsError
+from ..match.pairs import check_pair_arrays
 from .classify import ClassifyResult
 from .plot import plot_densities
 
@@ -24,6 +25,9 @@ def read_id_maps(folder: Path) -> list[np.ndarray]:
         if ch["id"].dtype != np.uint32:  # a float channel could hide NaN, which would cast to id 0
             raise DshgsError(f"{p}: 'id' channel is {ch['id'].dtype}, expected UINT (uint32) instance ids; "
                              f"re-run stage 01_sam2")
+        if out and ch["id"].shape != out[0].shape:
+            raise DshgsError(f"{p}: id map is {ch['id'].shape[1]}x{ch['id'].shape[0]} but {paths[0].name} is "
+                             f"{out[0].shape[1]}x{out[0].shape[0]}; re-run stage 01_sam2")
         out.append(ch["id"])
     return out
 
@@ -36,11 +40,8 @@ def read_pairs(folder: Path) -> list[dict]:
     pairs = []
     for p in paths:
         z = io.read_npz(p)
-        for key in ("ptsA", "ptsB", "i", "j"):
-            if key not in z:
-                raise DshgsError(f"{p} lacks {key!r}; re-run stage 02_roma")
-        pairs.append({"i": int(z["i"]), "j": int(z["j"]), "ptsA": z["ptsA"], "ptsB": z["ptsB"],
-                      "certainty": z.get("certainty")})
+        i, j = check_pair_arrays(z, p, need_certainty=False)
+        pairs.append({"i": i, "j": j, "ptsA": z["ptsA"], "ptsB": z["ptsB"], "certainty": z.get("certainty")})
     return pairs
 
 

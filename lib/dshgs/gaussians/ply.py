@@ -12,6 +12,7 @@ B. Written and read with numpy alone.
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -56,61 +57,99 @@ _NP_TYPES = {"float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
              "uint": "u4", "uint32": "u4"}
 
 
+_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
+
+
 def read_header(f) -> tuple[str, int, list[tuple[str, str]]]:
     """(format, vertex count, [(name, numpy type)]) from an open binary file."""
-    if f.readline().strip() != b"ply":
+    if f.readline(16).strip() != b"ply":
         raise DshgsError(f"{f.name}: not a PLY file (no 'ply' magic); export a 3DGS PLY")
     fmt, count, props, in_vertex = None, 0, [], False
-    while True:
-        line = f.readline()
+    for _ in range(100_000):  # a header is a few dozen lines: more is not a PLY header
+        line = f.readline(1024)
         if not line:
-            raise DshgsError(f"{f.name}: PLY header has no end_header; the file is truncated")
+            raise DshgsError(f"{f.name}: PLY header has no end_header; the file is truncated, re-export it")
         tok = line.decode("ascii", "replace").split()
         if not tok or tok[0] in ("comment", "obj_info"):
             continue
         if tok[0] == "end_header":
             break
+        if len(tok) < 2 or (tok[0] == "element" and len(tok) < 3) or (tok[0] == "property" and len(tok) < 3):
+            raise DshgsError(f"{f.name}: malformed PLY header line {line[:60]!r}; re-export it")
         if tok[0] == "format":
             fmt = tok[1]
+            if fmt not in _FORMATS:
+                raise DshgsError(f"{f.name}: unknown PLY format {fmt[:40]!r}; re-export it as "
+                                 "binary_little_endian")
         elif tok[0] == "element":
             in_vertex = tok[1] == "vertex"
             if in_vertex:
-                count = int(tok[2])
+                try:
+                    count = int(tok[2])
+                except ValueError:
+                    count = -1
+                if count < 0:
+                    raise DshgsError(f"{f.name}: vertex count {tok[2][:20]!r} is not a count; re-export it")
             elif props:
                 raise DshgsError(f"{f.name}: elements after 'vertex' are not supported; "
                                  f"re-export with only the vertex element")
         elif tok[0] == "property" and in_vertex:
             if tok[1] == "list":
                 raise DshgsError(f"{f.name}: list properties are not 3DGS PLY; re-export")
+            if tok[1] not in _NP_TYPES:
+                raise DshgsError(f"{f.name}: unknown PLY property type {tok[1][:20]!r}; re-export it")
             props.append((tok[2], _NP_TYPES[tok[1]]))
+    else:
+        raise DshgsError(f"{f.name}: PLY header has no end_header; re-export it")
+    if fmt is None:
+        raise DshgsError(f"{f.name}: PLY header has no format line; re-export it")
+    if len({p for p, _ in props}) != len(props):
+        raise DshgsError(f"{f.name}: a PLY property is declared twice; re-export it")
     return fmt, count, props
 
 
 def load_ply(path: str | Path) -> GaussianModel:
     """Read a 3DGS PLY (any property order; binary little/big endian or ascii)."""
     path = Path(path)
-    if not path.exists():
-        raise DshgsError(f"{path}: no such PLY file; fix the path")
+    if not path.is_file():
+        raise DshgsError(f"{path}: no such PLY file (or not a regular file); fix the path")
     with open(path, "rb") as f:
         fmt, n, props = read_header(f)
         names = [p for p, _ in props]
         if fmt == "ascii":
-            arr = np.loadtxt(f, dtype=np.float64, max_rows=n, ndmin=2)
+            try:
+                arr = np.loadtxt(f, dtype=np.float64, max_rows=n, ndmin=2)
+            except ValueError as e:
+                raise DshgsError(f"{path}: ascii PLY data is not numbers ({str(e)[:80]}); re-export it") from None
+            if arr.shape != (n, len(names)) and not (n == 0 and arr.size == 0):
+                raise DshgsError(f"{path}: ascii PLY holds {arr.shape[0]}x{arr.shape[1] if arr.ndim > 1 else 0} "
+                                 f"values, the header declares {n}x{len(names)}; re-export it")
             rec = {name: arr[:, i] for i, name in enumerate(names)}
         else:
             end = "<" if fmt == "binary_little_endian" else ">"
             dt = np.dtype([(p, end + t) for p, t in props])
+            left = os.fstat(f.fileno()).st_size - f.tell()
+            if n * dt.itemsize > left:
+                raise DshgsError(f"{path}: the header declares {n} vertices ({n * dt.itemsize} bytes) but "
+                                 f"{left} bytes follow; the file is truncated, re-export it")
             raw = np.frombuffer(f.read(n * dt.itemsize), dtype=dt, count=n)
             rec = {name: raw[name] for name in names}
     need = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1",
             "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
     missing = [k for k in need if k not in rec]
     if missing:
-        raise DshgsError(f"{path}: missing 3DGS properties {missing}; is this a 3DGS PLY?")
+        raise DshgsError(f"{path}: missing 3DGS properties {missing}; re-export it as a 3DGS PLY")
     n_rest = len([k for k in names if k.startswith("f_rest_")])
-    if n_rest % 3:
-        raise DshgsError(f"{path}: {n_rest} f_rest values is not a multiple of 3")
-    degree = degree_from_bases(n_rest // 3 + 1)
+    rest_names = {f"f_rest_{i}" for i in range(n_rest)}
+    try:
+        if n_rest % 3 or not rest_names <= set(names):
+            raise ValueError(f"{n_rest} f_rest values, not f_rest_0..f_rest_(3k-1)")
+        degree = degree_from_bases(n_rest // 3 + 1)
+    except ValueError as e:
+        raise DshgsError(f"{path}: {e}; re-export it as a 3DGS PLY") from None
+    bad = [k for k in need if not np.all(np.isfinite(rec[k]))]
+    if bad or not all(np.all(np.isfinite(rec[k])) for k in rest_names):
+        raise DshgsError(f"{path}: property {(bad or ['f_rest'])[0]} holds NaN/Inf; re-create it from finite data")
 
     def col(*keys):
         return torch.from_numpy(np.stack([np.asarray(rec[k], np.float32) for k in keys], 1))

@@ -152,10 +152,14 @@ def load_static(folder: Path, norm) -> LoadedStatic:
         except Exception as e:  # noqa: BLE001 - an unreadable checkpoint falls back to the PLY
             blob = {"error": str(e)}
         if isinstance(blob, dict) and blob.get("frame") == "normalised" and "model" in blob:
-            layer = StaticLayer.from_gaussian_params(blob["model"]["params"])
-            bg_kind = (blob.get("config") or {}).get("background", "black")
-            return LoadedStatic(_check(layer, ck), _background(bg_kind),
-                                blob.get("normalization"), "checkpoint.pt")
+            try:  # a checkpoint of the wrong layout: name it rather than fail deep inside
+                layer = StaticLayer.from_gaussian_params(blob["model"]["params"])
+                bg_kind = (blob.get("config") or {}).get("background", "black")
+                norm_used = _normalization(blob.get("normalization"))
+            except (KeyError, TypeError, AttributeError, RuntimeError, IndexError, ValueError) as e:
+                raise DshgsError(f"{ck}: not a 05_static checkpoint ({type(e).__name__}: {str(e)[:80]}); "
+                                 "re-run 05_static") from None
+            return LoadedStatic(_check(layer, ck), _background(bg_kind), norm_used, "checkpoint.pt")
     ply = folder / "static.ply"
     if not ply.is_file():
         raise DshgsError(f"{folder}: neither checkpoint.pt (normalised frame) nor static.ply; "
@@ -172,7 +176,23 @@ def _background(kind: str) -> Tensor:
     return torch.ones(3) if kind == "white" else torch.zeros(3)
 
 
+def _normalization(d) -> dict | None:
+    """The checkpoint's {"center": [3], "scale": s > 0}, checked (ValueError if malformed)."""
+    if d is None:
+        return None
+    center, scale = np.asarray(d["center"], np.float64).reshape(3), float(d["scale"])
+    if not (np.all(np.isfinite(center)) and np.isfinite(scale) and scale > 0):
+        raise ValueError(f"normalization {d!r:.60} is not finite with scale > 0")
+    return d
+
+
 def _check(layer: StaticLayer, path: Path) -> StaticLayer:
-    if not (torch.isfinite(layer.means).all() and torch.isfinite(layer.log_scales).all()):
+    n = len(layer)
+    shapes = [(layer.means, (n, 3)), (layer.log_scales, (n, 3)), (layer.quats, (n, 4)),
+              (layer.opacity_logits, (n,))]
+    if any(tuple(t.shape) != s for t, s in shapes) or layer.sh.dim() != 3 or layer.sh.shape[0] != n:
+        raise DshgsError(f"{path}: Gaussian parameters of inconsistent shapes; re-run 05_static")
+    if not all(torch.isfinite(t).all() for t in (layer.means, layer.log_scales, layer.quats,
+                                                  layer.opacity_logits, layer.sh)):
         raise DshgsError(f"{path}: non-finite Gaussian parameters; re-run 05_static")
     return layer

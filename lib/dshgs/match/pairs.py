@@ -48,15 +48,33 @@ def write_pair(path: Path, result: MatchResult, i: int, j: int) -> None:
     write_npz(path, pair_arrays(result, i, j))
 
 
+def check_pair_arrays(z: dict, path: Path, need_certainty: bool = True) -> tuple[int, int]:
+    """(i, j) of a pair NPZ's arrays after checking them against the format above:
+    ptsA/ptsB real [N,2] and finite, certainty [N] finite, i < j integer scalars.
+    DshgsError naming the file otherwise (a wrong array would fail deep in stage 03)."""
+    missing = {"ptsA", "ptsB", "i", "j"} | ({"certainty"} if need_certainty else set())
+    missing -= set(z)
+    if missing:
+        raise DshgsError(f"{path} lacks {sorted(missing)}: not a stage-02 pair file; re-run 02_roma")
+    a, b, c = z["ptsA"], z["ptsB"], z.get("certainty")
+    ok = all(x.ndim == 2 and x.shape[1] == 2 and x.dtype.kind in "fiu" for x in (a, b)) and a.shape == b.shape
+    ok = ok and (c is None or (c.shape == (len(a),) and c.dtype.kind in "fiu"))
+    ij = [z[k] for k in ("i", "j")]
+    ok = ok and all(x.ndim == 0 and x.dtype.kind in "iu" for x in ij) and 0 <= int(ij[0]) < int(ij[1])
+    if not ok:
+        raise DshgsError(f"{path}: arrays do not follow the pair format (ptsA/ptsB [N,2], certainty [N], "
+                         "integers 0 <= i < j); re-run 02_roma")
+    if not all(np.all(np.isfinite(x)) for x in (a, b, *([] if c is None else [c]))):
+        raise DshgsError(f"{path}: matches hold NaN/Inf; re-run 02_roma")
+    return int(ij[0]), int(ij[1])
+
+
 def read_pair(path: Path) -> tuple[MatchResult, int, int]:
     """(matches, i, j) from one pair's NPZ; DshgsError naming the file when keys lack."""
     from ..io import read_npz
 
     z = read_npz(path)
-    missing = {"ptsA", "ptsB", "certainty", "i", "j"} - set(z)
-    if missing:
-        raise DshgsError(f"{path} lacks {sorted(missing)}: not a stage-02 pair file; "
-                         "re-run 02_roma")
+    i, j = check_pair_arrays(z, path)
     res = MatchResult(z["ptsA"], z["ptsB"], z["certainty"], z.get("warp"),
                       z.get("warp_certainty"))
-    return res, int(z["i"]), int(z["j"])
+    return res, i, j

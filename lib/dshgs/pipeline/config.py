@@ -86,13 +86,15 @@ class Pipeline:
         for name, spec in self.stages.items():
             out[name] = copy.deepcopy(spec.module.params)
             out[name].update(copy.deepcopy(spec.params))
-        layers = [(f"profiles.{profile}", self.profiles[profile])]
+        layers = [(f"{self.path}: profiles.{profile}", self.profiles[profile])]
         if dataset and dataset in self.datasets:
-            layers.append((f"datasets.{dataset}.params", self.datasets[dataset].get("params") or {}))
+            layers.append((f"{self.path}: datasets.{dataset}.params",
+                           _require_mapping(self.datasets[dataset].get("params"), f"datasets.{dataset}.params",
+                                            self.path)))
         for where, layer in layers:
             for stage, kv in layer.items():
                 full = self._checked_stage(stage, where)
-                for k, v in (kv or {}).items():
+                for k, v in _require_mapping(kv, f"{where}.{stage}", self.path).items():
                     out[full][k] = self._checked_value(full, k, v, f"{where}.{stage}", out)
         for item in sets or []:
             stage, key, value = parse_set(item)
@@ -105,7 +107,7 @@ class Pipeline:
 
     def _checked_stage(self, stage: str, where: str) -> str:
         try:
-            return self.stage_name(stage)
+            return self.stage_name(str(stage))
         except DshgsError:
             raise DshgsError(f"{where}: unknown stage {stage!r} in {self.path}; known: "
                              f"{', '.join(self.stages)}, source") from None
@@ -121,8 +123,11 @@ class Pipeline:
 def coerce(value: Any, default: Any, where: str) -> Any:
     """Check `value` against the type of `default` (the schema). Ints pass as floats; a param
     whose default is "auto" also takes a number (the stage's check_params checks its range)."""
-    if default is None or value is None:
+    if default is None:
         return value
+    if value is None:
+        raise DshgsError(f"{where} must be {type(default).__name__} (like {default!r}), got null; "
+                         "give a value or leave the key out for the default")
     if default == "auto" and isinstance(value, (int, float)) and not isinstance(value, bool):
         return value
     if isinstance(default, bool):
@@ -172,10 +177,15 @@ def load_pipeline(path: str | Path) -> Pipeline:
     if not path.is_file():
         raise DshgsError(f"{path}: pipeline config not found; pass --config PATH to a pipeline.yaml")
     try:
-        raw = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
+        raw = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except UnicodeDecodeError as e:
+        raise DshgsError(f"{path}: not UTF-8 text (byte {e.start}); save it as UTF-8") from None
+    except OSError as e:
+        raise DshgsError(f"{path}: cannot be read ({e.strerror}); check the file") from None
+    except (yaml.YAMLError, RecursionError) as e:
         line = getattr(getattr(e, "problem_mark", None), "line", None)
-        raise DshgsError(f"{path}: not valid YAML" + (f" (line {line + 1})" if line is not None else "")) from None
+        raise DshgsError(f"{path}: not valid YAML" + (f" (line {line + 1})" if line is not None else "")
+                         + "; fix the syntax there (indentation, quotes, brackets)") from None
     raw = _require_mapping(raw, "the top level", path)
     _unknown(raw, TOP_KEYS, "the top level", path)
     stages_dir = path.parent / "stages"
@@ -189,7 +199,9 @@ def load_pipeline(path: str | Path) -> Pipeline:
         if not (folder / "stage.py").is_file():
             raise DshgsError(f"{path}: stage {name!r} has no {folder / 'stage.py'}; create it or remove the stage")
         module = load_stage(folder)
-        needs = list(spec.get("needs") or [])
+        needs = spec.get("needs") or []
+        if not isinstance(needs, list) or not all(isinstance(d, str) for d in needs):
+            raise DshgsError(f"{path}: stages.{name}.needs must be a list of stage names, got {needs!r:.60}")
         for dep in needs:
             if dep != SOURCE and dep not in stages:
                 raise DshgsError(f"{path}: stages.{name}.needs names {dep!r}, which is not a stage declared "
@@ -206,6 +218,9 @@ def load_pipeline(path: str | Path) -> Pipeline:
                                  f"{name} params: {', '.join(sorted(module.params))}")
             params[k] = coerce(v, module.params[k], f"{path}: stages.{name}.params.{k}")
         stages[name] = StageSpec(name, needs, params, resources, module)
+    if not stages:
+        raise DshgsError(f"{path}: declares no stages; restore the `stages:` section (see the repository's "
+                         "pipeline.yaml)")
     source_params = _require_mapping(raw.get("source"), "source", path)
     for k, v in source_params.items():
         if k not in SOURCE_PARAMS:

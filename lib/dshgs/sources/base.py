@@ -7,6 +7,7 @@ z forward).
 """
 from __future__ import annotations
 
+import logging
 import math
 import re
 from dataclasses import asdict, dataclass, fields
@@ -17,9 +18,10 @@ import cv2
 import numpy as np
 
 from ..errors import DshgsError
-from ..io import check_image_complete, read_image
+from ..io import check_declared_size, check_image_complete, declared_image_size, read_image
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
+log = logging.getLogger("dshgs.source")
 
 
 @dataclass
@@ -78,12 +80,49 @@ def natural_key(name: str) -> list:
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
+def why_not_a_frame(p: Path) -> str | None:
+    """Why the folder entry `p` is not read as a frame, or None if it is one."""
+    if p.name.startswith("."):
+        return "a hidden file"
+    if p.is_symlink() and not p.exists():
+        return "a dangling symlink"
+    if p.is_dir():
+        return "a folder"
+    if not p.is_file():
+        return "not a regular file (a FIFO, device or socket)"
+    if p.suffix.lower() not in IMAGE_EXTENSIONS:
+        return f"not a PNG/JPEG frame ({p.suffix or 'no extension'})"
+    return None
+
+
+def scan_images(folder: Path) -> tuple[list[Path], list[dict]]:
+    """(PNG/JPEG files directly in `folder`, naturally sorted; every other entry as
+    {"file": name, "reason": why it is left out}). Nothing is left out unnamed."""
+    files, skipped = [], []
+    for p in folder.iterdir():
+        why = why_not_a_frame(p)
+        if why is None:
+            files.append(p)
+        else:
+            skipped.append({"file": p.name, "reason": why})
+    files.sort(key=lambda p: natural_key(p.name))
+    skipped.sort(key=lambda s: natural_key(s["file"]))
+    return files, skipped
+
+
 def list_images(folder: Path) -> list[Path]:
-    """PNG/JPEG files directly in `folder`, naturally sorted (hidden files skipped)."""
-    return sorted((p for p in folder.iterdir()
-                   if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS
-                   and not p.name.startswith(".")),
-                  key=lambda p: natural_key(p.name))
+    """PNG/JPEG files directly in `folder`, naturally sorted (see scan_images)."""
+    return scan_images(folder)[0]
+
+
+def warn_skipped(where: Path, skipped: list[dict], shown: int = 8) -> None:
+    """One warning naming the entries of `where` a source leaves out, with the reasons."""
+    if not skipped:
+        return
+    names = "; ".join(f"{s['file']!r} ({s['reason']})" for s in skipped[:shown])
+    more = f"; and {len(skipped) - shown} more" if len(skipped) > shown else ""
+    log.warning(f"{where}: left out {len(skipped)} input entr{'y' if len(skipped) == 1 else 'ies'}: "
+                f"{names}{more} (all listed in the source artifact's source.json)")
 
 
 def select(n: int, options: SourceOptions, where: Path) -> list[int]:
@@ -138,7 +177,17 @@ def resize_frame(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) of an image file, from its header when possible (fast)."""
+    """(width, height) of an image file, from its header when possible (fast); a declared
+    size that is empty or over the decoder limit is refused here, before any decoding."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(1 << 18)  # a JPEG's SOF may follow a large EXIF segment
+    except OSError:
+        head = b""
+    size = declared_image_size(head)
+    if size is not None:
+        check_declared_size(*size, path)
+        return size
     try:
         from PIL import Image
 
@@ -190,6 +239,12 @@ class Source:
         self.fps: float | None = None
         self.K: np.ndarray | None = None
         self.world_to_camera: list[np.ndarray] | None = None
+        # input entries left out, [{"file", "reason"}]: warned about and kept in source.json
+        self.skipped: list[dict] = []
+
+    def _skip(self, where: Path, skipped: list[dict]) -> None:
+        self.skipped.extend(skipped)
+        warn_skipped(where, skipped)
 
     # size after resize, derived once native_size is known
     def _set_native_size(self, size: tuple[int, int]) -> None:

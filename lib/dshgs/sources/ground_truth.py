@@ -113,9 +113,13 @@ def _scene_cameras(path: Path, source) -> tuple[np.ndarray | None, list | None]:
             w2c = fr.get("world_to_camera")
             by_file[Path(fr["file"]).stem] = (None if w2c is None
                                               else np.asarray(w2c, np.float64).reshape(4, 4))
-    except (KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as e:
         raise DshgsError(f"{path} does not follow the scene layout ({type(e).__name__}: {e}); "
-                         "expected width, height, K and frames[].file/world_to_camera") from e
+                         "expected width, height, K and frames[].file/world_to_camera") from None
+    bad = [n for n, T in by_file.items() if T is not None and not np.all(np.isfinite(T))]
+    if size[0] <= 0 or size[1] <= 0 or not np.all(np.isfinite(K)) or not (K[0, 0] > 0 and K[1, 1] > 0) or bad:
+        raise DshgsError(f"{path}: width/height must be > 0, K finite with focal lengths > 0 and every "
+                         f"world_to_camera finite{f' (not {bad[0]})' if bad else ''}; fix or re-create it")
     K = scale_K(K, size, (source.width, source.height))
     return K, [by_file.get(n) for n in source.frame_names]
 

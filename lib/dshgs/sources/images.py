@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import DshgsError
 from ..io import read_image
-from .base import Source, SourceOptions, check_same_size, list_images, select
+from .base import Source, SourceOptions, check_same_size, scan_images, select
 
 
 def davis_annotations_for(frames_dir: Path) -> Path | None:
@@ -54,7 +54,8 @@ class ImageFolderSource(Source):
         super().__init__(root, options)
         self.kind = kind or layout_kind(self.root) or "frames"
         folder = frames_dir_of(self.root)
-        files = list_images(folder)
+        files, skipped = scan_images(folder)
+        self._skip(folder, skipped)
         if not files:
             raise DshgsError(f"{folder} holds no .png/.jpg frames; put frames there or "
                              "point SOURCE at a video file")

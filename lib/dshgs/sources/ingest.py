@@ -5,7 +5,8 @@
                                  "source"|"guess", "world_to_camera": [T][4][4] | null,
                                  "distortion": [k1,k2,p1,p2,k3] | null,
                                  "frame_names": [T] names in the source's own numbering}
-  out_dir/source.json           {"kind", "root", "options", "num_frames", "native_size"}
+  out_dir/source.json           {"kind", "root", "options", "num_frames", "native_size",
+                                 "skipped": [{"file", "reason"}] input entries left out}
 
 camera.json carries only what the INPUT knows (Waymo ego poses, its K); ground truth
 (scene cameras.json, masks) is never written here.
@@ -21,7 +22,9 @@ from .base import Source, guess_K
 def ingest(source: Source, out_dir: Path, progress: bool = True) -> dict:
     """Write the frames, camera.json and source.json of `source` into `out_dir`.
 
-    Returns small counts for the artifact's manifest: kind, frames, width, height, K_source.
+    Returns small counts for the artifact's manifest: kind, frames, width, height, K_source,
+    and, when the source left input entries out, skipped (the first 50, "name: reason")
+    and skipped_count.
     """
     from tqdm.auto import tqdm
 
@@ -52,6 +55,11 @@ def ingest(source: Source, out_dir: Path, progress: bool = True) -> dict:
         "options": source.options.to_dict(),
         "num_frames": source.num_frames,
         "native_size": list(source.native_size),
+        "skipped": list(source.skipped),
     })
-    return {"kind": source.kind, "frames": source.num_frames, "width": source.width,
-            "height": source.height, "K_source": K_source}
+    counts = {"kind": source.kind, "frames": source.num_frames, "width": source.width,
+              "height": source.height, "K_source": K_source}
+    if source.skipped:  # named in the manifest too (source.json has them all)
+        counts["skipped"] = [f"{s['file']}: {s['reason']}" for s in source.skipped[:50]]
+        counts["skipped_count"] = len(source.skipped)
+    return counts

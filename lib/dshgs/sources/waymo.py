@@ -38,7 +38,7 @@ import numpy as np
 
 from ..errors import DshgsError
 from ..io import read_image
-from .base import Source, SourceOptions, check_same_size, select
+from .base import Source, SourceOptions, check_same_size, select, why_not_a_frame
 
 # Columns are OpenCV axes expressed in Waymo camera axes (x fwd, y left, z up).
 WAYMO_FROM_OPENCV = np.array([[0.0, 0.0, 1.0, 0.0],
@@ -56,11 +56,12 @@ def is_waymo(root: Path) -> bool:
 
 def _load_matrix(path: Path, shape: tuple[int, ...]) -> np.ndarray:
     if not path.is_file():
-        raise DshgsError(f"{path} is missing; the EmerNeRF Waymo layout needs it")
+        raise DshgsError(f"{path} is missing or not a regular file; the EmerNeRF Waymo layout needs it")
     try:
-        m = np.loadtxt(path, dtype=np.float64)
-    except ValueError as e:
-        raise DshgsError(f"{path} is not a plain list of numbers ({e}); re-create it") from e
+        m = np.loadtxt(path, dtype=np.float64, ndmin=1)
+    except (ValueError, UnicodeDecodeError) as e:
+        detail = (str(e).splitlines() or [""])[0][:100]
+        raise DshgsError(f"{path} is not a plain list of numbers ({detail}); re-create it") from None
     if m.size != int(np.prod(shape)):
         raise DshgsError(f"{path} holds {m.size} numbers, expected {int(np.prod(shape))}; "
                          "re-create it")
@@ -70,14 +71,19 @@ def _load_matrix(path: Path, shape: tuple[int, ...]) -> np.ndarray:
     return m
 
 
-def timesteps(root: Path, camera: int) -> dict[int, Path]:
-    """{t: image path} for one camera, sorted by t."""
+def timesteps(root: Path, camera: int, skipped: list | None = None) -> dict[int, Path]:
+    """{t: image path} for one camera, sorted by t. Entries of images/ that are no
+    camera's image ({t}_{cam}.jpg, a readable file) are appended to `skipped` with why."""
     pat = re.compile(rf"^(\d+)_{camera}\.jpe?g$", re.IGNORECASE)
+    any_cam = re.compile(r"^(\d+)_(\d+)\.(jpe?g|png)$", re.IGNORECASE)
     found = {}
     for p in (root / "images").iterdir():
         m = pat.match(p.name)
-        if m:
+        why = why_not_a_frame(p)
+        if m and why is None:
             found[int(m.group(1))] = p
+        elif skipped is not None and (why is not None or not any_cam.match(p.name)):
+            skipped.append({"file": f"images/{p.name}", "reason": why or "not named {t:03d}_{camera}.jpg"})
     return dict(sorted(found.items()))
 
 
@@ -93,6 +99,17 @@ def intrinsics_K(values: np.ndarray) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
+def _world_to_camera(pose: np.ndarray, extrinsic: np.ndarray, pose_path: Path, extr_path: Path) -> np.ndarray:
+    """inverse(camera_to_world), refusing a pose or extrinsic that is not a rigid motion
+    (a singular or scaled matrix would give a silently wrong camera)."""
+    for m, where in ((pose, pose_path), (extrinsic, extr_path)):
+        R = m[:3, :3]
+        if not (np.allclose(R @ R.T, np.eye(3), atol=1e-3) and np.allclose(m[3], [0, 0, 0, 1])):
+            raise DshgsError(f"{where} is not a rigid transform (rotation + translation, last row 0 0 0 1); "
+                             "re-create it")
+    return np.linalg.inv(camera_to_world(pose, extrinsic))
+
+
 class WaymoSource(Source):
     kind = "waymo"
 
@@ -101,10 +118,12 @@ class WaymoSource(Source):
         cam = options.camera
         intr_path = root / "intrinsics" / f"{cam}.txt"
         if not intr_path.is_file():
-            have = sorted(p.stem for p in (root / "intrinsics").glob("*.txt"))
-            raise DshgsError(f"source.camera={cam}: {intr_path} does not exist; "
-                             f"cameras available: {', '.join(have) or 'none'}")
-        images = timesteps(root, cam)
+            have = sorted(p.stem for p in (root / "intrinsics").glob("*.txt") if p.is_file())
+            raise DshgsError(f"source.camera={cam}: {intr_path} does not exist or is not a regular file; "
+                             f"set source.camera to one of the cameras available: {', '.join(have) or 'none'}")
+        skipped: list[dict] = []
+        images = timesteps(root, cam, skipped)
+        self._skip(root / "images", skipped)
         if not images:
             raise DshgsError(f"{root / 'images'} holds no images of camera {cam} "
                              f"(expected names like 000_{cam}.jpg)")
@@ -122,9 +141,10 @@ class WaymoSource(Source):
         self.distortion = intr[4:9].copy()
         self._set_native_K(intrinsics_K(intr))
         extrinsic = _load_matrix(self._extr_path, (4, 4))
-        self.world_to_camera = [
-            np.linalg.inv(camera_to_world(_load_matrix(p, (4, 4)), extrinsic))
-            for p in self._pose_paths]
+        if not (intr[0] > 0 and intr[1] > 0):
+            raise DshgsError(f"{intr_path}: focal lengths fx={intr[0]:g} fy={intr[1]:g} must be > 0; re-create it")
+        self.world_to_camera = [_world_to_camera(_load_matrix(p, (4, 4)), extrinsic, p, self._extr_path)
+                                for p in self._pose_paths]
         self.fps = FPS / options.stride
 
     def read_frame(self, i: int) -> np.ndarray:

@@ -106,8 +106,10 @@ def read_cameras_json(path: Path, n_frames: int) -> tuple[int, int, np.ndarray, 
         width, height = int(d["width"]), int(d["height"])
         K = np.asarray(d["K"], np.float64).reshape(3, 3)
         frames = list(d["frames"])
-    except (KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError, OverflowError) as e:
         raise DshgsError(f"{path}: needs width, height, K [3,3] and frames ({e}); re-run 04_sfm") from None
+    if width <= 0 or height <= 0 or not np.all(np.isfinite(K)) or not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise DshgsError(f"{path}: width/height must be > 0 and K finite with focal lengths > 0; re-run 04_sfm")
     if len(frames) != n_frames:
         raise DshgsError(f"{path} lists {len(frames)} frames but the source has {n_frames}; "
                          "re-run 04_sfm on this source")
@@ -117,7 +119,10 @@ def read_cameras_json(path: Path, n_frames: int) -> tuple[int, int, np.ndarray, 
         if T is None:
             poses.append(None)
             continue
-        T = np.asarray(T, np.float64)
+        try:
+            T = np.asarray(T, np.float64)
+        except (TypeError, ValueError):
+            T = np.zeros(0)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise DshgsError(f"{path}: frames[{i}].world_to_camera must be a finite 4x4 or null")
         poses.append(T)
@@ -132,6 +137,9 @@ def load_cameras(cameras_json: Path, norm: Normalization, n_frames: int) -> Came
         raise DshgsError(f"{cameras_json}: no frame has a camera (all world_to_camera are null); "
                          "04_sfm registered nothing, check its log")
     vm = np.stack([norm.world_to_camera(poses[i]) for i in ids])
+    if not np.all(np.isfinite(vm.astype(np.float32))):
+        raise DshgsError(f"{cameras_json}: the cameras overflow once normalised (a scale or translation "
+                         "too large for float32); re-run 04_sfm")
     Ks = np.repeat(K[None], len(ids), 0)
     return Cameras(ids, torch.from_numpy(vm).float(), torch.from_numpy(Ks).float(),
                    width, height, width, height, n_frames)

@@ -28,7 +28,7 @@ stages:
                         # Eq. 1, its consistent-match density relative to the frame's under tau_density
     resources: {cpus: 2, mem_gb: 4, gpus: 0, timeout_min: 30}
   04_sfm:
-    needs: [source, 03_classify]
+    needs: [source, 01_sam2, 02_roma, 03_classify]   # 01/02: the multi-view verification of 03's masks
     resources: {cpus: 4, mem_gb: 8, gpus: 0, timeout_min: 120}
   05_static:
     needs: [source, 03_classify, 04_sfm]
@@ -47,6 +47,7 @@ profiles:
   paper:                # the paper's settings (§3.1, §3.3)
     01_sam2: {points_per_side: 64, points_per_batch: 128, crop_n_layers: 1}
     02_roma: {backend: auto}       # RoMa when its weights are configured (roma_weights, dinov2_weights)
+    04_sfm: {verify: false}        # the paper's two-view test alone decides the masks
     05_static: {iterations: 10000, sh_degree: 3, sh_increase_every: 1000, densify_start: 500, densify_stop: 5000,
                 opacity_reset_every: 3000, max_gaussians: 3000000, checkpoint_every: 1000, eval_every: 500}
     06_dynamic: {iterations: 10000}

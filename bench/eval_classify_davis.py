@@ -45,12 +45,16 @@ def _matcher(name: str):
     return SiftMatcher()
 
 
-def upstream(clip: str, cache: Path, matcher: str, delta: int, max_side: int) -> dict:
+def upstream(clip: str, cache: Path, matcher: str, delta: int, max_side: int,
+             frame_paths: list[Path] | None = None) -> dict:
     """Stage 01 id maps and stage 02 pairs for one clip (cached), both on the frames at
-    `max_side` as the pipeline's source (max_side 480 by default) gives them."""
+    `max_side` as the pipeline's source (max_side 480 by default) gives them. frame_paths:
+    the clip's frames (default: the DAVIS clip's frames/*.jpg)."""
     tag = {"dense": "densechain", "dense-direct": "dense"}.get(matcher, matcher)
     path = cache / f"{clip}_{tag}_d{delta}_s{max_side}_m{max_side}.npz"
-    frames = load_frames(sorted((data_root() / clip / "frames").glob("*.jpg")), max_side)
+    if frame_paths is None:
+        frame_paths = sorted((data_root() / clip / "frames").glob("*.jpg"))
+    frames = load_frames(frame_paths, max_side)
     if path.is_file():
         z = np.load(path, allow_pickle=True)
         return {"frames": frames, "ids": z["ids"], "pairs": list(z["pairs"]),
@@ -61,8 +65,7 @@ def upstream(clip: str, cache: Path, matcher: str, delta: int, max_side: int) ->
         z = np.load(other[0], allow_pickle=True)
         ids, t_masks = z["ids"], float(z["t_masks"])
     else:
-        small = load_frames(sorted((data_root() / clip / "frames").glob("*.jpg")), max_side)
-        ids = get_backend("classical").run(small).ids
+        ids = get_backend("classical").run(frames).ids
         t_masks = time.perf_counter() - t0
     m = _matcher(matcher)
     pairs, t_match = [], []

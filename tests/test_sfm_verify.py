@@ -103,12 +103,12 @@ def _tracks_of(trajectories: dict[int, np.ndarray], poses, noise_px, rng) -> Tra
 
 @pytest.mark.parametrize("noise_px", [0.2, 0.5])
 def test_verify_regions_three_kinds_of_region(noise_px):
-    """Camera dollies along x with a slow pan. Region 1: static background wall at z = 12
+    """Camera dollies 2 m along x. Region 1: static background wall at z = 12
     (the noise reference); region 2: a box moving exactly along the camera's travel at half
     its speed (every pair epipolar-consistent: k = 2 puts its static interpretation behind
     the wall); region 3: a box moving up (reprojection); region 4: a static near box."""
     L = 5
-    poses = _poses(L, step=(0.3, 0, 0), yaw_step=0.0)
+    poses = _poses(L, step=(0.5, 0, 0), yaw_step=0.0)
     rng = np.random.default_rng(2)
 
     def static(lo, hi, n):
@@ -117,7 +117,7 @@ def test_verify_regions_three_kinds_of_region(noise_px):
 
     wall = static([-6, -3, 12], [6, 3, 12.2], 600)
     par0 = rng.uniform([-0.8, -0.5, 7.0], [0.8, 0.5, 7.6], size=(150, 3))
-    par = np.stack([par0 + [0.15 * t, 0, 0] for t in range(L)], axis=1)  # half the camera speed
+    par = np.stack([par0 + [0.25 * t, 0, 0] for t in range(L)], axis=1)  # half the camera speed
     up0 = rng.uniform([-2.5, -0.5, 6.0], [-1.5, 0.5, 6.5], size=(150, 3))
     up = np.stack([up0 + [0, -0.1 * t, 0] for t in range(L)], axis=1)
     near = static([1.5, 0.2, 3.0], [2.2, 0.8, 3.4], 150)
@@ -147,11 +147,11 @@ def test_verify_regions_cheirality_of_a_mover_faster_than_the_camera():
     """A box moving along the camera's travel at twice its speed: k = -1, its static
     interpretation lies behind the cameras."""
     L = 5
-    poses = _poses(L, step=(0.3, 0, 0), yaw_step=0.0)
+    poses = _poses(L, step=(0.5, 0, 0), yaw_step=0.0)
     rng = np.random.default_rng(3)
     wall = np.repeat(rng.uniform([-6, -3, 12], [6, 3, 12.2], size=(400, 3))[:, None], L, 1)
     f0 = rng.uniform([-0.8, -0.5, 6.0], [0.8, 0.5, 6.5], size=(150, 3))
-    fast = np.stack([f0 + [0.6 * t, 0, 0] for t in range(L)], axis=1)
+    fast = np.stack([f0 + [1.0 * t, 0, 0] for t in range(L)], axis=1)
     tracks = _tracks_of({1: wall, 2: fast}, poses, 0.2, rng)
     rep = verify_regions(tracks, poses, _camera(), np.zeros((0, 3)), np.zeros(0, np.int64),
                          np.zeros(len(tracks), bool), (W, H), {})

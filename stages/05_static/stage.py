@@ -65,7 +65,10 @@ def check_params(params: dict) -> None:
 def run(ctx) -> dict:
     from dshgs.train.run import run_static
 
-    masks = ctx.inputs["03_classify"] / "masks"
+    # the final masks: 04_sfm's (03's verified against the poses); 03's for an older 04
+    masks = ctx.inputs["04_sfm"] / "masks"
+    if not masks.is_dir():
+        masks = ctx.inputs["03_classify"] / "masks"
     return run_static(ctx.frames, ctx.inputs["04_sfm"], masks if masks.is_dir() else None,
                       ctx.out, ctx.params, checkpoint=ctx.checkpoint,
                       progress=lambda it, total=None, desc=None: ctx.progress(it, total, desc),

@@ -12,7 +12,7 @@ from ..pipeline.store import Store
 
 # export item -> candidate (stage, path inside its artifact), first present wins
 ITEMS: dict[str, list[tuple[str, str]]] = {
-    "masks": [("03_classify", "masks")],
+    "masks": [("04_sfm", "masks"), ("03_classify", "masks")],  # 04's: verified final masks
     "background": [("06_dynamic", "background"), ("05_static", "renders")],
     "foreground": [("06_dynamic", "foreground")],
     "render": [("06_dynamic", "render"), ("05_static", "renders")],

@@ -18,7 +18,8 @@ frames (triangulate.py) and asked three questions that need no appearance model:
                 z sigma_rho, with rho_static the nearest SfM point in its pixel cell (points
                 observed on the region itself excluded). A point "at infinity" (rho = 0) in
                 front of a static wall fails this too.
-sigma_rho, the inverse-depth uncertainty, is sqrt(2) x noise angle / effective baseline
+sigma_rho, the inverse-depth uncertainty, is sqrt(2) x threshold angle (the reprojection
+threshold / focal: what a track that passes may be off by) / effective baseline
 (baseline between the track's first and last cameras, perpendicular to the ray): a track
 seen along the direction of travel (no parallax) can fail neither depth test.
 
@@ -37,8 +38,8 @@ from .triangulate import triangulate
 
 VERIFY_DEFAULTS = {
     "verify": True,              # the multi-view test after a first SfM (off in --profile paper)
-    "verify_regions": "fine",    # fine: stage 03's fine candidates (superpixel x instance) |
-                                 #   instances: one verdict per stage-01 instance track
+    "verify_regions": "instances",  # instances: one verdict per stage-01 instance track |
+                                 #   fine: stage 03's fine candidates (superpixel x instance)
     "verify_track_len": 5,       # observations per track (chained pairs + 1), >= 3
     "verify_per_start": 1500,    # tracks seeded per pair
     "verify_noise_k": 5.0,       # reprojection threshold: median + k x 1.4826 MAD (static tracks)
@@ -46,7 +47,8 @@ VERIFY_DEFAULTS = {
     "verify_min_tracks": 20,     # a region needs this many tracks for any verdict
     "verify_dynamic_frac": 0.5,  # dynamic when at least this fraction of its tracks fails
     "verify_static_frac": 0.2,   # static when at most this fraction fails
-    "verify_cell_frac": 0.005,   # static depth cells: this fraction of the longer side (>= 2 px)
+    "verify_cell_frac": 0.01,    # static depth: points within 3 x 3 cells of this fraction of
+                                 #   the longer side (>= 2 px) around a track
     "verify_remap_change": 0.05,  # re-run SfM when the masks changed by this share of pixels
                                   #   (of the first pass's dynamic pixels, at least 0.1 % of all)
 }
@@ -109,28 +111,47 @@ def _project_points(points: np.ndarray, T: np.ndarray, K: np.ndarray, size):
     return u[ok], v[ok], 1.0 / z[ok], ok
 
 
-def static_inverse_depth(u, v, rho, qx, qy, cell: float, reach: int) -> np.ndarray:
-    """The inverse depth of the static surface behind query pixels (qx, qy): per cell of
-    `cell` px the nearest point (largest rho: the visible surface there), then the farthest
-    of those over the (2 reach + 1)^2 cells around the query (the weakest claim that the
-    query lies behind the static scene). NaN where no point is near."""
-    if len(u) == 0 or len(qx) == 0:
-        return np.full(len(qx), np.nan)
-    x0, y0 = min(u.min(), qx.min()), min(v.min(), qy.min())
-    cx, cy = ((u - x0) // cell).astype(int), ((v - y0) // cell).astype(int)
-    gw, gh = int(max(cx.max(), ((qx - x0) // cell).max())) + 1, \
-        int(max(cy.max(), ((qy - y0) // cell).max())) + 1
-    grid = np.full(gh * gw, -np.inf)
-    np.maximum.at(grid, cy * gw + cx, rho)
-    grid = grid.reshape(gh, gw)
-    grid[np.isinf(grid)] = np.inf  # empty cells do not count in the minimum
-    pad = np.pad(grid, reach, constant_values=np.inf)
-    low = np.full((gh, gw), np.inf)
-    for dy in range(2 * reach + 1):
-        for dx in range(2 * reach + 1):
-            low = np.minimum(low, pad[dy:dy + gh, dx:dx + gw])
-    q = low[((qy - y0) // cell).astype(int), ((qx - x0) // cell).astype(int)]
-    return np.where(np.isfinite(q), q, np.nan)
+def static_inverse_depth(u, v, rho, tag, qx, qy, qregion, cell: float, size) -> np.ndarray:
+    """The inverse depth of the static surface behind query pixels (qx, qy): the farthest
+    (smallest rho) SfM point within the 3 x 3 cells of `cell` px around the query, leaving
+    out the points of the query's own region (`tag` == qregion). The farthest, because the
+    claim "the query lies behind the static scene" must hold against every static point near
+    it: SfM points at occlusion edges often sit at the nearer surface's depth. NaN where
+    fewer than 2 cells around the query hold a point."""
+    W, H = size
+    gw, gh = int(W // cell) + 1, int(H // cell) + 1
+    C = gw * gh
+    c = (v // cell).astype(np.int64) * gw + (u // cell).astype(np.int64)
+    # per (cell, tag): the smallest rho; per cell: the best and the best of another tag
+    order = np.lexsort((rho, tag, c))
+    c, t_, r_ = c[order], tag[order], rho[order]
+    first = np.r_[True, (c[1:] != c[:-1]) | (t_[1:] != t_[:-1])]
+    c, t_, r_ = c[first], t_[first], r_[first]
+    order = np.lexsort((r_, c))
+    c, t_, r_ = c[order], t_[order], r_[order]
+    head = np.r_[True, c[1:] != c[:-1]]
+    best = np.full(C, np.inf)
+    best_tag = np.full(C, -1, np.int64)
+    second = np.full(C, np.inf)
+    best[c[head]], best_tag[c[head]] = r_[head], t_[head]
+    nxt = np.flatnonzero(head) + 1  # the entry after each cell's best: its second tag, if any
+    nxt = nxt[nxt < len(c)]
+    ok = ~head[nxt]
+    second[c[nxt[ok]]] = r_[nxt[ok]]
+    qx_c = (qx // cell).astype(np.int64)
+    qy_c = (qy // cell).astype(np.int64)
+    low = np.full(len(qx), np.inf)
+    cells = np.zeros(len(qx), np.int64)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            x_, y_ = qx_c + dx, qy_c + dy
+            inside = (x_ >= 0) & (y_ >= 0) & (x_ < gw) & (y_ < gh)
+            k = np.where(inside, y_ * gw + x_, 0)
+            val = np.where(best_tag[k] == qregion, second[k], best[k])
+            val = np.where(inside, val, np.inf)
+            cells += np.isfinite(val)
+            low = np.minimum(low, val)
+    return np.where(cells >= 2, low, np.nan)
 
 
 def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points: np.ndarray,
@@ -194,7 +215,9 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
                      np.concatenate([rays[idx, first], np.ones((N, 1))], 1))
     ray0 /= np.linalg.norm(ray0, axis=1, keepdims=True)
     b_perp = np.linalg.norm(np.cross(base, ray0), axis=1)  # |B| sin(angle to the ray)
-    sigma_ang = np.sqrt(2.0) * med / focal
+    # the angular noise a static track may have: its reprojection error may reach the
+    # threshold, so its depth may be off by that much (per view, two views at the ends)
+    sigma_ang = np.sqrt(2.0) * thr / focal
     sigma_rho = sigma_ang / np.maximum(b_perp, 1e-12)
     with np.errstate(divide="ignore", invalid="ignore"):
         rho = np.where(valid, 1.0 / fit.depth, np.nan)  # depth inf (at infinity) -> 0
@@ -214,20 +237,13 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
             if not sel.any():
                 continue
             u, v, rs, ok = _project_points(points, Tf, K, size)
-            tag = point_region[ok]
             n_i, l_i = np.nonzero(sel)
-            for k_id in np.unique(region[n_i]):
-                m = region[n_i] == k_id
-                a_, b_ = n_i[m], l_i[m]
-                qx, qy = xy[a_, b_, 0], xy[a_, b_, 1]
-                pad = 3 * cell
-                near = (tag != k_id) & (u > qx.min() - pad) & (u < qx.max() + pad) & \
-                    (v > qy.min() - pad) & (v < qy.max() + pad)
-                r_s = static_inverse_depth(u[near], v[near], rs[near], qx, qy, cell, 1)
-                t_ok = np.isfinite(r_s)
-                tested[a_[t_ok], b_[t_ok]] = True
-                behind[a_[t_ok], b_[t_ok]] = rho[a_[t_ok], b_[t_ok]] < \
-                    r_s[t_ok] - z * sigma_rho[a_[t_ok]]
+            r_s = static_inverse_depth(u, v, rs, point_region[ok], xy[n_i, l_i, 0],
+                                       xy[n_i, l_i, 1], region[n_i], cell, size)
+            t_ok = np.isfinite(r_s)
+            a_, b_ = n_i[t_ok], l_i[t_ok]
+            tested[a_, b_] = True
+            behind[a_, b_] = rho[a_, b_] < r_s[t_ok] - z * sigma_rho[a_]
     n_tested = tested.sum(1)
     # a track is behind the static scene when most of its tested observations are
     depth_ok = n_tested > 0

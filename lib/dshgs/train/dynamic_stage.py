@@ -50,6 +50,8 @@ def _run(frames, inputs, out, cfg, log, progress, checkpoint, device) -> dict:
     hybrid = cfg.mode == "hybrid"
     # all4d trains without masks; they are read anyway for the metrics inside/outside them
     mask_dir = Path(inputs["03_classify"]) / "masks" if "03_classify" in inputs else None
+    if (Path(inputs["04_sfm"]) / "masks").is_dir():  # the final masks (verified by 04)
+        mask_dir = Path(inputs["04_sfm"]) / "masks"
     t0 = time.perf_counter()
     sfm = Path(inputs["04_sfm"])
     scene = load_scene(frames, mask_dir, sfm, cfg.max_side)

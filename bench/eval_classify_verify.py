@@ -1,0 +1,174 @@
+"""The multi-view verification of stage 04 (lib/dshgs/sfm/verify.py) measured: per clip, J of
+stage 03's two-view masks ("before") and of the verified masks ("after") against ground
+truth, with the verification's time per frame. Clips: the DAVIS dev clips and/or synth scene
+folders (`dshgs synth` output, exact masks). Writes bench/results/classify_verify.json.
+
+    .venv/bin/python bench/eval_classify_verify.py [--clips blackswan,dog] [--synth DIR ...]
+        [--set verify_noise_k=5 ...] [--cache DIR]
+
+As the pipeline runs them: 01 classical masks, 02 dense chained matches (delta auto), 03 with
+its defaults and unknown intrinsics, 04 SfM (the first pass, cached under --cache) on the
+frames at 480 px with 03's masks, then the verification. SfM runs multi-threaded here (speed;
+the pipeline is single-threaded deterministic for short clips).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from eval_classify_davis import CLIPS, ROOT, data_root, upstream  # noqa: E402
+
+from dshgs import io  # noqa: E402
+from dshgs.classify import classify_sequence  # noqa: E402
+from dshgs.eval.metrics import jaccard  # noqa: E402
+from dshgs.sfm import reconstruct  # noqa: E402
+from dshgs.sfm.pipeline import SfmResult  # noqa: E402
+from dshgs.sfm.refine_masks import sfm_params, verify_masks, write_masks  # noqa: E402
+from dshgs.sfm.verify import VERIFY_DEFAULTS  # noqa: E402
+
+
+def clip_paths(clip: str) -> tuple[list[Path], list[Path]]:
+    """(frames, ground-truth masks) of a DAVIS clip name or a synth scene folder."""
+    p = Path(clip)
+    if p.is_dir():
+        return sorted((p / "frames").glob("*.png")), sorted((p / "masks").glob("*.png"))
+    d = data_root() / clip
+    return sorted((d / "frames").glob("*.jpg")), sorted((d / "masks").glob("*.png"))
+
+
+def first_sfm(name: str, frames: list[np.ndarray], masks: list[np.ndarray], cache: Path, log
+              ) -> SfmResult:
+    """04's first SfM on the frames with 03's masks, cached (sparse model + poses)."""
+    import pycolmap
+
+    d = cache / f"{name}_sfm"
+    H, W = frames[0].shape[:2]
+    fdir = d / "frames"
+    if not (d / "done.json").is_file():
+        fdir.mkdir(parents=True, exist_ok=True)
+        for t, f in enumerate(frames):
+            io.write_image(fdir / f"{t:05d}.png", f)
+        write_masks(d / "masks03", masks)
+        f0 = 1.2 * max(W, H)
+        camera = {"width": W, "height": H, "K": [[f0, 0, W / 2], [0, f0, H / 2], [0, 0, 1]],
+                  "K_source": "guess"}
+        t0 = time.perf_counter()
+        res = reconstruct(sorted(fdir.glob("*.png")), camera,
+                          {"deterministic": "off", "min_registered_fraction": 0.0},
+                          d / "work", d / "masks03", log)
+        (d / "sparse").mkdir(exist_ok=True)
+        res.reconstruction.write(str(d / "sparse"))
+        (d / "done.json").write_text(json.dumps({
+            "mode": res.mode, "size": list(res.size), "seconds": time.perf_counter() - t0,
+            "registered": res.registration["registered"],
+            "w2c": [None if T is None else T.tolist() for T in res.world_to_camera]}))
+    meta = json.loads((d / "done.json").read_text())
+    rec = pycolmap.Reconstruction(str(d / "sparse"))
+    w2c = [None if T is None else np.asarray(T) for T in meta["w2c"]]
+    return SfmResult(mode=meta["mode"], reconstruction=rec, world_to_camera=w2c,
+                     frame_files=[f"frames/{t:05d}.png" for t in range(len(frames))],
+                     size=tuple(meta["size"]), fps=None,
+                     registration={"registered": meta["registered"], "sfm_s": meta["seconds"]})
+
+
+def mean_j(masks, gts) -> tuple[float, list[float]]:
+    js = []
+    for m, g in zip(masks, gts):
+        gt = cv2.imread(str(g), cv2.IMREAD_GRAYSCALE) > 127
+        pred = cv2.resize(m.astype(np.uint8), gt.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+        js.append(jaccard(pred, gt))
+    return float(np.mean(js)), js
+
+
+def fp_fraction(masks, gts) -> float:
+    """Share of the frame's pixels called dynamic outside the ground truth (mean over frames)."""
+    out = []
+    for m, g in zip(masks, gts):
+        gt = cv2.imread(str(g), cv2.IMREAD_GRAYSCALE) > 127
+        pred = cv2.resize(m.astype(np.uint8), gt.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+        out.append(float((pred & ~gt).mean()))
+    return float(np.mean(out))
+
+
+def run_clip(clip: str, cache: Path, params: dict, log) -> dict:
+    from dshgs.match.delta import choose_delta
+    from dshgs.masks import load_frames
+
+    fpaths, gts = clip_paths(clip)
+    name = Path(clip).name if Path(clip).is_dir() else clip
+    frames = load_frames(fpaths, 480)
+    delta, _ = choose_delta(len(frames), lambda t: frames[t])
+    up = upstream(name, cache, "dense", int(delta), 480, frame_paths=fpaths)
+    H, W = frames[0].shape[:2]
+    t0 = time.perf_counter()
+    res03 = classify_sequence(list(up["ids"]), up["pairs"], None, K_known=False,
+                              frame_size=(W, H), image=lambda t: frames[t], log=log)
+    t03 = time.perf_counter() - t0
+    first = [res03.mask(t) for t in range(len(frames))]
+    sfm = first_sfm(name, frames, first, cache, log)
+    j0, js0 = mean_j(first, gts)
+    row = {"frames": len(frames), "delta": int(delta), "J_before": j0,
+           "fp_before": fp_fraction(first, gts), "sfm_mode": sfm.mode,
+           "registered": sfm.registration["registered"], "seconds_03": t03,
+           "seconds_sfm_first": sfm.registration["sfm_s"]}
+    if sfm.mode not in ("incremental", "global"):
+        row.update(J_after=j0, skipped=f"04 mode {sfm.mode}")
+        return row
+    t0 = time.perf_counter()
+    masks, rep, timings = verify_masks(sfm, first, list(up["ids"]), up["pairs"], params, log,
+                                       image=lambda t: frames[t])
+    row.update(J_after=mean_j(masks, gts)[0], fp_after=fp_fraction(masks, gts),
+               verify_seconds=time.perf_counter() - t0,
+               verify_seconds_per_frame=timings["per_frame_s"], noise=rep.noise,
+               counts=rep.counts,
+               changed=[{k: r[k] for k in ("id", "verdict", "decided_by", "why", "tracks",
+                                            "first_pass_dynamic_frac")}
+                        for r in rep.rows if r["verdict"] != "undecided"
+                        and (r["verdict"] == "dynamic") != (r["first_pass_dynamic_frac"] >= 0.5)])
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--clips", default=",".join(CLIPS), help="DAVIS clips ('' for none)")
+    ap.add_argument("--synth", nargs="*", default=[], help="synth scene folders")
+    ap.add_argument("--set", nargs="*", default=[], help="verify params key=value")
+    ap.add_argument("--cache", default="/tmp/dshgs_bench_classify")
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "classify_verify.json"))
+    a = ap.parse_args()
+    params = dict(VERIFY_DEFAULTS)
+    for kv in a.set:
+        k, v = kv.split("=", 1)
+        params[k] = json.loads(v)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    log = logging.getLogger("bench")
+    for name in ("dshgs.classify", "bench"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    clips = [c for c in a.clips.split(",") if c] + list(a.synth)
+    out = {"params": sfm_params(params) | params, "clips": {}}
+    for clip in clips:
+        r = run_clip(clip, Path(a.cache), params, log)
+        out["clips"][Path(clip).name] = r
+        print(f"{Path(clip).name:16s} J {r['J_before']:.3f} -> {r['J_after']:.3f}  "
+              f"fp {r['fp_before']:.4f} -> {r.get('fp_after', r['fp_before']):.4f}  "
+              f"{r['sfm_mode']} {r['registered']}/{r['frames']}  "
+              f"verify {r.get('verify_seconds_per_frame', 0) * 1000:.0f} ms/frame  "
+              f"{r.get('counts', {})}", flush=True)
+    js = [c for c in out["clips"].values()]
+    out["mean"] = {"J_before": float(np.mean([c["J_before"] for c in js])),
+                   "J_after": float(np.mean([c["J_after"] for c in js]))}
+    print(f"mean J {out['mean']['J_before']:.3f} -> {out['mean']['J_after']:.3f}")
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(out, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()

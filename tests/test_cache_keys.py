@@ -48,7 +48,8 @@ def test_every_stage_hashes_the_library_it_imports_and_its_kernel_sources():
              for s in [s.module]}
     assert "stage:05_static/stage.py" in files["05_static"]
     for stage in ("05_static", "06_dynamic"):   # the compiled rasterizer is code they run
-        assert {"dshgs/raster/cpu_kernel.cpp", "dshgs/raster/cpu_ext.py", "dshgs/__init__.py"} <= set(files[stage])
+        assert {"dshgs/raster/cpu_kernel.cpp", "dshgs/raster/kernel/composite_simd.h", "dshgs/raster/cpu_ext.py",
+                "dshgs/__init__.py"} <= set(files[stage])
     assert "dshgs/raster/cpu_kernel.cpp" not in files["01_sam2"]
     assert "dshgs/sfm/colmap.py" in files["04_sfm"] and "dshgs/sfm/colmap.py" not in files["02_roma"]
     # backends picked by name at run time are all hashed (match.make_matcher uses import_module)
@@ -72,6 +73,10 @@ def test_a_library_file_only_05_uses_makes_05_and_06_stale_and_nothing_else(real
     _touch(pkg_copy / "raster" / "cpu_kernel.cpp", "\n// edited\n")
     k2 = _keys(real_pipeline, tiny_frames, tmp_path / "art")
     assert [s for s in k1 if k1[s] != k2[s]] == ["05_static", "06_dynamic"]
+    # and so is a part it #includes
+    _touch(pkg_copy / "raster" / "kernel" / "composite_simd.h", "\n// edited\n")
+    k3 = _keys(real_pipeline, tiny_frames, tmp_path / "art")
+    assert [s for s in k2 if k2[s] != k3[s]] == ["05_static", "06_dynamic"]
 
 
 def test_readme_edits_make_nothing_stale_and_a_param_flipped_back_reuses(real_pipeline, pkg_copy,

@@ -6,7 +6,7 @@
 The files are the stage folder's Python sources, every `dshgs` module they import,
 transitively (read from the source, so imports inside functions count too), the `__init__`
 of every package on the way, and the native sources a module names (a string literal such as
-"cpu_kernel.cpp" beside it: compiled kernels are code). Documentation is not code: a README
+"cpu_kernel.cpp" beside it) with every file they `#include "..."`: compiled kernels are code. Documentation is not code: a README
 edit changes no key. A module that imports by computed name (`import_module(f".{x}")`, a
 backend registry) pulls in every module of its package, so the set never misses a file that
 could run. Third-party packages are not hashed here; their versions are in the manifest.
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import ast
 import hashlib
+import os
 import re
 from functools import lru_cache
 from pathlib import Path
@@ -92,6 +93,23 @@ def _scan_file(path: Path, package: str | None):
     return _scan(path, st.st_mtime_ns, st.st_size, package)
 
 
+_INCLUDE = re.compile(rb'^\s*#\s*include\s*"([^"]+)"', re.M)
+
+
+def _native_closure(source: Path) -> list[Path]:
+    """A native source and every file it #includes with quotes, transitively (relative to
+    the including file): the parts of one translation unit."""
+    seen: list[Path] = []
+    todo = [Path(os.path.normpath(source))]
+    while todo:
+        f = todo.pop()
+        if f in seen or not f.is_file():
+            continue
+        seen.append(f)
+        todo.extend(Path(os.path.normpath(f.parent / m.decode())) for m in _INCLUDE.findall(f.read_bytes()))
+    return seen
+
+
 def code_files(stage_folder: Path, root: Path | None = None) -> dict[str, str]:
     """{label: sha256} of every file whose change can change what the stage computes.
     Labels: "stage:<folder>/<file>" for the stage's own sources, "dshgs/<path>" for the library."""
@@ -118,7 +136,8 @@ def code_files(stage_folder: Path, root: Path | None = None) -> dict[str, str]:
         names, native, dynamic = _scan_file(path, package)
         todo.extend(names)
         for n in native:
-            out[f"{PACKAGE}/{(path.parent / n).relative_to(root).as_posix()}"] = _file_digest(path.parent / n)
+            for f in _native_closure(path.parent / n):
+                out[f"{PACKAGE}/{f.relative_to(root).as_posix()}"] = _file_digest(f)
         if dynamic:
             todo.extend(_module_name(p, root) for p in sorted(path.parent.glob("*.py")))
         # importing a.b.c runs a/__init__.py and a/b/__init__.py first

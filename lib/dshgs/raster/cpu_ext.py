@@ -19,6 +19,8 @@ from pathlib import Path
 log = logging.getLogger("dshgs.raster")
 
 _SOURCE = Path(__file__).with_name("cpu_kernel.cpp")
+# the parts it includes (one translation unit): a change to any of them is a new build
+_PARTS = sorted(Path(__file__).with_name("kernel").glob("*.h"))
 _lock = threading.Lock()
 _module = None
 _failed: str | None = None
@@ -51,6 +53,8 @@ def _module_name() -> str:
     import torch
 
     h = hashlib.sha1(_SOURCE.read_bytes())
+    for part in _PARTS:
+        h.update(part.name.encode() + b"\0" + part.read_bytes())
     h.update(torch.__version__.encode())
     h.update(sys.version.encode())
     h.update(" ".join(CFLAGS).encode())

@@ -31,7 +31,7 @@ from dshgs.classify import classify_sequence  # noqa: E402
 from dshgs.eval.metrics import jaccard  # noqa: E402
 from dshgs.sfm import reconstruct  # noqa: E402
 from dshgs.sfm.pipeline import SfmResult  # noqa: E402
-from dshgs.sfm.refine_masks import sfm_params, verify_masks, write_masks  # noqa: E402
+from dshgs.sfm.refine_masks import read_masks, sfm_params, verify_masks, write_masks  # noqa: E402
 from dshgs.sfm.verify import VERIFY_DEFAULTS  # noqa: E402
 
 
@@ -109,10 +109,14 @@ def run_clip(clip: str, cache: Path, params: dict, log) -> dict:
     up = upstream(name, cache, "dense", int(delta), 480, frame_paths=fpaths)
     H, W = frames[0].shape[:2]
     t0 = time.perf_counter()
-    res03 = classify_sequence(list(up["ids"]), up["pairs"], None, K_known=False,
-                              frame_size=(W, H), image=lambda t: frames[t], log=log)
+    done = cache / f"{name}_sfm" / "done.json"
+    if done.is_file():  # 03's masks of the cached first SfM (same code, same upstream)
+        first = read_masks(cache / f"{name}_sfm" / "masks03", len(frames))
+    else:
+        res03 = classify_sequence(list(up["ids"]), up["pairs"], None, K_known=False,
+                                  frame_size=(W, H), image=lambda t: frames[t], log=log)
+        first = [res03.mask(t) for t in range(len(frames))]
     t03 = time.perf_counter() - t0
-    first = [res03.mask(t) for t in range(len(frames))]
     sfm = first_sfm(name, frames, first, cache, log)
     j0, js0 = mean_j(first, gts)
     row = {"frames": len(frames), "delta": int(delta), "J_before": j0,

@@ -10,7 +10,7 @@ from pathlib import Path
 from dshgs.sfm import DEFAULTS
 from dshgs.sfm.verify import VERIFY_DEFAULTS, check_verify_params
 
-VERSION = 2
+VERSION = 3
 INPUTS = ["source", "01_sam2", "02_roma", "03_classify"]
 OUTPUTS = ["sparse/", "cameras.json", "normalization.json", "registration.json", "trajectory.png",
            "masks/", "verify.json"]
@@ -36,9 +36,15 @@ def run(ctx) -> dict:
         if ctx.inputs.get("01_sam2") is not None and ctx.inputs.get("02_roma") is not None:
             id_maps = read_id_maps(ctx.inputs["01_sam2"])
             pairs = read_pairs(ctx.inputs["02_roma"])
+    focal = None  # 03's focal self-calibration seeds a guessed K (see refine_masks.py)
+    if classify is not None and (Path(classify) / "scores.json").is_file():
+        calib = io.read_json(Path(classify) / "scores.json").get("focal_self_calibration") or {}
+        focal = calib.get("focal")
+        if focal:
+            ctx.log.info("04_sfm: initial focal %.1f px from 03's self-calibration", focal)
     with tempfile.TemporaryDirectory(prefix="dshgs-sfm-") as work:
         out = reconstruct_verified(ctx.frames, ctx.camera, ctx.params, Path(work), dynamic_dir,
-                                   id_maps, pairs, ctx.log)
+                                   id_maps, pairs, ctx.log, focal_init=focal)
         counts = write_outputs(out.result, ctx.out)
     write_masks(ctx.out / "masks", out.masks)
     io.write_json(ctx.out / "verify.json", json_safe(out.report))

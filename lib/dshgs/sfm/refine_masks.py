@@ -250,22 +250,75 @@ def _changed(first, new) -> tuple[int, int, int]:
     return added, removed, sum(int(f.sum()) for f in first)
 
 
+# initial focal lengths (x the longer side) tried when a guessed K fails to register enough
+# frames: a wide lens (the street camera of issue 18 is 0.67) and COLMAP's usual guess
+FOCAL_RETRIES = (0.6, 1.2)
+
+
+def with_focal(camera: dict, focal: float) -> dict:
+    """`camera` (a source camera.json dict) with a guessed K of this focal (principal point
+    at the centre); K_source stays a guess, so bundle adjustment refines it."""
+    W, H = int(camera["width"]), int(camera["height"])
+    return {**camera, "K": [[focal, 0.0, W / 2], [0.0, focal, H / 2], [0.0, 0.0, 1.0]],
+            "K_source": camera.get("K_source") or "guess"}
+
+
+def reconstruct_focal_retries(frames, camera: dict, sp: dict, work: Path, masks_dir,
+                              log: logging.Logger, focal_init: float | None = None):
+    """reconstruct() with a guessed K initialised at `focal_init` (px; stage 03's focal
+    self-calibration) when given; when too few frames register with a guessed K, again from
+    the other initial focals of FOCAL_RETRIES (the mapper ladder of each attempt included),
+    keeping the first that succeeds. Returns (result, attempts)."""
+    from ..errors import DshgsError
+
+    known = camera.get("K_source") == "source" and camera.get("K") is not None
+    side = float(max(int(camera["width"]), int(camera["height"])))
+    f0 = float(np.asarray(camera["K"])[0, 0]) if camera.get("K") is not None else 1.2 * side
+    inits = [focal_init if (focal_init and not known) else f0]
+    if not known:
+        inits += [r * side for r in FOCAL_RETRIES if all(abs(r * side - f) > 0.1 * side
+                                                             for f in inits)]
+    attempts = []
+    for k, f in enumerate(inits):
+        cam = camera if known else with_focal(camera, f)
+        try:
+            res = reconstruct(frames, cam, sp, work / f"focal_{k}", masks_dir, log)
+        except DshgsError as e:
+            if "registered only" not in str(e) or k + 1 == len(inits):
+                raise
+            attempts.append({"focal_init_px": f, "error": str(e)})
+            log.warning("04_sfm: with an initial focal of %.0f px (%.2f x the longer side): %s; "
+                        "trying %.0f px", f, f / side, str(e).split(";")[0], inits[k + 1])
+            continue
+        attempts.append({"focal_init_px": None if known else f,
+                         "registered": res.registration["registered"]})
+        res.registration["focal_attempts"] = attempts
+        return res, attempts
+    raise AssertionError("unreachable")
+
+
 def reconstruct_verified(frames: list[Path], camera: dict, params: dict, work: Path,
                          first_masks_dir: Path | None, id_maps, pairs: list[dict] | None,
-                         log: logging.Logger | None = None) -> VerifiedSfm:
-    """Stage 04 with the multi-view verification (see the module docstring)."""
+                         log: logging.Logger | None = None, focal_init: float | None = None
+                         ) -> VerifiedSfm:
+    """Stage 04 with the multi-view verification (see the module docstring). focal_init:
+    stage 03's self-calibrated focal (px), the initial focal of a guessed K."""
     log = log or logging.getLogger("dshgs.sfm")
     p = {**VERIFY_DEFAULTS, **params}
     sp = sfm_params(p)
     work = Path(work)
     t0 = time.perf_counter()
-    res = reconstruct(frames, camera, sp, work / "pass1", first_masks_dir, log)
+    res, attempts = reconstruct_focal_retries(frames, camera, sp, work / "pass1",
+                                              first_masks_dir, log, focal_init)
+    camera = with_focal(camera, attempts[-1]["focal_init_px"]) \
+        if attempts[-1]["focal_init_px"] else camera
     t_sfm1 = time.perf_counter() - t0
     n = len(frames)
     H, W = res.size[1], res.size[0]
     first = read_masks(first_masks_dir, n) if first_masks_dir is not None else \
         [np.zeros((H, W), bool) for _ in range(n)]
-    report: dict = {"enabled": bool(p["verify"]), "first_sfm_s": t_sfm1}
+    report: dict = {"enabled": bool(p["verify"]), "first_sfm_s": t_sfm1,
+                    "focal_attempts": attempts}
     why_not = None
     if not p["verify"]:
         why_not = "verify is off (the paper's two-view test alone)"

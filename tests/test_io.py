@@ -315,3 +315,148 @@ def test_colmap_round_trip_and_errors(tmp_path):
     (tmp_path / "sparse" / "images.bin").write_bytes(b"\x01\x02")
     with pytest.raises(DshgsError, match="corrupt"):
         io.read_colmap(tmp_path / "sparse")
+
+
+# --------------------------------------------------------------------------- decoder limits (issue 21)
+
+
+def _png_declaring(path, width, height):
+    """A valid small PNG whose IHDR (with a correct CRC) declares width x height."""
+    import struct
+    import zlib
+
+    assert cv2.imwrite(str(path), _rgb())
+    data = path.read_bytes()
+    ihdr = b"IHDR" + struct.pack(">II", width, height) + data[24:29]
+    path.write_bytes(data[:12] + ihdr + struct.pack(">I", zlib.crc32(ihdr)) + data[33:])
+    return path
+
+
+def _no_decoding(monkeypatch):
+    def refuse(*a, **k):
+        raise AssertionError("the decoder was called: the size limit must come first")
+    monkeypatch.setattr(io.cv2, "imdecode", refuse)
+
+
+@pytest.mark.parametrize("width,height", [(100_000, 100_000), (2 ** 31 - 1, 1), (30_000, 30_000)])
+def test_png_declaring_a_huge_size_is_refused_before_decoding(tmp_path, monkeypatch, width, height):
+    f = _png_declaring(tmp_path / "big.png", width, height)
+    _no_decoding(monkeypatch)
+    with pytest.raises(DshgsError) as e:
+        io.read_image(f)
+    msg = str(e.value)
+    assert str(f) in msg and f"{width}x{height}" in msg and "MP limit" in msg and "DSHGS_MAX_IMAGE_PIXELS" in msg
+    assert "\n" not in msg
+
+
+def test_png_declaring_zero_size_is_refused(tmp_path, monkeypatch):
+    f = _png_declaring(tmp_path / "flat.png", 0, 24)
+    _no_decoding(monkeypatch)
+    with pytest.raises(DshgsError, match=r"flat.png declares an empty size 0x24"):
+        io.read_image(f)
+
+
+def test_jpeg_declaring_a_huge_size_is_refused_before_decoding(tmp_path, monkeypatch):
+    import struct
+
+    f = tmp_path / "big.jpg"
+    assert cv2.imwrite(str(f), _rgb())
+    data = bytearray(f.read_bytes())
+    i = data.index(b"\xff\xc0")
+    data[i + 5:i + 9] = struct.pack(">HH", 60_000, 60_000)
+    f.write_bytes(bytes(data))
+    assert io.declared_image_size(bytes(data)) == (60_000, 60_000)
+    _no_decoding(monkeypatch)
+    with pytest.raises(DshgsError, match=r"big.jpg declares 60000x60000 pixels \(3600 MP\), over the 268 MP limit"):
+        io.read_image(f)
+
+
+def test_the_pixel_limit_is_exact_and_set_by_the_environment(tmp_path, monkeypatch):
+    small, big = tmp_path / "small.png", tmp_path / "big.png"
+    assert cv2.imwrite(str(small), _rgb(10, 10)) and cv2.imwrite(str(big), _rgb(10, 11))
+    monkeypatch.setenv("DSHGS_MAX_IMAGE_PIXELS", "100")
+    assert io.read_image(small).shape == (10, 10, 3)  # exactly at the limit: read
+    with pytest.raises(DshgsError, match=r"big.png declares 11x10 pixels"):
+        io.read_image(big)
+    monkeypatch.setenv("DSHGS_MAX_IMAGE_PIXELS", "lots")
+    with pytest.raises(DshgsError, match=r"DSHGS_MAX_IMAGE_PIXELS='lots' must be an integer"):
+        io.read_image(small)
+
+
+def test_a_frames_folder_over_the_limit_is_refused_when_the_source_opens(tmp_path, monkeypatch):
+    from dshgs.sources import open_source
+
+    for i in range(3):
+        assert cv2.imwrite(str(tmp_path / f"{i:05d}.png"), _rgb())
+    _png_declaring(tmp_path / "00001.png", 100_000, 100_000)
+    _no_decoding(monkeypatch)
+    with pytest.raises(DshgsError, match=r"00001.png declares 100000x100000 pixels"):
+        open_source(tmp_path)
+
+
+def test_a_video_over_the_limit_is_refused_before_its_frames_are_decoded(tmp_path, monkeypatch):
+    from dshgs.sources import open_source
+
+    f = tmp_path / "clip.mp4"
+    w = cv2.VideoWriter(str(f), cv2.VideoWriter_fourcc(*"mp4v"), 10, (64, 48))
+    for _ in range(3):
+        w.write(_rgb(48, 64))
+    w.release()
+    monkeypatch.setenv("DSHGS_MAX_IMAGE_PIXELS", str(64 * 48 - 1))
+    with pytest.raises(DshgsError, match=r"video .*clip.mp4 declares 64x48 pixels"):
+        open_source(f)
+    monkeypatch.setenv("DSHGS_MAX_IMAGE_PIXELS", str(64 * 48))
+    assert open_source(f).num_frames == 3
+
+
+def test_exr_declaring_a_huge_window_is_refused_before_reading_pixels(tmp_path):
+    import struct
+
+    f = tmp_path / "ids.exr"
+    io.write_exr(f, {"id": np.zeros((24, 32), np.uint32)})
+    data = bytearray(f.read_bytes())
+    i = data.index(b"dataWindow\x00box2i\x00") + len(b"dataWindow\x00box2i\x00") + 4
+    data[i:i + 16] = struct.pack("<iiii", 0, 0, 99_999, 99_999)
+    f.write_bytes(bytes(data))
+    with pytest.raises(DshgsError, match=r"EXR .*ids.exr declares 100000x100000 pixels \(10000 MP\)"):
+        io.read_exr(f)
+
+
+def test_npz_declaring_more_than_it_stores_is_refused_before_allocating(tmp_path):
+    import io as _pyio
+    import zipfile
+
+    f = tmp_path / "pair.npz"
+    member = _pyio.BytesIO()
+    np.lib.format.write_array_header_1_0(member, {"descr": "<f4", "fortran_order": False,
+                                                  "shape": (10 ** 12, 2)})
+    member.write(np.zeros((5, 2), np.float32).tobytes())  # 40 bytes behind a header declaring 8 TB
+    with zipfile.ZipFile(f, "w") as z:
+        z.writestr("ptsA.npy", member.getvalue())
+    with pytest.raises(DshgsError, match=r"pair.npz: array 'ptsA' declares shape \(1000000000000, 2\) "
+                                         r"\(8000000000000 bytes\) but stores"):
+        io.read_npz(f)
+
+
+def test_colmap_bin_declaring_more_records_than_it_holds_is_refused(tmp_path):
+    import struct
+
+    import pycolmap
+
+    txt = tmp_path / "txt"
+    txt.mkdir()
+    (txt / "cameras.txt").write_text("1 PINHOLE 32 24 30 30 16 12\n")
+    (txt / "images.txt").write_text("1 1 0 0 0 0 0 0 1 00000.png\n10 12 -1\n")
+    (txt / "points3D.txt").write_text("")
+    model = tmp_path / "sparse"
+    model.mkdir()
+    pycolmap.Reconstruction(str(txt)).write(str(model))
+    assert len(io.read_colmap(model).images) == 1
+    f = model / "points3D.bin"
+    f.write_bytes(struct.pack("<Q", 2 ** 63))
+    with pytest.raises(DshgsError, match=r"points3D.bin is corrupt or truncated \(declares 9223372036854775808 "
+                                         r"entries of 51 bytes"):
+        io.read_colmap(model)
+    f.write_bytes(b"")
+    with pytest.raises(DshgsError, match=r"points3D.bin is corrupt or truncated"):
+        io.read_colmap(model)

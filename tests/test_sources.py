@@ -439,3 +439,114 @@ def test_errors_are_one_line_and_name_the_problem(tmp_path):
     err(ok, {"start": 2, "end": 2}, match="source.end=2 must be greater")
     (tmp_path / "x.xyz").write_text("?")
     err(tmp_path / "x.xyz", match="neither a folder nor a known video type")
+
+
+# --------------------------------------------------------------------------- nothing left out unnamed (issue 21)
+
+
+def test_frames_folder_names_every_entry_it_leaves_out(tmp_path, caplog):
+    """Entries of a frames folder that are not frames are left out, and each is named with
+    its reason: in one warning, in source.json and in the manifest counts."""
+    src = tmp_path / "src"
+    for i, img in enumerate(_images(3, 24, 32, seed=4)):
+        io.write_image(src / f"{i:05d}.png", img)
+    (src / "notes.txt").write_text("not a frame")
+    io.write_exr(src / "depth.exr", {"Z": np.zeros((4, 4), np.float32)})
+    (src / "y.png").mkdir()
+    (src / "z.png").symlink_to(src / "missing.png")
+    os.mkfifo(src / "f.png")
+    (src / ".DS_Store").write_bytes(b"\0")
+    reasons = {"notes.txt": "not a PNG/JPEG frame (.txt)", "depth.exr": "not a PNG/JPEG frame (.exr)",
+               "y.png": "a folder", "z.png": "a dangling symlink",
+               "f.png": "not a regular file (a FIFO, device or socket)", ".DS_Store": "a hidden file"}
+    with caplog.at_level("WARNING", logger="dshgs.source"):
+        s = open_source(src)
+    assert s.frame_names == ["00000", "00001", "00002"]
+    assert {d["file"]: d["reason"] for d in s.skipped} == reasons
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and "left out 6 input entries" in warnings[0]
+    for name, why in reasons.items():
+        assert f"{name!r} ({why})" in warnings[0]
+    counts = ingest(s, tmp_path / "out", progress=False)
+    assert counts["skipped_count"] == 6 and f"notes.txt: {reasons['notes.txt']}" in counts["skipped"]
+    meta = json.loads((tmp_path / "out" / "source.json").read_text())
+    assert {d["file"]: d["reason"] for d in meta["skipped"]} == reasons
+
+
+def test_a_clean_folder_warns_nothing_and_records_an_empty_skip_list(tmp_path, caplog):
+    src = tmp_path / "src"
+    for i, img in enumerate(_images(2, 24, 32, seed=5)):
+        io.write_image(src / f"{i:05d}.png", img)
+    with caplog.at_level("WARNING", logger="dshgs.source"):
+        counts = ingest(open_source(src), tmp_path / "out", progress=False)
+    assert not [r for r in caplog.records if r.levelname == "WARNING"]
+    assert "skipped" not in counts  # the manifest says nothing when nothing was left out
+    assert json.loads((tmp_path / "out" / "source.json").read_text())["skipped"] == []
+
+
+def test_waymo_names_images_that_are_no_cameras_image(tmp_path, caplog):
+    make_waymo(tmp_path)
+    (tmp_path / "images" / "readme.txt").write_text("x")
+    (tmp_path / "images" / "front.jpg").write_bytes((tmp_path / "images" / "000_0.jpg").read_bytes())
+    (tmp_path / "images" / "003_0.jpg").mkdir()
+    with caplog.at_level("WARNING", logger="dshgs.source"):
+        s = open_source(tmp_path)
+    assert s.frame_names == ["000_0", "001_0", "002_0"]  # other cameras' images are not "left out"
+    assert {d["file"]: d["reason"] for d in s.skipped} == {
+        "images/003_0.jpg": "a folder", "images/readme.txt": "not a PNG/JPEG frame (.txt)",
+        "images/front.jpg": "not named {t:03d}_0.jpg"}
+    assert any("images/readme.txt" in r.getMessage() for r in caplog.records)
+
+
+def test_a_video_that_stops_decoding_names_the_frames_it_loses(tmp_path, caplog):
+    """An MJPG AVI whose last frames are cut off: the container still declares them, so the
+    frames that do not decode are named."""
+    path = tmp_path / "clip.avi"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (32, 24))
+    for img in _images(8, 24, 32, seed=6):
+        w.write(img)
+    w.release()
+    data = path.read_bytes()
+    starts = [i for i in range(len(data) - 1) if data[i:i + 2] == b"\xff\xd8"]
+    path.write_bytes(data[:starts[5]])  # frames 5..7 gone, the header still says 8
+    with caplog.at_level("WARNING", logger="dshgs.source"):
+        s = open_source(path)
+    assert s.num_frames == 5
+    assert s.skipped == [{"file": "clip.avi frames 5..7",
+                          "reason": "could not be decoded (the container declares 8 frames, 5 decode); "
+                                    "re-encode the video to keep them"}]
+    assert any("clip.avi frames 5..7" in r.getMessage() for r in caplog.records)
+
+
+# --------------------------------------------------------------------------- dataset names (issue 21)
+
+
+def test_dataset_name_of_a_video_drops_the_extension(tmp_path):
+    from dshgs.sources.naming import default_dataset_name
+
+    _write_video(tmp_path / "libby.mp4", 3)
+    _write_video(tmp_path / "My Clip (1).MOV", 3)
+    (tmp_path / "dog.v2").mkdir()
+    assert default_dataset_name(tmp_path / "libby.mp4") == "libby"
+    assert default_dataset_name(tmp_path / "My Clip (1).MOV") == "My-Clip-1"
+    assert default_dataset_name(tmp_path / "dog.v2") == "dog.v2"  # a folder keeps its whole name
+    # the old spelling stays in use while the store has only it, so its artifacts stay cached
+    store = tmp_path / "artifacts"
+    (store / "libby.mp4").mkdir(parents=True)
+    assert default_dataset_name(tmp_path / "libby.mp4", store) == "libby.mp4"
+    (store / "libby").mkdir()
+    assert default_dataset_name(tmp_path / "libby.mp4", store) == "libby"
+
+
+def test_two_sources_under_one_derived_name_are_refused(tmp_path):
+    from dshgs.sources.naming import check_same_source
+
+    video, folder = tmp_path / "a" / "libby.mp4", tmp_path / "b" / "libby"
+    latest = {"source": str(video.resolve())}
+    check_same_source("libby", video, latest, named=False)  # the same source: fine
+    check_same_source("libby", folder, None, named=False)  # nothing there yet: fine
+    check_same_source("libby", folder, latest, named=True)  # --name given: the user chose
+    with pytest.raises(DshgsError) as e:
+        check_same_source("libby", folder, latest, named=False)
+    msg = str(e.value)
+    assert "libby.mp4" in msg and str(folder) in msg and "--name" in msg and "\n" not in msg

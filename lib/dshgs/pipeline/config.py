@@ -100,9 +100,15 @@ class Pipeline:
             stage, key, value = parse_set(item)
             full = self._checked_stage(stage, "--set")
             out[full][key] = self._checked_value(full, key, value, f"--set {item}", out)
-        for name, spec in self.stages.items():  # ranges and combinations, the stage's own rules
-            if spec.module.check_params is not None:
-                spec.module.check_params(out[name])
+        try:
+            for name, spec in self.stages.items():  # ranges and combinations, the stage's own rules
+                if spec.module.check_params is not None:
+                    spec.module.check_params(out[name])
+            from ..sources import SourceOptions  # the source options' ranges, checked as early
+
+            SourceOptions.from_dict({k: v for k, v in out[SOURCE].items() if v is not None})
+        except DshgsError as e:  # name where the values came from
+            raise DshgsError(f"{self.path}{' or --set' if sets else ''}: {e}") from None
         return out
 
     def _checked_stage(self, stage: str, where: str) -> str:
@@ -115,7 +121,7 @@ class Pipeline:
     def _checked_value(self, stage: str, key: str, value: Any, where: str, current: dict) -> Any:
         schema = SOURCE_PARAMS if stage == SOURCE else self.stages[stage].module.params
         if key not in schema:
-            raise DshgsError(f"{where}: {stage} has no param {key!r}; its params: {', '.join(sorted(schema))}")
+            raise DshgsError(f"{where}: {stage} has no param {key!r}; use one of its params: {', '.join(sorted(schema))}")
         default = SOURCE_TYPES.get(key, schema[key]) if stage == SOURCE else schema[key]
         return coerce(value, default, f"{where}: {stage}.{key}")
 
@@ -138,7 +144,11 @@ def coerce(value: Any, default: Any, where: str) -> Any:
             return value
     elif isinstance(default, float):
         if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
+            try:
+                return float(value)
+            except OverflowError:
+                raise DshgsError(f"{where}={str(value)[:20]}... is too large for a float; give a smaller "
+                                 "number") from None
     elif isinstance(value, type(default)):
         return value
     raise DshgsError(f"{where} must be {type(default).__name__} (like {default!r}), got {value!r}")
@@ -215,7 +225,7 @@ def load_pipeline(path: str | Path) -> Pipeline:
         for k, v in params.items():
             if k not in module.params:
                 raise DshgsError(f"{path}: stages.{name}.params has unknown param {k!r}; "
-                                 f"{name} params: {', '.join(sorted(module.params))}")
+                                 f"known params of {name}: {', '.join(sorted(module.params))}")
             params[k] = coerce(v, module.params[k], f"{path}: stages.{name}.params.{k}")
         stages[name] = StageSpec(name, needs, params, resources, module)
     if not stages:

@@ -83,7 +83,7 @@ def timesteps(root: Path, camera: int, skipped: list | None = None) -> dict[int,
         if m and why is None:
             found[int(m.group(1))] = p
         elif skipped is not None and (why is not None or not any_cam.match(p.name)):
-            skipped.append({"file": f"images/{p.name}", "reason": why or "not named {t:03d}_{camera}.jpg"})
+            skipped.append({"file": f"images/{p.name}", "reason": why or f"not named {{t:03d}}_{camera}.jpg"})
     return dict(sorted(found.items()))
 
 

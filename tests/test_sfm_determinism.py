@@ -60,3 +60,42 @@ def test_deterministic_off_uses_the_threads_and_says_so():
     assert resolve_determinism(p, 151)["deterministic"] is False and p["num_threads"] == 2
     p = check_params({"num_threads": 2})
     assert resolve_determinism(p, 150)["deterministic"] is True and p["num_threads"] == 1
+
+
+def test_image_ids_follow_the_frame_order_with_threads_too(tmp_path):
+    """Feature extraction on 2 threads: the database numbers images in frame order (the
+    reader is sequential), so ids never depend on which thread finished first."""
+    import cv2
+    import numpy as np
+
+    from dshgs.sfm import colmap
+    from dshgs.sfm.camera import camera_spec
+
+    rng = np.random.default_rng(0)
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    names = [f"{k:05d}.png" for k in range(12)]
+    for n in reversed(names):  # written in reverse: file times must not matter either
+        cv2.imwrite(str(frames / n), rng.integers(0, 255, (72, 96, 3), dtype=np.uint8))
+    spec = camera_spec({"width": 96, "height": 72, "K": [[80, 0, 48], [0, 80, 36], [0, 0, 1]],
+                        "K_source": "guess"}, "auto", False)
+    colmap.extract(tmp_path / "db.db", frames, names, spec, None, 500, num_threads=2)
+    ids = colmap.image_ids_by_name(tmp_path / "db.db")
+    assert [ids[n] for n in names] == list(range(1, 13))
+    # the renumbered database is consistent: features and frames moved with their images
+    import sqlite3
+
+    colmap.extract(tmp_path / "db1.db", frames, names, spec, None, 500, num_threads=1)
+
+    def per_name(db):
+        con = sqlite3.connect(str(db))
+        try:
+            rows = dict(con.execute("SELECT i.name, k.rows FROM images i JOIN keypoints k USING (image_id)"))
+            fd = list(con.execute("SELECT frame_id, data_id FROM frame_data ORDER BY frame_id"))
+            return rows, fd
+        finally:
+            con.close()
+
+    threaded, single = per_name(tmp_path / "db.db"), per_name(tmp_path / "db1.db")
+    assert threaded == single and len(threaded[0]) == 12
+    assert threaded[1] == [(k, k) for k in range(1, 13)]

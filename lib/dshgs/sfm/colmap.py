@@ -51,6 +51,7 @@ def extract(database: Path, image_dir: Path, image_names: list[str], spec: Camer
         pycolmap.extract_features(str(database), str(image_dir), image_names=list(image_names),
                                   camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                   extraction_options=extraction, device=pycolmap.Device.cpu)
+    renumber_images(database, image_names)
     if not spec.known:
         # COLMAP treats a camera with camera_params as calibrated (prior focal length) and
         # would verify pairs with an essential matrix; a guessed K must not be trusted so.
@@ -61,6 +62,43 @@ def extract(database: Path, image_dir: Path, image_names: list[str], spec: Camer
                 db.update_camera(cam)
         finally:
             db.close()
+
+
+def renumber_images(database: Path, image_names: list[str]) -> None:
+    """Number images (and their frames) 1..N in the order of `image_names`. Extraction
+    threads insert images in the order they finish, so without this the ids, and every
+    file of the model, would depend on thread timing. Run before matching: pair ids derive
+    from image ids, and only features exist yet."""
+    import sqlite3
+
+    con = sqlite3.connect(str(database))
+    try:
+        ids = dict(con.execute("SELECT name, image_id FROM images"))
+        order = [ids[n] for n in image_names if n in ids]
+        if order == list(range(1, len(order) + 1)):
+            return
+        new = {old: k + 1 for k, old in enumerate(order)}
+        frame_of = dict(con.execute("SELECT data_id, frame_id FROM frame_data WHERE sensor_type = 0"))
+        one_to_one = len(set(frame_of.values())) == len(frame_of)  # one image per frame (no rigs)
+        big = 1 + max([*ids.values(), *frame_of.values(), len(order)])
+        image_tables = [("images", "image_id", ""), ("keypoints", "image_id", ""), ("descriptors", "image_id", ""),
+                        ("pose_priors", "corr_data_id", " AND corr_sensor_type = 0"),
+                        ("frame_data", "data_id", " AND sensor_type = 0")]
+        with con:  # one transaction: all or nothing
+            for a_of, b_of in ((lambda o: o, lambda o: o + big), (lambda o: o + big, lambda o: new[o])):
+                for old in new:  # first every id out of the way (+big), then into place
+                    for table, col, extra in image_tables:
+                        con.execute(f"UPDATE {table} SET {col} = ? WHERE {col} = ?{extra}", (b_of(old), a_of(old)))
+            if one_to_one:  # the frame of image k becomes frame k
+                for a_of, b_of in ((lambda o: frame_of[o], lambda o: frame_of[o] + big),
+                                   (lambda o: frame_of[o] + big, lambda o: new[o])):
+                    for old in new:
+                        if old in frame_of:
+                            for table in ("frames", "frame_data"):
+                                con.execute(f"UPDATE {table} SET frame_id = ? WHERE frame_id = ?",
+                                            (b_of(old), a_of(old)))
+    finally:
+        con.close()
 
 
 def resolve_matcher(matcher: str, num_frames: int) -> str:

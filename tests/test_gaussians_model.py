@@ -13,7 +13,7 @@ from dshgs.gaussians.model import GaussianModel, knn_mean_distance, load_checkpo
 def test_knn_distance_on_a_grid():
     # unit grid: the 3 nearest neighbours of an interior point are all at distance 1
     g = torch.stack(torch.meshgrid(*[torch.arange(4.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    d = knn_mean_distance(g, chunk=7)
+    d = knn_mean_distance(g)
     assert torch.allclose(d, torch.ones_like(d))
     # two points far from a third: RMS of the 3 NN distances with only 2 others -> k=2
     d = knn_mean_distance(torch.tensor([[0.0, 0, 0], [3.0, 0, 0], [0, 4.0, 0]]))

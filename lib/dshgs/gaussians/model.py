@@ -13,6 +13,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -25,21 +26,28 @@ LR_MEANS_FINAL = 1.6e-6
 LR = {"sh0": 2.5e-3, "shN": 2.5e-3 / 20.0, "opacities": 0.05, "scales": 5e-3, "quats": 1e-3}
 
 
-def knn_mean_distance(points: Tensor, k: int = 3, chunk: int = 2048) -> Tensor:
+def knn_mean_distance(points: Tensor, k: int = 3) -> Tensor:
     """sqrt of the mean squared distance to the k nearest other points, [N] (as 3DGS's
-    distCUDA2 and gsplat's init). Exact, O(N^2) in chunks of `chunk` rows."""
+    distCUDA2 and gsplat's init), in float64, returned in the points' dtype.
+
+    A k-d tree (scipy's cKDTree): O(N log N) time and O(N) memory, where the exact
+    all-pairs form needed a 2048 x N block per chunk (~2.5 GB at 150k points). The query
+    asks for k+1 neighbours and drops the nearest, which is the point itself at distance
+    0; with duplicates several neighbours sit at 0 and dropping any one of them leaves the
+    same distances, so the result equals the all-pairs one (tests/test_knn.py)."""
+    from scipy.spatial import cKDTree
+
     n = points.shape[0]
     if n <= 1:
         return torch.ones(n, dtype=points.dtype, device=points.device)
     k = min(k, n - 1)
-    p = points.double()
-    out = torch.empty(n, dtype=torch.float64, device=points.device)
-    for s in range(0, n, chunk):
-        d2 = torch.cdist(p[s:s + chunk], p).pow_(2)
-        rows = torch.arange(s, min(s + chunk, n), device=points.device)
-        d2[rows - s, rows] = float("inf")  # not its own neighbour
-        out[s:s + chunk] = d2.topk(k, dim=1, largest=False).values.mean(1)
-    return out.clamp_min(1e-7).sqrt().to(points.dtype)
+    p = points.detach().double().cpu().numpy()
+    if not np.isfinite(p).all():
+        raise DshgsError("knn_mean_distance: the points hold NaN or inf; drop them first")
+    d, _ = cKDTree(p).query(p, k=k + 1, workers=max(1, torch.get_num_threads()))
+    d2 = np.square(d[:, 1:]).mean(1)
+    out = torch.from_numpy(np.sqrt(np.maximum(d2, 1e-7)))
+    return out.to(dtype=points.dtype, device=points.device)
 
 
 class GaussianModel(torch.nn.Module):

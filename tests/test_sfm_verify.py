@@ -101,6 +101,24 @@ def _tracks_of(trajectories: dict[int, np.ndarray], poses, noise_px, rng) -> Tra
     return Tracks(np.concatenate(xs), np.concatenate(fs).copy(), np.concatenate(rs))
 
 
+def _id_maps(tracks: Tracks, L: int, background: int = 1) -> list[np.ndarray]:
+    """Per frame: `background` everywhere, each other region painted as the convex hull of
+    its tracks' pixels (what stage 01 would segment)."""
+    import cv2
+
+    maps = []
+    for t in range(L):
+        m = np.full((H, W), background, np.uint32)
+        for rid in np.unique(tracks.region):
+            if rid == background:
+                continue
+            xy = tracks.xy[tracks.region == rid, t]
+            hull = cv2.convexHull(np.round(xy).astype(np.int32))
+            cv2.fillConvexPoly(m, hull, int(rid))
+        maps.append(m)
+    return maps
+
+
 @pytest.mark.parametrize("noise_px", [0.2, 0.5])
 def test_verify_regions_three_kinds_of_region(noise_px):
     """Camera dollies 2 m along x. Region 1: static background wall at z = 12
@@ -132,7 +150,8 @@ def test_verify_regions_three_kinds_of_region(noise_px):
     points = np.concatenate([wall[:, 0], near[:, 0]])
     tags = np.r_[np.ones(len(wall), np.int64), np.full(len(near), 4)]
     first_dyn = np.isin(tracks.region, [3])  # what a two-view test would have found
-    rep = verify_regions(tracks, poses, _camera(), points, tags, first_dyn, (W, H), {})
+    rep = verify_regions(tracks, poses, _camera(), points, tags, first_dyn, (W, H), {},
+                         _id_maps(tracks, L))
     rows = {r["id"]: r for r in rep.rows}
     # the noise comes out as the noise put in (RMS over 5 views, 3 dof: ~ sqrt(7/10) sigma
     # per coordinate, sqrt(2) per point)
@@ -154,7 +173,7 @@ def test_verify_regions_cheirality_of_a_mover_faster_than_the_camera():
     fast = np.stack([f0 + [1.0 * t, 0, 0] for t in range(L)], axis=1)
     tracks = _tracks_of({1: wall, 2: fast}, poses, 0.2, rng)
     rep = verify_regions(tracks, poses, _camera(), np.zeros((0, 3)), np.zeros(0, np.int64),
-                         np.zeros(len(tracks), bool), (W, H), {})
+                         np.zeros(len(tracks), bool), (W, H), {}, _id_maps(tracks, L))
     rows = {r["id"]: r for r in rep.rows}
     assert rows[2]["verdict"] == "dynamic" and rows[2]["decided_by"] == "cheirality"
     assert rows[1]["verdict"] == "static"

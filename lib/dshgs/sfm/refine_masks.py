@@ -166,7 +166,7 @@ def verify_masks(result: SfmResult, first: list[np.ndarray], id_maps, pairs: lis
     first_dyn = np.array([first[f][r, c] for f, r, c in zip(f0, row, col)], bool)
     cam = next(iter(result.reconstruction.cameras.values()))
     t1 = time.perf_counter()
-    rep = verify_regions(tracks, poses, cam, points, regions, first_dyn, (W, H), p)
+    rep = verify_regions(tracks, poses, cam, points, regions, first_dyn, (W, H), p, id_maps)
     t_test = time.perf_counter() - t1
     if p["verify_regions"] == "fine" and image is not None and rep.fails is not None:
         dyn, sure = fine_verdicts(rep, id_maps, image, len(first), (W, H), p)

@@ -14,18 +14,21 @@ frames (triangulate.py) and asked three questions that need no appearance model:
                 outside stage 03's masks), per track length. Principled, not fitted: it is
                 the matcher's own noise on this clip, whatever the resolution or backend.
   cheirality    the point triangulates behind the cameras: inverse depth rho < -z sigma_rho.
-  depth order   it lies behind the static surface it is seen against: rho < rho_static -
-                z sigma_rho, with rho_static the nearest SfM point in its pixel cell (points
-                observed on the region itself excluded). A point "at infinity" (rho = 0) in
-                front of a static wall fails this too.
+  depth order   it lies behind the static surface it hides: rho < rho_static - z sigma_rho,
+                rho_static the farthest SfM point near the track that projects onto the
+                region in this frame but was observed elsewhere (static_inverse_depth). A
+                point "at infinity" (rho = 0) in front of a static wall fails this too.
 sigma_rho, the inverse-depth uncertainty, is sqrt(2) x threshold angle (the reprojection
 threshold / focal: what a track that passes may be off by) / effective baseline
 (baseline between the track's first and last cameras, perpendicular to the ray): a track
 seen along the direction of travel (no parallax) can fail neither depth test.
 
-A region (stage 01 instance) is dynamic when at least `dynamic_frac` of its tracks fail a
-test, static when at most `static_frac` do (and it has `min_tracks` tracks), otherwise the
-first pass stands. `decided_by` names the test that failed most often.
+A region (stage 01 instance) is dynamic when the lower Wilson bound (wilson_z) of its tracks'
+failure rate in one test reaches `dynamic_frac` (`depth_frac` for depth order: a static
+region can never lie behind the static scene, a mover along the epipolar lines shows it only
+where its static interpretation sinks under the ground); static when the upper bound of
+every rate is at most `static_frac`; otherwise (or under `min_tracks` tracks) the first pass
+stands. `decided_by` names the deciding test, `why` its numbers.
 """
 from __future__ import annotations
 
@@ -33,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..classify.classify import ratio_upper
 from .tracks import Tracks
 from .triangulate import triangulate
 
@@ -45,9 +49,13 @@ VERIFY_DEFAULTS = {
     "verify_noise_k": 5.0,       # reprojection threshold: median + k x 1.4826 MAD (static tracks)
     "verify_z": 3.0,             # depth tests: sigmas of inverse depth a violation must exceed
     "verify_min_tracks": 20,     # a region needs this many tracks for any verdict
+    "verify_wilson_z": 2.0,      # verdicts on the Wilson bounds of the failure rates
     "verify_dynamic_frac": 0.5,  # dynamic when at least this fraction of its tracks fails
+    "verify_depth_frac": 0.25,   # ... or this fraction lies behind the static scene (a static
+                                 #   region cannot; a mover along the epipolar lines shows it
+                                 #   only where its static interpretation sinks under the ground)
     "verify_static_frac": 0.2,   # static when at most this fraction fails
-    "verify_cell_frac": 0.01,    # static depth: points within 3 x 3 cells of this fraction of
+    "verify_cell_frac": 0.004,   # static depth: points within 3 x 3 cells of this fraction of
                                  #   the longer side (>= 2 px) around a track
     "verify_remap_change": 0.05,  # re-run SfM when the masks changed by this share of pixels
                                   #   (of the first pass's dynamic pixels, at least 0.1 % of all)
@@ -63,12 +71,12 @@ def check_verify_params(p: dict) -> None:
     if "verify_track_len" in p and int(p["verify_track_len"]) < 3:
         raise DshgsError("04_sfm param verify_track_len must be >= 3 (a track of 2 frames is the "
                          "two-view test of stage 03)")
-    for k in ("verify_dynamic_frac", "verify_static_frac"):
+    for k in ("verify_dynamic_frac", "verify_static_frac", "verify_depth_frac"):
         if k in p and not 0.0 <= float(p[k]) <= 1.0:
             raise DshgsError(f"04_sfm param {k} must be in [0, 1]")
     if float(p.get("verify_static_frac", 0)) >= float(p.get("verify_dynamic_frac", 1)):
         raise DshgsError("04_sfm params: verify_static_frac must be below verify_dynamic_frac")
-    for k in ("verify_noise_k", "verify_z", "verify_min_tracks", "verify_per_start",
+    for k in ("verify_noise_k", "verify_z", "verify_wilson_z", "verify_min_tracks", "verify_per_start",
               "verify_cell_frac", "verify_remap_change"):
         if k in p and float(p[k]) < 0:
             raise DshgsError(f"04_sfm param {k} must be >= 0")
@@ -97,71 +105,78 @@ def _robust_threshold(x: np.ndarray, k: float) -> tuple[float, float, float]:
     return med, mad, med + k * mad
 
 
-def _project_points(points: np.ndarray, T: np.ndarray, K: np.ndarray, size):
-    """(u, v, inverse depth) of the points in front of camera T inside the frame."""
+def _project_points(points: np.ndarray, T: np.ndarray, camera, size):
+    """(u, v, inverse depth, which) of the points in front of camera T inside the frame,
+    projected with the camera model (its distortion included, like the tracks' pixels)."""
     W, H = size
     Xc = points @ T[:3, :3].T + T[:3, 3]
     z = Xc[:, 2]
     ok = z > 1e-9
-    u = np.full(len(z), -1.0)
-    v = np.full(len(z), -1.0)
-    u[ok] = K[0, 0] * Xc[ok, 0] / z[ok] + K[0, 2]
-    v[ok] = K[1, 1] * Xc[ok, 1] / z[ok] + K[1, 2]
-    ok &= (u >= 0) & (v >= 0) & (u < W) & (v < H)
+    uv = np.full((len(z), 2), -1.0)
+    if ok.any():
+        uv[ok] = np.asarray(camera.img_from_cam(Xc[ok]), np.float64)
+    u, v = uv[:, 0], uv[:, 1]
+    ok &= np.isfinite(u) & np.isfinite(v) & (u >= 0) & (v >= 0) & (u < W) & (v < H)
     return u[ok], v[ok], 1.0 / z[ok], ok
 
 
-def static_inverse_depth(u, v, rho, tag, qx, qy, qregion, cell: float, size) -> np.ndarray:
-    """The inverse depth of the static surface behind query pixels (qx, qy): the farthest
-    (smallest rho) SfM point within the 3 x 3 cells of `cell` px around the query, leaving
-    out the points of the query's own region (`tag` == qregion). The farthest, because the
-    claim "the query lies behind the static scene" must hold against every static point near
-    it: SfM points at occlusion edges often sit at the nearer surface's depth. NaN where
-    fewer than 2 cells around the query hold a point."""
+def static_inverse_depth(u, v, rho, land, tag, qx, qy, qregion, cell: float, size,
+                         min_points: int = 2) -> np.ndarray:
+    """The inverse depth of the static surface a region hides at query pixels (qx, qy) of
+    region `qregion`: SfM points that project onto that region in this frame (`land`, the
+    instance under each point's pixel) but were observed elsewhere (`tag` != the region:
+    not the region's own points), within the 3 x 3 cells of `cell` px around the query: the
+    median over those cells of each cell's median rho. A static region hides such
+    points behind itself; a region whose static interpretation lies behind them is moving.
+    NaN where fewer than `min_points` such points are near."""
     W, H = size
-    gw, gh = int(W // cell) + 1, int(H // cell) + 1
-    C = gw * gh
-    c = (v // cell).astype(np.int64) * gw + (u // cell).astype(np.int64)
-    # per (cell, tag): the smallest rho; per cell: the best and the best of another tag
-    order = np.lexsort((rho, tag, c))
-    c, t_, r_ = c[order], tag[order], rho[order]
-    first = np.r_[True, (c[1:] != c[:-1]) | (t_[1:] != t_[:-1])]
-    c, t_, r_ = c[first], t_[first], r_[first]
-    order = np.lexsort((r_, c))
-    c, t_, r_ = c[order], t_[order], r_[order]
-    head = np.r_[True, c[1:] != c[:-1]]
-    best = np.full(C, np.inf)
-    best_tag = np.full(C, -1, np.int64)
-    second = np.full(C, np.inf)
-    best[c[head]], best_tag[c[head]] = r_[head], t_[head]
-    nxt = np.flatnonzero(head) + 1  # the entry after each cell's best: its second tag, if any
-    nxt = nxt[nxt < len(c)]
-    ok = ~head[nxt]
-    second[c[nxt[ok]]] = r_[nxt[ok]]
+    gw = int(W // cell) + 1
+    hidden = land != tag
+    u, v, rho, land = u[hidden], v[hidden], rho[hidden], land[hidden].astype(np.int64)
+    if len(u) == 0 or len(qx) == 0:
+        return np.full(len(qx), np.nan)
+    n_reg = int(max(land.max(), int(np.max(qregion)))) + 1
+    key = ((v // cell).astype(np.int64) * gw + (u // cell).astype(np.int64)) * n_reg + land
+    order = np.lexsort((rho, key))
+    key, rho = key[order], rho[order]
+    head = np.r_[True, key[1:] != key[:-1]]
+    starts = np.flatnonzero(head)
+    ucount = np.diff(np.r_[starts, len(key)])
+    ukey = key[head]
+    umed = rho[starts + ucount // 2]  # the median rho per (cell, region) (rho is sorted)
     qx_c = (qx // cell).astype(np.int64)
     qy_c = (qy // cell).astype(np.int64)
-    low = np.full(len(qx), np.inf)
-    cells = np.zeros(len(qx), np.int64)
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            x_, y_ = qx_c + dx, qy_c + dy
-            inside = (x_ >= 0) & (y_ >= 0) & (x_ < gw) & (y_ < gh)
-            k = np.where(inside, y_ * gw + x_, 0)
-            val = np.where(best_tag[k] == qregion, second[k], best[k])
-            val = np.where(inside, val, np.inf)
-            cells += np.isfinite(val)
-            low = np.minimum(low, val)
-    return np.where(cells >= 2, low, np.nan)
+    vals = np.full((len(qx), 9), np.nan)
+    count = np.zeros(len(qx), np.int64)
+    for n, (dy, dx) in enumerate((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)):
+        x_, y_ = qx_c + dx, qy_c + dy
+        qk = (y_ * gw + x_) * n_reg + np.asarray(qregion, np.int64)
+        i = np.clip(np.searchsorted(ukey, qk), 0, len(ukey) - 1)
+        hit = (ukey[i] == qk) & (x_ >= 0) & (y_ >= 0)
+        vals[hit, n] = umed[i[hit]]
+        count += np.where(hit, ucount[i], 0)
+    with np.errstate(all="ignore"):
+        low = np.nanmedian(np.where(count[:, None] > 0, vals, 0.0), axis=1)
+    return np.where(count >= min_points, low, np.nan)
+
+
+def _region_at(id_map, u, v, scale_xy) -> np.ndarray:
+    idm = np.asarray(id_map)
+    h, w = idm.shape
+    c = np.clip(np.floor(u * scale_xy[0]).astype(int), 0, w - 1)
+    r = np.clip(np.floor(v * scale_xy[1]).astype(int), 0, h - 1)
+    return idm[r, c].astype(np.int64)
 
 
 def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points: np.ndarray,
                    point_region: np.ndarray, first_dynamic: np.ndarray, size: tuple[int, int],
-                   params: dict) -> VerifyReport:
+                   params: dict, id_maps) -> VerifyReport:
     """tracks: chained tracks (tracks.py); poses: frame -> world_to_camera [4,4] of the
     registered frames; camera: the pycolmap Camera of the model (undistorts pixels);
     points [M,3] static SfM points and point_region [M] the instance most of each point's
     observations fall on (0: none); first_dynamic [N] bool: the track starts inside stage
-    03's mask (such tracks are not noise references); size (W, H)."""
+    03's mask (such tracks are not noise references); size (W, H); id_maps: stage 01's
+    instance ids per frame (which region hides which static point)."""
     p = {**VERIFY_DEFAULTS, **params}
     W, H = size
     # observations in unregistered frames are dropped; a track needs >= 3 left
@@ -228,7 +243,8 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
     # --- depth order against the static points, per observation; a region's own SfM
     # points (a mover COLMAP kept, triangulated at its wrong static depth) are left out
     cell = max(2.0, float(p["verify_cell_frac"]) * max(W, H))
-    K = np.asarray(camera.calibration_matrix(), np.float64)
+    h, w = np.asarray(id_maps[0]).shape
+    scale_xy = (w / W, h / H)
     behind = np.zeros((N, L), bool)
     tested = np.zeros((N, L), bool)
     if len(points):
@@ -236,9 +252,10 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
             sel = valid & (fr == f)
             if not sel.any():
                 continue
-            u, v, rs, ok = _project_points(points, Tf, K, size)
+            u, v, rs, ok = _project_points(points, Tf, camera, size)
+            land = _region_at(id_maps[f], u, v, scale_xy)
             n_i, l_i = np.nonzero(sel)
-            r_s = static_inverse_depth(u, v, rs, point_region[ok], xy[n_i, l_i, 0],
+            r_s = static_inverse_depth(u, v, rs, land, point_region[ok], xy[n_i, l_i, 0],
                                        xy[n_i, l_i, 1], region[n_i], cell, size)
             t_ok = np.isfinite(r_s)
             a_, b_ = n_i[t_ok], l_i[t_ok]
@@ -255,20 +272,28 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
     rows = []
     min_tracks = int(p["verify_min_tracks"])
     dyn_frac, sta_frac = float(p["verify_dynamic_frac"]), float(p["verify_static_frac"])
+    depth_frac = float(p["verify_depth_frac"])
+    wz = float(p["verify_wilson_z"])
     for k_id in np.unique(region):
         s = region == k_id
         n = int(s.sum())
         # each test's failure rate among the tracks it can judge (the depth test needs a
         # static point near the track); a test that judged too few tracks has no rate
-        tests = {}
+        tests, bounds = {}, {}
         for name, fail, can in (("reprojection", fails_rep, np.ones(N, bool)),
                                 ("cheirality", fails_cheir, cheir_ok),
                                 ("depth_order", fails_depth, depth_ok)):
             m = int((s & can).sum())
-            tests[name] = (float(fail[s & can].mean()) if m >= min_tracks else None, m)
+            nf = int(fail[s & can].sum())
+            tests[name] = (nf / m if m >= min_tracks else None, m)
+            # Wilson bounds at wilson_z sigmas: a verdict must hold beyond the chance of a
+            # few tracks (a small region's 15 of 49 is not "a quarter")
+            bounds[name] = (1.0 - ratio_upper(m - nf, m, wz), ratio_upper(nf, m, wz))
         rated = {k: v[0] for k, v in tests.items() if v[0] is not None}
         by = max(rated, key=rated.get) if rated else "none"
         worst = rated.get(by, 0.0)
+        low = {k: bounds[k][0] for k in rated}
+        high = max((bounds[k][1] for k in rated), default=1.0)
         row = {"id": int(k_id), "tracks": n, "fail_frac": float(fails[s].mean()),
                **{f"fail_{k}": v[0] for k, v in tests.items()},
                **{f"judged_{k}": v[1] for k, v in tests.items()},
@@ -278,11 +303,13 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
         if n < min_tracks:
             row.update(verdict="undecided", decided_by="none",
                        why=f"{n} tracks (< {min_tracks})")
-        elif worst >= dyn_frac:
+        elif any(low[k] >= (depth_frac if k == "depth_order" else dyn_frac) for k in low):
+            by = max(low, key=lambda k: low[k] - (depth_frac if k == "depth_order" else dyn_frac))
+            need = depth_frac if by == "depth_order" else dyn_frac
             row.update(verdict="dynamic", decided_by=by,
-                       why=f"{by}: {100 * worst:.0f}% of {tests[by][1]} tracks fail "
-                           f"(>= {100 * dyn_frac:.0f}%)")
-        elif worst <= sta_frac:
+                       why=f"{by}: {100 * rated[by]:.0f}% of {tests[by][1]} tracks fail (lower "
+                           f"bound {100 * low[by]:.0f}% >= {100 * need:.0f}%)")
+        elif high <= sta_frac:
             row.update(verdict="static", decided_by="all",
                        why=f"every test passes: at most {100 * worst:.0f}% of the tracks fail "
                            f"({', '.join(f'{k} {tests[k][1]}' for k in rated)} judged)")

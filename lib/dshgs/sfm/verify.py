@@ -57,6 +57,8 @@ VERIFY_DEFAULTS = {
     "verify_static_frac": 0.2,   # static when at most this fraction fails
     "verify_cell_frac": 0.004,   # static depth: points within 3 x 3 cells of this fraction of
                                  #   the longer side (>= 2 px) around a track
+    "verify_interior_frac": 0.01,  # depth order only this far (x the longer side) inside
+                                   #   a region: its boundary pixels mix two surfaces
     "verify_remap_change": 0.05,  # re-run SfM when the masks changed by this share of pixels
                                   #   (of the first pass's dynamic pixels, at least 0.1 % of all)
 }
@@ -77,7 +79,7 @@ def check_verify_params(p: dict) -> None:
     if float(p.get("verify_static_frac", 0)) >= float(p.get("verify_dynamic_frac", 1)):
         raise DshgsError("04_sfm params: verify_static_frac must be below verify_dynamic_frac")
     for k in ("verify_noise_k", "verify_z", "verify_wilson_z", "verify_min_tracks", "verify_per_start",
-              "verify_cell_frac", "verify_remap_change"):
+              "verify_cell_frac", "verify_interior_frac", "verify_remap_change"):
         if k in p and float(p[k]) < 0:
             raise DshgsError(f"04_sfm param {k} must be >= 0")
 
@@ -158,6 +160,19 @@ def static_inverse_depth(u, v, rho, land, tag, qx, qy, qregion, cell: float, siz
     with np.errstate(all="ignore"):
         low = np.nanmedian(np.where(count[:, None] > 0, vals, 0.0), axis=1)
     return np.where(count >= min_points, low, np.nan)
+
+
+def interior(id_map: np.ndarray, r: int) -> np.ndarray:
+    """The id map with 0 wherever another id is within `r` pixels (region boundaries, where
+    stage 01's masks and the SfM points' pixels are least certain)."""
+    import cv2
+
+    idm = np.asarray(id_map).astype(np.float32)
+    if r <= 0:
+        return np.asarray(id_map).astype(np.int64)
+    k = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * r + 1, 2 * r + 1))
+    same = cv2.erode(idm, k) == cv2.dilate(idm, k)
+    return np.where(same, np.asarray(id_map), 0).astype(np.int64)
 
 
 def _region_at(id_map, u, v, scale_xy) -> np.ndarray:
@@ -245,6 +260,7 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
     cell = max(2.0, float(p["verify_cell_frac"]) * max(W, H))
     h, w = np.asarray(id_maps[0]).shape
     scale_xy = (w / W, h / H)
+    r_in = int(round(float(p["verify_interior_frac"]) * max(h, w)))
     behind = np.zeros((N, L), bool)
     tested = np.zeros((N, L), bool)
     if len(points):
@@ -253,8 +269,12 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
             if not sel.any():
                 continue
             u, v, rs, ok = _project_points(points, Tf, camera, size)
-            land = _region_at(id_maps[f], u, v, scale_xy)
+            inner = interior(id_maps[f], r_in)
+            land = _region_at(inner, u, v, scale_xy)
             n_i, l_i = np.nonzero(sel)
+            # only observations and points inside the region's interior take part
+            deep = _region_at(inner, xy[n_i, l_i, 0], xy[n_i, l_i, 1], scale_xy) == region[n_i]
+            n_i, l_i = n_i[deep], l_i[deep]
             r_s = static_inverse_depth(u, v, rs, land, point_region[ok], xy[n_i, l_i, 0],
                                        xy[n_i, l_i, 1], region[n_i], cell, size)
             t_ok = np.isfinite(r_s)

@@ -45,6 +45,7 @@ stages:
 profiles:
   cpu: {}               # small and fast: what this repository's CPU-only CI and demo run
   paper:                # the paper's settings (§3.1, §3.3)
+    source: {max_side: 1000000}    # no resize: the source's full resolution (the cpu profile: 480 px)
     01_sam2: {points_per_side: 64, points_per_batch: 128, crop_n_layers: 1}
     02_roma: {backend: auto}       # RoMa when its weights are configured (roma_weights, dinov2_weights)
     04_sfm: {verify: false}        # the paper's two-view test alone decides the masks

@@ -15,7 +15,7 @@ from dshgs.errors import DshgsError
 from dshgs.eval.evaluate import evaluate
 from dshgs.export import export
 from dshgs.export.artifacts import artifact_of
-from dshgs.export.videos import encode_video
+from dshgs.export.videos import encode_video, ffmpeg_binary
 from dshgs.pipeline import Store
 
 LAYOUT = {"masks", "background", "foreground", "render", "cameras.json", "static.ply", "dynamic.npz",
@@ -44,7 +44,8 @@ def test_layout_is_exact_and_files_are_the_stages(full):
         assert sorted(q.name for q in (out / sub).iterdir()) == names, sub
     assert {"cameras.bin", "images.bin", "points3D.bin"} <= {q.name for q in (out / "colmap").iterdir()}
     assert sorted(q.name for q in (out / "videos").iterdir()) == [
-        "background.mp4", "foreground.mp4", "input.mp4", "render.mp4"]
+        "background.mp4", "foreground.mp4", "input.mp4", "novel_background.mp4", "novel_composite.mp4",
+        "render.mp4"]
     a = {s: artifact_of(p, store, s) for s in ("03_classify", "04_sfm", "05_static", "06_dynamic")}
     same = [("masks/00002.png", a["03_classify"] / "masks/00002.png"),
             ("background/00004.png", a["06_dynamic"] / "background/00004.png"),
@@ -78,9 +79,10 @@ def test_summary_counts_and_stage_records(full):
         assert rec["key"] == step.key and rec["cached"] is True
         assert rec["wall_seconds"] == man["wall_seconds"] and rec["peak_rss_mb"] == man["peak_rss_mb"] > 0
         assert rec["counts"] == man["result"]
-    codec = "h264" if shutil.which("ffmpeg") else "mp4v"
+    codec = "h264" if ffmpeg_binary() else "mp4v"
     assert {k: v["codec"] for k, v in s["videos"].items()} == dict.fromkeys(
-        ["input", "render", "background", "foreground"], codec)
+        ["input", "render", "background", "foreground", "novel_composite", "novel_background"], codec)
+    assert s["videos"]["novel_composite"]["frames"] == 16 and s["videos"]["novel_composite"]["path"] == "spiral"
 
 
 def _psnr_of_offset(files: list[Path], k: int) -> float:
@@ -136,12 +138,17 @@ def test_videos_hold_every_frame_in_the_right_colours(full):
     assert transparent.mean() > 0.5 and np.abs(fg[0][transparent].astype(float) - 128).mean() < 6
 
 
-@pytest.mark.parametrize("ffmpeg", [True, False])
+@pytest.mark.parametrize("ffmpeg", ["system", "bundled", None])
 def test_encode_video_odd_size(tmp_path, monkeypatch, ffmpeg):
-    if ffmpeg and not shutil.which("ffmpeg"):
-        pytest.skip("ffmpeg not on PATH (CI installs it with apt); the OpenCV path is tested below")
-    if not ffmpeg:
+    """H.264 through the system ffmpeg, through imageio-ffmpeg's binary when there is none
+    on PATH, and OpenCV's mp4v when neither exists."""
+    if ffmpeg == "system" and not shutil.which("ffmpeg"):
+        pytest.skip("ffmpeg not on PATH (CI installs it with apt); the bundled binary is tested below")
+    if ffmpeg == "bundled":
+        pytest.importorskip("imageio_ffmpeg", reason="imageio-ffmpeg is a dependency (pip install -e .)")
         monkeypatch.setattr("dshgs.export.videos.shutil.which", lambda name: None)
+    if ffmpeg is None:
+        monkeypatch.setattr("dshgs.export.videos.ffmpeg_binary", lambda: None)
     rng = np.random.default_rng(0)
     files = []
     for i in range(3):
@@ -167,7 +174,8 @@ def test_nothing_moves_exports_no_foreground_and_no_dynamic(world, tmp_path):
     p = F.run_fake(pipe, scene, store, sets=["06_dynamic.moving=false"])
     out = export(p, store, tmp_path / "out")
     assert {q.name for q in out.iterdir()} == LAYOUT - {"foreground", "dynamic.npz"}
-    assert sorted(q.name for q in (out / "videos").iterdir()) == ["background.mp4", "input.mp4", "render.mp4"]
+    assert sorted(q.name for q in (out / "videos").iterdir()) == [
+        "background.mp4", "input.mp4", "novel_background.mp4", "novel_composite.mp4", "render.mp4"]
     s = json.loads((out / "summary.json").read_text())
     assert s["counts"]["dynamic_gaussians"] == 0 and s["counts"]["static_gaussians"] == F.N_STATIC
     assert "wrote no foreground" in s["missing"]["foreground"]

@@ -24,15 +24,20 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 from .errors import DshgsError  # noqa: E402
 
 DEFAULT_CONFIG = "pipeline.yaml"
+LOG_LEVELS = ("debug", "info", "warning", "error")
 DEFAULT_ARTIFACTS = "artifacts"
 
 
 def _repo_default(name: str) -> str:
-    """`pipeline.yaml`/`artifacts` in the current folder, else beside the installed repo."""
+    """`pipeline.yaml`/`artifacts` in the current folder, else beside the checkout this runs
+    from, else (an installed wheel) the pipeline.yaml shipped as package data."""
     if Path(name).exists():
         return name
     repo = Path(__file__).resolve().parents[2]
-    return str(repo / name) if (repo / DEFAULT_CONFIG).exists() else name
+    if (repo / DEFAULT_CONFIG).exists():
+        return str(repo / name)
+    shipped = Path(__file__).resolve().parent / "pipeline_data" / DEFAULT_CONFIG
+    return str(shipped) if name == DEFAULT_CONFIG and shipped.is_file() else name
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,14 +49,26 @@ def build_parser() -> argparse.ArgumentParser:
                "dshgs run data/demo/courtyard --name demo && dshgs export demo --out out/demo`. "
                "Help per command: dshgs COMMAND --help.",
     )
+    from . import __version__
+
+    ap.add_argument("--version", action="version", version=f"dshgs {__version__}")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    ap.add_argument("--log-level", choices=LOG_LEVELS, help="debug, info (default), warning or error")
+    # the same two flags after any subcommand (dshgs run ... -v); SUPPRESS keeps the top-level value
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="debug logging")
+    common.add_argument("--log-level", choices=LOG_LEVELS, default=argparse.SUPPRESS,
+                        help="debug, info (default), warning or error")
     sub = ap.add_subparsers(dest="cmd", metavar="COMMAND")
+
+    def add(name: str, **kw) -> argparse.ArgumentParser:
+        return sub.add_parser(name, parents=[common], **kw)
 
     def store_args(p):
         p.add_argument("--config", default=None, help="pipeline.yaml (default: ./pipeline.yaml)")
         p.add_argument("--artifacts", default=None, help="artifact store folder (default: ./artifacts)")
 
-    r = sub.add_parser("run", help="run the pipeline on a source (cached per stage)",
+    r = add("run", help="run the pipeline on a source (cached per stage)",
                        description="Run every stage on SOURCE: a dataset name from pipeline.yaml, a video "
                                    "file, a folder of frames, or a scene/DAVIS/Waymo folder.")
     r.add_argument("source", metavar="SOURCE")
@@ -68,27 +85,49 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--device", default="auto", help="auto (cuda when available), cpu or cuda")
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
 
-    s = sub.add_parser("status", help="one row per stage: key, cached or why not, time, outputs")
+    s = add("status", help="one row per stage: key, cached or why not, time, outputs")
     s.add_argument("source", metavar="SOURCE|NAME")
     s.add_argument("--name")
     s.add_argument("--profile", default=None)
     s.add_argument("--set", dest="sets", action="append", default=None, metavar="STAGE.KEY=VALUE")
     store_args(s)
 
-    e = sub.add_parser("export", help="write the results in the documented export layout")
+    e = add("export", help="write the results in the documented export layout")
     e.add_argument("source", metavar="SOURCE|NAME")
     e.add_argument("--out", required=True, help="output folder")
     e.add_argument("--sliced", action="store_true",
                    help="also write sliced/00000.ply ...: one standard 3DGS PLY per frame (static + dynamic at that time)")
     store_args(e)
 
-    v = sub.add_parser("eval", help="metrics of an export folder against ground truth")
+    rd = add("render", help="a novel-view video of a finished run (CPU rasterizer; gsplat on CUDA)",
+                        description="Render the reconstruction of SOURCE|NAME along a camera path into an H.264 mp4.")
+    rd.add_argument("source", metavar="SOURCE|NAME")
+    rd.add_argument("--out", required=True, help="the .mp4 to write")
+    rd.add_argument("--path", default="spiral", choices=["input", "orbit", "spiral", "interp"],
+                    help="input: the input cameras; interp: smooth through them; spiral: around the mean "
+                         "camera; orbit: a circle around the focus point (default spiral)")
+    rd.add_argument("--time", default="all", help="all (the clip plays once) or an input frame index T (time stands still)")
+    rd.add_argument("--layer", default="composite", choices=["composite", "static", "dynamic"])
+    rd.add_argument("--size", help="WxH (default: the input frames' size)")
+    rd.add_argument("--frames", type=int, help="number of video frames (default: the number of input frames)")
+    rd.add_argument("--fps", type=float, help="frames per second (default: the source's, else 10)")
+    store_args(rd)
+
+    w = add("view", help="browse the reconstruction in 3D/4D: static + dynamic Gaussians at time t, input cameras",
+            description="Serve a viewer (viser) of SOURCE|NAME: the static Gaussians, the dynamic ones sliced at the "
+                        "time slider's frame (play), the input cameras as frustums, layer toggles. Works offline.")
+    w.add_argument("source", metavar="SOURCE|NAME")
+    w.add_argument("--port", type=int, default=7007)
+    w.add_argument("--host", default="127.0.0.1", help="0.0.0.0 to let other machines connect")
+    store_args(w)
+
+    v = add("eval", help="metrics of an export folder against ground truth")
     v.add_argument("dir", help="an export folder (dshgs export ... --out DIR)")
     v.add_argument("--gt", required=True, help="ground-truth scene folder (scene layout or DAVIS-like)")
     v.add_argument("--json", help="also write the metrics to this JSON file")
     v.add_argument("--lpips", help="an LPIPS ONNX file (LPIPS is null without one)")
 
-    b = sub.add_parser("submit", help="submit the pipeline of one or more sources to SLURM (or local subprocesses)",
+    b = add("submit", help="submit the pipeline of one or more sources to SLURM (or local subprocesses)",
                        description="One job per stage that is not cached, chained with afterok; resources per "
                                    "stage from pipeline.yaml `resources`, overridable here. Resubmitting skips "
                                    "what finished.")
@@ -106,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--device", default="auto")
     b.add_argument("--wait", action="store_true", help="wait until every job finished and report")
 
-    y = sub.add_parser("synth", help="make a synthetic scene with exact ground truth")
+    y = add("synth", help="make a synthetic scene with exact ground truth")
     y.add_argument("scene", help="courtyard, still or tripod")
     y.add_argument("--out", required=True)
     y.add_argument("--frames", type=int, default=40)
@@ -228,6 +267,44 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_view(args) -> int:
+    from .novelview.scene import load_hybrid
+    from .viewer.server import Viewer
+
+    pipe, store = _pipeline(args), _store(args)
+    p = _plan_for_name(args, pipe, store)
+    viewer = Viewer(load_hybrid(p, store), host=args.host, port=args.port)
+    print(f"dshgs view: {p.dataset} at {viewer.url} (open it in a browser; Ctrl-C stops)", flush=True)
+    try:
+        viewer.serve_forever()
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        viewer.stop()
+
+
+def cmd_render(args) -> int:
+    from .novelview.scene import load_hybrid
+    from .novelview.video import render_video
+
+    pipe, store = _pipeline(args), _store(args)
+    p = _plan_for_name(args, pipe, store)
+    scene = load_hybrid(p, store)
+    info = render_video(scene, Path(args.out), path=args.path, time=args.time, layer=args.layer,
+                        size=args.size, frames=args.frames, fps=args.fps, progress=_progress())
+    w, h = info["size"]
+    print(f"wrote {info['out']} ({info['frames']} frames, {w}x{h}, {info['codec']}, {args.path} path, "
+          f"{args.layer}; rendered in {info['render_seconds']:.1f} s)")
+    return 0
+
+
+def _progress():
+    """A progress function (iterable, total, desc): bars on a terminal, log lines elsewhere."""
+    from .progress import progress_for
+
+    return progress_for(sys.stderr.isatty())
+
+
 def cmd_eval(args) -> int:
     from .eval.evaluate import eval_command
 
@@ -268,14 +345,15 @@ def cmd_synth(args) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "status": cmd_status, "export": cmd_export, "eval": cmd_eval,
+COMMANDS = {"run": cmd_run, "status": cmd_status, "export": cmd_export, "eval": cmd_eval, "render": cmd_render, "view": cmd_view,
             "synth": cmd_synth, "submit": cmd_submit}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+    level = args.log_level or ("debug" if args.verbose else "info")
+    logging.basicConfig(level=getattr(logging, level.upper()),
                         format="[dshgs] %(name)s: %(message)s", stream=sys.stderr)
     if args.cmd is None:
         ap.print_help()

@@ -25,7 +25,7 @@ from ..pipeline.store import Store, write_json_atomic
 from .artifacts import ITEMS, artifact_of, not_run_reason, source_dir, step_of
 from .summary import summary
 from .tools import derive_tool_items
-from .videos import write_videos
+from .videos import write_novel_views, write_videos
 
 log = logging.getLogger("dshgs.export")
 
@@ -55,6 +55,8 @@ def export(p: Plan, store: Store, out: Path, report: bool = True, sliced: bool =
         exported, missing = _copy_items(p, store, tmp)
         derive_tool_items(p, store, tmp, exported, missing, sliced=sliced)
         videos = write_videos(tmp, source_dir(p, store), exported)
+        if novel_views:
+            videos.update(write_novel_views(p, store, tmp, missing))
         write_json_atomic(tmp / "summary.json", summary(p, store, exported, out_dir=tmp,
                                                         missing=missing, videos=videos))
         if report:

@@ -519,7 +519,11 @@ def _videos(r: _Report) -> str:
     if not files:
         return missing("no videos (no frames were exported)")
     cells = []
+    novel = [f for f in files if f.stem.startswith("novel_")]
+    files = [f for f in files if not f.stem.startswith("novel_")] + novel
     for f in files:
+        if novel and f == novel[0]:
+            cells.append('<h3>Novel views (a spiral around the input cameras; <code>dshgs render</code> makes more)</h3>')
         codec = (info.get(f.stem) or {}).get("codec")
         rel = f"videos/{f.name}"
         if codec == "h264":

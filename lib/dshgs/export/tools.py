@@ -63,8 +63,7 @@ def _colmap(p: Plan, store: Store, tmp: Path, exported: dict, missing: dict) -> 
     from .transforms import write_transforms
 
     src = source_dir(p, store)
-    cls = artifact_of(p, store, "03_classify")
-    masks = cls / "masks" if cls is not None and (cls / "masks").is_dir() else None
+    masks = tmp / "masks" if (tmp / "masks").is_dir() else None  # the exported (final) dynamic masks
     info = _attempt(missing, "colmap/sparse/0", write_colmap_project, tmp / "colmap",
                     tmp / "colmap", src / "frames", masks)
     if info is None:

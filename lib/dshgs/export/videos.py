@@ -1,8 +1,11 @@
-"""videos/*.mp4 of an export: input, render, background, foreground.
+"""videos/*.mp4 of an export: input, render, background, foreground, and two short
+novel-view clips along a spiral around the input cameras (novel_composite: the full
+scene with the clip playing; novel_background: the static layer alone).
 
-With `ffmpeg` on PATH the videos are H.264 (libx264, yuv420p, sizes padded to even), which
-every browser plays; without it OpenCV writes MPEG-4 part 2 ("mp4v"), which players like
-VLC/mpv play but browsers do not. The RGBA foreground is composited over mid grey.
+The videos are H.264 (libx264, yuv420p, sizes padded to even), which every browser plays,
+through `ffmpeg` on PATH or else the ffmpeg binary the imageio-ffmpeg package ships; only
+when neither runs does OpenCV write MPEG-4 part 2 ("mp4v"), which players like VLC/mpv
+play but browsers do not. The RGBA foreground is composited over mid grey.
 """
 from __future__ import annotations
 
@@ -20,6 +23,35 @@ from .artifacts import list_images
 log = logging.getLogger("dshgs.export")
 VIDEOS = {"input": None, "render": "render", "background": "background", "foreground": "foreground"}
 DEFAULT_FPS = 10.0
+
+
+NOVEL_VIEWS = {"novel_composite": "composite", "novel_background": "static"}
+NOVEL_FRAMES = (16, 48)  # a clip of 2 x the input frames, within these bounds
+
+
+def write_novel_views(p, store, out: Path, missing: dict) -> dict:
+    """out/videos/novel_*.mp4 (see the module docstring) when 05 has run; {name: info}.
+    Best effort: a failure is logged and listed in `missing`."""
+    from ..errors import DshgsError
+    from ..novelview.scene import load_hybrid
+    from ..novelview.video import render_video
+
+    try:
+        scene = load_hybrid(p, store)
+    except DshgsError as e:
+        missing["videos/novel_*.mp4"] = str(e)
+        return {}
+    n = int(np.clip(2 * scene.n_frames, *NOVEL_FRAMES))
+    written = {}
+    for name, layer in NOVEL_VIEWS.items():
+        try:
+            info = render_video(scene, out / "videos" / f"{name}.mp4", path="spiral", layer=layer, frames=n)
+        except Exception as e:  # noqa: BLE001 - the clips must not cost the export
+            log.warning(f"export: videos/{name}.mp4 could not be rendered: {type(e).__name__}: {e}")
+            missing[f"videos/{name}.mp4"] = f"could not be rendered: {type(e).__name__}: {e}"
+            continue
+        written[name] = {k: info[k] for k in ("codec", "frames", "fps", "size", "path", "layer")}
+    return written
 
 
 def write_videos(out: Path, source: Path | None, exported: dict) -> dict:
@@ -74,7 +106,7 @@ def encode_video(files: list[Path], path: Path, fps: float) -> dict:
     first = next(_frames_bgr(files[:1]))
     h, w = first.shape[:2]
     info = {"frames": len(files), "fps": fps, "size": [w, h]}
-    ffmpeg = shutil.which("ffmpeg")
+    ffmpeg = ffmpeg_binary()
     if ffmpeg:
         err = _encode_ffmpeg(ffmpeg, files, path, fps, (w, h))
         if err is None:
@@ -85,6 +117,19 @@ def encode_video(files: list[Path], path: Path, fps: float) -> dict:
         writer.write(img)
     writer.release()
     return dict(info, codec="mp4v")
+
+
+def ffmpeg_binary() -> str | None:
+    """`ffmpeg` on PATH, else imageio-ffmpeg's bundled binary, else None."""
+    found = shutil.which("ffmpeg")
+    if found:
+        return found
+    try:
+        import imageio_ffmpeg
+
+        return imageio_ffmpeg.get_ffmpeg_exe()
+    except Exception:  # noqa: BLE001 - not installed, or its binary is missing for this platform
+        return None
 
 
 def _encode_ffmpeg(ffmpeg: str, files: list[Path], path: Path, fps: float, size: tuple[int, int]) -> str | None:

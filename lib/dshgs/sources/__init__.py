@@ -8,6 +8,8 @@
 
 Detection order (first match wins):
   waymo   a folder with images/, intrinsics/, extrinsics/, ego_pose/   (waymo.py)
+  nerfstudio  a folder with transforms.json listing its frames        (nerfstudio.py)
+  colmap  a folder with images/ and sparse/0 (or sparse/) holding a model (colmap_project.py)
   scene   a folder with frames/ (+ masks/, background/, cameras.json)  (images.py)
   davis   frames/ + masks/ only, or DAVIS's JPEGImages/<res>/<seq>      (images.py)
   video   a file with a video extension (OpenCV)                       (video.py)
@@ -25,6 +27,8 @@ from .base import IMAGE_EXTENSIONS, Source, SourceOptions, guess_K, natural_key
 from .ground_truth import GroundTruth, load_ground_truth
 from .images import ImageFolderSource, layout_kind
 from .ingest import ingest
+from .colmap_project import ColmapProjectSource, is_colmap_project
+from .nerfstudio import NerfstudioSource, is_nerfstudio
 from .video import VideoSource, is_video
 from .waymo import WaymoSource, is_waymo
 
@@ -40,7 +44,7 @@ def _options(options: SourceOptions | Mapping | None) -> SourceOptions:
 
 
 def detect_kind(path) -> str:
-    """The kind of source at `path` ("waymo", "scene", "davis", "video", "frames")."""
+    """The kind of source at `path` ("waymo", "nerfstudio", "colmap", "scene", "davis", "video", "frames")."""
     path = Path(path)
     if not path.exists():
         raise DshgsError(f"SOURCE {path} does not exist; give a video file, a folder of "
@@ -48,6 +52,10 @@ def detect_kind(path) -> str:
     if path.is_dir():
         if is_waymo(path):
             return "waymo"
+        if is_nerfstudio(path):
+            return "nerfstudio"
+        if is_colmap_project(path):
+            return "colmap"
         return layout_kind(path)
     if is_video(path):
         return "video"
@@ -67,4 +75,8 @@ def open_source(path, options: SourceOptions | Mapping | None = None) -> Source:
         return WaymoSource(path, opts)
     if kind == "video":
         return VideoSource(path, opts)
+    if kind == "nerfstudio":
+        return NerfstudioSource(path, opts)
+    if kind == "colmap":
+        return ColmapProjectSource(path, opts)
     return ImageFolderSource(path, opts, kind=kind)

@@ -1,0 +1,1 @@
+"""`dshgs view`: the browser viewer (server.py)."""

@@ -1,0 +1,171 @@
+"""`dshgs view` in a real headless browser (Debian's chromium, WebGL through SwiftShader;
+CI installs chromium with apt, and this skips with the reason when it is absent), driven
+through the DevTools protocol: the page loads, the 3D canvas is not blank, dragging the
+time slider with the mouse moves the server's slider and changes the dynamic layer's
+pixels, while with the dynamic layer hidden the same move changes nothing in the scene."""
+import json
+import shutil
+import socket
+import subprocess
+import time
+import urllib.request
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import export_world as W
+
+pytest.importorskip("viser", reason="dshgs view needs viser (a dependency: pip install -e .)")
+websockets_sync = pytest.importorskip("websockets.sync.client", reason="websockets comes with viser")
+
+FLAGS = ["--headless=new", "--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader",
+         "--ignore-gpu-blocklist", "--enable-webgl", "--no-first-run", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage", "--hide-scrollbars",
+         "--window-size=960,640"]
+
+
+def chromium() -> str:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        path = shutil.which(name)
+        if path:
+            return path
+    pytest.skip("chromium not installed (CI installs Debian's chromium with apt: .ci/run); "
+                "the browser check of dshgs view needs it")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Page:
+    """The smallest DevTools-protocol client: one page target, blocking calls."""
+
+    def __init__(self, ws_url: str):
+        self.ws = websockets_sync.connect(ws_url, max_size=64 * 2 ** 20, open_timeout=30)
+        self.n = 0
+
+    def call(self, method: str, timeout: float = 60, **params):
+        self.n += 1
+        self.ws.send(json.dumps({"id": self.n, "method": method, "params": params}))
+        end = time.monotonic() + timeout
+        while True:
+            msg = json.loads(self.ws.recv(timeout=max(end - time.monotonic(), 0.1)))
+            if msg.get("id") == self.n:
+                assert "error" not in msg, (method, msg["error"])
+                return msg.get("result", {})
+
+    def js(self, expr: str):
+        r = self.call("Runtime.evaluate", expression=expr, returnByValue=True, awaitPromise=True)
+        return r.get("result", {}).get("value")
+
+    def screenshot(self) -> np.ndarray:
+        import base64
+
+        data = base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
+        return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+
+    def click(self, x: float, y: float) -> None:
+        self.call("Input.dispatchMouseEvent", type="mouseMoved", x=x, y=y)
+        for kind in ("mousePressed", "mouseReleased"):
+            self.call("Input.dispatchMouseEvent", type=kind, x=x, y=y, button="left", clickCount=1)
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory):
+    exe = chromium()
+    profile = tmp_path_factory.mktemp("chromium-profile")
+    proc = subprocess.Popen([exe, *FLAGS, f"--user-data-dir={profile}", "--remote-debugging-port=0", "about:blank"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        port_file = profile / "DevToolsActivePort"
+        end = time.monotonic() + 60
+        while not port_file.is_file() or not port_file.read_text().strip():
+            assert proc.poll() is None and time.monotonic() < end, "chromium did not start"
+            time.sleep(0.2)
+        port = int(port_file.read_text().split()[0])
+        targets = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/json", timeout=30).read())
+        page = Page(next(t for t in targets if t["type"] == "page")["webSocketDebuggerUrl"])
+        page.call("Page.enable")
+        page.call("Runtime.enable")
+        yield page
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+@pytest.fixture(scope="module")
+def viewer(tmp_path_factory):
+    from dshgs.novelview.scene import load_hybrid
+    from dshgs.viewer.server import Viewer
+
+    p, store, _ = W.real_run(tmp_path_factory)
+    v = Viewer(load_hybrid(p, store), host="127.0.0.1", port=free_port())
+    yield v
+    v.stop()
+
+
+def _wait(cond, timeout=60.0, every=0.5):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = cond()
+        if value:
+            return value
+        time.sleep(every)
+    return cond()
+
+
+def _settled(page, rounds=3, pause=1.5):
+    """A screenshot once two in a row agree (splat sorting runs in a worker)."""
+    prev = page.screenshot()
+    for _ in range(rounds):
+        time.sleep(pause)
+        cur = page.screenshot()
+        if np.abs(cur.astype(int) - prev).mean() < 0.05:
+            return cur
+        prev = cur
+    return prev
+
+
+def test_viewer_page_shows_the_scene_and_the_time_slider_moves_the_dynamic_layer(browser, viewer):
+    page = browser
+    page.call("Page.navigate", url=viewer.url)
+    assert _wait(lambda: page.js("document.querySelectorAll('canvas').length") or 0), "no canvas on the page"
+    slider_rect = """(() => { const s = document.querySelector('.mantine-Slider-root');
+        if (!s) return null; const r = s.getBoundingClientRect(); return [r.left, r.top, r.width, r.height]; })()"""
+    assert _wait(lambda: page.js(slider_rect)), "the time slider is not on the page"
+    assert _wait(lambda: len(viewer.server.get_clients()) > 0), "the page never connected to the viewer"
+    a = _settled(page)
+    canvas = page.js("""(() => { const c = [...document.querySelectorAll('canvas')].sort((p, q) =>
+        q.width * q.height - p.width * p.height)[0]; const r = c.getBoundingClientRect();
+        return [r.left, r.top, r.width, r.height]; })()""")
+    x0, y0, cw, ch = (int(round(v)) for v in canvas)
+    view = a[y0:y0 + ch, x0:x0 + cw].astype(np.float64)
+    assert view.std() > 8, "the 3D view is blank"
+
+    left, top, width, height = page.js(slider_rect)  # where it is now that the panel is laid out
+    page.click(left + 0.9 * width, top + height / 2)  # drag-free: a click moves a Mantine slider
+    assert _wait(lambda: viewer.time_slider.value > 0.5 * (W.FRAMES - 1), timeout=30), viewer.time_slider.value
+    b = _settled(page)
+    page.click(left + 0.02 * width, top + height / 2)
+    assert _wait(lambda: viewer.time_slider.value < 0.5, timeout=30)
+    # the same slider move with the dynamic layer hidden: only the GUI itself changes
+    viewer.show_dynamic.value = False
+    c = _settled(page)
+    page.click(left + 0.9 * width, top + height / 2)
+    assert _wait(lambda: viewer.time_slider.value > 0.5 * (W.FRAMES - 1), timeout=30)
+    d = _settled(page)
+    inside = np.zeros(a.shape[:2], bool)
+    inside[y0:y0 + ch, x0:x0 + cw] = True
+
+    def changed(p, q):
+        return int(((np.abs(p.astype(int) - q).max(-1) > 24) & inside).sum())
+
+    with_dynamic, without = changed(a, b), changed(c, d)  # the GUI's own change is in both
+    assert with_dynamic >= 2 * without + 50, (with_dynamic, without)

@@ -64,8 +64,11 @@ VERIFY_DEFAULTS = {
 }
 
 
-def check_verify_params(p: dict) -> None:
+def check_verify_params(params: dict) -> None:
+    """Ranges of the verify_* params (DshgsError naming the param); missing ones default."""
     from ..errors import DshgsError
+
+    p = {**VERIFY_DEFAULTS, **params}
 
     if "verify_regions" in p and p["verify_regions"] not in ("fine", "instances"):
         raise DshgsError(f"04_sfm param verify_regions={p['verify_regions']!r}: use fine or "
@@ -76,8 +79,10 @@ def check_verify_params(p: dict) -> None:
     for k in ("verify_dynamic_frac", "verify_static_frac", "verify_depth_frac"):
         if k in p and not 0.0 <= float(p[k]) <= 1.0:
             raise DshgsError(f"04_sfm param {k} must be in [0, 1]")
-    if float(p.get("verify_static_frac", 0)) >= float(p.get("verify_dynamic_frac", 1)):
-        raise DshgsError("04_sfm params: verify_static_frac must be below verify_dynamic_frac")
+    if float(p["verify_static_frac"]) >= min(float(p["verify_dynamic_frac"]),
+                                             float(p["verify_depth_frac"])):
+        raise DshgsError("04_sfm param verify_static_frac must be below verify_dynamic_frac and "
+                         "verify_depth_frac")
     for k in ("verify_noise_k", "verify_z", "verify_wilson_z", "verify_min_tracks", "verify_per_start",
               "verify_cell_frac", "verify_interior_frac", "verify_remap_change"):
         if k in p and float(p[k]) < 0:

@@ -1,0 +1,82 @@
+"""Stage 04's mask refinement pieces: verdicts applied to 03's masks, observations on new
+dynamic pixels dropped before bundle adjustment, the profiles (the paper's has no
+verification), the params' checks."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from dshgs.errors import DshgsError
+from dshgs.pipeline.config import load_pipeline
+from dshgs.sfm.refine_masks import apply_verdicts, drop_dynamic_observations, with_focal
+from dshgs.sfm.verify import check_verify_params
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_apply_verdicts_adds_dynamic_and_removes_static_regions_at_frame_size():
+    ids = np.zeros((4, 6), np.uint32)
+    ids[:, :2], ids[:, 2:4], ids[:, 4:] = 1, 2, 3
+    first = np.zeros((8, 12), bool)
+    first[:, 4:8] = True  # 03 called region 2 dynamic
+    first[0, 0] = True    # and one stray pixel of region 1
+    out = apply_verdicts([first], [ids], {1: "undecided", 2: "static", 3: "dynamic"})[0]
+    expect = np.zeros((8, 12), bool)
+    expect[:, 8:] = True  # region 3 added (ids upsampled x2, nearest)
+    expect[0, 0] = True   # undecided: 03's pixel stays
+    np.testing.assert_array_equal(out, expect)
+
+
+def test_drop_dynamic_observations_deletes_points_on_the_new_masks():
+    rec = pycolmap.Reconstruction()
+    rec.add_camera(pycolmap.Camera(model="PINHOLE", width=40, height=30,
+                                   params=[30, 30, 20, 15], camera_id=1))
+    names = ["00000.png", "00001.png", "00002.png"]
+    for k, name in enumerate(names, start=1):
+        rig = pycolmap.Rig(rig_id=k)
+        rig.add_ref_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, 1))
+        rec.add_rig(rig)
+        frame = pycolmap.Frame(frame_id=k, rig_id=k)
+        frame.add_data_id(pycolmap.data_t(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, 1), k))
+        frame.rig_from_world = pycolmap.Rigid3d()
+        rec.add_frame(frame)
+        im = pycolmap.Image(name=name, image_id=k, camera_id=1, frame_id=k)
+        im.points2D = pycolmap.Point2DList([pycolmap.Point2D(np.array([5.5, 5.5])),
+                                            pycolmap.Point2D(np.array([30.5, 20.5]))])
+        rec.add_image(im)
+        rec.register_frame(k)
+    for p2 in (0, 1):  # point 0 seen at (5,5) in every image, point 1 at (30,20)
+        rec.add_point3D(np.array([0.0, 0.0, 5.0 + p2]),
+                        pycolmap.Track([pycolmap.TrackElement(k, p2) for k in (1, 2, 3)]),
+                        np.zeros(3, np.uint8))
+    masks = [np.zeros((30, 40), bool) for _ in names]
+    masks[0][20, 30] = True   # point 1's pixel in image 1: one observation goes
+    for m in masks[1:]:
+        m[5, 5] = True        # point 0's pixel in images 2 and 3: it keeps 1 -> deleted
+    got = drop_dynamic_observations(rec, masks, names, dilate_px=0)
+    assert got == {"observations": 3, "points": 1}
+    (pt,) = rec.points3D.values()
+    assert pt.track.length() == 2 and pt.xyz[2] == 6.0
+
+
+def test_paper_profile_turns_verification_off():
+    pipe = load_pipeline(REPO / "pipeline.yaml")
+    assert pipe.resolve("cpu")["04_sfm"]["verify"] is True
+    assert pipe.resolve("paper")["04_sfm"]["verify"] is False
+    assert sorted(pipe.stages["04_sfm"].needs) == ["01_sam2", "02_roma", "03_classify", "source"]
+
+
+@pytest.mark.parametrize("bad", [{"verify_track_len": 2}, {"verify_regions": "pixels"},
+                                 {"verify_static_frac": 0.6}, {"verify_noise_k": -1}])
+def test_bad_verify_params_are_one_line_errors(bad):
+    with pytest.raises(DshgsError, match="04_sfm param"):
+        check_verify_params({**bad})
+
+
+def test_with_focal_keeps_a_guess_refinable():
+    cam = with_focal({"width": 100, "height": 50, "K": None, "K_source": "guess"}, 60.0)
+    assert cam["K"] == [[60.0, 0.0, 50.0], [0.0, 60.0, 25.0], [0.0, 0.0, 1.0]]
+    assert cam["K_source"] == "guess"

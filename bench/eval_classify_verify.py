@@ -5,6 +5,9 @@ folders (`dshgs synth` output, exact masks). Writes bench/results/classify_verif
 
     .venv/bin/python bench/eval_classify_verify.py [--clips blackswan,dog] [--synth DIR ...]
         [--set verify_noise_k=5 ...] [--cache DIR]
+    .venv/bin/python bench/eval_classify_verify.py --store ARTIFACTS --synth DIR ...
+        (scenes already run by `dshgs run DIR --artifacts ARTIFACTS --until 04_sfm`: J of 03's
+        masks and of 04's final masks read from the store, with 03's and 04's wall seconds)
 
 As the pipeline runs them: 01 classical masks, 02 dense chained matches (delta auto), 03 with
 its defaults and unknown intrinsics, 04 SfM (the first pass, cached under --cache) on the
@@ -140,12 +143,44 @@ def run_clip(clip: str, cache: Path, params: dict, log) -> dict:
     return row
 
 
+def from_store(store: Path, scene: Path) -> dict:
+    """J / false positives of 03's and 04's masks of a scene the pipeline ran (its store
+    folder named like the scene), with the stages' seconds and 04's verify.json summary."""
+    def art(stage: str) -> Path:
+        done = [d for d in sorted((store / scene.name / stage).glob("*"))
+                if (d / "manifest.json").is_file()]
+        return max(done, key=lambda d: json.loads((d / "manifest.json").read_text())["finished"])
+
+    a03, a04 = art("03_classify"), art("04_sfm")
+    gts = sorted((scene / "masks").glob("*.png"))
+    n = len(gts)
+    m03, m04 = read_masks(a03 / "masks", n), read_masks(a04 / "masks", n)
+    man03 = json.loads((a03 / "manifest.json").read_text())
+    man04 = json.loads((a04 / "manifest.json").read_text())
+    ver = json.loads((a04 / "verify.json").read_text())
+    reg = json.loads((a04 / "registration.json").read_text())
+    return {"frames": n, "J_before": mean_j(m03, gts)[0], "J_after": mean_j(m04, gts)[0],
+            "fp_before": fp_fraction(m03, gts), "fp_after": fp_fraction(m04, gts),
+            "dynamic_px_before": int(sum(m.sum() for m in m03)),
+            "dynamic_px_after": int(sum(m.sum() for m in m04)),
+            "sfm_mode": reg["mode"], "registered": reg["registered"],
+            "seconds_03": man03["wall_seconds"], "seconds_04": man04["wall_seconds"],
+            "seconds_04_sfm": man04["result"].get("timings_s"),
+            "verify": {k: ver.get(k) for k in ("skipped", "counts", "noise", "mask_change",
+                                                "timings_s", "kept", "second_sfm_s")},
+            "changed": [{k: r[k] for k in ("id", "verdict", "decided_by", "why", "tracks")}
+                        for r in ver.get("regions", []) if r["verdict"] != "undecided"
+                        and (r["verdict"] == "dynamic") != (r["first_pass_dynamic_frac"] >= 0.5)],
+            "artifacts": {"03": a03.name, "04": a04.name}}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clips", default=",".join(CLIPS), help="DAVIS clips ('' for none)")
     ap.add_argument("--synth", nargs="*", default=[], help="synth scene folders")
     ap.add_argument("--set", nargs="*", default=[], help="verify params key=value")
     ap.add_argument("--cache", default="/tmp/dshgs_bench_classify")
+    ap.add_argument("--store", default="", help="artifact store of pipeline runs (with --synth)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "classify_verify.json"))
     a = ap.parse_args()
     params = dict(VERIFY_DEFAULTS)
@@ -158,14 +193,16 @@ def main() -> None:
         logging.getLogger(name).setLevel(logging.WARNING)
     clips = [c for c in a.clips.split(",") if c] + list(a.synth)
     out = {"params": sfm_params(params) | params, "clips": {}}
+    if a.store:
+        clips = list(a.synth)
     for clip in clips:
-        r = run_clip(clip, Path(a.cache), params, log)
+        r = from_store(Path(a.store), Path(clip)) if a.store else \
+            run_clip(clip, Path(a.cache), params, log)
         out["clips"][Path(clip).name] = r
         print(f"{Path(clip).name:16s} J {r['J_before']:.3f} -> {r['J_after']:.3f}  "
               f"fp {r['fp_before']:.4f} -> {r.get('fp_after', r['fp_before']):.4f}  "
               f"{r['sfm_mode']} {r['registered']}/{r['frames']}  "
-              f"verify {r.get('verify_seconds_per_frame', 0) * 1000:.0f} ms/frame  "
-              f"{r.get('counts', {})}", flush=True)
+              f"{r.get('counts', r.get('verify', {}).get('counts', {}))}", flush=True)
     js = [c for c in out["clips"].values()]
     out["mean"] = {"J_before": float(np.mean([c["J_before"] for c in js])),
                    "J_after": float(np.mean([c["J_after"] for c in js]))}

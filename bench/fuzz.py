@@ -258,7 +258,8 @@ class Worker:
                                      env=env, text=True, start_new_session=True)
         ready = self._read(300)
         if ready is None or not ready.get("ready"):
-            raise RuntimeError("fuzz worker did not start; see its log")
+            self.kill()
+            raise RuntimeError("fuzz worker did not start")
 
     def _read(self, timeout: float):
         r, _, _ = select.select([self.proc.stdout], [], [], timeout)
@@ -295,9 +296,20 @@ def run_cases(cases: list[dict], timeout: float = 30.0, progress=None, log_path:
               env: dict | None = None) -> list[dict]:
     """Every case in a worker under the watchdog; a hang or crash restarts the worker."""
     base = Path(tempfile.mkdtemp(prefix="dshgs-fuzz-"))
-    log = open(log_path or base / "worker.log", "ab")
+    log_path = log_path or Path(tempfile.gettempdir()) / f"dshgs-fuzz-worker-{os.getpid()}.log"
+    log = open(log_path, "ab")
+
+    def start() -> Worker:
+        # the working tree may be mid-edit by someone else for a moment: retry, then say where the log is
+        for attempt in range(3):
+            try:
+                return Worker(base, log, env)
+            except RuntimeError:
+                time.sleep(5 * (attempt + 1))
+        raise RuntimeError(f"fuzz worker did not start three times; see {log_path}")
+
     results = []
-    worker = Worker(base, log, env)
+    worker = start()
     try:
         for n, case in enumerate(cases):
             t0 = time.perf_counter()
@@ -308,7 +320,7 @@ def run_cases(cases: list[dict], timeout: float = 30.0, progress=None, log_path:
                 res = dict(case, outcome="hang" if res is None else "crashed",
                            why=f"over {timeout:.0f} s" if res is None else f"worker exit status {code}",
                            seconds=round(time.perf_counter() - t0, 2))
-                worker = Worker(base, log, env)
+                worker = start()
             results.append(res)
             if progress:
                 progress(n + 1, len(cases), res)
@@ -343,7 +355,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", type=int, default=150, help="cases per target (default 150)")
     ap.add_argument("--seed", type=int, default=21)
     ap.add_argument("--only", nargs="*", help="target names")
-    ap.add_argument("--timeout", type=float, default=30.0, help="seconds per case before it counts as a hang")
+    ap.add_argument("--timeout", type=float, default=20.0, help="seconds per case before it counts as a hang")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "fuzz.json"))
     ap.add_argument("--replay", help="TARGET:MUTATOR:SEED, in-process, with its full traceback")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)

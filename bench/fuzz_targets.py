@@ -233,6 +233,8 @@ def _odd_name(inp: Inputs, victim: Path, rng) -> str:
         new = victim.with_name(stem + victim.suffix)
         victim.rename(new)
         inp.files = [new if f == victim else f for f in inp.files]
+        if inp.source == victim:  # a video: the source itself
+            inp.source = new
     inp.info["renamed"] = stem
     return f"renamed to {stem!r}"
 
@@ -281,7 +283,7 @@ def _read_video(inp: Inputs):
     return run_source_step(inp.source, inp.root / "art")
 
 
-VIDEO = Target("video_source", _make_video, _read_video, _check_video, BYTES + FS + ["huge", "huge"],
+VIDEO = Target("video_source", _make_video, _read_video, _check_video, BYTES + FS + ["huge", "huge", "odd_name"],
                special={"huge": _huge_video, "odd_name": _odd_name}, writes_store=True)
 
 

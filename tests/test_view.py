@@ -4,7 +4,6 @@ through the DevTools protocol: the page loads, the 3D canvas is not blank, dragg
 time slider with the mouse moves the server's slider and changes the dynamic layer's
 pixels, while with the dynamic layer hidden the same move changes nothing in the scene."""
 import json
-import shutil
 import socket
 import subprocess
 import time
@@ -16,6 +15,7 @@ import numpy as np
 import pytest
 
 import export_world as W
+from test_report_browser import chromium  # skips with the reason when chromium is absent
 
 pytest.importorskip("viser", reason="dshgs view needs viser (a dependency: pip install -e .)")
 websockets_sync = pytest.importorskip("websockets.sync.client", reason="websockets comes with viser")
@@ -24,15 +24,6 @@ FLAGS = ["--headless=new", "--no-sandbox", "--use-gl=swiftshader", "--enable-uns
          "--ignore-gpu-blocklist", "--enable-webgl", "--no-first-run", "--disable-background-networking",
          "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage", "--hide-scrollbars",
          "--window-size=960,640"]
-
-
-def chromium() -> str:
-    for name in ("chromium", "chromium-browser", "google-chrome"):
-        path = shutil.which(name)
-        if path:
-            return path
-    pytest.skip("chromium not installed (CI installs Debian's chromium with apt: .ci/run); "
-                "the browser check of dshgs view needs it")
 
 
 def free_port() -> int:

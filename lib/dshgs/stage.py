@@ -67,6 +67,11 @@ class Context:
         return json.loads((self.source_dir / "camera.json").read_text())
 
     def progress(self, iterable: Iterable, total: int | None = None, desc: str | None = None):
+        """A tqdm bar on a terminal; off one, a log line at least every 30 s or 10 % (dshgs.progress)."""
+        if not self.show_progress:
+            from .progress import LogProgress
+
+            return LogProgress(iterable, total=total, desc=desc, log=self.log)
         from tqdm.auto import tqdm
 
         return tqdm(iterable, total=total, desc=desc, disable=not self.show_progress,

@@ -8,6 +8,7 @@ frames/ folder, read in place.
 from __future__ import annotations
 
 import contextlib
+import logging
 from pathlib import Path
 
 import pycolmap
@@ -153,10 +154,18 @@ def incremental_options(spec: CameraSpec, num_threads: int, seed: int, min_model
 def map_incremental(database: Path, image_dir: Path, out_dir: Path, spec: CameraSpec, num_threads: int,
                     seed: int, min_model_size: int) -> list[pycolmap.Reconstruction]:
     """Incremental SfM (COLMAP mapper); the models found, largest (most images) first."""
+    from ..progress import LogProgress
+
     out_dir.mkdir(parents=True, exist_ok=True)
     opts = incremental_options(spec, num_threads, seed, min_model_size)
+    # COLMAP's own log is quieted; a line every 30 s with the registrations so far replaces it
+    # (no total: the mapper may start over, and every model it grows counts)
+    bar = LogProgress(None, desc=f"04_sfm mapper: image registrations ({len(image_ids_by_name(database))} images, "
+                                 "all models and attempts)", log=logging.getLogger("dshgs.04_sfm.mapper"))
     with quiet():
-        models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir), opts)
+        models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir), opts,
+                                              initial_image_pair_callback=lambda: bar.update(2),
+                                              next_image_callback=bar.update)
     return sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
 
 

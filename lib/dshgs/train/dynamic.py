@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, field, fields
+from functools import partial
 
 import numpy as np
 import torch
@@ -34,6 +35,7 @@ from ..gaussians4d.init import (MaskInitConfig, component_velocities, points_fro
 from ..gaussians4d.model import PARAM_NAMES, Gaussians4D
 from ..gaussians4d.render import composite, render_dynamic, render_joint, render_static
 from ..gaussians4d.static_layer import StaticLayer
+from ..progress import LogProgress
 from .dynamic_data import DynamicScene
 from .losses import photometric_loss
 
@@ -317,7 +319,8 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     ones = torch.ones(scene.height, scene.width, device=dev)
     order: list[int] = list(state.get("order", [])) if resumed is not None else []
     steps = range(start_step, total)
-    bar = progress(steps, total=total - start_step, desc="06_dynamic") if progress else steps
+    # without a progress function (off a terminal) log lines still say how training goes
+    bar = (progress or partial(LogProgress, log=log))(steps, total=total - start_step, desc="06_dynamic")
     for step in bar:
         if len(model) == 0:
             log.info("06_dynamic: no 4D Gaussian left at step %d; stopping", step)

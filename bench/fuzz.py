@@ -324,6 +324,11 @@ def run_cases(cases: list[dict], timeout: float = 30.0, progress=None, log_path:
             results.append(res)
             if progress:
                 progress(n + 1, len(cases), res)
+    except BaseException:
+        print(f"[fuzz] the workers' log is kept: {log_path}", file=sys.stderr)
+        raise
+    else:
+        log_path.unlink(missing_ok=True)  # a run that finished needs no log
     finally:
         worker.close()
         log.close()

@@ -84,3 +84,18 @@ def test_non_tty_run_logs_progress_of_05_and_06(tmp_path):
         hits = re.findall(pat.format(stage), r.stderr)
         assert len(hits) >= 3, (stage, r.stderr[-3000:])
         assert hits[-1] == (str(total), str(total))
+
+
+def test_eta_follows_the_recent_rate_after_a_slow_start(caplog):
+    class Slow(Clock):
+        def tick(self):
+            self.t += 100.0 if self.t == 0 else 1.0
+
+    clock = Slow(0)
+    bar = LogProgress(range(100), desc="loop", log=logging.getLogger("t.slow"), clock=clock, min_s=0.0)
+    with caplog.at_level(logging.INFO, logger="t.slow"):
+        for _ in bar:
+            clock.tick()
+    lines = [r.getMessage() for r in caplog.records if r.name == "t.slow"]
+    assert lines[0].startswith("loop: 1/100 (1%) | 0.01 it/s, 1m 40s elapsed")  # 30 s passed: a line
+    assert "loop: 10/100 (10%) | 1.00 it/s, 1m 49s elapsed, ETA 1m 30s" in lines[1]

@@ -66,6 +66,7 @@ class LogProgress:
 
     def _begin(self) -> None:
         self._start = self._last = self.clock()
+        self._last_n = 0
         self._step = max(1, int(round(self.total * self.every_frac))) if self.total else None
         self._next = self._step
 
@@ -83,13 +84,15 @@ class LogProgress:
         done = self.total is not None and self.n >= self.total
         due = done or now - self._last >= self.every_s or (self._next is not None and self.n >= self._next)
         if due and now - self._start >= self.min_s:
-            self._line(now - self._start)
-            self._last = now
+            self._line(now - self._start, now - self._last, self.n - self._last_n)
+            self._last, self._last_n = now, self.n
         while due and self._next is not None and self._next <= self.n:
             self._next += self._step
 
-    def _line(self, elapsed: float) -> None:
-        rate = self.n / elapsed if elapsed > 0 else float("inf")
+    def _line(self, elapsed: float, dt: float, dn: int) -> None:
+        # the rate since the previous line: a slow start (a kernel build, a cache warming)
+        # does not distort the ETA for the rest of the loop
+        rate = dn / dt if dt > 0 else float("inf")
         parts = [f"{self.desc}: {self.n}"]
         if self.total:
             parts[0] += f"/{self.total} ({100.0 * self.n / self.total:.0f}%)"

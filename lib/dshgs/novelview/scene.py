@@ -85,9 +85,11 @@ def hybrid_from_artifacts(src: Path, sfm: Path, st: Path, dyn_dir: Path | None) 
     loaded = load_static(st, _norm_of(sfm, norm_json))
     norm_json = norm_json or loaded.normalization
     sc = load_scene(frames, None, sfm, 0, norm_json)
-    static = loaded.layer
+    static, background = loaded.layer, loaded.background
     dynamic = None
     if isinstance(blob, dict):
+        if (blob.get("config") or {}).get("mode") == "all4d":  # 06's baseline: no static layer, black
+            static, background = StaticLayer.empty(static.sh_degree), torch.zeros(3)
         demoted = blob.get("demoted")
         if isinstance(demoted, dict) and len(np.asarray(demoted.get("means", []))):
             static = static.cat(StaticLayer.from_arrays(demoted))
@@ -95,7 +97,7 @@ def hybrid_from_artifacts(src: Path, sfm: Path, st: Path, dyn_dir: Path | None) 
         dynamic = model if len(model) else None
     cam = read_json_or_none(src / "camera.json") or {}
     return HybridScene(static, dynamic, sc.norm, sc.viewmats, sc.registered, sc.full_K.float(),
-                       sc.full_width, sc.full_height, sc.times, loaded.background, frames,
+                       sc.full_width, sc.full_height, sc.times, background, frames,
                        float(cam.get("fps") or 10.0))
 
 

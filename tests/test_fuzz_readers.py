@@ -28,11 +28,6 @@ fuzz = _load("fuzz")
 targets = _load("fuzz_targets")
 
 
-# The store's own readers (manifest.json, latest.json: lib/dshgs/pipeline/store.py) are
-# fixed by a patch handed to the lead with issue 21; until it lands that target is an xfail.
-STORE_PENDING = {"store_manifest"}
-
-
 @pytest.fixture(scope="module")
 def slice_results():
     # 7 cases per target, mutators taken with a stride so the slice is not all byte edits
@@ -40,21 +35,10 @@ def slice_results():
     return fuzz.run_cases(cases, timeout=30.0)
 
 
-def _bad(results, keep):
-    return [f"{r['target']}:{r['mutator']}:{r['seed']} {r['outcome']}: {r.get('message', '')[:150]} "
-            f"{r.get('why', '')[:150]}" for r in results if keep(r["target"]) and r["outcome"] not in ("ok", "error")]
-
-
 def test_seeded_slice_has_no_traceback_hang_or_half_written_artifact(slice_results):
-    bad = _bad(slice_results, lambda t: t not in STORE_PENDING)
+    bad = [f"{r['target']}:{r['mutator']}:{r['seed']} {r['outcome']}: {r.get('message', '')[:150]} "
+           f"{r.get('why', '')[:150]}" for r in slice_results if r["outcome"] not in ("ok", "error")]
     assert not bad, "replay with python bench/fuzz.py --replay TARGET:MUTATOR:SEED\n" + "\n".join(bad)
-
-
-@pytest.mark.xfail(strict=True, reason="store.py reads a manifest/latest.json that is a folder, FIFO or "
-                   "a JSON list unguarded: the patch is with the lead (issue 21)")
-def test_seeded_slice_store_readers(slice_results):
-    bad = _bad(slice_results, lambda t: t in STORE_PENDING)
-    assert not bad, "\n".join(bad)
 
 
 def test_slice_covers_every_reader_with_both_outcomes(slice_results):

@@ -71,7 +71,8 @@ def expand_path(value: str, base: Path) -> Path:
     return p if p.is_absolute() else (base / p)
 
 
-def resolve_source(pipeline: Pipeline, source: str, name: str | None) -> tuple[str | None, Path, str]:
+def resolve_source(pipeline: Pipeline, source: str, name: str | None,
+                   store_root: Path | None = None) -> tuple[str | None, Path, str]:
     """SOURCE (a dataset name or a path) -> (dataset entry name or None, path, store name)."""
     if source in pipeline.datasets:
         path = expand_path(str(pipeline.datasets[source]["path"]), pipeline.path.parent)
@@ -79,10 +80,12 @@ def resolve_source(pipeline: Pipeline, source: str, name: str | None) -> tuple[s
     path = Path(source).expanduser()
     if not path.exists():
         known = ", ".join(pipeline.datasets) or "none"
-        raise DshgsError(f"{source}: no such file or folder, and not a dataset in {pipeline.path} "
-                         f"(datasets: {known})")
-    default = re.sub(r"[^A-Za-z0-9._-]+", "-", path.resolve().name).strip("-.") or "scene"
-    return None, path, check_dataset_name(name or default)
+        what = "a dangling symlink" if path.is_symlink() else "no such file or folder"
+        raise DshgsError(f"{source}: {what}, and not a dataset in {pipeline.path}; check the path or use "
+                         f"one of the datasets ({known})")
+    from ..sources.naming import default_dataset_name
+
+    return None, path, check_dataset_name(name or default_dataset_name(path, store_root))
 
 
 def source_key(src, params: dict, store: Store) -> str:
@@ -103,7 +106,11 @@ def plan(pipeline: Pipeline, source: str, store: Store, *, name: str | None = No
          profile: str | None = None, sets: list[str] | None = None, until: str | None = None,
          only: str | None = None, force: list[str] | None = None) -> tuple[Plan, Any]:
     """Keys, cache state and reasons for every step; marks the steps selected to run."""
-    entry, path, dataset = resolve_source(pipeline, source, name)
+    entry, path, dataset = resolve_source(pipeline, source, name, store.root)
+    if entry is None:  # a derived name must not mix two sources in one store folder
+        from ..sources.naming import check_same_source
+
+        check_same_source(dataset, path, store.read_latest(dataset), named=name is not None)
     profile = profile or pipeline.default_profile
     params = pipeline.resolve(profile=profile, dataset=entry, sets=sets)
     src = _open_source(path, params[SOURCE])  # validates the input before anything is written

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from ..errors import DshgsError
+from ..io import read_json_record
 
 DATASET_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 MANIFEST = "manifest.json"
@@ -64,10 +65,7 @@ class DigestCache:
     def __init__(self, file: Path):
         self.file = file
         self._lock = threading.Lock()
-        try:
-            self._data = json.loads(file.read_text())
-        except (OSError, ValueError):
-            self._data = {}
+        self._data = read_json_record(file) or {}
         self._dirty = False
 
     def digest(self, path: Path) -> str:
@@ -76,7 +74,7 @@ class DigestCache:
         ident = f"{st.st_size}:{st.st_mtime_ns}"
         with self._lock:
             hit = self._data.get(str(path))
-            if hit and hit[0] == ident:
+            if isinstance(hit, list) and len(hit) == 2 and hit[0] == ident:
                 return hit[1]
         d = sha256_file(path)
         with self._lock:
@@ -124,11 +122,7 @@ class Store:
 
     # -- completeness and integrity ------------------------------------------------------
     def manifest(self, dataset: str, stage: str, key: str) -> dict | None:
-        f = self.artifact(dataset, stage, key) / MANIFEST
-        try:
-            return json.loads(f.read_text())
-        except (OSError, ValueError):
-            return None
+        return read_json_record(self.artifact(dataset, stage, key) / MANIFEST)
 
     def verify(self, dataset: str, stage: str, key: str) -> list[str]:
         """Problems with a complete artifact (missing, resized or changed files), [] if sound."""
@@ -136,8 +130,12 @@ class Store:
         man = self.manifest(dataset, stage, key)
         if man is None:
             return [f"{folder / MANIFEST} missing or unreadable"]
+        files = man.get("files", {})
+        if not isinstance(files, dict) or not all(isinstance(i, dict) and isinstance(i.get("size"), int)
+                                                  and isinstance(i.get("sha256"), str) for i in files.values()):
+            return [f"{folder / MANIFEST} has no valid file list"]
         problems = []
-        for rel, info in man.get("files", {}).items():
+        for rel, info in files.items():
             p = folder / rel
             if not p.is_file():
                 problems.append(f"{rel} missing")
@@ -160,11 +158,8 @@ class Store:
         best = None
         if d.is_dir():
             for sub in d.iterdir():
-                if sub.name.startswith(".") or not (sub / MANIFEST).is_file():
-                    continue
-                try:
-                    man = json.loads((sub / MANIFEST).read_text())
-                except ValueError:
+                man = None if sub.name.startswith(".") else read_json_record(sub / MANIFEST)
+                if man is None or not isinstance(man.get("finished", 0), (int, float)):
                     continue
                 if best is None or man.get("finished", 0) > best.get("finished", 0):
                     best = man
@@ -251,10 +246,7 @@ class Store:
         write_json_atomic(self.root / dataset / "latest.json", record)
 
     def read_latest(self, dataset: str) -> dict | None:
-        try:
-            return json.loads((self.root / check_dataset_name(dataset) / "latest.json").read_text())
-        except (OSError, ValueError):
-            return None
+        return read_json_record(self.root / check_dataset_name(dataset) / "latest.json")
 
 
 class Checkpoint:
@@ -298,7 +290,11 @@ class Checkpoint:
             if self.log:
                 self.log.warning(f"{f}: unreadable checkpoint, starting from scratch")
             return None
-        return blob["state"], int(blob["step"])
+        if not (isinstance(blob, dict) and "state" in blob and isinstance(blob.get("step"), int)):
+            if self.log:
+                self.log.warning(f"{f}: not a checkpoint of this stage, starting from scratch")
+            return None
+        return blob["state"], blob["step"]
 
 
 def write_json_atomic(path: Path, obj: Any) -> None:
@@ -315,7 +311,8 @@ def write_json_atomic(path: Path, obj: Any) -> None:
         tmp.unlink(missing_ok=True)
         if e.errno == errno.ENOSPC:
             raise DshgsError(f"{path}: no space left on device; free space or pass --artifacts DIR") from None
-        raise
+        raise DshgsError(f"{path}: cannot be written ({e.strerror}); remove what is in the way or pass "
+                         "--artifacts DIR") from None
 
 
 def _nearly_full(path: Path, margin: int = 1 << 20) -> bool:

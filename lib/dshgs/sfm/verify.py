@@ -11,8 +11,9 @@ frames (triangulate.py) and asked three questions that need no appearance model:
 
   reprojection  its RMS reprojection error exceeds what static points show in this clip:
                 threshold = median + k x 1.4826 MAD of the RMS of the reference tracks (those
-                outside stage 03's masks), per track length. Principled, not fitted: it is
-                the matcher's own noise on this clip, whatever the resolution or backend.
+                outside stage 03's masks), per track length and per quantile bin of the
+                track's image motion (matching errors grow with it). Principled, not
+                fitted: the matcher's own noise on this clip, whatever resolution or backend.
   cheirality    the point triangulates behind the cameras: inverse depth rho < -z sigma_rho.
   depth order   it lies behind the static surface it hides: rho < rho_static - z sigma_rho,
                 rho_static the farthest SfM point near the track that projects onto the
@@ -47,6 +48,7 @@ VERIFY_DEFAULTS = {
     "verify_track_len": 5,       # observations per track (chained pairs + 1), >= 3
     "verify_per_start": 1500,    # tracks seeded per pair
     "verify_noise_k": 5.0,       # reprojection threshold: median + k x 1.4826 MAD (static tracks)
+    "verify_motion_bins": 5,     #   ... per track length and per quantile bin of image motion
     "verify_z": 3.0,             # depth tests: sigmas of inverse depth a violation must exceed
     "verify_min_tracks": 20,     # a region needs this many tracks for any verdict
     "verify_wilson_z": 2.0,      # verdicts on the Wilson bounds of the failure rates
@@ -83,7 +85,7 @@ def check_verify_params(params: dict) -> None:
                                              float(p["verify_depth_frac"])):
         raise DshgsError("04_sfm param verify_static_frac must be below verify_dynamic_frac and "
                          "verify_depth_frac")
-    for k in ("verify_noise_k", "verify_z", "verify_wilson_z", "verify_min_tracks", "verify_per_start",
+    for k in ("verify_noise_k", "verify_motion_bins", "verify_z", "verify_wilson_z", "verify_min_tracks", "verify_per_start",
               "verify_cell_frac", "verify_interior_frac", "verify_remap_change"):
         if k in p and float(p[k]) < 0:
             raise DshgsError(f"04_sfm param {k} must be >= 0")
@@ -228,13 +230,32 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
     med, mad, thr_all = _robust_threshold(fit.rms_px[ref], k)
     thr = np.full(N, thr_all)
     per_len = {}
+    # the matcher's error grows with the image motion (a near rock moving 5 px per frame is
+    # matched less precisely than the far wall): thresholds per track length and per
+    # quantile bin of the track's mean image step, each from its own reference tracks
+    step = np.nanmean(np.linalg.norm(np.diff(np.where(valid[..., None], xy, np.nan), axis=1),
+                                     axis=-1), axis=1)
+    step = np.where(np.isfinite(step), step, 0.0)
+    bins = int(p["verify_motion_bins"])
     for n in np.unique(n_obs):
         sel = ref & (n_obs == n)
-        if sel.sum() >= 50:
-            m_, d_, t_ = _robust_threshold(fit.rms_px[sel], k)
-            thr[n_obs == n] = t_
-            per_len[int(n)] = {"reference_tracks": int(sel.sum()), "median_px": m_,
-                               "mad_px": d_, "threshold_px": t_}
+        if sel.sum() < 50:
+            continue
+        m_, d_, t_ = _robust_threshold(fit.rms_px[sel], k)
+        thr[n_obs == n] = t_
+        row = {"reference_tracks": int(sel.sum()), "median_px": m_, "mad_px": d_,
+               "threshold_px": t_, "by_step": []}
+        nb = max(1, min(bins, int(sel.sum() // 50)))
+        edges = np.quantile(step[sel], np.linspace(0, 1, nb + 1)[1:-1]) if nb > 1 else []
+        b_all = np.digitize(step, edges)
+        b_ref = b_all[sel]
+        for b in range(nb):
+            mb, db, tb = _robust_threshold(fit.rms_px[sel][b_ref == b], k)
+            thr[(n_obs == n) & (b_all == b)] = tb
+            lo = 0.0 if b == 0 else float(edges[b - 1])
+            row["by_step"].append({"step_px_from": lo, "median_px": mb, "mad_px": db,
+                                   "threshold_px": tb})
+        per_len[int(n)] = row
     noise = {"reference_tracks": int(ref.sum()), "median_rms_px": med, "mad_px": mad,
              "threshold_px": thr_all, "k": k, "per_length": per_len,
              "reference_outlier_rate": float(np.mean(fit.rms_px[ref] > thr[ref]))}

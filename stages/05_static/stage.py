@@ -31,6 +31,10 @@ PARAMS = {
     "background": "random",
     "seed": 0,
     "eval_every": 100,
+    "steps_per_frame": 0.0,
+    "min_iterations": 500,
+    "early_stop_patience": 0,
+    "early_stop_delta": 0.05,
     "holdout_every": 8,
     "mask_dilate_px": 2,
     "render_scale": 1.0,
@@ -55,9 +59,12 @@ def check_params(params: dict) -> None:
         bad("render_scale", "use a value in (0, 1]")
     if not 0 <= params["ssim_lambda"] <= 1:
         bad("ssim_lambda", "use a value in [0, 1]")
-    for key in ("holdout_every", "mask_dilate_px", "checkpoint_every", "eval_every", "random_init"):
+    for key in ("holdout_every", "mask_dilate_px", "checkpoint_every", "eval_every", "random_init",
+                "steps_per_frame", "early_stop_patience"):
         if params[key] < 0:
             bad(key, "use 0 or more")
+    if params["min_iterations"] < 1:
+        bad("min_iterations", "use at least 1")
     if params["max_gaussians"] < 1 or params["densify_every"] < 1:
         bad("max_gaussians" if params["max_gaussians"] < 1 else "densify_every", "use at least 1")
 

@@ -20,14 +20,16 @@ from ..errors import DshgsError
 
 
 def load_frames(paths: list[Path], ids: list[int], width: int, height: int) -> Tensor:
-    """Frames `ids` of `paths` as uint8 [C,H,W,3] RGB, resized (area) to width x height."""
-    out = []
-    for i in ids:
+    """Frames `ids` of `paths` as uint8 [C,H,W,3] RGB, resized (area) to width x height.
+    Filled in place (3 bytes a pixel, no second stacked copy): 1800 frames at 480x270
+    are 0.7 GB."""
+    out = torch.empty((len(ids), height, width, 3), dtype=torch.uint8)
+    for k, i in enumerate(ids):
         img = io.read_image(paths[i])
         if img.shape[1] != width or img.shape[0] != height:
             img = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
-        out.append(torch.from_numpy(np.ascontiguousarray(img)))
-    return torch.stack(out)
+        out[k] = torch.from_numpy(np.ascontiguousarray(img))
+    return out
 
 
 def dynamic_mask(mask_dir: Path | None, index: int, full_size: tuple[int, int]) -> np.ndarray:
@@ -48,13 +50,15 @@ def dynamic_mask(mask_dir: Path | None, index: int, full_size: tuple[int, int]) 
 
 def static_weights(mask_dir: Path | None, ids: list[int], full_size: tuple[int, int],
                    width: int, height: int, dilate_px: int = 0) -> tuple[Tensor, list[float]]:
-    """Static weights float32 [C,H,W] (1 = supervised) at width x height, and the dynamic
-    fraction (after dilation, at full size) of each frame."""
+    """Static weights bool [C,H,W] (True = supervised) at width x height, and the dynamic
+    fraction (after dilation, at full size) of each frame. bool, filled in place: one
+    byte a pixel for a long clip (float32 was four, plus a stacked copy)."""
     kernel = None
     if dilate_px > 0:
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1))
-    out, fractions = [], []
-    for i in ids:
+    out = torch.empty((len(ids), height, width), dtype=torch.bool)
+    fractions = []
+    for k, i in enumerate(ids):
         dyn = dynamic_mask(mask_dir, i, full_size).astype(np.uint8)
         if kernel is not None and dyn.any():
             dyn = cv2.dilate(dyn, kernel)
@@ -62,8 +66,8 @@ def static_weights(mask_dir: Path | None, ids: list[int], full_size: tuple[int, 
         if dyn.shape != (height, width):
             # INTER_AREA averages: any dynamic pixel inside a low-res pixel makes it > 0.
             dyn = cv2.resize(dyn.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA)
-        out.append(torch.from_numpy((dyn <= 0).astype(np.float32)))
-    return torch.stack(out), fractions
+        out[k] = torch.from_numpy(dyn <= 0)
+    return out, fractions
 
 
 def load_points(sparse_dir: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -137,8 +137,9 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
 
     metrics = {
         "train": block("train"), "holdout": block("holdout"), "gaussians": len(model),
-        "steps": res.steps, "resumed_from": res.resumed_from,
-        "train_wall_seconds": round(res.wall_seconds, 2),
+        "steps": res.steps, "planned_steps": res.planned_steps, "stopped_early_at": res.stopped_early,
+        "resumed_from": res.resumed_from,
+        "train_wall_seconds": round(res.wall_seconds, 2), "ms_per_step": res.ms_per_step,
         "wall_seconds": round(time.perf_counter() - t0, 2),
         "frame_size": [cams.full_width, cams.full_height], "train_size": [Wt, Ht],
         "registered": len(cams.frame_ids), "unregistered": unregistered,

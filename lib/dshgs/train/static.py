@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Callable
 
 import numpy as np
@@ -55,6 +55,15 @@ class TrainConfig:
     background: str = "random"      # training background: random | black | white
     seed: int = 0
     eval_every: int = 100           # held-out PSNR for the curves every this many steps (0 = off)
+    # Budget that follows the clip: steps_per_frame > 0 makes the run
+    # clamp(steps_per_frame x training frames, min_iterations, iterations) steps long
+    # (`iterations` is then the most); 0 = exactly `iterations` steps.
+    steps_per_frame: float = 0.0
+    min_iterations: int = 500
+    # Early stop: after min_iterations, stop once this many held-out evaluations in a row
+    # (every eval_every steps) have not beaten the best by early_stop_delta dB (0 = off).
+    early_stop_patience: int = 0
+    early_stop_delta: float = 0.05
 
     @classmethod
     def from_params(cls, params: dict) -> "TrainConfig":
@@ -66,6 +75,10 @@ class TrainConfig:
             raise DshgsError(f"05_static.sh_degree={cfg.sh_degree}: use 0..3")
         if cfg.iterations < 1:
             raise DshgsError(f"05_static.iterations={cfg.iterations}: use at least 1")
+        if cfg.steps_per_frame < 0 or cfg.min_iterations < 1 or cfg.early_stop_patience < 0:
+            raise DshgsError("05_static: steps_per_frame and early_stop_patience must be >= 0 and "
+                             f"min_iterations >= 1 (got {cfg.steps_per_frame}, {cfg.early_stop_patience}, "
+                             f"{cfg.min_iterations})")
         return cfg
 
 
@@ -100,6 +113,75 @@ class TrainResult:
     wall_seconds: float           # training time (the evaluation for the curves excluded)
     curves: dict[str, list]       # see `_new_curves`
     resumed_from: int | None      # the step a checkpoint brought the run to, if any
+    ms_per_step: dict = field(default_factory=dict)  # `StepTimer.ms_per_step`
+    planned_steps: int = 0            # `planned_iterations` of the run
+    stopped_early: int | None = None  # the step an early stop ended the run at, if it did
+
+
+class StepTimer:
+    """Wall time of each part of a training step, summed over steps (CPU torch runs
+    synchronously, so perf_counter between calls is the part's time; on CUDA the parts
+    are only as exact as the kernels' queueing allows). Parts: raster_fwd, raster_bwd,
+    loss (forward and backward), optimizer, densify (the strategy's bookkeeping and
+    refinement). The process CPU time of each part is kept too (`cpu_ms`): on a shared
+    machine it is the steadier number."""
+    PARTS = ("raster_fwd", "raster_bwd", "loss", "optimizer", "densify")
+
+    def __init__(self):
+        self.total = dict.fromkeys(self.PARTS, 0.0)
+        self.cpu = dict.fromkeys(self.PARTS, 0.0)
+        self.steps = 0
+        self._t = self._c = 0.0
+
+    def start(self) -> None:
+        self.steps += 1
+        self._t, self._c = time.perf_counter(), time.process_time()
+
+    def lap(self, part: str) -> None:
+        now, cpu = time.perf_counter(), time.process_time()
+        self.total[part] += now - self._t
+        self.cpu[part] += cpu - self._c
+        self._t, self._c = now, cpu
+
+    def ms_per_step(self) -> dict:
+        n = max(self.steps, 1)
+
+        def per_step(total: dict) -> dict:
+            out = {k: round(1e3 * v / n, 2) for k, v in total.items()}
+            out["total"] = round(sum(out.values()), 2)
+            raster = out["raster_fwd"] + out["raster_bwd"]
+            out["non_raster_share"] = round(1 - raster / out["total"], 3) if out["total"] > 0 else 0.0
+            return out
+
+        return {**per_step(self.total), "cpu_ms": per_step(self.cpu), "steps": self.steps}
+
+    def summary(self) -> str:
+        m = self.ms_per_step()
+        return (", ".join(f"{k} {m[k]:.1f}" for k in self.PARTS)
+                + f"; total {m['total']:.1f}, non-raster {100 * m['non_raster_share']:.0f} %")
+
+
+def planned_iterations(cfg: TrainConfig, n_train: int) -> int:
+    """Steps of the run: `iterations`, or with steps_per_frame > 0 that many per training
+    frame, at least min_iterations and at most iterations."""
+    if cfg.steps_per_frame <= 0:
+        return cfg.iterations
+    want = int(round(cfg.steps_per_frame * n_train))
+    return max(min(want, cfg.iterations), min(cfg.min_iterations, cfg.iterations))
+
+
+def early_stop_due(cfg: TrainConfig, eval_steps: list[int], eval_psnr: list[float]) -> bool:
+    """True when the last `early_stop_patience` evaluations at or after min_iterations
+    all fell short of the best earlier one by early_stop_delta (read from the curves, so
+    a resumed run decides as an uninterrupted one)."""
+    n = cfg.early_stop_patience
+    if n <= 0 or len(eval_psnr) <= n or eval_steps[-1] < cfg.min_iterations:
+        return False
+    vals = [v for v in eval_psnr if math.isfinite(v)]
+    if len(vals) != len(eval_psnr):
+        return False
+    best_before = max(eval_psnr[:-n])
+    return max(eval_psnr[-n:]) < best_before + cfg.early_stop_delta
 
 
 def split_holdout(frame_ids: list[int], every: int) -> tuple[list[int], list[int]]:
@@ -257,48 +339,75 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: T
         sstate = strategy.initialize_state(scene_scale=cfg.extent)
     viewmats, Ks = data.cams.viewmats.to(device), data.cams.Ks.to(device)
     W, H = data.cams.width, data.cams.height
-    end = cfg.iterations if stop_after is None else min(cfg.iterations, stop_after)
+    total = planned_iterations(cfg, len(data.train))
+    if log and total != cfg.iterations:
+        log.info(f"05_static: {total} steps ({cfg.steps_per_frame:g} per training frame x "
+                 f"{len(data.train)} frames, within [{cfg.min_iterations}, {cfg.iterations}])")
+    end = total if stop_after is None else min(total, stop_after)
+    stopped_early = None
 
-    steps = range(start, end)
-    bar = progress(steps, total=len(steps), desc="05_static") if progress else steps
+    todo = range(start, end)
+    bar = progress(todo, total=len(todo), desc="05_static") if progress else todo
     t_last = time.perf_counter()
     recent: list[float] = []
+    timer = StepTimer()
     for step in bar:
         k = frame_at(step, data.train, cfg.seed)
-        GaussianModel.set_means_lr(optimizers, GaussianModel.means_lr(step, cfg.iterations, cfg.extent))
+        GaussianModel.set_means_lr(optimizers, GaussianModel.means_lr(step, total, cfg.extent))
         deg = GaussianModel.sh_degree_at(step, cfg.sh_degree, max(cfg.sh_increase_every, 1))
         bg = background_color(cfg.background, step, cfg.seed).to(device)
+        timer.start()
         render, _, meta = model.render(viewmats[k:k + 1], Ks[k:k + 1], W, H, sh_degree=deg,
                                        backgrounds=bg[None])
+        timer.lap("raster_fwd")
         strategy.step_pre_backward(model.params, optimizers, sstate, step, meta)
+        timer.lap("densify")
         gt, wk = data.image(k, device), data.weight(k, device)
-        loss, parts = photometric_loss(render[0], gt, wk, cfg.ssim_lambda)
+        # the loss on a detached copy of the render, so that its backward and the
+        # rasterizer's can be timed apart (the gradients are the same as one backward)
+        pred = render[0].detach().requires_grad_()
+        loss, parts = photometric_loss(pred, gt, wk, cfg.ssim_lambda)
         loss.backward()
+        timer.lap("loss")
+        render[0].backward(pred.grad)
+        timer.lap("raster_bwd")
         for opt in optimizers.values():
             opt.step()
             opt.zero_grad(set_to_none=True)
+        timer.lap("optimizer")
         strategy.step_post_backward(model.params, optimizers, sstate, step, meta)
+        timer.lap("densify")
 
         now = time.perf_counter()
         wall += now - t_last
-        psnr = masked_psnr(render[0], gt, wk)
+        psnr = masked_psnr(pred, gt, wk)
         curves["step"].append(step + 1)
         curves["wall"].append(round(wall, 4))
         curves["loss"].append(float(loss.detach()))
         curves["psnr"].append(psnr)
         recent = (recent + [psnr])[-20:]
         done = step + 1
-        if cfg.eval_every > 0 and data.holdout and (done % cfg.eval_every == 0 or done == cfg.iterations):
+        if cfg.eval_every > 0 and data.holdout and (done % cfg.eval_every == 0 or done == total):
             curves["eval_step"].append(done)
             curves["eval_wall"].append(round(wall, 4))
             curves["eval_psnr"].append(_holdout_psnr(model, data, deg, eval_background(cfg.background)))
             curves["eval_gaussians"].append(len(model))
+            if early_stop_due(cfg, curves["eval_step"], curves["eval_psnr"]):
+                stopped_early = done
+                if log:
+                    log.info(f"05_static: early stop at step {done} of {total}: held-out PSNR "
+                             f"{curves['eval_psnr'][-1]:.2f} dB, best {max(curves['eval_psnr']):.2f} dB, "
+                             f"no gain of {cfg.early_stop_delta} dB in {cfg.early_stop_patience} evaluations")
+                break
         if hasattr(bar, "set_postfix") and (done % 10 == 0 or done == end):
             bar.set_postfix(loss=f"{curves['loss'][-1]:.4f}", psnr=f"{np.mean(recent):.2f}", n=len(model))
-        if checkpoint is not None and checkpoint.due(done) and done < cfg.iterations:
+        if checkpoint is not None and checkpoint.due(done) and done < total:
             checkpoint.save(_state(model, optimizers, sstate, curves, wall), done)
         t_last = time.perf_counter()
-    return TrainResult(model, end, wall, curves, resumed)
+    if log and timer.steps:
+        log.info(f"05_static: ms per step {timer.summary()}")
+    steps = stopped_early if stopped_early is not None else end
+    return TrainResult(model, steps, wall, curves, resumed, timer.ms_per_step(), total, stopped_early)
 
 
 def config_dict(cfg: TrainConfig) -> dict:

@@ -1,0 +1,87 @@
+"""Stage 05's budget that follows the clip (steps_per_frame within [min_iterations,
+iterations]), the early stop on held-out PSNR, and the per-part step timer."""
+import math
+
+import pytest
+import torch
+
+from dshgs.train.static import TrainConfig, early_stop_due, planned_iterations
+
+W, H, FRAMES = 64, 36, 12
+
+
+def test_planned_iterations_follow_the_clip_within_bounds():
+    assert planned_iterations(TrainConfig(iterations=1500), 1000) == 1500       # off: fixed
+    cfg = TrainConfig(iterations=4000, steps_per_frame=20, min_iterations=500)
+    assert planned_iterations(cfg, 10) == 500                                   # floor
+    assert planned_iterations(cfg, 99) == 1980                                  # 20 x 99
+    assert planned_iterations(cfg, 1800) == 4000                                # ceiling
+    # a floor above the ceiling: the ceiling wins (iterations is the most)
+    assert planned_iterations(TrainConfig(iterations=300, steps_per_frame=1, min_iterations=500), 3) == 300
+
+
+def test_early_stop_rule():
+    cfg = TrainConfig(early_stop_patience=2, early_stop_delta=0.1, min_iterations=200)
+    steps = [100, 200, 300, 400]
+    assert not early_stop_due(TrainConfig(), steps, [20, 21, 21, 21])          # off by default
+    assert early_stop_due(cfg, steps, [20.0, 25.0, 25.05, 24.9])               # +0.05 < 0.1 twice
+    assert not early_stop_due(cfg, steps, [20.0, 25.0, 25.05, 25.2])           # +0.2 counts
+    assert not early_stop_due(cfg, steps[:2], [20.0, 19.0])                    # too few evaluations
+    assert not early_stop_due(cfg, [50, 100, 150], [20.0, 19.0, 19.0])         # before min_iterations
+    assert not early_stop_due(cfg, steps, [20.0, 25.0, math.nan, 24.0])        # NaN: keep going
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    from dshgs import synth
+    from dshgs.train.cameras import load_cameras, read_normalization
+    from dshgs.train.data import load_frames, load_points, static_weights
+    from dshgs.train.ground_truth import sfm_from_scene
+    from dshgs.train.static import TrainData, split_holdout
+
+    root = tmp_path_factory.mktemp("budget")
+    scene = synth.generate("courtyard", root / "scene", frames=FRAMES, size=(W, H), seed=1)
+    sfm = sfm_from_scene(scene, root / "04", n_points=800, seed=0)
+    norm = read_normalization(sfm / "normalization.json")
+    cams = load_cameras(sfm / "cameras.json", norm, FRAMES)
+    images = load_frames(sorted((scene / "frames").glob("*.png")), cams.frame_ids, W, H)
+    weights, _ = static_weights(scene / "masks", cams.frame_ids, (W, H), W, H, 1)
+    assert weights.dtype == torch.bool
+    train, hold = split_holdout(cams.frame_ids, 8)                # frames 0 and 8 held out
+    xyz, rgb = load_points(sfm / "sparse")
+    return TrainData(images, weights, cams, train, hold), norm.apply(xyz), rgb
+
+
+class Log:
+    def __init__(self):
+        self.lines = []
+
+    def info(self, msg):
+        self.lines.append(msg)
+
+
+def test_steps_per_frame_and_early_stop_in_a_run(small):
+    from dshgs.train.static import StepTimer, train_static
+
+    torch.set_num_threads(1)
+    data, xyz, rgb = small
+    assert len(data.train) == 10
+    log = Log()
+    res = train_static(data, xyz, rgb, TrainConfig(iterations=60, steps_per_frame=2, min_iterations=10,
+                                                   eval_every=0, densify_start=10, densify_every=10), log=log)
+    assert res.planned_steps == res.steps == 20 and len(res.curves["step"]) == 20
+    assert res.stopped_early is None
+    assert any("20 steps (2 per training frame x 10 frames" in s for s in log.lines)
+    ms = res.ms_per_step
+    assert ms["steps"] == 20 and set(StepTimer.PARTS) <= set(ms)
+    assert ms["total"] == pytest.approx(sum(ms[k] for k in StepTimer.PARTS), abs=0.05)
+    assert 0 < ms["non_raster_share"] < 1 and ms["cpu_ms"]["total"] > 0
+
+    # an unreachable gain (100 dB): the run ends at the first evaluation where the rule may
+    # act (step 15: three evaluations, two after the best, past min_iterations 10)
+    log = Log()
+    res = train_static(data, xyz, rgb, TrainConfig(iterations=60, eval_every=5, min_iterations=10,
+                                                   early_stop_patience=2, early_stop_delta=100.0), log=log)
+    assert res.stopped_early == res.steps == 15 and res.planned_steps == 60
+    assert len(res.curves["step"]) == 15 and res.curves["eval_step"] == [5, 10, 15]
+    assert any(s.startswith("05_static: early stop at step 15 of 60") for s in log.lines)

@@ -95,17 +95,24 @@ def test_paths_look_at_the_focus_point(run):
     _, _, _, scene = run
     V, reg, pts = scene.viewmats.numpy(), scene.registered.numpy(), scene.static.means.numpy()
     center, focus, dist = focus_point(V[reg], pts)
+    up = -V[reg][:, 1, :3].mean(0)  # the input cameras' mean "up" (OpenCV y is down)
     for kind in ("orbit", "spiral"):
         P = camera_path(kind, V, reg, pts, 16)
         assert P.shape == (16, 4, 4)
         for T in P:
             np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+            assert np.linalg.det(T[:3, :3]) > 0.999  # a rotation, not a reflection
+            assert T[1, :3] @ up < 0 and abs(T[0, :3] @ up) < 0.5  # image down is world down: not upside down
             c = -T[:3, :3].T @ T[:3, 3]
             f = T[:3, :3] @ focus + T[:3, 3]  # the focus point in camera coordinates
             assert f[2] > 0 and np.hypot(f[0], f[1]) < 1e-6 * max(1.0, f[2]), kind
         if kind == "orbit":
             r = [np.linalg.norm(-T[:3, :3].T @ T[:3, 3] - focus) for T in P]
             np.testing.assert_allclose(r, r[0], rtol=1e-6)
+    # the spiral's first pose looks like the middle input camera (same side, same way up)
+    S = camera_path("spiral", V, reg, pts, 16)[0]
+    mid = V[reg][len(V[reg]) // 2]
+    assert np.trace(S[:3, :3] @ mid[:3, :3].T) > 2.5  # within ~40 degrees
     P = camera_path("interp", V, reg, pts, 22)
     np.testing.assert_allclose(P[0], V[reg][0], atol=1e-6)
     np.testing.assert_allclose(P[-1], V[reg][-1], atol=1e-6)

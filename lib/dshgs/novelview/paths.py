@@ -32,7 +32,7 @@ def look_at(center: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarra
     direction that should point up in the image (-y in OpenCV axes)."""
     z = target - center
     z = z / max(np.linalg.norm(z), 1e-12)
-    x = np.cross(z, -up)  # OpenCV: x = y cross z with y = -up
+    x = np.cross(-up, z)  # OpenCV axes are right-handed: x = y cross z, with y = -up (image down)
     if np.linalg.norm(x) < 1e-9:
         x = np.cross(z, np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0]))
     x = x / np.linalg.norm(x)

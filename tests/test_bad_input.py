@@ -207,7 +207,7 @@ CONFIG_CASES = {
     "wrong_type_source": (_sub("max_side: 480", "max_side: big"), ["source.max_side", "must be"]),
     "needs_mismatch": (_sub("needs: [source, 01_sam2, 02_roma]", "needs: [source, 01_sam2]"),
                        ["03_classify", "INPUTS", "make them agree"]),
-    "needs_unknown": (_sub("needs: [source, 03_classify]", "needs: [source, 03_clasify]"),
+    "needs_unknown": (_sub("needs: [source, 03_classify, 04_sfm]", "needs: [source, 03_clasify, 04_sfm]"),
                       ["03_clasify", "not a stage declared before it"]),
     "not_yaml": (lambda t: t + "\n  : : [unclosed\n", ["not valid YAML", "line"]),
     "not_a_mapping": (lambda t: "- just\n- a list\n", ["must be a mapping"]),
@@ -287,7 +287,7 @@ def test_tau_out_of_range_is_refused_when_params_resolve(tmp_path, capsys, bad):
 
 
 def test_tau_out_of_range_in_pipeline_yaml_names_it(tmp_path, capsys):
-    cfg = pipeline_copy(tmp_path, _sub("tau_density: 0.01", "tau_density: 1.5"))
+    cfg = pipeline_copy(tmp_path, _sub("criterion: ratio  #", "tau_density: 1.5  #"))
     src, _ = write_frames(tmp_path / "src")
     assert_one_line_error(run(capsys, src, tmp_path / "art", config=cfg), "tau_density", "out of range")
     assert not (tmp_path / "art").exists()

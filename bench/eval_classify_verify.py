@@ -143,9 +143,33 @@ def run_clip(clip: str, cache: Path, params: dict, log) -> dict:
     return row
 
 
-def from_store(store: Path, scene: Path) -> dict:
+def reverify(a01: Path, a02: Path, a03: Path, a04: Path, scene: Path, params: dict, log):
+    """The verification run again with this code on a pipeline run's artifacts: 01's ids,
+    02's pairs, 03's masks and 04's model (after its bundle adjustment)."""
+    import pycolmap
+
+    from dshgs.classify.artifacts import read_id_maps, read_pairs
+
+    ids, pairs = read_id_maps(a01), read_pairs(a02)
+    first = read_masks(a03 / "masks", len(ids))
+    cams = json.loads((a04 / "cameras.json").read_text())
+    w2c = [None if f["world_to_camera"] is None else np.asarray(f["world_to_camera"])
+           for f in cams["frames"]]
+    mode = json.loads((a04 / "registration.json").read_text())["mode"]
+    res = SfmResult(mode, pycolmap.Reconstruction(str(a04 / "sparse")), w2c,
+                    [f["file"] for f in cams["frames"]], (cams["width"], cams["height"]), None, {})
+    frames = sorted((scene / "frames").glob("*.png"))
+    if mode not in ("incremental", "global", "known"):
+        return first, None, None
+    return verify_masks(res, first, ids, pairs, params, log,
+                        image=lambda t: io.read_image(frames[t]))
+
+
+def from_store(store: Path, scene: Path, params: dict | None = None, log=None) -> dict:
     """J / false positives of 03's and 04's masks of a scene the pipeline ran (its store
-    folder named like the scene), with the stages' seconds and 04's verify.json summary."""
+    folder named like the scene), with the stages' seconds and 04's verify.json summary.
+    params (a dict): the verification is run again with this code on the artifacts
+    (`reverify`) and its masks are the "after"."""
     def art(stage: str) -> Path:
         done = [d for d in sorted((store / scene.name / stage).glob("*"))
                 if (d / "manifest.json").is_file()]
@@ -155,6 +179,13 @@ def from_store(store: Path, scene: Path) -> dict:
     gts = sorted((scene / "masks").glob("*.png"))
     n = len(gts)
     m03, m04 = read_masks(a03 / "masks", n), read_masks(a04 / "masks", n)
+    again = None
+    if params is not None:
+        t0 = time.perf_counter()
+        m04, rep, timings = reverify(art("01_sam2"), art("02_roma"), a03, a04, scene, params, log)
+        again = {"seconds": time.perf_counter() - t0, "timings_s": timings,
+                 "counts": None if rep is None else rep.counts,
+                 "noise": None if rep is None else rep.noise}
     man03 = json.loads((a03 / "manifest.json").read_text())
     man04 = json.loads((a04 / "manifest.json").read_text())
     ver = json.loads((a04 / "verify.json").read_text())
@@ -171,7 +202,8 @@ def from_store(store: Path, scene: Path) -> dict:
             "changed": [{k: r[k] for k in ("id", "verdict", "decided_by", "why", "tracks")}
                         for r in ver.get("regions", []) if r["verdict"] != "undecided"
                         and (r["verdict"] == "dynamic") != (r["first_pass_dynamic_frac"] >= 0.5)],
-            "artifacts": {"03": a03.name, "04": a04.name}}
+            "artifacts": {"03": a03.name, "04": a04.name},
+            "reverified": again}
 
 
 def main() -> None:
@@ -181,6 +213,8 @@ def main() -> None:
     ap.add_argument("--set", nargs="*", default=[], help="verify params key=value")
     ap.add_argument("--cache", default="/tmp/dshgs_bench_classify")
     ap.add_argument("--store", default="", help="artifact store of pipeline runs (with --synth)")
+    ap.add_argument("--reverify", action="store_true",
+                    help="with --store: run the verification again with this code")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "classify_verify.json"))
     a = ap.parse_args()
     params = dict(VERIFY_DEFAULTS)
@@ -196,7 +230,8 @@ def main() -> None:
     if a.store:
         clips = list(a.synth)
     for clip in clips:
-        r = from_store(Path(a.store), Path(clip)) if a.store else \
+        r = from_store(Path(a.store), Path(clip), params if a.reverify else None, log) \
+            if a.store else \
             run_clip(clip, Path(a.cache), params, log)
         out["clips"][Path(clip).name] = r
         print(f"{Path(clip).name:16s} J {r['J_before']:.3f} -> {r['J_after']:.3f}  "

@@ -172,7 +172,12 @@ def verify_masks(result: SfmResult, first: list[np.ndarray], id_maps, pairs: lis
         dyn, sure = fine_verdicts(rep, id_maps, image, len(first), (W, H), p)
         masks = [(m & ~_at(s_, H, W)) | _at(d_, H, W) for m, d_, s_ in zip(first, dyn, sure)]
     else:
-        masks = apply_verdicts(first, id_maps, rep.verdicts())
+        # only where the verification contradicts the first pass: where they agree, 03's
+        # masks (finer than an instance: fine candidates, GrabCut edges) stay as they are
+        flips = {r["id"]: r["verdict"] for r in rep.rows
+                 if (r["verdict"] == "dynamic" and r["first_pass_dynamic_frac"] < 0.5)
+                 or (r["verdict"] == "static" and r["first_pass_dynamic_frac"] >= 0.5)}
+        masks = apply_verdicts(first, id_maps, flips)
     timings = {"chain_s": t_chain, "test_s": t_test,
                "per_frame_s": (time.perf_counter() - t0) / max(len(first), 1)}
     log.info("04_sfm verify: %d tracks (mean length %.1f), noise median %.2f px, threshold "

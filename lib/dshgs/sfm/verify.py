@@ -281,89 +281,102 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
     rho_med = np.nanmedian(np.where(valid, rho, np.nan), axis=1)
     fails_cheir = rho_med < -z * sigma_rho
 
-    # --- depth order against the static points, per observation; a region's own SfM
-    # points (a mover COLMAP kept, triangulated at its wrong static depth) are left out
-    cell = max(2.0, float(p["verify_cell_frac"]) * max(W, H))
-    h, w = np.asarray(id_maps[0]).shape
-    scale_xy = (w / W, h / H)
-    r_in = int(round(float(p["verify_interior_frac"]) * max(h, w)))
-    behind = np.zeros((N, L), bool)
-    tested = np.zeros((N, L), bool)
-    if len(points):
-        for f, Tf in poses.items():
-            sel = valid & (fr == f)
-            if not sel.any():
-                continue
-            u, v, rs, ok = _project_points(points, Tf, camera, size)
-            inner = interior(id_maps[f], r_in)
-            land = _region_at(inner, u, v, scale_xy)
-            n_i, l_i = np.nonzero(sel)
-            # only observations and points inside the region's interior take part
-            deep = _region_at(inner, xy[n_i, l_i, 0], xy[n_i, l_i, 1], scale_xy) == region[n_i]
-            n_i, l_i = n_i[deep], l_i[deep]
-            r_s = static_inverse_depth(u, v, rs, land, point_region[ok], xy[n_i, l_i, 0],
-                                       xy[n_i, l_i, 1], region[n_i], cell, size)
-            t_ok = np.isfinite(r_s)
-            a_, b_ = n_i[t_ok], l_i[t_ok]
-            tested[a_, b_] = True
-            behind[a_, b_] = rho[a_, b_] < r_s[t_ok] - z * sigma_rho[a_]
-    n_tested = tested.sum(1)
-    # a track is behind the static scene when most of its tested observations are
-    depth_ok = n_tested > 0
-    fails_depth = depth_ok & (behind.sum(1) * 2 > n_tested)
+    # the depth test and the verdicts in rounds: the SfM points of a region found dynamic
+    # (a mover the first pass missed, triangulated by COLMAP at its wrong static depth) are
+    # no static surface for the others; drop them and decide again (at most 3 rounds)
+    excluded: set[int] = set()
+    all_points, all_regions = points, point_region
+    for _round in range(3):
+        keep_pts = ~np.isin(all_regions, np.fromiter(excluded, np.int64))
+        points, point_region = all_points[keep_pts], all_regions[keep_pts]
+        # --- depth order against the static points, per observation; a region's own SfM
+        # points (a mover COLMAP kept, triangulated at its wrong static depth) are left out
+        cell = max(2.0, float(p["verify_cell_frac"]) * max(W, H))
+        h, w = np.asarray(id_maps[0]).shape
+        scale_xy = (w / W, h / H)
+        r_in = int(round(float(p["verify_interior_frac"]) * max(h, w)))
+        behind = np.zeros((N, L), bool)
+        tested = np.zeros((N, L), bool)
+        if len(points):
+            for f, Tf in poses.items():
+                sel = valid & (fr == f)
+                if not sel.any():
+                    continue
+                u, v, rs, ok = _project_points(points, Tf, camera, size)
+                inner = interior(id_maps[f], r_in)
+                land = _region_at(inner, u, v, scale_xy)
+                n_i, l_i = np.nonzero(sel)
+                # only observations and points inside the region's interior take part
+                deep = _region_at(inner, xy[n_i, l_i, 0], xy[n_i, l_i, 1], scale_xy) == region[n_i]
+                n_i, l_i = n_i[deep], l_i[deep]
+                r_s = static_inverse_depth(u, v, rs, land, point_region[ok], xy[n_i, l_i, 0],
+                                           xy[n_i, l_i, 1], region[n_i], cell, size)
+                t_ok = np.isfinite(r_s)
+                a_, b_ = n_i[t_ok], l_i[t_ok]
+                tested[a_, b_] = True
+                behind[a_, b_] = rho[a_, b_] < r_s[t_ok] - z * sigma_rho[a_]
+        n_tested = tested.sum(1)
+        # a track is behind the static scene when most of its tested observations are
+        depth_ok = n_tested > 0
+        fails_depth = depth_ok & (behind.sum(1) * 2 > n_tested)
 
-    # cheirality can only be judged with a baseline: sigma_rho finite and small enough
-    cheir_ok = np.isfinite(sigma_rho) & (b_perp > 0)
-    fails = fails_rep | fails_cheir | fails_depth
-    rows = []
-    min_tracks = int(p["verify_min_tracks"])
-    dyn_frac, sta_frac = float(p["verify_dynamic_frac"]), float(p["verify_static_frac"])
-    depth_frac = float(p["verify_depth_frac"])
-    wz = float(p["verify_wilson_z"])
-    for k_id in np.unique(region):
-        s = region == k_id
-        n = int(s.sum())
-        # each test's failure rate among the tracks it can judge (the depth test needs a
-        # static point near the track); a test that judged too few tracks has no rate
-        tests, bounds = {}, {}
-        for name, fail, can in (("reprojection", fails_rep, np.ones(N, bool)),
-                                ("cheirality", fails_cheir, cheir_ok),
-                                ("depth_order", fails_depth, depth_ok)):
-            m = int((s & can).sum())
-            nf = int(fail[s & can].sum())
-            tests[name] = (nf / m if m >= min_tracks else None, m)
-            # Wilson bounds at wilson_z sigmas: a verdict must hold beyond the chance of a
-            # few tracks (a small region's 15 of 49 is not "a quarter")
-            bounds[name] = (1.0 - ratio_upper(m - nf, m, wz), ratio_upper(nf, m, wz))
-        rated = {k: v[0] for k, v in tests.items() if v[0] is not None}
-        by = max(rated, key=rated.get) if rated else "none"
-        worst = rated.get(by, 0.0)
-        low = {k: bounds[k][0] for k in rated}
-        high = max((bounds[k][1] for k in rated), default=1.0)
-        row = {"id": int(k_id), "tracks": n, "fail_frac": float(fails[s].mean()),
-               **{f"fail_{k}": v[0] for k, v in tests.items()},
-               **{f"judged_{k}": v[1] for k, v in tests.items()},
-               "median_rms_px": float(np.median(fit.rms_px[s])),
-               "median_angle_deg": float(np.degrees(np.median(fit.angle[s]))),
-               "first_pass_dynamic_frac": float(first_dyn[s].mean())}
-        if n < min_tracks:
-            row.update(verdict="undecided", decided_by="none",
-                       why=f"{n} tracks (< {min_tracks})")
-        elif any(low[k] >= (depth_frac if k == "depth_order" else dyn_frac) for k in low):
-            by = max(low, key=lambda k: low[k] - (depth_frac if k == "depth_order" else dyn_frac))
-            need = depth_frac if by == "depth_order" else dyn_frac
-            row.update(verdict="dynamic", decided_by=by,
-                       why=f"{by}: {100 * rated[by]:.0f}% of {tests[by][1]} tracks fail (lower "
-                           f"bound {100 * low[by]:.0f}% >= {100 * need:.0f}%)")
-        elif high <= sta_frac:
-            row.update(verdict="static", decided_by="all",
-                       why=f"every test passes: at most {100 * worst:.0f}% of the tracks fail "
-                           f"({', '.join(f'{k} {tests[k][1]}' for k in rated)} judged)")
-        else:
-            row.update(verdict="undecided", decided_by="none",
-                       why=f"{by}: {100 * worst:.0f}% of the tracks fail, between the static "
-                           "and dynamic fractions: the first pass stands")
-        rows.append(row)
+        # cheirality can only be judged with a baseline: sigma_rho finite and small enough
+        cheir_ok = np.isfinite(sigma_rho) & (b_perp > 0)
+        fails = fails_rep | fails_cheir | fails_depth
+        rows = []
+        min_tracks = int(p["verify_min_tracks"])
+        dyn_frac, sta_frac = float(p["verify_dynamic_frac"]), float(p["verify_static_frac"])
+        depth_frac = float(p["verify_depth_frac"])
+        wz = float(p["verify_wilson_z"])
+        for k_id in np.unique(region):
+            s = region == k_id
+            n = int(s.sum())
+            # each test's failure rate among the tracks it can judge (the depth test needs a
+            # static point near the track); a test that judged too few tracks has no rate
+            tests, bounds = {}, {}
+            for name, fail, can in (("reprojection", fails_rep, np.ones(N, bool)),
+                                    ("cheirality", fails_cheir, cheir_ok),
+                                    ("depth_order", fails_depth, depth_ok)):
+                m = int((s & can).sum())
+                nf = int(fail[s & can].sum())
+                tests[name] = (nf / m if m >= min_tracks else None, m)
+                # Wilson bounds at wilson_z sigmas: a verdict must hold beyond the chance of a
+                # few tracks (a small region's 15 of 49 is not "a quarter")
+                bounds[name] = (1.0 - ratio_upper(m - nf, m, wz), ratio_upper(nf, m, wz))
+            rated = {k: v[0] for k, v in tests.items() if v[0] is not None}
+            by = max(rated, key=rated.get) if rated else "none"
+            worst = rated.get(by, 0.0)
+            low = {k: bounds[k][0] for k in rated}
+            high = max((bounds[k][1] for k in rated), default=1.0)
+            row = {"id": int(k_id), "tracks": n, "fail_frac": float(fails[s].mean()),
+                   **{f"fail_{k}": v[0] for k, v in tests.items()},
+                   **{f"judged_{k}": v[1] for k, v in tests.items()},
+                   "median_rms_px": float(np.median(fit.rms_px[s])),
+                   "median_angle_deg": float(np.degrees(np.median(fit.angle[s]))),
+                   "first_pass_dynamic_frac": float(first_dyn[s].mean())}
+            if n < min_tracks:
+                row.update(verdict="undecided", decided_by="none",
+                           why=f"{n} tracks (< {min_tracks})")
+            elif any(low[k] >= (depth_frac if k == "depth_order" else dyn_frac) for k in low):
+                by = max(low, key=lambda k: low[k] - (depth_frac if k == "depth_order" else dyn_frac))
+                need = depth_frac if by == "depth_order" else dyn_frac
+                row.update(verdict="dynamic", decided_by=by,
+                           why=f"{by}: {100 * rated[by]:.0f}% of {tests[by][1]} tracks fail (lower "
+                               f"bound {100 * low[by]:.0f}% >= {100 * need:.0f}%)")
+            elif high <= sta_frac:
+                row.update(verdict="static", decided_by="all",
+                           why=f"every test passes: at most {100 * worst:.0f}% of the tracks fail "
+                               f"({', '.join(f'{k} {tests[k][1]}' for k in rated)} judged)")
+            else:
+                row.update(verdict="undecided", decided_by="none",
+                           why=f"{by}: {100 * worst:.0f}% of the tracks fail, between the static "
+                               "and dynamic fractions: the first pass stands")
+            rows.append(row)
+        dyn_now = {r["id"] for r in rows if r["verdict"] == "dynamic"}
+        if dyn_now <= excluded:
+            break
+        excluded |= dyn_now
+    counts["depth_rounds"] = _round + 1
     counts.update({v: sum(r["verdict"] == v for r in rows)
                    for v in ("dynamic", "static", "undecided")})
     counts["tracks_failing"] = {"reprojection": int(fails_rep.sum()),

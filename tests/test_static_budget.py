@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from dshgs.train.static import TrainConfig, early_stop_due, planned_iterations
+from test_static_resume import small  # noqa: F401  (the 12-frame 64x36 courtyard fixture)
 
-W, H, FRAMES = 64, 36, 12
 
 
 def test_planned_iterations_follow_the_clip_within_bounds():
@@ -31,25 +31,18 @@ def test_early_stop_rule():
     assert not early_stop_due(cfg, steps, [20.0, 25.0, math.nan, 24.0])        # NaN: keep going
 
 
-@pytest.fixture(scope="module")
-def small(tmp_path_factory):
-    from dshgs import synth
-    from dshgs.train.cameras import load_cameras, read_normalization
-    from dshgs.train.data import load_frames, load_points, static_weights
-    from dshgs.train.ground_truth import sfm_from_scene
-    from dshgs.train.static import TrainData, split_holdout
+def test_static_weights_are_bool(tmp_path):
+    import numpy as np
 
-    root = tmp_path_factory.mktemp("budget")
-    scene = synth.generate("courtyard", root / "scene", frames=FRAMES, size=(W, H), seed=1)
-    sfm = sfm_from_scene(scene, root / "04", n_points=800, seed=0)
-    norm = read_normalization(sfm / "normalization.json")
-    cams = load_cameras(sfm / "cameras.json", norm, FRAMES)
-    images = load_frames(sorted((scene / "frames").glob("*.png")), cams.frame_ids, W, H)
-    weights, _ = static_weights(scene / "masks", cams.frame_ids, (W, H), W, H, 1)
-    assert weights.dtype == torch.bool
-    train, hold = split_holdout(cams.frame_ids, 8)                # frames 0 and 8 held out
-    xyz, rgb = load_points(sfm / "sparse")
-    return TrainData(images, weights, cams, train, hold), norm.apply(xyz), rgb
+    from dshgs import io
+    from dshgs.train.data import static_weights
+
+    m = np.zeros((8, 8), bool)
+    m[0, 0] = True
+    io.write_mask(tmp_path / "00000.png", m)
+    w, _ = static_weights(tmp_path, [0, 1], (8, 8), 8, 8)
+    assert w.dtype == torch.bool and w.shape == (2, 8, 8)
+    assert int((~w[0]).sum()) == 1 and bool(w[1].all())
 
 
 class Log:

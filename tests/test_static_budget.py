@@ -9,7 +9,6 @@ from dshgs.train.static import TrainConfig, early_stop_due, planned_iterations
 from test_static_resume import small  # noqa: F401  (the 12-frame 64x36 courtyard fixture)
 
 
-
 def test_planned_iterations_follow_the_clip_within_bounds():
     assert planned_iterations(TrainConfig(iterations=1500), 1000) == 1500       # off: fixed
     cfg = TrainConfig(iterations=4000, steps_per_frame=20, min_iterations=500)

@@ -112,16 +112,28 @@ def _wait(cond, timeout=60.0, every=0.5):
     return cond()
 
 
-def _settled(page, rounds=3, pause=1.5):
-    """A screenshot once two in a row agree (splat sorting runs in a worker)."""
+OVERLAYS = """(() => { const c = document.querySelector('canvas').getBoundingClientRect();
+    return [...document.querySelectorAll('body *')].filter(e => {
+        const s = getComputedStyle(e), r = e.getBoundingClientRect();
+        return (s.position === 'fixed' || s.position === 'absolute') && e.tagName !== 'CANVAS'
+            && !e.querySelector('canvas') && r.width * r.height > 0 && r.width * r.height < 0.5 * c.width * c.height;
+    }).map(e => { const r = e.getBoundingClientRect(); return [r.left, r.top, r.width, r.height]; }); })()"""
+
+
+def _settled(page, rounds=10, pause=1.0):
+    """A screenshot once two in a row agree (splat sorting runs in a worker), and the mask
+    of the page's overlays (GUI panel, notifications) at that moment."""
     prev = page.screenshot()
     for _ in range(rounds):
         time.sleep(pause)
         cur = page.screenshot()
         if np.abs(cur.astype(int) - prev).mean() < 0.05:
-            return cur
+            break
         prev = cur
-    return prev
+    mask = np.zeros(cur.shape[:2], bool)
+    for x, y, w, h in page.js(OVERLAYS) or []:
+        mask[max(int(y) - 2, 0):int(y + h) + 3, max(int(x) - 2, 0):int(x + w) + 3] = True
+    return cur, mask
 
 
 def test_viewer_page_shows_the_scene_and_the_time_slider_moves_the_dynamic_layer(browser, viewer):
@@ -132,31 +144,39 @@ def test_viewer_page_shows_the_scene_and_the_time_slider_moves_the_dynamic_layer
         if (!s) return null; const r = s.getBoundingClientRect(); return [r.left, r.top, r.width, r.height]; })()"""
     assert _wait(lambda: page.js(slider_rect)), "the time slider is not on the page"
     assert _wait(lambda: len(viewer.server.get_clients()) > 0), "the page never connected to the viewer"
-    a = _settled(page)
     canvas = page.js("""(() => { const c = [...document.querySelectorAll('canvas')].sort((p, q) =>
         q.width * q.height - p.width * p.height)[0]; const r = c.getBoundingClientRect();
         return [r.left, r.top, r.width, r.height]; })()""")
     x0, y0, cw, ch = (int(round(v)) for v in canvas)
-    view = a[y0:y0 + ch, x0:x0 + cw].astype(np.float64)
+
+    def view_std():
+        return page.screenshot()[y0:y0 + ch, x0:x0 + cw].astype(np.float64).std()
+
+    # the scene fades in (software WebGL on a busy machine: up to tens of seconds); blank = uniform
+    assert _wait(lambda: view_std() > 8, timeout=180, every=1.0), "the 3D view stays blank"
+    a, ma = _settled(page)
+    view = a[y0:y0 + ch, x0:x0 + cw][~ma[y0:y0 + ch, x0:x0 + cw]].astype(np.float64)
     assert view.std() > 8, "the 3D view is blank"
 
     left, top, width, height = page.js(slider_rect)  # where it is now that the panel is laid out
     page.click(left + 0.9 * width, top + height / 2)  # drag-free: a click moves a Mantine slider
     assert _wait(lambda: viewer.time_slider.value > 0.5 * (W.FRAMES - 1), timeout=30), viewer.time_slider.value
-    b = _settled(page)
+    b, mb = _settled(page)
     page.click(left + 0.02 * width, top + height / 2)
     assert _wait(lambda: viewer.time_slider.value < 0.5, timeout=30)
     # the same slider move with the dynamic layer hidden: only the GUI itself changes
     viewer.show_dynamic.value = False
-    c = _settled(page)
+    c, mc = _settled(page)
     page.click(left + 0.9 * width, top + height / 2)
     assert _wait(lambda: viewer.time_slider.value > 0.5 * (W.FRAMES - 1), timeout=30)
-    d = _settled(page)
+    d, md = _settled(page)
     inside = np.zeros(a.shape[:2], bool)
     inside[y0:y0 + ch, x0:x0 + cw] = True
+    inside &= ~(ma | mb | mc | md)  # the 3D view only: not the GUI panel or a notification over it
 
     def changed(p, q):
         return int(((np.abs(p.astype(int) - q).max(-1) > 24) & inside).sum())
 
-    with_dynamic, without = changed(a, b), changed(c, d)  # the GUI's own change is in both
-    assert with_dynamic >= 2 * without + 50, (with_dynamic, without)
+    with_dynamic, without = changed(a, b), changed(c, d)
+    print(f"3D-view pixels changed by the slider move: {with_dynamic} with the dynamic layer, {without} without")
+    assert with_dynamic > 50 and without <= 0.05 * with_dynamic, (with_dynamic, without)

@@ -109,6 +109,27 @@ def test_real_first_stages_survive_kills_and_match_bitwise(tmp_path, tripod):
     assert all(v["bitwise"] for s, v in cmp.items() if s != "03_classify"), cmp
 
 
+def test_sfm_killed_and_resumed_is_bitwise_identical(tmp_path):
+    """04_sfm is deterministic (one COLMAP thread, fixed seeds, ids in frame order, timings
+    only in the manifest): killed in the middle of writing its outputs and again just before
+    its manifest, the re-run's files are the same bytes as an uninterrupted run's."""
+    from dshgs.synth import generate
+
+    tripod = generate("tripod", tmp_path / "tripod", frames=8, size=(128, 72), progress=False)  # SfM needs this much
+    store, ref = tmp_path / "store", tmp_path / "ref"
+    args = ["run", str(tripod), "--name", "crash", "--config", str(PIPELINE), "--artifacts", str(store),
+            "--no-progress", "--until", "04_sfm", "--device", "cpu"]
+    specs = [
+        {"stage": "04_sfm", "event": "replace", "n": 1, "when": "after"},   # part of its outputs written
+        {"stage": "04_sfm", "event": "manifest", "when": "before"},
+    ]
+    _chain(specs, args, store, dict(os.environ))
+    _reference(tripod, ref, PIPELINE, [], until="04_sfm")
+    a, b = harness.stage_files(ref, "crash"), harness.stage_files(store, "crash")
+    cmp = harness.compare_stages(a, b)
+    assert cmp["04_sfm"]["same_key"] and cmp["04_sfm"]["bitwise"], cmp["04_sfm"]
+
+
 def test_a_crashed_work_folder_is_never_mistaken_for_an_artifact(tmp_path, tiny_frames):
     """Kill right before the rename (everything written, manifest included): the work
     folder is dot-prefixed, `plan` says "no artifact yet", and the re-run redoes the stage."""

@@ -26,6 +26,7 @@ def run(ctx) -> dict:
     from dshgs import io
     from dshgs.classify.artifacts import json_safe, read_id_maps, read_pairs
     from dshgs.sfm import write_outputs
+    from dshgs.sfm.pipeline import split_timings
     from dshgs.sfm.refine_masks import reconstruct_verified, write_masks
 
     # Without 03_classify (tests, or a pipeline that skips it) nothing counts as dynamic.
@@ -47,7 +48,9 @@ def run(ctx) -> dict:
                                    id_maps, pairs, ctx.log, focal_init=focal)
         counts = write_outputs(out.result, ctx.out)
     write_masks(ctx.out / "masks", out.masks)
-    io.write_json(ctx.out / "verify.json", json_safe(out.report))
+    report, timings = split_timings(json_safe(out.report))  # timings to the manifest: files reproducible
+    io.write_json(ctx.out / "verify.json", report)
+    counts["timings_s"] = {**counts.get("timings_s", {}), "verify": timings}
     vc = out.report.get("counts", {})
     counts.update({"verified_dynamic_regions": vc.get("dynamic"),
                    "verified_static_regions": vc.get("static"),

@@ -476,6 +476,28 @@ def cameras_json(result: SfmResult) -> dict:
                        for f, T in zip(result.frame_files, result.world_to_camera)]}
 
 
+def split_timings(obj):
+    """(obj without its timings, the timings): keys "timings_s" and numbers under keys ending
+    in "_s" (seconds), at any depth. Timings go to the manifest, so that a deterministic run
+    writes byte-identical files."""
+    if isinstance(obj, dict):
+        clean, timings = {}, {}
+        for k, v in obj.items():
+            if k == "timings_s" or (k.endswith("_s") and isinstance(v, (int, float)) and not isinstance(v, bool)):
+                timings[k] = v
+                continue
+            c, t = split_timings(v)
+            clean[k] = c
+            if t:
+                timings[k] = t
+        return clean, timings
+    if isinstance(obj, list):
+        parts = [split_timings(v) for v in obj]
+        timings = {str(i): t for i, (_, t) in enumerate(parts) if t}
+        return [c for c, _ in parts], timings
+    return obj, {}
+
+
 def write_outputs(result: SfmResult, out: Path) -> dict:
     """Write sparse/, cameras.json, normalization.json, registration.json, trajectory.png
     into `out`; return the counts for the manifest."""
@@ -486,7 +508,8 @@ def write_outputs(result: SfmResult, out: Path) -> dict:
     io.write_json(out / "normalization.json", result.normalization)
     # Timings go to the manifest (the returned counts), not into registration.json: a
     # deterministic run then writes byte-identical files.
-    io.write_json(out / "registration.json", {k: v for k, v in result.registration.items() if k != "timings_s"})
+    registration, timings = split_timings(result.registration)
+    io.write_json(out / "registration.json", registration)
     points, colors = points_and_colors(result.reconstruction)
     reg = result.registration
     title = (f"04_sfm {result.mode}: {reg['registered']}/{reg['frames_total']} frames, "
@@ -494,4 +517,4 @@ def write_outputs(result: SfmResult, out: Path) -> dict:
     plot_trajectory(out / "trajectory.png", result.world_to_camera, points, colors, title)
     return {"registered": int(reg["registered"]), "frames": int(reg["frames_total"]),
             "points": int(len(points)), "deterministic": bool(reg["determinism"]["deterministic"]),
-            "timings_s": {k: round(float(v), 3) for k, v in reg["timings_s"].items()}}
+            "timings_s": {**timings.pop("timings_s", {}), **timings}}

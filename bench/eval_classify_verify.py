@@ -206,6 +206,14 @@ def from_store(store: Path, scene: Path, params: dict | None = None, log=None) -
             "reverified": again}
 
 
+def _write(out: dict, path: str) -> None:
+    js = list(out["clips"].values())
+    out["mean"] = {"J_before": float(np.mean([c["J_before"] for c in js])),
+                   "J_after": float(np.mean([c["J_after"] for c in js]))}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(out, indent=1, default=float))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clips", default=",".join(CLIPS), help="DAVIS clips ('' for none)")
@@ -238,13 +246,9 @@ def main() -> None:
               f"fp {r['fp_before']:.4f} -> {r.get('fp_after', r['fp_before']):.4f}  "
               f"{r['sfm_mode']} {r['registered']}/{r['frames']}  "
               f"{r.get('counts', r.get('verify', {}).get('counts', {}))}", flush=True)
-    js = [c for c in out["clips"].values()]
-    out["mean"] = {"J_before": float(np.mean([c["J_before"] for c in js])),
-                   "J_after": float(np.mean([c["J_after"] for c in js]))}
+        _write(out, a.out)  # after every clip: a long run that is stopped keeps its clips
+    _write(out, a.out)
     print(f"mean J {out['mean']['J_before']:.3f} -> {out['mean']['J_after']:.3f}")
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(out, indent=1, default=float))
-
 
 if __name__ == "__main__":
     main()

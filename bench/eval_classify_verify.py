@@ -197,8 +197,11 @@ def from_store(store: Path, scene: Path, params: dict | None = None, log=None) -
             "sfm_mode": reg["mode"], "registered": reg["registered"],
             "seconds_03": man03["wall_seconds"], "seconds_04": man04["wall_seconds"],
             "seconds_04_sfm": man04["result"].get("timings_s"),
-            "verify": {k: ver.get(k) for k in ("skipped", "counts", "noise", "mask_change",
-                                                "timings_s", "kept", "second_sfm_s")},
+            "verify": {**{k: ver.get(k) for k in ("skipped", "counts", "noise", "mask_change",
+                                                   "kept")},
+                       # timings: in verify.json before, in the manifest since 04 is reproducible
+                       "timings_s": ver.get("timings_s") or
+                       (man04["result"].get("timings_s") or {}).get("verify")},
             "changed": [{k: r[k] for k in ("id", "verdict", "decided_by", "why", "tracks")}
                         for r in ver.get("regions", []) if r["verdict"] != "undecided"
                         and (r["verdict"] == "dynamic") != (r["first_pass_dynamic_frac"] >= 0.5)],

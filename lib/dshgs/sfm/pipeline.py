@@ -483,7 +483,8 @@ def split_timings(obj):
     if isinstance(obj, dict):
         clean, timings = {}, {}
         for k, v in obj.items():
-            if k == "timings_s" or (k.endswith("_s") and isinstance(v, (int, float)) and not isinstance(v, bool)):
+            if k == "timings_s" or (isinstance(k, str) and k.endswith("_s") and isinstance(v, (int, float))
+                                    and not isinstance(v, bool)):
                 timings[k] = v
                 continue
             c, t = split_timings(v)

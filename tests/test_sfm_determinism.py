@@ -99,3 +99,12 @@ def test_image_ids_follow_the_frame_order_with_threads_too(tmp_path):
     threaded, single = per_name(tmp_path / "db.db"), per_name(tmp_path / "db1.db")
     assert threaded == single and len(threaded[0]) == 12
     assert threaded[1] == [(k, k) for k in range(1, 13)]
+
+
+def test_split_timings_moves_every_timing_out_and_keeps_the_rest():
+    from dshgs.sfm.pipeline import split_timings
+
+    clean, timings = split_timings({"mode": "incremental", "timings_s": {"map": 1.5}, "verify": {
+        "first_sfm_s": 2.0, "per_length": {3: 10, 4: 7}, "rows": [{"id": 1, "test_s": 0.1}]}, "ok": True})
+    assert clean == {"mode": "incremental", "verify": {"per_length": {3: 10, 4: 7}, "rows": [{"id": 1}]}, "ok": True}
+    assert timings == {"timings_s": {"map": 1.5}, "verify": {"first_sfm_s": 2.0, "rows": {"0": {"test_s": 0.1}}}}

@@ -23,6 +23,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import re
 import secrets
 import shutil
 import struct
@@ -310,6 +311,23 @@ def read_rgba(path: PathLike) -> np.ndarray:
     if img.shape[2] == 3:
         img = np.concatenate([img, np.full(img.shape[:2] + (1,), 255, np.uint8)], axis=2)
     return np.ascontiguousarray(img[:, :, [2, 1, 0, 3]])
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def natural_key(name: str) -> list:
+    """Sort key so that 'f2.png' < 'f10.png' (digit runs compare as numbers)."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def list_images(folder: PathLike | None) -> list[Path]:
+    """PNG/JPEG files directly in `folder`, in natural name order ([] when it is absent).
+    For an input folder, where every left-out entry must be named, see sources.base.scan_images."""
+    if folder is None or not Path(folder).is_dir():
+        return []
+    files = [f for f in Path(folder).iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES]
+    return sorted(files, key=lambda f: natural_key(f.name))
 
 
 def read_mask(path: PathLike) -> np.ndarray:

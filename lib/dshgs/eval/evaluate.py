@@ -15,35 +15,23 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from pathlib import Path
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
+from .. import io
 from ..errors import DshgsError
+from ..io import list_images, read_mask
 from .metrics import boundary_f, boundary_tolerance_px, jaccard, psnr, ssim, ssim_from_map, ssim_map
 from .lpips import LpipsOnnx
 from .pose import pose_errors
 
-IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
 COUNT_KEYS = ("dynamic_objects", "static_gaussians", "dynamic_gaussians")
 
 
 # --------------------------------------------------------------------------- files
-def _natural_key(p: Path) -> list:
-    return [int(tok) if tok.isdigit() else tok for tok in re.split(r"(\d+)", p.name)]
-
-
-def list_images(folder: Path) -> list[Path]:
-    """PNG/JPEG files of `folder` in natural name order ([] when the folder is absent)."""
-    if not folder.is_dir():
-        return []
-    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
-    return sorted(files, key=_natural_key)
-
-
 def _read(path: Path) -> np.ndarray:
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
@@ -64,16 +52,6 @@ def read_image(path: Path) -> np.ndarray:
     elif img.shape[2] == 4:
         img = img[:, :, :3]
     return img[:, :, ::-1].astype(np.float64) / s
-
-
-def read_mask(path: Path) -> np.ndarray:
-    """Boolean [H,W]: pixel value above half range (0/255 masks; a 0/1 mask counts 1 as set)."""
-    img = _read(path)
-    if img.ndim == 3:
-        img = img[:, :, :3].max(axis=2)
-    if img.max() == 1:
-        return img > 0
-    return img > _scale(img) / 2
 
 
 def read_alpha(path: Path) -> np.ndarray | None:
@@ -407,13 +385,9 @@ def to_jsonable(obj):
 
 
 def write_json(result: dict, path: Path) -> Path:
-    """Write `result` as indented strict JSON (see `to_jsonable`); returns the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(to_jsonable(result), indent=2, allow_nan=False) + "\n")
-    tmp.replace(path)
-    return path
+    """Write `result` as strict JSON (NaN/Inf as null: see `to_jsonable`), atomically; returns the path."""
+    io.write_json(path, to_jsonable(result))
+    return Path(path)
 
 
 def eval_command(run_dir: Path, gt_dir: Path, json_path: Path | None = None,

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from ..io import list_images  # noqa: F401  (the export's readers list through io)
 from ..pipeline.runner import SOURCE_STAGE, Plan
 from ..pipeline.store import Store
 
@@ -21,7 +22,6 @@ ITEMS: dict[str, list[tuple[str, str]]] = {
     "dynamic.npz": [("06_dynamic", "dynamic.npz")],
     "colmap": [("04_sfm", "sparse")],
 }
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
 def step_of(p: Plan, stage: str):
@@ -66,13 +66,6 @@ def read_json_or_none(path: Path | None) -> Any:
         return json.loads(Path(path).read_text())
     except (OSError, ValueError):
         return None
-
-
-def list_images(folder: Path | None) -> list[Path]:
-    """Image files of `folder` sorted by name ([] when absent)."""
-    if folder is None or not Path(folder).is_dir():
-        return []
-    return sorted(f for f in Path(folder).iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES)
 
 
 def ply_vertex_count(path: Path) -> int | None:

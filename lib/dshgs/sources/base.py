@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from ..errors import DshgsError
+from ..io import natural_key  # noqa: F401  (re-exported: sources.natural_key)
 from ..io import check_declared_size, check_image_complete, declared_image_size, read_image
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
@@ -73,11 +74,6 @@ class SourceOptions:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-def natural_key(name: str) -> list:
-    """Sort key so that 'f2.png' < 'f10.png' (digit runs compare as numbers)."""
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
 def why_not_a_frame(p: Path) -> str | None:

@@ -2,7 +2,7 @@
 
 A stage folder `stages/NN_name/stage.py` declares, at module level:
 
-    VERSION = 1                    # bump when library code it relies on changes meaning
+    VERSION = 1                    # bump only when outputs change meaning with no code change
     INPUTS = ["source", "01_sam2"] # upstream artifacts it reads (must match pipeline.yaml `needs`)
     OUTPUTS = ["masks/", "instances.json"]   # what it writes, relative to its artifact dir
     PARAMS = {"backend": "auto", "max_side": 480}   # every param and its default (type schema)
@@ -13,7 +13,8 @@ A stage folder `stages/NN_name/stage.py` declares, at module level:
 Import heavy libraries (torch, pycolmap, ...) inside `run`: every CLI command loads every
 stage module, and that must stay cheap.
 
-The runner hashes the stage folder, VERSION, the resolved params and the input keys
+The runner hashes the code the stage runs (stage.py and every dshgs module it imports:
+pipeline/codehash.py), VERSION, the resolved params and the input keys
 into the cache key, runs `run` in a temporary work folder and renames it into place
 only when it returns.
 """

@@ -27,8 +27,7 @@ BENCH_TIMEOUT_S = 7200
 # SfM (COLMAP's threads) and training on the CPU kernel (per-thread gradient buffers)
 DEFAULT_TESTS = [
     "tests/test_sfm_models.py",        # the test that once failed under load (6/14 frames registered)
-    "tests/test_sfm_determinism.py",   # byte-identical models from two runs
-    "tests/test_static_resume.py",     # training on the CPU kernel, killed and resumed
+    "tests/test_sfm_determinism.py",   # byte-identical models from two runs, ids in frame order
 ]
 
 

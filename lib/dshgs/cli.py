@@ -146,7 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--wait", action="store_true", help="wait until every job finished and report")
 
     y = add("synth", help="make a synthetic scene with exact ground truth")
-    y.add_argument("scene", help="courtyard, still or tripod")
+    y.add_argument("scene", help="courtyard, still, tripod, parallel (a mover along the epipolar lines) or "
+                   "parallax (near static structure, sideways dolly)")
     y.add_argument("--out", required=True)
     y.add_argument("--frames", type=int, default=40)
     y.add_argument("--size", default="256x144", help="WxH")

@@ -4,6 +4,7 @@ folder that is not the checkout, synthesizes a scene and runs it up to 02_roma w
 The fresh venv borrows the dependencies (torch, ...) from the test's own environment
 through a .pth line instead of downloading them, and installs the wheel itself with
 --no-deps; the checkout is not on its path."""
+import os
 import shutil
 import subprocess
 import sys
@@ -17,8 +18,10 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _sh(*cmd, cwd, timeout=300):
+    # no PYTHONPATH: the installed wheel, not a checkout on the path, must be what runs
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     r = subprocess.run([str(c) for c in cmd], cwd=cwd, capture_output=True, text=True, timeout=timeout,
-                       stdin=subprocess.DEVNULL)
+                       stdin=subprocess.DEVNULL, env=env)
     assert r.returncode == 0, f"{' '.join(map(str, cmd))}\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
     return r
 
@@ -37,6 +40,7 @@ def test_wheel_installs_and_runs_outside_the_checkout(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     assert "dshgs/pipeline_data/pipeline.yaml" in names
     assert "dshgs/pipeline_data/stages/05_static/stage.py" in names and "dshgs/raster/cpu_kernel.cpp" in names
+    assert "dshgs/raster/kernel/composite_simd.h" in names   # the kernel's parts ship with it
 
     venv = tmp_path / "venv"
     _sh(sys.executable, "-m", "venv", "--without-pip", venv, cwd=tmp_path)

@@ -165,7 +165,14 @@ def test_viewer_page_shows_the_scene_and_the_time_slider_moves_the_dynamic_layer
     page.click(left + 0.02 * width, top + height / 2)
     assert _wait(lambda: viewer.time_slider.value < 0.5, timeout=30)
     # the same slider move with the dynamic layer hidden: only the GUI itself changes
+    shown, _ = _settled(page)
     viewer.show_dynamic.value = False
+
+    def view_changed(p, q):
+        return int((np.abs(p.astype(int) - q).max(-1)[y0:y0 + ch, x0:x0 + cw] > 24).sum())
+
+    # the toggle reaches the page asynchronously: compare only once the layer is really gone
+    assert _wait(lambda: view_changed(shown, page.screenshot()) > 50, timeout=60), "hiding the dynamic layer changed nothing"
     c, mc = _settled(page)
     page.click(left + 0.9 * width, top + height / 2)
     assert _wait(lambda: viewer.time_slider.value > 0.5 * (W.FRAMES - 1), timeout=30)

@@ -80,24 +80,24 @@ def renumber_images(database: Path, image_names: list[str]) -> None:
             return
         new = {old: k + 1 for k, old in enumerate(order)}
         frame_of = dict(con.execute("SELECT data_id, frame_id FROM frame_data WHERE sensor_type = 0"))
-        one_to_one = len(set(frame_of.values())) == len(frame_of)  # one image per frame (no rigs)
         big = 1 + max([*ids.values(), *frame_of.values(), len(order)])
-        image_tables = [("images", "image_id", ""), ("keypoints", "image_id", ""), ("descriptors", "image_id", ""),
-                        ("pose_priors", "corr_data_id", " AND corr_sensor_type = 0"),
-                        ("frame_data", "data_id", " AND sensor_type = 0")]
+
+        def renumber(table: str, col: str, mapping: dict, where: str = "") -> None:
+            # to new + big first (above every old id, so no row is hit twice), then down by big
+            con.executemany(f"UPDATE {table} SET {col} = ? WHERE {col} = ?{where}",
+                            [(b + big, a) for a, b in mapping.items()])
+            con.execute(f"UPDATE {table} SET {col} = {col} - ? WHERE {col} >= ?{where}", (big, big))
+
         with con:  # one transaction: all or nothing
-            for a_of, b_of in ((lambda o: o, lambda o: o + big), (lambda o: o + big, lambda o: new[o])):
-                for old in new:  # first every id out of the way (+big), then into place
-                    for table, col, extra in image_tables:
-                        con.execute(f"UPDATE {table} SET {col} = ? WHERE {col} = ?{extra}", (b_of(old), a_of(old)))
-            if one_to_one:  # the frame of image k becomes frame k
-                for a_of, b_of in ((lambda o: frame_of[o], lambda o: frame_of[o] + big),
-                                   (lambda o: frame_of[o] + big, lambda o: new[o])):
-                    for old in new:
-                        if old in frame_of:
-                            for table in ("frames", "frame_data"):
-                                con.execute(f"UPDATE {table} SET frame_id = ? WHERE frame_id = ?",
-                                            (b_of(old), a_of(old)))
+            for table, col, where in (("images", "image_id", ""), ("keypoints", "image_id", ""),
+                                      ("descriptors", "image_id", ""),
+                                      ("pose_priors", "corr_data_id", " AND corr_sensor_type = 0"),
+                                      ("frame_data", "data_id", " AND sensor_type = 0")):
+                renumber(table, col, new, where)
+            if len(set(frame_of.values())) == len(frame_of):  # one image per frame (no rigs): frame k holds image k
+                frames = {frame_of[old]: new[old] for old in new if old in frame_of}
+                renumber("frames", "frame_id", frames)
+                renumber("frame_data", "frame_id", frames)
     finally:
         con.close()
 

@@ -295,7 +295,7 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
         got = models[0].num_reg_images() if models else 0
         attempts.append({"mapper": mapper, "seed": seed, "registered": got, "models": len(models),
                          "seconds": round(time.perf_counter() - t0, 2)})
-        if best is None or got > (best[1][0].num_reg_images() if best[1] else 0):
+        if best is None or got > max(a["registered"] for a in attempts[:-1]):
             best = (mapper, models)
         if got >= need:
             break

@@ -124,11 +124,17 @@ def fine_verdicts(rep: VerifyReport, id_maps, image, n_frames: int, size, params
     W, H = size
     h, w = np.asarray(id_maps[0]).shape
     sides: list[list] = [[] for _ in range(n_frames)]
+    # group the observations by frame once (a stable sort keeps each frame's row-major order),
+    # not one scan of every track per frame
+    n_i, l_i = np.nonzero(rep.valid)
+    frame = rep.frame[n_i, l_i]
+    order = np.argsort(frame, kind="stable")
+    n_i, l_i, frame = n_i[order], l_i[order], frame[order]
+    bounds = np.searchsorted(frame, np.arange(n_frames + 1))
     for f in range(n_frames):
-        sel = rep.valid & (rep.frame == f)
-        if sel.any():
-            n_i, l_i = np.nonzero(sel)
-            sides[f].append((rep.xy[n_i, l_i], ~rep.fails[n_i]))
+        a, b = bounds[f], bounds[f + 1]
+        if b > a:
+            sides[f].append((rep.xy[n_i[a:b], l_i[a:b]], ~rep.fails[n_i[a:b]]))
     n_ids = int(max(int(np.asarray(m).max(initial=0)) for m in id_maps)) + 1
     dyn, _, _, sure = fine_masks(
         id_maps, sides, n_ids, image, (w / W, h / H), superpixel_px=int(C03["superpixel_px"]),

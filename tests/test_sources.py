@@ -401,7 +401,7 @@ def test_errors_are_one_line_and_name_the_problem(tmp_path):
 
     err(tmp_path / "missing", match="missing does not exist")
     (tmp_path / "empty").mkdir()
-    err(tmp_path / "empty", match="empty holds no .png/.jpg frames")
+    err(tmp_path / "empty", match="empty holds no .png/.jpg/.exr/.tif frames")
     (tmp_path / "scene_empty" / "frames").mkdir(parents=True)
     err(tmp_path / "scene_empty", match="frames holds no")
 
@@ -456,7 +456,8 @@ def test_frames_folder_names_every_entry_it_leaves_out(tmp_path, caplog):
     (src / "z.png").symlink_to(src / "missing.png")
     os.mkfifo(src / "f.png")
     (src / ".DS_Store").write_bytes(b"\0")
-    reasons = {"notes.txt": "not a PNG/JPEG frame (.txt)", "depth.exr": "not a PNG/JPEG frame (.exr)",
+    reasons = {"notes.txt": "not a PNG/JPEG/EXR/TIFF frame (.txt)",
+               "depth.exr": "a .exr beside PNG/JPEG frames (a data pass, not a frame)",
                "y.png": "a folder", "z.png": "a dangling symlink",
                "f.png": "not a regular file (a FIFO, device or socket)", ".DS_Store": "a hidden file"}
     with caplog.at_level("WARNING", logger="dshgs.source"):
@@ -493,7 +494,7 @@ def test_waymo_names_images_that_are_no_cameras_image(tmp_path, caplog):
         s = open_source(tmp_path)
     assert s.frame_names == ["000_0", "001_0", "002_0"]  # other cameras' images are not "left out"
     assert {d["file"]: d["reason"] for d in s.skipped} == {
-        "images/003_0.jpg": "a folder", "images/readme.txt": "not a PNG/JPEG frame (.txt)",
+        "images/003_0.jpg": "a folder", "images/readme.txt": "not a PNG/JPEG/EXR/TIFF frame (.txt)",
         "images/front.jpg": "not named {t:03d}_0.jpg"}
     assert any("images/readme.txt" in r.getMessage() for r in caplog.records)
 

@@ -120,24 +120,28 @@ OVERLAYS = """(() => { const c = document.querySelector('canvas').getBoundingCli
     }).map(e => { const r = e.getBoundingClientRect(); return [r.left, r.top, r.width, r.height]; }); })()"""
 
 
-def _settled(page, rounds=10, pause=1.0):
-    """A screenshot once two in a row agree (splat sorting runs in a worker), and the mask
-    of the page's overlays (GUI panel, notifications) at that moment."""
-    prev = page.screenshot()
+def _overlays(page, shape) -> np.ndarray:
+    """Where the page's overlays (GUI panel, notifications) are drawn over the canvas."""
+    mask = np.zeros(shape[:2], bool)
+    for x, y, w, h in page.js(OVERLAYS) or []:
+        mask[max(int(y) - 2, 0):int(y + h) + 3, max(int(x) - 2, 0):int(x + w) + 3] = True
+    return mask
+
+
+def _settled(page, rounds=20, pause=1.0, calm=2):
+    """A screenshot once `calm` pairs in a row agree (splat sorting runs in a worker and
+    software WebGL redraws late on a busy machine), and the overlay mask at that moment."""
+    prev, still = page.screenshot(), 0
     for _ in range(rounds):
         time.sleep(pause)
         cur = page.screenshot()
-        if np.abs(cur.astype(int) - prev).mean() < 0.05:
+        still = still + 1 if np.abs(cur.astype(int) - prev).mean() < 0.05 else 0
+        if still >= calm:
             break
         prev = cur
-    mask = np.zeros(cur.shape[:2], bool)
-    for x, y, w, h in page.js(OVERLAYS) or []:
-        mask[max(int(y) - 2, 0):int(y + h) + 3, max(int(x) - 2, 0):int(x + w) + 3] = True
-    return cur, mask
+    return cur, _overlays(page, cur.shape)
 
 
-@pytest.mark.xfail(strict=False, reason="flaky under SwiftShader in a fresh CI clone: the settled view was once "
-                   "blank and once changed 1355 px with the dynamic layer hidden; issue 19 stays open for it")
 def test_viewer_page_shows_the_scene_and_the_time_slider_moves_the_dynamic_layer(browser, viewer):
     page = browser
     page.call("Page.navigate", url=viewer.url)
@@ -151,8 +155,10 @@ def test_viewer_page_shows_the_scene_and_the_time_slider_moves_the_dynamic_layer
         return [r.left, r.top, r.width, r.height]; })()""")
     x0, y0, cw, ch = (int(round(v)) for v in canvas)
 
-    def view_std():
-        return page.screenshot()[y0:y0 + ch, x0:x0 + cw].astype(np.float64).std()
+    def view_std():  # the 3D view only: the GUI panel over the canvas is not the scene
+        shot = page.screenshot()
+        keep = ~_overlays(page, shot.shape)[y0:y0 + ch, x0:x0 + cw]
+        return shot[y0:y0 + ch, x0:x0 + cw][keep].astype(np.float64).std()
 
     # the scene fades in (software WebGL on a busy machine: up to tens of seconds); blank = uniform
     assert _wait(lambda: view_std() > 8, timeout=180, every=1.0), "the 3D view stays blank"
@@ -189,3 +195,29 @@ def test_viewer_page_shows_the_scene_and_the_time_slider_moves_the_dynamic_layer
     with_dynamic, without = changed(a, b), changed(c, d)
     print(f"3D-view pixels changed by the slider move: {with_dynamic} with the dynamic layer, {without} without")
     assert with_dynamic > 50 and without <= 0.05 * with_dynamic, (with_dynamic, without)
+
+
+def test_a_hidden_dynamic_layer_is_not_resent_and_catches_up_when_shown(viewer):
+    """Each new splat node makes every browser re-sort all splats (static ones too): while the
+    dynamic layer is hidden the slider changes nothing in the scene, and showing the layer
+    again sends it at the slider's current time."""
+    viewer.show_dynamic.value = True
+    viewer.time_slider.value = 0.0
+    assert _wait(lambda: not viewer._dynamic_stale, timeout=10)
+    viewer.show_dynamic.value = False
+    assert _wait(lambda: viewer.dynamic.visible is False, timeout=10)
+    node = viewer.dynamic
+    viewer.time_slider.value = float(W.FRAMES - 1)
+    assert _wait(lambda: viewer._dynamic_stale, timeout=10), "the hidden layer never noticed the slider move"
+    assert viewer.dynamic is node, "a hidden layer was sent again"
+    viewer.show_dynamic.value = True
+    assert _wait(lambda: viewer.dynamic is not node and not viewer._dynamic_stale, timeout=10)
+    assert viewer.dynamic.visible
+    sc = viewer.scene
+    want = sc.dynamic.at_time(sc.time_of(float(W.FRAMES - 1)))
+    from dshgs.viewer.server import splat_arrays
+    got = splat_arrays(want["means"], want["covars"], want["opacities"], want["sh"])
+    # the node holds the slice at the last frame, not the one at frame 0 it showed before
+    np.testing.assert_array_equal(np.asarray(viewer.dynamic.centers), got["centers"])
+    before = sc.dynamic.at_time(sc.time_of(0.0))["means"].detach().float().numpy()
+    assert before.shape != got["centers"].shape or not np.array_equal(before, got["centers"])

@@ -1,7 +1,8 @@
 """Artifact I/O: atomic writes and readers that fail with a `DshgsError` naming the file.
 
 Formats and conventions:
-  images   PNG/JPEG via OpenCV; in memory uint8 [H,W,3] RGB (or float [0,1] on write).
+  images   PNG/JPEG via OpenCV; EXR/TIFF frames read via OpenImageIO (EXR is scene-linear:
+           encoded to sRGB); in memory uint8 [H,W,3] RGB (or float [0,1] on write).
   masks    bool [H,W] in memory; single-channel PNG with values 0/255 on disk.
   EXR      one [H,W] array per channel: uint32 -> UINT (instance ids), float16 -> HALF,
            float32 -> FLOAT (masks, alpha, depth); read back with the same dtypes.
@@ -249,12 +250,74 @@ def _decode(path: PathLike) -> np.ndarray:
     return img
 
 
+# Frame formats OpenCV's codecs do not cover well (float EXR, TIFF with its many layouts):
+# read through OpenImageIO, the VFX industry's image library. PNG/JPEG stay on OpenCV.
+OIIO_EXTENSIONS = (".exr", ".tif", ".tiff")
+
+
+def linear_to_srgb(x: np.ndarray) -> np.ndarray:
+    """The sRGB transfer function (IEC 61966-2-1) on scene-linear values, clipped to [0, 1]."""
+    x = np.clip(np.nan_to_num(x.astype(np.float32), nan=0.0), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def oiio_image_size(path: PathLike) -> tuple[int, int]:
+    """(width, height) of an EXR/TIFF from its header (OpenImageIO), checked against the limit."""
+    import OpenImageIO as oiio  # lazily: only EXR/TIFF frame users pay for it
+
+    path = Path(path)
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        detail = (oiio.geterror().strip().splitlines() or ["not an image"])[-1][:120]
+        raise DshgsError(f"image {path} cannot be opened ({detail}); re-export it as EXR, TIFF or PNG")
+    try:
+        spec = inp.spec()
+        check_declared_size(spec.width, spec.height, path)
+        return spec.width, spec.height
+    finally:
+        inp.close()
+
+
+def _decode_oiio(path: Path) -> np.ndarray:
+    """An EXR/TIFF frame as uint8 [H,W,C] BGR-free RGB(A): float data (EXR, float TIFF) is
+    taken as scene-linear and sRGB-encoded; integer data is scaled from its full range."""
+    import OpenImageIO as oiio
+
+    if not path.is_file():
+        raise DshgsError(f"image {path} does not exist; check the path")
+    oiio_image_size(path)  # refuses an oversized or unreadable header before any decoding
+    inp = oiio.ImageInput.open(str(path))
+    try:
+        spec = inp.spec()
+        floating = spec.format.basetype in (oiio.HALF, oiio.FLOAT, oiio.DOUBLE)
+        pixels = inp.read_image(0, 0, 0, min(spec.nchannels, 4), "float" if floating else oiio.UNKNOWN)
+        err = inp.geterror()
+    finally:
+        inp.close()
+    if pixels is None or err:
+        detail = ((err or oiio.geterror()).strip().splitlines() or ["no pixels"])[-1][:120]
+        raise DshgsError(f"image {path} cannot be decoded ({detail}); the file is corrupt or truncated, "
+                         "re-export it")
+    img = np.asarray(pixels)
+    if img.ndim == 2:
+        img = img[:, :, None]
+    if floating:
+        return np.round(linear_to_srgb(img) * 255.0).astype(np.uint8)
+    return _to_uint8(img)
+
+
 def read_image(path: PathLike) -> np.ndarray:
     """Read an image as uint8 [H,W,3] RGB.
 
     Grayscale is repeated to 3 channels, an alpha channel is dropped, 16-bit is scaled
-    to 8-bit (x/257, rounded). Unreadable or truncated files raise DshgsError.
+    to 8-bit (x/257, rounded); EXR/TIFF come through OpenImageIO (float = scene-linear,
+    sRGB-encoded). Unreadable or truncated files raise DshgsError.
     """
+    if Path(path).suffix.lower() in OIIO_EXTENSIONS:
+        img = _decode_oiio(Path(path))
+        if img.shape[2] == 1:
+            return np.repeat(img, 3, axis=2)
+        return np.ascontiguousarray(img[:, :, :3])
     try:
         img = _to_uint8(_decode(path))
     except TypeError as e:

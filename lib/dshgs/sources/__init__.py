@@ -13,7 +13,7 @@ Detection order (first match wins):
   scene   a folder with frames/ (+ masks/, background/, cameras.json)  (images.py)
   davis   frames/ + masks/ only, or DAVIS's JPEGImages/<res>/<seq>      (images.py)
   video   a file with a video extension (OpenCV)                       (video.py)
-  frames  any other folder: its PNG/JPEG files                         (images.py)
+  frames  any other folder: its PNG/JPEG/EXR/TIFF files                (images.py)
 
 Adding a source is adding one module with a Source subclass and one line in `_detect`.
 """

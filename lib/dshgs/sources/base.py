@@ -19,9 +19,10 @@ import numpy as np
 
 from ..errors import DshgsError
 from ..io import natural_key  # noqa: F401  (re-exported: sources.natural_key)
-from ..io import check_declared_size, check_image_complete, declared_image_size, read_image
+from ..io import (OIIO_EXTENSIONS, check_declared_size, check_image_complete, declared_image_size,
+                  oiio_image_size, read_image)
 
-IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg") + OIIO_EXTENSIONS
 log = logging.getLogger("dshgs.source")
 
 
@@ -87,12 +88,13 @@ def why_not_a_frame(p: Path) -> str | None:
     if not p.is_file():
         return "not a regular file (a FIFO, device or socket)"
     if p.suffix.lower() not in IMAGE_EXTENSIONS:
-        return f"not a PNG/JPEG frame ({p.suffix or 'no extension'})"
+        return f"not a PNG/JPEG/EXR/TIFF frame ({p.suffix or 'no extension'})"
     return None
 
 
 def scan_images(folder: Path) -> tuple[list[Path], list[dict]]:
-    """(PNG/JPEG files directly in `folder`, naturally sorted; every other entry as
+    """(PNG/JPEG files directly in `folder`, or EXR/TIFF when there are no PNG/JPEG ones,
+    naturally sorted; every other entry as
     {"file": name, "reason": why it is left out}). Nothing is left out unnamed."""
     files, skipped = [], []
     for p in folder.iterdir():
@@ -101,13 +103,19 @@ def scan_images(folder: Path) -> tuple[list[Path], list[dict]]:
             files.append(p)
         else:
             skipped.append({"file": p.name, "reason": why})
+    if any(p.suffix.lower() not in OIIO_EXTENSIONS for p in files):
+        # beside PNG/JPEG frames an EXR/TIFF is a data pass (depth, flow), not a frame
+        kept = [p for p in files if p.suffix.lower() not in OIIO_EXTENSIONS]
+        skipped += [{"file": p.name, "reason": f"a {p.suffix.lower()} beside PNG/JPEG frames (a data pass, "
+                     "not a frame)"} for p in files if p.suffix.lower() in OIIO_EXTENSIONS]
+        files = kept
     files.sort(key=lambda p: natural_key(p.name))
     skipped.sort(key=lambda s: natural_key(s["file"]))
     return files, skipped
 
 
 def list_images(folder: Path) -> list[Path]:
-    """PNG/JPEG files directly in `folder`, naturally sorted (see scan_images)."""
+    """Image frames directly in `folder`, naturally sorted (see scan_images)."""
     return scan_images(folder)[0]
 
 
@@ -125,7 +133,7 @@ def select(n: int, options: SourceOptions, where: Path) -> list[int]:
     """Indices of the frames kept by start/end/stride out of `n`; needs at least 2."""
     if n == 0:
         raise DshgsError(f"{where} has no frames; point SOURCE at a video, a folder of "
-                         "PNG/JPEG frames or a known layout")
+                         "PNG/JPEG/EXR/TIFF frames or a known layout")
     if n == 1:
         raise DshgsError(f"{where} has only 1 frame; at least 2 frames are needed")
     if options.start >= n:
@@ -175,6 +183,8 @@ def resize_frame(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 def image_size(path: Path) -> tuple[int, int]:
     """(width, height) of an image file, from its header when possible (fast); a declared
     size that is empty or over the decoder limit is refused here, before any decoding."""
+    if Path(path).suffix.lower() in OIIO_EXTENSIONS:
+        return oiio_image_size(path)
     try:
         with open(path, "rb") as f:
             head = f.read(1 << 18)  # a JPEG's SOF may follow a large EXIF segment

@@ -1,6 +1,6 @@
 """Sources made of image files: a plain folder of frames, the scene layout, DAVIS.
 
-  frames   SOURCE/*.png|*.jpg                       (sorted naturally)
+  frames   SOURCE/*.png|*.jpg|*.exr|*.tif          (sorted naturally; EXR/TIFF via OpenImageIO)
   scene    SOURCE/frames/* + optional masks/, background/, cameras.json
   davis    SOURCE/frames/*.jpg + SOURCE/masks/*.png (no cameras.json, no background/),
            or DAVIS's own tree: SOURCE = .../JPEGImages/<res>/<seq>, masks found in
@@ -57,7 +57,7 @@ class ImageFolderSource(Source):
         files, skipped = scan_images(folder)
         self._skip(folder, skipped)
         if not files:
-            raise DshgsError(f"{folder} holds no .png/.jpg frames; put frames there or "
+            raise DshgsError(f"{folder} holds no .png/.jpg/.exr/.tif frames; put frames there or "
                              "point SOURCE at a video file")
         keep = select(len(files), options, folder)
         self.files = [files[i] for i in keep]

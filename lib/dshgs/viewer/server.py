@@ -59,6 +59,7 @@ class Viewer:
                              "--port") from None
         self.host, self.port = host, int(self.server.get_port())
         self._lock = threading.Lock()
+        self._dynamic_stale = False
         self._add_scene()
         self._add_gui()
 
@@ -117,8 +118,12 @@ class Viewer:
             if sc.dynamic is None:
                 return 0
             s = sc.dynamic.at_time(sc.time_of(frame))
-            arrays = splat_arrays(s["means"], s["covars"], s["opacities"], s["sh"])
             visible = self.dynamic.visible if self.dynamic is not None else True
+            if not visible:  # a hidden layer is not re-sent: every new splat node makes each
+                self._dynamic_stale = True  # browser re-sort all splats (static ones too)
+                return int(s["index"].numel())
+            self._dynamic_stale = False
+            arrays = splat_arrays(s["means"], s["covars"], s["opacities"], s["sh"])
             if len(arrays["centers"]) == 0:  # viser wants at least one splat: a transparent one
                 arrays = {"centers": np.zeros((1, 3), np.float32), "covariances": np.eye(3, dtype=np.float32)[None] * 1e-8,
                           "rgbs": np.zeros((1, 3), np.float32), "opacities": np.zeros((1, 1), np.float32)}
@@ -152,6 +157,8 @@ class Viewer:
         def _(_event) -> None:
             if self.dynamic is not None:
                 self.dynamic.visible = self.show_dynamic.value
+                if self.show_dynamic.value and self._dynamic_stale:  # catch up with the slider
+                    self.set_time(self.time_slider.value)
 
         @self.show_cameras.on_update
         def _(_event) -> None:

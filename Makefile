@@ -37,7 +37,15 @@ $(VENV)/.installed: pyproject.toml
 kernel: $(VENV)/.installed
 	$(BIN)/python -c "from dshgs.raster import cpu_ext; m = cpu_ext.load(); print('CPU rasterizer:', 'compiled kernel' if m else 'PyTorch fallback (' + str(cpu_ext.failure_reason()) + ')')"
 
-setup: $(VENV)/.installed kernel
+# nerfstudio's own dataparser, for the test that reads our transforms.json with it: the package
+# and the few modules its import needs, --no-deps into a folder of its own (nerfstudio's full
+# dependency tree is GBs and would change our environment); the test puts it on PYTHONPATH.
+NS_PARSER := nerfstudio==1.1.5 jaxtyping==0.3.11 wadler-lindig==0.1.8 tensorboard==2.22.0 absl-py==2.5.1
+$(VENV)/nerfstudio-parser/.installed: $(VENV)/.installed
+	$(BIN)/python -m pip install -q --no-deps --target $(VENV)/nerfstudio-parser $(NS_PARSER) \
+	  && touch $@ || echo "setup: nerfstudio's dataparser did not install; its test will skip"
+
+setup: $(VENV)/.installed kernel $(VENV)/nerfstudio-parser/.installed
 
 demo: setup
 	$(DSHGS) synth courtyard --out data/demo/courtyard --frames $(DEMO_FRAMES) --size 256x144

@@ -267,3 +267,58 @@ def test_transforms_json_has_nerfstudio_fields_and_conventions(run):
     assert (out / d["ply_file_path"]).is_file()
     s = json.loads((out / "summary.json").read_text())
     assert "transforms.json" in s["exported"] and "colmap/sparse/0" in s["exported"]
+
+
+NERFSTUDIO_PARSE = r"""
+import json, sys
+from pathlib import Path
+from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+conf = NerfstudioDataParserConfig(data=Path(sys.argv[1]), orientation_method="none", center_method="none",
+                                  auto_scale_poses=False, scale_factor=1.0, eval_mode="all", load_3D_points=False)
+out = conf.setup().get_dataparser_outputs(split="train")
+c = out.cameras
+print(json.dumps({"images": [str(p) for p in out.image_filenames],
+                  "masks": [str(p) for p in (out.mask_filenames or [])],
+                  "fx": c.fx.flatten().tolist(), "fy": c.fy.flatten().tolist(), "cx": c.cx.flatten().tolist(),
+                  "cy": c.cy.flatten().tolist(), "w": c.width.flatten().tolist(), "h": c.height.flatten().tolist(),
+                  "camera_type": c.camera_type.flatten().tolist(), "c2w": c.camera_to_worlds.tolist(),
+                  "scale": float(out.dataparser_scale)}))
+"""
+
+
+def test_nerfstudios_own_dataparser_reads_transforms_json(run):
+    """nerfstudio's Nerfstudio dataparser (the one `ns-train ... nerfstudio-data` uses), run on
+    the export with its re-orientation and scaling off, gives back our cameras: every frame, its
+    image and mask, the intrinsics, and camera-to-world equal to the COLMAP poses."""
+    import os
+    import subprocess
+    import sys
+
+    parser = os.environ.get("DSHGS_NERFSTUDIO_PATH") or str(Path(sys.prefix) / "nerfstudio-parser")
+    if not (Path(parser) / "nerfstudio").is_dir():
+        pytest.skip(f"nerfstudio's dataparser is not installed at {parser} (make setup puts it there: "
+                    "pip install --no-deps --target ... nerfstudio)")
+    p, store, _, out = run
+    res = subprocess.run([sys.executable, "-c", NERFSTUDIO_PARSE, str(out)], capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": parser}, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    ns = json.loads(res.stdout.strip().splitlines()[-1])
+    d = json.loads((out / "transforms.json").read_text())
+    assert len(ns["images"]) == len(d["frames"]) == W.FRAMES
+    assert [Path(f).resolve() for f in ns["images"]] == [(out / f["file_path"]).resolve() for f in d["frames"]]
+    assert [Path(f).resolve() for f in ns["masks"]] == [(out / f["mask_path"]).resolve() for f in d["frames"]]
+    rec = pycolmap.Reconstruction(str(out / "colmap" / "sparse" / "0"))
+    cam = next(iter(rec.cameras.values()))
+    K = cam.calibration_matrix()
+    for key, want in (("fx", K[0, 0]), ("fy", K[1, 1]), ("cx", K[0, 2]), ("cy", K[1, 2]),
+                      ("w", cam.width), ("h", cam.height)):
+        np.testing.assert_allclose(ns[key], want, rtol=1e-6, err_msg=key)  # nerfstudio holds float32
+    assert set(ns["camera_type"]) == {1}  # CameraType.PERSPECTIVE
+    assert ns["scale"] == 1.0
+    by_name = {im.name: im for im in rec.images.values()}
+    for f, c2w in zip(d["frames"], ns["c2w"]):
+        im = by_name[Path(f["file_path"]).name]
+        w2c = np.eye(4)
+        w2c[:3] = im.cam_from_world().matrix()
+        want = np.linalg.inv(w2c) @ np.diag([1, -1, -1, 1])  # OpenCV -> nerfstudio's OpenGL axes
+        np.testing.assert_allclose(np.asarray(c2w), want[:3], atol=1e-5)

@@ -125,11 +125,21 @@ def make_bias(kind: str, model_path: str = "", labels: list | None = None, **kw)
 
 def bias_fraction(bias_mask: np.ndarray, id_map: np.ndarray, n_ids: int) -> np.ndarray:
     """[K] fraction of each instance's pixels inside the bias set (resizing the bias mask to
-    the id map's resolution)."""
+    the id map's resolution); 0 for ids absent from the frame."""
+    ids, frac = bias_fraction_present(bias_mask, id_map)
+    out = np.zeros(n_ids)
+    keep = ids < n_ids
+    out[ids[keep]] = frac[keep]
+    return out
+
+
+def bias_fraction_present(bias_mask: np.ndarray, id_map: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ids [m] present in the frame, sorted; fraction of each one's pixels in the bias set
+    [m]): bias_fraction over only the ids present, O(pixels) whatever the id range."""
     if bias_mask.shape != id_map.shape:
         bias_mask = cv2.resize(bias_mask.astype(np.uint8), id_map.shape[::-1],
                                interpolation=cv2.INTER_NEAREST).astype(bool)
     ids = id_map.ravel().astype(np.int64)
-    area = np.bincount(ids, minlength=n_ids)[:n_ids].astype(np.float64)
-    hit = np.bincount(ids[bias_mask.ravel()], minlength=n_ids)[:n_ids].astype(np.float64)
-    return np.where(area > 0, hit / np.maximum(area, 1), 0.0)
+    present, inverse, area = np.unique(ids, return_inverse=True, return_counts=True)
+    hit = np.bincount(inverse[bias_mask.ravel()], minlength=len(present)).astype(np.float64)
+    return present, hit / area.astype(np.float64)

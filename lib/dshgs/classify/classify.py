@@ -26,7 +26,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..errors import DshgsError
-from .bias import bias_fraction, make_bias
+from .bias import bias_fraction_present, make_bias
 from .cleanup import clean_mask
 from .degenerate import PairModel, fit_pair_model
 from .density import Observation, aggregate, observe
@@ -84,6 +84,24 @@ def ratio_upper(k: float, n: float, z: float) -> float:
     centre = phat + z * z / (2 * n)
     half = z * np.sqrt(phat * (1 - phat) / n + z * z / (4 * n * n))
     return float((centre + half) / den)
+
+
+def quantile_per_id(ids: list[np.ndarray], values: list[np.ndarray], n_ids: int, q: float
+                    ) -> np.ndarray:
+    """[n_ids]: per id, the q-quantile of its values over the frames where it is present
+    (ids[f], values[f]: the ids present in sampled frame f and one value each); 0 for an id
+    never present. np.nanquantile over a [frames, n_ids] table with NaN where absent gives
+    the same numbers, at frames x ids memory."""
+    out = np.zeros(n_ids)
+    if not ids:
+        return out
+    ids_e, val_e = np.concatenate(ids), np.concatenate(values)
+    order = np.argsort(ids_e, kind="stable")
+    ids_e, val_e = ids_e[order], val_e[order]
+    starts = np.flatnonzero(np.r_[True, ids_e[1:] != ids_e[:-1]]) if len(ids_e) else np.zeros(0, int)
+    for a, b in zip(starts, np.r_[starts[1:], len(ids_e)]):
+        out[ids_e[a]] = np.quantile(val_e[a:b], q)
+    return out
 
 
 def scaled_threshold(threshold_px: float, side: float, floor_px: float, W: int, H: int) -> float:
@@ -288,18 +306,16 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
     if bias is not None:
         if image is None:
             raise DshgsError("03_classify: bias needs the frames (give image=...)")
-        fracs = []  # per sampled frame: [n_ids] fraction in the bias set, NaN where absent
+        # per sampled frame, the fraction in the bias set of each id present (sparse: a
+        # [frames, n_ids] table grew with frames squared, ids accumulating over a clip)
+        seen_ids, seen_fracs = [], []
         for t in range(0, T, max(1, int(p["bias_stride"]))):
-            idm = np.asarray(id_maps[t])
-            present = np.bincount(idm.ravel().astype(np.int64), minlength=n_ids)[:n_ids] > 0
-            fracs.append(np.where(present, bias_fraction(bias(image(t)), idm, n_ids), np.nan))
+            present, frac = bias_fraction_present(bias(image(t)), np.asarray(id_maps[t]))
+            seen_ids.append(present)
+            seen_fracs.append(frac)
         # a low quantile over the frames: sky, road and water are in the bias set in every
         # frame; an object only while it passes in front of a textureless wall
-        fr = np.stack(fracs)
-        seen = np.isfinite(fr).any(0)
-        bias_frac = np.zeros(n_ids)
-        if seen.any():
-            bias_frac[seen] = np.nanquantile(fr[:, seen], float(p["bias_quantile"]), axis=0)
+        bias_frac = quantile_per_id(seen_ids, seen_fracs, n_ids, float(p["bias_quantile"]))
 
     bias_hit = bias_frac >= p["bias_hit_frac"]
 

@@ -44,40 +44,57 @@ def ids_at(points: np.ndarray, id_map: np.ndarray, scale_xy: tuple[float, float]
 
 @dataclass
 class Observation:
-    """What one side of one pair says about every instance: counts indexed by instance id.
+    """What one side of one pair says about the instances seen in its frame (sparse: only
+    the ids present, so T frames x K instances never become a dense [T,K] block).
 
     frame:   the frame whose mask was tested.
     pair:    (i, j).
-    area:    [K] mask pixels of each id in `frame` (index 0 = background, unused).
-    n_all:   [K] matches whose point in `frame` falls in each id.
-    n_cons:  [K] of those, the ones consistent with the pair's background model.
+    ids:     [m] sorted ids present in `frame` (area > 0; 0 = background, unused).
+    area:    [m] mask pixels of each of those ids in `frame` (frame pixels).
+    n_all:   [m] matches whose point in `frame` falls in each id.
+    n_cons:  [m] of those, the ones consistent with the pair's background model.
     frame_density: consistent matches per pixel over the whole frame (normalises density_rel).
     """
 
     frame: int
     pair: tuple[int, int]
+    ids: np.ndarray
     area: np.ndarray
     n_all: np.ndarray
     n_cons: np.ndarray
     frame_density: float
 
 
+def count_at(ids: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """How often each of the sorted unique `ids` [m] occurs in `values` [N] (values not in
+    `ids` are ignored): a bincount over only the ids present, O(N log m)."""
+    out = np.zeros(len(ids), np.int64)
+    if len(values) == 0 or len(ids) == 0:
+        return out
+    pos = np.searchsorted(ids, values)
+    ok = pos < len(ids)
+    ok[ok] = ids[pos[ok]] == values[ok]
+    np.add.at(out, pos[ok], 1)
+    return out
+
+
 def observe(frame: int, pair: tuple[int, int], points: np.ndarray, consistent: np.ndarray,
-            id_map: np.ndarray, n_ids: int, scale_xy: tuple[float, float] = (1.0, 1.0)
+            id_map: np.ndarray, n_ids: int | None = None, scale_xy: tuple[float, float] = (1.0, 1.0)
             ) -> Observation:
     """Count matches per instance for one side of a pair (see module docstring).
 
-    points [N,2] pixels in `frame`; consistent bool [N]; id_map [H,W]; n_ids = max id + 1.
+    points [N,2] pixels in `frame`; consistent bool [N]; id_map [H,W]; n_ids (max id + 1)
+    is not needed any more (kept for callers that pass it).
     """
     ids = ids_at(points, id_map, scale_xy)
-    area = np.bincount(id_map.ravel().astype(np.int64), minlength=n_ids)[:n_ids].astype(np.float64)
-    n_all = np.bincount(ids, minlength=n_ids)[:n_ids].astype(np.float64)
-    n_cons = np.bincount(ids[consistent], minlength=n_ids)[:n_ids].astype(np.float64)
+    present, area = np.unique(id_map.ravel().astype(np.int64), return_counts=True)
+    n_all = count_at(present, ids).astype(np.float64)
+    n_cons = count_at(present, ids[consistent]).astype(np.float64)
     # area in frame pixels so densities are per frame pixel whatever the mask resolution
     px_per_mask_px = 1.0 / (scale_xy[0] * scale_xy[1])
-    area *= px_per_mask_px
+    area = area.astype(np.float64) * px_per_mask_px
     frame_px = id_map.size * px_per_mask_px
-    return Observation(frame, pair, area, n_all, n_cons, float(consistent.sum()) / frame_px)
+    return Observation(frame, pair, present, area, n_all, n_cons, float(consistent.sum()) / frame_px)
 
 
 @dataclass
@@ -126,26 +143,38 @@ def aggregate(observations: list[Observation], ids: list[int], quantile: float =
               ) -> dict[int, InstanceDensity]:
     """Average every instance's per-pair densities over the pairs where it is seen (area > 0);
     its ratio pools the observations with the lowest ratios that hold `quantile` of its
-    matches (see low_ratio; 1 = all)."""
+    matches (see low_ratio; 1 = all). One pass over the observations' entries, grouped by
+    id (in observation order), not one scan of every observation per id."""
+    if observations:
+        k_all = np.concatenate([ob.ids for ob in observations])
+        ob_of = np.concatenate([np.full(len(ob.ids), n, np.int64) for n, ob in enumerate(observations)])
+        area = np.concatenate([ob.area for ob in observations])
+        n_all_e = np.concatenate([ob.n_all for ob in observations])
+        n_cons_e = np.concatenate([ob.n_cons for ob in observations])
+        fd = np.array([ob.frame_density for ob in observations])[ob_of]
+        keep = area > 0
+        k_all, ob_of, area, n_all_e, n_cons_e, fd = (a[keep] for a in (k_all, ob_of, area, n_all_e,
+                                                                        n_cons_e, fd))
+        order = np.argsort(k_all, kind="stable")  # stable: each id's entries in observation order
+        k_all, ob_of, area, n_all_e, n_cons_e, fd = (a[order] for a in (k_all, ob_of, area, n_all_e,
+                                                                         n_cons_e, fd))
+        dens_e = n_cons_e / area
+        rel_e = np.where(fd > 0, dens_e / np.where(fd > 0, fd, 1.0), 0.0)
+    else:
+        k_all = np.zeros(0, np.int64)
     out = {}
     for k in ids:
-        dens, rel, n_all, n_cons, per = [], [], 0.0, 0.0, []
-        alls, conss = [], []
-        for ob in observations:
-            if k >= len(ob.area) or ob.area[k] <= 0:
-                continue
-            d = ob.n_cons[k] / ob.area[k]
-            dens.append(d)
-            rel.append(d / ob.frame_density if ob.frame_density > 0 else 0.0)
-            alls.append(ob.n_all[k])
-            conss.append(ob.n_cons[k])
-            per.append((ob.pair[0], ob.pair[1], ob.frame, float(d)))
-        if alls:
-            n_cons, n_all = low_ratio(np.array(alls), np.array(conss), quantile)
+        a, b = np.searchsorted(k_all, k, "left"), np.searchsorted(k_all, k, "right")
+        n_all = n_cons = 0.0
+        per = []
+        if b > a:
+            n_cons, n_all = low_ratio(n_all_e[a:b], n_cons_e[a:b], quantile)
+            per = [(observations[o].pair[0], observations[o].pair[1], observations[o].frame, float(d))
+                   for o, d in zip(ob_of[a:b], dens_e[a:b])]
         out[k] = InstanceDensity(
             id=k,
-            density=float(np.mean(dens)) if dens else float("nan"),
-            density_rel=float(np.mean(rel)) if rel else float("nan"),
+            density=float(np.mean(dens_e[a:b])) if b > a else float("nan"),
+            density_rel=float(np.mean(rel_e[a:b])) if b > a else float("nan"),
             ratio=float(n_cons / n_all) if n_all > 0 else float("nan"),
-            pairs_used=len(dens), n_all=int(n_all), n_cons=int(n_cons), per_pair=per)
+            pairs_used=int(b - a), n_all=int(n_all), n_cons=int(n_cons), per_pair=per)
     return out

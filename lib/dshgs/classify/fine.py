@@ -26,7 +26,7 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
-from .density import ids_at
+from .density import count_at, ids_at
 
 
 def superpixels(image: np.ndarray, size: int) -> np.ndarray:
@@ -68,18 +68,22 @@ def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
     instance says).
     """
     T = len(id_maps)
-    n_all = np.zeros((T, n_ids))
-    n_cons = np.zeros((T, n_ids))
+    # per frame, the match counts of the ids present only (sparse: ids accumulate over a
+    # clip, so a dense [T, n_ids] table grew with frames squared)
+    counts = []
     for t in range(T):
         idm = np.asarray(id_maps[t])
+        present = np.unique(idm.ravel().astype(np.int64))
+        a, c = np.zeros(len(present), np.int64), np.zeros(len(present), np.int64)
         for pts, cons in sides[t]:
             k = ids_at(pts, idm, scale_xy)
-            n_all[t] += np.bincount(k, minlength=n_ids)[:n_ids]
-            n_cons[t] += np.bincount(k[cons], minlength=n_ids)[:n_ids]
-    prior = window_ratio(n_all, n_cons, int(window))
+            a += count_at(present, k)
+            c += count_at(present, k[cons])
+        counts.append((present, a, c))
     masks, dyn_area, area, static = [], np.zeros(n_ids), np.zeros(n_ids), []
     for t in range(T):
         idm = np.asarray(id_maps[t]).astype(np.int64)
+        present, prior_t = _window_ratio_at(counts, t, int(window))
         h, w = idm.shape
         img = image(t)
         if img.shape[:2] != (h, w):
@@ -96,16 +100,35 @@ def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
             ok = _inside(pts, (w, h), scale_xy)
             ca += np.bincount(c[ok], minlength=C)[:C]
             cc += np.bincount(c[ok & cons], minlength=C)[:C]
-        r = (cc + shrink * prior[t, inst]) / (ca + shrink) if shrink > 0 else \
-            np.where(ca > 0, cc / np.maximum(ca, 1), prior[t, inst])
-        dyn = (r < tau_ratio) & (inst > 0) & (prior[t, inst] < gate)
+        prior_c = prior_t[np.searchsorted(present, inst)]  # every candidate's id is present
+        r = (cc + shrink * prior_c) / (ca + shrink) if shrink > 0 else \
+            np.where(ca > 0, cc / np.maximum(ca, 1), prior_c)
+        dyn = (r < tau_ratio) & (inst > 0) & (prior_c < gate)
         m = dyn[cand]
         masks.append(m)
         sure = (ca >= static_matches) & (cc >= static_ratio * np.maximum(ca, 1))
         static.append(sure[cand])
-        area += np.bincount(idm.ravel(), minlength=n_ids)[:n_ids]
-        dyn_area += np.bincount(idm[m], minlength=n_ids)[:n_ids]
+        u, n_px = np.unique(idm.ravel(), return_counts=True)
+        area[u] += n_px
+        u, n_px = np.unique(idm[m], return_counts=True)
+        dyn_area[u] += n_px
     return masks, dyn_area, area, static
+
+
+def _window_ratio_at(counts: list, t: int, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """window_ratio's row t for the ids present in frame t only: (ids [m], ratio [m]) from
+    the sparse per-frame counts (ids, all, consistent) of frames t-window..t+window."""
+    present = counts[t][0]
+    A = np.zeros(len(present), np.int64)
+    C = np.zeros(len(present), np.int64)
+    for s in range(max(0, t - window), min(len(counts), t + window + 1)):
+        ids, a, c = counts[s]
+        pos = np.searchsorted(ids, present)
+        hit = pos < len(ids)
+        hit[hit] = ids[pos[hit]] == present[hit]
+        A[hit] += a[pos[hit]]
+        C[hit] += c[pos[hit]]
+    return present, np.where(A > 0, C / np.maximum(A, 1), 1.0)
 
 
 def _inside(pts: np.ndarray, wh: tuple[int, int], scale_xy) -> np.ndarray:

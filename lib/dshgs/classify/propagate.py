@@ -21,7 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .density import ids_at
+from .density import count_at, ids_at
 
 
 def propagate(masks: Sequence[np.ndarray], links: Sequence[tuple[int, int, np.ndarray, np.ndarray]],
@@ -37,25 +37,32 @@ def propagate(masks: Sequence[np.ndarray], links: Sequence[tuple[int, int, np.nd
     T = len(masks)
     if n_ids is None:
         n_ids = int(max(int(np.asarray(m).max(initial=0)) for m in id_maps)) + 1
-    votes = [np.zeros(n_ids) for _ in range(T)]
-    dyn_votes = [np.zeros(n_ids) for _ in range(T)]
+    # every vote as a (target frame, instance) key, counted once at the end: no [T, n_ids]
+    # tables (ids accumulate over a clip, so those grew with frames squared)
+    keys, dyn_keys = [], []
     for i, j, a, b in links:
         for src, dst, ps, pd in ((i, j, a, b), (j, i, b, a)):
             h, w = masks[src].shape
             col = np.clip(np.floor(ps[:, 0] * scale_xy[0]).astype(np.int64), 0, w - 1)
             row = np.clip(np.floor(ps[:, 1] * scale_xy[1]).astype(np.int64), 0, h - 1)
             from_dyn = masks[src][row, col]
-            k = ids_at(pd, np.asarray(id_maps[dst]), scale_xy)
-            votes[dst] += np.bincount(k, minlength=n_ids)[:n_ids]
-            dyn_votes[dst] += np.bincount(k[from_dyn], minlength=n_ids)[:n_ids]
-    out, added = [], 0
-    for t in range(T):
-        ok = (votes[t] >= min_votes) & (dyn_votes[t] >= min_frac * np.maximum(votes[t], 1))
-        ok[0] = False
+            k = ids_at(pd, np.asarray(id_maps[dst]), scale_xy) + dst * n_ids
+            keys.append(k)
+            dyn_keys.append(k[from_dyn])
+    out, added = list(masks), 0
+    if not keys:
+        return out, added
+    key, votes = np.unique(np.concatenate(keys), return_counts=True)
+    dyn_votes = count_at(key, np.concatenate(dyn_keys))
+    ok = (votes >= min_votes) & (dyn_votes >= min_frac * np.maximum(votes, 1)) & (key % n_ids != 0)
+    cand_frame, cand_id = np.divmod(key[ok], n_ids)
+    for t in np.unique(cand_frame):
+        cand = cand_id[cand_frame == t]
         ids = np.asarray(id_maps[t])
-        already = np.bincount(ids[masks[t]].ravel().astype(np.int64), minlength=n_ids)[:n_ids]
-        area = np.bincount(ids.ravel().astype(np.int64), minlength=n_ids)[:n_ids]
-        new = np.flatnonzero(ok & (already < 0.5 * np.maximum(area, 1)))
+        already = count_at(cand, ids[masks[t]].ravel().astype(np.int64))
+        area = count_at(cand, ids.ravel().astype(np.int64))
+        new = cand[already < 0.5 * np.maximum(area, 1)]
         added += len(new)
-        out.append(masks[t] | np.isin(ids, new) if len(new) else masks[t])
+        if len(new):
+            out[t] = masks[t] | np.isin(ids, new)
     return out, added

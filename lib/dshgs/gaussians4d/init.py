@@ -144,19 +144,16 @@ def component_velocities(pts: dict, times: np.ndarray, max_gap: int = 2) -> np.n
     return np.stack([vel[c] for c in comp])
 
 
-def knn_spacing(xyz: np.ndarray, k: int = 3, chunk: int = 2048) -> np.ndarray:
-    """Mean distance to the k nearest other points [M] (3DGS's initial scale), chunked."""
-    x = torch.as_tensor(np.asarray(xyz, np.float32))
-    m = x.shape[0]
-    if m <= 1:
-        return np.full(m, 0.01, np.float32)
-    k = min(k, m - 1)
-    out = []
-    for s in range(0, m, chunk):
-        d = torch.cdist(x[s:s + chunk], x)
-        d[torch.arange(d.shape[0]), torch.arange(s, s + d.shape[0])] = float("inf")
-        out.append(d.topk(k, largest=False).values.mean(1))
-    return torch.cat(out).clamp_min(1e-6).numpy()
+def knn_spacing(xyz: np.ndarray, k: int = 3) -> np.ndarray:
+    """3DGS's initial scale [M] float32: sqrt of the mean squared distance to the k nearest
+    other points, by the k-d tree of gaussians.model.knn_mean_distance (O(M log M); the
+    all-pairs distance blocks this replaced were O(M^2)); 0.01 for fewer than two points."""
+    from ..gaussians.model import knn_mean_distance
+
+    x = np.asarray(xyz, np.float64).reshape(-1, 3)
+    if len(x) <= 1:
+        return np.full(len(x), 0.01, np.float32)
+    return knn_mean_distance(torch.from_numpy(x), k=k).numpy().astype(np.float32)
 
 
 def points_from_sfm(xyz: np.ndarray, rgb: np.ndarray, seed: int = 0) -> dict:

@@ -31,4 +31,6 @@ def test_two_disconnected_clips_keep_the_larger_model_and_list_the_rest(tmp_path
     assert any("frames only in the others" in w and "00008.png" in w and "00007.png" not in w
                for w in reg["warnings"])
     cams = io.read_json(tmp_path / "out" / "cameras.json")["frames"]
-    assert [f["world_to_camera"] is None for f in cams] == [False] * 8 + [True] * 6
+    # every frame gets a camera: the ones no model of clip a holds are marked interpolated
+    assert [f["pose_source"] for f in cams] == ["sfm"] * 8 + ["interpolated"] * 6
+    assert all(f["world_to_camera"] is not None for f in cams)

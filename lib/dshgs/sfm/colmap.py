@@ -152,12 +152,16 @@ def incremental_options(spec: CameraSpec, num_threads: int, seed: int, min_model
 
 
 def map_incremental(database: Path, image_dir: Path, out_dir: Path, spec: CameraSpec, num_threads: int,
-                    seed: int, min_model_size: int) -> list[pycolmap.Reconstruction]:
-    """Incremental SfM (COLMAP mapper); the models found, largest (most images) first."""
+                    seed: int, min_model_size: int, image_names: list[str] | None = None
+                    ) -> list[pycolmap.Reconstruction]:
+    """Incremental SfM (COLMAP mapper); the models found, largest (most images) first.
+    image_names: map only these images (None: all)."""
     from ..progress import LogProgress
 
     out_dir.mkdir(parents=True, exist_ok=True)
     opts = incremental_options(spec, num_threads, seed, min_model_size)
+    if image_names:
+        opts.image_names = list(image_names)
     # COLMAP's own log is quieted; a line every 30 s with the registrations so far replaces it
     # (no total: the mapper may start over, and every model it grows counts)
     bar = LogProgress(None, desc=f"04_sfm mapper: image registrations ({len(image_ids_by_name(database))} images, "
@@ -170,12 +174,13 @@ def map_incremental(database: Path, image_dir: Path, out_dir: Path, spec: Camera
 
 
 def map_global(database: Path, image_dir: Path, out_dir: Path, spec: CameraSpec, num_threads: int,
-               seed: int, min_model_size: int) -> list[pycolmap.Reconstruction]:
+               seed: int, min_model_size: int, image_names: list[str] | None = None
+               ) -> list[pycolmap.Reconstruction]:
     """Global SfM (GLOMAP: rotation averaging, global positioning, bundle adjustment).
 
     With a guessed K the view graph is calibrated first (focal lengths from the fundamental
     matrices, pairs upgraded to calibrated in the database), as COLMAP advises: the global
-    mapper relies on focal-length priors."""
+    mapper relies on focal-length priors. image_names: map only these images (None: all)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     if not spec.known:
         calib = pycolmap.ViewGraphCalibrationOptions()
@@ -187,6 +192,8 @@ def map_global(database: Path, image_dir: Path, out_dir: Path, spec: CameraSpec,
     opts.random_seed = seed
     opts.multiple_models = True
     opts.min_model_size = int(min_model_size)
+    if image_names:
+        opts.image_names = list(image_names)
     opts.mapper.num_threads = num_threads
     opts.mapper.random_seed = seed
     opts.mapper.global_positioning.use_gpu = False
@@ -205,3 +212,19 @@ def image_ids_by_name(database: Path) -> dict[str, int]:
         return {im.name: im.image_id for im in db.read_all_images()}
     finally:
         db.close()
+
+
+def match_pairs(database: Path, pair_list: Path, num_threads: int, seed: int) -> None:
+    """Match and geometrically verify the image pairs listed in `pair_list` (one
+    'name_i name_j' per line; frame_select.write_pair_list); pairs already matched in the
+    database are skipped by COLMAP, so a second list only adds what is new."""
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = num_threads
+    matching.use_gpu = False
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = seed
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = str(pair_list)
+    with quiet():
+        pycolmap.match_image_pairs(str(database), matching_options=matching, pairing_options=pairing,
+                                   verification_options=verification, device=pycolmap.Device.cpu)

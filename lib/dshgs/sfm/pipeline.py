@@ -27,7 +27,7 @@ import pycolmap
 
 from .. import io
 from ..errors import DshgsError
-from . import colmap, degenerate
+from . import colmap, degenerate, frame_select, register
 from .camera import CAMERA_MODELS, CameraSpec, K_of, camera_spec, describe
 from .known_poses import triangulate_known
 from .masks import dilate, keypoints_on_masked_pixels, write_colmap_masks
@@ -37,6 +37,9 @@ from .plot import plot_trajectory
 
 DEFAULTS = {
     "matcher": "auto",            # auto | sequential | exhaustive (auto: exhaustive up to 40 frames)
+    "max_sfm_frames": 150,        # a longer clip is mapped on this many frames, evenly spread (first and
+                                  # last kept); the others are registered to the model afterwards; 0 = all
+    "register_pairs": 2,          # a left-out frame is matched with this many mapped frames on each side
     "overlap": 10,                # sequential matcher: successors matched per frame
     "mapper": "incremental",      # incremental | global
     "camera_model": "auto",       # auto (PINHOLE if K is known, else SIMPLE_RADIAL) or a COLMAP model
@@ -89,6 +92,12 @@ def check_params(params: dict) -> dict:
         raise DshgsError("04_sfm param min_registered_fraction must be in [0, 1]")
     if float(p["depth_guess"]) <= 0:
         raise DshgsError("04_sfm param depth_guess must be positive (world units)")
+    if int(p["max_sfm_frames"]) < 0 or 0 < int(p["max_sfm_frames"]) < 3:
+        raise DshgsError("04_sfm param max_sfm_frames must be 0 (map every frame) or >= 3; "
+                         "set it with --set sfm.max_sfm_frames=150")
+    if int(p["register_pairs"]) < 1:
+        raise DshgsError("04_sfm param register_pairs must be >= 1 (mapped frames matched on each side "
+                         "of a left-out frame); set it with --set sfm.register_pairs=2")
     if int(p["mapper_retries"]) < 0:
         raise DshgsError("04_sfm param mapper_retries must be >= 0 (0: one mapping attempt, no retry)")
     if int(p["num_threads"]) <= 0:
@@ -194,10 +203,22 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
             raise DshgsError(f"04_sfm: COLMAP kept {sum(leaked.values())} keypoints on masked pixels "
                              f"(e.g. {max(leaked, key=leaked.get)}); the mask files were not applied; "
                              "report this with the pycolmap version")
-    matcher = colmap.resolve_matcher(p["matcher"], n)
+    # with known poses nothing is mapped, so every frame is simply triangulated
+    keep = list(range(n)) if use_known else frame_select.select_frames(n, int(p["max_sfm_frames"]))
+    reg["selection"] = _selection_record(p, n, keep, use_known, log)
+    matcher = colmap.resolve_matcher(p["matcher"], len(keep))
     reg["matcher"] = matcher
     t0 = time.perf_counter()
-    colmap.match(database, matcher, p["overlap"], p["num_threads"], p["seed"])
+    if len(keep) == n:
+        colmap.match(database, matcher, p["overlap"], p["num_threads"], p["seed"])
+    else:
+        # linear: sequential among the mapped frames, each left-out frame with a few of them
+        kept = (frame_select.mapping_pairs(keep, p["overlap"]) if matcher == "sequential" else
+                [(a, b) for k, a in enumerate(keep) for b in keep[k + 1:]])
+        more = frame_select.registration_pairs(n, keep, int(p["register_pairs"]))
+        colmap.match_pairs(database, frame_select.write_pair_list(work / "pairs.txt", names, kept + more),
+                           p["num_threads"], p["seed"])
+        reg["selection"]["pairs"] = {"mapped": len(kept), "left_out": len(more)}
     timings["match"] = time.perf_counter() - t0
     log.info("04_sfm: features %.1fs, %s matching %.1fs", timings["extract"], matcher, timings["match"])
 
@@ -221,9 +242,12 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
 
     # --- structure from motion
     t0 = time.perf_counter()
-    min_model = min(10, max(3, n // 5))  # smaller models are COLMAP's debris, not parts of the scene
-    need = max(2, float(p["min_registered_fraction"]) * n)
-    mapper_used, models = _map_with_retries(p, need, database, image_dir, work, spec, min_model, reg, log)
+    n_map = len(keep)
+    min_model = min(10, max(3, n_map // 5))  # smaller models are COLMAP's debris, not parts of the scene
+    need = max(2, float(p["min_registered_fraction"]) * n_map)
+    map_names = [names[k] for k in keep] if n_map < n else None
+    mapper_used, models = _map_with_retries(p, need, database, image_dir, work, spec, min_model, reg, log,
+                                            map_names)
     timings["map"] = time.perf_counter() - t0
     reg["mapper"] = mapper_used
     reg["models"] = [{"registered": m.num_reg_images(), "points": m.num_points3D()} for m in models]
@@ -243,7 +267,7 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
             reg["fallback_from"] = {"mapper": p["mapper"], "registered": registered}
             return _degenerate("rotation", frames, names, size, camera, spec, database, dynamic_dir, p, reg, log)
         raise DshgsError(
-            f"04_sfm registered only {registered}/{n} frames (min_registered_fraction="
+            f"04_sfm registered only {registered}/{n_map} {'mapped ' if n_map < n else ''}frames (min_registered_fraction="
             f"{p['min_registered_fraction']}); try --set sfm.matcher=exhaustive, a larger "
             f"sfm.max_num_features (now {p['max_num_features']}), sfm.mapper="
             f"{'global' if p['mapper'] == 'incremental' else 'incremental'}, check that the 03_classify "
@@ -258,10 +282,20 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
         (log.warning if elsewhere else log.info)("04_sfm: %s", msg)
         if elsewhere:
             warnings.append(msg)
+    # --- every other frame: registered to the model (2D-3D), else interpolated when written
+    t0 = time.perf_counter()
+    after = register.register_remaining(database, best, names, p)
+    timings["register"] = time.perf_counter() - t0
+    poses = poses_by_name(best)
     w2c = [poses.get(name) for name in names]
+    reg["post_registered"] = [f"frames/{nm}" for nm in after]
     missing = [names[i] for i in range(n) if w2c[i] is None]
+    if after or n_map < n:
+        log.info("04_sfm: %d frame(s) registered to the model afterwards (%.1fs); %d get interpolated poses",
+                 len(after), timings["register"], len(missing))
     if missing:
-        msg = f"{len(missing)} frame(s) not registered: {', '.join(missing[:20])}{' ...' if len(missing) > 20 else ''}"
+        msg = (f"{len(missing)} frame(s) not registered (interpolated poses in cameras.json): "
+               f"{', '.join(missing[:20])}{' ...' if len(missing) > 20 else ''}")
         log.warning("04_sfm: %s", msg)
         warnings.append(msg)
     result = _finish(mapper_used, "triangulation", best, w2c, frames, size, camera, spec, reg, log)
@@ -272,7 +306,7 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
 
 
 def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, work: Path, spec: CameraSpec,
-                      min_model: int, reg: dict, log) -> tuple[str, list]:
+                      min_model: int, reg: dict, log, image_names: list[str] | None = None) -> tuple[str, list]:
     """Map; while the largest model has fewer than `need` frames, try again: the same mapper
     with the next seeds (the incremental mapper's initial pair and RANSAC draws decide whether
     a thin clip is linked into one model or broken into pieces), then the other mapper. Each
@@ -291,7 +325,7 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
             db = work / f"database_{k}.db"
             shutil.copyfile(database, db)
         fn = colmap.map_incremental if mapper == "incremental" else colmap.map_global
-        models = fn(db, image_dir, work / f"sparse_{k}", spec, p["num_threads"], seed, min_model)
+        models = fn(db, image_dir, work / f"sparse_{k}", spec, p["num_threads"], seed, min_model, image_names)
         got = models[0].num_reg_images() if models else 0
         attempts.append({"mapper": mapper, "seed": seed, "registered": got, "models": len(models),
                          "seconds": round(time.perf_counter() - t0, 2)})
@@ -311,6 +345,21 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
     for k, a in enumerate(attempts):
         reg["timings_s"][f"map_attempt_{k}"] = a["seconds"]
     return best
+
+
+def _selection_record(p: dict, n: int, keep: list[int], use_known: bool, log) -> dict:
+    """registration.json "selection": which frames the mapper gets and by what rule (logged)."""
+    m = int(p["max_sfm_frames"])
+    if use_known:
+        rule = "known poses: nothing is mapped, every frame is triangulated"
+    elif len(keep) == n:
+        rule = f"every frame ({n} <= max_sfm_frames={m})" if m else "every frame (max_sfm_frames=0)"
+    else:
+        rule = (f"{len(keep)} of {n} frames evenly spread, first and last kept (max_sfm_frames={m}); "
+                f"the other {n - len(keep)} are registered to the model afterwards")
+        log.info("04_sfm: frame selection: %s", rule)
+    return {"max_sfm_frames": m, "rule": rule, "mapped": len(keep), "left_out": n - len(keep),
+            "mapped_frames": keep if len(keep) < n else None}
 
 
 def _pose_errors(est: list, ref: list) -> dict:
@@ -466,14 +515,24 @@ def _finish(mode, points_from, rec, w2c, frames, size, camera, spec, reg, log) -
                      fps=camera.get("fps"), registration=reg, normalization=norm)
 
 
+def complete_poses(result: SfmResult) -> tuple[list[np.ndarray | None], list[str | None]]:
+    """(a world_to_camera for every frame, how it was obtained: "sfm", "registered" or
+    "interpolated"; see register.complete_poses)."""
+    names = [Path(f).name for f in result.frame_files]
+    after = {Path(f).name for f in result.registration.get("post_registered", [])}
+    return register.complete_poses(result.world_to_camera, after, names)
+
+
 def cameras_json(result: SfmResult) -> dict:
-    """The scene layout's cameras.json for every input frame (world_to_camera null when
-    unregistered); K from the recovered camera, plus its full COLMAP model."""
+    """The scene layout's cameras.json for every input frame, each with its "pose_source"
+    (sfm | registered | interpolated; world_to_camera null only when nothing registered);
+    K from the recovered camera, plus its full COLMAP model."""
     cam = next(iter(result.reconstruction.cameras.values()))
+    poses, sources = complete_poses(result)
     return {"width": result.size[0], "height": result.size[1], "fps": result.fps, "K": K_of(cam).tolist(),
             "colmap_camera": {"model": cam.model.name, "params": [float(v) for v in cam.params]},
-            "frames": [{"file": f, "world_to_camera": None if T is None else T.tolist()}
-                       for f, T in zip(result.frame_files, result.world_to_camera)]}
+            "frames": [{"file": f, "world_to_camera": None if T is None else T.tolist(), "pose_source": src}
+                       for f, T, src in zip(result.frame_files, poses, sources)]}
 
 
 def split_timings(obj):
@@ -510,6 +569,10 @@ def write_outputs(result: SfmResult, out: Path) -> dict:
     # Timings go to the manifest (the returned counts), not into registration.json: a
     # deterministic run then writes byte-identical files.
     registration, timings = split_timings(result.registration)
+    _, sources = complete_poses(result)
+    for row, src in zip(registration.get("frames", []), sources):
+        row["pose_source"] = src
+    registration["pose_sources"] = {k: sources.count(k) for k in register.POSE_SOURCES}
     io.write_json(out / "registration.json", registration)
     points, colors = points_and_colors(result.reconstruction)
     reg = result.registration
@@ -517,5 +580,7 @@ def write_outputs(result: SfmResult, out: Path) -> dict:
              f"{len(points)} points{' (depth guess)' if reg['points_from'] == 'depth_guess' else ''}")
     plot_trajectory(out / "trajectory.png", result.world_to_camera, points, colors, title)
     return {"registered": int(reg["registered"]), "frames": int(reg["frames_total"]),
+            "interpolated": registration["pose_sources"]["interpolated"],
+            "mapped": int(reg.get("selection", {}).get("mapped", reg["frames_total"])),
             "points": int(len(points)), "deterministic": bool(reg["determinism"]["deterministic"]),
             "timings_s": {**timings.pop("timings_s", {}), **timings}}

@@ -15,7 +15,7 @@ import pytest
 
 from dshgs.classify.classify import quantile_per_id
 from dshgs.classify.density import aggregate, ids_at, low_ratio, observe
-from dshgs.classify.fine import fine_masks, superpixels, window_ratio
+from dshgs.classify.fine import candidates, fine_masks, window_ratio
 from dshgs.classify.propagate import propagate
 from dshgs.gaussians4d.init import knn_spacing
 
@@ -89,12 +89,8 @@ def dense_fine(id_maps, sides, n_ids, image, superpixel_px, window, shrink, tau_
     for t in range(T):
         idm = id_maps[t].astype(np.int64)
         h, w = idm.shape
-        sp = superpixels(image(t), superpixel_px).astype(np.int64)
-        _, cand = np.unique(sp * n_ids + idm, return_inverse=True)
-        cand = cand.reshape(h, w)
-        C = int(cand.max()) + 1
-        inst = np.zeros(C, np.int64)
-        inst[cand.ravel()] = idm.ravel()
+        cand, inst = candidates(image(t), idm, superpixel_px, n_ids)   # unchanged by the change
+        C = len(inst)
         ca, cc = np.zeros(C), np.zeros(C)
         for pts, cons in sides[t]:
             c = ids_at(pts, cand)

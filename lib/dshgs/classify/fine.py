@@ -39,6 +39,20 @@ def superpixels(image: np.ndarray, size: int) -> np.ndarray:
     return slic.getLabels().astype(np.int32)
 
 
+def candidates(image: np.ndarray, idm: np.ndarray, superpixel_px: int, n_ids: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(cand [h,w] candidate label per pixel, inst [C] the instance id of each candidate):
+    a candidate is one instance's part inside one SLIC superpixel of `image` (RGB uint8 at
+    the id map's size)."""
+    h, w = idm.shape
+    sp = superpixels(image, superpixel_px).astype(np.int64)
+    _, cand = np.unique(sp * n_ids + idm, return_inverse=True)
+    cand = cand.reshape(h, w)
+    inst = np.zeros(int(cand.max()) + 1, np.int64)
+    inst[cand.ravel()] = idm.ravel()
+    return cand, inst
+
+
 def window_ratio(n_all: np.ndarray, n_cons: np.ndarray, window: int) -> np.ndarray:
     """[T,K] per-frame counts -> [T,K] ratio pooled over frames t-window..t+window
     (1.0 where the window holds no match: static unless shown otherwise)."""
@@ -88,12 +102,8 @@ def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
         img = image(t)
         if img.shape[:2] != (h, w):
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
-        sp = superpixels(img, superpixel_px).astype(np.int64)
-        _, cand = np.unique(sp * n_ids + idm, return_inverse=True)
-        cand = cand.reshape(h, w)
-        C = int(cand.max()) + 1
-        inst = np.zeros(C, np.int64)
-        inst[cand.ravel()] = idm.ravel()
+        cand, inst = candidates(img, idm, superpixel_px, n_ids)
+        C = len(inst)
         ca, cc = np.zeros(C), np.zeros(C)
         for pts, cons in sides[t]:
             c = ids_at(pts, cand, scale_xy)  # label 0 outside the image: counted, harmless

@@ -72,7 +72,7 @@ def summary(metrics: dict, counts: dict) -> dict:
 # -- still ------------------------------------------------------------------------------
 def bench_still(work: Path) -> dict:
     from dshgs.synth import generate
-    from dshgs.train.ground_truth import sfm_from_scene, source_from_scene
+    from dshgs.synth.oracle import sfm_from_scene, source_from_scene
 
     scene = generate("still", work / "still", frames=40, size=(256, 144), seed=0)
     src = source_from_scene(scene, work / "still_source")
@@ -92,7 +92,7 @@ def fox_inputs(fox: Path, work: Path, max_side: int = 240) -> tuple[Path, Path]:
     """source/ (undistorted frames, camera.json) and 04_sfm/ from the instant-ngp json."""
     from dshgs import io
     from dshgs.sfm.normalize import scene_normalization
-    from dshgs.train.ground_truth import write_points_model
+    from dshgs.synth.oracle import write_points_model
 
     meta = json.loads((fox / "transforms.json").read_text())
     frames = [f for f in meta["frames"] if (fox / f["file_path"]).is_file()]

@@ -47,10 +47,11 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     from dshgs.synth import generate
     from dshgs.train.cameras import load_cameras, read_normalization
-    from dshgs.train.data import load_frames, load_points, static_weights
-    from dshgs.train.ground_truth import sfm_from_scene
-    from dshgs.train.static import StepTimer, TrainConfig, TrainData, train_static
-    import dshgs.train.static as static
+    from dshgs.train.inputs import load_frames, load_points, static_weights
+    from dshgs.synth.oracle import sfm_from_scene
+    from dshgs.static.config import StaticConfig
+    from dshgs.static.train import StepTimer, TrainData, train_static
+    import dshgs.static.train as static
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -63,7 +64,7 @@ def main() -> None:
         weights, _ = static_weights(scene / "masks", cams.frame_ids, (480, 270), 480, 270, 2)
         data = TrainData(images, weights, cams, list(range(10)), [])
         xyz, rgb = load_points(sfm / "sparse")
-        cfg = TrainConfig(iterations=a.steps + WARMUP, densify_start=10, densify_every=20,
+        cfg = StaticConfig(iterations=a.steps + WARMUP, densify_start=10, densify_every=20,
                           max_gaussians=a.gaussians, eval_every=0)
 
         # count from step WARMUP on: a timer whose first WARMUP steps are dropped

@@ -148,7 +148,8 @@ def reverify(a01: Path, a02: Path, a03: Path, a04: Path, scene: Path, params: di
     02's pairs, 03's masks and 04's model (after its bundle adjustment)."""
     import pycolmap
 
-    from dshgs.classify.artifacts import read_id_maps, read_pairs
+    from dshgs.masks.run import read_id_maps
+    from dshgs.match.pairs import read_pairs
 
     ids, pairs = read_id_maps(a01), read_pairs(a02)
     first = read_masks(a03 / "masks", len(ids))

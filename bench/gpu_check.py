@@ -100,9 +100,12 @@ def part_stages(dev: str, size: tuple[int, int], frames: int, steps05: int, step
 
     from dshgs import io
     from dshgs.synth import generate
-    from dshgs.train.dynamic_stage import run_dynamic
-    from dshgs.train.ground_truth import masks_from_scene, sfm_from_scene, source_from_scene
-    from dshgs.train.run import run_static
+    from dshgs.dynamic.run import run_dynamic
+    from dshgs.synth.oracle import masks_from_scene, sfm_from_scene, source_from_scene
+    from dshgs.dynamic.config import DynamicConfig
+    from dshgs.params import from_params
+    from dshgs.static.config import StaticConfig
+    from dshgs.static.run import run_static
 
     def params(name):
         s = importlib.util.spec_from_file_location(f"s{name}", ROOT / "stages" / name / "stage.py")
@@ -125,7 +128,7 @@ def part_stages(dev: str, size: tuple[int, int], frames: int, steps05: int, step
                    eval_every=0, checkpoint_every=0)
         out05 = root / "05_static"
         t = time.perf_counter()
-        c05 = run_static(frames_png, sfm, cls / "masks", out05, p05, log=log, device=dev)
+        c05 = run_static(frames_png, sfm, cls / "masks", out05, from_params(StaticConfig, p05), log=log, device=dev)
         if dev == "cuda":
             torch.cuda.synchronize()
         m05 = io.read_json(out05 / "metrics.json")
@@ -136,9 +139,9 @@ def part_stages(dev: str, size: tuple[int, int], frames: int, steps05: int, step
         p06 = params("06_dynamic")
         p06.update(iterations=steps06, checkpoint_every=0) if "checkpoint_every" in p06 else p06.update(iterations=steps06)
         out06 = root / "06_dynamic"
-        inputs = {"source": src, "03_classify": cls, "04_sfm": sfm, "05_static": out05}
         t = time.perf_counter()
-        c06 = run_dynamic(frames_png, inputs, out06, p06, log, device=dev)
+        c06 = run_dynamic(frames_png, sfm, out05, cls / "masks", out06, from_params(DynamicConfig, p06), log,
+                          device=dev)
         if dev == "cuda":
             torch.cuda.synchronize()
         m06 = io.read_json(out06 / "metrics.json")

@@ -2,7 +2,7 @@
 
 `make_inputs(root, scene, frames, size)` writes
     root/scene/       the synth scene (ground truth: frames, masks, background, depth, cameras)
-    root/source/      frames + camera.json (train.ground_truth.source_from_scene)
+    root/source/      frames + camera.json (synth.oracle.source_from_scene)
     root/03_classify/ masks/ = the ground-truth dynamic masks
     root/04_sfm/      GT cameras.json, normalization.json, sparse/ from GT depth (static pixels)
     root/05_static/   static.ply: a static model made from ground truth (see `static_from_scene`)
@@ -26,7 +26,7 @@ from dshgs import io
 from dshgs.raster.sh import rgb_to_sh
 from dshgs.gaussians4d.static_layer import StaticLayer
 from dshgs.train.cameras import read_normalization
-from dshgs.train.ground_truth import backproject, masks_from_scene, sfm_from_scene, source_from_scene
+from dshgs.synth.oracle import backproject, masks_from_scene, sfm_from_scene, source_from_scene
 
 
 def static_from_scene(scene: Path, sfm: Path, out: Path, pixel_stride: int = 3, pixel_scale: float = 0.6,

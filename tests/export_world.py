@@ -27,7 +27,7 @@ GT_SFM = '''
 def run(ctx):
     import numpy as np
     import pycolmap
-    from dshgs.train.ground_truth import sfm_from_scene
+    from dshgs.synth.oracle import sfm_from_scene
     scene = Path(ctx.params["scene"])
     sfm_from_scene(scene, ctx.out, n_points=1500)
     cams = io.read_json(ctx.out / "cameras.json")

@@ -36,7 +36,7 @@ def ingested_frames(art: Path) -> list[np.ndarray]:
 
 def _empty(tmp):
     (tmp / "src").mkdir()
-    return tmp / "src", ["src", "no .png/.jpg frames"]
+    return tmp / "src", ["src", "no .png/.jpg/.exr/.tif frames"]
 
 
 def _one_frame(tmp):
@@ -106,18 +106,20 @@ def _missing_path(tmp):
     return tmp / "does-not-exist", ["does-not-exist", "no such file or folder"]
 
 
-def _only_exr_frames(tmp):
+def _truncated_exr(tmp):
     from dshgs import io
 
     (tmp / "src").mkdir()
     for i in range(3):
-        io.write_exr(tmp / "src" / f"{i:05d}.exr", {"R": np.zeros((4, 4), np.float32)})
-    return tmp / "src", ["src", "no .png/.jpg frames"]
+        io.write_exr(tmp / "src" / f"{i:05d}.exr", {c: np.full((48, 64), 0.2 * i, np.float32) for c in "RGB"})
+    data = (tmp / "src" / "00001.exr").read_bytes()
+    (tmp / "src" / "00001.exr").write_bytes(data[: len(data) * 2 // 3])
+    return tmp / "src", ["00001.exr", "truncated"]
 
 
 SOURCE_CASES = [_empty, _one_frame, _single_image_file, _garbage_image, _empty_image, _truncated_png,
                 _truncated_jpeg, _unreadable_permissions, _mixed_resolutions, _video_zero_frames,
-                _video_garbage, _missing_path, _only_exr_frames]
+                _video_garbage, _missing_path, _truncated_exr]
 
 
 @pytest.mark.parametrize("make", SOURCE_CASES, ids=[f.__name__[1:] for f in SOURCE_CASES])
@@ -477,7 +479,7 @@ def test_nan_and_inf_in_an_exr_are_refused_naming_file_and_channel(tmp_path):
 
 def test_nan_in_an_id_map_exr_is_refused_by_the_reader(tmp_path):
     from dshgs import io
-    from dshgs.classify.artifacts import read_id_maps
+    from dshgs.masks.run import read_id_maps
     from dshgs.errors import DshgsError
 
     ids = np.ones((6, 8), np.float32)

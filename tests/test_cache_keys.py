@@ -64,9 +64,9 @@ def test_a_library_file_only_05_uses_makes_05_and_06_stale_and_nothing_else(real
     used = {name: set(spec.module.code_files) for name, spec in pipe.stages.items()}
     before_05 = set().union(*(used[s] for s in ("01_sam2", "02_roma", "03_classify", "04_sfm")))
     only_05 = sorted(f for f in used["05_static"] - before_05 if f.startswith("dshgs/") and f.endswith(".py"))
-    assert "dshgs/train/static.py" in only_05
+    assert "dshgs/static/train.py" in only_05
     k0 = _keys(real_pipeline, tiny_frames, tmp_path / "art")
-    _touch(pkg_copy / "train" / "static.py")
+    _touch(pkg_copy / "static" / "train.py")
     k1 = _keys(real_pipeline, tiny_frames, tmp_path / "art")
     assert [s for s in k0 if k0[s] != k1[s]] == ["05_static", "06_dynamic"]
     # a compiled kernel's source is code too

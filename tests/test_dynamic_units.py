@@ -18,7 +18,7 @@ from dshgs.gaussians4d.init import MaskInitConfig, points_from_masks
 from dshgs.gaussians4d.model import PARAM_NAMES, Gaussians4D
 from dshgs.gaussians4d.render import composite, render_dynamic, render_joint, render_static
 from dshgs.gaussians4d.static_layer import StaticLayer
-from dshgs.train.dynamic import DynamicConfig, _optimizer, background_loss
+from dshgs.dynamic.train import DynamicConfig, _optimizer, background_loss
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[1]
@@ -261,8 +261,8 @@ def test_training_resumes_from_a_checkpoint_to_the_same_model(tmp_path):
     import logging
 
     from dshgs.pipeline.store import Checkpoint
-    from dshgs.train.dynamic import train_dynamic
-    from dshgs.train.dynamic_data import DynamicScene
+    from dshgs.dynamic.train import train_dynamic
+    from dshgs.dynamic.scene import DynamicScene
     from dshgs.train.cameras import Normalization
 
     F, h, w = 4, 24, 32

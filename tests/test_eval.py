@@ -387,7 +387,7 @@ def test_evaluate_tiny_scene_expected_numbers(scene, tmp_path):
     assert r["per_frame"]["frame"] == ["00000", "00001", "00002", "00003"]
     table = format_table(r)
     assert "0.8333" in table and "n/a" in table
-    path = write_json(r, tmp_path / "out" / "eval.json")
+    path = write_json(tmp_path / "out" / "eval.json", r)
     back = json.loads(path.read_text())
     assert back["masks"]["J"] == pytest.approx(2.5 / 3) and back["foreground"]["J"] is None
 
@@ -443,7 +443,7 @@ def test_evaluate_identical_render_is_inf_and_json_stays_strict(scene, tmp_path)
         write_png(ex / "render" / f"{i:05d}.png", frames[i])
     r = evaluate(ex, gt)
     assert r["render"]["psnr"] == math.inf and r["render"]["ssim"] == pytest.approx(1.0, abs=1e-12)
-    back = json.loads((write_json(r, tmp_path / "e.json")).read_text(), parse_constant=pytest.fail)
+    back = json.loads((write_json(tmp_path / "e.json", r)).read_text(), parse_constant=pytest.fail)
     assert back["render"]["psnr"] == "inf"
     assert "inf dB" in format_table(r)
 

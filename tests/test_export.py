@@ -206,11 +206,11 @@ def test_until_static_takes_background_and_render_from_05(world, tmp_path):
     p = F.run_fake(pipe, scene, store, until="05_static")
     out = export(p, store, tmp_path / "out", report=False)
     assert {q.name for q in out.iterdir()} == LAYOUT - {"foreground", "dynamic.npz", "report.html"}
-    renders = artifact_of(p, store, "05_static") / "renders"
+    renders = artifact_of(p, store, "05_static") / "render"
     for sub in ("background", "render"):
         assert (out / sub / "00003.png").read_bytes() == (renders / "00003.png").read_bytes()
     s = json.loads((out / "summary.json").read_text())
-    assert s["exported"]["background"] == "05_static/renders"
+    assert s["exported"]["background"] == "05_static/render"
     assert s["counts"]["psnr"] == 30.5 and s["counts"]["dynamic_gaussians"] is None
     res = evaluate(out, scene)
     bg = _psnr_of_offset(sorted((scene / "background").glob("*.png")), F.STATIC_OFFSET)

@@ -102,7 +102,7 @@ def run(ctx):
     "05_static": ('["source", "03_classify", "04_sfm"]', '{"scene": "", "n": 123}', '''
 def run(ctx):
     for t, f in enumerate(ctx.frames):
-        io.write_image(ctx.out / "renders" / f"{t:05d}.png", _offset(io.read_image(_gt(ctx, "background", t)), 9))
+        io.write_image(ctx.out / "render" / f"{t:05d}.png", _offset(io.read_image(_gt(ctx, "background", t)), 9))
     n = ctx.params["n"]
     props = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
              "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]

@@ -5,24 +5,25 @@ import math
 import pytest
 import torch
 
-from dshgs.train.static import TrainConfig, early_stop_due, planned_iterations
+from dshgs.static.config import StaticConfig
+from dshgs.static.train import early_stop_due, planned_iterations
 from test_static_resume import small  # noqa: F401  (the 12-frame 64x36 courtyard fixture)
 
 
 def test_planned_iterations_follow_the_clip_within_bounds():
-    assert planned_iterations(TrainConfig(iterations=1500), 1000) == 1500       # off: fixed
-    cfg = TrainConfig(iterations=4000, steps_per_frame=20, min_iterations=500)
+    assert planned_iterations(StaticConfig(iterations=1500), 1000) == 1500       # off: fixed
+    cfg = StaticConfig(iterations=4000, steps_per_frame=20, min_iterations=500)
     assert planned_iterations(cfg, 10) == 500                                   # floor
     assert planned_iterations(cfg, 99) == 1980                                  # 20 x 99
     assert planned_iterations(cfg, 1800) == 4000                                # ceiling
     # a floor above the ceiling: the ceiling wins (iterations is the most)
-    assert planned_iterations(TrainConfig(iterations=300, steps_per_frame=1, min_iterations=500), 3) == 300
+    assert planned_iterations(StaticConfig(iterations=300, steps_per_frame=1, min_iterations=500), 3) == 300
 
 
 def test_early_stop_rule():
-    cfg = TrainConfig(early_stop_patience=2, early_stop_delta=0.1, min_iterations=200)
+    cfg = StaticConfig(early_stop_patience=2, early_stop_delta=0.1, min_iterations=200)
     steps = [100, 200, 300, 400]
-    assert not early_stop_due(TrainConfig(), steps, [20, 21, 21, 21])          # off by default
+    assert not early_stop_due(StaticConfig(), steps, [20, 21, 21, 21])          # off by default
     assert early_stop_due(cfg, steps, [20.0, 25.0, 25.05, 24.9])               # +0.05 < 0.1 twice
     assert not early_stop_due(cfg, steps, [20.0, 25.0, 25.05, 25.2])           # +0.2 counts
     assert not early_stop_due(cfg, steps[:2], [20.0, 19.0])                    # too few evaluations
@@ -34,7 +35,7 @@ def test_static_weights_are_bool(tmp_path):
     import numpy as np
 
     from dshgs import io
-    from dshgs.train.data import static_weights
+    from dshgs.train.inputs import static_weights
 
     m = np.zeros((8, 8), bool)
     m[0, 0] = True
@@ -53,13 +54,13 @@ class Log:
 
 
 def test_steps_per_frame_and_early_stop_in_a_run(small):
-    from dshgs.train.static import StepTimer, train_static
+    from dshgs.static.train import StepTimer, train_static
 
     torch.set_num_threads(1)
     data, xyz, rgb = small
     assert len(data.train) == 10
     log = Log()
-    res = train_static(data, xyz, rgb, TrainConfig(iterations=60, steps_per_frame=2, min_iterations=10,
+    res = train_static(data, xyz, rgb, StaticConfig(iterations=60, steps_per_frame=2, min_iterations=10,
                                                    eval_every=0, densify_start=10, densify_every=10), log=log)
     assert res.planned_steps == res.steps == 20 and len(res.curves["step"]) == 20
     assert res.stopped_early is None
@@ -72,7 +73,7 @@ def test_steps_per_frame_and_early_stop_in_a_run(small):
     # an unreachable gain (100 dB): the run ends at the first evaluation where the rule may
     # act (step 15: three evaluations, two after the best, past min_iterations 10)
     log = Log()
-    res = train_static(data, xyz, rgb, TrainConfig(iterations=60, eval_every=5, min_iterations=10,
+    res = train_static(data, xyz, rgb, StaticConfig(iterations=60, eval_every=5, min_iterations=10,
                                                    early_stop_patience=2, early_stop_delta=100.0), log=log)
     assert res.stopped_early == res.steps == 15 and res.planned_steps == 60
     assert len(res.curves["step"]) == 15 and res.curves["eval_step"] == [5, 10, 15]

@@ -8,8 +8,8 @@ import torch
 from dshgs import io
 from dshgs.errors import DshgsError
 from dshgs.train.cameras import Normalization, load_cameras, read_normalization
-from dshgs.train.data import load_points, static_weights
-from dshgs.train.ground_truth import backproject, write_points_model
+from dshgs.train.inputs import load_points, static_weights
+from dshgs.synth.oracle import backproject, write_points_model
 
 
 def _rot(seed):

@@ -19,7 +19,7 @@ ITERS = 240
 @pytest.fixture(scope="module")
 def courtyard(tmp_path_factory):
     from dshgs import synth
-    from dshgs.train.ground_truth import sfm_from_scene
+    from dshgs.synth.oracle import sfm_from_scene
 
     root = tmp_path_factory.mktemp("courtyard")
     scene = synth.generate("courtyard", root / "scene", frames=FRAMES, size=(W, H), seed=0)
@@ -36,8 +36,9 @@ def courtyard(tmp_path_factory):
 
 def _data(scene, sfm, mask_dir, size=(W, H), frames=FRAMES, images=None):
     from dshgs.train.cameras import load_cameras, read_normalization
-    from dshgs.train.data import load_frames, load_points, static_weights
-    from dshgs.train.static import TrainData, split_holdout
+    from dshgs.train.inputs import load_frames, load_points, static_weights
+    from dshgs.static.train import TrainData
+    from dshgs.train.holdout import split_holdout
 
     norm = read_normalization(sfm / "normalization.json")
     paths = sorted((scene / "frames").glob("*.png"))[:frames]
@@ -54,7 +55,8 @@ def _data(scene, sfm, mask_dir, size=(W, H), frames=FRAMES, images=None):
 
 
 def test_masked_pixels_have_no_influence_on_the_model(courtyard):
-    from dshgs.train.static import TrainConfig, train_static
+    from dshgs.static.config import StaticConfig
+    from dshgs.static.train import train_static
 
     torch.set_num_threads(1)
     scene, sfm, _ = courtyard
@@ -65,7 +67,7 @@ def test_masked_pixels_have_no_influence_on_the_model(courtyard):
     noise = torch.randint(0, 256, noisy.shape, generator=g, dtype=torch.uint8)
     noisy[hidden] = noise[hidden]
     assert int(hidden.sum()) > 1000
-    cfg = TrainConfig(iterations=40, densify_start=10, densify_every=10, densify_stop=35,
+    cfg = StaticConfig(iterations=40, densify_start=10, densify_every=10, densify_stop=35,
                       densify_grad=1e-4, sh_degree=0, seed=0, eval_every=0)
     a = train_static(data, xyz, rgb, cfg).model
     b = train_static(type(data)(noisy, data.weights, data.cams, data.train, []), xyz, rgb, cfg).model
@@ -82,11 +84,12 @@ def test_masked_pixels_have_no_influence_on_the_model(courtyard):
 
 
 def _train(scene, sfm, mask_dir):
-    from dshgs.train.outputs import world_model
-    from dshgs.train.static import TrainConfig, train_static
+    from dshgs.static.outputs import world_model
+    from dshgs.static.config import StaticConfig
+    from dshgs.static.train import train_static
 
     data, norm, xyz, rgb, frac = _data(scene, sfm, mask_dir)
-    cfg = TrainConfig(iterations=ITERS, densify_start=60, densify_every=60, densify_stop=200,
+    cfg = StaticConfig(iterations=ITERS, densify_start=60, densify_every=60, densify_stop=200,
                       sh_degree=0, max_gaussians=40000, seed=0, eval_every=0)
     return world_model(train_static(data, xyz, rgb, cfg).model, norm), float(np.mean(frac))
 
@@ -94,7 +97,7 @@ def _train(scene, sfm, mask_dir):
 def swept_volume_stats(model, scene) -> dict:
     """Gaussians inside the movers' swept volume (box poses shrunk to 85 %, so the ground
     under them does not count) against the rest of the scene's bounding box (2-98 %)."""
-    from dshgs.train.ground_truth import inside_moving_boxes, swept_volume
+    from dshgs.synth.oracle import inside_moving_boxes, swept_volume
 
     X = model.means.detach().double().numpy()
     visible = model.opacities.detach().numpy() > 0.05

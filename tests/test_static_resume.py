@@ -14,9 +14,10 @@ W, H, FRAMES = 64, 36, 12
 def small(tmp_path_factory):
     from dshgs import synth
     from dshgs.train.cameras import load_cameras, read_normalization
-    from dshgs.train.data import load_frames, load_points, static_weights
-    from dshgs.train.ground_truth import sfm_from_scene
-    from dshgs.train.static import TrainData, split_holdout
+    from dshgs.train.inputs import load_frames, load_points, static_weights
+    from dshgs.synth.oracle import sfm_from_scene
+    from dshgs.static.train import TrainData
+    from dshgs.train.holdout import split_holdout
 
     root = tmp_path_factory.mktemp("resume")
     scene = synth.generate("courtyard", root / "scene", frames=FRAMES, size=(W, H), seed=1)
@@ -32,17 +33,17 @@ def small(tmp_path_factory):
 
 
 def _cfg():
-    from dshgs.train.static import TrainConfig
+    from dshgs.static.config import StaticConfig
 
     # densify at 40, 60, 80 and reset opacities at 70: the checkpoint at 50 must carry the
     # gradient statistics, the Adam moments and the RNG that splits draw from.
-    return TrainConfig(iterations=100, densify_start=20, densify_stop=90, densify_every=20,
+    return StaticConfig(iterations=100, densify_start=20, densify_stop=90, densify_every=20,
                        densify_grad=1e-4, opacity_reset_every=70, sh_degree=1,
                        sh_increase_every=30, eval_every=50, seed=3)
 
 
 def test_resumed_run_matches_uninterrupted(small, tmp_path):
-    from dshgs.train.static import train_static
+    from dshgs.static.train import train_static
 
     torch.set_num_threads(1)
     data, xyz, rgb = small
@@ -65,20 +66,21 @@ def test_resumed_run_matches_uninterrupted(small, tmp_path):
 
 
 def test_same_seed_same_model_other_seed_differs(small):
-    from dshgs.train.static import TrainConfig, train_static
+    from dshgs.static.config import StaticConfig
+    from dshgs.static.train import train_static
 
     torch.set_num_threads(1)
     data, xyz, rgb = small
     cfg = dict(iterations=30, densify_start=10, densify_every=10, densify_stop=25, densify_grad=1e-4)
-    a = train_static(data, xyz, rgb, TrainConfig(**cfg, seed=0)).model
-    b = train_static(data, xyz, rgb, TrainConfig(**cfg, seed=0)).model
-    c = train_static(data, xyz, rgb, TrainConfig(**cfg, seed=1)).model
+    a = train_static(data, xyz, rgb, StaticConfig(**cfg, seed=0)).model
+    b = train_static(data, xyz, rgb, StaticConfig(**cfg, seed=0)).model
+    c = train_static(data, xyz, rgb, StaticConfig(**cfg, seed=1)).model
     assert len(a) == len(b) and torch.equal(a.means, b.means)
     assert len(a) != len(c) or not torch.equal(a.means, c.means)
 
 
 def test_frame_order_is_a_permutation_per_epoch():
-    from dshgs.train.static import frame_at
+    from dshgs.static.train import frame_at
 
     train = [1, 2, 3, 5, 6, 7]
     for epoch in range(3):
@@ -97,7 +99,7 @@ def test_stage_killed_and_rerun_reaches_the_same_metrics(tmp_path):
     import json
 
     from dshgs.stage import Context
-    from dshgs.train.ground_truth import masks_from_scene, sfm_from_scene, source_from_scene
+    from dshgs.synth.oracle import masks_from_scene, sfm_from_scene, source_from_scene
 
     from dshgs import synth
     torch.set_num_threads(1)

@@ -21,7 +21,7 @@ def _stage():
 @pytest.fixture(scope="module")
 def still(tmp_path_factory):
     from dshgs import synth
-    from dshgs.train.ground_truth import masks_from_scene, sfm_from_scene, source_from_scene
+    from dshgs.synth.oracle import masks_from_scene, sfm_from_scene, source_from_scene
 
     root = tmp_path_factory.mktemp("still")
     scene = synth.generate("still", root / "scene", frames=FRAMES, size=(W, H), seed=0)
@@ -60,13 +60,13 @@ def test_still_scene_trains_to_a_clean_static_model(still, tmp_path):
     assert m["unregistered"] == [5] and counts["renders"] == FRAMES - 1
 
     # renders at every registered frame, at the frame size, match the frames
-    files = sorted(p.name for p in (out / "renders").glob("*.png"))
+    files = sorted(p.name for p in (out / "render").glob("*.png"))
     assert files == [f"{i:05d}.png" for i in range(FRAMES) if i != 5]
-    r = io.read_image(out / "renders" / "00008.png").astype(np.float32) / 255
+    r = io.read_image(out / "render" / "00008.png").astype(np.float32) / 255
     f = io.read_image(src / "frames" / "00008.png").astype(np.float32) / 255
     assert r.shape == (H, W, 3)
     assert 10 * np.log10(1 / np.mean((r - f) ** 2)) >= 26.0
-    alpha = io.read_image(out / "alphas" / "00008.png")[..., 0] / 255.0   # measured: mean 0.991
+    alpha = io.read_image(out / "alpha" / "00008.png")[..., 0] / 255.0   # measured: mean 0.991
     assert alpha.mean() >= 0.98 and np.percentile(alpha, 1) >= 0.9   # an opaque background layer
 
     # curves: held-out PSNR rises during training

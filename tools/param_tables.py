@@ -17,10 +17,13 @@ BEGIN, END = "<!-- params:begin -->", "<!-- params:end -->"
 
 def configs() -> dict[str, type]:
     """Stage folder -> its typed config class (the stages that have one)."""
+    from dshgs.classify.config import ClassifyConfig
+    from dshgs.dynamic.config import DynamicConfig
     from dshgs.masks.config import MasksConfig
     from dshgs.match.config import MatchConfig
+    from dshgs.static.config import StaticConfig
 
-    return {"01_sam2": MasksConfig, "02_roma": MatchConfig}
+    return {"01_sam2": MasksConfig, "02_roma": MatchConfig, "03_classify": ClassifyConfig, "05_static": StaticConfig, "06_dynamic": DynamicConfig}
 
 
 def render(readme: str, table: str) -> str:

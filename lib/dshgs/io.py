@@ -137,9 +137,11 @@ def _check_ends(head: bytes, tail: bytes, path: Path) -> None:
 
 def check_image_complete(path: PathLike) -> None:
     """Cheap check (reads 8 + 4096 bytes) that an image file exists, is not empty and is
-    not truncated (PNG IEND / JPEG EOI present). Sources call it for every frame when they
+    not truncated (PNG IEND / JPEG EOI present; an EXR/TIFF's last scanline decodes). Sources call it for every frame when they
     open, so a bad frame is refused before anything is written to the artifact store."""
     path = Path(path)
+    if path.suffix.lower() in OIIO_EXTENSIONS and path.is_file() and path.stat().st_size:
+        return oiio_check_complete(path)
     try:
         with open(path, "rb") as f:
             head = f.read(8)
@@ -276,6 +278,30 @@ def oiio_image_size(path: PathLike) -> tuple[int, int]:
         return spec.width, spec.height
     finally:
         inp.close()
+
+
+def oiio_check_complete(path: PathLike) -> None:
+    """Cheap check that an EXR/TIFF is not truncated: its last scanline (or tile) decodes.
+    Sources call it for every frame when they open, like check_image_complete."""
+    import OpenImageIO as oiio
+
+    path = Path(path)
+    oiio_image_size(path)
+    inp = oiio.ImageInput.open(str(path))
+    try:
+        s = inp.spec()
+        if s.tile_width:
+            x = s.x + (s.width - 1) // s.tile_width * s.tile_width
+            y = s.y + (s.height - 1) // s.tile_height * s.tile_height
+            last = inp.read_tile(x, y, s.z, "float")
+        else:
+            last = inp.read_scanline(s.y + s.height - 1, s.z, "float")
+        err = inp.geterror()
+    finally:
+        inp.close()
+    if last is None or err:
+        detail = ((err or "no pixels").strip().splitlines() or ["no pixels"])[-1][:100]
+        raise DshgsError(f"image {path} is truncated or corrupt ({detail}); re-export it")
 
 
 def _decode_oiio(path: Path) -> np.ndarray:

@@ -75,7 +75,7 @@ def check(cls, params: dict, stage: str) -> None:
         bad = ((lo is not None and (v <= lo if m["lo_open"] else v < lo))
                or (hi is not None and (v >= hi if m["hi_open"] else v > hi)))
         if bad:
-            raise DshgsError(f"{stage} param {f.name}={v!r}: use a value {_range_text(m)} {fix}")
+            raise DshgsError(f"{stage} param {f.name}={v!r} is out of range: use a value {_range_text(m)} {fix}")
 
 
 def from_params(cls, params: dict):

@@ -1,4 +1,5 @@
-"""Reading stage 01/02 artifacts and writing stage 03's (formats in stages/03_classify/README.md)."""
+"""Writing stage 03's artifact (formats in stages/03_classify/README.md). The readers of
+01's and 02's artifacts live with their code: masks.run.read_id_maps, match.pairs.read_pairs."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,43 +7,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import io
-from ..errors import DshgsError
-from ..match.pairs import check_pair_arrays
 from .classify import ClassifyResult
 from .plot import plot_densities
-
-
-def read_id_maps(folder: Path) -> list[np.ndarray]:
-    """01_sam2's masks/*.exr -> list of uint32 [h,w] id maps, in frame order."""
-    paths = sorted((Path(folder) / "masks").glob("*.exr"))
-    if not paths:
-        raise DshgsError(f"{folder}/masks has no *.exr id maps; re-run stage 01_sam2")
-    out = []
-    for p in paths:
-        ch = io.read_exr(p)
-        if "id" not in ch:
-            raise DshgsError(f"{p} has no 'id' channel (has {sorted(ch)}); re-run stage 01_sam2")
-        if ch["id"].dtype != np.uint32:  # a float channel could hide NaN, which would cast to id 0
-            raise DshgsError(f"{p}: 'id' channel is {ch['id'].dtype}, expected UINT (uint32) instance ids; "
-                             f"re-run stage 01_sam2")
-        if out and ch["id"].shape != out[0].shape:
-            raise DshgsError(f"{p}: id map is {ch['id'].shape[1]}x{ch['id'].shape[0]} but {paths[0].name} is "
-                             f"{out[0].shape[1]}x{out[0].shape[0]}; re-run stage 01_sam2")
-        out.append(ch["id"])
-    return out
-
-
-def read_pairs(folder: Path) -> list[dict]:
-    """02_roma's pairs/*.npz -> [{"i", "j", "ptsA" [N,2], "ptsB" [N,2], "certainty" [N]}]."""
-    paths = sorted((Path(folder) / "pairs").glob("*.npz"))
-    if not paths:
-        raise DshgsError(f"{folder}/pairs has no *.npz; re-run stage 02_roma")
-    pairs = []
-    for p in paths:
-        z = io.read_npz(p)
-        i, j = check_pair_arrays(z, p, need_certainty=False)
-        pairs.append({"i": i, "j": j, "ptsA": z["ptsA"], "ptsB": z["ptsB"], "certainty": z.get("certainty")})
-    return pairs
 
 
 def json_safe(obj):

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from ..geometry import epipolar as ep
+from ..geometry.intrinsics import guess_K  # noqa: F401  (classify.guess_K)
 
 
 @dataclass
@@ -48,13 +49,6 @@ class PairModel:
     @property
     def usable(self) -> bool:
         return self.kind != "unusable"
-
-
-def guess_K(width: int, height: int, focal_factor: float = 1.2) -> np.ndarray:
-    """K [3,3] for unknown intrinsics: focal = focal_factor x max side, centred principal point
-    (COLMAP convention: (W/2, H/2))."""
-    f = focal_factor * max(width, height)
-    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
 
 
 def _safe(fn, *args, **kw):

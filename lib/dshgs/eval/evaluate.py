@@ -384,8 +384,9 @@ def to_jsonable(obj):
     return obj
 
 
-def write_json(result: dict, path: Path) -> Path:
-    """Write `result` as strict JSON (NaN/Inf as null: see `to_jsonable`), atomically; returns the path."""
+def write_json(path: Path, result: dict) -> Path:
+    """Write `result` as strict JSON (NaN/Inf as null: see `to_jsonable`), atomically; returns
+    the path. Same argument order as io.write_json."""
     io.write_json(path, to_jsonable(result))
     return Path(path)
 
@@ -396,5 +397,5 @@ def eval_command(run_dir: Path, gt_dir: Path, json_path: Path | None = None,
     result = evaluate(run_dir, gt_dir, lpips_onnx, progress=True)
     print(format_table(result))
     if json_path is not None:
-        write_json(result, json_path)
+        write_json(json_path, result)
     return result

@@ -14,9 +14,9 @@ from ..pipeline.store import Store
 # export item -> candidate (stage, path inside its artifact), first present wins
 ITEMS: dict[str, list[tuple[str, str]]] = {
     "masks": [("04_sfm", "masks"), ("03_classify", "masks")],  # 04's: verified final masks
-    "background": [("06_dynamic", "background"), ("05_static", "renders")],
+    "background": [("06_dynamic", "background"), ("05_static", "render")],
     "foreground": [("06_dynamic", "foreground")],
-    "render": [("06_dynamic", "render"), ("05_static", "renders")],
+    "render": [("06_dynamic", "render"), ("05_static", "render")],
     "cameras.json": [("04_sfm", "cameras.json")],
     "static.ply": [("05_static", "static.ply")],
     "dynamic.npz": [("06_dynamic", "dynamic.npz")],

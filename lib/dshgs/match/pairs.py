@@ -78,3 +78,18 @@ def read_pair(path: Path) -> tuple[MatchResult, int, int]:
     res = MatchResult(z["ptsA"], z["ptsB"], z["certainty"], z.get("warp"),
                       z.get("warp_certainty"))
     return res, i, j
+
+
+def read_pairs(folder: Path) -> list[dict]:
+    """02_roma's pairs/*.npz -> [{"i", "j", "ptsA" [N,2], "ptsB" [N,2], "certainty" [N]}]."""
+    from ..io import read_npz
+
+    paths = sorted((Path(folder) / "pairs").glob("*.npz"))
+    if not paths:
+        raise DshgsError(f"{folder}/pairs has no *.npz; re-run stage 02_roma")
+    pairs = []
+    for p in paths:
+        z = read_npz(p)
+        i, j = check_pair_arrays(z, p, need_certainty=False)
+        pairs.append({"i": i, "j": j, "ptsA": z["ptsA"], "ptsB": z["ptsB"], "certainty": z.get("certainty")})
+    return pairs

@@ -1,6 +1,6 @@
 """What a stage's cache key hashes: the code that runs, and nothing else.
 
-    files = code_files(stage_folder)      # {"stage:05_static/stage.py": sha256, "dshgs/train/static.py": ...}
+    files = code_files(stage_folder)      # {"stage:05_static/stage.py": sha256, "dshgs/static/train.py": ...}
     digest = code_digest(files)
 
 The files are the stage folder's Python sources, every `dshgs` module they import,

@@ -69,9 +69,10 @@ def camera_spec(camera: dict, model: str = "auto", refine_intrinsics: bool = Fal
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise DshgsError("source camera.json: K must be a finite [3,3] with positive focal "
                              "lengths; re-ingest the source")
-    else:  # same guess as COLMAP's default and dshgs.sources.base.guess_K
-        f = 1.2 * max(width, height)
-        K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+    else:  # COLMAP's default prior
+        from ..geometry.intrinsics import guess_K
+
+        K = guess_K(width, height)
     # OpenCV's [k1, k2, p1, p2, k3] of a known camera (e.g. Waymo), when the source has it.
     dist = np.zeros(5)
     if known and camera.get("distortion") is not None:

@@ -25,12 +25,15 @@ def poses_by_name(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
 
 
 def points_and_colors(rec: pycolmap.Reconstruction) -> tuple[np.ndarray, np.ndarray]:
-    """xyz [M,3] float64 (world units) and rgb [M,3] uint8 of the 3D points."""
-    pts = list(rec.points3D.values())
-    if not pts:
+    """xyz [M,3] float64 (world units) and rgb [M,3] uint8 of the finite 3D points, in point-id
+    order (a fixed order: a Gaussian init must not depend on a dict's order)."""
+    ids = sorted(rec.points3D.keys())
+    if not ids:
         return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-    return (np.array([p.xyz for p in pts], np.float64),
-            np.array([p.color for p in pts], np.uint8))
+    xyz = np.array([rec.points3D[i].xyz for i in ids], np.float64)
+    rgb = np.array([rec.points3D[i].color for i in ids], np.uint8)
+    keep = np.all(np.isfinite(xyz), axis=1)
+    return xyz[keep], rgb[keep]
 
 
 def reconstruction_with_poses(database: Path, camera: pycolmap.Camera,

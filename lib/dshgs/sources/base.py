@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from ..errors import DshgsError
+from ..geometry.intrinsics import guess_K  # noqa: F401  (sources.guess_K)
 from ..io import natural_key  # noqa: F401  (re-exported: sources.natural_key)
 from ..io import (OIIO_EXTENSIONS, check_declared_size, check_image_complete, declared_image_size,
                   oiio_image_size, read_image)
@@ -165,12 +166,6 @@ def scale_K(K: np.ndarray, old_size: tuple[int, int], new_size: tuple[int, int])
     sx = new_size[0] / old_size[0]
     sy = new_size[1] / old_size[1]
     return np.diag([sx, sy, 1.0]) @ np.asarray(K, np.float64)
-
-
-def guess_K(width: int, height: int) -> np.ndarray:
-    """A plausible K when the source has none: f = 1.2 * max(W,H), centred principal point."""
-    f = 1.2 * max(width, height)
-    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
 
 
 def resize_frame(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:

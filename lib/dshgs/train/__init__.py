@@ -1,12 +1,9 @@
-"""Training of the static Gaussian model (stage 05, paper §3.3).
+"""What both trainers (stage 05 in `dshgs.static`, stage 06 in `dshgs.dynamic`) share.
 
-    cameras.py       04_sfm cameras in the normalised frame (Normalization, Cameras, load_cameras)
-    data.py          frames, static-pixel weights, the SfM points
-    losses.py        masked L1 + masked D-SSIM (differentiable; masked pixels are inert)
-    static.py        the training loop (TrainConfig, TrainData, train_static)
-    outputs.py       world-unit model for the PLY, per-frame metrics, curves plot
-    run.py           stage 05 end to end (run_static)
-    ground_truth.py  stage 05 inputs made from a synth scene's ground truth (tests, bench)
+    cameras.py   04_sfm cameras in the normalised frame (Normalization, Cameras, load_cameras)
+    inputs.py    frames, the final dynamic masks, static-pixel weights, the SfM points
+    losses.py    masked L1 + masked D-SSIM (differentiable; masked pixels are inert)
+    holdout.py   the hold-out rule (every k-th frame kept for evaluation)
 
 Import the submodules directly; this package imports nothing heavy itself.
 """

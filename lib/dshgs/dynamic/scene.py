@@ -17,8 +17,8 @@ from torch import Tensor
 from ..errors import DshgsError
 from ..gaussians4d.slicing import frame_times
 from .. import io
-from .cameras import Normalization, load_cameras, read_normalization
-from .data import dynamic_mask, load_points
+from ..train.cameras import Normalization, load_cameras, read_normalization
+from ..train.inputs import dynamic_mask, load_points
 
 
 @dataclass

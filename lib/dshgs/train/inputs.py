@@ -1,4 +1,4 @@
-"""What stage 05 trains on: frames, static-pixel weights and the SfM point cloud.
+"""What both trainers read from upstream: frames, dynamic masks, static-pixel weights, the SfM points.
 
 Frames come in as RGB 8-bit PNGs, masks as 0/255 dynamic masks (03_classify); both are
 brought to the training size here. A pixel is supervised ("static", weight 1) only when
@@ -71,12 +71,18 @@ def static_weights(mask_dir: Path | None, ids: list[int], full_size: tuple[int, 
 
 
 def load_points(sparse_dir: Path) -> tuple[np.ndarray, np.ndarray]:
-    """xyz [M,3] float64 (world units) and rgb [M,3] uint8 of a COLMAP sparse model."""
-    rec = io.read_colmap(sparse_dir)
-    ids = sorted(rec.points3D.keys())  # a fixed order: the init must not depend on dict order
-    if not ids:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-    xyz = np.array([rec.points3D[i].xyz for i in ids], np.float64)
-    rgb = np.array([rec.points3D[i].color for i in ids], np.uint8)
-    keep = np.all(np.isfinite(xyz), axis=1)
-    return xyz[keep], rgb[keep]
+    """xyz [M,3] float64 (world units) and rgb [M,3] uint8 of a COLMAP sparse model's finite
+    points, in point-id order (sfm.model.points_and_colors)."""
+    from ..sfm.model import points_and_colors
+
+    return points_and_colors(io.read_colmap(sparse_dir))
+
+
+def final_masks_dir(sfm_dir: Path, classify_dir: Path | None = None) -> Path | None:
+    """The dynamic masks both trainers use: 04_sfm's masks/ (03's verified against the
+    poses: the final ones), else 03_classify's for a 04 artifact that has none; None when
+    neither exists (nothing moves)."""
+    for folder in (Path(sfm_dir) / "masks", Path(classify_dir) / "masks" if classify_dir else None):
+        if folder is not None and folder.is_dir():
+            return folder
+    return None

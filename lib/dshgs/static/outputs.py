@@ -11,7 +11,7 @@ from .. import io
 from ..eval.metrics import psnr as psnr_np
 from ..eval.metrics import ssim as ssim_np
 from ..gaussians.model import GaussianModel
-from .cameras import Normalization
+from ..train.cameras import Normalization
 
 
 def world_model(model: GaussianModel, norm: Normalization) -> GaussianModel:

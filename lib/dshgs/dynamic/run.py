@@ -11,9 +11,12 @@ import torch
 from .. import io
 from ..gaussians4d.model import Gaussians4D
 from ..gaussians4d.static_layer import StaticLayer, load_static
-from .dynamic import DynamicConfig, DynamicResult, config_dict, train_dynamic
-from .dynamic_data import load_scene
-from .dynamic_outputs import empty_npz, npz_arrays, write_frames
+from dataclasses import asdict
+
+from .config import DynamicConfig
+from .train import DynamicResult, train_dynamic
+from .scene import load_scene
+from .outputs import empty_npz, npz_arrays, write_frames
 
 
 def _same_norm(d: dict, norm) -> bool:
@@ -35,29 +38,28 @@ def cpu_threads(n: int):
         torch.set_num_threads(old)
 
 
-def run_dynamic(frames: list[Path], inputs: dict[str, Path], out: Path, params: dict, log,
-                progress=None, checkpoint=None, device: str = "cpu") -> dict:
+def run_dynamic(frames: list[Path], sfm_dir: Path, static_dir: Path | None, mask_dir: Path | None,
+                out: Path, cfg: DynamicConfig, log, progress=None, checkpoint=None,
+                device: str = "cpu") -> dict:
     """Train (or skip, when nothing moves) and write every output; returns the counts.
-    device: "cpu" or "cuda" (the runner's ctx.device; "auto" means cuda when available)."""
-    cfg = DynamicConfig.from_params(params)
+    Inputs by role: the frames, the SfM artifact (04_sfm), the static model's artifact
+    (05_static; hybrid mode), the final dynamic masks (None: nothing moves; all4d trains
+    without them and uses them only for the metrics inside/outside). device: "cpu" or
+    "cuda" (the runner's ctx.device; "auto" means cuda when available)."""
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     with cpu_threads(cfg.threads):
-        return _run(frames, inputs, out, cfg, log, progress, checkpoint, device)
+        return _run(frames, Path(sfm_dir), static_dir, mask_dir, Path(out), cfg, log, progress, checkpoint,
+                    device)
 
 
-def _run(frames, inputs, out, cfg, log, progress, checkpoint, device) -> dict:
+def _run(frames, sfm, static_dir, mask_dir, out, cfg, log, progress, checkpoint, device) -> dict:
     hybrid = cfg.mode == "hybrid"
-    # all4d trains without masks; they are read anyway for the metrics inside/outside them
-    mask_dir = Path(inputs["03_classify"]) / "masks" if "03_classify" in inputs else None
-    if (Path(inputs["04_sfm"]) / "masks").is_dir():  # the final masks (verified by 04)
-        mask_dir = Path(inputs["04_sfm"]) / "masks"
     t0 = time.perf_counter()
-    sfm = Path(inputs["04_sfm"])
     scene = load_scene(frames, mask_dir, sfm, cfg.max_side)
     static = None
     if hybrid:
-        loaded = load_static(Path(inputs["05_static"]), scene.norm)
+        loaded = load_static(Path(static_dir), scene.norm)
         if loaded.normalization is not None and not _same_norm(loaded.normalization, scene.norm):
             log.info("06_dynamic: 05_static was trained with normalisation %s (not 04's); using it",
                      loaded.normalization)
@@ -88,7 +90,7 @@ def _run(frames, inputs, out, cfg, log, progress, checkpoint, device) -> dict:
     io.write_npz(out / "dynamic.npz", npz)
     demoted.write_ply(out / "static_demoted.ply", scene.norm)
     torch.save({"model": model.state_dict(), "demoted": demoted.arrays(),
-                "config": config_dict(cfg), "normalization": scene.norm.to_json(),
+                "config": asdict(cfg), "normalization": scene.norm.to_json(),
                 "n_frames": scene.n_frames}, out / "checkpoint.pt")
     metrics = write_frames(out, model, static_full, scene, frames, cfg.backend, progress, device,
                            result.stats.get("train_frames"))

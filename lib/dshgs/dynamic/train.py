@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from functools import partial
 
 import numpy as np
@@ -29,89 +29,17 @@ from torch import Tensor
 
 from ..errors import DshgsError
 from ..gaussians4d.demote import DemoteConfig, time_invariant, to_static
-from ..gaussians4d.densify import Densifier4D, DensifyConfig, select_gaussians, visible_somewhen
+from ..gaussians4d.densify import Densifier4D, select_gaussians, visible_somewhen
 from ..gaussians4d.init import (MaskInitConfig, component_velocities, points_from_masks,
                                 points_from_sfm)
 from ..gaussians4d.model import PARAM_NAMES, Gaussians4D
 from ..gaussians4d.render import composite, render_dynamic, render_joint, render_static
 from ..gaussians4d.static_layer import StaticLayer
 from ..progress import LogProgress
-from .dynamic_data import DynamicScene
-from .losses import photometric_loss
-
-MODES = ("hybrid", "all4d")
-COMPOSITES = ("alpha", "joint")
-
-
-@dataclass
-class DynamicConfig:
-    """Every stage-06 param (stages/06_dynamic/README.md explains each)."""
-    mode: str = "hybrid"
-    composite: str = "alpha"
-    iterations: int = 1200
-    ssim_lambda: float = 0.2
-    bg_weight: float = 0.05
-    bg_alpha_max: float = 0.99
-    retrain_iters: int = 0
-    retrain_bg_scale: float = 4.0
-    sh_degree: int = 1
-    time_degree: int = 1
-    max_side: int = 0
-    init_points_per_frame: int = 300
-    init_pixels_per_point: float = 4.0
-    init_opacity: float = 0.5
-    init_time_std_frames: float = 1.0
-    init_velocity: bool = True
-    all4d_time_std: float = 0.45
-    lr_means: float = 1.6e-4
-    lr_means_final: float = 1.6e-6
-    lr_time: float = 1.6e-3
-    lr_scales: float = 5e-3
-    lr_quats: float = 1e-3
-    lr_opacity: float = 5e-2
-    lr_sh: float = 2.5e-3
-    refine_start: int = 100
-    refine_stop: int = 900
-    refine_every: int = 100
-    grad2d: float = 2e-4
-    grow_scale3d: float = 0.01
-    prune_opacity: float = 0.005
-    prune_scale3d: float = 0.1
-    max_gaussians: int = 20000
-    gaussians_per_dynamic_pixel: float = 0.5
-    demote: bool = True
-    demote_at: float = 0.75
-    demote_time_scale: float = 1.0
-    demote_motion: float = 0.5
-    min_dynamic_pixels: int = 1
-    log_every: int = 10
-    holdout_every: int = 0
-    seed: int = 0
-    backend: str = "auto"
-    threads: int = 1
-    checkpoint_every: int = 300
-
-    @classmethod
-    def from_params(cls, params: dict) -> "DynamicConfig":
-        names = {f.name for f in fields(cls)}
-        cfg = cls(**{k: v for k, v in params.items() if k in names})
-        if cfg.mode not in MODES:
-            raise DshgsError(f"06_dynamic.mode={cfg.mode!r}; use one of {MODES}")
-        if cfg.composite not in COMPOSITES:
-            raise DshgsError(f"06_dynamic.composite={cfg.composite!r}; use one of {COMPOSITES}")
-        if not 0 <= cfg.sh_degree <= 3:
-            raise DshgsError(f"06_dynamic.sh_degree={cfg.sh_degree}; use 0..3")
-        if cfg.time_degree < 0:
-            raise DshgsError(f"06_dynamic.time_degree={cfg.time_degree}; use >= 0")
-        return cfg
-
-    def densify(self, cap: int | None = None) -> DensifyConfig:
-        """The densification fields, by name (the flat params carry the same names)."""
-        cfg = DensifyConfig(**{f.name: getattr(self, f.name) for f in fields(DensifyConfig)})
-        if cap is not None:
-            cfg.max_gaussians = int(cap)
-        return cfg
-
+from .config import DynamicConfig
+from .scene import DynamicScene
+from ..train.holdout import split_holdout
+from ..train.losses import photometric_loss
 
 @dataclass
 class DynamicResult:
@@ -132,13 +60,9 @@ def scene_extent(scene: DynamicScene, static_depth_median: float | None) -> floa
 
 
 def training_frames(scene: DynamicScene, holdout_every: int) -> list[int]:
-    """Registered frames to train on: all, or without those whose index is a multiple of
-    holdout_every (kept for evaluation), unless that leaves fewer than 2."""
+    """Registered frames to train on: the hold-out rule of stage 05 (train/holdout.py)."""
     ids = scene.train_ids()
-    if holdout_every <= 0:
-        return ids
-    keep = [i for i in ids if i % holdout_every != 0]
-    return keep if len(keep) >= 2 else ids
+    return [ids[k] for k in split_holdout(ids, holdout_every)[0]]
 
 
 def gaussian_budget(scene: DynamicScene, ids: list[int], cfg: DynamicConfig, n_init: int) -> int:
@@ -407,7 +331,3 @@ def _demote(model, opt, demoted, layer, scene, cfg, stats, log):
     full = layer.cat(demoted) if len(demoted) else layer
     i_static, _ = static_renders(full, scene, cfg.backend)
     return demoted, full, i_static
-
-
-def config_dict(cfg: DynamicConfig) -> dict:
-    return asdict(cfg)

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
@@ -27,60 +27,11 @@ import torch
 from torch import Tensor
 
 from ..errors import DshgsError
+from .config import StaticConfig
 from ..gaussians.model import GaussianModel
 from ..gaussians.strategy import DefaultStrategy
-from .cameras import Cameras
-from .losses import masked_psnr, photometric_loss
-
-BACKGROUNDS = ("random", "black", "white")
-
-
-@dataclass
-class TrainConfig:
-    """Training knobs (the stage's params of the same names; see stages/05_static/README.md)."""
-    iterations: int = 1500
-    ssim_lambda: float = 0.2
-    sh_degree: int = 1
-    sh_increase_every: int = 250    # raise the SH degree in use by one every this many steps
-    extent: float = 1.0             # scene radius in normalised units (lr and size thresholds)
-    init_opacity: float = 0.1
-    random_init: int = 0            # random points added to the SfM ones (uniform in [-1,1]^3)
-    densify_start: int = 100
-    densify_stop: int = 1000        # last step that clones/splits/prunes
-    densify_every: int = 100
-    densify_grad: float = 2e-4      # mean screen-space gradient (NDC) that triggers growth
-    opacity_reset_every: int = 0    # 0 = never (3DGS: 3000); short runs have no time to recover
-    prune_opacity: float = 0.005
-    max_gaussians: int = 60000
-    background: str = "random"      # training background: random | black | white
-    seed: int = 0
-    eval_every: int = 100           # held-out PSNR for the curves every this many steps (0 = off)
-    # Budget that follows the clip: steps_per_frame > 0 makes the run
-    # clamp(steps_per_frame x training frames, min_iterations, iterations) steps long
-    # (`iterations` is then the most); 0 = exactly `iterations` steps.
-    steps_per_frame: float = 0.0
-    min_iterations: int = 500
-    # Early stop: after min_iterations, stop once this many held-out evaluations in a row
-    # (every eval_every steps) have not beaten the best by early_stop_delta dB (0 = off).
-    early_stop_patience: int = 0
-    early_stop_delta: float = 0.05
-
-    @classmethod
-    def from_params(cls, params: dict) -> "TrainConfig":
-        names = {f.name for f in fields(cls)}
-        cfg = cls(**{k: type(getattr(cls, k))(v) for k, v in params.items() if k in names})
-        if cfg.background not in BACKGROUNDS:
-            raise DshgsError(f"05_static.background={cfg.background!r}: use one of {BACKGROUNDS}")
-        if not 0 <= cfg.sh_degree <= 3:
-            raise DshgsError(f"05_static.sh_degree={cfg.sh_degree}: use 0..3")
-        if cfg.iterations < 1:
-            raise DshgsError(f"05_static.iterations={cfg.iterations}: use at least 1")
-        if cfg.steps_per_frame < 0 or cfg.min_iterations < 1 or cfg.early_stop_patience < 0:
-            raise DshgsError("05_static: steps_per_frame and early_stop_patience must be >= 0 and "
-                             f"min_iterations >= 1 (got {cfg.steps_per_frame}, {cfg.early_stop_patience}, "
-                             f"{cfg.min_iterations})")
-        return cfg
-
+from ..train.cameras import Cameras
+from ..train.losses import masked_psnr, photometric_loss
 
 @dataclass
 class TrainData:
@@ -161,7 +112,7 @@ class StepTimer:
                 + f"; total {m['total']:.1f}, non-raster {100 * m['non_raster_share']:.0f} %")
 
 
-def planned_iterations(cfg: TrainConfig, n_train: int) -> int:
+def planned_iterations(cfg: StaticConfig, n_train: int) -> int:
     """Steps of the run: `iterations`, or with steps_per_frame > 0 that many per training
     frame, at least min_iterations and at most iterations."""
     if cfg.steps_per_frame <= 0:
@@ -170,7 +121,7 @@ def planned_iterations(cfg: TrainConfig, n_train: int) -> int:
     return max(min(want, cfg.iterations), min(cfg.min_iterations, cfg.iterations))
 
 
-def early_stop_due(cfg: TrainConfig, eval_steps: list[int], eval_psnr: list[float]) -> bool:
+def early_stop_due(cfg: StaticConfig, eval_steps: list[int], eval_psnr: list[float]) -> bool:
     """True when the last `early_stop_patience` evaluations at or after min_iterations
     all fell short of the best earlier one by early_stop_delta (read from the curves, so
     a resumed run decides as an uninterrupted one)."""
@@ -182,19 +133,6 @@ def early_stop_due(cfg: TrainConfig, eval_steps: list[int], eval_psnr: list[floa
         return False
     best_before = max(eval_psnr[:-n])
     return max(eval_psnr[-n:]) < best_before + cfg.early_stop_delta
-
-
-def split_holdout(frame_ids: list[int], every: int) -> tuple[list[int], list[int]]:
-    """(train, holdout) positions into `frame_ids`: frames whose index is a multiple of
-    `every` are held out (the mip-NeRF 360 / 3DGS rule); none when every <= 0 or when that
-    would leave fewer than 2 training frames."""
-    if every <= 0:
-        return list(range(len(frame_ids))), []
-    hold = [k for k, i in enumerate(frame_ids) if i % every == 0]
-    train = [k for k in range(len(frame_ids)) if k not in set(hold)]
-    if len(train) < 2:
-        return list(range(len(frame_ids))), []
-    return train, hold
 
 
 def background_color(kind: str, step: int, seed: int) -> Tensor:
@@ -224,7 +162,7 @@ def _mix(seed: int, n: int, salt: int) -> int:
     return (seed * 1_000_003 + n * 7919 + salt) % (2 ** 63)
 
 
-def initial_model(points: np.ndarray, colors: np.ndarray, cfg: TrainConfig,
+def initial_model(points: np.ndarray, colors: np.ndarray, cfg: StaticConfig,
                   log=None) -> GaussianModel:
     """Gaussians at the (normalised) points [M,3] with colours uint8 [M,3], plus
     `random_init` random grey points; random ones only (5000) when there are < 100 points.
@@ -249,7 +187,7 @@ def initial_model(points: np.ndarray, colors: np.ndarray, cfg: TrainConfig,
                                      sh_degree=cfg.sh_degree, init_opacity=cfg.init_opacity)
 
 
-def make_strategy(cfg: TrainConfig) -> DefaultStrategy:
+def make_strategy(cfg: StaticConfig) -> DefaultStrategy:
     return DefaultStrategy(prune_opa=cfg.prune_opacity, grow_grad2d=cfg.densify_grad,
                            refine_start_iter=cfg.densify_start,
                            refine_stop_iter=cfg.densify_stop + 1,
@@ -303,7 +241,7 @@ def _state(model, optimizers, sstate, curves, wall) -> dict[str, Any]:
             "curves": curves, "wall": float(wall)}
 
 
-def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: TrainConfig,
+def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: StaticConfig,
                  checkpoint=None, progress: Callable | None = None, log=None,
                  device: str | torch.device = "cpu",
                  stop_after: int | None = None) -> TrainResult:
@@ -408,7 +346,3 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: T
         log.info(f"05_static: ms per step {timer.summary()}")
     steps = stopped_early if stopped_early is not None else end
     return TrainResult(model, steps, wall, curves, resumed, timer.ms_per_step(), total, stopped_early)
-
-
-def config_dict(cfg: TrainConfig) -> dict:
-    return asdict(cfg)

@@ -1,18 +1,18 @@
 """Stage 05 end to end: read the upstream artifacts, train, write every output.
 
-    run_static(frames, sfm_dir, mask_dir, out, params, checkpoint, progress, log, device) -> counts
+    run_static(frames, sfm_dir, mask_dir, out, conf, checkpoint, progress, log, device) -> counts
 
-Inputs: the source frames (RGB PNG paths, in order), 04_sfm (cameras.json,
-normalization.json, sparse/), 03_classify/masks (0/255 dynamic masks; None or a missing
-file = nothing moves). Outputs (see stages/05_static/README.md): checkpoint.pt, static.ply,
-renders/, alphas/, metrics.json, curves.json, curves.png.
+Inputs by role: the source frames (RGB PNG paths, in order), the SfM artifact (04_sfm:
+cameras.json, normalization.json, sparse/), the final dynamic masks (0/255; None or a
+missing file = nothing moves). Outputs (see stages/05_static/README.md): checkpoint.pt,
+static.ply, render/, alpha/, metrics.json, curves.json, curves.png.
 """
 from __future__ import annotations
 
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -20,22 +20,19 @@ import torch
 
 from .. import io
 from ..errors import DshgsError
-from .cameras import Normalization, load_cameras, read_normalization
-from .data import dynamic_mask, load_frames, load_points, static_weights
+from ..train.cameras import Normalization, load_cameras, read_normalization
+from ..train.inputs import dynamic_mask, load_frames, load_points, static_weights
 from .outputs import frame_metrics, plot_curves, summarize, world_model
-from .static import (TrainConfig, TrainData, eval_background, render_frames, split_holdout,
-                     train_static)
-
-# Stage params that are not TrainConfig fields.
-STAGE_PARAMS = {"holdout_every": 8, "mask_dilate_px": 2, "render_scale": 1.0, "checkpoint_every": 500}
-
+from ..train.holdout import split_holdout
+from .config import StaticConfig
+from .train import TrainData, eval_background, render_frames, train_static
 
 def _normalization(sfm_dir: Path, cams_json: Path, n_frames: int, xyz: np.ndarray, log) -> Normalization:
     f = sfm_dir / "normalization.json"
     if f.is_file():
         return read_normalization(f)
     from ..sfm.normalize import scene_normalization
-    from .cameras import read_cameras_json
+    from ..train.cameras import read_cameras_json
 
     _, _, _, poses = read_cameras_json(cams_json, n_frames)
     centers = np.array([np.linalg.inv(T)[:3, 3] for T in poses if T is not None])
@@ -54,13 +51,11 @@ def train_size(width: int, height: int, render_scale: float) -> tuple[int, int]:
 
 
 def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Path,
-               params: dict[str, Any], checkpoint=None, progress: Callable | None = None,
+               cfg: StaticConfig, checkpoint=None, progress: Callable | None = None,
                log=None, device: str = "cpu") -> dict:
     """Train the static model and write the outputs into `out`; return the manifest counts."""
     t0 = time.perf_counter()
     sfm_dir, out = Path(sfm_dir), Path(out)
-    cfg = TrainConfig.from_params(params)
-    p = {**STAGE_PARAMS, **{k: v for k, v in params.items() if k in STAGE_PARAMS}}
     n = len(frames)
     if n == 0:
         raise DshgsError("05_static: the source has no frames; re-run the source step")
@@ -82,12 +77,12 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
     if mask_dir is None and log:
         log.info("05_static: no dynamic masks; every pixel is supervised")
 
-    Wt, Ht = train_size(cams.full_width, cams.full_height, float(p["render_scale"]))
+    Wt, Ht = train_size(cams.full_width, cams.full_height, cfg.render_scale)
     tcams = cams.at_size(Wt, Ht)
     full = (cams.full_width, cams.full_height)
     images = load_frames(frames, cams.frame_ids, Wt, Ht)
-    weights, dyn_frac = static_weights(mask_dir, cams.frame_ids, full, Wt, Ht, int(p["mask_dilate_px"]))
-    train, hold = split_holdout(cams.frame_ids, int(p["holdout_every"]))
+    weights, dyn_frac = static_weights(mask_dir, cams.frame_ids, full, Wt, Ht, cfg.mask_dilate_px)
+    train, hold = split_holdout(cams.frame_ids, cfg.holdout_every)
     data = TrainData(images, weights.bool(), tcams, train, hold)
     if log:
         log.info(f"05_static: {len(xyz)} SfM points, {len(train)} training and {len(hold)} held-out "
@@ -108,8 +103,8 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
     bg = eval_background(cfg.background)
     split_of = {k: "holdout" for k in hold}
     kernel = None
-    if int(p["mask_dilate_px"]) > 0:
-        r = int(p["mask_dilate_px"])
+    if cfg.mask_dilate_px > 0:
+        r = cfg.mask_dilate_px
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     per_frame = []
     it = range(len(cams.frame_ids))
@@ -117,8 +112,8 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
         i = cams.frame_ids[k]
         img, alpha = render_frames(model, cams, [k], cfg.sh_degree, bg)
         img_np = img[0].numpy()
-        io.write_image(out / "renders" / f"{i:05d}.png", img_np)
-        io.write_image(out / "alphas" / f"{i:05d}.png", alpha[0].numpy())
+        io.write_image(out / "render" / f"{i:05d}.png", img_np)
+        io.write_image(out / "alpha" / f"{i:05d}.png", alpha[0].numpy())
         frame = io.read_image(frames[i]).astype(np.float32) / 255.0
         dyn = dynamic_mask(mask_dir, i, full).astype(np.uint8)
         if kernel is not None and dyn.any():
@@ -145,7 +140,7 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
         "registered": len(cams.frame_ids), "unregistered": unregistered,
         "sfm_points": int(len(xyz)), "normalization": norm.to_json(),
         "mean_dynamic_fraction": round(float(np.mean(dyn_frac)), 5),
-        "config": asdict(cfg), "stage_params": p, "frames": per_frame,
+        "config": asdict(cfg), "frames": per_frame,
     }
     io.write_json(out / "metrics.json", metrics)
     io.write_json(out / "curves.json", res.curves)

@@ -26,7 +26,7 @@ from ..gaussians4d.model import Gaussians4D
 from ..gaussians4d.render import composite, render_dynamic
 from ..gaussians4d.slicing import CULL_THRESHOLD
 from ..gaussians4d.static_layer import StaticLayer
-from .dynamic_data import DynamicScene
+from .scene import DynamicScene
 
 NPZ_FORMAT = 1
 
@@ -40,7 +40,7 @@ def render_all(model: Gaussians4D, static_full: StaticLayer | None, scene: Dynam
                backend: str, progress=None, device: str = "cpu"):
     """Yield (i, composite [H,W,3], i_static, c_dyn, a_dyn [H,W,1]) at full size, per frame
     (CPU tensors; rendered on `device`)."""
-    from .dynamic import static_renders  # circular at import time otherwise
+    from .train import static_renders  # circular at import time otherwise
 
     dev = torch.device(device)
     w, h = scene.full_width, scene.full_height

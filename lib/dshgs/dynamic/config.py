@@ -1,0 +1,76 @@
+"""Stage 06's params, typed (defaults, one-line docs, ranges): the one place they are written.
+The stage's PARAMS, its param check and the README table are derived from this. Imports
+nothing heavy: the stage module loads it for every CLI command."""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+from ..params import param
+
+MODES = ("hybrid", "all4d")
+COMPOSITES = ("alpha", "joint")
+
+
+@dataclass
+class DynamicConfig:
+    mode: str = param("hybrid", "`hybrid` (frozen static + 4D) or `all4d` (plain 4DGS baseline)", choices=MODES)
+    composite: str = param("alpha", "`alpha` (Eq. 7) or `joint` (one depth-sorted rasterization of both layers)",
+                           choices=COMPOSITES)
+    iterations: int = param(1200, "training steps (paper profile 10000)", lo=1)
+    ssim_lambda: float = param(0.2, "D-SSIM weight", lo=0, hi=1)
+    bg_weight: float = param(0.05, "background loss weight (hybrid)", lo=0)
+    bg_alpha_max: float = param(0.99, "A_dyn clamp inside the background loss", lo=0, hi=1, lo_open=True, hi_open=True)
+    retrain_iters: int = param(0, "steps of the optional retraining pass (§3.2; 0 = none)", lo=0)
+    retrain_bg_scale: float = param(4.0, "the retraining pass's background weight factor", lo=0)
+    sh_degree: int = param(1, "SH degree", lo=0, hi=3)
+    time_degree: int = param(1, "number of cosine time bands of the 4D SH (0 = plain SH)", lo=0)
+    max_side: int = param(0, "train at this longer side (0 = frame size); outputs are at the frame size", lo=0)
+    init_points_per_frame: int = param(300, "initial samples under each frame's mask", lo=0)
+    init_pixels_per_point: float = param(4.0, "at most one initial sample per this many dynamic pixels",
+                                         lo=0, lo_open=True)
+    init_opacity: float = param(0.5, "initial opacity", lo=0, hi=1, lo_open=True, hi_open=True)
+    init_time_std_frames: float = param(1.0, "initial temporal std in frame intervals", lo=0, lo_open=True)
+    init_velocity: bool = param(True, "start each sample moving with its mask component")
+    all4d_time_std: float = param(0.45, "all4d's initial temporal std (4DGS: sqrt(duration / 5))", lo=0, lo_open=True)
+    lr_means: float = param(1.6e-4, "position rate (x extent), decayed log-linearly over `iterations`", lo=0)
+    lr_means_final: float = param(1.6e-6, "the position rate at the last step", lo=0)
+    lr_time: float = param(1.6e-3, "Adam rate of the temporal means", lo=0)
+    lr_scales: float = param(5e-3, "Adam rate of the log-scales", lo=0)
+    lr_quats: float = param(1e-3, "Adam rate of the rotations", lo=0)
+    lr_opacity: float = param(5e-2, "Adam rate of the opacity logits", lo=0)
+    lr_sh: float = param(2.5e-3, "Adam rate of the SH DC (the rest / 20)", lo=0)
+    refine_start: int = param(100, "first densification step", lo=0)
+    refine_stop: int = param(900, "last densification step", lo=0)
+    refine_every: int = param(100, "steps between densifications", lo=1)
+    grad2d: float = param(2e-4, "mean sliced 2D gradient that grows a Gaussian (3DGS threshold)", lo=0, lo_open=True)
+    grow_scale3d: float = param(0.01, "clone below / split above this scale (x extent)", lo=0)
+    prune_opacity: float = param(0.005, "prune below this opacity", lo=0, hi=1)
+    prune_scale3d: float = param(0.1, "prune above this scale (x extent)", lo=0, lo_open=True)
+    max_gaussians: int = param(20000, "cap on 4D Gaussians", lo=1)
+    gaussians_per_dynamic_pixel: float = param(0.5, "the scene's budget: this many 4D Gaussians per dynamic "
+                                               "pixel of the training frames (at least the initial count)", lo=0)
+    demote: bool = param(True, "demote time-invariant 4D Gaussians to the static layer")
+    demote_at: float = param(0.75, "when to demote, as a fraction of the schedule", lo=0, hi=1)
+    demote_time_scale: float = param(1.0, "temporal std (x the clip span) from which a Gaussian counts as "
+                                     "time-invariant", lo=0, lo_open=True)
+    demote_motion: float = param(0.5, "most motion of its sliced mean over the clip (x its spatial std) a "
+                                 "demoted Gaussian may have", lo=0)
+    min_dynamic_pixels: int = param(1, "fewer dynamic pixels than this in all registered frames: no training", lo=0)
+    log_every: int = param(10, "curves sampling (steps)", lo=1)
+    holdout_every: int = param(0, "leave frames whose index is a multiple of this out of training (0 = train on "
+                               "all); metrics.json then splits `train` / `holdout`", lo=0)
+    seed: int = param(0, "init sampling, frame order, splits")
+    backend: str = param("auto", "rasteriser backend (`auto`: gsplat on CUDA, else cpu)",
+                         choices=("auto", "cpu", "gsplat"))
+    threads: int = param(1, "torch CPU threads while the stage runs (restored after): the tensors are small and "
+                         "extra threads mostly add synchronisation", lo=1)
+    checkpoint_every: int = param(300, "steps between resumable checkpoints (0 = off; the runner reads it)", lo=0)
+
+    def densify(self, cap: int | None = None):
+        """The densification fields, by name (the flat params carry the same names)."""
+        from ..gaussians4d.densify import DensifyConfig
+
+        cfg = DensifyConfig(**{f.name: getattr(self, f.name) for f in fields(DensifyConfig)})
+        if cap is not None:
+            cfg.max_gaussians = int(cap)
+        return cfg

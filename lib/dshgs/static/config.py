@@ -1,0 +1,52 @@
+"""Stage 05's params, typed (defaults, one-line docs, ranges): the one place they are written.
+The stage's PARAMS, its param check and the README table are derived from this. Imports
+nothing heavy: the stage module loads it for every CLI command.
+
+cpu profile defaults (small and fast); the paper profile in pipeline.yaml raises
+iterations to 10000 (30000 for street scenes) and sh_degree to 3.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..params import param
+
+BACKGROUNDS = ("random", "black", "white")
+
+
+@dataclass
+class StaticConfig:
+    iterations: int = param(1500, "training steps (one frame each); the most when `steps_per_frame` > 0", lo=1)
+    ssim_lambda: float = param(0.2, "weight of the D-SSIM term", lo=0, hi=1)
+    sh_degree: int = param(1, "highest SH degree (paper profile 3)", lo=0, hi=3)
+    sh_increase_every: int = param(250, "raise the SH degree in use every this many steps (3DGS: 1000)", lo=1)
+    extent: float = param(1.0, "scene radius in normalised units: scales the means' learning rate and the "
+                          "clone/split/prune size thresholds", lo=0, lo_open=True)
+    init_opacity: float = param(0.1, "initial opacity", lo=0, hi=1, lo_open=True, hi_open=True)
+    random_init: int = param(0, "random grey points added to the SfM ones (uniform in [-1,1]^3)", lo=0)
+    densify_start: int = param(100, "first step that clones/splits/prunes (3DGS: 500)", lo=0)
+    densify_stop: int = param(1000, "last step that clones/splits/prunes (3DGS: 15000)", lo=0)
+    densify_every: int = param(100, "steps between densifications (3DGS: 100)", lo=1)
+    densify_grad: float = param(0.0002, "mean screen-space gradient (NDC units) above which a Gaussian is "
+                                "cloned (small) or split (large)", lo=0, lo_open=True)
+    opacity_reset_every: int = param(0, "opacity reset period (0 = never; 3DGS: 3000, too long for cpu runs)", lo=0)
+    prune_opacity: float = param(0.005, "prune Gaussians below this opacity", lo=0, hi=1)
+    max_gaussians: int = param(60000, "hard cap on the number of Gaussians (also caps the initial points)", lo=1)
+    background: str = param("random", "training background: `random` (a uniform random colour per step: the "
+                            "model cannot use the background to explain pixels), `black`, `white`; renders "
+                            "use black (white for `white`)", choices=BACKGROUNDS)
+    seed: int = param(0, "seeds the initial subsampling, the frame order, backgrounds and splits")
+    eval_every: int = param(100, "held-out PSNR for the curves every this many steps (0 = off)", lo=0)
+    steps_per_frame: float = param(0.0, "> 0: clamp(steps_per_frame x training frames, min_iterations, "
+                                   "iterations) steps; 0: exactly `iterations` (metrics.json `planned_steps`)", lo=0)
+    min_iterations: int = param(500, "the fewest steps under steps_per_frame, and the first step an early stop "
+                                "may end at", lo=1)
+    early_stop_patience: int = param(0, "> 0: stop once this many held-out evaluations in a row have not beaten "
+                                     "the best by `early_stop_delta` dB (0 = off; needs held-out frames)", lo=0)
+    early_stop_delta: float = param(0.05, "the gain (dB) an evaluation must bring to count as an improvement", lo=0)
+    holdout_every: int = param(8, "hold out frames whose index is a multiple of this (0 = none)", lo=0)
+    mask_dilate_px: int = param(2, "grow the dynamic masks by this many pixels (full size) before excluding them",
+                                lo=0)
+    render_scale: float = param(1.0, "train at this fraction of the frame size (renders are always at the "
+                                "frame size)", lo=0, hi=1, lo_open=True)
+    checkpoint_every: int = param(500, "steps between resumable checkpoints (0 = off; the runner reads it)", lo=0)

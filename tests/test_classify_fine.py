@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from dshgs.classify.artifacts import json_safe
+from dshgs.classify.outputs import json_safe
 from dshgs.classify.fine import fine_masks, window_ratio
 from dshgs.classify.params import DEFAULTS, check_params, resolve_params
 from dshgs.errors import DshgsError

@@ -9,7 +9,8 @@ from importlib import import_module
 _WHERE = {
     "DEFAULTS": "params", "check_params": "params", "resolve_params": "params",
     "ClassifyResult": "classify", "classify_sequence": "classify", "decide": "classify",
-    "PairModel": "degenerate", "fit_pair_model": "degenerate", "guess_K": "degenerate",
+    "PairModel": "pair_model", "fit_pair_model": "pair_model", "guess_K": "pair_model",
+    "classify_stage": "run",
     "Observation": "density", "aggregate": "density", "observe": "density",
 }
 

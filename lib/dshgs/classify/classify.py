@@ -28,7 +28,7 @@ import numpy as np
 from ..errors import DshgsError
 from .bias import bias_fraction_present, make_bias
 from .cleanup import clean_mask
-from .degenerate import PairModel, fit_pair_model
+from .pair_model import PairModel, fit_pair_model
 from .density import Observation, aggregate, observe
 from .params import DEFAULTS, check_params, resolve_params  # noqa: F401 (re-exported)
 
@@ -196,7 +196,7 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
     frame_size: (W, H) of the frames.
     image:      t -> uint8 RGB [H,W,3]; needed for the bias (bias != none).
     """
-    from .degenerate import guess_K
+    from .pair_model import guess_K
 
     log = log or logging.getLogger("dshgs.classify")
     p = resolve_params(params)

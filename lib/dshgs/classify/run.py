@@ -17,7 +17,7 @@ from ..errors import DshgsError
 from . import classify_sequence
 from ..masks.run import read_id_maps
 from ..match.pairs import read_pairs
-from .artifacts import write_result
+from .outputs import write_result
 
 
 def classify_stage(frames: list[Path], camera: dict, masks_dir: Path, pairs_dir: Path, out: Path,

@@ -68,7 +68,7 @@ def write_report(out_dir: Path, p: Plan, store: Store, evaluate: bool = True) ->
     """Write out_dir/report.html for plan `p`; return its path.
 
     evaluate: score the export against the source's ground truth when it has some
-    (see dshgs.export.ground_truth)."""
+    (see dshgs.export.scoring)."""
     out_dir = Path(out_dir)
     r = _Report(out_dir, p, store)
     builders = [
@@ -476,7 +476,7 @@ def _timings(r: _Report) -> str:
 def _evaluation(r: _Report, enabled: bool) -> str:
     if not enabled:
         return missing("evaluation was not requested for this report")
-    from .ground_truth import evaluate_export
+    from .scoring import evaluate_export
 
     res, why = evaluate_export(r.out, r.p, r.store)
     if res is None:

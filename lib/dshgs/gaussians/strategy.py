@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from ..raster.projection import quat_to_rotmat
+from .surgery import swap_param
 
 
 @dataclass
@@ -146,14 +147,7 @@ def _update(params, optimizers, param_fn: Callable[[str, Tensor], Tensor],
         opt = optimizers.get(name) if optimizers else None
         if opt is not None:
             for group in opt.param_groups:
-                old = group["params"][0]
-                st = opt.state.pop(old, None)
-                if st is not None:
-                    for key, v in st.items():
-                        if key != "step" and isinstance(v, Tensor) and v.dim() > 0:
-                            st[key] = moment_fn(key, v)
-                    opt.state[new] = st
-                group["params"] = [new]
+                swap_param(opt, group, new, moment_fn)
         params[name] = new
 
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ..gaussians.surgery import swap_param
 from . import slicing
 from .model import PARAM_NAMES, Gaussians4D, means4d
 
@@ -176,14 +177,8 @@ def _group(opt: torch.optim.Optimizer, name: str) -> dict:
 def _swap(model: Gaussians4D, opt: torch.optim.Optimizer, name: str, value: Tensor,
           state_fn) -> None:
     """Replace parameter `name` by `value` (a new leaf) and its Adam moments by state_fn(m)."""
-    g = _group(opt, name)
-    old = g["params"][0]
     new = value.detach().clone().requires_grad_(True)
-    st = opt.state.pop(old, None)
-    if st:
-        st = {k: (state_fn(v) if torch.is_tensor(v) and v.dim() > 0 else v) for k, v in st.items()}
-        opt.state[new] = st
-    g["params"][0] = new
+    swap_param(opt, _group(opt, name), new, lambda _, m: state_fn(m))
     model.params[name] = new
 
 

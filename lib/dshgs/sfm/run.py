@@ -19,7 +19,7 @@ from .. import io
 def sfm_stage(frames: list[Path], camera: dict, out: Path, params: dict, log,
               classify_dir: Path | None, instances_dir: Path | None, pairs_dir: Path | None) -> dict:
     """Reconstruct, verify the masks, write the artifact into `out`; returns the counts."""
-    from ..classify.artifacts import json_safe
+    from ..classify.outputs import json_safe
     from ..masks.run import read_id_maps
     from ..match.pairs import read_pairs
     from . import write_outputs

@@ -7,7 +7,7 @@
            .../Annotations/<res>/<seq>
 
 Only the frames are input here. masks/, background/ and cameras.json are ground truth
-for `dshgs eval` (see ground_truth.py) and never change what a Source returns.
+for `dshgs eval` (see sources/ground_truth.py) and never change what a Source returns.
 """
 from __future__ import annotations
 

@@ -56,6 +56,32 @@ def test_normalised_cameras_project_normalised_points_to_the_same_pixels(tmp_pat
         assert np.allclose(cams.centers()[c].numpy(), norm.apply(C[None])[0], atol=1e-4)
 
 
+def test_interpolated_poses_are_rendered_from_but_never_trained_on(tmp_path):
+    """04 marks each pose's source; an interpolated one is a guess between registered
+    neighbours: the trainers leave it out, the renders use it (exactly as written)."""
+    poses = [np.eye(4) for _ in range(4)]
+    for i, T in enumerate(poses):
+        T[:3, 3] = [0.1 * i, 0, 5]
+    poses[3] = None
+    _write(tmp_path, poses)
+    d = json.loads((tmp_path / "cameras.json").read_text())
+    for f, src in zip(d["frames"], ["sfm", "interpolated", "registered", None]):
+        if src:
+            f["pose_source"] = src
+    (tmp_path / "cameras.json").write_text(json.dumps(d))
+    from dshgs.train.cameras import read_pose_sources
+
+    assert read_pose_sources(tmp_path / "cameras.json") == ["sfm", "interpolated", "registered", None]
+    norm = Normalization(np.zeros(3), 0.5)
+    assert load_cameras(tmp_path / "cameras.json", norm, 4).frame_ids == [0, 2]
+    posed = load_cameras(tmp_path / "cameras.json", norm, 4, interpolated=True)
+    assert posed.frame_ids == [0, 1, 2]
+    np.testing.assert_allclose(posed.viewmats[1].numpy(), norm.world_to_camera(poses[1]), atol=1e-6)
+    # a cameras.json written before pose_source existed: every pose counts as the mapper's
+    _write(tmp_path, poses)
+    assert read_pose_sources(tmp_path / "cameras.json") == ["sfm", "sfm", "sfm", None]
+
+
 def test_resized_intrinsics_keep_colmap_convention(tmp_path):
     K = _write(tmp_path, [np.eye(4)])
     cams = load_cameras(tmp_path / "cameras.json", Normalization(np.zeros(3), 1.0), 1)

@@ -1,8 +1,9 @@
 """What stage 06 trains on: every frame, its dynamic mask and its camera, at one size.
 
 Cameras come from 04_sfm in the normalised frame the static model was trained in (see
-cameras.py). A frame 04 could not register (world_to_camera null) is rendered from the
-nearest registered frame's camera and is left out of training.
+cameras.py). A frame 04 gave only an interpolated pose is rendered from it, one with no
+pose (world_to_camera null) from the nearest registered frame's camera; both are left out
+of training.
 """
 from __future__ import annotations
 
@@ -107,12 +108,14 @@ def load_scene(frames: list[Path], mask_dir: Path | None, sfm_dir: Path,
         if m.shape != (h, w):
             m = cv2.resize(m, (w, h), interpolation=cv2.INTER_AREA)
         masks.append(torch.from_numpy(m > 0))
-    # every frame gets a camera: its own, or the nearest registered one
+    # every frame gets a camera: its own, its interpolated one (04's pose_source; rendered,
+    # not trained on), or else the nearest registered one
     reg_ids = np.asarray(cams.frame_ids)
+    posed = load_cameras(sfm_dir / "cameras.json", norm, n, interpolated=True)
+    where = {i: k for k, i in enumerate(posed.frame_ids)}
     viewmats = torch.zeros(n, 4, 4)
     for i in range(n):
-        j = int(np.argmin(np.abs(reg_ids - i)))
-        viewmats[i] = cams.viewmats[j]
+        viewmats[i] = posed.viewmats[where[i]] if i in where else cams.viewmats[int(np.argmin(np.abs(reg_ids - i)))]
     registered = torch.zeros(n, dtype=torch.bool)
     registered[reg_ids] = True
     full_K = cams.Ks[0].clone()

@@ -381,7 +381,17 @@ def _sfm(r: _Report) -> str:
     reg = [f for f in frames if isinstance(f, dict) and f.get("world_to_camera") is not None]
     unreg = [Path(str(f.get("file", i))).stem for i, f in enumerate(frames)
              if isinstance(f, dict) and f.get("world_to_camera") is None]
-    parts.append(f"<p><b>{len(reg)} of {len(frames)}</b> frames registered.</p>")
+    parts.append(f"<p><b>{len(reg)} of {len(frames)}</b> frames have a camera.</p>")
+    sources = [f.get("pose_source") or "sfm" for f in reg]
+    guessed = [Path(str(f.get("file", i))).stem for i, f in enumerate(frames)
+               if isinstance(f, dict) and f.get("world_to_camera") is not None and f.get("pose_source") == "interpolated"]
+    if any(x != "sfm" for x in sources):
+        parts.append("<p>pose sources: " + ", ".join(f"{k} {sources.count(k)}" for k in sorted(set(sources)))
+                     + " (registered: to the model after mapping; interpolated: in time between registered "
+                       "neighbours, rendered from but not trained on).</p>")
+    if guessed:
+        shown = ", ".join(guessed[:20]) + (f" and {len(guessed) - 20} more" if len(guessed) > 20 else "")
+        r.warn("04_sfm", f"{len(guessed)} of {len(frames)} frames have only an interpolated pose: {shown}")
     if unreg:
         shown = ", ".join(unreg[:20]) + (f" and {len(unreg) - 20} more" if len(unreg) > 20 else "")
         parts.append(f"<p>Not registered: {esc(shown)}.</p>")

@@ -68,7 +68,12 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
         raise DshgsError(f"{cams_json} is for {cams.full_width}x{cams.full_height} frames but "
                          f"{frames[cams.frame_ids[0]]} is {first.shape[1]}x{first.shape[0]}; "
                          "re-run 04_sfm on this source")
-    unregistered = [i for i in range(n) if i not in set(cams.frame_ids)]
+    posed = load_cameras(cams_json, norm, n, interpolated=True)  # + interpolated poses: rendered, not trained on
+    guessed = [i for i in posed.frame_ids if i not in set(cams.frame_ids)]
+    unregistered = [i for i in range(n) if i not in set(posed.frame_ids)]
+    if guessed and log:
+        log.info(f"05_static: {len(guessed)} of {n} frames have an interpolated pose (04's pose_source): "
+                 f"rendered, not trained on: {guessed[:10]}{' ...' if len(guessed) > 10 else ''}")
     if unregistered and log:
         log.info(f"05_static: {len(unregistered)} of {n} frames have no camera and get no render: "
                  f"{unregistered[:10]}{' ...' if len(unregistered) > 10 else ''}")
@@ -124,6 +129,21 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
         per_frame.append({"frame": i, "split": split_of.get(k, "train"), **m,
                           "psnr_train_size": ms["psnr"], "ssim_train_size": ms["ssim"]})
 
+    for i in guessed:  # rendered from the interpolated pose; scored at the frame size only
+        k = posed.frame_ids.index(i)
+        img, alpha = render_frames(model, posed, [k], cfg.sh_degree, bg)
+        img_np = img[0].numpy()
+        io.write_image(out / "render" / f"{i:05d}.png", img_np)
+        io.write_image(out / "alpha" / f"{i:05d}.png", alpha[0].numpy())
+        frame = io.read_image(frames[i]).astype(np.float32) / 255.0
+        dyn = dynamic_mask(mask_dir, i, full).astype(np.uint8)
+        if kernel is not None and dyn.any():
+            dyn = cv2.dilate(dyn, kernel)
+        m = frame_metrics(img_np, frame, dyn == 0)
+        per_frame.append({"frame": i, "split": "interpolated", **m, "psnr_train_size": None,
+                          "ssim_train_size": None})
+    per_frame.sort(key=lambda f: f["frame"])
+
     def block(split: str) -> dict:
         fr = [f for f in per_frame if f["split"] == split]
         return {"frames": len(fr), "psnr": summarize(fr, "psnr"), "ssim": summarize(fr, "ssim"),
@@ -131,13 +151,14 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
                 "ssim_train_size": summarize(fr, "ssim_train_size")}
 
     metrics = {
-        "train": block("train"), "holdout": block("holdout"), "gaussians": len(model),
+        "train": block("train"), "holdout": block("holdout"), "interpolated": block("interpolated"),
+        "gaussians": len(model),
         "steps": res.steps, "planned_steps": res.planned_steps, "stopped_early_at": res.stopped_early,
         "resumed_from": res.resumed_from,
         "train_wall_seconds": round(res.wall_seconds, 2), "ms_per_step": res.ms_per_step,
         "wall_seconds": round(time.perf_counter() - t0, 2),
         "frame_size": [cams.full_width, cams.full_height], "train_size": [Wt, Ht],
-        "registered": len(cams.frame_ids), "unregistered": unregistered,
+        "registered": len(cams.frame_ids), "interpolated_poses": guessed, "unregistered": unregistered,
         "sfm_points": int(len(xyz)), "normalization": norm.to_json(),
         "mean_dynamic_fraction": round(float(np.mean(dyn_frac)), 5),
         "config": asdict(cfg), "frames": per_frame,

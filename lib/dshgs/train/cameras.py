@@ -129,10 +129,25 @@ def read_cameras_json(path: Path, n_frames: int) -> tuple[int, int, np.ndarray, 
     return width, height, K, poses
 
 
-def load_cameras(cameras_json: Path, norm: Normalization, n_frames: int) -> Cameras:
-    """Registered cameras (frames whose world_to_camera is null are skipped) at full size."""
+def read_pose_sources(path: Path) -> list[str | None]:
+    """Per frame of a cameras.json, how 04 got its pose: "sfm" (the mapper), "registered"
+    (2D-3D registration to the model afterwards), "interpolated" (in time between
+    registered neighbours), or None (no pose). Files without the field: "sfm" where a pose is."""
+    frames = io.read_json(path).get("frames") or []
+    out = []
+    for f in frames:
+        has = isinstance(f, dict) and f.get("world_to_camera") is not None
+        out.append((f.get("pose_source") or "sfm") if has else None)
+    return out
+
+
+def load_cameras(cameras_json: Path, norm: Normalization, n_frames: int, interpolated: bool = False) -> Cameras:
+    """Cameras at full size of the frames that have a pose (null world_to_camera is skipped).
+    Interpolated poses (pose_source "interpolated": a guess between registered neighbours,
+    good enough to render from, not to supervise with) are left out unless `interpolated`."""
     width, height, K, poses = read_cameras_json(cameras_json, n_frames)
-    ids = [i for i, T in enumerate(poses) if T is not None]
+    sources = read_pose_sources(cameras_json)
+    ids = [i for i, T in enumerate(poses) if T is not None and (interpolated or sources[i] != "interpolated")]
     if not ids:
         raise DshgsError(f"{cameras_json}: no frame has a camera (all world_to_camera are null); "
                          "04_sfm registered nothing, check its log")

@@ -43,28 +43,26 @@ def _window(dtype: torch.dtype, device: torch.device) -> Tensor:
     return (w / w.sum()).to(dtype=dtype, device=device)
 
 
-_BANDS: dict = {}
+_KERNELS: dict = {}
 
 
-def _band(n: int, dtype: torch.dtype, device: torch.device) -> Tensor:
-    """[n,n] symmetric banded matrix B with B[i,j] = w[j-i]: x @ B blurs the last axis with
-    zero padding (cached per size; on the CPU two matmuls beat depthwise conv2d)."""
-    key = (n, dtype, device)
-    if key not in _BANDS:
-        w = _window(torch.float64, torch.device("cpu"))
-        i = torch.arange(n)
-        d = i[None, :] - i[:, None]
-        inside = d.abs() <= SSIM_RADIUS
-        B = torch.zeros(n, n, dtype=torch.float64)
-        B[inside] = w[(d + SSIM_RADIUS)[inside]]
-        _BANDS[key] = B.to(dtype=dtype, device=device)
-    return _BANDS[key]
+def _kernels(channels: int, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
+    """The 1-D window as depthwise conv2d weights along W ([C,1,1,11]) and H ([C,1,11,1])."""
+    key = (channels, dtype, device)
+    if key not in _KERNELS:
+        w = _window(dtype, device)
+        _KERNELS[key] = (w.view(1, 1, 1, -1).expand(channels, 1, 1, -1).contiguous(),
+                         w.view(1, 1, -1, 1).expand(channels, 1, -1, 1).contiguous())
+    return _KERNELS[key]
 
 
 def _blur(x: Tensor) -> Tensor:
-    """Separable 11x11 Gaussian blur of [..., H, W] with zero padding (the 'same' size)."""
-    h, w = x.shape[-2:]
-    return _band(h, x.dtype, x.device) @ x @ _band(w, x.dtype, x.device)
+    """Separable 11x11 Gaussian blur of [B,C,H,W] with zero padding (the 'same' size): two
+    depthwise 1-D convolutions, O(HW) per channel. (A banded-matrix product, O(HW(H+W)),
+    was measured 1.3x faster at 128x72 but 2.5x slower at 384x216 and 5-10x at 960x540.)"""
+    kw, kh = _kernels(x.shape[1], x.dtype, x.device)
+    x = torch.nn.functional.conv2d(x, kw, padding=(0, SSIM_RADIUS), groups=x.shape[1])
+    return torch.nn.functional.conv2d(x, kh, padding=(SSIM_RADIUS, 0), groups=x.shape[1])
 
 
 def masked_ssim_map(pred: Tensor, gt: Tensor, weight: Tensor) -> tuple[Tensor, Tensor]:

@@ -2,6 +2,8 @@
 iterations]), the early stop on held-out PSNR, and the per-part step timer."""
 import math
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -78,3 +80,36 @@ def test_steps_per_frame_and_early_stop_in_a_run(small):
     assert res.stopped_early == res.steps == 15 and res.planned_steps == 60
     assert len(res.curves["step"]) == 15 and res.curves["eval_step"] == [5, 10, 15]
     assert any(s.startswith("05_static: early stop at step 15 of 60") for s in log.lines)
+
+
+def test_coarse_targets_average_the_frame_and_keep_only_fully_static_pixels():
+    from dshgs.static.train import downsample_target, scale_intrinsics
+
+    gt = torch.arange(4 * 6 * 3, dtype=torch.float32).reshape(4, 6, 3) / 72
+    w = torch.ones(4, 6)
+    w[0, 0] = 0  # one dynamic fine pixel: its whole 2x2 coarse pixel is unsupervised
+    g, wc = downsample_target(gt, w, 3, 2)
+    assert g.shape == (2, 3, 3) and wc.shape == (2, 3)
+    np.testing.assert_allclose(g[1, 2].numpy(), gt[2:4, 4:6].reshape(-1, 3).mean(0).numpy(), rtol=1e-6)
+    assert wc.tolist() == [[0, 1, 1], [1, 1, 1]]
+    K = torch.tensor([[[100.0, 0, 3], [0, 110, 2], [0, 0, 1]]])
+    # COLMAP convention: a point at pixel (u, v) lands at (u sx, v sy), the principal point too
+    np.testing.assert_allclose(scale_intrinsics(K, 0.5, 0.5)[0].numpy(),
+                               [[50, 0, 1.5], [0, 55, 1], [0, 0, 1]])
+
+
+def test_coarse_to_fine_trains_the_first_steps_at_half_size(small):
+    from dshgs.static.train import train_static
+
+    torch.set_num_threads(1)
+    data, xyz, rgb = small
+    log = Log()
+    base = dict(iterations=40, eval_every=0, densify_start=10, densify_every=10, densify_stop=30)
+    fine = train_static(data, xyz, rgb, StaticConfig(**base), log=log)
+    res = train_static(data, xyz, rgb, StaticConfig(**base, coarse_fraction=0.5), log=log)
+    W, H = data.cams.width, data.cams.height
+    assert any(f"steps 0..20 at {W // 2}x{H // 2} (coarse), then {W}x{H}" in s for s in log.lines)
+    assert res.steps == 40
+    # it still learns the scene: the last steps' full-size PSNR within 1.5 dB of all-fine training
+    assert np.mean(res.curves["psnr"][-10:]) > np.mean(fine.curves["psnr"][-10:]) - 1.5
+    assert np.mean(res.curves["psnr"][-10:]) > np.mean(res.curves["psnr"][:5]) + 1.0

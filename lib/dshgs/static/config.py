@@ -47,6 +47,8 @@ class StaticConfig:
     holdout_every: int = param(8, "hold out frames whose index is a multiple of this (0 = none)", lo=0)
     mask_dilate_px: int = param(2, "grow the dynamic masks by this many pixels (full size) before excluding them",
                                 lo=0)
+    coarse_fraction: float = param(0.0, "coarse to fine: the first this fraction of the steps train at half the "
+                                   "training size (a quarter of the pixels; 0 = off)", lo=0, hi=1, hi_open=True)
     render_scale: float = param(1.0, "train at this fraction of the frame size (renders are always at the "
                                 "frame size)", lo=0, hi=1, lo_open=True)
     checkpoint_every: int = param(500, "steps between resumable checkpoints (0 = off; the runner reads it)", lo=0)

@@ -135,6 +135,20 @@ def early_stop_due(cfg: StaticConfig, eval_steps: list[int], eval_psnr: list[flo
     return max(eval_psnr[-n:]) < best_before + cfg.early_stop_delta
 
 
+def scale_intrinsics(Ks: Tensor, sx: float, sy: float) -> Tensor:
+    """Ks [C,3,3] for an image scaled by (sx, sy) (COLMAP convention: no half-pixel offset)."""
+    S = torch.tensor([[sx, 0, 0], [0, sy, 0], [0, 0, 1]], dtype=Ks.dtype, device=Ks.device)
+    return S @ Ks
+
+
+def downsample_target(gt: Tensor, weight: Tensor, width: int, height: int) -> tuple[Tensor, Tensor]:
+    """A training frame [H,W,3] and its static weight [H,W] at width x height (area
+    averaging); a coarse pixel is supervised only when all the fine pixels under it are."""
+    g = torch.nn.functional.interpolate(gt.permute(2, 0, 1)[None], size=(height, width), mode="area")
+    w = torch.nn.functional.interpolate(weight[None, None], size=(height, width), mode="area")
+    return g[0].permute(1, 2, 0).contiguous(), (w[0, 0] >= 1 - 1e-6).to(weight.dtype)
+
+
 def background_color(kind: str, step: int, seed: int) -> Tensor:
     """[3] float32 background of `step` (random: uniform, from a generator seeded by the step)."""
     if kind == "black":
@@ -289,18 +303,30 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
     t_last = time.perf_counter()
     recent: list[float] = []
     timer = StepTimer()
+    coarse_end = int(round(cfg.coarse_fraction * total))
+    Wc, Hc = max(W // 2, 8), max(H // 2, 8)
+    Kc = scale_intrinsics(Ks, Wc / W, Hc / H)
+    if log and coarse_end > start:
+        log.info(f"05_static: steps {start}..{coarse_end} at {Wc}x{Hc} (coarse), then {W}x{H}")
     for step in bar:
         k = frame_at(step, data.train, cfg.seed)
+        coarse = step < coarse_end
         GaussianModel.set_means_lr(optimizers, GaussianModel.means_lr(step, total, cfg.extent))
         deg = GaussianModel.sh_degree_at(step, cfg.sh_degree, max(cfg.sh_increase_every, 1))
         bg = background_color(cfg.background, step, cfg.seed).to(device)
         timer.start()
-        render, _, meta = model.render(viewmats[k:k + 1], Ks[k:k + 1], W, H, sh_degree=deg,
-                                       backgrounds=bg[None])
+        if coarse:
+            render, _, meta = model.render(viewmats[k:k + 1], Kc[k:k + 1], Wc, Hc, sh_degree=deg,
+                                           backgrounds=bg[None])
+        else:
+            render, _, meta = model.render(viewmats[k:k + 1], Ks[k:k + 1], W, H, sh_degree=deg,
+                                           backgrounds=bg[None])
         timer.lap("raster_fwd")
         strategy.step_pre_backward(model.params, optimizers, sstate, step, meta)
         timer.lap("densify")
         gt, wk = data.image(k, device), data.weight(k, device)
+        if coarse:
+            gt, wk = downsample_target(gt, wk, Wc, Hc)
         # the loss on a detached copy of the render, so that its backward and the
         # rasterizer's can be timed apart (the gradients are the same as one backward)
         pred = render[0].detach().requires_grad_()

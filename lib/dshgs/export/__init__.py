@@ -1,5 +1,5 @@
 """`dshgs export`: the results of a run in the documented export layout
-(see ../shared/spec/interfaces.md, "Export layout", and the README).
+(README.md, "Export layout": the folders other tools and the evaluation read).
 
     export(plan, store, out) -> out      # writes the layout, summary.json, videos/, report.html
 
@@ -77,7 +77,7 @@ def _copy_items(p: Plan, store: Store, tmp: Path) -> tuple[dict, dict]:
     man = store.manifest(p.dataset, "06_dynamic", dyn.key) if dyn is not None and dyn.cached else None
     nothing_moves = man is not None and (man.get("result") or {}).get("dynamic_gaussians") == 0
     for item, candidates in ITEMS.items():
-        if nothing_moves and item in ("foreground", "dynamic.npz"):  # interfaces.md: absent when nothing moves
+        if nothing_moves and item in ("foreground", "dynamic.npz"):  # the export layout: absent when nothing moves
             missing[item] = "nothing moves: 06_dynamic has no 4D Gaussians"
             continue
         why = []

@@ -4,6 +4,13 @@ cost against frames (and against pixels) per stage, fitted in log-log.
 
     .venv/bin/python bench/bench_scale.py [--frames 12 24 48] [--size 160x90]
         [--sizes 160x90 320x180 --size-frames 24] [--steps-per-frame 5] [--tag small]
+        [--until 04_sfm]
+
+`--until STAGE` stops each case after that stage (e.g. 01-04 only); `--tag ""` writes
+bench/results/scale.json; `--append` keeps the runs already in that JSON (a case of the
+same frames and size is replaced) and fits over all of them. The JSON is rewritten after every case, so a sweep stopped
+part-way keeps what finished. 04's own split (extract / match / map / register seconds,
+mapped frames) comes from its manifest.
 
 Each stage runs as its own `dshgs run SOURCE --only STAGE` subprocess (upstream stages
 cached in a scratch store), so its peak RSS is its own. Two numbers per stage: `seconds`
@@ -48,7 +55,7 @@ def timed(cmd: list[str], env: dict, log: Path) -> tuple[float, float, int]:
     return time.perf_counter() - t, ru.ru_maxrss / 1024, p.returncode
 
 
-def run_case(frames: int, size: str, spf: float, work: Path, env: dict) -> dict:
+def run_case(frames: int, size: str, spf: float, work: Path, env: dict, stages: list[str] = STAGES) -> dict:
     name = f"f{frames}_{size}"
     scene, store, log = work / name, work / "artifacts", work / f"{name}.log"
     wall, peak, rc = timed(DSHGS + ["synth", "courtyard", "--out", str(scene), "--frames", str(frames),
@@ -56,16 +63,24 @@ def run_case(frames: int, size: str, spf: float, work: Path, env: dict) -> dict:
     if rc:
         raise RuntimeError(f"synth failed, see {log}")
     sets = ["--set", f"static.steps_per_frame={spf}", "--set", "static.min_iterations=1",
-            "--set", "static.iterations=1000000", "--set", f"dynamic.iterations={max(1, round(spf * frames))}"]
+            "--set", "static.iterations=1000000", "--set", f"dynamic.iterations={max(1, round(spf * frames))}"
+            ] if "05_static" in stages else []
     row = {"frames": frames, "size": size, "pixels": math.prod(int(v) for v in size.split("x")),
            "synth_seconds": round(wall, 2), "stages": {}}
-    for st in STAGES:
+    for st in stages:
         wall, peak, rc = timed(DSHGS + ["run", str(scene), "--name", name, "--artifacts", str(store),
                                         "--only", st, "--no-progress"] + sets, env, log)
         v = {"process_seconds": round(wall, 2), "process_peak_mb": round(peak, 1), "rc": rc}
         man = manifest(store, name, st)
         v["seconds"] = man.get("wall_seconds", v["process_seconds"])
         v["peak_mb"] = man.get("peak_rss_mb", v["process_peak_mb"])
+        if st == "04_sfm":
+            res = man.get("result") or man.get("counts") or {}
+            t = res.get("timings_s") or {}
+            v["split_s"] = {k: round(t[k], 2) for k in ("extract", "match", "motion", "map", "register")
+                            if isinstance(t.get(k), (int, float))}
+            v["mapped"], v["registered"] = res.get("mapped"), res.get("registered")
+            v["interpolated"] = res.get("interpolated")
         row["stages"][st] = v
         print(f"{name} {st}: {v['seconds']:.1f} s ({wall:.1f} s process), {v['peak_mb']:.0f} MB, rc {rc}",
               flush=True)
@@ -94,10 +109,22 @@ def exponent(xs: list[float], ys: list[float]) -> float | None:
 
 def fits(rows: list[dict], key: str) -> dict:
     out = {}
-    for st in STAGES:
+    for st in [s for s in STAGES if any(s in r["stages"] for r in rows)]:
         ok = [r for r in rows if r["stages"].get(st, {}).get("rc") == 0]
         out[st] = {"seconds": exponent([r[key] for r in ok], [r["stages"][st]["seconds"] for r in ok]),
                    "peak_mb": exponent([r[key] for r in ok], [r["stages"][st]["peak_mb"] for r in ok])}
+    return out
+
+
+def local_exponents(rows: list[dict]) -> dict:
+    """Per stage, the slope of log seconds against log frames between consecutive frame
+    counts ("25-50": ...): where the cost bends (e.g. once 04 maps a fixed budget)."""
+    out = {}
+    for st in [s for s in STAGES if any(s in r["stages"] for r in rows)]:
+        ok = [r for r in rows if r["stages"].get(st, {}).get("rc") == 0]
+        out[st] = {f"{a['frames']}-{b['frames']}": exponent([a["frames"], b["frames"]],
+                                                            [a["stages"][st]["seconds"], b["stages"][st]["seconds"]])
+                   for a, b in zip(ok, ok[1:])}
     return out
 
 
@@ -127,35 +154,63 @@ def main() -> None:
     ap.add_argument("--sizes", nargs="*", default=[], help="sizes of the pixel series (optional)")
     ap.add_argument("--size-frames", type=int, default=24, help="frames of the pixel series")
     ap.add_argument("--steps-per-frame", type=float, default=5)
-    ap.add_argument("--tag", default="small")
+    ap.add_argument("--tag", default="small", help='results go to scale_<tag>.json ("" : scale.json)')
+    ap.add_argument("--until", default=STAGES[-1], choices=STAGES, help="last stage of each case")
+    ap.add_argument("--append", action="store_true", help="keep the runs already in the results JSON")
     ap.add_argument("--note", default="", help="kept in the JSON (what ran, what did not)")
     a = ap.parse_args()
     env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE", PYTHONPATH=str(ROOT / "lib"))
+    stages = STAGES[:STAGES.index(a.until) + 1]
     work = Path(tempfile.mkdtemp(prefix="dshgs-scale-"))
+    by_frames, by_pixels = [], []
+    old = RESULTS / f"{'scale_' + a.tag if a.tag else 'scale'}.json"
+    if a.append and old.is_file():
+        prev = json.loads(old.read_text())
+        by_frames, by_pixels = prev.get("runs_by_frames", []), prev.get("runs_by_pixels", [])
+        if prev.get("note") and not a.note:
+            a.note = prev["note"]
     try:
-        by_frames = [run_case(f, a.size, a.steps_per_frame, work, env) for f in a.frames]
-        by_pixels = [run_case(a.size_frames, s, a.steps_per_frame, work, env) for s in a.sizes]
+        for f in a.frames:
+            by_frames = _replace(by_frames, run_case(f, a.size, a.steps_per_frame, work, env, stages))
+            write(a, by_frames, by_pixels, stages)
+        for s in a.sizes:
+            by_pixels = _replace(by_pixels, run_case(a.size_frames, s, a.steps_per_frame, work, env, stages))
+            write(a, by_frames, by_pixels, stages)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    print(json.dumps(fits(by_frames, "frames"), indent=1))
+
+
+def _replace(rows: list[dict], row: dict) -> list[dict]:
+    """rows with `row` in place of any of the same frames and size, sorted by frames, pixels."""
+    rows = [r for r in rows if (r["frames"], r["size"]) != (row["frames"], row["size"])] + [row]
+    return sorted(rows, key=lambda r: (r["frames"], r["pixels"]))
+
+
+def write(a, by_frames: list[dict], by_pixels: list[dict], stages: list[str]) -> None:
+    """bench/results/scale[_tag].json and .png from the cases so far."""
     table = []
     for r in by_frames + by_pixels:
         for st, v in r["stages"].items():
             table.append({"stage": st, "backend": "cpu profile", "case": f"synth courtyard {r['size']}, {r['frames']} frames",
                           "seconds": v["seconds"], "peak_mb": v["peak_mb"],
-                          "notes": f"05/06 at {a.steps_per_frame:g} steps per frame; tag {a.tag}"})
+                          "notes": (f"05/06 at {a.steps_per_frame:g} steps per frame; " if "05_static" in stages
+                                    else "") + f"tag {a.tag or '-'}"})
     blob = {"date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
             "machine": f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f} at the end (shared)",
             "note": a.note,
-            "settings": {"frames": a.frames, "size": a.size, "sizes": a.sizes, "size_frames": a.size_frames,
-                         "steps_per_frame": a.steps_per_frame, "profile": "cpu"},
+            "settings": {"frames": sorted({r["frames"] for r in by_frames}), "size": a.size, "sizes": a.sizes, "size_frames": a.size_frames,
+                         "steps_per_frame": a.steps_per_frame, "profile": "cpu", "stages": stages},
             "exponent_vs_frames": fits(by_frames, "frames"),
+            "local_exponents_vs_frames": local_exponents(by_frames),
             "exponent_vs_pixels": fits(by_pixels, "pixels") if len(by_pixels) > 1 else None,
             "runs_by_frames": by_frames, "runs_by_pixels": by_pixels, "table_rows": table}
-    out = RESULTS / f"scale_{a.tag}.json"
+    stem = f"scale_{a.tag}" if a.tag else "scale"
+    out = RESULTS / f"{stem}.json"
     out.write_text(json.dumps(blob, indent=2) + "\n")
-    plot(RESULTS / f"scale_{a.tag}.png", by_frames, f"synth courtyard {a.size}")
-    print(json.dumps(blob["exponent_vs_frames"], indent=1))
-    print(f"wrote {out}")
+    if by_frames:
+        plot(RESULTS / f"{stem}.png", by_frames, f"synth courtyard {a.size}")
+    print(f"wrote {out}", flush=True)
 
 
 if __name__ == "__main__":

@@ -164,7 +164,8 @@ def map_incremental(database: Path, image_dir: Path, out_dir: Path, spec: Camera
         opts.image_names = list(image_names)
     # COLMAP's own log is quieted; a line every 30 s with the registrations so far replaces it
     # (no total: the mapper may start over, and every model it grows counts)
-    bar = LogProgress(None, desc=f"04_sfm mapper: image registrations ({len(image_ids_by_name(database))} images, "
+    n_images = len(image_names) if image_names else len(image_ids_by_name(database))
+    bar = LogProgress(None, desc=f"04_sfm mapper: image registrations ({n_images} images, "
                                  "all models and attempts)", log=logging.getLogger("dshgs.04_sfm.mapper"))
     with quiet():
         models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir), opts,

@@ -53,3 +53,20 @@ def write_result(result: ClassifyResult, out: Path, frames: int, progress=lambda
             "pairs": len(models), "pairs_homography": models.count("homography"),
             "pairs_unusable": models.count("unusable"),
             "focal_self_calibrated": None if not result.focal else result.focal["focal"]}
+
+
+def describe(folder: Path) -> dict:
+    """What a 03_classify artifact says about itself, for the report (never raises):
+    {"criterion", "params" (scores.json's), "instances" (rows with a dict each), "notes",
+    "pair_models" (one model name per pair), "picture" (densities.png or None)}."""
+    scores = io.read_json_record(Path(folder) / "scores.json") or {}
+    pairs = io.read_json_record(Path(folder) / "pairs.json") or {}
+    rows = pairs.get("pairs") if isinstance(pairs.get("pairs"), list) else []
+    inst = scores.get("instances") if isinstance(scores.get("instances"), list) else []
+    pic = Path(folder) / "densities.png"
+    return {"criterion": scores.get("criterion") if isinstance(scores.get("criterion"), str) else None,
+            "params": scores.get("params") if isinstance(scores.get("params"), dict) else {},
+            "instances": [x for x in inst if isinstance(x, dict)],
+            "notes": [n for n in scores.get("notes") or [] if isinstance(n, str)],
+            "pair_models": [str(q.get("model")) for q in rows if isinstance(q, dict) and q.get("model") is not None],
+            "picture": pic if pic.is_file() else None}

@@ -268,49 +268,49 @@ def _classify(r: _Report) -> str:
     if a01 is None:
         parts.append(missing(not_run_reason(r.p, "01_sam2")))
     else:
-        inst = read_json_or_none(a01 / "instances.json") or {}
-        backend = inst.get("backend") if isinstance(inst, dict) else None
-        ninst = len(inst.get("instances", [])) if isinstance(inst, dict) else None
-        parts.append(f"<p>backend <b>{esc(backend or 'n/a')}</b>, {fmt(ninst)} instances.</p>")
+        from ..masks.run import describe as describe_masks
+
+        d = describe_masks(a01)
+        backend = d["backend"]
+        parts.append(f"<p>backend <b>{esc(backend or 'n/a')}</b>, {fmt(d['instances'])} instances.</p>")
         if backend and not str(backend).lower().startswith("sam2"):
             r.warn("01_sam2", f"instance masks from the '{backend}' backend, not SAM2 (the paper's): configure "
                               "SAM2 weights (stages/01_sam2/README.md) for the paper's masks")
-        if (a01 / "contact_sheet.png").is_file():
-            parts.append(img_file(a01 / "contact_sheet.png", "01_sam2 contact sheet", max_width=1200))
+        if d["contact_sheet"] is not None:
+            parts.append(img_file(d["contact_sheet"], "01_sam2 contact sheet", max_width=1200))
     # 02: matches
     parts.append("<h3>Matches (02_roma)</h3>")
     if a02 is None:
         parts.append(missing(not_run_reason(r.p, "02_roma")))
     else:
-        pj = read_json_or_none(a02 / "pairs.json") or {}
-        pairs = pj.get("pairs", []) if isinstance(pj, dict) else []
-        backend = pj.get("backend") if isinstance(pj, dict) else None
-        parts.append(f"<p>backend <b>{esc(backend or 'n/a')}</b>, {len(pairs)} pairs"
-                     + (f", delta {esc(pj.get('delta'))}, stride {esc(pj.get('stride'))}" if isinstance(pj, dict) and "delta" in pj else "")
+        from ..match.run import describe as describe_matches
+
+        d = describe_matches(a02)
+        backend = d["backend"]
+        parts.append(f"<p>backend <b>{esc(backend or 'n/a')}</b>, {d['pairs']} pairs"
+                     + (f", delta {esc(d['delta'])}, stride {esc(d['stride'])}" if d["delta"] is not None else "")
                      + ".</p>")
         if backend and str(backend).lower() != "roma":
             r.warn("02_roma", f"matches from the '{backend}' matcher, not RoMa (the paper's): configure RoMa "
                               "weights (stages/02_roma/README.md) for the paper's matches")
-        if (a02 / "matches.png").is_file():
-            parts.append(img_file(a02 / "matches.png", "02_roma matches", max_width=1200))
+        if d["picture"] is not None:
+            parts.append(img_file(d["picture"], "02_roma matches", max_width=1200))
     # 03: densities against tau
     parts.append("<h3>Densities against τ (03_classify)</h3>")
     if a03 is None:
         parts.append(missing(not_run_reason(r.p, "03_classify")))
         return "\n".join(parts)
-    scores = read_json_or_none(a03 / "scores.json")
-    params = r.man("03_classify").get("params") or {}
-    if isinstance(scores, dict) and isinstance(scores.get("params"), dict):
-        params = {**scores["params"], **params}
+    from ..classify.outputs import describe as describe_classify
+
+    d = describe_classify(a03)
+    params = {**d["params"], **(r.man("03_classify").get("params") or {})}
     tau = params.get("tau_density")
-    instances = scores.get("instances", []) if isinstance(scores, dict) else []
-    instances = [x for x in instances if isinstance(x, dict)]
-    crit = scores.get("criterion") if isinstance(scores, dict) else None
+    instances, crit = d["instances"], d["criterion"]
     parts.append(f"<p>criterion <b>{esc(crit or 'density')}</b>, τ (tau_density) = <b>{fmt(tau, 4)}</b>"
                  + (f", tau_ratio = {fmt(params.get('tau_ratio'), 3)}" if "tau_ratio" in params else "")
                  + f"; {sum(x.get('verdict') == 'dynamic' for x in instances)} of {len(instances)} instances dynamic.</p>")
-    if (a03 / "densities.png").is_file():
-        parts.append(img_file(a03 / "densities.png", "03_classify densities", max_width=1200))
+    if d["picture"] is not None:
+        parts.append(img_file(d["picture"], "03_classify densities", max_width=1200))
     else:
         png = plots.plot_densities(instances, tau if isinstance(tau, (int, float)) else None)
         parts.append(img_data(png, "image/png", "densities", cls="plot") if png else
@@ -333,14 +333,12 @@ def _classify(r: _Report) -> str:
             r.warn("03_classify", f"{len(unknown) - MAX_LISTED} more instances with verdict unknown (ids {rest})")
     else:
         parts.append(missing("scores.json lists no instances"))
-    if isinstance(scores, dict):
-        flagged = [n for n in scores.get("notes") or [] if isinstance(n, str) and NOTE_WORDS.search(n)]
-        for note in flagged[:MAX_LISTED]:
-            r.warn("03_classify", note)
-        if len(flagged) > MAX_LISTED:
-            r.warn("03_classify", f"{len(flagged) - MAX_LISTED} more such notes in scores.json")
-    pairs = read_json_or_none(a03 / "pairs.json")
-    models = [q.get("model") for q in (pairs.get("pairs", []) if isinstance(pairs, dict) else []) if isinstance(q, dict)]
+    flagged = [n for n in d["notes"] if NOTE_WORDS.search(n)]
+    for note in flagged[:MAX_LISTED]:
+        r.warn("03_classify", note)
+    if len(flagged) > MAX_LISTED:
+        r.warn("03_classify", f"{len(flagged) - MAX_LISTED} more such notes in scores.json")
+    models = d["pair_models"]
     if models:
         hom, bad = models.count("homography"), models.count("unusable")
         parts.append(f"<p>pair models: " + ", ".join(f"{m} {models.count(m)}" for m in sorted(set(map(str, models)))) + "</p>")

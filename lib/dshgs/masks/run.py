@@ -65,3 +65,15 @@ def read_id_maps(folder: Path) -> list[np.ndarray]:
                              f"{out[0].shape[1]}x{out[0].shape[0]}; re-run stage 01_sam2")
         out.append(ch["id"])
     return out
+
+
+def describe(folder: Path) -> dict:
+    """What a 01_sam2 artifact says about itself, for the report (never raises: a missing
+    or damaged file gives None fields): {"backend", "instances" (count), "contact_sheet"
+    (path or None)}."""
+    d = io.read_json_record(Path(folder) / "instances.json") or {}
+    inst = d.get("instances")
+    sheet = Path(folder) / "contact_sheet.png"
+    return {"backend": d.get("backend") if isinstance(d.get("backend"), str) else None,
+            "instances": len(inst) if isinstance(inst, list) else None,
+            "contact_sheet": sheet if sheet.is_file() else None}

@@ -1,6 +1,6 @@
 """A small real run for the export / render / viewer tests, built once per test process.
 
-Stages 01-03 are the fakes of test_export_fakes (03 writes the ground-truth masks); 04 is
+Stages 01-03 are the fakes of export_fakes (03 writes the ground-truth masks); 04 is
 the ground truth in COLMAP's own format (a full model: a SIMPLE_RADIAL camera with real
 distortion, every frame registered at its true pose, points from the true depth); 05 and 06
 are the repository's real stages with short training. So every file the export reads is
@@ -14,7 +14,7 @@ import shutil
 import textwrap
 from pathlib import Path
 
-import test_export_fakes as F
+import export_fakes as F
 from dshgs.pipeline import Store, execute, load_pipeline, plan
 
 REPO = Path(__file__).resolve().parents[1]

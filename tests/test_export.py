@@ -1,4 +1,4 @@
-"""`dshgs export` on a pipeline of fake stages (tests/test_export_fakes.py) that write the
+"""`dshgs export` on a pipeline of fake stages (tests/export_fakes.py) that write the
 agreed artifact formats from a synthetic scene's ground truth with known errors: the
 export layout is exact, files are the stages' own, summary counts and `dshgs eval` of the
 export give the known figures, partial runs export what exists, the write is atomic."""
@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-import test_export_fakes as F
+import export_fakes as F
 from dshgs.errors import DshgsError
 from dshgs.eval.evaluate import evaluate
 from dshgs.export import export

@@ -19,7 +19,7 @@ from dshgs.classify.fine import candidates, fine_masks, window_ratio
 from dshgs.classify.propagate import propagate
 from dshgs.gaussians4d.init import knn_spacing
 
-from test_knn import brute_force
+from knn_reference import brute_force
 
 
 # --- references: the dense definitions --------------------------------------------------

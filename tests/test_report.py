@@ -1,4 +1,4 @@
-"""report.html of fake runs (tests/test_export_fakes.py): every section is there and
+"""report.html of fake runs (tests/export_fakes.py): every section is there and
 drawn from the artifacts, warnings carry the degenerate cases the stages logged, missing
 stages are named, the metrics are the evaluation's, and the helpers are exact."""
 import base64
@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-import test_export_fakes as F
+import export_fakes as F
 from dshgs.eval.evaluate import evaluate
 from dshgs.export import plots
 from dshgs.export.html import fmt

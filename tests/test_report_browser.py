@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-import test_export_fakes as F
+import export_fakes as F
 
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",

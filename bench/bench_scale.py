@@ -81,6 +81,8 @@ def run_case(frames: int, size: str, spf: float, work: Path, env: dict, stages: 
                             if isinstance(t.get(k), (int, float))}
             v["mapped"], v["registered"] = res.get("mapped"), res.get("registered")
             v["interpolated"] = res.get("interpolated")
+            if rc == 0:
+                v["pose"] = pose_by_source(store, name, scene)
         row["stages"][st] = v
         print(f"{name} {st}: {v['seconds']:.1f} s ({wall:.1f} s process), {v['peak_mb']:.0f} MB, rc {rc}",
               flush=True)
@@ -88,6 +90,36 @@ def run_case(frames: int, size: str, spf: float, work: Path, env: dict, stages: 
             row["failed"] = f"{st} (log tail: {log.read_text()[-800:]})"
             break
     return row
+
+
+def pose_by_source(store: Path, name: str, scene: Path) -> dict:
+    """04's cameras against the synth ground truth (Sim3-aligned, as `dshgs eval`): the
+    mean / max rotation error (deg) and the max centre error over the trajectory length,
+    per pose_source (sfm / registered / interpolated)."""
+    sys.path.insert(0, str(ROOT / "lib"))
+    import numpy as np
+
+    from dshgs.eval.pose import pose_errors
+
+    found = sorted((store / name).glob("*04_sfm*/*/cameras.json"), key=lambda f: f.stat().st_mtime)
+    if not found:
+        return {}
+    est = json.loads(found[-1].read_text())["frames"]
+    gt = json.loads((scene / "cameras.json").read_text())["frames"]
+    err = pose_errors([f["world_to_camera"] for f in est], [f["world_to_camera"] for f in gt])
+    T = [np.asarray(f["world_to_camera"]) for f in gt]
+    c = np.array([-t[:3, :3].T @ t[:3, 3] for t in T])
+    length = float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum())
+    out = {"rot_err_deg": err["rot_err_deg"], "ate_rel": err["ate_rel"]}
+    for src in ("sfm", "registered", "interpolated"):
+        k = [i for i, f in enumerate(est) if f.get("pose_source") == src
+             and err["per_frame_rot_err_deg"][i] is not None]
+        if k:
+            rot = [err["per_frame_rot_err_deg"][i] for i in k]
+            out[src] = {"frames": len(k), "rot_err_deg_mean": round(float(np.mean(rot)), 4),
+                        "rot_err_deg_max": round(float(np.max(rot)), 4),
+                        "centre_err_max_rel": round(max(err["per_frame_centre_err"][i] for i in k) / length, 5)}
+    return out
 
 
 def manifest(store: Path, name: str, stage: str) -> dict:

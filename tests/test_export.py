@@ -259,3 +259,24 @@ def test_cli_export_by_name(full, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert f"report: {(tmp_path / 'cli' / 'report.html').resolve()}" in printed
     assert {q.name for q in (tmp_path / "cli").iterdir()} == LAYOUT
+
+
+def test_exported_cameras_keep_the_layouts_null_for_frames_sfm_did_not_register(tmp_path):
+    """04 gives a frame SfM could not register an interpolated pose (to render from); the
+    export layout says such a frame has world_to_camera null, so the guess moves beside it."""
+    from dshgs import io
+    from dshgs.export import write_export_cameras
+
+    T = [np.eye(4).tolist() for _ in range(3)]
+    T[1][0][3] = 0.5
+    src = {"width": 8, "height": 6, "K": np.eye(3).tolist(), "frames": [
+        {"file": "frames/00000.png", "world_to_camera": T[0], "pose_source": "sfm"},
+        {"file": "frames/00001.png", "world_to_camera": T[1], "pose_source": "interpolated"},
+        {"file": "frames/00002.png", "world_to_camera": T[2], "pose_source": "registered"},
+        {"file": "frames/00003.png", "world_to_camera": None}]}
+    io.write_json(tmp_path / "in.json", src)
+    write_export_cameras(tmp_path / "in.json", tmp_path / "cameras.json")
+    got = json.loads((tmp_path / "cameras.json").read_text())["frames"]
+    assert [f["world_to_camera"] is None for f in got] == [False, True, False, True]
+    assert got[1]["interpolated_world_to_camera"] == T[1] and got[1]["pose_source"] == "interpolated"
+    assert got[2]["world_to_camera"] == T[2] and "interpolated_world_to_camera" not in got[2]

@@ -19,6 +19,7 @@ import os
 import shutil
 from pathlib import Path
 
+from .. import io
 from ..errors import DshgsError
 from ..pipeline.runner import Plan
 from ..pipeline.store import Store, write_json_atomic
@@ -29,7 +30,7 @@ from .videos import write_novel_views, write_videos
 
 log = logging.getLogger("dshgs.export")
 
-__all__ = ["ITEMS", "export", "summary", "write_videos"]
+__all__ = ["ITEMS", "export", "summary", "write_export_cameras", "write_videos"]
 
 
 def export(p: Plan, store: Store, out: Path, report: bool = True, sliced: bool = False,
@@ -93,6 +94,8 @@ def _copy_items(p: Plan, store: Store, tmp: Path) -> tuple[dict, dict]:
             if src.is_dir():
                 shutil.copytree(src, tmp / item)
                 _open_permissions(tmp / item)
+            elif item == "cameras.json":
+                write_export_cameras(src, tmp / item)
             else:
                 shutil.copy2(src, tmp / item)
             exported[item] = f"{stage}/{rel}"
@@ -100,6 +103,19 @@ def _copy_items(p: Plan, store: Store, tmp: Path) -> tuple[dict, dict]:
         else:
             missing[item] = "; ".join(why)
     return exported, missing
+
+
+def write_export_cameras(src: Path, dest: Path) -> None:
+    """04's cameras.json in the export layout: a frame SfM did not register has
+    "world_to_camera": null (the layout's contract), also when 04 gave it an interpolated
+    pose; that guess is kept beside it as "interpolated_world_to_camera", with "pose_source"
+    saying how each pose was obtained (sfm, registered to the model afterwards, interpolated)."""
+    d = io.read_json(src)
+    for f in d.get("frames") or []:
+        if isinstance(f, dict) and f.get("pose_source") == "interpolated":
+            f["interpolated_world_to_camera"] = f.get("world_to_camera")
+            f["world_to_camera"] = None
+    io.write_json(dest, d)
 
 
 def _open_permissions(folder: Path) -> None:

@@ -45,7 +45,7 @@ from dshgs.eval.pose import pose_errors  # noqa: E402
 from dshgs.sfm import colmap, reconstruct  # noqa: E402
 from dshgs.sfm.camera import camera_spec  # noqa: E402
 from dshgs.sfm.degenerate import analyse_motion  # noqa: E402
-from dshgs.sfm.model import poses_by_name  # noqa: E402
+from dshgs.sfm.colmap_model import poses_by_name  # noqa: E402
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 log = logging.getLogger("bench_sfm")

@@ -33,7 +33,7 @@ from dshgs import io  # noqa: E402
 from dshgs.classify import classify_sequence  # noqa: E402
 from dshgs.eval.metrics import jaccard  # noqa: E402
 from dshgs.sfm import reconstruct  # noqa: E402
-from dshgs.sfm.pipeline import SfmResult  # noqa: E402
+from dshgs.sfm.reconstruction import SfmResult  # noqa: E402
 from dshgs.sfm.refine_masks import read_masks, sfm_params, verify_masks, write_masks  # noqa: E402
 from dshgs.sfm.verify import VERIFY_DEFAULTS  # noqa: E402
 

@@ -18,7 +18,7 @@ from dshgs.eval.metrics import jaccard
 from dshgs.masks import get_backend, load_frames
 from dshgs.match.delta import choose_delta
 from dshgs.match.dense import DenseFlowMatcher
-from dshgs.sfm.pipeline import SfmResult
+from dshgs.sfm.reconstruction import SfmResult
 from dshgs.sfm.refine_masks import verify_masks
 from dshgs.synth import generate
 

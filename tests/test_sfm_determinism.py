@@ -51,7 +51,7 @@ def test_two_deterministic_runs_write_identical_models(tmp_path):
 
 
 def test_deterministic_off_uses_the_threads_and_says_so():
-    from dshgs.sfm.pipeline import check_params, resolve_determinism
+    from dshgs.sfm.reconstruction import check_params, resolve_determinism
 
     p = check_params({"deterministic": "off", "num_threads": 2})
     rec = resolve_determinism(p, 20)
@@ -102,7 +102,7 @@ def test_image_ids_follow_the_frame_order_with_threads_too(tmp_path):
 
 
 def test_split_timings_moves_every_timing_out_and_keeps_the_rest():
-    from dshgs.sfm.pipeline import split_timings
+    from dshgs.sfm.reconstruction import split_timings
 
     clean, timings = split_timings({"mode": "incremental", "timings_s": {"map": 1.5}, "verify": {
         "first_sfm_s": 2.0, "per_length": {3: 10, 4: 7}, "rows": [{"id": 1, "test_s": 0.1}]}, "ok": True})

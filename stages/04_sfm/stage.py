@@ -4,19 +4,18 @@ then every region verified against the reconstructed static scene over many fram
 final dynamic masks written here (`masks/`: what 05, 06 and the export read)."""
 from __future__ import annotations
 
-from dshgs.sfm import DEFAULTS
-from dshgs.sfm.verify import VERIFY_DEFAULTS, check_verify_params
+from dshgs.sfm.config import check_stage_params, stage_defaults
 
 VERSION = 3
 INPUTS = ["source", "01_sam2", "02_roma", "03_classify"]
 OUTPUTS = ["sparse/", "cameras.json", "normalization.json", "registration.json", "trajectory.png",
            "masks/", "verify.json"]
-# every param and its default: lib/dshgs/sfm/pipeline.py (SfM) and lib/dshgs/sfm/verify.py
-PARAMS = {**DEFAULTS, **VERIFY_DEFAULTS}
+PARAMS = stage_defaults()  # every param, its default and meaning: lib/dshgs/sfm/config.py
 
 
 def check_params(params: dict) -> None:
-    check_verify_params(params)
+    """Ranges and choices (cheap, no pycolmap: called for every command); DshgsError naming the param."""
+    check_stage_params(params)
 
 
 def run(ctx) -> dict:

@@ -36,7 +36,7 @@ def write_transforms(out: Path, colmap_dir: Path) -> dict:
     project in colmap_dir; returns the JSON dict."""
     import pycolmap
 
-    from ..sfm.model import points_and_colors, world_to_camera_of
+    from ..sfm.colmap_model import points_and_colors, world_to_camera_of
 
     rec = pycolmap.Reconstruction(str(Path(colmap_dir) / "sparse" / "0"))
     cams = list(rec.cameras.values())

@@ -4,11 +4,28 @@
     result = reconstruct(frames, camera, params, work_dir, dynamic_dir=None, log=None)
     counts = write_outputs(result, out_dir)   # sparse/, cameras.json, normalization.json, ...
 
-Modules: camera (the shared COLMAP camera), masks (03 masks -> COLMAP masks), colmap
-(extraction, matching, mapping), degenerate (fixed / rotating camera), known_poses
-(triangulation with given poses), model (reconstruction <-> arrays), normalize (scene
-transform), plot (top-down trajectory), pipeline (the decisions).
-"""
-from .pipeline import DEFAULTS, SfmResult, cameras_json, check_params, reconstruct, write_outputs
+Modules: config (the typed params), run (the stage end to end), reconstruction (the
+decisions), camera (the shared COLMAP camera), masks (03 masks -> COLMAP masks), colmap
+(extraction, matching, mapping), frame_select / register (long clips: which frames are
+mapped, the others registered afterwards or interpolated), degenerate (fixed / rotating
+camera), known_poses (triangulation with given poses), colmap_model (reconstruction <->
+arrays), normalize (scene transform), plot (top-down trajectory), tracks / triangulate /
+verify / refine_masks (the multi-view verification of the masks).
 
-__all__ = ["DEFAULTS", "SfmResult", "cameras_json", "check_params", "reconstruct", "write_outputs"]
+Names are loaded on first use, so that `from dshgs.sfm.config import ...` (what the stage
+module needs at load time) does not import pycolmap.
+"""
+from __future__ import annotations
+
+from importlib import import_module
+
+_WHERE = {"DEFAULTS": "reconstruction", "SfmResult": "reconstruction", "cameras_json": "reconstruction",
+          "check_params": "reconstruction", "reconstruct": "reconstruction", "write_outputs": "reconstruction"}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        return getattr(import_module(f".{_WHERE[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,7 +1,7 @@
 """pycolmap steps: SIFT extraction (with masks), matching, and incremental or global mapping.
 
 Every function takes the COLMAP database path and plain options, runs on the CPU, and
-returns what it made; none of them decides anything (that is `pipeline.py`'s job).
+returns what it made; none of them decides anything (that is `reconstruction.py`'s job).
 Image names are the frame file names ("00000.png"); the image folder is the source's
 frames/ folder, read in place.
 """
@@ -15,8 +15,7 @@ import pycolmap
 
 from .camera import CameraSpec
 
-MATCHERS = ("auto", "sequential", "exhaustive")
-MAPPERS = ("incremental", "global")
+from .config import MAPPERS, MATCHERS  # noqa: E402,F401  (the choices live with the typed params)
 # A clip this short is matched exhaustively under matcher "auto": every pair costs little
 # and non-neighbouring frames then help to close the loop.
 EXHAUSTIVE_MAX_FRAMES = 40

@@ -12,7 +12,7 @@ import pycolmap
 
 from .camera import CameraSpec
 from .colmap import incremental_options, quiet
-from .model import reconstruction_with_poses
+from .colmap_model import reconstruction_with_poses
 
 
 def triangulate_known(database: Path, image_dir: Path, work_dir: Path, spec: CameraSpec,

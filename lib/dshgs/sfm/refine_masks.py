@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from .. import io
-from .pipeline import SfmResult, reconstruct
+from .reconstruction import SfmResult, reconstruct
 from .tracks import chain_tracks
 from .verify import VERIFY_DEFAULTS, VerifyReport, verify_regions
 
@@ -233,7 +233,7 @@ def rerun_bundle_adjustment(res: SfmResult, sp: dict) -> None:
     then its poses, reprojection statistics and normalisation brought up to date."""
     import pycolmap
 
-    from .model import points_and_colors, poses_by_name, reprojection_report
+    from .colmap_model import points_and_colors, poses_by_name, reprojection_report
     from .normalize import scene_normalization
 
     rec = res.reconstruction

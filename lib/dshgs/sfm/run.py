@@ -23,7 +23,7 @@ def sfm_stage(frames: list[Path], camera: dict, out: Path, params: dict, log,
     from ..masks.run import read_id_maps
     from ..match.pairs import read_pairs
     from . import write_outputs
-    from .pipeline import split_timings
+    from .reconstruction import split_timings
     from .refine_masks import reconstruct_verified, write_masks
 
     dynamic_dir = Path(classify_dir) / "masks" if classify_dir is not None else None

@@ -40,55 +40,15 @@ import numpy as np
 from ..classify.classify import ratio_upper
 from .tracks import Tracks
 from .triangulate import triangulate
+from ..params import defaults
+from .config import VerifyConfig, check_stage_params
 
-VERIFY_DEFAULTS = {
-    "verify": True,              # the multi-view test after a first SfM (off in --profile paper)
-    "verify_regions": "instances",  # instances: one verdict per stage-01 instance track |
-                                 #   fine: stage 03's fine candidates (superpixel x instance)
-    "verify_track_len": 5,       # observations per track (chained pairs + 1), >= 3
-    "verify_per_start": 1500,    # tracks seeded per pair
-    "verify_noise_k": 5.0,       # reprojection threshold: median + k x 1.4826 MAD (static tracks)
-    "verify_motion_bins": 5,     #   ... per track length and per quantile bin of image motion
-    "verify_z": 3.0,             # depth tests: sigmas of inverse depth a violation must exceed
-    "verify_min_tracks": 20,     # a region needs this many tracks for any verdict
-    "verify_wilson_z": 2.0,      # verdicts on the Wilson bounds of the failure rates
-    "verify_dynamic_frac": 0.5,  # dynamic when at least this fraction of its tracks fails
-    "verify_depth_frac": 0.25,   # ... or this fraction lies behind the static scene (a static
-                                 #   region cannot; a mover along the epipolar lines shows it
-                                 #   only where its static interpretation sinks under the ground)
-    "verify_static_frac": 0.2,   # static when at most this fraction fails
-    "verify_cell_frac": 0.004,   # static depth: points within 3 x 3 cells of this fraction of
-                                 #   the longer side (>= 2 px) around a track
-    "verify_interior_frac": 0.01,  # depth order only this far (x the longer side) inside
-                                   #   a region: its boundary pixels mix two surfaces
-    "verify_remap_change": 0.05,  # re-run SfM when the masks changed by this share of pixels
-                                  #   (of the first pass's dynamic pixels, at least 0.1 % of all)
-}
+VERIFY_DEFAULTS = defaults(VerifyConfig)  # every verify_* param, its doc and range: config.py
 
 
 def check_verify_params(params: dict) -> None:
-    """Ranges of the verify_* params (DshgsError naming the param); missing ones default."""
-    from ..errors import DshgsError
-
-    p = {**VERIFY_DEFAULTS, **params}
-
-    if "verify_regions" in p and p["verify_regions"] not in ("fine", "instances"):
-        raise DshgsError(f"04_sfm param verify_regions={p['verify_regions']!r}: use fine or "
-                         "instances")
-    if "verify_track_len" in p and int(p["verify_track_len"]) < 3:
-        raise DshgsError("04_sfm param verify_track_len must be >= 3 (a track of 2 frames is the "
-                         "two-view test of stage 03)")
-    for k in ("verify_dynamic_frac", "verify_static_frac", "verify_depth_frac"):
-        if k in p and not 0.0 <= float(p[k]) <= 1.0:
-            raise DshgsError(f"04_sfm param {k} must be in [0, 1]")
-    if float(p["verify_static_frac"]) >= min(float(p["verify_dynamic_frac"]),
-                                             float(p["verify_depth_frac"])):
-        raise DshgsError("04_sfm param verify_static_frac must be below verify_dynamic_frac and "
-                         "verify_depth_frac")
-    for k in ("verify_noise_k", "verify_motion_bins", "verify_z", "verify_wilson_z", "verify_min_tracks", "verify_per_start",
-              "verify_cell_frac", "verify_interior_frac", "verify_remap_change"):
-        if k in p and float(p[k]) < 0:
-            raise DshgsError(f"04_sfm param {k} must be >= 0")
+    """Ranges of the verify_* params and the rule across them (DshgsError naming the param)."""
+    check_stage_params(params)
 
 
 @dataclass

@@ -66,7 +66,7 @@ class ColmapProjectSource(Source):
     def __init__(self, root: Path, options: SourceOptions):
         import pycolmap
 
-        from ..sfm.model import world_to_camera_of
+        from ..sfm.colmap_model import world_to_camera_of
 
         super().__init__(root, options)
         self._model = model_dir(self.root)

@@ -73,7 +73,7 @@ def static_weights(mask_dir: Path | None, ids: list[int], full_size: tuple[int, 
 def load_points(sparse_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     """xyz [M,3] float64 (world units) and rgb [M,3] uint8 of a COLMAP sparse model's finite
     points, in point-id order (sfm.model.points_and_colors)."""
-    from ..sfm.model import points_and_colors
+    from ..sfm.colmap_model import points_and_colors
 
     return points_and_colors(io.read_colmap(sparse_dir))
 

@@ -28,43 +28,21 @@ import pycolmap
 from .. import io
 from ..errors import DshgsError
 from . import colmap, degenerate, frame_select, register
+from ..params import defaults
+from .config import SfmConfig, check_stage_params
 from .camera import CAMERA_MODELS, CameraSpec, K_of, camera_spec, describe
 from .known_poses import triangulate_known
 from .masks import dilate, keypoints_on_masked_pixels, write_colmap_masks
-from .model import points_and_colors, poses_by_name, reconstruction_with_poses, reprojection_report
+from .colmap_model import points_and_colors, poses_by_name, reconstruction_with_poses, reprojection_report
 from .normalize import scene_normalization
 from .plot import plot_trajectory
 
-DEFAULTS = {
-    "matcher": "auto",            # auto | sequential | exhaustive (auto: exhaustive up to 40 frames)
-    "max_sfm_frames": 150,        # a longer clip is mapped on this many frames, evenly spread (first and
-                                  # last kept); the others are registered to the model afterwards; 0 = all
-    "register_pairs": 2,          # a left-out frame is matched with this many mapped frames on each side
-    "overlap": 10,                # sequential matcher: successors matched per frame
-    "mapper": "incremental",      # incremental | global
-    "camera_model": "auto",       # auto (PINHOLE if K is known, else SIMPLE_RADIAL) or a COLMAP model
-    "refine_intrinsics": False,   # refine a known K too (a guessed K is always refined)
-    "poses": "auto",              # auto | estimate | known (auto: known when the source has poses)
-    "max_num_features": 4096,     # SIFT features per frame
-    "mask_dilate_px": 4,          # grow the dynamic masks by this many pixels before masking
-    "min_registered_fraction": 0.5,   # fewer registered frames than this share: error
-    "degenerate": "auto",         # auto (detect) | off | fixed | rotation (force that outcome)
-    "depth_guess": 1.0,           # depth of the points when nothing can be triangulated (world units)
-    "max_guess_points": 20000,    # points made from the depth guess
-    "mapper_retries": 3,          # too few frames registered: retry with the next seeds, then the other mapper
-    "num_threads": 0,             # COLMAP threads; 0: the CPUs this process may use
-    "deterministic": "auto",      # auto | on | off: on = one thread and fixed seeds, byte-identical
-                                  # models for the same input (auto: on up to DETERMINISTIC_MAX_FRAMES)
-    "seed": 0,
-}
+DEFAULTS = defaults(SfmConfig)  # every mapping param, its doc and range: config.py
 # COLMAP's threads race in bundle adjustment (Ceres sums residual blocks in thread order) and
 # in which pairs a matching block verifies first, so two multi-threaded runs differ in the last
 # bits and, near a threshold, in which frames register. Single-threaded, a clip this short costs
 # at most tens of seconds more; longer clips default to the CPUs' speed.
 DETERMINISTIC_MAX_FRAMES = 150
-_CHOICES = {"matcher": colmap.MATCHERS, "mapper": colmap.MAPPERS, "camera_model": CAMERA_MODELS,
-            "poses": ("auto", "estimate", "known"), "degenerate": ("auto", "off", "fixed", "rotation"),
-            "deterministic": ("auto", "on", "off")}
 
 
 @dataclass
@@ -82,24 +60,10 @@ class SfmResult:
 
 
 def check_params(params: dict) -> dict:
-    """Defaults filled in, choices checked (DshgsError names the bad key)."""
+    """Defaults filled in, every range and choice checked (config.py; DshgsError names the
+    bad key), num_threads 0 resolved to the CPUs this process may use."""
     p = {**DEFAULTS, **params}
-    for key, allowed in _CHOICES.items():
-        if p[key] not in allowed:
-            raise DshgsError(f"04_sfm param {key}={p[key]!r} is not one of {', '.join(allowed)}; "
-                             f"set it with --set sfm.{key}=...")
-    if not 0.0 <= float(p["min_registered_fraction"]) <= 1.0:
-        raise DshgsError("04_sfm param min_registered_fraction must be in [0, 1]")
-    if float(p["depth_guess"]) <= 0:
-        raise DshgsError("04_sfm param depth_guess must be positive (world units)")
-    if int(p["max_sfm_frames"]) < 0 or 0 < int(p["max_sfm_frames"]) < 3:
-        raise DshgsError("04_sfm param max_sfm_frames must be 0 (map every frame) or >= 3; "
-                         "set it with --set sfm.max_sfm_frames=150")
-    if int(p["register_pairs"]) < 1:
-        raise DshgsError("04_sfm param register_pairs must be >= 1 (mapped frames matched on each side "
-                         "of a left-out frame); set it with --set sfm.register_pairs=2")
-    if int(p["mapper_retries"]) < 0:
-        raise DshgsError("04_sfm param mapper_retries must be >= 0 (0: one mapping attempt, no retry)")
+    check_stage_params(p)
     if int(p["num_threads"]) <= 0:
         p["num_threads"] = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return p

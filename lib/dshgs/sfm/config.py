@@ -1,0 +1,90 @@
+"""Stage 04's params, typed (defaults, one-line docs, ranges): the one place they are written.
+The stage's PARAMS, its param check and the README table are derived from these two
+configs (mapping, and the multi-view verification); the library reads the resolved params
+as a dict. Imports nothing heavy (no pycolmap): the stage module loads it for every CLI
+command."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..errors import DshgsError
+from ..params import check, defaults, param
+
+MATCHERS = ("auto", "sequential", "exhaustive")
+MAPPERS = ("incremental", "global")
+CAMERA_MODELS = ("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
+
+
+@dataclass
+class SfmConfig:
+    matcher: str = param("auto", "`auto`: exhaustive up to 40 frames, else sequential", choices=MATCHERS)
+    max_sfm_frames: int = param(150, "a longer clip is mapped on this many frames, evenly spread (first and "
+                                "last kept); the others are registered to the model afterwards (0 = all)", lo=0)
+    register_pairs: int = param(2, "a left-out frame is matched with this many mapped frames on each side", lo=1)
+    overlap: int = param(10, "sequential matcher: successors matched per frame", lo=1)
+    mapper: str = param("incremental", "COLMAP's mapper", choices=MAPPERS)
+    camera_model: str = param("auto", "`auto`: PINHOLE if K is known, else SIMPLE_RADIAL; or a COLMAP model",
+                              choices=CAMERA_MODELS)
+    refine_intrinsics: bool = param(False, "refine a known K too (a guessed K is always refined)")
+    poses: str = param("auto", "`auto`: known when the source has poses; `estimate`; `known`",
+                       choices=("auto", "estimate", "known"))
+    max_num_features: int = param(4096, "SIFT features per frame", lo=1)
+    mask_dilate_px: int = param(4, "grow the dynamic masks by this many pixels before masking", lo=0)
+    min_registered_fraction: float = param(0.5, "fewer registered frames than this share: retry, then error",
+                                           lo=0, hi=1)
+    degenerate: str = param("auto", "`auto`: detect a fixed or rotating camera; `off`; or force `fixed` / "
+                            "`rotation`", choices=("auto", "off", "fixed", "rotation"))
+    depth_guess: float = param(1.0, "depth of the points when nothing can be triangulated (world units)",
+                               lo=0, lo_open=True)
+    max_guess_points: int = param(20000, "points made from the depth guess", lo=0)
+    mapper_retries: int = param(3, "too few frames registered: retry with the next seeds, then the other "
+                                "mapper (0: one attempt)", lo=0)
+    num_threads: int = param(0, "COLMAP threads; 0: the CPUs this process may use", lo=0)
+    deterministic: str = param("auto", "`on`: one thread and fixed seeds, byte-identical models for the same "
+                               "input; `auto`: on up to 150 frames", choices=("auto", "on", "off"))
+    seed: int = param(0, "RANSAC, mapper and triangulation seed")
+
+
+@dataclass
+class VerifyConfig:
+    verify: bool = param(True, "the multi-view test of 03's regions after a first SfM (off in --profile paper)")
+    verify_regions: str = param("instances", "`instances`: one verdict per stage-01 instance track; `fine`: "
+                                "stage 03's fine candidates (superpixel x instance)", choices=("instances", "fine"))
+    verify_track_len: int = param(5, "observations per track (chained pairs + 1); 2 would be 03's two-view test",
+                                  lo=3)
+    verify_per_start: int = param(1500, "tracks seeded per pair", lo=0)
+    verify_noise_k: float = param(5.0, "reprojection threshold: median + k x 1.4826 MAD of the static tracks", lo=0)
+    verify_motion_bins: int = param(5, "... per track length and per quantile bin of image motion", lo=0)
+    verify_z: float = param(3.0, "depth tests: sigmas of inverse depth a violation must exceed", lo=0)
+    verify_min_tracks: int = param(20, "a region needs this many tracks for any verdict", lo=0)
+    verify_wilson_z: float = param(2.0, "verdicts on the Wilson bounds of the failure rates", lo=0)
+    verify_dynamic_frac: float = param(0.5, "dynamic when at least this fraction of its tracks fails", lo=0, hi=1)
+    verify_depth_frac: float = param(0.25, "... or this fraction lies behind the static scene (a mover along the "
+                                     "epipolar lines shows it where its static reading sinks under the ground)",
+                                     lo=0, hi=1)
+    verify_static_frac: float = param(0.2, "static when at most this fraction fails (below both fractions above)",
+                                      lo=0, hi=1)
+    verify_cell_frac: float = param(0.004, "static depth: points within 3 x 3 cells of this fraction of the "
+                                    "longer side (>= 2 px) around a track", lo=0)
+    verify_interior_frac: float = param(0.01, "depth order only this far (x the longer side) inside a region: "
+                                        "its boundary pixels mix two surfaces", lo=0)
+    verify_remap_change: float = param(0.05, "re-run SfM when the masks changed by this share of pixels (of the "
+                                       "first pass's dynamic pixels, at least 0.1 % of all)", lo=0)
+
+
+def stage_defaults() -> dict:
+    """Stage 04's PARAMS: the mapping params, then the verification's."""
+    return {**defaults(SfmConfig), **defaults(VerifyConfig)}
+
+
+def check_stage_params(params: dict) -> None:
+    """Every range and choice, and the rules across params; DshgsError naming the param."""
+    check(SfmConfig, params, "04_sfm")
+    check(VerifyConfig, params, "04_sfm")
+    if 0 < int(params.get("max_sfm_frames", 0)) < 3:
+        raise DshgsError("04_sfm param max_sfm_frames must be 0 (map every frame) or >= 3; "
+                         "set it with --set sfm.max_sfm_frames=150")
+    p = {**defaults(VerifyConfig), **params}
+    if float(p["verify_static_frac"]) >= min(float(p["verify_dynamic_frac"]), float(p["verify_depth_frac"])):
+        raise DshgsError("04_sfm param verify_static_frac must be below verify_dynamic_frac and "
+                         "verify_depth_frac")

@@ -23,7 +23,7 @@ What it does, on a small synthetic scene and the real pipeline.yaml:
      file (bitwise for the data items; summary/report/videos hold timings).
 Writes bench/results/reliability.json.
 
-Child mode (used here and by tests/test_crash_harness.py): installs the kill hooks in this
+Child mode (used here and by tests/suites/test_crash_harness.py): installs the kill hooks in this
 process, then runs the CLI:
     python bench/crash_harness.py --child '{"stage": "01_sam2", "event": "replace", "n": 3,
                                             "when": "before"}' -- run SOURCE --artifacts DIR ...

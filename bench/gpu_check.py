@@ -3,7 +3,7 @@ machine from a fresh checkout, in under 8 minutes,
 
 1. raster: gsplat against our CPU kernel on the same scenes (3 sizes, trained-like and
    random), forward image/alpha and every gradient, relative L2 errors against float32
-   tolerances (those of tests/test_raster_gsplat.py: 1e-4 image/alpha, 2e-3 gradients);
+   tolerances (those of tests/raster/test_raster_gsplat.py: 1e-4 image/alpha, 2e-3 gradients);
 2. speed of 05_static and 06_dynamic at 1920x1080 on CUDA: `dshgs synth courtyard`
    (--frames, default 8) with GT cameras and GT-depth points (no 01-04: they are CPU
    stages), a fixed number of steps each, ms per step (05's split by part) and wall.
@@ -40,7 +40,7 @@ NAMES = ["image", "alpha", "means", "quats", "scales", "opacities", "sh"]
 
 def raster_scene(N: int, W: int, H: int, seed: int):
     """Gaussians in front of an identity camera, inside the rules both backends share
-    (opacity < 0.99, boxes inside the image: see tests/test_raster_gsplat.py)."""
+    (opacity < 0.99, boxes inside the image: see tests/raster/test_raster_gsplat.py)."""
     import torch
 
     g = torch.Generator().manual_seed(seed)

@@ -1,4 +1,4 @@
-"""The numerical hard cases of tests/test_hard_cases.py at a size where every stage has a
+"""The numerical hard cases of tests/suites/test_hard_cases.py at a size where every stage has a
 chance (default: 24 frames of 256x144, the demo's size), each through the whole pipeline
 in-process: did it complete, where and why did it stop, is every number finite, and what
 did the logs say was degenerate.

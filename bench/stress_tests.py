@@ -2,7 +2,7 @@
 while another process keeps a core busy, and count passes per test.
 
     python bench/stress_tests.py                       # 20 rounds of the default set
-    python bench/stress_tests.py --rounds 5 --tests tests/test_sfm_models.py
+    python bench/stress_tests.py --rounds 5 --tests tests/sfm/test_sfm_models.py
 
 A test that depends on thread timing, load or the clock shows up here as fewer passes than
 rounds. Writes bench/results/stress.json (per test: passes, failures, the first failure's
@@ -26,8 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 BENCH_TIMEOUT_S = 7200
 # SfM (COLMAP's threads) and training on the CPU kernel (per-thread gradient buffers)
 DEFAULT_TESTS = [
-    "tests/test_sfm_models.py",        # the test that once failed under load (6/14 frames registered)
-    "tests/test_sfm_determinism.py",   # byte-identical models from two runs, ids in frame order
+    "tests/sfm/test_sfm_models.py",        # the test that once failed under load (6/14 frames registered)
+    "tests/sfm/test_sfm_determinism.py",   # byte-identical models from two runs, ids in frame order
 ]
 
 

@@ -1,7 +1,7 @@
 """A synth hard case run through 01 (classical masks), 02 (dense chained matches), 03 (the
 two-view first pass) and the multi-view verification of 04 with the scene's exact cameras and
 static points from its exact depth (so a test measures the verification, not COLMAP's luck
-on a small clip). Shared by tests/test_motion_*.py."""
+on a small clip). Shared by tests/suites/test_motion_*.py."""
 from __future__ import annotations
 
 import json

@@ -34,7 +34,7 @@ def knn_mean_distance(points: Tensor, k: int = 3) -> Tensor:
     all-pairs form needed a 2048 x N block per chunk (~2.5 GB at 150k points). The query
     asks for k+1 neighbours and drops the nearest, which is the point itself at distance
     0; with duplicates several neighbours sit at 0 and dropping any one of them leaves the
-    same distances, so the result equals the all-pairs one (tests/test_knn.py)."""
+    same distances, so the result equals the all-pairs one (tests/gaussians/test_knn.py)."""
     from scipy.spatial import cKDTree
 
     n = points.shape[0]

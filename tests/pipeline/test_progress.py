@@ -13,7 +13,7 @@ import pytest
 import export_world as W
 from dshgs.progress import LogProgress
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 class Clock:

@@ -13,7 +13,7 @@ import pytest
 from dshgs.errors import DshgsError
 from dshgs.pipeline import Store, execute, load_pipeline, plan
 
-TOY = Path(__file__).parent / "fixtures" / "toy" / "pipeline.yaml"
+TOY = Path(__file__).resolve().parents[1] / "fixtures" / "toy" / "pipeline.yaml"
 
 
 def run_toy(frames, store, **kw):

@@ -12,7 +12,7 @@ from dshgs.pipeline import Store, load_pipeline, plan
 
 from slurm_cluster import LocalSlurm, available
 
-TOY = Path(__file__).parent / "fixtures" / "toy" / "pipeline.yaml"
+TOY = Path(__file__).resolve().parents[1] / "fixtures" / "toy" / "pipeline.yaml"
 
 
 def make_frames(folder: Path, n: int, seed: int) -> Path:

@@ -14,7 +14,7 @@ from dshgs.pipeline.config import load_pipeline
 from dshgs.sfm.refine_masks import apply_verdicts, drop_dynamic_observations, with_focal
 from dshgs.sfm.verify import check_verify_params
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_apply_verdicts_adds_dynamic_and_removes_static_regions_at_frame_size():

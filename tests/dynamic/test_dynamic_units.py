@@ -21,7 +21,7 @@ from dshgs.gaussians4d.static_layer import StaticLayer
 from dshgs.dynamic.train import DynamicConfig, _optimizer, background_loss
 
 torch.set_num_threads(1)
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 K = torch.tensor([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
 EYE = torch.eye(4)
 W, H = 64, 48

@@ -2,7 +2,7 @@
 `dshgs run: error: ...` naming the file or key and the fix, exit status 1, and nothing
 complete in the artifact store; odd but valid images are accepted and converted.
 
-The CLI runs in-process (dshgs.cli.main) for speed; tests/test_cli.py checks the same
+The CLI runs in-process (dshgs.cli.main) for speed; tests/pipeline/test_cli.py checks the same
 one-line contract in a subprocess."""
 from __future__ import annotations
 

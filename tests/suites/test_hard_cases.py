@@ -145,8 +145,8 @@ def results(tmp_path_factory):
         failed = next((s.name for s in p.steps if not s.cached), None) if error else None
         out[case] = {"error": error, "stage": failed, "art": root / "art", "facts": facts, "logs": logs,
                      "pipeline_stages": list(pipe.stages),
-                     "repro": f"pytest tests/test_hard_cases.py -k {case}  (scene: build('{case}') in "
-                              f"tests/test_hard_cases.py, {FRAMES} frames {SIZE[0]}x{SIZE[1]}, "
+                     "repro": f"pytest tests/suites/test_hard_cases.py -k {case}  (scene: build('{case}') in "
+                              f"tests/suites/test_hard_cases.py, {FRAMES} frames {SIZE[0]}x{SIZE[1]}, "
                               f"--set {' --set '.join(tiny_sets(pipe))})"}
         print(f"hard case {case}: {'completed' if error is None else 'stopped in ' + str(failed) + ': ' + error}")
     return out

@@ -12,7 +12,7 @@ import pytest
 from dshgs.errors import DshgsError
 from dshgs.params import check, defaults, from_params, markdown_table, param
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 @dataclass

@@ -130,7 +130,7 @@ def test_stage_module_is_cheap_and_checks_params():
     import sys
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "stages/03_classify/stage.py"
+    path = Path(__file__).resolve().parents[2] / "stages/03_classify/stage.py"
     code = ("import importlib.util, sys; s = importlib.util.spec_from_file_location('s', "
             f"{str(path)!r}); m = importlib.util.module_from_spec(s); s.loader.exec_module(m); "
             "print(sorted(k for k in ('numpy', 'cv2', 'torch') if k in sys.modules))")

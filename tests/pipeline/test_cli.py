@@ -3,7 +3,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-TOY = Path(__file__).parent / "fixtures" / "toy" / "pipeline.yaml"
+TOY = Path(__file__).resolve().parents[1] / "fixtures" / "toy" / "pipeline.yaml"
 
 
 def dshgs(*args, cwd=None):

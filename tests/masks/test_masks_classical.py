@@ -67,12 +67,12 @@ def test_bad_input_is_a_clear_error():
 
 def test_davis_clip_oracle_iou():
     """blackswan, 12 frames at max_side 480: the swan is covered by instances that stay on it."""
-    data = Path(os.environ.get("DSHGS_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
+    data = Path(os.environ.get("DSHGS_DATA", Path(__file__).resolve().parents[2].parent / "shared" / "data"))
     clip = data / "davis" / "blackswan"
     if not clip.is_dir():
         pytest.skip(f"DAVIS data not found at {clip} (set DSHGS_DATA)")
     import sys
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
     from eval_masks_davis import oracle_scores
 
     fr = load_frames(sorted((clip / "frames").glob("*.jpg"))[:12], 480)
@@ -85,7 +85,7 @@ def test_davis_clip_oracle_iou():
 
 def test_oracle_scores_by_hand():
     import sys
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
     from eval_masks_davis import oracle_scores
 
     gt = np.zeros((2, 4, 4), bool)

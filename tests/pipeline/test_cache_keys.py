@@ -13,7 +13,7 @@ import pytest
 
 from dshgs.pipeline import Store, codehash, execute, load_pipeline, plan
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TOY = REPO / "tests" / "fixtures" / "toy"
 
 

@@ -14,7 +14,7 @@ from dshgs.errors import DshgsError
 from dshgs.sources import (SourceOptions, detect_kind, ingest, load_ground_truth,
                            open_source)
 
-DATA = Path(os.environ.get("DSHGS_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+DATA = Path(os.environ.get("DSHGS_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
 
 
 def _images(n, h, w, seed):

@@ -111,37 +111,30 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
     if cfg.mask_dilate_px > 0:
         r = cfg.mask_dilate_px
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    def render_and_score(c, k: int) -> tuple[dict, torch.Tensor]:
+        """Write frame c.frame_ids[k]'s render and alpha at the frame size; its metrics over
+        the static pixels (outside the dilated dynamic mask), and the render."""
+        i = c.frame_ids[k]
+        img, alpha = render_frames(model, c, [k], cfg.sh_degree, bg)
+        io.write_image(out / "render" / f"{i:05d}.png", img[0].numpy())
+        io.write_image(out / "alpha" / f"{i:05d}.png", alpha[0].numpy())
+        frame = io.read_image(frames[i]).astype(np.float32) / 255.0
+        dyn = dynamic_mask(mask_dir, i, full).astype(np.uint8)
+        if kernel is not None and dyn.any():
+            dyn = cv2.dilate(dyn, kernel)
+        return {"frame": i, **frame_metrics(img[0].numpy(), frame, dyn == 0)}, img
+
     per_frame = []
     it = range(len(cams.frame_ids))
     for k in (progress(it, total=len(it), desc="05_static renders") if progress else it):
-        i = cams.frame_ids[k]
-        img, alpha = render_frames(model, cams, [k], cfg.sh_degree, bg)
-        img_np = img[0].numpy()
-        io.write_image(out / "render" / f"{i:05d}.png", img_np)
-        io.write_image(out / "alpha" / f"{i:05d}.png", alpha[0].numpy())
-        frame = io.read_image(frames[i]).astype(np.float32) / 255.0
-        dyn = dynamic_mask(mask_dir, i, full).astype(np.uint8)
-        if kernel is not None and dyn.any():
-            dyn = cv2.dilate(dyn, kernel)
-        m = frame_metrics(img_np, frame, dyn == 0)
+        row, img = render_and_score(cams, k)
         small, _ = render_frames(model, tcams, [k], cfg.sh_degree, bg) if (Wt, Ht) != full else (img, None)
         ms = frame_metrics(small[0].numpy(), data.image(k).numpy(), data.weight(k).numpy() > 0)
-        per_frame.append({"frame": i, "split": split_of.get(k, "train"), **m,
+        per_frame.append({**row, "split": split_of.get(k, "train"),
                           "psnr_train_size": ms["psnr"], "ssim_train_size": ms["ssim"]})
-
     for i in guessed:  # rendered from the interpolated pose; scored at the frame size only
-        k = posed.frame_ids.index(i)
-        img, alpha = render_frames(model, posed, [k], cfg.sh_degree, bg)
-        img_np = img[0].numpy()
-        io.write_image(out / "render" / f"{i:05d}.png", img_np)
-        io.write_image(out / "alpha" / f"{i:05d}.png", alpha[0].numpy())
-        frame = io.read_image(frames[i]).astype(np.float32) / 255.0
-        dyn = dynamic_mask(mask_dir, i, full).astype(np.uint8)
-        if kernel is not None and dyn.any():
-            dyn = cv2.dilate(dyn, kernel)
-        m = frame_metrics(img_np, frame, dyn == 0)
-        per_frame.append({"frame": i, "split": "interpolated", **m, "psnr_train_size": None,
-                          "ssim_train_size": None})
+        row, _ = render_and_score(posed, posed.frame_ids.index(i))
+        per_frame.append({**row, "split": "interpolated", "psnr_train_size": None, "ssim_train_size": None})
     per_frame.sort(key=lambda f: f["frame"])
 
     def block(split: str) -> dict:

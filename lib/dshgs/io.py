@@ -263,32 +263,40 @@ def linear_to_srgb(x: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
 
 
-def oiio_image_size(path: PathLike) -> tuple[int, int]:
-    """(width, height) of an EXR/TIFF from its header (OpenImageIO), checked against the limit."""
+@contextmanager
+def _oiio_open(path: Path):
+    """An OpenImageIO ImageInput whose header was checked against the pixel limit (one open;
+    a one-line DshgsError when it is not an image), closed after the block."""
     import OpenImageIO as oiio  # lazily: only EXR/TIFF frame users pay for it
 
-    path = Path(path)
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
-        detail = (oiio.geterror().strip().splitlines() or ["not an image"])[-1][:120]
-        raise DshgsError(f"image {path} cannot be opened ({detail}); re-export it as EXR, TIFF or PNG")
+        raise DshgsError(f"image {path} cannot be opened ({_last_line(oiio.geterror(), 'not an image')}); "
+                         "re-export it as EXR, TIFF or PNG")
     try:
-        spec = inp.spec()
-        check_declared_size(spec.width, spec.height, path)
-        return spec.width, spec.height
+        check_declared_size(inp.spec().width, inp.spec().height, path)
+        yield inp
     finally:
         inp.close()
+
+
+def _last_line(message: str, default: str) -> str:
+    """The last line of an OpenImageIO error message (they span lines), or `default`."""
+    lines = (message or "").strip().splitlines()
+    return lines[-1][:120] if lines else default
+
+
+def oiio_image_size(path: PathLike) -> tuple[int, int]:
+    """(width, height) of an EXR/TIFF from its header (OpenImageIO), checked against the limit."""
+    with _oiio_open(Path(path)) as inp:
+        return inp.spec().width, inp.spec().height
 
 
 def oiio_check_complete(path: PathLike) -> None:
     """Cheap check that an EXR/TIFF is not truncated: its last scanline (or tile) decodes.
     Sources call it for every frame when they open, like check_image_complete."""
-    import OpenImageIO as oiio
-
     path = Path(path)
-    oiio_image_size(path)
-    inp = oiio.ImageInput.open(str(path))
-    try:
+    with _oiio_open(path) as inp:
         s = inp.spec()
         if s.tile_width:
             x = s.x + (s.width - 1) // s.tile_width * s.tile_width
@@ -297,33 +305,25 @@ def oiio_check_complete(path: PathLike) -> None:
         else:
             last = inp.read_scanline(s.y + s.height - 1, s.z, "float")
         err = inp.geterror()
-    finally:
-        inp.close()
     if last is None or err:
-        detail = ((err or "no pixels").strip().splitlines() or ["no pixels"])[-1][:100]
-        raise DshgsError(f"image {path} is truncated or corrupt ({detail}); re-export it")
+        raise DshgsError(f"image {path} is truncated or corrupt ({_last_line(err, 'no pixels')}); re-export it")
 
 
 def _decode_oiio(path: Path) -> np.ndarray:
-    """An EXR/TIFF frame as uint8 [H,W,C] BGR-free RGB(A): float data (EXR, float TIFF) is
-    taken as scene-linear and sRGB-encoded; integer data is scaled from its full range."""
+    """An EXR/TIFF frame as uint8 [H,W,C] RGB(A): float data (EXR, float TIFF) is taken as
+    scene-linear and sRGB-encoded; integer data is scaled from its full range."""
     import OpenImageIO as oiio
 
     if not path.is_file():
         raise DshgsError(f"image {path} does not exist; check the path")
-    oiio_image_size(path)  # refuses an oversized or unreadable header before any decoding
-    inp = oiio.ImageInput.open(str(path))
-    try:
+    with _oiio_open(path) as inp:  # an oversized or unreadable header is refused before decoding
         spec = inp.spec()
         floating = spec.format.basetype in (oiio.HALF, oiio.FLOAT, oiio.DOUBLE)
         pixels = inp.read_image(0, 0, 0, min(spec.nchannels, 4), "float" if floating else oiio.UNKNOWN)
         err = inp.geterror()
-    finally:
-        inp.close()
     if pixels is None or err:
-        detail = ((err or oiio.geterror()).strip().splitlines() or ["no pixels"])[-1][:120]
-        raise DshgsError(f"image {path} cannot be decoded ({detail}); the file is corrupt or truncated, "
-                         "re-export it")
+        raise DshgsError(f"image {path} cannot be decoded ({_last_line(err or oiio.geterror(), 'no pixels')}); "
+                         "the file is corrupt or truncated, re-export it")
     img = np.asarray(pixels)
     if img.ndim == 2:
         img = img[:, :, None]

@@ -93,7 +93,8 @@ def load_scene(frames: list[Path], mask_dir: Path | None, sfm_dir: Path,
                              float(normalization["scale"]))
     else:
         norm = read_normalization(sfm_dir / "normalization.json")
-    cams = load_cameras(sfm_dir / "cameras.json", norm, n)
+    posed = load_cameras(sfm_dir / "cameras.json", norm, n, interpolated=True)
+    cams = posed.trainable()
     first = cv2.imread(str(frames[0]))
     if first is None:
         raise DshgsError(f"{frames[0]}: cannot be read; re-run the source step")
@@ -111,7 +112,6 @@ def load_scene(frames: list[Path], mask_dir: Path | None, sfm_dir: Path,
     # every frame gets a camera: its own, its interpolated one (04's pose_source; rendered,
     # not trained on), or else the nearest registered one
     reg_ids = np.asarray(cams.frame_ids)
-    posed = load_cameras(sfm_dir / "cameras.json", norm, n, interpolated=True)
     where = {i: k for k, i in enumerate(posed.frame_ids)}
     viewmats = torch.zeros(n, 4, 4)
     for i in range(n):

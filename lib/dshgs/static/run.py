@@ -62,14 +62,14 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
     cams_json = sfm_dir / "cameras.json"
     xyz, rgb = load_points(sfm_dir / "sparse")
     norm = _normalization(sfm_dir, cams_json, n, xyz, log)
-    cams = load_cameras(cams_json, norm, n)
+    posed = load_cameras(cams_json, norm, n, interpolated=True)  # interpolated poses: rendered, not trained on
+    cams = posed.trainable()
     first = io.read_image(frames[cams.frame_ids[0]])
     if first.shape[:2] != (cams.full_height, cams.full_width):
         raise DshgsError(f"{cams_json} is for {cams.full_width}x{cams.full_height} frames but "
                          f"{frames[cams.frame_ids[0]]} is {first.shape[1]}x{first.shape[0]}; "
                          "re-run 04_sfm on this source")
-    posed = load_cameras(cams_json, norm, n, interpolated=True)  # + interpolated poses: rendered, not trained on
-    guessed = [i for i in posed.frame_ids if i not in set(cams.frame_ids)]
+    guessed = posed.guessed
     unregistered = [i for i in range(n) if i not in set(posed.frame_ids)]
     if guessed and log:
         log.info(f"05_static: {len(guessed)} of {n} frames have an interpolated pose (04's pose_source): "

@@ -315,12 +315,9 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
         deg = GaussianModel.sh_degree_at(step, cfg.sh_degree, max(cfg.sh_increase_every, 1))
         bg = background_color(cfg.background, step, cfg.seed).to(device)
         timer.start()
-        if coarse:
-            render, _, meta = model.render(viewmats[k:k + 1], Kc[k:k + 1], Wc, Hc, sh_degree=deg,
-                                           backgrounds=bg[None])
-        else:
-            render, _, meta = model.render(viewmats[k:k + 1], Ks[k:k + 1], W, H, sh_degree=deg,
-                                           backgrounds=bg[None])
+        K_k, W_k, H_k = (Kc, Wc, Hc) if coarse else (Ks, W, H)
+        render, _, meta = model.render(viewmats[k:k + 1], K_k[k:k + 1], W_k, H_k, sh_degree=deg,
+                                       backgrounds=bg[None])
         timer.lap("raster_fwd")
         strategy.step_pre_backward(model.params, optimizers, sstate, step, meta)
         timer.lap("densify")

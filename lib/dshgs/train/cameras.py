@@ -12,7 +12,7 @@ change; camera depths are in normalised units).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -65,6 +65,18 @@ class Cameras:
     full_width: int
     full_height: int
     n_frames: int
+    guessed: list[int] = field(default_factory=list)  # frame_ids whose pose 04 interpolated
+
+    def trainable(self) -> "Cameras":
+        """The same cameras without the interpolated ones (rendered from, never trained on)."""
+        if not self.guessed:
+            return self
+        guessed = set(self.guessed)
+        keep = [k for k, i in enumerate(self.frame_ids) if i not in guessed]
+        if not keep:
+            raise DshgsError("04_sfm gave every frame an interpolated pose: nothing to train on; check its log")
+        return Cameras([self.frame_ids[k] for k in keep], self.viewmats[keep], self.Ks[keep], self.width,
+                       self.height, self.full_width, self.full_height, self.n_frames)
 
     def at_size(self, width: int, height: int) -> "Cameras":
         """The same cameras rendering width x height pixels (K scaled per axis; in COLMAP's
@@ -73,7 +85,7 @@ class Cameras:
         S = torch.tensor([[sx, 0, 0], [0, sy, 0], [0, 0, 1]], dtype=self.Ks.dtype)
         full = self.full_Ks()
         return Cameras(self.frame_ids, self.viewmats, S @ full, int(width), int(height),
-                       self.full_width, self.full_height, self.n_frames)
+                       self.full_width, self.full_height, self.n_frames, self.guessed)
 
     def full_Ks(self) -> Tensor:
         sx, sy = self.full_width / self.width, self.full_height / self.height
@@ -101,7 +113,23 @@ def read_normalization(path: Path) -> Normalization:
 def read_cameras_json(path: Path, n_frames: int) -> tuple[int, int, np.ndarray, list]:
     """(width, height, K [3,3], world_to_camera [4,4] or None per frame) of a scene-layout
     cameras.json that must describe exactly `n_frames` frames, in frame order."""
-    d = io.read_json(path)
+    return _parse_cameras(io.read_json(path), path, n_frames)[:4]
+
+
+def read_pose_sources(path: Path) -> list[str | None]:
+    """Per frame of a cameras.json, how 04 got its pose: "sfm" (the mapper), "registered"
+    (2D-3D registration to the model afterwards), "interpolated" (in time between
+    registered neighbours), or None (no pose). Files without the field: "sfm" where a pose is."""
+    return _pose_sources(io.read_json(path).get("frames") or [])
+
+
+def _pose_sources(frames: list) -> list[str | None]:
+    return [((f.get("pose_source") or "sfm") if isinstance(f, dict) and f.get("world_to_camera") is not None
+             else None) for f in frames]
+
+
+def _parse_cameras(d, path: Path, n_frames: int) -> tuple[int, int, np.ndarray, list, list]:
+    """read_cameras_json's tuple plus the pose sources, from the parsed JSON."""
     try:
         width, height = int(d["width"]), int(d["height"])
         K = np.asarray(d["K"], np.float64).reshape(3, 3)
@@ -126,27 +154,15 @@ def read_cameras_json(path: Path, n_frames: int) -> tuple[int, int, np.ndarray, 
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise DshgsError(f"{path}: frames[{i}].world_to_camera must be a finite 4x4 or null")
         poses.append(T)
-    return width, height, K, poses
-
-
-def read_pose_sources(path: Path) -> list[str | None]:
-    """Per frame of a cameras.json, how 04 got its pose: "sfm" (the mapper), "registered"
-    (2D-3D registration to the model afterwards), "interpolated" (in time between
-    registered neighbours), or None (no pose). Files without the field: "sfm" where a pose is."""
-    frames = io.read_json(path).get("frames") or []
-    out = []
-    for f in frames:
-        has = isinstance(f, dict) and f.get("world_to_camera") is not None
-        out.append((f.get("pose_source") or "sfm") if has else None)
-    return out
+    return width, height, K, poses, _pose_sources(frames)
 
 
 def load_cameras(cameras_json: Path, norm: Normalization, n_frames: int, interpolated: bool = False) -> Cameras:
     """Cameras at full size of the frames that have a pose (null world_to_camera is skipped).
     Interpolated poses (pose_source "interpolated": a guess between registered neighbours,
-    good enough to render from, not to supervise with) are left out unless `interpolated`."""
-    width, height, K, poses = read_cameras_json(cameras_json, n_frames)
-    sources = read_pose_sources(cameras_json)
+    good enough to render from, not to supervise with) are left out unless `interpolated`
+    (then listed in `guessed`; `.trainable()` drops them again)."""
+    width, height, K, poses, sources = _parse_cameras(io.read_json(cameras_json), cameras_json, n_frames)
     ids = [i for i, T in enumerate(poses) if T is not None and (interpolated or sources[i] != "interpolated")]
     if not ids:
         raise DshgsError(f"{cameras_json}: no frame has a camera (all world_to_camera are null); "
@@ -157,4 +173,4 @@ def load_cameras(cameras_json: Path, norm: Normalization, n_frames: int, interpo
                          "too large for float32); re-run 04_sfm")
     Ks = np.repeat(K[None], len(ids), 0)
     return Cameras(ids, torch.from_numpy(vm).float(), torch.from_numpy(Ks).float(),
-                   width, height, width, height, n_frames)
+                   width, height, width, height, n_frames, [i for i in ids if sources[i] == "interpolated"])

@@ -25,6 +25,7 @@ from pathlib import Path
 
 # as the CLI does: OpenMP threads sleep at barriers instead of spinning (a shared machine)
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+os.environ.setdefault("GOMP_SPINCOUNT", "10000")  # a short spin, then sleep (dshgs/runtime.py)
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "bench" / "results" / "static_step.json"
 WARMUP = 3

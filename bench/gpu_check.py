@@ -30,6 +30,7 @@ import traceback
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+os.environ.setdefault("GOMP_SPINCOUNT", "10000")  # a short spin, then sleep (dshgs/runtime.py)
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "lib"))
 OUT = ROOT / "bench" / "results" / "gpu_check.json"

@@ -16,10 +16,10 @@ import sys
 import time
 from pathlib import Path
 
-# OpenMP threads that spin-wait at barriers cost far more than they gain on a small or
-# oversubscribed machine (measured: 2 spinning threads 5x the CPU of 1); must be set before
-# torch loads libgomp. A user's own setting wins.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+from .runtime import set_thread_env
+
+# OpenMP's waiting (runtime.py): set before torch loads libgomp; a user's own setting wins
+set_thread_env()
 
 from .errors import DshgsError  # noqa: E402
 

@@ -84,3 +84,53 @@ def test_dssim_zero_for_identical_and_empty_mask_is_safe():
     loss, _ = photometric_loss(p, gt * 0.5, z, 0.2)
     loss.backward()
     assert torch.isfinite(loss) and float(p.grad.abs().max()) == 0.0
+
+
+def _ssim_map_by_autograd(pred, gt, m):
+    """The masked SSIM map written op by op (autograd differentiates it): the reference
+    for the closed-form backward."""
+    import torch.nn.functional as F
+    r, s = 5, 1.5
+    t = torch.arange(-r, r + 1, dtype=torch.float64)
+    w = torch.exp(-t * t / (2 * s * s))
+    w = (w / w.sum()).to(pred.dtype)
+    def blur(v):
+        c = v.shape[1]
+        v = F.conv2d(v, w.view(1, 1, 1, -1).expand(c, 1, 1, -1), padding=(0, r), groups=c)
+        return F.conv2d(v, w.view(1, 1, -1, 1).expand(c, 1, -1, 1), padding=(r, 0), groups=c)
+    x, y, mm = pred.permute(2, 0, 1)[None], gt.permute(2, 0, 1)[None], m[None, None]
+    n = blur(mm).clamp_min(1e-6)
+    mx, my = blur(mm * x) / n, blur(mm * y) / n
+    vx, vy = blur(mm * x * x) / n - mx ** 2, blur(mm * y * y) / n - my ** 2
+    cxy = blur(mm * x * y) / n - mx * my
+    ssim = ((2 * mx * my + 1e-4) * (2 * cxy + 9e-4)) / ((mx ** 2 + my ** 2 + 1e-4) * (vx + vy + 9e-4))
+    return ssim.mean(1)
+
+
+def test_closed_form_ssim_gradient_equals_autograd_in_float64():
+    # The map's backward is written by hand (losses._MaskedSSIM): it must be the exact
+    # derivative, masked and unmasked, for any upstream gradient.
+    pred, gt = _pair(7)
+    m = torch.ones(32, 40, dtype=torch.float64)
+    m[5:17, 9:30] = 0.0
+    m[20:, :6] = 0.5
+    g = torch.Generator().manual_seed(8)
+    upstream = torch.rand(1, 32, 40, generator=g, dtype=torch.float64)
+    for weight in (torch.ones_like(m), m):
+        p1 = pred.clone().requires_grad_(True)
+        smap, _ = masked_ssim_map(p1, gt, weight)
+        (smap * upstream).sum().backward()
+        p2 = pred.clone().requires_grad_(True)
+        ref = _ssim_map_by_autograd(p2, gt, weight)
+        (ref * upstream).sum().backward()
+        assert float((smap - ref).detach().abs().max()) < 1e-12
+        assert float((p1.grad - p2.grad).abs().max()) < 1e-12 * float(p2.grad.abs().max()) + 1e-14
+        assert float(p2.grad.abs().max()) > 1e-3  # the comparison is not between zeros
+
+
+def test_closed_form_ssim_gradient_passes_gradcheck():
+    pred, gt = _pair(9, h=14, w=15)
+    m = torch.ones(14, 15, dtype=torch.float64)
+    m[3:8, 4:9] = 0.0
+    p = pred.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda v: masked_ssim_map(v, gt, m)[0], (p,), eps=1e-6, atol=1e-8)

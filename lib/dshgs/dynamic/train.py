@@ -39,6 +39,7 @@ from ..progress import LogProgress
 from .config import DynamicConfig
 from .scene import DynamicScene
 from ..train.holdout import split_holdout
+from ..runtime import keep_freed_memory
 from ..train.losses import photometric_loss
 
 @dataclass
@@ -82,7 +83,7 @@ def _optimizer(model: Gaussians4D, cfg: DynamicConfig, extent: float) -> torch.o
            "q_right": cfg.lr_quats, "opacity_logits": cfg.lr_opacity, "sh": cfg.lr_sh}
     model.requires_grad_(True)
     return torch.optim.Adam([{"params": [model.params[k]], "lr": lrs[k], "name": k}
-                             for k in PARAM_NAMES], eps=1e-15)
+                             for k in PARAM_NAMES], eps=1e-15, fused=True)  # one kernel a step
 
 
 def _step_lrs(opt: torch.optim.Adam, model: Gaussians4D, cfg: DynamicConfig, extent: float,
@@ -189,6 +190,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     wraps the step loop (a tqdm); `checkpoint` is the runner's Checkpoint (or None);
     `device` "cpu" or "cuda" (the scene stays on the CPU, one frame at a time goes over).
     The returned model and demoted layer are on the CPU."""
+    keep_freed_memory()
     dev = torch.device(device)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)

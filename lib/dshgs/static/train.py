@@ -31,6 +31,7 @@ from .config import StaticConfig
 from ..gaussians.model import GaussianModel
 from ..gaussians.strategy import DefaultStrategy
 from ..train.cameras import Cameras
+from ..runtime import keep_freed_memory
 from ..train.losses import masked_psnr, photometric_loss
 
 @dataclass
@@ -265,6 +266,7 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
     progress: like ctx.progress (iterable, total, desc) -> tqdm. stop_after: return after
     this many steps in total (for tests that simulate a kill).
     """
+    keep_freed_memory()
     if not data.train:
         raise DshgsError("05_static: no training frame (every registered frame is held out)")
     device = torch.device(device)

@@ -65,28 +65,72 @@ def _blur(x: Tensor) -> Tensor:
     return torch.nn.functional.conv2d(x, kh, padding=(SSIM_RADIUS, 0), groups=x.shape[1])
 
 
+class _MaskedSSIM(torch.autograd.Function):
+    """The masked SSIM map with its gradient in closed form (as fused-ssim does on CUDA):
+    autograd through the ~40 elementwise ops of the map spent most of a step's loss time
+    moving [B,3,H,W] temporaries. SSIM_q depends on x only through the window statistics
+    mx, sxx, sxy at q, so dL/dx_p = m_p [B(g dS/dmx / N) + 2 x_p B(g dS/dsxx / N)
+    + y_p B(g dS/dsxy / N)](p), with B the blur (its own adjoint: a symmetric kernel with
+    zero padding) and N the window's static weight: one more 9-channel blur in backward."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, y: Tensor, m: Tensor) -> tuple[Tensor, Tensor]:
+        C = x.shape[1]
+        # the window weight and the five statistics' inputs in one buffer, blurred by one
+        # call (each convolution call has a fixed cost of about a channel's): [B,5C+1,H,W]
+        v = torch.empty((x.shape[0], 5 * C + 1) + x.shape[2:], dtype=x.dtype, device=x.device)
+        mx_, my_ = torch.mul(m, x, out=v[:, :C]), torch.mul(m, y, out=v[:, C:2 * C])
+        torch.mul(mx_, x, out=v[:, 2 * C:3 * C])
+        torch.mul(my_, y, out=v[:, 3 * C:4 * C])
+        torch.mul(mx_, y, out=v[:, 4 * C:5 * C])
+        v[:, 5 * C:] = m
+        blurred = _blur(v)
+        norm = blurred[:, 5 * C:]                       # static weight in each window
+        inv = norm.clamp_min(1e-6).reciprocal_()
+        a, b, sxx, syy, sxy = blurred[:, :5 * C].mul_(inv).split(C, 1)
+        ab = a * b
+        aa_bb = torch.addcmul(b * b, a, a)
+        A = (2 * ab).add_(SSIM_C1)                               # luminance numerator
+        Bc = (sxy - ab).mul_(2).add_(SSIM_C2)                    # contrast-structure numerator
+        Cd = aa_bb + SSIM_C1
+        D = (sxx + syy).sub_(aa_bb).add_(SSIM_C2)
+        S = (A * Bc).div_(Cd * D)
+        ctx.save_for_backward(x, y, m, inv, a, b, A, Bc, Cd, D, S)
+        ctx.mark_non_differentiable(norm)
+        return S.mean(1), norm[:, 0]
+
+    @staticmethod
+    def backward(ctx, grad: Tensor, _grad_norm: Tensor):
+        x, y, m, inv, a, b, A, Bc, Cd, D, S = ctx.saved_tensors
+        C = x.shape[1]
+        g = (inv * grad[:, None]).mul_(1.0 / C) * S            # dL/dS_c / N, times S
+        v = torch.empty((x.shape[0], 3 * C) + x.shape[2:], dtype=x.dtype, device=x.device)
+        rBc, rD = Bc.reciprocal(), D.reciprocal()
+        # dS/dmx = S (2b (1/A - 1/Bc) + 2a (1/D - 1/Cd)), dS/dsxx = -S/D, dS/dsxy = 2S/Bc
+        d_a = A.reciprocal().sub_(rBc).mul_(b)
+        d_a.addcmul_(a, rD - Cd.reciprocal())
+        torch.mul(d_a.mul_(2), g, out=v[:, :C])
+        torch.mul(g, rD, out=v[:, C:2 * C]).neg_()
+        torch.mul(g, rBc, out=v[:, 2 * C:]).mul_(2)
+        q_a, q_xx, q_xy = _blur(v).split(C, 1)
+        dx = torch.addcmul(q_a, x, q_xx, value=2.0).addcmul_(y, q_xy).mul_(m)
+        return dx, None, None
+
+
 def masked_ssim_map(pred: Tensor, gt: Tensor, weight: Tensor) -> tuple[Tensor, Tensor]:
     """SSIM map over static pixels, and where it is defined.
 
     pred, gt [H,W,3] or [B,H,W,3]; weight [H,W] or [B,H,W] (1 = static).
     Returns (ssim [B,H,W] averaged over channels, valid [B,H,W] float: the pixel is static
-    and its window holds at least MIN_WINDOW_WEIGHT of static weight).
+    and its window holds at least MIN_WINDOW_WEIGHT of static weight). Differentiable in
+    `pred` only (the ground truth and the weights are data).
     """
+    if gt.requires_grad or weight.requires_grad:
+        raise ValueError("masked_ssim_map: only pred may require a gradient")
     x, m = _as_batch(pred, weight)
     y, _ = _as_batch(gt, weight)
-    norm = _blur(m)                          # static weight in each window, [B,1,H,W]
-    inv = 1.0 / norm.clamp_min(1e-6)
-    mx_, my_ = m * x, m * y
-    # one blur for all five statistics: [B,15,H,W]
-    stats = _blur(torch.cat([mx_, my_, mx_ * x, my_ * y, mx_ * y], 1)) * inv
-    mx, my, sxx, syy, sxy = stats.split(x.shape[1], 1)
-    vx = sxx - mx * mx
-    vy = syy - my * my
-    cxy = sxy - mx * my
-    num = (2 * mx * my + SSIM_C1) * (2 * cxy + SSIM_C2)
-    den = (mx * mx + my * my + SSIM_C1) * (vx + vy + SSIM_C2)
-    smap = (num / den).mean(1)
-    valid = (m[:, 0] > 0) & (norm[:, 0] >= MIN_WINDOW_WEIGHT)
+    smap, norm = _MaskedSSIM.apply(x, y, m)
+    valid = (m[:, 0] > 0) & (norm >= MIN_WINDOW_WEIGHT)
     return smap, valid.to(x.dtype) * m[:, 0]
 
 

@@ -16,6 +16,10 @@ Hard cases for the motion classifier (motion-notes.md), same room and light:
             epipolar lines (a two-view test cannot see it); the orbiter moves as usual.
   parallax  the camera dollies sideways without turning, 2.5 m past two small static blocks
             ("rocks") that sweep across the view (strong parallax); only the orbiter moves.
+  street    a wide lens (focal 0.67 x the width, ~74 deg) driving 10 m straight down the
+            room, the static boxes parked along it: a car ahead drives away in the camera's
+            lane (its motion is along the epipolar lines through the epipole at the image
+            centre) and a car in the other lane comes towards the camera.
 """
 from __future__ import annotations
 
@@ -27,9 +31,10 @@ from ..errors import DshgsError
 from .geometry import intrinsics, look_at, yaw_pose
 from .textures import LATTICE, Texture, random_texture
 
-SCENES = ("courtyard", "still", "tripod", "parallel", "parallax")
+SCENES = ("courtyard", "still", "tripod", "parallel", "parallax", "street")
 FPS = 10.0
 HFOV_DEG = 60.0
+STREET_FOCAL = 0.67  # x the width: the wide lens of a dash or phone camera (~74 deg across)
 # Direction *towards* the light (world, unit): 35 degrees up on the left, a little
 # behind the camera, so shadows fall to the right of the objects (about 1.3 times
 # their height long), beside them in the view instead of hidden behind them.
@@ -120,13 +125,20 @@ def build_scene(name: str, frames: int = 40, size: tuple[int, int] = (256, 144),
     planes = _room(rng, table)
     static_boxes = _static_boxes(rng, table)
     movers = _movers(rng, table, s, count={"courtyard": 2, "still": 0, "tripod": 1,
-                                           "parallel": 2, "parallax": 2}[name])
+                                           "parallel": 2, "parallax": 2, "street": 0}[name])
     if name == "parallel":
         movers = [_parallel_mover(rng, table, s), movers[1]]
     elif name == "parallax":
         movers = movers[1:]
         static_boxes = static_boxes + _rocks(rng, table)
-    if name == "parallax":
+    elif name == "street":
+        movers = _street_cars(rng, table, s)
+        static_boxes = static_boxes + _parked(rng, table)
+    hfov = HFOV_DEG
+    if name == "street":
+        hfov = float(np.degrees(2 * np.arctan(0.5 / STREET_FOCAL)))
+        w2c = np.stack([_street_camera(si) for si in s])
+    elif name == "parallax":
         w2c = np.stack([_dolly_camera(si) for si in s])
     elif name == "tripod":
         # centred on the slider's path so it stays in view from start to end
@@ -134,7 +146,7 @@ def build_scene(name: str, frames: int = 40, size: tuple[int, int] = (256, 144),
     else:
         w2c = np.stack([_courtyard_camera(si) for si in s])
     return SceneSpec(name=name, seed=int(seed), width=width, height=height, fps=FPS,
-                     K=intrinsics(width, height, HFOV_DEG), world_to_camera=w2c,
+                     K=intrinsics(width, height, hfov), world_to_camera=w2c,
                      light=LIGHT.copy(), ambient=AMBIENT, diffuse=DIFFUSE, planes=planes,
                      static_boxes=static_boxes, movers=movers)
 
@@ -174,6 +186,36 @@ def _dolly_camera(s: float) -> np.ndarray:
     """Sideways dolly (4 m along x), looking straight ahead and a little down, no turn."""
     eye = np.array([-2.0 + 4.0 * s, -7.0, 1.3])
     return look_at(eye, eye + np.array([0.0, 10.0, -0.6]))
+
+
+def _street_camera(s: float) -> np.ndarray:
+    """Driving 10 m forward along y at 1.3 m height in the right lane, looking ahead and a
+    little down, with a slight sway (a real car is not on rails)."""
+    eye = np.array([1.2 + 0.15 * np.sin(np.pi * s), -13.0 + 10.0 * s, 1.3])
+    return look_at(eye, eye + np.array([-0.05, 10.0, -0.8]))
+
+
+def _street_cars(rng: np.random.Generator, table: np.ndarray, s: np.ndarray) -> list[Box]:
+    """Ahead: a car in the camera's lane, 6 m in front at the start, driving away at 1.4 x
+    the camera's speed (the gap grows from 6 to 10 m). Oncoming: a car in the left lane
+    from 14 m ahead, driving towards the camera at its speed (they pass at s ~ 0.7)."""
+    half = np.array([0.8, 1.9, 0.7])  # a car's footprint, long along y (the road)
+    ahead_tex = random_texture(rng, table, kind="tiles", cell=0.3, hue=0.0)      # red
+    oncoming_tex = random_texture(rng, table, kind="stripes", cell=0.25, hue=0.6)  # blue
+    ahead = np.stack([yaw_pose(np.array([1.2, -7.0 + 14.0 * si, half[2]]), 0.0) for si in s])
+    oncoming = np.stack([yaw_pose(np.array([-1.6, 1.0 - 10.0 * si, half[2]]), np.pi) for si in s])
+    return [Box("car_ahead", half, ahead, ahead_tex, moving=True),
+            Box("car_oncoming", half, oncoming, oncoming_tex, moving=True)]
+
+
+def _parked(rng: np.random.Generator, table: np.ndarray) -> list[Box]:
+    """Parked cars along both kerbs (static, near the camera's path: strong parallax)."""
+    specs = [("parked_right_1", (3.6, -8.0)), ("parked_right_2", (3.6, -1.5)),
+             ("parked_left_1", (-4.4, -6.0)), ("parked_left_2", (-4.4, -1.0))]
+    half = np.array([0.8, 1.9, 0.7])
+    return [Box(name, half, yaw_pose(np.array([cx, cy, half[2]]), 0.0)[None],
+                random_texture(rng, table, kind="bricks", cell=0.2))
+            for name, (cx, cy) in specs]
 
 
 def _room(rng: np.random.Generator, table: np.ndarray) -> list[Plane]:

@@ -1,0 +1,48 @@
+"""Issue 18's third hard case: `dshgs synth street`, a wide lens (focal 0.67 x the width)
+driving forward, a car ahead driving away in the camera's lane and an oncoming car. Under
+forward motion every image point moves along its epipolar line through the epipole (the
+image centre), so the paper's two-view test sees neither car; the multi-view verification
+(exact cameras and static depth, motion_scene.py) must find them."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from dshgs.synth import build_scene
+from motion_scene import MotionRun, run_scene
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> MotionRun:
+    return run_scene(tmp_path_factory.mktemp("street"), "street", 24, (320, 180))
+
+
+def test_street_scene_is_a_wide_lens_driving_forward_with_two_cars():
+    spec = build_scene("street", frames=5, size=(320, 180))
+    assert spec.K[0, 0] == pytest.approx(0.67 * 320, rel=1e-9)
+    centres = np.stack([-T[:3, :3].T @ T[:3, 3] for T in spec.world_to_camera])
+    step = np.diff(centres, axis=0)
+    assert np.all(step[:, 1] > 2.0) and np.all(np.abs(step[:, 2]) < 1e-9)   # forward along y
+    ahead, oncoming = (m for m in spec.movers if m.moving)
+    gap = ahead.poses[:, 1, 3] - centres[:, 1]
+    assert gap[0] == pytest.approx(6.0) and gap[-1] == pytest.approx(10.0)   # drives away
+    assert np.all(np.diff(oncoming.poses[:, 1, 3]) < 0)                       # comes towards us
+
+
+def test_two_view_pass_sees_neither_car(run):
+    assert run.J(run.first, run.gt) < 0.1  # measured 0.000 (24 frames 320x180)
+
+
+def test_verification_finds_the_car_ahead_without_flooding_the_frame(run):
+    J0, J1 = run.J(run.first, run.gt), run.J(run.verified, run.gt)
+    assert J1 > J0 + 0.3, (J0, J1)                # measured 0.000 -> 0.456
+    assert run.fp(run.verified, run.gt) < 0.04    # measured 2.85 % of the frame
+    assert run.report.counts["dynamic"] >= 1
+
+
+@pytest.mark.xfail(strict=True, reason="issue 18 asks J >= 0.8 for the street scene's cars: the oncoming "
+                   "car is not found (measured J 0.456; the car ahead is, by depth order)")
+def test_street_cars_reach_the_issues_target(run):
+    assert run.J(run.verified, run.gt) >= 0.8

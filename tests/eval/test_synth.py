@@ -96,8 +96,9 @@ def test_layout_sizes_and_intrinsics(scenes, name):
     assert (cams["width"], cams["height"]) == (W, H)
     assert cams["fps"] > 0
     assert len(cams["frames"]) == FRAMES and w2c.shape == (FRAMES, 4, 4)
-    # 60 degree horizontal field of view, square pixels, COLMAP-centred principal point
-    fx = W / (2 * np.tan(np.radians(30.0)))
+    # 60 degree horizontal field of view (street: a wide lens, focal 0.67 x the width),
+    # square pixels, COLMAP-centred principal point
+    fx = 0.67 * W if name == "street" else W / (2 * np.tan(np.radians(30.0)))
     np.testing.assert_allclose(K, [[fx, 0, W / 2], [0, fx, H / 2], [0, 0, 1]], rtol=1e-12)
     for i, f in enumerate(cams["frames"]):
         assert f["file"] == f"frames/{i:05d}.png"

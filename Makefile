@@ -11,7 +11,7 @@ PROFILE ?= cpu
 RUN_ARGS ?=
 # the demo: a small synth scene and short training, so it ends in a few minutes on 2 CPU cores
 DEMO_FRAMES ?= 16
-DEMO_SETS ?= --set static.iterations=600 --set dynamic.iterations=500
+DEMO_SETS ?= --set static.iterations=600 --set static.densify_until=1 --set dynamic.iterations=500
 PYTEST_ARGS ?=
 # two workers on two cores; a file's tests stay on one worker (module fixtures such as the SLURM cluster)
 PYTEST_WORKERS ?= -n 2 --dist loadfile

@@ -33,7 +33,9 @@ stages:
   05_static:
     needs: [source, 03_classify, 04_sfm]
     params:
-      iterations: 1500  # cpu profile; the paper trains 10k (general) / 30k (street)
+      steps_per_frame: 100  # cpu profile: a budget that follows the clip, 100 steps per training frame
+      min_iterations: 1500  # within [1500, 6000]; the paper trains 10k (general) / 30k (street)
+      iterations: 6000
     resources: {cpus: 4, mem_gb: 16, gpus: 1, timeout_min: 240}
   06_dynamic:
     needs: [source, 03_classify, 04_sfm, 05_static]
@@ -49,7 +51,7 @@ profiles:
     01_sam2: {points_per_side: 64, points_per_batch: 128, crop_n_layers: 1}
     02_roma: {backend: auto}       # RoMa when its weights are configured (roma_weights, dinov2_weights)
     04_sfm: {verify: false}        # the paper's two-view test alone decides the masks
-    05_static: {iterations: 10000, sh_degree: 3, sh_increase_every: 1000, densify_start: 500, densify_stop: 5000,
+    05_static: {iterations: 10000, steps_per_frame: 0, sh_degree: 3, sh_increase_every: 1000, densify_start: 500, densify_stop: 5000,
                 opacity_reset_every: 3000, max_gaussians: 3000000, checkpoint_every: 1000, eval_every: 500}
     06_dynamic: {iterations: 10000}
 

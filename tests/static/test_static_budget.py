@@ -13,7 +13,7 @@ from test_static_resume import small  # noqa: F401  (the 12-frame 64x36 courtyar
 
 
 def test_planned_iterations_follow_the_clip_within_bounds():
-    assert planned_iterations(StaticConfig(iterations=1500), 1000) == 1500       # off: fixed
+    assert planned_iterations(StaticConfig(iterations=1500, steps_per_frame=0), 1000) == 1500  # off: fixed
     cfg = StaticConfig(iterations=4000, steps_per_frame=20, min_iterations=500)
     assert planned_iterations(cfg, 10) == 500                                   # floor
     assert planned_iterations(cfg, 99) == 1980                                  # 20 x 99
@@ -104,7 +104,7 @@ def test_coarse_to_fine_trains_the_first_steps_at_half_size(small):
     torch.set_num_threads(1)
     data, xyz, rgb = small
     log = Log()
-    base = dict(iterations=40, eval_every=0, densify_start=10, densify_every=10, densify_stop=30)
+    base = dict(iterations=40, eval_every=0, densify_start=10, densify_every=10, densify_until=1.0, densify_stop=30)
     fine = train_static(data, xyz, rgb, StaticConfig(**base), log=log)
     res = train_static(data, xyz, rgb, StaticConfig(**base, coarse_fraction=0.5), log=log)
     W, H = data.cams.width, data.cams.height
@@ -113,3 +113,14 @@ def test_coarse_to_fine_trains_the_first_steps_at_half_size(small):
     # it still learns the scene: the last steps' full-size PSNR within 1.5 dB of all-fine training
     assert np.mean(res.curves["psnr"][-10:]) > np.mean(fine.curves["psnr"][-10:]) - 1.5
     assert np.mean(res.curves["psnr"][-10:]) > np.mean(res.curves["psnr"][:5]) + 1.0
+
+
+def test_densification_ends_at_a_fraction_of_the_planned_steps():
+    from dshgs.static.train import densify_stop_step
+
+    cfg = StaticConfig()                                   # cpu defaults: 100 per frame, [1500, 6000]
+    assert planned_iterations(cfg, 35) == 3500 and densify_stop_step(cfg, 3500) == 2345
+    assert planned_iterations(cfg, 5) == 1500 and densify_stop_step(cfg, 1500) == 1005
+    assert planned_iterations(cfg, 200) == 6000 and densify_stop_step(cfg, 6000) == 4000  # densify_stop first
+    paper = StaticConfig(iterations=10000, steps_per_frame=0, densify_stop=5000)
+    assert densify_stop_step(paper, planned_iterations(paper, 35)) == 5000               # as before

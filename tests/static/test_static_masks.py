@@ -67,7 +67,7 @@ def test_masked_pixels_have_no_influence_on_the_model(courtyard):
     noise = torch.randint(0, 256, noisy.shape, generator=g, dtype=torch.uint8)
     noisy[hidden] = noise[hidden]
     assert int(hidden.sum()) > 1000
-    cfg = StaticConfig(iterations=40, densify_start=10, densify_every=10, densify_stop=35,
+    cfg = StaticConfig(iterations=40, densify_start=10, densify_every=10, densify_until=1.0, densify_stop=35,
                       densify_grad=1e-4, sh_degree=0, seed=0, eval_every=0)
     a = train_static(data, xyz, rgb, cfg).model
     b = train_static(type(data)(noisy, data.weights, data.cams, data.train, []), xyz, rgb, cfg).model
@@ -89,7 +89,7 @@ def _train(scene, sfm, mask_dir):
     from dshgs.static.train import train_static
 
     data, norm, xyz, rgb, frac = _data(scene, sfm, mask_dir)
-    cfg = StaticConfig(iterations=ITERS, densify_start=60, densify_every=60, densify_stop=200,
+    cfg = StaticConfig(iterations=ITERS, densify_start=60, densify_every=60, densify_until=1.0, densify_stop=200,
                       sh_degree=0, max_gaussians=40000, seed=0, eval_every=0)
     return world_model(train_static(data, xyz, rgb, cfg).model, norm), float(np.mean(frac))
 

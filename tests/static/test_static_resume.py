@@ -37,7 +37,7 @@ def _cfg():
 
     # densify at 40, 60, 80 and reset opacities at 70: the checkpoint at 50 must carry the
     # gradient statistics, the Adam moments and the RNG that splits draw from.
-    return StaticConfig(iterations=100, densify_start=20, densify_stop=90, densify_every=20,
+    return StaticConfig(iterations=100, densify_start=20, densify_until=1.0, densify_stop=90, densify_every=20,
                        densify_grad=1e-4, opacity_reset_every=70, sh_degree=1,
                        sh_increase_every=30, eval_every=50, seed=3)
 
@@ -71,7 +71,7 @@ def test_same_seed_same_model_other_seed_differs(small):
 
     torch.set_num_threads(1)
     data, xyz, rgb = small
-    cfg = dict(iterations=30, densify_start=10, densify_every=10, densify_stop=25, densify_grad=1e-4)
+    cfg = dict(iterations=30, densify_start=10, densify_every=10, densify_until=1.0, densify_stop=25, densify_grad=1e-4)
     a = train_static(data, xyz, rgb, StaticConfig(**cfg, seed=0)).model
     b = train_static(data, xyz, rgb, StaticConfig(**cfg, seed=0)).model
     c = train_static(data, xyz, rgb, StaticConfig(**cfg, seed=1)).model
@@ -109,7 +109,7 @@ def test_stage_killed_and_rerun_reaches_the_same_metrics(tmp_path):
               "03_classify": masks_from_scene(scene, tmp_path / "03"),
               "04_sfm": sfm_from_scene(scene, tmp_path / "04", n_points=1000)}
     params = dict(stage.PARAMS, iterations=80, densify_start=20, densify_every=20,
-                  densify_stop=70, checkpoint_every=30, eval_every=40, sh_degree=0)
+                  densify_until=1.0, densify_stop=70, checkpoint_every=30, eval_every=40, sh_degree=0)
 
     class Killable(Context):
         kill_at = None

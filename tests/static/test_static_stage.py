@@ -39,7 +39,7 @@ def test_still_scene_trains_to_a_clean_static_model(still, tmp_path):
     torch.set_num_threads(1)  # deterministic, and faster than 2 on a busy 2-core machine
     scene, src, cls, sfm = still
     stage = _stage()
-    params = dict(stage.PARAMS, iterations=ITERS, densify_start=100, densify_stop=250,
+    params = dict(stage.PARAMS, iterations=ITERS, densify_start=100, densify_until=1.0, densify_stop=250,
                   max_gaussians=30000, sh_degree=0, eval_every=100, checkpoint_every=0)
     ctx = Context(out=tmp_path / "out", inputs={"source": src, "03_classify": cls, "04_sfm": sfm},
                   params=params, show_progress=False)

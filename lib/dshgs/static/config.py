@@ -16,7 +16,7 @@ BACKGROUNDS = ("random", "black", "white")
 
 @dataclass
 class StaticConfig:
-    iterations: int = param(1500, "training steps (one frame each); the most when `steps_per_frame` > 0", lo=1)
+    iterations: int = param(6000, "training steps (one frame each); the most when `steps_per_frame` > 0", lo=1)
     ssim_lambda: float = param(0.2, "weight of the D-SSIM term", lo=0, hi=1)
     sh_degree: int = param(1, "highest SH degree (paper profile 3)", lo=0, hi=3)
     sh_increase_every: int = param(250, "raise the SH degree in use every this many steps (3DGS: 1000)", lo=1)
@@ -25,21 +25,23 @@ class StaticConfig:
     init_opacity: float = param(0.1, "initial opacity", lo=0, hi=1, lo_open=True, hi_open=True)
     random_init: int = param(0, "random grey points added to the SfM ones (uniform in [-1,1]^3)", lo=0)
     densify_start: int = param(100, "first step that clones/splits/prunes (3DGS: 500)", lo=0)
-    densify_stop: int = param(1000, "last step that clones/splits/prunes (3DGS: 15000)", lo=0)
+    densify_stop: int = param(4000, "last step that clones/splits/prunes, at most (3DGS: 15000)", lo=0)
+    densify_until: float = param(0.67, "densification ends at this fraction of the planned steps, or at "
+                                 "densify_stop if that comes first (3DGS: 0.5)", lo=0, hi=1)
     densify_every: int = param(100, "steps between densifications (3DGS: 100)", lo=1)
     densify_grad: float = param(0.0002, "mean screen-space gradient (NDC units) above which a Gaussian is "
                                 "cloned (small) or split (large)", lo=0, lo_open=True)
     opacity_reset_every: int = param(0, "opacity reset period (0 = never; 3DGS: 3000, too long for cpu runs)", lo=0)
     prune_opacity: float = param(0.005, "prune Gaussians below this opacity", lo=0, hi=1)
-    max_gaussians: int = param(60000, "hard cap on the number of Gaussians (also caps the initial points)", lo=1)
+    max_gaussians: int = param(150000, "hard cap on the number of Gaussians (also caps the initial points)", lo=1)
     background: str = param("random", "training background: `random` (a uniform random colour per step: the "
                             "model cannot use the background to explain pixels), `black`, `white`; renders "
                             "use black (white for `white`)", choices=BACKGROUNDS)
     seed: int = param(0, "seeds the initial subsampling, the frame order, backgrounds and splits")
     eval_every: int = param(100, "held-out PSNR for the curves every this many steps (0 = off)", lo=0)
-    steps_per_frame: float = param(0.0, "> 0: clamp(steps_per_frame x training frames, min_iterations, "
+    steps_per_frame: float = param(100.0, "> 0: clamp(steps_per_frame x training frames, min_iterations, "
                                    "iterations) steps; 0: exactly `iterations` (metrics.json `planned_steps`)", lo=0)
-    min_iterations: int = param(500, "the fewest steps under steps_per_frame, and the first step an early stop "
+    min_iterations: int = param(1500, "the fewest steps under steps_per_frame, and the first step an early stop "
                                 "may end at", lo=1)
     early_stop_patience: int = param(0, "> 0: stop once this many held-out evaluations in a row have not beaten "
                                      "the best by `early_stop_delta` dB (0 = off; needs held-out frames)", lo=0)

@@ -202,10 +202,17 @@ def initial_model(points: np.ndarray, colors: np.ndarray, cfg: StaticConfig,
                                      sh_degree=cfg.sh_degree, init_opacity=cfg.init_opacity)
 
 
-def make_strategy(cfg: StaticConfig) -> DefaultStrategy:
+def densify_stop_step(cfg: StaticConfig, total: int) -> int:
+    """The last densification step: `densify_until` of the planned steps (the model must
+    stop growing early enough for the last third to refine what it has), at most
+    densify_stop."""
+    return min(cfg.densify_stop, int(round(cfg.densify_until * total)))
+
+
+def make_strategy(cfg: StaticConfig, total: int) -> DefaultStrategy:
     return DefaultStrategy(prune_opa=cfg.prune_opacity, grow_grad2d=cfg.densify_grad,
                            refine_start_iter=cfg.densify_start,
-                           refine_stop_iter=cfg.densify_stop + 1,
+                           refine_stop_iter=densify_stop_step(cfg, total) + 1,
                            refine_every=cfg.densify_every,
                            reset_every=cfg.opacity_reset_every if cfg.opacity_reset_every > 0 else 1 << 62,
                            cap_max=cfg.max_gaussians)
@@ -271,7 +278,8 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
         raise DshgsError("05_static: no training frame (every registered frame is held out)")
     device = torch.device(device)
     torch.manual_seed(cfg.seed)
-    strategy = make_strategy(cfg)
+    total = planned_iterations(cfg, len(data.train))
+    strategy = make_strategy(cfg, total)
     start, resumed, wall, curves = 0, None, 0.0, _new_curves()
     loaded = checkpoint.load() if checkpoint is not None else None
     if loaded is not None:
@@ -293,10 +301,11 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
         sstate = strategy.initialize_state(scene_scale=cfg.extent)
     viewmats, Ks = data.cams.viewmats.to(device), data.cams.Ks.to(device)
     W, H = data.cams.width, data.cams.height
-    total = planned_iterations(cfg, len(data.train))
-    if log and total != cfg.iterations:
-        log.info(f"05_static: {total} steps ({cfg.steps_per_frame:g} per training frame x "
-                 f"{len(data.train)} frames, within [{cfg.min_iterations}, {cfg.iterations}])")
+    if log:
+        budget = (f"{cfg.steps_per_frame:g} per training frame x {len(data.train)} frames, within "
+                  f"[{cfg.min_iterations}, {cfg.iterations}]" if cfg.steps_per_frame > 0 else "iterations")
+        log.info(f"05_static: {total} steps ({budget}), densifying until step "
+                 f"{densify_stop_step(cfg, total)}, at most {cfg.max_gaussians} Gaussians")
     end = total if stop_after is None else min(total, stop_after)
     stopped_early = None
 

@@ -177,3 +177,48 @@ def test_verify_regions_cheirality_of_a_mover_faster_than_the_camera():
     rows = {r["id"]: r for r in rep.rows}
     assert rows[2]["verdict"] == "dynamic" and rows[2]["decided_by"] == "cheirality"
     assert rows[1]["verdict"] == "static"
+
+
+def test_verify_regions_contact_finds_oncoming_traffic():
+    """A camera driving forward (1 m a frame, 1.3 m above the ground; world = OpenCV axes,
+    y down, the ground at y = 1.3). Region 2: a car's front coming towards it at the same
+    speed: k = 1/2, its static reading at half the depth fits every view, lies in front of
+    the road (depth order passes), but its lower edge, on the road in the image, floats
+    0.65 m above it. Region 4: a static box standing on the road (its contact is on the
+    ground). Region 1: the road, region 3: a far wall."""
+    L = 5
+    poses = _poses(L, step=(0.0, 0.0, 1.0), yaw_step=0.0)
+    rng = np.random.default_rng(4)
+
+    def static(lo, hi, n):
+        return np.repeat(rng.uniform(lo, hi, size=(n, 3))[:, None], L, axis=1)
+
+    road = static([-4, 1.3, 7], [4, 1.3, 30], 900)
+    wall = static([-6, -3, 40], [6, 1.2, 40.2], 300)
+    box = static([1.5, 0.5, 10.0], [2.5, 1.3, 10.2], 150)
+    car0 = rng.uniform([-1.2, 0.3, 14.0], [-0.2, 1.3, 14.1], size=(200, 3))
+    car = np.stack([car0 + [0, 0, -1.0 * t] for t in range(L)], axis=1)
+    # the road behind the car and the box is hidden: no track of it there
+    tracks = _tracks_of({1: road, 2: car, 3: wall, 4: box}, poses, 0.2, rng)
+    maps = _id_maps(tracks, L)
+    seen = np.ones(len(tracks), bool)
+    for t in range(L):
+        x = np.clip(np.round(tracks.xy[:, t]).astype(int), 0, [W - 1, H - 1])
+        seen &= (tracks.region != 1) | (maps[t][x[:, 1], x[:, 0]] == 1)
+    tracks = Tracks(tracks.xy[seen], tracks.frame[seen], tracks.region[seen])
+    points = np.concatenate([road[:, 0], wall[:, 0], box[:, 0]])
+    tags = np.r_[np.ones(len(road), np.int64), np.full(len(wall), 3), np.full(len(box), 4)]
+    rep = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H), {},
+                         maps)
+    rows = {r["id"]: r for r in rep.rows}
+    g = rep.counts["ground"]
+    np.testing.assert_allclose(g["normal"], [0, -1, 0], atol=1e-2)
+    assert abs(g["camera_height"] - 1.3) < 0.01
+    assert rows[2]["fail_reprojection"] < 0.2 and not rows[2]["fail_depth_order"]  # blind to both
+    assert rows[2]["verdict"] == "dynamic" and rows[2]["decided_by"] == "contact", rows[2]
+    assert rows[4]["judged_contact"] >= 20 and rows[4]["fail_contact"] == 0.0
+    assert rows[4]["verdict"] == "static" and rows[1]["verdict"] == "static"
+    # without the contact test the car passes
+    off = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H),
+                         {"verify_contact": False}, maps)
+    assert {r["id"]: r for r in off.rows}[2]["verdict"] != "dynamic"

@@ -43,6 +43,7 @@ def test_verification_finds_the_car_ahead_without_flooding_the_frame(run):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 18 asks J >= 0.8 for the street scene's cars: the oncoming "
-                   "car is not found (measured J 0.456; the car ahead is, by depth order)")
+                   "car is not found (measured J 0.456; the car ahead is, by depth order): stage 01's classical "
+                   "instances merge it with the road, so the contact test never sees it as a region of its own")
 def test_street_cars_reach_the_issues_target(run):
     assert run.J(run.verified, run.gt) >= 0.8

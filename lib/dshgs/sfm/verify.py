@@ -19,13 +19,17 @@ frames (triangulate.py) and asked three questions that need no appearance model:
                 rho_static the farthest SfM point near the track that projects onto the
                 region in this frame but was observed elsewhere (static_inverse_depth). A
                 point "at infinity" (rho = 0) in front of a static wall fails this too.
+  contact       (contact.py) where the region meets the ground in the image, its static
+                reading floats above the ground plane by more than verify_contact_float x
+                the camera's height: oncoming traffic, which the three tests above cannot
+                see (its static reading is nearer, not behind anything).
 sigma_rho, the inverse-depth uncertainty, is sqrt(2) x threshold angle (the reprojection
 threshold / focal: what a track that passes may be off by) / effective baseline
 (baseline between the track's first and last cameras, perpendicular to the ray): a track
 seen along the direction of travel (no parallax) can fail neither depth test.
 
 A region (stage 01 instance) is dynamic when the lower Wilson bound (wilson_z) of its tracks'
-failure rate in one test reaches `dynamic_frac` (`depth_frac` for depth order: a static
+failure rate in one test reaches `dynamic_frac` (`depth_frac` for depth order and contact: a static
 region can never lie behind the static scene, a mover along the epipolar lines shows it only
 where its static interpretation sinks under the ground); static when the upper bound of
 every rate is at most `static_frac`; otherwise (or under `min_tracks` tracks) the first pass
@@ -38,12 +42,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..classify.classify import ratio_upper
+from . import contact as contact_cue
 from .tracks import Tracks
 from .triangulate import triangulate
 from ..params import defaults
 from .config import VerifyConfig, check_stage_params
 
-VERIFY_DEFAULTS = defaults(VerifyConfig)  # every verify_* param, its doc and range: config.py
+VERIFY_DEFAULTS = defaults(VerifyConfig)
+GEOMETRIC = ("depth_order", "contact")  # tests a static region can never fail: verify_depth_frac  # every verify_* param, its doc and range: config.py
 
 
 def check_verify_params(params: dict) -> None:
@@ -241,6 +247,12 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
     rho_med = np.nanmedian(np.where(valid, rho, np.nan), axis=1)
     fails_cheir = rho_med < -z * sigma_rho
 
+    # --- contact: where the region meets the ground in the image, its static reading must
+    # not float above the ground (contact.py)
+    fails_contact, contact_ok, ground = _contact_test(p, fit, rho_med, sigma_rho, C[idx, first], points, poses, camera,
+                                                      xy, fr, valid, region, id_maps, size)
+    counts["ground"] = ground.to_json() if ground is not None else None
+
     # the depth test and the verdicts in rounds: the SfM points of a region found dynamic
     # (a mover the first pass missed, triangulated by COLMAP at its wrong static depth) are
     # no static surface for the others; drop them and decide again (at most 3 rounds)
@@ -282,7 +294,7 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
 
         # cheirality can only be judged with a baseline: sigma_rho finite and small enough
         cheir_ok = np.isfinite(sigma_rho) & (b_perp > 0)
-        fails = fails_rep | fails_cheir | fails_depth
+        fails = fails_rep | fails_cheir | fails_depth | fails_contact
         rows = []
         min_tracks = int(p["verify_min_tracks"])
         dyn_frac, sta_frac = float(p["verify_dynamic_frac"]), float(p["verify_static_frac"])
@@ -296,7 +308,8 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
             tests, bounds = {}, {}
             for name, fail, can in (("reprojection", fails_rep, np.ones(N, bool)),
                                     ("cheirality", fails_cheir, cheir_ok),
-                                    ("depth_order", fails_depth, depth_ok)):
+                                    ("depth_order", fails_depth, depth_ok),
+                                    ("contact", fails_contact, contact_ok)):
                 m = int((s & can).sum())
                 nf = int(fail[s & can].sum())
                 tests[name] = (nf / m if m >= min_tracks else None, m)
@@ -317,9 +330,9 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
             if n < min_tracks:
                 row.update(verdict="undecided", decided_by="none",
                            why=f"{n} tracks (< {min_tracks})")
-            elif any(low[k] >= (depth_frac if k == "depth_order" else dyn_frac) for k in low):
-                by = max(low, key=lambda k: low[k] - (depth_frac if k == "depth_order" else dyn_frac))
-                need = depth_frac if by == "depth_order" else dyn_frac
+            elif any(low[k] >= (depth_frac if k in GEOMETRIC else dyn_frac) for k in low):
+                by = max(low, key=lambda k: low[k] - (depth_frac if k in GEOMETRIC else dyn_frac))
+                need = depth_frac if by in GEOMETRIC else dyn_frac
                 row.update(verdict="dynamic", decided_by=by,
                            why=f"{by}: {100 * rated[by]:.0f}% of {tests[by][1]} tracks fail (lower "
                                f"bound {100 * low[by]:.0f}% >= {100 * need:.0f}%)")
@@ -341,5 +354,65 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
                    for v in ("dynamic", "static", "undecided")})
     counts["tracks_failing"] = {"reprojection": int(fails_rep.sum()),
                                 "cheirality": int(fails_cheir.sum()),
-                                "depth_order": int(fails_depth.sum())}
+                                "depth_order": int(fails_depth.sum()),
+                                "contact": int(fails_contact.sum())}
     return VerifyReport(rows, noise, counts, xy, fr, valid, fails)
+
+
+def _contact_test(p, fit, rho_med, sigma_rho, centre0, points, poses, camera, xy, fr, valid, region,
+                  id_maps, size):
+    """(fails [N], judged [N], the ground plane or None): a track is judged where one of its
+    observations lies in its region's contact band (contact.contact_band); it fails when its
+    static reading is above the ground by more than verify_contact_float x the camera
+    height, beyond verify_z sigmas of its depth."""
+    N = len(region)
+    fails, judged = np.zeros(N, bool), np.zeros(N, bool)
+    if not p["verify_contact"] or len(points) < 50 or len(poses) < 2:
+        return fails, judged, None
+    Rs = np.stack([poses[f][:3, :3] for f in sorted(poses)])
+    ts = np.stack([poses[f][:3, 3] for f in sorted(poses)])
+    centres = -np.einsum("cji,cj->ci", Rs, ts)
+    ups = -Rs[:, 1, :]  # image y points down: the camera's up in the world is -R^T e_y
+    ground = contact_cue.fit_ground_plane(points, centres, ups, seed=int(p.get("seed", 0)))
+    if ground is None:
+        return fails, judged, None
+    W, H = size
+    h, w = np.asarray(id_maps[0]).shape
+    sx, sy = w / W, h / H
+    # ground regions: instances whose own tracks triangulate onto the plane (a mover's
+    # tracks read at a wrong depth are off it; SfM points of the ground hidden behind a car
+    # would land on the car, so they cannot say which instance is ground)
+    X = fit.X
+    finite = np.isfinite(X).all(1) & (rho_med > 0)
+    on_plane = finite & (np.abs(ground.height(np.where(finite[:, None], X, 0.0))) < ground.threshold)
+    gids = contact_cue.ground_regions(np.where(finite, region, 0), on_plane)
+    if not gids:
+        return fails, judged, ground
+    gap = max(1, int(round(float(p["verify_contact_band_frac"]) * max(h, w))))
+    at_contact = np.zeros(valid.shape, bool)
+    for f in poses:
+        sel = valid & (fr == f)
+        if not sel.any() or f >= len(id_maps):
+            continue
+        band = contact_cue.contact_band(id_maps[f], gids, gap)
+        n_i, l_i = np.nonzero(sel)
+        c = np.clip(np.floor(xy[n_i, l_i, 0] * sx).astype(int), 0, w - 1)
+        r = np.clip(np.floor(xy[n_i, l_i, 1] * sy).astype(int), 0, h - 1)
+        idm = np.asarray(id_maps[f])
+        at_contact[n_i, l_i] = band[r, c] & (idm[r, c] == region[n_i])
+    # the static reading X, moved along its ray from the first camera within verify_z sigmas
+    # of inverse depth: the point may be as far as 1 / (rho - z sigma) (at infinity when that
+    # is <= 0). It floats when even the farthest reading is above the allowed height. Only
+    # rays that point down to the ground can be judged (a ray above the horizon meets no
+    # flat ground, whatever the depth).
+    z = float(p["verify_z"])
+    ok = finite & np.isfinite(sigma_rho)
+    Xs = np.where(ok[:, None], X, 0.0)
+    h_c = ground.height(centre0)                      # the first camera's height
+    down = (Xs - centre0) @ ground.normal             # height change from the camera to X
+    judged = at_contact.any(1) & ok & (down < 0) & ~np.isin(region, np.fromiter(gids, np.int64))
+    rho_far = rho_med - z * sigma_rho
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lowest = np.where(rho_far > 0, h_c + down * rho_med / rho_far, -np.inf)
+    fails = judged & (lowest > float(p["verify_contact_float"]) * ground.camera_height)
+    return fails, judged, ground

@@ -34,8 +34,8 @@ stages:
     needs: [source, 03_classify, 04_sfm]
     params:
       steps_per_frame: 100  # cpu profile: a budget that follows the clip, 100 steps per training frame
-      min_iterations: 1500  # within [1500, 6000]; the paper trains 10k (general) / 30k (street)
-      iterations: 6000
+      min_iterations: 1500  # within [1500, 4000]; the paper trains 10k (general) / 30k (street)
+      iterations: 4000
     resources: {cpus: 4, mem_gb: 16, gpus: 1, timeout_min: 240}
   06_dynamic:
     needs: [source, 03_classify, 04_sfm, 05_static]

@@ -87,7 +87,7 @@ def test_readme_edits_make_nothing_stale_and_a_param_flipped_back_reuses(real_pi
     assert _keys(real_pipeline, tiny_frames, tmp_path / "art") == k0
     k1 = _keys(real_pipeline, tiny_frames, tmp_path / "art", sets=["static.iterations=77"])
     assert [s for s in k0 if k0[s] != k1[s]] == ["05_static", "06_dynamic"]
-    assert _keys(real_pipeline, tiny_frames, tmp_path / "art", sets=["static.iterations=6000"]) == k0
+    assert _keys(real_pipeline, tiny_frames, tmp_path / "art", sets=["static.iterations=4000"]) == k0
 
 
 def test_status_names_the_library_file_whose_change_made_a_stage_stale(tmp_path, pkg_copy, tiny_frames):

@@ -118,9 +118,10 @@ def test_coarse_to_fine_trains_the_first_steps_at_half_size(small):
 def test_densification_ends_at_a_fraction_of_the_planned_steps():
     from dshgs.static.train import densify_stop_step
 
-    cfg = StaticConfig()                                   # cpu defaults: 100 per frame, [1500, 6000]
+    cfg = StaticConfig()                                   # cpu defaults: 100 per frame, [1500, 4000]
     assert planned_iterations(cfg, 35) == 3500 and densify_stop_step(cfg, 3500) == 2345
     assert planned_iterations(cfg, 5) == 1500 and densify_stop_step(cfg, 1500) == 1005
-    assert planned_iterations(cfg, 200) == 6000 and densify_stop_step(cfg, 6000) == 4000  # densify_stop first
+    assert planned_iterations(cfg, 200) == 4000 and densify_stop_step(cfg, 4000) == 2680
+    assert densify_stop_step(StaticConfig(densify_stop=2000), 4000) == 2000            # densify_stop first
     paper = StaticConfig(iterations=10000, steps_per_frame=0, densify_stop=5000)
     assert densify_stop_step(paper, planned_iterations(paper, 35)) == 5000               # as before

@@ -16,7 +16,7 @@ BACKGROUNDS = ("random", "black", "white")
 
 @dataclass
 class StaticConfig:
-    iterations: int = param(6000, "training steps (one frame each); the most when `steps_per_frame` > 0", lo=1)
+    iterations: int = param(4000, "training steps (one frame each); the most when `steps_per_frame` > 0", lo=1)
     ssim_lambda: float = param(0.2, "weight of the D-SSIM term", lo=0, hi=1)
     sh_degree: int = param(1, "highest SH degree (paper profile 3)", lo=0, hi=3)
     sh_increase_every: int = param(250, "raise the SH degree in use every this many steps (3DGS: 1000)", lo=1)
@@ -33,7 +33,7 @@ class StaticConfig:
                                 "cloned (small) or split (large)", lo=0, lo_open=True)
     opacity_reset_every: int = param(0, "opacity reset period (0 = never; 3DGS: 3000, too long for cpu runs)", lo=0)
     prune_opacity: float = param(0.005, "prune Gaussians below this opacity", lo=0, hi=1)
-    max_gaussians: int = param(150000, "hard cap on the number of Gaussians (also caps the initial points)", lo=1)
+    max_gaussians: int = param(120000, "hard cap on the number of Gaussians (also caps the initial points)", lo=1)
     background: str = param("random", "training background: `random` (a uniform random colour per step: the "
                             "model cannot use the background to explain pixels), `black`, `white`; renders "
                             "use black (white for `white`)", choices=BACKGROUNDS)

@@ -1,0 +1,125 @@
+"""Issue 20's real clips: every DAVIS clip in shared/ end to end with the default (cpu)
+profile at 480 px, then `dshgs export` and `dshgs eval` against DAVIS's masks. Per clip:
+wall minutes per stage and in total, render PSNR at the processing size (06's metrics.json:
+mean and worst frame, static and dynamic pixels), 05's held-out PSNR, the Gaussian counts,
+masks J, and the render PSNR at the GT size. Writes bench/results/davis_e2e_all.json after
+every clip (a sweep stopped part-way keeps what finished).
+
+    .venv/bin/python bench/eval_davis_e2e.py [--clips blackswan,dog] [--artifacts artifacts]
+        [--set static.iterations=4000 ...]
+
+The issue asks mean >= 28 dB at the processing size, >= 24 dB on the worst frame and
+<= 20 min per clip on 2 cores.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH_TIMEOUT_S = 7200  # 8 clips of 10-15 min each on 2 cores
+CLIPS = ["blackswan", "bmx-trees", "breakdance", "camel", "car-roundabout", "car-shadow", "dog",
+         "horsejump-high"]
+DSHGS = [sys.executable, "-m", "dshgs.cli"]
+
+
+def _latest(store: Path, stage: str) -> Path:
+    dirs = [d for d in (store / stage).iterdir() if (d / "metrics.json").is_file() or (d / "manifest.json").is_file()]
+    return max(dirs, key=lambda d: d.stat().st_mtime)
+
+
+def _stage_seconds(store: Path) -> dict:
+    out = {}
+    for stage in ("source", "01_sam2", "02_roma", "03_classify", "04_sfm", "05_static", "06_dynamic"):
+        try:
+            m = json.loads((_latest(store, stage) / "manifest.json").read_text())
+            out[stage] = round(float(m.get("wall_seconds", float("nan"))), 1)
+        except (OSError, ValueError):
+            out[stage] = None
+    return out
+
+
+def run_clip(clip: str, data: Path, artifacts: Path, sets: list[str], log_dir: Path) -> dict:
+    name = f"davis-{clip}"
+    extra = [a for s in sets for a in ("--set", s)]
+    log = log_dir / f"{clip}.log"
+    t0 = time.perf_counter()
+    with open(log, "w") as f:
+        rc = subprocess.call(DSHGS + ["run", str(data / clip), "--name", name, "--profile", "cpu",
+                                      "--artifacts", str(artifacts)] + extra, stdout=f, stderr=subprocess.STDOUT)
+    run_s = time.perf_counter() - t0
+    rec = {"clip": clip, "rc": rc, "run_minutes": round(run_s / 60, 2), "log": str(log)}
+    if rc != 0:
+        rec["error"] = log.read_text().strip().splitlines()[-1:]
+        return rec
+    store = artifacts / name
+    rec["stage_seconds"] = _stage_seconds(store)
+    m6 = json.loads((_latest(store, "06_dynamic") / "metrics.json").read_text())
+    m5 = json.loads((_latest(store, "05_static") / "metrics.json").read_text())
+    per = [p for p in (m6.get("per_frame") or {}).get("psnr", []) if p is not None]
+    rec.update({"frames": len(per) or None, "render_psnr": m6.get("psnr"),
+                "render_psnr_worst_frame": min(per) if per else None,
+                "render_psnr_static": m6.get("psnr_static"), "render_psnr_dynamic": m6.get("psnr_dynamic"),
+                "static_holdout_psnr": (m5.get("holdout") or {}).get("psnr"), "static_steps": m5.get("steps"),
+                "static_gaussians": m5.get("gaussians"), "dynamic_gaussians": m6.get("dynamic_gaussians"),
+                "dynamic_trained": m6.get("trained")})
+    out = ROOT / "out" / name
+    with open(log, "a") as f:
+        subprocess.call(DSHGS + ["export", name, "--out", str(out), "--artifacts", str(artifacts)],
+                        stdout=f, stderr=subprocess.STDOUT)
+        subprocess.call(DSHGS + ["eval", str(out), "--gt", str(data / clip), "--json", str(out / "eval.json")],
+                        stdout=f, stderr=subprocess.STDOUT)
+    try:
+        ev = json.loads((out / "eval.json").read_text())
+        rec.update({"masks_J": ev["masks"]["J"], "render_psnr_gt_size": ev["render"]["psnr"]})
+    except (OSError, KeyError, ValueError):
+        rec["eval_error"] = "no eval.json (see the log)"
+    rec["total_minutes"] = round((time.perf_counter() - t0) / 60, 2)
+    return rec
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--clips", default=",".join(CLIPS))
+    ap.add_argument("--artifacts", default=str(ROOT / "artifacts"))
+    ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "davis_e2e_all.json"))
+    a = ap.parse_args()
+    data = Path(os.environ.get("DSHGS_DATA", ROOT.parent / "shared" / "data")) / "davis"
+    if not data.is_dir():
+        raise SystemExit(f"no DAVIS data at {data} (set DSHGS_DATA)")
+    log_dir = Path("/tmp/dshgs_davis_e2e")
+    log_dir.mkdir(parents=True, exist_ok=True)
+    out_path = Path(a.out)
+    blob = json.loads(out_path.read_text()) if out_path.is_file() else {}
+    blob.update({"what": __doc__.splitlines()[0], "date": dt.date.today().isoformat(), "set": a.set,
+                 "machine": f"{os.cpu_count()} CPUs"})
+    clips = blob.setdefault("clips", {})
+    for clip in a.clips.split(","):
+        print(f"{clip}: running", flush=True)
+        rec = run_clip(clip, data, Path(a.artifacts), a.set, log_dir)
+        clips[clip] = rec
+        done = [c for c in clips.values() if c.get("render_psnr") is not None]
+        if done:
+            blob["summary"] = {
+                "clips": len(done),
+                "mean_render_psnr": round(sum(c["render_psnr"] for c in done) / len(done), 2),
+                "worst_frame_psnr": round(min(c["render_psnr_worst_frame"] for c in done), 2),
+                "max_minutes": max(c["total_minutes"] for c in done)}
+        blob["table_rows"] = [{"stage": "e2e", "backend": "cpu profile", "case": f"DAVIS {c['clip']} 480 px",
+                               "seconds": round(60 * c.get("total_minutes", c["run_minutes"]), 1),
+                               "metric": "render_psnr", "value": c.get("render_psnr"),
+                               "notes": f"worst frame {c.get('render_psnr_worst_frame')}; masks J {c.get('masks_J')}",
+                               "device": "cpu"} for c in clips.values()]
+        out_path.write_text(json.dumps(blob, indent=1))
+        print(f"{clip}: {json.dumps({k: v for k, v in rec.items() if k not in ('log', 'stage_seconds')})}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -237,3 +237,52 @@ def test_top_down_basis_and_plot(tmp_path):
     plot_trajectory(path, [T, None, T], np.zeros((5, 3)), np.zeros((5, 3), np.uint8), "t")
     img = cv2.imread(str(path))
     assert img is not None and img.shape[0] > 100
+
+
+def test_mapping_ladder_treats_a_model_without_points_as_failed(monkeypatch, tmp_path):
+    """DAVIS car-roundabout: the incremental mapper's seed 0 returned 47 of 75 frames held by
+    3 points. Such a model must not end the ladder: the next attempts run, the healthy one
+    is kept, and registration.json lists every attempt with its points."""
+    import logging
+
+    from dshgs.sfm import colmap, reconstruction
+
+    class Model:
+        def __init__(self, frames, points):
+            self.f, self.p = frames, points
+
+        def num_reg_images(self):
+            return self.f
+
+        def num_points3D(self):
+            return self.p
+
+    answers = {("incremental", 0): Model(47, 3), ("incremental", 1): Model(30, 4000),
+               ("incremental", 2): Model(60, 9000), ("global", 0): Model(75, 20000)}
+    calls = []
+
+    def fake(kind):
+        def run(db, image_dir, out, spec, threads, seed, min_model, names):
+            calls.append((kind, seed))
+            return [answers[(kind, seed)]]
+        return run
+
+    monkeypatch.setattr(colmap, "map_incremental", fake("incremental"))
+    monkeypatch.setattr(colmap, "map_global", fake("global"))
+    reg = {"warnings": [], "timings_s": {}}
+    p = {"mapper": "incremental", "mapper_retries": 3, "seed": 0, "num_threads": 1}
+    spec = type("Spec", (), {"known": True})()
+    used, models = reconstruction._map_with_retries(p, 37.5, tmp_path / "db", tmp_path, tmp_path, spec, 10,
+                                                    reg, logging.getLogger("test"))
+    # seed 0 is degenerate (3 < 10 x 47), seed 1 too few frames, seed 2 healthy and enough
+    assert calls == [("incremental", 0), ("incremental", 1), ("incremental", 2)]
+    assert used == "incremental" and models[0].num_reg_images() == 60
+    att = reg["mapping_attempts"]
+    assert [a["degenerate"] for a in att] == [True, False, False] and att[0]["points"] == 3
+    # every incremental attempt degenerate: the global mapper is tried, and kept
+    answers[("incremental", 2)] = Model(60, 100)
+    calls.clear()
+    reg = {"warnings": [], "timings_s": {}}
+    used, models = reconstruction._map_with_retries(p, 37.5, tmp_path / "db", tmp_path, tmp_path, spec, 10,
+                                                    reg, logging.getLogger("test"))
+    assert calls[-1] == ("global", 0) and used == "global" and models[0].num_reg_images() == 75

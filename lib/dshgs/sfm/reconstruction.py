@@ -269,18 +269,25 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
     return result
 
 
+MIN_POINTS_PER_FRAME = 10  # fewer 3D points per registered frame: a degenerate model (see below)
+
+
 def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, work: Path, spec: CameraSpec,
                       min_model: int, reg: dict, log, image_names: list[str] | None = None) -> tuple[str, list]:
     """Map; while the largest model has fewer than `need` frames, try again: the same mapper
     with the next seeds (the incremental mapper's initial pair and RANSAC draws decide whether
     a thin clip is linked into one model or broken into pieces), then the other mapper. Each
     attempt is seeded, so the ladder is as reproducible as one run. Keeps the attempt with
-    the most registered frames; every attempt is logged and listed in registration.json."""
+    the most registered frames; every attempt is logged and listed in registration.json.
+    A model with fewer than MIN_POINTS_PER_FRAME 3D points per registered frame counts as
+    registering none (measured: DAVIS car-roundabout, incremental seed 0, 47 frames held by
+    3 points after COLMAP's final filtering; every pose of such a model is a guess)."""
     other = "global" if p["mapper"] == "incremental" else "incremental"
     retries, seed0 = int(p["mapper_retries"]), int(p["seed"])
     ladder = [(p["mapper"], seed0 + k) for k in range(max(1, retries))] + ([(other, seed0)] if retries else [])
     attempts: list[dict] = []
     best: tuple[str, list] | None = None
+    best_key = (-1, -1)
     for k, (mapper, seed) in enumerate(ladder):
         t0 = time.perf_counter()
         db = database
@@ -291,17 +298,27 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
         fn = colmap.map_incremental if mapper == "incremental" else colmap.map_global
         models = fn(db, image_dir, work / f"sparse_{k}", spec, p["num_threads"], seed, min_model, image_names)
         got = models[0].num_reg_images() if models else 0
-        attempts.append({"mapper": mapper, "seed": seed, "registered": got, "models": len(models),
+        points = models[0].num_points3D() if models else 0
+        degenerate = got > 0 and points < MIN_POINTS_PER_FRAME * got
+        usable = 0 if degenerate else got
+        attempts.append({"mapper": mapper, "seed": seed, "registered": got, "points": points,
+                         "degenerate": degenerate, "models": len(models),
                          "seconds": round(time.perf_counter() - t0, 2)})
-        if best is None or got > max(a["registered"] for a in attempts[:-1]):
-            best = (mapper, models)
-        if got >= need:
+        if (usable, points) > best_key:
+            best, best_key = (mapper, models), (usable, points)
+        if usable >= need:
             break
         if k + 1 < len(ladder):
-            log.warning("04_sfm: %s mapper (seed %d) registered %d frames (< %.0f needed); trying %s (seed %d)",
-                        mapper, seed, got, need, *ladder[k + 1])
+            why = (f"registered {got} frames with only {points} 3D points (< {MIN_POINTS_PER_FRAME} per frame: "
+                   "a degenerate model)" if degenerate else f"registered {got} frames (< {need:.0f} needed)")
+            log.warning("04_sfm: %s mapper (seed %d) %s; trying %s (seed %d)", mapper, seed, why, *ladder[k + 1])
+    if best_key[0] == 0 and any(a["degenerate"] for a in attempts):
+        msg = "every mapping attempt gave a degenerate model (too few 3D points for its frames); kept the one with most points"
+        log.warning("04_sfm: %s", msg)
+        reg["warnings"].append(msg)
     if len(attempts) > 1:
         msg = ("mapping retried: " + "; ".join(f"{a['mapper']} seed {a['seed']}: {a['registered']} frames"
+                                                + (f" ({a['points']} points: degenerate)" if a["degenerate"] else "")
                                                 for a in attempts) + f"; kept {best[0]}")
         log.warning("04_sfm: %s", msg)
         reg["warnings"].append(msg)

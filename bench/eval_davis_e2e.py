@@ -17,6 +17,7 @@ import argparse
 import datetime as dt
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -29,16 +30,26 @@ CLIPS = ["blackswan", "bmx-trees", "breakdance", "camel", "car-roundabout", "car
 DSHGS = [sys.executable, "-m", "dshgs.cli"]
 
 
-def _latest(store: Path, stage: str) -> Path:
-    dirs = [d for d in (store / stage).iterdir() if (d / "metrics.json").is_file() or (d / "manifest.json").is_file()]
-    return max(dirs, key=lambda d: d.stat().st_mtime)
+STAGE_LINE = re.compile(r"^(source|\d\d_\w+)\s+([0-9a-f]{16})\s")
 
 
-def _stage_seconds(store: Path) -> dict:
+def _run_keys(log: Path) -> dict[str, str]:
+    """stage -> the artifact key this run used, from the runner's closing table (a cached
+    stage is listed with the key it reused, so an older artifact of other params in the
+    same store is never read by mistake)."""
+    keys = {}
+    for line in log.read_text().splitlines():
+        m = STAGE_LINE.match(line)
+        if m:
+            keys[m.group(1)] = m.group(2)
+    return keys
+
+
+def _stage_seconds(store: Path, keys: dict[str, str]) -> dict:
     out = {}
-    for stage in ("source", "01_sam2", "02_roma", "03_classify", "04_sfm", "05_static", "06_dynamic"):
+    for stage, key in keys.items():
         try:
-            m = json.loads((_latest(store, stage) / "manifest.json").read_text())
+            m = json.loads((store / stage / key / "manifest.json").read_text())
             out[stage] = round(float(m.get("wall_seconds", float("nan"))), 1)
         except (OSError, ValueError):
             out[stage] = None
@@ -59,9 +70,10 @@ def run_clip(clip: str, data: Path, artifacts: Path, sets: list[str], log_dir: P
         rec["error"] = log.read_text().strip().splitlines()[-1:]
         return rec
     store = artifacts / name
-    rec["stage_seconds"] = _stage_seconds(store)
-    m6 = json.loads((_latest(store, "06_dynamic") / "metrics.json").read_text())
-    m5 = json.loads((_latest(store, "05_static") / "metrics.json").read_text())
+    keys = _run_keys(log)
+    rec["stage_seconds"] = _stage_seconds(store, keys)
+    m6 = json.loads((store / "06_dynamic" / keys["06_dynamic"] / "metrics.json").read_text())
+    m5 = json.loads((store / "05_static" / keys["05_static"] / "metrics.json").read_text())
     per = [p for p in (m6.get("per_frame") or {}).get("psnr", []) if p is not None]
     rec.update({"frames": len(per) or None, "render_psnr": m6.get("psnr"),
                 "render_psnr_worst_frame": min(per) if per else None,

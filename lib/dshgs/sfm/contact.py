@@ -107,13 +107,12 @@ def ground_regions(point_region: np.ndarray, on_ground: np.ndarray, min_points: 
     return out
 
 
-def contact_band(id_map: np.ndarray, ground_ids: set[int], gap: int) -> np.ndarray:
+def contact_band(id_map: np.ndarray, ground_ids: np.ndarray, gap: int) -> np.ndarray:
     """bool [h,w]: pixels of a non-ground region whose pixel `gap` rows below belongs to a
-    ground region (the band along the region's lower boundary where it meets the ground)."""
+    ground region (`ground_ids`, an int array): the band along the region's lower boundary
+    where it meets the ground."""
     idm = np.asarray(id_map).astype(np.int64)
     below = np.full_like(idm, -1)
     if gap < idm.shape[0]:
         below[:-gap] = idm[gap:]
-    is_ground = np.isin(below, np.fromiter(ground_ids, np.int64)) if ground_ids else np.zeros_like(idm, bool)
-    not_ground_here = ~np.isin(idm, np.fromiter(ground_ids, np.int64)) if ground_ids else np.ones_like(idm, bool)
-    return is_ground & not_ground_here & (idm > 0) & (below != idm)
+    return np.isin(below, ground_ids) & ~np.isin(idm, ground_ids) & (idm > 0)

@@ -48,8 +48,8 @@ from .triangulate import triangulate
 from ..params import defaults
 from .config import VerifyConfig, check_stage_params
 
-VERIFY_DEFAULTS = defaults(VerifyConfig)
-GEOMETRIC = ("depth_order", "contact")  # tests a static region can never fail: verify_depth_frac  # every verify_* param, its doc and range: config.py
+VERIFY_DEFAULTS = defaults(VerifyConfig)  # every verify_* param, its doc and range: config.py
+GEOMETRIC = ("depth_order", "contact")  # tests a static region can never fail: verify_depth_frac
 
 
 def check_verify_params(params: dict) -> None:
@@ -385,8 +385,8 @@ def _contact_test(p, fit, rho_med, sigma_rho, centre0, points, poses, camera, xy
     X = fit.X
     finite = np.isfinite(X).all(1) & (rho_med > 0)
     on_plane = finite & (np.abs(ground.height(np.where(finite[:, None], X, 0.0))) < ground.threshold)
-    gids = contact_cue.ground_regions(np.where(finite, region, 0), on_plane)
-    if not gids:
+    gids = np.fromiter(contact_cue.ground_regions(np.where(finite, region, 0), on_plane), np.int64)
+    if not len(gids):
         return fails, judged, ground
     gap = max(1, int(round(float(p["verify_contact_band_frac"]) * max(h, w))))
     at_contact = np.zeros(valid.shape, bool)
@@ -410,7 +410,7 @@ def _contact_test(p, fit, rho_med, sigma_rho, centre0, points, poses, camera, xy
     Xs = np.where(ok[:, None], X, 0.0)
     h_c = ground.height(centre0)                      # the first camera's height
     down = (Xs - centre0) @ ground.normal             # height change from the camera to X
-    judged = at_contact.any(1) & ok & (down < 0) & ~np.isin(region, np.fromiter(gids, np.int64))
+    judged = at_contact.any(1) & ok & (down < 0) & ~np.isin(region, gids)
     rho_far = rho_med - z * sigma_rho
     with np.errstate(divide="ignore", invalid="ignore"):
         lowest = np.where(rho_far > 0, h_c + down * rho_med / rho_far, -np.inf)

@@ -57,15 +57,19 @@ def _stage_seconds(store: Path, keys: dict[str, str]) -> dict:
 
 
 def run_clip(clip: str, data: Path, artifacts: Path, sets: list[str], log_dir: Path) -> dict:
-    name = f"davis-{clip}"
+    return run_and_eval(data / clip, f"davis-{clip}", artifacts, sets, log_dir / f"{clip}.log", clip=clip)
+
+
+def run_and_eval(source: Path, name: str, artifacts: Path, sets: list[str], log: Path, **tags) -> dict:
+    """`dshgs run` (cpu profile) + export + eval against the source's own ground truth;
+    the record of one run (shared with bench/eval_masks_downstream.py)."""
     extra = [a for s in sets for a in ("--set", s)]
-    log = log_dir / f"{clip}.log"
     t0 = time.perf_counter()
     with open(log, "w") as f:
-        rc = subprocess.call(DSHGS + ["run", str(data / clip), "--name", name, "--profile", "cpu",
+        rc = subprocess.call(DSHGS + ["run", str(source), "--name", name, "--profile", "cpu",
                                       "--artifacts", str(artifacts)] + extra, stdout=f, stderr=subprocess.STDOUT)
     run_s = time.perf_counter() - t0
-    rec = {"clip": clip, "rc": rc, "run_minutes": round(run_s / 60, 2), "log": str(log)}
+    rec = {**tags, "rc": rc, "run_minutes": round(run_s / 60, 2), "log": str(log)}
     if rc != 0:
         rec["error"] = log.read_text().strip().splitlines()[-1:]
         return rec
@@ -85,11 +89,13 @@ def run_clip(clip: str, data: Path, artifacts: Path, sets: list[str], log_dir: P
     with open(log, "a") as f:
         subprocess.call(DSHGS + ["export", name, "--out", str(out), "--artifacts", str(artifacts)],
                         stdout=f, stderr=subprocess.STDOUT)
-        subprocess.call(DSHGS + ["eval", str(out), "--gt", str(data / clip), "--json", str(out / "eval.json")],
+        subprocess.call(DSHGS + ["eval", str(out), "--gt", str(source), "--json", str(out / "eval.json")],
                         stdout=f, stderr=subprocess.STDOUT)
     try:
         ev = json.loads((out / "eval.json").read_text())
         rec.update({"masks_J": ev["masks"]["J"], "render_psnr_gt_size": ev["render"]["psnr"]})
+        rec["background_psnr"] = (ev.get("background") or {}).get("psnr")
+        rec["background_psnr_static"] = (ev.get("background") or {}).get("psnr_static")
     except (OSError, KeyError, ValueError):
         rec["eval_error"] = "no eval.json (see the log)"
     rec["total_minutes"] = round((time.perf_counter() - t0) / 60, 2)

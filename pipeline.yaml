@@ -41,7 +41,9 @@ stages:
     needs: [source, 03_classify, 04_sfm, 05_static]
     params:
       mode: hybrid      # hybrid (frozen static 3DGS + 4D Gaussians) | all4d (plain 4DGS baseline)
-      iterations: 1200
+      steps_per_frame: 40   # cpu profile: 40 steps per training frame ...
+      min_iterations: 1200  # ... within [1200, 3000]; the paper trains 10k
+      iterations: 3000
     resources: {cpus: 4, mem_gb: 16, gpus: 1, timeout_min: 240}
 
 profiles:
@@ -53,7 +55,7 @@ profiles:
     04_sfm: {verify: false}        # the paper's two-view test alone decides the masks
     05_static: {iterations: 10000, steps_per_frame: 0, sh_degree: 3, sh_increase_every: 1000, densify_start: 500, densify_stop: 5000,
                 opacity_reset_every: 3000, max_gaussians: 3000000, checkpoint_every: 1000, eval_every: 500}
-    06_dynamic: {iterations: 10000}
+    06_dynamic: {iterations: 10000, steps_per_frame: 0}
 
 datasets:
   waymo-016: {path: "${WAYMO_ROOT:-data/waymo/processed/training}/016", description: "NOTR dynamic-32 scene 016"}

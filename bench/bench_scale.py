@@ -17,8 +17,8 @@ cached in a scratch store), so its peak RSS is its own. Two numbers per stage: `
 and `peak_mb` from the stage's manifest (the runner's own wall and peak RSS of the stage,
 without the process start), and `process_seconds` / `process_peak_mb` of the whole
 subprocess (os.wait4). The exponents are fitted on the manifest's numbers; at small
-sizes the ~0.8 GB of an imported torch dominates every peak. 05 and 06 get a fixed budget per frame (static.steps_per_frame; dynamic.iterations
-= steps-per-frame x frames) so that their exponent is the per-frame cost; every other
+sizes the ~0.8 GB of an imported torch dominates every peak. 05 and 06 get a fixed budget per frame (static.steps_per_frame and
+dynamic.steps_per_frame, without their step limits) so that their exponent is the per-frame cost; every other
 param is the cpu profile's. The issue's sizes (25-400 frames at 480x270; 50 frames at
 256/480/960 px) take hours on 2 cores: the default here is a small run, and the JSON
 says which settings ran. Results: bench/results/scale_<tag>.json (table_rows) and
@@ -63,7 +63,8 @@ def run_case(frames: int, size: str, spf: float, work: Path, env: dict, stages: 
     if rc:
         raise RuntimeError(f"synth failed, see {log}")
     sets = ["--set", f"static.steps_per_frame={spf}", "--set", "static.min_iterations=1",
-            "--set", "static.iterations=1000000", "--set", f"dynamic.iterations={max(1, round(spf * frames))}"
+            "--set", "static.iterations=1000000", "--set", f"dynamic.steps_per_frame={spf}",
+            "--set", "dynamic.min_iterations=1", "--set", "dynamic.iterations=1000000"
             ] if "05_static" in stages else []
     row = {"frames": frames, "size": size, "pixels": math.prod(int(v) for v in size.split("x")),
            "synth_seconds": round(wall, 2), "stages": {}}

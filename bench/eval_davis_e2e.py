@@ -45,13 +45,14 @@ def _run_keys(log: Path) -> dict[str, str]:
     return keys
 
 
-def _stage_seconds(store: Path, keys: dict[str, str]) -> dict:
+def manifest_field(store: Path, keys: dict[str, str], field: str) -> dict:
+    """stage -> one field of its manifest (wall_seconds, peak_rss_mb), None where unread."""
     out = {}
     for stage, key in keys.items():
         try:
             m = json.loads((store / stage / key / "manifest.json").read_text())
-            out[stage] = round(float(m.get("wall_seconds", float("nan"))), 1)
-        except (OSError, ValueError):
+            out[stage] = round(float(m[field]), 1)
+        except (OSError, ValueError, KeyError, TypeError):
             out[stage] = None
     return out
 
@@ -75,7 +76,8 @@ def run_and_eval(source: Path, name: str, artifacts: Path, sets: list[str], log:
         return rec
     store = artifacts / name
     keys = _run_keys(log)
-    rec["stage_seconds"] = _stage_seconds(store, keys)
+    rec["stage_seconds"] = manifest_field(store, keys, "wall_seconds")
+    rec["stage_peak_mb"] = manifest_field(store, keys, "peak_rss_mb")
     m6 = json.loads((store / "06_dynamic" / keys["06_dynamic"] / "metrics.json").read_text())
     m5 = json.loads((store / "05_static" / keys["05_static"] / "metrics.json").read_text())
     per = [p for p in (m6.get("per_frame") or {}).get("psnr", []) if p is not None]

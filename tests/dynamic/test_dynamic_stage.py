@@ -9,6 +9,7 @@ IoU >= 0.7) with stage 05's own trainer, and hybrid against all4d.
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 
 import numpy as np
@@ -90,6 +91,25 @@ def test_courtyard_hybrid_decomposes_and_reconstructs(courtyard, tmp_path):
     curves = io.read_json(tmp_path / "out" / "curves.json")
     first, last = np.mean(curves["loss"][:3]), np.mean(curves["loss"][-5:])  # one random frame each
     assert last < 0.85 * first, curves["loss"][::5]
+
+
+def test_courtyard_gaussian_cap_follows_the_budget_rule(courtyard, tmp_path):
+    # the cap starts at the initial count: every refinement wants more room than it has.
+    # gain_db 100: every trend counts as stalled, so the cap grows once three readings are
+    # in; gain_db -100: the error never stalls and the cap stays.
+    common = dict(iterations=400, refine_every=50, refine_stop=300, budget_start=1, budget_growth=1.5)
+    _, m = _run(courtyard, tmp_path / "grow", budget_gain_db=100.0, **common)
+    trace, n0 = m["budget_trace"], m["initial_gaussians"]
+    assert [t["step"] for t in trace] == [100, 150, 200, 250] and m["planned_steps"] == 400
+    assert trace[0]["gain_db"] is None and not trace[0]["grew"] and trace[0]["cap"] == n0
+    for t in trace:
+        assert t["grew"] == (t["capped"] and t["gain_db"] is not None), trace
+        assert t["gaussians"] <= t["cap"] <= m["gaussian_budget_ceiling"]
+    assert any(t["grew"] for t in trace) and m["gaussian_budget"] == trace[-1]["cap"] > n0
+    assert m["dynamic_gaussians"] > n0
+    _, fixed = _run(courtyard, tmp_path / "fixed", budget_gain_db=-100.0, **common)
+    assert fixed["gaussian_budget"] == n0 and fixed["dynamic_gaussians"] <= n0
+    assert not any(t["grew"] for t in fixed["budget_trace"])
 
 
 def test_courtyard_all4d_baseline_runs_without_static_model(courtyard, tmp_path):

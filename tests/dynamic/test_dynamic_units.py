@@ -107,7 +107,7 @@ def test_densify_clones_small_splits_large_prunes_and_keeps_adam_state_aligned()
     grad[[0, 1, 3, 4]] = 1.0  # 0,1 small -> clone; 3,4 large -> split; 2,5 no growth
     d.accumulate(grad, torch.ones(6, 2, dtype=torch.int32), torch.arange(6), 2, 2)
     info = d.refine(model, opt, torch.linspace(0, 1, 5))
-    assert info == {"cloned": 2, "split": 2, "pruned": 1}
+    assert info == {"cloned": 2, "split": 2, "pruned": 1, "capped": False}
     assert len(model) == 6 + 2 + 2 - 1
     for k in PARAM_NAMES:
         p = model.params[k]
@@ -132,7 +132,7 @@ def test_densify_respects_the_cap():
     grad = torch.arange(1, 11, dtype=torch.float32)[:, None].repeat(1, 2)
     d.accumulate(grad, torch.ones(10, 2, dtype=torch.int32), torch.arange(10), 2, 2)
     info = d.refine(model, opt, torch.linspace(0, 1, 3))
-    assert info["cloned"] == 3 and len(model) == 13
+    assert info["cloned"] == 3 and len(model) == 13 and info["capped"]
 
 
 def test_never_visible_gaussians_are_found_and_pruned():

@@ -99,3 +99,35 @@ def test_grad_weight_and_visibility():
     norm = math.hypot(1e-5 * 50, 1e-5 * 25)
     assert state["count"].tolist() == [1.0, 0.0, 0.5, 0.0]
     assert torch.allclose(state["grad2d"], torch.tensor([norm, 0, 0.5 * norm, 0]))
+
+
+def test_at_the_cap_the_least_opaque_make_room_for_those_that_want_to_grow():
+    m, opts = make(n_small=6, n_large=0)
+    # opacities (sigmoid): 0 and 1 want to grow; 4 and 5 are the faintest; 2 and 3 opaque
+    m.params["opacities"].data[:] = torch.tensor([0.0, 0.0, 4.0, 3.0, -3.0, -2.0])
+    step_with_adam(m, opts)  # moments to carry (one 0.05 step keeps the order)
+    before = m.params["sh0"][:, 0, 0].detach().clone()
+    g = torch.zeros(6, 2)
+    g[:2, 0] = 1e-5  # above the threshold (x W/2 = 5e-4)
+    strat = DefaultStrategy(refine_start_iter=0, refine_every=1, reset_every=10_000, cap_max=6,
+                            relocate_frac=0.5)
+    done = strat.step_post_backward(m.params, opts, strat.initialize_state(), step=1, info=fake_info(g, 6))
+    assert done == {"cloned": 2, "split": 0, "pruned": 0, "relocated": 2, "reset": False}
+    # 4 and 5 retired, 0 and 1 cloned: the count stays at the cap
+    assert torch.equal(m.params["sh0"][:, 0, 0], before[[0, 1, 2, 3, 0, 1]])
+    st = opts["opacities"].state[m.params["opacities"]]
+    assert st["exp_avg"].shape == (6,) and torch.all(st["exp_avg"][4:] == 0)  # new rows: fresh moments
+    assert opts["opacities"].param_groups[0]["params"][0] is m.params["opacities"]
+
+
+def test_relocation_is_bounded_by_its_fraction_and_off_by_default():
+    for frac, cloned in ((0.0, 0), (1 / 6, 1)):
+        m, opts = make(n_small=6, n_large=0)
+        m.params["opacities"].data[:] = torch.tensor([0.0, 0.0, 4.0, 3.0, -3.0, -2.0])
+        g = torch.zeros(6, 2)
+        g[:2, 0] = 1e-5
+        strat = DefaultStrategy(refine_start_iter=0, refine_every=1, reset_every=10_000, cap_max=6,
+                                relocate_frac=frac)
+        done = strat.step_post_backward(m.params, opts, strat.initialize_state(), step=1,
+                                        info=fake_info(g, 6))
+        assert (done["cloned"], done["relocated"], len(m.params["means"])) == (cloned, cloned, 6)

@@ -16,7 +16,11 @@ class DynamicConfig:
     mode: str = param("hybrid", "`hybrid` (frozen static + 4D) or `all4d` (plain 4DGS baseline)", choices=MODES)
     composite: str = param("alpha", "`alpha` (Eq. 7) or `joint` (one depth-sorted rasterization of both layers)",
                            choices=COMPOSITES)
-    iterations: int = param(1200, "training steps (paper profile 10000)", lo=1)
+    iterations: int = param(3000, "training steps; the most when `steps_per_frame` > 0 (paper profile: exactly "
+                            "10000)", lo=1)
+    steps_per_frame: float = param(40.0, "> 0: clamp(steps_per_frame x training frames, min_iterations, "
+                                   "iterations) steps; 0: exactly `iterations` (metrics.json `planned_steps`)", lo=0)
+    min_iterations: int = param(1200, "the fewest steps under steps_per_frame", lo=1)
     ssim_lambda: float = param(0.2, "D-SSIM weight", lo=0, hi=1)
     bg_weight: float = param(0.05, "background loss weight (hybrid)", lo=0)
     bg_alpha_max: float = param(0.99, "A_dyn clamp inside the background loss", lo=0, hi=1, lo_open=True, hi_open=True)
@@ -40,15 +44,23 @@ class DynamicConfig:
     lr_opacity: float = param(5e-2, "Adam rate of the opacity logits", lo=0)
     lr_sh: float = param(2.5e-3, "Adam rate of the SH DC (the rest / 20)", lo=0)
     refine_start: int = param(100, "first densification step", lo=0)
-    refine_stop: int = param(900, "last densification step", lo=0)
+    refine_stop: int = param(15000, "densification ends here at the latest", lo=0)
+    refine_until: float = param(0.75, "... or at this fraction of the planned steps, whichever is first",
+                                lo=0, hi=1)
     refine_every: int = param(100, "steps between densifications", lo=1)
     grad2d: float = param(2e-4, "mean sliced 2D gradient that grows a Gaussian (3DGS threshold)", lo=0, lo_open=True)
     grow_scale3d: float = param(0.01, "clone below / split above this scale (x extent)", lo=0)
     prune_opacity: float = param(0.005, "prune below this opacity", lo=0, hi=1)
     prune_scale3d: float = param(0.1, "prune above this scale (x extent)", lo=0, lo_open=True)
-    max_gaussians: int = param(20000, "cap on 4D Gaussians", lo=1)
-    gaussians_per_dynamic_pixel: float = param(0.5, "the scene's budget: this many 4D Gaussians per dynamic "
-                                               "pixel of the training frames (at least the initial count)", lo=0)
+    max_gaussians: int = param(100000, "the most 4D Gaussians whatever the error (memory and time)", lo=1)
+    gaussians_per_dynamic_pixel: float = param(0.5, "... and at most this many per dynamic pixel of the training "
+                                               "frames (at least the initial count): a small mover, a small layer",
+                                               lo=0)
+    budget_start: int = param(20000, "the first cap on 4D Gaussians (at least the initial count)", lo=1)
+    budget_growth: float = param(1.5, "error-driven budget: the cap grows by this factor after a refinement it "
+                                 "cut short ...", lo=1)
+    budget_gain_db: float = param(0.1, "... once the dynamic pixels' PSNR trend over the last refinement "
+                                  "intervals is under this many dB per interval (the error stalled at this size)")
     demote: bool = param(True, "demote time-invariant 4D Gaussians to the static layer")
     demote_at: float = param(0.75, "when to demote, as a fraction of the schedule", lo=0, hi=1)
     demote_time_scale: float = param(1.0, "temporal std (x the clip span) from which a Gaussian counts as "
@@ -66,11 +78,14 @@ class DynamicConfig:
                          "extra threads mostly add synchronisation", lo=1)
     checkpoint_every: int = param(300, "steps between resumable checkpoints (0 = off; the runner reads it)", lo=0)
 
-    def densify(self, cap: int | None = None):
-        """The densification fields, by name (the flat params carry the same names)."""
+    def densify(self, cap: int | None = None, refine_stop: int | None = None):
+        """The densification fields, by name (the flat params carry the same names); `cap`
+        and `refine_stop` are the budget's (dynamic/budget.py)."""
         from ..gaussians4d.densify import DensifyConfig
 
         cfg = DensifyConfig(**{f.name: getattr(self, f.name) for f in fields(DensifyConfig)})
         if cap is not None:
             cfg.max_gaussians = int(cap)
+        if refine_stop is not None:
+            cfg.refine_stop = int(refine_stop)
         return cfg

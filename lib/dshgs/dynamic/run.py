@@ -107,6 +107,10 @@ def _run(frames, sfm, static_dir, mask_dir, out, cfg, log, progress, checkpoint,
         "trained": not stats.get("skipped", False),
         "train_size": [scene.width, scene.height],
         "gaussian_budget": stats.get("budget"),
+        "gaussian_budget_ceiling": stats.get("budget_ceiling"),
+        "budget_trace": stats.get("budget_trace", []),
+        "planned_steps": stats.get("planned_steps"),
+        "refine_stop": stats.get("refine_stop"),
         "refinements": stats.get("refinements", []),
     })
     io.write_json(out / "metrics.json", metrics)

@@ -7,7 +7,8 @@ depth-sorted rasterization of static and dynamic Gaussians together (composite="
 Loss: (1 - lambda) L1 + lambda D-SSIM on the full frame, plus the background loss
     L_bg = mean over pixels outside the dynamic masks of -log(1 - min(A_dyn, bg_alpha_max)),
 weighted by bg_weight, so the dynamic layer stays empty where nothing moves. Densify/prune
-on the sliced 2D gradients (densify.py); prune Gaussians never visible at any frame; at
+on the sliced 2D gradients (densify.py), under a cap that grows when the movers' error
+stalls at it (budget.py, which also plans the steps per training frame); prune Gaussians never visible at any frame; at
 `demote_at` of the schedule, demote time-invariant 4D Gaussians to the static layer
 (demote.py) and go on training against the updated I_static. An optional retraining pass
 (§3.2) trains `retrain_iters` more steps, without densification, with the background
@@ -36,6 +37,7 @@ from ..gaussians4d.model import PARAM_NAMES, Gaussians4D
 from ..gaussians4d.render import composite, render_dynamic, render_joint, render_static
 from ..gaussians4d.static_layer import StaticLayer
 from ..progress import LogProgress
+from .budget import ErrorDrivenBudget, planned_iterations, refine_stop_step
 from .config import DynamicConfig
 from .scene import DynamicScene
 from ..train.holdout import split_holdout
@@ -66,16 +68,11 @@ def training_frames(scene: DynamicScene, holdout_every: int) -> list[int]:
     return [ids[k] for k in split_holdout(ids, holdout_every)[0]]
 
 
-def gaussian_budget(scene: DynamicScene, ids: list[int], cfg: DynamicConfig, n_init: int) -> int:
-    """The 4D Gaussian cap: gaussians_per_dynamic_pixel x the dynamic pixels of the training
-    frames (every pixel in all4d), at least the initial count, at most max_gaussians.
-    Model only what the scene needs: a small moving object gets a small dynamic layer."""
-    if cfg.mode == "all4d":
-        area = len(ids) * scene.width * scene.height
-    else:
-        area = int(scene.masks[ids].sum())
-    want = int(math.ceil(cfg.gaussians_per_dynamic_pixel * area))
-    return int(min(cfg.max_gaussians, max(want, n_init)))
+def dynamic_area(scene: DynamicScene, ids: list[int], mode: str) -> int:
+    """Dynamic pixels of the training frames (every pixel in all4d)."""
+    if mode == "all4d":
+        return len(ids) * scene.width * scene.height
+    return int(scene.masks[ids].sum())
 
 
 def _optimizer(model: Gaussians4D, cfg: DynamicConfig, extent: float) -> torch.optim.Adam:
@@ -210,7 +207,8 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     extent = scene_extent(scene, med)
     log.info("06_dynamic: scene extent %.3g (normalised units)", extent)
 
-    total = cfg.iterations + max(cfg.retrain_iters, 0)
+    iterations = planned_iterations(cfg, len(ids))
+    total = iterations + max(cfg.retrain_iters, 0)
     start_step = 0
     resumed = checkpoint.load() if checkpoint is not None else None
     if resumed is not None:
@@ -223,10 +221,18 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         model = _initial_model(scene, cfg, depth_list, log).to(dev)
     n_init = len(model) if resumed is None else int(state["stats"]["initial"])
     opt = _optimizer(model, cfg, extent)
-    cap = gaussian_budget(scene, ids, cfg, n_init)
-    log.info("06_dynamic: at most %d 4D Gaussians (%.2f per dynamic pixel of the training frames, "
-             "max_gaussians %d)", cap, cfg.gaussians_per_dynamic_pixel, cfg.max_gaussians)
-    densifier = Densifier4D(cfg.densify(cap), extent, seed=cfg.seed)
+    budget = ErrorDrivenBudget.from_config(cfg, dynamic_area(scene, ids, cfg.mode), n_init)
+    if resumed is not None and "budget" in state:
+        budget.load_state_dict(state["budget"])
+    refine_stop = refine_stop_step(cfg, iterations)
+    spf = (f"{cfg.steps_per_frame:g} per training frame x {len(ids)} frames within "
+           f"[{cfg.min_iterations}, {cfg.iterations}]" if cfg.steps_per_frame > 0 else "iterations")
+    log.info("06_dynamic: %d steps (%s), densifying until step %d; 4D Gaussian cap %d, raised x%g when "
+             "the dynamic PSNR trend falls under %g dB an interval at the cap, up to %d (%.2f per dynamic pixel, "
+             "max_gaussians %d)",
+             iterations, spf, refine_stop, budget.cap, cfg.budget_growth, cfg.budget_gain_db, budget.ceiling,
+             cfg.gaussians_per_dynamic_pixel, cfg.max_gaussians)
+    densifier = Densifier4D(cfg.densify(budget.cap, refine_stop), extent, seed=cfg.seed)
     densifier.reset(len(model), model.device)
     curves = {"step": [], "loss": [], "l_bg": [], "psnr": [], "gaussians": [], "seconds": []}
     stats = {"initial": n_init, "demoted": 0, "pruned_never_visible": 0, "refinements": []}
@@ -241,7 +247,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     times = scene.times.to(dev)
     Kt = scene.K.to(dev)
     bg = scene.background.to(dev)
-    demote_step = int(cfg.demote_at * cfg.iterations) if (hybrid and cfg.demote) else -1
+    demote_step = int(cfg.demote_at * iterations) if (hybrid and cfg.demote) else -1
     ones = torch.ones(scene.height, scene.width, device=dev)
     order: list[int] = list(state.get("order", [])) if resumed is not None else []
     steps = range(start_step, total)
@@ -256,7 +262,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         i = order.pop()
         t = float(scene.times[i])
         V = scene.viewmats[i].to(dev)
-        _step_lrs(opt, model, cfg, extent, step, cfg.iterations)
+        _step_lrs(opt, model, cfg, extent, step, iterations)
         if cfg.composite == "joint" and full_static is not None and len(full_static):
             r = render_joint(model, t, full_static, V, Kt, scene.width, scene.height, cfg.backend)
             pred = r["color"] + (1 - r["alpha"]) * bg
@@ -266,8 +272,12 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
             pred, a_dyn = composite(r["color"], r["alpha"], i_static[i]), r["alpha"]
         gt = scene.images[i].to(dev)
         loss, _ = photometric_loss(pred, gt, ones, cfg.ssim_lambda)
+        if step < iterations:  # the budget's error: the movers' pixels (every pixel in all4d)
+            with torch.no_grad():
+                m_dyn = ones if not hybrid else scene.masks[i].to(dev)
+                budget.observe(float((((pred - gt) ** 2).sum(-1) * m_dyn).sum()), 3.0 * float(m_dyn.sum()))
         l_bg = torch.zeros((), device=dev)
-        w_bg = cfg.bg_weight * (cfg.retrain_bg_scale if step >= cfg.iterations else 1.0)
+        w_bg = cfg.bg_weight * (cfg.retrain_bg_scale if step >= iterations else 1.0)
         if hybrid and w_bg > 0:
             l_bg = background_loss(a_dyn, scene.masks[i].to(dev), cfg.bg_alpha_max)
             loss = loss + w_bg * l_bg
@@ -276,14 +286,16 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         loss.backward()
         m = r["index"].numel()
         g2d = r["means2d"].grad[0, :m] if r["means2d"].grad is not None else None
-        if step < cfg.iterations:
+        if step < iterations:
             densifier.accumulate(g2d, r["radii"], r["index"], scene.width, scene.height)
         opt.step()
         opt.zero_grad(set_to_none=True)
 
-        if step < cfg.iterations and densifier.due(step):
+        if step < iterations and densifier.due(step):
             info = densifier.refine(model, opt, times)
             info["step"], info["gaussians"] = step, len(model)
+            densifier.cfg.max_gaussians = budget.after_refine(step, info["capped"], len(model))
+            info["cap"] = densifier.cfg.max_gaussians
             stats["refinements"].append(info)
         if step == demote_step:
             demoted, full_static, i_static = _demote(model, opt, demoted, layer, scene, cfg,
@@ -303,7 +315,8 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
             checkpoint.save({"model": model.state_dict(), "opt": opt.state_dict(),
                              "densifier": densifier.state_dict(), "gen": gen.get_state(),
                              "demoted": demoted.arrays(), "curves": curves,
-                             "stats": stats, "order": list(order)}, step + 1)
+                             "stats": stats, "order": list(order), "budget": budget.state_dict()},
+                            step + 1)
 
     # never-visible Gaussians cost parameters and render nothing
     with torch.no_grad():
@@ -315,7 +328,11 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     stats["train_seconds"] = time.perf_counter() - t_start
     stats["final"] = len(model)
     stats["extent"] = extent
-    stats["budget"] = cap
+    stats["budget"] = budget.cap
+    stats["budget_ceiling"] = budget.ceiling
+    stats["budget_trace"] = budget.trace
+    stats["planned_steps"] = iterations
+    stats["refine_stop"] = refine_stop
     stats["train_frames"] = list(ids)
     return DynamicResult(model.to("cpu"), demoted.to("cpu"), curves, stats)
 

@@ -450,6 +450,14 @@ def _training(r: _Report) -> str:
         res = r.man(stage).get("result") or {}
         rows += [[f"result.{k}", v] for k, v in _scalars(res)]
         parts.append(table(["metric", "value"], rows) if rows else missing(f"{stage} wrote no metrics.json"))
+        trace = (metrics or {}).get("budget_trace") if isinstance(metrics, dict) else None
+        if stage == "06_dynamic" and trace:
+            parts.append("<p>The 4D Gaussian cap at each refinement: it grows when the refinement was "
+                         "capped and the dynamic pixels' PSNR still gained enough.</p>")
+            parts.append(table(["step", "dynamic PSNR", "gain (dB)", "capped", "Gaussians", "cap after", "grew"],
+                               [[t.get("step"), fmt(t.get("psnr_dynamic"), 2), fmt(t.get("gain_db"), 2),
+                                 t.get("capped"), fmt(t.get("gaussians")), fmt(t.get("cap")), t.get("grew")]
+                                for t in trace]))
     return "\n".join(parts)
 
 

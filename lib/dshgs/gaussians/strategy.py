@@ -39,11 +39,14 @@ class DefaultStrategy:
     refine_every: int = 100
     cap_max: int = 1_000_000          # hard cap on the number of Gaussians
     split_factor: float = 1.6         # split children get scale / 1.6 (3DGS)
+    relocate_frac: float = 0.0        # at the cap: retire up to this fraction of N, the least
+                                      # opaque, to make room for the Gaussians that want to grow
     key_for_gradient: str = "means2d"
     verbose: bool = False
 
     def initialize_state(self, scene_scale: float = 1.0) -> dict[str, Any]:
-        return {"grad2d": None, "count": None, "radii": None, "scene_scale": float(scene_scale)}
+        return {"grad2d": None, "count": None, "radii": None, "scene_scale": float(scene_scale),
+                "relocated": 0}
 
     # -- hooks ---------------------------------------------------------------------
     def step_pre_backward(self, params, optimizers, state, step: int, info: dict) -> None:
@@ -54,12 +57,13 @@ class DefaultStrategy:
     @torch.no_grad()
     def step_post_backward(self, params, optimizers, state, step: int, info: dict) -> dict:
         """Update statistics; refine/prune/reset on schedule. Returns counts of what it did."""
-        done = {"cloned": 0, "split": 0, "pruned": 0, "reset": False}
+        done = {"cloned": 0, "split": 0, "pruned": 0, "relocated": 0, "reset": False}
         if step >= self.refine_stop_iter:
             return done
         self._update_state(params, state, info)
         if (step > self.refine_start_iter and step % self.refine_every == 0):
-            done["cloned"], done["split"] = self._grow(params, optimizers, state, step)
+            done["cloned"], done["split"], done["relocated"] = self._grow(params, optimizers, state, step)
+            state["relocated"] = state.get("relocated", 0) + done["relocated"]
             done["pruned"] = self._prune(params, optimizers, state, step)
             for k in ("grad2d", "count", "radii"):
                 state[k].zero_()
@@ -98,7 +102,7 @@ class DefaultStrategy:
         r = torch.where(sel, r, torch.zeros_like(r)).max(0).values
         state["radii"] = torch.maximum(state["radii"], r)
 
-    def _grow(self, params, optimizers, state, step) -> tuple[int, int]:
+    def _grow(self, params, optimizers, state, step) -> tuple[int, int, int]:
         grads = state["grad2d"] / state["count"].clamp_min(1)
         is_high = grads > self.grow_grad2d
         is_small = torch.exp(params["scales"]).max(-1).values <= \
@@ -107,6 +111,24 @@ class DefaultStrategy:
         is_split = is_high & ~is_small
         n = len(params["means"])
         room = max(0, self.cap_max - n)
+        want, relocated = int(is_dupli.sum() + is_split.sum()), 0
+        if want > room and self.relocate_frac > 0:
+            # Without this, a model at its cap stops adapting: the error that is left can no
+            # longer get new Gaussians. Like 3DGS-MCMC's relocation, the least opaque ones
+            # (which contribute least to any pixel) are retired for those that want to grow.
+            free = min(want - room, int(self.relocate_frac * n))
+            if free > 0:
+                opa = torch.sigmoid(params["opacities"].flatten())
+                opa = torch.where(is_dupli | is_split, torch.full_like(opa, 2.0), opa)
+                retire = torch.zeros_like(is_dupli)
+                retire[torch.topk(opa, free, largest=False).indices] = True
+                retire &= opa < 1.0  # never a Gaussian that wants to grow
+                remove(params, optimizers, state, retire)
+                keep = ~retire
+                grads, is_dupli, is_split = grads[keep], is_dupli[keep], is_split[keep]
+                n = len(params["means"])
+                room = max(0, self.cap_max - n)
+                relocated = int(retire.sum())
         # a split adds one net Gaussian (two children replace the parent), a clone adds one
         if int(is_dupli.sum() + is_split.sum()) > room:
             cand = is_dupli | is_split
@@ -123,7 +145,7 @@ class DefaultStrategy:
             is_split = torch.cat([is_split, torch.zeros(n_dupli, dtype=torch.bool,
                                                         device=is_split.device)])
             split(params, optimizers, state, is_split, self.split_factor)
-        return n_dupli, n_split
+        return n_dupli, n_split, relocated
 
     def _prune(self, params, optimizers, state, step) -> int:
         is_prune = torch.sigmoid(params["opacities"].flatten()) < self.prune_opa

@@ -83,7 +83,8 @@ class Densifier4D:
 
     @torch.no_grad()
     def refine(self, model: Gaussians4D, opt: torch.optim.Optimizer, times: Tensor) -> dict:
-        """Grow then prune; returns counts {"cloned", "split", "pruned"}."""
+        """Grow then prune; returns counts {"cloned", "split", "pruned"} and "capped" (the
+        cap left out some of the Gaussians that wanted to grow)."""
         c = self.cfg
         n = len(model)
         avg = self.grad_sum / self.count.clamp_min(1)
@@ -92,7 +93,8 @@ class Densifier4D:
         small = scale3 <= c.grow_scale3d * self.extent
         room = max(c.max_gaussians - n, 0)
         candidates = torch.nonzero(big_grad).flatten()
-        if candidates.numel() > room:  # keep the largest gradients within the cap
+        capped = candidates.numel() > room
+        if capped:  # keep the largest gradients within the cap
             order = torch.argsort(avg[candidates], descending=True)
             candidates = candidates[order[:room]]
         grow = torch.zeros(n, dtype=torch.bool, device=model.device)
@@ -123,7 +125,7 @@ class Densifier4D:
             _select(model, opt, torch.nonzero(keep).flatten())
         self.reset(len(model), model.device)
         return {"cloned": int(clone_idx.numel()), "split": int(split_idx.numel()),
-                "pruned": pruned}
+                "pruned": pruned, "capped": bool(capped)}
 
     @torch.no_grad()
     def keep_mask(self, model: Gaussians4D, times: Tensor) -> Tensor:

@@ -34,6 +34,9 @@ class StaticConfig:
     opacity_reset_every: int = param(0, "opacity reset period (0 = never; 3DGS: 3000, too long for cpu runs)", lo=0)
     prune_opacity: float = param(0.005, "prune Gaussians below this opacity", lo=0, hi=1)
     max_gaussians: int = param(120000, "hard cap on the number of Gaussians (also caps the initial points)", lo=1)
+    relocate_at_cap: float = param(0.05, "at the cap, each densification may retire up to this fraction of the "
+                                   "Gaussians, the least opaque, for those that want to grow (3DGS-MCMC's "
+                                   "relocation; 0 = growth stops at the cap)", lo=0, hi=1)
     background: str = param("random", "training background: `random` (a uniform random colour per step: the "
                             "model cannot use the background to explain pixels), `black`, `white`; renders "
                             "use black (white for `white`)", choices=BACKGROUNDS)

@@ -147,6 +147,7 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
         "train": block("train"), "holdout": block("holdout"), "interpolated": block("interpolated"),
         "gaussians": len(model),
         "steps": res.steps, "planned_steps": res.planned_steps, "stopped_early_at": res.stopped_early,
+        "relocated": res.relocated,
         "resumed_from": res.resumed_from,
         "train_wall_seconds": round(res.wall_seconds, 2), "ms_per_step": res.ms_per_step,
         "wall_seconds": round(time.perf_counter() - t0, 2),

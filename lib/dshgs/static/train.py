@@ -68,6 +68,7 @@ class TrainResult:
     ms_per_step: dict = field(default_factory=dict)  # `StepTimer.ms_per_step`
     planned_steps: int = 0            # `planned_iterations` of the run
     stopped_early: int | None = None  # the step an early stop ended the run at, if it did
+    relocated: int = 0                # Gaussians retired at the cap for growth (relocate_at_cap)
 
 
 class StepTimer:
@@ -215,7 +216,7 @@ def make_strategy(cfg: StaticConfig, total: int) -> DefaultStrategy:
                            refine_stop_iter=densify_stop_step(cfg, total) + 1,
                            refine_every=cfg.densify_every,
                            reset_every=cfg.opacity_reset_every if cfg.opacity_reset_every > 0 else 1 << 62,
-                           cap_max=cfg.max_gaussians)
+                           cap_max=cfg.max_gaussians, relocate_frac=cfg.relocate_at_cap)
 
 
 def _new_curves() -> dict[str, list]:
@@ -379,4 +380,5 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
     if log and timer.steps:
         log.info(f"05_static: ms per step {timer.summary()}")
     steps = stopped_early if stopped_early is not None else end
-    return TrainResult(model, steps, wall, curves, resumed, timer.ms_per_step(), total, stopped_early)
+    return TrainResult(model, steps, wall, curves, resumed, timer.ms_per_step(), total, stopped_early,
+                       int(sstate.get("relocated", 0)))

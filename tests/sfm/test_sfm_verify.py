@@ -222,3 +222,33 @@ def test_verify_regions_contact_finds_oncoming_traffic():
     off = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H),
                          {"verify_contact": False}, maps)
     assert {r["id"]: r for r in off.rows}[2]["verdict"] != "dynamic"
+
+
+def test_verify_regions_blames_depth_order_on_the_stale_points_of_a_smaller_region():
+    """The other party of a depth-order violation. Region 1: a static wall (z = 12), the
+    camera dollies along x. Region 2: a box (z = 6) that moves up 1 m a frame, with too few
+    tracks for a verdict of its own, but whose SfM points COLMAP triangulated where it was
+    in frame 0 (what happened on the synth parallel scene: the undetected mover's points
+    poisoned the floor, which was called dynamic). In frames 1-4 those points land on the
+    wall, in front of it: the wall's tracks there lie behind them. The wall is the larger
+    region, so the box's points are dropped and the wall decided again without them."""
+    L = 5
+    poses = _poses(L, step=(0.5, 0, 0), yaw_step=0.0)
+    rng = np.random.default_rng(5)
+    wall = np.repeat(rng.uniform([-6, -3, 12], [6, 3, 12.2], size=(600, 3))[:, None], L, 1)
+    box0 = rng.uniform([-0.8, -0.5, 6.0], [0.8, 0.5, 6.2], size=(12, 3))
+    box = np.stack([box0 + [0, -1.0 * t, 0] for t in range(L)], axis=1)
+    tracks = _tracks_of({1: wall, 2: box}, poses, 0.2, rng)
+    stale = rng.uniform([-0.8, -0.5, 6.0], [0.8, 0.5, 6.2], size=(300, 3))  # the box in frame 0
+    points = np.concatenate([wall[:, 0], stale])
+    tags = np.r_[np.ones(len(wall), np.int64), np.full(len(stale), 2)]
+    rep = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H), {},
+                         _id_maps(tracks, L))
+    wall_row = {r["id"]: r for r in rep.rows}[1]
+    assert wall_row["verdict"] == "static", wall_row
+    # round 1 called the wall dynamic by depth order, behind the box's points; round 2
+    # decided it without them
+    (blame,) = rep.counts["depth_blame"]
+    assert (blame["round"], blame["region"], blame["behind_points_of"]) == (1, 1, 2)
+    assert blame["share"] == 1.0 and blame["fail_depth_order"] > 0.5
+    assert rep.counts["depth_rounds"] == 2

@@ -33,7 +33,9 @@ failure rate in one test reaches `dynamic_frac` (`depth_frac` for depth order an
 region can never lie behind the static scene, a mover along the epipolar lines shows it only
 where its static interpretation sinks under the ground); static when the upper bound of
 every rate is at most `static_frac`; otherwise (or under `min_tracks` tracks) the first pass
-stands. `decided_by` names the deciding test, `why` its numbers.
+stands. `decided_by` names the deciding test, `why` its numbers. Depth order is decided in
+rounds: the points of a region found dynamic, or of a smaller region most of another's
+violations are blamed on (counts["depth_blame"]), are no static surface for the next round.
 """
 from __future__ import annotations
 
@@ -96,32 +98,38 @@ def _project_points(points: np.ndarray, T: np.ndarray, camera, size):
 
 
 def static_inverse_depth(u, v, rho, land, tag, qx, qy, qregion, cell: float, size,
-                         min_points: int = 2) -> np.ndarray:
+                         min_points: int = 2, blame: bool = False):
     """The inverse depth of the static surface a region hides at query pixels (qx, qy) of
     region `qregion`: SfM points that project onto that region in this frame (`land`, the
     instance under each point's pixel) but were observed elsewhere (`tag` != the region:
     not the region's own points), within the 3 x 3 cells of `cell` px around the query: the
     median over those cells of each cell's median rho. A static region hides such
     points behind itself; a region whose static interpretation lies behind them is moving.
-    NaN where fewer than `min_points` such points are near."""
+    NaN where fewer than `min_points` such points are near. With `blame`, also the region
+    (`tag`) most of those points were observed in, per query (-1 where none): the other
+    party of a violation, which may be the one that moves."""
     W, H = size
     gw = int(W // cell) + 1
     hidden = land != tag
     u, v, rho, land = u[hidden], v[hidden], rho[hidden], land[hidden].astype(np.int64)
+    tag = np.asarray(tag)[hidden].astype(np.int64)
     if len(u) == 0 or len(qx) == 0:
-        return np.full(len(qx), np.nan)
+        nan = np.full(len(qx), np.nan)
+        return (nan, np.full(len(qx), -1, np.int64)) if blame else nan
     n_reg = int(max(land.max(), int(np.max(qregion)))) + 1
     key = ((v // cell).astype(np.int64) * gw + (u // cell).astype(np.int64)) * n_reg + land
     order = np.lexsort((rho, key))
-    key, rho = key[order], rho[order]
+    key, rho, tag = key[order], rho[order], tag[order]
     head = np.r_[True, key[1:] != key[:-1]]
     starts = np.flatnonzero(head)
     ucount = np.diff(np.r_[starts, len(key)])
     ukey = key[head]
     umed = rho[starts + ucount // 2]  # the median rho per (cell, region) (rho is sorted)
+    utag = tag[starts + ucount // 2]  # ... and the region that median point was observed in
     qx_c = (qx // cell).astype(np.int64)
     qy_c = (qy // cell).astype(np.int64)
     vals = np.full((len(qx), 9), np.nan)
+    tags = np.full((len(qx), 9), -1, np.int64)
     count = np.zeros(len(qx), np.int64)
     for n, (dy, dx) in enumerate((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)):
         x_, y_ = qx_c + dx, qy_c + dy
@@ -129,10 +137,17 @@ def static_inverse_depth(u, v, rho, land, tag, qx, qy, qregion, cell: float, siz
         i = np.clip(np.searchsorted(ukey, qk), 0, len(ukey) - 1)
         hit = (ukey[i] == qk) & (x_ >= 0) & (y_ >= 0)
         vals[hit, n] = umed[i[hit]]
+        tags[hit, n] = utag[i[hit]]
         count += np.where(hit, ucount[i], 0)
     with np.errstate(all="ignore"):
         low = np.nanmedian(np.where(count[:, None] > 0, vals, 0.0), axis=1)
-    return np.where(count >= min_points, low, np.nan)
+    out = np.where(count >= min_points, low, np.nan)
+    if not blame:
+        return out
+    # the region of the cell whose median is nearest the median over the cells
+    near = np.argmin(np.where(np.isfinite(vals), np.abs(vals - out[:, None]), np.inf), axis=1)
+    who = tags[np.arange(len(qx)), near]
+    return out, np.where(np.isfinite(out), who, -1)
 
 
 def interior(id_map: np.ndarray, r: int) -> np.ndarray:
@@ -255,10 +270,11 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
 
     # the depth test and the verdicts in rounds: the SfM points of a region found dynamic
     # (a mover the first pass missed, triangulated by COLMAP at its wrong static depth) are
-    # no static surface for the others; drop them and decide again (at most 3 rounds)
+    # no static surface for the others; drop them and decide again (at most 4 rounds)
     excluded: set[int] = set()
+    blame_log: list[dict] = []
     all_points, all_regions = points, point_region
-    for _round in range(3):
+    for _round in range(4):
         keep_pts = ~np.isin(all_regions, np.fromiter(excluded, np.int64))
         points, point_region = all_points[keep_pts], all_regions[keep_pts]
         # --- depth order against the static points, per observation; a region's own SfM
@@ -269,6 +285,7 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
         r_in = int(round(float(p["verify_interior_frac"]) * max(h, w)))
         behind = np.zeros((N, L), bool)
         tested = np.zeros((N, L), bool)
+        blamed = np.full((N, L), -1, np.int64)  # the region of the points a track lies behind
         if len(points):
             for f, Tf in poses.items():
                 sel = valid & (fr == f)
@@ -281,12 +298,13 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
                 # only observations and points inside the region's interior take part
                 deep = _region_at(inner, xy[n_i, l_i, 0], xy[n_i, l_i, 1], scale_xy) == region[n_i]
                 n_i, l_i = n_i[deep], l_i[deep]
-                r_s = static_inverse_depth(u, v, rs, land, point_region[ok], xy[n_i, l_i, 0],
-                                           xy[n_i, l_i, 1], region[n_i], cell, size)
+                r_s, who = static_inverse_depth(u, v, rs, land, point_region[ok], xy[n_i, l_i, 0],
+                                                xy[n_i, l_i, 1], region[n_i], cell, size, blame=True)
                 t_ok = np.isfinite(r_s)
                 a_, b_ = n_i[t_ok], l_i[t_ok]
                 tested[a_, b_] = True
                 behind[a_, b_] = rho[a_, b_] < r_s[t_ok] - z * sigma_rho[a_]
+                blamed[a_, b_] = who[t_ok]
         n_tested = tested.sum(1)
         # a track is behind the static scene when most of its tested observations are
         depth_ok = n_tested > 0
@@ -345,11 +363,42 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
                            why=f"{by}: {100 * worst:.0f}% of the tracks fail, between the static "
                                "and dynamic fractions: the first pass stands")
             rows.append(row)
+        # Depth order has two parties: the region that lies behind and the points it hides.
+        # When most of a region's violations are the points of one smaller region that no
+        # test has cleared (not verified static: too few tracks, or undecided), that one is
+        # as likely the mover (a mover COLMAP triangulated in front of its true place lands,
+        # in the other frames, in front of the ground it passes over): its points are no
+        # static surface for the next round, which decides again without them. A mover that
+        # sinks behind a wall verified static keeps its verdict.
+        n_tracks = {r["id"]: r["tracks"] for r in rows}
+        cleared = {r["id"] for r in rows if r["verdict"] == "static"}
+        suspects = set()
+        for r in rows:
+            if r["decided_by"] != "depth_order":
+                continue
+            s = (region == r["id"]) & fails_depth
+            who = blamed[s][behind[s] & (blamed[s] >= 0)]
+            if len(who) == 0:
+                continue
+            ids, cnt = np.unique(who, return_counts=True)
+            q, share = int(ids[np.argmax(cnt)]), float(cnt.max() / len(who))
+            r["depth_blame"] = {"region": q, "share": round(share, 3)}
+            # region 0 is no region (pixels outside every instance): never a suspect
+            if (q > 0 and share >= 0.5 and n_tracks.get(q, 0) < r["tracks"] and q not in cleared
+                    and q not in excluded):
+                suspects.add(q)
+                blame_log.append({"round": _round + 1, "region": r["id"], "behind_points_of": q,
+                                  "share": round(share, 3), "fail_depth_order": r["fail_depth_order"]})
+                r.update(verdict="undecided", decided_by="none",
+                         why=r["why"] + f"; {100 * share:.0f}% of it behind the points of region {q} "
+                             f"({n_tracks.get(q, 0)} tracks, smaller, not verified static): decided again "
+                             "without them")
         dyn_now = {r["id"] for r in rows if r["verdict"] == "dynamic"}
-        if dyn_now <= excluded:
+        if dyn_now | suspects <= excluded:
             break
-        excluded |= dyn_now
+        excluded |= dyn_now | suspects
     counts["depth_rounds"] = _round + 1
+    counts["depth_blame"] = blame_log
     counts.update({v: sum(r["verdict"] == v for r in rows)
                    for v in ("dynamic", "static", "undecided")})
     counts["tracks_failing"] = {"reprojection": int(fails_rep.sum()),

@@ -36,8 +36,13 @@ def main() -> None:
     work = Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
     out_path = Path(a.out)
-    blob = {"what": __doc__.splitlines()[0], "date": dt.date.today().isoformat(), "set": a.set,
-            "machine": f"{os.cpu_count()} CPUs", "frames": a.frames, "size": a.size, "scenes": {}}
+    # scenes run before (another --scenes) are kept, each with the commit it ran at
+    blob = json.loads(out_path.read_text()) if out_path.is_file() else {}
+    blob.update({"what": __doc__.splitlines()[0], "date": dt.date.today().isoformat(), "set": a.set,
+                 "machine": f"{os.cpu_count()} CPUs", "frames": a.frames, "size": a.size})
+    blob.setdefault("scenes", {})
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=ROOT).stdout.strip()
     for scene in a.scenes.split(","):
         src = work / scene
         if not (src / "frames").is_dir():
@@ -46,7 +51,7 @@ def main() -> None:
         for masks, sets in MASKS.items():
             print(f"{scene} / {masks}: running", flush=True)
             rec = run_and_eval(src, f"{scene}-{masks}", work / "artifacts", a.set + sets,
-                               work / f"{scene}-{masks}.log", scene=scene, masks=masks)
+                               work / f"{scene}-{masks}.log", scene=scene, masks=masks, commit=commit)
             blob["scenes"].setdefault(scene, {})[masks] = rec
             blob["table_rows"] = [
                 {"stage": "pipeline", "backend": f"{r['masks']} masks", "device": "cpu",

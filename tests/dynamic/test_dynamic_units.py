@@ -305,3 +305,22 @@ def test_training_resumes_from_a_checkpoint_to_the_same_model(tmp_path):
         assert torch.allclose(res.model.params[k], ref.model.params[k], atol=1e-6), k
     assert res.curves["step"] == ref.curves["step"]
     assert np.allclose(res.curves["loss"], ref.curves["loss"], atol=1e-6)
+
+
+def test_initial_samples_are_thinned_to_max_gaussians_with_their_velocities():
+    import logging
+
+    from dshgs.dynamic.train import _at_most
+
+    n = 10
+    pts = {"xyz": np.arange(3 * n, dtype=float).reshape(n, 3), "t": np.linspace(0, 1, n),
+           "rgb": np.zeros((n, 3)), "depth": np.ones(n), "spacing": np.full(n, 0.1),
+           "frame": np.arange(n), "component": np.arange(n)}
+    vel = torch.arange(3 * n, dtype=torch.float32).reshape(n, 3)
+    out, v = _at_most(pts, vel, 4, seed=0, log=logging.getLogger("t"))
+    assert len(out["xyz"]) == 4 and v.shape == (4, 3)
+    rows = (out["xyz"][:, 0] / 3).astype(int)  # which samples were kept
+    assert np.array_equal(v[:, 0].numpy(), 3 * rows) and np.array_equal(out["frame"], rows)
+    np.testing.assert_allclose(out["spacing"], 0.1 * math.sqrt(10 / 4))
+    same, v2 = _at_most(pts, vel, 10, seed=0, log=logging.getLogger("t"))
+    assert same is pts and v2 is vel

@@ -123,11 +123,26 @@ def _initial_model(scene: DynamicScene, cfg: DynamicConfig, static_depth: list |
         log.info("06_dynamic: %d initial 4D Gaussians under the dynamic masks of %d frames%s",
                  len(pts["xyz"]), int(sum(m.any() for m in masks)),
                  ", moving with their mask component" if cfg.init_velocity else "")
+    pts, velocity = _at_most(pts, velocity, cfg.max_gaussians, cfg.seed, log)
     return Gaussians4D.from_points(
         torch.as_tensor(pts["xyz"], dtype=torch.float32), torch.as_tensor(pts["t"], dtype=torch.float32),
         torch.as_tensor(pts["rgb"], dtype=torch.float32),
         torch.as_tensor(pts["spacing"], dtype=torch.float32), time_std, opacity=cfg.init_opacity,
         sh_degree=cfg.sh_degree, time_degree=cfg.time_degree, velocity=velocity)
+
+
+def _at_most(pts: dict, velocity, n_max: int, seed: int, log):
+    """A seeded subsample of the initial samples down to n_max (max_gaussians holds from the
+    start: a long clip's samples per frame would pass it, 300 x 600 frames = 180k); their
+    spacing, the initial scale, grows with the thinning (samples per area)."""
+    n = len(pts["xyz"])
+    if n <= n_max:
+        return pts, velocity
+    keep = np.sort(np.random.default_rng(seed).choice(n, int(n_max), replace=False))
+    out = {k: (v[keep] if isinstance(v, np.ndarray) and len(v) == n else v) for k, v in pts.items()}
+    out["spacing"] = out["spacing"] * float(np.sqrt(n / n_max))
+    log.info("06_dynamic: %d initial samples thinned to max_gaussians %d", n, n_max)
+    return out, (velocity[torch.as_tensor(keep)] if velocity is not None else None)
 
 
 def _mask_cfg(cfg: DynamicConfig, fallback_depth: float) -> MaskInitConfig:

@@ -119,4 +119,4 @@ def test_from_config_starts_at_budget_start_within_the_ceiling():
     assert ErrorDrivenBudget.from_config(cfg, area=10 ** 6, n_init=25000).cap == 25000
     small = ErrorDrivenBudget.from_config(cfg, area=8000, n_init=300)
     assert small.cap == small.ceiling == 4000
-    assert math.isclose(ErrorDrivenBudget.from_config(cfg, 10 ** 6, 1).growth, 1.5)
+    assert math.isclose(ErrorDrivenBudget.from_config(DynamicConfig(budget_growth=1.5), 10 ** 6, 1).growth, 1.5)

@@ -16,7 +16,8 @@ whenever the PSNR still rose took the layer from 20k to 59k Gaussians and its dy
 from 19.2 to 18.5 dB (new Gaussians split the few visits each one gets); judging each
 interval against the one before grew it to 138k on the dip that every growth itself causes,
 for no gain (19.67 against 19.63 dB at 2000 steps) in twice the time. A trend over several
-intervals sees through that dip. A mover the model fits never grows. The cap
+intervals sees through that dip, but even it cost 0.8 dB there (18.80 against 19.63, cap
+20k -> 28k), so the default `budget_growth` is 1: a fixed cap, the rule opt-in. The cap
 never passes the ceiling: `gaussians_per_dynamic_pixel` x the dynamic pixels of the
 training frames (a small mover gets a small layer), and `max_gaussians` (memory and time).
 """

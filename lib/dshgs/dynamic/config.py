@@ -57,8 +57,9 @@ class DynamicConfig:
                                                "frames (at least the initial count): a small mover, a small layer",
                                                lo=0)
     budget_start: int = param(20000, "the first cap on 4D Gaussians (at least the initial count)", lo=1)
-    budget_growth: float = param(1.5, "error-driven budget: the cap grows by this factor after a refinement it "
-                                 "cut short ...", lo=1)
+    budget_growth: float = param(1.0, "error-driven budget: the cap grows by this factor after a refinement it "
+                                 "cut short ... (1 = a fixed cap: on DAVIS horsejump-high every growth rule "
+                                 "tried cost PSNR inside the masks; 1.5 is the tested rule)", lo=1)
     budget_gain_db: float = param(0.1, "... once the dynamic pixels' PSNR trend over the last refinement "
                                   "intervals is under this many dB per interval (the error stalled at this size)")
     demote: bool = param(True, "demote time-invariant 4D Gaussians to the static layer")

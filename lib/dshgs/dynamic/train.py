@@ -7,8 +7,9 @@ depth-sorted rasterization of static and dynamic Gaussians together (composite="
 Loss: (1 - lambda) L1 + lambda D-SSIM on the full frame, plus the background loss
     L_bg = mean over pixels outside the dynamic masks of -log(1 - min(A_dyn, bg_alpha_max)),
 weighted by bg_weight, so the dynamic layer stays empty where nothing moves. Densify/prune
-on the sliced 2D gradients (densify.py), under a cap that grows when the movers' error
-stalls at it (budget.py, which also plans the steps per training frame); prune Gaussians never visible at any frame; at
+on the sliced 2D gradients (densify.py), under the cap of budget.py (fixed by default; with
+budget_growth > 1 it grows when the movers' error stalls at it), which also plans the steps
+per training frame; prune Gaussians never visible at any frame; at
 `demote_at` of the schedule, demote time-invariant 4D Gaussians to the static layer
 (demote.py) and go on training against the updated I_static. An optional retraining pass
 (§3.2) trains `retrain_iters` more steps, without densification, with the background

@@ -118,11 +118,11 @@ class DefaultStrategy:
             # (which contribute least to any pixel) are retired for those that want to grow.
             free = min(want - room, int(self.relocate_frac * n))
             if free > 0:
-                opa = torch.sigmoid(params["opacities"].flatten())
-                opa = torch.where(is_dupli | is_split, torch.full_like(opa, 2.0), opa)
-                retire = torch.zeros_like(is_dupli)
+                cand = is_dupli | is_split
+                opa = torch.sigmoid(params["opacities"].flatten()).masked_fill(cand, float("inf"))
+                retire = torch.zeros_like(cand)
                 retire[torch.topk(opa, free, largest=False).indices] = True
-                retire &= opa < 1.0  # never a Gaussian that wants to grow
+                retire &= ~cand  # never a Gaussian that wants to grow
                 remove(params, optimizers, state, retire)
                 keep = ~retire
                 grads, is_dupli, is_split = grads[keep], is_dupli[keep], is_split[keep]

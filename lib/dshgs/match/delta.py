@@ -6,12 +6,20 @@ grows with Δt) but the matcher fails beyond some motion (large displacements on
 texture give coherent wrong matches that read as "dynamic"). A fixed Δt cannot serve a slow
 hand-held clip and a fast drive at once; the motion per frame, measured once, can.
 
-    delta, step = choose_delta(T, image, target_frac=0.03, delta_max=5)
+    delta, step = choose_delta(T, image, target_frac=0.03, delta_max=5, delta_span=0.1)
 
 `step` is the median optical-flow magnitude between consecutive frames as a fraction of the
 longer side (median over every pixel of a few probe pairs, DIS flow at 256 px); delta =
-round(target_frac / step), clipped to [1, delta_max] and to T - 1. A fixed camera (step ~ 0)
-gets delta_max: its background never moves, so only the object's motion grows with Δt.
+round(target_frac / step), clipped to [1, cap] and to T - 1, where the cap is the larger of
+delta_max and delta_span x (T - 1). A fixed camera gets delta_max: its background never moves,
+so only the object's motion grows with Δt; a camera too slow to move half the target within
+delta_span x (T - 1) frames counts as fixed.
+
+Why the cap grows with the clip: a slow camera over many frames (a 60 fps clip, a slow pan, a
+long walk-through) needs a long Δt before the pair has any baseline; at a fixed cap of 5 a
+600-frame clip moving 0.04 % per frame got pairs with 0.2 % motion, the two-view test saw
+nothing and the verification had no first masks to start from. A pair spanning at most a tenth
+of the clip still leaves nine tenths of the frames a pair of their own.
 """
 from __future__ import annotations
 
@@ -45,10 +53,22 @@ def motion_per_frame(T: int, image: Callable[[int], np.ndarray], probes: int = 6
 
 
 def choose_delta(T: int, image: Callable[[int], np.ndarray], target_frac: float = 0.03,
-                 delta_max: int = 5, probes: int = 6) -> tuple[int, float]:
+                 delta_max: int = 5, delta_span: float = 0.1, probes: int = 6) -> tuple[int, float]:
     """(delta, step): the interval whose median motion is closest to `target_frac` of the
     longer side (see the module docstring)."""
     step = motion_per_frame(T, image, probes)
-    hi = max(1, min(int(delta_max), T - 1))
-    delta = hi if step <= 1e-9 else int(np.clip(round(target_frac / step), 1, hi))
-    return delta, step
+    return delta_for_step(T, step, target_frac, delta_max, delta_span), step
+
+
+def delta_for_step(T: int, step: float, target_frac: float = 0.03, delta_max: int = 5,
+                   delta_span: float = 0.1) -> int:
+    """The rule of choose_delta for a measured motion per frame `step`."""
+    fixed = max(1, min(int(delta_max), T - 1))
+    if step <= 1e-9:
+        return fixed
+    span = int(delta_span * (T - 1))
+    # A camera that cannot move half the target within the span is as good as still: the longer
+    # Δt would buy no baseline, only more deformation of the movers (DAVIS breakdance, 0.02 %
+    # per frame: J 0.29 at Δt 5, 0.23 at 8).
+    hi = max(1, min(max(int(delta_max), span), T - 1)) if step * span >= 0.5 * target_frac else fixed
+    return int(np.clip(round(target_frac / step), 1, hi))

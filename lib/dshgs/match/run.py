@@ -43,11 +43,13 @@ def match_sequence(frames: list[Path], K: np.ndarray | None, conf: MatchConfig, 
     if conf.delta == "auto":
         from .delta import choose_delta
 
-        delta, step = choose_delta(T, image, float(conf.delta_target), int(conf.delta_max))
+        delta, step = choose_delta(T, image, float(conf.delta_target), int(conf.delta_max),
+                                   float(conf.delta_span))
         cache.clear()
         log.info("02_roma: delta auto: the camera image moves %.2f%% of the frame per frame "
-                 "(median probe flow) -> delta=%d (target %.1f%%, at most %d)", 100 * step,
-                 delta, 100 * float(conf.delta_target), int(conf.delta_max))
+                 "(median probe flow) -> delta=%d (target %.1f%%; cap delta_max %d, or "
+                 "delta_span %.2f of %d frames for a moving camera)", 100 * step, delta,
+                 100 * float(conf.delta_target), int(conf.delta_max), float(conf.delta_span), T)
     else:
         delta = int(conf.delta)
     if delta >= T:

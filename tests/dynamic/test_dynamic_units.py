@@ -324,3 +324,32 @@ def test_initial_samples_are_thinned_to_max_gaussians_with_their_velocities():
     np.testing.assert_allclose(out["spacing"], 0.1 * math.sqrt(10 / 4))
     same, v2 = _at_most(pts, vel, 10, seed=0, log=logging.getLogger("t"))
     assert same is pts and v2 is vel
+
+
+def test_static_renders_are_the_float_render_rounded_to_bytes():
+    """06 keeps the frozen static render of every frame as uint8 (a quarter of float32 on a
+    long clip): each value is the float composite over the background rounded, so it is
+    within 0.5/255 of it, and static_frame gives it back as float32."""
+    from dshgs.dynamic.scene import DynamicScene
+    from dshgs.dynamic.train import static_frame, static_renders
+    from dshgs.train.cameras import Normalization
+
+    g = torch.Generator().manual_seed(0)
+    wall = StaticLayer(torch.cat([torch.rand(300, 2, generator=g) * 2 - 1, torch.full((300, 1), 3.0)], 1),
+                       torch.full((300, 3), math.log(0.06)), torch.tensor([[1.0, 0, 0, 0]]).repeat(300, 1),
+                       torch.full((300,), 1.0), (torch.rand(300, 1, 3, generator=g) - 0.5))
+    F = 2
+    scene = DynamicScene(torch.zeros(F, H, W, 3, dtype=torch.uint8), torch.zeros(F, H, W, dtype=torch.bool),
+                         EYE.repeat(F, 1, 1), torch.ones(F, dtype=torch.bool), K, W, H, W, H, K.clone(),
+                         torch.linspace(0, 1, F), Normalization(np.zeros(3), 1.0),
+                         background=torch.tensor([0.2, 0.4, 0.6]))
+    cols, depth = static_renders(wall, scene, "cpu")
+    assert cols.dtype == torch.uint8 and cols.shape == (F, H, W, 3) and depth.shape == (F, H, W)
+    r = render_static(wall, EYE, K, W, H, "cpu")
+    ref = (r["color"] + (1 - r["alpha"]) * scene.background).clamp(0, 1)
+    got = static_frame(cols, 1, "cpu")
+    assert got.dtype == torch.float32
+    assert float((got - ref).abs().max()) <= 0.5 / 255 + 1e-6
+    assert float(r["alpha"].min()) < 0.5 < float(r["alpha"].max())  # wall and background both seen
+    assert torch.allclose(depth[1], r["depth"].reshape(H, W))
+    assert scene.image(0).dtype == torch.float32 and float(scene.image(0).max()) == 0.0

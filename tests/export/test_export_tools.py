@@ -272,6 +272,11 @@ def test_transforms_json_has_nerfstudio_fields_and_conventions(run):
 NERFSTUDIO_PARSE = r"""
 import json, sys
 from pathlib import Path
+import torch
+if not hasattr(torch.jit, "script"):
+    # nerfstudio 1.1.5 decorates a few camera helpers with @torch.jit.script, which torch 2.16
+    # removed; scripting only compiles them, so the plain functions give the same numbers
+    torch.jit.script = lambda fn: fn
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 conf = NerfstudioDataParserConfig(data=Path(sys.argv[1]), orientation_method="none", center_method="none",
                                   auto_scale_poses=False, scale_factor=1.0, eval_mode="all", load_3D_points=False)

@@ -40,7 +40,7 @@ def render_all(model: Gaussians4D, static_full: StaticLayer | None, scene: Dynam
                backend: str, progress=None, device: str = "cpu"):
     """Yield (i, composite [H,W,3], i_static, c_dyn, a_dyn [H,W,1]) at full size, per frame
     (CPU tensors; rendered on `device`)."""
-    from .train import static_renders  # circular at import time otherwise
+    from .train import static_frame, static_renders  # circular at import time otherwise
 
     dev = torch.device(device)
     w, h = scene.full_width, scene.full_height
@@ -52,7 +52,7 @@ def render_all(model: Gaussians4D, static_full: StaticLayer | None, scene: Dynam
     for i in (progress(frames, total=len(frames), desc="06 render") if progress else frames):
         r = render_dynamic(model, float(scene.times[i]), scene.viewmats[i].to(dev), K, w, h, backend)
         c, a = r["color"].clamp_min(0), r["alpha"].clamp(0, 1)
-        bg = i_static[i].to(dev)
+        bg = static_frame(i_static, i, dev)
         yield i, composite(c, a, bg).clamp(0, 1).cpu(), bg.cpu(), c.cpu(), a.cpu()
 
 

@@ -26,7 +26,8 @@ from ..train.inputs import dynamic_mask, load_points
 class DynamicScene:
     """All F frames at width x height (the training size).
 
-    images [F,H,W,3] float32 in [0,1]; masks [F,H,W] bool (dynamic; a low-res pixel is
+    images [F,H,W,3] uint8 (float32 in [0,1] also works; `image(i)` gives float32 either way:
+    a 600-frame clip at 480x270 is 233 MB as bytes, 933 MB as floats); masks [F,H,W] bool (dynamic; a low-res pixel is
     dynamic when any of its full-size pixels is); viewmats [F,4,4] float32 normalised
     world_to_camera; registered [F] bool; K [3,3] for width x height; times [F];
     full_width/full_height and full_K: the frames' own size.
@@ -51,6 +52,10 @@ class DynamicScene:
     def n_frames(self) -> int:
         return int(self.images.shape[0])
 
+    def image(self, i: int) -> Tensor:
+        """Frame i, float32 [H,W,3] in [0,1]."""
+        return as_float_image(self.images[i])
+
     def train_ids(self) -> list[int]:
         return [i for i in range(self.n_frames) if bool(self.registered[i])]
 
@@ -58,6 +63,11 @@ class DynamicScene:
         S = torch.tensor([[width / self.full_width, 0, 0], [0, height / self.full_height, 0],
                           [0, 0, 1]], dtype=self.full_K.dtype)
         return S @ self.full_K
+
+
+def as_float_image(img: Tensor) -> Tensor:
+    """uint8 [..., 3] -> float32 in [0,1]; a float image unchanged."""
+    return img.float().div_(255.0) if img.dtype == torch.uint8 else img
 
 
 def training_size(width: int, height: int, max_side: int) -> tuple[int, int]:
@@ -69,14 +79,15 @@ def training_size(width: int, height: int, max_side: int) -> tuple[int, int]:
 
 
 def load_images(paths: list[Path], width: int, height: int) -> Tensor:
-    """float32 [F,H,W,3] in [0,1], resized (area) to width x height."""
-    out = []
-    for p in paths:
+    """uint8 [F,H,W,3], resized (area) to width x height: the frames' own bytes (the resize is
+    on uint8 too), one quarter of float32, filled in place (no list of frames then a stack)."""
+    out = torch.empty(len(paths), height, width, 3, dtype=torch.uint8)
+    for k, p in enumerate(paths):
         img = io.read_image(p)
         if img.shape[1] != width or img.shape[0] != height:
             img = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
-        out.append(torch.from_numpy(img.astype(np.float32) / 255.0))
-    return torch.stack(out)
+        out[k] = torch.from_numpy(np.ascontiguousarray(img))
+    return out
 
 
 def load_scene(frames: list[Path], mask_dir: Path | None, sfm_dir: Path,

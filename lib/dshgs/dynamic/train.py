@@ -40,7 +40,7 @@ from ..gaussians4d.static_layer import StaticLayer
 from ..progress import LogProgress
 from .budget import ErrorDrivenBudget, planned_iterations, refine_stop_step
 from .config import DynamicConfig
-from .scene import DynamicScene
+from .scene import DynamicScene, as_float_image
 from ..train.holdout import split_holdout
 from ..runtime import keep_freed_memory
 from ..train.losses import photometric_loss
@@ -152,7 +152,7 @@ def _mask_cfg(cfg: DynamicConfig, fallback_depth: float) -> MaskInitConfig:
 
 
 def _images(scene: DynamicScene) -> list[np.ndarray]:
-    return [scene.images[i].numpy() for i in range(scene.n_frames)]
+    return [scene.image(i).numpy() for i in range(scene.n_frames)]
 
 
 def _camera_distance(scene: DynamicScene) -> float:
@@ -166,21 +166,37 @@ def _camera_distance(scene: DynamicScene) -> float:
 @torch.no_grad()
 def static_renders(layer: StaticLayer | None, scene: DynamicScene, backend: str,
                    width: int | None = None, height: int | None = None) -> tuple[Tensor, Tensor]:
-    """I_static [F,H,W,3] (over scene.background) and expected depth [F,H,W] (0 = none)
-    of every frame; the background colour alone without a layer."""
+    """I_static [F,H,W,3] uint8 on the CPU (over scene.background; `static_frame` gives frame i
+    as float32 on a device) and expected depth [F,H,W] float32 (0 = none) of every frame; the
+    background colour alone without a layer.
+
+    Why bytes: the frozen static render is what background/ writes (as uint8) and a constant
+    of 06's loss; rounding it costs at most 0.5/255 per channel (~59 dB), and a 600-frame clip
+    at 480x270 holds 233 MB instead of 933 MB (filled in place, not stacked from a list)."""
     w, h = width or scene.width, height or scene.height
     dev = layer.means.device if layer is not None else torch.device("cpu")
     K = scene.K_at(w, h).to(dev)
     F = scene.n_frames
     bg = scene.background.reshape(1, 1, 3).to(dev)
+    cols = torch.empty(F, h, w, 3, dtype=torch.uint8)
+    depths = torch.zeros(F, h, w)
     if layer is None or len(layer) == 0:
-        return bg.expand(F, h, w, 3).clone(), torch.zeros(F, h, w, device=dev)
-    cols, depths = [], []
+        cols[:] = _to_u8(bg.expand(h, w, 3)).cpu()
+        return cols, depths
     for i in range(F):
         r = render_static(layer, scene.viewmats[i].to(dev), K, w, h, backend)
-        cols.append((r["color"] + (1 - r["alpha"]) * bg).clamp(0, 1))
-        depths.append(r["depth"])
-    return torch.stack(cols), torch.stack(depths)
+        cols[i] = _to_u8(r["color"] + (1 - r["alpha"]) * bg).cpu()
+        depths[i] = r["depth"].reshape(h, w).cpu()
+    return cols, depths
+
+
+def _to_u8(img: Tensor) -> Tensor:
+    return (img.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8)
+
+
+def static_frame(i_static: Tensor, i: int, device) -> Tensor:
+    """Frame i of static_renders' I_static, float32 [H,W,3] in [0,1] on `device`."""
+    return as_float_image(i_static[i].to(device))
 
 
 def background_loss(a_dyn: Tensor, mask: Tensor, alpha_max: float) -> Tensor:
@@ -218,7 +234,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     t_start = time.perf_counter()
 
     i_static, depth = static_renders(layer, scene, cfg.backend)
-    depth_list = [d.cpu().numpy() for d in depth] if hybrid else None
+    depth_list = [d.numpy() for d in depth] if hybrid else None
     med = float(depth[depth > 0].median()) if hybrid and bool((depth > 0).any()) else None
     extent = scene_extent(scene, med)
     log.info("06_dynamic: scene extent %.3g (normalised units)", extent)
@@ -235,6 +251,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         log.info("06_dynamic: resumed at step %d with %d 4D Gaussians", start_step, len(model))
     else:
         model = _initial_model(scene, cfg, depth_list, log).to(dev)
+    del depth, depth_list  # only the initialisation needs the static depth
     n_init = len(model) if resumed is None else int(state["stats"]["initial"])
     opt = _optimizer(model, cfg, extent)
     budget = ErrorDrivenBudget.from_config(cfg, dynamic_area(scene, ids, cfg.mode), n_init)
@@ -285,8 +302,8 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
             a_dyn = r["dyn_share"]
         else:
             r = render_dynamic(model, t, V, Kt, scene.width, scene.height, cfg.backend)
-            pred, a_dyn = composite(r["color"], r["alpha"], i_static[i]), r["alpha"]
-        gt = scene.images[i].to(dev)
+            pred, a_dyn = composite(r["color"], r["alpha"], static_frame(i_static, i, dev)), r["alpha"]
+        gt = scene.image(i).to(dev)
         loss, _ = photometric_loss(pred, gt, ones, cfg.ssim_lambda)
         if step < iterations:  # the budget's error: the movers' pixels (every pixel in all4d)
             with torch.no_grad():

@@ -144,6 +144,23 @@ def test_never_visible_gaussians_are_found_and_pruned():
     assert d.keep_mask(model, times).tolist() == [True, False, False]
 
 
+def test_visible_somewhen_equals_the_full_table_of_marginals():
+    """The nearest-frame rule gives exactly what p(t) at every frame says, on Gaussians whose
+    times lie before, inside and after the clip, sharp and wide, at unsorted frame times."""
+    g = torch.Generator().manual_seed(3)
+    n = 4000
+    model = _model(torch.randn(n, 3, generator=g) + torch.tensor([0, 0, 3.0]),
+                   torch.rand(n, generator=g) * 1.6 - 0.3, 0.02)
+    with torch.no_grad():
+        model.params["log_scales"][:, 3] = torch.rand(n, generator=g) * 4 - 6  # time std e^-6 .. e^-2
+    times = torch.rand(37, generator=g)
+    ref = (model.marginals(times) >= 0.05).any(1)
+    got = visible_somewhen(model, times)
+    assert 0.2 < float(ref.float().mean()) < 0.9  # both kinds present
+    assert torch.equal(got, ref)
+    assert torch.equal(visible_somewhen(model, times[:1]), (model.marginals(times[:1]) >= 0.05).any(1))
+
+
 def test_demotion_picks_time_invariant_gaussians_and_renders_the_same():
     times = torch.linspace(0, 1, 9)
     xyz = torch.tensor([[0.0, 0, 3], [0.3, 0, 3], [-0.3, 0, 3]])

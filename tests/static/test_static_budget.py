@@ -33,6 +33,20 @@ def test_early_stop_rule():
     assert not early_stop_due(cfg, steps, [20.0, 25.0, math.nan, 24.0])        # NaN: keep going
 
 
+def test_curve_evaluation_renders_a_fixed_spread_of_held_out_frames():
+    """At most eval_frames of the held-out frames, evenly spread, first and last kept: the
+    curves' cost per evaluation does not grow with the clip (400 frames hold out 50)."""
+    from dshgs.static.train import eval_subset
+
+    hold = list(range(0, 400, 8))
+    sub = eval_subset(hold, 8)
+    assert len(sub) == 8 and sub[0] == 0 and sub[-1] == 392 and sub == sorted(sub)
+    gaps = np.diff(sub)
+    assert gaps.max() - gaps.min() <= 8  # one held-out frame of slack from the rounding
+    assert eval_subset(hold, 0) == hold and eval_subset(hold[:5], 8) == hold[:5]
+    assert eval_subset([3, 11], 1) == [3]
+
+
 def test_static_weights_are_bool(tmp_path):
     import numpy as np
 

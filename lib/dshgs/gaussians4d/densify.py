@@ -141,10 +141,21 @@ class Densifier4D:
 @torch.no_grad()
 def visible_somewhen(model: Gaussians4D, times: Tensor,
                      cull: float = slicing.CULL_THRESHOLD) -> Tensor:
-    """bool [N]: p(t) >= cull at one of `times` [F] at least (else it is never rendered)."""
+    """bool [N]: p(t) >= cull at one of `times` [F] at least (else it is never rendered).
+
+    p(t) falls off with |t - mu_t| on both sides, so its largest value over the frames is at
+    the frame time nearest mu_t: one marginal per Gaussian (a sorted search), not the [N,F]
+    table, which on a long clip is GBs of temporaries per refinement (168k x 600 frames)."""
     if len(model) == 0:
         return torch.zeros(0, dtype=torch.bool, device=model.device)
-    return (model.marginals(times.to(model.device)) >= cull).any(1)
+    ts = times.to(model.device).flatten().sort().values
+    p = model.params
+    mu = p["times"].detach()
+    hi = torch.searchsorted(ts, mu).clamp(0, len(ts) - 1)
+    lo = (hi - 1).clamp_min(0)
+    near = torch.where((ts[hi] - mu).abs() < (ts[lo] - mu).abs(), ts[hi], ts[lo])
+    var = slicing.time_variance(p["log_scales"], p["q_left"], p["q_right"]).detach()
+    return slicing.marginal(near, mu, var) >= cull
 
 
 def _grown(model: Gaussians4D, clone_idx: Tensor, split_idx: Tensor,

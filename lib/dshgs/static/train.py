@@ -221,7 +221,8 @@ def make_strategy(cfg: StaticConfig, total: int) -> DefaultStrategy:
 
 def _new_curves() -> dict[str, list]:
     # per step: step, wall (s, training time so far), loss, psnr (training frame, static px);
-    # per evaluation: eval_step, eval_wall, eval_psnr (mean over held-out frames), n_gaussians.
+    # per evaluation: eval_step, eval_wall, eval_psnr (mean over the held-out frames of
+    # eval_subset), n_gaussians.
     return {k: [] for k in ("step", "wall", "loss", "psnr", "eval_step", "eval_wall",
                             "eval_psnr", "eval_gaussians")}
 
@@ -244,9 +245,20 @@ def render_frames(model: GaussianModel, cams: Cameras, positions: list[int], sh_
     return torch.stack(cols), torch.stack(alps)
 
 
-def _holdout_psnr(model, data: TrainData, sh_degree: int, bg: Tensor) -> float:
+def eval_subset(holdout: list[int], n: int) -> list[int]:
+    """At most n of the held-out positions, evenly spread over them, first and last kept (n <= 0:
+    all). Why: the curves evaluate every `eval_every` steps, so rendering every held-out frame
+    costs steps x frames, quadratic in the clip at a fixed budget per frame (a 600-frame clip
+    at 4000 steps: 40 x 75 renders, three quarters of a forward pass per training step)."""
+    if n <= 0 or len(holdout) <= n:
+        return list(holdout)
+    pick = np.unique(np.linspace(0, len(holdout) - 1, n).round().astype(int))
+    return [holdout[i] for i in pick]
+
+
+def _holdout_psnr(model, data: TrainData, sh_degree: int, bg: Tensor, frames: list[int]) -> float:
     psnrs = []
-    for k in data.holdout:
+    for k in frames:
         img, _ = render_frames(model, data.cams, [k], sh_degree, bg)
         w = data.weight(k)
         if float(w.sum()) > 0:
@@ -309,6 +321,7 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
                  f"{densify_stop_step(cfg, total)}, at most {cfg.max_gaussians} Gaussians")
     end = total if stop_after is None else min(total, stop_after)
     stopped_early = None
+    eval_frames = eval_subset(data.holdout, cfg.eval_frames)
 
     todo = range(start, end)
     bar = progress(todo, total=len(todo), desc="05_static") if progress else todo
@@ -363,7 +376,8 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
         if cfg.eval_every > 0 and data.holdout and (done % cfg.eval_every == 0 or done == total):
             curves["eval_step"].append(done)
             curves["eval_wall"].append(round(wall, 4))
-            curves["eval_psnr"].append(_holdout_psnr(model, data, deg, eval_background(cfg.background)))
+            curves["eval_psnr"].append(_holdout_psnr(model, data, deg, eval_background(cfg.background),
+                                                     eval_frames))
             curves["eval_gaussians"].append(len(model))
             if early_stop_due(cfg, curves["eval_step"], curves["eval_psnr"]):
                 stopped_early = done

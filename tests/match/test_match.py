@@ -273,3 +273,55 @@ def test_chained_flow_is_exact_and_shares_its_steps():
     a = direct.match_in_sequence(0, 3, lambda t: video[t], seed=0)
     b = direct.match(video[0], video[3], seed=0)
     np.testing.assert_array_equal(a.ptsB, b.ptsB)  # chain=False is the plain pair match
+
+
+def test_sliding_chain_composes_each_window_in_order_with_few_combines():
+    """The two-stack queue gives exactly step(i) ... step(j - 1) in order (list concatenation:
+    associative, not commutative) for every window of a stride-1 or stride-2 sweep, and a
+    window moving back or jumping ahead; about three combines per pair whatever the length
+    (Δt 40: under 4 per pair against 39 composed step by step)."""
+    from dshgs.match.dense import SlidingChain
+
+    n = [0]
+
+    def cat(a, b):
+        n[0] += 1
+        return a + b
+
+    for delta, stride in ((2, 1), (7, 1), (7, 2), (40, 1), (5, 9)):
+        chain, n[0] = SlidingChain(lambda t: [t], cat), 0
+        pairs = [(i, i + delta) for i in range(0, 200 - delta, stride)]
+        for i, j in pairs:
+            assert chain.window(i, j) == list(range(i, j))
+        if stride == 1:
+            assert n[0] < 4 * len(pairs), (delta, n[0])
+    chain = SlidingChain(lambda t: [t], cat)
+    assert chain.window(10, 15) == list(range(10, 15))
+    assert chain.window(3, 8) == list(range(3, 8))       # back: afresh
+    assert chain.window(50, 51) == [50]                  # past the window: afresh
+    with pytest.raises(ValueError):
+        chain.window(5, 5)
+
+
+def test_chained_flow_by_the_queue_matches_composing_step_by_step():
+    """On a smooth zoom-and-shift video the queue's grouping of the compositions gives the flow
+    of composing step after step within interpolation error (median under 0.01 px)."""
+    from dshgs.match.dense import DenseFlowMatcher
+
+    big = cv2.GaussianBlur(texture(400, 520, seed=5), (0, 0), 1.5)
+    frames = []
+    for t in range(14):  # a slow zoom about an off-centre point plus a drift
+        s = 1.0 + 0.01 * t
+        A = np.float32([[s, 0, -s * 260 + 80 + 1.5 * t], [0, s, -s * 200 + 60 + 0.7 * t]])
+        frames.append(cv2.warpAffine(big, A, (160, 120), flags=cv2.INTER_LINEAR))
+    m = DenseFlowMatcher(chain=True)
+
+    def gray(t):
+        return cv2.cvtColor(frames[t], cv2.COLOR_RGB2GRAY)
+
+    for i in range(0, 14 - 6):
+        fq, lq = m._window(True, i, i + 6, gray)
+        fs, ls = DenseFlowMatcher._compose([m._step(t, True, gray) for t in range(i, i + 6)])
+        ok = ~(lq | ls)
+        assert ok.mean() > 0.5 and (lq != ls).mean() < 0.02
+        assert np.median(np.linalg.norm(fq - fs, axis=2)[ok]) < 0.01

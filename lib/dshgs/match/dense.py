@@ -19,6 +19,13 @@ courtyard (256x144, Δt 3) static pixels off by > 3 px fall from 25 % to 2 %, an
 is computed once and shared by the Δt pairs that span it (the same DIS calls as direct).
 A pixel whose chain leaves the image, or is occluded on the way (forward-backward
 disagreement of the composed flows), gets a low certainty as in the direct case.
+
+The pairs of a clip are a window [i, i + Δt) of steps sliding forward, and composition is
+associative, so each direction keeps a two-stack queue of partial compositions
+(`SlidingChain`): about three compositions per pair whatever Δt, not Δt (a 600-frame clip
+at Δt 59 spent 230 ms a pair composing, three quarters of stage 02), with O(Δt) flows held.
+The grouping differs from composing step after step only by where the composed flows are
+interpolated (sub-pixel on smooth motion).
 """
 from __future__ import annotations
 
@@ -72,6 +79,7 @@ class DenseFlowMatcher:
     dense: bool = True
     _steps: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     _grays: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    _chains: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         if self.preset not in PRESETS:
@@ -133,6 +141,25 @@ class DenseFlowMatcher:
         return self._steps[key]
 
     @staticmethod
+    def compose_two(a: tuple[np.ndarray, np.ndarray | None], b: tuple[np.ndarray, np.ndarray | None]
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """(flow, lost) of chain a then chain b, each (flow [h,w,2], lost [h,w] bool or None):
+        a's flow plus b's flow where a lands; lost where a lands outside the image or where
+        either chain was lost on the way (b's loss read where a lands)."""
+        fa, la = a
+        fb, lb = b
+        h, w = fa.shape[:2]
+        gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        tx, ty = gx + fa[..., 0], gy + fa[..., 1]
+        lost = (tx < -0.5) | (tx >= w - 0.5) | (ty < -0.5) | (ty >= h - 0.5)
+        if la is not None:
+            lost |= la
+        if lb is not None:
+            lost |= cv2.remap(lb.astype(np.uint8), tx, ty, cv2.INTER_NEAREST,
+                              borderMode=cv2.BORDER_REPLICATE) > 0
+        return fa + cv2.remap(fb, tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), lost
+
+    @staticmethod
     def _compose(flows: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """(flow [h,w,2] of the chain, lost [h,w] bool: the chain left the image)."""
         h, w = flows[0].shape[:2]
@@ -163,11 +190,22 @@ class DenseFlowMatcher:
                                                          self.max_side)[0])
             return self._grays[t]
 
-        fwd, lost = self._compose([self._step(t, True, gray) for t in range(i, j)])
-        bwd, _ = self._compose([self._step(t, False, gray) for t in range(j - 1, i - 1, -1)])
+        fwd, lost = self._window(True, i, j, gray)
+        bwd, _ = self._window(False, i, j, gray)
         flow, cert = self._certainty(fwd, bwd, lost)
         size = image(i).shape[:2]
         return self._result(flow, cert, size, size, seed)
+
+    def _window(self, forward: bool, i: int, j: int, gray) -> tuple[np.ndarray, np.ndarray]:
+        """(flow, lost) of the chain i -> j (forward) or j -> i, from the direction's SlidingChain."""
+        if forward not in self._chains:
+            # forward: step t (t -> t+1) comes after step t-1; backward: step t (t+1 -> t)
+            # comes after step t+1, so the window's later steps are composed first
+            combine = self.compose_two if forward else (lambda x, y: self.compose_two(y, x))
+            self._chains[forward] = SlidingChain(lambda t: (self._step(t, forward, gray), None), combine)
+        chain = self._chains[forward]
+        chain.step = lambda t: (self._step(t, forward, gray), None)  # this call's frames
+        return chain.window(i, j)
 
     def match(self, imageA: np.ndarray, imageB: np.ndarray, seed: int | None = None
               ) -> MatchResult:
@@ -208,3 +246,56 @@ class DenseFlowMatcher:
         warp = np.stack([(mx + f[..., 0] + 0.5) / sbx, (my + f[..., 1] + 0.5) / sby], axis=-1)
         warp_cert = cv2.resize(cert, (gw, gh), interpolation=cv2.INTER_AREA)
         return MatchResult(ptsA, ptsB, cert[r, c], warp=warp, warp_certainty=warp_cert)
+
+
+class SlidingChain:
+    """The composition of steps [lo, hi) of a window that slides forward, by a two-stack queue
+    (the sliding-window aggregate of an associative operation): `front` holds the compositions
+    of steps t..mid-1 for t = lo..mid-1 (the top is lo's), `back` the composition of steps
+    mid..hi-1. Moving the window costs about three `combine` calls per step it moves, whatever
+    its length; a window that moves back, or past the last one, starts afresh.
+
+        chain = SlidingChain(step=lambda t: flow_t, combine=lambda a, b: a_then_b)
+        chain.window(i, j)   # combine(step(i), ..., step(j - 1)), grouped as the queue allows
+    """
+
+    def __init__(self, step, combine):
+        self.step, self.combine = step, combine
+        self.lo = self.mid = self.hi = 0
+        self.front: list = []
+        self.back = None
+
+    def _reset(self, at: int) -> None:
+        self.lo = self.mid = self.hi = at
+        self.front, self.back = [], None
+
+    def window(self, i: int, j: int):
+        if j <= i:
+            raise ValueError(f"SlidingChain.window({i}, {j}): an empty window")
+        if i < self.lo or j < self.hi or i >= self.hi:
+            self._reset(i)
+        while self.hi < j:
+            x = self.step(self.hi)
+            self.back = x if self.back is None else self.combine(self.back, x)
+            self.hi += 1
+        while self.lo < i:
+            if not self.front:  # every step is in `back`: rebuild the front from i on
+                self._flip(i)
+                break
+            self.front.pop()
+            self.lo += 1
+        if not self.front and self.back is None:
+            raise AssertionError("SlidingChain: window lost its steps")
+        if not self.front:
+            return self.back
+        return self.front[-1] if self.back is None else self.combine(self.front[-1], self.back)
+
+    def _flip(self, start: int) -> None:
+        """The front made afresh from steps start..hi-1 as suffix compositions (each step read
+        once; those before `start` are dropped, so the caller may have freed them)."""
+        acc = None
+        for t in range(self.hi - 1, start - 1, -1):
+            x = self.step(t)
+            acc = x if acc is None else self.combine(x, acc)
+            self.front.append(acc)
+        self.lo, self.mid, self.back = start, self.hi, None

@@ -70,21 +70,22 @@ def test_delta_auto_follows_the_image_motion(tmp_path, caplog):
 
 
 def test_delta_cap_grows_with_a_slow_long_clip():
-    """A camera moving 0.04 % of the side per frame needs round(3 / 0.04) = 75 frames for a 3 %
-    pair: a 600-frame clip may take up to 0.1 x 599 = 59, a 40-frame clip stays at delta_max 5,
+    """With delta_span 0.1 (off by default): a camera moving 0.04 % of the side per frame needs
+    round(3 / 0.04) = 75 frames for a 3 % pair: a 600-frame clip may take up to 0.1 x 599 = 59, a 40-frame clip stays at delta_max 5,
     a 90-frame clip moving 0.437 % per frame gets round(6.9) = 7 (cap 8), a still camera
     delta_max whatever the length, and so does a camera too slow to move half the target
     (1.5 %) within the span (0.02 % x 8 frames = 0.16 %: DAVIS breakdance)."""
     from dshgs.match.delta import delta_for_step
 
-    assert delta_for_step(600, 0.0004) == 59
-    assert delta_for_step(600, 0.0004, delta_span=0.0) == 5
-    assert delta_for_step(40, 0.0004) == 5
-    assert delta_for_step(90, 0.00437) == 7
-    assert delta_for_step(90, 0.02) == 2  # a fast camera is not pushed to the cap
-    assert delta_for_step(600, 0.0) == 5 and delta_for_step(3, 0.0) == 2
-    assert delta_for_step(84, 0.0002) == 5
-    assert delta_for_step(600, 0.00026) == 59 and delta_for_step(600, 0.00025) == 5  # 1.53 % vs 1.48 %
+    span = {"delta_span": 0.1}
+    assert delta_for_step(600, 0.0004, **span) == 59
+    assert delta_for_step(600, 0.0004) == 5  # the default: off
+    assert delta_for_step(40, 0.0004, **span) == 5
+    assert delta_for_step(90, 0.00437, **span) == 7
+    assert delta_for_step(90, 0.02, **span) == 2  # a fast camera is not pushed to the cap
+    assert delta_for_step(600, 0.0, **span) == 5 and delta_for_step(3, 0.0, **span) == 2
+    assert delta_for_step(84, 0.0002, **span) == 5
+    assert delta_for_step(600, 0.00026, **span) == 59 and delta_for_step(600, 0.00025, **span) == 5
 
 
 def test_delta_auto_on_a_still_camera_takes_delta_max(tmp_path):

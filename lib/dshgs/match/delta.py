@@ -6,7 +6,7 @@ grows with Δt) but the matcher fails beyond some motion (large displacements on
 texture give coherent wrong matches that read as "dynamic"). A fixed Δt cannot serve a slow
 hand-held clip and a fast drive at once; the motion per frame, measured once, can.
 
-    delta, step = choose_delta(T, image, target_frac=0.03, delta_max=5, delta_span=0.1)
+    delta, step = choose_delta(T, image, target_frac=0.03, delta_max=5, delta_span=0.0)
 
 `step` is the median optical-flow magnitude between consecutive frames as a fraction of the
 longer side (median over every pixel of a few probe pairs, DIS flow at 256 px); delta =
@@ -15,11 +15,13 @@ delta_max and delta_span x (T - 1). A fixed camera gets delta_max: its backgroun
 so only the object's motion grows with Δt; a camera too slow to move half the target within
 delta_span x (T - 1) frames counts as fixed.
 
-Why the cap grows with the clip: a slow camera over many frames (a 60 fps clip, a slow pan, a
-long walk-through) needs a long Δt before the pair has any baseline; at a fixed cap of 5 a
-600-frame clip moving 0.04 % per frame got pairs with 0.2 % motion, the two-view test saw
-nothing and the verification had no first masks to start from. A pair spanning at most a tenth
-of the clip still leaves nine tenths of the frames a pair of their own.
+Why a cap that may grow with the clip (delta_span > 0): a slow camera over many frames (a 60 fps
+clip, a slow pan) needs a long Δt before the pair has any baseline; at the fixed cap of 5 a
+600-frame clip moving 0.04 % per frame gets pairs with 0.2 % motion. It is off by default
+(delta_span 0) because it did not pay where measured: on that clip (synth courtyard, 600
+frames) Δt 59 made stage 03's masks worse, J 0.18 -> 0.09, since 59 chained DIS steps drift
+(the verification's static tracks: median reprojection error 0.76 px, against 0.18 px on the
+40-frame clip at Δt 3-5), and on DAVIS camel (Δt 5 -> 7) J stayed 0.767 -> 0.764.
 """
 from __future__ import annotations
 
@@ -53,7 +55,7 @@ def motion_per_frame(T: int, image: Callable[[int], np.ndarray], probes: int = 6
 
 
 def choose_delta(T: int, image: Callable[[int], np.ndarray], target_frac: float = 0.03,
-                 delta_max: int = 5, delta_span: float = 0.1, probes: int = 6) -> tuple[int, float]:
+                 delta_max: int = 5, delta_span: float = 0.0, probes: int = 6) -> tuple[int, float]:
     """(delta, step): the interval whose median motion is closest to `target_frac` of the
     longer side (see the module docstring)."""
     step = motion_per_frame(T, image, probes)
@@ -61,7 +63,7 @@ def choose_delta(T: int, image: Callable[[int], np.ndarray], target_frac: float 
 
 
 def delta_for_step(T: int, step: float, target_frac: float = 0.03, delta_max: int = 5,
-                   delta_span: float = 0.1) -> int:
+                   delta_span: float = 0.0) -> int:
     """The rule of choose_delta for a measured motion per frame `step`."""
     fixed = max(1, min(int(delta_max), T - 1))
     if step <= 1e-9:

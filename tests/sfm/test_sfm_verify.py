@@ -252,3 +252,34 @@ def test_verify_regions_blames_depth_order_on_the_stale_points_of_a_smaller_regi
     assert (blame["round"], blame["region"], blame["behind_points_of"]) == (1, 1, 2)
     assert blame["share"] == 1.0 and blame["fail_depth_order"] > 0.5
     assert rep.counts["depth_rounds"] == 2
+
+
+def test_blame_reaches_a_mover_that_only_reprojection_passed():
+    """A mover along the epipolar lines passes reprojection and cheirality; when no static
+    point lies behind it, depth order never judges it, so "verified static" says nothing
+    about its motion. Region 2: a box (z = 6) sliding along x against the dolly (-0.5 m a
+    frame), 40 tracks that every test passes, its SfM points where it was in frame 0; the
+    sparse model has wall points only right of the box's path (none hidden by it). Those
+    stale points land on the wall in frames 2-4 and the wall's tracks there lie behind them:
+    the box is a suspect though verified static, and the wall is decided again without its
+    points (the 600-frame synth courtyard: a cube sliding with the camera made the floor and
+    the back wall dynamic this way)."""
+    L = 5
+    poses = _poses(L, step=(0.5, 0, 0), yaw_step=0.0)
+    rng = np.random.default_rng(7)
+    wall = np.repeat(rng.uniform([-6, -3, 12], [6, 3, 12.2], size=(600, 3))[:, None], L, 1)
+    box0 = rng.uniform([-0.8, -0.5, 6.0], [0.8, 0.5, 6.2], size=(40, 3))
+    box = np.stack([box0 + [-0.5 * t, 0, 0] for t in range(L)], axis=1)
+    tracks = _tracks_of({1: wall, 2: box}, poses, 0.2, rng)
+    stale = rng.uniform([-0.8, -0.5, 6.0], [0.8, 0.5, 6.2], size=(300, 3))
+    right = wall[wall[:, 0, 0] > 2.0, 0]
+    points = np.concatenate([right, stale])
+    tags = np.r_[np.ones(len(right), np.int64), np.full(len(stale), 2)]
+    rep = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H), {},
+                         _id_maps(tracks, L))
+    rows = {r["id"]: r for r in rep.rows}
+    assert rows[2]["verdict"] == "static" and rows[2]["judged_depth_order"] < 20, rows[2]
+    assert rows[1]["verdict"] == "static", rows[1]
+    (blame,) = rep.counts["depth_blame"]
+    assert (blame["round"], blame["region"], blame["behind_points_of"]) == (1, 1, 2)
+    assert blame["fail_depth_order"] > 0.5

@@ -35,7 +35,9 @@ where its static interpretation sinks under the ground); static when the upper b
 every rate is at most `static_frac`; otherwise (or under `min_tracks` tracks) the first pass
 stands. `decided_by` names the deciding test, `why` its numbers. Depth order is decided in
 rounds: the points of a region found dynamic, or of a smaller region most of another's
-violations are blamed on (counts["depth_blame"]), are no static surface for the next round.
+violations are blamed on (counts["depth_blame"]) and that depth order itself has not cleared
+(reprojection and cheirality cannot see motion along the epipolar lines), are no static
+surface for the next round.
 """
 from __future__ import annotations
 
@@ -365,13 +367,19 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
             rows.append(row)
         # Depth order has two parties: the region that lies behind and the points it hides.
         # When most of a region's violations are the points of one smaller region that no
-        # test has cleared (not verified static: too few tracks, or undecided), that one is
-        # as likely the mover (a mover COLMAP triangulated in front of its true place lands,
+        # test has cleared (not verified static with depth order among its tests: too few
+        # tracks, undecided, or passed by reprojection alone), that one is as likely the mover (a mover COLMAP triangulated in front of its true place lands,
         # in the other frames, in front of the ground it passes over): its points are no
         # static surface for the next round, which decides again without them. A mover that
-        # sinks behind a wall verified static keeps its verdict.
+        # sinks behind a wall verified static (depth order among its tests) keeps its verdict.
         n_tracks = {r["id"]: r["tracks"] for r in rows}
-        cleared = {r["id"] for r in rows if r["verdict"] == "static"}
+        # cleared: verified static with depth order among the tests that judged it. Reprojection
+        # and cheirality cannot see motion along the epipolar lines (motion-notes.md), so a
+        # region they alone pass may still be the mover: on the 600-frame synth courtyard a
+        # cube sliding with the slow camera passed both, and the points COLMAP gave it made
+        # the floor and the back wall "lie behind" them (81% and 47% of their violations).
+        cleared = {r["id"] for r in rows if r["verdict"] == "static"
+                   and r["judged_depth_order"] >= min_tracks}
         suspects = set()
         for r in rows:
             if r["decided_by"] != "depth_order":
@@ -391,7 +399,7 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
                                   "share": round(share, 3), "fail_depth_order": r["fail_depth_order"]})
                 r.update(verdict="undecided", decided_by="none",
                          why=r["why"] + f"; {100 * share:.0f}% of it behind the points of region {q} "
-                             f"({n_tracks.get(q, 0)} tracks, smaller, not verified static): decided again "
+                             f"({n_tracks.get(q, 0)} tracks, smaller, not cleared by depth order): decided again "
                              "without them")
         dyn_now = {r["id"] for r in rows if r["verdict"] == "dynamic"}
         if dyn_now | suspects <= excluded:

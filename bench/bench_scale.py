@@ -15,8 +15,9 @@ mapped frames) comes from its manifest.
 Each stage runs as its own `dshgs run SOURCE --only STAGE` subprocess (upstream stages
 cached in a scratch store), so its peak RSS is its own. Two numbers per stage: `seconds`
 and `peak_mb` from the stage's manifest (the runner's own wall and peak RSS of the stage,
-without the process start), and `process_seconds` / `process_peak_mb` of the whole
-subprocess (os.wait4). The exponents are fitted on the manifest's numbers; at small
+without the process start), and `process_seconds` / `process_cpu_seconds` (user + system) /
+`process_peak_mb` of the whole subprocess (os.wait4); the fit of the CPU seconds is
+`cpu_seconds`, steadier than wall time on a shared VM. The exponents are fitted on the manifest's numbers; at small
 sizes the ~0.8 GB of an imported torch dominates every peak. 05 and 06 get a fixed budget per frame (static.steps_per_frame and
 dynamic.steps_per_frame, without their step limits) so that their exponent is the per-frame cost; every other
 param is the cpu profile's. The issue's sizes (25-400 frames at 480x270; 50 frames at
@@ -45,13 +46,17 @@ STAGES = ["source", "01_sam2", "02_roma", "03_classify", "04_sfm", "05_static", 
 DSHGS = [sys.executable, "-m", "dshgs.cli"]
 
 
-def timed(cmd: list[str], env: dict, log: Path) -> tuple[float, float, int]:
-    """(wall s, peak RSS MB, return code) of one subprocess."""
+def timed(cmd: list[str], env: dict, log: Path, cpu: list | None = None) -> tuple[float, float, int]:
+    """(wall s, peak RSS MB, return code) of one subprocess; its CPU seconds (user + system)
+    are appended to `cpu` when given: on a shared VM the steadier measure of cost, since time
+    the host takes away (steal) stretches the wall clock but is not charged to the process."""
     t = time.perf_counter()
     with open(log, "a") as f:
         p = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
         _, status, ru = os.wait4(p.pid, 0)
     p.returncode = os.waitstatus_to_exitcode(status)
+    if cpu is not None:
+        cpu.append(ru.ru_utime + ru.ru_stime)
     return time.perf_counter() - t, ru.ru_maxrss / 1024, p.returncode
 
 
@@ -69,9 +74,11 @@ def run_case(frames: int, size: str, spf: float, work: Path, env: dict, stages: 
     row = {"frames": frames, "size": size, "pixels": math.prod(int(v) for v in size.split("x")),
            "synth_seconds": round(wall, 2), "stages": {}}
     for st in stages:
+        cpu: list[float] = []
         wall, peak, rc = timed(DSHGS + ["run", str(scene), "--name", name, "--artifacts", str(store),
-                                        "--only", st, "--no-progress"] + sets, env, log)
-        v = {"process_seconds": round(wall, 2), "process_peak_mb": round(peak, 1), "rc": rc}
+                                        "--only", st, "--no-progress"] + sets, env, log, cpu)
+        v = {"process_seconds": round(wall, 2), "process_cpu_seconds": round(cpu[0], 2),
+             "process_peak_mb": round(peak, 1), "rc": rc}
         man = manifest(store, name, st)
         v["seconds"] = man.get("wall_seconds", v["process_seconds"])
         v["peak_mb"] = man.get("peak_rss_mb", v["process_peak_mb"])
@@ -146,6 +153,10 @@ def fits(rows: list[dict], key: str) -> dict:
         ok = [r for r in rows if r["stages"].get(st, {}).get("rc") == 0]
         out[st] = {"seconds": exponent([r[key] for r in ok], [r["stages"][st]["seconds"] for r in ok]),
                    "peak_mb": exponent([r[key] for r in ok], [r["stages"][st]["peak_mb"] for r in ok])}
+        cpu = [r for r in ok if "process_cpu_seconds" in r["stages"][st]]
+        if len(cpu) == len(ok):
+            out[st]["cpu_seconds"] = exponent([r[key] for r in cpu],
+                                              [r["stages"][st]["process_cpu_seconds"] for r in cpu])
     return out
 
 

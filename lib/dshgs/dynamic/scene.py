@@ -17,9 +17,8 @@ from torch import Tensor
 
 from ..errors import DshgsError
 from ..gaussians4d.slicing import frame_times
-from .. import io
 from ..train.cameras import Normalization, load_cameras, read_normalization
-from ..train.inputs import dynamic_mask, load_points
+from ..train.inputs import as_float_image, dynamic_mask, load_frames, load_points
 
 
 @dataclass
@@ -65,29 +64,12 @@ class DynamicScene:
         return S @ self.full_K
 
 
-def as_float_image(img: Tensor) -> Tensor:
-    """uint8 [..., 3] -> float32 in [0,1]; a float image unchanged."""
-    return img.float().div_(255.0) if img.dtype == torch.uint8 else img
-
-
 def training_size(width: int, height: int, max_side: int) -> tuple[int, int]:
     """(w, h) with the longer side at most max_side (0 = full size), aspect kept."""
     if max_side <= 0 or max(width, height) <= max_side:
         return width, height
     s = max_side / max(width, height)
     return max(1, round(width * s)), max(1, round(height * s))
-
-
-def load_images(paths: list[Path], width: int, height: int) -> Tensor:
-    """uint8 [F,H,W,3], resized (area) to width x height: the frames' own bytes (the resize is
-    on uint8 too), one quarter of float32, filled in place (no list of frames then a stack)."""
-    out = torch.empty(len(paths), height, width, 3, dtype=torch.uint8)
-    for k, p in enumerate(paths):
-        img = io.read_image(p)
-        if img.shape[1] != width or img.shape[0] != height:
-            img = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
-        out[k] = torch.from_numpy(np.ascontiguousarray(img))
-    return out
 
 
 def load_scene(frames: list[Path], mask_dir: Path | None, sfm_dir: Path,
@@ -113,7 +95,7 @@ def load_scene(frames: list[Path], mask_dir: Path | None, sfm_dir: Path,
         raise DshgsError(f"{sfm_dir / 'cameras.json'} is {cams.full_width}x{cams.full_height} but "
                          f"frames are {first.shape[1]}x{first.shape[0]}; re-run 04_sfm on this source")
     w, h = training_size(cams.full_width, cams.full_height, max_side)
-    images = load_images(frames, w, h)
+    images = load_frames(frames, list(range(n)), w, h)
     masks = []
     for i in range(n):
         m = dynamic_mask(mask_dir, i, (cams.full_width, cams.full_height)).astype(np.float32)

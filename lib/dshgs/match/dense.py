@@ -29,6 +29,7 @@ interpolated (sub-pixel on smooth motion).
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -159,18 +160,12 @@ class DenseFlowMatcher:
                               borderMode=cv2.BORDER_REPLICATE) > 0
         return fa + cv2.remap(fb, tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), lost
 
-    @staticmethod
-    def _compose(flows: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """(flow [h,w,2] of the chain, lost [h,w] bool: the chain left the image)."""
-        h, w = flows[0].shape[:2]
-        gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-        total = flows[0].copy()
-        lost = np.zeros((h, w), bool)
-        for f in flows[1:]:
-            tx, ty = gx + total[..., 0], gy + total[..., 1]
-            lost |= (tx < -0.5) | (tx >= w - 0.5) | (ty < -0.5) | (ty >= h - 0.5)
-            total += cv2.remap(f, tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        return total, lost
+    @classmethod
+    def _compose(cls, flows: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """(flow [h,w,2] of the chain, lost [h,w] bool: the chain left the image), composed
+        step after step (the reference the sliding queue's grouping is tested against)."""
+        flow, lost = functools.reduce(cls.compose_two, [(f, None) for f in flows[1:]], (flows[0], None))
+        return flow, np.zeros(flow.shape[:2], bool) if lost is None else lost
 
     def match_in_sequence(self, i: int, j: int, image: Callable[[int], np.ndarray],
                           seed: int | None = None) -> MatchResult:
@@ -202,7 +197,7 @@ class DenseFlowMatcher:
             # forward: step t (t -> t+1) comes after step t-1; backward: step t (t+1 -> t)
             # comes after step t+1, so the window's later steps are composed first
             combine = self.compose_two if forward else (lambda x, y: self.compose_two(y, x))
-            self._chains[forward] = SlidingChain(lambda t: (self._step(t, forward, gray), None), combine)
+            self._chains[forward] = SlidingChain(None, combine)
         chain = self._chains[forward]
         chain.step = lambda t: (self._step(t, forward, gray), None)  # this call's frames
         return chain.window(i, j)
@@ -284,8 +279,6 @@ class SlidingChain:
                 break
             self.front.pop()
             self.lo += 1
-        if not self.front and self.back is None:
-            raise AssertionError("SlidingChain: window lost its steps")
         if not self.front:
             return self.back
         return self.front[-1] if self.back is None else self.combine(self.front[-1], self.back)

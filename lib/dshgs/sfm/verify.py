@@ -368,8 +368,9 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
         # Depth order has two parties: the region that lies behind and the points it hides.
         # When most of a region's violations are the points of one smaller region that no
         # test has cleared (not verified static with depth order among its tests: too few
-        # tracks, undecided, or passed by reprojection alone), that one is as likely the mover (a mover COLMAP triangulated in front of its true place lands,
-        # in the other frames, in front of the ground it passes over): its points are no
+        # tracks, undecided, or passed by reprojection alone), that one is as likely the
+        # mover (a mover COLMAP triangulated in front of its true place lands, in the other
+        # frames, in front of the ground it passes over): its points are no
         # static surface for the next round, which decides again without them. A mover that
         # sinks behind a wall verified static (depth order among its tests) keeps its verdict.
         n_tracks = {r["id"]: r["tracks"] for r in rows}

@@ -32,6 +32,7 @@ from ..gaussians.model import GaussianModel
 from ..gaussians.strategy import DefaultStrategy
 from ..train.cameras import Cameras
 from ..runtime import keep_freed_memory
+from ..train.inputs import as_float_image
 from ..train.losses import masked_psnr, photometric_loss
 
 @dataclass
@@ -50,8 +51,7 @@ class TrainData:
 
     def image(self, k: int, device: torch.device | str = "cpu") -> Tensor:
         """float32 [H,W,3] in [0,1]."""
-        img = self.images[k].to(device)
-        return img.float() / 255.0 if img.dtype == torch.uint8 else img.float()
+        return as_float_image(self.images[k].to(device))
 
     def weight(self, k: int, device: torch.device | str = "cpu") -> Tensor:
         """float32 [H,W], 1 = static."""

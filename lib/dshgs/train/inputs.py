@@ -32,6 +32,11 @@ def load_frames(paths: list[Path], ids: list[int], width: int, height: int) -> T
     return out
 
 
+def as_float_image(img: Tensor) -> Tensor:
+    """uint8 [..., 3] (load_frames) -> float32 in [0,1]; a float image as float32."""
+    return img.float().div_(255.0) if img.dtype == torch.uint8 else img.float()
+
+
 def dynamic_mask(mask_dir: Path | None, index: int, full_size: tuple[int, int]) -> np.ndarray:
     """bool [H,W] dynamic mask of frame `index` at full size (width, height); all False
     when `mask_dir` is None or holds no file for this frame (nothing moves there)."""

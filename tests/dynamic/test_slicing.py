@@ -71,6 +71,19 @@ def test_rotation_4d_orthonormal_det_plus_one_and_matches_quaternion_products():
     assert torch.allclose(torch.linalg.det(R32), torch.ones(500), atol=2e-6)
 
 
+def test_time_variance_is_the_textbook_sigma_tt_in_float64_and_float32():
+    """time_variance writes out R's time row alone (the per-step cull of every 4D Gaussian);
+    it must be Sigma_tt of R S S^T R^T, on the independent quaternion-product reference."""
+    _, ls, ql, qr = _random(200, seed=7)
+    ref = np.array([_reference_slice(np.zeros(4), ls[i].numpy(), ql[i].numpy(), qr[i].numpy(),
+                                     0.0)[0][3, 3] for i in range(200)])
+    np.testing.assert_allclose(slicing.time_variance(ls, ql, qr).numpy(), ref, rtol=1e-12)
+    np.testing.assert_allclose(slicing.time_variance(ls.float(), ql.float(), qr.float()).double().numpy(),
+                               ref, rtol=2e-5)
+    np.testing.assert_allclose(slicing.time_row(ql, qr).numpy(), slicing.rotation_4d(ql, qr)[:, 3].numpy(),
+                               atol=1e-14)
+
+
 def test_covariance_and_slice_match_float64_reference():
     means, ls, ql, qr = _random(64, seed=2)
     times = [0.0, 0.37, -1.2, 2.5]

@@ -254,16 +254,18 @@ def test_verify_regions_blames_depth_order_on_the_stale_points_of_a_smaller_regi
     assert rep.counts["depth_rounds"] == 2
 
 
-def test_blame_reaches_a_mover_that_only_reprojection_passed():
+def test_a_mover_its_own_tracks_pass_is_found_by_its_stale_points():
     """A mover along the epipolar lines passes reprojection and cheirality; when no static
-    point lies behind it, depth order never judges it, so "verified static" says nothing
-    about its motion. Region 2: a box (z = 6) sliding along x against the dolly (-0.5 m a
-    frame), 40 tracks that every test passes, its SfM points where it was in frame 0; the
-    sparse model has wall points only right of the box's path (none hidden by it). Those
-    stale points land on the wall in frames 2-4 and the wall's tracks there lie behind them:
-    the box is a suspect though verified static, and the wall is decided again without its
-    points (the 600-frame synth courtyard: a cube sliding with the camera made the floor and
-    the back wall dynamic this way)."""
+    point lies behind it, depth order never judges it, so its own tracks say nothing about
+    its motion. Region 2: a box (z = 6) sliding along x against the dolly (-0.5 m a frame),
+    40 tracks that every test passes, its SfM points where it was in frame 0; the sparse
+    model has wall points only right of the box's path (none hidden by it). Those stale
+    points land on the wall in frames 2-4 and the wall's tracks there lie behind them. The
+    wall is the larger region and static in the first pass: the box fails the visibility
+    test (its points are not seen where they would be in front): they are dropped and the
+    wall is decided again without them (the 600-frame synth courtyard: cubes sliding against
+    the camera made the floor and the back wall dynamic this way). The box's own verdict
+    still comes from its own tracks, which every test passes."""
     L = 5
     poses = _poses(L, step=(0.5, 0, 0), yaw_step=0.0)
     rng = np.random.default_rng(7)
@@ -278,8 +280,13 @@ def test_blame_reaches_a_mover_that_only_reprojection_passed():
     rep = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H), {},
                          _id_maps(tracks, L))
     rows = {r["id"]: r for r in rep.rows}
-    assert rows[2]["verdict"] == "static" and rows[2]["judged_depth_order"] < 20, rows[2]
-    assert rows[1]["verdict"] == "static", rows[1]
+    assert rows[2]["fail_reprojection"] == 0.0 and rows[2]["judged_depth_order"] < 20, rows[2]
+    # round 1: every wall track judged against the box's points lies behind them (the wall
+    # was seen where they would hide it), so the box's points are no static surface after it
+    (vis,) = rep.counts["visibility_suspects"]
+    assert (vis["round"], vis["region"]) == (1, 2) and vis["judged"] >= 20, vis
+    assert vis["fail_visibility"] == 1.0, vis
+    assert rows[1]["verdict"] == "static" and not rows[1]["judged_visibility"], rows[1]
     (blame,) = rep.counts["depth_blame"]
     assert (blame["round"], blame["region"], blame["behind_points_of"]) == (1, 1, 2)
     assert blame["fail_depth_order"] > 0.5

@@ -80,10 +80,24 @@ def covariance_4d(log_scales: Tensor, q_left: Tensor, q_right: Tensor) -> Tensor
     return (L[..., :, None, :] * L[..., None, :, :]).sum(-1)
 
 
+def time_row(q_left: Tensor, q_right: Tensor) -> Tensor:
+    """R[3, :] [N,4], the time row of rotation_4d(q_left, q_right), written out: row 3 of
+    M_l(q_l) = (d, -c, b, a) times M_r(q_r). 16 products per Gaussian instead of the 64 of
+    the full R, and no [N,4,4] temporaries: every training step culls every 4D Gaussian by
+    its marginal, so on a long clip this row is most of that step's cost outside the
+    rasterizer."""
+    a, b, c, d = normalize_quat(q_left).unbind(-1)
+    p, q, r, s = normalize_quat(q_right).unbind(-1)
+    return torch.stack([d * p + c * q - b * r - a * s,
+                        d * q - c * p + b * s - a * r,
+                        d * r + c * s + b * p + a * q,
+                        d * s - c * r - b * q + a * p], -1)
+
+
 def time_variance(log_scales: Tensor, q_left: Tensor, q_right: Tensor) -> Tensor:
-    """Sigma_tt [N]."""
-    L = scale_rotation_4d(log_scales, q_left, q_right)
-    return (L[..., 3, :] ** 2).sum(-1)
+    """Sigma_tt = |l_t|^2 [N], l_t = R[3, :] S."""
+    lt = time_row(q_left, q_right) * torch.exp(log_scales)
+    return (lt * lt).sum(-1)
 
 
 def marginal(t: float | Tensor, mu_t: Tensor, sigma_tt: Tensor) -> Tensor:

@@ -23,13 +23,19 @@ frames (triangulate.py) and asked three questions that need no appearance model:
                 reading floats above the ground plane by more than verify_contact_float x
                 the camera's height: oncoming traffic, which the three tests above cannot
                 see (its static reading is nearer, not behind anything).
+  visibility    depth order from the other side (occluder_visibility): the tracks of larger
+                regions, static in the first pass, judged against the region's SfM points
+                lie behind them, so the points are not seen where a static surface would be:
+                a mover whose static reading is nearer than it is (against the camera, along
+                the epipolar lines) left them there. Counted in those regions' tracks.
 sigma_rho, the inverse-depth uncertainty, is sqrt(2) x threshold angle (the reprojection
 threshold / focal: what a track that passes may be off by) / effective baseline
 (baseline between the track's first and last cameras, perpendicular to the ray): a track
 seen along the direction of travel (no parallax) can fail neither depth test.
 
 A region (stage 01 instance) is dynamic when the lower Wilson bound (wilson_z) of its tracks'
-failure rate in one test reaches `dynamic_frac` (`depth_frac` for depth order and contact: a static
+failure rate in one test reaches `dynamic_frac` (visibility too: a mover crossing in front of a
+static region fails it there; `depth_frac` for depth order and contact: a static
 region can never lie behind the static scene, a mover along the epipolar lines shows it only
 where its static interpretation sinks under the ground); static when the upper bound of
 every rate is at most `static_frac`; otherwise (or under `min_tracks` tracks) the first pass
@@ -150,6 +156,44 @@ def static_inverse_depth(u, v, rho, land, tag, qx, qy, qregion, cell: float, siz
     near = np.argmin(np.where(np.isfinite(vals), np.abs(vals - out[:, None]), np.inf), axis=1)
     who = tags[np.arange(len(qx)), near]
     return out, np.where(np.isfinite(out), who, -1)
+
+
+def occluder_visibility(tested: np.ndarray, behind: np.ndarray, blamed: np.ndarray,
+                        region: np.ndarray, first_dyn_region: dict[int, float]
+                        ) -> tuple[dict[int, int], dict[int, int]]:
+    """Depth order seen from the occluder's side: ({B: judged}, {B: failing}) counts of
+    tracks. A track of region A judged against the SfM points of region B (`blamed`, per
+    observation) counts for B when A is larger than B and not dynamic in the first pass;
+    it fails when most of those observations lie behind B's points.
+
+    Why: a static B's points are seen wherever they project in front of the surface there,
+    so a larger region the first pass calls static lies behind them only where a mover
+    crosses in front of B. A mover whose static reading is nearer than its true place (it
+    moves against the camera, along the epipolar lines) is never behind anything and passes
+    every test of its own tracks; but its points, left where it was seen, lie in front of
+    whatever it uncovers, frame after frame, and the larger regions there fail depth order
+    (on the 600-frame synth courtyard two such cubes made the back wall dynamic). Such a B
+    fails this test with most of its judged tracks; the next round decides the others
+    without its points."""
+    n_tracks = dict(zip(*(x.tolist() for x in np.unique(region, return_counts=True))))
+    n_i, l_i = np.nonzero(tested & (blamed > 0))
+    a, b = region[n_i], blamed[n_i, l_i]
+    na = np.array([n_tracks.get(int(x), 0) for x in a], np.int64)
+    nb = np.array([n_tracks.get(int(x), 0) for x in b], np.int64)
+    fa = np.array([first_dyn_region.get(int(x), 0.0) for x in a])
+    use = (na > nb) & (fa < 0.5)
+    n_i, b, bh = n_i[use], b[use], behind[n_i[use], l_i[use]]
+    if len(n_i) == 0:
+        return {}, {}
+    # one vote per (track, occluder): the majority of that track's observations against B
+    span = int(b.max()) + 1
+    uk, inv = np.unique(n_i.astype(np.int64) * span + b, return_inverse=True)
+    fail = np.bincount(inv, weights=bh.astype(np.float64)) * 2 > np.bincount(inv)
+    occ = uk % span
+    ids, judged = np.unique(occ, return_counts=True)
+    failing = np.bincount(np.searchsorted(ids, occ[fail]), minlength=len(ids))
+    return ({int(i): int(j) for i, j in zip(ids, judged)},
+            {int(i): int(f) for i, f in zip(ids, failing)})
 
 
 def interior(id_map: np.ndarray, r: int) -> np.ndarray:
@@ -273,8 +317,10 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
     # the depth test and the verdicts in rounds: the SfM points of a region found dynamic
     # (a mover the first pass missed, triangulated by COLMAP at its wrong static depth) are
     # no static surface for the others; drop them and decide again (at most 4 rounds)
+    first_dyn_region = {int(k_id): float(first_dyn[region == k_id].mean()) for k_id in np.unique(region)}
     excluded: set[int] = set()
     blame_log: list[dict] = []
+    visibility_log: list[dict] = []
     all_points, all_regions = points, point_region
     for _round in range(4):
         keep_pts = ~np.isin(all_regions, np.fromiter(excluded, np.int64))
@@ -311,11 +357,13 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
         # a track is behind the static scene when most of its tested observations are
         depth_ok = n_tested > 0
         fails_depth = depth_ok & (behind.sum(1) * 2 > n_tested)
+        vis_judged, vis_fails = occluder_visibility(tested, behind, blamed, region, first_dyn_region)
 
         # cheirality can only be judged with a baseline: sigma_rho finite and small enough
         cheir_ok = np.isfinite(sigma_rho) & (b_perp > 0)
         fails = fails_rep | fails_cheir | fails_depth | fails_contact
         rows = []
+        vis_suspects: list[dict] = []
         min_tracks = int(p["verify_min_tracks"])
         dyn_frac, sta_frac = float(p["verify_dynamic_frac"]), float(p["verify_static_frac"])
         depth_frac = float(p["verify_depth_frac"])
@@ -329,9 +377,13 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
             for name, fail, can in (("reprojection", fails_rep, np.ones(N, bool)),
                                     ("cheirality", fails_cheir, cheir_ok),
                                     ("depth_order", fails_depth, depth_ok),
-                                    ("contact", fails_contact, contact_ok)):
-                m = int((s & can).sum())
-                nf = int(fail[s & can].sum())
+                                    ("contact", fails_contact, contact_ok),
+                                    ("visibility", None, None)):
+                if fail is None:  # counted per occluder (occluder_visibility), not per own track
+                    m, nf = int(vis_judged.get(int(k_id), 0)), int(vis_fails.get(int(k_id), 0))
+                else:
+                    m = int((s & can).sum())
+                    nf = int(fail[s & can].sum())
                 tests[name] = (nf / m if m >= min_tracks else None, m)
                 # Wilson bounds at wilson_z sigmas: a verdict must hold beyond the chance of a
                 # few tracks (a small region's 15 of 49 is not "a quarter")
@@ -339,8 +391,16 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
             rated = {k: v[0] for k, v in tests.items() if v[0] is not None}
             by = max(rated, key=rated.get) if rated else "none"
             worst = rated.get(by, 0.0)
-            low = {k: bounds[k][0] for k in rated}
+            # visibility is one contradiction seen from the other party: it keeps a region
+            # from "static" and drops its points from the static surface (below), but cannot
+            # say alone which of the two moves (on the long courtyard the floor failed it on
+            # 28 tracks of the back wall, the one larger region, at their shared edge)
+            low = {k: bounds[k][0] for k in rated if k != "visibility"}
             high = max((bounds[k][1] for k in rated), default=1.0)
+            if "visibility" in rated and bounds["visibility"][0] >= dyn_frac and int(k_id) not in excluded:
+                vis_suspects.append({"round": _round + 1, "region": int(k_id),
+                                     "judged": tests["visibility"][1],
+                                     "fail_visibility": round(rated["visibility"], 3)})
             row = {"id": int(k_id), "tracks": n, "fail_frac": float(fails[s].mean()),
                    **{f"fail_{k}": v[0] for k, v in tests.items()},
                    **{f"judged_{k}": v[1] for k, v in tests.items()},
@@ -402,18 +462,24 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
                          why=r["why"] + f"; {100 * share:.0f}% of it behind the points of region {q} "
                              f"({n_tracks.get(q, 0)} tracks, smaller, not cleared by depth order): decided again "
                              "without them")
+        # a region most of whose judged visibility tracks lie behind its points left them
+        # where a static surface would be seen (occluder_visibility): no static surface either
+        suspects |= {v["region"] for v in vis_suspects}
+        visibility_log += vis_suspects
         dyn_now = {r["id"] for r in rows if r["verdict"] == "dynamic"}
         if dyn_now | suspects <= excluded:
             break
         excluded |= dyn_now | suspects
     counts["depth_rounds"] = _round + 1
     counts["depth_blame"] = blame_log
+    counts["visibility_suspects"] = visibility_log
     counts.update({v: sum(r["verdict"] == v for r in rows)
                    for v in ("dynamic", "static", "undecided")})
     counts["tracks_failing"] = {"reprojection": int(fails_rep.sum()),
                                 "cheirality": int(fails_cheir.sum()),
                                 "depth_order": int(fails_depth.sum()),
-                                "contact": int(fails_contact.sum())}
+                                "contact": int(fails_contact.sum()),
+                                "visibility": int(sum(vis_fails.values()))}
     return VerifyReport(rows, noise, counts, xy, fr, valid, fails)
 
 

@@ -290,3 +290,35 @@ def test_a_mover_its_own_tracks_pass_is_found_by_its_stale_points():
     (blame,) = rep.counts["depth_blame"]
     assert (blame["round"], blame["region"], blame["behind_points_of"]) == (1, 1, 2)
     assert blame["fail_depth_order"] > 0.5
+
+
+def test_depth_order_does_not_judge_a_region_on_a_sliver_of_its_tracks():
+    """A rate over the few tracks depth order could judge describes those tracks, not the
+    region. Region 1: a static wall (z = 12, 1500 tracks); region 2: a static, textured pillar
+    in front (z = 6, 1600 tracks: more than the wall, so neither the blame nor the visibility
+    test, which look at the smaller party, can drop its points). The sparse model also holds
+    pairs of stray points tagged with the pillar (SfM outliers at its depth, beside it), which
+    land on the wall's interior: the few wall tracks near them lie "behind" them. Under verify_depth_coverage (5 %) of the
+    wall's tracks judged, depth order gives the wall no rate, and every other test passes it
+    (on the 600-frame synth courtyard the back wall was called dynamic on 112 of 249k tracks,
+    all behind one static region's points)."""
+    L = 5
+    poses = _poses(L, step=(0.5, 0, 0), yaw_step=0.0)
+    rng = np.random.default_rng(11)
+    wall = np.repeat(rng.uniform([-8, -5, 12], [10, 5, 12.2], size=(1500, 3))[:, None], L, 1)
+    pillar = np.repeat(rng.uniform([-0.3, -2, 6.0], [0.3, 2, 6.1], size=(1600, 3))[:, None], L, 1)
+    tracks = _tracks_of({1: wall, 2: pillar}, poses, 0.2, rng)
+    centres = rng.uniform([1.5, -2, 6.0], [4.0, 2, 6.1], size=(12, 3))
+    stray = np.concatenate([centres, centres + [0.005, 0.005, 0.0]])
+    points = np.concatenate([wall[:, 0], pillar[:, 0], stray])
+    tags = np.r_[np.ones(len(wall), np.int64), np.full(len(pillar) + len(stray), 2)]
+    args = (tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H))
+    maps = _id_maps(tracks, L)
+    rows = {r["id"]: r for r in verify_regions(*args, {"verify_depth_coverage": 0.0}, maps).rows}
+    judged = rows[1]["judged_depth_order"]
+    assert 20 <= judged < 0.05 * rows[1]["tracks"], rows[1]  # a sliver, but enough for a rate
+    assert (rows[1]["verdict"], rows[1]["decided_by"]) == ("dynamic", "depth_order"), rows[1]
+    assert rows[2]["verdict"] == "static", rows[2]
+    rows = {r["id"]: r for r in verify_regions(*args, {}, maps).rows}
+    assert rows[1]["judged_depth_order"] == judged and rows[1]["fail_depth_order"] is None, rows[1]
+    assert rows[1]["verdict"] == "static", rows[1]

@@ -45,6 +45,7 @@ from ..train.holdout import split_holdout
 from ..runtime import keep_freed_memory
 from ..train.inputs import as_float_image
 from ..train.losses import photometric_loss
+from ..train.visible_adam import VisibleAdam
 
 @dataclass
 class DynamicResult:
@@ -77,12 +78,14 @@ def dynamic_area(scene: DynamicScene, ids: list[int], mode: str) -> int:
     return int(scene.masks[ids].sum())
 
 
-def _optimizer(model: Gaussians4D, cfg: DynamicConfig, extent: float) -> torch.optim.Adam:
+def _optimizer(model: Gaussians4D, cfg: DynamicConfig, extent: float) -> torch.optim.Optimizer:
     lrs = {"means": cfg.lr_means * extent, "times": cfg.lr_time, "log_scales": cfg.lr_scales, "q_left": cfg.lr_quats,
            "q_right": cfg.lr_quats, "opacity_logits": cfg.lr_opacity, "sh": cfg.lr_sh}
     model.requires_grad_(True)
-    return torch.optim.Adam([{"params": [model.params[k]], "lr": lrs[k], "name": k}
-                             for k in PARAM_NAMES], eps=1e-15, fused=True)  # one kernel a step
+    groups = [{"params": [model.params[k]], "lr": lrs[k], "name": k} for k in PARAM_NAMES]
+    if cfg.visible_adam:
+        return VisibleAdam(groups, eps=1e-15)
+    return torch.optim.Adam(groups, eps=1e-15, fused=True)  # one kernel a step
 
 
 def _step_lrs(opt: torch.optim.Adam, model: Gaussians4D, cfg: DynamicConfig, extent: float,
@@ -322,7 +325,10 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         g2d = r["means2d"].grad[0, :m] if r["means2d"].grad is not None else None
         if step < iterations:
             densifier.accumulate(g2d, r["radii"], r["index"], scene.width, scene.height)
-        opt.step()
+        if cfg.visible_adam:  # the rows this frame rendered (in the view, radius > 0)
+            opt.step(r["index"][(r["radii"] > 0).all(-1).to(r["index"].device)])
+        else:
+            opt.step()
         opt.zero_grad(set_to_none=True)
 
         if step < iterations and densifier.due(step):

@@ -62,6 +62,11 @@ class VerifyConfig:
     verify_depth_frac: float = param(0.25, "... or this fraction lies behind the static scene (a mover along the "
                                      "epipolar lines shows it where its static reading sinks under the ground)",
                                      lo=0, hi=1)
+    verify_depth_coverage: float = param(0.05, "depth order and contact rate a region only when they judged at "
+                                         "least this share of its tracks: they judge it only where static points "
+                                         "lie behind it or it meets the ground, and a rate over a sliver describes "
+                                         "the sliver (on the 600-frame courtyard the back wall: 112 of 249k tracks)",
+                                         lo=0, hi=1)
     verify_static_frac: float = param(0.2, "static when at most this fraction fails (below both fractions above)",
                                       lo=0, hi=1)
     verify_cell_frac: float = param(0.004, "static depth: points within 3 x 3 cells of this fraction of the "

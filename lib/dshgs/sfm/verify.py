@@ -39,7 +39,9 @@ static region fails it there; `depth_frac` for depth order and contact: a static
 region can never lie behind the static scene, a mover along the epipolar lines shows it only
 where its static interpretation sinks under the ground); static when the upper bound of
 every rate is at most `static_frac`; otherwise (or under `min_tracks` tracks) the first pass
-stands. `decided_by` names the deciding test, `why` its numbers. Depth order is decided in
+stands. A test rates a region over `min_tracks` judged tracks at least, depth order and contact
+over `depth_coverage` of its tracks too: they judge only where static points lie behind it or
+it meets the ground, and a rate over a sliver describes the sliver. `decided_by` names the deciding test, `why` its numbers. Depth order is decided in
 rounds: the points of a region found dynamic, or of a smaller region most of another's
 violations are blamed on (counts["depth_blame"]) and that depth order itself has not cleared
 (reprojection and cheirality cannot see motion along the epipolar lines), are no static
@@ -367,6 +369,7 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
         min_tracks = int(p["verify_min_tracks"])
         dyn_frac, sta_frac = float(p["verify_dynamic_frac"]), float(p["verify_static_frac"])
         depth_frac = float(p["verify_depth_frac"])
+        coverage = float(p["verify_depth_coverage"])
         wz = float(p["verify_wilson_z"])
         for k_id in np.unique(region):
             s = region == k_id
@@ -384,7 +387,8 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
                 else:
                     m = int((s & can).sum())
                     nf = int(fail[s & can].sum())
-                tests[name] = (nf / m if m >= min_tracks else None, m)
+                enough = max(min_tracks, coverage * n) if name in GEOMETRIC else min_tracks
+                tests[name] = (nf / m if m >= enough else None, m)
                 # Wilson bounds at wilson_z sigmas: a verdict must hold beyond the chance of a
                 # few tracks (a small region's 15 of 49 is not "a quarter")
                 bounds[name] = (1.0 - ratio_upper(m - nf, m, wz), ratio_upper(nf, m, wz))
@@ -440,7 +444,7 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
         # cube sliding with the slow camera passed both, and the points COLMAP gave it made
         # the floor and the back wall "lie behind" them (81% and 47% of their violations).
         cleared = {r["id"] for r in rows if r["verdict"] == "static"
-                   and r["judged_depth_order"] >= min_tracks}
+                   and r["fail_depth_order"] is not None}
         suspects = set()
         for r in rows:
             if r["decided_by"] != "depth_order":

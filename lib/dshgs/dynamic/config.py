@@ -36,8 +36,9 @@ class DynamicConfig:
     init_time_std_frames: float = param(1.0, "initial temporal std in frame intervals", lo=0, lo_open=True)
     init_velocity: bool = param(True, "start each sample moving with its mask component")
     all4d_time_std: float = param(0.45, "all4d's initial temporal std (4DGS: sqrt(duration / 5))", lo=0, lo_open=True)
-    visible_adam: bool = param(True, "Adam over the 4D Gaussians each step rendered only (gsplat's selective Adam): "
-                               "the others and their moments wait, so a step's cost does not grow with the clip")
+    visible_adam: bool = param(False, "Adam over the 4D Gaussians each step rendered only (gsplat's selective "
+                               "Adam): the others and their moments wait. Off: on a 200-frame synth courtyard "
+                               "(1000 steps) it cost 0.3 dB (0.6 dB on the movers) for ~1% of a step")
     lr_means: float = param(1.6e-4, "position rate (x extent), decayed log-linearly over `iterations`", lo=0)
     lr_means_final: float = param(1.6e-6, "the position rate at the last step", lo=0)
     lr_time: float = param(1.6e-3, "Adam rate of the temporal means", lo=0)

@@ -26,6 +26,10 @@ from .tracks import chain_tracks
 from .verify import VERIFY_DEFAULTS, VerifyReport, verify_regions
 
 TRANSLATING_MODES = ("incremental", "global", "known")
+# bundle adjustment after the verified masks dropped observations: COLMAP's mapper defaults
+# (filter_max_reproj_error 4 px, filter_min_tri_angle 1.5 deg, ba_global_max_num_iterations 50)
+# and a wall-clock cap on the solver, so that a degenerate model cannot hold the stage
+BA_MAX_REPROJ_PX, BA_MIN_TRI_ANGLE_DEG, BA_MAX_ITERATIONS, BA_MAX_SECONDS = 4.0, 1.5, 50, 300.0
 
 
 @dataclass
@@ -228,9 +232,10 @@ def drop_dynamic_observations(rec, masks: list[np.ndarray], names: list[str], di
     return {"observations": n_obs, "points": int(rec.num_points3D())}
 
 
-def rerun_bundle_adjustment(res: SfmResult, sp: dict) -> None:
+def rerun_bundle_adjustment(res: SfmResult, sp: dict) -> dict:
     """Global bundle adjustment of `res` in place (intrinsics refined as the first SfM did),
-    then its poses, reprojection statistics and normalisation brought up to date."""
+    then its poses, reprojection statistics and normalisation brought up to date. Returns
+    {"filtered_observations" (degenerate points removed first), "ba_seconds"}."""
     import pycolmap
 
     from .colmap_model import points_and_colors, poses_by_name, reprojection_report
@@ -239,12 +244,22 @@ def rerun_bundle_adjustment(res: SfmResult, sp: dict) -> None:
     rec = res.reconstruction
     refine = not (res.registration.get("camera", {}).get("K_source") == "source"
                   and not sp.get("refine_intrinsics", False))
+    # COLMAP's own hygiene after a model changed (its mapper's filter_max_reproj_error and
+    # filter_min_tri_angle): points that lost observations may be left seen from two nearby
+    # frames only, whose depth the normal equations cannot fix. On the 600-frame courtyard
+    # (slow camera) such a model made every Levenberg-Marquardt step fail ("Matrix not
+    # positive definite", 35 s each) for 16 minutes before this filter and the cap below.
+    filtered = pycolmap.ObservationManager(rec).filter_all_points3D(BA_MAX_REPROJ_PX, BA_MIN_TRI_ANGLE_DEG)
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_focal_length = refine
     opts.refine_extra_params = refine
     opts.refine_principal_point = False
     opts.print_summary = False
+    opts.ceres.solver_options.max_num_iterations = BA_MAX_ITERATIONS  # the mapper's global BA cap
+    opts.ceres.solver_options.max_solver_time_in_seconds = BA_MAX_SECONDS
+    t0 = time.perf_counter()
     pycolmap.bundle_adjustment(rec, opts)
+    info = {"filtered_observations": int(filtered), "ba_seconds": round(time.perf_counter() - t0, 2)}
     poses = poses_by_name(rec)
     res.world_to_camera = [poses.get(name) if T is not None else None
                            for name, T in zip(names_of(res), res.world_to_camera)]
@@ -253,6 +268,7 @@ def rerun_bundle_adjustment(res: SfmResult, sp: dict) -> None:
     points, _ = points_and_colors(rec)
     centers = np.array([-T[:3, :3].T @ T[:3, 3] for T in res.world_to_camera if T is not None])
     res.normalization = scene_normalization(centers.reshape(-1, 3), points)
+    return info
 
 
 def _changed(first, new) -> tuple[int, int, int]:
@@ -390,16 +406,18 @@ def reconstruct_verified(frames: list[Path], camera: dict, params: dict, work: P
         dropped = drop_dynamic_observations(res.reconstruction, masks, names_of(res),
                                             int(sp.get("mask_dilate_px", 4)))
         before_err = res.registration["reprojection_error_px"]["mean"]
-        rerun_bundle_adjustment(res, sp)
+        ba = rerun_bundle_adjustment(res, sp)
         report["second_sfm_s"] = time.perf_counter() - t1
-        report["second_sfm"] = {"how": "bundle_adjustment", **dropped,
+        report["second_sfm"] = {"how": "bundle_adjustment", **dropped, **ba,
                                 "reprojection_error_px_before": before_err,
                                 "reprojection_error_px_after":
                                     res.registration["reprojection_error_px"]["mean"]}
         report["kept"] = "bundle_adjusted"
         log.info("04_sfm verify: masks changed %.0f%% (+%d / -%d px): %d observations on "
-                 "verified-dynamic pixels dropped (%d points), bundle adjustment re-run",
-                 100 * change, added, removed, dropped["observations"], dropped["points"])
+                 "verified-dynamic pixels dropped (%d points), %d more on degenerate points, "
+                 "bundle adjustment re-run (%.1f s)", 100 * change, added, removed,
+                 dropped["observations"], dropped["points"], ba["filtered_observations"],
+                 ba["ba_seconds"])
     final.registration["verify"] = {k: report[k] for k in ("counts", "noise", "mask_change",
                                                            "timings_s", "kept")}
     return VerifiedSfm(final, masks, report)

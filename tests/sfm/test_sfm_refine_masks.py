@@ -11,7 +11,9 @@ import pytest
 
 from dshgs.errors import DshgsError
 from dshgs.pipeline.config import load_pipeline
-from dshgs.sfm.refine_masks import apply_verdicts, drop_dynamic_observations, with_focal
+from dshgs.sfm.reconstruction import SfmResult
+from dshgs.sfm.refine_masks import (apply_verdicts, drop_dynamic_observations, rerun_bundle_adjustment,
+                                     with_focal)
 from dshgs.sfm.verify import check_verify_params
 
 REPO = Path(__file__).resolve().parents[2]
@@ -60,6 +62,51 @@ def test_drop_dynamic_observations_deletes_points_on_the_new_masks():
     assert got == {"observations": 3, "points": 1}
     (pt,) = rec.points3D.values()
     assert pt.track.length() == 2 and pt.xyz[2] == 6.0
+
+
+def test_rerun_bundle_adjustment_first_drops_points_two_nearby_frames_cannot_fix():
+    """After observations are dropped, a point may be left seen from two frames 1 mm apart
+    (a slow camera): its depth is free in the normal equations, which on the 600-frame
+    courtyard made every LM step fail. rerun_bundle_adjustment removes it first, as COLMAP's
+    mapper does after each bundle adjustment (triangulation angle < 1.5 deg); a point seen
+    across the 1 m baseline stays, and the poses come back unchanged (exact data)."""
+    f, W, H = 300.0, 320, 240
+    rec = pycolmap.Reconstruction()
+    rec.add_camera(pycolmap.Camera(model="PINHOLE", width=W, height=H, params=[f, f, W / 2, H / 2],
+                                   camera_id=1))
+    centres = [np.array([0.0, 0, 0]), np.array([0.001, 0, 0]), np.array([1.0, 0, 0])]
+    rng = np.random.default_rng(3)
+    good = rng.uniform([-1, -1, 5], [2, 1, 7], size=(30, 3))
+    bad = np.array([[0.5, 0.2, 6.0]])
+    names = [f"{k:05d}.png" for k in range(3)]
+    for k, (name, c) in enumerate(zip(names, centres), start=1):
+        rig = pycolmap.Rig(rig_id=k)
+        rig.add_ref_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, 1))
+        rec.add_rig(rig)
+        frame = pycolmap.Frame(frame_id=k, rig_id=k)
+        frame.add_data_id(pycolmap.data_t(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, 1), k))
+        frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(), -c)
+        rec.add_frame(frame)
+        X = np.concatenate([good, bad]) - c
+        im = pycolmap.Image(name=name, image_id=k, camera_id=1, frame_id=k)
+        im.points2D = pycolmap.Point2DList([pycolmap.Point2D(x[:2] / x[2] * f + [W / 2, H / 2]) for x in X])
+        rec.add_image(im)
+        rec.register_frame(k)
+    for n, X in enumerate(good):
+        rec.add_point3D(X, pycolmap.Track([pycolmap.TrackElement(k, n) for k in (1, 2, 3)]), np.zeros(3, np.uint8))
+    rec.add_point3D(bad[0], pycolmap.Track([pycolmap.TrackElement(k, len(good)) for k in (1, 2)]),
+                    np.zeros(3, np.uint8))
+    w2c = []
+    for c in centres:
+        T = np.eye(4)
+        T[:3, 3] = -c
+        w2c.append(T)
+    res = SfmResult("incremental", rec, w2c, [f"frames/{n}" for n in names], (W, H), None,
+                    {"camera": {"K_source": "source"}})
+    info = rerun_bundle_adjustment(res, {})
+    assert info["filtered_observations"] == 2 and rec.num_points3D() == len(good)
+    for T, c in zip(res.world_to_camera, centres):
+        np.testing.assert_allclose(T[:3, 3], -c, atol=1e-6)
 
 
 def test_paper_profile_turns_verification_off():

@@ -272,9 +272,11 @@ def test_component_velocities_follow_a_moving_mask():
     assert np.abs(vel[:, 1:]).max() < 0.15 * expect
 
 
-def test_training_resumes_from_a_checkpoint_to_the_same_model(tmp_path):
+@pytest.mark.parametrize("visible_adam", [False, True])
+def test_training_resumes_from_a_checkpoint_to_the_same_model(tmp_path, visible_adam):
     """Kill a run after its checkpoint at step 10, resume it: the same model as a run that
-    was never interrupted (one thread: the CPU path is deterministic)."""
+    was never interrupted (one thread: the CPU path is deterministic), with either optimiser
+    (VisibleAdam's moments go through densification, demotion and the checkpoint too)."""
     import logging
 
     from dshgs.pipeline.store import Checkpoint
@@ -297,7 +299,7 @@ def test_training_resumes_from_a_checkpoint_to_the_same_model(tmp_path):
                          Kn, w, h, w, h, Kn.clone(), torch.linspace(0, 1, F),
                          Normalization(np.zeros(3), 1.0))
     cfg = DynamicConfig(iterations=24, refine_start=5, refine_every=5, refine_stop=20,
-                        demote_at=0.5, init_points_per_frame=30, log_every=4)
+                        demote_at=0.5, init_points_per_frame=30, log_every=4, visible_adam=visible_adam)
     log = logging.getLogger("test")
     ref = train_dynamic(scene, wall, cfg, log)
 

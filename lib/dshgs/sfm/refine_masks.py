@@ -30,6 +30,7 @@ TRANSLATING_MODES = ("incremental", "global", "known")
 # (filter_max_reproj_error 4 px, filter_min_tri_angle 1.5 deg, ba_global_max_num_iterations 50)
 # and a wall-clock cap on the solver, so that a degenerate model cannot hold the stage
 BA_MAX_REPROJ_PX, BA_MIN_TRI_ANGLE_DEG, BA_MAX_ITERATIONS, BA_MAX_SECONDS = 4.0, 1.5, 50, 300.0
+BA_MAX_DIRECT_IMAGES = 150  # more registered frames: the iterative Schur solver (COLMAP: 1000)
 
 
 @dataclass
@@ -248,17 +249,31 @@ def rerun_bundle_adjustment(res: SfmResult, sp: dict) -> dict:
     # filter_min_tri_angle): points that lost observations may be left seen from two nearby
     # frames only, whose depth the normal equations cannot fix. On the 600-frame courtyard
     # (slow camera) such a model made every Levenberg-Marquardt step fail ("Matrix not
-    # positive definite", 35 s each) for 16 minutes before this filter and the cap below.
+    # positive definite", 35 s each) for 16 minutes; with the filter, the fixed gauge, the
+    # stopping rule and the solver below it takes 14 s (one step: it had converged).
     filtered = pycolmap.ObservationManager(rec).filter_all_points3D(BA_MAX_REPROJ_PX, BA_MIN_TRI_ANGLE_DEG)
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_focal_length = refine
     opts.refine_extra_params = refine
     opts.refine_principal_point = False
     opts.print_summary = False
-    opts.ceres.solver_options.max_num_iterations = BA_MAX_ITERATIONS  # the mapper's global BA cap
-    opts.ceres.solver_options.max_solver_time_in_seconds = BA_MAX_SECONDS
+    so = opts.ceres.solver_options
+    so.max_num_iterations = BA_MAX_ITERATIONS  # the mapper's global BA cap
+    so.max_solver_time_in_seconds = BA_MAX_SECONDS
+    # ceres' own stopping rule (COLMAP sets 0 and always runs every iteration): the model
+    # was already adjusted once, and losing a few percent of its observations moves it little
+    so.function_tolerance = 1e-6
+    # points seen from most of a long clip's frames make the reduced camera system dense:
+    # factorising it took 39 s a step at 600 frames, the iterative Schur solver 8 s
+    opts.ceres.max_num_images_direct_sparse_cpu_solver = BA_MAX_DIRECT_IMAGES
+    config = pycolmap.BundleAdjustmentConfig()
+    for image in rec.images.values():
+        if image.has_pose:
+            config.add_image(image.image_id)
+    if len(config.images) >= 2:  # a fixed gauge: the free one left every step singular
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     t0 = time.perf_counter()
-    pycolmap.bundle_adjustment(rec, opts)
+    pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
     info = {"filtered_observations": int(filtered), "ba_seconds": round(time.perf_counter() - t0, 2)}
     poses = poses_by_name(rec)
     res.world_to_camera = [poses.get(name) if T is not None else None

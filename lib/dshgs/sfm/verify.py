@@ -161,8 +161,8 @@ def static_inverse_depth(u, v, rho, land, tag, qx, qy, qregion, cell: float, siz
 
 
 def occluder_visibility(tested: np.ndarray, behind: np.ndarray, blamed: np.ndarray,
-                        region: np.ndarray, first_dyn_region: dict[int, float]
-                        ) -> tuple[dict[int, int], dict[int, int]]:
+                        region: np.ndarray, region_ids: np.ndarray, region_tracks: np.ndarray,
+                        region_first_dyn: np.ndarray) -> tuple[dict[int, int], dict[int, int]]:
     """Depth order seen from the occluder's side: ({B: judged}, {B: failing}) counts of
     tracks. A track of region A judged against the SfM points of region B (`blamed`, per
     observation) counts for B when A is larger than B and not dynamic in the first pass;
@@ -176,14 +176,17 @@ def occluder_visibility(tested: np.ndarray, behind: np.ndarray, blamed: np.ndarr
     whatever it uncovers, frame after frame, and the larger regions there fail depth order
     (on the 600-frame synth courtyard two such cubes made the back wall dynamic). Such a B
     fails this test with most of its judged tracks; the next round decides the others
-    without its points."""
-    n_tracks = dict(zip(*(x.tolist() for x in np.unique(region, return_counts=True))))
+    without its points. region_ids (sorted), region_tracks and region_first_dyn: each
+    region's track count and first-pass dynamic share (a blamed region without tracks of
+    its own counts 0 tracks)."""
     n_i, l_i = np.nonzero(tested & (blamed > 0))
     a, b = region[n_i], blamed[n_i, l_i]
-    na = np.array([n_tracks.get(int(x), 0) for x in a], np.int64)
-    nb = np.array([n_tracks.get(int(x), 0) for x in b], np.int64)
-    fa = np.array([first_dyn_region.get(int(x), 0.0) for x in a])
-    use = (na > nb) & (fa < 0.5)
+
+    def at(ids: np.ndarray, values: np.ndarray) -> np.ndarray:
+        k = np.clip(np.searchsorted(region_ids, ids), 0, len(region_ids) - 1)
+        return np.where(region_ids[k] == ids, values[k], 0)
+
+    use = (at(a, region_tracks) > at(b, region_tracks)) & (at(a, region_first_dyn) < 0.5)
     n_i, b, bh = n_i[use], b[use], behind[n_i[use], l_i[use]]
     if len(n_i) == 0:
         return {}, {}
@@ -319,7 +322,8 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
     # the depth test and the verdicts in rounds: the SfM points of a region found dynamic
     # (a mover the first pass missed, triangulated by COLMAP at its wrong static depth) are
     # no static surface for the others; drop them and decide again (at most 4 rounds)
-    first_dyn_region = {int(k_id): float(first_dyn[region == k_id].mean()) for k_id in np.unique(region)}
+    region_ids, region_of, region_tracks = np.unique(region, return_inverse=True, return_counts=True)
+    region_first_dyn = np.bincount(region_of, weights=first_dyn.astype(np.float64)) / region_tracks
     excluded: set[int] = set()
     blame_log: list[dict] = []
     visibility_log: list[dict] = []
@@ -359,7 +363,8 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
         # a track is behind the static scene when most of its tested observations are
         depth_ok = n_tested > 0
         fails_depth = depth_ok & (behind.sum(1) * 2 > n_tested)
-        vis_judged, vis_fails = occluder_visibility(tested, behind, blamed, region, first_dyn_region)
+        vis_judged, vis_fails = occluder_visibility(tested, behind, blamed, region, region_ids,
+                                                    region_tracks, region_first_dyn)
 
         # cheirality can only be judged with a baseline: sigma_rho finite and small enough
         cheir_ok = np.isfinite(sigma_rho) & (b_perp > 0)

@@ -54,7 +54,8 @@ profiles:
     02_roma: {backend: auto}       # RoMa when its weights are configured (roma_weights, dinov2_weights)
     04_sfm: {verify: false}        # the paper's two-view test alone decides the masks
     05_static: {iterations: 10000, steps_per_frame: 0, sh_degree: 3, sh_increase_every: 1000, densify_start: 500, densify_stop: 5000,
-                opacity_reset_every: 3000, max_gaussians: 3000000, checkpoint_every: 1000, eval_every: 500}
+                opacity_reset_every: 3000, max_gaussians: 3000000, checkpoint_every: 1000, eval_every: 500,
+                pose_opt: false}           # the paper trains on COLMAP's poses as they are
     06_dynamic: {iterations: 10000, steps_per_frame: 0}
 
 datasets:

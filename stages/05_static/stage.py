@@ -2,7 +2,8 @@
 
 Initialised from the 04_sfm points, trained in 04's normalised frame, supervised by a
 masked L1 + D-SSIM that ignores the final dynamic pixels (04's verified masks), so they
-feed neither the loss nor densification. Heavy imports stay inside run(): the runner
+feed neither the loss nor densification. The cameras are refined with the Gaussians
+(pose_opt) and written to cameras.json, which 06 and the export read. Heavy imports stay inside run(): the runner
 loads every stage module for each command.
 """
 from __future__ import annotations
@@ -13,7 +14,7 @@ from dshgs.static.config import StaticConfig
 VERSION = 1
 INPUTS = ["source", "03_classify", "04_sfm"]
 OUTPUTS = ["checkpoint.pt", "static.ply", "render/", "alpha/", "metrics.json",
-           "curves.json", "curves.png"]
+           "curves.json", "curves.png", "cameras.json"]
 PARAMS = defaults(StaticConfig)  # every param, its default and meaning: lib/dshgs/static/config.py
 
 

@@ -90,7 +90,8 @@ def _train(scene, sfm, mask_dir):
 
     data, norm, xyz, rgb, frac = _data(scene, sfm, mask_dir)
     cfg = StaticConfig(iterations=ITERS, densify_start=60, densify_every=60, densify_until=1.0, densify_stop=200,
-                      sh_degree=0, max_gaussians=40000, seed=0, eval_every=0)
+                      sh_degree=0, max_gaussians=40000, seed=0, eval_every=0,
+                      pose_opt=False)  # exact cameras (oracle SfM): what is measured is the masks alone
     return world_model(train_static(data, xyz, rgb, cfg).model, norm), float(np.mean(frac))
 
 

@@ -58,4 +58,15 @@ class StaticConfig:
                                    "training size (a quarter of the pixels; 0 = off)", lo=0, hi=1, hi_open=True)
     render_scale: float = param(1.0, "train at this fraction of the frame size (renders are always at the "
                                 "frame size)", lo=0, hi=1, lo_open=True)
+    pose_opt: bool = param(True, "refine every training camera's pose with the Gaussians (a 6-dof delta per "
+                           "camera, gsplat's pose_opt); held-out and interpolated cameras are then fitted to the "
+                           "frozen model (`pose_fit_steps`); 05 writes the refined cameras.json that 06 and the "
+                           "export use")
+    pose_lr: float = param(1e-4, "Adam learning rate of the pose deltas (radians / normalised scene units per "
+                           "step; gsplat 1e-5 over 30k steps)", lo=0)
+    pose_weight_decay: float = param(1e-6, "weight decay of the pose deltas (gsplat's pose_opt_reg)", lo=0)
+    pose_fit_steps: int = param(40, "Adam steps that fit each camera 05 did not train on (held out, or an "
+                                "interpolated pose) to the frozen model, on its static pixels (0 = off)", lo=0)
+    pose_fit_lr: float = param(1e-3, "learning rate of that fit (with pose_fit_steps it bounds how far a camera "
+                               "may move: a refinement, not a relocalisation)", lo=0, lo_open=True)
     checkpoint_every: int = param(500, "steps between resumable checkpoints (0 = off; the runner reads it)", lo=0)

@@ -10,7 +10,7 @@ static.ply, render/, alpha/, metrics.json, curves.json, curves.png.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Callable
 
@@ -20,8 +20,9 @@ import torch
 
 from .. import io
 from ..errors import DshgsError
-from ..train.cameras import Normalization, load_cameras, read_normalization
-from ..train.inputs import dynamic_mask, load_frames, load_points, static_weights
+from ..train.cameras import Cameras, Normalization, load_cameras, read_normalization
+from ..train.inputs import as_float_image, dynamic_mask, load_frames, load_points, static_weights
+from ..train.pose_opt import fit_pose
 from .outputs import frame_metrics, plot_curves, summarize, world_model
 from ..train.holdout import split_holdout
 from .config import StaticConfig
@@ -41,6 +42,81 @@ def _normalization(sfm_dir: Path, cams_json: Path, n_frames: int, xyz: np.ndarra
         log.info(f"05_static: {f} missing; normalising with centre {d['center']} scale {d['scale']:.4g} "
                  "computed from the cameras and points")
     return Normalization(np.asarray(d["center"], np.float64), float(d["scale"]))
+
+
+def refine_cameras(model, res, data: TrainData, cams: Cameras, posed: Cameras, frames: list[Path],
+                   mask_dir: Path | None, cfg: StaticConfig, log) -> tuple[Cameras, Cameras, dict]:
+    """The cameras every output uses: the training cameras with the deltas learned beside the
+    Gaussians (pose_opt), and every camera not trained on (held out; 04's interpolated poses)
+    fitted to the frozen model on its static pixels. Returns (cams, posed, report): the
+    trainable cameras, all posed cameras, and per frame how its pose was refined and by how much."""
+    report = {"enabled": bool(cfg.pose_opt), "frames": {}}
+    if not cfg.pose_opt or res.poses is None:
+        return cams, posed, report
+    vm = res.poses.refined(data.cams.viewmats.to(res.poses.xi.device)).cpu()
+    trained = {cams.frame_ids[k]: k for k in data.train}  # frame id -> its position in cams
+    new = posed.viewmats.clone()
+    where = {i: k for k, i in enumerate(posed.frame_ids)}
+    for i, k in trained.items():
+        new[where[i]] = vm[k]
+    fit = [i for i in posed.frame_ids if i not in trained]
+    # at the training size: at half of it a small frame's fit is aliasing-limited (the held-out
+    # PSNR of a 128x72 synthetic clip fell from 27 to 23 dB)
+    W, H = data.cams.width, data.cams.height
+    dev = model.means.device
+    if fit and cfg.pose_fit_steps > 0:
+        small = posed.at_size(W, H)
+        imgs = load_frames(frames, fit, W, H)
+        wts, _ = static_weights(mask_dir, fit, (posed.full_width, posed.full_height), W, H, cfg.mask_dilate_px)
+        bg = eval_background(cfg.background).to(dev)
+        t0 = time.perf_counter()
+        for j, i in enumerate(fit):
+            K = small.Ks[where[i]:where[i] + 1].to(dev)
+
+            def render(V, K=K):
+                return model.render(V[None], K, W, H, sh_degree=cfg.sh_degree, backgrounds=bg[None])[0][0]
+
+            V, before, after = fit_pose(render, posed.viewmats[where[i]].to(dev), as_float_image(imgs[j]).to(dev),
+                                        wts[j].float().to(dev), cfg.pose_fit_steps, cfg.pose_fit_lr)
+            new[where[i]] = V.detach().cpu()
+            report["frames"][i] = {"how": "fitted", "l1_before": round(before, 5), "l1_after": round(after, 5)}
+        if log:
+            log.info(f"05_static: fitted {len(fit)} cameras not trained on (held out / interpolated) to the "
+                     f"model, {cfg.pose_fit_steps} steps each, in {time.perf_counter() - t0:.1f} s")
+    for k, i in enumerate(posed.frame_ids):
+        D = new[k].double() @ torch.linalg.inv(posed.viewmats[k].double())
+        rot = float(torch.rad2deg(torch.arccos(((torch.trace(D[:3, :3]) - 1) / 2).clamp(-1, 1))))
+        entry = report["frames"].setdefault(i, {"how": "trained"})
+        entry.update(rotation_deg=round(rot, 5), translation=round(float(D[:3, 3].norm()), 6))
+    rots = [f["rotation_deg"] for f in report["frames"].values()]
+    trans = [f["translation"] for f in report["frames"].values()]
+    report["median_rotation_deg"], report["max_rotation_deg"] = float(np.median(rots)), float(np.max(rots))
+    report["median_translation"], report["max_translation"] = float(np.median(trans)), float(np.max(trans))
+    report["units"] = "translation in normalised scene units (04's normalization.json)"
+    if log:
+        log.info(f"05_static: refined cameras: rotation median {report['median_rotation_deg']:.3f} deg "
+                 f"(max {report['max_rotation_deg']:.3f}), translation median {report['median_translation']:.4f} "
+                 f"(max {report['max_translation']:.4f}) scene units")
+    posed = replace(posed, viewmats=new)
+    keep = [where[i] for i in cams.frame_ids]
+    return replace(cams, viewmats=new[keep]), posed, report
+
+
+def write_refined_cameras(src: Path, dest: Path, posed: Cameras, norm: Normalization, report: dict) -> None:
+    """04's cameras.json with the refined poses (world units) in place of 04's, and per frame
+    "pose_refined" ("trained" with the Gaussians, "fitted" to the model afterwards); 04's own
+    pose stays beside it as "sfm_world_to_camera". Without pose_opt, 04's file as it is."""
+    d = io.read_json(src)
+    if report.get("enabled"):
+        for k, i in enumerate(posed.frame_ids):
+            f = d["frames"][i]
+            f["sfm_world_to_camera"] = f.get("world_to_camera")
+            T = norm.camera_to_world_units(posed.viewmats[k].double().numpy())
+            U, _, Vt = np.linalg.svd(T[:3, :3])  # the float32 training pose made a rotation again
+            T[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+            f["world_to_camera"] = T.tolist()
+            f["pose_refined"] = report["frames"][i]["how"]
+    io.write_json(dest, d)
 
 
 def train_size(width: int, height: int, render_scale: float) -> tuple[int, int]:
@@ -96,6 +172,8 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
     res = train_static(data, norm.apply(xyz), rgb, cfg, checkpoint=checkpoint, progress=progress,
                        log=log, device=device)
     model = res.model
+    cams, posed, pose_report = refine_cameras(model, res, data, cams, posed, frames, mask_dir, cfg, log)
+    tcams = cams.at_size(Wt, Ht)
 
     # -- outputs ---------------------------------------------------------------------------
     with io.atomic_write(out / "checkpoint.pt") as tmp:
@@ -157,7 +235,9 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
         "mean_dynamic_fraction": round(float(np.mean(dyn_frac)), 5),
         "config": asdict(cfg), "frames": per_frame,
     }
+    metrics["pose_refinement"] = pose_report
     io.write_json(out / "metrics.json", metrics)
+    write_refined_cameras(cams_json, out / "cameras.json", posed, norm, pose_report)
     io.write_json(out / "curves.json", res.curves)
     plot_curves(out / "curves.png", res.curves)
     head = metrics["holdout"] if hold else metrics["train"]

@@ -34,6 +34,7 @@ from ..train.cameras import Cameras
 from ..runtime import keep_freed_memory
 from ..train.inputs import as_float_image
 from ..train.losses import masked_psnr, photometric_loss
+from ..train.pose_opt import PoseDeltas, make_pose_optimizer, render_refined
 
 @dataclass
 class TrainData:
@@ -69,6 +70,7 @@ class TrainResult:
     planned_steps: int = 0            # `planned_iterations` of the run
     stopped_early: int | None = None  # the step an early stop ended the run at, if it did
     relocated: int = 0                # Gaussians retired at the cap for growth (relocate_at_cap)
+    poses: "PoseDeltas | None" = None  # the learned pose deltas of data.cams (pose_opt), else None
 
 
 class StepTimer:
@@ -266,10 +268,11 @@ def _holdout_psnr(model, data: TrainData, sh_degree: int, bg: Tensor, frames: li
     return float(np.mean(psnrs)) if psnrs else math.nan
 
 
-def _state(model, optimizers, sstate, curves, wall) -> dict[str, Any]:
+def _state(model, optimizers, sstate, curves, wall, poses=None) -> dict[str, Any]:
     """A checkpoint: tensors and plain types only (torch.load(weights_only=True))."""
     return {"model": model.state(),
             "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
+            "poses": None if poses is None else poses.xi.detach().cpu().clone(),
             "strategy": {k: (v.detach().cpu() if isinstance(v, Tensor) else v) for k, v in sstate.items()},
             "rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state() if torch.cuda.is_initialized() else None,
@@ -300,7 +303,8 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
         model = GaussianModel.from_state(state["model"]).to(device)
         optimizers = model.make_optimizers(cfg.extent)
         for k, sd in state["optimizers"].items():
-            optimizers[k].load_state_dict(sd)
+            if k in optimizers:  # "pose_opt" is restored with the deltas below
+                optimizers[k].load_state_dict(sd)
         sstate = {k: (v.to(device) if isinstance(v, Tensor) else v) for k, v in state["strategy"].items()}
         torch.set_rng_state(state["rng"])
         if state.get("cuda_rng") is not None and device.type == "cuda":
@@ -312,6 +316,18 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
         model = initial_model(points, colors, cfg, log).to(device)
         optimizers = model.make_optimizers(cfg.extent)
         sstate = strategy.initialize_state(scene_scale=cfg.extent)
+    poses = pose_opt = None
+    if cfg.pose_opt:
+        poses = PoseDeltas(len(data.cams.frame_ids)).to(device)
+        pose_opt = make_pose_optimizer(poses, cfg.pose_lr, cfg.pose_weight_decay)
+        if loaded is not None and loaded[0].get("poses") is not None:
+            with torch.no_grad():
+                poses.xi.copy_(loaded[0]["poses"])
+            if "pose_opt" in loaded[0]["optimizers"]:
+                pose_opt.load_state_dict(loaded[0]["optimizers"]["pose_opt"])
+    train_index = torch.as_tensor(data.train, dtype=torch.long, device=device)
+    gaussian_opts = optimizers  # what densification edits; the pose optimiser steps beside them
+    optimizers = {**optimizers, "pose_opt": pose_opt} if pose_opt is not None else optimizers
     viewmats, Ks = data.cams.viewmats.to(device), data.cams.Ks.to(device)
     W, H = data.cams.width, data.cams.height
     if log:
@@ -341,10 +357,14 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
         bg = background_color(cfg.background, step, cfg.seed).to(device)
         timer.start()
         K_k, W_k, H_k = (Kc, Wc, Hc) if coarse else (Ks, W, H)
-        render, _, meta = model.render(viewmats[k:k + 1], K_k[k:k + 1], W_k, H_k, sh_degree=deg,
-                                       backgrounds=bg[None])
+        if poses is not None:  # the refined camera (pose_opt.render_refined)
+            render, _, meta = render_refined(model, viewmats[k], poses.xi[k], K_k[k:k + 1], W_k, H_k, deg,
+                                             backgrounds=bg[None])
+        else:
+            render, _, meta = model.render(viewmats[k:k + 1], K_k[k:k + 1], W_k, H_k, sh_degree=deg,
+                                           backgrounds=bg[None])
         timer.lap("raster_fwd")
-        strategy.step_pre_backward(model.params, optimizers, sstate, step, meta)
+        strategy.step_pre_backward(model.params, gaussian_opts, sstate, step, meta)
         timer.lap("densify")
         gt, wk = data.image(k, device), data.weight(k, device)
         if coarse:
@@ -360,8 +380,10 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
         for opt in optimizers.values():
             opt.step()
             opt.zero_grad(set_to_none=True)
+        if poses is not None:
+            poses.remove_mean_motion(viewmats, train_index)
         timer.lap("optimizer")
-        strategy.step_post_backward(model.params, optimizers, sstate, step, meta)
+        strategy.step_post_backward(model.params, gaussian_opts, sstate, step, meta)
         timer.lap("densify")
 
         now = time.perf_counter()
@@ -389,10 +411,10 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
         if hasattr(bar, "set_postfix") and (done % 10 == 0 or done == end):
             bar.set_postfix(loss=f"{curves['loss'][-1]:.4f}", psnr=f"{np.mean(recent):.2f}", n=len(model))
         if checkpoint is not None and checkpoint.due(done) and done < total:
-            checkpoint.save(_state(model, optimizers, sstate, curves, wall), done)
+            checkpoint.save(_state(model, optimizers, sstate, curves, wall, poses), done)
         t_last = time.perf_counter()
     if log and timer.steps:
         log.info(f"05_static: ms per step {timer.summary()}")
     steps = stopped_early if stopped_early is not None else end
     return TrainResult(model, steps, wall, curves, resumed, timer.ms_per_step(), total, stopped_early,
-                       int(sstate.get("relocated", 0)))
+                       int(sstate.get("relocated", 0)), poses)

@@ -45,6 +45,15 @@ class Normalization:
         out[:3, 3] = self.scale * (T[:3, :3] @ self.center + T[:3, 3])
         return out
 
+    def camera_to_world_units(self, T: np.ndarray) -> np.ndarray:
+        """The inverse of `world_to_camera`: a camera acting on normalised points -> the same
+        camera acting on world points (t = t_norm / scale - R center)."""
+        T = np.asarray(T, np.float64)
+        out = np.eye(4)
+        out[:3, :3] = T[:3, :3]
+        out[:3, 3] = T[:3, 3] / self.scale - T[:3, :3] @ self.center
+        return out
+
     def to_json(self) -> dict:
         return {"center": [float(c) for c in self.center], "scale": float(self.scale)}
 
@@ -95,6 +104,13 @@ class Cameras:
     def centers(self) -> Tensor:
         """Camera centres [C,3] in the normalised frame."""
         return torch.linalg.inv(self.viewmats.double())[:, :3, 3].float()
+
+
+def refined_cameras_json(static_dir: Path | None) -> Path | None:
+    """05_static's cameras.json (04's poses as 05 refined them with the Gaussians), None
+    when 05 wrote none: the frozen static model lines up with the frames from these."""
+    f = Path(static_dir) / "cameras.json" if static_dir is not None else None
+    return f if f is not None and f.is_file() else None
 
 
 def read_normalization(path: Path) -> Normalization:

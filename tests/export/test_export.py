@@ -191,7 +191,8 @@ def test_until_classify_exports_masks_and_says_what_has_not_run(tmp_path_factory
     assert (c["masks"], c["dynamic_objects"], c["instances"]) == (6, 2, 4)
     assert c["registered_frames"] is None and c["static_gaussians"] is None and c["psnr"] is None
     assert c["dynamic_gaussians"] is None  # 06 has not run: unknown, not 0
-    assert s["missing"]["cameras.json"].startswith("stage 04_sfm has not run")
+    assert s["missing"]["cameras.json"].startswith("stage 05_static has not run")  # 05 refines them
+    assert "stage 04_sfm has not run" in s["missing"]["cameras.json"]
     assert s["stages"]["05_static"]["cached"] is False and s["stages"]["05_static"]["wall_seconds"] is None
     html = (out / "report.html").read_text()
     for stage in ("04_sfm", "05_static", "06_dynamic"):

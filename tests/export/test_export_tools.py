@@ -205,9 +205,12 @@ def test_colmap_project_is_pinhole_with_undistorted_images_and_masks(run):
     frames = artifact_of(p, store, "source") / "frames"
     masks = out / "masks"
     moved = []
+    # the poses are 05's refined ones (pose_opt), as in the exported cameras.json
+    refined = {Path(f["file"]).name: np.asarray(f["world_to_camera"])
+               for f in json.loads((out / "cameras.json").read_text())["frames"] if f.get("pose_refined")}
+    assert len(refined) == W.FRAMES
     for im in rec.images.values():
-        o = next(x for x in orig.images.values() if x.name == im.name)
-        np.testing.assert_allclose(im.cam_from_world().matrix(), o.cam_from_world().matrix(), atol=1e-9)
+        np.testing.assert_allclose(im.cam_from_world().matrix(), refined[im.name][:3], atol=1e-9)
         img = cv2.imread(str(out / "colmap" / "images" / im.name), cv2.IMREAD_COLOR)
         assert img.shape == (cam.height, cam.width, 3), im.name
         # the same pixel mapping as COLMAP's undistorter (both bilinear): our mask map is right
@@ -327,3 +330,19 @@ def test_nerfstudios_own_dataparser_reads_transforms_json(run):
         w2c[:3] = im.cam_from_world().matrix()
         want = np.linalg.inv(w2c) @ np.diag([1, -1, -1, 1])  # OpenCV -> nerfstudio's OpenGL axes
         np.testing.assert_allclose(np.asarray(c2w), want[:3], atol=1e-5)
+
+
+def test_a_camera_without_distortion_becomes_pinhole():
+    """COLMAP's undistorter leaves a SIMPLE_RADIAL camera with k = 0 (04's rotation-only
+    path writes one) as it is; the project must still be PINHOLE / SIMPLE_PINHOLE."""
+    from dshgs.export.colmap_project import as_pinhole
+
+    rec = pycolmap.Reconstruction()
+    rec.add_camera(pycolmap.Camera(model="SIMPLE_RADIAL", width=480, height=270,
+                                   params=[973.8, 240.0, 135.0, 0.0], camera_id=1))
+    rec.add_camera(pycolmap.Camera(model="SIMPLE_RADIAL", width=480, height=270,
+                                   params=[500.0, 240.0, 135.0, -0.05], camera_id=2))
+    assert as_pinhole(rec) == 1
+    assert rec.cameras[1].model.name == "SIMPLE_PINHOLE"
+    assert [float(v) for v in rec.cameras[1].params] == [973.8, 240.0, 135.0]
+    assert rec.cameras[2].model.name == "SIMPLE_RADIAL"  # real distortion is the undistorter's job

@@ -15,6 +15,7 @@ from dataclasses import asdict
 
 from .config import DynamicConfig
 from .train import DynamicResult, train_dynamic
+from ..train.cameras import refined_cameras_json
 from .scene import load_scene
 from .outputs import empty_npz, npz_arrays, write_frames
 
@@ -56,14 +57,17 @@ def run_dynamic(frames: list[Path], sfm_dir: Path, static_dir: Path | None, mask
 def _run(frames, sfm, static_dir, mask_dir, out, cfg, log, progress, checkpoint, device) -> dict:
     hybrid = cfg.mode == "hybrid"
     t0 = time.perf_counter()
-    scene = load_scene(frames, mask_dir, sfm, cfg.max_side)
+    cams_json = refined_cameras_json(static_dir)
+    scene = load_scene(frames, mask_dir, sfm, cfg.max_side, cameras_json=cams_json)
+    if cams_json is not None:
+        log.info("06_dynamic: cameras from %s (05's refined poses)", cams_json)
     static = None
     if hybrid:
         loaded = load_static(Path(static_dir), scene.norm)
         if loaded.normalization is not None and not _same_norm(loaded.normalization, scene.norm):
             log.info("06_dynamic: 05_static was trained with normalisation %s (not 04's); using it",
                      loaded.normalization)
-            scene = load_scene(frames, mask_dir, sfm, cfg.max_side, loaded.normalization)
+            scene = load_scene(frames, mask_dir, sfm, cfg.max_side, loaded.normalization, cams_json)
         static = loaded.layer
         scene.background = loaded.background
         log.info("06_dynamic: frozen static layer of %d Gaussians from 05's %s", len(static),

@@ -73,10 +73,12 @@ def training_size(width: int, height: int, max_side: int) -> tuple[int, int]:
 
 
 def load_scene(frames: list[Path], mask_dir: Path | None, sfm_dir: Path,
-               max_side: int = 0, normalization: dict | None = None) -> DynamicScene:
+               max_side: int = 0, normalization: dict | None = None,
+               cameras_json: Path | None = None) -> DynamicScene:
     """Frames (ctx.frames), 03's masks/ folder (or None: nothing marked dynamic) and the
     04_sfm folder (cameras.json, normalization.json, optional sparse/). `normalization`
-    ({"center", "scale"}) overrides 04's normalization.json (the one 05 trained in)."""
+    ({"center", "scale"}) overrides 04's normalization.json (the one 05 trained in);
+    `cameras_json` 04's cameras.json (05's, with the poses it refined)."""
     sfm_dir = Path(sfm_dir)
     n = len(frames)
     if n == 0:
@@ -86,13 +88,14 @@ def load_scene(frames: list[Path], mask_dir: Path | None, sfm_dir: Path,
                              float(normalization["scale"]))
     else:
         norm = read_normalization(sfm_dir / "normalization.json")
-    posed = load_cameras(sfm_dir / "cameras.json", norm, n, interpolated=True)
+    cameras_json = Path(cameras_json) if cameras_json is not None else sfm_dir / "cameras.json"
+    posed = load_cameras(cameras_json, norm, n, interpolated=True)
     cams = posed.trainable()
     first = cv2.imread(str(frames[0]))
     if first is None:
         raise DshgsError(f"{frames[0]}: cannot be read; re-run the source step")
     if first.shape[1] != cams.full_width or first.shape[0] != cams.full_height:
-        raise DshgsError(f"{sfm_dir / 'cameras.json'} is {cams.full_width}x{cams.full_height} but "
+        raise DshgsError(f"{cameras_json} is {cams.full_width}x{cams.full_height} but "
                          f"frames are {first.shape[1]}x{first.shape[0]}; re-run 04_sfm on this source")
     w, h = training_size(cams.full_width, cams.full_height, max_side)
     images = load_frames(frames, list(range(n)), w, h)

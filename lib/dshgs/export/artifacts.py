@@ -17,7 +17,7 @@ ITEMS: dict[str, list[tuple[str, str]]] = {
     "background": [("06_dynamic", "background"), ("05_static", "render")],
     "foreground": [("06_dynamic", "foreground")],
     "render": [("06_dynamic", "render"), ("05_static", "render")],
-    "cameras.json": [("04_sfm", "cameras.json")],
+    "cameras.json": [("05_static", "cameras.json"), ("04_sfm", "cameras.json")],  # 05's: refined poses
     "static.ply": [("05_static", "static.ply")],
     "dynamic.npz": [("06_dynamic", "dynamic.npz")],
     "colmap": [("04_sfm", "sparse")],

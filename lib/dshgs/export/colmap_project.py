@@ -32,11 +32,41 @@ log = logging.getLogger("dshgs.export")
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 
 
-def write_colmap_project(dest: Path, sparse: Path, frames_dir: Path, masks_dir: Path | None) -> dict:
+# models whose parameters start with (f, cx, cy) / (fx, fy, cx, cy), the rest distortion
+_F_FIRST = {"SIMPLE_RADIAL": "SIMPLE_PINHOLE", "RADIAL": "SIMPLE_PINHOLE", "SIMPLE_RADIAL_FISHEYE": None,
+            "OPENCV": "PINHOLE", "FULL_OPENCV": "PINHOLE"}
+
+
+def as_pinhole(rec) -> int:
+    """Give every camera of `rec` whose distortion is exactly zero its pinhole model (in
+    place); returns how many changed. Why: COLMAP's undistorter leaves such a camera as it
+    is (a rotation-only clip's SIMPLE_RADIAL with k = 0), and the reference 3DGS and
+    nerfstudio take PINHOLE / SIMPLE_PINHOLE only."""
+    import pycolmap
+
+    changed = 0
+    for cam in rec.cameras.values():
+        target = _F_FIRST.get(cam.model.name)
+        if target is None:
+            continue
+        n = 3 if target == "SIMPLE_PINHOLE" else 4
+        p = [float(v) for v in cam.params]
+        if any(v != 0.0 for v in p[n:]):
+            continue
+        cam.model = getattr(pycolmap.CameraModelId, target)
+        cam.params = p[:n]
+        changed += 1
+    return changed
+
+
+def write_colmap_project(dest: Path, sparse: Path, frames_dir: Path, masks_dir: Path | None,
+                         poses: dict[str, np.ndarray] | None = None) -> dict:
     """Write dest/sparse/0, dest/images, dest/masks (see the module docstring).
 
     sparse: 04's binary model; frames_dir: the ingested frames its image names refer to;
-    masks_dir: 03's dynamic masks (255 = dynamic) or None (nothing masked).
+    masks_dir: 03's dynamic masks (255 = dynamic) or None (nothing masked); poses: image
+    name -> world_to_camera [4,4] that replaces the model's (05's refined cameras), so the
+    project agrees with the exported cameras.json and the Gaussians.
     Returns {"model", "undistorted", "images", "camera": {...}} or {"skipped": why}.
     """
     import pycolmap
@@ -65,6 +95,14 @@ def write_colmap_project(dest: Path, sparse: Path, frames_dir: Path, masks_dir: 
         for im in reg:
             shutil.copy2(Path(frames_dir) / im.name, dest / "images" / im.name)
         out_rec = rec
+    as_pinhole(out_rec)
+    replaced = 0
+    for im in out_rec.images.values():
+        T = (poses or {}).get(im.name)
+        if T is not None and im.has_pose:
+            out_rec.frame(im.frame_id).set_cam_from_world(im.camera_id,
+                                                          pycolmap.Rigid3d(np.asarray(T, np.float64)[:3, :]))
+            replaced += 1
     out_rec.write(str(dest / "sparse" / "0"))
     new = {c.camera_id: c for c in out_rec.cameras.values()}
     (dest / "masks").mkdir(exist_ok=True)
@@ -80,7 +118,7 @@ def write_colmap_project(dest: Path, sparse: Path, frames_dir: Path, masks_dir: 
                              borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
         io.write_mask(dest / "masks" / im.name, keep)
     cam = next(iter(new.values()))
-    return {"model": cam.model.name, "undistorted": distorted, "images": len(reg),
+    return {"model": cam.model.name, "undistorted": distorted, "images": len(reg), "poses_refined": replaced,
             "source_model": next(iter(original.values())).model.name,
             "camera": {"width": int(cam.width), "height": int(cam.height),
                        "params": [float(v) for v in cam.params]}}

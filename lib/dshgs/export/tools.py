@@ -65,7 +65,7 @@ def _colmap(p: Plan, store: Store, tmp: Path, exported: dict, missing: dict) -> 
     src = source_dir(p, store)
     masks = tmp / "masks" if (tmp / "masks").is_dir() else None  # the exported (final) dynamic masks
     info = _attempt(missing, "colmap/sparse/0", write_colmap_project, tmp / "colmap",
-                    tmp / "colmap", src / "frames", masks)
+                    tmp / "colmap", src / "frames", masks, refined_poses(tmp / "cameras.json"))
     if info is None:
         return
     if "skipped" in info:
@@ -74,9 +74,22 @@ def _colmap(p: Plan, store: Store, tmp: Path, exported: dict, missing: dict) -> 
             shutil.rmtree(tmp / "colmap" / sub, ignore_errors=True)
         return
     how = f"{info['source_model']} undistorted to {info['model']}" if info["undistorted"] else info["model"]
-    exported["colmap/sparse/0"] = f"04_sfm/sparse ({how}, {info['images']} images)"
+    refined = f", {info['poses_refined']} poses as 05 refined them" if info.get("poses_refined") else ""
+    exported["colmap/sparse/0"] = f"04_sfm/sparse ({how}, {info['images']} images{refined})"
     if _attempt(missing, "transforms.json", write_transforms, tmp, tmp / "colmap") is not None:
         exported["transforms.json"] = "colmap/sparse/0 (nerfstudio format)"
+
+
+def refined_poses(cameras_json: Path) -> dict:
+    """Frame file name -> world_to_camera of the exported cameras.json's frames that 05
+    refined ("pose_refined"); {} without such a file (04's poses stand)."""
+    from .. import io
+
+    if not cameras_json.is_file():
+        return {}
+    frames = io.read_json(cameras_json).get("frames") or []
+    return {Path(f["file"]).name: f["world_to_camera"] for f in frames
+            if isinstance(f, dict) and f.get("pose_refined") and f.get("world_to_camera") is not None}
 
 
 def _attempt(missing: dict, item: str, fn, *args):

@@ -23,7 +23,7 @@ from torch import Tensor
 from ..errors import DshgsError
 from ..gaussians4d.model import Gaussians4D
 from ..gaussians4d.static_layer import StaticLayer, load_static
-from ..train.cameras import Normalization
+from ..train.cameras import Normalization, refined_cameras_json
 
 
 @dataclass
@@ -84,7 +84,7 @@ def hybrid_from_artifacts(src: Path, sfm: Path, st: Path, dyn_dir: Path | None) 
     norm_json = blob.get("normalization") if isinstance(blob, dict) else None
     loaded = load_static(st, _norm_of(sfm, norm_json))
     norm_json = norm_json or loaded.normalization
-    sc = load_scene(frames, None, sfm, 0, norm_json)
+    sc = load_scene(frames, None, sfm, 0, norm_json, refined_cameras_json(st))  # as 06 trained
     static, background = loaded.layer, loaded.background
     dynamic = None
     if isinstance(blob, dict):

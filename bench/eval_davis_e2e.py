@@ -57,6 +57,18 @@ def manifest_field(store: Path, keys: dict[str, str], field: str) -> dict:
     return out
 
 
+def _commit() -> str:
+    """The checkout's commit (a table merged over sessions says which code gave each row)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                              text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True).stdout.strip()
+        return head + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
 def run_clip(clip: str, data: Path, artifacts: Path, sets: list[str], log_dir: Path) -> dict:
     return run_and_eval(data / clip, f"davis-{clip}", artifacts, sets, log_dir / f"{clip}.log", clip=clip)
 
@@ -70,7 +82,8 @@ def run_and_eval(source: Path, name: str, artifacts: Path, sets: list[str], log:
         rc = subprocess.call(DSHGS + ["run", str(source), "--name", name, "--profile", "cpu",
                                       "--artifacts", str(artifacts)] + extra, stdout=f, stderr=subprocess.STDOUT)
     run_s = time.perf_counter() - t0
-    rec = {**tags, "rc": rc, "run_minutes": round(run_s / 60, 2), "log": str(log)}
+    rec = {**tags, "rc": rc, "run_minutes": round(run_s / 60, 2), "log": str(log),
+           "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="minutes"), "commit": _commit()}
     if rc != 0:
         rec["error"] = log.read_text().strip().splitlines()[-1:]
         return rec

@@ -6,10 +6,18 @@ the compiler flags, the CPU model and flags, and the torch and Python versions, 
 edit, another CPU or a torch upgrade rebuilds instead of loading a stale module. Set
 DSHGS_CACHE to move the cache. `load()` returns None (and logs why, once) when compiling
 is impossible; callers then use the pure-PyTorch compositor.
+
+The build compiles a copy of the sources staged inside its own folder, and a finished
+build is imported without running ninja: cpp_extension's build file names the source
+paths, so two checkouts of the same code (a CI clone, a worktree) sharing the cache
+rewrote it in turn and each recompiled the same module (~40 s, in every stage process
+that rendered after the other checkout had).
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import importlib.util
 import logging
 import os
 import sys
@@ -78,6 +86,59 @@ def _ensure_ninja_on_path() -> None:
     os.environ["PATH"] = path
 
 
+def _stage_sources(build_dir: Path) -> Path:
+    """Copy the kernel's sources into build_dir/src (same relative layout: the .cpp
+    includes "kernel/*.h") and return the .cpp there. The folder's name is the sources'
+    hash, so what is there is either absent or already these bytes; each file is written
+    to a temporary name and renamed, so a concurrent build never reads half a file."""
+    src = build_dir / "src"
+    for path, rel in [(_SOURCE, _SOURCE.name)] + [(p, f"kernel/{p.name}") for p in _PARTS]:
+        dest = src / rel
+        data = path.read_bytes()
+        if dest.is_file() and dest.read_bytes() == data:
+            continue
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dest.with_name(f".{dest.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp, dest)
+    return src / _SOURCE.name
+
+
+def _import_built(name: str, build_dir: Path):
+    """The finished module of an earlier build, or None (absent, or not importable: a
+    build killed while linking; the caller rebuilds it)."""
+    so = build_dir / f"{name}.so"
+    if not so.is_file():
+        return None
+    with _build_lock(build_dir):  # a build in progress elsewhere finishes first
+        try:
+            spec = importlib.util.spec_from_file_location(name, so)
+            module = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(module)
+            return module
+        except (ImportError, OSError) as exc:
+            log.warning("CPU rasterizer build in %s does not load (%s); rebuilding it", build_dir, exc)
+            so.unlink(missing_ok=True)
+            return None
+
+
+@contextlib.contextmanager
+def _build_lock(build_dir: Path):
+    """The advisory lock cpp_extension holds on build_dir/lock while it builds (flock; the
+    file itself stays). Without fcntl (not POSIX) no lock is taken."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    fd = os.open(build_dir / "lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing releases the lock
+
+
 def load():
     """The compiled module (with `forward`/`backward`), or None if it cannot be built."""
     global _module, _failed
@@ -87,17 +148,19 @@ def load():
         if _module is not None or _failed is not None:
             return _module
         try:
+            name = _module_name()
+            build_dir = cache_dir() / name
+            _module = _import_built(name, build_dir)
+            if _module is not None:
+                return _module
             from torch.utils import cpp_extension
 
             _ensure_ninja_on_path()
-            name = _module_name()
-            build_dir = cache_dir() / name
             build_dir.mkdir(parents=True, exist_ok=True)
-            if not (build_dir / f"{name}.so").exists():
-                log.warning("compiling CPU rasterizer (once, ~1 min) into %s", build_dir)
+            log.warning("compiling CPU rasterizer (once, ~1 min) into %s", build_dir)
             _module = cpp_extension.load(
                 name=name,
-                sources=[str(_SOURCE)],
+                sources=[str(_stage_sources(build_dir))],
                 extra_cflags=CFLAGS,
                 extra_ldflags=["-fopenmp"],
                 build_directory=str(build_dir),

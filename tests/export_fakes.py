@@ -114,7 +114,12 @@ def run(ctx):
     steps = list(range(0, 100, 10))
     io.write_json(ctx.out / "curves.json", {"step": steps, "loss": [1.0 / (s + 1) for s in steps],
                                             "psnr": [15 + s / 10 for s in steps]})
-    io.write_json(ctx.out / "metrics.json", {"psnr": 30.5, "ssim": 0.91, "gaussians": n})
+    poses = {"enabled": True, "median_rotation_deg": 0.2, "max_rotation_deg": 0.7, "median_translation": 0.004,
+             "max_translation": 0.01,
+             "frames": {str(t): ({"how": "fitted", "l1_before": 0.11, "l1_after": 0.05} if t % 4 == 0 else
+                                 {"how": "trained"}) | {"rotation_deg": 0.1 * (t + 1), "translation": 0.002 * t}
+                        for t in range(len(ctx.frames))}}
+    io.write_json(ctx.out / "metrics.json", {"psnr": 30.5, "ssim": 0.91, "gaussians": n, "pose_refinement": poses})
     _png(ctx.out / "curves.png", seed=5)
     (ctx.out / "checkpoint.pt").write_bytes(b"fake")
     return {"gaussians": n}

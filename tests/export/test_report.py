@@ -47,8 +47,9 @@ def test_full_report_has_every_section_and_every_image_decodes(full):
         section_html(html, sid)
     assert "has not run" not in html and "could not be drawn" not in html
     imgs = decoded_images(html)
-    # 4 sampled frames x 5 columns, contact sheet, matches, densities, trajectory, curves, timings, per-frame
-    assert len(imgs) == 4 * 5 + 7 == html.count("<img ")
+    # 4 sampled frames x 5 columns, contact sheet, matches, densities, trajectory, curves, camera
+    # corrections, timings, per-frame
+    assert len(imgs) == 4 * 5 + 8 == html.count("<img ")
     deco = section_html(html, "decomposition")
     assert len(DATA_URI.findall(deco)) == 20
     assert [int(v) for v in re.findall(r"<td>frame (\d+)</td>", deco)] == sample_indices(F.FRAMES) == [0, 2, 3, 5]
@@ -86,6 +87,10 @@ def test_metrics_timings_and_classification_are_the_artifacts(full):
     assert "backend <b>fake</b>, 4 instances" in cls
     tr = section_html(html, "training")
     assert "<td>train.psnr</td><td>28.2500</td>" in tr and "<td>psnr</td><td>30.5000</td>" in tr
+    # the cameras 05 moved most, from its metrics: frame 5 (0.6 deg, trained) first, frame 4 fitted
+    rows = re.findall(r"<tr><td>(\d+)</td><td>(trained|fitted)</td><td>([0-9.]+)</td>", tr)
+    assert rows[:2] == [("5", "trained", "0.600"), ("4", "fitted", "0.500")], rows
+    assert "median rotation 0.200 deg (max 0.700)" in tr
 
 
 def test_partial_report_names_every_stage_that_has_not_run(tmp_path_factory):

@@ -158,6 +158,35 @@ def plot_timings(rows: list[tuple[str, float | None, float | None]]) -> bytes | 
     return to_png(fig)
 
 
+# --------------------------------------------------------------------------- cameras
+def plot_pose_refinement(frames: dict) -> bytes | None:
+    """05's camera refinement per frame (metrics.json pose_refinement.frames): how far each
+    camera moved (rotation in degrees, translation in scene units), trained cameras and
+    those fitted afterwards (held out / interpolated) apart."""
+    rows = sorted((int(k), v) for k, v in (frames or {}).items()
+                  if isinstance(v, dict) and _num(v.get("rotation_deg")) and _num(v.get("translation")))
+    if not rows:
+        return None
+    fig = _figure(10, 2.8)
+    ax_r, ax_t = fig.subplots(1, 2)
+    for how, marker, colour in (("trained", "o", "#1976d2"), ("fitted", "s", "#f57c00")):
+        sel = [(i, v) for i, v in rows if v.get("how") == how]
+        if not sel:
+            continue
+        x = [i for i, _ in sel]
+        ax_r.plot(x, [v["rotation_deg"] for _, v in sel], marker, ms=4, color=colour, label=how)
+        ax_t.plot(x, [v["translation"] for _, v in sel], marker, ms=4, color=colour, label=how)
+    ax_r.set_title("camera correction: rotation (deg)")
+    ax_t.set_title("camera correction: translation (scene units)")
+    for ax in (ax_r, ax_t):
+        ax.set_xlabel("frame")
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    return to_png(fig)
+
+
 # --------------------------------------------------------------------------- evaluation
 def plot_per_frame(per_frame: dict) -> bytes | None:
     """Per-frame masks J and render/background PSNR from evaluate()'s per_frame lists."""

@@ -450,6 +450,8 @@ def _training(r: _Report) -> str:
         res = r.man(stage).get("result") or {}
         rows += [[f"result.{k}", v] for k, v in _scalars(res)]
         parts.append(table(["metric", "value"], rows) if rows else missing(f"{stage} wrote no metrics.json"))
+        if stage == "05_static" and isinstance(metrics, dict):
+            parts.append(_pose_refinement(metrics.get("pose_refinement")))
         trace = (metrics or {}).get("budget_trace") if isinstance(metrics, dict) else None
         if stage == "06_dynamic" and trace:
             parts.append("<p>The 4D Gaussian cap at each refinement: it grows when the refinement was "
@@ -458,6 +460,27 @@ def _training(r: _Report) -> str:
                                [[t.get("step"), fmt(t.get("psnr_dynamic"), 2), fmt(t.get("gain_db"), 2),
                                  t.get("capped"), fmt(t.get("gaussians")), fmt(t.get("cap")), t.get("grew")]
                                 for t in trace]))
+    return "\n".join(parts)
+
+
+def _pose_refinement(pr) -> str:
+    """05's refined cameras: the per-frame plot and the frames that moved most."""
+    if not isinstance(pr, dict) or not pr.get("enabled"):
+        return "<p>Cameras: 04_sfm's poses as they are (05_static pose_opt off).</p>"
+    frames = pr.get("frames") or {}
+    parts = ["<p>Cameras refined with the Gaussians (pose_opt): median rotation "
+             f"{fmt(pr.get('median_rotation_deg'), 3)} deg (max {fmt(pr.get('max_rotation_deg'), 3)}), "
+             f"median translation {fmt(pr.get('median_translation'), 4)} (max {fmt(pr.get('max_translation'), 4)}) "
+             "scene units; 06_dynamic and the export use these cameras (05_static/cameras.json).</p>"]
+    png = plots.plot_pose_refinement(frames)
+    if png:
+        parts.append(img_data(png, "image/png", "camera corrections per frame", cls="plot"))
+    moved = sorted(((k, v) for k, v in frames.items() if isinstance(v, dict) and v.get("rotation_deg") is not None),
+                   key=lambda kv: -float(kv[1]["rotation_deg"]))[:5]
+    if moved:
+        parts.append(table(["frame", "camera", "rotation (deg)", "translation", "static L1 before", "after"],
+                           [[k, v.get("how"), fmt(v.get("rotation_deg"), 3), fmt(v.get("translation"), 4),
+                             fmt(v.get("l1_before"), 4), fmt(v.get("l1_after"), 4)] for k, v in moved]))
     return "\n".join(parts)
 
 

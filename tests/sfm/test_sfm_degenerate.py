@@ -87,7 +87,11 @@ def test_rotating_camera_gets_rotation_only_poses_and_a_self_calibrated_focal(tm
     est = [np.asarray(f["world_to_camera"]) for f in cams["frames"]]
     assert all(np.allclose(T[:3, 3], 0.0) for T in est)               # one centre, no translation
     err = pose_errors(est, [f["world_to_camera"] for f in gt["frames"]])
-    assert err["rot_err_deg"] < 0.5 and err["rot_err_deg_max"] < 1.0
+    # refined jointly over every linked pair (rotation_ba.py): 0.0075 deg mean, 0.014 max here;
+    # chained frame to frame (rotation_refine false) they were 0.028 and 0.046
+    assert err["rot_err_deg"] < 0.015 and err["rot_err_deg_max"] < 0.03, err
+    ba = reg["rotation_refine"]
+    assert ba["refined"] and ba["focal_refined"] and ba["median_px_after"] < 0.7 * ba["median_px_before"]
 
 
 def test_too_few_registered_frames_is_an_error_that_says_what_to_try(tmp_path):

@@ -37,6 +37,9 @@ class SfmConfig:
     depth_guess: float = param(1.0, "depth of the points when nothing can be triangulated (world units)",
                                lo=0, lo_open=True)
     max_guess_points: int = param(20000, "points made from the depth guess", lo=0)
+    rotation_refine: bool = param(True, "a camera that rotates in place: refine every rotation (and a guessed "
+                                  "focal length) jointly over all linked pairs (rotation_ba.py), not only "
+                                  "chained frame to frame")
     mapper_retries: int = param(3, "too few frames registered: retry with the next seeds, then the other "
                                 "mapper (0: one attempt)", lo=0)
     num_threads: int = param(0, "COLMAP threads; 0: the CPUs this process may use", lo=0)

@@ -226,6 +226,14 @@ def pair_homographies(database: Path, image_names: list[str], size: tuple[int, i
                       max_gap: int | None = None) -> dict[tuple[int, int], np.ndarray]:
     """Robust homography x_j ~ H x_i [3,3] for matched pairs (i < j) at most `max_gap`
     (default ROTATION_MAX_GAP) apart."""
+    return {pair: H for pair, (H, _, _) in pair_homography_inliers(database, image_names, size, max_gap).items()}
+
+
+def pair_homography_inliers(database: Path, image_names: list[str], size: tuple[int, int],
+                            max_gap: int | None = None
+                            ) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """pair_homographies with the matches each H explains: (i, j) -> (H, x_i [m,2], x_j [m,2])
+    (COLMAP pixel coordinates), which the rotation-only bundle adjustment refines on."""
     max_gap = ROTATION_MAX_GAP if max_gap is None else max_gap
     h_px = HOMOGRAPHY_PX * pixel_scale(size)
     matches = _read_matches(database, image_names)
@@ -236,7 +244,7 @@ def pair_homographies(database: Path, image_names: list[str], size: tuple[int, i
         x1, x2 = _points(matches, i, j)
         H, inl = _homography(x1, x2, h_px)
         if H is not None and inl.sum() >= MIN_MATCHES:
-            out[(i, j)] = H
+            out[(i, j)] = (H, x1[inl], x2[inl])
     return out
 
 

@@ -27,7 +27,7 @@ import pycolmap
 
 from .. import io
 from ..errors import DshgsError
-from . import colmap, degenerate, frame_select, register
+from . import colmap, degenerate, frame_select, register, rotation_ba
 from ..params import defaults
 from .config import SfmConfig, check_stage_params
 from .camera import CAMERA_MODELS, CameraSpec, K_of, camera_spec, describe
@@ -376,7 +376,9 @@ def _degenerate(verdict, frames, names, size, camera, spec: CameraSpec, database
         keyframes = sorted({0, n // 2, n - 1})
         focal_note = "the focal length cannot be estimated without motion"
     else:
-        Hs = degenerate.pair_homographies(database, names, size)
+        inliers = degenerate.pair_homography_inliers(database, names, size)
+        Hs = {pair: H for pair, (H, _, _) in inliers.items()}
+        trusted = False
         if not spec.known:
             f, trusted = degenerate.self_calibrate_focal(list(Hs.values()), K)
             focal_note = (f"focal length self-calibrated from the rotations: {f:.1f} px" if trusted else
@@ -385,6 +387,21 @@ def _degenerate(verdict, frames, names, size, camera, spec: CameraSpec, database
         else:
             focal_note = "focal length from the source"
         rotations = degenerate.chain_rotations(Hs, K, n)
+        if p["rotation_refine"]:
+            ba = rotation_ba.refine_rotations({pair: (a, b) for pair, (_, a, b) in inliers.items()}, K, rotations,
+                                              refine_focal=trusted,
+                                              loss_px=degenerate.HOMOGRAPHY_PX * degenerate.pixel_scale(size))
+            reg["rotation_refine"] = ba.stats
+            if ba.stats.get("refined"):
+                rotations, K = ba.rotations, ba.K
+                if trusted:
+                    focal_note += f", {K[0, 0]:.1f} px after the joint refinement"
+                log.info("04_sfm: rotations refined over %d pairs (%d matches): median transfer error %.2f -> "
+                         "%.2f px (p90 %.2f -> %.2f)", ba.stats["pairs"], ba.stats["matches"],
+                         ba.stats["median_px_before"], ba.stats["median_px_after"], ba.stats["p90_px_before"],
+                         ba.stats["p90_px_after"])
+            else:
+                log.info("04_sfm: rotations kept as chained (%s)", ba.stats.get("why"))
         placed = [i for i in range(n) if rotations[i] is not None]
         keyframes = placed[:: max(1, len(placed) // 8)] if placed else []
     log.info("04_sfm: %s", focal_note)

@@ -24,6 +24,7 @@ machine are noisy (other jobs run beside it); they never decide a test.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import platform
@@ -171,22 +172,23 @@ def case_fox(tmp: Path) -> dict:
     return _run(src / "frames", cam, tmp / "w_fox", None, {}, gt)
 
 
-def case_tennis(tmp: Path, frames: int = 24) -> dict:
+def case_tennis(tmp: Path, frames: int = 24, params: dict | None = None) -> dict:
     from dshgs.sources import ingest, open_source
 
     root = DATA / "tennis"
     if not (root / "homographies.txt").exists():
         return {"skipped": f"{root} absent (set DSHGS_DATA)"}
-    src = tmp / "tennis_src"
+    tag = f"tennis_{frames}_{abs(hash(json.dumps(params or {}, sort_keys=True)))}"
+    src = tmp / f"{tag}_src"
     ingest(open_source(root / "rgb", {"end": frames}), src, progress=False)
     cam = io.read_json(src / "camera.json")
-    masks = tmp / "tennis_03"
+    masks = tmp / f"{tag}_03"
     masks.mkdir()
     for k, p in enumerate(sorted((root / "mask" / "01").glob("*.png"))[:frames]):
         io.write_mask(masks / f"{k:05d}.png", io.read_mask(p))
     frames_dir = src / "frames"
     t0 = time.perf_counter()
-    res = reconstruct(sorted(frames_dir.glob("*.png")), cam, {}, tmp / "w_tennis", masks, log)
+    res = reconstruct(sorted(frames_dir.glob("*.png")), cam, dict(params or {}), tmp / f"w_{tag}", masks, log)
     n = len(res.world_to_camera)
     lines = (root / "homographies.txt").read_text().splitlines()
     ref_w, ref_h = (float(v) for v in lines[0].split()[1:3])
@@ -204,14 +206,15 @@ def case_tennis(tmp: Path, frames: int = 24) -> dict:
     per_frame = {}
     if res.mode == "rotation":
         R0 = res.world_to_camera[0][:3, :3]
-        for i in (5, 10, 15, n - 1):
+        for i in sorted({5, 10, 15, 23, 35, 50, n - 1} & set(range(n))):
             Hg = S @ H_ref[i] @ np.linalg.inv(S)          # frame 0 -> frame i, our pixels
             Ho = K @ res.world_to_camera[i][:3, :3] @ R0.T @ np.linalg.inv(K)
             per_frame[i] = {"median_px": float(np.median(np.linalg.norm(apply(Ho) - apply(Hg), axis=1))),
                             "motion_px": float(np.median(np.linalg.norm(apply(Hg) - X[:, :2], axis=1)))}
     reg = res.registration
-    return {"frames": n, "mode": res.mode, "registered": reg["registered"], "focal_px": float(K[0, 0]),
-            "warnings": reg["warnings"], "homography_transfer": per_frame,
+    return {"frames": n, "params": params or {}, "mode": res.mode, "registered": reg["registered"],
+            "focal_px": float(K[0, 0]), "warnings": reg["warnings"], "homography_transfer": per_frame,
+            "rotation_refine": reg.get("rotation_refine"),
             "s_per_frame": {"extract": reg["timings_s"]["extract"] / n, "match": reg["timings_s"]["match"] / n,
                             "map": reg["timings_s"]["map"] / n}, "total_s": time.perf_counter() - t0}
 
@@ -264,6 +267,9 @@ def main(argv=None) -> dict:
     logging.basicConfig(level=logging.WARNING)
     cases = {"courtyard": lambda t: case_courtyard(t, 20), "courtyard40": lambda t: case_courtyard(t, 40),
              "tripod": case_tripod, "rotate": case_rotate, "fox": case_fox, "tennis": case_tennis,
+             "tennis_chained": lambda t: case_tennis(t, 24, {"rotation_refine": False}),
+             "tennis70": lambda t: case_tennis(t, 70),
+             "tennis70_chained": lambda t: case_tennis(t, 70, {"rotation_refine": False}),
              "motion": case_motion}
     results = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                            "pycolmap": pycolmap.__version__,
@@ -279,12 +285,16 @@ def main(argv=None) -> dict:
                 results["cases"][name] = {"skipped": f"{e}"}
             print(f"{name}: {time.perf_counter() - t0:.0f}s", file=sys.stderr)
     args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.only and args.out.is_file():   # a partial run keeps the other cases' results
+        kept = io.read_json(args.out)
+        kept.setdefault("cases", {}).update(results["cases"])
+        results = {**kept, "machine": results["machine"]}
     io.write_json(args.out, results)
     print("| case | mode | registered | rot err mean / median (deg) | ATE / length | points | points on movers |"
           " s/frame extract / match / map |")
     print("|---|---|---|---|---|---|---|---|")
     for name, r in results["cases"].items():
-        if name in ("motion", "tennis"):
+        if name == "motion" or name.startswith("tennis"):
             continue
         subs = {name: r} if "mode" in r or "skipped" in r else {f"{name} {k}": v for k, v in r.items()}
         for sub, rr in subs.items():
@@ -296,11 +306,13 @@ def main(argv=None) -> dict:
                       f"{gp.get('rot_err_deg', float('nan')):.3f} / {gp.get('rot_err_deg_median', float('nan')):.3f} | "
                       f"{gp.get('ate_rel', float('nan')):.4f} | {g['points']} | {g.get('points_on_movers', '-')} | "
                       f"map {g['s_per_frame_map']:.2f} |")
-    t = results["cases"].get("tennis")
-    if t and "skipped" not in t:
+    for case in ("tennis", "tennis_chained", "tennis70", "tennis70_chained"):
+        t = results["cases"].get(case)
+        if not t or "skipped" in t:
+            continue
         hts = ", ".join(f"frame {i}: {e['median_px']:.1f} px of {e['motion_px']:.0f} px motion"
                         for i, e in t["homography_transfer"].items())
-        print(f"\ntennis: mode {t['mode']}, {t['registered']}/{t['frames']} frames, focal {t['focal_px']:.0f} px; "
+        print(f"\n{case}: mode {t['mode']}, {t['registered']}/{t['frames']} frames, focal {t['focal_px']:.0f} px; "
               f"grid transfer vs homographies.txt: {hts or 'n/a'}")
     if "motion" in results["cases"]:
         print("\n| clip | verdict | static share | rotation-like share |\n|---|---|---|---|")

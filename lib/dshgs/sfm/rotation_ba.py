@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 MAX_MATCHES_PER_PAIR = 120   # a seeded subsample per pair: enough to fix 3 dof, bounded cost
+MAX_MATCHES = 200_000        # in all: a long pan (600 frames x 10 pairs) takes fewer per pair
 MIN_PAIR_MATCHES = 12
 
 
@@ -99,6 +100,7 @@ def refine_rotations(inliers: dict[tuple[int, int], tuple[np.ndarray, np.ndarray
     K = np.asarray(K, np.float64).copy()
     f0, cx, cy = 0.5 * (K[0, 0] + K[1, 1]), K[0, 2], K[1, 2]
     rng = np.random.default_rng(seed)
+    max_per_pair = max(MIN_PAIR_MATCHES, min(max_per_pair, MAX_MATCHES // max(len(inliers), 1)))
     pi, pj, xa, xb = [], [], [], []
     for (i, j), (x1, x2) in sorted(inliers.items()):
         if rotations[i] is None or rotations[j] is None or len(x1) < MIN_PAIR_MATCHES:

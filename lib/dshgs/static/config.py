@@ -63,7 +63,8 @@ class StaticConfig:
                            "frozen model (`pose_fit_steps`); 05 writes the refined cameras.json that 06 and the "
                            "export use")
     pose_lr: float = param(1e-4, "Adam learning rate of the pose deltas (radians / normalised scene units per "
-                           "step; gsplat 1e-5 over 30k steps)", lo=0)
+                           "step; gsplat 1e-5 over 30k steps), decaying to a tenth at the end; each step moves "
+                           "only the camera it rendered", lo=0)
     pose_weight_decay: float = param(1e-6, "weight decay of the pose deltas (gsplat's pose_opt_reg)", lo=0)
     pose_fit_steps: int = param(40, "Adam steps that fit each camera 05 did not train on (held out, or an "
                                 "interpolated pose) to the frozen model, on its static pixels (0 = off)", lo=0)

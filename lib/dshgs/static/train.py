@@ -377,8 +377,12 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
         timer.lap("loss")
         render[0].backward(pred.grad)
         timer.lap("raster_bwd")
-        for opt in optimizers.values():
-            opt.step()
+        for name, opt in optimizers.items():
+            if name == "pose_opt":  # only the camera this step rendered (PoseOptimizer)
+                opt.set_progress(step / max(total - 1, 1))
+                opt.step(torch.tensor([k], device=device))
+            else:
+                opt.step()
             opt.zero_grad(set_to_none=True)
         if poses is not None:
             poses.remove_mean_motion(viewmats, train_index)

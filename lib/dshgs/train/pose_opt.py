@@ -137,10 +137,52 @@ class PoseDeltas(torch.nn.Module):
         return delta_matrix(self.xi) @ viewmats
 
 
-def make_pose_optimizer(deltas: PoseDeltas, lr: float, weight_decay: float) -> torch.optim.Adam:
-    """Adam on the deltas; weight decay pulls an unconstrained delta back to 04's pose
-    (gsplat: lr 1e-5, reg 1e-6 over 30k steps; we train ~100 steps per frame)."""
-    return torch.optim.Adam(deltas.parameters(), lr=lr, weight_decay=weight_decay)
+class PoseOptimizer:
+    """Adam on the deltas, stepping only the camera each step rendered.
+
+    Why not torch's Adam: a camera has a gradient once per epoch (one of the training frames
+    a step), but dense Adam moves every row every step on its stale momentum, so after each
+    visit a camera coasts on for ~10 steps, ~6.5 x lr in all: at lr 1e-4 and a 1000 px focal
+    length about 0.7 px, and the cameras ended training that far from the model they trained
+    (DAVIS blackswan: refitting a trained camera to the final model afterwards gained 3-5 dB
+    on its frame, 0.5-1.3 px of correction). Here only the rendered row moves (VisibleAdam:
+    exact Adam on it), by about lr per visit, and lr decays exponentially to
+    `final_fraction` x lr at the end (as the Gaussians' position rate does), so the cameras
+    settle. Weight decay (gsplat's pose_opt_reg) acts on the stepped row's gradient."""
+
+    def __init__(self, deltas: PoseDeltas, lr: float, weight_decay: float, final_fraction: float = 0.1):
+        from .visible_adam import VisibleAdam
+
+        self.deltas, self.lr, self.weight_decay, self.final_fraction = deltas, float(lr), float(weight_decay), final_fraction
+        self.adam = VisibleAdam([{"params": [deltas.xi], "lr": self.lr, "name": "pose"}], eps=1e-15)
+
+    def set_progress(self, fraction: float) -> None:
+        """lr at `fraction` (0..1) of the training steps."""
+        f = min(max(float(fraction), 0.0), 1.0)
+        self.adam.param_groups[0]["lr"] = self.lr * self.final_fraction ** f
+
+    def step(self, rows: Tensor) -> None:
+        xi = self.deltas.xi
+        if xi.grad is None:
+            return
+        if self.weight_decay:
+            xi.grad.index_add_(0, rows, self.weight_decay * xi.detach().index_select(0, rows))
+        self.adam.step(rows)
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        self.adam.zero_grad(set_to_none=set_to_none)
+
+    def state_dict(self) -> dict:
+        return self.adam.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.adam.load_state_dict(state)
+
+
+def make_pose_optimizer(deltas: PoseDeltas, lr: float, weight_decay: float) -> PoseOptimizer:
+    """The deltas' optimiser (gsplat: lr 1e-5, reg 1e-6 over 30k steps; we train ~100 steps
+    per frame, so a larger rate that decays)."""
+    return PoseOptimizer(deltas, lr, weight_decay)
 
 
 def fit_pose(render: Callable[[Tensor], Tensor], viewmat: Tensor, target: Tensor, weight: Tensor,

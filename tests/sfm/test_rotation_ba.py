@@ -124,3 +124,13 @@ def test_transfer_jacobian_matches_central_differences():
         np.testing.assert_allclose(J_j[:, :, k], d_j, rtol=1e-5, atol=1e-4)
     d_f = (rba.transfer(a, Ri, Rj, f * np.exp(h), 160.0, 120.0) - rba.transfer(a, Ri, Rj, f * np.exp(-h), 160.0, 120.0)) / (2 * h)
     np.testing.assert_allclose(J_f, d_f, rtol=1e-5, atol=1e-4)
+
+
+def test_non_finite_matches_leave_the_chained_rotations_as_they_were():
+    R_true, inliers = _pan(n=6)
+    start = _drifted(R_true, 0.1)
+    a, b = inliers[(0, 1)]
+    inliers[(0, 1)] = (np.where(np.arange(len(a))[:, None] == 0, np.nan, a), b)
+    ba = rba.refine_rotations(inliers, K_TRUE, start, refine_focal=True)
+    assert not ba.stats["refined"] and ba.K[0, 0] == F_TRUE
+    assert all(np.array_equal(r, s) for r, s in zip(ba.rotations, start))

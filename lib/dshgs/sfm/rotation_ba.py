@@ -152,7 +152,11 @@ def refine_rotations(inliers: dict[tuple[int, int], tuple[np.ndarray, np.ndarray
         g = J.T @ (res * w[:, None]).ravel()
         accepted = converged = False
         for _ in range(12):
-            step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
+            try:
+                step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
+            except np.linalg.LinAlgError:  # singular even damped: damp more
+                lam *= 10
+                continue
             R_new = R.copy()
             R_new[upd] = rodrigues(step[: 3 * len(upd)].reshape(-1, 3)) @ R[upd]
             f_new = f * float(np.exp(step[-1])) if refine_focal else f

@@ -57,6 +57,10 @@ def manifest_field(store: Path, keys: dict[str, str], field: str) -> dict:
     return out
 
 
+def _r(v, n: int):
+    return None if v is None else round(float(v), n)
+
+
 def _commit() -> str:
     """The checkout's commit (a table merged over sessions says which code gave each row)."""
     try:
@@ -150,7 +154,8 @@ def main() -> None:
         blob["table_rows"] = [{"stage": "e2e", "backend": "cpu profile", "case": f"DAVIS {c['clip']} 480 px",
                                "seconds": round(60 * c.get("total_minutes", c["run_minutes"]), 1),
                                "metric": "render_psnr", "value": c.get("render_psnr"),
-                               "notes": f"worst frame {c.get('render_psnr_worst_frame')}; masks J {c.get('masks_J')}",
+                               "notes": f"worst frame {_r(c.get('render_psnr_worst_frame'), 2)}; masks J "
+                                        f"{_r(c.get('masks_J'), 3)}; code {c.get('commit', 'of 2026-12-18')}",
                                "device": "cpu"} for c in clips.values()]
         out_path.write_text(json.dumps(blob, indent=1))
         print(f"{clip}: {json.dumps({k: v for k, v in rec.items() if k not in ('log', 'stage_seconds')})}", flush=True)

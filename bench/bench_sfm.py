@@ -24,7 +24,6 @@ machine are noisy (other jobs run beside it); they never decide a test.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import platform
@@ -178,7 +177,7 @@ def case_tennis(tmp: Path, frames: int = 24, params: dict | None = None) -> dict
     root = DATA / "tennis"
     if not (root / "homographies.txt").exists():
         return {"skipped": f"{root} absent (set DSHGS_DATA)"}
-    tag = f"tennis_{frames}_{abs(hash(json.dumps(params or {}, sort_keys=True)))}"
+    tag = f"tennis_{frames}" + "".join(f"_{k}-{v}" for k, v in sorted((params or {}).items()))
     src = tmp / f"{tag}_src"
     ingest(open_source(root / "rgb", {"end": frames}), src, progress=False)
     cam = io.read_json(src / "camera.json")

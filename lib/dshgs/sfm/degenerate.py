@@ -208,7 +208,8 @@ def analyse_motion(database: Path, image_names: list[str], size: tuple[int, int]
 ROTATION_MAX_GAP = 10
 
 
-def _so3(M: np.ndarray) -> np.ndarray:
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation closest to M [3,3] in the Frobenius norm (SVD, det +1)."""
     u, _, vt = np.linalg.svd(M)
     d = np.ones(3)
     d[2] = np.sign(np.linalg.det(u @ vt)) or 1.0
@@ -282,12 +283,12 @@ def chain_rotations(homographies: dict[tuple[int, int], np.ndarray], K: np.ndarr
     if n == 0:
         return R
     R[0] = np.eye(3)
-    rel = {pair: _so3(_normalised(H, K)) for pair, H in homographies.items()}
+    rel = {pair: nearest_rotation(_normalised(H, K)) for pair, H in homographies.items()}
     for j in range(1, n):
         cands = [rel[(i, j)] @ R[i] for i in range(max(0, j - ROTATION_MAX_GAP), j)
                  if (i, j) in rel and R[i] is not None]
         if cands:
-            R[j] = _so3(np.sum(cands, axis=0))
+            R[j] = nearest_rotation(np.sum(cands, axis=0))
     return R
 
 

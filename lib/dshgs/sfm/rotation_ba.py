@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .degenerate import nearest_rotation
+
 MAX_MATCHES_PER_PAIR = 120   # a seeded subsample per pair: enough to fix 3 dof, bounded cost
 MAX_MATCHES = 200_000        # in all: a long pan (600 frames x 10 pairs) takes fewer per pair
 MIN_PAIR_MATCHES = 12
@@ -177,9 +179,4 @@ def refine_rotations(inliers: dict[tuple[int, int], tuple[np.ndarray, np.ndarray
     if not np.isfinite(r1).all() or np.median(r1) > np.median(r0) or not (0.25 * f0 < f < 4.0 * f0):
         return RotationBA(list(rotations), K, {**stats, "refined": False, "why": "no better than the chain"})
     K[0, 0] = K[1, 1] = f
-    return RotationBA([None if rotations[i] is None else _orthonormal(R[i]) for i in range(len(rotations))], K, stats)
-
-
-def _orthonormal(M: np.ndarray) -> np.ndarray:
-    u, _, vt = np.linalg.svd(M)
-    return u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    return RotationBA([None if rotations[i] is None else nearest_rotation(R[i]) for i in range(len(rotations))], K, stats)

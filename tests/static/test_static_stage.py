@@ -48,7 +48,7 @@ def test_still_scene_trains_to_a_clean_static_model(still, tmp_path):
     out = ctx.out
     m = json.loads((out / "metrics.json").read_text())
 
-    # held-out frames 0, 8, 16 (every 8th), never trained on; measured 27.0 dB, SSIM 0.81 here at 300
+    # held-out frames 4, 12, 20 (one in 8, mid-block), never trained on; measured 27.0 dB, SSIM 0.81 here at 300
     # steps (28.1 dB at 800, where 128x72 plateaus: bench/bench_static.py has the cpu
     # profile's >= 30 dB at 256x144)
     assert m["holdout"]["frames"] == 3

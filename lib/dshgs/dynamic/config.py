@@ -73,7 +73,7 @@ class DynamicConfig:
                                  "demoted Gaussian may have", lo=0)
     min_dynamic_pixels: int = param(1, "fewer dynamic pixels than this in all registered frames: no training", lo=0)
     log_every: int = param(10, "curves sampling (steps)", lo=1)
-    holdout_every: int = param(0, "leave frames whose index is a multiple of this out of training (0 = train on "
+    holdout_every: int = param(0, "leave one frame in this many out of training, by 05's rule (0 = train on "
                                "all); metrics.json then splits `train` / `holdout`", lo=0)
     seed: int = param(0, "init sampling, frame order, splits")
     backend: str = param("auto", "rasteriser backend (`auto`: gsplat on CUDA, else cpu)",

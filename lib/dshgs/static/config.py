@@ -51,7 +51,8 @@ class StaticConfig:
     early_stop_patience: int = param(0, "> 0: stop once this many held-out evaluations in a row have not beaten "
                                      "the best by `early_stop_delta` dB (0 = off; needs held-out frames)", lo=0)
     early_stop_delta: float = param(0.05, "the gain (dB) an evaluation must bring to count as an improvement", lo=0)
-    holdout_every: int = param(8, "hold out frames whose index is a multiple of this (0 = none)", lo=0)
+    holdout_every: int = param(8, "hold out one frame in this many (index % this == this // 2, never the first or "
+                               "last frame; train/holdout.py says why) (0 = none)", lo=0)
     mask_dilate_px: int = param(2, "grow the dynamic masks by this many pixels (full size) before excluding them",
                                 lo=0)
     coarse_fraction: float = param(0.0, "coarse to fine: the first this fraction of the steps train at half the "

@@ -41,9 +41,9 @@ stages:
     needs: [source, 03_classify, 04_sfm, 05_static]
     params:
       mode: hybrid      # hybrid (frozen static 3DGS + 4D Gaussians) | all4d (plain 4DGS baseline)
-      steps_per_frame: 40   # cpu profile: 40 steps per training frame ...
-      min_iterations: 1200  # ... within [1200, 3000]; the paper trains 10k
-      iterations: 3000
+      steps_per_frame: 60   # cpu profile: 60 steps per training frame ...
+      min_iterations: 1200  # ... within [1200, 4500]; the paper trains 10k
+      iterations: 4500
     resources: {cpus: 4, mem_gb: 16, gpus: 1, timeout_min: 240}
 
 profiles:

@@ -16,9 +16,9 @@ class DynamicConfig:
     mode: str = param("hybrid", "`hybrid` (frozen static + 4D) or `all4d` (plain 4DGS baseline)", choices=MODES)
     composite: str = param("alpha", "`alpha` (Eq. 7) or `joint` (one depth-sorted rasterization of both layers)",
                            choices=COMPOSITES)
-    iterations: int = param(3000, "training steps; the most when `steps_per_frame` > 0 (paper profile: exactly "
+    iterations: int = param(4500, "training steps; the most when `steps_per_frame` > 0 (paper profile: exactly "
                             "10000)", lo=1)
-    steps_per_frame: float = param(40.0, "> 0: clamp(steps_per_frame x training frames, min_iterations, "
+    steps_per_frame: float = param(60.0, "> 0: clamp(steps_per_frame x training frames, min_iterations, "
                                    "iterations) steps; 0: exactly `iterations` (metrics.json `planned_steps`)", lo=0)
     min_iterations: int = param(1200, "the fewest steps under steps_per_frame", lo=1)
     ssim_lambda: float = param(0.2, "D-SSIM weight", lo=0, hi=1)

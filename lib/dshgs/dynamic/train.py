@@ -45,6 +45,7 @@ from ..train.holdout import split_holdout
 from ..runtime import keep_freed_memory
 from ..train.inputs import as_float_image
 from ..train.losses import photometric_loss
+from .loss import footprint_box, photometric_loss_in_box
 from ..train.visible_adam import VisibleAdam
 
 @dataclass
@@ -300,15 +301,18 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         t = float(scene.times[i])
         V = scene.viewmats[i].to(dev)
         _step_lrs(opt, model, cfg, extent, step, iterations)
+        gt = scene.image(i).to(dev)
         if cfg.composite == "joint" and full_static is not None and len(full_static):
             r = render_joint(model, t, full_static, V, Kt, scene.width, scene.height, cfg.backend)
             pred = r["color"] + (1 - r["alpha"]) * bg
             a_dyn = r["dyn_share"]
+            loss, _ = photometric_loss(pred, gt, ones, cfg.ssim_lambda)
         else:
             r = render_dynamic(model, t, V, Kt, scene.width, scene.height, cfg.backend)
             pred, a_dyn = composite(r["color"], r["alpha"], static_frame(i_static, i, dev)), r["alpha"]
-        gt = scene.image(i).to(dev)
-        loss, _ = photometric_loss(pred, gt, ones, cfg.ssim_lambda)
+            # outside the layer's footprint the image is the frozen static render: the loss
+            # there has no gradient, so it is computed on the footprint only (exact)
+            loss = photometric_loss_in_box(pred, gt, footprint_box(r["alpha"]), cfg.ssim_lambda)
         if step < iterations:  # the budget's error: the movers' pixels (every pixel in all4d)
             with torch.no_grad():
                 m_dyn = ones if not hybrid else scene.masks[i].to(dev)
@@ -343,7 +347,9 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
             densifier.reset(len(model), model.device)
         if step % cfg.log_every == 0 or step == total - 1:
             curves["step"].append(step)
-            curves["loss"].append(float(loss.detach()))
+            with torch.no_grad():  # the whole frame's loss (the training loss may be a crop's)
+                full_loss = photometric_loss(pred.detach(), gt, ones, cfg.ssim_lambda)[0] + w_bg * l_bg
+            curves["loss"].append(float(full_loss))
             curves["l_bg"].append(float(l_bg.detach()))
             curves["psnr"].append(_psnr(pred, gt))
             curves["gaussians"].append(len(model))

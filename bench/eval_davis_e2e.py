@@ -114,7 +114,8 @@ def run_and_eval(source: Path, name: str, artifacts: Path, sets: list[str], log:
                         stdout=f, stderr=subprocess.STDOUT)
     try:
         ev = json.loads((out / "eval.json").read_text())
-        rec.update({"masks_J": ev["masks"]["J"], "render_psnr_gt_size": ev["render"]["psnr"]})
+        rec.update({"masks_J": ev["masks"]["J"], "masks_precision": ev["masks"].get("precision"),
+                    "masks_recall": ev["masks"].get("recall"), "render_psnr_gt_size": ev["render"]["psnr"]})
         rec["background_psnr"] = (ev.get("background") or {}).get("psnr")
         rec["background_psnr_static"] = (ev.get("background") or {}).get("psnr_static")
     except (OSError, KeyError, ValueError):

@@ -359,6 +359,9 @@ def test_evaluate_tiny_scene_expected_numbers(scene, tmp_path):
     r = evaluate(ex, gt)
     assert r["masks"]["J"] == pytest.approx((3 + 1 / 3) / 4, abs=1e-12)
     assert r["masks"]["frames"] == 4
+    # pixels: 3 x 16 right, frame 1 8 right, 8 static called dynamic, 8 missed
+    assert r["masks"]["precision"] == pytest.approx(56 / 64) and r["masks"]["recall"] == pytest.approx(56 / 64)
+    assert r["per_frame"]["mask_fp"] == [0, 8, 0, 0]
     f1 = boundary_f(square(H, W, 4, 8, 6, 10), gt_mask)  # tolerance ceil(0.008 * 20) = 1 px
     assert f1 < 1.0
     assert r["masks"]["F"] == pytest.approx((3 + f1) / 4, abs=1e-12)

@@ -154,7 +154,8 @@ def evaluate(run_dir: Path, gt_dir: Path, lpips_onnx: Path | None = None, progre
     """Metrics of the export `run_dir` against the ground-truth scene `gt_dir`.
 
     Returns a dict (README "`dshgs eval` output"):
-      masks:      J (mean IoU), F (mean DAVIS boundary F), frames, bound_px
+      masks:      J (mean IoU), F (mean DAVIS boundary F), precision / recall (pixels,
+                  summed over the clip), frames, bound_px
       foreground: J, F, frames of the foreground layer's alpha > 0.5 against GT masks
       background: psnr, ssim, lpips (vs GT background, all pixels), psnr_static, ssim_static (GT
                   mask == 0 only), psnr_static_input, ssim_static_input (vs the GT frames on
@@ -204,7 +205,7 @@ def evaluate(run_dir: Path, gt_dir: Path, lpips_onnx: Path | None = None, progre
     pr_render, pr_fg = export_list("render"), export_list("foreground")
 
     pf: dict[str, list] = {k: [None] * n for k in (
-        "J", "F", "foreground_J", "foreground_F",
+        "J", "F", "mask_tp", "mask_fp", "mask_fn", "foreground_J", "foreground_F",
         "background_psnr", "background_ssim", "background_psnr_static", "background_ssim_static",
         "background_psnr_static_input", "background_ssim_static_input",
         "background_lpips", "render_psnr", "render_ssim", "render_lpips")}
@@ -219,6 +220,10 @@ def evaluate(run_dir: Path, gt_dir: Path, lpips_onnx: Path | None = None, progre
         if gmask is not None and pr_masks[i] is not None:
             pm = _fit(read_mask(pr_masks[i]), gmask.shape, True, "masks", resize_notes)
             pf["J"][i], pf["F"][i] = jaccard(pm, gmask), boundary_f(pm, gmask)
+            pm_b, gm_b = pm > 0, gmask > 0
+            pf["mask_tp"][i] = int(np.count_nonzero(pm_b & gm_b))
+            pf["mask_fp"][i] = int(np.count_nonzero(pm_b & ~gm_b))
+            pf["mask_fn"][i] = int(np.count_nonzero(~pm_b & gm_b))
             bound_px = boundary_tolerance_px(gmask.shape)
         if gmask is not None and pr_fg[i] is not None:
             alpha = read_alpha(pr_fg[i])
@@ -259,7 +264,8 @@ def evaluate(run_dir: Path, gt_dir: Path, lpips_onnx: Path | None = None, progre
     result = {
         "run_dir": str(run_dir),
         "gt_dir": str(gt_dir),
-        "masks": {"J": _mean(pf["J"]), "F": _mean(pf["F"]), "frames": count("J"), "bound_px": bound_px},
+        "masks": {"J": _mean(pf["J"]), "F": _mean(pf["F"]), **_pixel_precision_recall(pf),
+                  "frames": count("J"), "bound_px": bound_px},
         "foreground": {"J": _mean(pf["foreground_J"]), "F": _mean(pf["foreground_F"]),
                        "frames": count("foreground_J")},
         "background": {
@@ -334,11 +340,23 @@ def _fmt(v, unit: str = "", digits: int = 4) -> str:
     return f"{v}{unit}"
 
 
+def _pixel_precision_recall(pf: dict) -> dict:
+    """Pixel precision and recall of the masks over the whole clip (sums of the per-frame
+    counts): J says how far the masks are off, these say which way. Low precision: static
+    pixels called dynamic (or what the ground truth leaves out: shadows, reflections, a
+    second animal); low recall: movers missed. None without a compared frame."""
+    tp, fp, fn = (sum(v for v in pf[k] if v is not None) for k in ("mask_tp", "mask_fp", "mask_fn"))
+    has = any(v is not None for v in pf["mask_tp"])
+    return {"precision": (tp / (tp + fp) if tp + fp else 0.0) if has else None,
+            "recall": (tp / (tp + fn) if tp + fn else 1.0) if has else None}
+
+
 def format_table(result: dict) -> str:
     """The headline figures of `evaluate`'s result as an aligned text table (n/a = null)."""
     m, fg, bg, rd, po, co = (result.get(k, {}) for k in ("masks", "foreground", "background", "render", "pose", "counts"))
     rows = [
         ("masks J", _fmt(m.get("J")), f"{m.get('frames', 0)} frames"),
+        ("masks precision / recall", f"{_fmt(m.get('precision'))} / {_fmt(m.get('recall'))}", "pixels, whole clip"),
         ("masks F", _fmt(m.get("F")), f"tolerance {m.get('bound_px')} px" if m.get("bound_px") is not None else ""),
         ("foreground J (alpha>0.5)", _fmt(fg.get("J")), f"{fg.get('frames', 0)} frames"),
         ("background PSNR", _fmt(bg.get("psnr"), " dB", 2), f"{bg.get('frames', 0)} frames"),

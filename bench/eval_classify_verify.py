@@ -5,6 +5,7 @@ folders (`dshgs synth` output, exact masks). Writes bench/results/classify_verif
 
     .venv/bin/python bench/eval_classify_verify.py [--clips blackswan,dog] [--synth DIR ...]
         [--set verify_noise_k=5 ...] [--cache DIR]
+    (a camera that does not translate is verified only with --set verify_turning=true, as in 04)
     .venv/bin/python bench/eval_classify_verify.py --store ARTIFACTS --synth DIR ...
         (scenes already run by `dshgs run DIR --artifacts ARTIFACTS --until 04_sfm`: J of 03's
         masks and of 04's final masks read from the store, with 03's and 04's wall seconds)
@@ -34,7 +35,8 @@ from dshgs.classify import classify_sequence  # noqa: E402
 from dshgs.eval.metrics import jaccard  # noqa: E402
 from dshgs.sfm import reconstruct  # noqa: E402
 from dshgs.sfm.reconstruction import SfmResult  # noqa: E402
-from dshgs.sfm.refine_masks import read_masks, sfm_params, verify_masks, write_masks  # noqa: E402
+from dshgs.sfm.refine_masks import (TRANSLATING_MODES, read_masks, sfm_params, verify_masks,  # noqa: E402
+                                    write_masks)
 from dshgs.sfm.verify import VERIFY_DEFAULTS  # noqa: E402
 
 
@@ -126,8 +128,8 @@ def run_clip(clip: str, cache: Path, params: dict, log) -> dict:
            "fp_before": fp_fraction(first, gts), "sfm_mode": sfm.mode,
            "registered": sfm.registration["registered"], "seconds_03": t03,
            "seconds_sfm_first": sfm.registration["sfm_s"]}
-    if sfm.mode not in ("incremental", "global"):
-        row.update(J_after=j0, skipped=f"04 mode {sfm.mode}")
+    if sfm.mode not in TRANSLATING_MODES and not params.get("verify_turning"):
+        row.update(J_after=j0, skipped=f"04 mode {sfm.mode} (verify_turning off)")
         return row
     t0 = time.perf_counter()
     masks, rep, timings = verify_masks(sfm, first, list(up["ids"]), up["pairs"], params, log,
@@ -160,7 +162,7 @@ def reverify(a01: Path, a02: Path, a03: Path, a04: Path, scene: Path, params: di
     res = SfmResult(mode, pycolmap.Reconstruction(str(a04 / "sparse")), w2c,
                     [f["file"] for f in cams["frames"]], (cams["width"], cams["height"]), None, {})
     frames = sorted((scene / "frames").glob("*.png"))
-    if mode not in ("incremental", "global", "known"):
+    if mode not in TRANSLATING_MODES and not params.get("verify_turning"):
         return first, None, None
     return verify_masks(res, first, ids, pairs, params, log,
                         image=lambda t: io.read_image(frames[t]))

@@ -322,3 +322,72 @@ def test_depth_order_does_not_judge_a_region_on_a_sliver_of_its_tracks():
     rows = {r["id"]: r for r in verify_regions(*args, {}, maps).rows}
     assert rows[1]["judged_depth_order"] == judged and rows[1]["fail_depth_order"] is None, rows[1]
     assert rows[1]["verdict"] == "static", rows[1]
+
+
+def _turning(n: int, yaw_step: float = 0.03, pitch_step: float = 0.01) -> dict[int, np.ndarray]:
+    """A camera at the origin that only turns (stage 04's rotation mode): t = 0."""
+    out = {}
+    for k in range(n):
+        a, b = yaw_step * k, pitch_step * k
+        Ry = np.array([[np.cos(a), 0, -np.sin(a)], [0, 1, 0], [np.sin(a), 0, np.cos(a)]])
+        Rx = np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]])
+        T = np.eye(4)
+        T[:3, :3] = Rx @ Ry
+        out[k] = T
+    return out
+
+
+def test_triangulate_a_turning_camera_fits_directions_and_sees_a_slow_mover():
+    """Views sharing a centre: the DLT's null space holds the centre itself, so the track is
+    fitted as a direction; a static point's rays meet it exactly, a mover's stray from it."""
+    L = 6
+    poses = _turning(L)
+    rng = np.random.default_rng(3)
+    X = rng.uniform([-3, -2, 5], [3, 2, 20], size=(40, 3))
+    Ts = np.stack([poses[t] for t in range(L)])[None].repeat(len(X), 0)
+    valid = np.ones((len(X), L), bool)
+    obs = np.stack([_project(poses[t], X)[0] for t in range(L)], axis=1)
+    fit = triangulate((obs - K[:2, 2]) / F, valid, Ts[..., :3, :3], Ts[..., :3, 3], F)
+    assert fit.at_infinity.all() and np.isinf(fit.depth).all()
+    assert np.nanmax(fit.residual_px) < 1e-8
+    # a point drifting 0.02 m a frame at 8 m: 0.75 px a frame, under a two-view threshold of
+    # 0.84 px between neighbours, 3.75 px over the track
+    Xm = np.stack([np.array([0.5, 0.2, 8.0]) + [0.02 * t, 0, 0] for t in range(L)])
+    om = np.stack([_project(poses[t], Xm[t:t + 1])[0][0] for t in range(L)])[None]
+    step = np.linalg.norm(np.diff(om[0] - np.stack([_project(poses[t], Xm[:1])[0][0] for t in range(L)]), axis=0), axis=1)
+    assert (step < 0.84).all()
+    fm = triangulate((om - K[:2, 2]) / F, valid[:1], Ts[:1, :, :3, :3], Ts[:1, :, :3, 3], F)
+    assert fm.rms_px[0] > 0.9
+    # with noise the static RMS is the noise (2 dof fitted from 2L coordinates)
+    noisy = obs + rng.normal(0, 0.3, obs.shape)
+    fn = triangulate((noisy - K[:2, 2]) / F, valid, Ts[..., :3, :3], Ts[..., :3, 3], F)
+    assert 0.15 < float(np.median(fn.rms_px)) < 0.45
+
+
+def test_verify_regions_with_a_turning_camera_judges_by_reprojection_alone():
+    """Stage 04's rotation mode: no depth to test (no baseline, no real SfM points), so only
+    the reprojection test speaks. Region 1: the static scene (noise reference); region 2: a
+    slow mover each pair of neighbours passes; region 3: static, but called dynamic by the
+    first pass (it is cleared)."""
+    L = 8
+    poses = _turning(L, yaw_step=0.02, pitch_step=0.005)
+    rng = np.random.default_rng(4)
+
+    def static(lo, hi, n):
+        return np.repeat(rng.uniform(lo, hi, size=(n, 3))[:, None], L, axis=1)
+
+    scene = static([-6, -3, 10], [6, 3, 30], 600)
+    slow0 = rng.uniform([-1.0, -0.6, 7.0], [0.0, 0.4, 7.5], size=(150, 3))
+    slow = np.stack([slow0 + [0.015 * t, 0.005 * t, 0] for t in range(L)], axis=1)
+    cleared = static([1.0, -1.0, 6.0], [2.0, 0.0, 6.5], 150)
+    tracks = _tracks_of({1: scene, 2: slow, 3: cleared}, poses, 0.3, rng)
+    first_dyn = np.isin(tracks.region, [3])
+    rep = verify_regions(tracks, poses, _camera(), np.zeros((0, 3)), np.zeros(0, np.int64), first_dyn,
+                         (W, H), {}, _id_maps(tracks, L))
+    rows = {r["id"]: r for r in rep.rows}
+    assert 0.15 < rep.noise["median_rms_px"] < 0.5
+    assert rows[1]["verdict"] == "static"
+    assert rows[2]["verdict"] == "dynamic" and rows[2]["decided_by"] == "reprojection"
+    assert rows[3]["verdict"] == "static"
+    for r in rows.values():  # nothing to judge depth by
+        assert r["fail_cheirality"] is None and r["fail_depth_order"] is None

@@ -51,6 +51,10 @@ class SfmConfig:
 @dataclass
 class VerifyConfig:
     verify: bool = param(True, "the multi-view test of 03's regions after a first SfM (off in --profile paper)")
+    verify_turning: bool = param(False, "verify also when the camera does not translate (fixed / rotation "
+                                 "modes: tracks fitted as directions, the reprojection test alone). Off: on "
+                                 "DAVIS it cost J (blackswan 0.423 -> 0.196, a handheld pan's parallax reads "
+                                 "as motion; breakdance 0.296 -> 0.267), synth tripod unchanged (0.929)")
     verify_regions: str = param("instances", "`instances`: one verdict per stage-01 instance track; `fine`: "
                                 "stage 03's fine candidates (superpixel x instance)", choices=("instances", "fine"))
     verify_track_len: int = param(5, "observations per track (chained pairs + 1); 2 would be 03's two-view test",

@@ -6,9 +6,13 @@ new masks -> SfM again when the masks changed enough -> the final masks and pose
     out.masks        list of bool [H,W]: the final dynamic masks (stage 04 writes masks/)
     out.report       verify.json: the noise model, per-region rows, what changed, timings
 
-The first pass is stage 03's two-view test; with `verify` false (the paper profile), or when
-the camera does not translate (fixed / rotation modes: nothing to triangulate), the final
-masks are stage 03's, unchanged, and the report says why.
+The first pass is stage 03's two-view test; with `verify` false (the paper profile) the final
+masks are stage 03's, unchanged, and the report says why. When the camera does not translate
+(fixed / rotation modes) the verification runs only with `verify_turning` (off: it cost J on
+the DAVIS clips of those modes). Then each track is fitted as a direction (triangulate.py)
+and only the reprojection test can speak: a static point's rays meet one direction, a
+mover's stray from it over the track even where each pair of neighbours passed 03's
+homography test; the poses are kept (they rest on homography inliers, robust to the movers).
 """
 from __future__ import annotations
 
@@ -169,7 +173,10 @@ def verify_masks(result: SfmResult, first: list[np.ndarray], id_maps, pairs: lis
     poses = {t: T for t, T in enumerate(result.world_to_camera) if T is not None}
     h, w = np.asarray(id_maps[0]).shape
     names = [Path(f).name for f in result.frame_files]
-    points, regions = point_regions(result.reconstruction, id_maps, names, (w / W, h / H))
+    if result.mode in TRANSLATING_MODES:
+        points, regions = point_regions(result.reconstruction, id_maps, names, (w / W, h / H))
+    else:  # a camera that does not translate: its points sit at a guessed depth, no surface
+        points, regions = np.zeros((0, 3)), np.zeros(0, np.int64)
     x0 = tracks.xy[:, 0] if len(tracks) else np.zeros((0, 2))
     f0 = tracks.frame[:, 0] if len(tracks) else np.zeros(0, np.int64)
     col = np.clip(np.floor(x0[:, 0]).astype(int), 0, W - 1)
@@ -366,8 +373,8 @@ def reconstruct_verified(frames: list[Path], camera: dict, params: dict, work: P
         why_not = "verify is off (the paper's two-view test alone)"
     elif first_masks_dir is None or id_maps is None or not pairs:
         why_not = "no 01/02/03 inputs to verify"
-    elif res.mode not in TRANSLATING_MODES:
-        why_not = (f"the camera does not translate (04 mode {res.mode}): nothing to triangulate; "
+    elif res.mode not in TRANSLATING_MODES and not p["verify_turning"]:
+        why_not = (f"the camera does not translate (04 mode {res.mode}) and verify_turning is off: "
                    "stage 03's homography test stands")
     if why_not:
         log.info("04_sfm verify: skipped: %s", why_not)
@@ -389,7 +396,13 @@ def reconstruct_verified(frames: list[Path], camera: dict, params: dict, work: P
             log.info("04_sfm verify: region %d -> %s by %s: %s", r["id"], r["verdict"],
                      r["decided_by"], r["why"])
     final = res
-    if change < float(p["verify_remap_change"]):
+    if res.mode not in TRANSLATING_MODES:
+        # rotations (or the one pose) come from homography inliers, robust to the movers;
+        # the verified masks change what is masked, not what those fits rest on
+        report["kept"] = "first"
+        log.info("04_sfm verify: masks changed %.1f%%; the camera does not translate (mode %s): "
+                 "poses kept", 100 * change, res.mode)
+    elif change < float(p["verify_remap_change"]):
         report["kept"] = "first"
         log.info("04_sfm verify: masks changed %.1f%% (< %.0f%%): poses kept", 100 * change,
                  100 * float(p["verify_remap_change"]))

@@ -8,6 +8,9 @@ reprojection error.
 
 `rays` are normalised image coordinates (x/z, y/z of the camera ray: pixels undistorted by
 the camera model), so the residual is exact for any camera model up to the focal scaling.
+A track whose views share one camera centre (stage 04's rotation and fixed modes) has no
+depth: it is fitted as a direction (a point at infinity, depth inf), and its residual is
+how far its observations stray from one fixed ray, the multi-view test of a turning camera.
 """
 from __future__ import annotations
 
@@ -45,8 +48,14 @@ def triangulate(rays: np.ndarray, valid: np.ndarray, R: np.ndarray, t: np.ndarra
     A = np.where(v2[..., None], A / np.maximum(norm, 1e-12), 0.0)
     _, _, Vh = np.linalg.svd(A)
     Xh = Vh[:, -1, :]  # [N,4]
+    # cameras that share one centre (a camera that only turns, or does not move): every
+    # point on a viewing ray fits, the centre itself too (an exact null vector of A), so
+    # the track is its direction alone, a point at infinity
+    shared = _shared_centre(R, t, valid)
+    if shared.any():
+        Xh[shared] = _direction_fit(rays[shared], valid[shared], R[shared])
     scale = np.linalg.norm(Xh[:, :3], axis=1)
-    at_inf = np.abs(Xh[:, 3]) < 1e-9 * np.maximum(scale, 1e-300)
+    at_inf = shared | (np.abs(Xh[:, 3]) < 1e-9 * np.maximum(scale, 1e-300))
     X = np.where(at_inf[:, None], np.inf, Xh[:, :3] / np.where(at_inf, 1.0, Xh[:, 3])[:, None])
     fin = ~at_inf
     for _ in range(iterations if fin.any() else 0):
@@ -62,6 +71,38 @@ def triangulate(rays: np.ndarray, valid: np.ndarray, R: np.ndarray, t: np.ndarra
     n = valid.sum(1)
     rms = np.sqrt(np.nansum(res ** 2, axis=1) / np.maximum(n, 1))
     return TrackFit(X, res, depth, rms, _ray_angle(rays, valid, R), at_inf)
+
+
+def _shared_centre(R: np.ndarray, t: np.ndarray, valid: np.ndarray, rel: float = 1e-9) -> np.ndarray:
+    """[N] bool: every valid view of the track has the same camera centre (to `rel` of the
+    centres' own scale, at least 1)."""
+    C = -np.einsum("nlji,nlj->nli", R, t)
+    first = np.argmax(valid, axis=1)
+    d = np.linalg.norm(C - C[np.arange(len(C)), first][:, None], axis=-1)
+    d = np.where(valid, d, 0.0)
+    size = np.maximum(np.linalg.norm(np.where(valid[..., None], C, 0.0), axis=-1).max(1), 1.0)
+    return d.max(1) <= rel * size
+
+
+def _direction_fit(rays: np.ndarray, valid: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """[N,4] homogeneous points at infinity (d, 0), d the world direction whose image best
+    fits the rays of views sharing a centre: the DLT rows of R alone (the centre drops
+    out, R (c + s d) + t = s R d), then Gauss-Newton on the reprojection error; d is turned
+    to face the cameras."""
+    A = np.concatenate([rays[..., 0:1] * R[..., 2, :] - R[..., 0, :],
+                        rays[..., 1:2] * R[..., 2, :] - R[..., 1, :]], axis=1)  # [N,2L,3]
+    v2 = np.concatenate([valid, valid], axis=1)
+    A = np.where(v2[..., None], A / np.maximum(np.linalg.norm(A, axis=-1, keepdims=True), 1e-12), 0.0)
+    d = np.linalg.svd(A)[2][:, -1, :]
+    z = np.einsum("nlj,nj->nl", R[..., 2, :], d)
+    d *= np.where(np.nansum(np.where(valid, z, 0.0), axis=1) < 0, -1.0, 1.0)[:, None]
+    # the same reprojection error as a finite point, with the centre at the origin: a point
+    # far along d stands in for the direction (its distance is irrelevant to the fit)
+    zero = np.zeros(R.shape[:2] + (3,))
+    for _ in range(5):
+        d = _gauss_newton_step(d, rays, valid, R, zero)
+        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+    return np.concatenate([d, np.zeros((len(d), 1))], axis=1)
 
 
 def _gauss_newton_step(X, rays, valid, R, t):

@@ -268,7 +268,10 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
     step = np.nanmean(np.linalg.norm(np.diff(np.where(valid[..., None], xy, np.nan), axis=1),
                                      axis=-1), axis=1)
     step = np.where(np.isfinite(step), step, 0.0)
-    bins = int(p["verify_motion_bins"])
+    # ... a parallax effect: a camera that only turns moves every static pixel alike, and
+    # there the bins would sort the movers into a bin of their own that then calls them noise
+    no_baseline = bool(fit.at_infinity.all())
+    bins = 1 if no_baseline else int(p["verify_motion_bins"])
     for n in np.unique(n_obs):
         sel = ref & (n_obs == n)
         if sel.sum() < 50:
@@ -289,7 +292,7 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
                                    "threshold_px": tb})
         per_len[int(n)] = row
     noise = {"reference_tracks": int(ref.sum()), "median_rms_px": med, "mad_px": mad,
-             "threshold_px": thr_all, "k": k, "per_length": per_len,
+             "threshold_px": thr_all, "k": k, "per_length": per_len, "motion_bins": bins,
              "reference_outlier_rate": float(np.mean(fit.rms_px[ref] > thr[ref]))}
     fails_rep = fit.rms_px > thr
 

@@ -134,7 +134,7 @@ def main() -> None:
     data = Path(os.environ.get("DSHGS_DATA", ROOT.parent / "shared" / "data")) / "davis"
     if not data.is_dir():
         raise SystemExit(f"no DAVIS data at {data} (set DSHGS_DATA)")
-    log_dir = Path("/tmp/dshgs_davis_e2e")
+    log_dir = Path(os.environ.get("DSHGS_E2E_LOGS", "/tmp/dshgs_davis_e2e"))  # one per concurrent sweep
     log_dir.mkdir(parents=True, exist_ok=True)
     out_path = Path(a.out)
     blob = json.loads(out_path.read_text()) if out_path.is_file() else {}

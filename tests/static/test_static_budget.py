@@ -74,15 +74,15 @@ def test_steps_per_frame_and_early_stop_in_a_run(small):
 
     torch.set_num_threads(1)
     data, xyz, rgb = small
-    assert len(data.train) == 10
+    assert len(data.train) == 11  # 12 frames, frame 4 held out
     log = Log()
     res = train_static(data, xyz, rgb, StaticConfig(iterations=60, steps_per_frame=2, min_iterations=10,
                                                    eval_every=0, densify_start=10, densify_every=10), log=log)
-    assert res.planned_steps == res.steps == 20 and len(res.curves["step"]) == 20
+    assert res.planned_steps == res.steps == 22 and len(res.curves["step"]) == 22
     assert res.stopped_early is None
-    assert any("20 steps (2 per training frame x 10 frames" in s for s in log.lines)
+    assert any("22 steps (2 per training frame x 11 frames" in s for s in log.lines)
     ms = res.ms_per_step
-    assert ms["steps"] == 20 and set(StepTimer.PARTS) <= set(ms)
+    assert ms["steps"] == 22 and set(StepTimer.PARTS) <= set(ms)
     assert ms["total"] == pytest.approx(sum(ms[k] for k in StepTimer.PARTS), abs=0.05)
     assert 0 < ms["non_raster_share"] < 1 and ms["cpu_ms"]["total"] > 0
 

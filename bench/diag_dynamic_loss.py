@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT / "lib"))
 
 import dshgs.dynamic.train as dyn_train  # noqa: E402
 from dshgs.dynamic.config import DynamicConfig  # noqa: E402
-from dshgs.dynamic.run import load_scene, load_static, refined_cameras_json  # noqa: E402
+from dshgs.dynamic.run import load_inputs  # noqa: E402
 from dshgs.train.inputs import final_masks_dir  # noqa: E402
 from dshgs.train.losses import photometric_loss  # noqa: E402
 
@@ -41,18 +41,14 @@ def whole_frame_loss(pred, gt, box, ssim_lambda):
     return photometric_loss(pred, gt, torch.ones(pred.shape[:2], dtype=pred.dtype), ssim_lambda)[0]
 
 
-def load(store: Path, dataset: str):
+def load(store: Path, dataset: str, log):
+    """The scene and frozen static layer of a finished run (its latest.json keys), as 06 loads them."""
     keys = json.loads((store / dataset / "latest.json").read_text())["keys"]
     d = store / dataset
     sfm, st, cls = (d / "04_sfm" / keys["04_sfm"], d / "05_static" / keys["05_static"],
                     d / "03_classify" / keys["03_classify"])
     frames = sorted((d / "00_source" / keys["source"] / "frames").glob("*.png"))
-    masks = final_masks_dir(sfm, cls)
-    scene = load_scene(frames, masks, sfm, 0, cameras_json=refined_cameras_json(st))
-    loaded = load_static(st, scene.norm)
-    scene = load_scene(frames, masks, sfm, 0, loaded.normalization, refined_cameras_json(st))
-    scene.background = loaded.background
-    return scene, loaded.layer
+    return load_inputs(frames, final_masks_dir(sfm, cls), sfm, st, 0, True, log)
 
 
 def main() -> None:
@@ -64,10 +60,10 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "dynamic_loss.json"))
     a = ap.parse_args()
     torch.set_num_threads(1)  # 06's default `threads`
-    scene, layer = load(Path(a.store), a.dataset)
+    log = logging.getLogger("diag_dynamic_loss")
+    scene, layer = load(Path(a.store), a.dataset, log)
     cfg = replace(DynamicConfig(), iterations=a.steps, min_iterations=a.steps, checkpoint_every=0,
                   demote=False)
-    log = logging.getLogger("diag_dynamic_loss")
     variants = {"footprint": dyn_train.photometric_loss_in_box, "whole_frame": whole_frame_loss}
     runs = []
     for rep in range(a.repeats):

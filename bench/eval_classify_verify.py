@@ -35,7 +35,7 @@ from dshgs.classify import classify_sequence  # noqa: E402
 from dshgs.eval.metrics import jaccard  # noqa: E402
 from dshgs.sfm import reconstruct  # noqa: E402
 from dshgs.sfm.reconstruction import SfmResult  # noqa: E402
-from dshgs.sfm.refine_masks import (TRANSLATING_MODES, read_masks, sfm_params, verify_masks,  # noqa: E402
+from dshgs.sfm.refine_masks import (read_masks, sfm_params, verify_applies, verify_masks,  # noqa: E402
                                     write_masks)
 from dshgs.sfm.verify import VERIFY_DEFAULTS  # noqa: E402
 
@@ -128,7 +128,7 @@ def run_clip(clip: str, cache: Path, params: dict, log) -> dict:
            "fp_before": fp_fraction(first, gts), "sfm_mode": sfm.mode,
            "registered": sfm.registration["registered"], "seconds_03": t03,
            "seconds_sfm_first": sfm.registration["sfm_s"]}
-    if sfm.mode not in TRANSLATING_MODES and not params.get("verify_turning"):
+    if not verify_applies(sfm.mode, params):
         row.update(J_after=j0, skipped=f"04 mode {sfm.mode} (verify_turning off)")
         return row
     t0 = time.perf_counter()
@@ -162,7 +162,7 @@ def reverify(a01: Path, a02: Path, a03: Path, a04: Path, scene: Path, params: di
     res = SfmResult(mode, pycolmap.Reconstruction(str(a04 / "sparse")), w2c,
                     [f["file"] for f in cams["frames"]], (cams["width"], cams["height"]), None, {})
     frames = sorted((scene / "frames").glob("*.png"))
-    if mode not in TRANSLATING_MODES and not params.get("verify_turning"):
+    if not verify_applies(mode, params):
         return first, None, None
     return verify_masks(res, first, ids, pairs, params, log,
                         image=lambda t: io.read_image(frames[t]))

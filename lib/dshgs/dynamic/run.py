@@ -54,11 +54,11 @@ def run_dynamic(frames: list[Path], sfm_dir: Path, static_dir: Path | None, mask
                     device)
 
 
-def _run(frames, sfm, static_dir, mask_dir, out, cfg, log, progress, checkpoint, device) -> dict:
-    hybrid = cfg.mode == "hybrid"
-    t0 = time.perf_counter()
+def load_inputs(frames, mask_dir, sfm, static_dir, max_side: int, hybrid: bool, log):
+    """(scene, frozen static layer or None): the frames, masks and cameras (05's refined ones
+    when it wrote them) in the normalisation 05 trained with, and 05's model (hybrid)."""
     cams_json = refined_cameras_json(static_dir)
-    scene = load_scene(frames, mask_dir, sfm, cfg.max_side, cameras_json=cams_json)
+    scene = load_scene(frames, mask_dir, sfm, max_side, cameras_json=cams_json)
     if cams_json is not None:
         log.info("06_dynamic: cameras from %s (05's refined poses)", cams_json)
     static = None
@@ -67,12 +67,18 @@ def _run(frames, sfm, static_dir, mask_dir, out, cfg, log, progress, checkpoint,
         if loaded.normalization is not None and not _same_norm(loaded.normalization, scene.norm):
             log.info("06_dynamic: 05_static was trained with normalisation %s (not 04's); using it",
                      loaded.normalization)
-            scene = load_scene(frames, mask_dir, sfm, cfg.max_side, loaded.normalization, cams_json)
+            scene = load_scene(frames, mask_dir, sfm, max_side, loaded.normalization, cams_json)
         static = loaded.layer
         scene.background = loaded.background
         log.info("06_dynamic: frozen static layer of %d Gaussians from 05's %s", len(static),
                  loaded.source)
+    return scene, static
 
+
+def _run(frames, sfm, static_dir, mask_dir, out, cfg, log, progress, checkpoint, device) -> dict:
+    hybrid = cfg.mode == "hybrid"
+    t0 = time.perf_counter()
+    scene, static = load_inputs(frames, mask_dir, sfm, static_dir, cfg.max_side, hybrid, log)
     dyn_px = int(scene.masks[scene.registered].sum()) if hybrid else scene.masks.numel()
     if hybrid and dyn_px < max(cfg.min_dynamic_pixels, 1):
         log.info("06_dynamic: no dynamic pixel in any registered frame (03 found nothing "

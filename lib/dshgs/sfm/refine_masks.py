@@ -37,6 +37,12 @@ BA_MAX_REPROJ_PX, BA_MIN_TRI_ANGLE_DEG, BA_MAX_ITERATIONS, BA_MAX_SECONDS = 4.0,
 BA_MAX_DIRECT_IMAGES = 150  # more registered frames: the iterative Schur solver (COLMAP: 1000)
 
 
+def verify_applies(mode: str, params: dict) -> bool:
+    """Whether the multi-view test runs for an SfM of this mode: always for a translating
+    camera, with `verify_turning` for one that does not (fixed / rotation)."""
+    return mode in TRANSLATING_MODES or bool({**VERIFY_DEFAULTS, **params}["verify_turning"])
+
+
 @dataclass
 class VerifiedSfm:
     result: SfmResult
@@ -373,7 +379,7 @@ def reconstruct_verified(frames: list[Path], camera: dict, params: dict, work: P
         why_not = "verify is off (the paper's two-view test alone)"
     elif first_masks_dir is None or id_maps is None or not pairs:
         why_not = "no 01/02/03 inputs to verify"
-    elif res.mode not in TRANSLATING_MODES and not p["verify_turning"]:
+    elif not verify_applies(res.mode, p):
         why_not = (f"the camera does not translate (04 mode {res.mode}) and verify_turning is off: "
                    "stage 03's homography test stands")
     if why_not:

@@ -12,7 +12,7 @@ import pytest
 from dshgs.errors import DshgsError
 from dshgs.sfm import check_params
 from dshgs.sfm import degenerate as dg
-from dshgs.sfm.camera import K_of, camera_spec
+from dshgs.sfm.camera import CameraSpec, K_of, camera_spec
 from dshgs.sfm.masks import colmap_mask_path, dilate, write_colmap_masks
 from dshgs.sfm.normalize import scene_normalization
 from dshgs.sfm.plot import plot_trajectory, top_down_basis
@@ -271,9 +271,9 @@ def test_mapping_ladder_treats_a_model_without_points_as_failed(monkeypatch, tmp
     monkeypatch.setattr(colmap, "map_global", fake("global"))
     reg = {"warnings": [], "timings_s": {}}
     p = {"mapper": "incremental", "mapper_retries": 3, "seed": 0, "num_threads": 1}
-    spec = type("Spec", (), {"known": True})()
-    used, models = reconstruction._map_with_retries(p, 37.5, tmp_path / "db", tmp_path, tmp_path, spec, 10,
-                                                    reg, logging.getLogger("test"))
+    spec = CameraSpec("PINHOLE", (500.0, 500.0, 240.0, 135.0), 480, 270, known=True, refine=False)
+    used, models, _ = reconstruction._map_with_retries(p, 37.5, tmp_path / "db", tmp_path, tmp_path, spec, 10,
+                                                       reg, logging.getLogger("test"))
     # seed 0 is degenerate (3 < 10 x 47), seed 1 too few frames, seed 2 healthy and enough
     assert calls == [("incremental", 0), ("incremental", 1), ("incremental", 2)]
     assert used == "incremental" and models[0].num_reg_images() == 60
@@ -283,6 +283,71 @@ def test_mapping_ladder_treats_a_model_without_points_as_failed(monkeypatch, tmp
     answers[("incremental", 2)] = Model(60, 100)
     calls.clear()
     reg = {"warnings": [], "timings_s": {}}
-    used, models = reconstruction._map_with_retries(p, 37.5, tmp_path / "db", tmp_path, tmp_path, spec, 10,
-                                                    reg, logging.getLogger("test"))
+    used, models, _ = reconstruction._map_with_retries(p, 37.5, tmp_path / "db", tmp_path, tmp_path, spec, 10,
+                                                       reg, logging.getLogger("test"))
     assert calls[-1] == ("global", 0) and used == "global" and models[0].num_reg_images() == 75
+
+
+def test_bogus_camera_matches_colmaps_own_bounds():
+    """bogus_camera says why, COLMAP's has_bogus_params says whether: the same verdict on
+    either side of every bound (focal ratio 0.1 and 10 of the longer side, distortion 1)."""
+    from dshgs.sfm.reconstruction import bogus_camera
+
+    for f in (4.2, 47.0, 49.0, 576.0, 4790.0, 4810.0):
+        for k in (0.0, 0.99, -1.01, 3.9):
+            cam = pycolmap.Camera(model="SIMPLE_RADIAL", width=480, height=270, params=[f, 240.0, 135.0, k])
+            assert (bogus_camera(cam) is not None) == cam.has_bogus_params(0.1, 10.0, 1.0), (f, k)
+    assert "focal 4.2 px" in bogus_camera(pycolmap.Camera(model="SIMPLE_RADIAL", width=480, height=270,
+                                                          params=[4.2, 240.0, 135.0, 0.0]))
+
+
+def test_mapping_ladder_holds_a_guessed_K_after_a_bogus_self_calibration(monkeypatch, tmp_path):
+    """DAVIS bmx-trees: refining the guessed focal while mapping ran off (4 px in the largest
+    model, 3076 px with distortion 3.9 in another) and 19 of 80 frames were registered;
+    held at the guess, the same mapper and seed registered 80. The ladder must repeat the
+    failed attempt with K held, keep it held, and return the spec it used."""
+    import logging
+
+    from dshgs.sfm import colmap, reconstruction
+
+    class Model:
+        def __init__(self, frames, focal):
+            self.f = frames
+            self.cameras = {1: pycolmap.Camera(model="SIMPLE_RADIAL", width=480, height=270,
+                                               params=[focal, 240.0, 135.0, 0.0])}
+
+        def num_reg_images(self):
+            return self.f
+
+        def num_points3D(self):
+            return 500 * self.f
+
+    calls = []
+
+    def run(db, image_dir, out, spec, threads, seed, min_model, names):
+        calls.append((seed, spec.refine))
+        if spec.refine:
+            return [Model(19, 4.2)]
+        return [Model(80, spec.params[0])]
+
+    monkeypatch.setattr(colmap, "map_incremental", run)
+    p = {"mapper": "incremental", "mapper_retries": 3, "seed": 0, "num_threads": 1}
+    guess = CameraSpec("SIMPLE_RADIAL", (576.0, 240.0, 135.0, 0.0), 480, 270, known=False, refine=True)
+    reg = {"warnings": [], "timings_s": {}}
+    used, models, spec = reconstruction._map_with_retries(p, 40, tmp_path / "db", tmp_path, tmp_path, guess, 10,
+                                                          reg, logging.getLogger("test"))
+    assert calls == [(0, True), (0, False)]
+    assert used == "incremental" and models[0].num_reg_images() == 80 and spec.refine is False
+    assert spec.params == guess.params
+    att = reg["mapping_attempts"]
+    assert [a["intrinsics"] for a in att] == ["refined", "held at the guess"]
+    assert "focal 4.2 px" in att[0]["bogus_camera"] and att[1]["bogus_camera"] is None
+    # a failed attempt whose camera is plausible goes on with the seeds, K still refined
+    calls.clear()
+    monkeypatch.setattr(colmap, "map_incremental",
+                        lambda db, i, o, spec, t, seed, m, n: calls.append((seed, spec.refine)) or [Model(19, 600.0)])
+    monkeypatch.setattr(colmap, "map_global", lambda *a: [Model(10, 600.0)])
+    (tmp_path / "db").write_bytes(b"")  # the global attempt maps a copy of the database
+    reconstruction._map_with_retries(p, 40, tmp_path / "db", tmp_path, tmp_path, guess, 10,
+                                     {"warnings": [], "timings_s": {}}, logging.getLogger("test"))
+    assert calls == [(0, True), (1, True), (2, True)]

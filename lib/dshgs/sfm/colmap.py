@@ -182,7 +182,7 @@ def map_global(database: Path, image_dir: Path, out_dir: Path, spec: CameraSpec,
     matrices, pairs upgraded to calibrated in the database), as COLMAP advises: the global
     mapper relies on focal-length priors. image_names: map only these images (None: all)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    if not spec.known:
+    if spec.refine and not spec.known:  # a held guess stays as it is
         calib = pycolmap.ViewGraphCalibrationOptions()
         calib.random_seed = seed
         with quiet():

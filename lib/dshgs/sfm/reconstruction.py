@@ -14,6 +14,7 @@ recorded in registration.json ("warnings", "motion", "models").
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import shutil
@@ -210,8 +211,13 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
     min_model = min(10, max(3, n_map // 5))  # smaller models are COLMAP's debris, not parts of the scene
     need = max(2, float(p["min_registered_fraction"]) * n_map)
     map_names = [names[k] for k in keep] if n_map < n else None
-    mapper_used, models = _map_with_retries(p, need, database, image_dir, work, spec, min_model, reg, log,
-                                            map_names)
+    mapper_used, models, spec = _map_with_retries(p, need, database, image_dir, work, spec, min_model, reg,
+                                                  log, map_names)
+    if not spec.refine and not spec.known:
+        msg = (f"the guessed K was held at {spec.params[0]:.0f} px: refining it gave a bogus camera "
+               "(see mapping_attempts)")
+        log.warning("04_sfm: %s", msg)
+        warnings.append(msg)
     timings["map"] = time.perf_counter() - t0
     reg["mapper"] = mapper_used
     reg["models"] = [{"registered": m.num_reg_images(), "points": m.num_points3D()} for m in models]
@@ -270,6 +276,22 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
 
 
 MIN_POINTS_PER_FRAME = 10  # fewer 3D points per registered frame: a degenerate model (see below)
+# COLMAP's own bounds for a bogus camera (IncrementalPipelineOptions min/max_focal_length_ratio,
+# max_extra_param): a focal outside [0.1, 10] x the longer side, or a distortion beyond 1
+BOGUS_FOCAL_RATIO = (0.1, 10.0)
+BOGUS_EXTRA_PARAM = 1.0
+
+
+def bogus_camera(camera: pycolmap.Camera) -> str | None:
+    """Why a self-calibrated camera is not a lens (None: it may be one), by COLMAP's bounds."""
+    side = float(max(camera.width, camera.height))
+    ratio = float(camera.mean_focal_length()) / side
+    extra = [float(camera.params[i]) for i in camera.extra_params_idxs()]
+    if not BOGUS_FOCAL_RATIO[0] <= ratio <= BOGUS_FOCAL_RATIO[1]:
+        return f"focal {camera.mean_focal_length():.1f} px = {ratio:.3g} x the longer side"
+    if extra and max(abs(e) for e in extra) > BOGUS_EXTRA_PARAM:
+        return f"distortion {max(extra, key=abs):.3g} (focal {camera.mean_focal_length():.0f} px)"
+    return None
 
 
 def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, work: Path, spec: CameraSpec,
@@ -281,14 +303,24 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
     the most registered frames; every attempt is logged and listed in registration.json.
     A model with fewer than MIN_POINTS_PER_FRAME 3D points per registered frame counts as
     registering none (measured: DAVIS car-roundabout, incremental seed 0, 47 frames held by
-    3 points after COLMAP's final filtering; every pose of such a model is a guess)."""
+    3 points after COLMAP's final filtering; every pose of such a model is a guess).
+
+    A guessed K is refined while mapping. When an attempt fails and its camera came out
+    bogus (bogus_camera: the self-calibration ran off, which a clip with little parallax
+    allows: the fit hardly depends on the focal), the same attempt is made again with K held
+    at the guess, and K stays held for the rest of the ladder (measured: DAVIS bmx-trees,
+    refined focal 4 px in the largest model, 576 -> 3076 px with distortion 3.9 in the others,
+    19/80 frames; held at 576 px, 80/80). Returns (mapper, models, the camera spec used)."""
     other = "global" if p["mapper"] == "incremental" else "incremental"
     retries, seed0 = int(p["mapper_retries"]), int(p["seed"])
     ladder = [(p["mapper"], seed0 + k) for k in range(max(1, retries))] + ([(other, seed0)] if retries else [])
     attempts: list[dict] = []
-    best: tuple[str, list] | None = None
+    best: tuple[str, list, CameraSpec] | None = None
     best_key = (-1, -1)
-    for k, (mapper, seed) in enumerate(ladder):
+    k = -1
+    while k + 1 < len(ladder):
+        k += 1
+        mapper, seed = ladder[k]
         t0 = time.perf_counter()
         db = database
         if mapper == "global" and not spec.known:
@@ -301,13 +333,22 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
         points = models[0].num_points3D() if models else 0
         degenerate = got > 0 and points < MIN_POINTS_PER_FRAME * got
         usable = 0 if degenerate else got
+        bogus = bogus_camera(next(iter(models[0].cameras.values()))) if models and spec.refine else None
         attempts.append({"mapper": mapper, "seed": seed, "registered": got, "points": points,
-                         "degenerate": degenerate, "models": len(models),
+                         "degenerate": degenerate, "models": len(models), "intrinsics":
+                         "refined" if spec.refine else "held at the guess", "bogus_camera": bogus,
                          "seconds": round(time.perf_counter() - t0, 2)})
         if (usable, points) > best_key:
-            best, best_key = (mapper, models), (usable, points)
+            best, best_key = (mapper, models, spec), (usable, points)
         if usable >= need:
             break
+        if bogus and not spec.known:
+            log.warning("04_sfm: %s mapper (seed %d) registered %d frames and its self-calibrated camera is "
+                        "bogus (%s): the clip does not determine the focal; again with K held at the guess "
+                        "(%.0f px)", mapper, seed, got, bogus, spec.params[0])
+            spec = dataclasses.replace(spec, refine=False)
+            ladder.insert(k + 1, (mapper, seed))
+            continue
         if k + 1 < len(ladder):
             why = (f"registered {got} frames with only {points} 3D points (< {MIN_POINTS_PER_FRAME} per frame: "
                    "a degenerate model)" if degenerate else f"registered {got} frames (< {need:.0f} needed)")
@@ -317,8 +358,11 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
         log.warning("04_sfm: %s", msg)
         reg["warnings"].append(msg)
     if len(attempts) > 1:
-        msg = ("mapping retried: " + "; ".join(f"{a['mapper']} seed {a['seed']}: {a['registered']} frames"
+        msg = ("mapping retried: " + "; ".join(f"{a['mapper']} seed {a['seed']}"
+                                                + (", K held" if a["intrinsics"] != "refined" else "")
+                                                + f": {a['registered']} frames"
                                                 + (f" ({a['points']} points: degenerate)" if a["degenerate"] else "")
+                                                + (f" (bogus camera: {a['bogus_camera']})" if a["bogus_camera"] else "")
                                                 for a in attempts) + f"; kept {best[0]}")
         log.warning("04_sfm: %s", msg)
         reg["warnings"].append(msg)

@@ -54,7 +54,8 @@ def camera_spec(camera: dict, model: str = "auto", refine_intrinsics: bool = Fal
     """The shared camera for `camera` (a source camera.json dict: width, height, K, K_source).
 
     model "auto": PINHOLE for a known K, SIMPLE_RADIAL for a guessed one. A guessed K is
-    always refined, whatever `refine_intrinsics` says (a guess must not stay fixed).
+    refined, whatever `refine_intrinsics` says (a guess must not stay fixed), unless the
+    mapper's self-calibration comes out bogus (reconstruction._map_with_retries holds it then).
     """
     if model not in CAMERA_MODELS:
         raise DshgsError(f"04_sfm: camera_model {model!r} is not supported; use one of "

@@ -25,7 +25,7 @@ class SfmConfig:
     mapper: str = param("incremental", "COLMAP's mapper", choices=MAPPERS)
     camera_model: str = param("auto", "`auto`: PINHOLE if K is known, else SIMPLE_RADIAL; or a COLMAP model",
                               choices=CAMERA_MODELS)
-    refine_intrinsics: bool = param(False, "refine a known K too (a guessed K is always refined)")
+    refine_intrinsics: bool = param(False, "refine a known K too (a guessed K is refined unless that comes out bogus)")
     poses: str = param("auto", "`auto`: known when the source has poses; `estimate`; `known`",
                        choices=("auto", "estimate", "known"))
     max_num_features: int = param(4096, "SIFT features per frame", lo=1)

@@ -37,21 +37,21 @@ def data_root() -> Path:
     return Path(os.environ.get("DSHGS_DATA", ROOT.parent / "shared" / "data")) / "davis"
 
 
-def _matcher(name: str):
+def _matcher(name: str, hop: int = 1):
     if name in ("dense", "dense-direct"):  # dense = stage 02's default (chained flows)
         from dshgs.match.dense import DenseFlowMatcher
-        return DenseFlowMatcher(chain=name == "dense")
+        return DenseFlowMatcher(chain=name == "dense", hop=hop)
     from dshgs.match.sift import SiftMatcher
     return SiftMatcher()
 
 
 def upstream(clip: str, cache: Path, matcher: str, delta: int, max_side: int,
-             frame_paths: list[Path] | None = None) -> dict:
+             frame_paths: list[Path] | None = None, hop: int = 1) -> dict:
     """Stage 01 id maps and stage 02 pairs for one clip (cached), both on the frames at
     `max_side` as the pipeline's source (max_side 480 by default) gives them. frame_paths:
     the clip's frames (default: the DAVIS clip's frames/*.jpg)."""
     tag = {"dense": "densechain", "dense-direct": "dense"}.get(matcher, matcher)
-    path = cache / f"{clip}_{tag}_d{delta}_s{max_side}_m{max_side}.npz"
+    path = cache / f"{clip}_{tag}_d{delta}{f'h{hop}' if hop > 1 else ''}_s{max_side}_m{max_side}.npz"
     if frame_paths is None:
         frame_paths = sorted((data_root() / clip / "frames").glob("*.jpg"))
     frames = load_frames(frame_paths, max_side)
@@ -67,7 +67,7 @@ def upstream(clip: str, cache: Path, matcher: str, delta: int, max_side: int,
     else:
         ids = get_backend("classical").run(frames).ids
         t_masks = time.perf_counter() - t0
-    m = _matcher(matcher)
+    m = _matcher(matcher, hop)
     pairs, t_match = [], []
     for i in range(len(frames) - delta):
         t0 = time.perf_counter()
@@ -152,17 +152,22 @@ def main() -> None:
            "params": params, "clips": {}}
     deltas = {}
     for clip in a.clips.split(","):
-        delta = a.delta
-        if delta == "auto":
-            from dshgs.match.delta import choose_delta
+        delta, hop = a.delta, 1
+        if delta == "auto":  # stage 02's rule with its defaults (delta_span, chain_step hops)
+            from dshgs.match.config import MatchConfig
+            from dshgs.match.delta import choose_delta, hop_for
+            mc = MatchConfig()
             frames = load_frames(sorted((data_root() / clip / "frames").glob("*.jpg")),
                                  a.max_side)
-            delta, step = choose_delta(len(frames), lambda t: frames[t])
-            print(f"{clip}: motion {100 * step:.2f}% of the side per frame -> delta {delta}")
+            delta, step = choose_delta(len(frames), lambda t: frames[t], mc.delta_target, mc.delta_max,
+                                       mc.delta_span)
+            if a.matcher == "dense":
+                delta, hop = hop_for(delta, step, mc.delta_max, mc.chain_step)
+            print(f"{clip}: motion {100 * step:.2f}% of the side per frame -> delta {delta}, hop {hop}")
         deltas[clip] = int(delta)
-        up = upstream(clip, Path(a.cache), a.matcher, int(delta), a.max_side)
+        up = upstream(clip, Path(a.cache), a.matcher, int(delta), a.max_side, hop=hop)
         r = evaluate(clip, up, params, log)
-        r["delta"] = int(delta)
+        r["delta"], r["hop"] = int(delta), hop
         out["clips"][clip] = r
         print(f"{clip:16s} J {r['J']:.3f} F {r['F']:.3f} dyn {r['dynamic_instances']}/"
               f"{r['instances']} models {r['pair_models']} "

@@ -325,3 +325,32 @@ def test_chained_flow_by_the_queue_matches_composing_step_by_step():
         ok = ~(lq | ls)
         assert ok.mean() > 0.5 and (lq != ls).mean() < 0.02
         assert np.median(np.linalg.norm(fq - fs, axis=2)[ok]) < 0.01
+
+
+def test_hop_chain_matches_composing_the_hop_flows():
+    """With hop 2 the pair (i, i + 6) is the composition of the flows i -> i+2 -> i+4 -> i+6
+    (each one DIS call over two frames), whatever i's parity; a pair that is not a whole number
+    of hops is one direct call, as `match` gives."""
+    from dshgs.match.dense import DenseFlowMatcher
+
+    big = cv2.GaussianBlur(texture(400, 520, seed=5), (0, 0), 1.5)
+    frames = []
+    for t in range(14):
+        s = 1.0 + 0.005 * t
+        A = np.float32([[s, 0, -s * 260 + 80 + 0.8 * t], [0, s, -s * 200 + 60 + 0.4 * t]])
+        frames.append(cv2.warpAffine(big, A, (160, 120), flags=cv2.INTER_LINEAR))
+
+    def gray(t):
+        return cv2.cvtColor(frames[t], cv2.COLOR_RGB2GRAY)
+
+    m = DenseFlowMatcher(chain=True, hop=2)
+    ref = DenseFlowMatcher(chain=False)
+    for i in range(0, 14 - 6):
+        fq, lq = m._window(True, i, i + 6, gray)
+        fs, ls = DenseFlowMatcher._compose([ref._flow(gray(t), gray(t + 2)) for t in range(i, i + 6, 2)])
+        ok = ~(lq | ls)
+        assert ok.mean() > 0.5 and (lq != ls).mean() < 0.02
+        assert np.median(np.linalg.norm(fq - fs, axis=2)[ok]) < 0.01, i
+    a = DenseFlowMatcher(chain=True, hop=2).match_in_sequence(0, 5, lambda t: frames[t], seed=0)
+    b = ref.match(frames[0], frames[5], seed=0)
+    assert np.array_equal(a.ptsA, b.ptsA) and np.array_equal(a.ptsB, b.ptsB)

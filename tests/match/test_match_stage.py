@@ -70,7 +70,7 @@ def test_delta_auto_follows_the_image_motion(tmp_path, caplog):
 
 
 def test_delta_cap_grows_with_a_slow_long_clip():
-    """With delta_span 0.1 (off by default): a camera moving 0.04 % of the side per frame needs
+    """With delta_span 0.1 (the default): a camera moving 0.04 % of the side per frame needs
     round(3 / 0.04) = 75 frames for a 3 % pair: a 600-frame clip may take up to 0.1 x 599 = 59, a 40-frame clip stays at delta_max 5,
     a 90-frame clip moving 0.437 % per frame gets round(6.9) = 7 (cap 8), a still camera
     delta_max whatever the length, and so does a camera too slow to move half the target
@@ -79,13 +79,45 @@ def test_delta_cap_grows_with_a_slow_long_clip():
 
     span = {"delta_span": 0.1}
     assert delta_for_step(600, 0.0004, **span) == 59
-    assert delta_for_step(600, 0.0004) == 5  # the default: off
+    assert delta_for_step(600, 0.0004) == 59  # the default
+    assert delta_for_step(600, 0.0004, delta_span=0.0) == 5  # off
     assert delta_for_step(40, 0.0004, **span) == 5
     assert delta_for_step(90, 0.00437, **span) == 7
     assert delta_for_step(90, 0.02, **span) == 2  # a fast camera is not pushed to the cap
     assert delta_for_step(600, 0.0, **span) == 5 and delta_for_step(3, 0.0, **span) == 2
     assert delta_for_step(84, 0.0002, **span) == 5
     assert delta_for_step(600, 0.00026, **span) == 59 and delta_for_step(600, 0.00025, **span) == 5
+
+
+def test_a_long_delta_is_chained_in_hops_that_move_chain_step():
+    """Beyond delta_max the chain's steps are hops of round(chain_step / step) frames and Δt a
+    whole number of them: the 600-frame courtyard (0.037 % per frame, Δt 59) in 2 hops of 27;
+    DAVIS camel (0.437 %, Δt 7) in 3 hops of 2. Within delta_max, or a still camera: steps of
+    one frame; a hop never exceeds Δt (a single direct flow)."""
+    from dshgs.match.delta import hop_for
+
+    assert hop_for(59, 0.00037) == (54, 27)
+    assert hop_for(7, 0.00437) == (6, 2)
+    assert hop_for(5, 0.0004) == (5, 1) and hop_for(3, 0.001) == (3, 1)
+    assert hop_for(59, 0.0) == (59, 1)
+    assert hop_for(8, 0.0001) == (8, 8)
+    assert hop_for(59, 0.00037, delta_max=60) == (59, 1)
+
+
+def test_stage_chains_a_slow_clips_long_delta_in_hops(tmp_path, caplog):
+    """1 px a frame on a 120 px side (0.83 %): a target of 8 % is Δt 10, beyond delta_max 2, so
+    it is chained in hops of round(2 % / 0.83 %) = 2 frames; the matches still move 10 px, and
+    pairs.json says hop 2."""
+    src = make_source(tmp_path, frames=12, step=(1, 0))
+    caplog.set_level(logging.INFO, logger="test.02_roma")
+    counts, out = run(tmp_path, src, delta="auto", delta_target=0.08, delta_max=2, delta_span=1.0,
+                      chain_step=0.02, num_matches=300)
+    meta = json.loads((out / "pairs.json").read_text())
+    assert counts["delta"] == 10 and meta["delta"] == 10 and meta["hop"] == 2 and counts["hop"] == 2
+    assert "chained in hops of 2 frames" in caplog.text
+    res, i, j = read_pair(out / "pairs" / "00000_00010.npz")
+    d = res.ptsB - res.ptsA
+    assert np.allclose(np.median(d, axis=0), [10.0, 0.0], atol=0.15), np.median(d, axis=0)
 
 
 def test_delta_auto_on_a_still_camera_takes_delta_max(tmp_path):

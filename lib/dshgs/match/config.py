@@ -18,8 +18,10 @@ class MatchConfig:
     delta_target: float = param(0.03, "auto: motion per pair as a fraction of the longer side",
                                 lo=0, hi=1, lo_open=True, hi_open=True)
     delta_max: int = param(5, "auto: the longest Δt (a fixed camera gets this)", lo=1)
-    delta_span: float = param(0.0, "auto: a moving camera may take Δt up to this fraction of the clip "
-                              "when that is longer than `delta_max` (0 = off: see the README)", lo=0, hi=1)
+    delta_span: float = param(0.1, "auto: a moving camera may take Δt up to this fraction of the clip "
+                              "when that is longer than `delta_max` (0 = off; see the README)", lo=0, hi=1)
+    chain_step: float = param(0.01, "auto, dense: a Δt beyond `delta_max` is chained in hops of the frames "
+                              "that move this fraction of the longer side", lo=0, hi=1, lo_open=True)
     stride: int = param(1, "a pair starts every `stride` frames", lo=1)
     num_matches: int = param(5000, "per pair: drawn by certainty (dense, roma), at most this many (sparse)", lo=1)
     ratio: float = param(0.8, "sparse: Lowe's ratio test", lo=0, hi=1, lo_open=True)

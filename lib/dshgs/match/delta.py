@@ -6,7 +6,8 @@ grows with Δt) but the matcher fails beyond some motion (large displacements on
 texture give coherent wrong matches that read as "dynamic"). A fixed Δt cannot serve a slow
 hand-held clip and a fast drive at once; the motion per frame, measured once, can.
 
-    delta, step = choose_delta(T, image, target_frac=0.03, delta_max=5, delta_span=0.0)
+    delta, step = choose_delta(T, image, target_frac=0.03, delta_max=5, delta_span=0.1)
+    delta, hop = hop_for(delta, step, delta_max=5, chain_step=0.01)   # a chained dense matcher
 
 `step` is the median optical-flow magnitude between consecutive frames as a fraction of the
 longer side (median over every pixel of a few probe pairs, DIS flow at 256 px); delta =
@@ -17,11 +18,18 @@ delta_span x (T - 1) frames counts as fixed.
 
 Why a cap that may grow with the clip (delta_span > 0): a slow camera over many frames (a 60 fps
 clip, a slow pan) needs a long Δt before the pair has any baseline; at the fixed cap of 5 a
-600-frame clip moving 0.04 % per frame gets pairs with 0.2 % motion. It is off by default
-(delta_span 0) because it did not pay where measured: on that clip (synth courtyard, 600
-frames) Δt 59 made stage 03's masks worse, J 0.18 -> 0.09, since 59 chained DIS steps drift
-(the verification's static tracks: median reprojection error 0.76 px, against 0.18 px on the
-40-frame clip at Δt 3-5), and on DAVIS camel (Δt 5 -> 7) J stayed 0.767 -> 0.764.
+600-frame clip moving 0.04 % per frame gets pairs with 0.2 % motion, which stage 03 takes for
+a camera that does not translate (every pair "homography"). On DAVIS the span (0.1) changes
+only camel (0.44 % per frame: Δt 5 -> 7, in hops of 2 -> 6; stage 03's J 0.758 -> 0.769).
+
+Hops: a long Δt must not be a chain of single-frame steps. A step that moves 0.04 % of the
+frame is below what DIS resolves, and a slow mover's flow is smoothed into the background's
+at every step (synth courtyard, 600 frames at 256x144, 0.037 % per frame, Δt 60, stage 03's J
+on frames 0-199): 60 one-frame steps J 0.11, hops of 10 frames 0.17, 12: 0.43, 15: 0.59,
+20: 0.84, 30: 0.87, one direct DIS call 0.81 (Δt 5 of one-frame steps, the old default: 0.11).
+So when Δt exceeds delta_max, the chain's steps are hops of the frames that move `chain_step`
+(1 %) of the frame, and Δt is a whole number of hops (hop_for). A Δt within delta_max keeps
+one-frame steps, as measured on the courtyard and DAVIS (dense.py's docstring).
 """
 from __future__ import annotations
 
@@ -55,7 +63,7 @@ def motion_per_frame(T: int, image: Callable[[int], np.ndarray], probes: int = 6
 
 
 def choose_delta(T: int, image: Callable[[int], np.ndarray], target_frac: float = 0.03,
-                 delta_max: int = 5, delta_span: float = 0.0, probes: int = 6) -> tuple[int, float]:
+                 delta_max: int = 5, delta_span: float = 0.1, probes: int = 6) -> tuple[int, float]:
     """(delta, step): the interval whose median motion is closest to `target_frac` of the
     longer side (see the module docstring)."""
     step = motion_per_frame(T, image, probes)
@@ -63,7 +71,7 @@ def choose_delta(T: int, image: Callable[[int], np.ndarray], target_frac: float 
 
 
 def delta_for_step(T: int, step: float, target_frac: float = 0.03, delta_max: int = 5,
-                   delta_span: float = 0.0) -> int:
+                   delta_span: float = 0.1) -> int:
     """The rule of choose_delta for a measured motion per frame `step`."""
     fixed = max(1, min(int(delta_max), T - 1))
     if step <= 1e-9:
@@ -74,3 +82,13 @@ def delta_for_step(T: int, step: float, target_frac: float = 0.03, delta_max: in
     # per frame: J 0.29 at Δt 5, 0.23 at 8).
     hi = max(1, min(max(int(delta_max), span), T - 1)) if step * span >= 0.5 * target_frac else fixed
     return int(np.clip(round(target_frac / step), 1, hi))
+
+
+def hop_for(delta: int, step: float, delta_max: int = 5, chain_step: float = 0.01) -> tuple[int, int]:
+    """(delta, hop): the frames per chain step for pairs `delta` apart on a clip moving `step`
+    (fraction of the longer side) per frame, and delta cut to a whole number of hops (module
+    docstring). Within delta_max, or without measured motion: one-frame steps."""
+    if delta <= int(delta_max) or step <= 1e-9:
+        return int(delta), 1
+    hop = int(np.clip(round(chain_step / step), 1, delta))
+    return (delta // hop) * hop, hop

@@ -64,7 +64,10 @@ class DenseFlowMatcher:
     seed:        seed of the sampling when `match` is given none (each call starts afresh,
                  so a pair's matches do not depend on which pairs came before).
     chain:       match_in_sequence composes the flows of consecutive frames (module docstring);
-                 False = one DIS call per direction as in `match`."""
+                 False = one DIS call per direction as in `match`.
+    hop:         frames per step of a chain (1: consecutive frames); a pair (i, j) with
+                 (j - i) a multiple of hop composes the flows i -> i+hop -> ... -> j, for a
+                 slow clip whose single-frame steps move less than DIS resolves (match.delta)."""
 
     max_side: int = 1024
     num_matches: int = 5000
@@ -76,6 +79,7 @@ class DenseFlowMatcher:
     finest_scale: int = -1
     seed: int = 0
     chain: bool = True
+    hop: int = 1
     name: str = "dense"
     dense: bool = True
     _steps: dict = field(default_factory=dict, init=False, repr=False, compare=False)
@@ -133,11 +137,12 @@ class DenseFlowMatcher:
         return fwd, cert.astype(np.float32)
 
     def _step(self, t: int, forward: bool, gray: Callable[[int], np.ndarray]) -> np.ndarray:
-        """Flow t -> t+1 (forward) or t+1 -> t, computed once per matcher and kept while
+        """Flow t -> t+hop (forward) or t+hop -> t, computed once per matcher and kept while
         later pairs may need it (match_in_sequence drops the steps before its i)."""
         key = (t, forward)
         if key not in self._steps:
-            a, b = (gray(t), gray(t + 1)) if forward else (gray(t + 1), gray(t))
+            h = int(self.hop)
+            a, b = (gray(t), gray(t + h)) if forward else (gray(t + h), gray(t))
             self._steps[key] = self._flow(a, b)
         return self._steps[key]
 
@@ -170,9 +175,10 @@ class DenseFlowMatcher:
     def match_in_sequence(self, i: int, j: int, image: Callable[[int], np.ndarray],
                           seed: int | None = None) -> MatchResult:
         """Matches between frames i < j of one video (image: t -> [H,W,3], every frame the
-        same size): with `chain` and j > i + 1 the flows of the frames between are composed
-        (module docstring); otherwise the same as match(image(i), image(j))."""
-        if not self.chain or j <= i + 1 or image(i).shape != image(j).shape:
+        same size): with `chain` and j > i + hop the flows of the frames between (every
+        hop-th) are composed (module docstring); otherwise the same as match(image(i), image(j))."""
+        h = int(self.hop)
+        if not self.chain or j <= i + h or (j - i) % h or image(i).shape != image(j).shape:
             return self.match(image(i), image(j), seed=seed)  # (frames of one size only)
         # pairs come in order of i: the steps and frames before i are not needed again
         for cache in (self._steps, self._grays):
@@ -192,15 +198,19 @@ class DenseFlowMatcher:
         return self._result(flow, cert, size, size, seed)
 
     def _window(self, forward: bool, i: int, j: int, gray) -> tuple[np.ndarray, np.ndarray]:
-        """(flow, lost) of the chain i -> j (forward) or j -> i, from the direction's SlidingChain."""
-        if forward not in self._chains:
-            # forward: step t (t -> t+1) comes after step t-1; backward: step t (t+1 -> t)
-            # comes after step t+1, so the window's later steps are composed first
+        """(flow, lost) of the chain i -> j (forward) or j -> i, from the SlidingChain of the
+        direction and of i's residue modulo hop (its steps start at r, r + hop, ...; chain
+        index m is the step from frame r + m hop)."""
+        h = int(self.hop)
+        r = i % h
+        if (forward, r) not in self._chains:
+            # forward: step t (t -> t+hop) comes after step t-hop; backward: step t (t+hop -> t)
+            # comes after step t+hop, so the window's later steps are composed first
             combine = self.compose_two if forward else (lambda x, y: self.compose_two(y, x))
-            self._chains[forward] = SlidingChain(None, combine)
-        chain = self._chains[forward]
-        chain.step = lambda t: (self._step(t, forward, gray), None)  # this call's frames
-        return chain.window(i, j)
+            self._chains[(forward, r)] = SlidingChain(None, combine)
+        chain = self._chains[(forward, r)]
+        chain.step = lambda m: (self._step(r + m * h, forward, gray), None)  # this call's frames
+        return chain.window(i // h, j // h)
 
     def match(self, imageA: np.ndarray, imageB: np.ndarray, seed: int | None = None
               ) -> MatchResult:

@@ -39,7 +39,7 @@ def match_sequence(frames: list[Path], K: np.ndarray | None, conf: MatchConfig, 
             cache[t] = io.read_image(frames[t])
         return cache[t]
 
-    step = None
+    step, hop = None, 1
     if conf.delta == "auto":
         from .delta import choose_delta
 
@@ -55,10 +55,19 @@ def match_sequence(frames: list[Path], K: np.ndarray | None, conf: MatchConfig, 
     if delta >= T:
         log.warning("02_roma: delta=%d but only %d frames; using delta=%d", delta, T, T - 1)
         delta = T - 1
-    pairs = pairs_for(T, delta, int(conf.stride))
     name, why = resolve_backend(conf.backend, conf.mode, conf.roma_weights, conf.dinov2_weights)
+    if step is not None and name == "dense" and conf.chain:
+        from .delta import hop_for
+
+        long_delta = delta
+        delta, hop = hop_for(delta, step, int(conf.delta_max), float(conf.chain_step))
+        if hop > 1:
+            log.info("02_roma: delta %d > delta_max %d: chained in hops of %d frames (%.2f%% of the frame "
+                     "each; chain_step %.1f%%) -> delta=%d", long_delta, int(conf.delta_max), hop,
+                     100 * hop * step, 100 * float(conf.chain_step), delta)
+    pairs = pairs_for(T, delta, int(conf.stride))
     log.info("02_roma: matcher %s (%s); %d pairs, delta=%d, stride=%d", name, why, len(pairs), delta, conf.stride)
-    matcher = make_matcher(name, **conf.matcher_conf(name, device))
+    matcher = make_matcher(name, **conf.matcher_conf(name, device), **({"hop": hop} if hop > 1 else {}))
 
     (out / "pairs").mkdir(parents=True, exist_ok=True)
     counts, show = [], len(pairs) // 2
@@ -78,8 +87,8 @@ def match_sequence(frames: list[Path], K: np.ndarray | None, conf: MatchConfig, 
                     "or too different frames; the classifier will skip them", len(few), few[0])
     io.write_json(out / "pairs.json", {
         "backend": name, "pairs": [[i, j] for i, j in pairs], "delta": delta, "motion_per_frame": step,
-        "stride": int(conf.stride), "num_matches": counts})
-    return {"backend": name, "pairs": len(pairs), "delta": delta, "motion_per_frame": step,
+        "hop": hop, "stride": int(conf.stride), "num_matches": counts})
+    return {"backend": name, "pairs": len(pairs), "delta": delta, "motion_per_frame": step, "hop": hop,
             "matches_per_pair": float(np.mean(counts)), "pairs_per_second": len(pairs) / max(seconds, 1e-9)}
 
 

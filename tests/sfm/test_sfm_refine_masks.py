@@ -64,16 +64,14 @@ def test_drop_dynamic_observations_deletes_points_on_the_new_masks():
     assert pt.track.length() == 2 and pt.xyz[2] == 6.0
 
 
-def test_rerun_bundle_adjustment_first_drops_points_two_nearby_frames_cannot_fix():
-    """After observations are dropped, a point may be left seen from two frames 1 mm apart
-    (a slow camera): its depth is free in the normal equations, which on the 600-frame
-    courtyard made every LM step fail. rerun_bundle_adjustment removes it first, as COLMAP's
-    mapper does after each bundle adjustment (triangulation angle < 1.5 deg); a point seen
-    across the 1 m baseline stays, and the poses come back unchanged (exact data)."""
+def _three_view_model(camera: pycolmap.Camera | None = None):
+    """(rec, w2c, names, centres, good): 30 points seen from three frames (centres 0, 1 mm and
+    1 m along x) and one point seen from the two nearby frames only, exact projections by a
+    PINHOLE f = 300 at 320x240; `camera` replaces the model's camera (same size)."""
     f, W, H = 300.0, 320, 240
     rec = pycolmap.Reconstruction()
-    rec.add_camera(pycolmap.Camera(model="PINHOLE", width=W, height=H, params=[f, f, W / 2, H / 2],
-                                   camera_id=1))
+    rec.add_camera(camera or pycolmap.Camera(model="PINHOLE", width=W, height=H,
+                                             params=[f, f, W / 2, H / 2], camera_id=1))
     centres = [np.array([0.0, 0, 0]), np.array([0.001, 0, 0]), np.array([1.0, 0, 0])]
     rng = np.random.default_rng(3)
     good = rng.uniform([-1, -1, 5], [2, 1, 7], size=(30, 3))
@@ -101,12 +99,40 @@ def test_rerun_bundle_adjustment_first_drops_points_two_nearby_frames_cannot_fix
         T = np.eye(4)
         T[:3, 3] = -c
         w2c.append(T)
-    res = SfmResult("incremental", rec, w2c, [f"frames/{n}" for n in names], (W, H), None,
+    return rec, w2c, names, centres, good
+
+
+def test_rerun_bundle_adjustment_first_drops_points_two_nearby_frames_cannot_fix():
+    """After observations are dropped, a point may be left seen from two frames 1 mm apart
+    (a slow camera): its depth is free in the normal equations, which on the 600-frame
+    courtyard made every LM step fail. rerun_bundle_adjustment removes it first, as COLMAP's
+    mapper does after each bundle adjustment (triangulation angle < 1.5 deg); a point seen
+    across the 1 m baseline stays, and the poses come back unchanged (exact data)."""
+    rec, w2c, names, centres, good = _three_view_model()
+    res = SfmResult("incremental", rec, w2c, [f"frames/{n}" for n in names], (320, 240), None,
                     {"camera": {"K_source": "source"}})
     info = rerun_bundle_adjustment(res, {})
     assert info["filtered_observations"] == 2 and rec.num_points3D() == len(good)
     for T, c in zip(res.world_to_camera, centres):
         np.testing.assert_allclose(T[:3, 3], -c, atol=1e-6)
+
+
+@pytest.mark.parametrize("refined", [True, False])
+def test_rerun_bundle_adjustment_keeps_a_held_guessed_K(refined):
+    """A guessed K is refined by the verification's bundle adjustment as by the mapper, unless
+    the mapper ladder held it (registration.json camera.refined false: refining it had come
+    out bogus, DAVIS bmx-trees). The data pull a focal of 310 px away from 300 px when refined."""
+    cam = pycolmap.Camera(model="SIMPLE_RADIAL", width=320, height=240, params=[310.0, 160.0, 120.0, 0.0],
+                          camera_id=1)
+    rec, w2c, names, _, _ = _three_view_model(cam)
+    res = SfmResult("incremental", rec, w2c, [f"frames/{n}" for n in names], (320, 240), None,
+                    {"camera": {"K_source": "guess", "refined": refined}})
+    rerun_bundle_adjustment(res, {})
+    focal = rec.cameras[1].params[0]
+    if refined:
+        assert abs(focal - 310.0) > 0.5, focal
+    else:
+        assert focal == 310.0
 
 
 def test_paper_profile_turns_verification_off():

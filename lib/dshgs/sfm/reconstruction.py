@@ -105,10 +105,12 @@ def _static_mask(dynamic_dir: Path | None, index: int, dilate_px: int) -> np.nda
 
 
 def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
-                dynamic_dir: Path | None = None, log: logging.Logger | None = None) -> SfmResult:
+                dynamic_dir: Path | None = None, log: logging.Logger | None = None,
+                hold_K: bool = False) -> SfmResult:
     """Run stage 04 on `frames` (RGB PNGs of one folder, in order) with the source `camera`
     dict; `work` is a scratch folder (database, masks); dynamic_dir holds 03_classify's
-    masks/ (None: nothing is dynamic)."""
+    masks/ (None: nothing is dynamic). hold_K: keep a guessed K as it is from the start (an
+    earlier pass on the same frames found its refinement bogus)."""
     log = log or logging.getLogger("dshgs.sfm")
     p = check_params(params)
     if not frames:
@@ -124,6 +126,8 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
         raise DshgsError(f"04_sfm: frames are {size[0]}x{size[1]} but camera.json says "
                          f"{camera['width']}x{camera['height']}; re-ingest the source")
     spec = camera_spec(camera, p["camera_model"], p["refine_intrinsics"])
+    if hold_K and not spec.known:
+        spec = dataclasses.replace(spec, refine=False)
     determinism = resolve_determinism(p, n)
     log.info("04_sfm: %s run, %d COLMAP thread(s), seed %d (%s)",
              "deterministic" if determinism["deterministic"] else "multi-threaded (not bit-reproducible)",

@@ -256,8 +256,11 @@ def rerun_bundle_adjustment(res: SfmResult, sp: dict) -> dict:
     from .normalize import scene_normalization
 
     rec = res.reconstruction
-    refine = not (res.registration.get("camera", {}).get("K_source") == "source"
-                  and not sp.get("refine_intrinsics", False))
+    # what the mapping did: a known K only with refine_intrinsics, a guessed K unless the
+    # mapper ladder had to hold it (its refinement came out bogus: it would run off here too)
+    cam = res.registration.get("camera", {})
+    refine = bool(cam["refined"]) if "refined" in cam else not (
+        cam.get("K_source") == "source" and not sp.get("refine_intrinsics", False))
     # COLMAP's own hygiene after a model changed (its mapper's filter_max_reproj_error and
     # filter_min_tri_angle): points that lost observations may be left seen from two nearby
     # frames only, whose depth the normal equations cannot fix. On the 600-frame courtyard
@@ -417,7 +420,9 @@ def reconstruct_verified(frames: list[Path], camera: dict, params: dict, work: P
         mdir = work / "masks_verified"
         write_masks(mdir, masks)
         t1 = time.perf_counter()
-        res2 = reconstruct(frames, camera, sp, work / "pass2", mdir, log)
+        # a guessed K the first pass had to hold stays held (its refinement came out bogus)
+        res2 = reconstruct(frames, camera, sp, work / "pass2", mdir, log,
+                           hold_K=not res.registration.get("camera", {}).get("refined", True))
         report["second_sfm_s"] = time.perf_counter() - t1
         r1, r2 = res.registration["registered"], res2.registration["registered"]
         report["second_sfm"] = {"how": "mapper", "registered": r2, "first_registered": r1}

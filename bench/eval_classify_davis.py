@@ -154,15 +154,10 @@ def main() -> None:
     for clip in a.clips.split(","):
         delta, hop = a.delta, 1
         if delta == "auto":  # stage 02's rule with its defaults (delta_span, chain_step hops)
-            from dshgs.match.config import MatchConfig
-            from dshgs.match.delta import choose_delta, hop_for
-            mc = MatchConfig()
+            from dshgs.match.delta import auto_delta
             frames = load_frames(sorted((data_root() / clip / "frames").glob("*.jpg")),
                                  a.max_side)
-            delta, step = choose_delta(len(frames), lambda t: frames[t], mc.delta_target, mc.delta_max,
-                                       mc.delta_span)
-            if a.matcher == "dense":
-                delta, hop = hop_for(delta, step, mc.delta_max, mc.chain_step)
+            delta, step, hop = auto_delta(len(frames), lambda t: frames[t], chained=a.matcher == "dense")
             print(f"{clip}: motion {100 * step:.2f}% of the side per frame -> delta {delta}, hop {hop}")
         deltas[clip] = int(delta)
         up = upstream(clip, Path(a.cache), a.matcher, int(delta), a.max_side, hop=hop)

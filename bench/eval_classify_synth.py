@@ -20,7 +20,7 @@ import numpy as np
 from dshgs.classify import classify_sequence
 from dshgs.eval.metrics import jaccard
 from dshgs.masks import get_backend, load_frames
-from dshgs.match.delta import choose_delta
+from dshgs.match.delta import auto_delta
 from dshgs.match.dense import DenseFlowMatcher
 from dshgs.synth import generate
 
@@ -35,10 +35,10 @@ def run(scene: str, work: Path, frames: int, delta, params: dict, true_K: bool =
     imgs = load_frames(sorted((d / "frames").glob("*.png")))
     cam = json.loads((d / "cameras.json").read_text())
     ids = get_backend("classical").run(imgs).ids
-    step = None
+    step, hop = None, 1
     if delta == "auto":
-        delta, step = choose_delta(len(imgs), lambda t: imgs[t])
-    m = DenseFlowMatcher()
+        delta, step, hop = auto_delta(len(imgs), lambda t: imgs[t])
+    m = DenseFlowMatcher(hop=hop)
     pairs = []
     for i in range(len(imgs) - delta):
         r = m.match_in_sequence(i, i + delta, lambda t: imgs[t], seed=i)

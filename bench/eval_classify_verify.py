@@ -104,14 +104,14 @@ def fp_fraction(masks, gts) -> float:
 
 
 def run_clip(clip: str, cache: Path, params: dict, log) -> dict:
-    from dshgs.match.delta import choose_delta
+    from dshgs.match.delta import auto_delta
     from dshgs.masks import load_frames
 
     fpaths, gts = clip_paths(clip)
     name = Path(clip).name if Path(clip).is_dir() else clip
     frames = load_frames(fpaths, 480)
-    delta, _ = choose_delta(len(frames), lambda t: frames[t])
-    up = upstream(name, cache, "dense", int(delta), 480, frame_paths=fpaths)
+    delta, _, hop = auto_delta(len(frames), lambda t: frames[t])
+    up = upstream(name, cache, "dense", int(delta), 480, frame_paths=fpaths, hop=hop)
     H, W = frames[0].shape[:2]
     t0 = time.perf_counter()
     done = cache / f"{name}_sfm" / "done.json"

@@ -16,7 +16,7 @@ from dshgs import io
 from dshgs.classify import classify_sequence
 from dshgs.eval.metrics import jaccard
 from dshgs.masks import get_backend, load_frames
-from dshgs.match.delta import choose_delta
+from dshgs.match.delta import auto_delta
 from dshgs.match.dense import DenseFlowMatcher
 from dshgs.sfm.reconstruction import SfmResult
 from dshgs.sfm.refine_masks import verify_masks
@@ -74,8 +74,8 @@ def run_scene(root: Path, name: str, frames: int, size: tuple[int, int]) -> Moti
     imgs = load_frames(paths)
     gts = [io.read_mask(p) for p in sorted((scene / "masks").glob("*.png"))]
     ids = get_backend("classical").run(imgs).ids
-    delta, _ = choose_delta(len(imgs), lambda t: imgs[t])
-    m = DenseFlowMatcher(chain=True)
+    delta, _, hop = auto_delta(len(imgs), lambda t: imgs[t])
+    m = DenseFlowMatcher(chain=True, hop=hop)
     pairs = []
     for i in range(len(imgs) - delta):
         r = m.match_in_sequence(i, i + delta, lambda t: imgs[t], seed=i)

@@ -92,3 +92,18 @@ def hop_for(delta: int, step: float, delta_max: int = 5, chain_step: float = 0.0
         return int(delta), 1
     hop = int(np.clip(round(chain_step / step), 1, delta))
     return (delta // hop) * hop, hop
+
+
+def auto_delta(T: int, image: Callable[[int], np.ndarray], conf=None, chained: bool = True
+               ) -> tuple[int, float, int]:
+    """(delta, step, hop) as stage 02's `delta: auto` picks them with MatchConfig `conf`
+    (default: its defaults); chained: the matcher composes flows (the dense backend with
+    `chain`), so a Δt beyond delta_max gets hops (hop 1 otherwise)."""
+    from .config import MatchConfig
+
+    conf = conf or MatchConfig()
+    delta, step = choose_delta(T, image, float(conf.delta_target), int(conf.delta_max), float(conf.delta_span))
+    hop = 1
+    if chained:
+        delta, hop = hop_for(delta, step, int(conf.delta_max), float(conf.chain_step))
+    return delta, step, hop

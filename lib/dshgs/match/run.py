@@ -39,12 +39,13 @@ def match_sequence(frames: list[Path], K: np.ndarray | None, conf: MatchConfig, 
             cache[t] = io.read_image(frames[t])
         return cache[t]
 
+    name, why = resolve_backend(conf.backend, conf.mode, conf.roma_weights, conf.dinov2_weights)
     step, hop = None, 1
     if conf.delta == "auto":
-        from .delta import choose_delta
+        from .delta import auto_delta
 
-        delta, step = choose_delta(T, image, float(conf.delta_target), int(conf.delta_max),
-                                   float(conf.delta_span))
+        # the dense backend composes flows: a Δt beyond delta_max is chained in hops
+        delta, step, hop = auto_delta(T, image, conf, chained=name == "dense" and bool(conf.chain))
         cache.clear()
         log.info("02_roma: delta auto: the camera image moves %.2f%% of the frame per frame "
                  "(median probe flow) -> delta=%d (target %.1f%%; cap delta_max %d, or "
@@ -55,16 +56,10 @@ def match_sequence(frames: list[Path], K: np.ndarray | None, conf: MatchConfig, 
     if delta >= T:
         log.warning("02_roma: delta=%d but only %d frames; using delta=%d", delta, T, T - 1)
         delta = T - 1
-    name, why = resolve_backend(conf.backend, conf.mode, conf.roma_weights, conf.dinov2_weights)
-    if step is not None and name == "dense" and conf.chain:
-        from .delta import hop_for
-
-        long_delta = delta
-        delta, hop = hop_for(delta, step, int(conf.delta_max), float(conf.chain_step))
-        if hop > 1:
-            log.info("02_roma: delta %d > delta_max %d: chained in hops of %d frames (%.2f%% of the frame "
-                     "each; chain_step %.1f%%) -> delta=%d", long_delta, int(conf.delta_max), hop,
-                     100 * hop * step, 100 * float(conf.chain_step), delta)
+    if hop > 1:
+        log.info("02_roma: delta beyond delta_max %d: chained in hops of %d frames (%.2f%% of the frame "
+                 "each; chain_step %.1f%%) -> delta=%d", int(conf.delta_max), hop, 100 * hop * step,
+                 100 * float(conf.chain_step), delta)
     pairs = pairs_for(T, delta, int(conf.stride))
     log.info("02_roma: matcher %s (%s); %d pairs, delta=%d, stride=%d", name, why, len(pairs), delta, conf.stride)
     matcher = make_matcher(name, **conf.matcher_conf(name, device), **({"hop": hop} if hop > 1 else {}))

@@ -342,6 +342,15 @@ def test_mapping_ladder_holds_a_guessed_K_after_a_bogus_self_calibration(monkeyp
     att = reg["mapping_attempts"]
     assert [a["intrinsics"] for a in att] == ["refined", "held at the guess"]
     assert "focal 4.2 px" in att[0]["bogus_camera"] and att[1]["bogus_camera"] is None
+    # a bogus camera does not count, however many frames it holds: 80 frames at 4.2 px
+    calls.clear()
+    monkeypatch.setattr(colmap, "map_incremental", lambda db, i, o, spec, t, seed, m, n: calls.append(
+        (seed, spec.refine)) or [Model(80, 4.2 if spec.refine else spec.params[0])])
+    used, models, spec = reconstruction._map_with_retries(p, 40, tmp_path / "db", tmp_path, tmp_path, guess, 10,
+                                                          {"warnings": [], "timings_s": {}},
+                                                          logging.getLogger("test"))
+    assert calls == [(0, True), (0, False)] and spec.refine is False
+    assert models[0].cameras[1].params[0] == 576.0
     # a failed attempt whose camera is plausible goes on with the seeds, K still refined
     calls.clear()
     monkeypatch.setattr(colmap, "map_incremental",

@@ -309,10 +309,10 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
     registering none (measured: DAVIS car-roundabout, incremental seed 0, 47 frames held by
     3 points after COLMAP's final filtering; every pose of such a model is a guess).
 
-    A guessed K is refined while mapping. When an attempt fails and its camera came out
-    bogus (bogus_camera: the self-calibration ran off, which a clip with little parallax
-    allows: the fit hardly depends on the focal), the same attempt is made again with K held
-    at the guess, and K stays held for the rest of the ladder (measured: DAVIS bmx-trees,
+    A guessed K is refined while mapping. When an attempt's camera comes out bogus
+    (bogus_camera: the self-calibration ran off, which a clip with little parallax allows:
+    the fit hardly depends on the focal), the attempt registers none, whatever its frames,
+    and is made again with K held at the guess; K stays held for the rest of the ladder (measured: DAVIS bmx-trees,
     refined focal 4 px in the largest model, 576 -> 3076 px with distortion 3.9 in the others,
     19/80 frames; held at 576 px, 80/80). Returns (mapper, models, the camera spec used)."""
     other = "global" if p["mapper"] == "incremental" else "incremental"
@@ -336,8 +336,8 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
         got = models[0].num_reg_images() if models else 0
         points = models[0].num_points3D() if models else 0
         degenerate = got > 0 and points < MIN_POINTS_PER_FRAME * got
-        usable = 0 if degenerate else got
         bogus = bogus_camera(next(iter(models[0].cameras.values()))) if models and spec.refine else None
+        usable = 0 if degenerate or bogus else got  # a bogus camera's poses are as much a guess
         attempts.append({"mapper": mapper, "seed": seed, "registered": got, "points": points,
                          "degenerate": degenerate, "models": len(models), "intrinsics":
                          "refined" if spec.refine else "held at the guess", "bogus_camera": bogus,
@@ -347,7 +347,7 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
         if usable >= need:
             break
         if bogus and not spec.known:
-            log.warning("04_sfm: %s mapper (seed %d) registered %d frames and its self-calibrated camera is "
+            log.warning("04_sfm: %s mapper (seed %d) registered %d frames but its self-calibrated camera is "
                         "bogus (%s): the clip does not determine the focal; again with K held at the guess "
                         "(%.0f px)", mapper, seed, got, bogus, spec.params[0])
             spec = dataclasses.replace(spec, refine=False)

@@ -287,15 +287,16 @@ BOGUS_EXTRA_PARAM = 1.0
 
 
 def bogus_camera(camera: pycolmap.Camera) -> str | None:
-    """Why a self-calibrated camera is not a lens (None: it may be one), by COLMAP's bounds."""
-    side = float(max(camera.width, camera.height))
-    ratio = float(camera.mean_focal_length()) / side
-    extra = [float(camera.params[i]) for i in camera.extra_params_idxs()]
+    """Why a self-calibrated camera is not a lens (None: it may be one). The verdict is
+    COLMAP's own (Camera.has_bogus_params at its mapper's bounds); this only says why."""
+    if not camera.has_bogus_params(*BOGUS_FOCAL_RATIO, BOGUS_EXTRA_PARAM):
+        return None
+    focal = float(camera.mean_focal_length())
+    ratio = focal / float(max(camera.width, camera.height))
     if not BOGUS_FOCAL_RATIO[0] <= ratio <= BOGUS_FOCAL_RATIO[1]:
-        return f"focal {camera.mean_focal_length():.1f} px = {ratio:.3g} x the longer side"
-    if extra and max(abs(e) for e in extra) > BOGUS_EXTRA_PARAM:
-        return f"distortion {max(extra, key=abs):.3g} (focal {camera.mean_focal_length():.0f} px)"
-    return None
+        return f"focal {focal:.1f} px = {ratio:.3g} x the longer side"
+    extra = [float(camera.params[i]) for i in camera.extra_params_idxs()]
+    return f"distortion {max(extra, key=abs):.3g} (focal {focal:.0f} px)"
 
 
 def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, work: Path, spec: CameraSpec,

@@ -256,11 +256,10 @@ def rerun_bundle_adjustment(res: SfmResult, sp: dict) -> dict:
     from .normalize import scene_normalization
 
     rec = res.reconstruction
-    # what the mapping did: a known K only with refine_intrinsics, a guessed K unless the
-    # mapper ladder had to hold it (its refinement came out bogus: it would run off here too)
+    # what the mapping did (_finish records it): a known K only with refine_intrinsics, a
+    # guessed K unless the mapper ladder had to hold it (refining it came out bogus)
     cam = res.registration.get("camera", {})
-    refine = bool(cam["refined"]) if "refined" in cam else not (
-        cam.get("K_source") == "source" and not sp.get("refine_intrinsics", False))
+    refine = bool(cam.get("refined", cam.get("K_source") != "source"))
     # COLMAP's own hygiene after a model changed (its mapper's filter_max_reproj_error and
     # filter_min_tri_angle): points that lost observations may be left seen from two nearby
     # frames only, whose depth the normal equations cannot fix. On the 600-frame courtyard

@@ -111,7 +111,7 @@ def test_rerun_bundle_adjustment_first_drops_points_two_nearby_frames_cannot_fix
     rec, w2c, names, centres, good = _three_view_model()
     res = SfmResult("incremental", rec, w2c, [f"frames/{n}" for n in names], (320, 240), None,
                     {"camera": {"K_source": "source"}})
-    info = rerun_bundle_adjustment(res, {})
+    info = rerun_bundle_adjustment(res)
     assert info["filtered_observations"] == 2 and rec.num_points3D() == len(good)
     for T, c in zip(res.world_to_camera, centres):
         np.testing.assert_allclose(T[:3, 3], -c, atol=1e-6)
@@ -127,7 +127,7 @@ def test_rerun_bundle_adjustment_keeps_a_held_guessed_K(refined):
     rec, w2c, names, _, _ = _three_view_model(cam)
     res = SfmResult("incremental", rec, w2c, [f"frames/{n}" for n in names], (320, 240), None,
                     {"camera": {"K_source": "guess", "refined": refined}})
-    rerun_bundle_adjustment(res, {})
+    rerun_bundle_adjustment(res)
     focal = rec.cameras[1].params[0]
     if refined:
         assert abs(focal - 310.0) > 0.5, focal

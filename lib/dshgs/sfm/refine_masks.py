@@ -246,7 +246,7 @@ def drop_dynamic_observations(rec, masks: list[np.ndarray], names: list[str], di
     return {"observations": n_obs, "points": int(rec.num_points3D())}
 
 
-def rerun_bundle_adjustment(res: SfmResult, sp: dict) -> dict:
+def rerun_bundle_adjustment(res: SfmResult) -> dict:
     """Global bundle adjustment of `res` in place (intrinsics refined as the first SfM did),
     then its poses, reprojection statistics and normalisation brought up to date. Returns
     {"filtered_observations" (degenerate points removed first), "ba_seconds"}."""
@@ -444,7 +444,7 @@ def reconstruct_verified(frames: list[Path], camera: dict, params: dict, work: P
         dropped = drop_dynamic_observations(res.reconstruction, masks, names_of(res),
                                             int(sp.get("mask_dilate_px", 4)))
         before_err = res.registration["reprojection_error_px"]["mean"]
-        ba = rerun_bundle_adjustment(res, sp)
+        ba = rerun_bundle_adjustment(res)
         report["second_sfm_s"] = time.perf_counter() - t1
         report["second_sfm"] = {"how": "bundle_adjustment", **dropped, **ba,
                                 "reprojection_error_px_before": before_err,

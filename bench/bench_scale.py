@@ -4,7 +4,7 @@ cost against frames (and against pixels) per stage, fitted in log-log.
 
     .venv/bin/python bench/bench_scale.py [--frames 12 24 48] [--size 160x90]
         [--sizes 160x90 320x180 --size-frames 24] [--steps-per-frame 5] [--tag small]
-        [--until 04_sfm]
+        [--until 04_sfm] [--keep]
 
 `--until STAGE` stops each case after that stage (e.g. 01-04 only); `--tag ""` writes
 bench/results/scale.json; `--append` keeps the runs already in that JSON (a case of the
@@ -202,6 +202,8 @@ def main() -> None:
     ap.add_argument("--until", default=STAGES[-1], choices=STAGES, help="last stage of each case")
     ap.add_argument("--append", action="store_true", help="keep the runs already in the results JSON")
     ap.add_argument("--note", default="", help="kept in the JSON (what ran, what did not)")
+    ap.add_argument("--keep", action="store_true", help="keep the scratch store (its path is printed) to "
+                    "profile a stage on it afterwards")
     a = ap.parse_args()
     env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE", PYTHONPATH=str(ROOT / "lib"))
     stages = STAGES[:STAGES.index(a.until) + 1]
@@ -221,7 +223,10 @@ def main() -> None:
             by_pixels = _replace(by_pixels, run_case(a.size_frames, s, a.steps_per_frame, work, env, stages))
             write(a, by_frames, by_pixels, stages)
     finally:
-        shutil.rmtree(work, ignore_errors=True)
+        if a.keep:
+            print(f"scratch store kept: {work}", flush=True)
+        else:
+            shutil.rmtree(work, ignore_errors=True)
     print(json.dumps(fits(by_frames, "frames"), indent=1))
 
 

@@ -220,7 +220,10 @@ def main() -> None:
             by_frames = _replace(by_frames, run_case(f, a.size, a.steps_per_frame, work, env, stages))
             write(a, by_frames, by_pixels, stages)
         for s in a.sizes:
-            by_pixels = _replace(by_pixels, run_case(a.size_frames, s, a.steps_per_frame, work, env, stages))
+            # the frame series' case of the same frames and size is the same run: not repeated
+            same = [r for r in by_frames if (r["frames"], r["size"]) == (a.size_frames, s)]
+            row = same[0] if same else run_case(a.size_frames, s, a.steps_per_frame, work, env, stages)
+            by_pixels = _replace(by_pixels, row)
             write(a, by_frames, by_pixels, stages)
     finally:
         if a.keep:

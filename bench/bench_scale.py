@@ -4,7 +4,7 @@ cost against frames (and against pixels) per stage, fitted in log-log.
 
     .venv/bin/python bench/bench_scale.py [--frames 12 24 48] [--size 160x90]
         [--sizes 160x90 320x180 --size-frames 24] [--steps-per-frame 5] [--tag small]
-        [--until 04_sfm] [--keep]
+        [--until 04_sfm] [--keep] [--work KEPT_STORE --append]
 
 `--until STAGE` stops each case after that stage (e.g. 01-04 only); `--tag ""` writes
 bench/results/scale.json; `--append` keeps the runs already in that JSON (a case of the
@@ -60,7 +60,10 @@ def timed(cmd: list[str], env: dict, log: Path, cpu: list | None = None) -> tupl
     return time.perf_counter() - t, ru.ru_maxrss / 1024, p.returncode
 
 
-def run_case(frames: int, size: str, spf: float, work: Path, env: dict, stages: list[str] = STAGES) -> dict:
+def run_case(frames: int, size: str, spf: float, work: Path, env: dict, stages: list[str] = STAGES,
+             prev: dict | None = None) -> dict:
+    """One case; `prev` is its earlier row in the results JSON: a stage that this run finds
+    cached in the store keeps that row's numbers (they measured the artifact it reuses)."""
     name = f"f{frames}_{size}"
     scene, store, log = work / name, work / "artifacts", work / f"{name}.log"
     wall, peak, rc = timed(DSHGS + ["synth", "courtyard", "--out", str(scene), "--frames", str(frames),
@@ -75,8 +78,14 @@ def run_case(frames: int, size: str, spf: float, work: Path, env: dict, stages: 
            "synth_seconds": round(wall, 2), "stages": {}}
     for st in stages:
         cpu: list[float] = []
+        before = newest_manifest(store, name, st)
         wall, peak, rc = timed(DSHGS + ["run", str(scene), "--name", name, "--artifacts", str(store),
                                         "--only", st, "--no-progress"] + sets, env, log, cpu)
+        if rc == 0 and before is not None and newest_manifest(store, name, st) == before \
+                and prev and st in prev.get("stages", {}):
+            row["stages"][st] = prev["stages"][st]
+            print(f"{name} {st}: cached, keeps its measured {prev['stages'][st]['seconds']:.1f} s", flush=True)
+            continue
         v = {"process_seconds": round(wall, 2), "process_cpu_seconds": round(cpu[0], 2),
              "process_peak_mb": round(peak, 1), "rc": rc}
         man = manifest(store, name, st)
@@ -130,10 +139,16 @@ def pose_by_source(store: Path, name: str, scene: Path) -> dict:
     return out
 
 
-def manifest(store: Path, name: str, stage: str) -> dict:
-    """The newest manifest.json of `stage` for dataset `name` in the scratch store ({} if none)."""
+def newest_manifest(store: Path, name: str, stage: str) -> Path | None:
+    """The newest manifest.json of `stage` for dataset `name` in the scratch store."""
     found = sorted((store / name).glob(f"*{stage}*/*/manifest.json"), key=lambda f: f.stat().st_mtime)
-    return json.loads(found[-1].read_text()) if found else {}
+    return found[-1] if found else None
+
+
+def manifest(store: Path, name: str, stage: str) -> dict:
+    """The newest manifest of `stage` for dataset `name` ({} if none)."""
+    f = newest_manifest(store, name, stage)
+    return json.loads(f.read_text()) if f is not None else {}
 
 
 def exponent(xs: list[float], ys: list[float]) -> float | None:
@@ -204,10 +219,14 @@ def main() -> None:
     ap.add_argument("--note", default="", help="kept in the JSON (what ran, what did not)")
     ap.add_argument("--keep", action="store_true", help="keep the scratch store (its path is printed) to "
                     "profile a stage on it afterwards")
+    ap.add_argument("--work", default="", help="a kept scratch store to run in (implies --keep): the stages whose "
+                    "code and inputs did not change are cached there and keep their measured numbers, so after a "
+                    "change to one stage only it and those after it run again")
     a = ap.parse_args()
     env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE", PYTHONPATH=str(ROOT / "lib"))
     stages = STAGES[:STAGES.index(a.until) + 1]
-    work = Path(tempfile.mkdtemp(prefix="dshgs-scale-"))
+    work = Path(a.work) if a.work else Path(tempfile.mkdtemp(prefix="dshgs-scale-"))
+    a.keep = a.keep or bool(a.work)
     by_frames, by_pixels = [], []
     old = RESULTS / f"{'scale_' + a.tag if a.tag else 'scale'}.json"
     if a.append and old.is_file():
@@ -217,12 +236,14 @@ def main() -> None:
             a.note = prev["note"]
     try:
         for f in a.frames:
-            by_frames = _replace(by_frames, run_case(f, a.size, a.steps_per_frame, work, env, stages))
+            by_frames = _replace(by_frames, run_case(f, a.size, a.steps_per_frame, work, env, stages,
+                                                     _row(by_frames, f, a.size)))
             write(a, by_frames, by_pixels, stages)
         for s in a.sizes:
             # the frame series' case of the same frames and size is the same run: not repeated
             same = [r for r in by_frames if (r["frames"], r["size"]) == (a.size_frames, s)]
-            row = same[0] if same else run_case(a.size_frames, s, a.steps_per_frame, work, env, stages)
+            row = same[0] if same else run_case(a.size_frames, s, a.steps_per_frame, work, env, stages,
+                                                _row(by_pixels, a.size_frames, s))
             by_pixels = _replace(by_pixels, row)
             write(a, by_frames, by_pixels, stages)
     finally:
@@ -231,6 +252,10 @@ def main() -> None:
         else:
             shutil.rmtree(work, ignore_errors=True)
     print(json.dumps(fits(by_frames, "frames"), indent=1))
+
+
+def _row(rows: list[dict], frames: int, size: str) -> dict | None:
+    return next((r for r in rows if (r["frames"], r["size"]) == (frames, size)), None)
 
 
 def _replace(rows: list[dict], row: dict) -> list[dict]:

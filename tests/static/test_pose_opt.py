@@ -104,6 +104,31 @@ def test_fit_pose_brings_a_perturbed_camera_back_to_the_one_that_rendered_the_ta
     assert a1 < 0.25 * a0 and t1 < 0.25 * t0, ((a0, t0), (a1, t1))
 
 
+def test_a_frozen_model_fits_the_same_pose_and_gets_its_gradient_flags_back():
+    # 05 fits the cameras it did not train on with the model frozen (static.run.frozen): only
+    # the pose is optimised, so the fit must be the one a model tracking gradients gives
+    from dshgs.static.run import frozen
+
+    torch.set_num_threads(1)
+    m, (V, K) = _model(), _camera()
+    m.params["quats"].requires_grad_(False)  # a mixed state, to check that each flag comes back
+
+    def render(Vc):
+        return m.render(Vc[None], K, W, H, sh_degree=1)[0][0]
+
+    with torch.no_grad():
+        target = render(V)
+    start = delta_matrix(torch.tensor([0.02, -0.01, 0.01, 0.004, 0.003, -0.005])) @ V
+    live, b0, a0 = fit_pose(render, start, target, torch.ones(H, W), steps=12, lr=2e-3)
+    with frozen(m):
+        assert not any(p.requires_grad for p in m.params.values())
+        held, b1, a1 = fit_pose(render, start, target, torch.ones(H, W), steps=12, lr=2e-3)
+    assert torch.equal(live, held) and (b0, a0) == (b1, a1)
+    assert a1 < b1   # the fit did move towards the target
+    assert {k: p.requires_grad for k, p in m.params.items()} == {
+        "means": True, "quats": False, "scales": True, "opacities": True, "sh0": True, "shN": True}
+
+
 def test_training_with_pose_opt_pulls_perturbed_cameras_towards_the_truth(tmp_path):
     """The cameras of a static scene, each off by ~0.3 degrees and ~0.005 scene units (no common
     motion of the world: that is the gauge), are

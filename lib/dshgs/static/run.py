@@ -10,6 +10,7 @@ static.ply, render/, alpha/, metrics.json, curves.json, curves.png.
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Callable
@@ -44,6 +45,21 @@ def _normalization(sfm_dir: Path, cams_json: Path, n_frames: int, xyz: np.ndarra
     return Normalization(np.asarray(d["center"], np.float64), float(d["scale"]))
 
 
+@contextmanager
+def frozen(model):
+    """The model's parameters without gradients inside the block (restored after). A camera
+    fitted to the model optimises 6 pose numbers; with the parameters tracking gradients each
+    fit step also back-propagated into every Gaussian, a cost that grew with the model (5.6 s
+    a camera at 99k Gaussians)."""
+    flags = {k: v.requires_grad for k, v in model.params.items()}
+    model.requires_grad_(False)
+    try:
+        yield model
+    finally:
+        for k, v in model.params.items():
+            v.requires_grad_(flags[k])
+
+
 def refine_cameras(model, res, data: TrainData, cams: Cameras, posed: Cameras, frames: list[Path],
                    mask_dir: Path | None, cfg: StaticConfig, log) -> tuple[Cameras, Cameras, dict]:
     """The cameras every output uses: the training cameras with the deltas learned beside the
@@ -70,16 +86,18 @@ def refine_cameras(model, res, data: TrainData, cams: Cameras, posed: Cameras, f
         wts, _ = static_weights(mask_dir, fit, (posed.full_width, posed.full_height), W, H, cfg.mask_dilate_px)
         bg = eval_background(cfg.background).to(dev)
         t0 = time.perf_counter()
-        for j, i in enumerate(fit):
-            K = small.Ks[where[i]:where[i] + 1].to(dev)
+        with frozen(model):
+            for j, i in enumerate(fit):
+                K = small.Ks[where[i]:where[i] + 1].to(dev)
 
-            def render(V, K=K):
-                return model.render(V[None], K, W, H, sh_degree=cfg.sh_degree, backgrounds=bg[None])[0][0]
+                def render(V, K=K):
+                    return model.render(V[None], K, W, H, sh_degree=cfg.sh_degree, backgrounds=bg[None])[0][0]
 
-            V, before, after = fit_pose(render, posed.viewmats[where[i]].to(dev), as_float_image(imgs[j]).to(dev),
-                                        wts[j].float().to(dev), cfg.pose_fit_steps, cfg.pose_fit_lr)
-            new[where[i]] = V.detach().cpu()
-            report["frames"][i] = {"how": "fitted", "l1_before": round(before, 5), "l1_after": round(after, 5)}
+                V, before, after = fit_pose(render, posed.viewmats[where[i]].to(dev),
+                                            as_float_image(imgs[j]).to(dev), wts[j].float().to(dev),
+                                            cfg.pose_fit_steps, cfg.pose_fit_lr)
+                new[where[i]] = V.detach().cpu()
+                report["frames"][i] = {"how": "fitted", "l1_before": round(before, 5), "l1_after": round(after, 5)}
         if log:
             log.info(f"05_static: fitted {len(fit)} cameras not trained on (held out / interpolated) to the "
                      f"model, {cfg.pose_fit_steps} steps each, in {time.perf_counter() - t0:.1f} s")

@@ -22,7 +22,7 @@ from dshgs.gaussians.model import GaussianModel
 from dshgs.static.train import eval_background
 from dshgs.train.cameras import Normalization, load_cameras
 from dshgs.train.inputs import as_float_image, load_frames, static_weights
-from dshgs.train.pose_opt import fit_pose
+from dshgs.train.pose_opt import fit_pose, refined_renderer
 
 
 def newest(folder: Path, marker: str) -> Path:
@@ -70,7 +70,8 @@ def main() -> None:
             return 10 * math.log10(1 / max(float(e), 1e-12))
 
         V0 = posed.viewmats[where[i]]
-        V, _, _ = fit_pose(render, V0, gt, w, a.steps, a.lr)
+        V, _, _ = fit_pose(refined_renderer(model, V0, K, W, H, ck["config"]["sh_degree"], bg[None]), V0, gt, w,
+                           a.steps, a.lr)
         D = V.double() @ torch.linalg.inv(V0.double())
         deg = float(torch.rad2deg(torch.arccos(((torch.trace(D[:3, :3]) - 1) / 2).clamp(-1, 1))))
         print(f"frame {i}: static PSNR {psnr(V0):.2f} -> {psnr(V):.2f} dB; moved {deg:.4f} deg "

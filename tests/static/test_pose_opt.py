@@ -12,7 +12,7 @@ import torch
 from dshgs.gaussians.model import GaussianModel
 from dshgs.raster.projection import quat_to_rotmat
 from dshgs.train.pose_opt import (axis_angle_to_matrix, axis_angle_to_quat, delta_matrix, fit_pose,
-                                  move_gaussians, render_refined)
+                                  move_gaussians, refined_renderer, render_refined)
 
 W, H = 64, 48
 
@@ -85,12 +85,10 @@ def test_fit_pose_brings_a_perturbed_camera_back_to_the_one_that_rendered_the_ta
     for p in m.params.values():
         p.requires_grad_(False)
 
-    def render(Vc):
-        return m.render(Vc[None], K, W, H, sh_degree=1)[0][0]
-
     with torch.no_grad():
-        target = render(V)
+        target = m.render(V[None], K, W, H, sh_degree=1)[0][0]
     start = delta_matrix(torch.tensor([0.03, 0.02, -0.02, 0.006, -0.008, 0.004])) @ V  # ~0.6 deg, 0.04 units
+    render = refined_renderer(m, start, K, W, H, 1)   # 05's: the Gaussians move, the camera stays
     fitted, before, after = fit_pose(render, start, target, torch.ones(H, W), steps=150, lr=2e-3)
 
     def error(T):
@@ -113,18 +111,26 @@ def test_a_frozen_model_fits_the_same_pose_and_gets_its_gradient_flags_back():
     m, (V, K) = _model(), _camera()
     m.params["quats"].requires_grad_(False)  # a mixed state, to check that each flag comes back
 
-    def render(Vc):
-        return m.render(Vc[None], K, W, H, sh_degree=1)[0][0]
-
     with torch.no_grad():
-        target = render(V)
+        target = m.render(V[None], K, W, H, sh_degree=1)[0][0]
     start = delta_matrix(torch.tensor([0.02, -0.01, 0.01, 0.004, 0.003, -0.005])) @ V
+    render = refined_renderer(m, start, K, W, H, 1)
     live, b0, a0 = fit_pose(render, start, target, torch.ones(H, W), steps=12, lr=2e-3)
     with frozen(m):
         assert not any(p.requires_grad for p in m.params.values())
         held, b1, a1 = fit_pose(render, start, target, torch.ones(H, W), steps=12, lr=2e-3)
     assert torch.equal(live, held) and (b0, a0) == (b1, a1)
     assert a1 < b1   # the fit did move towards the target
+
+    # the camera-gradient path (PyTorch projection, the camera moves) fits nearly the same pose:
+    # the refined renderer drops only the SH colours' pull on the camera centre
+    def by_camera(xi):
+        return m.render((delta_matrix(xi) @ start)[None], K, W, H, sh_degree=1)[0][0]
+
+    with frozen(m):
+        other, b2, a2 = fit_pose(by_camera, start, target, torch.ones(H, W), steps=12, lr=2e-3)
+    assert b2 == pytest.approx(b1, rel=1e-5) and a2 == pytest.approx(a1, rel=1e-3), (a1, a2)
+    assert float((other - held).abs().max()) < 1e-4
     assert {k: p.requires_grad for k, p in m.params.items()} == {
         "means": True, "quats": False, "scales": True, "opacities": True, "sh0": True, "shN": True}
 

@@ -23,7 +23,7 @@ from .. import io
 from ..errors import DshgsError
 from ..train.cameras import Cameras, Normalization, load_cameras, read_normalization
 from ..train.inputs import as_float_image, dynamic_mask, load_frames, load_points, static_weights
-from ..train.pose_opt import fit_pose
+from ..train.pose_opt import fit_pose, refined_renderer
 from .outputs import frame_metrics, plot_curves, summarize, world_model
 from ..train.holdout import split_holdout
 from .config import StaticConfig
@@ -89,12 +89,9 @@ def refine_cameras(model, res, data: TrainData, cams: Cameras, posed: Cameras, f
         with frozen(model):
             for j, i in enumerate(fit):
                 K = small.Ks[where[i]:where[i] + 1].to(dev)
-
-                def render(V, K=K):
-                    return model.render(V[None], K, W, H, sh_degree=cfg.sh_degree, backgrounds=bg[None])[0][0]
-
-                V, before, after = fit_pose(render, posed.viewmats[where[i]].to(dev),
-                                            as_float_image(imgs[j]).to(dev), wts[j].float().to(dev),
+                V0 = posed.viewmats[where[i]].to(dev)
+                render = refined_renderer(model, V0, K, W, H, cfg.sh_degree, bg[None])
+                V, before, after = fit_pose(render, V0, as_float_image(imgs[j]).to(dev), wts[j].float().to(dev),
                                             cfg.pose_fit_steps, cfg.pose_fit_lr)
                 new[where[i]] = V.detach().cpu()
                 report["frames"][i] = {"how": "fitted", "l1_before": round(before, 5), "l1_after": round(after, 5)}

@@ -185,32 +185,42 @@ def make_pose_optimizer(deltas: PoseDeltas, lr: float, weight_decay: float) -> P
     return PoseOptimizer(deltas, lr, weight_decay)
 
 
+def refined_renderer(model, viewmat: Tensor, K: Tensor, width: int, height: int, sh_degree: int,
+                     backgrounds: Tensor | None = None) -> Callable[[Tensor], Tensor]:
+    """xi -> the image [H,W,3] of the camera [exp(w) | v] viewmat, through `render_refined`
+    (the compiled projection; the Gaussians move, the camera stays): what `fit_pose` takes."""
+    def render(xi: Tensor) -> Tensor:
+        return render_refined(model, viewmat, xi, K, width, height, sh_degree, backgrounds)[0][0]
+    return render
+
+
 def fit_pose(render: Callable[[Tensor], Tensor], viewmat: Tensor, target: Tensor, weight: Tensor,
              steps: int, lr: float) -> tuple[Tensor, float, float]:
-    """Fit one camera to a frozen model: minimise the weighted L1 between render(world_to_camera)
-    [H,W,3] and target [H,W,3] over a delta of viewmat [4,4] by Adam. Returns the refined
-    world_to_camera, and the loss before and after. Kept only if it lowered the loss."""
+    """Fit one camera to a frozen model: minimise the weighted L1 between render(xi) [H,W,3],
+    the image of the camera delta_matrix(xi) @ viewmat, and target [H,W,3] over xi [6] by
+    Adam. Returns the refined world_to_camera, and the loss before and after. Kept only if
+    it lowered the loss. `refined_renderer` makes render for a GaussianModel: with the model
+    frozen a step costs about a training step's raster (the PyTorch projection a camera
+    gradient would otherwise need cost 1.8x as much at 99k Gaussians)."""
     xi = torch.zeros(6, requires_grad=True)
     opt = torch.optim.Adam([xi], lr=lr)
     wsum = weight.sum().clamp_min(1.0)
 
-    def loss_of(V: Tensor) -> Tensor:
-        return ((render(V) - target).abs().mean(-1) * weight).sum() / wsum
+    def loss_of(x: Tensor) -> Tensor:
+        return ((render(x) - target).abs().mean(-1) * weight).sum() / wsum
 
     with torch.no_grad():
-        before = float(loss_of(viewmat))
+        before = float(loss_of(torch.zeros(6)))
     best, best_loss = viewmat.clone(), before
     for _ in range(max(steps, 0)):
-        V = delta_matrix(xi) @ viewmat
-        loss = loss_of(V)
+        loss = loss_of(xi)
         if float(loss.detach()) < best_loss:  # the loss of the pose this step rendered
-            best, best_loss = V.detach().clone(), float(loss.detach())
+            best, best_loss = (delta_matrix(xi) @ viewmat).detach().clone(), float(loss.detach())
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
     with torch.no_grad():
-        V = delta_matrix(xi) @ viewmat
-        last = float(loss_of(V))
-    if last < best_loss:
-        best, best_loss = V.detach().clone(), last
+        last = float(loss_of(xi))
+        if last < best_loss:
+            best, best_loss = (delta_matrix(xi) @ viewmat).clone(), last
     return best, before, best_loss

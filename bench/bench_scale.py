@@ -241,9 +241,8 @@ def main() -> None:
             write(a, by_frames, by_pixels, stages)
         for s in a.sizes:
             # the frame series' case of the same frames and size is the same run: not repeated
-            same = [r for r in by_frames if (r["frames"], r["size"]) == (a.size_frames, s)]
-            row = same[0] if same else run_case(a.size_frames, s, a.steps_per_frame, work, env, stages,
-                                                _row(by_pixels, a.size_frames, s))
+            row = _row(by_frames, a.size_frames, s) or run_case(a.size_frames, s, a.steps_per_frame, work, env,
+                                                                stages, _row(by_pixels, a.size_frames, s))
             by_pixels = _replace(by_pixels, row)
             write(a, by_frames, by_pixels, stages)
     finally:

@@ -201,7 +201,7 @@ def fit_pose(render: Callable[[Tensor], Tensor], viewmat: Tensor, target: Tensor
     Adam. Returns the refined world_to_camera, and the loss before and after. Kept only if
     it lowered the loss. `refined_renderer` makes render for a GaussianModel: with the model
     frozen a step costs about a training step's raster (the PyTorch projection a camera
-    gradient would otherwise need cost 1.8x as much at 99k Gaussians)."""
+    gradient would otherwise need cost 1.4-1.5x as much at 99k Gaussians)."""
     xi = torch.zeros(6, requires_grad=True)
     opt = torch.optim.Adam([xi], lr=lr)
     wsum = weight.sum().clamp_min(1.0)

@@ -35,18 +35,28 @@ def still(tmp_path_factory):
     return scene, src, cls, sfm
 
 
-def test_still_scene_trains_to_a_clean_static_model(still, tmp_path):
+def _run_still(still, out, **over):
     torch.set_num_threads(1)  # deterministic, and faster than 2 on a busy 2-core machine
     scene, src, cls, sfm = still
     stage = _stage()
     params = dict(stage.PARAMS, iterations=ITERS, densify_start=100, densify_until=1.0, densify_stop=250,
-                  max_gaussians=30000, sh_degree=0, eval_every=100, checkpoint_every=0)
-    ctx = Context(out=tmp_path / "out", inputs={"source": src, "03_classify": cls, "04_sfm": sfm},
+                  max_gaussians=30000, sh_degree=0, eval_every=100, checkpoint_every=0, **over)
+    ctx = Context(out=out, inputs={"source": src, "03_classify": cls, "04_sfm": sfm},
                   params=params, show_progress=False)
     ctx.out.mkdir()
     counts = stage.run(ctx)
-    out = ctx.out
-    m = json.loads((out / "metrics.json").read_text())
+    return counts, json.loads((out / "metrics.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def still_run(still, tmp_path_factory):
+    out = tmp_path_factory.mktemp("still05") / "out"
+    return (out, *_run_still(still, out))
+
+
+def test_still_scene_trains_to_a_clean_static_model(still, still_run):
+    scene, src, cls, sfm = still
+    out, counts, m = still_run
 
     # held-out frames 4, 12, 20 (one in 8, mid-block), never trained on; measured 27.0 dB, SSIM 0.81 here at 300
     # steps (28.1 dB at 800, where 128x72 plateaus: bench/bench_static.py has the cpu
@@ -56,6 +66,14 @@ def test_still_scene_trains_to_a_clean_static_model(still, tmp_path):
     assert m["holdout"]["ssim"] >= 0.78, m["holdout"]
     assert m["train"]["psnr"] >= 26.0, m["train"]
     assert counts["psnr"] == m["holdout"]["psnr"]
+    # the polish (polish.py) then trained the held-out frames' delivered render: measured
+    # 27.6 -> 29.2 dB; 120 steps = 20 per held-out frame, each beside a trained one
+    pol = m["polish"]
+    assert pol["frames"] == 3 and pol["steps"] == 2 * 20 * 3
+    assert pol["holdout_after"]["psnr"] >= m["holdout"]["psnr"] + 1.0, pol
+    assert m["holdout"]["measured"] == "before the polish"
+    held = [f["psnr"] for f in m["frames"] if f["split"] == "holdout"]
+    assert abs(np.mean(held) - pol["holdout_after"]["psnr"]) < 1e-3   # the written renders are the polished ones
     assert counts["static_gaussians"] == m["gaussians"] > 20000   # densified beyond the init
     assert m["unregistered"] == [5] and counts["renders"] == FRAMES - 1
 
@@ -99,3 +117,15 @@ def test_still_scene_trains_to_a_clean_static_model(still, tmp_path):
     gt = depth[uv[ok, 1].astype(int), uv[ok, 0].astype(int)]
     rel = np.abs(cam[ok, 2] - gt) / gt
     assert ok.sum() > 1000 and np.median(rel) < 0.02, (ok.sum(), np.median(rel))
+
+
+def test_polish_trains_the_held_out_frames_without_costing_the_trained_ones(still, still_run, tmp_path):
+    """The same run without the polish: the held-out numbers (measured before it) are the
+    same, the trained frames lose nothing (measured 28.08 dB without, 28.17 with), the
+    held-out frames' delivered renders gain (27.6 -> 29.2 dB)."""
+    _, _, m = still_run
+    _, m0 = _run_still(still, tmp_path / "out", polish_steps=0)
+    assert m0["polish"]["steps"] == 0 and "measured" not in m0["holdout"]
+    assert m0["holdout"]["psnr"] == pytest.approx(m["holdout"]["psnr"], abs=1e-3)
+    assert m["train"]["psnr"] >= m0["train"]["psnr"] - 0.1, (m["train"], m0["train"])
+    assert m["polish"]["holdout_after"]["psnr"] >= m0["holdout"]["psnr"] + 1.0

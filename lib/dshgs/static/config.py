@@ -71,4 +71,8 @@ class StaticConfig:
                                 "interpolated pose) to the frozen model, on its static pixels (0 = off)", lo=0)
     pose_fit_lr: float = param(1e-3, "learning rate of that fit (with pose_fit_steps it bounds how far a camera "
                                "may move: a refinement, not a relocalisation)", lo=0, lo_open=True)
+    polish_steps: int = param(20, "after the held-out metrics are taken, this many steps per held-out frame, each "
+                              "with a trained frame beside it, so that the delivered render of those frames is "
+                              "trained too (polish.py; metrics.json keeps the held-out numbers from before; "
+                              "0 = off)", lo=0)
     checkpoint_every: int = param(500, "steps between resumable checkpoints (0 = off; the runner reads it)", lo=0)

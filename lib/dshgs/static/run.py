@@ -27,6 +27,7 @@ from ..train.pose_opt import fit_pose, refined_renderer
 from .outputs import frame_metrics, plot_curves, summarize, world_model
 from ..train.holdout import split_holdout
 from .config import StaticConfig
+from .polish import polish
 from .train import TrainData, eval_background, render_frames, train_static
 
 def _normalization(sfm_dir: Path, cams_json: Path, n_frames: int, xyz: np.ndarray, log) -> Normalization:
@@ -189,8 +190,43 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
     model = res.model
     cams, posed, pose_report = refine_cameras(model, res, data, cams, posed, frames, mask_dir, cfg, log)
     tcams = cams.at_size(Wt, Ht)
+    data = replace(data, cams=tcams)
+    bg = eval_background(cfg.background)
 
-    # -- outputs ---------------------------------------------------------------------------
+    split_of = {k: "holdout" for k in hold}
+    kernel = None
+    if cfg.mask_dilate_px > 0:
+        r = cfg.mask_dilate_px
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+    def render_and_score(c, k: int, write: bool = True) -> tuple[dict, torch.Tensor]:
+        """Frame c.frame_ids[k]'s metrics over the static pixels (outside the dilated dynamic
+        mask) at the frame size, and its render; `write`: its render and alpha written too."""
+        i = c.frame_ids[k]
+        img, alpha = render_frames(model, c, [k], cfg.sh_degree, bg)
+        if write:
+            io.write_image(out / "render" / f"{i:05d}.png", img[0].numpy())
+            io.write_image(out / "alpha" / f"{i:05d}.png", alpha[0].numpy())
+        frame = io.read_image(frames[i]).astype(np.float32) / 255.0
+        dyn = dynamic_mask(mask_dir, i, full).astype(np.uint8)
+        if kernel is not None and dyn.any():
+            dyn = cv2.dilate(dyn, kernel)
+        return {"frame": i, **frame_metrics(img[0].numpy(), frame, dyn == 0)}, img
+
+    def scored(k: int, write: bool = True) -> dict:
+        """render_and_score of training camera k, with its metrics at the training size."""
+        row, img = render_and_score(cams, k, write)
+        small, _ = render_frames(model, tcams, [k], cfg.sh_degree, bg) if (Wt, Ht) != full else (img, None)
+        ms = frame_metrics(small[0].numpy(), data.image(k).numpy(), data.weight(k).numpy() > 0)
+        return {**row, "split": split_of.get(k, "train"), "psnr_train_size": ms["psnr"],
+                "ssim_train_size": ms["ssim"]}
+
+    # the held-out frames measured first (generalisation), then trained on (the delivered render)
+    held_before, polish_report = None, None
+    if hold and cfg.polish_steps > 0:
+        held_before = [scored(k, write=False) for k in hold]
+        polish_report = polish(model, data, hold, cfg, log=log, progress=progress)
+
     with io.atomic_write(out / "checkpoint.pt") as tmp:
         torch.save({"model": model.state(), "normalization": norm.to_json(), "frame": "normalised",
                     "step": res.steps, "config": asdict(cfg), "frame_ids": list(cams.frame_ids)}, tmp)
@@ -198,46 +234,25 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
 
     save_ply(out / "static.ply", world_model(model, norm))
 
-    bg = eval_background(cfg.background)
-    split_of = {k: "holdout" for k in hold}
-    kernel = None
-    if cfg.mask_dilate_px > 0:
-        r = cfg.mask_dilate_px
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    def render_and_score(c, k: int) -> tuple[dict, torch.Tensor]:
-        """Write frame c.frame_ids[k]'s render and alpha at the frame size; its metrics over
-        the static pixels (outside the dilated dynamic mask), and the render."""
-        i = c.frame_ids[k]
-        img, alpha = render_frames(model, c, [k], cfg.sh_degree, bg)
-        io.write_image(out / "render" / f"{i:05d}.png", img[0].numpy())
-        io.write_image(out / "alpha" / f"{i:05d}.png", alpha[0].numpy())
-        frame = io.read_image(frames[i]).astype(np.float32) / 255.0
-        dyn = dynamic_mask(mask_dir, i, full).astype(np.uint8)
-        if kernel is not None and dyn.any():
-            dyn = cv2.dilate(dyn, kernel)
-        return {"frame": i, **frame_metrics(img[0].numpy(), frame, dyn == 0)}, img
-
-    per_frame = []
     it = range(len(cams.frame_ids))
-    for k in (progress(it, total=len(it), desc="05_static renders") if progress else it):
-        row, img = render_and_score(cams, k)
-        small, _ = render_frames(model, tcams, [k], cfg.sh_degree, bg) if (Wt, Ht) != full else (img, None)
-        ms = frame_metrics(small[0].numpy(), data.image(k).numpy(), data.weight(k).numpy() > 0)
-        per_frame.append({**row, "split": split_of.get(k, "train"),
-                          "psnr_train_size": ms["psnr"], "ssim_train_size": ms["ssim"]})
+    per_frame = [scored(k) for k in (progress(it, total=len(it), desc="05_static renders") if progress else it)]
     for i in guessed:  # rendered from the interpolated pose; scored at the frame size only
         row, _ = render_and_score(posed, posed.frame_ids.index(i))
         per_frame.append({**row, "split": "interpolated", "psnr_train_size": None, "ssim_train_size": None})
     per_frame.sort(key=lambda f: f["frame"])
 
-    def block(split: str) -> dict:
-        fr = [f for f in per_frame if f["split"] == split]
+    def block(split: str, rows: list | None = None) -> dict:
+        fr = [f for f in (per_frame if rows is None else rows) if f["split"] == split]
         return {"frames": len(fr), "psnr": summarize(fr, "psnr"), "ssim": summarize(fr, "ssim"),
                 "psnr_train_size": summarize(fr, "psnr_train_size"),
                 "ssim_train_size": summarize(fr, "ssim_train_size")}
 
+    holdout = block("holdout")
+    if held_before is not None:  # the model's held-out numbers are those from before the polish
+        polish_report["holdout_after"] = holdout
+        holdout = {**block("holdout", held_before), "measured": "before the polish"}
     metrics = {
-        "train": block("train"), "holdout": block("holdout"), "interpolated": block("interpolated"),
+        "train": block("train"), "holdout": holdout, "interpolated": block("interpolated"),
         "gaussians": len(model),
         "steps": res.steps, "planned_steps": res.planned_steps, "stopped_early_at": res.stopped_early,
         "relocated": res.relocated,
@@ -251,6 +266,7 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
         "config": asdict(cfg), "frames": per_frame,
     }
     metrics["pose_refinement"] = pose_report
+    metrics["polish"] = polish_report or {"steps_per_frame": cfg.polish_steps, "frames": 0, "steps": 0}
     io.write_json(out / "metrics.json", metrics)
     write_refined_cameras(cams_json, out / "cameras.json", posed, norm, pose_report)
     io.write_json(out / "curves.json", res.curves)

@@ -62,6 +62,10 @@ class VerifyConfig:
     verify_per_start: int = param(1500, "tracks seeded per pair", lo=0)
     verify_noise_k: float = param(5.0, "reprojection threshold: median + k x 1.4826 MAD of the static tracks", lo=0)
     verify_motion_bins: int = param(5, "... per track length and per quantile bin of image motion", lo=0)
+    verify_aperture_frac: float = param(0.006, "reprojection measured across the image structure only (the "
+                                        "aperture problem: a match on stripes may slide along them): each "
+                                        "observation weighted by its structure tensor over a Gaussian of this "
+                                        "fraction of the longer side (aperture.py; 0 = isotropic)", lo=0)
     verify_z: float = param(3.0, "depth tests: sigmas of inverse depth a violation must exceed", lo=0)
     verify_min_tracks: int = param(20, "a region needs this many tracks for any verdict", lo=0)
     verify_wilson_z: float = param(2.0, "verdicts on the Wilson bounds of the failure rates", lo=0)

@@ -26,6 +26,7 @@ import numpy as np
 
 from .. import io
 from .reconstruction import SfmResult, reconstruct
+from .aperture import aperture_weights
 from .tracks import chain_tracks
 from .verify import VERIFY_DEFAULTS, VerifyReport, verify_regions
 
@@ -165,6 +166,12 @@ def _at(m: np.ndarray, H: int, W: int) -> np.ndarray:
     return cv2.resize(m.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
 
 
+def _gray(rgb: np.ndarray, W: int, H: int) -> np.ndarray:
+    """A frame in grey at the tracks' size W x H."""
+    g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    return g if g.shape == (H, W) else cv2.resize(g, (W, H), interpolation=cv2.INTER_AREA)
+
+
 def verify_masks(result: SfmResult, first: list[np.ndarray], id_maps, pairs: list[dict],
                  params: dict, log: logging.Logger, image=None
                  ) -> tuple[list[np.ndarray], VerifyReport, dict]:
@@ -190,7 +197,11 @@ def verify_masks(result: SfmResult, first: list[np.ndarray], id_maps, pairs: lis
     first_dyn = np.array([first[f][r, c] for f, r, c in zip(f0, row, col)], bool)
     cam = next(iter(result.reconstruction.cameras.values()))
     t1 = time.perf_counter()
-    rep = verify_regions(tracks, poses, cam, points, regions, first_dyn, (W, H), p, id_maps)
+    info = None
+    if float(p["verify_aperture_frac"]) > 0 and image is not None and len(tracks):
+        info = aperture_weights(tracks.xy, tracks.frame, lambda f: _gray(image(f), W, H),
+                                float(p["verify_aperture_frac"]) * max(W, H))
+    rep = verify_regions(tracks, poses, cam, points, regions, first_dyn, (W, H), p, id_maps, info=info)
     t_test = time.perf_counter() - t1
     if p["verify_regions"] == "fine" and image is not None and rep.fails is not None:
         dyn, sure = fine_verdicts(rep, id_maps, image, len(first), (W, H), p)

@@ -8,6 +8,10 @@ reprojection error.
 
 `rays` are normalised image coordinates (x/z, y/z of the camera ray: pixels undistorted by
 the camera model), so the residual is exact for any camera model up to the focal scaling.
+With `info` [N,L,2,2] (aperture.py: each observation's structure tensor, normalised so its
+larger eigenvalue is 1) the fit and the residual are weighted: sum r^T W r. A match on a
+straight edge or a stripe is only measured across it (it may slide along, the aperture
+problem), so only that component is evidence; at a corner W = I and nothing changes.
 A track whose views share one camera centre (stage 04's rotation and fixed modes) has no
 depth: it is fitted as a direction (a point at infinity, depth inf), and its residual is
 how far its observations stray from one fixed ray, the multi-view test of a turning camera.
@@ -34,10 +38,11 @@ class TrackFit:
 
 
 def triangulate(rays: np.ndarray, valid: np.ndarray, R: np.ndarray, t: np.ndarray,
-                focal_px: float, iterations: int = 5) -> TrackFit:
+                focal_px: float, iterations: int = 5, info: np.ndarray | None = None) -> TrackFit:
     """rays [N,L,2] normalised coordinates; valid [N,L] bool; R [N,L,3,3], t [N,L,3] the
     world_to_camera of each observation's frame; focal_px converts normalised residuals to
-    pixels. Every track needs >= 2 valid observations."""
+    pixels; info [N,L,2,2] optional per-observation weights (None: identity). Every track
+    needs >= 2 valid observations."""
     rays = np.where(valid[..., None], rays, 0.0).astype(np.float64)
     P = np.concatenate([R, t[..., None]], axis=-1)  # [N,L,3,4]
     # DLT: u p3 - p1 = 0, v p3 - p2 = 0 per observation, rows normalised for conditioning
@@ -53,19 +58,25 @@ def triangulate(rays: np.ndarray, valid: np.ndarray, R: np.ndarray, t: np.ndarra
     # the track is its direction alone, a point at infinity
     shared = _shared_centre(R, t, valid)
     if shared.any():
-        Xh[shared] = _direction_fit(rays[shared], valid[shared], R[shared])
+        Xh[shared] = _direction_fit(rays[shared], valid[shared], R[shared],
+                                    None if info is None else info[shared])
     scale = np.linalg.norm(Xh[:, :3], axis=1)
     at_inf = shared | (np.abs(Xh[:, 3]) < 1e-9 * np.maximum(scale, 1e-300))
     X = np.where(at_inf[:, None], np.inf, Xh[:, :3] / np.where(at_inf, 1.0, Xh[:, 3])[:, None])
     fin = ~at_inf
     for _ in range(iterations if fin.any() else 0):
-        X[fin] = _gauss_newton_step(X[fin], rays[fin], valid[fin], R[fin], t[fin])
+        X[fin] = _gauss_newton_step(X[fin], rays[fin], valid[fin], R[fin], t[fin],
+                                    None if info is None else info[fin])
     # residuals: finite points in Euclidean form, points at infinity by their direction
     Xc = np.where(fin[:, None, None], np.einsum("nlij,nj->nli", R, np.where(fin[:, None], X, 0.0))
                   + t, np.einsum("nlij,nj->nli", R, Xh[:, :3]))
     z = Xc[..., 2]
     proj = Xc[..., :2] / np.where(np.abs(z) < 1e-300, 1e-300, z)[..., None]
-    res = np.linalg.norm(proj - rays, axis=-1) * float(focal_px)
+    d = proj - rays
+    if info is None:
+        res = np.linalg.norm(d, axis=-1) * float(focal_px)
+    else:
+        res = np.sqrt(np.maximum(np.einsum("nla,nlab,nlb->nl", d, info, d), 0.0)) * float(focal_px)
     res = np.where(valid, res, np.nan)
     depth = np.where(valid & fin[:, None], z, np.where(valid, np.inf, np.nan))
     n = valid.sum(1)
@@ -84,7 +95,8 @@ def _shared_centre(R: np.ndarray, t: np.ndarray, valid: np.ndarray, rel: float =
     return d.max(1) <= rel * size
 
 
-def _direction_fit(rays: np.ndarray, valid: np.ndarray, R: np.ndarray) -> np.ndarray:
+def _direction_fit(rays: np.ndarray, valid: np.ndarray, R: np.ndarray,
+                   info: np.ndarray | None = None) -> np.ndarray:
     """[N,4] homogeneous points at infinity (d, 0), d the world direction whose image best
     fits the rays of views sharing a centre: the DLT rows of R alone (the centre drops
     out, R (c + s d) + t = s R d), then Gauss-Newton on the reprojection error; d is turned
@@ -100,13 +112,14 @@ def _direction_fit(rays: np.ndarray, valid: np.ndarray, R: np.ndarray) -> np.nda
     # far along d stands in for the direction (its distance is irrelevant to the fit)
     zero = np.zeros(R.shape[:2] + (3,))
     for _ in range(5):
-        d = _gauss_newton_step(d, rays, valid, R, zero)
+        d = _gauss_newton_step(d, rays, valid, R, zero, info)
         d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
     return np.concatenate([d, np.zeros((len(d), 1))], axis=1)
 
 
-def _gauss_newton_step(X, rays, valid, R, t):
-    """One damped Gauss-Newton step of sum |proj(R X + t) - ray|^2 over the valid views."""
+def _gauss_newton_step(X, rays, valid, R, t, info=None):
+    """One damped Gauss-Newton step of sum r^T W r, r = proj(R X + t) - ray, over the valid
+    views (W = info, or the identity)."""
     Xc = np.einsum("nlij,nj->nli", R, X) + t
     z = Xc[..., 2]
     zs = np.where(np.abs(z) < 1e-12, 1e-12, z)
@@ -119,8 +132,13 @@ def _gauss_newton_step(X, rays, valid, R, t):
     dP[..., 0, 2] = -Xc[..., 0] / zs ** 2
     dP[..., 1, 2] = -Xc[..., 1] / zs ** 2
     J = np.einsum("nlab,nlbc->nlac", dP, R) * valid[..., None, None]
-    JtJ = np.einsum("nlai,nlaj->nij", J, J)
-    Jtr = np.einsum("nlai,nla->ni", J, r)
+    if info is None:
+        JtJ = np.einsum("nlai,nlaj->nij", J, J)
+        Jtr = np.einsum("nlai,nla->ni", J, r)
+    else:
+        WJ = np.einsum("nlab,nlbj->nlaj", info, J)
+        JtJ = np.einsum("nlai,nlaj->nij", J, WJ)
+        Jtr = np.einsum("nlai,nla->ni", WJ, r)
     damp = 1e-9 * np.trace(JtJ, axis1=1, axis2=2)[:, None, None] * np.eye(3)
     try:
         dx = np.linalg.solve(JtJ + damp, -Jtr[..., None])[..., 0]

@@ -224,13 +224,14 @@ def _region_at(id_map, u, v, scale_xy) -> np.ndarray:
 
 def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points: np.ndarray,
                    point_region: np.ndarray, first_dynamic: np.ndarray, size: tuple[int, int],
-                   params: dict, id_maps) -> VerifyReport:
+                   params: dict, id_maps, info: np.ndarray | None = None) -> VerifyReport:
     """tracks: chained tracks (tracks.py); poses: frame -> world_to_camera [4,4] of the
     registered frames; camera: the pycolmap Camera of the model (undistorts pixels);
     points [M,3] static SfM points and point_region [M] the instance most of each point's
     observations fall on (0: none); first_dynamic [N] bool: the track starts inside stage
     03's mask (such tracks are not noise references); size (W, H); id_maps: stage 01's
-    instance ids per frame (which region hides which static point)."""
+    instance ids per frame (which region hides which static point); info [N,L,2,2]: each
+    observation's aperture weight (aperture.py), None for isotropic residuals."""
     p = {**VERIFY_DEFAULTS, **params}
     W, H = size
     # observations in unregistered frames are dropped; a track needs >= 3 left
@@ -251,7 +252,7 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
     T = Ts[np.maximum(fr, 0)]
     R, t = T[..., :3, :3], T[..., :3, 3]
     focal = float(np.mean(np.asarray(camera.calibration_matrix())[[0, 1], [0, 1]]))
-    fit = triangulate(rays, valid, R, t, focal)
+    fit = triangulate(rays, valid, R, t, focal, info=None if info is None else info[keep])
     n_obs = valid.sum(1)
 
     # --- the matcher's noise on this clip: reference tracks outside stage 03's masks

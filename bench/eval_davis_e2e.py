@@ -112,6 +112,18 @@ def run_and_eval(source: Path, name: str, artifacts: Path, sets: list[str], log:
                         stdout=f, stderr=subprocess.STDOUT)
         subprocess.call(DSHGS + ["eval", str(out), "--gt", str(source), "--json", str(out / "eval.json")],
                         stdout=f, stderr=subprocess.STDOUT)
+    # the export is planned with the code of now: if it changed during the run (a checkout
+    # edited under a running bench) the export holds other keys' layers or 03's masks
+    # standing in for 04's (dog's row of 2026-12-23: J 0.744 of 03's masks for 04's 0.626)
+    try:
+        src = json.loads((out / "summary.json").read_text()).get("exported", {})
+    except (OSError, ValueError):
+        src = {}
+    if not (str(src.get("masks", "")).startswith("04_sfm") and str(src.get("render", "")).startswith("06_dynamic")):
+        rec["eval_error"] = f"the export is not this run's (masks from {src.get('masks')}, render from " \
+                            f"{src.get('render')}): the code changed during the run; run the clip again"
+        rec["total_minutes"] = round((time.perf_counter() - t0) / 60, 2)
+        return rec
     try:
         ev = json.loads((out / "eval.json").read_text())
         rec.update({"masks_J": ev["masks"]["J"], "masks_precision": ev["masks"].get("precision"),

@@ -262,6 +262,26 @@ def cmd_export(args) -> int:
     p = _plan_for_name(args, pipe, store)
     out = export(p, store, Path(args.out), sliced=args.sliced)
     print(f"exported {p.dataset} to {out}")
+    # what is not there, and why: a stage whose code changed since it ran is not exported
+    # (its artifact is another key's), and the export then falls back (03's masks for 04's)
+    from .export.artifacts import read_json_or_none
+
+    summ = read_json_or_none(out / "summary.json") or {}
+    missing = summ.get("missing") or {}
+    for item, why in missing.items():
+        print(f"  not exported: {item}: {why if len(why) <= 160 else why[:157] + '...'}")
+    from .export.artifacts import ITEMS, artifact_of, not_run_reason
+
+    for item, src in (summ.get("exported") or {}).items():
+        first, rel = ITEMS.get(item, [(None, None)])[0]
+        if first and not str(src).startswith(first):  # a fallback: say what it stands in for
+            why = (not_run_reason(p, first) if artifact_of(p, store, first) is None
+                   else f"stage {first} wrote no {rel}")
+            print(f"  {item} from {src}: {why if len(why) <= 140 else why[:137] + '...'}")
+            missing = {**missing, item: why}
+    stale = [i for i, w in missing.items() if "changed" in w]
+    if stale:
+        print(f"  to bring {', '.join(stale)} up to date: dshgs run {p.source_path} --name {p.dataset}")
     report = out / "report.html"
     if report.exists():
         print(f"report: {report.resolve()}")

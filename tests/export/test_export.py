@@ -260,6 +260,24 @@ def test_cli_export_by_name(full, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert f"report: {(tmp_path / 'cli' / 'report.html').resolve()}" in printed
     assert {q.name for q in (tmp_path / "cli").iterdir()} == LAYOUT
+    # the fake stages write no 04 masks and no 05 cameras.json: said, with what stands in
+    assert "  masks from 03_classify/masks: stage 04_sfm wrote no masks" in printed
+    assert "  cameras.json from 04_sfm/cameras.json: stage 05_static wrote no cameras.json" in printed
+
+
+def test_cli_export_says_what_is_missing_and_what_stands_in(tmp_path_factory, tmp_path, capsys):
+    """A run stopped after 03: the CLI names each item not exported and why, and that the
+    masks are 03's, standing in for 04's final masks."""
+    from dshgs.cli import main
+
+    p, store, _, _ = F.built(tmp_path_factory, "partial")
+    rc = main(["export", "fake", "--out", str(tmp_path / "cli"), "--artifacts", str(store.root),
+               "--config", str(p.pipeline.path)])
+    assert rc == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert any(ln.startswith("  not exported: cameras.json: stage 05_static has not run") for ln in lines), lines
+    assert any(ln.startswith("  not exported: static.ply: stage 05_static has not run") for ln in lines), lines
+    assert any(ln.startswith("  masks from 03_classify/masks: stage 04_sfm has not run") for ln in lines), lines
 
 
 def test_exported_cameras_keep_the_layouts_null_for_frames_sfm_did_not_register(tmp_path):

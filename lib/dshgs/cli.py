@@ -266,20 +266,16 @@ def cmd_export(args) -> int:
     # (its artifact is another key's), and the export then falls back (03's masks for 04's)
     from .export.artifacts import read_json_or_none
 
-    summ = read_json_or_none(out / "summary.json") or {}
-    missing = summ.get("missing") or {}
-    for item, why in missing.items():
-        print(f"  not exported: {item}: {why if len(why) <= 160 else why[:157] + '...'}")
-    from .export.artifacts import ITEMS, artifact_of, not_run_reason
+    def short(why: str, n: int) -> str:
+        return why if len(why) <= n else why[:n - 3] + "..."
 
-    for item, src in (summ.get("exported") or {}).items():
-        first, rel = ITEMS.get(item, [(None, None)])[0]
-        if first and not str(src).startswith(first):  # a fallback: say what it stands in for
-            why = (not_run_reason(p, first) if artifact_of(p, store, first) is None
-                   else f"stage {first} wrote no {rel}")
-            print(f"  {item} from {src}: {why if len(why) <= 140 else why[:137] + '...'}")
-            missing = {**missing, item: why}
-    stale = [i for i, w in missing.items() if "changed" in w]
+    summ = read_json_or_none(out / "summary.json") or {}
+    missing, stand_ins = summ.get("missing") or {}, summ.get("stand_ins") or {}
+    for item, why in missing.items():
+        print(f"  not exported: {item}: {short(why, 160)}")
+    for item, why in stand_ins.items():
+        print(f"  {item} from {summ['exported'][item]}: {short(why, 140)}")
+    stale = [i for i, w in {**missing, **stand_ins}.items() if "changed" in w]
     if stale:
         print(f"  to bring {', '.join(stale)} up to date: dshgs run {p.source_path} --name {p.dataset}")
     report = out / "report.html"

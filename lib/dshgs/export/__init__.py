@@ -5,7 +5,8 @@
 
 Each export item comes from one stage's artifact (ITEMS: the first candidate present wins);
 an item whose stage has not run (or, for the foreground, found nothing dynamic) is simply
-absent, and summary.json's "exported" / "missing" say which. Then the items other tools
+absent, and summary.json's "exported" / "missing" say which ("stand_ins": an item a later
+candidate provided, and why the first did not). Then the items other tools
 open are derived from them (`tools.py`): static.ply merged with 06's demoted Gaussians,
 dynamic.npz in world units, colmap/sparse/0 + colmap/images (undistorted, PINHOLE) +
 colmap/masks, transforms.json, and with `sliced=True` sliced/00000.ply per frame. Everything is written into a
@@ -53,13 +54,13 @@ def export(p: Plan, store: Store, out: Path, report: bool = True, sliced: bool =
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     try:
-        exported, missing = _copy_items(p, store, tmp)
+        exported, missing, stand_ins = _copy_items(p, store, tmp)
         derive_tool_items(p, store, tmp, exported, missing, sliced=sliced)
         videos = write_videos(tmp, source_dir(p, store), exported)
         if novel_views:
             videos.update(write_novel_views(p, store, tmp, missing))
         write_json_atomic(tmp / "summary.json", summary(p, store, exported, out_dir=tmp,
-                                                        missing=missing, videos=videos))
+                                                        missing=missing, videos=videos, stand_ins=stand_ins))
         if report:
             from .report import write_report
 
@@ -71,9 +72,10 @@ def export(p: Plan, store: Store, out: Path, report: bool = True, sliced: bool =
     return out
 
 
-def _copy_items(p: Plan, store: Store, tmp: Path) -> tuple[dict, dict]:
-    """Copy ITEMS into `tmp`; returns (exported {item: "stage/rel"}, missing {item: why})."""
-    exported, missing = {}, {}
+def _copy_items(p: Plan, store: Store, tmp: Path) -> tuple[dict, dict, dict]:
+    """Copy ITEMS into `tmp`; returns (exported {item: "stage/rel"}, missing {item: why},
+    stand_ins {item: why its preferred stage's copy is not the one exported})."""
+    exported, missing, stand_ins = {}, {}, {}
     dyn = step_of(p, "06_dynamic")
     man = store.manifest(p.dataset, "06_dynamic", dyn.key) if dyn is not None and dyn.cached else None
     nothing_moves = man is not None and (man.get("result") or {}).get("dynamic_gaussians") == 0
@@ -99,10 +101,12 @@ def _copy_items(p: Plan, store: Store, tmp: Path) -> tuple[dict, dict]:
             else:
                 shutil.copy2(src, tmp / item)
             exported[item] = f"{stage}/{rel}"
+            if why:  # a later candidate stands in (03's masks for 04's final ones)
+                stand_ins[item] = "; ".join(why)
             break
         else:
             missing[item] = "; ".join(why)
-    return exported, missing
+    return exported, missing, stand_ins
 
 
 def write_export_cameras(src: Path, dest: Path) -> None:

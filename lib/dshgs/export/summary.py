@@ -56,8 +56,9 @@ def find_number(obj: Any, keys: tuple[str, ...], depth: int = 3) -> float | int 
 
 
 def summary(p: Plan, store: Store, exported: dict, out_dir: Path | None = None,
-            missing: dict | None = None, videos: dict | None = None) -> dict:
-    """The summary.json dict of an export being written into `out_dir`."""
+            missing: dict | None = None, videos: dict | None = None, stand_ins: dict | None = None) -> dict:
+    """The summary.json dict of an export being written into `out_dir`; `stand_ins`: item ->
+    why the stage it is normally taken from did not provide it (a later stage's copy was)."""
     stages = {}
     for s in p.steps:
         man = manifest_of(p, store, s.name) if s.cached else None
@@ -67,7 +68,7 @@ def summary(p: Plan, store: Store, exported: dict, out_dir: Path | None = None,
                           "peak_rss_mb": (man or {}).get("peak_rss_mb"),
                           "counts": (man or {}).get("result", {})}
     return {"dataset": p.dataset, "source": str(p.source_path), "profile": p.profile, "sets": p.sets,
-            "exported": exported, "missing": missing or {}, "stages": stages,
+            "exported": exported, "missing": missing or {}, "stand_ins": stand_ins or {}, "stages": stages,
             "counts": counts(p, store, out_dir), "videos": videos or {}, "time": time.time(),
             "date": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 

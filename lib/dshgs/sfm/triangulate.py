@@ -8,8 +8,8 @@ reprojection error.
 
 `rays` are normalised image coordinates (x/z, y/z of the camera ray: pixels undistorted by
 the camera model), so the residual is exact for any camera model up to the focal scaling.
-With `info` [N,L,2,2] (aperture.py: each observation's structure tensor, normalised so its
-larger eigenvalue is 1) the fit and the residual are weighted: sum r^T W r. A match on a
+With `info` [N,L,2,2] (aperture.py: each observation's structure tensor, normalised to
+trace 2) the fit and the residual are weighted: sum r^T W r. A match on a
 straight edge or a stripe is only measured across it (it may slide along, the aperture
 problem), so only that component is evidence; at a corner W = I and nothing changes.
 A track whose views share one camera centre (stage 04's rotation and fixed modes) has no

@@ -48,8 +48,7 @@ def polish(model: GaussianModel, data: TrainData, untrained: list[int], cfg: Sta
     """Train `model` in place on `untrained` (positions into data.cams) with trained frames
     interleaved (polish_schedule); data.cams holds the cameras the outputs use. Returns the
     report for metrics.json (steps, seconds, frames)."""
-    order = polish_schedule(untrained, [k for k in data.train if k not in set(untrained)],
-                            cfg.polish_steps, cfg.seed)
+    order = polish_schedule(untrained, data.train, cfg.polish_steps, cfg.seed)
     report = {"steps_per_frame": cfg.polish_steps, "frames": len(untrained), "steps": len(order)}
     if not order:
         return report
@@ -74,8 +73,9 @@ def polish(model: GaussianModel, data: TrainData, untrained: list[int], cfg: Sta
             opt.zero_grad(set_to_none=True)
         losses.append(float(loss.detach()))
     report["seconds"] = round(time.perf_counter() - t0, 2)
-    report["loss_first_round"] = round(float(np.mean(losses[:2 * len(untrained)])), 5)
-    report["loss_last_round"] = round(float(np.mean(losses[-2 * len(untrained):])), 5)
+    per_round = len(order) // cfg.polish_steps
+    report["loss_first_round"] = round(float(np.mean(losses[:per_round])), 5)
+    report["loss_last_round"] = round(float(np.mean(losses[-per_round:])), 5)
     if log:
         log.info(f"05_static: polish: {len(order)} steps ({cfg.polish_steps} per frame not trained on x "
                  f"{len(untrained)}, each with a trained one) in {report['seconds']:.1f} s, loss "

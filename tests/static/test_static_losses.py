@@ -134,3 +134,36 @@ def test_closed_form_ssim_gradient_passes_gradcheck():
     m[3:8, 4:9] = 0.0
     p = pred.clone().requires_grad_(True)
     assert torch.autograd.gradcheck(lambda v: masked_ssim_map(v, gt, m)[0], (p,), eps=1e-6, atol=1e-8)
+
+
+def test_compiled_blur_is_the_zero_padded_gaussian_window():
+    # losses._blur runs the compiled kernel on the CPU (raster/kernel/blur.h). The blur of a
+    # unit impulse is the window's outer product, cut (not renormalised) at the border:
+    # zero padding, as the conv2d path and the normalised-convolution SSIM assume.
+    from dshgs.raster import cpu_ext
+    from dshgs.train import losses
+
+    if cpu_ext.load() is None:
+        import pytest
+
+        pytest.skip(f"compiled CPU kernel unavailable: {cpu_ext.failure_reason()}")
+    w = losses._window(torch.float64, torch.device("cpu"))
+    r = losses.SSIM_RADIUS
+    for y0, x0 in [(12, 17), (0, 0), (2, 38), (31, 1)]:
+        x = torch.zeros(1, 2, 32, 40, dtype=torch.float64)
+        x[0, 1, y0, x0] = 1.0
+        out = losses._blur(x)
+        ref = torch.zeros(32, 40, dtype=torch.float64)
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                if 0 <= y0 + dy < 32 and 0 <= x0 + dx < 40:
+                    ref[y0 + dy, x0 + dx] = w[dy + r] * w[dx + r]
+        assert float((out[0, 1] - ref).abs().max()) < 1e-16
+        assert float(out[0, 0].abs().max()) == 0.0
+    # random planes: the kernel, the conv2d path, float32 against float64
+    g = torch.Generator().manual_seed(3)
+    for shape in [(2, 5, 27, 48), (1, 1, 3, 4), (1, 3, 1, 1)]:
+        x = torch.rand(*shape, generator=g, dtype=torch.float64)
+        ref = losses._blur_conv(x)
+        assert float((losses._blur(x) - ref).abs().max()) < 1e-14
+        assert float((losses._blur(x.float()).double() - ref).abs().max()) < 1e-6

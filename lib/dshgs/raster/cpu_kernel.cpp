@@ -29,6 +29,7 @@
 //   kernel/simd.h              vector types and lane-wise primitives
 //   kernel/composite_simd.h    compositing, float32 SIMD over pixels
 //   kernel/projection.h        projection and covariance, forward and backward
+//   kernel/blur.h              separable zero-padded blur (the SSIM loss's window sums)
 //   this file                  the PyTorch glue and the bindings
 #include <torch/extension.h>
 
@@ -57,6 +58,7 @@ namespace {
 #include "kernel/simd.h"
 #include "kernel/composite_simd.h"
 #include "kernel/projection.h"
+#include "kernel/blur.h"
 
 void check_inputs(const torch::Tensor& means2d, const torch::Tensor& conics,
                   const torch::Tensor& colors, const torch::Tensor& opacities,
@@ -285,6 +287,24 @@ std::vector<torch::Tensor> covar_backward(torch::Tensor quats, torch::Tensor sca
     return {gq, gs};
 }
 
+// x [..., H, W] contiguous, taps [K] (K odd, same dtype): the separable blur of every
+// [H, W] plane by taps along W then along H, zero padding, same size.
+torch::Tensor blur_separable(torch::Tensor x, torch::Tensor taps) {
+    TORCH_CHECK(x.device().is_cpu() && x.is_contiguous() && x.dim() >= 2, "x must be contiguous CPU [..., H, W]");
+    TORCH_CHECK(taps.dim() == 1 && taps.size(0) % 2 == 1 && taps.is_contiguous() &&
+                    taps.scalar_type() == x.scalar_type(), "taps must be [K], K odd, x's dtype");
+    const int H = static_cast<int>(x.size(-2)), W = static_cast<int>(x.size(-1));
+    const int64_t P = H > 0 && W > 0 ? x.numel() / (static_cast<int64_t>(H) * W) : 0;
+    auto out = torch::empty_like(x);
+    if (P == 0) return out;
+    auto tmp = torch::empty_like(x);
+    AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "dshgs_blur_separable", [&] {
+        blur_planes<scalar_t>(x.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), tmp.data_ptr<scalar_t>(),
+                              P, H, W, taps.data_ptr<scalar_t>(), static_cast<int>(taps.size(0)));
+    });
+    return out;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
     m.def("forward", &forward, "tile-based Gaussian compositing (forward)");
     m.def("backward", &backward, "tile-based Gaussian compositing (backward)");
@@ -292,4 +312,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
     m.def("project_backward", &project_backward, "EWA projection (backward)");
     m.def("covar_forward", &covar_forward, "covariance from quaternion and scale (forward)");
     m.def("covar_backward", &covar_backward, "covariance from quaternion and scale (backward)");
+    m.def("blur_separable", &blur_separable, "separable zero-padded blur of [..., H, W] planes");
 }

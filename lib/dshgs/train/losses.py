@@ -19,6 +19,8 @@ import math
 import torch
 from torch import Tensor
 
+from ..raster import cpu_ext
+
 SSIM_SIGMA = 1.5
 SSIM_RADIUS = 5
 SSIM_C1 = 0.01 ** 2
@@ -57,9 +59,28 @@ def _kernels(channels: int, dtype: torch.dtype, device: torch.device) -> tuple[T
 
 
 def _blur(x: Tensor) -> Tensor:
-    """Separable 11x11 Gaussian blur of [B,C,H,W] with zero padding (the 'same' size): two
-    depthwise 1-D convolutions, O(HW) per channel. (A banded-matrix product, O(HW(H+W)),
-    was measured 1.3x faster at 128x72 but 2.5x slower at 384x216 and 5-10x at 960x540.)"""
+    """Separable 11x11 Gaussian blur of [B,C,H,W] with zero padding (the 'same' size). On
+    the CPU the compiled kernel's loops (raster/kernel/blur.h: ~5x faster than PyTorch's
+    depthwise conv2d at 480x270, where the four blurs were 70 % of the loss); elsewhere,
+    or without a compiler, two depthwise 1-D convolutions, O(HW) per channel. (A
+    banded-matrix product, O(HW(H+W)), was measured 1.3x faster at 128x72 but 2.5x slower
+    at 384x216 and 5-10x at 960x540.)"""
+    if x.device.type == "cpu" and not x.requires_grad:
+        ext = cpu_ext.load()
+        if ext is not None:
+            return ext.blur_separable(x.contiguous(), _taps(x.dtype))
+    return _blur_conv(x)
+
+
+def _taps(dtype: torch.dtype) -> Tensor:
+    key = ("taps", dtype)
+    if key not in _KERNELS:
+        _KERNELS[key] = _window(dtype, torch.device("cpu")).contiguous()
+    return _KERNELS[key]
+
+
+def _blur_conv(x: Tensor) -> Tensor:
+    """_blur by two depthwise conv2d calls (any device, differentiable)."""
     kw, kh = _kernels(x.shape[1], x.dtype, x.device)
     x = torch.nn.functional.conv2d(x, kw, padding=(0, SSIM_RADIUS), groups=x.shape[1])
     return torch.nn.functional.conv2d(x, kh, padding=(SSIM_RADIUS, 0), groups=x.shape[1])

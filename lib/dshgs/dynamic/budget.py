@@ -17,7 +17,12 @@ from 19.2 to 18.5 dB (new Gaussians split the few visits each one gets); judging
 interval against the one before grew it to 138k on the dip that every growth itself causes,
 for no gain (19.67 against 19.63 dB at 2000 steps) in twice the time. A trend over several
 intervals sees through that dip, but even it cost 0.8 dB there (18.80 against 19.63, cap
-20k -> 28k), so the default `budget_growth` is 1: a fixed cap, the rule opt-in. The cap
+20k -> 28k), so the default `budget_growth` is 1: a fixed cap, the rule opt-in. A larger cap
+from the start is another matter: with the rest of the run fixed, a cap of 60k instead of 20k
+gave every DAVIS mover tried 0.2-0.9 dB inside its masks (horsejump-high 20.84 -> 21.44,
+car-roundabout 21.49 -> 22.06, car-shadow 22.69 -> 23.56, bmx-trees 17.21 -> 17.44) for
+35-95 s more, so `budget_start` is 60k: the Gaussians are there while densification still
+places them, instead of arriving late and splitting the visits. The cap
 never passes the ceiling: `gaussians_per_dynamic_pixel` x the dynamic pixels of the
 training frames (a small mover gets a small layer), and `max_gaussians` (memory and time).
 """

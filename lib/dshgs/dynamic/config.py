@@ -59,7 +59,9 @@ class DynamicConfig:
     gaussians_per_dynamic_pixel: float = param(0.5, "... and at most this many per dynamic pixel of the training "
                                                "frames (at least the initial count): a small mover, a small layer",
                                                lo=0)
-    budget_start: int = param(20000, "the first cap on 4D Gaussians (at least the initial count)", lo=1)
+    budget_start: int = param(60000, "the first cap on 4D Gaussians (at least the initial count; the ceiling below "
+                              "keeps a small mover's layer small): 20k under-fitted every DAVIS mover tried "
+                              "(06 README)", lo=1)
     budget_growth: float = param(1.0, "error-driven budget: the cap grows by this factor after a refinement it "
                                  "cut short ... (1 = a fixed cap: on DAVIS horsejump-high every growth rule "
                                  "tried cost PSNR inside the masks; 1.5 is the tested rule)", lo=1)

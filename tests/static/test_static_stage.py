@@ -69,7 +69,16 @@ def test_still_scene_trains_to_a_clean_static_model(still, still_run):
     # the polish (polish.py) then trained the held-out frames' delivered render: measured
     # 27.6 -> 29.2 dB; 120 steps = 20 per held-out frame, each beside a trained one
     pol = m["polish"]
-    assert pol["frames"] == 3 and pol["steps"] == 2 * 20 * 3
+    assert pol["frames"] == 3 and pol["steps"] == 2 * 20 * (3 + 2)   # + the 2 (10 % of 20) trained worst
+    worst = pol["worst_trained"]
+    train_ids = {f["frame"] for f in m["frames"] if f["split"] == "train"}
+    assert len(worst) == 2 and {w["frame"] for w in worst} <= train_ids
+    assert worst[0]["psnr_before"] <= worst[1]["psnr_before"]
+    # the frames fitted worst are the clip's first two (content few frames see); their extra
+    # steps took them 26.17 -> 28.13 and 26.82 -> 28.38 dB (training size, static pixels)
+    assert {w["frame"] for w in worst} == {0, 1}, worst
+    for w in worst:
+        assert w["psnr_after"] >= w["psnr_before"] + 1.0, worst
     assert pol["holdout_after"]["psnr"] >= m["holdout"]["psnr"] + 1.0, pol
     assert m["holdout"]["measured"] == "before the polish"
     held = [f["psnr"] for f in m["frames"] if f["split"] == "holdout"]
@@ -121,7 +130,7 @@ def test_still_scene_trains_to_a_clean_static_model(still, still_run):
 
 def test_polish_trains_the_held_out_frames_without_costing_the_trained_ones(still, still_run, tmp_path):
     """The same run without the polish: the held-out numbers (measured before it) are the
-    same, the trained frames lose nothing (measured 28.08 dB without, 28.17 with), the
+    same, the trained frames lose nothing (measured 28.08 dB without, 28.46 with the worst-fitted ones polished too), the
     held-out frames' delivered renders gain (27.6 -> 29.2 dB)."""
     _, _, m = still_run
     _, m0 = _run_still(still, tmp_path / "out", polish_steps=0)

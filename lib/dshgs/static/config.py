@@ -75,4 +75,7 @@ class StaticConfig:
                               "with a trained frame beside it, so that the delivered render of those frames is "
                               "trained too (polish.py; metrics.json keeps the held-out numbers from before; "
                               "0 = off)", lo=0)
+    polish_worst: float = param(0.1, "... and as many steps for this fraction of the trained frames, those the "
+                                "model fits worst (lowest static PSNR after training: the clip's ends, content "
+                                "few frames see; 0 = held-out frames only)", lo=0, hi=1)
     checkpoint_every: int = param(500, "steps between resumable checkpoints (0 = off; the runner reads it)", lo=0)

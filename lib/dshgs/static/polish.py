@@ -12,7 +12,12 @@ cameras stay where they are. metrics.json keeps the held-out numbers from before
 (`holdout`) beside the ones after (`polish.holdout_after`), which measure fit, not
 generalisation.
 
-    report = polish(model, data, untrained, cfg, log=log, progress=progress)
+The trained frames the model fits worst get the same pass (`polish_worst`, the lowest
+static PSNR at the training size after training; `worst_trained`). On a moving camera they are the clip's ends: content
+there is seen by few frames, so it had few of the training steps (DAVIS car-roundabout:
+static pixels of frames 0 and 74 at 25.0 and 25.3 dB, the middle of the clip 28-31).
+
+    report = polish(model, data, untrained + worst_trained(model, data, cfg), cfg, log=log, progress=progress)
 """
 from __future__ import annotations
 
@@ -23,7 +28,7 @@ import numpy as np
 import torch
 
 from ..gaussians.model import GaussianModel
-from ..train.losses import photometric_loss
+from ..train.losses import masked_psnr, photometric_loss
 from .config import StaticConfig
 from .train import TrainData, _mix, background_color
 
@@ -43,13 +48,35 @@ def polish_schedule(untrained: list[int], trained: list[int], steps_each: int, s
     return order
 
 
+@torch.no_grad()
+def worst_trained(model: GaussianModel, data: TrainData, cfg: StaticConfig) -> list[tuple[int, float]]:
+    """(position, static PSNR) of the ceil(polish_worst x trained) trained frames the model
+    fits worst, worst first: each rendered at the training size against its static pixels."""
+    n = int(np.ceil(cfg.polish_worst * len(data.train))) if cfg.polish_steps > 0 else 0
+    if n <= 0:
+        return []
+    dev = model.means.device
+    viewmats, Ks = data.cams.viewmats.to(dev), data.cams.Ks.to(dev)
+    bg = torch.zeros(1, 3, device=dev)
+    scores = []
+    for k in data.train:
+        render, _, _ = model.render(viewmats[k:k + 1], Ks[k:k + 1], data.cams.width, data.cams.height,
+                                    sh_degree=cfg.sh_degree, backgrounds=bg)
+        scores.append((k, masked_psnr(render[0], data.image(k, dev), data.weight(k, dev))))
+    scores.sort(key=lambda kv: kv[1])
+    return scores[:n]
+
+
 def polish(model: GaussianModel, data: TrainData, untrained: list[int], cfg: StaticConfig,
-           log=None, progress: Callable | None = None) -> dict:
-    """Train `model` in place on `untrained` (positions into data.cams) with trained frames
-    interleaved (polish_schedule); data.cams holds the cameras the outputs use. Returns the
-    report for metrics.json (steps, seconds, frames)."""
-    order = polish_schedule(untrained, data.train, cfg.polish_steps, cfg.seed)
-    report = {"steps_per_frame": cfg.polish_steps, "frames": len(untrained), "steps": len(order)}
+           log=None, progress: Callable | None = None, worst: list[tuple[int, float]] | None = None) -> dict:
+    """Train `model` in place on `untrained` (positions into data.cams) and the `worst`
+    trained positions (worst_trained) with trained frames interleaved (polish_schedule);
+    data.cams holds the cameras the outputs use. Returns the report for metrics.json
+    (steps, seconds, frames)."""
+    worst = worst or []
+    order = polish_schedule(untrained + [k for k, _ in worst], data.train, cfg.polish_steps, cfg.seed)
+    report = {"steps_per_frame": cfg.polish_steps, "frames": len(untrained), "steps": len(order),
+              "worst_trained": [{"position": k, "psnr_before": round(v, 3)} for k, v in worst]}
     if not order:
         return report
     dev = model.means.device
@@ -77,7 +104,9 @@ def polish(model: GaussianModel, data: TrainData, untrained: list[int], cfg: Sta
     report["loss_first_round"] = round(float(np.mean(losses[:per_round])), 5)
     report["loss_last_round"] = round(float(np.mean(losses[-per_round:])), 5)
     if log:
-        log.info(f"05_static: polish: {len(order)} steps ({cfg.polish_steps} per frame not trained on x "
-                 f"{len(untrained)}, each with a trained one) in {report['seconds']:.1f} s, loss "
+        log.info(f"05_static: polish: {len(order)} steps ({cfg.polish_steps} per frame x {len(untrained)} "
+                 f"not trained on and {len(worst)} trained ones fitted worst"
+                 + (f" ({worst[0][1]:.2f}-{worst[-1][1]:.2f} dB)" if worst else "")
+                 + f", each with a trained one) in {report['seconds']:.1f} s, loss "
                  f"{report['loss_first_round']:.4f} -> {report['loss_last_round']:.4f}")
     return report

@@ -27,7 +27,7 @@ from ..train.pose_opt import fit_pose, refined_renderer
 from .outputs import frame_metrics, plot_curves, summarize, world_model
 from ..train.holdout import split_holdout
 from .config import StaticConfig
-from .polish import polish
+from .polish import polish, worst_trained
 from .train import TrainData, eval_background, render_frames, train_static
 
 def _normalization(sfm_dir: Path, cams_json: Path, n_frames: int, xyz: np.ndarray, log) -> Normalization:
@@ -223,9 +223,12 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
 
     # the held-out frames measured first (generalisation), then trained on (the delivered render)
     held_before, polish_report = None, None
-    if hold and cfg.polish_steps > 0:
-        held_before = [scored(k, write=False) for k in hold]
-        polish_report = polish(model, data, hold, cfg, log=log, progress=progress)
+    worst = worst_trained(model, data, cfg)
+    if (hold or worst) and cfg.polish_steps > 0:
+        held_before = [scored(k, write=False) for k in hold] if hold else None
+        polish_report = polish(model, data, hold, cfg, log=log, progress=progress, worst=worst)
+        for w in polish_report["worst_trained"]:
+            w["frame"] = cams.frame_ids[w.pop("position")]
 
     with io.atomic_write(out / "checkpoint.pt") as tmp:
         torch.save({"model": model.state(), "normalization": norm.to_json(), "frame": "normalised",
@@ -248,6 +251,9 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
                 "ssim_train_size": summarize(fr, "ssim_train_size")}
 
     holdout = block("holdout")
+    after = {f["frame"]: f["psnr_train_size"] for f in per_frame}
+    for w in (polish_report or {}).get("worst_trained", []):
+        w["psnr_after"] = after.get(w["frame"])
     if held_before is not None:  # the model's held-out numbers are those from before the polish
         polish_report["holdout_after"] = holdout
         holdout = {**block("holdout", held_before), "measured": "before the polish"}

@@ -80,8 +80,9 @@ class DynamicConfig:
     seed: int = param(0, "init sampling, frame order, splits")
     backend: str = param("auto", "rasteriser backend (`auto`: gsplat on CUDA, else cpu)",
                          choices=("auto", "cpu", "gsplat"))
-    threads: int = param(1, "torch CPU threads while the stage runs (restored after): the tensors are small and "
-                         "extra threads mostly add synchronisation", lo=1)
+    threads: int = param(2, "torch CPU threads while the stage runs (restored after). 2: with 60k 4D Gaussians "
+                         "DAVIS car-roundabout's 06 took 269 s against 312-411 s on one thread (1 suits a machine "
+                         "already loaded past its cores)", lo=1)
     checkpoint_every: int = param(300, "steps between resumable checkpoints (0 = off; the runner reads it)", lo=0)
 
     def densify(self, cap: int | None = None, refine_stop: int | None = None):

@@ -27,10 +27,12 @@ def _same_norm(d: dict, norm) -> bool:
 
 @contextmanager
 def cpu_threads(n: int):
-    """torch intra-op threads set to n inside the block (restored after). One thread is the
-    default on the CPU: the tensors here are small (thousands of Gaussians), so extra
-    threads mostly add synchronisation, which is ruinous on a shared, loaded machine
-    (measured: 8x slower per step with 2 threads at load 12 on 2 cores)."""
+    """torch intra-op threads set to n inside the block (restored after). The default is 2
+    (`threads`): with a 60k-Gaussian layer, DAVIS car-roundabout's 06 took 269 s on 2 threads
+    against 312-411 s on one (same inputs, the same 2-core machine, runs apart). With the
+    old 20k layer one thread was the default, because extra threads mostly added
+    synchronisation, which is ruinous on a machine loaded past its cores (measured: 8x slower
+    per step with 2 threads at load 12 on 2 cores): set threads=1 there."""
     old = torch.get_num_threads()
     torch.set_num_threads(max(1, n))
     try:

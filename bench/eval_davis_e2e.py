@@ -97,6 +97,8 @@ def run_and_eval(source: Path, name: str, artifacts: Path, sets: list[str], log:
     keys = _run_keys(log)
     rec["stage_seconds"] = manifest_field(store, keys, "wall_seconds")
     rec["stage_peak_mb"] = manifest_field(store, keys, "peak_rss_mb")
+    # a cached stage counts as it ran: the clip's cost, whatever this run had to redo
+    rec["stage_minutes"] = round(sum(v for v in rec["stage_seconds"].values() if v) / 60, 2)
     m6 = json.loads((store / "06_dynamic" / keys["06_dynamic"] / "metrics.json").read_text())
     m5 = json.loads((store / "05_static" / keys["05_static"] / "metrics.json").read_text())
     per = [p for p in (m6.get("per_frame") or {}).get("psnr", []) if p is not None]
@@ -136,6 +138,13 @@ def run_and_eval(source: Path, name: str, artifacts: Path, sets: list[str], log:
     return rec
 
 
+def _stage_minutes(rec: dict) -> float:
+    """Minutes of stage work of a clip's record (rows before stage_minutes: from stage_seconds)."""
+    if rec.get("stage_minutes") is not None:
+        return rec["stage_minutes"]
+    return round(sum(v for v in (rec.get("stage_seconds") or {}).values() if v) / 60, 2)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clips", default=",".join(CLIPS))
@@ -163,9 +172,9 @@ def main() -> None:
                 "clips": len(done),
                 "mean_render_psnr": round(sum(c["render_psnr"] for c in done) / len(done), 2),
                 "worst_frame_psnr": round(min(c["render_psnr_worst_frame"] for c in done), 2),
-                "max_minutes": max(c["total_minutes"] for c in done)}
+                "max_stage_minutes": max(_stage_minutes(c) for c in done)}
         blob["table_rows"] = [{"stage": "e2e", "backend": "cpu profile", "case": f"DAVIS {c['clip']} 480 px",
-                               "seconds": round(60 * c.get("total_minutes", c["run_minutes"]), 1),
+                               "seconds": round(60 * _stage_minutes(c), 1),
                                "metric": "render_psnr", "value": c.get("render_psnr"),
                                "notes": f"worst frame {_r(c.get('render_psnr_worst_frame'), 2)}; masks J "
                                         f"{_r(c.get('masks_J'), 3)}; code {c.get('commit', 'of 2026-12-18')}",

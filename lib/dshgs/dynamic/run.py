@@ -27,12 +27,10 @@ def _same_norm(d: dict, norm) -> bool:
 
 @contextmanager
 def cpu_threads(n: int):
-    """torch intra-op threads set to n inside the block (restored after). The default is 2
-    (`threads`): with a 60k-Gaussian layer, DAVIS car-roundabout's 06 took 269 s on 2 threads
-    against 312-411 s on one (same inputs, the same 2-core machine, runs apart). With the
-    old 20k layer one thread was the default, because extra threads mostly added
-    synchronisation, which is ruinous on a machine loaded past its cores (measured: 8x slower
-    per step with 2 threads at load 12 on 2 cores): set threads=1 there."""
+    """torch intra-op threads set to n inside the block (restored after); n is 06's `threads`
+    (why 2, and when 1: config.py and the stage README). On a machine loaded past its cores
+    extra threads mostly add synchronisation (measured: 8x slower per step with 2 threads at
+    load 12 on 2 cores)."""
     old = torch.get_num_threads()
     torch.set_num_threads(max(1, n))
     try:

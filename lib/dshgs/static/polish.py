@@ -28,9 +28,9 @@ import numpy as np
 import torch
 
 from ..gaussians.model import GaussianModel
-from ..train.losses import masked_psnr, photometric_loss
+from ..train.losses import photometric_loss
 from .config import StaticConfig
-from .train import TrainData, _mix, background_color
+from .train import TrainData, _mix, background_color, eval_background, frame_psnr
 
 
 def polish_schedule(untrained: list[int], trained: list[int], steps_each: int, seed: int) -> list[int]:
@@ -55,14 +55,9 @@ def worst_trained(model: GaussianModel, data: TrainData, cfg: StaticConfig) -> l
     n = int(np.ceil(cfg.polish_worst * len(data.train))) if cfg.polish_steps > 0 else 0
     if n <= 0:
         return []
-    dev = model.means.device
-    viewmats, Ks = data.cams.viewmats.to(dev), data.cams.Ks.to(dev)
-    bg = torch.zeros(1, 3, device=dev)
-    scores = []
-    for k in data.train:
-        render, _, _ = model.render(viewmats[k:k + 1], Ks[k:k + 1], data.cams.width, data.cams.height,
-                                    sh_degree=cfg.sh_degree, backgrounds=bg)
-        scores.append((k, masked_psnr(render[0], data.image(k, dev), data.weight(k, dev))))
+    bg = eval_background(cfg.background)
+    scores = [(k, p) for k in data.train
+              if (p := frame_psnr(model, data, k, cfg.sh_degree, bg)) is not None]
     scores.sort(key=lambda kv: kv[1])
     return scores[:n]
 
@@ -76,7 +71,7 @@ def polish(model: GaussianModel, data: TrainData, untrained: list[int], cfg: Sta
     worst = worst or []
     order = polish_schedule(untrained + [k for k, _ in worst], data.train, cfg.polish_steps, cfg.seed)
     report = {"steps_per_frame": cfg.polish_steps, "frames": len(untrained), "steps": len(order),
-              "worst_trained": [{"position": k, "psnr_before": round(v, 3)} for k, v in worst]}
+              "worst_trained": [{"frame": data.cams.frame_ids[k], "psnr_before": round(v, 3)} for k, v in worst]}
     if not order:
         return report
     dev = model.means.device

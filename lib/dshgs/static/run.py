@@ -227,8 +227,6 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
     if (hold or worst) and cfg.polish_steps > 0:
         held_before = [scored(k, write=False) for k in hold] if hold else None
         polish_report = polish(model, data, hold, cfg, log=log, progress=progress, worst=worst)
-        for w in polish_report["worst_trained"]:
-            w["frame"] = cams.frame_ids[w.pop("position")]
 
     with io.atomic_write(out / "checkpoint.pt") as tmp:
         torch.save({"model": model.state(), "normalization": norm.to_json(), "frame": "normalised",

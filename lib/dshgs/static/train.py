@@ -258,13 +258,17 @@ def eval_subset(holdout: list[int], n: int) -> list[int]:
     return [holdout[i] for i in pick]
 
 
+def frame_psnr(model, data: TrainData, k: int, sh_degree: int, bg: Tensor) -> float | None:
+    """PSNR of position k's render over its static pixels at the training size (None: none static)."""
+    w = data.weight(k)
+    if float(w.sum()) <= 0:
+        return None
+    img, _ = render_frames(model, data.cams, [k], sh_degree, bg)
+    return masked_psnr(img[0], data.image(k), w)
+
+
 def _holdout_psnr(model, data: TrainData, sh_degree: int, bg: Tensor, frames: list[int]) -> float:
-    psnrs = []
-    for k in frames:
-        img, _ = render_frames(model, data.cams, [k], sh_degree, bg)
-        w = data.weight(k)
-        if float(w.sum()) > 0:
-            psnrs.append(masked_psnr(img[0], data.image(k), w))
+    psnrs = [p for p in (frame_psnr(model, data, k, sh_degree, bg) for k in frames) if p is not None]
     return float(np.mean(psnrs)) if psnrs else math.nan
 
 

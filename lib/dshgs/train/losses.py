@@ -14,6 +14,7 @@ in [0,1], 1 = static (supervised).
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -72,11 +73,10 @@ def _blur(x: Tensor) -> Tensor:
     return _blur_conv(x)
 
 
+@functools.lru_cache(maxsize=None)
 def _taps(dtype: torch.dtype) -> Tensor:
-    key = ("taps", dtype)
-    if key not in _KERNELS:
-        _KERNELS[key] = _window(dtype, torch.device("cpu")).contiguous()
-    return _KERNELS[key]
+    """The 1-D window on the CPU, for the compiled blur."""
+    return _window(dtype, torch.device("cpu")).contiguous()
 
 
 def _blur_conv(x: Tensor) -> Tensor:

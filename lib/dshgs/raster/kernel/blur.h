@@ -39,20 +39,12 @@ void blur_planes(const T* in, T* out, T* tmp, int64_t P, int H, int W, const T* 
             const int y = static_cast<int>(i % H);
             const T* src = tmp + pl * plane;
             T* dst = out + i * W;
-            bool first = true;
-            for (int k = 0; k < K; ++k) {
-                const int yy = y + k - r;
-                if (yy < 0 || yy >= H) continue;
+            std::fill(dst, dst + W, T(0));  // 0 + w s is w s exactly: the same sums as without it
+            for (int k = std::max(0, r - y); k < std::min(K, H + r - y); ++k) {
                 const T wk = w[k];
-                const T* s = src + static_cast<int64_t>(yy) * W;
-                if (first) {
-                    for (int x = 0; x < W; ++x) dst[x] = wk * s[x];
-                    first = false;
-                } else {
-                    for (int x = 0; x < W; ++x) dst[x] += wk * s[x];
-                }
+                const T* s = src + static_cast<int64_t>(y + k - r) * W;
+                for (int x = 0; x < W; ++x) dst[x] += wk * s[x];
             }
-            if (first) std::fill(dst, dst + W, T(0));
         }
     }
 }

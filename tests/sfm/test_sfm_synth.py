@@ -122,3 +122,52 @@ def test_outputs_follow_the_agreed_formats(courtyard):
     assert courtyard["counts"]["deterministic"] is True and reg["determinism"]["num_threads"] == 1
     img = cv2.imread(str(out / "trajectory.png"))
     assert img is not None and img.shape[0] >= 400
+
+
+def test_incremental_mapper_stops_when_asked_and_returns_the_model_so_far(courtyard, tmp_path):
+    """colmap.map_incremental's stop_when ends COLMAP's run from its registration callback:
+    asked to stop at 6 frames, the one model holds exactly 6 (the full run holds all 20, as
+    the fixture shows) and the reason comes back. The bogus-camera rule built on it
+    (_bogus_once_grown) does not fire on this clip: its focal self-calibrates to the truth."""
+    from dshgs.sfm import reconstruction
+
+    frames = courtyard["src"] / "frames"
+    names = sorted(f.name for f in frames.glob("*.png"))
+    spec = camera_spec(io.read_json(courtyard["src"] / "camera.json"), "SIMPLE_RADIAL", True)
+    db = tmp_path / "database.db"
+    colmap.extract(db, frames, names, spec, None, 2000, 1)
+    colmap.match(db, "exhaustive", 10, 1, 0)
+    seen = []
+
+    def six(model):
+        seen.append(model.num_reg_images())
+        return "six frames" if model.num_reg_images() >= 6 else None
+
+    models, stopped = colmap.map_incremental(db, frames, tmp_path / "sparse", spec, 1, 0, 3, stop_when=six)
+    assert stopped == "six frames" and len(models) == 1 and models[0].num_reg_images() == 6
+    assert seen == [2, 3, 4, 5, 6]
+    models, stopped = colmap.map_incremental(db, frames, tmp_path / "sparse_b", spec, 1, 0, 3,
+                                             stop_when=reconstruction._bogus_once_grown(3))
+    assert stopped is None and models[0].num_reg_images() == FRAMES
+
+
+def test_bogus_rule_waits_for_a_grown_model():
+    """_bogus_once_grown: a bogus focal (0.009 x the longer side, DAVIS bmx-trees) stops the
+    run once the model holds `min_images` frames, not before (a young model's focal swings)."""
+    import pycolmap
+
+    from dshgs.sfm import reconstruction
+
+    class Model:
+        def __init__(self, n, focal):
+            self.n = n
+            self.cameras = {1: pycolmap.Camera(model="SIMPLE_RADIAL", width=480, height=270,
+                                               params=[focal, 240.0, 135.0, 0.0])}
+
+        def num_reg_images(self):
+            return self.n
+
+    rule = reconstruction._bogus_once_grown(10)
+    assert rule(Model(9, 4.3)) is None
+    assert "focal 4.3 px" in rule(Model(10, 4.3)) and "10 frames" in rule(Model(10, 4.3))
+    assert rule(Model(40, 576.0)) is None

@@ -262,9 +262,9 @@ def test_mapping_ladder_treats_a_model_without_points_as_failed(monkeypatch, tmp
     calls = []
 
     def fake(kind):
-        def run(db, image_dir, out, spec, threads, seed, min_model, names):
+        def run(db, image_dir, out, spec, threads, seed, min_model, names, stop_when=None):
             calls.append((kind, seed))
-            return [answers[(kind, seed)]]
+            return ([answers[(kind, seed)]], None) if kind == "incremental" else [answers[(kind, seed)]]
         return run
 
     monkeypatch.setattr(colmap, "map_incremental", fake("incremental"))
@@ -324,11 +324,11 @@ def test_mapping_ladder_holds_a_guessed_K_after_a_bogus_self_calibration(monkeyp
 
     calls = []
 
-    def run(db, image_dir, out, spec, threads, seed, min_model, names):
+    def run(db, image_dir, out, spec, threads, seed, min_model, names, stop_when=None):
         calls.append((seed, spec.refine))
         if spec.refine:
-            return [Model(19, 4.2)]
-        return [Model(80, spec.params[0])]
+            return [Model(19, 4.2)], None
+        return [Model(80, spec.params[0])], None
 
     monkeypatch.setattr(colmap, "map_incremental", run)
     p = {"mapper": "incremental", "mapper_retries": 3, "seed": 0, "num_threads": 1}
@@ -344,8 +344,8 @@ def test_mapping_ladder_holds_a_guessed_K_after_a_bogus_self_calibration(monkeyp
     assert "focal 4.2 px" in att[0]["bogus_camera"] and att[1]["bogus_camera"] is None
     # a bogus camera does not count, however many frames it holds: 80 frames at 4.2 px
     calls.clear()
-    monkeypatch.setattr(colmap, "map_incremental", lambda db, i, o, spec, t, seed, m, n: calls.append(
-        (seed, spec.refine)) or [Model(80, 4.2 if spec.refine else spec.params[0])])
+    monkeypatch.setattr(colmap, "map_incremental", lambda db, i, o, spec, t, seed, m, n, stop_when=None: calls.append(
+        (seed, spec.refine)) or ([Model(80, 4.2 if spec.refine else spec.params[0])], None))
     used, models, spec = reconstruction._map_with_retries(p, 40, tmp_path / "db", tmp_path, tmp_path, guess, 10,
                                                           {"warnings": [], "timings_s": {}},
                                                           logging.getLogger("test"))
@@ -354,7 +354,8 @@ def test_mapping_ladder_holds_a_guessed_K_after_a_bogus_self_calibration(monkeyp
     # a failed attempt whose camera is plausible goes on with the seeds, K still refined
     calls.clear()
     monkeypatch.setattr(colmap, "map_incremental",
-                        lambda db, i, o, spec, t, seed, m, n: calls.append((seed, spec.refine)) or [Model(19, 600.0)])
+                        lambda db, i, o, spec, t, seed, m, n, stop_when=None: calls.append((seed, spec.refine))
+                        or ([Model(19, 600.0)], None))
     monkeypatch.setattr(colmap, "map_global", lambda *a: [Model(10, 600.0)])
     (tmp_path / "db").write_bytes(b"")  # the global attempt maps a copy of the database
     reconstruction._map_with_retries(p, 40, tmp_path / "db", tmp_path, tmp_path, guess, 10,

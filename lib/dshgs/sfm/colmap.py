@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+from collections.abc import Callable
 from pathlib import Path
 
 import pycolmap
@@ -150,15 +151,23 @@ def incremental_options(spec: CameraSpec, num_threads: int, seed: int, min_model
     return opts
 
 
+class MapperStopped(Exception):
+    """Raised from a registration callback to end an incremental mapping run early."""
+
+
 def map_incremental(database: Path, image_dir: Path, out_dir: Path, spec: CameraSpec, num_threads: int,
-                    seed: int, min_model_size: int, image_names: list[str] | None = None
-                    ) -> list[pycolmap.Reconstruction]:
-    """Incremental SfM (COLMAP mapper); the models found, largest (most images) first.
-    image_names: map only these images (None: all)."""
+                    seed: int, min_model_size: int, image_names: list[str] | None = None,
+                    stop_when: Callable[[pycolmap.Reconstruction], str | None] | None = None
+                    ) -> tuple[list[pycolmap.Reconstruction], str | None]:
+    """Incremental SfM (COLMAP mapper); (the models found, largest (most images) first, and
+    why the run was stopped early or None). image_names: map only these images (None: all).
+    stop_when(model): asked after every registration with the model being grown; a reason
+    (not None) ends the run there and the models so far are returned as they are."""
     from ..progress import LogProgress
 
     out_dir.mkdir(parents=True, exist_ok=True)
     opts = incremental_options(spec, num_threads, seed, min_model_size)
+    opts.image_path = str(image_dir)
     if image_names:
         opts.image_names = list(image_names)
     # COLMAP's own log is quieted; a line every 30 s with the registrations so far replaces it
@@ -166,11 +175,32 @@ def map_incremental(database: Path, image_dir: Path, out_dir: Path, spec: Camera
     n_images = len(image_names) if image_names else len(image_ids_by_name(database))
     bar = LogProgress(None, desc=f"04_sfm mapper: image registrations ({n_images} images, "
                                  "all models and attempts)", log=logging.getLogger("dshgs.04_sfm.mapper"))
-    with quiet():
-        models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir), opts,
-                                              initial_image_pair_callback=lambda: bar.update(2),
-                                              next_image_callback=bar.update)
-    return sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
+    manager = pycolmap.ReconstructionManager()
+    stopped: str | None = None
+
+    def registered(k: int) -> None:
+        bar.update(k)
+        if stop_when is not None and manager.size():
+            why = stop_when(manager.get(manager.size() - 1))  # the model being grown is the last one
+            if why:
+                raise MapperStopped(why)
+
+    db = pycolmap.Database.open(str(database))
+    try:
+        pipeline = pycolmap.IncrementalPipeline(opts, db, manager)
+        cb = pycolmap.IncrementalPipelineCallback
+        pipeline.add_callback(cb.INITIAL_IMAGE_PAIR_REG_CALLBACK, lambda: registered(2))
+        pipeline.add_callback(cb.NEXT_IMAGE_REG_CALLBACK, lambda: registered(1))
+        with quiet():
+            try:
+                pipeline.run()
+            except MapperStopped as e:  # pybind11 hands the callback's exception back through run()
+                stopped = str(e)
+    finally:
+        db.close()
+    manager.write(str(out_dir))
+    models = [manager.get(i) for i in range(manager.size())]
+    return sorted(models, key=lambda r: r.num_reg_images(), reverse=True), stopped
 
 
 def map_global(database: Path, image_dir: Path, out_dir: Path, spec: CameraSpec, num_threads: int,

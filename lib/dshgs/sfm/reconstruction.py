@@ -299,6 +299,22 @@ def bogus_camera(camera: pycolmap.Camera) -> str | None:
     return f"distortion {max(extra, key=abs):.3g} (focal {focal:.0f} px)"
 
 
+def _bogus_once_grown(min_images: int):
+    """stop_when for the incremental mapper under a guessed K: the camera of a model that holds
+    `min_images` frames or more is bogus (bogus_camera). Smaller models are still finding their
+    focal (measured: a 20-frame synth courtyard goes 438, 149, 197 px over its first 5
+    frames, true 222). The bogus attempt would count for nothing and be made again with K
+    held, so every registration after this point is wasted; COLMAP would only drop the
+    model's frames at its next filtering and start another from the same matches (measured:
+    DAVIS bmx-trees, 5 models, 19 of 80 frames in the largest, 160 s)."""
+    def check(model) -> str | None:
+        if model.num_reg_images() < min_images:
+            return None
+        why = bogus_camera(next(iter(model.cameras.values())))
+        return f"{why} with {model.num_reg_images()} frames registered" if why else None
+    return check
+
+
 def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, work: Path, spec: CameraSpec,
                       min_model: int, reg: dict, log, image_names: list[str] | None = None) -> tuple[str, list]:
     """Map; while the largest model has fewer than `need` frames, try again: the same mapper
@@ -315,7 +331,9 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
     the fit hardly depends on the focal), the attempt registers none, whatever its frames,
     and is made again with K held at the guess; K stays held for the rest of the ladder (measured: DAVIS bmx-trees,
     refined focal 4 px in the largest model, 576 -> 3076 px with distortion 3.9 in the others,
-    19/80 frames; held at 576 px, 80/80). Returns (mapper, models, the camera spec used)."""
+    19/80 frames; held at 576 px, 80/80). The incremental mapper does not run such an attempt
+    to its end: it stops once a model of `min_model` frames has a bogus camera
+    (_bogus_once_grown). Returns (mapper, models, the camera spec used)."""
     other = "global" if p["mapper"] == "incremental" else "incremental"
     retries, seed0 = int(p["mapper_retries"]), int(p["seed"])
     ladder = [(p["mapper"], seed0 + k) for k in range(max(1, retries))] + ([(other, seed0)] if retries else [])
@@ -332,15 +350,20 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
             # view-graph calibration rewrites the database; later attempts must see the original
             db = work / f"database_{k}.db"
             shutil.copyfile(database, db)
-        fn = colmap.map_incremental if mapper == "incremental" else colmap.map_global
-        models = fn(db, image_dir, work / f"sparse_{k}", spec, p["num_threads"], seed, min_model, image_names)
+        args = (db, image_dir, work / f"sparse_{k}", spec, p["num_threads"], seed, min_model, image_names)
+        if mapper == "incremental":
+            models, stopped = colmap.map_incremental(
+                *args, stop_when=_bogus_once_grown(min_model) if spec.refine and not spec.known else None)
+        else:
+            models, stopped = colmap.map_global(*args), None
         got = models[0].num_reg_images() if models else 0
         points = models[0].num_points3D() if models else 0
         degenerate = got > 0 and points < MIN_POINTS_PER_FRAME * got
-        bogus = bogus_camera(next(iter(models[0].cameras.values()))) if models and spec.refine else None
+        bogus = stopped or (bogus_camera(next(iter(models[0].cameras.values()))) if models and spec.refine else None)
         usable = 0 if degenerate or bogus else got  # a bogus camera's poses are as much a guess
         attempts.append({"mapper": mapper, "seed": seed, "registered": got, "points": points,
-                         "degenerate": degenerate, "models": len(models), "intrinsics":
+                         "degenerate": degenerate, "models": len(models), "stopped_early": stopped is not None,
+                         "intrinsics":
                          "refined" if spec.refine else "held at the guess", "bogus_camera": bogus,
                          "seconds": round(time.perf_counter() - t0, 2)})
         if (usable, points) > best_key:

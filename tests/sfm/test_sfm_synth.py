@@ -169,5 +169,5 @@ def test_bogus_rule_waits_for_a_grown_model():
 
     rule = reconstruction._bogus_once_grown(10)
     assert rule(Model(9, 4.3)) is None
-    assert "focal 4.3 px" in rule(Model(10, 4.3)) and "10 frames" in rule(Model(10, 4.3))
+    assert "focal 4.3 px" in rule(Model(10, 4.3))
     assert rule(Model(40, 576.0)) is None

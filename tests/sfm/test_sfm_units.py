@@ -351,6 +351,28 @@ def test_mapping_ladder_holds_a_guessed_K_after_a_bogus_self_calibration(monkeyp
                                                           logging.getLogger("test"))
     assert calls == [(0, True), (0, False)] and spec.refine is False
     assert models[0].cameras[1].params[0] == 576.0
+    # the mapper stopped early (colmap.map_incremental's stop_when, on a grown model's bogus
+    # camera): the attempt counts as bogus with that reason, whatever its model says now, and
+    # is made again with K held; only an attempt refining a guessed K is watched
+    calls.clear()
+    watched = []
+
+    def stopping(db, i, o, spec, t, seed, m, n, stop_when=None):
+        calls.append((seed, spec.refine))
+        watched.append(stop_when is not None)
+        if spec.refine:
+            return [Model(11, 600.0)], "distortion 1.8 (focal 2202 px)"
+        return [Model(80, spec.params[0])], None
+
+    monkeypatch.setattr(colmap, "map_incremental", stopping)
+    reg = {"warnings": [], "timings_s": {}}
+    used, models, spec = reconstruction._map_with_retries(p, 40, tmp_path / "db", tmp_path, tmp_path, guess, 10,
+                                                          reg, logging.getLogger("test"))
+    assert calls == [(0, True), (0, False)] and watched == [True, False] and spec.refine is False
+    att = reg["mapping_attempts"]
+    assert [a["stopped_early"] for a in att] == [True, False]
+    assert att[0]["bogus_camera"] == "distortion 1.8 (focal 2202 px)" and models[0].num_reg_images() == 80
+    assert "(stopped early)" in reg["warnings"][0]
     # a failed attempt whose camera is plausible goes on with the seeds, K still refined
     calls.clear()
     monkeypatch.setattr(colmap, "map_incremental",

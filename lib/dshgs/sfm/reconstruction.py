@@ -310,8 +310,7 @@ def _bogus_once_grown(min_images: int):
     def check(model) -> str | None:
         if model.num_reg_images() < min_images:
             return None
-        why = bogus_camera(next(iter(model.cameras.values())))
-        return f"{why} with {model.num_reg_images()} frames registered" if why else None
+        return bogus_camera(next(iter(model.cameras.values())))
     return check
 
 
@@ -371,9 +370,10 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
         if usable >= need:
             break
         if bogus and not spec.known:
-            log.warning("04_sfm: %s mapper (seed %d) registered %d frames but its self-calibrated camera is "
+            log.warning("04_sfm: %s mapper (seed %d) %s %d frames but its self-calibrated camera is "
                         "bogus (%s): the clip does not determine the focal; again with K held at the guess "
-                        "(%.0f px)", mapper, seed, got, bogus, spec.params[0])
+                        "(%.0f px)", mapper, seed, "was stopped at" if stopped else "registered", got, bogus,
+                        spec.params[0])
             spec = dataclasses.replace(spec, refine=False)
             ladder.insert(k + 1, (mapper, seed))
             continue
@@ -391,6 +391,7 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
                                                 + f": {a['registered']} frames"
                                                 + (f" ({a['points']} points: degenerate)" if a["degenerate"] else "")
                                                 + (f" (bogus camera: {a['bogus_camera']})" if a["bogus_camera"] else "")
+                                                + (" (stopped early)" if a["stopped_early"] else "")
                                                 for a in attempts) + f"; kept {best[0]}")
         log.warning("04_sfm: %s", msg)
         reg["warnings"].append(msg)

@@ -150,24 +150,3 @@ def test_incremental_mapper_stops_when_asked_and_returns_the_model_so_far(courty
                                              stop_when=reconstruction._bogus_once_grown(3))
     assert stopped is None and models[0].num_reg_images() == FRAMES
 
-
-def test_bogus_rule_waits_for_a_grown_model():
-    """_bogus_once_grown: a bogus focal (0.009 x the longer side, DAVIS bmx-trees) stops the
-    run once the model holds `min_images` frames, not before (a young model's focal swings)."""
-    import pycolmap
-
-    from dshgs.sfm import reconstruction
-
-    class Model:
-        def __init__(self, n, focal):
-            self.n = n
-            self.cameras = {1: pycolmap.Camera(model="SIMPLE_RADIAL", width=480, height=270,
-                                               params=[focal, 240.0, 135.0, 0.0])}
-
-        def num_reg_images(self):
-            return self.n
-
-    rule = reconstruction._bogus_once_grown(10)
-    assert rule(Model(9, 4.3)) is None
-    assert "focal 4.3 px" in rule(Model(10, 4.3))
-    assert rule(Model(40, 576.0)) is None

@@ -301,6 +301,32 @@ def test_bogus_camera_matches_colmaps_own_bounds():
                                                           params=[4.2, 240.0, 135.0, 0.0]))
 
 
+class FakeModel:
+    """A mapped model as the ladder reads it: frames, 500 points per frame, one camera."""
+
+    def __init__(self, frames, focal):
+        self.f = frames
+        self.cameras = {1: pycolmap.Camera(model="SIMPLE_RADIAL", width=480, height=270,
+                                           params=[focal, 240.0, 135.0, 0.0])}
+
+    def num_reg_images(self):
+        return self.f
+
+    def num_points3D(self):
+        return 500 * self.f
+
+
+def test_bogus_rule_waits_for_a_grown_model():
+    """_bogus_once_grown: a bogus focal (0.009 x the longer side, DAVIS bmx-trees) stops the
+    run once the model holds `min_images` frames, not before (a young model's focal swings)."""
+    from dshgs.sfm import reconstruction
+
+    rule = reconstruction._bogus_once_grown(10)
+    assert rule(FakeModel(9, 4.3)) is None
+    assert "focal 4.3 px" in rule(FakeModel(10, 4.3))
+    assert rule(FakeModel(40, 576.0)) is None
+
+
 def test_mapping_ladder_holds_a_guessed_K_after_a_bogus_self_calibration(monkeypatch, tmp_path):
     """DAVIS bmx-trees: refining the guessed focal while mapping ran off (4 px in the largest
     model, 3076 px with distortion 3.9 in another) and 19 of 80 frames were registered;
@@ -310,18 +336,7 @@ def test_mapping_ladder_holds_a_guessed_K_after_a_bogus_self_calibration(monkeyp
 
     from dshgs.sfm import colmap, reconstruction
 
-    class Model:
-        def __init__(self, frames, focal):
-            self.f = frames
-            self.cameras = {1: pycolmap.Camera(model="SIMPLE_RADIAL", width=480, height=270,
-                                               params=[focal, 240.0, 135.0, 0.0])}
-
-        def num_reg_images(self):
-            return self.f
-
-        def num_points3D(self):
-            return 500 * self.f
-
+    Model = FakeModel
     calls = []
 
     def run(db, image_dir, out, spec, threads, seed, min_model, names, stop_when=None):

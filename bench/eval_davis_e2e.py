@@ -98,7 +98,7 @@ def run_and_eval(source: Path, name: str, artifacts: Path, sets: list[str], log:
     rec["stage_seconds"] = manifest_field(store, keys, "wall_seconds")
     rec["stage_peak_mb"] = manifest_field(store, keys, "peak_rss_mb")
     # a cached stage counts as it ran: the clip's cost, whatever this run had to redo
-    rec["stage_minutes"] = round(sum(v for v in rec["stage_seconds"].values() if v) / 60, 2)
+    rec["stage_minutes"] = _stage_minutes(rec)
     m6 = json.loads((store / "06_dynamic" / keys["06_dynamic"] / "metrics.json").read_text())
     m5 = json.loads((store / "05_static" / keys["05_static"] / "metrics.json").read_text())
     per = [p for p in (m6.get("per_frame") or {}).get("psnr", []) if p is not None]

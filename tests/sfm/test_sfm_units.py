@@ -336,14 +336,13 @@ def test_mapping_ladder_holds_a_guessed_K_after_a_bogus_self_calibration(monkeyp
 
     from dshgs.sfm import colmap, reconstruction
 
-    Model = FakeModel
     calls = []
 
     def run(db, image_dir, out, spec, threads, seed, min_model, names, stop_when=None):
         calls.append((seed, spec.refine))
         if spec.refine:
-            return [Model(19, 4.2)], None
-        return [Model(80, spec.params[0])], None
+            return [FakeModel(19, 4.2)], None
+        return [FakeModel(80, spec.params[0])], None
 
     monkeypatch.setattr(colmap, "map_incremental", run)
     p = {"mapper": "incremental", "mapper_retries": 3, "seed": 0, "num_threads": 1}
@@ -360,7 +359,7 @@ def test_mapping_ladder_holds_a_guessed_K_after_a_bogus_self_calibration(monkeyp
     # a bogus camera does not count, however many frames it holds: 80 frames at 4.2 px
     calls.clear()
     monkeypatch.setattr(colmap, "map_incremental", lambda db, i, o, spec, t, seed, m, n, stop_when=None: calls.append(
-        (seed, spec.refine)) or ([Model(80, 4.2 if spec.refine else spec.params[0])], None))
+        (seed, spec.refine)) or ([FakeModel(80, 4.2 if spec.refine else spec.params[0])], None))
     used, models, spec = reconstruction._map_with_retries(p, 40, tmp_path / "db", tmp_path, tmp_path, guess, 10,
                                                           {"warnings": [], "timings_s": {}},
                                                           logging.getLogger("test"))
@@ -376,8 +375,8 @@ def test_mapping_ladder_holds_a_guessed_K_after_a_bogus_self_calibration(monkeyp
         calls.append((seed, spec.refine))
         watched.append(stop_when is not None)
         if spec.refine:
-            return [Model(11, 600.0)], "distortion 1.8 (focal 2202 px)"
-        return [Model(80, spec.params[0])], None
+            return [FakeModel(11, 600.0)], "distortion 1.8 (focal 2202 px)"
+        return [FakeModel(80, spec.params[0])], None
 
     monkeypatch.setattr(colmap, "map_incremental", stopping)
     reg = {"warnings": [], "timings_s": {}}
@@ -392,8 +391,8 @@ def test_mapping_ladder_holds_a_guessed_K_after_a_bogus_self_calibration(monkeyp
     calls.clear()
     monkeypatch.setattr(colmap, "map_incremental",
                         lambda db, i, o, spec, t, seed, m, n, stop_when=None: calls.append((seed, spec.refine))
-                        or ([Model(19, 600.0)], None))
-    monkeypatch.setattr(colmap, "map_global", lambda *a: [Model(10, 600.0)])
+                        or ([FakeModel(19, 600.0)], None))
+    monkeypatch.setattr(colmap, "map_global", lambda *a: [FakeModel(10, 600.0)])
     (tmp_path / "db").write_bytes(b"")  # the global attempt maps a copy of the database
     reconstruction._map_with_retries(p, 40, tmp_path / "db", tmp_path, tmp_path, guess, 10,
                                      {"warnings": [], "timings_s": {}}, logging.getLogger("test"))

@@ -302,8 +302,8 @@ def bogus_camera(camera: pycolmap.Camera) -> str | None:
 def _bogus_once_grown(min_images: int):
     """stop_when for the incremental mapper under a guessed K: the camera of a model that holds
     `min_images` frames or more is bogus (bogus_camera). Smaller models are still finding their
-    focal (measured: a 20-frame synth courtyard goes 438, 149, 197 px over its first 5
-    frames, true 222). The bogus attempt would count for nothing and be made again with K
+    focal (measured: a 20-frame synth courtyard's models of 3, 4 and 5 frames had 438, 149
+    and 197 px, true 222). The bogus attempt would count for nothing and be made again with K
     held, so every registration after this point is wasted; COLMAP would only drop the
     model's frames at its next filtering and start another from the same matches (measured:
     DAVIS bmx-trees, 5 models, 19 of 80 frames in the largest, 160 s)."""

@@ -17,7 +17,8 @@ static PSNR at the training size after training; `worst_trained`). On a moving c
 there is seen by few frames, so it had few of the training steps (DAVIS car-roundabout:
 static pixels of frames 0 and 74 at 25.0 and 25.3 dB, the middle of the clip 28-31).
 
-    report = polish(model, data, untrained + worst_trained(model, data, cfg), cfg, log=log, progress=progress)
+    report = polish(model, data, untrained, cfg, log=log, progress=progress,
+                    worst=worst_trained(model, data, cfg))
 """
 from __future__ import annotations
 

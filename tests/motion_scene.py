@@ -20,7 +20,8 @@ from dshgs.match.delta import auto_delta
 from dshgs.match.dense import DenseFlowMatcher
 from dshgs.sfm.reconstruction import SfmResult
 from dshgs.sfm.refine_masks import verify_masks
-from dshgs.synth import generate
+from dshgs.synth import build_scene, generate
+from dshgs.synth.render import object_ids
 
 
 @dataclass
@@ -67,13 +68,21 @@ def exact_sfm(scene: Path, n_points: int = 6000, seed: int = 0) -> SfmResult:
     return SfmResult("known", rec, w2c, [f["file"] for f in cams["frames"]], (W, H), None, {})
 
 
-def run_scene(root: Path, name: str, frames: int, size: tuple[int, int]) -> MotionRun:
+def run_scene(root: Path, name: str, frames: int, size: tuple[int, int],
+              instances: str = "classical") -> MotionRun:
+    """instances: `classical` (stage 01's weights-free backend, the default) or `objects`
+    (the scene's own object ids, synth.render.object_ids: what a perfect instance segmenter
+    such as SAM2 would give, so that 03 and 04 are measured apart from stage 01)."""
     # one sample per pixel: 4 x faster to render, the same geometry
     scene = generate(name, root / name, frames=frames, size=size, seed=0, samples_per_side=1)
     paths = sorted((scene / "frames").glob("*.png"))
     imgs = load_frames(paths)
     gts = [io.read_mask(p) for p in sorted((scene / "masks").glob("*.png"))]
-    ids = get_backend("classical").run(imgs).ids
+    if instances == "objects":
+        spec = build_scene(name, frames=frames, size=size, seed=0)
+        ids = [object_ids(spec, t) for t in range(frames)]
+    else:
+        ids = get_backend("classical").run(imgs).ids
     delta, _, hop = auto_delta(len(imgs), lambda t: imgs[t])
     m = DenseFlowMatcher(chain=True, hop=hop)
     pairs = []

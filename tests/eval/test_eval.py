@@ -105,6 +105,26 @@ def test_jaccard_4x4_hand_values():
         jaccard(np.zeros((4, 4)), np.zeros((4, 5)))
 
 
+def test_instance_oracle_picks_the_ids_mostly_inside_the_ground_truth():
+    from dshgs.eval.metrics import instance_oracle
+
+    ids = np.array([[1, 1, 2, 2],
+                    [1, 1, 2, 2],
+                    [3, 3, 0, 0],
+                    [3, 3, 0, 0]])
+    gt = np.zeros((4, 4), bool)
+    gt[:2, :2] = True        # id 1 wholly inside
+    gt[0, 2:] = True         # id 2: 2 of 4 pixels, not more than half
+    gt[2:, 0] = True
+    gt[2, 1] = True          # id 3: 3 of 4
+    gt[3, 3] = True          # id 0 (no instance) is never picked
+    want = np.isin(ids, [1, 3])
+    np.testing.assert_array_equal(instance_oracle(ids, gt), want)
+    # an id map at half the size is resized, nearest, to the ground truth's
+    big = np.kron(gt, np.ones((2, 2), bool))
+    np.testing.assert_array_equal(instance_oracle(ids, big), np.kron(want, np.ones((2, 2), bool)))
+
+
 # --------------------------------------------------------------------------- F
 def test_seg2bmap_square_boundary_is_offset_towards_origin():
     # 2x2 square at rows 1-2, cols 1-2: boundary = 3x3 ring at rows 0-2, cols 0-2.

@@ -412,3 +412,28 @@ def test_full_size_frame_has_many_sift_features():
 
     assert variation(r.rgb) < 0.85 * variation(aliased)
     assert np.abs(r.rgb.mean() - aliased.mean()) < 0.01
+
+
+@pytest.mark.parametrize("name", ["street", "courtyard"])
+def test_object_ids_agree_with_the_rendered_masks_and_depth(name):
+    """The id map a perfect instance segmenter would give: its movers' pixels are exactly the
+    moving mask of a one-sample render (the same centre rays), every mover and the ground
+    appear, and each id's pixels lie at that object's depth (the ground plane's ray depth)."""
+    from dshgs.synth.render import object_ids
+
+    spec = build_scene(name, frames=6, size=(96, 54))
+    n_static = len(spec.planes) + len(spec.static_boxes)
+    seen = set()
+    for t in (0, 5):
+        ids = object_ids(spec, t)
+        r = render_frame(spec, t, samples_per_side=1)
+        np.testing.assert_array_equal(ids > n_static, r.mask)
+        seen |= set(np.unique(ids).tolist())
+        # pixels of the ground plane (id 1 when it is the first plane) at its analytic depth
+        g = next(i for i, p in enumerate(spec.planes) if p.name == "ground") + 1
+        origin, dirs = pixel_rays(spec.K, spec.world_to_camera[t], 96, 54, np.array([[0.5, 0.5]]))
+        tg = (spec.planes[g - 1].point - origin) @ spec.planes[g - 1].normal / (dirs @ spec.planes[g - 1].normal)
+        on = (ids == g).ravel()
+        assert on.sum() > 100
+        np.testing.assert_allclose(r.depth.ravel()[on], tg[on], rtol=1e-4)
+    assert set(range(n_static + 1, n_static + len(spec.movers) + 1)) <= seen   # every mover seen

@@ -216,12 +216,80 @@ def test_verify_regions_contact_finds_oncoming_traffic():
     assert abs(g["camera_height"] - 1.3) < 0.01
     assert rows[2]["fail_reprojection"] < 0.2 and not rows[2]["fail_depth_order"]  # blind to both
     assert rows[2]["verdict"] == "dynamic" and rows[2]["decided_by"] == "contact", rows[2]
-    assert rows[4]["judged_contact"] >= 20 and rows[4]["fail_contact"] == 0.0
+    # nearly every box track is judged now (each is carried down to where the box meets the road);
+    # measured 1 of 150 fails: a track seen along the direction of travel, its depth loose
+    assert rows[4]["judged_contact"] >= 0.9 * rows[4]["tracks"] and rows[4]["fail_contact"] <= 0.02, rows[4]
     assert rows[4]["verdict"] == "static" and rows[1]["verdict"] == "static"
     # without the contact test the car passes
     off = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H),
                          {"verify_contact": False}, maps)
     assert {r["id"]: r for r in off.rows}[2]["verdict"] != "dynamic"
+
+
+def test_contact_reading_is_carried_down_to_where_a_region_meets_the_ground():
+    """The oncoming car of the test above, seen only by tracks on its upper half (a dark,
+    plain lower body gives the matcher nothing): none lies in the band along its lower
+    edge, so a test of the band alone cannot judge it. Each observation carried down its
+    image column to the contact, at its own depth, reads the car's lower edge: 0.65 m over
+    the road (k = 1/2), above 0.35 x the camera's 1.3 m. The box standing on the road reads
+    its contact on the ground."""
+    L = 5
+    poses = _poses(L, step=(0.0, 0.0, 1.0), yaw_step=0.0)
+    rng = np.random.default_rng(5)
+
+    def static(lo, hi, n):
+        return np.repeat(rng.uniform(lo, hi, size=(n, 3))[:, None], L, axis=1)
+
+    road = static([-4, 1.3, 7], [4, 1.3, 30], 900)
+    wall = static([-6, -3, 40], [6, 1.2, 40.2], 300)
+    box = static([1.5, 0.3, 10.0], [2.5, 0.8, 10.2], 150)       # upper part of a box down to y = 1.3
+    car0 = rng.uniform([-1.2, 0.3, 14.0], [-0.2, 0.8, 14.1], size=(200, 3))   # upper half of the car
+    car = np.stack([car0 + [0, 0, -1.0 * t] for t in range(L)], axis=1)
+    tracks = _tracks_of({1: road, 2: car, 3: wall, 4: box}, poses, 0.2, rng)
+    # stage 01 segments the whole car and the whole box, down to the road: hulls of the full faces
+    full = {2: np.stack([np.array([[-1.2, 0.3, 14.0], [-0.2, 0.3, 14.0], [-1.2, 1.3, 14.0], [-0.2, 1.3, 14.0]])
+                         + [0, 0, -1.0 * t] for t in range(L)], axis=1),
+            4: np.repeat(np.array([[1.5, 0.3, 10.0], [2.5, 0.3, 10.0], [1.5, 1.3, 10.0], [2.5, 1.3, 10.0]])[:, None],
+                         L, axis=1)}
+    maps = _id_maps(Tracks(np.concatenate([tracks.xy] + [np.stack([_project(poses[t], P[:, t])[0] for t in range(L)], 1)
+                                                         for P in full.values()]),
+                           np.zeros((len(tracks) + 8, L), np.int64),
+                           np.r_[tracks.region, np.full(4, 2), np.full(4, 4)]), L)
+    seen = np.ones(len(tracks), bool)
+    for t in range(L):
+        x = np.clip(np.round(tracks.xy[:, t]).astype(int), 0, [W - 1, H - 1])
+        seen &= (tracks.region != 1) | (maps[t][x[:, 1], x[:, 0]] == 1)
+    tracks = Tracks(tracks.xy[seen], tracks.frame[seen], tracks.region[seen])
+    points = np.concatenate([road[:, 0], wall[:, 0], box[:, 0]])
+    tags = np.r_[np.ones(len(road), np.int64), np.full(len(wall), 3), np.full(len(box), 4)]
+
+    def rows(params):
+        rep = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H),
+                             params, maps)
+        return {r["id"]: r for r in rep.rows}
+
+    band_only = rows({"verify_contact_reach_frac": 0.0})
+    assert band_only[2]["fail_contact"] is None and band_only[2]["verdict"] != "dynamic", band_only[2]
+    carried = rows({})
+    assert carried[2]["verdict"] == "dynamic" and carried[2]["decided_by"] == "contact", carried[2]
+    assert carried[2]["fail_contact"] >= 0.9, carried[2]
+    assert carried[4]["judged_contact"] >= 100 and carried[4]["fail_contact"] <= 0.02, carried[4]
+    assert carried[4]["verdict"] == "static", carried[4]
+
+
+def test_contact_below_follows_a_region_down_to_its_band():
+    from dshgs.sfm.contact import contact_band, contact_below
+
+    idm = np.array([[2, 2, 3],
+                    [2, 2, 3],
+                    [2, 5, 3],
+                    [1, 1, 1]])
+    band = contact_band(idm, np.array([1]), 1)
+    np.testing.assert_array_equal(band, [[0, 0, 0], [0, 0, 0], [1, 1, 1], [0, 0, 0]])
+    below = contact_below(idm, band)
+    # column 0: region 2 runs down to its band at row 2; column 1: region 2 stops at row 1
+    # (region 5 below it), region 5 is its own band; the ground itself is not in a band
+    np.testing.assert_array_equal(below, [[2, -1, 2], [2, -1, 2], [2, 2, 2], [-1, -1, -1]])
 
 
 def test_verify_regions_blames_depth_order_on_the_stale_points_of_a_smaller_region():

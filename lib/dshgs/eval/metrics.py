@@ -52,6 +52,22 @@ def jaccard(pred: np.ndarray, gt: np.ndarray) -> float:
     return float(np.count_nonzero(p & g) / union)
 
 
+def instance_oracle(ids: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """bool [H,W]: the instances of one frame's id map `ids` (0 = none) more than half of
+    whose pixels are ground truth: the best mask any verdict per (instance, frame) can give
+    with those instances (the id map is resized, nearest, to the ground truth's size)."""
+    import cv2
+
+    g = _as_mask(gt, "gt")
+    idm = np.asarray(ids).astype(np.int64)
+    if idm.shape != g.shape:
+        idm = cv2.resize(idm.astype(np.float32), g.shape[::-1], interpolation=cv2.INTER_NEAREST).astype(np.int64)
+    n = np.bincount(idm.ravel())
+    inside = np.bincount(idm.ravel(), weights=g.ravel().astype(np.float64), minlength=len(n))
+    pick = np.flatnonzero((inside * 2 > n) & (np.arange(len(n)) > 0))
+    return np.isin(idm, pick)
+
+
 def seg2bmap(seg: np.ndarray) -> np.ndarray:
     """Boundary map [H,W] bool of a mask, as DAVIS's seg2bmap (D. Martin, BSDS).
 

@@ -86,11 +86,15 @@ class VerifyConfig:
                                         "its boundary pixels mix two surfaces", lo=0)
     verify_contact: bool = param(True, "the contact test: where a region meets the ground in the image, its "
                                  "static reading must not float above the ground (oncoming traffic)")
-    verify_contact_float: float = param(0.5, "contact: the most a static region's contact may float above "
+    verify_contact_float: float = param(0.35, "contact: the most a static region's contact may float above "
                                         "the ground, x the camera's height", lo=0, lo_open=True)
     verify_contact_band_frac: float = param(0.015, "contact: the band above a region's lower boundary "
                                             "(x the longer side of the id maps) whose pixel this far "
                                             "below must be ground", lo=0, lo_open=True)
+    verify_contact_reach_frac: float = param(0.1, "contact: a region's observation this far (x the longer side of "
+                                             "the id maps) above where it meets the ground is carried down to "
+                                             "that contact at its depth (0: only observations in the band)",
+                                             lo=0)
     verify_remap_change: float = param(0.05, "re-run SfM when the masks changed by this share of pixels (of the "
                                        "first pass's dynamic pixels, at least 0.1 % of all)", lo=0)
 

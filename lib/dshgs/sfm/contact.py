@@ -7,14 +7,29 @@ hc the camera's height: a wheel at h = 0 floats at (1 - k) hc).
 
     ground = fit_ground_plane(points, centres, ups)          # None without a clear ground
     band = contact_band(id_map, ground_ids, gap_px)           # pixels just above the ground
+    below = contact_below(id_map, band)                       # each pixel's contact row, -1
+    flat = flat_ground_map(px, on_plane, shape, cell)         # ground instance on the plane
 
 The ground is the largest plane of the static SfM points (RANSAC) that every camera sees
 from above, its normal within 30 degrees of the cameras' mean up direction; hc is the
 cameras' median height over it. A region's observation is at its contact when the pixel
 `gap` below it belongs to a ground region (an instance whose own tracks triangulate mostly
-onto the plane). A static object standing on the ground meets it at a height near 0 (a car's sill
-at ~0.15 hc); `verify_contact_float` (0.5 hc) is far above that and below what oncoming
-traffic reads as (k <= 0.5 when it drives at the camera's speed or faster).
+onto the plane). A track need not lie in that band: each observation is carried down its
+image column, inside its region, to the contact, at its own depth in that camera. That is
+exact for a face square to the view; for one that recedes downwards (a box's top, a slope)
+the contact is nearer than the carried depth, so the reading lies lower: carrying can only
+understate a float. On the synth street scene with one instance per object, the band
+alone judged 2 of the oncoming car's 142 tracks; carried, 51 are judged and 50 float.
+The contact is trusted only where the ground instance below it is ground in 3D (2 or more
+of its tracks near that pixel, at least half of them on the plane): on the synth `still` scene stage 01's classical
+instances give the foot of a side wall to the floor's instance, and that wall's carried
+reading, 0.8 m up the wall, would read as a float.
+
+A static object standing on the ground meets it at a height near 0 (a car's sill at ~0.15
+hc); `verify_contact_float` (0.35 hc) leaves more than twice that and is below what oncoming
+traffic reads as: its lower edge reads (1 - k) hc with k = v_cam / (v_cam + v_car), so
+traffic at 0.54 x the camera's speed or faster floats by more (the street scene's oncoming
+car: 0.57 hc).
 """
 from __future__ import annotations
 
@@ -116,3 +131,45 @@ def contact_band(id_map: np.ndarray, ground_ids: np.ndarray, gap: int) -> np.nda
     if gap < idm.shape[0]:
         below[:-gap] = idm[gap:]
     return np.isin(below, ground_ids) & ~np.isin(idm, ground_ids) & (idm > 0)
+
+
+def contact_below(id_map: np.ndarray, band: np.ndarray) -> np.ndarray:
+    """int [h,w]: for each pixel, the row of the first `band` pixel at or below it in its
+    column that is reached without leaving its region (-1: none). A region's reading is
+    carried down to where it meets the ground: a track need not lie in the band itself."""
+    idm = np.asarray(id_map).astype(np.int64)
+    h, w = idm.shape
+    out = np.full((h, w), -1, np.int64)
+    nxt = np.full(w, -1, np.int64)
+    for r in range(h - 1, -1, -1):
+        same = idm[r] == idm[min(r + 1, h - 1)] if r + 1 < h else np.zeros(w, bool)
+        nxt = np.where(band[r], r, np.where(same, nxt, -1))
+        out[r] = nxt
+    return out
+
+
+def flat_ground_map(px: np.ndarray, on_plane: np.ndarray, shape: tuple[int, int], cell: int,
+                    min_tracks: int = 2, share: float = 0.5) -> np.ndarray:
+    """bool [h,w]: where at least `min_tracks` of the ground regions' observations `px`
+    [M,2] (x, y at the map's size) lie within the 3 x 3 cells of `cell` pixels around a
+    pixel and at least `share` of them on the plane (`on_plane` [M]): where the ground
+    instance is ground in 3D, not the foot of a wall that stage 01 gave to the floor."""
+    h, w = shape
+    cell = max(1, int(cell))
+    gh, gw = h // cell + 1, w // cell + 1
+    tot = np.zeros((gh + 2, gw + 2))
+    onp = np.zeros((gh + 2, gw + 2))
+    if len(px):
+        cx = np.clip(np.floor(px[:, 0] / cell).astype(int), 0, gw - 1) + 1
+        cy = np.clip(np.floor(px[:, 1] / cell).astype(int), 0, gh - 1) + 1
+        np.add.at(tot, (cy, cx), 1.0)
+        np.add.at(onp, (cy, cx), on_plane.astype(np.float64))
+
+    def box3(a):
+        return sum(a[1 + dy:gh + 1 + dy, 1 + dx:gw + 1 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+
+    t3, o3 = box3(tot), box3(onp)
+    ok = (t3 >= min_tracks) & (o3 >= share * t3)
+    rows = np.minimum(np.arange(h) // cell, gh - 1)
+    cols = np.minimum(np.arange(w) // cell, gw - 1)
+    return ok[rows[:, None], cols[None, :]]

@@ -20,9 +20,10 @@ frames (triangulate.py) and asked three questions that need no appearance model:
                 region in this frame but was observed elsewhere (static_inverse_depth). A
                 point "at infinity" (rho = 0) in front of a static wall fails this too.
   contact       (contact.py) where the region meets the ground in the image, its static
-                reading floats above the ground plane by more than verify_contact_float x
-                the camera's height: oncoming traffic, which the three tests above cannot
-                see (its static reading is nearer, not behind anything).
+                reading (carried down from its tracks to that contact) floats above the
+                ground plane by more than verify_contact_float x the camera's height:
+                oncoming traffic, which the three tests above cannot see (its static
+                reading is nearer, not behind anything).
   visibility    depth order from the other side (occluder_visibility): the tracks of larger
                 regions, static in the first pass, judged against the region's SfM points
                 lie behind them, so the points are not seen where a static surface would be:
@@ -319,8 +320,8 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
 
     # --- contact: where the region meets the ground in the image, its static reading must
     # not float above the ground (contact.py)
-    fails_contact, contact_ok, ground = _contact_test(p, fit, rho_med, sigma_rho, C[idx, first], points, poses, camera,
-                                                      xy, fr, valid, region, id_maps, size)
+    fails_contact, contact_ok, ground = _contact_test(p, fit, rho_med, sigma_rho, points, poses, camera, xy, fr,
+                                                      valid, region, id_maps, size)
     counts["ground"] = ground.to_json() if ground is not None else None
 
     # the depth test and the verdicts in rounds: the SfM points of a region found dynamic
@@ -496,12 +497,14 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
     return VerifyReport(rows, noise, counts, xy, fr, valid, fails)
 
 
-def _contact_test(p, fit, rho_med, sigma_rho, centre0, points, poses, camera, xy, fr, valid, region,
-                  id_maps, size):
+def _contact_test(p, fit, rho_med, sigma_rho, points, poses, camera, xy, fr, valid, region, id_maps, size):
     """(fails [N], judged [N], the ground plane or None): a track is judged where one of its
-    observations lies in its region's contact band (contact.contact_band); it fails when its
-    static reading is above the ground by more than verify_contact_float x the camera
-    height, beyond verify_z sigmas of its depth."""
+    observations lies within verify_contact_reach_frac above its region's contact band
+    (contact.contact_below) and the ground under that contact is ground in 3D
+    (contact.flat_ground_map); the observation's static reading is carried down its image
+    column to the contact at its depth in that camera. The track fails when the median of
+    those carried readings is above the ground by more than verify_contact_float x the
+    camera height, even at verify_z sigmas farther."""
     N = len(region)
     fails, judged = np.zeros(N, bool), np.zeros(N, bool)
     if not p["verify_contact"] or len(points) < 50 or len(poses) < 2:
@@ -526,30 +529,60 @@ def _contact_test(p, fit, rho_med, sigma_rho, centre0, points, poses, camera, xy
     if not len(gids):
         return fails, judged, ground
     gap = max(1, int(round(float(p["verify_contact_band_frac"]) * max(h, w))))
-    at_contact = np.zeros(valid.shape, bool)
+    reach = max(0, int(round(float(p["verify_contact_reach_frac"]) * max(h, w))))
+    # the static reading, moved along its ray within verify_z sigmas of inverse depth: the
+    # point may be as far as 1 / (rho - z sigma) (at infinity when that is <= 0), a depth
+    # `stretch` times the reading's. It floats when even the farthest reading is above the
+    # allowed height.
+    z = float(p["verify_z"])
+    ok = finite & np.isfinite(sigma_rho)
+    rho_far = rho_med - z * sigma_rho
+    with np.errstate(divide="ignore", invalid="ignore"):
+        stretch = np.where(rho_far > 0, rho_med / rho_far, np.inf)
+    Xs = np.where(ok[:, None], X, 0.0)
+    carried = np.full(valid.shape, np.nan)   # per observation: the far reading's height at its contact
     for f in poses:
-        sel = valid & (fr == f)
+        sel = valid & (fr == f) & ok[:, None]
         if not sel.any() or f >= len(id_maps):
             continue
-        band = contact_cue.contact_band(id_maps[f], gids, gap)
+        idm = np.asarray(id_maps[f])
+        below = contact_cue.contact_below(idm, contact_cue.contact_band(idm, gids, gap))
+        # the ground under a contact must be ground in 3D too: at least half of the ground
+        # regions' tracks seen near that pixel (2 or more) lie on the plane (an instance
+        # boundary that gives a wall's foot to the floor's instance puts the contact on the wall)
+        g_i, g_l = np.nonzero(valid & (fr == f) & np.isin(region, gids)[:, None] & finite[:, None])
+        flat = contact_cue.flat_ground_map(xy[g_i, g_l] * [sx, sy], on_plane[g_i], (h, w), gap)
         n_i, l_i = np.nonzero(sel)
         c = np.clip(np.floor(xy[n_i, l_i, 0] * sx).astype(int), 0, w - 1)
         r = np.clip(np.floor(xy[n_i, l_i, 1] * sy).astype(int), 0, h - 1)
-        idm = np.asarray(id_maps[f])
-        at_contact[n_i, l_i] = band[r, c] & (idm[r, c] == region[n_i])
-    # the static reading X, moved along its ray from the first camera within verify_z sigmas
-    # of inverse depth: the point may be as far as 1 / (rho - z sigma) (at infinity when that
-    # is <= 0). It floats when even the farthest reading is above the allowed height. Only
-    # rays that point down to the ground can be judged (a ray above the horizon meets no
-    # flat ground, whatever the depth).
-    z = float(p["verify_z"])
-    ok = finite & np.isfinite(sigma_rho)
-    Xs = np.where(ok[:, None], X, 0.0)
-    h_c = ground.height(centre0)                      # the first camera's height
-    down = (Xs - centre0) @ ground.normal             # height change from the camera to X
-    judged = at_contact.any(1) & ok & (down < 0) & ~np.isin(region, gids)
-    rho_far = rho_med - z * sigma_rho
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lowest = np.where(rho_far > 0, h_c + down * rho_med / rho_far, -np.inf)
+        rb = below[r, c]
+        # an observation of the region within `reach` rows above where it meets the ground
+        hit = (rb >= 0) & (rb - r <= reach) & (idm[r, c] == region[n_i])
+        hit[hit] = flat[np.minimum(rb[hit] + gap, h - 1), c[hit]]
+        if not hit.any():
+            continue
+        n_i, l_i, c, rb = n_i[hit], l_i[hit], c[hit], rb[hit]
+        # the reading carried to the contact pixel at the reading's depth in this camera:
+        # exact for a face square to the view; for one that recedes downwards (the top of a
+        # box, the ground) the contact is nearer than that, so the carried reading lies
+        # lower: it can only understate how far a region floats
+        Rf, tf = poses[f][:3, :3], poses[f][:3, 3]
+        depth = Xs[n_i] @ Rf[2] + tf[2]
+        uv = np.stack([(c + 0.5) / sx, (rb + 0.5) / sy], 1)
+        ray = np.concatenate([np.asarray(camera.cam_from_img(uv), np.float64), np.ones((len(uv), 1))], 1)
+        dn = (ray @ Rf) @ ground.normal          # height change per unit depth along the ray
+        centre = -Rf.T @ tf
+        # only rays that point down to the ground can be judged (a ray above the horizon
+        # meets no flat ground, whatever the depth)
+        down = (dn < 0) & (depth > 0)
+        with np.errstate(invalid="ignore"):
+            height = ground.height(centre) + depth * stretch[n_i] * dn
+        carried[n_i[down], l_i[down]] = np.where(np.isfinite(stretch[n_i]), height, -np.inf)[down]
+    seen = np.isfinite(carried) | (carried == -np.inf)
+    judged = seen.any(1) & ~np.isin(region, gids)
+    # a track's contact height: the median over its observations that meet the ground
+    lowest = np.full(N, -np.inf)
+    any_seen = seen.any(1)
+    lowest[any_seen] = np.nanmedian(np.where(seen[any_seen], carried[any_seen], np.nan), axis=1)
     fails = judged & (lowest > float(p["verify_contact_float"]) * ground.camera_height)
     return fails, judged, ground

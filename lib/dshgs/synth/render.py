@@ -77,6 +77,23 @@ def render_frame(spec: SceneSpec, index: int, samples_per_side: int = 2) -> Fram
                        background_depth=bg_depth.reshape(H, W).astype(np.float32))
 
 
+def object_ids(spec: SceneSpec, index: int) -> np.ndarray:
+    """int32 [H,W]: which object each pixel centre of frame `index` sees, numbered from 1:
+    the planes, then the static boxes, then the movers, in the scene's order (0: nothing).
+    What a perfect instance segmenter would give: tests and benchmarks use it to measure
+    stage 04's verification apart from stage 01's instances."""
+    H, W = spec.height, spec.width
+    origin, dirs = pixel_rays(spec.K, spec.world_to_camera[index], W, H, np.array([[0.5, 0.5]]))
+    statics: list[Plane | Box] = [*spec.planes, *spec.static_boxes]
+    t_s, id_s = _nearest(statics, [None] * len(spec.planes) + [b.pose(index) for b in spec.static_boxes],
+                         origin, dirs)
+    ids = np.where(id_s >= 0, id_s + 1, 0)
+    if spec.movers:
+        t_m, id_m = _nearest(spec.movers, [m.pose(index) for m in spec.movers], origin, dirs)
+        ids = np.where(t_m < t_s, id_m + 1 + len(statics), ids)
+    return ids.reshape(H, W).astype(np.int32)
+
+
 def _render_rays(spec: SceneSpec, index: int, origin: np.ndarray, dirs: np.ndarray
                  ) -> tuple[np.ndarray, ...]:
     """Shade the rays of P pixels from `origin` [3]: dirs [P,S+1,3] holds each pixel's S

@@ -1,0 +1,69 @@
+"""Issue 18: how much of the DAVIS mask error is stage 01's instances, how much the verdicts.
+
+    .venv/bin/python bench/eval_instance_oracle.py --store CLIP=STORE [CLIP=STORE ...]
+        [--data ../shared/data/davis]
+
+For each clip, from a store of a finished `dshgs run SOURCE --name davis-CLIP` (its
+`latest.json` names the artifacts): the final masks' J (stage 04's `masks/`) against the
+ground truth, and the instance oracle's J: every (stage-01 instance, frame) more than half
+inside the ground truth called dynamic (eval.metrics.instance_oracle), the best any verdict
+per instance and frame could reach with those instances. Results:
+bench/results/instance_oracle.json.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "lib"))
+
+from dshgs import io  # noqa: E402
+from dshgs.eval.metrics import instance_oracle, jaccard  # noqa: E402
+
+
+def clip_row(clip: str, store: Path, data: Path) -> dict:
+    run = store / f"davis-{clip}"
+    keys = json.loads((run / "latest.json").read_text())["keys"]
+    ids = sorted((run / "01_sam2" / keys["01_sam2"] / "masks").glob("*.exr"))
+    final = sorted((run / "04_sfm" / keys["04_sfm"] / "masks").glob("*.png"))
+    gts = sorted((data / clip / "masks").glob("*.png"))
+    if not (len(ids) == len(final) == len(gts)) or not ids:
+        raise SystemExit(f"{run}: {len(ids)} id maps, {len(final)} final masks, {len(gts)} ground truths; "
+                         "run the clip through 04_sfm first")
+    j_final, j_oracle = [], []
+    for pi, pm, pg in zip(ids, final, gts):
+        m = io.read_mask(pm)
+        g = cv2.resize(io.read_mask(pg).astype(np.uint8), m.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+        idm = next(iter(io.read_exr(pi).values()))
+        j_final.append(jaccard(m, g))
+        j_oracle.append(jaccard(instance_oracle(idm, g), g))
+    return {"clip": clip, "frames": len(ids), "J_final": round(float(np.mean(j_final)), 3),
+            "J_instance_oracle": round(float(np.mean(j_oracle)), 3), "keys": {k: keys[k] for k in ("01_sam2", "04_sfm")}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--store", nargs="+", required=True, help="CLIP=STORE, the store its davis-CLIP run is in")
+    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "davis"))
+    a = ap.parse_args()
+    rows = []
+    for spec in a.store:
+        clip, store = spec.split("=", 1)
+        rows.append(clip_row(clip, Path(store), Path(a.data)))
+        print(json.dumps(rows[-1]), flush=True)
+    mean = {k: round(float(np.mean([r[k] for r in rows])), 3) for k in ("J_final", "J_instance_oracle")}
+    out = ROOT / "bench" / "results" / "instance_oracle.json"
+    out.write_text(json.dumps({"date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="minutes"),
+                               "mean": mean, "rows": rows}, indent=1) + "\n")
+    print(f"mean {mean}; wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -179,28 +179,41 @@ def test_verify_regions_cheirality_of_a_mover_faster_than_the_camera():
     assert rows[1]["verdict"] == "static"
 
 
-def test_verify_regions_contact_finds_oncoming_traffic():
-    """A camera driving forward (1 m a frame, 1.3 m above the ground; world = OpenCV axes,
-    y down, the ground at y = 1.3). Region 2: a car's front coming towards it at the same
-    speed: k = 1/2, its static reading at half the depth fits every view, lies in front of
-    the road (depth order passes), but its lower edge, on the road in the image, floats
-    0.65 m above it. Region 4: a static box standing on the road (its contact is on the
-    ground). Region 1: the road, region 3: a far wall."""
+def _road_scene(seed: int, car_y: tuple[float, float], box_y: tuple[float, float], full_faces: bool):
+    """A camera driving forward (1 m a frame, 1.3 m above the ground; world = OpenCV axes, y
+    down, the ground at y = 1.3) over a road (region 1) towards a far wall (3); a car's front
+    (2) comes towards it at 1.5 x its speed: k = 1 / 2.5, its static reading at 0.4 x the
+    depth fits every view and lies in front of the road (depth order passes), while its lower
+    edge, on the road in the image, floats 0.6 x 1.3 = 0.78 m above it, over
+    verify_contact_float (0.5 x 1.3 m); a static box (4) stands on the road. The car's and
+    box's tracks span y over `car_y` / `box_y` (top, bottom); with `full_faces` the id maps
+    still cover both faces down to the road (stage 01 segments the whole object).
+    Returns (tracks, poses, points, point tags, id maps); the road behind the car and the box
+    is hidden: no track of it there."""
     L = 5
     poses = _poses(L, step=(0.0, 0.0, 1.0), yaw_step=0.0)
-    rng = np.random.default_rng(4)
+    rng = np.random.default_rng(seed)
 
     def static(lo, hi, n):
         return np.repeat(rng.uniform(lo, hi, size=(n, 3))[:, None], L, axis=1)
 
     road = static([-4, 1.3, 7], [4, 1.3, 30], 900)
     wall = static([-6, -3, 40], [6, 1.2, 40.2], 300)
-    box = static([1.5, 0.5, 10.0], [2.5, 1.3, 10.2], 150)
-    car0 = rng.uniform([-1.2, 0.3, 14.0], [-0.2, 1.3, 14.1], size=(200, 3))
-    car = np.stack([car0 + [0, 0, -1.0 * t] for t in range(L)], axis=1)
-    # the road behind the car and the box is hidden: no track of it there
+    box = static([1.5, box_y[0], 10.0], [2.5, box_y[1], 10.2], 150)
+    car0 = rng.uniform([-1.2, car_y[0], 14.0], [-0.2, car_y[1], 14.1], size=(200, 3))
+    car = np.stack([car0 + [0, 0, -1.5 * t] for t in range(L)], axis=1)
     tracks = _tracks_of({1: road, 2: car, 3: wall, 4: box}, poses, 0.2, rng)
-    maps = _id_maps(tracks, L)
+    if full_faces:
+        faces = {2: np.stack([np.array([[-1.2, car_y[0], 14.0], [-0.2, car_y[0], 14.0], [-1.2, 1.3, 14.0],
+                                        [-0.2, 1.3, 14.0]]) + [0, 0, -1.5 * t] for t in range(L)], axis=1),
+                 4: np.repeat(np.array([[1.5, box_y[0], 10.0], [2.5, box_y[0], 10.0], [1.5, 1.3, 10.0],
+                                        [2.5, 1.3, 10.0]])[:, None],
+                              L, axis=1)}
+        corners = [np.stack([_project(poses[t], P[:, t])[0] for t in range(L)], 1) for P in faces.values()]
+        maps = _id_maps(Tracks(np.concatenate([tracks.xy] + corners), np.zeros((len(tracks) + 8, L), np.int64),
+                               np.r_[tracks.region, np.full(4, 2), np.full(4, 4)]), L)
+    else:
+        maps = _id_maps(tracks, L)
     seen = np.ones(len(tracks), bool)
     for t in range(L):
         x = np.clip(np.round(tracks.xy[:, t]).astype(int), 0, [W - 1, H - 1])
@@ -208,10 +221,21 @@ def test_verify_regions_contact_finds_oncoming_traffic():
     tracks = Tracks(tracks.xy[seen], tracks.frame[seen], tracks.region[seen])
     points = np.concatenate([road[:, 0], wall[:, 0], box[:, 0]])
     tags = np.r_[np.ones(len(road), np.int64), np.full(len(wall), 3), np.full(len(box), 4)]
-    rep = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H), {},
+    return tracks, poses, points, tags, maps
+
+
+def _contact_rows(scene, params: dict) -> tuple[dict, dict]:
+    tracks, poses, points, tags, maps = scene
+    rep = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H), params,
                          maps)
-    rows = {r["id"]: r for r in rep.rows}
-    g = rep.counts["ground"]
+    return {r["id"]: r for r in rep.rows}, rep.counts
+
+
+def test_verify_regions_contact_finds_oncoming_traffic():
+    """_road_scene with the car's and box's tracks over their whole faces."""
+    scene = _road_scene(4, car_y=(0.3, 1.3), box_y=(0.5, 1.3), full_faces=False)
+    rows, counts = _contact_rows(scene, {})
+    g = counts["ground"]
     np.testing.assert_allclose(g["normal"], [0, -1, 0], atol=1e-2)
     assert abs(g["camera_height"] - 1.3) < 0.01
     assert rows[2]["fail_reprojection"] < 0.2 and not rows[2]["fail_depth_order"]  # blind to both
@@ -221,56 +245,21 @@ def test_verify_regions_contact_finds_oncoming_traffic():
     assert rows[4]["judged_contact"] >= 0.9 * rows[4]["tracks"] and rows[4]["fail_contact"] <= 0.02, rows[4]
     assert rows[4]["verdict"] == "static" and rows[1]["verdict"] == "static"
     # without the contact test the car passes
-    off = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H),
-                         {"verify_contact": False}, maps)
-    assert {r["id"]: r for r in off.rows}[2]["verdict"] != "dynamic"
+    off, _ = _contact_rows(scene, {"verify_contact": False})
+    assert off[2]["verdict"] != "dynamic"
 
 
 def test_contact_reading_is_carried_down_to_where_a_region_meets_the_ground():
-    """The oncoming car of the test above, seen only by tracks on its upper half (a dark,
-    plain lower body gives the matcher nothing): none lies in the band along its lower
-    edge, so a test of the band alone cannot judge it. Each observation carried down its
-    image column to the contact, at its own depth, reads the car's lower edge: 0.65 m over
-    the road (k = 1/2), above 0.35 x the camera's 1.3 m. The box standing on the road reads
-    its contact on the ground."""
-    L = 5
-    poses = _poses(L, step=(0.0, 0.0, 1.0), yaw_step=0.0)
-    rng = np.random.default_rng(5)
-
-    def static(lo, hi, n):
-        return np.repeat(rng.uniform(lo, hi, size=(n, 3))[:, None], L, axis=1)
-
-    road = static([-4, 1.3, 7], [4, 1.3, 30], 900)
-    wall = static([-6, -3, 40], [6, 1.2, 40.2], 300)
-    box = static([1.5, 0.3, 10.0], [2.5, 0.8, 10.2], 150)       # upper part of a box down to y = 1.3
-    car0 = rng.uniform([-1.2, 0.3, 14.0], [-0.2, 0.8, 14.1], size=(200, 3))   # upper half of the car
-    car = np.stack([car0 + [0, 0, -1.0 * t] for t in range(L)], axis=1)
-    tracks = _tracks_of({1: road, 2: car, 3: wall, 4: box}, poses, 0.2, rng)
-    # stage 01 segments the whole car and the whole box, down to the road: hulls of the full faces
-    full = {2: np.stack([np.array([[-1.2, 0.3, 14.0], [-0.2, 0.3, 14.0], [-1.2, 1.3, 14.0], [-0.2, 1.3, 14.0]])
-                         + [0, 0, -1.0 * t] for t in range(L)], axis=1),
-            4: np.repeat(np.array([[1.5, 0.3, 10.0], [2.5, 0.3, 10.0], [1.5, 1.3, 10.0], [2.5, 1.3, 10.0]])[:, None],
-                         L, axis=1)}
-    maps = _id_maps(Tracks(np.concatenate([tracks.xy] + [np.stack([_project(poses[t], P[:, t])[0] for t in range(L)], 1)
-                                                         for P in full.values()]),
-                           np.zeros((len(tracks) + 8, L), np.int64),
-                           np.r_[tracks.region, np.full(4, 2), np.full(4, 4)]), L)
-    seen = np.ones(len(tracks), bool)
-    for t in range(L):
-        x = np.clip(np.round(tracks.xy[:, t]).astype(int), 0, [W - 1, H - 1])
-        seen &= (tracks.region != 1) | (maps[t][x[:, 1], x[:, 0]] == 1)
-    tracks = Tracks(tracks.xy[seen], tracks.frame[seen], tracks.region[seen])
-    points = np.concatenate([road[:, 0], wall[:, 0], box[:, 0]])
-    tags = np.r_[np.ones(len(road), np.int64), np.full(len(wall), 3), np.full(len(box), 4)]
-
-    def rows(params):
-        rep = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H),
-                             params, maps)
-        return {r["id"]: r for r in rep.rows}
-
-    band_only = rows({"verify_contact_reach_frac": 0.0})
+    """The same car seen only by tracks on its upper half (a dark, plain lower body gives the
+    matcher nothing) and stage 01 segmenting its whole face: no track lies in the band along
+    its lower edge, so a test of the band alone cannot judge it. Each observation carried
+    down its image column to the contact, at its own depth, reads the car's lower edge, 0.78
+    m over the road. The box, also tracked on its upper part only, reads its contact on the
+    ground."""
+    scene = _road_scene(5, car_y=(0.3, 0.8), box_y=(0.3, 0.8), full_faces=True)
+    band_only, _ = _contact_rows(scene, {"verify_contact_reach_frac": 0.0})
     assert band_only[2]["fail_contact"] is None and band_only[2]["verdict"] != "dynamic", band_only[2]
-    carried = rows({})
+    carried, _ = _contact_rows(scene, {})
     assert carried[2]["verdict"] == "dynamic" and carried[2]["decided_by"] == "contact", carried[2]
     assert carried[2]["fail_contact"] >= 0.9, carried[2]
     assert carried[4]["judged_contact"] >= 100 and carried[4]["fail_contact"] <= 0.02, carried[4]
@@ -290,6 +279,19 @@ def test_contact_below_follows_a_region_down_to_its_band():
     # column 0: region 2 runs down to its band at row 2; column 1: region 2 stops at row 1
     # (region 5 below it), region 5 is its own band; the ground itself is not in a band
     np.testing.assert_array_equal(below, [[2, -1, 2], [2, -1, 2], [2, 2, 2], [-1, -1, -1]])
+
+
+def test_flat_ground_map_trusts_a_ground_pixel_only_where_its_tracks_lie_on_the_plane():
+    from dshgs.sfm.contact import flat_ground_map
+
+    # cells of 4 px: on the left ground-instance tracks on the plane, on the right the foot of
+    # a wall inside the floor's instance (its tracks off the plane), in the middle none
+    px = np.array([[1, 1], [2, 6], [5, 2], [30, 2], [29, 5], [26, 6], [31, 1]], np.float64)
+    on = np.array([True, True, True, False, False, True, False])
+    flat = flat_ground_map(px, on, (8, 32), 4)
+    assert flat[0, 0] and flat[7, 3]                  # 3 of 3 on the plane
+    assert not flat[0, 31] and not flat[7, 28]        # 1 of 4 on the plane
+    assert not flat[4, 16]                            # no track near: no evidence
 
 
 def test_verify_regions_blames_depth_order_on_the_stale_points_of_a_smaller_region():

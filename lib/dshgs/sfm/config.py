@@ -86,7 +86,7 @@ class VerifyConfig:
                                         "its boundary pixels mix two surfaces", lo=0)
     verify_contact: bool = param(True, "the contact test: where a region meets the ground in the image, its "
                                  "static reading must not float above the ground (oncoming traffic)")
-    verify_contact_float: float = param(0.35, "contact: the most a static region's contact may float above "
+    verify_contact_float: float = param(0.5, "contact: the most a static region's contact may float above "
                                         "the ground, x the camera's height", lo=0, lo_open=True)
     verify_contact_band_frac: float = param(0.015, "contact: the band above a region's lower boundary "
                                             "(x the longer side of the id maps) whose pixel this far "

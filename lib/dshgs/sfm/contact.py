@@ -19,17 +19,20 @@ image column, inside its region, to the contact, at its own depth in that camera
 exact for a face square to the view; for one that recedes downwards (a box's top, a slope)
 the contact is nearer than the carried depth, so the reading lies lower: carrying can only
 understate a float. On the synth street scene with one instance per object, the band
-alone judged 2 of the oncoming car's 142 tracks; carried, 51 are judged and 50 float.
+alone judged 2 of the oncoming car's 142 tracks; carried, 51 are judged and 36 float.
 The contact is trusted only where the ground instance below it is ground in 3D (2 or more
 of its tracks near that pixel, at least half of them on the plane): on the synth `still` scene stage 01's classical
 instances give the foot of a side wall to the floor's instance, and that wall's carried
-reading, 0.8 m up the wall, would read as a float.
+reading, 0.8 m up the wall, read as a float on 43 tracks without this check, none with it.
 
 A static object standing on the ground meets it at a height near 0 (a car's sill at ~0.15
-hc); `verify_contact_float` (0.35 hc) leaves more than twice that and is below what oncoming
-traffic reads as: its lower edge reads (1 - k) hc with k = v_cam / (v_cam + v_car), so
-traffic at 0.54 x the camera's speed or faster floats by more (the street scene's oncoming
-car: 0.57 hc).
+hc), but stage 01's instances blur where: on the synth `parallel` scene (the pipeline's own
+SfM) the floor's classical instance takes the foot of the right-hand wall, and the wall's
+contact reads up to 0.45 hc (at 0.35 hc 84 of its 171 judged tracks failed; at 0.42, 11; at
+0.5, none). `verify_contact_float` (0.5 hc) sits above that and below what oncoming traffic
+reads as: its lower edge reads (1 - k) hc with k = v_cam / (v_cam + v_car), over 0.5 hc when
+the car drives faster than the camera (the street scene's oncoming car: 0.57 hc, 36 of its
+51 judged tracks over 0.5 hc even at verify_z sigmas farther).
 """
 from __future__ import annotations
 

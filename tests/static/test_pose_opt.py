@@ -219,5 +219,5 @@ def test_remove_mean_motion_takes_out_a_rigid_motion_of_the_world_and_keeps_the_
     ref = PoseDeltas(n).double()
     ref.xi.data.copy_(own)
     ref.remove_mean_motion(Vs, torch.arange(n))
-    assert float((deltas.xi - ref.xi).abs().max()) < 2e-5   # first order: the rest is O(|G| |own|)
-    assert float(ref.xi.abs().max()) > 5e-4                 # the cameras' own motion is kept
+    assert float((deltas.xi - ref.xi).detach().abs().max()) < 2e-5   # first order: the rest is O(|G| |own|)
+    assert float(ref.xi.detach().abs().max()) > 5e-4                 # the cameras' own motion is kept

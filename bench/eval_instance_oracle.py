@@ -1,10 +1,11 @@
 """Issue 18: how much of the DAVIS mask error is stage 01's instances, how much the verdicts.
 
-    .venv/bin/python bench/eval_instance_oracle.py --store CLIP=STORE [CLIP=STORE ...]
+    .venv/bin/python bench/eval_instance_oracle.py [--store CLIP=STORE ...] [--artifacts artifacts]
         [--data ../shared/data/davis]
 
 For each clip, from a store of a finished `dshgs run SOURCE --name davis-CLIP` (its
-`latest.json` names the artifacts): the final masks' J (stage 04's `masks/`) against the
+`latest.json` names the artifacts; without --store, every davis-* run through 04 in
+--artifacts, as bench/eval_davis_e2e.py leaves them): the final masks' J (stage 04's `masks/`) against the
 ground truth, and the instance oracle's J: every (stage-01 instance, frame) more than half
 inside the ground truth called dynamic (eval.metrics.instance_oracle), the best any verdict
 per instance and frame could reach with those instances. Results:
@@ -50,18 +51,32 @@ def clip_row(clip: str, store: Path, data: Path) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--store", nargs="+", required=True, help="CLIP=STORE, the store its davis-CLIP run is in")
+    ap.add_argument("--store", nargs="*", default=[], help="CLIP=STORE, the store its davis-CLIP run is in")
+    ap.add_argument("--artifacts", default=str(ROOT / "artifacts"), help="the store to scan without --store")
     ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "davis"))
     a = ap.parse_args()
+    specs = list(a.store)
+    if not specs:
+        for run in sorted(Path(a.artifacts).glob("davis-*/latest.json")):
+            keys = json.loads(run.read_text()).get("keys", {})
+            if "04_sfm" in keys and (run.parent / "04_sfm" / keys["04_sfm"] / "masks").is_dir():
+                specs.append(f"{run.parent.name[len('davis-'):]}={a.artifacts}")
+    if not specs or not Path(a.data).is_dir():
+        print(f"no finished davis-* run through 04_sfm in {a.artifacts} (or no {a.data}): nothing to measure; "
+              "run bench/eval_davis_e2e.py first or pass --store CLIP=STORE")
+        return
     rows = []
-    for spec in a.store:
+    for spec in specs:
         clip, store = spec.split("=", 1)
         rows.append(clip_row(clip, Path(store), Path(a.data)))
         print(json.dumps(rows[-1]), flush=True)
     mean = {k: round(float(np.mean([r[k] for r in rows])), 3) for k in ("J_final", "J_instance_oracle")}
     out = ROOT / "bench" / "results" / "instance_oracle.json"
+    table = [{"stage": "04_sfm", "backend": "final masks / instance oracle", "case": f"davis/{r['clip']}",
+              "seconds": None, "peak_mb": None, "metric": "J final (oracle)", "value": r["J_final"],
+              "notes": f"instance oracle {r['J_instance_oracle']}"} for r in rows]
     out.write_text(json.dumps({"date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="minutes"),
-                               "mean": mean, "rows": rows}, indent=1) + "\n")
+                               "mean": mean, "rows": rows, "table_rows": table}, indent=1) + "\n")
     print(f"mean {mean}; wrote {out}")
 
 

@@ -56,9 +56,14 @@ def main() -> None:
                              "seconds": round(time.perf_counter() - t0, 1)})
                 print(json.dumps(rows[-1]), flush=True)
     out = ROOT / "bench" / "results" / "verify_instances.json"
+    table = [{"stage": "04_sfm", "backend": f"verify ({r['instances']} instances)",
+              "case": f"synth {r['scene']} {r['size']}, {r['frames']} frames", "seconds": r["seconds"], "peak_mb": None,
+              "metric": "J verified", "value": r["J_verified"],
+              "notes": f"two-view J {r['J_two_view']}, fp {100 * r['fp_verified']:.2f} %, instance oracle "
+                       f"{r['J_instance_oracle']}; exact cameras; seconds include 01-03"} for r in rows]
     out.write_text(json.dumps({"date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="minutes"),
                                "note": "exact cameras and static depth; 'objects' = the scene's own object ids as "
-                                       "stage 01's instances", "rows": rows}, indent=1) + "\n")
+                                       "stage 01's instances", "rows": rows, "table_rows": table}, indent=1) + "\n")
     print(f"wrote {out}")
 
 

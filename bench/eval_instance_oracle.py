@@ -27,22 +27,22 @@ sys.path.insert(0, str(ROOT / "lib"))
 
 from dshgs import io  # noqa: E402
 from dshgs.eval.metrics import instance_oracle, jaccard  # noqa: E402
+from dshgs.masks.run import read_id_maps  # noqa: E402
 
 
 def clip_row(clip: str, store: Path, data: Path) -> dict:
     run = store / f"davis-{clip}"
     keys = json.loads((run / "latest.json").read_text())["keys"]
-    ids = sorted((run / "01_sam2" / keys["01_sam2"] / "masks").glob("*.exr"))
+    ids = read_id_maps(run / "01_sam2" / keys["01_sam2"])
     final = sorted((run / "04_sfm" / keys["04_sfm"] / "masks").glob("*.png"))
     gts = sorted((data / clip / "masks").glob("*.png"))
     if not (len(ids) == len(final) == len(gts)) or not ids:
         raise SystemExit(f"{run}: {len(ids)} id maps, {len(final)} final masks, {len(gts)} ground truths; "
                          "run the clip through 04_sfm first")
     j_final, j_oracle = [], []
-    for pi, pm, pg in zip(ids, final, gts):
+    for idm, pm, pg in zip(ids, final, gts):
         m = io.read_mask(pm)
         g = cv2.resize(io.read_mask(pg).astype(np.uint8), m.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
-        idm = next(iter(io.read_exr(pi).values()))
         j_final.append(jaccard(m, g))
         j_oracle.append(jaccard(instance_oracle(idm, g), g))
     return {"clip": clip, "frames": len(ids), "J_final": round(float(np.mean(j_final)), 3),

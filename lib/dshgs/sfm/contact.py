@@ -141,13 +141,11 @@ def contact_below(id_map: np.ndarray, band: np.ndarray) -> np.ndarray:
     column that is reached without leaving its region (-1: none). A region's reading is
     carried down to where it meets the ground: a track need not lie in the band itself."""
     idm = np.asarray(id_map).astype(np.int64)
-    h, w = idm.shape
-    out = np.full((h, w), -1, np.int64)
-    nxt = np.full(w, -1, np.int64)
-    for r in range(h - 1, -1, -1):
-        same = idm[r] == idm[min(r + 1, h - 1)] if r + 1 < h else np.zeros(w, bool)
-        nxt = np.where(band[r], r, np.where(same, nxt, -1))
-        out[r] = nxt
+    h, _ = idm.shape
+    out = np.full(idm.shape, -1, np.int64)
+    out[h - 1] = np.where(band[h - 1], h - 1, -1)
+    for r in range(h - 2, -1, -1):
+        out[r] = np.where(band[r], r, np.where(idm[r] == idm[r + 1], out[r + 1], -1))
     return out
 
 

@@ -497,6 +497,17 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
     return VerifyReport(rows, noise, counts, xy, fr, valid, fails)
 
 
+def _by_frame(mask: np.ndarray, frame: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """frame -> (track, observation) indices of the True entries of `mask` [N,L] in it."""
+    n_i, l_i = np.nonzero(mask)
+    f = frame[n_i, l_i]
+    order = np.argsort(f, kind="stable")
+    n_i, l_i, f = n_i[order], l_i[order], f[order]
+    keys, starts = np.unique(f, return_index=True)
+    ends = np.r_[starts[1:], len(f)]
+    return {int(k): (n_i[a:b], l_i[a:b]) for k, a, b in zip(keys, starts, ends)}
+
+
 def _contact_test(p, fit, rho_med, sigma_rho, points, poses, camera, xy, fr, valid, region, id_maps, size):
     """(fails [N], judged [N], the ground plane or None): a track is judged where one of its
     observations lies within verify_contact_reach_frac above its region's contact band
@@ -540,19 +551,22 @@ def _contact_test(p, fit, rho_med, sigma_rho, points, poses, camera, xy, fr, val
     with np.errstate(divide="ignore", invalid="ignore"):
         stretch = np.where(rho_far > 0, rho_med / rho_far, np.inf)
     Xs = np.where(ok[:, None], X, 0.0)
+    is_ground = np.isin(region, gids)
     carried = np.full(valid.shape, np.nan)   # per observation: the far reading's height at its contact
+    # the observations grouped by frame once (a stable sort), not one scan of all per frame
+    tested = _by_frame(valid & ok[:, None], fr)
+    ground_obs = _by_frame(valid & (is_ground & finite)[:, None], fr)
     for f in poses:
-        sel = valid & (fr == f) & ok[:, None]
-        if not sel.any() or f >= len(id_maps):
+        if f >= len(id_maps) or f not in tested:
             continue
         idm = np.asarray(id_maps[f])
         below = contact_cue.contact_below(idm, contact_cue.contact_band(idm, gids, gap))
         # the ground under a contact must be ground in 3D too: at least half of the ground
         # regions' tracks seen near that pixel (2 or more) lie on the plane (an instance
         # boundary that gives a wall's foot to the floor's instance puts the contact on the wall)
-        g_i, g_l = np.nonzero(valid & (fr == f) & np.isin(region, gids)[:, None] & finite[:, None])
+        g_i, g_l = ground_obs.get(f, (np.zeros(0, np.int64),) * 2)
         flat = contact_cue.flat_ground_map(xy[g_i, g_l] * [sx, sy], on_plane[g_i], (h, w), gap)
-        n_i, l_i = np.nonzero(sel)
+        n_i, l_i = tested[f]
         c = np.clip(np.floor(xy[n_i, l_i, 0] * sx).astype(int), 0, w - 1)
         r = np.clip(np.floor(xy[n_i, l_i, 1] * sy).astype(int), 0, h - 1)
         rb = below[r, c]
@@ -573,16 +587,17 @@ def _contact_test(p, fit, rho_med, sigma_rho, points, poses, camera, xy, fr, val
         dn = (ray @ Rf) @ ground.normal          # height change per unit depth along the ray
         centre = -Rf.T @ tf
         # only rays that point down to the ground can be judged (a ray above the horizon
-        # meets no flat ground, whatever the depth)
+        # meets no flat ground, whatever the depth); a reading that may lie at infinity
+        # meets the ground somewhere along that ray: -inf
         down = (dn < 0) & (depth > 0)
         with np.errstate(invalid="ignore"):
             height = ground.height(centre) + depth * stretch[n_i] * dn
         carried[n_i[down], l_i[down]] = np.where(np.isfinite(stretch[n_i]), height, -np.inf)[down]
-    seen = np.isfinite(carried) | (carried == -np.inf)
-    judged = seen.any(1) & ~np.isin(region, gids)
+    seen = ~np.isnan(carried)
+    any_seen = seen.any(1)
+    judged = any_seen & ~is_ground
     # a track's contact height: the median over its observations that meet the ground
     lowest = np.full(N, -np.inf)
-    any_seen = seen.any(1)
-    lowest[any_seen] = np.nanmedian(np.where(seen[any_seen], carried[any_seen], np.nan), axis=1)
+    lowest[any_seen] = np.nanmedian(carried[any_seen], axis=1)
     fails = judged & (lowest > float(p["verify_contact_float"]) * ground.camera_height)
     return fails, judged, ground

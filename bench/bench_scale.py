@@ -100,6 +100,8 @@ def run_case(frames: int, size: str, spf: float, work: Path, env: dict, stages: 
             v["interpolated"] = res.get("interpolated")
             if rc == 0:
                 v["pose"] = pose_by_source(store, name, scene)
+        if st in ("05_static", "06_dynamic"):  # what the time bought: model size, PSNR, steps
+            v["result"] = man.get("result") or man.get("counts") or {}
         row["stages"][st] = v
         print(f"{name} {st}: {v['seconds']:.1f} s ({wall:.1f} s process), {v['peak_mb']:.0f} MB, rc {rc}",
               flush=True)
@@ -266,7 +268,8 @@ def _replace(rows: list[dict], row: dict) -> list[dict]:
 def write(a, by_frames: list[dict], by_pixels: list[dict], stages: list[str]) -> None:
     """bench/results/scale[_tag].json and .png from the cases so far."""
     table = []
-    for r in by_frames + by_pixels:
+    seen = {(r["frames"], r["size"]) for r in by_frames}  # the pixel series shares one case with it
+    for r in by_frames + [r for r in by_pixels if (r["frames"], r["size"]) not in seen]:
         for st, v in r["stages"].items():
             table.append({"stage": st, "backend": "cpu profile", "case": f"synth courtyard {r['size']}, {r['frames']} frames",
                           "seconds": v["seconds"], "peak_mb": v["peak_mb"],

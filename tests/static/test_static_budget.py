@@ -139,3 +139,34 @@ def test_densification_ends_at_a_fraction_of_the_planned_steps():
     assert densify_stop_step(StaticConfig(densify_stop=2000), 4000) == 2000            # densify_stop first
     paper = StaticConfig(iterations=10000, steps_per_frame=0, densify_stop=5000)
     assert densify_stop_step(paper, planned_iterations(paper, 35)) == 5000               # as before
+
+
+def _densify_rounds(cfg: StaticConfig, n_train: int) -> int:
+    """The steps at which the run's strategy clones/splits/prunes (its rule, from the
+    strategy it is given)."""
+    from dshgs.static.train import make_strategy
+
+    total = planned_iterations(cfg, n_train)
+    st = make_strategy(cfg, total, n_train)
+    return sum(1 for s in range(total)
+               if st.refine_start_iter < s < st.refine_stop_iter and s % st.refine_every == 0)
+
+
+def test_densification_rounds_follow_the_steps_per_frame_not_the_frame_rate():
+    from dshgs.static.train import densify_interval
+
+    # the DAVIS-sized clips (<= 100 training frames) keep 3DGS's 100 steps
+    assert densify_interval(StaticConfig(), 79) == 100
+    assert densify_interval(StaticConfig(), 350) == 350                          # one epoch
+    assert densify_interval(StaticConfig(densify_epochs=0.5), 350) == 175
+    assert densify_interval(StaticConfig(densify_epochs=0), 350) == 100          # steps alone
+    # bench_scale's fixed budget (5 steps per training frame, no step limits): the same path
+    # sampled at 2x and 4x the frame rate gets the same rounds; in steps alone, 2x and 4x
+    per_frame = dict(steps_per_frame=5, min_iterations=1, iterations=10 ** 6)
+    rounds = [_densify_rounds(StaticConfig(**per_frame), n) for n in (175, 350, 700)]
+    assert rounds == [3, 3, 3]
+    steps_only = [_densify_rounds(StaticConfig(**per_frame, densify_epochs=0), n) for n in (175, 350, 700)]
+    assert steps_only == [4, 10, 22]
+    # a 600-frame clip at the cpu defaults (4000 steps, 525 training frames): 5 rounds, not 25
+    assert _densify_rounds(StaticConfig(), 525) == 5
+    assert _densify_rounds(StaticConfig(densify_epochs=0), 525) == 25

@@ -28,7 +28,12 @@ class StaticConfig:
     densify_stop: int = param(4000, "last step that clones/splits/prunes, at most (3DGS: 15000)", lo=0)
     densify_until: float = param(0.67, "densification ends at this fraction of the planned steps, or at "
                                  "densify_stop if that comes first (3DGS: 0.5)", lo=0, hi=1)
-    densify_every: int = param(100, "steps between densifications (3DGS: 100)", lo=1)
+    densify_every: int = param(100, "steps between densifications (3DGS: 100), at least `densify_epochs` "
+                               "epochs", lo=1)
+    densify_epochs: float = param(1.0, "densify at most once per this many epochs (passes over the training "
+                                  "frames): each decision then weighs every view, and the number of rounds "
+                                  "follows the steps per frame, not the frame rate (0 = `densify_every` "
+                                  "alone)", lo=0)
     densify_grad: float = param(0.0002, "mean screen-space gradient (NDC units) above which a Gaussian is "
                                 "cloned (small) or split (large)", lo=0, lo_open=True)
     opacity_reset_every: int = param(0, "opacity reset period (0 = never; 3DGS: 3000, too long for cpu runs)", lo=0)

@@ -212,11 +212,25 @@ def densify_stop_step(cfg: StaticConfig, total: int) -> int:
     return min(cfg.densify_stop, int(round(cfg.densify_until * total)))
 
 
-def make_strategy(cfg: StaticConfig, total: int) -> DefaultStrategy:
+def densify_interval(cfg: StaticConfig, n_train: int) -> int:
+    """Steps between densifications: densify_every, and at least densify_epochs passes over
+    the n_train training frames.
+
+    Why: a decision weighs the screen-space gradient each Gaussian met since the last one.
+    Within an epoch that is a random subset of its views; after one, every view. And with a
+    budget per frame, an interval in steps alone gives a clip at four times the frame rate
+    four times the rounds over the same scene, so the model (and every step's cost) would
+    grow with the frame count rather than with what the scene holds (bench_scale.py: 2.8k
+    Gaussians at 25 frames, 99k at 400, same camera path). In epochs, the rounds follow the
+    steps per frame."""
+    return max(cfg.densify_every, int(math.ceil(cfg.densify_epochs * n_train)))
+
+
+def make_strategy(cfg: StaticConfig, total: int, n_train: int) -> DefaultStrategy:
     return DefaultStrategy(prune_opa=cfg.prune_opacity, grow_grad2d=cfg.densify_grad,
                            refine_start_iter=cfg.densify_start,
                            refine_stop_iter=densify_stop_step(cfg, total) + 1,
-                           refine_every=cfg.densify_every,
+                           refine_every=densify_interval(cfg, n_train),
                            reset_every=cfg.opacity_reset_every if cfg.opacity_reset_every > 0 else 1 << 62,
                            cap_max=cfg.max_gaussians, relocate_frac=cfg.relocate_at_cap)
 
@@ -299,7 +313,7 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
     device = torch.device(device)
     torch.manual_seed(cfg.seed)
     total = planned_iterations(cfg, len(data.train))
-    strategy = make_strategy(cfg, total)
+    strategy = make_strategy(cfg, total, len(data.train))
     start, resumed, wall, curves = 0, None, 0.0, _new_curves()
     loaded = checkpoint.load() if checkpoint is not None else None
     if loaded is not None:
@@ -337,7 +351,8 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
     if log:
         budget = (f"{cfg.steps_per_frame:g} per training frame x {len(data.train)} frames, within "
                   f"[{cfg.min_iterations}, {cfg.iterations}]" if cfg.steps_per_frame > 0 else "iterations")
-        log.info(f"05_static: {total} steps ({budget}), densifying until step "
+        log.info(f"05_static: {total} steps ({budget}), densifying every "
+                 f"{densify_interval(cfg, len(data.train))} steps until step "
                  f"{densify_stop_step(cfg, total)}, at most {cfg.max_gaussians} Gaussians")
     end = total if stop_after is None else min(total, stop_after)
     stopped_early = None

@@ -194,6 +194,7 @@ def plot(path: Path, rows: list[dict], title: str) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
     for st in STAGES:
@@ -203,6 +204,10 @@ def plot(path: Path, rows: list[dict], title: str) -> None:
             ax[1].loglog([r["frames"] for r in ok], [r["stages"][st]["peak_mb"] for r in ok], "o-", label=st)
     ax[0].set(xlabel="frames", ylabel="wall s", title=title)
     ax[1].set(xlabel="frames", ylabel="peak RSS MB")
+    frames = sorted({r["frames"] for r in rows})
+    for a in ax:  # the measured frame counts as plain ticks (log axes' minor labels overlap)
+        a.set_xticks(frames, [str(f) for f in frames])
+        a.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=90)

@@ -142,14 +142,12 @@ def test_densification_ends_at_a_fraction_of_the_planned_steps():
 
 
 def _densify_rounds(cfg: StaticConfig, n_train: int) -> int:
-    """The steps at which the run's strategy clones/splits/prunes (its rule, from the
-    strategy it is given)."""
+    """How many steps of the run its strategy clones/splits/prunes at (its own schedule)."""
     from dshgs.static.train import make_strategy
 
     total = planned_iterations(cfg, n_train)
     st = make_strategy(cfg, total, n_train)
-    return sum(1 for s in range(total)
-               if st.refine_start_iter < s < st.refine_stop_iter and s % st.refine_every == 0)
+    return sum(map(st.refines_at, range(total)))
 
 
 def test_densification_rounds_follow_the_steps_per_frame_not_the_frame_rate():

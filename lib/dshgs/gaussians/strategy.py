@@ -54,6 +54,10 @@ class DefaultStrategy:
         if m2.requires_grad:
             m2.retain_grad()
 
+    def refines_at(self, step: int) -> bool:
+        """Whether step `step` clones/splits/prunes (the schedule; a run's log and tests count it)."""
+        return self.refine_start_iter < step < self.refine_stop_iter and step % self.refine_every == 0
+
     @torch.no_grad()
     def step_post_backward(self, params, optimizers, state, step: int, info: dict) -> dict:
         """Update statistics; refine/prune/reset on schedule. Returns counts of what it did."""
@@ -61,7 +65,7 @@ class DefaultStrategy:
         if step >= self.refine_stop_iter:
             return done
         self._update_state(params, state, info)
-        if (step > self.refine_start_iter and step % self.refine_every == 0):
+        if self.refines_at(step):
             done["cloned"], done["split"], done["relocated"] = self._grow(params, optimizers, state, step)
             state["relocated"] = state.get("relocated", 0) + done["relocated"]
             done["pruned"] = self._prune(params, optimizers, state, step)

@@ -352,7 +352,7 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
         budget = (f"{cfg.steps_per_frame:g} per training frame x {len(data.train)} frames, within "
                   f"[{cfg.min_iterations}, {cfg.iterations}]" if cfg.steps_per_frame > 0 else "iterations")
         log.info(f"05_static: {total} steps ({budget}), densifying every "
-                 f"{densify_interval(cfg, len(data.train))} steps until step "
+                 f"{strategy.refine_every} steps until step "
                  f"{densify_stop_step(cfg, total)}, at most {cfg.max_gaussians} Gaussians")
     end = total if stop_after is None else min(total, stop_after)
     stopped_early = None

@@ -132,6 +132,7 @@ def run_and_eval(source: Path, name: str, artifacts: Path, sets: list[str], log:
                     "masks_recall": ev["masks"].get("recall"), "render_psnr_gt_size": ev["render"]["psnr"]})
         rec["background_psnr"] = (ev.get("background") or {}).get("psnr")
         rec["background_psnr_static"] = (ev.get("background") or {}).get("psnr_static")
+        rec["render_regions"] = ev["render"].get("regions")  # where the render's error lives
     except (OSError, KeyError, ValueError):
         rec["eval_error"] = "no eval.json (see the log)"
     rec["total_minutes"] = round((time.perf_counter() - t0) / 60, 2)

@@ -460,6 +460,36 @@ def test_evaluate_errors_name_the_folder(tmp_path):
         evaluate(tmp_path, tmp_path / "empty")
 
 
+def test_evaluate_splits_the_render_error_by_gt_and_predicted_masks(scene, tmp_path):
+    """The render's error per region (GT dynamic x export's masks), by hand: errors of 30, 60,
+    20 and 5 levels on the hit, missed, extra and static pixels of the scene's masks."""
+    gt, ex, frames, gt_mask = scene
+    err = {"hit": 30, "missed": 60, "extra": 20, "static": 5}
+    for i in range(N):
+        pm = square(H, W, 4, 8, 6, 10) if i == 1 else gt_mask
+        d = np.select([pm & gt_mask, ~pm & gt_mask, pm & ~gt_mask], [err["hit"], err["missed"], err["extra"]],
+                      err["static"])[:, :, None]
+        f = frames[i].astype(int)
+        write_png(ex / "render" / f"{i:05d}.png", np.where(f < 128, f + d, f - d).astype(np.uint8))
+    px = {"hit": 3 * 16 + 8, "missed": 8, "extra": 8, "static": N * H * W - 72}
+    sq = {k: px[k] * err[k] ** 2 for k in err}
+    reg = evaluate(ex, gt)["render"]["regions"]
+    for k in err:
+        assert reg[k]["pixels"] == pytest.approx(px[k] / (N * H * W), abs=1e-12)
+        assert reg[k]["psnr"] == pytest.approx(20 * math.log10(255 / err[k]), abs=1e-9)
+        assert reg[k]["error_share"] == pytest.approx(sq[k] / sum(sq.values()), abs=1e-12)
+    assert sum(g["error_share"] for g in reg.values()) == pytest.approx(1.0, abs=1e-12)
+    table = format_table(evaluate(ex, gt))
+    assert "render PSNR missed" in table and "GT dynamic, not masked" in table
+
+
+def test_evaluate_render_regions_are_null_without_gt_masks(scene, tmp_path):
+    gt, ex, _, _ = scene
+    for p in (gt / "masks").iterdir():
+        p.unlink()
+    assert evaluate(ex, gt)["render"]["regions"] is None
+
+
 def test_evaluate_identical_render_is_inf_and_json_stays_strict(scene, tmp_path):
     gt, ex, frames, _ = scene
     for i in range(N):

@@ -212,10 +212,13 @@ def evaluate(run_dir: Path, gt_dir: Path, lpips_onnx: Path | None = None, progre
     pf["frame"] = [p.stem for p in gt_frames]
     bound_px = None
     fg_without_alpha = False
+    region_err = {r: 0.0 for r in RENDER_REGIONS}   # the render's squared error summed per region
+    region_px = {r: 0 for r in RENDER_REGIONS}
 
     for i in tqdm(range(n), desc="eval", unit="frame", disable=not progress):
         frame = read_image(gt_frames[i])
         gmask = _gt_part(gt_masks[i], frame.shape[:2], read_mask)
+        pm_b = gm_b = None
 
         if gmask is not None and pr_masks[i] is not None:
             pm = _fit(read_mask(pr_masks[i]), gmask.shape, True, "masks", resize_notes)
@@ -251,6 +254,11 @@ def evaluate(run_dir: Path, gt_dir: Path, lpips_onnx: Path | None = None, progre
         if pr_render[i] is not None:
             rd = _fit(read_image(pr_render[i]), frame.shape[:2], False, "render", resize_notes)
             pf["render_psnr"][i], pf["render_ssim"][i] = psnr(rd, frame), ssim(rd, frame)
+            if pm_b is not None:
+                err = ((rd.astype(np.float64) - frame) ** 2).mean(axis=-1)
+                for r, sel in _render_regions(pm_b, gm_b).items():
+                    region_err[r] += float(err[sel].sum())
+                    region_px[r] += int(np.count_nonzero(sel))
             if lpips is not None:
                 pf["render_lpips"][i] = lpips(rd, frame)
 
@@ -278,13 +286,43 @@ def evaluate(run_dir: Path, gt_dir: Path, lpips_onnx: Path | None = None, progre
             "frames": count("background_psnr"),
         },
         "render": {"psnr": _mean(pf["render_psnr"]), "ssim": _mean(pf["render_ssim"]),
-                   "lpips": _mean(pf["render_lpips"]), "frames": count("render_psnr")},
+                   "lpips": _mean(pf["render_lpips"]), "frames": count("render_psnr"),
+                   "regions": _region_summary(region_err, region_px)},
         "pose": _pose_section(run_dir, gt_dir, gt_frames, pf, notes),
         "counts": _counts_section(run_dir, notes),
         "per_frame": pf,
         "notes": notes,
     }
     return result
+
+
+# Where the render's error lives: the pixels split by the ground-truth mask and the export's
+# masks. A low render PSNR then says whether the movers were missed (`missed`: the static
+# layer must explain them), fitted badly (`hit`: 06's own pixels), static pixels called
+# dynamic (`extra`), or the static scene itself (`static`).
+RENDER_REGIONS = ("hit", "missed", "extra", "static")
+REGION_WHAT = {"hit": "GT dynamic, masked", "missed": "GT dynamic, not masked",
+               "extra": "GT static, masked", "static": "GT static, not masked"}
+
+
+def _render_regions(pred: np.ndarray, gt: np.ndarray) -> dict[str, np.ndarray]:
+    return {"hit": pred & gt, "missed": ~pred & gt, "extra": pred & ~gt, "static": ~pred & ~gt}
+
+
+def _region_summary(err: dict[str, float], px: dict[str, int]) -> dict | None:
+    """Per region over the whole clip: its share of the pixels, its PSNR (10 log10(1/MSE),
+    MSE over its pixels and channels) and its share of the render's summed squared error.
+    None without a frame that has a render, a prediction mask and a GT mask."""
+    n, total = sum(px.values()), sum(err.values())
+    if n == 0:
+        return None
+    out = {}
+    for r in RENDER_REGIONS:
+        e, k = err[r], px[r]
+        out[r] = {"pixels": k / n,
+                  "psnr": None if k == 0 else (math.inf if e == 0 else 10.0 * math.log10(k / e)),
+                  "error_share": e / total if total > 0 else 0.0}
+    return out
 
 
 def _pose_section(run_dir: Path, gt_dir: Path, gt_frames: list[Path], pf: dict, notes: list) -> dict:
@@ -368,6 +406,9 @@ def format_table(result: dict) -> str:
         ("render PSNR", _fmt(rd.get("psnr"), " dB", 2), f"{rd.get('frames', 0)} frames"),
         ("render SSIM", _fmt(rd.get("ssim")), ""),
         ("render LPIPS", _fmt(rd.get("lpips")), ""),
+        *[(f"render PSNR {r}", _fmt(g.get("psnr"), " dB", 2),
+           f"{100 * g['pixels']:.1f}% of pixels, {100 * g['error_share']:.1f}% of the error ({REGION_WHAT[r]})")
+          for r, g in (rd.get("regions") or {}).items()],
         ("pose rotation error", _fmt(po.get("rot_err_deg"), " deg", 3),
          f"aligned by {po['rot_align']}" if po.get("rot_align") else ""),
         ("pose rotation error, Sim3 rotation", _fmt(po.get("rot_err_deg_sim3"), " deg", 3),

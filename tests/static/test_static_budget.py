@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from dshgs.static.config import StaticConfig
-from dshgs.static.train import early_stop_due, planned_iterations
+from dshgs.static.train import distinct_views, early_stop_due, planned_iterations
 from test_static_resume import small  # noqa: F401  (the 12-frame 64x36 courtyard fixture)
 
 
@@ -20,6 +20,35 @@ def test_planned_iterations_follow_the_clip_within_bounds():
     assert planned_iterations(cfg, 1800) == 4000                                # ceiling
     # a floor above the ceiling: the ceiling wins (iterations is the most)
     assert planned_iterations(StaticConfig(iterations=300, steps_per_frame=1, min_iterations=500), 3) == 300
+
+
+def _pose(angle_deg: float, centre_x: float) -> torch.Tensor:
+    a = math.radians(angle_deg)
+    m = torch.eye(4)
+    m[:3, :3] = torch.tensor([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    m[0, 3] = -centre_x
+    return m
+
+
+def test_a_fixed_camera_is_one_training_view_however_many_frames():
+    """04's fixed mode writes one pose for every frame: 05 plans its steps for one view
+    (min_iterations), not 100 per frame; a moving camera's frames are each a view."""
+    fixed = torch.stack([torch.eye(4)] * 74)
+    moving = torch.stack([_pose(0.5 * i, 0.01 * i) for i in range(74)])
+    turning = torch.stack([_pose(0.2 * i, 0.0) for i in range(74)])   # a pan: new views without translation
+    everything = list(range(74))
+    assert distinct_views(fixed, everything) == 1
+    assert distinct_views(moving, everything) == 74
+    assert distinct_views(turning, everything) == 74
+    assert distinct_views(moving, [3, 5, 9]) == 3 and distinct_views(fixed, []) == 0
+    # two tripod positions, each pose written with float32 noise far below a real move
+    two = torch.stack([_pose(0.0, 0.0)] * 10 + [_pose(3.0, 0.2)] * 10)
+    two += 1e-7 * torch.randn_like(two)
+    assert distinct_views(two, list(range(20))) == 2
+    cfg = StaticConfig()   # 100 steps per view within [1500, 4000]
+    assert planned_iterations(cfg, distinct_views(fixed, everything)) == 1500
+    assert planned_iterations(cfg, distinct_views(moving, everything)) == 4000
+    assert planned_iterations(cfg, distinct_views(moving, list(range(20)))) == 2000
 
 
 def test_early_stop_rule():

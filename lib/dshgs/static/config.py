@@ -49,8 +49,10 @@ class StaticConfig:
     eval_every: int = param(100, "held-out PSNR for the curves every this many steps (0 = off)", lo=0)
     eval_frames: int = param(8, "the curves' held-out PSNR renders at most this many held-out frames, evenly "
                              "spread (0 = all; metrics.json's held-out PSNR uses every one)", lo=0)
-    steps_per_frame: float = param(100.0, "> 0: clamp(steps_per_frame x training frames, min_iterations, "
-                                   "iterations) steps; 0: exactly `iterations` (metrics.json `planned_steps`)", lo=0)
+    steps_per_frame: float = param(100.0, "> 0: clamp(steps_per_frame x training views, min_iterations, "
+                                   "iterations) steps, a view being a frame unless frames share one camera (a "
+                                   "fixed camera is one view); 0: exactly `iterations` (metrics.json "
+                                   "`planned_steps`, `training_views`)", lo=0)
     min_iterations: int = param(1500, "the fewest steps under steps_per_frame, and the first step an early stop "
                                 "may end at", lo=1)
     early_stop_patience: int = param(0, "> 0: stop once this many held-out evaluations in a row have not beaten "

@@ -118,11 +118,32 @@ class StepTimer:
 
 def planned_iterations(cfg: StaticConfig, n_train: int) -> int:
     """Steps of the run: `iterations`, or with steps_per_frame > 0 that many per training
-    frame, at least min_iterations and at most iterations."""
+    view (`distinct_views`: a frame, unless frames share one camera), at least
+    min_iterations and at most iterations."""
     if cfg.steps_per_frame <= 0:
         return cfg.iterations
     want = int(round(cfg.steps_per_frame * n_train))
     return max(min(want, cfg.iterations), min(cfg.min_iterations, cfg.iterations))
+
+
+SAME_VIEW_TOL = 1e-6  # max |viewmat difference| (normalised units) of two frames seen from one camera
+
+
+def distinct_views(viewmats: Tensor, index: list[int]) -> int:
+    """How many different cameras the frames `index` are seen from. The static scene gains
+    a constraint from each new viewpoint, not from each frame: a camera that does not move
+    (04's `fixed` mode writes one shared pose) gives one view however long the clip, and
+    more steps on it only refit the same image. Poses equal within SAME_VIEW_TOL count once."""
+    if not index:
+        return 0
+    v = viewmats[torch.as_tensor(index, dtype=torch.long)].double().reshape(len(index), -1)
+    reps: list[Tensor] = []
+    for row in v:
+        if not any(float((row - r).abs().max()) <= SAME_VIEW_TOL for r in reps):
+            reps.append(row)
+            if len(reps) == len(index):
+                break
+    return len(reps)
 
 
 def early_stop_due(cfg: StaticConfig, eval_steps: list[int], eval_psnr: list[float]) -> bool:
@@ -312,7 +333,8 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
         raise DshgsError("05_static: no training frame (every registered frame is held out)")
     device = torch.device(device)
     torch.manual_seed(cfg.seed)
-    total = planned_iterations(cfg, len(data.train))
+    n_views = distinct_views(data.cams.viewmats, data.train)
+    total = planned_iterations(cfg, n_views)
     strategy = make_strategy(cfg, total, len(data.train))
     start, resumed, wall, curves = 0, None, 0.0, _new_curves()
     loaded = checkpoint.load() if checkpoint is not None else None
@@ -349,7 +371,9 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
     viewmats, Ks = data.cams.viewmats.to(device), data.cams.Ks.to(device)
     W, H = data.cams.width, data.cams.height
     if log:
-        budget = (f"{cfg.steps_per_frame:g} per training frame x {len(data.train)} frames, within "
+        views = (f"training frame x {len(data.train)} frames" if n_views == len(data.train) else
+                 f"training view x {n_views} distinct camera(s) of {len(data.train)} frames")
+        budget = (f"{cfg.steps_per_frame:g} per {views}, within "
                   f"[{cfg.min_iterations}, {cfg.iterations}]" if cfg.steps_per_frame > 0 else "iterations")
         log.info(f"05_static: {total} steps ({budget}), densifying every "
                  f"{strategy.refine_every} steps until step "

@@ -146,6 +146,24 @@ def _stage_minutes(rec: dict) -> float:
     return round(sum(v for v in (rec.get("stage_seconds") or {}).values() if v) / 60, 2)
 
 
+def summarize(blob: dict) -> None:
+    """The summary over the clips and the rows of bench/results/README.md, from blob["clips"]."""
+    clips = blob.get("clips", {})
+    done = [c for c in clips.values() if c.get("render_psnr") is not None]
+    if done:
+        blob["summary"] = {
+            "clips": len(done),
+            "mean_render_psnr": round(sum(c["render_psnr"] for c in done) / len(done), 2),
+            "worst_frame_psnr": round(min(c["render_psnr_worst_frame"] for c in done), 2),
+            "max_stage_minutes": max(_stage_minutes(c) for c in done)}
+    blob["table_rows"] = [{"stage": "e2e", "backend": "cpu profile", "case": f"DAVIS {c['clip']} 480 px",
+                           "seconds": round(60 * _stage_minutes(c), 1),
+                           "metric": "render_psnr", "value": c.get("render_psnr"),
+                           "notes": f"worst frame {_r(c.get('render_psnr_worst_frame'), 2)}; masks J "
+                                    f"{_r(c.get('masks_J'), 3)}; code {c.get('commit', 'of 2026-12-18')}",
+                           "device": "cpu"} for c in clips.values()]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clips", default=",".join(CLIPS))
@@ -167,19 +185,7 @@ def main() -> None:
         print(f"{clip}: running", flush=True)
         rec = run_clip(clip, data, Path(a.artifacts), a.set, log_dir)
         clips[clip] = rec
-        done = [c for c in clips.values() if c.get("render_psnr") is not None]
-        if done:
-            blob["summary"] = {
-                "clips": len(done),
-                "mean_render_psnr": round(sum(c["render_psnr"] for c in done) / len(done), 2),
-                "worst_frame_psnr": round(min(c["render_psnr_worst_frame"] for c in done), 2),
-                "max_stage_minutes": max(_stage_minutes(c) for c in done)}
-        blob["table_rows"] = [{"stage": "e2e", "backend": "cpu profile", "case": f"DAVIS {c['clip']} 480 px",
-                               "seconds": round(60 * _stage_minutes(c), 1),
-                               "metric": "render_psnr", "value": c.get("render_psnr"),
-                               "notes": f"worst frame {_r(c.get('render_psnr_worst_frame'), 2)}; masks J "
-                                        f"{_r(c.get('masks_J'), 3)}; code {c.get('commit', 'of 2026-12-18')}",
-                               "device": "cpu"} for c in clips.values()]
+        summarize(blob)
         out_path.write_text(json.dumps(blob, indent=1))
         print(f"{clip}: {json.dumps({k: v for k, v in rec.items() if k not in ('log', 'stage_seconds')})}", flush=True)
 

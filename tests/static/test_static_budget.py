@@ -109,7 +109,7 @@ def test_steps_per_frame_and_early_stop_in_a_run(small):
                                                    eval_every=0, densify_start=10, densify_every=10), log=log)
     assert res.planned_steps == res.steps == 22 and len(res.curves["step"]) == 22
     assert res.stopped_early is None
-    assert any("22 steps (2 per training frame x 11 frames" in s for s in log.lines)
+    assert any("22 steps (2 per training frame x 11 frames" in s for s in log.lines) and res.views == 11
     ms = res.ms_per_step
     assert ms["steps"] == 22 and set(StepTimer.PARTS) <= set(ms)
     assert ms["total"] == pytest.approx(sum(ms[k] for k in StepTimer.PARTS), abs=0.05)
@@ -123,6 +123,24 @@ def test_steps_per_frame_and_early_stop_in_a_run(small):
     assert res.stopped_early == res.steps == 15 and res.planned_steps == 60
     assert len(res.curves["step"]) == 15 and res.curves["eval_step"] == [5, 10, 15]
     assert any(s.startswith("05_static: early stop at step 15 of 60") for s in log.lines)
+
+
+def test_a_fixed_camera_run_plans_for_one_view(small):
+    """The same 12 frames seen from one shared pose (04's fixed mode): 2 steps per view x 1
+    view is under the floor, so the run trains min_iterations, and says why."""
+    import dataclasses
+
+    from dshgs.static.train import train_static
+
+    torch.set_num_threads(1)
+    data, xyz, rgb = small
+    one = data.cams.viewmats[:1].expand_as(data.cams.viewmats).clone()
+    fixed = dataclasses.replace(data, cams=dataclasses.replace(data.cams, viewmats=one))
+    log = Log()
+    res = train_static(fixed, xyz, rgb, StaticConfig(iterations=60, steps_per_frame=2, min_iterations=10,
+                                                    eval_every=0, densify_start=10, densify_every=10), log=log)
+    assert res.views == 1 and res.planned_steps == res.steps == 10
+    assert any("10 steps (2 per training view x 1 distinct camera(s) of 11 frames" in s for s in log.lines)
 
 
 def test_coarse_targets_average_the_frame_and_keep_only_fully_static_pixels():

@@ -43,7 +43,7 @@ def test_a_fixed_camera_is_one_training_view_however_many_frames():
     assert distinct_views(moving, [3, 5, 9]) == 3 and distinct_views(fixed, []) == 0
     # two tripod positions, each pose written with float32 noise far below a real move
     two = torch.stack([_pose(0.0, 0.0)] * 10 + [_pose(3.0, 0.2)] * 10)
-    two += 1e-7 * torch.randn_like(two)
+    two += 1e-7 * torch.randn(two.shape, generator=torch.Generator().manual_seed(0))
     assert distinct_views(two, list(range(20))) == 2
     cfg = StaticConfig()   # 100 steps per view within [1500, 4000]
     assert planned_iterations(cfg, distinct_views(fixed, everything)) == 1500

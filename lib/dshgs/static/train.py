@@ -134,17 +134,14 @@ def distinct_views(viewmats: Tensor, index: list[int]) -> int:
     """How many different cameras the frames `index` are seen from. The static scene gains
     a constraint from each new viewpoint, not from each frame: a camera that does not move
     (04's `fixed` mode writes one shared pose) gives one view however long the clip, and
-    more steps on it only refit the same image. Poses equal within SAME_VIEW_TOL count once."""
+    more steps on it only refit the same image. A frame is a new view when its pose differs
+    from the previous frame's (in frame order) by more than SAME_VIEW_TOL: linear in the
+    frames, and a camera that stops on a tripod, moves and stops again gives two."""
     if not index:
         return 0
-    v = viewmats[torch.as_tensor(index, dtype=torch.long)].double().reshape(len(index), -1)
-    reps: list[Tensor] = []
-    for row in v:
-        if not any(float((row - r).abs().max()) <= SAME_VIEW_TOL for r in reps):
-            reps.append(row)
-            if len(reps) == len(index):
-                break
-    return len(reps)
+    v = viewmats[torch.as_tensor(sorted(index), dtype=torch.long)].double().reshape(len(index), -1)
+    moved = (v[1:] - v[:-1]).abs().amax(dim=1) > SAME_VIEW_TOL
+    return 1 + int(moved.sum())
 
 
 def early_stop_due(cfg: StaticConfig, eval_steps: list[int], eval_psnr: list[float]) -> bool:

@@ -28,7 +28,7 @@ from .outputs import frame_metrics, plot_curves, summarize, world_model
 from ..train.holdout import split_holdout
 from .config import StaticConfig
 from .polish import polish, worst_trained
-from .train import TrainData, densify_interval, eval_background, render_frames, train_static
+from .train import TrainData, eval_background, render_frames, train_static
 
 def _normalization(sfm_dir: Path, cams_json: Path, n_frames: int, xyz: np.ndarray, log) -> Normalization:
     f = sfm_dir / "normalization.json"
@@ -260,7 +260,7 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
         "gaussians": len(model),
         "steps": res.steps, "planned_steps": res.planned_steps, "stopped_early_at": res.stopped_early,
         "training_views": res.views,
-        "densify_every": densify_interval(cfg, len(data.train)), "relocated": res.relocated,
+        "densify_every": res.densify_every, "relocated": res.relocated,
         "resumed_from": res.resumed_from,
         "train_wall_seconds": round(res.wall_seconds, 2), "ms_per_step": res.ms_per_step,
         "wall_seconds": round(time.perf_counter() - t0, 2),

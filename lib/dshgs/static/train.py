@@ -69,6 +69,7 @@ class TrainResult:
     ms_per_step: dict = field(default_factory=dict)  # `StepTimer.ms_per_step`
     planned_steps: int = 0            # `planned_iterations` of the run
     views: int = 0                    # `distinct_views` of the training frames the plan counted
+    densify_every: int = 0            # the strategy's interval (`densify_interval`)
     stopped_early: int | None = None  # the step an early stop ended the run at, if it did
     relocated: int = 0                # Gaussians retired at the cap for growth (relocate_at_cap)
     poses: "PoseDeltas | None" = None  # the learned pose deltas of data.cams (pose_opt), else None
@@ -462,4 +463,4 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
         log.info(f"05_static: ms per step {timer.summary()}")
     steps = stopped_early if stopped_early is not None else end
     return TrainResult(model, steps, wall, curves, resumed, timer.ms_per_step(), total, n_views,
-                       stopped_early, int(sstate.get("relocated", 0)), poses)
+                       strategy.refine_every, stopped_early, int(sstate.get("relocated", 0)), poses)

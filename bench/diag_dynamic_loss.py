@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT / "lib"))
 import dshgs.dynamic.train as dyn_train  # noqa: E402
 from dshgs.dynamic.config import DynamicConfig  # noqa: E402
 from dshgs.dynamic.run import load_inputs  # noqa: E402
-from dshgs.train.inputs import final_masks_dir  # noqa: E402
+from dshgs.artifacts import final_masks_dir  # noqa: E402
 from dshgs.train.losses import photometric_loss  # noqa: E402
 
 

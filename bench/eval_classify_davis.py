@@ -24,7 +24,7 @@ import numpy as np
 
 from types import SimpleNamespace
 
-from dshgs.classify import ClassifyResult, classify_sequence, decide
+from dshgs.motion.twoview import ClassifyResult, classify_sequence, decide
 from dshgs.eval.metrics import boundary_f, jaccard
 from dshgs.masks import get_backend, load_frames
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dshgs.classify import classify_sequence
+from dshgs.motion.twoview import classify_sequence
 from dshgs.eval.metrics import jaccard
 from dshgs.masks import get_backend, load_frames
 from dshgs.match.delta import auto_delta

@@ -1,4 +1,4 @@
-"""The multi-view verification of stage 04 (lib/dshgs/sfm/verify.py) measured: per clip, J of
+"""The multi-view verification of stage 04 (lib/dshgs/motion/multiview/verify.py) measured: per clip, J of
 stage 03's two-view masks ("before") and of the verified masks ("after") against ground
 truth, with the verification's time per frame. Clips: the DAVIS dev clips and/or synth scene
 folders (`dshgs synth` output, exact masks). Writes bench/results/classify_verify.json.
@@ -31,13 +31,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from eval_classify_davis import CLIPS, ROOT, data_root, upstream  # noqa: E402
 
 from dshgs import io  # noqa: E402
-from dshgs.classify import classify_sequence  # noqa: E402
+from dshgs.motion.twoview import classify_sequence  # noqa: E402
 from dshgs.eval.metrics import jaccard  # noqa: E402
 from dshgs.sfm import reconstruct  # noqa: E402
 from dshgs.sfm.reconstruction import SfmResult  # noqa: E402
-from dshgs.sfm.refine_masks import (read_masks, sfm_params, verify_applies, verify_masks,  # noqa: E402
+from dshgs.sfm.verified import (read_masks, sfm_params, verify_applies, verify_masks,  # noqa: E402
                                     write_masks)
-from dshgs.sfm.verify import VERIFY_DEFAULTS  # noqa: E402
+from dshgs.motion.multiview.verify import VERIFY_DEFAULTS  # noqa: E402
 
 
 def clip_paths(clip: str) -> tuple[list[Path], list[Path]]:
@@ -150,8 +150,8 @@ def reverify(a01: Path, a02: Path, a03: Path, a04: Path, scene: Path, params: di
     02's pairs, 03's masks and 04's model (after its bundle adjustment)."""
     import pycolmap
 
-    from dshgs.masks.run import read_id_maps
-    from dshgs.match.pairs import read_pairs
+    from dshgs.artifacts import read_id_maps
+    from dshgs.artifacts import read_pairs
 
     ids, pairs = read_id_maps(a01), read_pairs(a02)
     first = read_masks(a03 / "masks", len(ids))
@@ -237,7 +237,7 @@ def main() -> None:
         params[k] = json.loads(v)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     log = logging.getLogger("bench")
-    for name in ("dshgs.classify", "bench"):
+    for name in ("dshgs.motion.twoview", "bench"):
         logging.getLogger(name).setLevel(logging.WARNING)
     clips = [c for c in a.clips.split(",") if c] + list(a.synth)
     out = {"params": sfm_params(params) | params, "clips": {}}

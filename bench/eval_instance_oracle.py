@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT / "lib"))
 
 from dshgs import io  # noqa: E402
 from dshgs.eval.metrics import instance_oracle, jaccard  # noqa: E402
-from dshgs.masks.run import read_id_maps  # noqa: E402
+from dshgs.artifacts import read_id_maps  # noqa: E402
 
 
 def clip_row(clip: str, store: Path, data: Path) -> dict:

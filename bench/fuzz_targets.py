@@ -680,7 +680,7 @@ def _npz_huge(inp: Inputs, victim: Path, rng) -> str:
 
 
 def _read_pairs(inp: Inputs):
-    from dshgs.match.pairs import read_pairs
+    from dshgs.artifacts import read_pairs
     from dshgs.match.pairs import read_pair
 
     return read_pairs(inp.source), [read_pair(f) for f in sorted((inp.source / "pairs").glob("*.npz"))]
@@ -761,7 +761,7 @@ def _exr_huge(inp: Inputs, victim: Path, rng) -> str:
 
 def _read_idmaps(inp: Inputs):
     from dshgs import io
-    from dshgs.masks.run import read_id_maps
+    from dshgs.artifacts import read_id_maps
 
     maps = read_id_maps(inp.source)
     floats = [io.check_finite(io.read_exr(f), f) for f in sorted((inp.source / "masks").glob("*.exr"))]

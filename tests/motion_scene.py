@@ -13,13 +13,13 @@ import numpy as np
 import pycolmap
 
 from dshgs import io
-from dshgs.classify import classify_sequence
+from dshgs.motion.twoview import classify_sequence
 from dshgs.eval.metrics import jaccard
 from dshgs.masks import get_backend, load_frames
 from dshgs.match.delta import auto_delta
 from dshgs.match.dense import DenseFlowMatcher
 from dshgs.sfm.reconstruction import SfmResult
-from dshgs.sfm.refine_masks import verify_masks
+from dshgs.sfm.verified import verify_masks
 from dshgs.synth import build_scene, generate
 from dshgs.synth.render import object_ids
 

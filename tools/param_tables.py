@@ -17,7 +17,7 @@ BEGIN, END = "<!-- params:begin -->", "<!-- params:end -->"
 
 def configs() -> dict[str, type | tuple]:
     """Stage folder -> its typed config class, or classes (one table after another)."""
-    from dshgs.classify.config import ClassifyConfig
+    from dshgs.motion.twoview.config import ClassifyConfig
     from dshgs.dynamic.config import DynamicConfig
     from dshgs.masks.config import MasksConfig
     from dshgs.match.config import MatchConfig

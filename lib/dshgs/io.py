@@ -591,6 +591,23 @@ def _json_default(o: Any):
     raise TypeError(f"{type(o).__name__} is not JSON serialisable")
 
 
+def json_safe(obj):
+    """A copy of `obj` (dicts, lists, numbers) with every non-finite float (nan, inf: an
+    undefined ratio, an unmeasured parallax) as None, written as JSON null; numpy scalars
+    become Python numbers."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, (np.bool_, bool)):
+        return bool(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    return obj
+
+
 def write_json(path: PathLike, obj: Any) -> None:
     """Write pretty JSON (indent=2, trailing newline), atomically."""
     text = json.dumps(obj, indent=2, default=_json_default, allow_nan=False) + "\n"
@@ -645,6 +662,19 @@ def read_colmap(path: PathLike):
     except Exception as e:  # pycolmap raises ValueError/IndexError/RuntimeError variously
         raise DshgsError(f"COLMAP model {path} is corrupt or incomplete "
                          f"({type(e).__name__}: {e}); re-create it") from e
+
+
+def colmap_points(rec) -> tuple[np.ndarray, np.ndarray]:
+    """xyz [M,3] float64 (world units) and rgb [M,3] uint8 of a pycolmap.Reconstruction's
+    finite 3D points, in point-id order (a fixed order: a Gaussian init must not depend on a
+    dict's order)."""
+    ids = sorted(rec.points3D.keys())
+    if not ids:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    xyz = np.array([rec.points3D[i].xyz for i in ids], np.float64)
+    rgb = np.array([rec.points3D[i].color for i in ids], np.uint8)
+    keep = np.all(np.isfinite(xyz), axis=1)
+    return xyz[keep], rgb[keep]
 
 
 COLMAP_FILES = ("cameras", "images", "points3D", "rigs", "frames")

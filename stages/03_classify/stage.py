@@ -2,13 +2,13 @@
 instance mask, decided once per instance, written as a dynamic mask per frame."""
 from __future__ import annotations
 
-from dshgs.classify.params import DEFAULTS
-from dshgs.classify.params import check_params as _check
+from dshgs.motion.twoview.params import DEFAULTS
+from dshgs.motion.twoview.params import check_params as _check
 
 VERSION = 3
 INPUTS = ["source", "01_sam2", "02_roma"]
 OUTPUTS = ["masks/", "scores.json", "pairs.json", "densities.png"]
-PARAMS = dict(DEFAULTS)  # every param, its default and meaning: lib/dshgs/classify/config.py
+PARAMS = dict(DEFAULTS)  # every param, its default and meaning: lib/dshgs/motion/twoview/config.py
 
 
 def check_params(params: dict) -> None:
@@ -17,7 +17,7 @@ def check_params(params: dict) -> None:
 
 
 def run(ctx) -> dict:
-    from dshgs.classify.run import classify_stage  # heavy imports here: every CLI command loads this module
+    from dshgs.motion.twoview.run import classify_stage  # heavy imports here: every CLI command loads this module
 
     return classify_stage(ctx.frames, ctx.camera, ctx.inputs["01_sam2"], ctx.inputs["02_roma"], ctx.out,
                           ctx.params, ctx.log,

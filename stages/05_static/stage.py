@@ -26,7 +26,7 @@ def check_params(params: dict) -> None:
 def run(ctx) -> dict:
     from dshgs.params import from_params
     from dshgs.static.run import run_static
-    from dshgs.train.inputs import final_masks_dir
+    from dshgs.artifacts import final_masks_dir
 
     return run_static(ctx.frames, ctx.inputs["04_sfm"],
                       final_masks_dir(ctx.inputs["04_sfm"], ctx.inputs["03_classify"]),

@@ -21,7 +21,7 @@ def check_params(params: dict) -> None:
 def run(ctx) -> dict:
     from dshgs.dynamic.run import run_dynamic
     from dshgs.params import from_params
-    from dshgs.train.inputs import final_masks_dir
+    from dshgs.artifacts import final_masks_dir
 
     return run_dynamic(ctx.frames, sfm_dir=ctx.inputs["04_sfm"], static_dir=ctx.inputs["05_static"],
                        mask_dir=final_masks_dir(ctx.inputs["04_sfm"], ctx.inputs["03_classify"]),

@@ -479,7 +479,7 @@ def test_nan_and_inf_in_an_exr_are_refused_naming_file_and_channel(tmp_path):
 
 def test_nan_in_an_id_map_exr_is_refused_by_the_reader(tmp_path):
     from dshgs import io
-    from dshgs.masks.run import read_id_maps
+    from dshgs.artifacts import read_id_maps
     from dshgs.errors import DshgsError
 
     ids = np.ones((6, 8), np.float32)

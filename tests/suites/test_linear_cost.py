@@ -13,10 +13,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dshgs.classify.classify import quantile_per_id
-from dshgs.classify.density import aggregate, ids_at, low_ratio, observe
-from dshgs.classify.fine import candidates, fine_masks, window_ratio
-from dshgs.classify.propagate import propagate
+from dshgs.motion.twoview.classify import quantile_per_id
+from dshgs.motion.twoview.density import aggregate, ids_at, low_ratio, observe
+from dshgs.motion.twoview.fine import candidates, fine_masks, window_ratio
+from dshgs.motion.twoview.propagate import propagate
 from dshgs.gaussians4d.init import knn_spacing
 
 from knn_reference import brute_force

@@ -45,35 +45,3 @@ def segment_sequence(frames: list[Path], params: dict, out: Path, *, log: loggin
     per_frame = [len(np.unique(ids[t])) - (0 in ids[t]) for t in range(len(images))]
     return {"backend": res.backend, "instances": len(res.instances), "frames": len(images),
             "mean_instances_per_frame": float(np.mean(per_frame))}
-
-
-def read_id_maps(folder: Path) -> list[np.ndarray]:
-    """01_sam2's masks/*.exr -> list of uint32 [h,w] id maps, in frame order."""
-    paths = sorted((Path(folder) / "masks").glob("*.exr"))
-    if not paths:
-        raise DshgsError(f"{folder}/masks has no *.exr id maps; re-run stage 01_sam2")
-    out = []
-    for p in paths:
-        ch = io.read_exr(p)
-        if "id" not in ch:
-            raise DshgsError(f"{p} has no 'id' channel (has {sorted(ch)}); re-run stage 01_sam2")
-        if ch["id"].dtype != np.uint32:  # a float channel could hide NaN, which would cast to id 0
-            raise DshgsError(f"{p}: 'id' channel is {ch['id'].dtype}, expected UINT (uint32) instance ids; "
-                             f"re-run stage 01_sam2")
-        if out and ch["id"].shape != out[0].shape:
-            raise DshgsError(f"{p}: id map is {ch['id'].shape[1]}x{ch['id'].shape[0]} but {paths[0].name} is "
-                             f"{out[0].shape[1]}x{out[0].shape[0]}; re-run stage 01_sam2")
-        out.append(ch["id"])
-    return out
-
-
-def describe(folder: Path) -> dict:
-    """What a 01_sam2 artifact says about itself, for the report (never raises: a missing
-    or damaged file gives None fields): {"backend", "instances" (count), "contact_sheet"
-    (path or None)}."""
-    d = io.read_json_record(Path(folder) / "instances.json") or {}
-    inst = d.get("instances")
-    sheet = Path(folder) / "contact_sheet.png"
-    return {"backend": d.get("backend") if isinstance(d.get("backend"), str) else None,
-            "instances": len(inst) if isinstance(inst, list) else None,
-            "contact_sheet": sheet if sheet.is_file() else None}

@@ -48,29 +48,9 @@ def write_pair(path: Path, result: MatchResult, i: int, j: int) -> None:
     write_npz(path, pair_arrays(result, i, j))
 
 
-def check_pair_arrays(z: dict, path: Path, need_certainty: bool = True) -> tuple[int, int]:
-    """(i, j) of a pair NPZ's arrays after checking them against the format above:
-    ptsA/ptsB real [N,2] and finite, certainty [N] finite, i < j integer scalars.
-    DshgsError naming the file otherwise (a wrong array would fail deep in stage 03)."""
-    missing = {"ptsA", "ptsB", "i", "j"} | ({"certainty"} if need_certainty else set())
-    missing -= set(z)
-    if missing:
-        raise DshgsError(f"{path} lacks {sorted(missing)}: not a stage-02 pair file; re-run 02_roma")
-    a, b, c = z["ptsA"], z["ptsB"], z.get("certainty")
-    ok = all(x.ndim == 2 and x.shape[1] == 2 and x.dtype.kind in "fiu" for x in (a, b)) and a.shape == b.shape
-    ok = ok and (c is None or (c.shape == (len(a),) and c.dtype.kind in "fiu"))
-    ij = [z[k] for k in ("i", "j")]
-    ok = ok and all(x.ndim == 0 and x.dtype.kind in "iu" for x in ij) and 0 <= int(ij[0]) < int(ij[1])
-    if not ok:
-        raise DshgsError(f"{path}: arrays do not follow the pair format (ptsA/ptsB [N,2], certainty [N], "
-                         "integers 0 <= i < j); re-run 02_roma")
-    if not all(np.all(np.isfinite(x)) for x in (a, b, *([] if c is None else [c]))):
-        raise DshgsError(f"{path}: matches hold NaN/Inf; re-run 02_roma")
-    return int(ij[0]), int(ij[1])
-
-
 def read_pair(path: Path) -> tuple[MatchResult, int, int]:
     """(matches, i, j) from one pair's NPZ; DshgsError naming the file when keys lack."""
+    from ..artifacts import check_pair_arrays
     from ..io import read_npz
 
     z = read_npz(path)
@@ -78,18 +58,3 @@ def read_pair(path: Path) -> tuple[MatchResult, int, int]:
     res = MatchResult(z["ptsA"], z["ptsB"], z["certainty"], z.get("warp"),
                       z.get("warp_certainty"))
     return res, i, j
-
-
-def read_pairs(folder: Path) -> list[dict]:
-    """02_roma's pairs/*.npz -> [{"i", "j", "ptsA" [N,2], "ptsB" [N,2], "certainty" [N]}]."""
-    from ..io import read_npz
-
-    paths = sorted((Path(folder) / "pairs").glob("*.npz"))
-    if not paths:
-        raise DshgsError(f"{folder}/pairs has no *.npz; re-run stage 02_roma")
-    pairs = []
-    for p in paths:
-        z = read_npz(p)
-        i, j = check_pair_arrays(z, p, need_certainty=False)
-        pairs.append({"i": i, "j": j, "ptsA": z["ptsA"], "ptsB": z["ptsB"], "certainty": z.get("certainty")})
-    return pairs

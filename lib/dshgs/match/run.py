@@ -96,14 +96,3 @@ def _picture(path: Path, a: np.ndarray, b: np.ndarray, res, i: int, j: int, K, l
         log.info("02_roma: pair (%d, %d): %d matches, %.0f%% consistent with one essential matrix (1 px)",
                  i, j, len(res), 100 * inliers.mean())
     io.write_image(path, draw_matches(a, b, res, inliers=inliers))
-
-
-def describe(folder: Path) -> dict:
-    """What a 02_roma artifact says about itself, for the report (never raises):
-    {"backend", "pairs" (count), "delta", "stride", "picture" (matches.png or None)}."""
-    d = io.read_json_record(Path(folder) / "pairs.json") or {}
-    pairs = d.get("pairs")
-    pic = Path(folder) / "matches.png"
-    return {"backend": d.get("backend") if isinstance(d.get("backend"), str) else None,
-            "pairs": len(pairs) if isinstance(pairs, list) else 0,
-            "delta": d.get("delta"), "stride": d.get("stride"), "picture": pic if pic.is_file() else None}

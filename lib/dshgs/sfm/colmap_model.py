@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from .. import io
+
 
 def world_to_camera_of(image: pycolmap.Image) -> np.ndarray:
     """[4,4] world_to_camera of a registered image."""
@@ -25,15 +27,8 @@ def poses_by_name(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
 
 
 def points_and_colors(rec: pycolmap.Reconstruction) -> tuple[np.ndarray, np.ndarray]:
-    """xyz [M,3] float64 (world units) and rgb [M,3] uint8 of the finite 3D points, in point-id
-    order (a fixed order: a Gaussian init must not depend on a dict's order)."""
-    ids = sorted(rec.points3D.keys())
-    if not ids:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-    xyz = np.array([rec.points3D[i].xyz for i in ids], np.float64)
-    rgb = np.array([rec.points3D[i].color for i in ids], np.uint8)
-    keep = np.all(np.isfinite(xyz), axis=1)
-    return xyz[keep], rgb[keep]
+    """xyz [M,3] float64 and rgb [M,3] uint8 of the finite 3D points, in point-id order."""
+    return io.colmap_points(rec)
 
 
 def reconstruction_with_poses(database: Path, camera: pycolmap.Camera,

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from dshgs.classify import fit_pair_model
+from dshgs.motion.twoview import fit_pair_model
 
 K = np.array([[300.0, 0, 320], [0, 300.0, 240], [0, 0, 1]])
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import DshgsError
+from ...errors import DshgsError
 
 
 class LowTextureBias:

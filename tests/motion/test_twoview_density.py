@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from dshgs.classify import aggregate, decide, observe, resolve_params
-from dshgs.classify.density import ids_at
+from dshgs.motion.twoview import aggregate, decide, observe, resolve_params
+from dshgs.motion.twoview.density import ids_at
 
 
 def _id_map():
@@ -64,7 +64,7 @@ def test_instance_absent_from_a_frame_is_averaged_over_the_pairs_where_it_is_see
 
 
 def test_verdicts_per_criterion():
-    from dshgs.classify.density import InstanceDensity
+    from dshgs.motion.twoview.density import InstanceDensity
 
     moving = InstanceDensity(1, 0.001, 0.05, 0.1, 4, 40, 4)
     textureless = InstanceDensity(2, 0.0001, 0.01, 1.0, 4, 3, 3)  # few matches, all fine
@@ -85,7 +85,7 @@ def test_verdicts_per_criterion():
 
 
 def test_ratio_upper_bound_is_the_wilson_bound():
-    from dshgs.classify.classify import ratio_upper
+    from dshgs.motion.twoview.classify import ratio_upper
 
     assert ratio_upper(0, 4, 2.0) == pytest.approx(0.5)  # (0 + 4/8 + 2*sqrt(4/64)) / (1 + 1)
     assert ratio_upper(4, 40, 2.0) == pytest.approx((0.15 + 2 * np.sqrt(0.0025 * 0.9 + 4 / 6400))
@@ -93,14 +93,14 @@ def test_ratio_upper_bound_is_the_wilson_bound():
     assert ratio_upper(3, 10, 0.0) == pytest.approx(0.3)
     # 22 of 51 consistent (0.43) is not significantly under 0.5; 220 of 510 is
     p = resolve_params({"criterion": "ratio", "tau_ratio": 0.5, "ratio_z": 2.0})
-    from dshgs.classify.density import InstanceDensity
+    from dshgs.motion.twoview.density import InstanceDensity
 
     assert decide(InstanceDensity(1, 0.0, 0.0, 22 / 51, 2, 51, 22), False, p)[0] == "static"
     assert decide(InstanceDensity(1, 0.0, 0.0, 0.3, 2, 510, 153), False, p)[0] == "dynamic"
 
 
 def test_low_ratio_pools_the_least_consistent_observations():
-    from dshgs.classify.density import low_ratio
+    from dshgs.motion.twoview.density import low_ratio
 
     n_all = np.array([10, 20, 30, 40.0])
     n_cons = np.array([9, 2, 30, 20.0])          # ratios 0.9, 0.1, 1.0, 0.5

@@ -54,11 +54,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..classify.classify import ratio_upper
+from ...classify.classify import ratio_upper
 from . import contact as contact_cue
 from .tracks import Tracks
 from .triangulate import triangulate
-from ..params import defaults
+from ...params import defaults
 from .config import VerifyConfig, check_stage_params
 
 VERIFY_DEFAULTS = defaults(VerifyConfig)  # every verify_* param, its doc and range: config.py

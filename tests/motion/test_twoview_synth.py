@@ -10,7 +10,7 @@ import numpy as np
 
 from dshgs import synth
 
-from dshgs.classify import classify_sequence  # noqa: E402
+from dshgs.motion.twoview import classify_sequence  # noqa: E402
 from dshgs.eval.metrics import jaccard  # noqa: E402
 from dshgs.masks import get_backend, load_frames  # noqa: E402
 from dshgs.match.dense import DenseFlowMatcher  # noqa: E402

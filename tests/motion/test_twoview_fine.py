@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from dshgs.classify.outputs import json_safe
-from dshgs.classify.fine import fine_masks, window_ratio
-from dshgs.classify.params import DEFAULTS, check_params, resolve_params
+from dshgs.io import json_safe
+from dshgs.motion.twoview.fine import fine_masks, window_ratio
+from dshgs.motion.twoview.params import DEFAULTS, check_params, resolve_params
 from dshgs.errors import DshgsError
 
 
@@ -53,7 +53,7 @@ def test_union_keeps_a_straddling_instance_s_static_superpixels_static():
     instance 2 (the bottom half) is static. Instance 1's whole track is dynamic (ratio
     ~0.3), so union adds it; the superpixels right of the edge have many matches, ~95 %
     consistent, and union_static_ratio 0.85 keeps them static (1.01 = off: all of it)."""
-    from dshgs.classify import classify_sequence
+    from dshgs.motion.twoview import classify_sequence
 
     h, w, f, edge = 60, 120, 100.0, 80
     K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]])

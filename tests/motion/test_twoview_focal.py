@@ -3,9 +3,9 @@ the certainty filter, on matches generated from known cameras."""
 import numpy as np
 import pytest
 
-from dshgs.classify import classify_sequence
-from dshgs.classify.classify import scaled_threshold
-from dshgs.classify.focal import self_calibrate
+from dshgs.motion.twoview import classify_sequence
+from dshgs.motion.twoview.classify import scaled_threshold
+from dshgs.motion.twoview.focal import self_calibrate
 
 W, H = 256, 144
 

@@ -12,9 +12,9 @@ import pytest
 from dshgs.errors import DshgsError
 from dshgs.pipeline.config import load_pipeline
 from dshgs.sfm.reconstruction import SfmResult
-from dshgs.sfm.refine_masks import (apply_verdicts, drop_dynamic_observations, rerun_bundle_adjustment,
+from dshgs.sfm.verified import (apply_verdicts, drop_dynamic_observations, rerun_bundle_adjustment,
                                      with_focal)
-from dshgs.sfm.verify import check_verify_params
+from dshgs.motion.multiview.verify import check_verify_params
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from ..geometry import epipolar as ep
-from ..geometry.intrinsics import guess_K  # noqa: F401  (classify.guess_K)
+from ...geometry import epipolar as ep
+from ...geometry.intrinsics import guess_K  # noqa: F401  (classify.guess_K)
 
 
 @dataclass

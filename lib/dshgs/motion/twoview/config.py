@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..params import param
+from ...params import param
 
 
 @dataclass

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from dshgs.classify.bias import LowTextureBias, OnnxSemanticBias, bias_fraction
+from dshgs.motion.twoview.bias import LowTextureBias, OnnxSemanticBias, bias_fraction
 from dshgs.errors import DshgsError
 
 onnx = pytest.importorskip("onnx")
@@ -87,8 +87,8 @@ def test_low_texture_bias_finds_flat_sky_and_says_nothing_on_a_blurred_frame():
 def test_the_bias_set_vetoes_a_low_ratio_unless_turned_off():
     from types import SimpleNamespace
 
-    from dshgs.classify import decide
-    from dshgs.classify.params import resolve_params
+    from dshgs.motion.twoview import decide
+    from dshgs.motion.twoview.params import resolve_params
 
     d = SimpleNamespace(pairs_used=4, n_all=200, n_cons=20, density_rel=0.1, ratio=0.1)
     p = resolve_params({"criterion": "ratio"})

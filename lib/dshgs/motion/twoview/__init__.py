@@ -1,6 +1,6 @@
 """Stage 03: which instances move (paper §3.1, Eq. 1). Entry: `classify_sequence`.
 
-Names are loaded on first use, so that `from dshgs.classify.params import ...` (what the
+Names are loaded on first use, so that `from dshgs.motion.twoview.params import ...` (what the
 stage module needs at load time) does not import numpy/OpenCV."""
 from __future__ import annotations
 

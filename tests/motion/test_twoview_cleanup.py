@@ -1,7 +1,7 @@
 """Mask cleanup: holes, specks, slivers, dilation, with exact pixel counts."""
 import numpy as np
 
-from dshgs.classify.cleanup import clean_mask
+from dshgs.motion.twoview.cleanup import clean_mask
 
 
 def test_holes_specks_slivers_and_dilation():

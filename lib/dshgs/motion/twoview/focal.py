@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..geometry import epipolar as ep
+from ...geometry import epipolar as ep
 
 GRID = np.geomspace(0.4, 3.0, 19)  # focal / longer side: about 18 to 100 degrees of view
 

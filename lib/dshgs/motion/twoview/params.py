@@ -3,8 +3,8 @@ config (config.py). Imports nothing heavy (the stage module loads it when every 
 command starts)."""
 from __future__ import annotations
 
-from ..errors import DshgsError
-from ..params import check, defaults
+from ...errors import DshgsError
+from ...params import check, defaults
 from .config import ClassifyConfig
 
 DEFAULTS: dict = defaults(ClassifyConfig)  # every param, its doc and range: config.py

@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import io
-from ..errors import DshgsError
+from ... import io
+from ...errors import DshgsError
 from . import classify_sequence
-from ..masks.run import read_id_maps
-from ..match.pairs import read_pairs
+from ...masks.run import read_id_maps
+from ...match.pairs import read_pairs
 from .outputs import write_result
 
 

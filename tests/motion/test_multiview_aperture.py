@@ -1,12 +1,12 @@
-"""The aperture weights of the motion test (sfm/aperture.py) and the weighted triangulation
-(sfm/triangulate.py, info=): against closed forms and exact synthetic tracks."""
+"""The aperture weights of the motion test (motion/multiview/aperture.py) and the weighted triangulation
+(motion/multiview/triangulate.py, info=): against closed forms and exact synthetic tracks."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from dshgs.sfm.aperture import aperture_weights, normalised_weight, structure_tensor
-from dshgs.sfm.triangulate import triangulate
+from dshgs.motion.multiview.aperture import aperture_weights, normalised_weight, structure_tensor
+from dshgs.motion.multiview.triangulate import triangulate
 from test_sfm_verify import F, K, _poses, _project
 
 

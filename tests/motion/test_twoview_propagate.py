@@ -1,7 +1,7 @@
-"""Dynamic labels carried along the matches (dshgs.classify.propagate), on hand-made frames."""
+"""Dynamic labels carried along the matches (dshgs.motion.twoview.propagate), on hand-made frames."""
 import numpy as np
 
-from dshgs.classify.propagate import propagate
+from dshgs.motion.twoview.propagate import propagate
 
 H, W = 40, 60
 

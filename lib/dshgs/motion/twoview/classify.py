@@ -25,7 +25,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from ..errors import DshgsError
+from ...errors import DshgsError
 from .bias import bias_fraction_present, make_bias
 from .cleanup import clean_mask
 from .pair_model import PairModel, fit_pair_model
@@ -198,7 +198,7 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
     """
     from .pair_model import guess_K
 
-    log = log or logging.getLogger("dshgs.classify")
+    log = log or logging.getLogger("dshgs.motion.twoview")
     p = resolve_params(params)
     W, H = frame_size
     T = len(id_maps)

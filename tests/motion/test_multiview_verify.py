@@ -6,9 +6,9 @@ import numpy as np
 import pycolmap
 import pytest
 
-from dshgs.sfm.tracks import Tracks, chain_tracks
-from dshgs.sfm.triangulate import triangulate
-from dshgs.sfm.verify import verify_regions
+from dshgs.motion.multiview.tracks import Tracks, chain_tracks
+from dshgs.motion.multiview.triangulate import triangulate
+from dshgs.motion.multiview.verify import verify_regions
 
 W, H, F = 320, 240, 300.0
 K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
@@ -267,7 +267,7 @@ def test_contact_reading_is_carried_down_to_where_a_region_meets_the_ground():
 
 
 def test_contact_below_follows_a_region_down_to_its_band():
-    from dshgs.sfm.contact import contact_band, contact_below
+    from dshgs.motion.multiview.contact import contact_band, contact_below
 
     idm = np.array([[2, 2, 3],
                     [2, 2, 3],
@@ -282,7 +282,7 @@ def test_contact_below_follows_a_region_down_to_its_band():
 
 
 def test_flat_ground_map_trusts_a_ground_pixel_only_where_its_tracks_lie_on_the_plane():
-    from dshgs.sfm.contact import flat_ground_map
+    from dshgs.motion.multiview.contact import flat_ground_map
 
     # cells of 4 px: on the left ground-instance tracks on the plane, on the right the foot of
     # a wall inside the floor's instance (its tracks off the plane), in the middle none

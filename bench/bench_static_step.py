@@ -48,7 +48,8 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     from dshgs.synth import generate
     from dshgs.train.cameras import load_cameras, read_normalization
-    from dshgs.train.inputs import load_frames, load_points, static_weights
+    from dshgs.artifacts import read_points
+    from dshgs.train.inputs import load_frames, static_weights
     from dshgs.synth.oracle import sfm_from_scene
     from dshgs.static.config import StaticConfig
     from dshgs.static.train import StepTimer, TrainData, train_static
@@ -64,7 +65,7 @@ def main() -> None:
         images = load_frames(frames, cams.frame_ids, 480, 270)
         weights, _ = static_weights(scene / "masks", cams.frame_ids, (480, 270), 480, 270, 2)
         data = TrainData(images, weights, cams, list(range(10)), [])
-        xyz, rgb = load_points(sfm / "sparse")
+        xyz, rgb = read_points(sfm / "sparse")
         cfg = StaticConfig(iterations=a.steps + WARMUP, densify_start=10, densify_every=20,
                           max_gaussians=a.gaussians, eval_every=0)
 

@@ -978,9 +978,9 @@ def _colmap_huge(inp: Inputs, victim: Path, rng) -> str:
 
 
 def _read_colmap(inp: Inputs):
-    from dshgs.train.inputs import load_points
+    from dshgs.artifacts import read_points
 
-    return load_points(inp.source)
+    return read_points(inp.source)
 
 
 def _check_colmap(res, inp: Inputs):

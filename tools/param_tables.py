@@ -15,16 +15,11 @@ ROOT = Path(__file__).resolve().parents[1]
 BEGIN, END = "<!-- params:begin -->", "<!-- params:end -->"
 
 
-def configs() -> dict[str, type | tuple]:
-    """Stage folder -> its typed config class, or classes (one table after another)."""
-    from dshgs.motion.twoview.config import ClassifyConfig
-    from dshgs.dynamic.config import DynamicConfig
-    from dshgs.masks.config import MasksConfig
-    from dshgs.match.config import MatchConfig
-    from dshgs.sfm.config import SfmConfig, VerifyConfig
-    from dshgs.static.config import StaticConfig
+def configs() -> dict[str, type]:
+    """Stage folder -> its typed config class (the stage module's CONFIG)."""
+    from dshgs.pipeline.loader import load_stage
 
-    return {"01_sam2": MasksConfig, "02_roma": MatchConfig, "03_classify": ClassifyConfig, "04_sfm": (SfmConfig, VerifyConfig), "05_static": StaticConfig, "06_dynamic": DynamicConfig}
+    return {d.name: load_stage(d).module.CONFIG for d in sorted((ROOT / "stages").glob("[0-9][0-9]_*"))}
 
 
 def render(readme: str, table: str) -> str:
@@ -45,9 +40,7 @@ def main() -> int:
     for stage, cls in configs().items():
         path = ROOT / "stages" / stage / "README.md"
         old = path.read_text()
-        classes = cls if isinstance(cls, tuple) else (cls,)
-        table = markdown_table(classes[0]) + "".join(markdown_table(c).split("\n", 2)[2] for c in classes[1:])
-        new = render(old, table)
+        new = render(old, markdown_table(cls))
         if new != old:
             stale.append(stage)
             if not args.check:

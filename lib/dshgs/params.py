@@ -6,8 +6,9 @@
         mode: str = param("dense", "classical matcher", choices=("dense", "sparse"))
 
     PARAMS = defaults(MatchConfig)                  # stage.py: the runner's type schema
-    def check_params(p): check(MatchConfig, p, "02_roma")
+    def check_params(p): check(MatchConfig, p, "02_roma")   # ranges, then MatchConfig.check_rules
     conf = from_params(MatchConfig, ctx.params)     # the library's typed view
+    conf = configure(MatchConfig, delta_max=3)      # tests and tools: defaults overlaid, checked
     markdown_table(MatchConfig)                     # the README's param table
 
 Imports nothing heavy: stage modules load this for every CLI command.
@@ -52,8 +53,16 @@ def _range_text(m: dict) -> str:
 
 
 def check(cls, params: dict, stage: str) -> None:
-    """Choices and ranges of the keys present in `params`; DshgsError naming the param and
-    the fix. Types are the runner's job (config.py checks them against the defaults)."""
+    """Choices and ranges of the keys present in `params`, then the config's rules across
+    params (its `check_rules(p)`, on `params` over the defaults); DshgsError naming the
+    param and the fix. Types are the runner's job (config.py checks them against the defaults)."""
+    _check_fields(cls, params, stage)
+    rules = getattr(cls, "check_rules", None)
+    if rules is not None:
+        rules({**defaults(cls), **params})
+
+
+def _check_fields(cls, params: dict, stage: str) -> None:
     short = stage.split("_", 1)[-1]
     for f in dataclasses.fields(cls):
         if f.name not in params:
@@ -101,3 +110,11 @@ def markdown_table(cls) -> str:
         doc = m.get("doc", "") + (f" ({'; '.join(extra)})" if extra else "")
         rows.append(f"| `{f.name}` | `{_default(f)!r}` | {doc} |")
     return "\n".join(rows) + "\n"
+
+
+def configure(cls, stage: str = "", **overrides):
+    """`cls` with `overrides` over its defaults, checked like a stage's params (ranges and
+    rules): how tests, benchmarks and tools build a config."""
+    from_params(cls, overrides)  # unknown names first: a typo is an error, not a default
+    check(cls, overrides, stage or cls.__name__)
+    return cls(**overrides)

@@ -5,10 +5,20 @@ A stage folder `stages/NN_name/stage.py` declares, at module level:
     VERSION = 1                    # bump only when outputs change meaning with no code change
     INPUTS = ["source", "01_sam2"] # upstream artifacts it reads (must match pipeline.yaml `needs`)
     OUTPUTS = ["masks/", "instances.json"]   # what it writes, relative to its artifact dir
-    PARAMS = {"backend": "auto", "max_side": 480}   # every param and its default (type schema)
+    CONFIG = MasksConfig                 # the area's typed config: defaults, docs, ranges, rules
+    PARAMS = defaults(CONFIG)            # every param and its default (the runner's type schema)
 
-    def run(ctx: Context) -> dict: ...   # writes into ctx.out, returns small counts for the manifest
-    def check_params(params) -> None: ...  # optional: ranges/combinations, raise DshgsError
+    def check_params(params) -> None: check(CONFIG, params, "01_sam2")   # DshgsError naming the param
+    def run(ctx: Context) -> dict:       # writes into ctx.out, returns small counts for the manifest
+        from dshgs.masks.run import run  # heavy imports inside run()
+        return ctx.call(run, CONFIG)
+
+The one contract between a stage and the library: every area's entry point is
+`<area>/run.py: run(inputs, out, cfg, ctx) -> dict`, where `inputs` are the upstream
+artifact folders by stage name (read through dshgs.artifacts), `out` the folder to write,
+`cfg` the area's typed config and `ctx` this Context (log, progress, device, checkpoint).
+`ctx.call` builds `cfg` from the resolved params and records it as `params.json` in the
+artifact, so a later stage reads the params a stage ran with, never its defaults.
 
 Import heavy libraries (torch, pycolmap, ...) inside `run`: every CLI command loads every
 stage module, and that must stay cheap.
@@ -20,11 +30,10 @@ only when it returns.
 """
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 from .errors import DshgsError
 
@@ -58,14 +67,28 @@ class Context:
     @property
     def frames(self) -> list[Path]:
         """RGB 8-bit PNG frames of the ingested source, in order."""
-        return sorted((self.source_dir / "frames").glob("*.png"))
+        from .artifacts import frames
+
+        return frames(self.source_dir)
 
     @property
     def camera(self) -> dict:
         """The source's `camera.json`: width, height, fps, K [3,3] (K_source says whether it
         is known or a guess), and `world_to_camera` [T][4][4] when the source has poses
         (e.g. Waymo ego poses), else None. Ground truth is never here."""
-        return json.loads((self.source_dir / "camera.json").read_text())
+        from .artifacts import camera
+
+        return camera(self.source_dir)
+
+    def call(self, entry: Callable, config_cls: type) -> dict:
+        """The one contract: `entry(inputs, out, cfg, ctx)` with `cfg` the typed config of the
+        resolved params, recorded first as out/params.json (dshgs.artifacts.stage_params)."""
+        from .artifacts import write_params
+        from .params import from_params
+
+        cfg = from_params(config_cls, self.params)
+        write_params(self.out, cfg)
+        return entry(self.inputs, self.out, cfg, self)
 
     def progress(self, iterable: Iterable, total: int | None = None, desc: str | None = None):
         """A tqdm bar on a terminal; off one, a log line at least every 30 s or 10 % (dshgs.progress)."""

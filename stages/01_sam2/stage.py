@@ -1,5 +1,8 @@
 """Stage 01: temporally consistent instance masks (paper §3.1 "Mask initialization").
-Params: lib/dshgs/masks/config.py; library entry: dshgs.masks.run.segment_sequence."""
+
+The one contract (dshgs.stage): `dshgs.masks.run.run(inputs, out, cfg, ctx)` with cfg a
+`MasksConfig` (lib/dshgs/masks/config.py: every param, its default, meaning, range and rules).
+Heavy imports stay inside run(): the runner loads every stage module for each command."""
 from __future__ import annotations
 
 from dshgs.masks.config import MasksConfig
@@ -7,16 +10,17 @@ from dshgs.params import check, defaults
 
 VERSION = 1
 INPUTS = ["source"]
-OUTPUTS = ["masks/", "instances.json", "contact_sheet.png"]
-PARAMS = defaults(MasksConfig)
+OUTPUTS = ["masks/", "instances.json", "contact_sheet.png", "params.json"]
+CONFIG = MasksConfig
+PARAMS = defaults(CONFIG)
 
 
 def check_params(params: dict) -> None:
-    check(MasksConfig, params, "01_sam2")
+    """Ranges, choices and the rules across params (cheap: called for every command)."""
+    check(CONFIG, params, "01_sam2")
 
 
 def run(ctx) -> dict:
-    from dshgs.masks.run import segment_sequence  # heavy imports here: every CLI command loads this module
+    from dshgs.masks.run import run
 
-    return segment_sequence(ctx.frames, ctx.params, ctx.out, log=ctx.log,
-                            progress=lambda it, total=None, desc=None: ctx.progress(it, total, desc))
+    return ctx.call(run, CONFIG)

@@ -2,8 +2,10 @@
 
 For every pair (t, t + delta), t = 0, stride, 2 stride, ...: matches with a certainty,
 sampled by certainty as RoMa does; dense backends also keep a low-resolution warp.
-Params: lib/dshgs/match/config.py. Formats: stages/02_roma/README.md, lib/dshgs/match/pairs.py.
-"""
+
+The one contract (dshgs.stage): `dshgs.match.run.run(inputs, out, cfg, ctx)` with cfg a
+`MatchConfig` (lib/dshgs/match/config.py: every param, its default, meaning, range and rules).
+Heavy imports stay inside run(): the runner loads every stage module for each command."""
 from __future__ import annotations
 
 from dshgs.match.config import MatchConfig
@@ -11,21 +13,17 @@ from dshgs.params import check, defaults
 
 VERSION = 3
 INPUTS = ["source"]
-OUTPUTS = ["pairs/", "pairs.json", "matches.png"]
-PARAMS = defaults(MatchConfig)
+OUTPUTS = ["pairs/", "pairs.json", "matches.png", "params.json"]
+CONFIG = MatchConfig
+PARAMS = defaults(CONFIG)
 
 
 def check_params(params: dict) -> None:
-    check(MatchConfig, params, "02_roma")
+    """Ranges, choices and the rules across params (cheap: called for every command)."""
+    check(CONFIG, params, "02_roma")
 
 
 def run(ctx) -> dict:
-    import numpy as np  # heavy imports here: every CLI command loads this module
+    from dshgs.match.run import run
 
-    from dshgs.match.run import match_sequence
-    from dshgs.params import from_params
-
-    K = ctx.camera.get("K")
-    return match_sequence(ctx.frames, None if K is None else np.asarray(K, np.float64),
-                          from_params(MatchConfig, ctx.params), ctx.out, device=ctx.device, log=ctx.log,
-                          progress=lambda it, total=None, desc=None: ctx.progress(it, total, desc))
+    return ctx.call(run, CONFIG)

@@ -1,24 +1,28 @@
-"""Stage 03: which instances move (paper §3.1, Eq. 1): epipolar-consistent match density per
-instance mask, decided once per instance, written as a dynamic mask per frame."""
+"""Stage 03: which instances move (paper §3.1, Eq. 1): the share (criterion=ratio, the
+default) or the relative density (criterion=density, the paper's Eq. 1) of each instance's
+epipolar-consistent matches, decided once per instance, written as a dynamic mask per frame.
+
+The one contract (dshgs.stage): `dshgs.motion.twoview.run.run(inputs, out, cfg, ctx)` with cfg a
+`ClassifyConfig` (lib/dshgs/motion/twoview/config.py: every param, its default, meaning, range and rules).
+Heavy imports stay inside run(): the runner loads every stage module for each command."""
 from __future__ import annotations
 
-from dshgs.motion.twoview.params import DEFAULTS
-from dshgs.motion.twoview.params import check_params as _check
+from dshgs.motion.twoview.config import ClassifyConfig
+from dshgs.params import check, defaults
 
 VERSION = 3
 INPUTS = ["source", "01_sam2", "02_roma"]
-OUTPUTS = ["masks/", "scores.json", "pairs.json", "densities.png"]
-PARAMS = dict(DEFAULTS)  # every param, its default and meaning: lib/dshgs/motion/twoview/config.py
+OUTPUTS = ["masks/", "scores.json", "pairs.json", "densities.png", "params.json"]
+CONFIG = ClassifyConfig
+PARAMS = defaults(CONFIG)
 
 
 def check_params(params: dict) -> None:
-    """Ranges and choices (tau_density, tau_ratio in (0, 1), ...): DshgsError naming the param."""
-    _check(params)
+    """Ranges, choices and the rules across params (cheap: called for every command)."""
+    check(CONFIG, params, "03_classify")
 
 
 def run(ctx) -> dict:
-    from dshgs.motion.twoview.run import classify_stage  # heavy imports here: every CLI command loads this module
+    from dshgs.motion.twoview.run import run
 
-    return classify_stage(ctx.frames, ctx.camera, ctx.inputs["01_sam2"], ctx.inputs["02_roma"], ctx.out,
-                          ctx.params, ctx.log,
-                          progress=lambda it, total=None, desc=None: ctx.progress(it, total, desc))
+    return ctx.call(run, CONFIG)

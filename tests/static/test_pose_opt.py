@@ -146,7 +146,8 @@ def test_training_with_pose_opt_pulls_perturbed_cameras_towards_the_truth(tmp_pa
     from dshgs.static.train import TrainData, train_static
     from dshgs.synth.oracle import sfm_from_scene
     from dshgs.train.cameras import load_cameras, read_normalization
-    from dshgs.train.inputs import load_frames, load_points, static_weights
+    from dshgs.artifacts import read_points
+    from dshgs.train.inputs import load_frames, static_weights
 
     torch.set_num_threads(1)
     w, h, n = 128, 72, 6
@@ -168,7 +169,7 @@ def test_training_with_pose_opt_pulls_perturbed_cameras_towards_the_truth(tmp_pa
     cams.viewmats = delta_matrix(noise) @ truth
     images = load_frames(frames, cams.frame_ids, w, h)
     weights, _ = static_weights(None, cams.frame_ids, (w, h), w, h, 0)
-    xyz, rgb = load_points(sfm / "sparse")
+    xyz, rgb = read_points(sfm / "sparse")
     pts = torch.from_numpy(norm.apply(xyz)).float()
     data = TrainData(images, weights.bool(), cams, list(range(n)), [])
     cfg = StaticConfig(iterations=300, steps_per_frame=0, densify_start=50, densify_every=50, sh_degree=0,

@@ -8,7 +8,8 @@ import torch
 from dshgs import io
 from dshgs.errors import DshgsError
 from dshgs.train.cameras import Normalization, load_cameras, read_normalization
-from dshgs.train.inputs import load_points, static_weights
+from dshgs.artifacts import read_points
+from dshgs.train.inputs import static_weights
 from dshgs.synth.oracle import backproject, write_points_model
 
 
@@ -125,7 +126,7 @@ def test_points_round_trip_and_backprojection(tmp_path):
     rgb = rng.integers(0, 255, (20, 3)).astype(np.uint8)
     K = np.array([[40.0, 0, 16], [0, 40.0, 12], [0, 0, 1]])
     write_points_model(tmp_path / "sparse", xyz, rgb, 32, 24, K)
-    p, c = load_points(tmp_path / "sparse")
+    p, c = read_points(tmp_path / "sparse")
     order = np.argsort(p[:, 0])
     assert np.allclose(p[order], xyz[np.argsort(xyz[:, 0])])
     assert np.array_equal(c[order], rgb[np.argsort(xyz[:, 0])])

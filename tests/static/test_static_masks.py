@@ -36,7 +36,8 @@ def courtyard(tmp_path_factory):
 
 def _data(scene, sfm, mask_dir, size=(W, H), frames=FRAMES, images=None):
     from dshgs.train.cameras import load_cameras, read_normalization
-    from dshgs.train.inputs import load_frames, load_points, static_weights
+    from dshgs.artifacts import read_points
+    from dshgs.train.inputs import load_frames, static_weights
     from dshgs.static.train import TrainData
     from dshgs.train.holdout import split_holdout
 
@@ -50,7 +51,7 @@ def _data(scene, sfm, mask_dir, size=(W, H), frames=FRAMES, images=None):
         images = load_frames(paths, cams.frame_ids, *size)
     weights, frac = static_weights(mask_dir, cams.frame_ids, (W, H), *size, dilate_px=1)
     train, _ = split_holdout(cams.frame_ids, 0)
-    xyz, rgb = load_points(sfm / "sparse")
+    xyz, rgb = read_points(sfm / "sparse")
     return TrainData(images, weights.bool(), cams, train, []), norm, norm.apply(xyz), rgb, frac
 
 

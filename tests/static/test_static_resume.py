@@ -14,7 +14,8 @@ W, H, FRAMES = 64, 36, 12
 def small(tmp_path_factory):
     from dshgs import synth
     from dshgs.train.cameras import load_cameras, read_normalization
-    from dshgs.train.inputs import load_frames, load_points, static_weights
+    from dshgs.artifacts import read_points
+    from dshgs.train.inputs import load_frames, static_weights
     from dshgs.synth.oracle import sfm_from_scene
     from dshgs.static.train import TrainData
     from dshgs.train.holdout import split_holdout
@@ -28,7 +29,7 @@ def small(tmp_path_factory):
     images = load_frames(frames, cams.frame_ids, W, H)
     weights, _ = static_weights(scene / "masks", cams.frame_ids, (W, H), W, H, 1)
     train, hold = split_holdout(cams.frame_ids, 8)
-    xyz, rgb = load_points(sfm / "sparse")
+    xyz, rgb = read_points(sfm / "sparse")
     return TrainData(images, weights.bool(), cams, train, hold), norm.apply(xyz), rgb
 
 

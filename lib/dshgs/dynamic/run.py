@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .. import io
+from .. import artifacts, io
 from ..gaussians4d.model import Gaussians4D
 from ..gaussians4d.static_layer import StaticLayer, load_static
 from dataclasses import asdict
@@ -39,14 +39,22 @@ def cpu_threads(n: int):
         torch.set_num_threads(old)
 
 
-def run_dynamic(frames: list[Path], sfm_dir: Path, static_dir: Path | None, mask_dir: Path | None,
-                out: Path, cfg: DynamicConfig, log, progress=None, checkpoint=None,
-                device: str = "cpu") -> dict:
-    """Train (or skip, when nothing moves) and write every output; returns the counts.
-    Inputs by role: the frames, the SfM artifact (04_sfm), the static model's artifact
-    (05_static; hybrid mode), the final dynamic masks (None: nothing moves; all4d trains
-    without them and uses them only for the metrics inside/outside). device: "cpu" or
-    "cuda" (the runner's ctx.device; "auto" means cuda when available)."""
+def run(inputs: dict[str, Path], out: Path, cfg: DynamicConfig, ctx) -> dict:
+    """Stage 06 (the one contract, dshgs.stage): train (or skip, when nothing moves) and
+    write every output; returns the counts. Inputs by role: the frames (source), the SfM
+    artifact (04_sfm), the static model's artifact (05_static; hybrid mode), and the final
+    dynamic masks (04's, else 03's; none: nothing moves; all4d trains without them and uses
+    them only for the metrics inside/outside)."""
+    return _run_dynamic(artifacts.frames(inputs["source"]), inputs["04_sfm"], inputs.get("05_static"),
+                        artifacts.final_masks_dir(inputs["04_sfm"], inputs.get("03_classify")), out, cfg,
+                        ctx.log, progress=ctx.progress if ctx.show_progress else None,
+                        checkpoint=ctx.checkpoint, device=ctx.device)
+
+
+def _run_dynamic(frames: list[Path], sfm_dir: Path, static_dir: Path | None, mask_dir: Path | None,
+                 out: Path, cfg: DynamicConfig, log, progress=None, checkpoint=None,
+                 device: str = "cpu") -> dict:
+    """device: "cpu" or "cuda" (the runner's ctx.device; "auto" means cuda when available)."""
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     with cpu_threads(cfg.threads):

@@ -18,7 +18,8 @@ from torch import Tensor
 from ..errors import DshgsError
 from ..gaussians4d.slicing import frame_times
 from ..train.cameras import Normalization, load_cameras, read_normalization
-from ..train.inputs import as_float_image, dynamic_mask, load_frames, load_points
+from ..artifacts import read_points
+from ..train.inputs import as_float_image, dynamic_mask, load_frames
 
 
 @dataclass
@@ -119,7 +120,7 @@ def load_scene(frames: list[Path], mask_dir: Path | None, sfm_dir: Path,
     xyz = rgb = None
     if (sfm_dir / "sparse").is_dir():
         try:
-            pts, rgb = load_points(sfm_dir / "sparse")
+            pts, rgb = read_points(sfm_dir / "sparse")
             xyz = norm.apply(pts) if len(pts) else None
             rgb = rgb if len(pts) else None
         except DshgsError:

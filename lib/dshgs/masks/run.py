@@ -1,28 +1,37 @@
 """Stage 01's entry point: instance masks with ids stable through the clip, written as
 EXR id maps (`masks/00000.exr`, channel "id", uint32, 0 = no instance), `instances.json`
-and a contact sheet.
+and a contact sheet (docs/formats.md; read back by dshgs.artifacts.read_id_maps).
 
-    counts = segment_sequence(frames, params, out, log=..., progress=...)
+    counts = run(inputs, out, cfg, ctx)      # inputs["source"]; cfg: MasksConfig
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from .. import io
+from .. import artifacts, io
 from ..errors import DshgsError
 from . import contact_sheet, get_backend, load_frames
+from .config import MasksConfig
 from .select import backend_conf, pick_backend
 
 
-def segment_sequence(frames: list[Path], params: dict, out: Path, *, log: logging.Logger | None = None,
+def run(inputs: dict[str, Path], out: Path, cfg: MasksConfig, ctx) -> dict:
+    """Stage 01 (the one contract, dshgs.stage): segment the source's frames, write the artifact."""
+    return segment_sequence(artifacts.frames(inputs["source"]), cfg, Path(out), log=ctx.log,
+                            progress=ctx.progress)
+
+
+def segment_sequence(frames: list[Path], cfg: MasksConfig, out: Path, *, log: logging.Logger | None = None,
                      progress: Callable | None = None) -> dict:
-    """Run the backend `params` pick on `frames` and write the outputs; the manifest counts."""
+    """Run the backend `cfg` picks on `frames` and write the outputs; the manifest counts."""
     log = log or logging.getLogger("dshgs.masks")
     progress = progress or (lambda it, total=None, desc=None: it)
+    params = dataclasses.asdict(cfg)  # the backend's options are picked by name (select.py)
     name, why = pick_backend(params)
     log.info("01_sam2: backend %s (%s)", name, why)
     images = load_frames(frames)

@@ -1,8 +1,8 @@
 """Stage 02's entry point: match every pair (t, t + Δt) of a clip and write the pair files.
 
-    counts = match_sequence(frames, K, conf, out, device=..., log=..., progress=...)
+    counts = run(inputs, out, cfg, ctx)      # inputs["source"]; cfg: MatchConfig
 
-Formats: stages/02_roma/README.md and pairs.py.
+Formats: docs/formats.md and pairs.py (read back by dshgs.artifacts.read_pairs).
 """
 from __future__ import annotations
 
@@ -13,12 +13,19 @@ from typing import Callable
 
 import numpy as np
 
-from .. import io
+from .. import artifacts, io
 from ..errors import DshgsError
 from ..geometry import epipolar
 from . import make_matcher, pair_filename, pairs_for, resolve_backend, write_pair
 from .config import MatchConfig
 from .viz import draw_matches
+
+
+def run(inputs: dict[str, Path], out: Path, cfg: MatchConfig, ctx) -> dict:
+    """Stage 02 (the one contract, dshgs.stage): match the source's frame pairs, write the artifact."""
+    K, _ = artifacts.known_K(artifacts.camera(inputs["source"]))
+    return match_sequence(artifacts.frames(inputs["source"]), K, cfg, Path(out), device=ctx.device,
+                          log=ctx.log, progress=ctx.progress)
 
 
 def match_sequence(frames: list[Path], K: np.ndarray | None, conf: MatchConfig, out: Path, *,

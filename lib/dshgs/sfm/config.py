@@ -1,14 +1,14 @@
-"""Stage 04's params, typed (defaults, one-line docs, ranges): the one place they are written.
-The stage's PARAMS, its param check and the README table are derived from these two
-configs (mapping, and the multi-view verification); the library reads the resolved params
-as a dict. Imports nothing heavy (no pycolmap): the stage module loads it for every CLI
-command."""
+"""Stage 04's params, typed (defaults, one-line docs, ranges, the rules across them): the one
+place they are written. The stage's PARAMS, its param check and the README table derive
+from `SfmConfig`; the mapping (dshgs.sfm) and the multi-view verification
+(dshgs.motion.multiview) read the same typed config. Imports nothing heavy (no pycolmap):
+the stage module loads it for every CLI command."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 from ..errors import DshgsError
-from ..params import check, defaults, param
+from ..params import param
 
 MATCHERS = ("auto", "sequential", "exhaustive")
 MAPPERS = ("incremental", "global")
@@ -47,9 +47,7 @@ class SfmConfig:
                                "input; `auto`: on up to 150 frames", choices=("auto", "on", "off"))
     seed: int = param(0, "RANSAC, mapper and triangulation seed")
 
-
-@dataclass
-class VerifyConfig:
+    # the multi-view verification of 03's regions against the first SfM (dshgs.motion.multiview)
     verify: bool = param(True, "the multi-view test of 03's regions after a first SfM (off in --profile paper)")
     verify_turning: bool = param(False, "verify also when the camera does not translate (fixed / rotation "
                                  "modes: tracks fitted as directions, the reprojection test alone). Off: on "
@@ -98,20 +96,12 @@ class VerifyConfig:
     verify_remap_change: float = param(0.05, "re-run SfM when the masks changed by this share of pixels (of the "
                                        "first pass's dynamic pixels, at least 0.1 % of all)", lo=0)
 
-
-def stage_defaults() -> dict:
-    """Stage 04's PARAMS: the mapping params, then the verification's."""
-    return {**defaults(SfmConfig), **defaults(VerifyConfig)}
-
-
-def check_stage_params(params: dict) -> None:
-    """Every range and choice, and the rules across params; DshgsError naming the param."""
-    check(SfmConfig, params, "04_sfm")
-    check(VerifyConfig, params, "04_sfm")
-    if 0 < int(params.get("max_sfm_frames", 0)) < 3:
-        raise DshgsError("04_sfm param max_sfm_frames must be 0 (map every frame) or >= 3; "
-                         "set it with --set sfm.max_sfm_frames=150")
-    p = {**defaults(VerifyConfig), **params}
-    if float(p["verify_static_frac"]) >= min(float(p["verify_dynamic_frac"]), float(p["verify_depth_frac"])):
-        raise DshgsError("04_sfm param verify_static_frac must be below verify_dynamic_frac and "
-                         "verify_depth_frac")
+    @staticmethod
+    def check_rules(p: dict) -> None:
+        """The rules across params (`p`: every param, defaults filled in); DshgsError naming them."""
+        if 0 < int(p["max_sfm_frames"]) < 3:
+            raise DshgsError("04_sfm param max_sfm_frames must be 0 (map every frame) or >= 3; "
+                             "set it with --set sfm.max_sfm_frames=150")
+        if float(p["verify_static_frac"]) >= min(float(p["verify_dynamic_frac"]), float(p["verify_depth_frac"])):
+            raise DshgsError("04_sfm param verify_static_frac must be below verify_dynamic_frac and "
+                             "verify_depth_frac")

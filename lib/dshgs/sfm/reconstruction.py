@@ -1,6 +1,6 @@
 """Stage 04's decisions: masks -> features -> matches -> (motion check) -> poses and points.
 
-    result = reconstruct(frames, camera, params, work_dir, dynamic_dir, log)
+    result = reconstruct(frames, camera, cfg, work_dir, dynamic_dir, log)
     counts = write_outputs(result, out_dir)
 
 Modes (registration.json "mode"):
@@ -19,7 +19,7 @@ import logging
 import os
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -29,8 +29,7 @@ import pycolmap
 from .. import io
 from ..errors import DshgsError
 from . import colmap, degenerate, frame_select, register, rotation_ba
-from ..params import defaults
-from .config import SfmConfig, check_stage_params
+from .config import SfmConfig
 from .camera import CAMERA_MODELS, CameraSpec, K_of, camera_spec, describe
 from .known_poses import triangulate_known
 from .masks import dilate, keypoints_on_masked_pixels, write_colmap_masks
@@ -38,7 +37,6 @@ from .colmap_model import points_and_colors, poses_by_name, reconstruction_with_
 from .normalize import scene_normalization
 from .plot import plot_trajectory
 
-DEFAULTS = defaults(SfmConfig)  # every mapping param, its doc and range: config.py
 # COLMAP's threads race in bundle adjustment (Ceres sums residual blocks in thread order) and
 # in which pairs a matching block verifies first, so two multi-threaded runs differ in the last
 # bits and, near a threshold, in which frames register. Single-threaded, a clip this short costs
@@ -60,27 +58,26 @@ class SfmResult:
     normalization: dict = field(default_factory=dict)
 
 
-def check_params(params: dict) -> dict:
-    """Defaults filled in, every range and choice checked (config.py; DshgsError names the
-    bad key), num_threads 0 resolved to the CPUs this process may use."""
-    p = {**DEFAULTS, **params}
-    check_stage_params(p)
-    if int(p["num_threads"]) <= 0:
-        p["num_threads"] = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return p
+def resolve_threads(cfg: SfmConfig) -> SfmConfig:
+    """`cfg` with num_threads 0 resolved to the CPUs this process may use."""
+    if cfg.num_threads > 0:
+        return cfg
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return replace(cfg, num_threads=cpus)
 
 
-def resolve_determinism(p: dict, num_frames: int) -> dict:
+def resolve_determinism(p: SfmConfig, num_frames: int) -> tuple[SfmConfig, dict]:
     """Decide whether this run is deterministic and pin COLMAP to it: one thread everywhere
     and the global seed set (RANSAC, mapper and triangulation also take `seed` explicitly).
-    Returns the record that goes to registration.json and the manifest."""
-    on = p["deterministic"] == "on" or (p["deterministic"] == "auto" and num_frames <= DETERMINISTIC_MAX_FRAMES)
+    Returns the config to run with and the record that goes to registration.json and the
+    manifest."""
+    on = p.deterministic == "on" or (p.deterministic == "auto" and num_frames <= DETERMINISTIC_MAX_FRAMES)
     if on:
-        p["num_threads"] = 1
-        pycolmap.set_random_seed(int(p["seed"]))
-    why = (f"deterministic={p['deterministic']}" if p["deterministic"] != "auto" else
+        p = replace(p, num_threads=1)
+        pycolmap.set_random_seed(p.seed)
+    why = (f"deterministic={p.deterministic}" if p.deterministic != "auto" else
            f"auto: {num_frames} frames {'<=' if on else '>'} {DETERMINISTIC_MAX_FRAMES}")
-    return {"deterministic": on, "num_threads": int(p["num_threads"]), "seed": int(p["seed"]), "why": why}
+    return p, {"deterministic": on, "num_threads": p.num_threads, "seed": p.seed, "why": why}
 
 
 def _source_poses(camera: dict, n: int) -> list[np.ndarray | None] | None:
@@ -104,7 +101,7 @@ def _static_mask(dynamic_dir: Path | None, index: int, dilate_px: int) -> np.nda
     return ~dilate(io.read_mask(Path(dynamic_dir) / f"{index:05d}.png"), dilate_px)
 
 
-def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
+def reconstruct(frames: list[Path], camera: dict, cfg: SfmConfig, work: Path,
                 dynamic_dir: Path | None = None, log: logging.Logger | None = None,
                 hold_K: bool = False) -> SfmResult:
     """Run stage 04 on `frames` (RGB PNGs of one folder, in order) with the source `camera`
@@ -112,7 +109,7 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
     masks/ (None: nothing is dynamic). hold_K: keep a guessed K as it is from the start (an
     earlier pass on the same frames found its refinement bogus)."""
     log = log or logging.getLogger("dshgs.sfm")
-    p = check_params(params)
+    p = resolve_threads(cfg)
     if not frames:
         raise DshgsError("04_sfm: the source has no frames (source/frames/*.png); re-ingest it")
     image_dir = frames[0].parent
@@ -125,10 +122,10 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
     if size != (int(camera["width"]), int(camera["height"])):
         raise DshgsError(f"04_sfm: frames are {size[0]}x{size[1]} but camera.json says "
                          f"{camera['width']}x{camera['height']}; re-ingest the source")
-    spec = camera_spec(camera, p["camera_model"], p["refine_intrinsics"])
+    spec = camera_spec(camera, p.camera_model, p.refine_intrinsics)
     if hold_K and not spec.known:
         spec = dataclasses.replace(spec, refine=False)
-    determinism = resolve_determinism(p, n)
+    p, determinism = resolve_determinism(p, n)
     log.info("04_sfm: %s run, %d COLMAP thread(s), seed %d (%s)",
              "deterministic" if determinism["deterministic"] else "multi-threaded (not bit-reproducible)",
              determinism["num_threads"], determinism["seed"], determinism["why"])
@@ -136,7 +133,7 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
              [round(v, 2) for v in spec.params], "known" if spec.known else "guessed",
              "refined" if spec.refine else "fixed")
     source_poses = _source_poses(camera, n)
-    use_known = p["poses"] == "known" or (p["poses"] == "auto" and source_poses is not None)
+    use_known = p.poses == "known" or (p.poses == "auto" and source_poses is not None)
     if use_known and source_poses is None:
         raise DshgsError("04_sfm poses=known but the source camera.json has no world_to_camera; "
                          "use --set sfm.poses=estimate")
@@ -150,10 +147,10 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
     mask_dir = None
     if dynamic_dir is not None:
         mask_dir = work / "colmap_masks"
-        fractions = write_colmap_masks(dynamic_dir, names, size, mask_dir, int(p["mask_dilate_px"]))
+        fractions = write_colmap_masks(dynamic_dir, names, size, mask_dir, p.mask_dilate_px)
         log.info("04_sfm: masking dynamic pixels (dilated %d px): %.1f%% of pixels on average, "
-                 "%.1f%% at most", p["mask_dilate_px"], 100 * np.mean(fractions), 100 * np.max(fractions))
-        reg["masks"] = {"used": True, "dilate_px": int(p["mask_dilate_px"]),
+                 "%.1f%% at most", p.mask_dilate_px, 100 * np.mean(fractions), 100 * np.max(fractions))
+        reg["masks"] = {"used": True, "dilate_px": p.mask_dilate_px,
                         "mean_ignored_fraction": float(np.mean(fractions)),
                         "max_ignored_fraction": float(np.max(fractions))}
     else:
@@ -163,7 +160,7 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
     # --- features and matches
     database = work / "database.db"
     t0 = time.perf_counter()
-    colmap.extract(database, image_dir, names, spec, mask_dir, p["max_num_features"], p["num_threads"])
+    colmap.extract(database, image_dir, names, spec, mask_dir, p.max_num_features, p.num_threads)
     timings["extract"] = time.perf_counter() - t0
     if mask_dir is not None:
         leaked = keypoints_on_masked_pixels(database, mask_dir)
@@ -173,20 +170,20 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
                              f"(e.g. {max(leaked, key=leaked.get)}); the mask files were not applied; "
                              "report this with the pycolmap version")
     # with known poses nothing is mapped, so every frame is simply triangulated
-    keep = list(range(n)) if use_known else frame_select.select_frames(n, int(p["max_sfm_frames"]))
+    keep = list(range(n)) if use_known else frame_select.select_frames(n, p.max_sfm_frames)
     reg["selection"] = _selection_record(p, n, keep, use_known, log)
-    matcher = colmap.resolve_matcher(p["matcher"], len(keep))
+    matcher = colmap.resolve_matcher(p.matcher, len(keep))
     reg["matcher"] = matcher
     t0 = time.perf_counter()
     if len(keep) == n:
-        colmap.match(database, matcher, p["overlap"], p["num_threads"], p["seed"])
+        colmap.match(database, matcher, p.overlap, p.num_threads, p.seed)
     else:
         # linear: sequential among the mapped frames, each left-out frame with a few of them
-        kept = (frame_select.mapping_pairs(keep, p["overlap"]) if matcher == "sequential" else
+        kept = (frame_select.mapping_pairs(keep, p.overlap) if matcher == "sequential" else
                 [(a, b) for k, a in enumerate(keep) for b in keep[k + 1:]])
-        more = frame_select.registration_pairs(n, keep, int(p["register_pairs"]))
+        more = frame_select.registration_pairs(n, keep, p.register_pairs)
         colmap.match_pairs(database, frame_select.write_pair_list(work / "pairs.txt", names, kept + more),
-                           p["num_threads"], p["seed"])
+                           p.num_threads, p.seed)
         reg["selection"]["pairs"] = {"mapped": len(kept), "left_out": len(more)}
     timings["match"] = time.perf_counter() - t0
     log.info("04_sfm: features %.1fs, %s matching %.1fs", timings["extract"], matcher, timings["match"])
@@ -195,15 +192,15 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
         return _known(frames, names, size, camera, spec, source_poses, database, image_dir, work, p, reg, log)
 
     # --- is there parallax at all?
-    verdict = p["degenerate"]
+    verdict = p.degenerate
     motion = None
-    if p["degenerate"] in ("auto", "off"):
+    if p.degenerate in ("auto", "off"):
         t0 = time.perf_counter()
         motion = degenerate.analyse_motion(database, names, size)
         timings["motion"] = time.perf_counter() - t0
         reg["motion"] = motion.to_json()
         log.info("04_sfm: camera motion %s: %s", motion.verdict, motion.why)
-        verdict = motion.verdict if p["degenerate"] == "auto" else "general"
+        verdict = motion.verdict if p.degenerate == "auto" else "general"
     else:
         log.info("04_sfm: degenerate=%s forced by the params", verdict)
     if verdict in ("fixed", "rotation"):
@@ -213,7 +210,7 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
     t0 = time.perf_counter()
     n_map = len(keep)
     min_model = min(10, max(3, n_map // 5))  # smaller models are COLMAP's debris, not parts of the scene
-    need = max(2, float(p["min_registered_fraction"]) * n_map)
+    need = max(2, p.min_registered_fraction * n_map)
     map_names = [names[k] for k in keep] if n_map < n else None
     mapper_used, models, spec = _map_with_retries(p, need, database, image_dir, work, spec, min_model, reg,
                                                   log, map_names)
@@ -230,7 +227,7 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
     best = models[0] if models else None
     registered = best.num_reg_images() if best is not None else 0
     if registered < need:
-        if motion is not None and motion.suggests_rotation() and p["degenerate"] == "auto":
+        if motion is not None and motion.suggests_rotation() and p.degenerate == "auto":
             msg = (f"SfM registered only {registered}/{n} frames and the matches look like a camera "
                    f"that rotates in place (one homography explains a median "
                    f"{motion.median_homography_share or 0:.0%} of them; {motion.static_share + motion.rotation_share:.0%} "
@@ -238,13 +235,13 @@ def reconstruct(frames: list[Path], camera: dict, params: dict, work: Path,
                    "(points from a depth guess); set sfm.degenerate=off to get the error instead")
             log.warning("04_sfm: %s", msg)
             warnings.append(msg)
-            reg["fallback_from"] = {"mapper": p["mapper"], "registered": registered}
+            reg["fallback_from"] = {"mapper": p.mapper, "registered": registered}
             return _degenerate("rotation", frames, names, size, camera, spec, database, dynamic_dir, p, reg, log)
         raise DshgsError(
             f"04_sfm registered only {registered}/{n_map} {'mapped ' if n_map < n else ''}frames (min_registered_fraction="
-            f"{p['min_registered_fraction']}); try --set sfm.matcher=exhaustive, a larger "
-            f"sfm.max_num_features (now {p['max_num_features']}), sfm.mapper="
-            f"{'global' if p['mapper'] == 'incremental' else 'incremental'}, check that the 03_classify "
+            f"{p.min_registered_fraction}); try --set sfm.matcher=exhaustive, a larger "
+            f"sfm.max_num_features (now {p.max_num_features}), sfm.mapper="
+            f"{'global' if p.mapper == 'incremental' else 'incremental'}, check that the 03_classify "
             "masks leave enough static scene, or sfm.degenerate=rotation if the camera only pans")
     poses = poses_by_name(best)
     if len(models) > 1:
@@ -314,7 +311,7 @@ def _bogus_once_grown(min_images: int):
     return check
 
 
-def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, work: Path, spec: CameraSpec,
+def _map_with_retries(p: SfmConfig, need: float, database: Path, image_dir: Path, work: Path, spec: CameraSpec,
                       min_model: int, reg: dict, log, image_names: list[str] | None = None) -> tuple[str, list]:
     """Map; while the largest model has fewer than `need` frames, try again: the same mapper
     with the next seeds (the incremental mapper's initial pair and RANSAC draws decide whether
@@ -333,9 +330,9 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
     19/80 frames; held at 576 px, 80/80). The incremental mapper does not run such an attempt
     to its end: it stops once a model of `min_model` frames has a bogus camera
     (_bogus_once_grown). Returns (mapper, models, the camera spec used)."""
-    other = "global" if p["mapper"] == "incremental" else "incremental"
-    retries, seed0 = int(p["mapper_retries"]), int(p["seed"])
-    ladder = [(p["mapper"], seed0 + k) for k in range(max(1, retries))] + ([(other, seed0)] if retries else [])
+    other = "global" if p.mapper == "incremental" else "incremental"
+    retries, seed0 = p.mapper_retries, p.seed
+    ladder = [(p.mapper, seed0 + k) for k in range(max(1, retries))] + ([(other, seed0)] if retries else [])
     attempts: list[dict] = []
     best: tuple[str, list, CameraSpec] | None = None
     best_key = (-1, -1)
@@ -349,7 +346,7 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
             # view-graph calibration rewrites the database; later attempts must see the original
             db = work / f"database_{k}.db"
             shutil.copyfile(database, db)
-        args = (db, image_dir, work / f"sparse_{k}", spec, p["num_threads"], seed, min_model, image_names)
+        args = (db, image_dir, work / f"sparse_{k}", spec, p.num_threads, seed, min_model, image_names)
         if mapper == "incremental":
             models, stopped = colmap.map_incremental(
                 *args, stop_when=_bogus_once_grown(min_model) if spec.refine and not spec.known else None)
@@ -401,9 +398,9 @@ def _map_with_retries(p: dict, need: float, database: Path, image_dir: Path, wor
     return best
 
 
-def _selection_record(p: dict, n: int, keep: list[int], use_known: bool, log) -> dict:
+def _selection_record(p: SfmConfig, n: int, keep: list[int], use_known: bool, log) -> dict:
     """registration.json "selection": which frames the mapper gets and by what rule (logged)."""
-    m = int(p["max_sfm_frames"])
+    m = p.max_sfm_frames
     if use_known:
         rule = "known poses: nothing is mapped, every frame is triangulated"
     elif len(keep) == n:
@@ -429,7 +426,7 @@ def _known(frames, names, size, camera, spec: CameraSpec, source_poses, database
     given = {name: T for name, T in zip(names, source_poses) if T is not None}
     log.info("04_sfm: poses from the source for %d/%d frames; triangulating points only", len(given), len(names))
     t0 = time.perf_counter()
-    rec = triangulate_known(database, image_dir, work / "triangulated", spec, given, p["num_threads"], p["seed"])
+    rec = triangulate_known(database, image_dir, work / "triangulated", spec, given, p.num_threads, p.seed)
     reg["timings_s"]["map"] = time.perf_counter() - t0
     reg["mapper"] = "triangulate_points"
     w2c = [given.get(name) for name in names]
@@ -460,7 +457,7 @@ def _degenerate(verdict, frames, names, size, camera, spec: CameraSpec, database
         else:
             focal_note = "focal length from the source"
         rotations = degenerate.chain_rotations(Hs, K, n)
-        if p["rotation_refine"]:
+        if p.rotation_refine:
             ba = rotation_ba.refine_rotations({pair: (a, b) for pair, (_, a, b) in inliers.items()}, K, rotations,
                                               refine_focal=trusted,
                                               loss_px=degenerate.HOMOGRAPHY_PX * degenerate.pixel_scale(size))
@@ -481,17 +478,17 @@ def _degenerate(verdict, frames, names, size, camera, spec: CameraSpec, database
     cam = _camera_with_K(spec, K)
     w2c = [None if R is None else _pose(R) for R in rotations]
     registered = sum(T is not None for T in w2c)
-    if registered < max(2, float(p["min_registered_fraction"]) * n):
+    if registered < max(2, p.min_registered_fraction * n):
         raise DshgsError(f"04_sfm: the camera looks like it rotates in place, but only {registered}/{n} "
                          "frames could be linked by homographies; try --set sfm.matcher=exhaustive or "
                          "sfm.degenerate=off")
     # Points: a depth guess, merged over a few keyframes (fixed: per pixel, the first keyframe
     # where the pixel is static, so moving objects do not leave holes).
-    depth = float(p["depth_guess"])
+    depth = p.depth_guess
     if verdict == "fixed":
         img, ok = None, None
         for k in keyframes:
-            rgb, st = _read_rgb(frames[k]), _static_mask(dynamic_dir, k, int(p["mask_dilate_px"]))
+            rgb, st = _read_rgb(frames[k]), _static_mask(dynamic_dir, k, p.mask_dilate_px)
             st = np.ones(rgb.shape[:2], bool) if st is None else st
             if img is None:
                 img, ok = rgb.copy(), st.copy()
@@ -499,13 +496,13 @@ def _degenerate(verdict, frames, names, size, camera, spec: CameraSpec, database
                 fill = st & ~ok
                 img[fill] = rgb[fill]
                 ok |= st
-        groups = degenerate.depth_guess_points([img], [ok], K, [np.eye(3)], depth, int(p["max_guess_points"]))
+        groups = degenerate.depth_guess_points([img], [ok], K, [np.eye(3)], depth, p.max_guess_points)
         obs_frames = [0]
     else:
         imgs = [_read_rgb(frames[k]) for k in keyframes]
-        static = [_static_mask(dynamic_dir, k, int(p["mask_dilate_px"])) for k in keyframes]
+        static = [_static_mask(dynamic_dir, k, p.mask_dilate_px) for k in keyframes]
         groups = degenerate.depth_guess_points(imgs, static, K, [rotations[k] for k in keyframes], depth,
-                                               int(p["max_guess_points"]))
+                                               p.max_guess_points)
         obs_frames = keyframes
     rec = reconstruction_with_poses(database, cam, {names[i]: T for i, T in enumerate(w2c) if T is not None})
     _add_guess_points(rec, [names[k] for k in obs_frames], groups)

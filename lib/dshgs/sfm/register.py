@@ -27,7 +27,7 @@ POSE_SOURCES = ("sfm", "registered", "interpolated")
 MIN_NUM_MATCHES = 15  # a pair with fewer verified matches gives no correspondences (COLMAP's default)
 
 
-def register_remaining(database: Path, rec: pycolmap.Reconstruction, names: list[str], p: dict,
+def register_remaining(database: Path, rec: pycolmap.Reconstruction, names: list[str], p,
                        passes: int = 2) -> list[str]:
     """Register, in time order, every frame of `names` that has no pose in `rec` (in place),
     `passes` times over (a frame may only connect through one registered in this pass).
@@ -42,10 +42,10 @@ def register_remaining(database: Path, rec: pycolmap.Reconstruction, names: list
     opts = pycolmap.IncrementalMapperOptions()
     opts.abs_pose_refine_focal_length = False
     opts.abs_pose_refine_extra_params = False
-    opts.num_threads = int(p["num_threads"])
-    opts.random_seed = int(p["seed"])
+    opts.num_threads = p.num_threads
+    opts.random_seed = p.seed
     tri = pycolmap.IncrementalTriangulatorOptions()
-    tri.random_seed = int(p["seed"])
+    tri.random_seed = p.seed
     done: list[str] = []
     with quiet():
         db = pycolmap.Database.open(str(database))

@@ -1,15 +1,17 @@
 """Masks and poses refine each other (stage 04): masks -> SfM -> multi-view verification ->
 new masks -> SfM again when the masks changed enough -> the final masks and poses.
 
-    out = reconstruct_verified(frames, camera, params, work, first_masks_dir, id_maps, pairs, log)
+    out = reconstruct_verified(frames, camera, cfg, work, first_masks_dir, id_maps, pairs, log)
     out.result       the SfmResult kept (the second SfM's when it ran and registered as many)
     out.masks        list of bool [H,W]: the final dynamic masks (stage 04 writes masks/)
     out.report       verify.json: the noise model, per-region rows, what changed, timings
 
+The verdict and the new masks are dshgs.motion.multiview's (refine.verify_masks); this
+module is the SfM side of the loop: what is re-mapped or re-adjusted when the masks change.
 The first pass is stage 03's two-view test; with `verify` false (the paper profile) the final
 masks are stage 03's, unchanged, and the report says why. When the camera does not translate
-(fixed / rotation modes) the verification runs only with `verify_turning` (off: it cost J on
-the DAVIS clips of those modes). Then each track is fitted as a direction (triangulate.py)
+(fixed / rotation modes) the verification runs only with `verify_turning` (off by default:
+bench/results/motion.md). Then each track is fitted as a direction (triangulate.py)
 and only the reprojection test can speak: a static point's rays meet one direction, a
 mover's stray from it over the track even where each pair of neighbours passed 03's
 homography test; the poses are kept (they rest on homography inliers, robust to the movers).
@@ -25,10 +27,10 @@ import cv2
 import numpy as np
 
 from .. import io
+from ..motion.multiview.refine import verify_masks
+from ..motion.twoview.config import ClassifyConfig
+from .config import SfmConfig
 from .reconstruction import SfmResult, reconstruct
-from .aperture import aperture_weights
-from .tracks import chain_tracks
-from .verify import VERIFY_DEFAULTS, VerifyReport, verify_regions
 
 TRANSLATING_MODES = ("incremental", "global", "known")
 # bundle adjustment after the verified masks dropped observations: COLMAP's mapper defaults
@@ -38,10 +40,10 @@ BA_MAX_REPROJ_PX, BA_MIN_TRI_ANGLE_DEG, BA_MAX_ITERATIONS, BA_MAX_SECONDS = 4.0,
 BA_MAX_DIRECT_IMAGES = 150  # more registered frames: the iterative Schur solver (COLMAP: 1000)
 
 
-def verify_applies(mode: str, params: dict) -> bool:
+def verify_applies(mode: str, cfg: SfmConfig) -> bool:
     """Whether the multi-view test runs for an SfM of this mode: always for a translating
     camera, with `verify_turning` for one that does not (fixed / rotation)."""
-    return mode in TRANSLATING_MODES or bool({**VERIFY_DEFAULTS, **params}["verify_turning"])
+    return mode in TRANSLATING_MODES or cfg.verify_turning
 
 
 @dataclass
@@ -49,11 +51,6 @@ class VerifiedSfm:
     result: SfmResult
     masks: list[np.ndarray]
     report: dict
-
-
-def sfm_params(params: dict) -> dict:
-    """The params reconstruct() takes (the verify_* keys removed)."""
-    return {k: v for k, v in params.items() if k not in VERIFY_DEFAULTS}
 
 
 def read_masks(folder: Path, n: int) -> list[np.ndarray]:
@@ -64,165 +61,6 @@ def write_masks(folder: Path, masks: list[np.ndarray]) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     for t, m in enumerate(masks):
         io.write_mask(folder / f"{t:05d}.png", m)
-
-
-def point_regions(rec, id_maps, names: list[str], scale_xy) -> tuple[np.ndarray, np.ndarray]:
-    """(xyz [M,3], region [M]): each SfM point and the stage-01 instance most of its
-    observations fall on (0 when none)."""
-    index = {name: t for t, name in enumerate(names)}
-    pid_list = list(rec.points3D.keys())
-    row = {pid: k for k, pid in enumerate(pid_list)}
-    xyz = np.array([rec.points3D[pid].xyz for pid in pid_list], np.float64).reshape(-1, 3)
-    votes: list[tuple[np.ndarray, np.ndarray]] = []
-    for image in rec.images.values():
-        if not image.has_pose or image.name not in index:
-            continue
-        obs = image.get_observation_points2D()
-        if len(obs) == 0:
-            continue
-        xy = np.array([o.xy for o in obs], np.float64)
-        ids = np.array([row[o.point3D_id] for o in obs], np.int64)
-        idm = np.asarray(id_maps[index[image.name]])
-        h, w = idm.shape
-        c = np.clip(np.floor(xy[:, 0] * scale_xy[0]).astype(int), 0, w - 1)
-        r = np.clip(np.floor(xy[:, 1] * scale_xy[1]).astype(int), 0, h - 1)
-        votes.append((ids, idm[r, c].astype(np.int64)))
-    region = np.zeros(len(pid_list), np.int64)
-    if votes:
-        pts = np.concatenate([v[0] for v in votes])
-        reg = np.concatenate([v[1] for v in votes])
-        order = np.lexsort((reg, pts))
-        pts, reg = pts[order], reg[order]
-        # the most frequent region per point: count runs of (point, region)
-        key_change = np.r_[True, (pts[1:] != pts[:-1]) | (reg[1:] != reg[:-1])]
-        starts = np.flatnonzero(key_change)
-        run_len = np.diff(np.r_[starts, len(pts)])
-        run_pt, run_reg = pts[starts], reg[starts]
-        best = np.zeros(len(pid_list), np.int64)
-        for p_, r_, n_ in zip(run_pt, run_reg, run_len):
-            if n_ > best[p_]:
-                best[p_], region[p_] = n_, r_
-    return xyz, region
-
-
-def apply_verdicts(first: list[np.ndarray], id_maps, verdicts: dict[int, str]) -> list[np.ndarray]:
-    """Stage 03's masks with verified-dynamic regions added and verified-static regions
-    removed (at the frames' resolution; the id maps are upsampled, nearest)."""
-    dyn = np.array([k for k, v in verdicts.items() if v == "dynamic"], np.int64)
-    sta = np.array([k for k, v in verdicts.items() if v == "static"], np.int64)
-    out = []
-    for m, idm in zip(first, id_maps):
-        idm = np.asarray(idm)
-        H, W = m.shape
-        if idm.shape != (H, W):
-            idm = cv2.resize(idm.astype(np.float32), (W, H), interpolation=cv2.INTER_NEAREST
-                             ).astype(np.int64)
-        new = m.copy()
-        if len(sta):
-            new &= ~np.isin(idm, sta)
-        if len(dyn):
-            new |= np.isin(idm, dyn)
-        out.append(new)
-    return out
-
-
-def fine_verdicts(rep: VerifyReport, id_maps, image, n_frames: int, size, params: dict
-                  ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """(dynamic, static) bool [h,w] per frame: stage 03's fine candidates (an instance's
-    part inside one SLIC superpixel, fine.py) judged by the verification's tracks instead of
-    two-view matches: the share of the tracks seen in a candidate that pass every test,
-    shrunk towards its instance's share over +-window frames, under 1 - dynamic_frac is
-    dynamic; a candidate whose own tracks (>= 5) pass at least 1 - static_frac is static.
-    Superpixel size, window, shrink and gate are stage 03's (one definition of a region)."""
-    from ..classify.fine import fine_masks
-    from ..classify.params import DEFAULTS as C03
-
-    W, H = size
-    h, w = np.asarray(id_maps[0]).shape
-    sides: list[list] = [[] for _ in range(n_frames)]
-    # group the observations by frame once (a stable sort keeps each frame's row-major order),
-    # not one scan of every track per frame
-    n_i, l_i = np.nonzero(rep.valid)
-    frame = rep.frame[n_i, l_i]
-    order = np.argsort(frame, kind="stable")
-    n_i, l_i, frame = n_i[order], l_i[order], frame[order]
-    bounds = np.searchsorted(frame, np.arange(n_frames + 1))
-    for f in range(n_frames):
-        a, b = bounds[f], bounds[f + 1]
-        if b > a:
-            sides[f].append((rep.xy[n_i[a:b], l_i[a:b]], ~rep.fails[n_i[a:b]]))
-    n_ids = int(max(int(np.asarray(m).max(initial=0)) for m in id_maps)) + 1
-    dyn, _, _, sure = fine_masks(
-        id_maps, sides, n_ids, image, (w / W, h / H), superpixel_px=int(C03["superpixel_px"]),
-        window=int(C03["window"]), shrink=float(C03["shrink"]),
-        tau_ratio=1.0 - float(params["verify_dynamic_frac"]), gate=float(C03["fine_gate"]),
-        static_ratio=1.0 - float(params["verify_static_frac"]))
-    return dyn, sure
-
-
-def _at(m: np.ndarray, H: int, W: int) -> np.ndarray:
-    if m.shape == (H, W):
-        return m
-    return cv2.resize(m.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
-
-
-def _gray(rgb: np.ndarray, W: int, H: int) -> np.ndarray:
-    """A frame in grey at the tracks' size W x H."""
-    g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-    return g if g.shape == (H, W) else cv2.resize(g, (W, H), interpolation=cv2.INTER_AREA)
-
-
-def verify_masks(result: SfmResult, first: list[np.ndarray], id_maps, pairs: list[dict],
-                 params: dict, log: logging.Logger, image=None
-                 ) -> tuple[list[np.ndarray], VerifyReport, dict]:
-    """One verification of stage 03's masks against `result`'s poses and points. image:
-    t -> RGB uint8 frame, for the fine candidates (verify_regions=fine)."""
-    p = {**VERIFY_DEFAULTS, **params}
-    W, H = result.size
-    t0 = time.perf_counter()
-    tracks = chain_tracks(pairs, id_maps, (W, H), max_len=int(p["verify_track_len"]),
-                          per_start=int(p["verify_per_start"]))
-    t_chain = time.perf_counter() - t0
-    poses = {t: T for t, T in enumerate(result.world_to_camera) if T is not None}
-    h, w = np.asarray(id_maps[0]).shape
-    names = [Path(f).name for f in result.frame_files]
-    if result.mode in TRANSLATING_MODES:
-        points, regions = point_regions(result.reconstruction, id_maps, names, (w / W, h / H))
-    else:  # a camera that does not translate: its points sit at a guessed depth, no surface
-        points, regions = np.zeros((0, 3)), np.zeros(0, np.int64)
-    x0 = tracks.xy[:, 0] if len(tracks) else np.zeros((0, 2))
-    f0 = tracks.frame[:, 0] if len(tracks) else np.zeros(0, np.int64)
-    col = np.clip(np.floor(x0[:, 0]).astype(int), 0, W - 1)
-    row = np.clip(np.floor(x0[:, 1]).astype(int), 0, H - 1)
-    first_dyn = np.array([first[f][r, c] for f, r, c in zip(f0, row, col)], bool)
-    cam = next(iter(result.reconstruction.cameras.values()))
-    t1 = time.perf_counter()
-    info = None
-    if float(p["verify_aperture_frac"]) > 0 and image is not None and len(tracks):
-        info = aperture_weights(tracks.xy, tracks.frame, lambda f: _gray(image(f), W, H),
-                                float(p["verify_aperture_frac"]) * max(W, H))
-    rep = verify_regions(tracks, poses, cam, points, regions, first_dyn, (W, H), p, id_maps, info=info)
-    t_test = time.perf_counter() - t1
-    if p["verify_regions"] == "fine" and image is not None and rep.fails is not None:
-        dyn, sure = fine_verdicts(rep, id_maps, image, len(first), (W, H), p)
-        masks = [(m & ~_at(s_, H, W)) | _at(d_, H, W) for m, d_, s_ in zip(first, dyn, sure)]
-    else:
-        # only where the verification contradicts the first pass: where they agree, 03's
-        # masks (finer than an instance: fine candidates, GrabCut edges) stay as they are
-        flips = {r["id"]: r["verdict"] for r in rep.rows
-                 if (r["verdict"] == "dynamic" and r["first_pass_dynamic_frac"] < 0.5)
-                 or (r["verdict"] == "static" and r["first_pass_dynamic_frac"] >= 0.5)}
-        masks = apply_verdicts(first, id_maps, flips)
-    timings = {"chain_s": t_chain, "test_s": t_test,
-               "per_frame_s": (time.perf_counter() - t0) / max(len(first), 1)}
-    log.info("04_sfm verify: %d tracks (mean length %.1f), noise median %.2f px, threshold "
-             "%.2f px; regions: %d dynamic, %d static, %d undecided (%.2fs)",
-             rep.counts.get("tracks_used", 0), rep.counts.get("mean_length", 0),
-             rep.noise.get("median_rms_px", float("nan")),
-             rep.noise.get("threshold_px", float("nan")), rep.counts.get("dynamic", 0),
-             rep.counts.get("static", 0), rep.counts.get("undecided", 0),
-             time.perf_counter() - t0)
-    return masks, rep, timings
 
 
 def names_of(res: SfmResult) -> list[str]:
@@ -331,7 +169,7 @@ def with_focal(camera: dict, focal: float) -> dict:
             "K_source": camera.get("K_source") or "guess"}
 
 
-def reconstruct_focal_retries(frames, camera: dict, sp: dict, work: Path, masks_dir,
+def reconstruct_focal_retries(frames, camera: dict, cfg: SfmConfig, work: Path, masks_dir,
                               log: logging.Logger, focal_init: float | None = None):
     """reconstruct() with a guessed K initialised at `focal_init` (px; stage 03's focal
     self-calibration) when given; when too few frames register with a guessed K, again from
@@ -350,7 +188,7 @@ def reconstruct_focal_retries(frames, camera: dict, sp: dict, work: Path, masks_
     for k, f in enumerate(inits):
         cam = camera if known else with_focal(camera, f)
         try:
-            res = reconstruct(frames, cam, sp, work / f"focal_{k}", masks_dir, log)
+            res = reconstruct(frames, cam, cfg, work / f"focal_{k}", masks_dir, log)
         except DshgsError as e:
             if "registered only" not in str(e) or k + 1 == len(inits):
                 raise
@@ -365,18 +203,18 @@ def reconstruct_focal_retries(frames, camera: dict, sp: dict, work: Path, masks_
     raise AssertionError("unreachable")
 
 
-def reconstruct_verified(frames: list[Path], camera: dict, params: dict, work: Path,
+def reconstruct_verified(frames: list[Path], camera: dict, cfg: SfmConfig, work: Path,
                          first_masks_dir: Path | None, id_maps, pairs: list[dict] | None,
-                         log: logging.Logger | None = None, focal_init: float | None = None
-                         ) -> VerifiedSfm:
+                         log: logging.Logger | None = None, focal_init: float | None = None,
+                         regions: ClassifyConfig | None = None) -> VerifiedSfm:
     """Stage 04 with the multi-view verification (see the module docstring). focal_init:
-    stage 03's self-calibrated focal (px), the initial focal of a guessed K."""
+    stage 03's self-calibrated focal (px), the initial focal of a guessed K. regions: the
+    config stage 03 ran with (its fine candidates, for verify_regions=fine)."""
     log = log or logging.getLogger("dshgs.sfm")
-    p = {**VERIFY_DEFAULTS, **params}
-    sp = sfm_params(p)
+    p = cfg
     work = Path(work)
     t0 = time.perf_counter()
-    res, attempts = reconstruct_focal_retries(frames, camera, sp, work / "pass1",
+    res, attempts = reconstruct_focal_retries(frames, camera, cfg, work / "pass1",
                                               first_masks_dir, log, focal_init)
     camera = with_focal(camera, attempts[-1]["focal_init_px"]) \
         if attempts[-1]["focal_init_px"] else camera
@@ -385,10 +223,10 @@ def reconstruct_verified(frames: list[Path], camera: dict, params: dict, work: P
     H, W = res.size[1], res.size[0]
     first = read_masks(first_masks_dir, n) if first_masks_dir is not None else \
         [np.zeros((H, W), bool) for _ in range(n)]
-    report: dict = {"enabled": bool(p["verify"]), "first_sfm_s": t_sfm1,
+    report: dict = {"enabled": p.verify, "first_sfm_s": t_sfm1,
                     "focal_attempts": attempts}
     why_not = None
-    if not p["verify"]:
+    if not p.verify:
         why_not = "verify is off (the paper's two-view test alone)"
     elif first_masks_dir is None or id_maps is None or not pairs:
         why_not = "no 01/02/03 inputs to verify"
@@ -401,7 +239,8 @@ def reconstruct_verified(frames: list[Path], camera: dict, params: dict, work: P
         res.registration["verify"] = {"skipped": why_not}
         return VerifiedSfm(res, first, report)
     masks, rep, timings = verify_masks(res, first, id_maps, pairs, p, log,
-                                       image=lambda t: io.read_image(frames[t]))
+                                       image=lambda t: io.read_image(frames[t]),
+                                       translating=res.mode in TRANSLATING_MODES, regions=regions)
     added, removed, before = _changed(first, masks)
     total_px = n * H * W
     change = (added + removed) / max(before, 0.001 * total_px)
@@ -421,17 +260,17 @@ def reconstruct_verified(frames: list[Path], camera: dict, params: dict, work: P
         report["kept"] = "first"
         log.info("04_sfm verify: masks changed %.1f%%; the camera does not translate (mode %s): "
                  "poses kept", 100 * change, res.mode)
-    elif change < float(p["verify_remap_change"]):
+    elif change < p.verify_remap_change:
         report["kept"] = "first"
         log.info("04_sfm verify: masks changed %.1f%% (< %.0f%%): poses kept", 100 * change,
-                 100 * float(p["verify_remap_change"]))
+                 100 * p.verify_remap_change)
     elif res.registration["registered"] < n:
         # frames are missing: the verified masks may let the mapper link them, re-map
         mdir = work / "masks_verified"
         write_masks(mdir, masks)
         t1 = time.perf_counter()
         # a guessed K the first pass had to hold stays held (its refinement came out bogus)
-        res2 = reconstruct(frames, camera, sp, work / "pass2", mdir, log,
+        res2 = reconstruct(frames, camera, cfg, work / "pass2", mdir, log,
                            hold_K=not res.registration.get("camera", {}).get("refined", True))
         report["second_sfm_s"] = time.perf_counter() - t1
         r1, r2 = res.registration["registered"], res2.registration["registered"]
@@ -453,7 +292,7 @@ def reconstruct_verified(frames: list[Path], camera: dict, params: dict, work: P
         # and re-run bundle adjustment (the mapper would find the same frames again)
         t1 = time.perf_counter()
         dropped = drop_dynamic_observations(res.reconstruction, masks, names_of(res),
-                                            int(sp.get("mask_dilate_px", 4)))
+                                            cfg.mask_dilate_px)
         before_err = res.registration["reprojection_error_px"]["mean"]
         ba = rerun_bundle_adjustment(res)
         report["second_sfm_s"] = time.perf_counter() - t1

@@ -1,11 +1,11 @@
 """Stage 05 end to end: read the upstream artifacts, train, write every output.
 
-    run_static(frames, sfm_dir, mask_dir, out, conf, checkpoint, progress, log, device) -> counts
+    counts = run(inputs, out, cfg, ctx)   # inputs: source, 03_classify, 04_sfm; cfg: StaticConfig
 
 Inputs by role: the source frames (RGB PNG paths, in order), the SfM artifact (04_sfm:
 cameras.json, normalization.json, sparse/), the final dynamic masks (0/255; None or a
-missing file = nothing moves). Outputs (see stages/05_static/README.md): checkpoint.pt,
-static.ply, render/, alpha/, metrics.json, curves.json, curves.png.
+missing file = nothing moves). Outputs (docs/formats.md): checkpoint.pt, static.ply,
+render/, alpha/, metrics.json, curves.json, curves.png, cameras.json.
 """
 from __future__ import annotations
 
@@ -19,10 +19,10 @@ import cv2
 import numpy as np
 import torch
 
-from .. import io
+from .. import artifacts, io
 from ..errors import DshgsError
 from ..train.cameras import Cameras, Normalization, load_cameras, read_normalization
-from ..train.inputs import as_float_image, dynamic_mask, load_frames, load_points, static_weights
+from ..train.inputs import as_float_image, dynamic_mask, load_frames, static_weights
 from ..train.pose_opt import fit_pose, refined_renderer
 from .outputs import frame_metrics, plot_curves, summarize, world_model
 from ..train.holdout import split_holdout
@@ -142,9 +142,17 @@ def train_size(width: int, height: int, render_scale: float) -> tuple[int, int]:
     return max(16, int(round(width * render_scale))), max(16, int(round(height * render_scale)))
 
 
-def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Path,
-               cfg: StaticConfig, checkpoint=None, progress: Callable | None = None,
-               log=None, device: str = "cpu") -> dict:
+def run(inputs: dict[str, Path], out: Path, cfg: StaticConfig, ctx) -> dict:
+    """Stage 05 (the one contract, dshgs.stage): inputs source, 04_sfm and 03_classify (whose
+    masks stand in for a 04 artifact without masks/); trains and writes the artifact."""
+    return _run_static(artifacts.frames(inputs["source"]), inputs["04_sfm"],
+                       artifacts.final_masks_dir(inputs["04_sfm"], inputs.get("03_classify")), out, cfg,
+                       checkpoint=ctx.checkpoint, progress=ctx.progress, log=ctx.log, device=ctx.device)
+
+
+def _run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Path,
+                cfg: StaticConfig, checkpoint=None, progress: Callable | None = None,
+                log=None, device: str = "cpu") -> dict:
     """Train the static model and write the outputs into `out`; return the manifest counts."""
     t0 = time.perf_counter()
     sfm_dir, out = Path(sfm_dir), Path(out)
@@ -152,7 +160,7 @@ def run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: Pa
     if n == 0:
         raise DshgsError("05_static: the source has no frames; re-run the source step")
     cams_json = sfm_dir / "cameras.json"
-    xyz, rgb = load_points(sfm_dir / "sparse")
+    xyz, rgb = artifacts.read_points(sfm_dir / "sparse")
     norm = _normalization(sfm_dir, cams_json, n, xyz, log)
     posed = load_cameras(cams_json, norm, n, interpolated=True)  # interpolated poses: rendered, not trained on
     cams = posed.trainable()

@@ -73,21 +73,3 @@ def static_weights(mask_dir: Path | None, ids: list[int], full_size: tuple[int, 
             dyn = cv2.resize(dyn.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA)
         out[k] = torch.from_numpy(dyn <= 0)
     return out, fractions
-
-
-def load_points(sparse_dir: Path) -> tuple[np.ndarray, np.ndarray]:
-    """xyz [M,3] float64 (world units) and rgb [M,3] uint8 of a COLMAP sparse model's finite
-    points, in point-id order (sfm.model.points_and_colors)."""
-    from ..sfm.colmap_model import points_and_colors
-
-    return points_and_colors(io.read_colmap(sparse_dir))
-
-
-def final_masks_dir(sfm_dir: Path, classify_dir: Path | None = None) -> Path | None:
-    """The dynamic masks both trainers use: 04_sfm's masks/ (03's verified against the
-    poses: the final ones), else 03_classify's for a 04 artifact that has none; None when
-    neither exists (nothing moves)."""
-    for folder in (Path(sfm_dir) / "masks", Path(classify_dir) / "masks" if classify_dir else None):
-        if folder is not None and folder.is_dir():
-            return folder
-    return None

@@ -1,6 +1,6 @@
 """The multi-view motion test: every region checked against the reconstructed static scene.
 
-    report = verify_regions(tracks, poses, camera, points, point_regions, first_dynamic, params)
+    report = verify_regions(tracks, poses, camera, points, point_regions, first_dynamic, size, cfg, id_maps)
     report.rows        one dict per region: tracks, the fraction failing each test, verdict,
                        decided_by and the numbers behind it
     report.noise       the matcher's noise measured on this clip's static tracks
@@ -54,20 +54,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ...classify.classify import ratio_upper
+from ...sfm.config import SfmConfig
+from ..twoview.classify import ratio_upper
 from . import contact as contact_cue
 from .tracks import Tracks
 from .triangulate import triangulate
-from ...params import defaults
-from .config import VerifyConfig, check_stage_params
 
-VERIFY_DEFAULTS = defaults(VerifyConfig)  # every verify_* param, its doc and range: config.py
 GEOMETRIC = ("depth_order", "contact")  # tests a static region can never fail: verify_depth_frac
-
-
-def check_verify_params(params: dict) -> None:
-    """Ranges of the verify_* params and the rule across them (DshgsError naming the param)."""
-    check_stage_params(params)
 
 
 @dataclass
@@ -225,7 +218,7 @@ def _region_at(id_map, u, v, scale_xy) -> np.ndarray:
 
 def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points: np.ndarray,
                    point_region: np.ndarray, first_dynamic: np.ndarray, size: tuple[int, int],
-                   params: dict, id_maps, info: np.ndarray | None = None) -> VerifyReport:
+                   cfg: SfmConfig, id_maps, info: np.ndarray | None = None) -> VerifyReport:
     """tracks: chained tracks (tracks.py); poses: frame -> world_to_camera [4,4] of the
     registered frames; camera: the pycolmap Camera of the model (undistorts pixels);
     points [M,3] static SfM points and point_region [M] the instance most of each point's
@@ -233,7 +226,7 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
     03's mask (such tracks are not noise references); size (W, H); id_maps: stage 01's
     instance ids per frame (which region hides which static point); info [N,L,2,2]: each
     observation's aperture weight (aperture.py), None for isotropic residuals."""
-    p = {**VERIFY_DEFAULTS, **params}
+    p = cfg
     W, H = size
     # observations in unregistered frames are dropped; a track needs >= 3 left
     reg = np.zeros(int(max(max(poses, default=0), tracks.frame.max(initial=0))) + 1, bool)
@@ -260,7 +253,7 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
     ref = ~first_dyn & np.isfinite(fit.rms_px)
     if ref.sum() < 50:  # too little background outside the masks: every track is a reference
         ref = np.isfinite(fit.rms_px)
-    k = float(p["verify_noise_k"])
+    k = p.verify_noise_k
     med, mad, thr_all = _robust_threshold(fit.rms_px[ref], k)
     thr = np.full(N, thr_all)
     per_len = {}
@@ -273,7 +266,7 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
     # ... a parallax effect: a camera that only turns moves every static pixel alike, and
     # there the bins would sort the movers into a bin of their own that then calls them noise
     no_baseline = bool(fit.at_infinity.all())
-    bins = 1 if no_baseline else int(p["verify_motion_bins"])
+    bins = 1 if no_baseline else p.verify_motion_bins
     for n in np.unique(n_obs):
         sel = ref & (n_obs == n)
         if sel.sum() < 50:
@@ -314,7 +307,7 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
     sigma_rho = sigma_ang / np.maximum(b_perp, 1e-12)
     with np.errstate(divide="ignore", invalid="ignore"):
         rho = np.where(valid, 1.0 / fit.depth, np.nan)  # depth inf (at infinity) -> 0
-    z = float(p["verify_z"])
+    z = p.verify_z
     rho_med = np.nanmedian(np.where(valid, rho, np.nan), axis=1)
     fails_cheir = rho_med < -z * sigma_rho
 
@@ -338,10 +331,10 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
         points, point_region = all_points[keep_pts], all_regions[keep_pts]
         # --- depth order against the static points, per observation; a region's own SfM
         # points (a mover COLMAP kept, triangulated at its wrong static depth) are left out
-        cell = max(2.0, float(p["verify_cell_frac"]) * max(W, H))
+        cell = max(2.0, p.verify_cell_frac * max(W, H))
         h, w = np.asarray(id_maps[0]).shape
         scale_xy = (w / W, h / H)
-        r_in = int(round(float(p["verify_interior_frac"]) * max(h, w)))
+        r_in = int(round(p.verify_interior_frac * max(h, w)))
         behind = np.zeros((N, L), bool)
         tested = np.zeros((N, L), bool)
         blamed = np.full((N, L), -1, np.int64)  # the region of the points a track lies behind
@@ -376,11 +369,11 @@ def verify_regions(tracks: Tracks, poses: dict[int, np.ndarray], camera, points:
         fails = fails_rep | fails_cheir | fails_depth | fails_contact
         rows = []
         vis_suspects: list[dict] = []
-        min_tracks = int(p["verify_min_tracks"])
-        dyn_frac, sta_frac = float(p["verify_dynamic_frac"]), float(p["verify_static_frac"])
-        depth_frac = float(p["verify_depth_frac"])
-        coverage = float(p["verify_depth_coverage"])
-        wz = float(p["verify_wilson_z"])
+        min_tracks = p.verify_min_tracks
+        dyn_frac, sta_frac = p.verify_dynamic_frac, p.verify_static_frac
+        depth_frac = p.verify_depth_frac
+        coverage = p.verify_depth_coverage
+        wz = p.verify_wilson_z
         for k_id in np.unique(region):
             s = region == k_id
             n = int(s.sum())
@@ -518,13 +511,13 @@ def _contact_test(p, fit, rho_med, sigma_rho, points, poses, camera, xy, fr, val
     camera height, even at verify_z sigmas farther."""
     N = len(region)
     fails, judged = np.zeros(N, bool), np.zeros(N, bool)
-    if not p["verify_contact"] or len(points) < 50 or len(poses) < 2:
+    if not p.verify_contact or len(points) < 50 or len(poses) < 2:
         return fails, judged, None
     Rs = np.stack([poses[f][:3, :3] for f in sorted(poses)])
     ts = np.stack([poses[f][:3, 3] for f in sorted(poses)])
     centres = -np.einsum("cji,cj->ci", Rs, ts)
     ups = -Rs[:, 1, :]  # image y points down: the camera's up in the world is -R^T e_y
-    ground = contact_cue.fit_ground_plane(points, centres, ups, seed=int(p.get("seed", 0)))
+    ground = contact_cue.fit_ground_plane(points, centres, ups, seed=p.seed)
     if ground is None:
         return fails, judged, None
     W, H = size
@@ -539,13 +532,13 @@ def _contact_test(p, fit, rho_med, sigma_rho, points, poses, camera, xy, fr, val
     gids = np.fromiter(contact_cue.ground_regions(np.where(finite, region, 0), on_plane), np.int64)
     if not len(gids):
         return fails, judged, ground
-    gap = max(1, int(round(float(p["verify_contact_band_frac"]) * max(h, w))))
-    reach = max(0, int(round(float(p["verify_contact_reach_frac"]) * max(h, w))))
+    gap = max(1, int(round(p.verify_contact_band_frac * max(h, w))))
+    reach = max(0, int(round(p.verify_contact_reach_frac * max(h, w))))
     # the static reading, moved along its ray within verify_z sigmas of inverse depth: the
     # point may be as far as 1 / (rho - z sigma) (at infinity when that is <= 0), a depth
     # `stretch` times the reading's. It floats when even the farthest reading is above the
     # allowed height.
-    z = float(p["verify_z"])
+    z = p.verify_z
     ok = finite & np.isfinite(sigma_rho)
     rho_far = rho_med - z * sigma_rho
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -599,5 +592,5 @@ def _contact_test(p, fit, rho_med, sigma_rho, points, poses, camera, xy, fr, val
     # a track's contact height: the median over its observations that meet the ground
     lowest = np.full(N, -np.inf)
     lowest[any_seen] = np.nanmedian(carried[any_seen], axis=1)
-    fails = judged & (lowest > float(p["verify_contact_float"]) * ground.camera_height)
+    fails = judged & (lowest > p.verify_contact_float * ground.camera_height)
     return fails, judged, ground

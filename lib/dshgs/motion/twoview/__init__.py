@@ -1,16 +1,16 @@
-"""Stage 03: which instances move (paper §3.1, Eq. 1). Entry: `classify_sequence`.
+"""The two-view motion test, stage 03 (paper §3.1, Eq. 1). Entry: run.run; the classifier:
+`classify_sequence`.
 
-Names are loaded on first use, so that `from dshgs.motion.twoview.params import ...` (what the
-stage module needs at load time) does not import numpy/OpenCV."""
+Names are loaded on first use, so that `from dshgs.motion.twoview.config import ...` (what
+the stage module needs at load time) does not import numpy/OpenCV."""
 from __future__ import annotations
 
 from importlib import import_module
 
 _WHERE = {
-    "DEFAULTS": "params", "check_params": "params", "resolve_params": "params",
+    "ClassifyConfig": "config",
     "ClassifyResult": "classify", "classify_sequence": "classify", "decide": "classify",
     "PairModel": "pair_model", "fit_pair_model": "pair_model", "guess_K": "pair_model",
-    "classify_stage": "run",
     "Observation": "density", "aggregate": "density", "observe": "density",
 }
 

@@ -1,7 +1,7 @@
 """The dynamic classifier's entry point: instance masks + pair matches -> dynamic instances and
 per-frame dynamic masks (paper §3.1, Eq. 1).
 
-    result = classify_sequence(id_maps, pairs, K, K_known=True, image=load, params={...})
+    result = classify_sequence(id_maps, pairs, K, K_known=True, image=load, cfg=ClassifyConfig(...))
     result.scores        # per instance: density, ratio, pairs_used, bias_hit, verdict, why
     result.mask(t)       # bool [H,W] cleaned dynamic mask of frame t
 
@@ -30,7 +30,7 @@ from .bias import bias_fraction_present, make_bias
 from .cleanup import clean_mask
 from .pair_model import PairModel, fit_pair_model
 from .density import Observation, aggregate, observe
-from .params import DEFAULTS, check_params, resolve_params  # noqa: F401 (re-exported)
+from .config import ClassifyConfig
 
 @dataclass
 class ClassifyResult:
@@ -41,7 +41,7 @@ class ClassifyResult:
     pairs: list[dict]
     dynamic: set[int]
     id_maps: Sequence[np.ndarray]
-    params: dict
+    params: ClassifyConfig  # the config it ran with
     frame_size: tuple[int, int] = (0, 0)  # (W, H) of the frames the matches live in
     notes: list[str] = field(default_factory=list)
     fine: list | None = None  # candidates=fine: bool [h,w] per frame (see fine.py)
@@ -63,8 +63,8 @@ class ClassifyResult:
         if (W, H) != (0, 0) and m.shape != (H, W):
             m = cv2.resize(m.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
         p = self.params
-        return clean_mask(m, hole_px=int(p["hole_px"]), speck_px=int(p["speck_px"]),
-                          sliver_px=int(p["sliver_px"]), dilate_px=int(p["dilate_px"]))
+        return clean_mask(m, hole_px=p.hole_px, speck_px=p.speck_px,
+                          sliver_px=p.sliver_px, dilate_px=p.dilate_px)
 
 
 def instance_mask(id_map: np.ndarray, ids: np.ndarray) -> np.ndarray:
@@ -115,35 +115,35 @@ def scaled_threshold(threshold_px: float, side: float, floor_px: float, W: int, 
     return max(threshold_px * max(W, H) / side, floor_px)
 
 
-def decide(d, bias_hit: bool, p: dict) -> tuple[str, str]:
+def decide(d, bias_hit: bool, p: ClassifyConfig) -> tuple[str, str]:
     """(verdict, why) of one instance from its InstanceDensity `d` and bias hit. With
     `bias_veto` the bias set is never dynamic, whatever the criterion (paper §3.1)."""
     verdict, why = _decide(d, bias_hit, p)
-    if verdict == "dynamic" and bias_hit and p["bias_veto"]:
+    if verdict == "dynamic" and bias_hit and p.bias_veto:
         return "static", why + "; in the bias set, so static"
     return verdict, why
 
 
-def _decide(d, bias_hit: bool, p: dict) -> tuple[str, str]:
+def _decide(d, bias_hit: bool, p: ClassifyConfig) -> tuple[str, str]:
     """decide() before the bias veto."""
     if d.pairs_used == 0:
         return "unknown", "not seen by any usable pair"
-    crit = p["criterion"]
-    enough = d.n_all >= p["min_instance_matches"]
-    low_d = d.density_rel < p["tau_density"]
-    dens_txt = f"density_rel {d.density_rel:.3f} {'<' if low_d else '>='} {p['tau_density']}"
+    crit = p.criterion
+    enough = d.n_all >= p.min_instance_matches
+    low_d = d.density_rel < p.tau_density
+    dens_txt = f"density_rel {d.density_rel:.3f} {'<' if low_d else '>='} {p.tau_density}"
     if enough:
-        ub = ratio_upper(d.n_cons, d.n_all, float(p["ratio_z"]))
-        low_r = ub < p["tau_ratio"]
+        ub = ratio_upper(d.n_cons, d.n_all, p.ratio_z)
+        low_r = ub < p.tau_ratio
         ratio_txt = (f"ratio {d.ratio:.2f} (upper bound {ub:.2f}) "
-                     f"{'<' if low_r else '>='} {p['tau_ratio']}")
+                     f"{'<' if low_r else '>='} {p.tau_ratio}")
     if crit == "density":
         if low_d and bias_hit:
             return "static", dens_txt + " but in the bias set"
         return ("dynamic" if low_d else "static"), dens_txt
     if crit == "ratio":
         if not enough:
-            return "unknown", f"only {d.n_all} matches inside (< {p['min_instance_matches']})"
+            return "unknown", f"only {d.n_all} matches inside (< {p.min_instance_matches})"
         return ("dynamic" if low_r else "static"), ratio_txt + f" ({d.n_cons}/{d.n_all})"
     # both
     if not low_d:
@@ -165,9 +165,9 @@ def _refine_masks(masks, id_maps, image, p, progress) -> list[np.ndarray]:
     if image is None:
         raise DshgsError("03_classify: refine=grabcut needs the frames (give image=...)")
     h, w = np.asarray(id_maps[0]).shape
-    side = float(p["threshold_side"])
-    sure = int(round(scaled_threshold(float(p["refine_sure_px"]), side, 0.0, w, h)))
-    band = max(1, int(round(scaled_threshold(float(p["refine_band_px"]), side, 0.0, w, h))))
+    side = p.threshold_side
+    sure = int(round(scaled_threshold(p.refine_sure_px, side, 0.0, w, h)))
+    band = max(1, int(round(scaled_threshold(p.refine_band_px, side, 0.0, w, h))))
     out = []
     for t in progress(range(len(id_maps)), total=len(id_maps), desc="refine masks"):
         m = masks[t]
@@ -183,7 +183,7 @@ def _refine_masks(masks, id_maps, image, p, progress) -> list[np.ndarray]:
 def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: np.ndarray | None,
                       *, K_known: bool, frame_size: tuple[int, int],
                       image: Callable[[int], np.ndarray] | None = None,
-                      params: dict | None = None, log: logging.Logger | None = None,
+                      cfg: ClassifyConfig | None = None, log: logging.Logger | None = None,
                       progress=lambda it, **kw: it) -> ClassifyResult:
     """Classify every instance as dynamic or static.
 
@@ -195,11 +195,12 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
                 max side, logged) or, with unknown_K=fundamental, F is estimated directly.
     frame_size: (W, H) of the frames.
     image:      t -> uint8 RGB [H,W,3]; needed for the bias (bias != none).
+    cfg:        the stage's params (ClassifyConfig; None: the defaults).
     """
     from .pair_model import guess_K
 
     log = log or logging.getLogger("dshgs.motion.twoview")
-    p = resolve_params(params)
+    p = cfg or ClassifyConfig()
     W, H = frame_size
     T = len(id_maps)
     if T == 0:
@@ -207,17 +208,17 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
     h, w = np.asarray(id_maps[0]).shape
     scale_xy = (w / W, h / H)
     notes = []
-    thr_px = scaled_threshold(float(p["threshold_px"]), float(p["threshold_side"]),
-                              float(p["min_threshold_px"]), W, H)
+    thr_px = scaled_threshold(p.threshold_px, p.threshold_side,
+                              p.min_threshold_px, W, H)
     focal_info = None
     if not K_known or K is None:
-        if p["unknown_K"] == "fundamental":
+        if p.unknown_K == "fundamental":
             K_use = None
             notes.append("intrinsics unknown: fundamental matrix per pair")
         else:
             K_use = guess_K(W, H)
             how = f"a guessed K (focal {K_use[0, 0]:.1f} px = 1.2 x max side)"
-            if p["unknown_K"] == "self":
+            if p.unknown_K == "self":
                 from .focal import self_calibrate
 
                 focal_info = self_calibrate([(pr["ptsA"], pr["ptsB"]) for pr in pairs], W, H,
@@ -235,9 +236,9 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
         notes.append(f"intrinsics from the source (focal {K_use[0, 0]:.1f} px)")
     log.info(notes[-1])
 
-    if thr_px != float(p["threshold_px"]):
-        notes.append(f"inlier threshold {thr_px:.2f} px ({p['threshold_px']} px at a longer side "
-                     f"of {p['threshold_side']}, scaled to {max(W, H)})")
+    if thr_px != p.threshold_px:
+        notes.append(f"inlier threshold {thr_px:.2f} px ({p.threshold_px} px at a longer side "
+                     f"of {p.threshold_side}, scaled to {max(W, H)})")
         log.info(notes[-1])
 
     n_ids = int(max(int(np.asarray(m).max(initial=0)) for m in id_maps)) + 1
@@ -255,27 +256,27 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
         ptsA = np.asarray(pr["ptsA"], np.float64).reshape(-1, 2)
         ptsB = np.asarray(pr["ptsB"], np.float64).reshape(-1, 2)
         cert = pr.get("certainty")
-        if cert is not None and float(p["min_certainty"]) > 0:
+        if cert is not None and p.min_certainty > 0:
             # a match its matcher doubts (forward-backward disagreement, occlusion) is no
             # evidence of motion: on the synth courtyard half the static matches off by
             # > 1 px have certainty < 0.5, against 3 % of the good ones
-            keep = np.asarray(cert, np.float64).reshape(-1) >= float(p["min_certainty"])
+            keep = np.asarray(cert, np.float64).reshape(-1) >= p.min_certainty
             if len(keep) == len(ptsA):
                 ptsA, ptsB = ptsA[keep], ptsB[keep]
         model: PairModel = fit_pair_model(
-            ptsA, ptsB, K_use, threshold_px=thr_px, method=p["method"],
-            min_matches=int(p["min_matches"]),
-            homography_explains=float(p["homography_explains"]),
-            adaptive_k=float(p["adaptive_k"]), min_threshold_px=float(p["min_threshold_px"]),
-            max_threshold_px=float(p["threshold_px"]),
-            parallax_quantile=float(p["parallax_quantile"]),
-            parallax_factor=float(p["parallax_factor"]))
+            ptsA, ptsB, K_use, threshold_px=thr_px, method=p.method,
+            min_matches=p.min_matches,
+            homography_explains=p.homography_explains,
+            adaptive_k=p.adaptive_k, min_threshold_px=p.min_threshold_px,
+            max_threshold_px=p.threshold_px,
+            parallax_quantile=p.parallax_quantile,
+            parallax_factor=p.parallax_factor)
         if model.usable:
             obs.append(observe(i, (i, j), ptsA, model.consistent, np.asarray(id_maps[i]),
                                n_ids, scale_xy))
             sides[i].append((ptsA, model.consistent))
             links.append((i, j, ptsA, ptsB))
-            if p["sides"] == "both":
+            if p.sides == "both":
                 obs.append(observe(j, (i, j), ptsB, model.consistent, np.asarray(id_maps[j]),
                                    n_ids, scale_xy))
                 sides[j].append((ptsB, model.consistent))
@@ -298,39 +299,39 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
         log.warning(msg)
 
     all_ids = sorted({int(k) for m in id_maps for k in np.unique(np.asarray(m)) if k != 0})
-    dens = aggregate(obs, all_ids, float(p["ratio_quantile"]))
+    dens = aggregate(obs, all_ids, p.ratio_quantile)
 
     # bias: fraction of each instance inside the bias set (a quantile over sampled frames)
     bias_frac = np.zeros(n_ids)
-    bias = make_bias(p["bias"], p["bias_model"], list(p["bias_labels"]))
+    bias = make_bias(p.bias, p.bias_model, list(p.bias_labels))
     if bias is not None:
         if image is None:
             raise DshgsError("03_classify: bias needs the frames (give image=...)")
         # per sampled frame, the fraction in the bias set of each id present (sparse: a
         # [frames, n_ids] table grew with frames squared, ids accumulating over a clip)
         seen_ids, seen_fracs = [], []
-        for t in range(0, T, max(1, int(p["bias_stride"]))):
+        for t in range(0, T, max(1, p.bias_stride)):
             present, frac = bias_fraction_present(bias(image(t)), np.asarray(id_maps[t]))
             seen_ids.append(present)
             seen_fracs.append(frac)
         # a low quantile over the frames: sky, road and water are in the bias set in every
         # frame; an object only while it passes in front of a textureless wall
-        bias_frac = quantile_per_id(seen_ids, seen_fracs, n_ids, float(p["bias_quantile"]))
+        bias_frac = quantile_per_id(seen_ids, seen_fracs, n_ids, p.bias_quantile)
 
-    bias_hit = bias_frac >= p["bias_hit_frac"]
+    bias_hit = bias_frac >= p.bias_hit_frac
 
     fine = None
-    if p["candidates"] in ("fine", "union"):
+    if p.candidates in ("fine", "union"):
         from .fine import fine_masks
 
         if image is None:
             raise DshgsError("03_classify: candidates=fine needs the frames (give image=...)")
         fine, dyn_area, inst_area, sure_static = fine_masks(
-            id_maps, sides, n_ids, image, scale_xy, superpixel_px=int(p["superpixel_px"]),
-            window=int(p["window"]), shrink=float(p["shrink"]), tau_ratio=float(p["tau_ratio"]),
-            gate=float(p["fine_gate"]), static_ratio=float(p["union_static_ratio"]))
-        notes.append(f"fine candidates: superpixels of {p['superpixel_px']} px inside each "
-                     f"instance, ratio shrunk towards the instance's over +-{p['window']} frames")
+            id_maps, sides, n_ids, image, scale_xy, superpixel_px=p.superpixel_px,
+            window=p.window, shrink=p.shrink, tau_ratio=p.tau_ratio,
+            gate=p.fine_gate, static_ratio=p.union_static_ratio)
+        notes.append(f"fine candidates: superpixels of {p.superpixel_px} px inside each "
+                     f"instance, ratio shrunk towards the instance's over +-{p.window} frames")
 
     scores, dynamic = [], set()
     for k in all_ids:
@@ -340,7 +341,7 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
                "ratio": d.ratio, "pairs_used": d.pairs_used, "matches": d.n_all,
                "consistent": d.n_cons, "bias_frac": float(bias_frac[k]), "bias_hit": bh}
         verdict, why = decide(d, bh, p)
-        if fine is not None and p["candidates"] == "union" and verdict == "dynamic":
+        if fine is not None and p.candidates == "union" and verdict == "dynamic":
             row["dynamic_frac"] = 1.0
             why += " (whole track; union with the fine candidates)"
         elif fine is not None:  # the verdict summarises its fine candidates (the masks use those)
@@ -348,37 +349,37 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
             row["dynamic_frac"] = frac
             verdict = "dynamic" if frac >= 0.5 else ("static" if d.pairs_used else "unknown")
             why = (f"{100 * frac:.0f}% of its pixels in dynamic fine candidates (ratio < "
-                   f"{p['tau_ratio']}); whole-track ratio {d.ratio:.2f} ({d.n_cons}/{d.n_all})")
-            if verdict == "dynamic" and bh and p["bias_veto"]:
+                   f"{p.tau_ratio}); whole-track ratio {d.ratio:.2f} ({d.n_cons}/{d.n_all})")
+            if verdict == "dynamic" and bh and p.bias_veto:
                 verdict, why = "static", why + "; in the bias set, so static"
         if verdict == "dynamic":
             dynamic.add(k)
         scores.append({**row, "verdict": verdict, "why": why})
     log.info("instances: %d dynamic of %d (criterion %s, candidates %s)", len(dynamic),
-             len(all_ids), p["criterion"], p["candidates"])
+             len(all_ids), p.criterion, p.candidates)
     dyn_ids = np.fromiter(dynamic, np.int64)
-    if fine is not None and p["candidates"] == "union" and dynamic:
+    if fine is not None and p.candidates == "union" and dynamic:
         # a whole track joins its frames, except its superpixels whose own matches say they
         # are static (an instance straddling a mover and the road next to it: the road part)
         fine = [f | (instance_mask(m, dyn_ids) & ~sure)
                 for f, m, sure in zip(fine, id_maps, sure_static)]
-    if p["propagate"] and links and (dynamic or fine is not None):
+    if p.propagate and links and (dynamic or fine is not None):
         from .propagate import propagate
 
         base = fine if fine is not None else [instance_mask(m, dyn_ids) for m in id_maps]
         fine, added = propagate(base, links, id_maps, scale_xy, n_ids=n_ids)
         notes.append(f"propagation along the matches: {added} (frame, instance) regions added")
         log.info(notes[-1])
-    if fine is not None and p["bias_veto"] and bias_hit.any():
+    if fine is not None and p.bias_veto and bias_hit.any():
         # the semantic bias set (sky, road, water...) is never dynamic, whatever its matches
         # say (paper §3.1): its superpixels leave the fine candidates too
         biased = np.flatnonzero(bias_hit)
         fine = [f & ~instance_mask(m, biased) for f, m in zip(fine, id_maps)]
-    if p["refine"] == "grabcut" and (dynamic or fine is not None):
+    if p.refine == "grabcut" and (dynamic or fine is not None):
         masks = fine if fine is not None else [instance_mask(m, dyn_ids) for m in id_maps]
         fine = _refine_masks(masks, id_maps, image, p, progress)
-        notes.append(f"masks redrawn by GrabCut (core {p['refine_sure_px']} px, band "
-                     f"{p['refine_band_px']} px at a longer side of {p['threshold_side']})")
+        notes.append(f"masks redrawn by GrabCut (core {p.refine_sure_px} px, band "
+                     f"{p.refine_band_px} px at a longer side of {p.threshold_side})")
         log.info(notes[-1])
     return ClassifyResult(scores, reports, dynamic, id_maps, p, (W, H), notes, fine,
                           focal=None if focal_info is None else vars(focal_info))

@@ -1,11 +1,12 @@
-"""Stage 03's params, typed (defaults, one-line docs, ranges): the one place they are written.
-The stage's PARAMS (`DEFAULTS`), its param check and the README table are derived from this;
-the library reads the resolved params as a dict. Imports nothing heavy: the stage module
+"""Stage 03's params, typed (defaults, one-line docs, ranges, the rule across them): the one
+place they are written. The stage's PARAMS, its param check and the README table derive
+from `ClassifyConfig`, which the library reads. Imports nothing heavy: the stage module
 loads it for every CLI command."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ...errors import DshgsError
 from ...params import param
 
 
@@ -70,3 +71,10 @@ class ClassifyConfig:
     speck_px: int = param(64, "cleanup: drop blobs smaller than this", lo=0)
     sliver_px: int = param(1, "cleanup: drop parts thinner than 2 x sliver_px + 1", lo=0)
     dilate_px: int = param(0, "grow the final masks by this radius", lo=0)
+
+    @staticmethod
+    def check_rules(p: dict) -> None:
+        """The rule across params (`p`: every param, defaults filled in); DshgsError naming them."""
+        if float(p["min_threshold_px"]) > float(p["threshold_px"]):
+            raise DshgsError(f"03_classify params: min_threshold_px={p['min_threshold_px']} exceeds "
+                             f"threshold_px={p['threshold_px']}; lower it or raise threshold_px")

@@ -1,6 +1,7 @@
 """Writing stage 03's artifact (formats: docs/formats.md; its readers: dshgs.artifacts)."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -22,8 +23,8 @@ def write_result(result: ClassifyResult, out: Path, frames: int, progress=lambda
         m = result.mask(t)
         dyn_px += int(m.sum())
         io.write_mask(out / "masks" / f"{t:05d}.png", m)
-    io.write_json(out / "scores.json", io.json_safe({"criterion": result.params["criterion"],
-                                                  "params": result.params,
+    io.write_json(out / "scores.json", io.json_safe({"criterion": result.params.criterion,
+                                                  "params": dataclasses.asdict(result.params),
                                                   "notes": result.notes,
                                                   "focal_self_calibration": result.focal,
                                                   "instances": result.scores}))

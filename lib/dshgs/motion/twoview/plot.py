@@ -8,7 +8,7 @@ import numpy as np
 _COLORS = {"dynamic": "tab:red", "static": "tab:blue", "unknown": "tab:gray"}
 
 
-def plot_densities(scores: list[dict], params: dict, path: Path) -> None:
+def plot_densities(scores: list[dict], params, path: Path) -> None:
     """Two panels, one dot per instance (x = instance id): density_rel vs tau_density (log y)
     and ratio vs tau_ratio; colour = verdict."""
     import matplotlib
@@ -17,8 +17,8 @@ def plot_densities(scores: list[dict], params: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), dpi=100)
-    for ax, key, tau, log in ((axes[0], "density_rel", params["tau_density"], True),
-                              (axes[1], "ratio", params["tau_ratio"], False)):
+    for ax, key, tau, log in ((axes[0], "density_rel", params.tau_density, True),
+                              (axes[1], "ratio", params.tau_ratio, False)):
         for verdict, c in _COLORS.items():
             pts = [(s["id"], s[key]) for s in scores
                    if s["verdict"] == verdict and np.isfinite(s[key])]
@@ -32,7 +32,7 @@ def plot_densities(scores: list[dict], params: dict, path: Path) -> None:
         ax.set_xlabel("instance id")
         ax.set_ylabel(key + (" (consistent matches / px, / frame's)" if log else
                              " (consistent / all inside)"))
-        used = " (criterion)" if params["criterion"] in (key.split("_")[0], "both") else ""
+        used = " (criterion)" if params.criterion in (key.split("_")[0], "both") else ""
         ax.set_title(f"{key}{used}")
         ax.legend(fontsize=7)
     fig.tight_layout()

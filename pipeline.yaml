@@ -1,57 +1,38 @@
-# The DS-Hybrid GS pipeline: the DAG (stage -> the stages it needs), each stage's default
-# params (every param and its meaning is in stages/NN_name/README.md), resources for the
-# cluster, profiles and named datasets. Unknown keys, stages or params are errors.
+# The DS-Hybrid GS pipeline: the DAG (stage -> the stages it needs), resources for the cluster,
+# profiles and named datasets, and overrides only. Every param's default, meaning and range is
+# written once, in the stage's typed config (stages/NN_name/stage.py names it; the stage
+# README's table is generated from it). Unknown keys, stages or params are errors.
 version: 1
 default_profile: cpu
 
 source:                 # options of the input (also --set source.KEY=VALUE)
   max_side: 480         # resize so the longer side is at most this (intrinsics scaled to match)
-  stride: 1
 
 stages:
   01_sam2:
     needs: [source]
-    params:
-      backend: auto     # auto | sam2 | sam2-onnx | classical (auto falls back to classical without weights)
-      points_per_side: 16
     resources: {cpus: 2, mem_gb: 8, gpus: 0, timeout_min: 60}
   02_roma:
     needs: [source]
-    params:
-      backend: auto     # auto | roma | classical
     resources: {cpus: 2, mem_gb: 8, gpus: 0, timeout_min: 60}
   03_classify:
     needs: [source, 01_sam2, 02_roma]
-    params:             # the defaults and their meaning: stages/03_classify/README.md
-      criterion: ratio  # ratio: a region is dynamic when the share of its matches consistent with
-                        # the pairs' epipolar geometry is under tau_ratio (0.5); density: the paper's
-                        # Eq. 1, its consistent-match density relative to the frame's under tau_density
     resources: {cpus: 2, mem_gb: 4, gpus: 0, timeout_min: 30}
   04_sfm:
     needs: [source, 01_sam2, 02_roma, 03_classify]   # 01/02: the multi-view verification of 03's masks
     resources: {cpus: 4, mem_gb: 8, gpus: 0, timeout_min: 120}
   05_static:
     needs: [source, 03_classify, 04_sfm]
-    params:
-      steps_per_frame: 100  # cpu profile: a budget that follows the clip, 100 steps per training frame
-      min_iterations: 1500  # within [1500, 4000]; the paper trains 10k (general) / 30k (street)
-      iterations: 4000
     resources: {cpus: 4, mem_gb: 16, gpus: 1, timeout_min: 240}
   06_dynamic:
     needs: [source, 03_classify, 04_sfm, 05_static]
-    params:
-      mode: hybrid      # hybrid (frozen static 3DGS + 4D Gaussians) | all4d (plain 4DGS baseline)
-      steps_per_frame: 60   # cpu profile: 60 steps per training frame ...
-      min_iterations: 1200  # ... within [1200, 4500]; the paper trains 10k
-      iterations: 4500
     resources: {cpus: 4, mem_gb: 16, gpus: 1, timeout_min: 240}
 
 profiles:
-  cpu: {}               # small and fast: what this repository's CPU-only CI and demo run
+  cpu: {}               # the defaults: small and fast, what this repository's CPU-only CI and demo run
   paper:                # the paper's settings (§3.1, §3.3)
     source: {max_side: 1000000}    # no resize: the source's full resolution (the cpu profile: 480 px)
-    01_sam2: {points_per_side: 64, points_per_batch: 128, crop_n_layers: 1}
-    02_roma: {backend: auto}       # RoMa when its weights are configured (roma_weights, dinov2_weights)
+    01_sam2: {points_per_side: 64}
     04_sfm: {verify: false}        # the paper's two-view test alone decides the masks
     05_static: {iterations: 10000, steps_per_frame: 0, sh_degree: 3, sh_increase_every: 1000, densify_start: 500, densify_stop: 5000,
                 opacity_reset_every: 3000, max_gaussians: 3000000, checkpoint_every: 1000, eval_every: 500,

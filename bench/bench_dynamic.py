@@ -2,7 +2,7 @@
 
 Scene: `dshgs synth courtyard` (default 16 frames at 128x72, seed 0); stages 01-04 replaced
 by ground truth (GT masks as 03's output, GT cameras and GT-depth points as 04's,
-dshgs.synth.oracle), stage 05 run for real (dshgs.static.run.run_static, its cpu
+dshgs.synth.oracle), stage 05 run for real (dshgs.static.run.run, its cpu
 defaults). Then stage 06 in three variants on the same inputs:
   hybrid        frozen static layer + 4D Gaussians, Eq. 7 alpha composite (default)
   hybrid-joint  the same, static and dynamic Gaussians in one depth-sorted rasterization
@@ -53,8 +53,9 @@ def _stage(name: str):
 def make_inputs(root: Path, frames: int, size: tuple[int, int], seed: int, log) -> dict:
     from dshgs.synth import generate
     from dshgs.synth.oracle import masks_from_scene, sfm_from_scene, source_from_scene
+    from dshgs.stage import Context
     from dshgs.static.config import StaticConfig
-    from dshgs.static.run import run_static
+    from dshgs.static.run import run as run_static
 
     scene = generate("courtyard", root / "scene", frames=frames, size=size, seed=seed, progress=False)
     src = source_from_scene(scene, root / "source")
@@ -63,8 +64,9 @@ def make_inputs(root: Path, frames: int, size: tuple[int, int], seed: int, log) 
     out05 = root / "05_static"
     out05.mkdir()
     t = time.perf_counter()
-    counts = run_static(sorted((src / "frames").glob("*.png")), sfm, cls / "masks", out05,
-                        StaticConfig(), log=log)
+    ctx = Context(out=out05, inputs={"source": src, "03_classify": cls, "04_sfm": sfm}, params={}, log=log,
+                  show_progress=False)
+    counts = ctx.call(run_static, StaticConfig)
     log.info("05_static: %s in %.0f s", counts, time.perf_counter() - t)
     return {"scene": scene, "source": src, "03_classify": cls, "04_sfm": sfm, "05_static": out05,
             "static_seconds": time.perf_counter() - t, "static_counts": counts}

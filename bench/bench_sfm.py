@@ -42,7 +42,9 @@ import pycolmap  # noqa: E402
 
 from dshgs import io  # noqa: E402
 from dshgs.eval.pose import pose_errors  # noqa: E402
+from dshgs.params import configure  # noqa: E402
 from dshgs.sfm import colmap, reconstruct  # noqa: E402
+from dshgs.sfm.config import SfmConfig  # noqa: E402
 from dshgs.sfm.camera import camera_spec  # noqa: E402
 from dshgs.sfm.degenerate import analyse_motion  # noqa: E402
 from dshgs.sfm.colmap_model import poses_by_name  # noqa: E402
@@ -87,7 +89,7 @@ def _run(frames_dir: Path, camera: dict, work: Path, dynamic: Path | None, param
     frames = sorted(frames_dir.glob("*.png"))
     n = len(frames)
     t0 = time.perf_counter()
-    res = reconstruct(frames, camera, params, work, dynamic, log)
+    res = reconstruct(frames, camera, configure(SfmConfig, **params), work, dynamic, log)
     total = time.perf_counter() - t0
     reg = res.registration
     tm = reg["timings_s"]
@@ -187,7 +189,8 @@ def case_tennis(tmp: Path, frames: int = 24, params: dict | None = None) -> dict
         io.write_mask(masks / f"{k:05d}.png", io.read_mask(p))
     frames_dir = src / "frames"
     t0 = time.perf_counter()
-    res = reconstruct(sorted(frames_dir.glob("*.png")), cam, dict(params or {}), tmp / f"w_{tag}", masks, log)
+    res = reconstruct(sorted(frames_dir.glob("*.png")), cam, configure(SfmConfig, **(params or {})), tmp / f"w_{tag}",
+                      masks, log)
     n = len(res.world_to_camera)
     lines = (root / "homographies.txt").read_text().splitlines()
     ref_w, ref_h = (float(v) for v in lines[0].split()[1:3])

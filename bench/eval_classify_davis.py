@@ -13,6 +13,7 @@ classifier settings can be compared without recomputing them.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -27,6 +28,8 @@ from types import SimpleNamespace
 from dshgs.motion.twoview import ClassifyResult, classify_sequence, decide
 from dshgs.eval.metrics import boundary_f, jaccard
 from dshgs.masks import get_backend, load_frames
+from dshgs.motion.twoview.config import ClassifyConfig
+from dshgs.params import configure
 
 CLIPS = ["blackswan", "bmx-trees", "breakdance", "camel", "car-roundabout", "car-shadow", "dog",
          "horsejump-high"]
@@ -89,7 +92,8 @@ def evaluate(clip: str, up: dict, params: dict, log) -> dict:
     H, W = frames[0].shape[:2]
     t0 = time.perf_counter()
     res = classify_sequence(list(up["ids"]), up["pairs"], None, K_known=False,
-                            frame_size=(W, H), image=lambda t: frames[t], params=params, log=log)
+                            frame_size=(W, H), image=lambda t: frames[t],
+                            cfg=configure(ClassifyConfig, **params), log=log)
     t_cls = time.perf_counter() - t0
     gts = sorted((data_root() / clip / "masks").glob("*.png"))
     J, F, per_frame = [], [], []
@@ -107,7 +111,7 @@ def evaluate(clip: str, up: dict, params: dict, log) -> dict:
     # the same pair fits, decided by each criterion (decisions are cheap, fits are not)
     by_crit = {}
     for crit in ("density", "ratio", "both"):
-        pc = dict(res.params, criterion=crit)
+        pc = dataclasses.replace(res.params, criterion=crit)
         dyn = set()
         for s in res.scores:
             d = SimpleNamespace(pairs_used=s["pairs_used"], n_all=s["matches"],

@@ -23,6 +23,8 @@ from dshgs.masks import get_backend, load_frames
 from dshgs.match.delta import auto_delta
 from dshgs.match.dense import DenseFlowMatcher
 from dshgs.synth import generate
+from dshgs.motion.twoview.config import ClassifyConfig
+from dshgs.params import configure
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -48,7 +50,7 @@ def run(scene: str, work: Path, frames: int, delta, params: dict, true_K: bool =
     res = classify_sequence(list(ids), pairs, np.array(cam["K"]) if true_K else None,
                             K_known=true_K,
                             frame_size=(cam["width"], cam["height"]),
-                            image=lambda t: imgs[t], params=params)
+                            image=lambda t: imgs[t], cfg=configure(ClassifyConfig, **params))
     dt = time.perf_counter() - t0
     J, dyn = [], 0
     for t in range(len(imgs)):

@@ -18,6 +18,7 @@ the pipeline is single-threaded deterministic for short clips).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
@@ -35,9 +36,10 @@ from dshgs.motion.twoview import classify_sequence  # noqa: E402
 from dshgs.eval.metrics import jaccard  # noqa: E402
 from dshgs.sfm import reconstruct  # noqa: E402
 from dshgs.sfm.reconstruction import SfmResult  # noqa: E402
-from dshgs.sfm.verified import (read_masks, sfm_params, verify_applies, verify_masks,  # noqa: E402
-                                    write_masks)
-from dshgs.motion.multiview.verify import VERIFY_DEFAULTS  # noqa: E402
+from dshgs.motion.multiview.refine import verify_masks  # noqa: E402
+from dshgs.params import configure  # noqa: E402
+from dshgs.sfm.config import SfmConfig  # noqa: E402
+from dshgs.sfm.verified import TRANSLATING_MODES, read_masks, verify_applies, write_masks  # noqa: E402
 
 
 def clip_paths(clip: str) -> tuple[list[Path], list[Path]]:
@@ -67,7 +69,7 @@ def first_sfm(name: str, frames: list[np.ndarray], masks: list[np.ndarray], cach
                   "K_source": "guess"}
         t0 = time.perf_counter()
         res = reconstruct(sorted(fdir.glob("*.png")), camera,
-                          {"deterministic": "off", "min_registered_fraction": 0.0},
+                          configure(SfmConfig, deterministic="off", min_registered_fraction=0.0),
                           d / "work", d / "masks03", log)
         (d / "sparse").mkdir(exist_ok=True)
         res.reconstruction.write(str(d / "sparse"))
@@ -103,7 +105,7 @@ def fp_fraction(masks, gts) -> float:
     return float(np.mean(out))
 
 
-def run_clip(clip: str, cache: Path, params: dict, log) -> dict:
+def run_clip(clip: str, cache: Path, params: SfmConfig, log) -> dict:
     from dshgs.match.delta import auto_delta
     from dshgs.masks import load_frames
 
@@ -133,7 +135,7 @@ def run_clip(clip: str, cache: Path, params: dict, log) -> dict:
         return row
     t0 = time.perf_counter()
     masks, rep, timings = verify_masks(sfm, first, list(up["ids"]), up["pairs"], params, log,
-                                       image=lambda t: frames[t])
+                                       image=lambda t: frames[t], translating=sfm.mode in TRANSLATING_MODES)
     row.update(J_after=mean_j(masks, gts)[0], fp_after=fp_fraction(masks, gts),
                verify_seconds=time.perf_counter() - t0,
                verify_seconds_per_frame=timings["per_frame_s"], noise=rep.noise,
@@ -145,13 +147,12 @@ def run_clip(clip: str, cache: Path, params: dict, log) -> dict:
     return row
 
 
-def reverify(a01: Path, a02: Path, a03: Path, a04: Path, scene: Path, params: dict, log):
+def reverify(a01: Path, a02: Path, a03: Path, a04: Path, scene: Path, params: SfmConfig, log):
     """The verification run again with this code on a pipeline run's artifacts: 01's ids,
     02's pairs, 03's masks and 04's model (after its bundle adjustment)."""
     import pycolmap
 
-    from dshgs.artifacts import read_id_maps
-    from dshgs.artifacts import read_pairs
+    from dshgs.artifacts import read_id_maps, read_pairs
 
     ids, pairs = read_id_maps(a01), read_pairs(a02)
     first = read_masks(a03 / "masks", len(ids))
@@ -165,13 +166,13 @@ def reverify(a01: Path, a02: Path, a03: Path, a04: Path, scene: Path, params: di
     if not verify_applies(mode, params):
         return first, None, None
     return verify_masks(res, first, ids, pairs, params, log,
-                        image=lambda t: io.read_image(frames[t]))
+                        image=lambda t: io.read_image(frames[t]), translating=mode in TRANSLATING_MODES)
 
 
-def from_store(store: Path, scene: Path, params: dict | None = None, log=None) -> dict:
+def from_store(store: Path, scene: Path, params: SfmConfig | None = None, log=None) -> dict:
     """J / false positives of 03's and 04's masks of a scene the pipeline ran (its store
     folder named like the scene), with the stages' seconds and 04's verify.json summary.
-    params (a dict): the verification is run again with this code on the artifacts
+    params (an SfmConfig): the verification is run again with this code on the artifacts
     (`reverify`) and its masks are the "after"."""
     def art(stage: str) -> Path:
         done = [d for d in sorted((store / scene.name / stage).glob("*"))
@@ -231,16 +232,17 @@ def main() -> None:
                     help="with --store: run the verification again with this code")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "classify_verify.json"))
     a = ap.parse_args()
-    params = dict(VERIFY_DEFAULTS)
+    overrides = {}
     for kv in a.set:
         k, v = kv.split("=", 1)
-        params[k] = json.loads(v)
+        overrides[k] = json.loads(v)
+    params = configure(SfmConfig, **overrides)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     log = logging.getLogger("bench")
     for name in ("dshgs.motion.twoview", "bench"):
         logging.getLogger(name).setLevel(logging.WARNING)
     clips = [c for c in a.clips.split(",") if c] + list(a.synth)
-    out = {"params": sfm_params(params) | params, "clips": {}}
+    out = {"params": dataclasses.asdict(params), "clips": {}}
     if a.store:
         clips = list(a.synth)
     for clip in clips:

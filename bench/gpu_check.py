@@ -101,12 +101,12 @@ def part_stages(dev: str, size: tuple[int, int], frames: int, steps05: int, step
 
     from dshgs import io
     from dshgs.synth import generate
-    from dshgs.dynamic.run import run_dynamic
+    from dshgs.dynamic.run import run as run_dynamic
     from dshgs.synth.oracle import masks_from_scene, sfm_from_scene, source_from_scene
     from dshgs.dynamic.config import DynamicConfig
-    from dshgs.params import from_params
+    from dshgs.stage import Context
     from dshgs.static.config import StaticConfig
-    from dshgs.static.run import run_static
+    from dshgs.static.run import run as run_static
 
     def params(name):
         s = importlib.util.spec_from_file_location(f"s{name}", ROOT / "stages" / name / "stage.py")
@@ -123,13 +123,13 @@ def part_stages(dev: str, size: tuple[int, int], frames: int, steps05: int, step
         cls = masks_from_scene(scene, root / "03_classify")
         sfm = sfm_from_scene(scene, root / "04_sfm", n_points=50000 if dev == "cuda" else 3000, seed=0)
         res["prep_seconds"] = round(time.perf_counter() - t, 1)
-        frames_png = sorted((src / "frames").glob("*.png"))
         p05 = params("05_static")
         p05.update(iterations=steps05, densify_start=min(100, steps05 // 3), densify_every=50,
                    eval_every=0, checkpoint_every=0)
         out05 = root / "05_static"
         t = time.perf_counter()
-        c05 = run_static(frames_png, sfm, cls / "masks", out05, from_params(StaticConfig, p05), log=log, device=dev)
+        inputs = {"source": src, "03_classify": cls, "04_sfm": sfm}
+        c05 = Context(out05, inputs, p05, device=dev, log=log, show_progress=False).call(run_static, StaticConfig)
         if dev == "cuda":
             torch.cuda.synchronize()
         m05 = io.read_json(out05 / "metrics.json")
@@ -141,8 +141,8 @@ def part_stages(dev: str, size: tuple[int, int], frames: int, steps05: int, step
         p06.update(iterations=steps06, checkpoint_every=0) if "checkpoint_every" in p06 else p06.update(iterations=steps06)
         out06 = root / "06_dynamic"
         t = time.perf_counter()
-        c06 = run_dynamic(frames_png, sfm, out05, cls / "masks", out06, from_params(DynamicConfig, p06), log,
-                          device=dev)
+        c06 = Context(out06, {**inputs, "05_static": out05}, p06, device=dev, log=log,
+                      show_progress=False).call(run_dynamic, DynamicConfig)
         if dev == "cuda":
             torch.cuda.synchronize()
         m06 = io.read_json(out06 / "metrics.json")

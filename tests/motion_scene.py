@@ -19,7 +19,8 @@ from dshgs.masks import get_backend, load_frames
 from dshgs.match.delta import auto_delta
 from dshgs.match.dense import DenseFlowMatcher
 from dshgs.sfm.reconstruction import SfmResult
-from dshgs.sfm.verified import verify_masks
+from dshgs.motion.multiview.refine import verify_masks
+from dshgs.sfm.config import SfmConfig
 from dshgs.synth import build_scene, generate
 from dshgs.synth.render import object_ids
 
@@ -97,6 +98,6 @@ def run_scene(root: Path, name: str, frames: int, size: tuple[int, int],
                               image=lambda t: imgs[t], log=log)
     first = [res03.mask(t) for t in range(len(imgs))]
     sfm = exact_sfm(scene)
-    verified, rep, _ = verify_masks(sfm, first, list(ids), pairs, {}, log,
+    verified, rep, _ = verify_masks(sfm, first, list(ids), pairs, SfmConfig(), log,
                                     image=lambda t: imgs[t])
     return MotionRun(gts, first, verified, rep, list(ids))

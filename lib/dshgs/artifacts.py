@@ -31,6 +31,7 @@ C = TypeVar("C")
 # -- any stage: the params it resolved ------------------------------------------------------
 def write_params(out: Path, cfg: Any) -> None:
     """`out`/params.json: the typed config a stage ran with (a dataclass), as JSON."""
+    Path(out).mkdir(parents=True, exist_ok=True)
     io.write_json(Path(out) / PARAMS_FILE, io.json_safe(dataclasses.asdict(cfg)))
 
 

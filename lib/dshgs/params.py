@@ -63,12 +63,12 @@ def check(cls, params: dict, stage: str) -> None:
 
 
 def _check_fields(cls, params: dict, stage: str) -> None:
-    short = stage.split("_", 1)[-1]
+    short = stage.split("_", 1)[-1] if stage[:2].isdigit() else None
     for f in dataclasses.fields(cls):
         if f.name not in params:
             continue
         v, m = params[f.name], f.metadata
-        fix = f"(--set {short}.{f.name}=...)"
+        fix = f"(--set {short}.{f.name}=...)" if short else f"(the {cls.__name__} field {f.name})"
         if m.get("choices") and v not in m["choices"]:
             raise DshgsError(f"{stage} param {f.name}={v!r}: use one of "
                              f"{', '.join(map(str, m['choices']))} {fix}")
@@ -112,9 +112,9 @@ def markdown_table(cls) -> str:
     return "\n".join(rows) + "\n"
 
 
-def configure(cls, stage: str = "", **overrides):
+def configure(cls, **overrides):
     """`cls` with `overrides` over its defaults, checked like a stage's params (ranges and
     rules): how tests, benchmarks and tools build a config."""
     from_params(cls, overrides)  # unknown names first: a typo is an error, not a default
-    check(cls, overrides, stage or cls.__name__)
+    check(cls, overrides, cls.__name__)
     return cls(**overrides)

@@ -53,6 +53,7 @@ class Context:
     params: dict[str, Any]
     dataset: str = "scene"
     device: str = "cpu"
+    stage: str = ""  # "NN_name", for error messages
     log: logging.Logger = field(default_factory=lambda: logging.getLogger("dshgs.stage"))
     checkpoint: Any = None  # dshgs.store.Checkpoint, set by the runner
     show_progress: bool = True
@@ -82,11 +83,13 @@ class Context:
 
     def call(self, entry: Callable, config_cls: type) -> dict:
         """The one contract: `entry(inputs, out, cfg, ctx)` with `cfg` the typed config of the
-        resolved params, recorded first as out/params.json (dshgs.artifacts.stage_params)."""
+        resolved params (checked: a caller other than the runner gets the same one-line
+        errors), recorded first as out/params.json (dshgs.artifacts.stage_params)."""
         from .artifacts import write_params
-        from .params import from_params
+        from .params import check, from_params
 
         cfg = from_params(config_cls, self.params)
+        check(config_cls, self.params, self.stage or config_cls.__name__)
         write_params(self.out, cfg)
         return entry(self.inputs, self.out, cfg, self)
 

@@ -74,7 +74,7 @@ def test_stage_bad_input(tmp_path):
         run(tmp_path / "c", [np.zeros((64, 64, 3), np.uint8)] * 3)
     with pytest.raises(DshgsError, match="onnx_encoder is not set"):
         run(tmp_path / "d", frames, backend="sam2-onnx")
-    with pytest.raises(DshgsError, match="unknown backend"):
+    with pytest.raises(DshgsError, match="backend=.sam3.: use one of auto"):
         run(tmp_path / "e", frames, backend="sam3")
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from dshgs.motion.multiview.aperture import aperture_weights, normalised_weight, structure_tensor
 from dshgs.motion.multiview.triangulate import triangulate
-from test_sfm_verify import F, K, _poses, _project
+from test_multiview_verify import F, K, _poses, _project
 
 
 def test_weight_of_stripes_measures_only_across_them_and_a_corner_everything():

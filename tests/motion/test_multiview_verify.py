@@ -9,6 +9,8 @@ import pytest
 from dshgs.motion.multiview.tracks import Tracks, chain_tracks
 from dshgs.motion.multiview.triangulate import triangulate
 from dshgs.motion.multiview.verify import verify_regions
+from dshgs.params import configure
+from dshgs.sfm.config import SfmConfig
 
 W, H, F = 320, 240, 300.0
 K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
@@ -150,7 +152,7 @@ def test_verify_regions_three_kinds_of_region(noise_px):
     points = np.concatenate([wall[:, 0], near[:, 0]])
     tags = np.r_[np.ones(len(wall), np.int64), np.full(len(near), 4)]
     first_dyn = np.isin(tracks.region, [3])  # what a two-view test would have found
-    rep = verify_regions(tracks, poses, _camera(), points, tags, first_dyn, (W, H), {},
+    rep = verify_regions(tracks, poses, _camera(), points, tags, first_dyn, (W, H), SfmConfig(),
                          _id_maps(tracks, L))
     rows = {r["id"]: r for r in rep.rows}
     # the noise comes out as the noise put in (RMS over 5 views, 3 dof: ~ sqrt(7/10) sigma
@@ -173,7 +175,7 @@ def test_verify_regions_cheirality_of_a_mover_faster_than_the_camera():
     fast = np.stack([f0 + [1.0 * t, 0, 0] for t in range(L)], axis=1)
     tracks = _tracks_of({1: wall, 2: fast}, poses, 0.2, rng)
     rep = verify_regions(tracks, poses, _camera(), np.zeros((0, 3)), np.zeros(0, np.int64),
-                         np.zeros(len(tracks), bool), (W, H), {}, _id_maps(tracks, L))
+                         np.zeros(len(tracks), bool), (W, H), SfmConfig(), _id_maps(tracks, L))
     rows = {r["id"]: r for r in rep.rows}
     assert rows[2]["verdict"] == "dynamic" and rows[2]["decided_by"] == "cheirality"
     assert rows[1]["verdict"] == "static"
@@ -226,7 +228,7 @@ def _road_scene(seed: int, car_y: tuple[float, float], box_y: tuple[float, float
 
 def _contact_rows(scene, params: dict) -> tuple[dict, dict]:
     tracks, poses, points, tags, maps = scene
-    rep = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H), params,
+    rep = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H), configure(SfmConfig, **params),
                          maps)
     return {r["id"]: r for r in rep.rows}, rep.counts
 
@@ -312,7 +314,7 @@ def test_verify_regions_blames_depth_order_on_the_stale_points_of_a_smaller_regi
     stale = rng.uniform([-0.8, -0.5, 6.0], [0.8, 0.5, 6.2], size=(300, 3))  # the box in frame 0
     points = np.concatenate([wall[:, 0], stale])
     tags = np.r_[np.ones(len(wall), np.int64), np.full(len(stale), 2)]
-    rep = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H), {},
+    rep = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H), SfmConfig(),
                          _id_maps(tracks, L))
     wall_row = {r["id"]: r for r in rep.rows}[1]
     assert wall_row["verdict"] == "static", wall_row
@@ -347,7 +349,7 @@ def test_a_mover_its_own_tracks_pass_is_found_by_its_stale_points():
     right = wall[wall[:, 0, 0] > 2.0, 0]
     points = np.concatenate([right, stale])
     tags = np.r_[np.ones(len(right), np.int64), np.full(len(stale), 2)]
-    rep = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H), {},
+    rep = verify_regions(tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H), SfmConfig(),
                          _id_maps(tracks, L))
     rows = {r["id"]: r for r in rep.rows}
     assert rows[2]["fail_reprojection"] == 0.0 and rows[2]["judged_depth_order"] < 20, rows[2]
@@ -384,12 +386,12 @@ def test_depth_order_does_not_judge_a_region_on_a_sliver_of_its_tracks():
     tags = np.r_[np.ones(len(wall), np.int64), np.full(len(pillar) + len(stray), 2)]
     args = (tracks, poses, _camera(), points, tags, np.zeros(len(tracks), bool), (W, H))
     maps = _id_maps(tracks, L)
-    rows = {r["id"]: r for r in verify_regions(*args, {"verify_depth_coverage": 0.0}, maps).rows}
+    rows = {r["id"]: r for r in verify_regions(*args, configure(SfmConfig, verify_depth_coverage=0.0), maps).rows}
     judged = rows[1]["judged_depth_order"]
     assert 20 <= judged < 0.05 * rows[1]["tracks"], rows[1]  # a sliver, but enough for a rate
     assert (rows[1]["verdict"], rows[1]["decided_by"]) == ("dynamic", "depth_order"), rows[1]
     assert rows[2]["verdict"] == "static", rows[2]
-    rows = {r["id"]: r for r in verify_regions(*args, {}, maps).rows}
+    rows = {r["id"]: r for r in verify_regions(*args, SfmConfig(), maps).rows}
     assert rows[1]["judged_depth_order"] == judged and rows[1]["fail_depth_order"] is None, rows[1]
     assert rows[1]["verdict"] == "static", rows[1]
 
@@ -453,7 +455,7 @@ def test_verify_regions_with_a_turning_camera_judges_by_reprojection_alone():
     tracks = _tracks_of({1: scene, 2: slow, 3: cleared}, poses, 0.3, rng)
     first_dyn = np.isin(tracks.region, [3])
     rep = verify_regions(tracks, poses, _camera(), np.zeros((0, 3)), np.zeros(0, np.int64), first_dyn,
-                         (W, H), {}, _id_maps(tracks, L))
+                         (W, H), SfmConfig(), _id_maps(tracks, L))
     rows = {r["id"]: r for r in rep.rows}
     assert 0.15 < rep.noise["median_rms_px"] < 0.5
     assert rows[1]["verdict"] == "static"

@@ -1,4 +1,5 @@
 """Semantic bias: a tiny ONNX model built here, and the weights-free low-texture stand-in."""
+import dataclasses
 import json
 
 import numpy as np
@@ -6,6 +7,8 @@ import pytest
 
 from dshgs.motion.twoview.bias import LowTextureBias, OnnxSemanticBias, bias_fraction
 from dshgs.errors import DshgsError
+from dshgs.params import configure
+from dshgs.motion.twoview.config import ClassifyConfig
 
 onnx = pytest.importorskip("onnx")
 
@@ -88,13 +91,12 @@ def test_the_bias_set_vetoes_a_low_ratio_unless_turned_off():
     from types import SimpleNamespace
 
     from dshgs.motion.twoview import decide
-    from dshgs.motion.twoview.params import resolve_params
 
     d = SimpleNamespace(pairs_used=4, n_all=200, n_cons=20, density_rel=0.1, ratio=0.1)
-    p = resolve_params({"criterion": "ratio"})
+    p = configure(ClassifyConfig, **{"criterion": "ratio"})
     assert decide(d, False, p)[0] == "dynamic"
     verdict, why = decide(d, True, p)
     assert verdict == "static" and "bias set" in why
-    assert decide(d, True, {**p, "bias_veto": False})[0] == "dynamic"
+    assert decide(d, True, dataclasses.replace(p, bias_veto=False))[0] == "dynamic"
     with pytest.raises(DshgsError, match="bias_quantile"):
-        resolve_params({"bias_quantile": 1.5})
+        configure(ClassifyConfig, **{"bias_quantile": 1.5})

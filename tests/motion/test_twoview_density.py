@@ -2,8 +2,10 @@
 import numpy as np
 import pytest
 
-from dshgs.motion.twoview import aggregate, decide, observe, resolve_params
+from dshgs.motion.twoview import aggregate, decide, observe
 from dshgs.motion.twoview.density import ids_at
+from dshgs.params import configure
+from dshgs.motion.twoview.config import ClassifyConfig
 
 
 def _id_map():
@@ -74,14 +76,14 @@ def test_verdicts_per_criterion():
         "ratio": ["dynamic", "unknown", "static"],
         "both": ["dynamic", "dynamic", "static"],
     }.items():
-        p = resolve_params({"criterion": crit})
+        p = configure(ClassifyConfig, **{"criterion": crit})
         got = [decide(d, False, p)[0] for d in (moving, textureless, textured_static)]
         assert got == expect, crit
     # the bias set rescues the textureless region under density and both
     for crit in ("density", "both"):
-        assert decide(textureless, True, resolve_params({"criterion": crit}))[0] == "static"
+        assert decide(textureless, True, configure(ClassifyConfig, **{"criterion": crit}))[0] == "static"
     assert decide(InstanceDensity(4, np.nan, np.nan, np.nan, 0, 0, 0), False,
-                  resolve_params({}))[0] == "unknown"
+                  ClassifyConfig())[0] == "unknown"
 
 
 def test_ratio_upper_bound_is_the_wilson_bound():
@@ -92,7 +94,7 @@ def test_ratio_upper_bound_is_the_wilson_bound():
                                                     / 1.1)
     assert ratio_upper(3, 10, 0.0) == pytest.approx(0.3)
     # 22 of 51 consistent (0.43) is not significantly under 0.5; 220 of 510 is
-    p = resolve_params({"criterion": "ratio", "tau_ratio": 0.5, "ratio_z": 2.0})
+    p = configure(ClassifyConfig, **{"criterion": "ratio", "tau_ratio": 0.5, "ratio_z": 2.0})
     from dshgs.motion.twoview.density import InstanceDensity
 
     assert decide(InstanceDensity(1, 0.0, 0.0, 22 / 51, 2, 51, 22), False, p)[0] == "static"

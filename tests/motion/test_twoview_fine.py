@@ -7,8 +7,10 @@ import pytest
 
 from dshgs.io import json_safe
 from dshgs.motion.twoview.fine import fine_masks, window_ratio
-from dshgs.motion.twoview.params import DEFAULTS, check_params, resolve_params
+from dshgs.params import check, defaults
 from dshgs.errors import DshgsError
+from dshgs.params import configure
+from dshgs.motion.twoview.config import ClassifyConfig
 
 
 def test_window_ratio_pools_counts_over_the_window_and_is_static_without_matches():
@@ -78,14 +80,14 @@ def test_union_keeps_a_straddling_instance_s_static_superpixels_static():
     base = {"bias": "none", "candidates": "union", "superpixel_px": 10, "propagate": False,
             "refine": "none"}
     kw = dict(K_known=True, frame_size=(w, h), image=lambda t: img)
-    res = classify_sequence([ids] * 3, pairs, K, params=base, **kw)
+    res = classify_sequence([ids] * 3, pairs, K, cfg=configure(ClassifyConfig, **base), **kw)
     assert res.pairs[0]["model"] == "essential" and res.dynamic == {1}
     for t in range(3):
         m = res.raw_mask(t)[: h // 2]
         # (the mover's points land up to 10 px right of the edge in frame 1: the camera moves)
         assert m[:, : edge - 6].mean() > 0.95 and m[:, edge + 12:].mean() < 0.05, t
         assert not res.raw_mask(t)[h // 2:].any()
-    off = classify_sequence([ids] * 3, pairs, K, params={**base, "union_static_ratio": 1.01},
+    off = classify_sequence([ids] * 3, pairs, K, cfg=configure(ClassifyConfig, **{**base, "union_static_ratio": 1.01}),
                             **kw)
     assert all(off.raw_mask(t)[: h // 2].all() for t in range(3))
 
@@ -107,14 +109,14 @@ def test_fine_masks_shrink_towards_the_instance_ratio():
 
 
 def test_check_params_rejects_out_of_range_thresholds():
-    check_params(dict(DEFAULTS))
+    check(ClassifyConfig, defaults(ClassifyConfig), "03_classify")
     for bad in ({"tau_density": 0.0}, {"tau_ratio": 1.0}, {"tau_ratio": -0.1},
                 {"tau_density": 1.5}, {"candidates": "pixels"}, {"criterion": "magic"},
                 {"threshold_px": 0.0}, {"min_threshold_px": 2.0, "threshold_px": 1.0}):
         with pytest.raises(DshgsError, match="03_classify"):
-            check_params(bad)
+            check(ClassifyConfig, bad, "03_classify")
     with pytest.raises(DshgsError, match="unknown param"):
-        resolve_params({"tau": 0.5})
+        configure(ClassifyConfig, **{"tau": 0.5})
 
 
 def test_json_safe_writes_null_for_undefined_numbers():

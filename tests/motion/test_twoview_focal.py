@@ -6,6 +6,8 @@ import pytest
 from dshgs.motion.twoview import classify_sequence
 from dshgs.motion.twoview.classify import scaled_threshold
 from dshgs.motion.twoview.focal import self_calibrate
+from dshgs.params import configure
+from dshgs.motion.twoview.config import ClassifyConfig
 
 W, H = 256, 144
 
@@ -74,7 +76,7 @@ def _scene(f=222.0, T=5, seed=0, wrong_uncertain=0):
 def test_unknown_K_self_calibrates_and_classifies():
     ids, pairs = _scene()
     res = classify_sequence(ids, pairs, None, K_known=False, frame_size=(W, H),
-                            params={"bias": "none", "candidates": "instances", "refine": "none"})
+                            cfg=configure(ClassifyConfig, **{"bias": "none", "candidates": "instances", "refine": "none"}))
     assert res.focal is not None and abs(res.focal["focal"] / 222.0 - 1) < 0.08
     assert "self-calibrated focal" in res.notes[0]
     assert res.dynamic == {2}
@@ -87,6 +89,6 @@ def test_uncertain_matches_are_not_evidence_of_motion():
     kw = dict(K_known=True, frame_size=(W, H))
     K = np.array([[222.0, 0, W / 2], [0, 222.0, H / 2], [0, 0, 1]])
     base = {"bias": "none", "candidates": "instances", "refine": "none"}
-    assert classify_sequence(ids, pairs, K, params=base, **kw).dynamic == {2}
-    assert classify_sequence(ids, pairs, K, params={**base, "min_certainty": 0.0},
+    assert classify_sequence(ids, pairs, K, cfg=configure(ClassifyConfig, **base), **kw).dynamic == {2}
+    assert classify_sequence(ids, pairs, K, cfg=configure(ClassifyConfig, **{**base, "min_certainty": 0.0}),
                              **kw).dynamic == {1, 2}

@@ -61,3 +61,46 @@ def test_stage_readme_param_tables_are_generated_from_the_configs():
     r = subprocess.run([sys.executable, str(REPO / "tools" / "param_tables.py"), "--check"],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+@dataclass
+class Ruled:
+    lo: float = param(1.0, "the lower", lo=0)
+    hi: float = param(2.0, "the upper", lo=0)
+
+    @staticmethod
+    def check_rules(p: dict) -> None:
+        if p["lo"] > p["hi"]:
+            raise DshgsError(f"lo={p['lo']} exceeds hi={p['hi']}")
+
+
+def test_check_runs_the_rules_across_params_over_the_defaults():
+    check(Ruled, {"lo": 1.5}, "00_x")                   # 1.5 <= the default hi 2.0
+    with pytest.raises(DshgsError, match="lo=3.0 exceeds hi=2.0"):
+        check(Ruled, {"lo": 3.0}, "00_x")               # the rule sees the default hi
+    from dshgs.params import configure
+
+    assert configure(Ruled, hi=5.0) == Ruled(1.0, 5.0)
+    with pytest.raises(DshgsError, match="unknown param"):
+        configure(Ruled, high=5.0)
+    with pytest.raises(DshgsError, match="exceeds"):
+        configure(Ruled, lo=9.0)
+
+
+def test_every_stage_declares_its_typed_config_and_pipeline_yaml_repeats_no_default():
+    """One source of defaults: each stage's PARAMS are its CONFIG's defaults, and
+    pipeline.yaml (stages' params and every profile) holds only values that differ."""
+    import yaml
+
+    from dshgs.pipeline.loader import load_stage
+
+    raw = yaml.safe_load((REPO / "pipeline.yaml").read_text())
+    repeated = []
+    for folder in sorted((REPO / "stages").glob("[0-9][0-9]_*")):
+        mod = load_stage(folder).module
+        assert mod.PARAMS == defaults(mod.CONFIG), folder.name
+        layers = [("stages", (raw["stages"][folder.name] or {}).get("params") or {})]
+        layers += [(f"profiles.{p}", (v or {}).get(folder.name) or {}) for p, v in raw["profiles"].items()]
+        for where, kv in layers:
+            repeated += [f"{where}.{folder.name}.{k}" for k, v in kv.items() if mod.PARAMS.get(k) == v]
+    assert repeated == []

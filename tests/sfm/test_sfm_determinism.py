@@ -51,15 +51,15 @@ def test_two_deterministic_runs_write_identical_models(tmp_path):
 
 
 def test_deterministic_off_uses_the_threads_and_says_so():
-    from dshgs.sfm.reconstruction import check_params, resolve_determinism
+    from dshgs.sfm.config import SfmConfig
+    from dshgs.sfm.reconstruction import resolve_determinism
 
-    p = check_params({"deterministic": "off", "num_threads": 2})
-    rec = resolve_determinism(p, 20)
+    p, rec = resolve_determinism(SfmConfig(deterministic="off", num_threads=2), 20)
     assert rec == {"deterministic": False, "num_threads": 2, "seed": 0, "why": "deterministic=off"}
-    p = check_params({"num_threads": 2})
-    assert resolve_determinism(p, 151)["deterministic"] is False and p["num_threads"] == 2
-    p = check_params({"num_threads": 2})
-    assert resolve_determinism(p, 150)["deterministic"] is True and p["num_threads"] == 1
+    p, rec = resolve_determinism(SfmConfig(num_threads=2), 151)
+    assert rec["deterministic"] is False and p.num_threads == 2
+    p, rec = resolve_determinism(SfmConfig(num_threads=2), 150)
+    assert rec["deterministic"] is True and p.num_threads == 1
 
 
 def test_image_ids_follow_the_frame_order_with_threads_too(tmp_path):

@@ -10,7 +10,9 @@ import pycolmap
 import pytest
 
 from dshgs.errors import DshgsError
-from dshgs.sfm import check_params
+from dshgs.params import check, configure
+from dshgs.sfm.config import SfmConfig
+from dshgs.sfm.reconstruction import resolve_threads
 from dshgs.sfm import degenerate as dg
 from dshgs.sfm.camera import CameraSpec, K_of, camera_spec
 from dshgs.sfm.masks import colmap_mask_path, dilate, write_colmap_masks
@@ -56,12 +58,12 @@ def test_camera_spec_known_guess_and_distortion():
 
 
 def test_check_params_names_the_key():
-    assert check_params({})["matcher"] == "auto"
+    assert configure(SfmConfig).matcher == "auto"
     with pytest.raises(DshgsError, match="matcher"):
-        check_params({"matcher": "vocab"})
+        check(SfmConfig, {"matcher": "vocab"}, "04_sfm")
     with pytest.raises(DshgsError, match="depth_guess"):
-        check_params({"depth_guess": 0.0})
-    assert check_params({"num_threads": 0})["num_threads"] >= 1
+        check(SfmConfig, {"depth_guess": 0.0}, "04_sfm")
+    assert resolve_threads(SfmConfig(num_threads=0)).num_threads >= 1
 
 
 # --------------------------------------------------------------------------- masks
@@ -270,7 +272,7 @@ def test_mapping_ladder_treats_a_model_without_points_as_failed(monkeypatch, tmp
     monkeypatch.setattr(colmap, "map_incremental", fake("incremental"))
     monkeypatch.setattr(colmap, "map_global", fake("global"))
     reg = {"warnings": [], "timings_s": {}}
-    p = {"mapper": "incremental", "mapper_retries": 3, "seed": 0, "num_threads": 1}
+    p = SfmConfig(mapper="incremental", mapper_retries=3, seed=0, num_threads=1)
     spec = CameraSpec("PINHOLE", (500.0, 500.0, 240.0, 135.0), 480, 270, known=True, refine=False)
     used, models, _ = reconstruction._map_with_retries(p, 37.5, tmp_path / "db", tmp_path, tmp_path, spec, 10,
                                                        reg, logging.getLogger("test"))
@@ -345,7 +347,7 @@ def test_mapping_ladder_holds_a_guessed_K_after_a_bogus_self_calibration(monkeyp
         return [FakeModel(80, spec.params[0])], None
 
     monkeypatch.setattr(colmap, "map_incremental", run)
-    p = {"mapper": "incremental", "mapper_retries": 3, "seed": 0, "num_threads": 1}
+    p = SfmConfig(mapper="incremental", mapper_retries=3, seed=0, num_threads=1)
     guess = CameraSpec("SIMPLE_RADIAL", (576.0, 240.0, 135.0, 0.0), 480, 270, known=False, refine=True)
     reg = {"warnings": [], "timings_s": {}}
     used, models, spec = reconstruction._map_with_retries(p, 40, tmp_path / "db", tmp_path, tmp_path, guess, 10,

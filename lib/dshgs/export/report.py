@@ -27,6 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .. import artifacts
 from ..pipeline.runner import Plan
 from ..pipeline.store import Store
 from . import plots
@@ -268,9 +269,7 @@ def _classify(r: _Report) -> str:
     if a01 is None:
         parts.append(missing(not_run_reason(r.p, "01_sam2")))
     else:
-        from ..masks.run import describe as describe_masks
-
-        d = describe_masks(a01)
+        d = artifacts.describe_masks(a01)
         backend = d["backend"]
         parts.append(f"<p>backend <b>{esc(backend or 'n/a')}</b>, {fmt(d['instances'])} instances.</p>")
         if backend and not str(backend).lower().startswith("sam2"):
@@ -283,9 +282,7 @@ def _classify(r: _Report) -> str:
     if a02 is None:
         parts.append(missing(not_run_reason(r.p, "02_roma")))
     else:
-        from ..match.run import describe as describe_matches
-
-        d = describe_matches(a02)
+        d = artifacts.describe_matches(a02)
         backend = d["backend"]
         parts.append(f"<p>backend <b>{esc(backend or 'n/a')}</b>, {d['pairs']} pairs"
                      + (f", delta {esc(d['delta'])}, stride {esc(d['stride'])}" if d["delta"] is not None else "")
@@ -300,9 +297,7 @@ def _classify(r: _Report) -> str:
     if a03 is None:
         parts.append(missing(not_run_reason(r.p, "03_classify")))
         return "\n".join(parts)
-    from ..classify.outputs import describe as describe_classify
-
-    d = describe_classify(a03)
+    d = artifacts.describe_classify(a03)
     params = {**d["params"], **(r.man("03_classify").get("params") or {})}
     tau = params.get("tau_density")
     instances, crit = d["instances"], d["criterion"]

@@ -325,7 +325,7 @@ def _run_step(p: Plan, s: Step, src, store: Store, keys: dict, device: str, prog
                 ckpt = Checkpoint(work, every=int(s.params.get("checkpoint_every", spec.module.checkpoint_every) or 0),
                                   log=slog)
                 ctx = Context(out=work, inputs=inputs, params=dict(s.params), dataset=p.dataset,
-                              device=device, log=slog, checkpoint=ckpt, show_progress=progress)
+                              device=device, stage=s.name, log=slog, checkpoint=ckpt, show_progress=progress)
                 result = spec.module.run(ctx) or {}
     except BaseException as e:
         slog.removeHandler(handler)

@@ -1,4 +1,4 @@
-"""Stage 04's mask refinement pieces: verdicts applied to 03's masks, observations on new
+"""Stage 04's SfM side of the verification loop (sfm/verified.py): observations on new
 dynamic pixels dropped before bundle adjustment, the profiles (the paper's has no
 verification), the params' checks."""
 from __future__ import annotations
@@ -12,24 +12,11 @@ import pytest
 from dshgs.errors import DshgsError
 from dshgs.pipeline.config import load_pipeline
 from dshgs.sfm.reconstruction import SfmResult
-from dshgs.sfm.verified import (apply_verdicts, drop_dynamic_observations, rerun_bundle_adjustment,
-                                     with_focal)
-from dshgs.motion.multiview.verify import check_verify_params
+from dshgs.params import check
+from dshgs.sfm.config import SfmConfig
+from dshgs.sfm.verified import drop_dynamic_observations, rerun_bundle_adjustment, with_focal
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def test_apply_verdicts_adds_dynamic_and_removes_static_regions_at_frame_size():
-    ids = np.zeros((4, 6), np.uint32)
-    ids[:, :2], ids[:, 2:4], ids[:, 4:] = 1, 2, 3
-    first = np.zeros((8, 12), bool)
-    first[:, 4:8] = True  # 03 called region 2 dynamic
-    first[0, 0] = True    # and one stray pixel of region 1
-    out = apply_verdicts([first], [ids], {1: "undecided", 2: "static", 3: "dynamic"})[0]
-    expect = np.zeros((8, 12), bool)
-    expect[:, 8:] = True  # region 3 added (ids upsampled x2, nearest)
-    expect[0, 0] = True   # undecided: 03's pixel stays
-    np.testing.assert_array_equal(out, expect)
 
 
 def test_drop_dynamic_observations_deletes_points_on_the_new_masks():
@@ -146,7 +133,7 @@ def test_paper_profile_turns_verification_off():
                                  {"verify_static_frac": 0.6}, {"verify_noise_k": -1}])
 def test_bad_verify_params_are_one_line_errors(bad):
     with pytest.raises(DshgsError, match="04_sfm param"):
-        check_verify_params({**bad})
+        check(SfmConfig, bad, "04_sfm")
 
 
 def test_with_focal_keeps_a_guess_refinable():

@@ -83,3 +83,13 @@ def test_formats_links_resolve():
                 if anchor not in have:
                     bad.append(f"{doc.relative_to(ROOT)}: #{anchor}")
     assert not bad, f"links to headings docs/formats.md lacks: {bad}"
+
+
+def test_relative_links_exist():
+    """Links from the READMEs and formats.md to other files of the checkout point at files that exist."""
+    bad = []
+    for doc in [ROOT / "README.md", FORMATS, *(s / "README.md" for s in STAGES)]:
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)\s]*)?\)", doc.read_text()):
+            if "://" not in target and not (doc.parent / target).exists():
+                bad.append(f"{doc.relative_to(ROOT)} -> {target}")
+    assert not bad, f"links to missing files: {bad}"

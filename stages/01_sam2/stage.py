@@ -10,7 +10,7 @@ from dshgs.params import check, defaults
 
 VERSION = 1
 INPUTS = ["source"]
-OUTPUTS = ["masks/", "instances.json", "contact_sheet.png", "params.json"]
+OUTPUTS = ["masks/", "instances.json", "contact_sheet.png"]
 CONFIG = MasksConfig
 PARAMS = defaults(CONFIG)
 

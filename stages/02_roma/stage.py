@@ -13,7 +13,7 @@ from dshgs.params import check, defaults
 
 VERSION = 3
 INPUTS = ["source"]
-OUTPUTS = ["pairs/", "pairs.json", "matches.png", "params.json"]
+OUTPUTS = ["pairs/", "pairs.json", "matches.png"]
 CONFIG = MatchConfig
 PARAMS = defaults(CONFIG)
 

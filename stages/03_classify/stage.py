@@ -12,7 +12,7 @@ from dshgs.params import check, defaults
 
 VERSION = 3
 INPUTS = ["source", "01_sam2", "02_roma"]
-OUTPUTS = ["masks/", "scores.json", "pairs.json", "densities.png", "params.json"]
+OUTPUTS = ["masks/", "scores.json", "pairs.json", "densities.png"]
 CONFIG = ClassifyConfig
 PARAMS = defaults(CONFIG)
 

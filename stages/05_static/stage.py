@@ -16,7 +16,7 @@ from dshgs.params import check, defaults
 VERSION = 1
 INPUTS = ["source", "03_classify", "04_sfm"]
 OUTPUTS = ["checkpoint.pt", "static.ply", "render/", "alpha/", "metrics.json",
-           "curves.json", "curves.png", "cameras.json", "params.json"]
+           "curves.json", "curves.png", "cameras.json"]
 CONFIG = StaticConfig
 PARAMS = defaults(CONFIG)
 

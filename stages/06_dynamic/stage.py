@@ -12,7 +12,7 @@ from dshgs.params import check, defaults
 VERSION = 1
 INPUTS = ["source", "03_classify", "04_sfm", "05_static"]
 OUTPUTS = ["checkpoint.pt", "dynamic.npz", "static_demoted.ply", "render/", "background/",
-           "foreground/", "alpha/", "metrics.json", "curves.json", "params.json"]
+           "foreground/", "alpha/", "metrics.json", "curves.json"]
 CONFIG = DynamicConfig
 PARAMS = defaults(CONFIG)
 

@@ -48,7 +48,7 @@ def run(tmp_path, src, **params):
 
 def test_params_schema():
     assert STAGE.inputs == ["source"]
-    assert set(STAGE.outputs) == {"pairs/", "pairs.json", "matches.png", "params.json"}
+    assert set(STAGE.outputs) == {"pairs/", "pairs.json", "matches.png"}
     assert STAGE.params["backend"] == "auto" and STAGE.params["roma_weights"] == ""
     assert isinstance(STAGE.params["fb_sigma"], float) and STAGE.params["delta"] == "auto"
 

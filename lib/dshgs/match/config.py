@@ -19,7 +19,7 @@ class MatchConfig:
                                 lo=0, hi=1, lo_open=True, hi_open=True)
     delta_max: int = param(5, "auto: the longest Δt (a fixed camera gets this)", lo=1)
     delta_span: float = param(0.1, "auto: a moving camera may take Δt up to this fraction of the clip "
-                              "when that is longer than `delta_max` (0 = off; see the README)", lo=0, hi=1)
+                              "when that is longer than `delta_max` (0 = off; the 02 README, Decisions)", lo=0, hi=1)
     chain_step: float = param(0.01, "auto, dense: a Δt beyond `delta_max` is chained in hops of the frames "
                               "that move this fraction of the longer side", lo=0, hi=1, lo_open=True)
     stride: int = param(1, "a pair starts every `stride` frames", lo=1)

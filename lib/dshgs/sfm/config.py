@@ -50,9 +50,8 @@ class SfmConfig:
     # the multi-view verification of 03's regions against the first SfM (dshgs.motion.multiview)
     verify: bool = param(True, "the multi-view test of 03's regions after a first SfM (off in --profile paper)")
     verify_turning: bool = param(False, "verify also when the camera does not translate (fixed / rotation "
-                                 "modes: tracks fitted as directions, the reprojection test alone). Off: on "
-                                 "DAVIS it cost J (blackswan 0.423 -> 0.196, a handheld pan's parallax reads "
-                                 "as motion; breakdance 0.296 -> 0.267), synth tripod unchanged (0.929)")
+                                 "modes: tracks fitted as directions, the reprojection test alone). Off: a "
+                                 "handheld pan's small translation reads as motion (bench/results/motion.md)")
     verify_regions: str = param("instances", "`instances`: one verdict per stage-01 instance track; `fine`: "
                                 "stage 03's fine candidates (superpixel x instance)", choices=("instances", "fine"))
     verify_track_len: int = param(5, "observations per track (chained pairs + 1); 2 would be 03's two-view test",
@@ -74,7 +73,7 @@ class SfmConfig:
     verify_depth_coverage: float = param(0.05, "depth order and contact rate a region only when they judged at "
                                          "least this share of its tracks: they judge it only where static points "
                                          "lie behind it or it meets the ground, and a rate over a sliver describes "
-                                         "the sliver (on the 600-frame courtyard the back wall: 112 of 249k tracks)",
+                                         "the sliver",
                                          lo=0, hi=1)
     verify_static_frac: float = param(0.2, "static when at most this fraction fails (below both fractions above)",
                                       lo=0, hi=1)

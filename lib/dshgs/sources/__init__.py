@@ -9,10 +9,10 @@
 Detection order (first match wins):
   waymo   a folder with images/, intrinsics/, extrinsics/, ego_pose/   (waymo.py)
   nerfstudio  a folder with transforms.json listing its frames        (nerfstudio.py)
-  colmap  a folder with images/ and sparse/0 (or sparse/) holding a model (colmap_project.py)
+  colmap  a folder with images/ and sparse/0 (or sparse/) holding a model (colmap_input.py)
   scene   a folder with frames/ (+ masks/, background/, cameras.json)  (images.py)
   davis   frames/ + masks/ only, or DAVIS's JPEGImages/<res>/<seq>      (images.py)
-  video   a file with a video extension (OpenCV)                       (video.py)
+  video   a file with a video extension (OpenCV)                       (video_file.py)
   frames  any other folder: its PNG/JPEG/EXR/TIFF files                (images.py)
 
 Adding a source is adding one module with a Source subclass and one line in `_detect`.
@@ -27,9 +27,9 @@ from .base import IMAGE_EXTENSIONS, Source, SourceOptions, guess_K, natural_key
 from .ground_truth import GroundTruth, load_ground_truth
 from .images import ImageFolderSource, layout_kind
 from .ingest import ingest
-from .colmap_project import ColmapProjectSource, is_colmap_project
+from .colmap_input import ColmapProjectSource, is_colmap_project
 from .nerfstudio import NerfstudioSource, is_nerfstudio
-from .video import VideoSource, is_video
+from .video_file import VideoSource, is_video
 from .waymo import WaymoSource, is_waymo
 
 __all__ = ["Source", "SourceOptions", "GroundTruth", "open_source", "load_ground_truth",

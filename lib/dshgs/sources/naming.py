@@ -16,7 +16,7 @@ import re
 from pathlib import Path
 
 from ..errors import DshgsError
-from .video import VIDEO_EXTENSIONS
+from .video_file import VIDEO_EXTENSIONS
 
 log = logging.getLogger("dshgs.source")
 

@@ -264,7 +264,7 @@ def cmd_export(args) -> int:
     print(f"exported {p.dataset} to {out}")
     # what is not there, and why: a stage whose code changed since it ran is not exported
     # (its artifact is another key's), and the export then falls back (03's masks for 04's)
-    from .export.artifacts import read_json_or_none
+    from .export.locate import read_json_or_none
 
     def short(why: str, n: int) -> str:
         return why if len(why) <= n else why[:n - 3] + "..."

@@ -14,7 +14,7 @@ import export_fakes as F
 from dshgs.errors import DshgsError
 from dshgs.eval.evaluate import evaluate
 from dshgs.export import export
-from dshgs.export.artifacts import artifact_of
+from dshgs.export.locate import artifact_of
 from dshgs.export.videos import encode_video, ffmpeg_binary
 from dshgs.pipeline import Store
 

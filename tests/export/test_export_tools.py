@@ -22,7 +22,7 @@ import torch
 
 import export_world as W
 from dshgs.export import export
-from dshgs.export.artifacts import artifact_of
+from dshgs.export.locate import artifact_of
 
 plyfile = pytest.importorskip("plyfile", reason="plyfile (pip install plyfile) reads PLYs as 3DGS does")
 pycolmap = pytest.importorskip("pycolmap")
@@ -190,7 +190,7 @@ def test_merged_static_pads_sh_and_appends_demoted(tmp_path):
 
 # ---------------------------------------------------------------- COLMAP project
 def test_colmap_project_is_pinhole_with_undistorted_images_and_masks(run):
-    from dshgs.export.colmap_project import undistortion_map
+    from dshgs.export.colmap_output import undistortion_map
 
     p, store, _, out = run
     orig = pycolmap.Reconstruction(str(artifact_of(p, store, "04_sfm") / "sparse"))
@@ -335,7 +335,7 @@ def test_nerfstudios_own_dataparser_reads_transforms_json(run):
 def test_a_camera_without_distortion_becomes_pinhole():
     """COLMAP's undistorter leaves a SIMPLE_RADIAL camera with k = 0 (04's rotation-only
     path writes one) as it is; the project must still be PINHOLE / SIMPLE_PINHOLE."""
-    from dshgs.export.colmap_project import as_pinhole
+    from dshgs.export.colmap_output import as_pinhole
 
     rec = pycolmap.Reconstruction()
     rec.add_camera(pycolmap.Camera(model="SIMPLE_RADIAL", width=480, height=270,

@@ -11,7 +11,7 @@ import torch
 
 import export_world as W
 from dshgs.cli import main
-from dshgs.export.artifacts import artifact_of
+from dshgs.export.locate import artifact_of
 from dshgs.novelview.paths import camera_path, focus_point
 from dshgs.novelview.scene import load_hybrid
 from dshgs.novelview.video import parse_times, render_views

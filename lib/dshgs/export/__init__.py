@@ -24,7 +24,7 @@ from .. import io
 from ..errors import DshgsError
 from ..pipeline.runner import Plan
 from ..pipeline.store import Store, write_json_atomic
-from .artifacts import ITEMS, artifact_of, not_run_reason, source_dir, step_of
+from .locate import ITEMS, artifact_of, not_run_reason, source_dir, step_of
 from .summary import summary
 from .tools import derive_tool_items
 from .videos import write_novel_views, write_videos

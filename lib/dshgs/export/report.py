@@ -30,7 +30,7 @@ import numpy as np
 from ..pipeline.runner import Plan
 from ..pipeline.store import Store
 from . import plots
-from .artifacts import artifact_of, list_images, manifest_of, not_run_reason, read_json_or_none, source_dir
+from .locate import artifact_of, list_images, manifest_of, not_run_reason, read_json_or_none, source_dir
 from .html import Raw, esc, fmt, img_array, img_data, img_file, missing, page, section, table
 
 log = logging.getLogger("dshgs.export")

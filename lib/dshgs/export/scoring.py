@@ -17,7 +17,7 @@ import numpy as np
 from .. import io
 from ..pipeline.runner import Plan
 from ..pipeline.store import Store
-from .artifacts import list_images, source_dir
+from .locate import list_images, source_dir
 
 log = logging.getLogger("dshgs.export")
 

@@ -21,7 +21,7 @@ from typing import Any
 
 from ..pipeline.runner import Plan
 from ..pipeline.store import Store
-from .artifacts import (artifact_of, list_images, manifest_of, npz_gaussian_count, ply_vertex_count,
+from .locate import (artifact_of, list_images, manifest_of, npz_gaussian_count, ply_vertex_count,
                         read_json_or_none)
 
 COUNT_KEYS = ("masks", "instances", "dynamic_objects", "frames", "registered_frames",

@@ -1,5 +1,5 @@
 """The export items other tools open, derived from the copied stage items (see
-`splats.py`, `colmap_project.py`, `transforms.py` for each format).
+`splats.py`, `colmap_output.py`, `transforms.py` for each format).
 
 Each derived item is best effort: a failure is logged and listed in summary.json's
 "missing" with its reason, and the items it came from stay exported as they were.
@@ -13,7 +13,7 @@ from pathlib import Path
 
 from ..pipeline.runner import Plan
 from ..pipeline.store import Store
-from .artifacts import artifact_of, source_dir
+from .locate import artifact_of, source_dir
 
 log = logging.getLogger("dshgs.export")
 
@@ -59,7 +59,7 @@ def derive_tool_items(p: Plan, store: Store, tmp: Path, exported: dict, missing:
 
 
 def _colmap(p: Plan, store: Store, tmp: Path, exported: dict, missing: dict) -> None:
-    from .colmap_project import write_colmap_project
+    from .colmap_output import write_colmap_project
     from .transforms import write_transforms
 
     src = source_dir(p, store)

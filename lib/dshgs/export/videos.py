@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .artifacts import list_images
+from .locate import list_images
 
 log = logging.getLogger("dshgs.export")
 VIDEOS = {"input": None, "render": "render", "background": "background", "foreground": "foreground"}

@@ -58,7 +58,7 @@ class HybridScene:
 
 def load_hybrid(p, store) -> HybridScene:
     """The scene of plan `p` (a `dshgs.pipeline.runner.Plan`) from `store`'s artifacts."""
-    from ..export.artifacts import artifact_of
+    from ..export.locate import artifact_of
 
     src, sfm, st = (artifact_of(p, store, s) for s in ("source", "04_sfm", "05_static"))
     missing = [name for name, a in (("source", src), ("04_sfm", sfm), ("05_static", st)) if a is None]
@@ -70,7 +70,7 @@ def load_hybrid(p, store) -> HybridScene:
 
 def hybrid_from_artifacts(src: Path, sfm: Path, st: Path, dyn_dir: Path | None) -> HybridScene:
     """The scene from the artifact folders of source, 04_sfm, 05_static and (or None) 06_dynamic."""
-    from ..export.artifacts import read_json_or_none
+    from ..export.locate import read_json_or_none
     from ..dynamic.scene import load_scene
 
     blob = None

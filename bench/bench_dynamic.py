@@ -74,7 +74,7 @@ def run_variant(inputs: dict, out: Path, params: dict, log) -> dict:
     import torch
 
     from dshgs import io
-    from dshgs.eval.evaluate import evaluate
+    from dshgs.eval.score_export import evaluate
     from dshgs.stage import Context
 
     st = _stage("06_dynamic")

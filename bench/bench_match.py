@@ -36,7 +36,7 @@ DATA = Path(os.environ.get("DSHGS_DATA", ROOT.parent / "shared" / "data"))
 from dshgs import io  # noqa: E402
 from dshgs.geometry import epipolar as ep  # noqa: E402
 from dshgs.match import make_matcher  # noqa: E402
-from dshgs.match.evaluate import (kitti_K, kitti_world_to_camera, points_in_mask,  # noqa: E402
+from dshgs.match.accuracy import (kitti_K, kitti_world_to_camera, points_in_mask,  # noqa: E402
                                   pose_errors, reproject)
 from dshgs.match.roma import romatch_available  # noqa: E402
 

@@ -323,7 +323,7 @@ def _progress():
 
 
 def cmd_eval(args) -> int:
-    from .eval.evaluate import eval_command
+    from .eval.score_export import eval_command
 
     eval_command(Path(args.dir), Path(args.gt), Path(args.json) if args.json else None,
                  lpips_onnx=Path(args.lpips) if args.lpips else None)

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from dshgs import io
-from dshgs.eval.evaluate import evaluate
+from dshgs.eval.score_export import evaluate
 from dshgs.stage import Context
 
 from dynamic_testscene import make_inputs

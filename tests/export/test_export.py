@@ -12,7 +12,7 @@ import pytest
 
 import export_fakes as F
 from dshgs.errors import DshgsError
-from dshgs.eval.evaluate import evaluate
+from dshgs.eval.score_export import evaluate
 from dshgs.export import export
 from dshgs.export.locate import artifact_of
 from dshgs.export.videos import encode_video, ffmpeg_binary

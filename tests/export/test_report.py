@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import export_fakes as F
-from dshgs.eval.evaluate import evaluate
+from dshgs.eval.score_export import evaluate
 from dshgs.export import plots
 from dshgs.export.html import fmt
 from dshgs.export.report import over_checkerboard, overlay_mask, sample_indices, write_report

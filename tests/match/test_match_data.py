@@ -9,7 +9,7 @@ from conftest import data_path
 from dshgs import io
 from dshgs.geometry import epipolar as ep
 from dshgs.match import make_matcher
-from dshgs.match.evaluate import (kitti_K, kitti_world_to_camera, points_in_mask, pose_errors,
+from dshgs.match.accuracy import (kitti_K, kitti_world_to_camera, points_in_mask, pose_errors,
                                   reproject)
 
 pytestmark = pytest.mark.data

@@ -147,7 +147,7 @@ def test_real_roma_on_kitti():
         pytest.skip("set DSHGS_ROMA_WEIGHTS and DSHGS_DINOV2_WEIGHTS to local RoMa weight files")
     from conftest import data_path
     from dshgs import io
-    from dshgs.match.evaluate import kitti_K, kitti_world_to_camera, pose_errors
+    from dshgs.match.accuracy import kitti_K, kitti_world_to_camera, pose_errors
 
     d = data_path("kitti06")
     P = np.loadtxt(d / "06.txt")

@@ -1,9 +1,9 @@
 """Evaluation for the report: when the run's source has ground truth (a scene layout with
 masks/, background/ or cameras.json; DAVIS masks; Waymo dynamic masks), write it aligned
 with the ingested frames (the same kept frames, the same size) as a scene folder and run
-`dshgs.eval.evaluate` of the export against it. Aligning through the source options means
-a subsampled or resized run is scored against the right frames, unlike `dshgs eval
-DIR --gt SCENE_DIR`, which pairs frames by index.
+`dshgs.eval.score_export.evaluate` of the export against it. Aligning through the source
+options means a subsampled or resized run is scored against the right frames, unlike
+`dshgs eval DIR --gt SCENE_DIR`, which pairs frames by index.
 """
 from __future__ import annotations
 
@@ -61,7 +61,7 @@ def write_aligned_ground_truth(p: Plan, store: Store, dest: Path) -> tuple[Path 
 
 def evaluate_export(out_dir: Path, p: Plan, store: Store) -> tuple[dict | None, str]:
     """evaluate(out_dir, aligned GT) -> (result, "") or (None, why not)."""
-    from ..eval.evaluate import evaluate
+    from ..eval.score_export import evaluate
 
     with tempfile.TemporaryDirectory(prefix="dshgs-report-gt-") as tmp:
         gt, why = write_aligned_ground_truth(p, store, Path(tmp) / "gt")

@@ -285,7 +285,7 @@ def cmd_export(args) -> int:
 
 
 def cmd_view(args) -> int:
-    from .novelview.scene import load_hybrid
+    from .novelview.hybrid_scene import load_hybrid
     from .viewer.server import Viewer
 
     pipe, store = _pipeline(args), _store(args)
@@ -301,8 +301,8 @@ def cmd_view(args) -> int:
 
 
 def cmd_render(args) -> int:
-    from .novelview.scene import load_hybrid
-    from .novelview.video import render_video
+    from .novelview.hybrid_scene import load_hybrid
+    from .novelview.render_path import render_video
 
     pipe, store = _pipeline(args), _store(args)
     p = _plan_for_name(args, pipe, store)

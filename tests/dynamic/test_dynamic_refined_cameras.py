@@ -6,7 +6,7 @@ import json
 import numpy as np
 import torch
 
-from dshgs.dynamic.scene import load_scene
+from dshgs.dynamic.training_views import load_scene
 from dshgs.static.run import write_refined_cameras
 from dshgs.train.cameras import load_cameras, read_normalization
 from dshgs.train.pose_opt import delta_matrix

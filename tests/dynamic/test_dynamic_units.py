@@ -281,7 +281,7 @@ def test_training_resumes_from_a_checkpoint_to_the_same_model(tmp_path, visible_
 
     from dshgs.pipeline.store import Checkpoint
     from dshgs.dynamic.train import train_dynamic
-    from dshgs.dynamic.scene import DynamicScene
+    from dshgs.dynamic.training_views import DynamicScene
     from dshgs.train.cameras import Normalization
 
     F, h, w = 4, 24, 32
@@ -349,7 +349,7 @@ def test_static_renders_are_the_float_render_rounded_to_bytes():
     """06 keeps the frozen static render of every frame as uint8 (a quarter of float32 on a
     long clip): each value is the float composite over the background rounded, so it is
     within 0.5/255 of it, and static_frame gives it back as float32."""
-    from dshgs.dynamic.scene import DynamicScene
+    from dshgs.dynamic.training_views import DynamicScene
     from dshgs.dynamic.train import static_frame, static_renders
     from dshgs.train.cameras import Normalization
 

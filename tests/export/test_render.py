@@ -13,8 +13,8 @@ import export_world as W
 from dshgs.cli import main
 from dshgs.export.locate import artifact_of
 from dshgs.novelview.paths import camera_path, focus_point
-from dshgs.novelview.scene import load_hybrid
-from dshgs.novelview.video import parse_times, render_views
+from dshgs.novelview.hybrid_scene import load_hybrid
+from dshgs.novelview.render_path import parse_times, render_views
 
 imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg", reason="imageio-ffmpeg is a dependency (pip install -e .)")
 

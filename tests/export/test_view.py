@@ -93,7 +93,7 @@ def browser(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def viewer(tmp_path_factory):
-    from dshgs.novelview.scene import load_hybrid
+    from dshgs.novelview.hybrid_scene import load_hybrid
     from dshgs.viewer.server import Viewer
 
     p, store, _ = W.real_run(tmp_path_factory)

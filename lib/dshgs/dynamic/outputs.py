@@ -26,7 +26,7 @@ from ..gaussians4d.model import Gaussians4D
 from ..gaussians4d.render import composite, render_dynamic
 from ..gaussians4d.slicing import CULL_THRESHOLD
 from ..gaussians4d.static_layer import StaticLayer
-from .scene import DynamicScene
+from .training_views import DynamicScene
 
 NPZ_FORMAT = 1
 

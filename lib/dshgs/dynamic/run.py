@@ -16,7 +16,7 @@ from dataclasses import asdict
 from .config import DynamicConfig
 from .train import DynamicResult, train_dynamic
 from ..train.cameras import refined_cameras_json
-from .scene import load_scene
+from .training_views import load_scene
 from .outputs import empty_npz, npz_arrays, write_frames
 
 

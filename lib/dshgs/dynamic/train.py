@@ -40,7 +40,7 @@ from ..gaussians4d.static_layer import StaticLayer
 from ..progress import LogProgress
 from .budget import ErrorDrivenBudget, planned_iterations, refine_stop_step
 from .config import DynamicConfig
-from .scene import DynamicScene
+from .training_views import DynamicScene
 from ..train.holdout import split_holdout
 from ..runtime import keep_freed_memory
 from ..train.inputs import as_float_image

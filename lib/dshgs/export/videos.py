@@ -33,8 +33,8 @@ def write_novel_views(p, store, out: Path, missing: dict) -> dict:
     """out/videos/novel_*.mp4 (see the module docstring) when 05 has run; {name: info}.
     Best effort: a failure is logged and listed in `missing`."""
     from ..errors import DshgsError
-    from ..novelview.scene import load_hybrid
-    from ..novelview.video import render_video
+    from ..novelview.hybrid_scene import load_hybrid
+    from ..novelview.render_path import render_video
 
     try:
         scene = load_hybrid(p, store)

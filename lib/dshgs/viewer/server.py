@@ -27,7 +27,7 @@ import torch
 
 from ..errors import DshgsError
 from ..raster.sh import C0 as SH_C0
-from ..novelview.scene import HybridScene
+from ..novelview.hybrid_scene import HybridScene
 
 log = logging.getLogger("dshgs.view")
 THUMB_SIDE = 160  # longer side of the frame shown in each camera frustum (pixels)

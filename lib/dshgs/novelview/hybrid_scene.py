@@ -71,7 +71,7 @@ def load_hybrid(p, store) -> HybridScene:
 def hybrid_from_artifacts(src: Path, sfm: Path, st: Path, dyn_dir: Path | None) -> HybridScene:
     """The scene from the artifact folders of source, 04_sfm, 05_static and (or None) 06_dynamic."""
     from ..export.locate import read_json_or_none
-    from ..dynamic.scene import load_scene
+    from ..dynamic.training_views import load_scene
 
     blob = None
     if dyn_dir is not None and (dyn_dir / "checkpoint.pt").is_file():

@@ -27,7 +27,7 @@ import torch
 from .. import io
 from ..errors import DshgsError
 from .paths import camera_path
-from .scene import HybridScene
+from .hybrid_scene import HybridScene
 
 log = logging.getLogger("dshgs.render")
 LAYERS = ("composite", "static", "dynamic")

@@ -15,7 +15,7 @@ from dshgs.errors import DshgsError
 from dshgs.eval.score_export import evaluate
 from dshgs.export import export
 from dshgs.export.locate import artifact_of
-from dshgs.export.videos import encode_video, ffmpeg_binary
+from dshgs.mp4 import encode_video, ffmpeg_binary
 from dshgs.pipeline import Store
 
 LAYOUT = {"masks", "background", "foreground", "render", "cameras.json", "static.ply", "dynamic.npz",
@@ -146,9 +146,9 @@ def test_encode_video_odd_size(tmp_path, monkeypatch, ffmpeg):
         pytest.skip("ffmpeg not on PATH (CI installs it with apt); the bundled binary is tested below")
     if ffmpeg == "bundled":
         pytest.importorskip("imageio_ffmpeg", reason="imageio-ffmpeg is a dependency (pip install -e .)")
-        monkeypatch.setattr("dshgs.export.videos.shutil.which", lambda name: None)
+        monkeypatch.setattr("dshgs.mp4.shutil.which", lambda name: None)
     if ffmpeg is None:
-        monkeypatch.setattr("dshgs.export.videos.ffmpeg_binary", lambda: None)
+        monkeypatch.setattr("dshgs.mp4.ffmpeg_binary", lambda: None)
     rng = np.random.default_rng(0)
     files = []
     for i in range(3):

@@ -26,6 +26,7 @@ import torch
 
 from .. import io
 from ..errors import DshgsError
+from ..mp4 import encode_video
 from .paths import camera_path
 from .hybrid_scene import HybridScene
 
@@ -99,8 +100,6 @@ def render_video(scene: HybridScene, out: Path, path: str = "spiral", time: str 
                  layer: str = "composite", size: str | None = None, frames: int | None = None,
                  fps: float | None = None, progress=None) -> dict:
     """Render `out` (.mp4); returns the encoder's info plus the path, layer and timing."""
-    from ..export.videos import encode_video
-
     out = Path(out)
     if out.suffix.lower() != ".mp4":
         raise DshgsError(f"--out {out}: give a .mp4 file name")

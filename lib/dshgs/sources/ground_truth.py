@@ -19,6 +19,9 @@ import numpy as np
 from ..errors import DshgsError
 from ..io import read_image, read_json, read_mask
 from .base import SourceOptions, resize_frame, scale_K
+from .detect import open_source
+from .images import davis_annotations_for, frames_dir_of
+from .waymo import WaymoSource
 
 
 @dataclass
@@ -129,10 +132,6 @@ def load_ground_truth(path, options: SourceOptions | dict | None = None) -> Grou
 
     For evaluation only: stages must never call this.
     """
-    from . import open_source  # here to avoid an import cycle
-    from .images import davis_annotations_for, frames_dir_of
-    from .waymo import WaymoSource
-
     src = open_source(path, options)
     gt = GroundTruth(frame_names=list(src.frame_names), width=src.width, height=src.height,
                      native_size=src.native_size)

@@ -10,7 +10,7 @@ evenly over F frames (temporal std one frame interval, so a frame renders ~N/F x
 them), at 480x270 on one thread (06's default `threads`), with the cull's temporal variance
 computed two ways: `full_R` (the whole 4x4 rotation, as before) and `time_row` (its time row
 alone, slicing.time_variance now). Both give the same numbers to float64 rounding
-(tests/dynamic/test_slicing.py); only the time differs.
+(tests/gaussians4d/test_slicing.py); only the time differs.
 
     .venv/bin/python bench/bench_dynamic_step.py [--sizes 20000:100 40000:200 80000:400]
         [--steps 30]

@@ -3,7 +3,6 @@
 script sets data-images-ok once naturalWidth > 0 for all), and a screenshot is not blank.
 Skipped with the reason when chromium is absent."""
 import re
-import shutil
 import subprocess
 
 import cv2
@@ -11,19 +10,11 @@ import numpy as np
 import pytest
 
 import export_fakes as F
+from headless_browser import chromium
 
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
          "--disable-dev-shm-usage", "--hide-scrollbars"]
-
-
-def chromium() -> str:
-    for name in ("chromium", "chromium-browser", "google-chrome"):
-        path = shutil.which(name)
-        if path:
-            return path
-    pytest.skip("chromium not installed (CI installs Debian's chromium with apt: .ci/run); "
-                "the browser check of report.html needs it")
 
 
 def browse(report, tmp_path, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:

@@ -1,4 +1,5 @@
-"""Stage 05 inputs: normalised cameras, resized intrinsics, static weights, points."""
+"""What the trainers read (train/cameras.py, train/inputs.py): normalised cameras, resized
+intrinsics, static weights, points."""
 import json
 
 import numpy as np

@@ -1,4 +1,5 @@
-"""Masked L1 / D-SSIM (stage 05): against float64 references, and masked pixels are inert."""
+"""Masked L1 / D-SSIM (train/losses.py, 05 and 06): against float64 references, and masked
+pixels are inert."""
 import numpy as np
 import torch
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import export_world as W
-from test_report_browser import chromium  # skips with the reason when chromium is absent
+from headless_browser import chromium  # skips with the reason when chromium is absent
 
 pytest.importorskip("viser", reason="dshgs view needs viser (a dependency: pip install -e .)")
 websockets_sync = pytest.importorskip("websockets.sync.client", reason="websockets comes with viser")

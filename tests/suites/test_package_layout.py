@@ -5,6 +5,8 @@
 - no two modules share a file name, except the role names every area repeats
   (ROLE_NAMES): `from .scene import ...` should not mean two different things depending on
   the folder it is written in.
+- tests/ mirrors the package: tests/<area>/ for lib/dshgs/<area>/, and no two test files
+  share a file name (pytest imports them by file name, with tests/ folders on sys.path).
 
 The allow-lists below are explicit so that the test fails on any new cycle or name clash,
 and on an entry that no longer applies (so each is deleted once fixed).
@@ -15,7 +17,9 @@ import ast
 from collections import deque
 from pathlib import Path
 
-LIB = Path(__file__).resolve().parents[2] / "lib" / "dshgs"
+REPO = Path(__file__).resolve().parents[2]
+LIB = REPO / "lib" / "dshgs"
+TESTS = REPO / "tests"
 PACKAGE = "dshgs"
 
 # Cycles (as the set of modules in one strongly connected component) still allowed.
@@ -40,6 +44,11 @@ ALLOWED_SHARED_NAMES = {
     # classify/params.py folds into motion/twoview/config.py when classify/ moves (issue 40)
     "params": {"dshgs.params", "dshgs.classify.params"},
 }
+# tests/ folders that are no area: cross-cutting suites, and the toy pipeline's files.
+NOT_AREAS = {"suites", "fixtures"}
+# Areas with no tests/<area>/ yet: geometry/'s tests are tests/classify/test_epipolar.py,
+# which moves with classify/'s tests (issue 40).
+AREAS_WITHOUT_TESTS = {"geometry"}
 
 
 def module_files(root: Path = LIB) -> dict[str, Path]:
@@ -173,3 +182,15 @@ def test_the_graph_sees_lazy_relative_and_package_imports(tmp_path):
     assert graph["dshgs.a.y"] == {"dshgs.b.z"}
     assert cycles(graph) == [frozenset({"dshgs.a.x", "dshgs.b.z"})]
     assert one_loop(graph, cycles(graph)[0]) == ["dshgs.a.x", "dshgs.b.z", "dshgs.a.x"]
+
+
+def test_tests_mirror_the_package():
+    areas = {d.name for d in LIB.iterdir() if d.is_dir() and any(d.glob("*.py"))}
+    folders = {d.name for d in TESTS.iterdir() if d.is_dir() and any(d.rglob("*.py"))}  # not a stale __pycache__
+    stray = folders - NOT_AREAS - areas
+    assert not stray, f"tests/ folders that are no lib/dshgs area: {sorted(stray)}"
+    assert areas - folders == AREAS_WITHOUT_TESTS, f"areas without tests/<area>/: {sorted(areas - folders)}"
+    by_name: dict[str, list[str]] = {}
+    for f in sorted(TESTS.rglob("test_*.py")):
+        by_name.setdefault(f.name, []).append(f.relative_to(TESTS).as_posix())
+    assert not [v for v in by_name.values() if len(v) > 1], {k: v for k, v in by_name.items() if len(v) > 1}

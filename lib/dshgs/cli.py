@@ -264,7 +264,7 @@ def cmd_export(args) -> int:
     print(f"exported {p.dataset} to {out}")
     # what is not there, and why: a stage whose code changed since it ran is not exported
     # (its artifact is another key's), and the export then falls back (03's masks for 04's)
-    from .export.artifacts import read_json_or_none
+    from .export.locate import read_json_or_none
 
     def short(why: str, n: int) -> str:
         return why if len(why) <= n else why[:n - 3] + "..."
@@ -285,7 +285,7 @@ def cmd_export(args) -> int:
 
 
 def cmd_view(args) -> int:
-    from .novelview.scene import load_hybrid
+    from .novelview.hybrid_scene import load_hybrid
     from .viewer.server import Viewer
 
     pipe, store = _pipeline(args), _store(args)
@@ -301,8 +301,8 @@ def cmd_view(args) -> int:
 
 
 def cmd_render(args) -> int:
-    from .novelview.scene import load_hybrid
-    from .novelview.video import render_video
+    from .novelview.hybrid_scene import load_hybrid
+    from .novelview.render_path import render_video
 
     pipe, store = _pipeline(args), _store(args)
     p = _plan_for_name(args, pipe, store)
@@ -323,7 +323,7 @@ def _progress():
 
 
 def cmd_eval(args) -> int:
-    from .eval.evaluate import eval_command
+    from .eval.score_export import eval_command
 
     eval_command(Path(args.dir), Path(args.gt), Path(args.json) if args.json else None,
                  lpips_onnx=Path(args.lpips) if args.lpips else None)

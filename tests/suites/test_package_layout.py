@@ -40,15 +40,11 @@ ROLE_NAMES = {
     "render",    # how an area's representation becomes pixels (4D Gaussians, synth's ray caster)
 }
 # Shared names outside the roles still allowed: name -> the modules that share it.
-ALLOWED_SHARED_NAMES = {
-    # classify/params.py folds into motion/twoview/config.py when classify/ moves (issue 40)
-    "params": {"dshgs.params", "dshgs.classify.params"},
-}
+ALLOWED_SHARED_NAMES: dict[str, set[str]] = {}
 # tests/ folders that are no area: cross-cutting suites, and the toy pipeline's files.
 NOT_AREAS = {"suites", "fixtures"}
-# Areas with no tests/<area>/ yet: geometry/'s tests are tests/classify/test_epipolar.py,
-# which moves with classify/'s tests (issue 40).
-AREAS_WITHOUT_TESTS = {"geometry"}
+# Areas with no tests/<area>/ (none: every area has its folder).
+AREAS_WITHOUT_TESTS: set[str] = set()
 
 
 def module_files(root: Path = LIB) -> dict[str, Path]:

@@ -156,11 +156,11 @@ def _decide(d, bias_hit: bool, p: ClassifyConfig) -> tuple[str, str]:
 
 
 def _refine_masks(masks, id_maps, image, p, progress) -> list[np.ndarray]:
-    """Each frame's dynamic mask redrawn along colour edges (refine.py), at the id maps'
+    """Each frame's dynamic mask redrawn along colour edges (grabcut.py), at the id maps'
     resolution; the radii scale with it like threshold_px."""
     import cv2
 
-    from .refine import grabcut_refine
+    from .grabcut import grabcut_refine
 
     if image is None:
         raise DshgsError("03_classify: refine=grabcut needs the frames (give image=...)")

@@ -54,7 +54,7 @@ class ClassifyConfig:
     propagate: bool = param(True, "carry dynamic labels along the matches into the frames where an instance "
                             "looked static (propagate.py)")
     refine: str = param("grabcut", "`grabcut`: redraw each frame's mask along colour edges inside a band "
-                        "(refine.py); `none`: the instances' own edges", choices=("grabcut", "none"))
+                        "(grabcut.py); `none`: the instances' own edges", choices=("grabcut", "none"))
     refine_sure_px: int = param(14, "grabcut: the mask eroded by this stays dynamic (px at a longer side of "
                                 "threshold_side, scaled like threshold_px)", lo=0)
     refine_band_px: int = param(18, "grabcut: pixels farther than this from the mask stay static", lo=0)

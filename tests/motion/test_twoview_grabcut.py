@@ -2,7 +2,7 @@
 it moves edges inside the band, never creates or deletes a mover."""
 import numpy as np
 
-from dshgs.motion.twoview.refine import grabcut_refine
+from dshgs.motion.twoview.grabcut import grabcut_refine
 from dshgs.eval.metrics import jaccard
 
 

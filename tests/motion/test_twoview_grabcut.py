@@ -1,4 +1,4 @@
-"""GrabCut mask redrawing (refine.py) on a drawn scene with an exact answer, and its limits:
+"""GrabCut mask redrawing (grabcut.py) on a drawn scene with an exact answer, and its limits:
 it moves edges inside the band, never creates or deletes a mover."""
 import numpy as np
 

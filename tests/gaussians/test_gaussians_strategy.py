@@ -82,7 +82,7 @@ def test_opacity_reset_and_cap():
     g = torch.zeros(4, 2)
     g[:, 1] = torch.tensor([1e-4, 3e-4, 2e-4, 5e-5])  # all above threshold (x H/2 = 25)
     done = strat.step_post_backward(m.params, opts, state, step=2, info=fake_info(g, 4))
-    assert done["cloned"] == 1 and done["reset"]  # cap 5: only the highest-grad one
+    assert done["cloned"] == 1 and done["capped"] and done["reset"]  # cap 5: only the highest-grad one
     assert m.params["sh0"][:, 0, 0].tolist() == [0, 1, 2, 3, 1]
     assert torch.allclose(torch.sigmoid(m.params["opacities"]), torch.full((5,), 0.01))
 
@@ -112,7 +112,7 @@ def test_at_the_cap_the_least_opaque_make_room_for_those_that_want_to_grow():
     strat = DefaultStrategy(refine_start_iter=0, refine_every=1, reset_every=10_000, cap_max=6,
                             relocate_frac=0.5)
     done = strat.step_post_backward(m.params, opts, strat.initialize_state(), step=1, info=fake_info(g, 6))
-    assert done == {"cloned": 2, "split": 0, "pruned": 0, "relocated": 2, "reset": False}
+    assert done == {"cloned": 2, "split": 0, "pruned": 0, "relocated": 2, "capped": False, "reset": False}
     # 4 and 5 retired, 0 and 1 cloned: the count stays at the cap
     assert torch.equal(m.params["sh0"][:, 0, 0], before[[0, 1, 2, 3, 0, 1]])
     st = opts["opacities"].state[m.params["opacities"]]

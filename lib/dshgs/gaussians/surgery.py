@@ -20,3 +20,16 @@ def swap_param(opt: torch.optim.Optimizer, group: dict, new: Tensor,
         opt.state[new] = {k: (moment_fn(k, v) if torch.is_tensor(v) and v.dim() > 0 else v)
                           for k, v in st.items()}
     group["params"] = [new]
+
+
+def groups_holding(optimizers, name: str) -> list[tuple[torch.optim.Optimizer, dict]]:
+    """The (optimiser, group) pairs that hold parameter `name`. The trainers keep their
+    optimisers in two layouts: a dict of one optimiser per parameter (the 3D Gaussians,
+    stage 05) or one optimiser with a group per parameter, the group's "name" saying which
+    (the 4D Gaussians, stage 06). None: no optimiser (an edit of the parameters alone)."""
+    if optimizers is None:
+        return []
+    if isinstance(optimizers, torch.optim.Optimizer):
+        return [(optimizers, g) for g in optimizers.param_groups if g.get("name") == name]
+    opt = optimizers.get(name)
+    return [] if opt is None else [(opt, g) for g in opt.param_groups]

@@ -29,7 +29,7 @@ from torch import Tensor
 from ..errors import DshgsError
 from .config import StaticConfig
 from ..gaussians.model import GaussianModel
-from ..gaussians.strategy import DefaultStrategy
+from ..gaussians.strategy import NEVER, DefaultStrategy
 from ..train.cameras import Cameras
 from ..runtime import keep_freed_memory
 from ..train.inputs import as_float_image
@@ -251,7 +251,7 @@ def make_strategy(cfg: StaticConfig, total: int, n_train: int) -> DefaultStrateg
                            refine_start_iter=cfg.densify_start,
                            refine_stop_iter=densify_stop_step(cfg, total) + 1,
                            refine_every=densify_interval(cfg, n_train),
-                           reset_every=cfg.opacity_reset_every if cfg.opacity_reset_every > 0 else 1 << 62,
+                           reset_every=cfg.opacity_reset_every if cfg.opacity_reset_every > 0 else NEVER,
                            cap_max=cfg.max_gaussians, relocate_frac=cfg.relocate_at_cap)
 
 

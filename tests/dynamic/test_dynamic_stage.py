@@ -97,9 +97,11 @@ def test_courtyard_gaussian_cap_follows_the_budget_rule(courtyard, tmp_path):
     # the cap starts at the initial count: every refinement wants more room than it has.
     # gain_db 100: every trend counts as stalled, so the cap grows once three readings are
     # in; gain_db -100: the error never stalls and the cap stays.
-    common = dict(iterations=400, refine_every=50, refine_stop=300, budget_start=1, budget_growth=1.5)
+    common = dict(iterations=400, refine_start=50, refine_every=50, refine_stop=300, budget_start=1,
+                  budget_growth=1.5)
     _, m = _run(courtyard, tmp_path / "grow", budget_gain_db=100.0, **common)
     trace, n0 = m["budget_trace"], m["initial_gaussians"]
+    # refinements after refine_start, every 50, before refine_stop
     assert [t["step"] for t in trace] == [100, 150, 200, 250] and m["planned_steps"] == 400
     assert trace[0]["gain_db"] is None and not trace[0]["grew"] and trace[0]["cap"] == n0
     for t in trace:

@@ -13,12 +13,14 @@ import torch
 
 from dshgs.gaussians4d import slicing
 from dshgs.gaussians4d.demote import DemoteConfig, time_invariant, to_static
-from dshgs.gaussians4d.densify import Densifier4D, DensifyConfig, visible_somewhen
+from dshgs.gaussians.model import GaussianModel
+from dshgs.gaussians.strategy import DefaultStrategy
+from dshgs.gaussians4d.densify import Strategy4D, visible_somewhen
 from dshgs.gaussians4d.init import MaskInitConfig, points_from_masks
 from dshgs.gaussians4d.model import PARAM_NAMES, Gaussians4D
 from dshgs.gaussians4d.render import composite, render_dynamic, render_joint, render_static
 from dshgs.gaussians4d.static_layer import StaticLayer
-from dshgs.dynamic.train import DynamicConfig, _optimizer, background_loss
+from dshgs.dynamic.train import DynamicConfig, _optimizer, background_loss, make_strategy
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[2]
@@ -87,6 +89,18 @@ def _opt(model):
     return _optimizer(model, DynamicConfig(), 1.0)
 
 
+def _refine_now(strategy, model, opt, grad, width=2, height=2, state=None):
+    """One step of `strategy` (refining at every step) after a render of every Gaussian
+    whose means2d gradient (pixels) was grad [N,2]."""
+    n = len(model)
+    means2d = torch.zeros(1, n, 2, requires_grad=True)
+    means2d.grad = grad[None].clone()
+    info = {"means2d": means2d, "radii": torch.ones(1, n, 2, dtype=torch.int32), "index": torch.arange(n),
+            "width": width, "height": height, "n_cameras": 1}
+    state = strategy.initialize_state(scene_scale=1.0) if state is None else state
+    return strategy.step_post_backward(model.params, opt, state, 1, info)
+
+
 def test_densify_clones_small_splits_large_prunes_and_keeps_adam_state_aligned():
     torch.manual_seed(0)
     xyz = torch.randn(6, 3) * 0.1 + torch.tensor([0, 0, 3.0])
@@ -100,14 +114,12 @@ def test_densify_clones_small_splits_large_prunes_and_keeps_adam_state_aligned()
     opt.step()
     marker = opt.state[model.params["sh"]]["exp_avg"].clone()
     ls_before = model.params["log_scales"].detach().clone()
-    d = Densifier4D(DensifyConfig(grad2d=1e-3, grow_scale3d=0.1, prune_scale3d=10.0,
-                                  max_gaussians=100), scene_extent=1.0)
-    d.reset(6, model.device)
+    d = Strategy4D(grow_grad2d=1e-3, grow_scale3d=0.1, prune_scale3d=10.0, cap_max=100, refine_start_iter=0,
+                   refine_every=1, generator=torch.Generator().manual_seed(0), times=torch.linspace(0, 1, 5))
     grad = torch.zeros(6, 2)
     grad[[0, 1, 3, 4]] = 1.0  # 0,1 small -> clone; 3,4 large -> split; 2,5 no growth
-    d.accumulate(grad, torch.ones(6, 2, dtype=torch.int32), torch.arange(6), 2, 2)
-    info = d.refine(model, opt, torch.linspace(0, 1, 5))
-    assert info == {"cloned": 2, "split": 2, "pruned": 1, "capped": False}
+    done = _refine_now(d, model, opt, grad)
+    assert done == {"cloned": 2, "split": 2, "pruned": 1, "relocated": 0, "capped": False, "reset": False}
     assert len(model) == 6 + 2 + 2 - 1
     for k in PARAM_NAMES:
         p = model.params[k]
@@ -116,32 +128,77 @@ def test_densify_clones_small_splits_large_prunes_and_keeps_adam_state_aligned()
         assert st["exp_avg"].shape == p.shape and st["exp_avg_sq"].shape == p.shape
     ea = opt.state[model.params["sh"]]["exp_avg"]
     assert torch.equal(ea[:3], marker[:3])    # untouched rows keep their moments
-    assert torch.all(ea[5:] == 0)             # new rows start from zero
+    assert torch.all(ea[3:] == 0)             # new rows (clones, split children) start from zero
     ls = model.params["log_scales"].detach()
-    # split: the original and its new sample both shrink by 1.6
-    np.testing.assert_allclose(ls[3:5].numpy(), ls_before[3:5].numpy() - math.log(1.6), rtol=1e-6)
+    # rows: 0, 1, 2 (5 pruned), the clones of 0 and 1, then the two children of 3 and of 4,
+    # which shrink by 1.6 in every dimension, time too
+    np.testing.assert_allclose(ls[3:5].numpy(), ls_before[0:2].numpy())  # clones are copies
+    np.testing.assert_allclose(ls[5:7].numpy(), ls_before[3:5].numpy() - math.log(1.6), rtol=1e-6)
     np.testing.assert_allclose(ls[7:9].numpy(), ls_before[3:5].numpy() - math.log(1.6), rtol=1e-6)
-    np.testing.assert_allclose(ls[5:7].numpy(), ls_before[0:2].numpy())  # clones are copies
 
 
 def test_densify_respects_the_cap():
     model = _model(torch.zeros(10, 3) + torch.tensor([0, 0, 3.0]), 0.5, 0.2)
+    with torch.no_grad():
+        model.params["means"][:, 0] = torch.arange(10.0)  # row i at x = i
     opt = _opt(model)
-    d = Densifier4D(DensifyConfig(grad2d=1e-6, grow_scale3d=1.0, max_gaussians=13), 1.0)
-    d.reset(10, model.device)
+    d = Strategy4D(grow_grad2d=1e-6, grow_scale3d=1.0, cap_max=13, refine_start_iter=0, refine_every=1,
+                   times=torch.linspace(0, 1, 3))
     grad = torch.arange(1, 11, dtype=torch.float32)[:, None].repeat(1, 2)
-    d.accumulate(grad, torch.ones(10, 2, dtype=torch.int32), torch.arange(10), 2, 2)
-    info = d.refine(model, opt, torch.linspace(0, 1, 3))
-    assert info["cloned"] == 3 and len(model) == 13 and info["capped"]
+    done = _refine_now(d, model, opt, grad)
+    assert done["cloned"] == 3 and len(model) == 13 and done["capped"]
+    assert model.params["means"][10:, 0].tolist() == [7.0, 8.0, 9.0]  # the largest gradients grew
 
 
 def test_never_visible_gaussians_are_found_and_pruned():
     times = torch.linspace(0, 1, 8)
     model = _model(torch.zeros(3, 3) + torch.tensor([0, 0, 3.0]), torch.tensor([0.5, 5.0, -3.0]), 0.05)
-    vis = visible_somewhen(model, times)
+    vis = visible_somewhen(model.params, times)
     assert vis.tolist() == [True, False, False]
-    d = Densifier4D(DensifyConfig(), 1.0)
-    assert d.keep_mask(model, times).tolist() == [True, False, False]
+    d = Strategy4D(times=times)
+    assert d.prune_mask(model.params, d.initialize_state(1.0), step=1).tolist() == [False, True, True]
+
+
+def test_the_4d_layer_densifies_through_the_3d_engine():
+    """Gaussians whose time extent is irrelevant (sharp in time, on a clip with a frame every
+    1e-3, so that every split child lands next to a frame): the 4D layer clones, splits,
+    prunes and caps the same rows as the 3D Gaussians, in the same order, on the same
+    schedule; only the split samples differ (drawn in 4D). prune_scale3d is out of reach:
+    the 4D layer prunes sizes from the start, the 3D one after its first opacity reset."""
+    n, small = 6, [True, True, True, False, False, True]
+    xyz = torch.arange(1, n + 1, dtype=torch.float32)[:, None].repeat(1, 3) + torch.tensor([0, 0, 3.0])
+    log_s = torch.tensor([math.log(0.001) if s else math.log(0.5) for s in small])
+    logits = torch.tensor([0.0, 0.0, -10.0, 0.0, 0.0, 2.0])  # 2: transparent
+    m3 = GaussianModel({"means": xyz.clone(), "quats": torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+                        "scales": log_s[:, None].repeat(1, 3), "opacities": logits.clone(),
+                        "sh0": torch.arange(n, dtype=torch.float32)[:, None, None].repeat(1, 1, 3),
+                        "shN": torch.zeros(n, 0, 3)}, 0)
+    m4 = _model(xyz, 0.5, 0.01)
+    with torch.no_grad():
+        m4.params["log_scales"][:, :3] = log_s[:, None]
+        m4.params["opacity_logits"][:] = logits
+        m4.params["sh"][:, 0, 0] = torch.arange(n, dtype=torch.float32)
+    grad = torch.zeros(n, 2)
+    grad[[0, 1, 3, 4, 5], 0] = torch.tensor([5e-4, 1e-6, 4e-4, 3e-4, 2e-4])  # x W/2 = 50 -> NDC
+    common = dict(grow_grad2d=2e-4, prune_scale3d=10.0, refine_start_iter=0, refine_every=1,
+                  reset_every=10_000, cap_max=8)
+    done3 = _refine_now(DefaultStrategy(**common), m3, m3.make_optimizers(1.0), grad, width=100, height=50)
+    done4 = _refine_now(Strategy4D(**common, times=torch.linspace(0, 1, 1001)), m4, _opt(m4), grad,
+                        width=100, height=50)
+    # 0, 3, 4, 5 want to grow, the cap leaves room for the largest two: 0 (small: cloned) and
+    # 3 (large: split); 2 is pruned
+    assert done3 == done4 == {"cloned": 1, "split": 1, "pruned": 1, "relocated": 0, "capped": True,
+                              "reset": False}
+    rows = [0, 1, 4, 5, 0, 3, 3]  # the others, the clone, the two children
+    assert m3.params["sh0"][:, 0, 0].tolist() == m4.params["sh"][:, 0, 0].tolist() == rows
+    assert Strategy4D.refines_at is DefaultStrategy.refines_at  # one schedule rule
+    from dshgs.static.config import StaticConfig
+    from dshgs.static.train import make_strategy as static_strategy
+    st = static_strategy(StaticConfig(densify_start=100, densify_every=100, densify_epochs=0,
+                                      densify_until=1.0), 1000, 10)
+    dyn = make_strategy(DynamicConfig(refine_start=100, refine_every=100), torch.linspace(0, 1, 7), 10**5, 1000)
+    assert [s for s in range(1000) if st.refines_at(s)] == [s for s in range(1000) if dyn.refines_at(s)] \
+        == [200, 300, 400, 500, 600, 700, 800, 900]
 
 
 def test_visible_somewhen_equals_the_full_table_of_marginals():
@@ -155,10 +212,10 @@ def test_visible_somewhen_equals_the_full_table_of_marginals():
         model.params["log_scales"][:, 3] = torch.rand(n, generator=g) * 4 - 6  # time std e^-6 .. e^-2
     times = torch.rand(37, generator=g)
     ref = (model.marginals(times) >= 0.05).any(1)
-    got = visible_somewhen(model, times)
+    got = visible_somewhen(model.params, times)
     assert 0.2 < float(ref.float().mean()) < 0.9  # both kinds present
     assert torch.equal(got, ref)
-    assert torch.equal(visible_somewhen(model, times[:1]), (model.marginals(times[:1]) >= 0.05).any(1))
+    assert torch.equal(visible_somewhen(model.params, times[:1]), (model.marginals(times[:1]) >= 0.05).any(1))
 
 
 def test_demotion_picks_time_invariant_gaussians_and_renders_the_same():

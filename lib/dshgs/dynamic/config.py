@@ -3,7 +3,7 @@ The stage's PARAMS, its param check and the README table are derived from this. 
 nothing heavy: the stage module loads it for every CLI command."""
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 from ..params import param
 
@@ -46,7 +46,7 @@ class DynamicConfig:
     lr_quats: float = param(1e-3, "Adam rate of the rotations", lo=0)
     lr_opacity: float = param(5e-2, "Adam rate of the opacity logits", lo=0)
     lr_sh: float = param(2.5e-3, "Adam rate of the SH DC (the rest / 20)", lo=0)
-    refine_start: int = param(100, "first densification step", lo=0)
+    refine_start: int = param(100, "densification after this step", lo=0)
     refine_stop: int = param(15000, "densification ends here at the latest", lo=0)
     refine_until: float = param(0.75, "... or at this fraction of the planned steps, whichever is first",
                                 lo=0, hi=1)
@@ -84,15 +84,3 @@ class DynamicConfig:
                          "DAVIS car-roundabout's 06 took 269 s against 312-411 s on one thread (1 suits a machine "
                          "already loaded past its cores)", lo=1)
     checkpoint_every: int = param(300, "steps between resumable checkpoints (0 = off; the runner reads it)", lo=0)
-
-    def densify(self, cap: int | None = None, refine_stop: int | None = None):
-        """The densification fields, by name (the flat params carry the same names); `cap`
-        and `refine_stop` are the budget's (dynamic/budget.py)."""
-        from ..gaussians4d.densify import DensifyConfig
-
-        cfg = DensifyConfig(**{f.name: getattr(self, f.name) for f in fields(DensifyConfig)})
-        if cap is not None:
-            cfg.max_gaussians = int(cap)
-        if refine_stop is not None:
-            cfg.refine_stop = int(refine_stop)
-        return cfg

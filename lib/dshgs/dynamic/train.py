@@ -31,7 +31,9 @@ from torch import Tensor
 
 from ..errors import DshgsError
 from ..gaussians4d.demote import DemoteConfig, time_invariant, to_static
-from ..gaussians4d.densify import Densifier4D, select_gaussians, visible_somewhen
+from ..gaussians.ops import remove
+from ..gaussians.strategy import NEVER
+from ..gaussians4d.densify import Strategy4D, visible_somewhen
 from ..gaussians4d.init import (MaskInitConfig, component_velocities, points_from_masks,
                                 points_from_sfm)
 from ..gaussians4d.model import PARAM_NAMES, Gaussians4D
@@ -87,6 +89,16 @@ def _optimizer(model: Gaussians4D, cfg: DynamicConfig, extent: float) -> torch.o
     if cfg.visible_adam:
         return VisibleAdam(groups, eps=1e-15)
     return torch.optim.Adam(groups, eps=1e-15, fused=True)  # one kernel a step
+
+
+def make_strategy(cfg: DynamicConfig, times: Tensor, cap: int, refine_stop: int) -> Strategy4D:
+    """The run's densification, from the stage's params (their one source of defaults);
+    `cap` and `refine_stop` are the budget's (budget.py). No opacity reset in stage 06.
+    Splits draw from a CPU generator of their own: deterministic, and resumable."""
+    return Strategy4D(prune_opa=cfg.prune_opacity, grow_grad2d=cfg.grad2d, grow_scale3d=cfg.grow_scale3d,
+                      prune_scale3d=cfg.prune_scale3d, refine_start_iter=cfg.refine_start,
+                      refine_stop_iter=refine_stop, reset_every=NEVER, refine_every=cfg.refine_every,
+                      cap_max=cap, generator=torch.Generator().manual_seed(cfg.seed), times=times)
 
 
 def _step_lrs(opt: torch.optim.Adam, model: Gaussians4D, cfg: DynamicConfig, extent: float,
@@ -270,19 +282,20 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
              "max_gaussians %d)",
              iterations, spf, refine_stop, budget.cap, cfg.budget_growth, cfg.budget_gain_db, budget.ceiling,
              cfg.gaussians_per_dynamic_pixel, cfg.max_gaussians)
-    densifier = Densifier4D(cfg.densify(budget.cap, refine_stop), extent, seed=cfg.seed)
-    densifier.reset(len(model), model.device)
+    times = scene.times.to(dev)
+    strategy = make_strategy(cfg, times, budget.cap, refine_stop)
+    sstate = strategy.initialize_state(scene_scale=extent)
     curves = {"step": [], "loss": [], "l_bg": [], "psnr": [], "gaussians": [], "seconds": []}
     stats = {"initial": n_init, "demoted": 0, "pruned_never_visible": 0, "refinements": []}
     if resumed is not None:
         opt.load_state_dict(state["opt"])
-        densifier.load_state_dict(state["densifier"])
+        sstate = {k: (v.to(dev) if isinstance(v, Tensor) else v) for k, v in state["strategy"].items()}
+        strategy.generator.set_state(state["split_rng"])
         curves, stats = state["curves"], state["stats"]
     full_static = layer.cat(demoted) if (layer is not None and len(demoted)) else layer
     if len(demoted):
         i_static, _ = static_renders(full_static, scene, cfg.backend)
 
-    times = scene.times.to(dev)
     Kt = scene.K.to(dev)
     bg = scene.background.to(dev)
     demote_step = int(cfg.demote_at * iterations) if (hybrid and cfg.demote) else -1
@@ -325,26 +338,27 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         if r["means2d"] is None or not loss.requires_grad:
             continue
         loss.backward()
-        m = r["index"].numel()
-        g2d = r["means2d"].grad[0, :m] if r["means2d"].grad is not None else None
-        if step < iterations:
-            densifier.accumulate(g2d, r["radii"], r["index"], scene.width, scene.height)
         if cfg.visible_adam:  # the rows this frame rendered (in the view, radius > 0)
             opt.step(r["index"][(r["radii"] > 0).all(-1).to(r["index"].device)])
         else:
             opt.step()
         opt.zero_grad(set_to_none=True)
 
-        if step < iterations and densifier.due(step):
-            info = densifier.refine(model, opt, times)
+        # the render drew the rows r["index"] (its means2d's first entries); the retraining
+        # pass (step >= iterations) is past refine_stop, so it does not densify
+        done = strategy.step_post_backward(model.params, opt, sstate, step, {
+            "means2d": r["means2d"], "radii": r["radii"][None], "index": r["index"],
+            "width": scene.width, "height": scene.height, "n_cameras": 1})
+        if strategy.refines_at(step):
+            info = {k: done[k] for k in ("cloned", "split", "pruned", "capped")}
             info["step"], info["gaussians"] = step, len(model)
-            densifier.cfg.max_gaussians = budget.after_refine(step, info["capped"], len(model))
-            info["cap"] = densifier.cfg.max_gaussians
+            strategy.cap_max = budget.after_refine(step, info["capped"], len(model))
+            info["cap"] = strategy.cap_max
             stats["refinements"].append(info)
         if step == demote_step:
             demoted, full_static, i_static = _demote(model, opt, demoted, layer, scene, cfg,
                                                      stats, log)
-            densifier.reset(len(model), model.device)
+            sstate = strategy.initialize_state(scene_scale=extent)  # statistics restart, as after a refinement
         if step % cfg.log_every == 0 or step == total - 1:
             curves["step"].append(step)
             with torch.no_grad():  # the whole frame's loss (the training loss may be a crop's)
@@ -359,17 +373,18 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
                                 n=len(model))
         if checkpoint is not None and checkpoint.due(step + 1):
             checkpoint.save({"model": model.state_dict(), "opt": opt.state_dict(),
-                             "densifier": densifier.state_dict(), "gen": gen.get_state(),
+                             "strategy": {k: (v.cpu() if isinstance(v, Tensor) else v) for k, v in sstate.items()},
+                             "split_rng": strategy.generator.get_state(), "gen": gen.get_state(),
                              "demoted": demoted.arrays(), "curves": curves,
                              "stats": stats, "order": list(order), "budget": budget.state_dict()},
                             step + 1)
 
     # never-visible Gaussians cost parameters and render nothing
     with torch.no_grad():
-        seen = visible_somewhen(model, times)
+        seen = visible_somewhen(model.params, times)
         if not bool(seen.all()):
             stats["pruned_never_visible"] += int((~seen).sum())
-            select_gaussians(model, None, torch.nonzero(seen).flatten())
+            remove(model.params, None, None, ~seen)
     model.requires_grad_(False)
     stats["train_seconds"] = time.perf_counter() - t_start
     stats["final"] = len(model)
@@ -390,7 +405,7 @@ def _demote(model, opt, demoted, layer, scene, cfg, stats, log):
     n = int(mask.sum())
     if n:
         demoted = demoted.cat(to_static(model, torch.nonzero(mask).flatten(), times))
-        select_gaussians(model, opt, torch.nonzero(~mask).flatten())
+        remove(model.params, opt, None, mask)
         log.info("06_dynamic: demoted %d time-invariant 4D Gaussians to 3D", n)
     stats["demoted"] += n
     full = layer.cat(demoted) if len(demoted) else layer

@@ -5,7 +5,8 @@
     sh4d.py          spherindrical harmonics (SH x cosine time basis), or plain SH
     model.py         Gaussians4D: parameters, init from points, npz/state dict
     init.py          samples under the dynamic masks (hybrid) or SfM points (all4d)
-    densify.py       3DGS densification/pruning on the sliced 2D gradients, count cap
+    densify.py       Strategy4D: the densification engine (gaussians/strategy.py) for 4D
+                     Gaussians: 4D splits, pruning of the never visible
     demote.py        time-invariant 4D Gaussians -> 3D Gaussians of the static layer
     static_layer.py  the frozen static 3D layer (05's checkpoint or PLY in, PLY out)
     render.py        dynamic, static and joint rendering through dshgs.raster; Eq. 7

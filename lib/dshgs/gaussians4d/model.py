@@ -133,7 +133,7 @@ class Gaussians4D:
         return {"means": mean, "covars": cov, "opacities": torch.sigmoid(sel["opacity_logits"]) * marg,
                 "sh": sh, "index": index, "marginal": marg}
 
-    # -- editing (no optimiser here; see densify.py for the optimiser-aware versions) ---
+    # -- editing (no optimiser here; see gaussians/ops.py for the optimiser-aware ones) -
     def subset(self, index: Tensor) -> "Gaussians4D":
         return Gaussians4D({k: self.params[k].detach()[index].clone() for k in PARAM_NAMES},
                            self.sh_degree, self.time_degree, self.time_period, dict(self.extra))

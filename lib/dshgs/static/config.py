@@ -24,7 +24,7 @@ class StaticConfig:
                           "clone/split/prune size thresholds", lo=0, lo_open=True)
     init_opacity: float = param(0.1, "initial opacity", lo=0, hi=1, lo_open=True, hi_open=True)
     random_init: int = param(0, "random grey points added to the SfM ones (uniform in [-1,1]^3)", lo=0)
-    densify_start: int = param(100, "first step that clones/splits/prunes (3DGS: 500)", lo=0)
+    densify_start: int = param(100, "clones/splits/prunes after this step (3DGS: 500)", lo=0)
     densify_stop: int = param(4000, "last step that clones/splits/prunes, at most (3DGS: 15000)", lo=0)
     densify_until: float = param(0.67, "densification ends at this fraction of the planned steps, or at "
                                  "densify_stop if that comes first (3DGS: 0.5)", lo=0, hi=1)

@@ -5,9 +5,9 @@ import math
 
 import pytest
 
-from dshgs.dynamic.budget import (ErrorDrivenBudget, gaussian_ceiling, planned_iterations,
-                                  refine_stop_step, trend)
+from dshgs.dynamic.budget import ErrorDrivenBudget, gaussian_ceiling, refine_stop_step, trend
 from dshgs.dynamic.config import DynamicConfig
+from dshgs.train.budget import planned_iterations
 
 
 @pytest.mark.parametrize("frames, spf, expect", [

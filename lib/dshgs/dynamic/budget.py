@@ -1,7 +1,7 @@
 """Stage 06's budget: how many steps, and how many 4D Gaussians, the movers get.
 
-Steps follow the clip like stage 05's: `steps_per_frame` x training frames within
-[`min_iterations`, `iterations`]; densification ends at `refine_until` of them (or at
+Steps follow the clip by stage 05's rule (train/budget.py: `steps_per_frame` x training
+frames within [`min_iterations`, `iterations`]); densification ends at `refine_until` of them (or at
 `refine_stop`, whichever is first).
 
 The Gaussian cap follows the movers' error instead of a fixed number. It starts at
@@ -34,15 +34,6 @@ from dataclasses import dataclass, field
 from .config import DynamicConfig
 
 TREND_READINGS = 4   # intervals the PSNR trend is fitted over (at least 3 before any growth)
-
-
-def planned_iterations(cfg: DynamicConfig, n_train: int) -> int:
-    """Training steps (before the optional retraining pass): `iterations`, or with
-    steps_per_frame > 0 that many per training frame, within [min_iterations, iterations]."""
-    if cfg.steps_per_frame <= 0:
-        return int(cfg.iterations)
-    want = int(round(cfg.steps_per_frame * n_train))
-    return max(min(want, cfg.iterations), min(cfg.min_iterations, cfg.iterations))
 
 
 def refine_stop_step(cfg: DynamicConfig, planned: int) -> int:

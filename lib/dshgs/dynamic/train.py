@@ -40,9 +40,10 @@ from ..gaussians4d.model import PARAM_NAMES, Gaussians4D
 from ..gaussians4d.render import composite, render_dynamic, render_joint, render_static
 from ..gaussians4d.static_layer import StaticLayer
 from ..progress import LogProgress
-from .budget import ErrorDrivenBudget, planned_iterations, refine_stop_step
+from .budget import ErrorDrivenBudget, refine_stop_step
 from .config import DynamicConfig
 from .scene import DynamicScene
+from ..train.budget import planned_iterations
 from ..train.holdout import split_holdout
 from ..runtime import keep_freed_memory
 from ..train.inputs import as_float_image

@@ -30,6 +30,7 @@ from ..errors import DshgsError
 from .config import StaticConfig
 from ..gaussians.model import GaussianModel
 from ..gaussians.strategy import NEVER, DefaultStrategy
+from ..train.budget import planned_iterations
 from ..train.cameras import Cameras
 from ..runtime import keep_freed_memory
 from ..train.inputs import as_float_image
@@ -116,16 +117,6 @@ class StepTimer:
         m = self.ms_per_step()
         return (", ".join(f"{k} {m[k]:.1f}" for k in self.PARTS)
                 + f"; total {m['total']:.1f}, non-raster {100 * m['non_raster_share']:.0f} %")
-
-
-def planned_iterations(cfg: StaticConfig, n_train: int) -> int:
-    """Steps of the run: `iterations`, or with steps_per_frame > 0 that many per training
-    view (`distinct_views`: a frame, unless frames share one camera), at least
-    min_iterations and at most iterations."""
-    if cfg.steps_per_frame <= 0:
-        return cfg.iterations
-    want = int(round(cfg.steps_per_frame * n_train))
-    return max(min(want, cfg.iterations), min(cfg.min_iterations, cfg.iterations))
 
 
 SAME_VIEW_TOL = 1e-6  # max |viewmat difference| (normalised units) of two frames seen from one camera

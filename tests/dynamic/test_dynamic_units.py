@@ -157,6 +157,9 @@ def test_never_visible_gaussians_are_found_and_pruned():
     assert vis.tolist() == [True, False, False]
     d = Strategy4D(times=times)
     assert d.prune_mask(model.params, d.initialize_state(1.0), step=1).tolist() == [False, True, True]
+    from dshgs.errors import DshgsError
+    with pytest.raises(DshgsError, match="times"):
+        Strategy4D()
 
 
 def test_the_4d_layer_densifies_through_the_3d_engine():

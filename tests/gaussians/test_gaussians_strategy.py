@@ -3,8 +3,10 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
+from dshgs.errors import DshgsError
 from dshgs.gaussians.model import GaussianModel
 from dshgs.gaussians.strategy import DefaultStrategy
 
@@ -131,3 +133,8 @@ def test_relocation_is_bounded_by_its_fraction_and_off_by_default():
         done = strat.step_post_backward(m.params, opts, strat.initialize_state(), step=1,
                                         info=fake_info(g, 6))
         assert (done["cloned"], done["relocated"], len(m.params["means"])) == (cloned, cloned, 6)
+
+
+def test_a_schedule_without_a_period_is_refused():
+    with pytest.raises(DshgsError, match="refine_every"):
+        DefaultStrategy(refine_every=0)

@@ -30,6 +30,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
+from ..errors import DshgsError
 from ..raster.projection import quat_to_rotmat
 from .ops import duplicate, normal, remove, reset_opacity, split
 
@@ -58,6 +59,11 @@ class DefaultStrategy:
 
     LOG_SCALES: ClassVar[str] = "scales"       # [N,>=3] log standard deviations, xyz first
     OPACITIES: ClassVar[str] = "opacities"     # [N] opacity logits
+
+    def __post_init__(self) -> None:
+        if self.refine_every < 1 or self.reset_every < 1:
+            raise DshgsError(f"densification: refine_every ({self.refine_every}) and reset_every "
+                             f"({self.reset_every}) must be at least 1")
 
     def initialize_state(self, scene_scale: float = 1.0) -> dict[str, Any]:
         return {"grad2d": None, "count": None, "radii": None, "scene_scale": float(scene_scale),

@@ -18,6 +18,7 @@ from typing import ClassVar
 import torch
 from torch import Tensor
 
+from ..errors import DshgsError
 from ..gaussians.ops import normal
 from ..gaussians.strategy import DefaultStrategy
 from . import slicing
@@ -30,6 +31,11 @@ class Strategy4D(DefaultStrategy):
 
     LOG_SCALES: ClassVar[str] = "log_scales"
     OPACITIES: ClassVar[str] = "opacity_logits"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.times is None:
+            raise DshgsError("Strategy4D: `times` (the clip's frame times) is needed to prune the never visible")
 
     def split_children(self, params, sel: Tensor) -> dict[str, Tensor]:
         p = {k: params[k].detach() for k in ("means", "times", "log_scales", "q_left", "q_right")}

@@ -7,7 +7,7 @@ import pytest
 
 from dshgs.dynamic.budget import ErrorDrivenBudget, gaussian_ceiling, refine_stop_step, trend
 from dshgs.dynamic.config import DynamicConfig
-from dshgs.train.budget import planned_iterations
+from dshgs.train.schedule import planned_iterations
 
 
 @pytest.mark.parametrize("frames, spf, expect", [

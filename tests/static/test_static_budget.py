@@ -9,7 +9,7 @@ import torch
 
 from dshgs.static.config import StaticConfig
 from dshgs.static.train import distinct_views, early_stop_due
-from dshgs.train.budget import planned_iterations
+from dshgs.train.schedule import planned_iterations
 from test_static_resume import small  # noqa: F401  (the 12-frame 64x36 courtyard fixture)
 
 

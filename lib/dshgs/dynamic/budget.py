@@ -1,6 +1,6 @@
 """Stage 06's budget: how many steps, and how many 4D Gaussians, the movers get.
 
-Steps follow the clip by stage 05's rule (train/budget.py: `steps_per_frame` x training
+Steps follow the clip by stage 05's rule (train/schedule.py: `steps_per_frame` x training
 frames within [`min_iterations`, `iterations`]); densification ends at `refine_until` of them (or at
 `refine_stop`, whichever is first).
 

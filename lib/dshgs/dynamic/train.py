@@ -43,7 +43,7 @@ from ..progress import LogProgress
 from .budget import ErrorDrivenBudget, refine_stop_step
 from .config import DynamicConfig
 from .training_views import DynamicScene
-from ..train.budget import planned_iterations
+from ..train.schedule import planned_iterations
 from ..train.holdout import split_holdout
 from ..runtime import keep_freed_memory
 from ..train.inputs import as_float_image

@@ -30,7 +30,7 @@ from ..errors import DshgsError
 from .config import StaticConfig
 from ..gaussians.model import GaussianModel
 from ..gaussians.strategy import NEVER, DefaultStrategy
-from ..train.budget import planned_iterations
+from ..train.schedule import planned_iterations
 from ..train.cameras import Cameras
 from ..runtime import keep_freed_memory
 from ..train.inputs import as_float_image

@@ -188,6 +188,9 @@ def _sub(old, new):
     return edit
 
 
+# pipeline.yaml holds overrides only: a case adds a params block under a stage's needs line
+S01 = "  01_sam2:\n    needs: [source]\n"
+S03 = "  03_classify:\n    needs: [source, 01_sam2, 02_roma]\n"
 CONFIG_CASES = {
     "unknown_stage": (lambda t: t.replace("\nprofiles:", "\n  07_nope:\n    needs: [source]\n\nprofiles:", 1),
                       ["07_nope", "stage.py", "create it or remove the stage"]),
@@ -199,12 +202,12 @@ CONFIG_CASES = {
                                "    resources: {cpus: 2, mem_gb: 4, gpus: 0, timeout_min: 30}\n    colour: red"),
                           ["colour", "unknown key", "stages.03_classify"]),
     "unknown_resource": (_sub("timeout_min: 30}", "timeout_minutes: 30}"), ["timeout_minutes", "allowed:"]),
-    "unknown_param": (_sub("points_per_side: 16", "points_per_sid: 16"),
+    "unknown_param": (_sub(S01, S01 + "    params: {points_per_sid: 16}\n"),
                       ["points_per_sid", "unknown param", "points_per_side"]),
-    "wrong_type_int": (_sub("points_per_side: 16", "points_per_side: many"),
+    "wrong_type_int": (_sub(S01, S01 + "    params: {points_per_side: many}\n"),
                        ["points_per_side", "must be int", "'many'"]),
-    "wrong_type_float": (_sub("criterion: ratio  #", "tau_ratio: low  #"), ["tau_ratio", "must be float"]),
-    "wrong_type_bool_for_int": (_sub("points_per_side: 16", "points_per_side: true"),
+    "wrong_type_float": (_sub(S03, S03 + "    params: {tau_ratio: low}\n"), ["tau_ratio", "must be float"]),
+    "wrong_type_bool_for_int": (_sub(S01, S01 + "    params: {points_per_side: true}\n"),
                                 ["points_per_side", "must be int"]),
     "wrong_type_source": (_sub("max_side: 480", "max_side: big"), ["source.max_side", "must be"]),
     "needs_mismatch": (_sub("needs: [source, 01_sam2, 02_roma]", "needs: [source, 01_sam2]"),
@@ -289,7 +292,7 @@ def test_tau_out_of_range_is_refused_when_params_resolve(tmp_path, capsys, bad):
 
 
 def test_tau_out_of_range_in_pipeline_yaml_names_it(tmp_path, capsys):
-    cfg = pipeline_copy(tmp_path, _sub("criterion: ratio  #", "tau_density: 1.5  #"))
+    cfg = pipeline_copy(tmp_path, _sub(S03, S03 + "    params: {tau_density: 1.5}\n"))
     src, _ = write_frames(tmp_path / "src")
     assert_one_line_error(run(capsys, src, tmp_path / "art", config=cfg), "tau_density", "out of range")
     assert not (tmp_path / "art").exists()

@@ -24,7 +24,7 @@ SIZE = (64, 36)
 # tiny training, applied only to the stages and params that exist in pipeline.yaml
 TINY = {"05_static": {"iterations": 12, "checkpoint_every": 0, "densify_start": 4, "densify_every": 4,
                       "densify_until": 1.0, "densify_stop": 10, "eval_every": 6, "max_gaussians": 1500},
-        "06_dynamic": {"iterations": 8, "refine_start": 2, "refine_every": 2, "refine_stop": 6,
+        "06_dynamic": {"iterations": 8, "refine_start": 1, "refine_every": 2, "refine_stop": 6,
                        "max_gaussians": 1000, "log_every": 4}}
 
 

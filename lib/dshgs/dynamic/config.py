@@ -46,7 +46,7 @@ class DynamicConfig:
     lr_quats: float = param(1e-3, "Adam rate of the rotations", lo=0)
     lr_opacity: float = param(5e-2, "Adam rate of the opacity logits", lo=0)
     lr_sh: float = param(2.5e-3, "Adam rate of the SH DC (the rest / 20)", lo=0)
-    refine_start: int = param(100, "densification after this step", lo=0)
+    refine_start: int = param(50, "densification after this step (50: the first at step 100)", lo=0)
     refine_stop: int = param(15000, "densification ends here at the latest", lo=0)
     refine_until: float = param(0.75, "... or at this fraction of the planned steps, whichever is first",
                                 lo=0, hi=1)

@@ -69,7 +69,7 @@ def run(ctx):
         {"id": 3, "density": 0.05, "density_rel": 1.1, "ratio": 0.95, "pairs_used": 5, "matches": 400,
          "consistent": 380, "bias_hit": False, "verdict": "static", "why": "density_rel 1.1 >= tau"},
         {"id": 4, "density": 0.0, "density_rel": 0.0, "ratio": None, "pairs_used": 1, "matches": 2,
-         "consistent": 0, "bias_hit": True, "verdict": "unknown", "why": "FAKE-UNKNOWN only 2 matches"},
+         "consistent": 0, "bias_hit": True, "verdict": "undecided", "why": "FAKE-UNDECIDED only 2 matches"},
     ]
     notes = ["K guessed: focal 1.2 x max side", "pair 0-1: FAKE-DEGENERATE degenerate camera motion, classified by homography residual",
              "pair 1-2: essential, 300 inliers"]

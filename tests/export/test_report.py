@@ -59,14 +59,16 @@ def test_full_report_has_every_section_and_every_image_decodes(full):
 def test_warnings_carry_the_logged_degenerate_cases(full):
     p, store, out, scene = full
     warn = html_lib.unescape(section_html((out / "report.html").read_text(), "warnings"))
-    for needle in ("FAKE-UNKNOWN only 2 matches", "FAKE-DEGENERATE", "FAKE-LOGWARN",
+    # an undecided instance (too few matches) is no warning: no evidence is not motion
+    assert "FAKE-UNDECIDED" not in warn
+    for needle in ("FAKE-DEGENERATE", "FAKE-LOGWARN",
                    "1 of 6 frames not registered", "1 of 3 pairs were unusable",
                    "1 of 3 pairs had degenerate camera motion", "K guessed",
                    "from the 'fake' backend, not SAM2", "from the 'fake' matcher, not RoMa"):
         assert needle in warn, needle
     assert "essential, 300 inliers" not in warn  # an ordinary note is not a warning
     n = len(re.findall(r"<li>", warn))
-    assert re.search(r"<h2>Warnings \((\d+)\)</h2>", warn).group(1) == str(n) == "9"
+    assert re.search(r"<h2>Warnings \((\d+)\)</h2>", warn).group(1) == str(n) == "8"
 
 
 def test_metrics_timings_and_classification_are_the_artifacts(full):
@@ -84,6 +86,7 @@ def test_metrics_timings_and_classification_are_the_artifacts(full):
         assert f"<td>{s.name}</td><td>done</td><td>{s.key}</td><td>{fmt(man['wall_seconds'], 1)}</td>" in tim
     cls = section_html(html, "classify")
     assert "τ (tau_density) = <b>0.0100</b>" in cls and "2 of 4 instances dynamic" in cls
+    assert "2 dynamic, 1 static, <b>1 undecided</b>" in cls
     assert "backend <b>fake</b>, 4 instances" in cls
     tr = section_html(html, "training")
     assert "<td>train.psnr</td><td>28.2500</td>" in tr and "<td>psnr</td><td>30.5000</td>" in tr

@@ -73,7 +73,7 @@ def test_verdicts_per_criterion():
     textured_static = InstanceDensity(3, 0.02, 1.2, 0.95, 4, 400, 380)
     for crit, expect in {
         "density": ["dynamic", "dynamic", "static"],
-        "ratio": ["dynamic", "unknown", "static"],
+        "ratio": ["dynamic", "undecided", "static"],
         "both": ["dynamic", "dynamic", "static"],
     }.items():
         p = configure(ClassifyConfig, **{"criterion": crit})
@@ -83,7 +83,7 @@ def test_verdicts_per_criterion():
     for crit in ("density", "both"):
         assert decide(textureless, True, configure(ClassifyConfig, **{"criterion": crit}))[0] == "static"
     assert decide(InstanceDensity(4, np.nan, np.nan, np.nan, 0, 0, 0), False,
-                  ClassifyConfig())[0] == "unknown"
+                  ClassifyConfig())[0] == "undecided"
 
 
 def test_ratio_upper_bound_is_the_wilson_bound():

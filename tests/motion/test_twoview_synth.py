@@ -43,3 +43,10 @@ def test_courtyard_movers_found_and_still_scene_untouched(tmp_path):
     assert J >= 0.80, f"courtyard J {J:.3f} (measured 0.857 with these settings)"
     _, dyn = _run("still", tmp_path)
     assert dyn == 0, f"{dyn} dynamic pixels on the still scene"
+
+
+def test_a_clear_sky_in_a_still_scene_is_never_dynamic(tmp_path):
+    """openair: the still scene under a flat, textureless sky (a quarter of each frame). Too
+    few matches on the sky is no evidence of motion: not one dynamic pixel."""
+    _, dyn = _run("openair", tmp_path)
+    assert dyn == 0, f"{dyn} dynamic pixels on the open-air still scene"

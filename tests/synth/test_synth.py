@@ -66,6 +66,8 @@ def _reference_depth(meta: dict, K, w2c, W, H, frame: int, moving: bool = True):
         n, q = np.array(p["normal"]), np.array(p["point"])
         with np.errstate(divide="ignore", invalid="ignore"):
             t = ((q - origin) @ n) / (d @ n)
+            if p.get("z_max") is not None:  # a wall of finite height (openair): the sky above
+                t = np.where(origin[2] + t * d[..., 2] <= p["z_max"], t, np.inf)
         best = np.where((t > 0) & (t < best), t, best)
     for b in meta["boxes"]:
         if b["moving"] and not moving:
@@ -117,7 +119,8 @@ def test_layout_sizes_and_intrinsics(scenes, name):
         assert set(np.unique(m)) <= {0, 255}
     depth = _load(scene, "depth", 0)
     assert depth.shape == (H, W) and depth.dtype == np.float32
-    assert np.isfinite(depth).all() and depth.min() > 0.5
+    # finite but for the sky (openair's, at infinity: +inf, never NaN)
+    assert (np.isfinite(depth) | ((depth == np.inf) & (name == "openair"))).all() and depth.min() > 0.5
     meta = json.loads((scene / "scene.json").read_text())
     assert meta["scene"] == name and meta["seed"] == 0 and meta["frames"] == FRAMES
     assert np.linalg.norm(meta["light_direction"]) == pytest.approx(1.0)
@@ -163,6 +166,25 @@ def test_still_is_the_courtyard_without_movers(scenes):
                   ).mean() > 10
 
 
+def test_openair_is_the_still_scene_under_a_flat_sky(scenes):
+    """openair: still's camera path, nothing moves, walls 3 m high; every pixel whose centre
+    ray passes over them is the sky colour exactly (no texture, no shading), at infinity."""
+    air, still = scenes["openair"], scenes["still"]
+    np.testing.assert_array_equal(_cameras(air)[2], _cameras(still)[2])
+    meta = json.loads((air / "scene.json").read_text())
+    sky = np.round(np.array(meta["sky"]) * 255)
+    walls = [p for p in meta["planes"] if p["name"] != "ground"]
+    assert all(p["z_max"] == 3.0 for p in walls) and not [b for b in meta["boxes"] if b["moving"]]
+    for i in range(FRAMES):
+        depth, frame = _load(air, "depth", i), _load(air, "frames", i)
+        inf = np.isinf(depth)
+        assert 0.1 < inf.mean() < 0.5, inf.mean()  # a real share of the frame is sky
+        # supersamples of a sky pixel may clip a wall top at its edge: the interior is exact
+        core = cv2.erode(inf.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        assert np.abs(frame[core].astype(float) - sky).max() <= 0.5
+        assert not _load(air, "masks", i).any()
+
+
 def test_tripod_camera_is_fixed_and_one_object_moves(scenes):
     scene = scenes["tripod"]
     _, _, w2c = _cameras(scene)
@@ -196,6 +218,9 @@ def test_depth_matches_float64_reference_through_cameras_json(scenes, name):
     for i in range(FRAMES):
         ref = _reference_depth(meta, K, w2c[i], W, H, i)
         depth = _load(scene, "depth", i).astype(np.float64)
+        sky = np.isinf(ref)
+        assert np.array_equal(np.isinf(depth), sky), f"frame {i}: the sky differs"
+        depth, ref = np.where(sky, 1.0, depth), np.where(sky, 1.0, ref)
         rel = np.abs(depth - ref) / ref
         # edge pixels may round to the other side of a box edge
         assert (rel < 1e-6).mean() > 0.9995, f"frame {i}: {(rel >= 1e-6).sum()} pixels off"

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-VERDICT_COLOURS = {"dynamic": "#d32f2f", "static": "#1976d2", "unknown": "#9e9e9e"}
+VERDICT_COLOURS = {"dynamic": "#d32f2f", "static": "#1976d2", "undecided": "#9e9e9e"}
 STAGE_COLOURS = {"05_static": "#1976d2", "06_dynamic": "#d32f2f"}
 
 
@@ -122,7 +122,7 @@ def plot_densities(instances: list[dict], tau: float | None, key: str = "density
     vals = np.array([r[key] for r in rows], float)
     floor = max(vals[vals > 0].min() / 10 if (vals > 0).any() else 1e-6, 1e-9)
     for verdict, colour in VERDICT_COLOURS.items():
-        idx = [i for i, r in enumerate(rows) if r.get("verdict", "unknown") == verdict]
+        idx = [i for i, r in enumerate(rows) if r.get("verdict", "undecided") == verdict]
         if idx:
             ax.scatter(idx, np.maximum(vals[idx], floor), c=colour, s=22, label=f"{verdict} ({len(idx)})")
     if tau is not None and tau > 0:

@@ -319,13 +319,9 @@ def _classify(r: _Report) -> str:
         parts.append(table(cols, rows))
         if len(ordered) > MAX_INSTANCE_ROWS:
             parts.append(f"<p class=\"small\">{len(ordered) - MAX_INSTANCE_ROWS} more instances in scores.json.</p>")
-        unknown = [x for x in instances if x.get("verdict") == "unknown"]
-        for x in unknown[:MAX_LISTED]:
-            r.warn("03_classify", f"instance {x.get('id')}: verdict unknown ({x.get('why') or 'no reason given'}); "
-                                  "written as static")
-        if len(unknown) > MAX_LISTED:
-            rest = ", ".join(str(x.get("id")) for x in unknown[MAX_LISTED:])
-            r.warn("03_classify", f"{len(unknown) - MAX_LISTED} more instances with verdict unknown (ids {rest})")
+        n = {v: sum(x.get("verdict") == v for x in instances) for v in ("dynamic", "static", "undecided")}
+        parts.append(f"<p>{n['dynamic']} dynamic, {n['static']} static, <b>{n['undecided']} undecided</b> "
+                     "(too few matches to judge, written as static: no evidence is not motion).</p>")
     else:
         parts.append(missing("scores.json lists no instances"))
     flagged = [n for n in d["notes"] if NOTE_WORDS.search(n)]
@@ -404,6 +400,15 @@ def _sfm(r: _Report) -> str:
             if v:
                 for w in (v if isinstance(v, list) else [v]):
                     r.warn("04_sfm", f"{k}: {w}" if not isinstance(w, str) or k != "warnings" else w)
+    ver = read_json_or_none(a04 / "verify.json")
+    vc = ver.get("counts") if isinstance(ver, dict) and isinstance(ver.get("counts"), dict) else None
+    if vc is not None:
+        parts.append(f"<h3>Multi-view verification</h3><p>regions: {fmt(vc.get('dynamic'))} dynamic, "
+                     f"{fmt(vc.get('static'))} static, <b>{fmt(vc.get('undecided'))} undecided</b> (too few "
+                     "tracks to judge: stage 03's verdict stands, and only positive evidence made that "
+                     "dynamic).</p>")
+    elif isinstance(ver, dict) and isinstance(ver.get("skipped"), str):
+        parts.append(f"<h3>Multi-view verification</h3><p>skipped: {esc(ver['skipped'])}</p>")
     norm = read_json_or_none(a04 / "normalization.json")
     if isinstance(norm, dict):
         parts.append("<h3>normalization.json</h3>" + table(["field", "value"], _scalars(norm)))

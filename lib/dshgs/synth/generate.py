@@ -6,7 +6,7 @@ OUT/masks/00000.png       0/255: a moving object is seen by at least one supersa
 OUT/background/00000.png  the same camera without the moving objects and their shadows
 OUT/shadows/00000.png     0/255: a moving object's shadow darkens the static scene there
                           (outside masks | shadows, frames == background exactly)
-OUT/depth/00000.npy       float32 [H,W], metric z-depth of the frame at pixel centres
+OUT/depth/00000.npy       float32 [H,W], metric z-depth of the frame at pixel centres (+inf: the sky)
 OUT/cameras.json          {"width","height","fps","K","frames":[{"file","world_to_camera"}]}
                           OpenCV axes, COLMAP pixel convention (README "Data layouts")
 OUT/scene.json            generator, scene, seed, light, primitives and per-frame
@@ -61,7 +61,8 @@ def scene_description(spec: SceneSpec) -> dict:
     """The scene.json content: what was rendered, in world coordinates (z up, metres).
 
     boxes: {"name", "moving", "half_extents" [3], "object_to_world": [F or 1][4][4],
-    "texture"}; planes: {"name", "point", "normal", "u_axis", "v_axis", "texture"};
+    "texture"}; planes: {"name", "point", "normal", "u_axis", "v_axis", "texture", "z_max"
+    (a wall's height; null: infinite)}; sky: RGB [3] of a ray that hits nothing, or null;
     light_direction: unit vector towards the light; radiance = albedo * (ambient +
     diffuse * max(n . light, 0) * lit), averaged over samples_per_side**2 supersamples.
     """
@@ -76,8 +77,10 @@ def scene_description(spec: SceneSpec) -> dict:
         "diffuse": spec.diffuse,
         "planes": [{"name": p.name, "point": p.point.tolist(), "normal": p.normal.tolist(),
                     "u_axis": p.u_axis.tolist(), "v_axis": p.v_axis.tolist(),
-                    "texture": p.texture.describe()} for p in spec.planes],
+                    "texture": p.texture.describe(),
+                    "z_max": None if p.z_max == float("inf") else float(p.z_max)} for p in spec.planes],
         "boxes": [box(b) for b in [*spec.static_boxes, *spec.movers]],
+        "sky": None if spec.sky is None else spec.sky.tolist(),
     }
 
 

@@ -123,6 +123,8 @@ def _render_rays(spec: SceneSpec, index: int, origin: np.ndarray, dirs: np.ndarr
                           ndotl > 0)
     lit_static = ~blocked_by[0]
     background = albedo * (spec.ambient + spec.diffuse * (ndotl * lit_static))[:, None]
+    if spec.sky is not None:  # a ray that hits nothing sees the sky, unlit and at infinity
+        background[id_static < 0] = spec.sky
     frame = background.copy()
     covered = np.zeros(len(sample_dirs), dtype=bool)
     shadowed = np.zeros(len(sample_dirs), dtype=bool)
@@ -160,6 +162,9 @@ def _nearest(prims: list, poses: list, origin: np.ndarray, dirs: np.ndarray
     for k, (prim, pose) in enumerate(zip(prims, poses)):
         if isinstance(prim, Plane):
             t = intersect_plane(origin, dirs, prim.point, prim.normal)
+            if np.isfinite(prim.z_max):  # a wall of finite height: above it the ray goes on
+                with np.errstate(invalid="ignore"):
+                    t = np.where(origin[2] + t * dirs[:, 2] <= prim.z_max, t, np.inf)
         else:
             if unit is None:
                 unit = dirs / np.sqrt(np.einsum("ij,ij->i", dirs, dirs))[:, None]
@@ -175,7 +180,8 @@ def _surface(prims: list, poses: list, ids: np.ndarray, points: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
     """Albedo [N,3] and unit normal [N,3] at `points` [N,3] lying on prims[ids].
 
-    A point that hit nothing (id -1; only an exactly vertical ray can) is black.
+    A point that hit nothing (id -1: an exactly vertical ray, or the sky over walls of
+    finite height) is black here; the caller gives it the scene's sky colour.
     """
     albedo = np.zeros_like(points)
     normal = np.zeros_like(points)

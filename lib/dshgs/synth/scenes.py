@@ -20,10 +20,13 @@ Hard cases for the motion classifier (motion-notes.md), same room and light:
             room, the static boxes parked along it: a car ahead drives away in the camera's
             lane (its motion is along the epipolar lines through the epipole at the image
             centre) and a car in the other lane comes towards the camera.
+  openair   the still scene with walls OPENAIR_WALL_M high under a clear sky: a uniform,
+            textureless colour at infinity over the top of every frame. Nothing moves;
+            the sky gives no matches to judge, and that must never read as motion.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -31,13 +34,15 @@ from ..errors import DshgsError
 from .geometry import intrinsics, look_at, yaw_pose
 from .textures import LATTICE, Texture, random_texture
 
-SCENES = ("courtyard", "still", "tripod", "parallel", "parallax", "street")
+SCENES = ("courtyard", "still", "tripod", "parallel", "parallax", "street", "openair")
 FPS = 10.0
 HFOV_DEG = 60.0
 STREET_FOCAL = 0.67  # x the width: the wide lens of a dash or phone camera (~74 deg across)
 # Direction *towards* the light (world, unit): 35 degrees up on the left, a little
 # behind the camera, so shadows fall to the right of the objects (about 1.3 times
 # their height long), beside them in the view instead of hidden behind them.
+OPENAIR_WALL_M = 3.0  # the openair scene's wall height (metres)
+SKY_RGB = np.array([0.55, 0.70, 0.90])  # its clear sky: one flat colour, no texture at all
 LIGHT = np.array([-0.8, -0.15, 0.6]) / np.linalg.norm([-0.8, -0.15, 0.6])
 AMBIENT = 0.45  # radiance = albedo * (AMBIENT + DIFFUSE * max(n . light, 0) * lit)
 DIFFUSE = 0.9
@@ -45,10 +50,11 @@ DIFFUSE = 0.9
 
 @dataclass
 class Plane:
-    """An infinite textured plane: points p with (p - point) . normal = 0.
+    """A textured plane: points p with (p - point) . normal = 0, up to z <= z_max.
 
     normal [3] faces into the room (towards the camera); u_axis, v_axis [3] span the
-    plane and define texture coordinates (metres from `point`).
+    plane and define texture coordinates (metres from `point`). z_max: a wall's height
+    (inf: the plane is infinite; above it a ray goes on, to the sky).
     """
 
     name: str
@@ -57,6 +63,7 @@ class Plane:
     u_axis: np.ndarray
     v_axis: np.ndarray
     texture: Texture
+    z_max: float = float("inf")
 
 
 @dataclass
@@ -99,6 +106,7 @@ class SceneSpec:
     planes: list[Plane]
     static_boxes: list[Box]
     movers: list[Box] = field(default_factory=list)
+    sky: np.ndarray | None = None  # RGB [3] in [0,1] of a ray that hits nothing (None: black)
 
     @property
     def frames(self) -> int:
@@ -124,8 +132,12 @@ def build_scene(name: str, frames: int = 40, size: tuple[int, int] = (256, 144),
     table = rng.uniform(0.0, 1.0, size=(LATTICE, LATTICE))
     planes = _room(rng, table)
     static_boxes = _static_boxes(rng, table)
-    movers = _movers(rng, table, s, count={"courtyard": 2, "still": 0, "tripod": 1,
-                                           "parallel": 2, "parallax": 2, "street": 0}[name])
+    movers = _movers(rng, table, s, count={"courtyard": 2, "still": 0, "tripod": 1, "parallel": 2,
+                                           "parallax": 2, "street": 0, "openair": 0}[name])
+    sky = None
+    if name == "openair":
+        planes = [p if p.name == "ground" else replace(p, z_max=OPENAIR_WALL_M) for p in planes]
+        sky = SKY_RGB.copy()
     if name == "parallel":
         movers = [_parallel_mover(rng, table, s), movers[1]]
     elif name == "parallax":
@@ -148,7 +160,7 @@ def build_scene(name: str, frames: int = 40, size: tuple[int, int] = (256, 144),
     return SceneSpec(name=name, seed=int(seed), width=width, height=height, fps=FPS,
                      K=intrinsics(width, height, hfov), world_to_camera=w2c,
                      light=LIGHT.copy(), ambient=AMBIENT, diffuse=DIFFUSE, planes=planes,
-                     static_boxes=static_boxes, movers=movers)
+                     static_boxes=static_boxes, movers=movers, sky=sky)
 
 
 def _courtyard_camera(s: float) -> np.ndarray:

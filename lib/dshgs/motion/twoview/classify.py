@@ -10,11 +10,12 @@ every frame it appears in:
   criterion "density": dynamic iff density_rel < tau_density and not in the bias set
                        (the paper's Eq. 1, density normalised by the frame's density);
   criterion "ratio":   dynamic iff ratio < tau_ratio (needs >= min_instance_matches matches,
-                       else "unknown"); the bias set is not needed, low texture does not lower
+                       else "undecided"); the bias set is not needed, low texture does not lower
                        a ratio;
   criterion "both":    dynamic iff density_rel < tau_density and (ratio < tau_ratio when there
                        are enough matches to trust it, else not in the bias set).
-"unknown" instances (never seen by a usable pair, too few matches) are written as static.
+"undecided" instances (never seen by a usable pair, too few matches to judge) are written as
+static and counted in scores.json: no evidence is not motion.
 """
 from __future__ import annotations
 
@@ -127,7 +128,7 @@ def decide(d, bias_hit: bool, p: ClassifyConfig) -> tuple[str, str]:
 def _decide(d, bias_hit: bool, p: ClassifyConfig) -> tuple[str, str]:
     """decide() before the bias veto."""
     if d.pairs_used == 0:
-        return "unknown", "not seen by any usable pair"
+        return "undecided", "not seen by any usable pair"
     crit = p.criterion
     enough = d.n_all >= p.min_instance_matches
     low_d = d.density_rel < p.tau_density
@@ -143,7 +144,7 @@ def _decide(d, bias_hit: bool, p: ClassifyConfig) -> tuple[str, str]:
         return ("dynamic" if low_d else "static"), dens_txt
     if crit == "ratio":
         if not enough:
-            return "unknown", f"only {d.n_all} matches inside (< {p.min_instance_matches})"
+            return "undecided", f"only {d.n_all} matches inside (< {p.min_instance_matches})"
         return ("dynamic" if low_r else "static"), ratio_txt + f" ({d.n_cons}/{d.n_all})"
     # both
     if not low_d:
@@ -329,7 +330,7 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
         fine, dyn_area, inst_area, sure_static = fine_masks(
             id_maps, sides, n_ids, image, scale_xy, superpixel_px=p.superpixel_px,
             window=p.window, shrink=p.shrink, tau_ratio=p.tau_ratio,
-            gate=p.fine_gate, static_ratio=p.union_static_ratio)
+            gate=p.fine_gate, static_ratio=p.union_static_ratio, min_prior_matches=p.min_instance_matches)
         notes.append(f"fine candidates: superpixels of {p.superpixel_px} px inside each "
                      f"instance, ratio shrunk towards the instance's over +-{p.window} frames")
 
@@ -347,7 +348,8 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
         elif fine is not None:  # the verdict summarises its fine candidates (the masks use those)
             frac = float(dyn_area[k] / max(inst_area[k], 1))
             row["dynamic_frac"] = frac
-            verdict = "dynamic" if frac >= 0.5 else ("static" if d.pairs_used else "unknown")
+            judged = d.pairs_used and d.n_all >= p.min_instance_matches
+            verdict = "dynamic" if frac >= 0.5 else ("static" if judged else "undecided")
             why = (f"{100 * frac:.0f}% of its pixels in dynamic fine candidates (ratio < "
                    f"{p.tau_ratio}); whole-track ratio {d.ratio:.2f} ({d.n_cons}/{d.n_all})")
             if verdict == "dynamic" and bh and p.bias_veto:

@@ -27,12 +27,21 @@ def write_result(result: ClassifyResult, out: Path, frames: int, progress=lambda
                                                   "params": dataclasses.asdict(result.params),
                                                   "notes": result.notes,
                                                   "focal_self_calibration": result.focal,
+                                                  "counts": verdict_counts(result.scores),
                                                   "instances": result.scores}))
     io.write_json(out / "pairs.json", io.json_safe({"pairs": result.pairs}))
     plot_densities(result.scores, result.params, out / "densities.png")
     models = [p["model"] for p in result.pairs]
     return {"instances": len(result.scores), "dynamic_instances": len(result.dynamic),
+            "undecided_instances": verdict_counts(result.scores)["undecided"],
             "dynamic_px_per_frame": dyn_px / max(frames, 1),
             "pairs": len(models), "pairs_homography": models.count("homography"),
             "pairs_unusable": models.count("unusable"),
             "focal_self_calibrated": None if not result.focal else result.focal["focal"]}
+
+
+def verdict_counts(scores: list[dict]) -> dict:
+    """{"dynamic", "static", "undecided"}: instances per verdict. Undecided ones (too few
+    matches to judge) are written as static: no evidence is not motion."""
+    verdicts = [r["verdict"] for r in scores]
+    return {v: verdicts.count(v) for v in ("dynamic", "static", "undecided")}

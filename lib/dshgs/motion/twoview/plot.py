@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-_COLORS = {"dynamic": "tab:red", "static": "tab:blue", "unknown": "tab:gray"}
+_COLORS = {"dynamic": "tab:red", "static": "tab:blue", "undecided": "tab:gray"}
 
 
 def plot_densities(scores: list[dict], params, path: Path) -> None:

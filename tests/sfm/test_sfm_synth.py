@@ -103,6 +103,13 @@ def test_outputs_follow_the_agreed_formats(courtyard):
         T = np.asarray(fr["world_to_camera"])
         assert T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1])
         np.testing.assert_allclose(T[:3], im.cam_from_world().matrix(), atol=1e-12)
+        # its support is the model's own: observations and their mean reprojection error
+        errs = [np.linalg.norm(p.xy - rec.cameras[im.camera_id].img_from_cam(
+                    im.cam_from_world() * rec.points3D[p.point3D_id].xyz))
+                for p in im.points2D if p.has_point3D()]
+        assert fr["observations"] == len(errs) > 30 and fr["confidence"] == "ok"
+        assert fr["reprojection_error_px"] == pytest.approx(np.mean(errs), rel=1e-6)
+    assert cams["K_source"] == "estimated"  # a guessed K, refined by bundle adjustment
     # normalization puts every camera and the bulk of the points in the unit sphere
     norm = io.read_json(out / "normalization.json")
     c, s = np.array(norm["center"]), norm["scale"]

@@ -399,3 +399,20 @@ def test_mapping_ladder_holds_a_guessed_K_after_a_bogus_self_calibration(monkeyp
     reconstruction._map_with_retries(p, 40, tmp_path / "db", tmp_path, tmp_path, guess, 10,
                                      {"warnings": [], "timings_s": {}}, logging.getLogger("test"))
     assert calls == [(0, True), (1, True), (2, True)]
+
+
+def test_pose_confidence_flags_weak_and_interpolated_frames_and_k_provenance():
+    from dshgs.sfm.reconstruction import k_provenance, pose_confidence
+
+    sources = ["sfm", "sfm", "registered", "interpolated", None, "sfm", "sfm"]
+    obs = [400, 380, 50, 0, 0, 90, 29]
+    # median of the registered frames' support 90 -> floor max(30, 22.5): 29 is weak
+    assert pose_confidence(sources, obs) == ["ok", "ok", "ok", "interpolated", "none", "ok", "weak"]
+    # median 400 -> floor max(30, 100): a frame on 50 observations is weak beside them
+    assert pose_confidence(["sfm"] * 4, [400, 400, 420, 50]) == ["ok", "ok", "ok", "weak"]
+    assert pose_confidence(["sfm", "sfm"], [29, 31]) == ["weak", "ok"]   # the absolute floor, 30
+    assert pose_confidence([None, "interpolated"], [0, 0]) == ["none", "interpolated"]
+    assert k_provenance({"K_source": "source", "refined": False}) == "given"
+    assert k_provenance({"K_source": "source", "refined": True}) == "estimated"   # refine_intrinsics
+    assert k_provenance({"K_source": "guess", "refined": True}) == "estimated"
+    assert k_provenance({"K_source": "guess", "refined": False}) == "guessed"    # held at the guess

@@ -381,6 +381,19 @@ def _sfm(r: _Report) -> str:
     if guessed:
         shown = ", ".join(guessed[:20]) + (f" and {len(guessed) - 20} more" if len(guessed) > 20 else "")
         r.warn("04_sfm", f"{len(guessed)} of {len(frames)} frames have only an interpolated pose: {shown}")
+    weak = [Path(str(f.get("file", i))).stem for i, f in enumerate(frames)
+            if isinstance(f, dict) and f.get("confidence") == "weak"]
+    if weak:
+        shown = ", ".join(weak[:20]) + (f" and {len(weak) - 20} more" if len(weak) > 20 else "")
+        r.warn("04_sfm", f"{len(weak)} of {len(frames)} frames registered on weak support (few "
+                         f"observations; cameras.json confidence 'weak'): {shown}")
+    if isinstance(cams, dict) and isinstance(cams.get("K_source"), str):
+        k_src = cams["K_source"]
+        parts.append(f"<p>intrinsics: <b>{esc(k_src)}</b>"
+                     + (f", focal {fmt(cams['K'][0][0], 1)} px" if isinstance(cams.get("K"), list) else "") + ".</p>")
+        if k_src == "guessed":
+            r.warn("04_sfm", "the focal length is a guess the clip could not refine (K_source 'guessed'): "
+                             "give the intrinsics if you know them")
     if unreg:
         shown = ", ".join(unreg[:20]) + (f" and {len(unreg) - 20} more" if len(unreg) > 20 else "")
         parts.append(f"<p>Not registered: {esc(shown)}.</p>")

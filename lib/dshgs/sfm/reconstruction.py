@@ -593,14 +593,54 @@ def complete_poses(result: SfmResult) -> tuple[list[np.ndarray | None], list[str
 
 def cameras_json(result: SfmResult) -> dict:
     """The scene layout's cameras.json for every input frame, each with its "pose_source"
-    (sfm | registered | interpolated; world_to_camera null only when nothing registered);
-    K from the recovered camera, plus its full COLMAP model."""
+    (sfm | registered | interpolated; world_to_camera null only when nothing registered),
+    its support (observations, mean reprojection error) and a "confidence" (pose_confidence);
+    K from the recovered camera with its provenance ("K_source": given | estimated | guessed),
+    plus its full COLMAP model."""
     cam = next(iter(result.reconstruction.cameras.values()))
     poses, sources = complete_poses(result)
+    support = {Path(r["file"]).name: r for r in result.registration.get("frames", [])}
+    rows = [support.get(Path(f).name, {}) for f in result.frame_files]
+    obs = [r.get("observations", 0) for r in rows]
+    conf = pose_confidence(sources, obs)
     return {"width": result.size[0], "height": result.size[1], "fps": result.fps, "K": K_of(cam).tolist(),
+            "K_source": k_provenance(result.registration.get("camera", {})),
             "colmap_camera": {"model": cam.model.name, "params": [float(v) for v in cam.params]},
-            "frames": [{"file": f, "world_to_camera": None if T is None else T.tolist(), "pose_source": src}
-                       for f, T, src in zip(result.frame_files, poses, sources)]}
+            "frames": [{"file": f, "world_to_camera": None if T is None else T.tolist(), "pose_source": src,
+                        "observations": int(n), "reprojection_error_px": r.get("reprojection_error_px_mean"),
+                        "confidence": c}
+                       for f, T, src, n, r, c in zip(result.frame_files, poses, sources, obs, rows, conf)]}
+
+
+# a registered frame is "weak" when its pose rests on fewer observations than this, or than
+# this share of the clip's median frame: PnP needs a handful, a pose worth trusting far more
+WEAK_MIN_OBSERVATIONS, WEAK_MEDIAN_SHARE = 30, 0.25
+
+
+def pose_confidence(sources: list[str | None], observations: list[int]) -> list[str]:
+    """Per frame: "ok" (registered with the support of the clip's other frames), "weak"
+    (registered on few observations: WEAK_*), "interpolated" (no observation: a pose
+    interpolated in time) or "none" (no pose). A flag, not a filter: weak frames stay in."""
+    reg = [n for s, n in zip(sources, observations) if s in ("sfm", "registered")]
+    floor = max(WEAK_MIN_OBSERVATIONS, WEAK_MEDIAN_SHARE * float(np.median(reg))) if reg else 0.0
+    out = []
+    for s, n in zip(sources, observations):
+        if s is None:
+            out.append("none")
+        elif s == "interpolated":
+            out.append("interpolated")
+        else:
+            out.append("ok" if n >= floor else "weak")
+    return out
+
+
+def k_provenance(camera: dict) -> str:
+    """How the intrinsics came about: "given" (the source's K, kept), "estimated" (a guess
+    refined by bundle adjustment, or a given K refined on request: refine_intrinsics) or
+    "guessed" (a guess held: refining it came out bogus)."""
+    if camera.get("K_source") == "source":
+        return "estimated" if camera.get("refined") else "given"
+    return "estimated" if camera.get("refined") else "guessed"
 
 
 def split_timings(obj):

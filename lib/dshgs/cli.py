@@ -146,12 +146,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--wait", action="store_true", help="wait until every job finished and report")
 
     y = add("synth", help="make a synthetic scene with exact ground truth")
-    y.add_argument("scene", help="courtyard, still, tripod, parallel (a mover along the epipolar lines) or "
-                   "parallax (near static structure, sideways dolly)")
+    y.add_argument("scene", help="courtyard, still, tripod, parallel (a mover along the epipolar lines), "
+                   "parallax (near static structure, sideways dolly), street (a wide lens driving down "
+                   "a street) or openair (the still scene under a clear sky)")
     y.add_argument("--out", required=True)
     y.add_argument("--frames", type=int, default=40)
     y.add_argument("--size", default="256x144", help="WxH")
     y.add_argument("--seed", type=int, default=0)
+    y.add_argument("--focal", type=float, default=None,
+                   help="the lens as a multiple of the width (e.g. 0.6: a wide phone camera); default: the scene's")
     return ap
 
 
@@ -357,7 +360,8 @@ def cmd_synth(args) -> int:
         w, h = (int(x) for x in args.size.lower().split("x"))
     except ValueError:
         raise DshgsError(f"--size {args.size!r}: expected WxH, e.g. 256x144") from None
-    out = generate(args.scene, Path(args.out), frames=args.frames, size=(w, h), seed=args.seed)
+    out = generate(args.scene, Path(args.out), frames=args.frames, size=(w, h), seed=args.seed,
+                   focal=args.focal)
     print(f"wrote {args.scene} ({args.frames} frames, {w}x{h}) to {out}")
     return 0
 

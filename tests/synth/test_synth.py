@@ -462,3 +462,16 @@ def test_object_ids_agree_with_the_rendered_masks_and_depth(name):
         assert on.sum() > 100
         np.testing.assert_allclose(r.depth.ravel()[on], tg[on], rtol=1e-4)
     assert set(range(n_static + 1, n_static + len(spec.movers) + 1)) <= seen   # every mover seen
+
+
+def test_focal_sets_the_lens_as_a_multiple_of_the_width():
+    """--focal replaces a scene's lens (what eval_focal.py renders the wide-lens cases with):
+    K's focal is exactly focal x the width, the camera path is unchanged."""
+    own = build_scene("street", frames=3, size=(96, 54))
+    for f in (0.6, 0.8):
+        spec = build_scene("street", frames=3, size=(96, 54), focal=f)
+        assert spec.K[0, 0] == pytest.approx(f * 96, rel=1e-12) and spec.K[1, 1] == spec.K[0, 0]
+        np.testing.assert_array_equal(spec.world_to_camera, own.world_to_camera)
+    assert own.K[0, 0] == pytest.approx(0.67 * 96, rel=1e-9)   # the street's own wide lens
+    with pytest.raises(DshgsError, match="--focal"):
+        build_scene("street", frames=3, focal=0.0)

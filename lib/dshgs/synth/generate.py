@@ -35,15 +35,17 @@ FORMAT_VERSION = 1
 
 
 def generate(scene: str, out: Path, frames: int = 40, size: tuple[int, int] = (256, 144),
-             seed: int = 0, samples_per_side: int = 2, progress: bool | None = None) -> Path:
+             seed: int = 0, samples_per_side: int = 2, progress: bool | None = None,
+             focal: float | None = None) -> Path:
     """Render scene `scene` (one of SCENES) into folder `out`; return `out`.
 
     size is (width, height) in pixels. `out` must not exist, be empty, or hold an
     earlier `dshgs synth` output of the same scene (which is replaced). progress:
-    show a progress bar (None: only on a terminal).
+    show a progress bar (None: only on a terminal). focal: the lens, x the width (None:
+    the scene's own; see build_scene).
     """
     out = Path(out)
-    spec = build_scene(scene, frames=frames, size=size, seed=seed)
+    spec = build_scene(scene, frames=frames, size=size, seed=seed, focal=focal)
     _check_target(out, scene)
     out.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=f".{out.name}.synth-", dir=out.parent))

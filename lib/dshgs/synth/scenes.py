@@ -114,8 +114,10 @@ class SceneSpec:
 
 
 def build_scene(name: str, frames: int = 40, size: tuple[int, int] = (256, 144),
-                seed: int = 0) -> SceneSpec:
-    """The scene `name` (one of SCENES) with `frames` frames of size (width, height)."""
+                seed: int = 0, focal: float | None = None) -> SceneSpec:
+    """The scene `name` (one of SCENES) with `frames` frames of size (width, height).
+    focal: the lens as a multiple of the width (0.6: a wide phone or dash camera), in place
+    of the scene's own (HFOV_DEG; street: STREET_FOCAL)."""
     if name not in SCENES:
         raise DshgsError(f"synth: unknown scene {name!r}; use one of {', '.join(SCENES)}")
     if int(frames) < 1:
@@ -125,6 +127,8 @@ def build_scene(name: str, frames: int = 40, size: tuple[int, int] = (256, 144),
         raise DshgsError(f"synth: --size must be at least 2x2, got {width}x{height}")
     if int(seed) < 0:
         raise DshgsError(f"synth: --seed must be 0 or more, got {seed}")
+    if focal is not None and not 0.1 <= float(focal) <= 10.0:
+        raise DshgsError(f"synth: --focal is a multiple of the width in [0.1, 10], got {focal}")
     frames = int(frames)
     s = np.linspace(0.0, 1.0, frames) if frames > 1 else np.zeros(1)
 
@@ -157,6 +161,8 @@ def build_scene(name: str, frames: int = 40, size: tuple[int, int] = (256, 144),
         w2c = np.repeat(look_at([-0.75, -6.5, 1.6], [-0.75, 3.0, 0.7])[None], frames, axis=0)
     else:
         w2c = np.stack([_courtyard_camera(si) for si in s])
+    if focal is not None:
+        hfov = float(np.degrees(2 * np.arctan(0.5 / float(focal))))
     return SceneSpec(name=name, seed=int(seed), width=width, height=height, fps=FPS,
                      K=intrinsics(width, height, hfov), world_to_camera=w2c,
                      light=LIGHT.copy(), ambient=AMBIENT, diffuse=DIFFUSE, planes=planes,

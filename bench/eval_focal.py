@@ -1,0 +1,94 @@
+"""Poses and focal length from video frames alone (issue 42): synth scenes rendered with a
+known lens, given to the pipeline as a plain folder of frames (no intrinsics), run through
+04_sfm; the recovered cameras against the exact ground truth.
+
+    .venv/bin/python bench/eval_focal.py                        # street at 0.6 / 0.8, courtyard at 0.6
+    .venv/bin/python bench/eval_focal.py --cases street:0.6 --frames 24
+
+Per case: frames registered (and how: cameras.json's pose_source and confidence), K_source,
+the focal error (04's K against the truth) and 03's self-calibrated focal, rotation error
+and ATE after a Sim3 alignment (dshgs.eval.pose), and the seconds of 01-04. Writes
+bench/results/focal.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH_TIMEOUT_S = 3600
+CASES = ("street:0.6", "street:0.8", "courtyard:0.6")
+
+
+def dshgs(*args: str) -> None:
+    exe = Path(sys.executable).with_name("dshgs")
+    subprocess.run([str(exe), *args, "--no-progress"] if args[0] == "run" else [str(exe), *args],
+                   check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def artifact(store: Path, name: str, stage: str) -> Path:
+    return next(p for p in (store / name / stage).iterdir() if (p / "manifest.json").is_file())
+
+
+def run_case(scene: str, focal: float, frames: int, size: str, work: Path) -> dict:
+    from dshgs import io
+    from dshgs.eval.pose import pose_errors
+
+    gt_dir = work / f"{scene}_{focal}"
+    dshgs("synth", scene, "--out", str(gt_dir), "--frames", str(frames), "--size", size, "--focal", str(focal))
+    src = work / f"{scene}_{focal}_frames"  # the frames alone: what a casual video gives
+    shutil.copytree(gt_dir / "frames", src)
+    store, name = work / "art", f"{scene}-{focal}"
+    t0 = time.perf_counter()
+    dshgs("run", str(src), "--name", name, "--artifacts", str(store), "--until", "04_sfm")
+    seconds = time.perf_counter() - t0
+    est = io.read_json(artifact(store, name, "04_sfm") / "cameras.json")
+    gt = io.read_json(gt_dir / "cameras.json")
+    err = pose_errors([f["world_to_camera"] for f in est["frames"]], [f["world_to_camera"] for f in gt["frames"]])
+    scores = io.read_json(artifact(store, name, "03_classify") / "scores.json")
+    calib = scores.get("focal_self_calibration") or {}
+    f_true = float(gt["K"][0][0])
+    srcs = [f.get("pose_source") for f in est["frames"]]
+    conf = [f.get("confidence") for f in est["frames"]]
+    return {"scene": scene, "focal_x_width": focal, "frames": len(est["frames"]), "size": size,
+            "registered_sfm": srcs.count("sfm"), "registered_after": srcs.count("registered"),
+            "interpolated": srcs.count("interpolated"), "weak": conf.count("weak"),
+            "K_source": est.get("K_source"), "focal_true_px": f_true, "focal_px": float(est["K"][0][0]),
+            "focal_rel_err": float(est["K"][0][0]) / f_true - 1.0,
+            "focal_03_px": calib.get("focal"), "focal_03_reason": calib.get("reason"),
+            "rot_err_deg": err["rot_err_deg"], "ate_rel": err["ate_rel"], "seconds_01_04": round(seconds, 1)}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", nargs="+", default=list(CASES), help="scene:focal (x the width)")
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--size", default="384x216")
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "focal.json"))
+    a = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="dshgs-focal-") as tmp:
+        for case in a.cases:
+            scene, focal = case.split(":")
+            r = run_case(scene, float(focal), a.frames, a.size, Path(tmp))
+            print(json.dumps(r), flush=True)
+            rows.append(r)
+    table = [{"stage": "04_sfm", "backend": "sift", "case": f"synth {r['scene']} f={r['focal_x_width']}w "
+              f"{r['frames']}x{r['size']}, K unknown", "seconds": r["seconds_01_04"], "metric": "focal err / rot deg",
+              "value": f"{100 * r['focal_rel_err']:+.1f}% / {r['rot_err_deg']:.2f}",
+              "notes": f"K {r['K_source']}, ATE {100 * r['ate_rel']:.2f}%, {r['registered_sfm']}+"
+                       f"{r['registered_after']} registered, {r['interpolated']} interpolated"} for r in rows]
+    Path(a.out).write_text(json.dumps({"what": __doc__.splitlines()[0], "date": time.strftime("%Y-%m-%d %H:%M"),
+                                       "cpus": os.cpu_count(), "cases": rows, "table_rows": table}, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -91,7 +91,7 @@ def bench_still(work: Path) -> dict:
 def fox_inputs(fox: Path, work: Path, max_side: int = 240) -> tuple[Path, Path]:
     """source/ (undistorted frames, camera.json) and 04_sfm/ from the instant-ngp json."""
     from dshgs import io
-    from dshgs.sfm.normalize import scene_normalization
+    from dshgs.geometry.normalization import scene_normalization
     from dshgs.synth.oracle import write_points_model
 
     meta = json.loads((fox / "transforms.json").read_text())

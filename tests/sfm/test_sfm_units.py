@@ -16,7 +16,7 @@ from dshgs.sfm.reconstruction import resolve_threads
 from dshgs.sfm import degenerate as dg
 from dshgs.sfm.camera import CameraSpec, K_of, camera_spec
 from dshgs.sfm.masks import colmap_mask_path, dilate, write_colmap_masks
-from dshgs.sfm.normalize import scene_normalization
+from dshgs.geometry.normalization import scene_normalization
 from dshgs.sfm.plot import plot_trajectory, top_down_basis
 
 K_TRUE = np.array([[300.0, 0, 160.0], [0, 300.0, 120.0], [0, 0, 1.0]])

@@ -9,7 +9,7 @@ decisions), camera (the shared COLMAP camera), masks (03 masks -> COLMAP masks),
 (extraction, matching, mapping), frame_select / register (long clips: which frames are
 mapped, the others registered afterwards or interpolated), degenerate (fixed / rotating
 camera), known_poses (triangulation with given poses), colmap_model (reconstruction <->
-arrays), normalize (scene transform), plot (top-down trajectory),
+arrays), plot (top-down trajectory),
 verified (the SfM side of the multi-view verification; the verdict itself is dshgs.motion.multiview).
 
 Names are loaded on first use, so that `from dshgs.sfm.config import ...` (what the stage

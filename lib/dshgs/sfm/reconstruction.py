@@ -34,7 +34,7 @@ from .camera import CAMERA_MODELS, CameraSpec, K_of, camera_spec, describe
 from .known_poses import triangulate_known
 from .masks import dilate, keypoints_on_masked_pixels, write_colmap_masks
 from .colmap_model import points_and_colors, poses_by_name, reconstruction_with_poses, reprojection_report
-from .normalize import scene_normalization
+from ..geometry.normalization import scene_normalization
 from .plot import plot_trajectory
 
 # COLMAP's threads race in bundle adjustment (Ceres sums residual blocks in thread order) and

@@ -102,7 +102,7 @@ def rerun_bundle_adjustment(res: SfmResult) -> dict:
     import pycolmap
 
     from .colmap_model import points_and_colors, poses_by_name, reprojection_report
-    from .normalize import scene_normalization
+    from ..geometry.normalization import scene_normalization
 
     rec = res.reconstruction
     # what the mapping did (_finish records it): a known K only with refine_intrinsics, a

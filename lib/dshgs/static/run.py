@@ -34,7 +34,7 @@ def _normalization(sfm_dir: Path, cams_json: Path, n_frames: int, xyz: np.ndarra
     f = sfm_dir / "normalization.json"
     if f.is_file():
         return read_normalization(f)
-    from ..sfm.normalize import scene_normalization
+    from ..geometry.normalization import scene_normalization
     from ..train.cameras import read_cameras_json
 
     _, _, _, poses = read_cameras_json(cams_json, n_frames)

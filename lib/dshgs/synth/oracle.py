@@ -69,7 +69,7 @@ def sfm_from_scene(scene: Path, out: Path, n_points: int = 4000, seed: int = 0,
     `static_only` and masks/ exists: a real SfM with masked features sees no movers);
     depth_noise is a relative z perturbation (0.01 = 1%), to look more like SfM.
     """
-    from ..sfm.normalize import scene_normalization
+    from ..geometry.normalization import scene_normalization
 
     scene, out = Path(scene), Path(out)
     cams = io.read_json(scene / "cameras.json")

@@ -71,9 +71,7 @@ def known_K(cam: dict) -> tuple[np.ndarray | None, bool]:
 # -- 01_sam2 -----------------------------------------------------------------------------------
 def read_id_maps(folder: Path) -> list[np.ndarray]:
     """01_sam2's masks/*.exr -> list of uint32 [h,w] id maps (0 = no instance), in frame order."""
-    paths = sorted((Path(folder) / "masks").glob("*.exr"))
-    if not paths:
-        raise DshgsError(f"{folder}/masks has no *.exr id maps; re-run stage 01_sam2")
+    paths = _listed(folder, "masks", "*.exr", "01_sam2")
     out = []
     for p in paths:
         ch = io.read_exr(p)
@@ -93,10 +91,8 @@ def describe_masks(folder: Path) -> dict:
     """{"backend", "instances" (count), "contact_sheet" (path or None)}; never raises."""
     d = io.read_json_record(Path(folder) / "instances.json") or {}
     inst = d.get("instances")
-    sheet = Path(folder) / "contact_sheet.png"
-    return {"backend": d.get("backend") if isinstance(d.get("backend"), str) else None,
-            "instances": len(inst) if isinstance(inst, list) else None,
-            "contact_sheet": sheet if sheet.is_file() else None}
+    return {"backend": _text(d, "backend"), "instances": len(inst) if isinstance(inst, list) else None,
+            "contact_sheet": _file(folder, "contact_sheet.png")}
 
 
 # -- 02_roma -----------------------------------------------------------------------------------
@@ -123,11 +119,8 @@ def check_pair_arrays(z: dict, path: Path, need_certainty: bool = True) -> tuple
 
 def read_pairs(folder: Path) -> list[dict]:
     """02_roma's pairs/*.npz -> [{"i", "j", "ptsA" [N,2], "ptsB" [N,2], "certainty" [N]}]."""
-    paths = sorted((Path(folder) / "pairs").glob("*.npz"))
-    if not paths:
-        raise DshgsError(f"{folder}/pairs has no *.npz; re-run stage 02_roma")
     pairs = []
-    for p in paths:
+    for p in _listed(folder, "pairs", "*.npz", "02_roma"):
         z = io.read_npz(p)
         i, j = check_pair_arrays(z, p, need_certainty=False)
         pairs.append({"i": i, "j": j, "ptsA": z["ptsA"], "ptsB": z["ptsB"], "certainty": z.get("certainty")})
@@ -138,10 +131,8 @@ def describe_matches(folder: Path) -> dict:
     """{"backend", "pairs" (count), "delta", "stride", "picture" (matches.png or None)}; never raises."""
     d = io.read_json_record(Path(folder) / "pairs.json") or {}
     pairs = d.get("pairs")
-    pic = Path(folder) / "matches.png"
-    return {"backend": d.get("backend") if isinstance(d.get("backend"), str) else None,
-            "pairs": len(pairs) if isinstance(pairs, list) else 0,
-            "delta": d.get("delta"), "stride": d.get("stride"), "picture": pic if pic.is_file() else None}
+    return {"backend": _text(d, "backend"), "pairs": len(pairs) if isinstance(pairs, list) else 0,
+            "delta": d.get("delta"), "stride": d.get("stride"), "picture": _file(folder, "matches.png")}
 
 
 # -- 03_classify -----------------------------------------------------------------------------
@@ -166,13 +157,12 @@ def describe_classify(folder: Path) -> dict:
     pairs = io.read_json_record(Path(folder) / "pairs.json") or {}
     rows = pairs.get("pairs") if isinstance(pairs.get("pairs"), list) else []
     inst = scores.get("instances") if isinstance(scores.get("instances"), list) else []
-    pic = Path(folder) / "densities.png"
-    return {"criterion": scores.get("criterion") if isinstance(scores.get("criterion"), str) else None,
+    return {"criterion": _text(scores, "criterion"),
             "params": scores.get("params") if isinstance(scores.get("params"), dict) else {},
             "instances": [x for x in inst if isinstance(x, dict)],
             "notes": [n for n in scores.get("notes") or [] if isinstance(n, str)],
             "pair_models": [str(q.get("model")) for q in rows if isinstance(q, dict) and q.get("model") is not None],
-            "picture": pic if pic.is_file() else None}
+            "picture": _file(folder, "densities.png")}
 
 
 # -- 04_sfm ------------------------------------------------------------------------------------
@@ -190,3 +180,21 @@ def read_points(sparse_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     """xyz [M,3] float64 (world units) and rgb [M,3] uint8 of a COLMAP sparse model's finite
     points, in point-id order (a fixed order: a Gaussian init must not depend on a dict's)."""
     return io.colmap_points(io.read_colmap(sparse_dir))
+
+
+def _text(d: dict, key: str) -> str | None:
+    return d.get(key) if isinstance(d.get(key), str) else None
+
+
+def _file(folder: Path, name: str) -> Path | None:
+    f = Path(folder) / name
+    return f if f.is_file() else None
+
+
+def _listed(folder: Path, sub: str, pattern: str, stage: str) -> list[Path]:
+    """The files of `folder`/sub matching `pattern`, sorted; none is an error naming the stage."""
+    paths = sorted((Path(folder) / sub).glob(pattern))
+    if not paths:
+        raise DshgsError(f"{folder}/{sub} has no {pattern}" + (" id maps" if sub == "masks" else "")
+                         + f"; re-run stage {stage}")
+    return paths

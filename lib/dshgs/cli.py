@@ -97,6 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", required=True, help="output folder")
     e.add_argument("--sliced", action="store_true",
                    help="also write sliced/00000.ply ...: one standard 3DGS PLY per frame (static + dynamic at that time)")
+    e.add_argument("--web", metavar="WEBDIR",
+                   help="also write a self-contained 4D viewer folder (index.html) that opens from file://")
+    e.add_argument("--format", default="ply", choices=["ply", "spz"],
+                   help="spz: also write static.spz and sliced/00000.spz ... (SPZ splats)")
     store_args(e)
 
     rd = add("render", help="a novel-view video of a finished run (CPU rasterizer; gsplat on CUDA)",
@@ -260,8 +264,14 @@ def cmd_export(args) -> int:
 
     pipe, store = _pipeline(args), _store(args)
     p = _plan_for_name(args, pipe, store)
-    out = export(p, store, Path(args.out), sliced=args.sliced)
+    out = export(p, store, Path(args.out), sliced=args.sliced, spz=args.format == "spz")
     print(f"exported {p.dataset} to {out}")
+    if args.web:
+        from .export.web import write_web
+
+        w = write_web(out, Path(args.web))
+        print(f"web viewer: {Path(args.web) / 'index.html'} ({w['bytes'] / 1e6:.2f} MB, "
+              f"{w['static']} static + {w['dynamic']} dynamic Gaussians)")
     # what is not there, and why: a stage whose code changed since it ran is not exported
     # (its artifact is another key's), and the export then falls back (03's masks for 04's)
     from .export.locate import read_json_or_none

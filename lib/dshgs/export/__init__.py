@@ -35,11 +35,12 @@ __all__ = ["ITEMS", "export", "summary", "write_export_cameras", "write_videos"]
 
 
 def export(p: Plan, store: Store, out: Path, report: bool = True, sliced: bool = False,
-           novel_views: bool = True) -> Path:
+           novel_views: bool = True, spz: bool = False) -> Path:
     """Copy every available result of plan `p` into `out` (the export layout); return `out`.
 
     report: also write report.html (dshgs.export.report.write_report).
     sliced: also write sliced/00000.ply ..., one static + dynamic 3DGS PLY per frame.
+    spz: also write static.spz and sliced/00000.spz ... (SPZ, `spz.py`).
     novel_views: also render the short novel-view clips of videos/ (dshgs.novelview).
     Raises DshgsError when no stage of the plan has run yet.
     """
@@ -55,7 +56,7 @@ def export(p: Plan, store: Store, out: Path, report: bool = True, sliced: bool =
     tmp.mkdir()
     try:
         exported, missing, stand_ins = _copy_items(p, store, tmp)
-        derive_tool_items(p, store, tmp, exported, missing, sliced=sliced)
+        derive_tool_items(p, store, tmp, exported, missing, sliced=sliced, spz=spz)
         videos = write_videos(tmp, source_dir(p, store), exported)
         if novel_views:
             videos.update(write_novel_views(p, store, tmp, missing))

@@ -128,12 +128,15 @@ def slice_to_3d(model: Gaussians4D, t: float) -> StaticLayer:
 
 
 def write_sliced(out_dir: Path, static: StaticLayer, dynamic: Gaussians4D | None, n_frames: int,
-                 progress=None) -> int:
-    """out_dir/00000.ply ... one PLY per frame (static + dynamic at t = i / (F - 1));
-    returns the number written. World units in, world units out."""
+                 progress=None, fmt: str = "ply") -> int:
+    """out_dir/00000.ply (fmt "spz": 00000.spz) ... one file per frame (static + dynamic at
+    t = i / (F - 1)); returns the number written. World units in, world units out."""
+    from .spz import write_spz
+
+    write = {"ply": write_layer_ply, "spz": write_spz}[fmt]
     times = slicing.frame_times(n_frames).tolist()
     frames = range(n_frames)
-    for i in (progress(frames, total=n_frames, desc="export sliced") if progress else frames):
+    for i in (progress(frames, total=n_frames, desc=f"export sliced {fmt}") if progress else frames):
         layer = static if dynamic is None else static.cat(slice_to_3d(dynamic, times[i]))
-        write_layer_ply(Path(out_dir) / f"{i:05d}.ply", layer)
+        write(Path(out_dir) / f"{i:05d}.{fmt}", layer)
     return n_frames

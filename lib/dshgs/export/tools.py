@@ -19,7 +19,7 @@ log = logging.getLogger("dshgs.export")
 
 
 def derive_tool_items(p: Plan, store: Store, tmp: Path, exported: dict, missing: dict,
-                      sliced: bool = False) -> None:
+                      sliced: bool = False, spz: bool = False) -> None:
     """Rewrite static.ply / dynamic.npz in place and add colmap/sparse/0, colmap/images,
     colmap/masks, transforms.json (and sliced/) to the export being written in `tmp`."""
     from . import splats
@@ -48,14 +48,20 @@ def derive_tool_items(p: Plan, store: Store, tmp: Path, exported: dict, missing:
             log.warning("export: 06's dynamic.npz is not in the documented format; copied as it is")
     if "colmap" in exported:
         _colmap(p, store, tmp, exported, missing)
-    if sliced:
+    if sliced or spz:
         n = len(list((source_dir(p, store) or tmp / "-").glob("frames/*.png")))
         if static is None:
             missing["sliced"] = "no static.ply to slice with (05_static has not run)"
-        else:
-            (tmp / "sliced").mkdir()
-            splats.write_sliced(tmp / "sliced", static, dynamic, n)
-            exported["sliced"] = f"static.ply + dynamic.npz sliced at {n} frame times"
+            return
+        (tmp / "sliced").mkdir()
+        for fmt in ("ply",) * sliced + ("spz",) * spz:
+            splats.write_sliced(tmp / "sliced", static, dynamic, n, fmt=fmt)
+        exported["sliced"] = f"static.ply + dynamic.npz sliced at {n} frame times"
+    if spz:
+        from .spz import write_spz
+
+        write_spz(tmp / "static.spz", static)
+        exported["static.spz"] = "static.ply as SPZ"
 
 
 def _colmap(p: Plan, store: Store, tmp: Path, exported: dict, missing: dict) -> None:

@@ -24,10 +24,16 @@
   if (!S) { fail("scene.js missing or not loaded"); return; }
 
   // ---- data -------------------------------------------------------------------
-  function fromBase64(s) {
-    const bin = atob(s), u = new Uint8Array(bin.length);
-    for (let i = 0; i < bin.length; i++) u[i] = bin.charCodeAt(i);
-    return u;
+  // web.py's ascii7: 7 bits of data per character, MSB first
+  function fromAscii7(blob) {
+    const s = blob.ascii7, out = new Uint8Array(blob.bytes);
+    let acc = 0, nbits = 0, o = 0;
+    for (let i = 0; i < s.length && o < out.length; i++) {
+      acc = ((acc << 7) | s.charCodeAt(i)) & 0x7fff;
+      nbits += 7;
+      if (nbits >= 8) { nbits -= 8; out[o++] = (acc >> nbits) & 255; }
+    }
+    return out;
   }
   async function gunzip(u8) {
     const stream = new Blob([u8]).stream().pipeThrough(new DecompressionStream("gzip"));
@@ -75,23 +81,20 @@
     }
     return L;
   }
-  function half(h) {
-    const s = h & 0x8000 ? -1 : 1, e = (h >> 10) & 31, m = h & 1023;
-    if (e === 0) return s * m * Math.pow(2, -24);
-    if (e === 31) return m ? NaN : s * Infinity;
-    return s * (1 + m / 1024) * Math.pow(2, e - 15);
-  }
   // the dynamic layer's planes (web.py, dynamic_fields): value = q * scale + offset, [i * dim + c]
   function decodeFields(raw, d) {
     const out = {};
     let o = 0;
     for (const fd of d.fields) {
-      const size = fd.type === "u8" ? 1 : 2, v = new Float32Array(d.n * fd.dim);
-      const dv = new DataView(raw.buffer, raw.byteOffset + o, d.n * fd.dim * size);
-      for (let c = 0; c < fd.dim; c++) for (let i = 0; i < d.n; i++) {
-        const k = c * d.n + i;
-        const q = size === 1 ? dv.getUint8(k) : dv.getUint16(k * 2, true);
-        v[i * fd.dim + c] = fd.type === "f16" ? half(q) : q * fd.scale + fd.offset;
+      const size = fd.type === "u8" ? 1 : 2, v = new Float32Array(d.n * fd.dim), mod = size === 1 ? 256 : 65536;
+      for (let c = 0; c < fd.dim; c++) {  // a u16 plane: its n low bytes, then its n high bytes
+        let q = 0;
+        const lo = o + c * d.n * size;
+        for (let i = 0; i < d.n; i++) {
+          const x = size === 1 ? raw[lo + i] : raw[lo + i] | (raw[lo + d.n + i] << 8);
+          q = fd.delta ? (q + x) % mod : x;  // delta planes: differences from the previous value
+          v[i * fd.dim + c] = q * fd.scale + fd.offset;
+        }
       }
       out[fd.name] = v;
       o += d.n * fd.dim * size;
@@ -101,10 +104,10 @@
   function decodeDynamic(raw, d) {
     const f = decodeFields(raw, d), n = d.n, T = d.time_degree + 1, K = (d.sh_degree + 1) * (d.sh_degree + 1);
     const D = { n, K, T, period: d.time_period, cull: d.cull, means: new Float32Array(n * 3),
-                mu_t: f.mu_t, vel: f.vel, cov: new Float32Array(n * 6), std_t: new Float32Array(n),
+                mu_t: f.mu_t, vel: new Float32Array(n * 3), cov: new Float32Array(n * 6), std_t: new Float32Array(n),
                 opacity: f.opacity, sh: new Float32Array(n * K * T * 3) };
     for (let i = 0; i < n; i++) {
-      for (let c = 0; c < 3; c++) D.means[i * 3 + c] = f["pos" + c][i];
+      for (let c = 0; c < 3; c++) { D.means[i * 3 + c] = f["pos" + c][i]; D.vel[i * 3 + c] = f["vel" + c][i]; }
       const x = f.quat_xyz[i * 3], y = f.quat_xyz[i * 3 + 1], z = f.quat_xyz[i * 3 + 2];
       const e = (k) => Math.exp(f.log_scale[i * 3 + k]);
       covFromQuatScale(D.cov, i, Math.sqrt(Math.max(0, 1 - x * x - y * y - z * z)), x, y, z, e(0), e(1), e(2));
@@ -372,9 +375,9 @@
   }
 
   async function start() {
-    stat = decodeSpz(await gunzip(fromBase64(S.static_spz)));
+    stat = decodeSpz(await gunzip(fromAscii7(S.static_spz)));
     stat.T = 1;
-    if (S.dynamic && S.dynamic.n) dyn = decodeDynamic(await gunzip(fromBase64(S.dynamic.data)), S.dynamic);
+    if (S.dynamic && S.dynamic.n) dyn = decodeDynamic(await gunzip(fromAscii7(S.dynamic.data)), S.dynamic);
     const k = Math.min(Math.max(+(url.get("cam") || 0), 0), S.cameras.length - 1);
     sel.value = k; setCamera(k);
     if (url.get("static") === "0") $("static").checked = false;

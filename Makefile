@@ -45,7 +45,17 @@ $(VENV)/nerfstudio-parser/.installed: $(VENV)/.installed
 	$(BIN)/python -m pip install -q --no-deps --target $(VENV)/nerfstudio-parser $(NS_PARSER) \
 	  && touch $@ || echo "setup: nerfstudio's dataparser did not install; its test will skip"
 
-setup: $(VENV)/.installed kernel $(VENV)/nerfstudio-parser/.installed
+# npm `spz-js`, pinned, into $(VENV)/web (outside the tracked sources): the reference SPZ
+# reader the SPZ tests hold export/spz.py against. The --web viewer itself is package data
+# (lib/dshgs/export/web/) and needs no npm.
+SPZ_JS := spz-js@1.2.5
+$(VENV)/web/.installed: $(VENV)/.installed
+	@if command -v npm >/dev/null; then \
+	  npm install -s --prefix $(VENV)/web --no-save --no-audit --no-fund $(SPZ_JS) && touch $@ \
+	    || echo "setup: npm install $(SPZ_JS) failed; the SPZ reference-reader test will skip"; \
+	else echo "setup: npm not found; the SPZ reference-reader test will skip (install node and npm, then make setup)"; fi
+
+setup: $(VENV)/.installed kernel $(VENV)/nerfstudio-parser/.installed $(VENV)/web/.installed
 
 demo: setup
 	$(DSHGS) synth courtyard --out data/demo/courtyard --frames $(DEMO_FRAMES) --size 256x144

@@ -71,7 +71,7 @@ def encode(means: np.ndarray, log_scales: np.ndarray, quats_wxyz: np.ndarray,
     alpha = _u8(255.0 / (1.0 + np.exp(-opacity_logits.astype(np.float64))))
     colors = _u8(sh[:, 0, :] * (COLOR_SCALE * 255.0) + 127.5)
     scales = _u8((log_scales + 10.0) * 16.0)
-    rest = sh[:, 1:, :].reshape(n, -1).astype(np.float64)
+    rest = sh[:, 1:, :].reshape(n, (k - 1) * 3).astype(np.float64)
     shq = np.concatenate([_quantize_sh(rest[:, :9], SH1_BITS),
                           _quantize_sh(rest[:, 9:], SH_REST_BITS)], 1) if k > 1 else rest.astype(np.uint8)
     raw = HEADER.pack(MAGIC, VERSION, n, degree, fb, 0, 0) + b"".join(

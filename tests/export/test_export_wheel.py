@@ -41,6 +41,7 @@ def test_wheel_installs_and_runs_outside_the_checkout(tmp_path):
     assert "dshgs/pipeline_data/pipeline.yaml" in names
     assert "dshgs/pipeline_data/stages/05_static/stage.py" in names and "dshgs/raster/cpu_kernel.cpp" in names
     assert "dshgs/raster/kernel/composite_simd.h" in names   # the kernel's parts ship with it
+    assert {"dshgs/export/web/index.html", "dshgs/export/web/viewer.js"} <= set(names)  # the --web viewer
 
     venv = tmp_path / "venv"
     _sh(sys.executable, "-m", "venv", "--without-pip", venv, cwd=tmp_path)

@@ -3,27 +3,17 @@ CI installs chromium with apt, and this skips with the reason when it is absent)
 through the DevTools protocol: the page loads, the 3D canvas is not blank, dragging the
 time slider with the mouse moves the server's slider and changes the dynamic layer's
 pixels, while with the dynamic layer hidden the same move changes nothing in the scene."""
-import json
 import socket
-import subprocess
 import time
-import urllib.request
-from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
 import export_world as W
-from headless_browser import chromium  # skips with the reason when chromium is absent
+from headless_browser import devtools_page  # skips with the reason when chromium is absent
 
 pytest.importorskip("viser", reason="dshgs view needs viser (a dependency: pip install -e .)")
-websockets_sync = pytest.importorskip("websockets.sync.client", reason="websockets comes with viser")
-
-FLAGS = ["--headless=new", "--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader",
-         "--ignore-gpu-blocklist", "--enable-webgl", "--no-first-run", "--disable-background-networking",
-         "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage", "--hide-scrollbars",
-         "--window-size=960,640"]
+pytest.importorskip("websockets.sync.client", reason="websockets comes with viser")
 
 
 def free_port() -> int:
@@ -32,63 +22,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-class Page:
-    """The smallest DevTools-protocol client: one page target, blocking calls."""
-
-    def __init__(self, ws_url: str):
-        self.ws = websockets_sync.connect(ws_url, max_size=64 * 2 ** 20, open_timeout=30)
-        self.n = 0
-
-    def call(self, method: str, timeout: float = 60, **params):
-        self.n += 1
-        self.ws.send(json.dumps({"id": self.n, "method": method, "params": params}))
-        end = time.monotonic() + timeout
-        while True:
-            msg = json.loads(self.ws.recv(timeout=max(end - time.monotonic(), 0.1)))
-            if msg.get("id") == self.n:
-                assert "error" not in msg, (method, msg["error"])
-                return msg.get("result", {})
-
-    def js(self, expr: str):
-        r = self.call("Runtime.evaluate", expression=expr, returnByValue=True, awaitPromise=True)
-        return r.get("result", {}).get("value")
-
-    def screenshot(self) -> np.ndarray:
-        import base64
-
-        data = base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
-        return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-
-    def click(self, x: float, y: float) -> None:
-        self.call("Input.dispatchMouseEvent", type="mouseMoved", x=x, y=y)
-        for kind in ("mousePressed", "mouseReleased"):
-            self.call("Input.dispatchMouseEvent", type=kind, x=x, y=y, button="left", clickCount=1)
-
-
 @pytest.fixture(scope="module")
 def browser(tmp_path_factory):
-    exe = chromium()
-    profile = tmp_path_factory.mktemp("chromium-profile")
-    proc = subprocess.Popen([exe, *FLAGS, f"--user-data-dir={profile}", "--remote-debugging-port=0", "about:blank"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        port_file = profile / "DevToolsActivePort"
-        end = time.monotonic() + 60
-        while not port_file.is_file() or not port_file.read_text().strip():
-            assert proc.poll() is None and time.monotonic() < end, "chromium did not start"
-            time.sleep(0.2)
-        port = int(port_file.read_text().split()[0])
-        targets = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/json", timeout=30).read())
-        page = Page(next(t for t in targets if t["type"] == "page")["webSocketDebuggerUrl"])
-        page.call("Page.enable")
-        page.call("Runtime.enable")
+    with devtools_page(tmp_path_factory.mktemp("chromium-profile")) as page:
         yield page
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
 
 
 @pytest.fixture(scope="module")

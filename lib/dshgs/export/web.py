@@ -205,7 +205,7 @@ def scene_dict(export_dir: Path) -> tuple[dict, int, int]:
     return scene, len(static), n_dyn
 
 
-def _scene_js(scene: dict) -> str:
+def scene_js(scene: dict) -> str:
     """window.DSHGS_SCENE = {...}; with each blob's ascii7 string written raw (json.dumps
     would spell control characters as 6-character \\u escapes)."""
     blobs = []
@@ -240,6 +240,6 @@ def write_web(export_dir: Path, web_dir: Path) -> dict:
     for name in ASSETS:
         shutil.copyfile(asset_dir() / name, web_dir / name)
     with io.atomic_write(web_dir / "scene.js") as tmp:
-        Path(tmp).write_text(_scene_js(scene), encoding="ascii")
+        Path(tmp).write_text(scene_js(scene), encoding="ascii")
     size = sum(f.stat().st_size for f in web_dir.iterdir() if f.is_file())
     return {"bytes": size, "static": n_static, "dynamic": n_dyn}

@@ -1,5 +1,5 @@
 // dshgs 4D viewer: a WebGL2 Gaussian splat renderer for scene.js (window.DSHGS_SCENE,
-// written by `dshgs export --web`). A classic script without fetch(), so it runs from file://.
+// written by `dshgs export --web`). A classic script that fetches nothing, so it runs from file://.
 //
 // Static layer: an SPZ file (decoded below). Dynamic layer: 4D Gaussians sliced at any
 // time t here, as lib/dshgs/gaussians4d/slicing.py does: mu|t = mu + v (t - mu_t), the
@@ -9,7 +9,7 @@
 // of view, + 0.3 px^2, 3.33-sigma opacity-aware box), alpha = min(0.99, o exp(-d^T C d / 2))
 // cut below 1/255, depth-sorted and blended back to front into a float target; the static
 // layer is drawn first and the dynamic one over it (stage 06's composite, Eq. 7).
-// URL options (for links and tests): ?cam=K&t=T&static=0&dynamic=0&shot=1&bench=N.
+// URL options (for links): ?cam=K&t=T&static=0&dynamic=0; window.dshgsViewer for scripts.
 "use strict";
 (function () {
   const S = window.DSHGS_SCENE;
@@ -386,13 +386,22 @@
     draw();
     body.dataset.counts = stat.n + "," + (dyn ? dyn.n : 0);
     if (url.get("shot") === "1") body.dataset.shot = canvas.toDataURL("image/png");
-    const bench = +(url.get("bench") || 0);
-    if (bench > 0) { // wall time per frame, the slicing and sorting included
-      const px = new Uint8Array(4), t0 = performance.now();
-      for (let i = 0; i < bench; i++) { time = (time + 0.01) % 1; draw(); gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, px); }
-      body.dataset.fps = (1000 * bench / (performance.now() - t0)).toFixed(2);
-      $("fps").textContent = body.dataset.fps + " fps";
-    }
+    // for scripts and tests: show(t, camera, {static, dynamic}) draws and returns a PNG data URL
+    window.dshgsViewer = {
+      show(t, k, layers) {
+        playing = false; time = t; sel.value = k; setCamera(k);
+        $("static").checked = !layers || layers.static !== false;
+        $("dynamic").checked = !layers || layers.dynamic !== false;
+        draw(); dirty = false;
+        return canvas.toDataURL("image/png");
+      },
+      bench(n) {
+        const px = new Uint8Array(4), t0 = performance.now();
+        for (let i = 0; i < n; i++) { time = (time + 0.01) % 1; draw(); gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, px); }
+        return 1000 * n / (performance.now() - t0);
+      },
+      counts: [stat.n, dyn ? dyn.n : 0],
+    };
     body.dataset.ready = "1";
     if (!url.has("t") && !url.has("shot")) requestAnimationFrame((n) => { last = n; loop(n); });
   }

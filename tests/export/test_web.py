@@ -1,0 +1,181 @@
+"""`dshgs export --web` (export/web.py + the viewer in export/web/): the folder opens from
+disk (file://, no server, no file-access flag) in a real headless chromium with software
+GL (SwiftShader; skipped with the reason where chromium is absent), and at an input camera
+
+- the dynamic layer moves between two times while the static one stays put,
+- the view matches our own rasteriser's render of the same scene and time (PSNR >= 30 dB),
+
+on a tiny scene built here (a static wall and a 4D blob moving across it). The frame rate
+on software GL is printed, not asserted."""
+import base64
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from dshgs import io
+from dshgs.errors import DshgsError
+from dshgs.export import spz, web
+from dshgs.export.splats import write_layer_ply
+from dshgs.gaussians4d import slicing
+from dshgs.gaussians4d.model import Gaussians4D
+from dshgs.gaussians4d.render import composite, render_dynamic, render_static
+from dshgs.gaussians4d.static_layer import StaticLayer
+
+W, H, F = 96, 64, 5
+K = np.array([[80.0, 0, 48.0], [0, 80.0, 32.0], [0, 0, 1]])
+T0, T1 = 0.25, 0.75
+
+
+def tiny_scene() -> tuple[StaticLayer, Gaussians4D]:
+    g = torch.Generator().manual_seed(0)
+    ys, xs = torch.meshgrid(torch.linspace(-1.6, 1.6, 14), torch.linspace(-2.6, 2.6, 22), indexing="ij")
+    n = xs.numel()
+    means = torch.stack([xs.flatten(), ys.flatten(), 4.0 + torch.rand(n, generator=g)], 1)  # no depth ties
+    sh = torch.zeros(n, 4, 3)
+    sh[:, 0] = (torch.rand(n, 3, generator=g) - 0.5) * 3
+    sh[:, 1:] = (torch.rand(n, 3, 3, generator=g) - 0.5) * 0.3
+    static = StaticLayer(means, torch.full((n, 3), float(np.log(0.15))), torch.randn(n, 4, generator=g),
+                         torch.full((n,), 3.0), sh)
+    m = 12  # a blob at depth 3 moving along x, visible all clip long
+    spatial, time_std = torch.full((m,), 0.08), torch.full((m,), 1.5)
+    vel = torch.tensor([[2.0, 0.0, 0.0]]).repeat(m, 1)
+    ls, ql, qr = slicing.moving_gaussian(spatial, time_std, vel)
+    centre = torch.randn(m, 3, generator=g) * torch.tensor([0.12, 0.12, 0.05]) + torch.tensor([0.0, 0.0, 3.0])
+    dsh = torch.zeros(m, 8, 3)
+    dsh[:, 0] = torch.tensor([2.0, -1.0, -1.5])  # reddish
+    dsh[:, 4] = torch.tensor([0.0, 0.8, 0.0])  # its colour changes in time (time band 1)
+    dynamic = Gaussians4D({"means": centre, "times": torch.full((m,), 0.5), "log_scales": ls, "q_left": ql,
+                           "q_right": qr, "opacity_logits": torch.full((m,), 2.0), "sh": dsh}, 1, 1, 1.0)
+    return static, dynamic
+
+
+def write_export(d, static, dynamic):
+    d.mkdir(parents=True, exist_ok=True)
+    write_layer_ply(d / "static.ply", static)
+    io.write_npz(d / "dynamic.npz", {**dynamic.to_npz(), "format": np.int32(2), "coords": np.array("world"),
+                                     "n_frames": np.int32(F)})
+    io.write_json(d / "cameras.json", {"width": W, "height": H, "fps": 5.0, "K": K.tolist(),
+                                       "frames": [{"file": f"frames/{i:05d}.png", "world_to_camera": np.eye(4).tolist()}
+                                                  for i in range(F)]})
+
+
+def reference(static, dynamic, t) -> np.ndarray:
+    """Our own render at the input camera (stage 06's composite), uint8 RGB [H,W,3]."""
+    V, Kt = torch.eye(4), torch.tensor(K, dtype=torch.float32)
+    bg = render_static(static, V, Kt, W, H)["color"]
+    r = render_dynamic(dynamic, t, V, Kt, W, H)
+    img = composite(r["color"].clamp_min(0), r["alpha"].clamp(0, 1), bg).clamp(0, 1)
+    return (img.numpy() * 255 + 0.5).astype(np.uint8)
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = ((a.astype(np.float64) - b) ** 2).mean()
+    return float(10 * np.log10(255 ** 2 / max(mse, 1e-12)))
+
+
+def decode_png(url: str) -> np.ndarray:
+    data = base64.b64decode(url.split(",", 1)[1])
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    static, dynamic = tiny_scene()
+    d = tmp_path_factory.mktemp("export")
+    write_export(d, static, dynamic)
+    info = web.write_web(d, d / "web")
+    return static, dynamic, d, info
+
+
+def test_web_folder_is_self_contained(folder):
+    _, dynamic, d, info = folder
+    files = sorted(p.name for p in (d / "web").iterdir())
+    assert files == ["index.html", "scene.js", "viewer.js"]
+    assert info["dynamic"] == len(dynamic) and info["static"] == 14 * 22
+    html = (d / "web" / "index.html").read_text()
+    js = (d / "web" / "viewer.js").read_text()
+    for text in (html, js):  # classic scripts, nothing from the network, no fetch (blocked on file://)
+        assert 'type="module"' not in text and "http://" not in text and "https://" not in text
+        assert "fetch(" not in text and "import " not in text
+    (d / "web" / "scene.js").read_text(encoding="ascii")  # pure ASCII: no host charset can change it
+
+
+def test_ascii7_round_trip():
+    data = bytes(range(256)) * 3 + b'\x00\n\r"\\'
+    text = web.ascii7(data)
+    decoded = json.loads('"' + text.replace("\\x00", "\\u0000") + '"', strict=False)  # the JS literal, parsed
+    bits = "".join(f"{ord(c):07b}" for c in decoded)
+    assert bytes(int(bits[i:i + 8], 2) for i in range(0, 8 * len(data), 8)) == data
+    assert len(text) < 1.25 * len(data)
+
+
+def test_missing_inputs_are_one_line_errors(tmp_path):
+    with pytest.raises(DshgsError, match=r"static.ply: missing; --web needs"):
+        web.write_web(tmp_path, tmp_path / "web")
+
+
+def test_viewer_from_disk_moves_the_dynamic_layer_and_matches_our_render(folder, tmp_path):
+    from headless_browser import devtools_page  # skips with the reason when chromium is absent
+
+    static, dynamic, d, _ = folder
+    index = (d / "web" / "index.html").resolve()
+    with devtools_page(tmp_path / "profile") as page:
+        page.call("Page.navigate", url=index.as_uri())
+        for _ in range(300):
+            state = page.js("[document.body.dataset.ready || '', document.body.dataset.error || '']")
+            if state and (state[0] or state[1]):
+                break
+            page.call("Runtime.evaluate", expression="new Promise(r => setTimeout(r, 100))", awaitPromise=True)
+        assert state and state[0] == "1" and not state[1], state
+        assert page.js("location.protocol") == "file:"
+        assert page.js("window.dshgsViewer.counts") == [14 * 22, len(dynamic)]
+        shots = {t: decode_png(page.js(f"window.dshgsViewer.show({t}, 0)")) for t in (T0, T1)}
+        static_only = decode_png(page.js(f"window.dshgsViewer.show({T0}, 0, {{dynamic: false}})"))
+        fps = page.js("window.dshgsViewer.bench(10)")
+    print(f"web viewer on software GL: {fps:.1f} frames/s ({W}x{H}, {len(static)} + {len(dynamic)} Gaussians)")
+
+    refs = {t: reference(static, dynamic, t) for t in (T0, T1)}
+    ref_static = reference(static, dynamic.subset(torch.zeros(0, dtype=torch.long)), T0)
+    for t in (T0, T1):
+        assert shots[t].shape == (H, W, 3)
+        p = psnr(shots[t], refs[t])
+        print(f"PSNR against our render at t={t}: {p:.1f} dB")
+        assert p >= 30.0
+    assert psnr(static_only, ref_static) >= 30.0  # the static layer, as decoded from SPZ
+    # where the blob is at either time (our render differs from the static layer there)
+    moving = np.zeros((H, W), bool)
+    for t in (T0, T1):
+        moving |= np.abs(refs[t].astype(int) - ref_static).max(-1) > 20
+    assert moving.any()
+    near = cv2.dilate(moving.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    diff = np.abs(shots[T0].astype(int) - shots[T1]).max(-1)
+    assert (diff[moving] > 20).mean() > 0.5  # the dynamic layer moved ...
+    assert diff[~near].max() <= 2  # ... and the static one did not
+
+
+def test_spz_files_open_in_the_viewers_loader(folder, tmp_path):
+    """The export's .spz (write_spz) as the viewer's static layer renders as the PLY does."""
+    from headless_browser import devtools_page
+
+    static, _, d, _ = folder
+    spz.write_spz(tmp_path / "static.spz", static)
+    data = (tmp_path / "static.spz").read_bytes()
+    scene = {**web.scene_dict(d)[0], "dynamic": None, "static_spz": {"bytes": len(data), "ascii7": web.ascii7(data)}}
+    out = tmp_path / "web"
+    out.mkdir()
+    for name in web.ASSETS:
+        (out / name).write_text((d / "web" / name).read_text())
+    (out / "scene.js").write_text(web.scene_js(scene))
+    with devtools_page(tmp_path / "profile") as page:
+        page.call("Page.navigate", url=(out / "index.html").resolve().as_uri())
+        for _ in range(300):
+            if page.js("document.body.dataset.ready || document.body.dataset.error || ''"):
+                break
+            page.call("Runtime.evaluate", expression="new Promise(r => setTimeout(r, 100))", awaitPromise=True)
+        assert page.js("document.body.dataset.error || ''") == ""
+        shot = decode_png(page.js("window.dshgsViewer.show(0, 0)"))
+    nothing = folder[1].subset(torch.zeros(0, dtype=torch.long))
+    assert psnr(shot, reference(static, nothing, 0.0)) >= 30.0

@@ -65,10 +65,11 @@ class Page:
 @contextlib.contextmanager
 def devtools_page(profile: Path, flags: list[str] = GL_FLAGS):
     """A started chromium (software GL) and its page, closed on exit."""
+    port_file = Path(profile) / "DevToolsActivePort"
+    port_file.unlink(missing_ok=True)  # a reused profile's stale port
     proc = subprocess.Popen([chromium(), *flags, f"--user-data-dir={profile}", "--remote-debugging-port=0",
                              "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        port_file = Path(profile) / "DevToolsActivePort"
         end = time.monotonic() + 60
         while not port_file.is_file() or not port_file.read_text().strip():
             assert proc.poll() is None and time.monotonic() < end, "chromium did not start"

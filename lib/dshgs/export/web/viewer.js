@@ -152,6 +152,7 @@
   canvas.style.width = S.width * zoom + "px"; canvas.style.height = S.height * zoom + "px";
   const gl = canvas.getContext("webgl2", { antialias: false, alpha: false, preserveDrawingBuffer: true, depth: false });
   if (!gl) { fail("WebGL2 is not available in this browser"); return; }
+  canvas.addEventListener("webglcontextlost", () => fail("the WebGL context was lost; reload the page"));
   const VS = `#version 300 es
   precision highp float;
   layout(location=0) in vec2 corner;
@@ -361,7 +362,7 @@
     dirty = true;
   };
 
-  let last = performance.now();
+  let last = performance.now(), since = last, frames = 0;
   function loop(now) {
     if (playing) {
       const clip = Math.max(1, (dyn ? S.dynamic.n_frames : S.cameras.length) - 1) / S.fps;
@@ -370,7 +371,8 @@
       dirty = true;
     }
     last = now;
-    if (dirty) { draw(); dirty = false; }
+    if (dirty) { draw(); dirty = false; frames++; }
+    if (now - since > 1000) { $("fps").textContent = (1000 * frames / (now - since)).toFixed(1) + " fps"; frames = 0; since = now; }
     requestAnimationFrame(loop);
   }
 
@@ -389,6 +391,7 @@
     // for scripts and tests: show(t, camera, {static, dynamic}) draws and returns a PNG data URL
     window.dshgsViewer = {
       show(t, k, layers) {
+        if (gl.isContextLost()) throw new Error("the WebGL context was lost");
         playing = false; time = t; sel.value = k; setCamera(k);
         $("static").checked = !layers || layers.static !== false;
         $("dynamic").checked = !layers || layers.dynamic !== false;

@@ -135,7 +135,9 @@ def test_viewer_from_disk_moves_the_dynamic_layer_and_matches_our_render(folder,
         shots = {t: decode_png(page.js(f"window.dshgsViewer.show({t}, 0)")) for t in (T0, T1)}
         static_only = decode_png(page.js(f"window.dshgsViewer.show({T0}, 0, {{dynamic: false}})"))
         fps = page.js("window.dshgsViewer.bench(10)")
-    print(f"web viewer on software GL: {fps:.1f} frames/s ({W}x{H}, {len(static)} + {len(dynamic)} Gaussians)")
+        lost = page.js("document.body.dataset.contextLost || 0")
+    print(f"web viewer on software GL: {fps:.1f} frames/s ({W}x{H}, {len(static)} + {len(dynamic)} Gaussians; "
+          f"WebGL contexts lost and restored: {lost})")
 
     refs = {t: reference(static, dynamic, t) for t in (T0, T1)}
     ref_static = reference(static, dynamic.subset(torch.zeros(0, dtype=torch.long)), T0)
@@ -157,7 +159,8 @@ def test_viewer_from_disk_moves_the_dynamic_layer_and_matches_our_render(folder,
 
 
 def test_spz_files_open_in_the_viewers_loader(folder, tmp_path):
-    """The export's .spz (write_spz) as the viewer's static layer renders as the PLY does."""
+    """The export's .spz (write_spz) as the viewer's static layer renders as the PLY does,
+    also after the WebGL context is lost and restored."""
     from headless_browser import devtools_page
 
     static, _, d, _ = folder
@@ -176,6 +179,11 @@ def test_spz_files_open_in_the_viewers_loader(folder, tmp_path):
                 break
             page.call("Runtime.evaluate", expression="new Promise(r => setTimeout(r, 100))", awaitPromise=True)
         assert page.js("document.body.dataset.error || ''") == ""
+        # a lost context (a GPU process restart) is restored and drawn again
+        page.js("""(() => { const x = document.getElementById('view').getContext('webgl2')
+                   .getExtension('WEBGL_lose_context'); x.loseContext();
+                   setTimeout(() => x.restoreContext(), 300); })()""")
         shot = decode_png(page.js("window.dshgsViewer.show(0, 0)"))
+        assert page.js("document.body.dataset.contextLost") == "1"
     nothing = folder[1].subset(torch.zeros(0, dtype=torch.long))
     assert psnr(shot, reference(static, nothing, 0.0)) >= 30.0

@@ -152,7 +152,6 @@
   canvas.style.width = S.width * zoom + "px"; canvas.style.height = S.height * zoom + "px";
   const gl = canvas.getContext("webgl2", { antialias: false, alpha: false, preserveDrawingBuffer: true, depth: false });
   if (!gl) { fail("WebGL2 is not available in this browser"); return; }
-  canvas.addEventListener("webglcontextlost", () => fail("the WebGL context was lost; reload the page"));
   const VS = `#version 300 es
   precision highp float;
   layout(location=0) in vec2 corner;
@@ -215,35 +214,47 @@
     if (!gl.getProgramParameter(p, gl.LINK_STATUS)) throw new Error(gl.getProgramInfoLog(p));
     return p;
   }
-  const prog = program(VS, FS), blit = program(BLIT_VS, BLIT_FS);
-  const U = {};
-  for (const n of ["r0", "r1", "r2", "tr", "intr", "size"]) U[n] = gl.getUniformLocation(prog, n);
-  const vao = gl.createVertexArray();
-  gl.bindVertexArray(vao);
-  gl.bindBuffer(gl.ARRAY_BUFFER, gl.createBuffer());
-  gl.bufferData(gl.ARRAY_BUFFER, new Float32Array([-1, -1, 1, -1, -1, 1, 1, 1]), gl.STATIC_DRAW);
-  gl.enableVertexAttribArray(0);
-  gl.vertexAttribPointer(0, 2, gl.FLOAT, false, 0, 0);
-  const inst = gl.createBuffer();
-  gl.bindBuffer(gl.ARRAY_BUFFER, inst);
+  // GL resources; made again when a lost context is restored (a GPU process restart)
   const STRIDE = 13;
-  [[1, 3, 0], [2, 3, 3], [3, 3, 6], [4, 4, 9]].forEach(([loc, n, off]) => {
-    gl.enableVertexAttribArray(loc);
-    gl.vertexAttribPointer(loc, n, gl.FLOAT, false, STRIDE * 4, off * 4);
-    gl.vertexAttribDivisor(loc, 1);
-  });
-  // a float target: blending many splats in 8 bits would round at every step
-  let fbo = null;
-  if (gl.getExtension("EXT_color_buffer_float")) {
-    const tex = gl.createTexture();
-    gl.bindTexture(gl.TEXTURE_2D, tex);
-    gl.texStorage2D(gl.TEXTURE_2D, 1, gl.RGBA16F, S.width, S.height);
-    fbo = gl.createFramebuffer();
-    gl.bindFramebuffer(gl.FRAMEBUFFER, fbo);
-    gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, tex, 0);
-    if (gl.checkFramebufferStatus(gl.FRAMEBUFFER) !== gl.FRAMEBUFFER_COMPLETE) fbo = null;
-    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+  let prog, blit, U, vao, inst, fbo;
+  function initGL() {
+    prog = program(VS, FS); blit = program(BLIT_VS, BLIT_FS); U = {};
+    for (const n of ["r0", "r1", "r2", "tr", "intr", "size"]) U[n] = gl.getUniformLocation(prog, n);
+    vao = gl.createVertexArray();
+    gl.bindVertexArray(vao);
+    gl.bindBuffer(gl.ARRAY_BUFFER, gl.createBuffer());
+    gl.bufferData(gl.ARRAY_BUFFER, new Float32Array([-1, -1, 1, -1, -1, 1, 1, 1]), gl.STATIC_DRAW);
+    gl.enableVertexAttribArray(0);
+    gl.vertexAttribPointer(0, 2, gl.FLOAT, false, 0, 0);
+    inst = gl.createBuffer();
+    gl.bindBuffer(gl.ARRAY_BUFFER, inst);
+    [[1, 3, 0], [2, 3, 3], [3, 3, 6], [4, 4, 9]].forEach(([loc, n, off]) => {
+      gl.enableVertexAttribArray(loc);
+      gl.vertexAttribPointer(loc, n, gl.FLOAT, false, STRIDE * 4, off * 4);
+      gl.vertexAttribDivisor(loc, 1);
+    });
+    // a float target: blending many splats in 8 bits would round at every step
+    fbo = null;
+    if (gl.getExtension("EXT_color_buffer_float")) {
+      const tex = gl.createTexture();
+      gl.bindTexture(gl.TEXTURE_2D, tex);
+      gl.texStorage2D(gl.TEXTURE_2D, 1, gl.RGBA16F, S.width, S.height);
+      fbo = gl.createFramebuffer();
+      gl.bindFramebuffer(gl.FRAMEBUFFER, fbo);
+      gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, tex, 0);
+      if (gl.checkFramebufferStatus(gl.FRAMEBUFFER) !== gl.FRAMEBUFFER_COMPLETE) fbo = null;
+      gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+    }
   }
+  initGL();
+  let restored = Promise.resolve();
+  canvas.addEventListener("webglcontextlost", (e) => {
+    e.preventDefault();  // ask for a restore
+    body.dataset.contextLost = +(body.dataset.contextLost || 0) + 1;
+    restored = new Promise((resolve) => canvas.addEventListener("webglcontextrestored", () => {
+      initGL(); dirty = true; resolve();
+    }, { once: true }));
+  });
 
   // ---- state --------------------------------------------------------------------
   let stat = null, dyn = null, cam = null, time = 0, playing = true, dirty = true;
@@ -371,7 +382,7 @@
       dirty = true;
     }
     last = now;
-    if (dirty) { draw(); dirty = false; frames++; }
+    if (dirty && !gl.isContextLost()) { draw(); dirty = false; frames++; }
     if (now - since > 1000) { $("fps").textContent = (1000 * frames / (now - since)).toFixed(1) + " fps"; frames = 0; since = now; }
     requestAnimationFrame(loop);
   }
@@ -390,15 +401,19 @@
     if (url.get("shot") === "1") body.dataset.shot = canvas.toDataURL("image/png");
     // for scripts and tests: show(t, camera, {static, dynamic}) draws and returns a PNG data URL
     window.dshgsViewer = {
-      show(t, k, layers) {
-        if (gl.isContextLost()) throw new Error("the WebGL context was lost");
+      async show(t, k, layers) {
         playing = false; time = t; sel.value = k; setCamera(k);
         $("static").checked = !layers || layers.static !== false;
         $("dynamic").checked = !layers || layers.dynamic !== false;
-        draw(); dirty = false;
-        return canvas.toDataURL("image/png");
+        for (;;) {  // a context lost meanwhile draws nothing: wait for its restore, draw again
+          await restored;
+          draw(); dirty = false;
+          const png = canvas.toDataURL("image/png");
+          if (!gl.isContextLost()) return png;
+        }
       },
-      bench(n) {
+      async bench(n) {
+        await restored;
         const px = new Uint8Array(4), t0 = performance.now();
         for (let i = 0; i < n; i++) { time = (time + 0.01) % 1; draw(); gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, px); }
         return 1000 * n / (performance.now() - t0);

@@ -8,7 +8,8 @@ ground-truth 04 with a distorted SIMPLE_RADIAL camera, the real 05 and 06):
 - dynamic.npz in world units, sliced at frame times, against 06's checkpoint;
 - colmap/sparse/0 through pycolmap: one PINHOLE camera, every image present at its size,
   poses unchanged, images equal to COLMAP's undistortion of the frames, masks beside them;
-- transforms.json against nerfstudio's documented fields and conventions.
+- transforms.json against nerfstudio's documented fields and conventions;
+- static.spz and sliced/*.spz (--format spz) against the PLYs, and the --web folder.
 """
 from __future__ import annotations
 
@@ -31,7 +32,8 @@ pycolmap = pytest.importorskip("pycolmap")
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     p, store, scene = W.real_run(tmp_path_factory)
-    out = export(p, store, tmp_path_factory.mktemp("export-tools") / "out", sliced=True, report=False)
+    out = export(p, store, tmp_path_factory.mktemp("export-tools") / "out", sliced=True, spz=True,
+                 report=False)
     return p, store, scene, out
 
 
@@ -134,7 +136,7 @@ def test_sliced_ply_is_static_plus_dynamic_at_that_time(run, frame):
     p, store, _, out = run
     st, dy = _static_reference(p, store), _dynamic_reference(p, store, frame / (W.FRAMES - 1))
     assert dy["n"] > 0 and 0 < len(dy["xyz"]) <= dy["n"]
-    assert sorted(f.name for f in (out / "sliced").iterdir()) == [f"{i:05d}.ply" for i in range(W.FRAMES)]
+    assert sorted(f.name for f in (out / "sliced").glob("*.ply")) == [f"{i:05d}.ply" for i in range(W.FRAMES)]
     g = load_3dgs_ply(out / "sliced" / f"{frame:05d}.ply", st["degree"])
     ns = len(load_3dgs_ply(out / "static.ply", st["degree"])["xyz"])
     assert len(g["xyz"]) == ns + len(dy["xyz"])
@@ -346,3 +348,31 @@ def test_a_camera_without_distortion_becomes_pinhole():
     assert rec.cameras[1].model.name == "SIMPLE_PINHOLE"
     assert [float(v) for v in rec.cameras[1].params] == [973.8, 240.0, 135.0]
     assert rec.cameras[2].model.name == "SIMPLE_RADIAL"  # real distortion is the undistorter's job
+
+
+# ---------------------------------------------------------------- SPZ and the web folder
+def test_spz_files_are_the_plys_within_spz_quantisation(run):
+    from dshgs.export import spz
+    from dshgs.export.splats import read_ply_layer
+
+    out = run[3]
+    assert sorted(f.name for f in (out / "sliced").glob("*.spz")) == [f"{i:05d}.spz" for i in range(W.FRAMES)]
+    for ply, spz_file in ((out / "static.ply", out / "static.spz"),
+                          (out / "sliced" / "00002.ply", out / "sliced" / "00002.spz")):
+        layer, back = read_ply_layer(ply), spz.read_spz(spz_file)
+        assert back["means"].shape == tuple(layer.means.shape)
+        bits = spz.fractional_bits(layer.means.numpy())
+        assert np.abs(back["means"] - layer.means.numpy()).max() <= 0.5 / (1 << bits) + 1e-6
+        assert np.abs(back["log_scales"] - layer.log_scales.clamp(-10, 5.9).numpy()).max() <= 1 / 32 + 1e-6
+        assert spz_file.stat().st_size < ply.stat().st_size / 3
+
+
+def test_web_folder_of_a_real_export(run, tmp_path):
+    from dshgs.export.web import write_web
+
+    out = run[3]
+    info = write_web(out, tmp_path / "web")
+    with np.load(out / "dynamic.npz") as z:
+        n_dyn = len(z["opacity"])
+    assert 0 < info["dynamic"] <= n_dyn and info["static"] > 0
+    assert info["bytes"] < (out / "static.ply").stat().st_size + (out / "dynamic.npz").stat().st_size

@@ -336,8 +336,7 @@
       gl.bindVertexArray(null);
       gl.drawArrays(gl.TRIANGLES, 0, 3);
     }
-    $("frame").textContent = "t = " + time.toFixed(3) + "  (frame " +
-      (time * ((dyn ? S.dynamic.n_frames : S.cameras.length) - 1)).toFixed(1) + ")";
+    $("frame").textContent = "t = " + time.toFixed(3) + "  (frame " + (time * (nFrames() - 1)).toFixed(1) + ")";
   }
 
   // ---- UI -------------------------------------------------------------------------
@@ -347,7 +346,15 @@
     o.value = k; o.textContent = "frame " + c.frame + (c.interpolated ? " (interpolated pose)" : "");
     sel.appendChild(o);
   });
-  sel.onchange = () => setCamera(+sel.value);
+  const nFrames = () => (dyn ? S.dynamic.n_frames : S.cameras.length);
+  const frameTime = (k) => S.cameras[k].frame / Math.max(nFrames() - 1, 1);
+  // the picker puts the view at input frame k: its pose, intrinsics and time
+  sel.onchange = () => { setCamera(+sel.value); time = frameTime(+sel.value); $("time").value = time; };
+  function follow() {  // "follow": the view rides along the input cameras while the clip plays
+    const f = Math.round(time * (nFrames() - 1));
+    const k = S.cameras.findIndex((c) => c.frame === f);
+    if (k >= 0 && +sel.value !== k) { sel.value = k; setCamera(k); }
+  }
   $("play").onclick = () => { playing = !playing; $("play").textContent = playing ? "pause" : "play"; };
   $("time").oninput = () => { time = +$("time").value; playing = false; $("play").textContent = "play"; dirty = true; };
   $("static").onchange = $("dynamic").onchange = () => { dirty = true; };
@@ -376,9 +383,10 @@
   let last = performance.now(), since = last, frames = 0;
   function loop(now) {
     if (playing) {
-      const clip = Math.max(1, (dyn ? S.dynamic.n_frames : S.cameras.length) - 1) / S.fps;
+      const clip = Math.max(1, nFrames() - 1) / S.fps;
       time = (time + (now - last) / 1000 / clip) % 1;
       $("time").value = time;
+      if ($("follow").checked) follow();
       dirty = true;
     }
     last = now;

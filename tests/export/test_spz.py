@@ -1,5 +1,5 @@
 """SPZ (export/spz.py): the round trip against the PLY within SPZ's own quantisation, and
-the file against the npm `spz-js` reader (installed by `make setup` into .venv/web;
+our files against the npm `spz-js` reader and its files against ours (`make setup` installs it into .venv/web;
 skipped with the reason where node or the package is absent).
 
 The bounds are SPZ's (its encodings, see spz.py): positions 24-bit fixed point, error <=
@@ -126,3 +126,33 @@ def test_spz_js_reads_our_file(tmp_path):
     np.testing.assert_allclose(g["alphas"], 1 / (1 + np.exp(-ours["opacity_logits"])), atol=1e-5)
     np.testing.assert_allclose(np.reshape(g["colors"], (-1, 3)), ours["sh"][:, 0], atol=1e-5)
     np.testing.assert_allclose(np.reshape(g["sh"], (40, 15, 3)), ours["sh"][:, 1:], atol=1e-6)
+
+
+NODE_WRITE = """
+import { serializeSpz } from %s;
+import { readFileSync, writeFileSync } from 'fs';
+const g = JSON.parse(readFileSync(process.argv[2], 'utf8'));
+const f = (x) => new Float32Array(x);
+const bytes = await serializeSpz({numPoints: g.n, shDegree: g.deg, antialiased: false, positions: f(g.positions),
+  scales: f(g.scales), rotations: f(g.rotations), alphas: f(g.alphas), colors: f(g.colors), sh: f(g.sh)});
+writeFileSync(process.argv[3], bytes);
+"""
+
+
+def test_we_read_spz_js_files(tmp_path):
+    node = shutil.which("node")
+    if node is None or not SPZ_JS.is_file():
+        pytest.skip(f"node or spz-js absent ({SPZ_JS}); `make setup` installs spz-js with npm")
+    layer = random_layer(40, 3, seed=5)
+    q = layer.quats.numpy()
+    cloud = {"n": 40, "deg": 3, "positions": layer.means.numpy().ravel().tolist(),
+             "scales": layer.log_scales.numpy().ravel().tolist(), "rotations": q[:, [1, 2, 3, 0]].ravel().tolist(),
+             "alphas": layer.opacity_logits.numpy().tolist(), "colors": layer.sh[:, 0].numpy().ravel().tolist(),
+             "sh": layer.sh[:, 1:].numpy().ravel().tolist()}
+    (tmp_path / "cloud.json").write_text(json.dumps(cloud))
+    script = tmp_path / "write.mjs"
+    script.write_text(NODE_WRITE % json.dumps(SPZ_JS.as_uri()))
+    out = subprocess.run([node, str(script), str(tmp_path / "cloud.json"), str(tmp_path / "js.spz")],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    check_round_trip(layer, spz.read_spz(tmp_path / "js.spz"), 12)  # spz-js always writes 12 fractional bits

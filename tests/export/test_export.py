@@ -299,3 +299,21 @@ def test_exported_cameras_keep_the_layouts_null_for_frames_sfm_did_not_register(
     assert [f["world_to_camera"] is None for f in got] == [False, True, False, True]
     assert got[1]["interpolated_world_to_camera"] == T[1] and got[1]["pose_source"] == "interpolated"
     assert got[2]["world_to_camera"] == T[2] and "interpolated_world_to_camera" not in got[2]
+
+
+def test_cli_export_web_and_spz(full, tmp_path, capsys):
+    """--format spz adds static.spz; --web WEBDIR then writes the viewer folder, or (the fake
+    06 writes an undocumented dynamic.npz, exported as it is) says in one line why not."""
+    from dshgs.cli import main
+
+    p, store, _, _ = full
+    rc = main(["export", "fake", "--out", str(tmp_path / "cli"), "--artifacts", str(store.root),
+               "--config", str(p.pipeline.path), "--web", str(tmp_path / "web"), "--format", "spz"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert (tmp_path / "cli" / "static.spz").is_file()
+    assert rc == 1 and len(err) == 1 and "dynamic.npz: not the documented world-unit file" in err[0], err
+    (tmp_path / "cli" / "dynamic.npz").unlink()
+    from dshgs.export.web import write_web
+
+    assert write_web(tmp_path / "cli", tmp_path / "web")["dynamic"] == 0
+    assert sorted(q.name for q in (tmp_path / "web").iterdir()) == ["index.html", "scene.js", "viewer.js"]

@@ -40,6 +40,9 @@ def fractional_bits(positions: np.ndarray) -> int:
     m = float(np.abs(positions).max()) if positions.size else 0.0
     if not math.isfinite(m):
         raise DshgsError("SPZ: non-finite Gaussian positions; the splats cannot be written")
+    if m >= (1 << 23) - 1:
+        raise DshgsError(f"SPZ: a position of magnitude {m:.3g} does not fit SPZ's 24-bit fixed point; "
+                         "export without --format spz")
     return int(max(0, min(12, 23 - math.ceil(math.log2(m + 1.0)))))
 
 

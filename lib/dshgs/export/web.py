@@ -194,8 +194,8 @@ def scene_dict(export_dir: Path) -> tuple[dict, int, int]:
         with np.load(d / "dynamic.npz", allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
         if str(arrays.get("coords", "")) != "world":
-            raise DshgsError(f"{d / 'dynamic.npz'}: not in world units (format 2); export it again with "
-                             "`dshgs export`")
+            raise DshgsError(f"{d / 'dynamic.npz'}: not the documented world-unit file (format 2, coords "
+                             "'world'); --web reads what `dshgs export` writes from 06's documented dynamic.npz")
         model = Gaussians4D.from_npz(arrays)
         fields, blob, n_dyn = dynamic_fields(model)
         scene["dynamic"] = {"n": n_dyn, "sh_degree": model.sh_degree, "time_degree": model.time_degree,

@@ -29,14 +29,15 @@ K = np.array([[80.0, 0, 48.0], [0, 80.0, 32.0], [0, 0, 1]])
 T0, T1 = 0.25, 0.75
 
 
-def tiny_scene() -> tuple[StaticLayer, Gaussians4D]:
+def tiny_scene(degree: int = 1, time_degree: int = 1) -> tuple[StaticLayer, Gaussians4D]:
     g = torch.Generator().manual_seed(0)
+    k = (degree + 1) ** 2
     ys, xs = torch.meshgrid(torch.linspace(-1.6, 1.6, 14), torch.linspace(-2.6, 2.6, 22), indexing="ij")
     n = xs.numel()
     means = torch.stack([xs.flatten(), ys.flatten(), 4.0 + torch.rand(n, generator=g)], 1)  # no depth ties
-    sh = torch.zeros(n, 4, 3)
+    sh = torch.zeros(n, k, 3)
     sh[:, 0] = (torch.rand(n, 3, generator=g) - 0.5) * 3
-    sh[:, 1:] = (torch.rand(n, 3, 3, generator=g) - 0.5) * 0.3
+    sh[:, 1:] = (torch.rand(n, k - 1, 3, generator=g) - 0.5) * 0.3
     static = StaticLayer(means, torch.full((n, 3), float(np.log(0.15))), torch.randn(n, 4, generator=g),
                          torch.full((n,), 3.0), sh)
     m = 12  # a blob at depth 3 moving along x, visible all clip long
@@ -44,11 +45,12 @@ def tiny_scene() -> tuple[StaticLayer, Gaussians4D]:
     vel = torch.tensor([[2.0, 0.0, 0.0]]).repeat(m, 1)
     ls, ql, qr = slicing.moving_gaussian(spatial, time_std, vel)
     centre = torch.randn(m, 3, generator=g) * torch.tensor([0.12, 0.12, 0.05]) + torch.tensor([0.0, 0.0, 3.0])
-    dsh = torch.zeros(m, 8, 3)
+    dsh = (torch.rand(m, k * (time_degree + 1), 3, generator=g) - 0.5) * 0.2  # view- and time-dependent
     dsh[:, 0] = torch.tensor([2.0, -1.0, -1.5])  # reddish
-    dsh[:, 4] = torch.tensor([0.0, 0.8, 0.0])  # its colour changes in time (time band 1)
+    dsh[:, k] = torch.tensor([0.0, 0.8, 0.0])  # its colour changes in time (time band 1)
     dynamic = Gaussians4D({"means": centre, "times": torch.full((m,), 0.5), "log_scales": ls, "q_left": ql,
-                           "q_right": qr, "opacity_logits": torch.full((m,), 2.0), "sh": dsh}, 1, 1, 1.0)
+                           "q_right": qr, "opacity_logits": torch.full((m,), 2.0), "sh": dsh}, degree,
+                          time_degree, 1.0)
     return static, dynamic
 
 
@@ -79,6 +81,17 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
 def decode_png(url: str) -> np.ndarray:
     data = base64.b64decode(url.split(",", 1)[1])
     return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def open_viewer(page, index) -> None:
+    """Open index.html from disk (file://) and wait until the viewer has drawn (or failed)."""
+    page.call("Page.navigate", url=index.resolve().as_uri())
+    for _ in range(300):
+        state = page.js("[document.body.dataset.ready || '', document.body.dataset.error || '']")
+        if state and (state[0] or state[1]):
+            break
+        page.call("Runtime.evaluate", expression="new Promise(r => setTimeout(r, 100))", awaitPromise=True)
+    assert state and state[0] == "1" and not state[1], state
 
 
 @pytest.fixture(scope="module")
@@ -121,15 +134,9 @@ def test_viewer_from_disk_moves_the_dynamic_layer_and_matches_our_render(folder,
     from headless_browser import devtools_page  # skips with the reason when chromium is absent
 
     static, dynamic, d, _ = folder
-    index = (d / "web" / "index.html").resolve()
+    index = d / "web" / "index.html"
     with devtools_page(tmp_path / "profile") as page:
-        page.call("Page.navigate", url=index.as_uri())
-        for _ in range(300):
-            state = page.js("[document.body.dataset.ready || '', document.body.dataset.error || '']")
-            if state and (state[0] or state[1]):
-                break
-            page.call("Runtime.evaluate", expression="new Promise(r => setTimeout(r, 100))", awaitPromise=True)
-        assert state and state[0] == "1" and not state[1], state
+        open_viewer(page, index)
         assert page.js("location.protocol") == "file:"
         assert page.js("window.dshgsViewer.counts") == [14 * 22, len(dynamic)]
         shots = {t: decode_png(page.js(f"window.dshgsViewer.show({t}, 0)")) for t in (T0, T1)}
@@ -173,12 +180,7 @@ def test_spz_files_open_in_the_viewers_loader(folder, tmp_path):
         (out / name).write_text((d / "web" / name).read_text())
     (out / "scene.js").write_text(web.scene_js(scene))
     with devtools_page(tmp_path / "profile") as page:
-        page.call("Page.navigate", url=(out / "index.html").resolve().as_uri())
-        for _ in range(300):
-            if page.js("document.body.dataset.ready || document.body.dataset.error || ''"):
-                break
-            page.call("Runtime.evaluate", expression="new Promise(r => setTimeout(r, 100))", awaitPromise=True)
-        assert page.js("document.body.dataset.error || ''") == ""
+        open_viewer(page, out / "index.html")
         # a lost context (a GPU process restart) is restored and drawn again
         page.js("""(() => { const x = document.getElementById('view').getContext('webgl2')
                    .getExtension('WEBGL_lose_context'); x.loseContext();
@@ -187,3 +189,18 @@ def test_spz_files_open_in_the_viewers_loader(folder, tmp_path):
         assert page.js("document.body.dataset.contextLost") == "1"
     nothing = folder[1].subset(torch.zeros(0, dtype=torch.long))
     assert psnr(shot, reference(static, nothing, 0.0)) >= 30.0
+
+
+def test_higher_sh_and_time_degrees_match_our_render(tmp_path):
+    """SH degree 3 (both layers) and 4D SH of time degree 2: the viewer's colours as ours."""
+    from headless_browser import devtools_page
+
+    static, dynamic = tiny_scene(degree=3, time_degree=2)
+    write_export(tmp_path / "export", static, dynamic)
+    web.write_web(tmp_path / "export", tmp_path / "web")
+    with devtools_page(tmp_path / "profile") as page:
+        open_viewer(page, tmp_path / "web" / "index.html")
+        shot = decode_png(page.js(f"window.dshgsViewer.show({T1}, 0)"))
+    p = psnr(shot, reference(static, dynamic, T1))
+    print(f"PSNR against our render, SH degree 3, time degree 2: {p:.1f} dB")
+    assert p >= 30.0

@@ -117,15 +117,16 @@ def test_spz_js_reads_our_file(tmp_path):
     out = subprocess.run([node, str(script), str(tmp_path / "x.spz")], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr[-2000:]
     g = json.loads(out.stdout)
-    ours = spz.read_spz(tmp_path / "x.spz")
+    ours = spz.read_spz(tmp_path / "x.spz")  # RDF, as our PLY; spz-js gives the file's own RUB
     assert g["n"] == 40 and g["deg"] == 3
-    np.testing.assert_allclose(np.reshape(g["positions"], (-1, 3)), ours["means"], atol=1e-6)
+    np.testing.assert_allclose(np.reshape(g["positions"], (-1, 3)), ours["means"] * spz.FLIP_XYZ, atol=1e-6)
     np.testing.assert_allclose(np.reshape(g["scales"], (-1, 3)), ours["log_scales"], atol=1e-6)
     q = np.reshape(g["rotations"], (-1, 4))  # spz-js: x, y, z, w
-    np.testing.assert_allclose(q[:, [3, 0, 1, 2]], ours["quats"], atol=1e-6)
+    np.testing.assert_allclose(q[:, [3, 0, 1, 2]], ours["quats"] * spz.FLIP_QUAT, atol=1e-6)
     np.testing.assert_allclose(g["alphas"], 1 / (1 + np.exp(-ours["opacity_logits"])), atol=1e-5)
     np.testing.assert_allclose(np.reshape(g["colors"], (-1, 3)), ours["sh"][:, 0], atol=1e-5)
-    np.testing.assert_allclose(np.reshape(g["sh"], (40, 15, 3)), ours["sh"][:, 1:], atol=1e-6)
+    np.testing.assert_allclose(np.reshape(g["sh"], (40, 15, 3)), ours["sh"][:, 1:] * spz.FLIP_SH[1:, None],
+                               atol=1e-6)
 
 
 NODE_WRITE = """
@@ -144,11 +145,11 @@ def test_we_read_spz_js_files(tmp_path):
     if node is None or not SPZ_JS.is_file():
         pytest.skip(f"node or spz-js absent ({SPZ_JS}); `make setup` installs spz-js with npm")
     layer = random_layer(40, 3, seed=5)
-    q = layer.quats.numpy()
-    cloud = {"n": 40, "deg": 3, "positions": layer.means.numpy().ravel().tolist(),
+    q = layer.quats.numpy() * spz.FLIP_QUAT  # the cloud as SPZ holds it: RUB
+    cloud = {"n": 40, "deg": 3, "positions": (layer.means.numpy() * spz.FLIP_XYZ).ravel().tolist(),
              "scales": layer.log_scales.numpy().ravel().tolist(), "rotations": q[:, [1, 2, 3, 0]].ravel().tolist(),
              "alphas": layer.opacity_logits.numpy().tolist(), "colors": layer.sh[:, 0].numpy().ravel().tolist(),
-             "sh": layer.sh[:, 1:].numpy().ravel().tolist()}
+             "sh": (layer.sh[:, 1:].numpy() * spz.FLIP_SH[1:, None]).ravel().tolist()}
     (tmp_path / "cloud.json").write_text(json.dumps(cloud))
     script = tmp_path / "write.mjs"
     script.write_text(NODE_WRITE % json.dumps(SPZ_JS.as_uri()))
@@ -156,3 +157,22 @@ def test_we_read_spz_js_files(tmp_path):
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr[-2000:]
     check_round_trip(layer, spz.read_spz(tmp_path / "js.spz"), 12)  # spz-js always writes 12 fractional bits
+
+
+def test_rdf_to_rub_is_a_rotation_of_the_whole_splat():
+    """SPZ stores RUB (Niantic), our PLY RDF: the flips are the 180-degree turn about x, S.
+    Checked against its definition: S R(q) S = R(flipped q), the covariance turns with it,
+    and every SH colour of direction d equals the flipped coefficients' colour of S d."""
+    from dshgs.raster.projection import quat_to_rotmat
+    from dshgs.raster.sh import eval_sh
+
+    g = torch.Generator().manual_seed(3)
+    q = torch.nn.functional.normalize(torch.randn(50, 4, generator=g), dim=1)
+    S = torch.diag(torch.tensor([1.0, -1.0, -1.0]))
+    R = quat_to_rotmat(q)
+    R_flip = quat_to_rotmat(q * torch.tensor(spz.FLIP_QUAT, dtype=torch.float32))
+    torch.testing.assert_close(S @ R @ S, R_flip, atol=1e-5, rtol=0)
+    coeffs = torch.randn(50, 16, 3, generator=g)
+    dirs = torch.nn.functional.normalize(torch.randn(50, 3, generator=g), dim=1)
+    flipped = coeffs * torch.tensor(spz.FLIP_SH, dtype=torch.float32)[None, :, None]
+    torch.testing.assert_close(eval_sh(3, coeffs, dirs), eval_sh(3, flipped, dirs @ S), atol=1e-5, rtol=0)

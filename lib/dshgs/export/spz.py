@@ -10,11 +10,15 @@ alphas (u8, sigmoid(opacity) x 255), colours (u8, SH DC x 0.15 x 255 + 127.5), s
 (log_scale + 10) x 16), rotations (u8 x 3: x, y, z of the unit quaternion with w >= 0,
 x 127.5 + 127.5) and the SH beyond DC ([point][coefficient][channel], u8, x 128 + 128,
 degree 1 in 5 bits and higher degrees in 4 bits, as Niantic's writer quantises).
-Axes are the PLY's (world units, OpenCV-like); no RUB conversion is applied.
+Axes: SPZ stores RUB (x right, y up, z back: OpenGL, three.js), our PLY and world are RDF
+(OpenCV: y down, z forward), as Niantic's converter assumes for a PLY. `encode` turns RDF
+into RUB and `decode` back (y and z negated: a 180-degree turn about x, applied to the
+positions, the rotations and the SH), so other SPZ viewers show the scene upright.
 
 Written here (numpy + gzip) rather than through a library: Niantic's reference is C++
 without a Python wheel, and the npm `spz-js` needs node at export time; tests hold this
-file against spz-js's reader (`.venv/web`, `make setup`) where it is installed.
+file against spz-js's reader and writer (`.venv/web`, `make setup`) where it is installed
+(spz-js converts no axes: it sees the file's own RUB values).
 """
 from __future__ import annotations
 
@@ -33,6 +37,13 @@ VERSION = 2
 COLOR_SCALE = 0.15
 SH1_BITS, SH_REST_BITS = 5, 4
 HEADER = struct.Struct("<IIIBBBB")
+# RDF <-> RUB is S = diag(1, -1, -1). Rotations: S R S negates the quaternion's y and z.
+# The real SH basis functions of degrees 1-3 (3DGS order) change sign by the parity of y and z
+# in them: degree 1 (y, z, x); 2 (xy, yz, 3z^2-1, xz, x^2-y^2); 3 (y(3x^2-y^2), xyz,
+# y(5z^2-1), z(5z^2-3), x(5z^2-1), z(x^2-y^2), x(x^2-3y^2)).
+FLIP_XYZ = np.array([1.0, -1.0, -1.0])
+FLIP_QUAT = np.array([1.0, 1.0, -1.0, -1.0])
+FLIP_SH = np.array([1.0, -1, -1, 1, -1, 1, 1, -1, 1, -1, 1, -1, -1, 1, -1, 1])  # DC, then degrees 1-3
 
 
 def fractional_bits(positions: np.ndarray) -> int:
@@ -64,6 +75,8 @@ def encode(means: np.ndarray, log_scales: np.ndarray, quats_wxyz: np.ndarray,
     degree = {1: 0, 4: 1, 9: 2, 16: 3}.get(k)
     if degree is None:
         raise DshgsError(f"SPZ: {k} SH coefficients per colour; SPZ stores degree 0..3 (1, 4, 9 or 16)")
+    means, quats_wxyz = means * FLIP_XYZ, quats_wxyz * FLIP_QUAT  # RDF -> RUB
+    sh = sh * FLIP_SH[:k, None]
     fb = fractional_bits(means)
     fixed = np.round(means.astype(np.float64) * (1 << fb)).astype(np.int64).reshape(-1)
     pos = np.stack([(fixed >> s) & 0xFF for s in (0, 8, 16)], -1).astype(np.uint8)
@@ -113,11 +126,11 @@ def decode(data: bytes, name: str = "SPZ") -> dict[str, np.ndarray]:
     a = np.clip(alpha / 255.0, 1e-6, 1 - 1e-6)
     sh = np.concatenate([(((colors.reshape(n, 1, 3) / 255.0) - 0.5) / COLOR_SCALE),
                          ((shq.reshape(n, k - 1, 3) - 128.0) / 128.0)], 1)
-    return {"means": (fixed.reshape(n, 3) / (1 << fb)).astype(np.float32),
+    return {"means": (fixed.reshape(n, 3) / (1 << fb) * FLIP_XYZ).astype(np.float32),  # RUB -> RDF
             "log_scales": (scales.reshape(n, 3) / 16.0 - 10.0).astype(np.float32),
-            "quats": np.concatenate([w[:, None], xyz], 1).astype(np.float32),
+            "quats": (np.concatenate([w[:, None], xyz], 1) * FLIP_QUAT).astype(np.float32),
             "opacity_logits": np.log(a / (1 - a)).astype(np.float32),
-            "sh": sh.astype(np.float32)}
+            "sh": (sh * FLIP_SH[:k, None]).astype(np.float32)}
 
 
 def write_spz(path: Path, layer) -> int:

@@ -50,7 +50,9 @@
     const dot = (a, b) => M[a * 3] * M[b * 3] + M[a * 3 + 1] * M[b * 3 + 1] + M[a * 3 + 2] * M[b * 3 + 2];
     cov.set([dot(0, 0), dot(0, 1), dot(0, 2), dot(1, 1), dot(1, 2), dot(2, 2)], i * 6);
   }
-  // SPZ version 2 (nianticlabs/spz): header, then positions, alphas, colours, scales, rotations, SH
+  // SPZ version 2 (nianticlabs/spz): header, then positions, alphas, colours, scales, rotations, SH.
+  // SPZ is RUB, the scene RDF (OpenCV): y and z negated on the way in (spz.py, FLIP_*)
+  const FLIP_SH = [1, -1, -1, 1, -1, 1, 1, -1, 1, -1, 1, -1, -1, 1, -1, 1];
   function decodeSpz(raw) {
     const dv = new DataView(raw.buffer, raw.byteOffset, raw.byteLength);
     if (dv.getUint32(0, true) !== 0x5053474e) throw new Error("not an SPZ stream");
@@ -68,16 +70,17 @@
     for (let i = 0; i < n * 3; i++) {
       let v = pos[i * 3] | (pos[i * 3 + 1] << 8) | (pos[i * 3 + 2] << 16);
       if (v & 0x800000) v -= 0x1000000;
-      L.means[i] = v * f;
+      L.means[i] = v * f * (i % 3 === 0 ? 1 : -1);
     }
     for (let i = 0; i < n; i++) {
-      const x = rot[i * 3] / 127.5 - 1, y = rot[i * 3 + 1] / 127.5 - 1, z = rot[i * 3 + 2] / 127.5 - 1;
+      const x = rot[i * 3] / 127.5 - 1, y = 1 - rot[i * 3 + 1] / 127.5, z = 1 - rot[i * 3 + 2] / 127.5;
       const w = Math.sqrt(Math.max(0, 1 - x * x - y * y - z * z));
       const e = (k) => Math.exp(scl[i * 3 + k] / 16 - 10);
       covFromQuatScale(L.cov, i, w, x, y, z, e(0), e(1), e(2));
       L.opacity[i] = alpha[i] / 255;
       for (let c = 0; c < 3; c++) L.sh[i * K * 3 + c] = (col[i * 3 + c] / 255 - 0.5) / 0.15;
-      for (let j = 0; j < (K - 1) * 3; j++) L.sh[i * K * 3 + 3 + j] = (shq[i * (K - 1) * 3 + j] - 128) / 128;
+      for (let j = 0; j < (K - 1) * 3; j++)
+        L.sh[i * K * 3 + 3 + j] = FLIP_SH[1 + Math.floor(j / 3)] * (shq[i * (K - 1) * 3 + j] - 128) / 128;
     }
     return L;
   }

@@ -14,6 +14,11 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("DSHGS_DATA", REPO.parent / "shared" / "data"))
+# Tests see no installed models, whatever `make setup` fetched here, so the masks backend `auto`
+# picks the same backend on every machine; a data test that wants the real ISNet model sets
+# DSHGS_MODELS back to INSTALLED_MODELS ("" = the default ~/.cache/dshgs/models).
+INSTALLED_MODELS = os.environ.get("DSHGS_MODELS", "")
+os.environ["DSHGS_MODELS"] = str(REPO / "tests" / "no-models-installed")
 
 
 def data_path(*parts: str) -> Path:

@@ -1,14 +1,15 @@
 """Instance masks through a video (stage 01). One backend per module, picked by `get_backend`.
 
-Backends: "classical" (no weights), "sam2-onnx" (onnxruntime + exported SAM2 parts),
-"sam2" (the official package). Each has `run(frames, progress=..., log=...) -> MaskResult`.
+Backends: "classical" (no weights), "isnet" (ISNet's salient objects over the classical
+instances; isnet_fetch.py installs its model), "sam2-onnx" (onnxruntime + exported SAM2
+parts), "sam2" (the official package). Each has `run(frames, progress=..., log=...) -> MaskResult`.
 """
 from __future__ import annotations
 
 from ..errors import DshgsError
 from .common import MaskResult, check_frames, load_frames, contact_sheet
 
-BACKENDS = ("classical", "sam2-onnx", "sam2")
+BACKENDS = ("classical", "isnet", "sam2-onnx", "sam2")
 
 
 def get_backend(name: str, **conf):
@@ -16,6 +17,9 @@ def get_backend(name: str, **conf):
     if name == "classical":
         from .classical import ClassicalBackend
         return ClassicalBackend(**conf)
+    if name == "isnet":
+        from .isnet import IsnetBackend
+        return IsnetBackend(**conf)
     if name == "sam2-onnx":
         from .sam2_onnx import Sam2OnnxBackend
         return Sam2OnnxBackend(**conf)

@@ -209,7 +209,7 @@ def background_homography(f1: tuple, f2: tuple) -> np.ndarray | None:
     return H
 
 
-def _pull_ids(ids: np.ndarray, flow: np.ndarray) -> np.ndarray:
+def pull_ids(ids: np.ndarray, flow: np.ndarray) -> np.ndarray:
     """ids of the previous frame at the pixels this frame's flow (this -> previous) points to."""
     h, w = ids.shape
     xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
@@ -298,7 +298,7 @@ class ClassicalBackend:
                 np.linalg.inv(H) if H is not None else None)  # this frame -> neighbour
             motion = motion_residual(flow, Hn) if cfg.motion_weight > 0 else None
             if prev_ids is not None and prev_ids.any():
-                warped = _pull_ids(prev_ids, flow) if cfg.track_by_flow else _warp_ids(prev_ids, H)
+                warped = pull_ids(prev_ids, flow) if cfg.track_by_flow else _warp_ids(prev_ids, H)
                 prior, _ = _majority(sp, warped, n_sp)
             reg = merge_regions(lab, sp, prior, cfg, motion)
             R = int(reg.max()) + 1

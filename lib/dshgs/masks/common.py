@@ -13,7 +13,8 @@ from ..errors import DshgsError
 @dataclass
 class MaskResult:
     """ids: uint32 [T,H,W] instance id per pixel, 0 = no instance.
-    instances: [{"id", "first", "last", "area": {frame(str): px}, "score"}] sorted by id."""
+    instances: [{"id", "first", "last", "area": {frame(str): px}, "score", "source"}] sorted by id;
+    "source" is the cue that formed the instance (the backend's name unless `sources` says)."""
 
     ids: np.ndarray
     backend: str
@@ -23,7 +24,7 @@ class MaskResult:
 
     @classmethod
     def from_ids(cls, ids: np.ndarray, backend: str, scores: dict[int, float] | None = None,
-                 config: dict | None = None) -> "MaskResult":
+                 config: dict | None = None, sources: dict[int, str] | None = None) -> "MaskResult":
         ids = np.ascontiguousarray(ids, dtype=np.uint32)
         per: dict[int, dict] = {}
         for t in range(ids.shape[0]):
@@ -38,6 +39,7 @@ class MaskResult:
         for i in sorted(per):
             d = per[i]
             d["score"] = float(scores.get(i, 1.0)) if scores else 1.0
+            d["source"] = (sources or {}).get(i, backend)
             inst.append(d)
         return cls(ids=ids, backend=backend, instances=inst, config=config or {})
 

@@ -1,4 +1,9 @@
-"""Toy SAM2-shaped ONNX models for tests and the benchmark (not a segmenter for real use).
+"""Toy SAM2- and ISNet-shaped ONNX models for tests and the benchmark (not segmenters for real use).
+
+ISNet (make_isnet): `input` [1,3,S,S] -> `output` [1,1,S,S] (plus one side output), built like
+the real export: a 2x2 max-pool and a Resize with constant target sizes back to S. output =
+sigmoid(40 * red') where red' is the normalised red channel (RGB/255 - 0.5) max-pooled over
+2x2 blocks: > 0.5 exactly on the 2x2 blocks (of the model input) that hold a pixel with red >= 128.
 
 They have exactly the input/output names and shapes of the exported SAM2 encoder/decoder
 (see sam2_onnx.py), so the whole ONNX path runs without weights:
@@ -104,6 +109,28 @@ def make_decoder(path: Path, S: int = 1024, radius: float = 240.0, mask_res: int
     outs = [h.make_tensor_value_info("masks", F, ["B", 2, L, L]),
             h.make_tensor_value_info("iou_predictions", F, ["B", 2])]
     g = h.make_graph(nodes, "toy_sam2_decoder", ins, outs, inits)
+    m = h.make_model(g, opset_imports=[h.make_opsetid("", 17)])
+    onnx.checker.check_model(m)
+    onnx.save(m, str(path))
+    return Path(path)
+
+
+def make_isnet(path: Path, S: int = 1024) -> Path:
+    onnx, TP, h, nh = _onnx()
+    inits = [nh.from_array(np.array([1, 1, S, S], np.int64), "sizes"),
+             nh.from_array(np.array([0], np.int64), "c0"), nh.from_array(np.array([1], np.int64), "c1"),
+             nh.from_array(np.array(40.0, np.float32), "gain")]
+    nodes = [h.make_node("Slice", ["input", "c0", "c1", "c1"], ["red"]),
+             h.make_node("MaxPool", ["red"], ["pooled"], kernel_shape=[2, 2], strides=[2, 2]),
+             h.make_node("Resize", ["pooled", "", "", "sizes"], ["up"], mode="nearest",
+                         coordinate_transformation_mode="asymmetric", nearest_mode="floor"),
+             h.make_node("Mul", ["up", "gain"], ["logit"]),
+             h.make_node("Sigmoid", ["logit"], ["output"]),
+             h.make_node("Sigmoid", ["up"], ["1890"])]  # a side output, as the real export has
+    F = TP.FLOAT
+    g = h.make_graph(nodes, "toy_isnet", [h.make_tensor_value_info("input", F, [1, 3, S, S])],
+                     [h.make_tensor_value_info("output", F, [1, 1, S, S]),
+                      h.make_tensor_value_info("1890", F, [1, 1, S, S])], inits)
     m = h.make_model(g, opset_imports=[h.make_opsetid("", 17)])
     onnx.checker.check_model(m)
     onnx.save(m, str(path))

@@ -62,8 +62,8 @@ def backend_conf(name: str, p: dict) -> dict:
         path, problem = isnet_model(p)
         if problem is not None:
             raise DshgsError(f"01_sam2 backend isnet: {problem}, or use backend=classical")
-        return {"model": path, "size": p.get("isnet_size", 640), "every": p.get("isnet_every", 1),
-                "threshold": p.get("isnet_threshold", 0.5), **conf}
+        own = {k[len("isnet_"):]: p[k] for k in ("isnet_size", "isnet_every", "isnet_threshold") if k in p}
+        return {"model": path, **own, **conf}
     if name == "sam2-onnx":
         for k in ("onnx_encoder", "onnx_decoder"):
             if not p.get(k):

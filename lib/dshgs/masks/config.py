@@ -33,8 +33,8 @@ class MasksConfig:
     onnx_decoder: str = param("", "exported SAM2 prompt decoder")
     isnet_model: str = param("", "ISNet ONNX file; empty = the one `make setup` installs, sha256 checked "
                              "($DSHGS_MODELS or ~/.cache/dshgs/models/isnet-small.onnx)")
-    isnet_size: int = param(640, "side of ISNet's square input, a multiple of 64 (trained at 1024; 640 has "
-                            "about its J at a quarter of the time)", lo=64, hi=2048)
+    isnet_size: int = param(768, "side of ISNet's square input, a multiple of 64 (trained at 1024; on DAVIS "
+                            "at 480 px 768 scores above 640 and 1024: bench/results/masks.md)", lo=64, hi=2048)
     isnet_every: int = param(2, "run ISNet on 1 frame in this many; the frames between carry the previous "
                              "objects along the optical flow (2: within 2 s a frame on 2 busy cores)", lo=1)
     isnet_threshold: float = param(0.5, "foreground probability above which a pixel is salient", lo=0, hi=1,

@@ -7,8 +7,8 @@ probability (the other outputs are side outputs, dropped).
 Input size: the exported graph is fixed at 1024 because its Resize nodes hold constant
 target sizes. Every one of them scales by a whole factor, so at load the sizes become those
 factors (`scales`) and the input side free: the model runs at `size` (a multiple of 64, so the
-six 2x poolings divide evenly). 640 takes about a quarter of 1024's time for about the same
-J on DAVIS (bench/results/masks.md). Without the `onnx` package the graph runs at its own 1024.
+six 2x poolings divide evenly). On DAVIS frames at 480 px, 768 scores a higher J than both 640
+and 1024 at about half of 1024's time (bench/results/masks.md). Without the `onnx` package the graph runs at its own 1024.
 
 Frames: the classical backend segments and tracks every frame; ISNet runs on every `every`-th
 frame; proposals.py turns its mask into tracked objects split on the classical edges and
@@ -67,7 +67,7 @@ def free_input_size(model) -> bool:
 class IsnetModel:
     """ISNet on onnxruntime: `probability(img)` -> float32 [h,w] foreground probability."""
 
-    def __init__(self, path: Path, size: int = 640, threads: int = 2):
+    def __init__(self, path: Path, size: int = 768, threads: int = 2):
         import onnxruntime as ort
 
         path = Path(path)
@@ -127,7 +127,7 @@ class IsnetBackend:
 
     name = "isnet"
 
-    def __init__(self, model: Path, size: int = 640, every: int = 2, threshold: float = 0.5,
+    def __init__(self, model: Path, size: int = 768, every: int = 2, threshold: float = 0.5,
                  min_region_area: float = 0.004, **classical):
         if every < 1:
             raise DshgsError(f"01_sam2.isnet_every={every}: use 1 (every frame) or more")

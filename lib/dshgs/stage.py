@@ -9,6 +9,7 @@ A stage folder `stages/NN_name/stage.py` declares, at module level:
     PARAMS = defaults(CONFIG)            # every param and its default (the runner's type schema)
 
     def check_params(params) -> None: check(CONFIG, params, "01_sam2")   # DshgsError naming the param
+    def key_params(params) -> dict: ...  # optional: what the params leave open, keyed too (auto's backend)
     def run(ctx: Context) -> dict:       # writes into ctx.out, returns small counts for the manifest
         from dshgs.masks.run import run  # heavy imports inside run()
         return ctx.call(run, CONFIG)

@@ -20,6 +20,14 @@ def check_params(params: dict) -> None:
     check(CONFIG, params, "01_sam2")
 
 
+def key_params(params: dict) -> dict:
+    """What `backend: auto` resolves to now (which models are installed): part of the cache
+    key, so installing the ISNet model re-runs 01 rather than reusing the classical masks."""
+    from dshgs.masks.select import pick_backend
+
+    return {"backend": pick_backend(params)[0]}
+
+
 def run(ctx) -> dict:
     from dshgs.masks.run import run
 

@@ -111,3 +111,26 @@ def test_status_names_the_library_file_whose_change_made_a_stage_stale(tmp_path,
     (tmp_path / "stages" / "01_count" / "README.md").write_text("notes\n")
     p2, _ = plan(load_pipeline(config), str(tiny_frames), store, name="toy")
     assert p2.step("01_count").key == p.step("01_count").key
+
+
+def test_installing_the_isnet_model_changes_stage_01s_key(tmp_path, monkeypatch):
+    """backend auto resolves to whatever is installed: 01's key follows that (key_params),
+    so a classical result is not reused once the model is there, and other steps' keys
+    change only through 01's."""
+    from dshgs import synth
+    from dshgs.masks import isnet_fetch
+
+    scene = synth.generate("still", tmp_path / "scene", frames=3, size=(32, 18), progress=False)
+    pipe = load_pipeline(Path(__file__).resolve().parents[2] / "pipeline.yaml")
+    store = Store(tmp_path / "art")
+    monkeypatch.setenv("DSHGS_MODELS", str(tmp_path / "models"))
+    before = {s.name: s.key for s in plan(pipe, str(scene), store)[0].steps}
+    model = isnet_fetch.model_path("small")
+    model.parent.mkdir(parents=True)
+    model.write_bytes(b"a stand-in model")
+    monkeypatch.setitem(isnet_fetch.MODELS["small"], "sha256", isnet_fetch.sha256_file(model))
+    after = {s.name: s.key for s in plan(pipe, str(scene), store)[0].steps}
+    assert after["source"] == before["source"] and after["02_roma"] == before["02_roma"]
+    assert after["01_sam2"] != before["01_sam2"] and after["03_classify"] != before["03_classify"]
+    monkeypatch.setitem(isnet_fetch.MODELS["small"], "sha256", "0" * 64)  # not the pinned model
+    assert {s.name: s.key for s in plan(pipe, str(scene), store)[0].steps} == before

@@ -16,6 +16,7 @@ present file with the pinned hash is not fetched again. Imports nothing heavy.
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import os
@@ -58,10 +59,17 @@ def check_installed(name: str = "small") -> tuple[Path, str | None]:
     path = model_path(name)
     if not path.is_file():
         return path, f"no ISNet model at {path} (make setup, or python -m dshgs.masks.isnet_fetch, installs it)"
-    if sha256_file(path) != MODELS[name]["sha256"]:
+    st = path.stat()
+    if _hash_once(str(path), st.st_size, st.st_mtime_ns) != MODELS[name]["sha256"]:
         return path, (f"{path} is not the pinned ISNet model (sha256 differs); reinstall it with "
                       "python -m dshgs.masks.isnet_fetch --force")
     return path, None
+
+
+@functools.lru_cache(maxsize=8)
+def _hash_once(path: str, size: int, mtime_ns: int) -> str:
+    """sha256 of a file, once per (path, size, mtime): every command's plan asks (01's key)."""
+    return sha256_file(Path(path))
 
 
 def assemble(dist: Path, name: str, out: Path) -> Path:

@@ -27,6 +27,7 @@ class StageModule:
     module: ModuleType
     checkpoint_every: int = 0
     check_params: Callable | None = None  # optional `check_params(params)`: ranges, raises DshgsError
+    key_params: Callable | None = None  # optional `key_params(params) -> dict`: what the params leave open
     code_files: dict[str, str] | None = None  # {label: sha256} behind code_hash (names what changed)
 
 
@@ -55,4 +56,5 @@ def load_stage(folder: Path) -> StageModule:
         code_hash=code_digest(files), module=module, code_files=files,
         checkpoint_every=int(getattr(module, "CHECKPOINT_EVERY", 0)),
         check_params=getattr(module, "check_params", None),
+        key_params=getattr(module, "key_params", None),
     )

@@ -121,7 +121,12 @@ def plan(pipeline: Pipeline, source: str, store: Store, *, name: str | None = No
     steps.append(_step(store, dataset, SOURCE, key, params[SOURCE], {}, code=None, version=SOURCE_VERSION))
     for sname, spec in pipeline.stages.items():
         ins = {dep: keys[dep] for dep in spec.needs}
-        k = make_key(sname, spec.module.code_hash, spec.module.version, params[sname], ins)
+        # what the params leave open (01's backend auto: which models are installed) keys the
+        # step too, so installing a model re-runs it instead of reusing the fallback's result
+        keyed = params[sname]
+        if spec.module.key_params is not None:
+            keyed = {**keyed, "resolved": spec.module.key_params(dict(params[sname]))}
+        k = make_key(sname, spec.module.code_hash, spec.module.version, keyed, ins)
         keys[sname] = k
         steps.append(_step(store, dataset, sname, k, params[sname], ins,
                            code=spec.module.code_hash, version=spec.module.version,

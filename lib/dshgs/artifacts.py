@@ -87,6 +87,16 @@ def read_id_maps(folder: Path) -> list[np.ndarray]:
     return out
 
 
+def instance_sources(folder: Path) -> dict[int, str]:
+    """{instance id: the cue that formed it} from 01's instances.json (its "source": isnet,
+    classical, sam2, ...; an instance without one takes the backend's name); never raises."""
+    d = io.read_json_record(Path(folder) / "instances.json") or {}
+    backend = _text(d, "backend") or "unknown"
+    rows = d.get("instances") if isinstance(d.get("instances"), list) else []
+    return {int(r["id"]): str(r.get("source") or backend) for r in rows
+            if isinstance(r, dict) and isinstance(r.get("id"), int)}
+
+
 def describe_masks(folder: Path) -> dict:
     """{"backend", "instances" (count), "contact_sheet" (path or None)}; never raises."""
     d = io.read_json_record(Path(folder) / "instances.json") or {}

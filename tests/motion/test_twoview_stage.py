@@ -37,6 +37,8 @@ def _make(tmp_path, motion: str, frames=4, delta=1):
         ids[STILL] = 1
         ids[MOVER] = 2
         io.write_exr(m01 / "masks" / f"{t:05d}.exr", {"id": ids})
+    io.write_json(m01 / "instances.json", {"backend": "isnet", "instances": [
+        {"id": 1, "source": "classical"}, {"id": 2, "source": "isnet"}]})
     io.write_json(src / "camera.json", {"width": W, "height": H, "fps": 10, "K": K.tolist(),
                                         "K_source": "source", "world_to_camera": None})
     for i in range(frames - delta):
@@ -86,6 +88,10 @@ def test_stage_writes_the_mover_and_nothing_else(tmp_path, caplog, motion):
     by_id = {s["id"]: s for s in scores["instances"]}
     assert scores["focal_self_calibration"] is None  # K comes from the source here
     assert by_id[2]["verdict"] == "dynamic" and by_id[1]["verdict"] == "static"
+    # which cue formed each region (01's instances.json) and which test decided it
+    assert (by_id[1]["formed_by"], by_id[2]["formed_by"]) == ("classical", "isnet")
+    assert by_id[2]["decided_by"].startswith("two-view") and scores["counts"] == {
+        "dynamic": 1, "static": 1, "undecided": 0}
     # some mover matches land on their epipolar line by chance (lines converge to a FOE)
     assert by_id[2]["ratio"] < 0.2 and by_id[1]["ratio"] > 0.95
     assert by_id[1]["pairs_used"] == 6  # 3 pairs x 2 sides

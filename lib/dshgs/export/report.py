@@ -313,8 +313,10 @@ def _classify(r: _Report) -> str:
     if instances:
         ordered = sorted(instances, key=lambda x: (x.get("density_rel") if isinstance(x.get("density_rel"), (int, float))
                                                    else x.get("density") if isinstance(x.get("density"), (int, float)) else 0))
-        cols = ["id", "verdict", "density", "density_rel", "ratio", "pairs_used", "matches", "consistent", "bias_hit", "why"]
-        rows = [[fmt(x.get(c), 4) if c not in ("why", "verdict") else (x.get(c) or "") for c in cols]
+        cols = ["id", "formed_by", "verdict", "decided_by", "density", "density_rel", "ratio", "pairs_used", "matches",
+                "consistent", "bias_hit", "why"]
+        text = ("why", "verdict", "formed_by", "decided_by")
+        rows = [[fmt(x.get(c), 4) if c not in text else (x.get(c) or "") for c in cols]
                 for x in ordered[:MAX_INSTANCE_ROWS]]
         parts.append(table(cols, rows))
         if len(ordered) > MAX_INSTANCE_ROWS:

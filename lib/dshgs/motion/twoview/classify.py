@@ -342,6 +342,7 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
                "ratio": d.ratio, "pairs_used": d.pairs_used, "matches": d.n_all,
                "consistent": d.n_cons, "bias_frac": float(bias_frac[k]), "bias_hit": bh}
         verdict, why = decide(d, bh, p)
+        test = f"two-view {p.criterion}"
         if fine is not None and p.candidates == "union" and verdict == "dynamic":
             row["dynamic_frac"] = 1.0
             why += " (whole track; union with the fine candidates)"
@@ -350,13 +351,16 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
             row["dynamic_frac"] = frac
             judged = d.pairs_used and d.n_all >= p.min_instance_matches
             verdict = "dynamic" if frac >= 0.5 else ("static" if judged else "undecided")
+            test = "two-view fine candidates"
             why = (f"{100 * frac:.0f}% of its pixels in dynamic fine candidates (ratio < "
                    f"{p.tau_ratio}); whole-track ratio {d.ratio:.2f} ({d.n_cons}/{d.n_all})")
             if verdict == "dynamic" and bh and p.bias_veto:
                 verdict, why = "static", why + "; in the bias set, so static"
         if verdict == "dynamic":
             dynamic.add(k)
-        scores.append({**row, "verdict": verdict, "why": why})
+        decided_by = ("none: too few matches" if verdict == "undecided" else
+                      "bias set" if verdict == "static" and "bias set" in why else test)
+        scores.append({**row, "verdict": verdict, "decided_by": decided_by, "why": why})
     log.info("instances: %d dynamic of %d (criterion %s, candidates %s)", len(dynamic),
              len(all_ids), p.criterion, p.candidates)
     dyn_ids = np.fromiter(dynamic, np.int64)

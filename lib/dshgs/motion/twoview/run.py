@@ -29,6 +29,9 @@ def run(inputs: dict[str, Path], out: Path, cfg: ClassifyConfig, ctx) -> dict:
                             frame_size=(int(camera["width"]), int(camera["height"])),
                             image=lambda t: io.read_image(frames[t]), cfg=cfg, log=ctx.log,
                             progress=ctx.progress)
+    formed_by = artifacts.instance_sources(inputs["01_sam2"])
+    for row in res.scores:  # which cue formed each region (01), beside which test decided it (03)
+        row["formed_by"] = formed_by.get(int(row["id"]), "unknown")
     for note in res.notes:
         ctx.log.info("03_classify: %s", note)
     return write_result(res, Path(out), len(frames), progress=ctx.progress)

@@ -47,11 +47,12 @@ def mean_j(mask_dir: Path, gt_dir: Path) -> tuple[float, list[float]]:
 def run_clip(clip: str, backend: str, store: Path) -> dict:
     exe = Path(sys.executable).with_name("dshgs")
     name = f"davis-{clip}-{backend}"
-    t0 = time.perf_counter()
     subprocess.run([str(exe), "run", str(data_root() / clip), "--name", name, "--artifacts", str(store),
                     "--until", "04_sfm", "--no-progress", "--set", f"sam2.backend={backend}"],
                    check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    seconds = time.perf_counter() - t0
+    # the stages' own seconds (their manifests): a re-run that finds them cached reports the same
+    seconds = sum(json.loads((artifact(store, name, s) / "manifest.json").read_text())["wall_seconds"]
+                  for s in ("01_sam2", "02_roma", "03_classify", "04_sfm"))
     gt = data_root() / clip / "masks"
     a01 = artifact(store, name, "01_sam2")
     j03, _ = mean_j(artifact(store, name, "03_classify") / "masks", gt)

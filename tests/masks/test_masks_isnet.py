@@ -161,11 +161,14 @@ def install_fake(tmp_path, monkeypatch, payload=b"an isnet model"):
 
 
 def test_auto_picks_isnet_only_with_the_pinned_model(tmp_path, monkeypatch):
-    p = {"backend": "auto", "sam2_checkpoint": "", "onnx_encoder": "", "onnx_decoder": "", "isnet_model": ""}
+    p = {"backend": "auto", "sam2_checkpoint": "", "onnx_encoder": "", "onnx_decoder": "", "isnet_model": "",
+         "auto_isnet": True}
     monkeypatch.setenv("DSHGS_MODELS", str(tmp_path / "empty"))
     name, why = pick_backend(p)
     assert name == "classical" and "no ISNet model at" in why
     path = install_fake(tmp_path, monkeypatch)
+    name, why = pick_backend({**p, "auto_isnet": False})  # the default: installed, not taken by auto
+    assert name == "classical" and "auto_isnet is off" in why
     name, why = pick_backend(p)
     assert name == "isnet" and str(path) in why and "pinned sha256" in why
     assert backend_conf("isnet", p)["model"] == path
@@ -183,7 +186,8 @@ def test_stage_auto_runs_isnet_and_records_sources(toy_model, tmp_path, monkeypa
     install_fake(tmp_path, monkeypatch, toy_model.read_bytes())
     frames, masks = touching_scene(T=3)
     with caplog.at_level("INFO"):
-        _, ctx, counts = run(tmp_path, frames, isnet_size=S, min_region_area=0.01, classical_region_size=8)
+        _, ctx, counts = run(tmp_path, frames, isnet_size=S, min_region_area=0.01, classical_region_size=8,
+                             auto_isnet=True)
     assert counts["backend"] == "isnet"
     assert sum("01_sam2: backend isnet (auto: the ISNet model" in r.getMessage() for r in caplog.records) == 1
     inst = json.loads((ctx.out / "instances.json").read_text())

@@ -124,13 +124,14 @@ def test_installing_the_isnet_model_changes_stage_01s_key(tmp_path, monkeypatch)
     pipe = load_pipeline(Path(__file__).resolve().parents[2] / "pipeline.yaml")
     store = Store(tmp_path / "art")
     monkeypatch.setenv("DSHGS_MODELS", str(tmp_path / "models"))
-    before = {s.name: s.key for s in plan(pipe, str(scene), store)[0].steps}
+    on = ["sam2.auto_isnet=true"]
+    before = {s.name: s.key for s in plan(pipe, str(scene), store, sets=on)[0].steps}
     model = isnet_fetch.model_path("small")
     model.parent.mkdir(parents=True)
     model.write_bytes(b"a stand-in model")
     monkeypatch.setitem(isnet_fetch.MODELS["small"], "sha256", isnet_fetch.sha256_file(model))
-    after = {s.name: s.key for s in plan(pipe, str(scene), store)[0].steps}
+    after = {s.name: s.key for s in plan(pipe, str(scene), store, sets=on)[0].steps}
     assert after["source"] == before["source"] and after["02_roma"] == before["02_roma"]
     assert after["01_sam2"] != before["01_sam2"] and after["03_classify"] != before["03_classify"]
     monkeypatch.setitem(isnet_fetch.MODELS["small"], "sha256", "0" * 64)  # not the pinned model
-    assert {s.name: s.key for s in plan(pipe, str(scene), store)[0].steps} == before
+    assert {s.name: s.key for s in plan(pipe, str(scene), store, sets=on)[0].steps} == before

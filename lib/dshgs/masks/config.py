@@ -33,6 +33,9 @@ class MasksConfig:
     onnx_decoder: str = param("", "exported SAM2 prompt decoder")
     isnet_model: str = param("", "ISNet ONNX file; empty = the one `make setup` installs, sha256 checked "
                              "($DSHGS_MODELS or ~/.cache/dshgs/models/isnet-small.onnx)")
+    auto_isnet: bool = param(False, "`auto` takes ISNet when its model is installed. Off until the motion "
+                             "verdict gains from whole objects: today they add little to the final masks and "
+                             "cost the synth courtyard (bench/results/motion.md)")
     isnet_size: int = param(768, "side of ISNet's square input, a multiple of 64 (trained at 1024; on DAVIS "
                             "at 480 px 768 scores above 640 and 1024: bench/results/masks.md)", lo=64, hi=2048)
     isnet_every: int = param(2, "run ISNet on 1 frame in this many; the frames between carry the previous "

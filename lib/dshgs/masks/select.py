@@ -24,7 +24,8 @@ def isnet_model(params: dict) -> tuple[Path, str | None]:
 
 
 def pick_backend(params: dict) -> tuple[str, str]:
-    """Return (backend name, why) for params["backend"] in auto|sam2|sam2-onnx|isnet|classical."""
+    """Return (backend name, why) for params["backend"] in auto|sam2|sam2-onnx|isnet|classical
+    (auto takes isnet only with auto_isnet)."""
     b = params.get("backend", "auto")
     if b != "auto":
         return b, f"backend={b} was asked for"
@@ -33,9 +34,11 @@ def pick_backend(params: dict) -> tuple[str, str]:
     if params.get("onnx_encoder") and params.get("onnx_decoder"):
         return "sam2-onnx", "auto: onnx_encoder and onnx_decoder are set"
     path, isnet_problem = isnet_model(params)
-    if isnet_problem is None:
+    if isnet_problem is None and params.get("auto_isnet", False):
         return "isnet", f"auto: the ISNet model {path} is there" + ("" if params.get("isnet_model") else
                                                                     " with the pinned sha256")
+    if isnet_problem is None:
+        isnet_problem = f"the ISNet model {path} is there but auto_isnet is off (backend=isnet uses it)"
     why = []
     if not params.get("sam2_checkpoint"):
         why.append("sam2_checkpoint is not set")

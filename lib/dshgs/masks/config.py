@@ -11,8 +11,8 @@ from ..params import param
 @dataclass
 class MasksConfig:
     backend: str = param("auto", "`auto`: SAM2 when its package and checkpoint are there, else SAM2-ONNX when "
-                         "both ONNX files are set, else ISNet when its model is installed, else classical "
-                         "(no weights)",
+                         "both ONNX files are set, else ISNet when its model is installed and `auto_isnet` is on, "
+                         "else classical (no weights)",
                          choices=("auto", "sam2", "sam2-onnx", "isnet", "classical"))
     points_per_side: int = param(16, "automatic mask generation (sam2, sam2-onnx): prompt grid side; the paper "
                                  "uses 64", lo=1)

@@ -108,25 +108,6 @@ def test_fine_masks_shrink_towards_the_instance_ratio():
     assert not stat.any()
 
 
-def test_a_handful_of_matches_is_no_prior_no_evidence_is_not_motion():
-    """3 inconsistent matches in instance 1 (a clear sky's stray matches): as a prior they
-    made every candidate of it dynamic, also those with no match of their own. With the
-    instance needing min_prior_matches (8) for its ratio to count, it is static; with 8
-    inconsistent matches it is evidence again."""
-    h, w = 20, 20
-    ids = np.zeros((h, w), np.uint32)
-    ids[:, :10] = 1
-    img = _textured(h, w, 0)
-    kw = dict(superpixel_px=5, window=0, tau_ratio=0.5, shrink=1.0)
-    few = np.array([[2.5, 2.5], [3.5, 5.5], [4.5, 15.5]])
-    one = lambda pts, **k: fine_masks([ids], [[(pts, np.zeros(len(pts), bool))]], 2, lambda t: img,  # noqa: E731
-                                      (1.0, 1.0), **kw, **k)[0][0]
-    assert one(few, min_prior_matches=1)[:, :10].all()       # the old rule: 3 matches decide
-    assert not one(few, min_prior_matches=8).any()           # too few to judge: static
-    eight = np.array([[1.5 + k, 2.5 + 2 * k] for k in range(8)])
-    assert one(eight, min_prior_matches=8)[:, :10].all()     # 8 inconsistent of 8: dynamic
-
-
 def test_check_params_rejects_out_of_range_thresholds():
     check(ClassifyConfig, defaults(ClassifyConfig), "03_classify")
     for bad in ({"tau_density": 0.0}, {"tau_ratio": 1.0}, {"tau_ratio": -0.1},

@@ -114,7 +114,7 @@ def fine_verdicts(rep: VerifyReport, id_maps, image, n_frames: int, size, cfg: S
         id_maps, sides, n_ids, image, (w / W, h / H), superpixel_px=regions.superpixel_px,
         window=regions.window, shrink=regions.shrink,
         tau_ratio=1.0 - cfg.verify_dynamic_frac, gate=regions.fine_gate,
-        static_ratio=1.0 - cfg.verify_static_frac, min_prior_matches=regions.min_instance_matches)
+        static_ratio=1.0 - cfg.verify_static_frac)
     return dyn, sure
 
 

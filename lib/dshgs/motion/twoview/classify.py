@@ -330,7 +330,7 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
         fine, dyn_area, inst_area, sure_static = fine_masks(
             id_maps, sides, n_ids, image, scale_xy, superpixel_px=p.superpixel_px,
             window=p.window, shrink=p.shrink, tau_ratio=p.tau_ratio,
-            gate=p.fine_gate, static_ratio=p.union_static_ratio, min_prior_matches=p.min_instance_matches)
+            gate=p.fine_gate, static_ratio=p.union_static_ratio)
         notes.append(f"fine candidates: superpixels of {p.superpixel_px} px inside each "
                      f"instance, ratio shrunk towards the instance's over +-{p.window} frames")
 

@@ -13,10 +13,8 @@ Eq. 1 ratio, made local in time so that a drifting id is judged where it is now)
 
 and the candidate is dynamic when ratio_c < tau_ratio and its instance's windowed ratio is
 under `gate` (a few inconsistent matches at a textureless or border spot of an instance that
-is static everywhere else do not make a moving part). An instance with fewer than
-`min_prior_matches` matches in the window has ratio_k = 1: a handful of matches is no
-evidence of motion (a clear sky, a blank wall), so its candidates judged mostly by the prior
-stay static (nothing is called dynamic without evidence).
+is static everywhere else do not make a moving part). An instance with no match in the
+window has ratio_k = 1 (static: nothing is called dynamic without evidence).
 The decision still comes only from the background model's verdict on matches (epipolar or,
 in degenerate pairs, homography), aggregated per mask as in Eq. 1; the superpixels only
 choose the masks.
@@ -71,8 +69,7 @@ def window_ratio(n_all: np.ndarray, n_cons: np.ndarray, window: int) -> np.ndarr
 def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
                image: Callable[[int], np.ndarray], scale_xy: tuple[float, float], *,
                superpixel_px: int, window: int, shrink: float, tau_ratio: float,
-               gate: float = 1.0, static_ratio: float = 1.01, static_matches: int = 5,
-               min_prior_matches: int = 1
+               gate: float = 1.0, static_ratio: float = 1.01, static_matches: int = 5
                ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, list[np.ndarray]]:
     """Dynamic masks from fine candidates.
 
@@ -82,8 +79,7 @@ def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
     Returns (masks: T bool [h,w], dyn_area [K] dynamic pixels per instance over the video,
     area [K] pixels per instance over the video, static: T bool [h,w] candidates whose own matches (at least
     static_matches) are at least static_ratio consistent: clearly static whatever their
-    instance says). min_prior_matches: the matches an instance's window needs for its ratio
-    to be a prior at all (fewer: ratio 1, static).
+    instance says).
     """
     T = len(id_maps)
     # per frame, the match counts of the ids present only (sparse: ids accumulate over a
@@ -101,7 +97,7 @@ def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
     masks, dyn_area, area, static = [], np.zeros(n_ids), np.zeros(n_ids), []
     for t in range(T):
         idm = np.asarray(id_maps[t]).astype(np.int64)
-        present, prior_t = _window_ratio_at(counts, t, int(window), int(min_prior_matches))
+        present, prior_t = _window_ratio_at(counts, t, int(window))
         h, w = idm.shape
         img = image(t)
         if img.shape[:2] != (h, w):
@@ -129,11 +125,9 @@ def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
     return masks, dyn_area, area, static
 
 
-def _window_ratio_at(counts: list, t: int, window: int, min_matches: int = 1
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def _window_ratio_at(counts: list, t: int, window: int) -> tuple[np.ndarray, np.ndarray]:
     """window_ratio's row t for the ids present in frame t only: (ids [m], ratio [m]) from
-    the sparse per-frame counts (ids, all, consistent) of frames t-window..t+window; 1.0
-    (static) where the window holds fewer than `min_matches` matches."""
+    the sparse per-frame counts (ids, all, consistent) of frames t-window..t+window."""
     present = counts[t][0]
     A = np.zeros(len(present), np.int64)
     C = np.zeros(len(present), np.int64)
@@ -144,7 +138,7 @@ def _window_ratio_at(counts: list, t: int, window: int, min_matches: int = 1
         hit[hit] = ids[pos[hit]] == present[hit]
         A[hit] += a[pos[hit]]
         C[hit] += c[pos[hit]]
-    return present, np.where(A >= max(min_matches, 1), C / np.maximum(A, 1), 1.0)
+    return present, np.where(A > 0, C / np.maximum(A, 1), 1.0)
 
 
 def _inside(pts: np.ndarray, wh: tuple[int, int], scale_xy) -> np.ndarray:

@@ -36,7 +36,7 @@ def write_transforms(out: Path, colmap_dir: Path) -> dict:
     project in colmap_dir; returns the JSON dict."""
     import pycolmap
 
-    from ..sfm.colmap_model import points_and_colors, world_to_camera_of
+    from ..sfm.colmap_model import world_to_camera_of
 
     rec = pycolmap.Reconstruction(str(Path(colmap_dir) / "sparse" / "0"))
     cams = list(rec.cameras.values())
@@ -54,7 +54,7 @@ def write_transforms(out: Path, colmap_dir: Path) -> dict:
          "cx": float(K[0, 2]), "cy": float(K[1, 2]), "w": int(cam.width), "h": int(cam.height),
          "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "frames": frames,
          "applied_transform": np.eye(4)[:3].tolist()}
-    xyz, rgb = points_and_colors(rec)
+    xyz, rgb = io.colmap_points(rec)
     if len(xyz):
         _write_points_ply(Path(colmap_dir) / "sparse_pc.ply", xyz, rgb)
         d["ply_file_path"] = str(rel / "sparse_pc.ply")

@@ -33,12 +33,13 @@ def pick_backend(params: dict) -> tuple[str, str]:
         return "sam2", "auto: the sam2 package imports and sam2_checkpoint is set"
     if params.get("onnx_encoder") and params.get("onnx_decoder"):
         return "sam2-onnx", "auto: onnx_encoder and onnx_decoder are set"
-    path, isnet_problem = isnet_model(params)
-    if isnet_problem is None and params.get("auto_isnet", False):
-        return "isnet", f"auto: the ISNet model {path} is there" + ("" if params.get("isnet_model") else
-                                                                    " with the pinned sha256")
-    if isnet_problem is None:
-        isnet_problem = f"the ISNet model {path} is there but auto_isnet is off (backend=isnet uses it)"
+    if params.get("auto_isnet", False):  # the model's hash only when auto may take it
+        path, isnet_problem = isnet_model(params)
+        if isnet_problem is None:
+            return "isnet", f"auto: the ISNet model {path} is there" + ("" if params.get("isnet_model") else
+                                                                        " with the pinned sha256")
+    else:
+        isnet_problem = "auto_isnet is off (backend=isnet uses the ISNet model)"
     why = []
     if not params.get("sam2_checkpoint"):
         why.append("sam2_checkpoint is not set")

@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from .. import io
 
 
 def world_to_camera_of(image: pycolmap.Image) -> np.ndarray:
@@ -24,11 +23,6 @@ def world_to_camera_of(image: pycolmap.Image) -> np.ndarray:
 def poses_by_name(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
     """world_to_camera [4,4] of every registered image, by image name."""
     return {im.name: world_to_camera_of(im) for im in rec.images.values() if im.has_pose}
-
-
-def points_and_colors(rec: pycolmap.Reconstruction) -> tuple[np.ndarray, np.ndarray]:
-    """xyz [M,3] float64 and rgb [M,3] uint8 of the finite 3D points, in point-id order."""
-    return io.colmap_points(rec)
 
 
 def reconstruction_with_poses(database: Path, camera: pycolmap.Camera,

@@ -19,7 +19,7 @@ import logging
 import os
 import shutil
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -33,7 +33,7 @@ from .config import SfmConfig
 from .camera import CAMERA_MODELS, CameraSpec, K_of, camera_spec, describe
 from .known_poses import triangulate_known
 from .masks import dilate, keypoints_on_masked_pixels, write_colmap_masks
-from .colmap_model import points_and_colors, poses_by_name, reconstruction_with_poses, reprojection_report
+from .colmap_model import poses_by_name, reconstruction_with_poses, reprojection_report
 from ..geometry.normalization import scene_normalization
 from .plot import plot_trajectory
 
@@ -63,7 +63,7 @@ def resolve_threads(cfg: SfmConfig) -> SfmConfig:
     if cfg.num_threads > 0:
         return cfg
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return replace(cfg, num_threads=cpus)
+    return dataclasses.replace(cfg, num_threads=cpus)
 
 
 def resolve_determinism(p: SfmConfig, num_frames: int) -> tuple[SfmConfig, dict]:
@@ -73,7 +73,7 @@ def resolve_determinism(p: SfmConfig, num_frames: int) -> tuple[SfmConfig, dict]
     manifest."""
     on = p.deterministic == "on" or (p.deterministic == "auto" and num_frames <= DETERMINISTIC_MAX_FRAMES)
     if on:
-        p = replace(p, num_threads=1)
+        p = dataclasses.replace(p, num_threads=1)
         pycolmap.set_random_seed(p.seed)
     why = (f"deterministic={p.deterministic}" if p.deterministic != "auto" else
            f"auto: {num_frames} frames {'<=' if on else '>'} {DETERMINISTIC_MAX_FRAMES}")
@@ -573,7 +573,7 @@ def _finish(mode, points_from, rec, w2c, frames, size, camera, spec, reg, log) -
             msg = f"only {summary['num_points']} 3D points: the Gaussian stages get a thin initialisation"
             log.warning("04_sfm: %s", msg)
             reg["warnings"].append(msg)
-    points, _ = points_and_colors(rec)
+    points, _ = io.colmap_points(rec)
     centers = np.array([-T[:3, :3].T @ T[:3, 3] for T in w2c if T is not None]).reshape(-1, 3)
     norm = scene_normalization(centers, points)
     log.info("04_sfm: %s, %d/%d frames registered, %d points, reprojection error %s px", mode, registered, n,
@@ -682,7 +682,7 @@ def write_outputs(result: SfmResult, out: Path) -> dict:
         row["pose_source"] = src
     registration["pose_sources"] = {k: sources.count(k) for k in register.POSE_SOURCES}
     io.write_json(out / "registration.json", registration)
-    points, colors = points_and_colors(result.reconstruction)
+    points, colors = io.colmap_points(result.reconstruction)
     reg = result.registration
     title = (f"04_sfm {result.mode}: {reg['registered']}/{reg['frames_total']} frames, "
              f"{len(points)} points{' (depth guess)' if reg['points_from'] == 'depth_guess' else ''}")

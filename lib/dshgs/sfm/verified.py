@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .. import io
+from .. import artifacts, io
 from ..motion.multiview.refine import verify_masks
 from ..motion.twoview.config import ClassifyConfig
 from .config import SfmConfig
@@ -101,7 +101,7 @@ def rerun_bundle_adjustment(res: SfmResult) -> dict:
     {"filtered_observations" (degenerate points removed first), "ba_seconds"}."""
     import pycolmap
 
-    from .colmap_model import points_and_colors, poses_by_name, reprojection_report
+    from .colmap_model import poses_by_name, reprojection_report
     from ..geometry.normalization import scene_normalization
 
     rec = res.reconstruction
@@ -144,7 +144,7 @@ def rerun_bundle_adjustment(res: SfmResult) -> dict:
                            for name, T in zip(names_of(res), res.world_to_camera)]
     summary, _ = reprojection_report(rec)
     res.registration.update(summary)
-    points, _ = points_and_colors(rec)
+    points, _ = io.colmap_points(rec)
     centers = np.array([-T[:3, :3].T @ T[:3, 3] for T in res.world_to_camera if T is not None])
     res.normalization = scene_normalization(centers.reshape(-1, 3), points)
     return info
@@ -177,7 +177,7 @@ def reconstruct_focal_retries(frames, camera: dict, cfg: SfmConfig, work: Path, 
     keeping the first that succeeds. Returns (result, attempts)."""
     from ..errors import DshgsError
 
-    known = camera.get("K_source") == "source" and camera.get("K") is not None
+    _, known = artifacts.known_K(camera)
     side = float(max(int(camera["width"]), int(camera["height"])))
     f0 = float(np.asarray(camera["K"])[0, 0]) if camera.get("K") is not None else 1.2 * side
     inits = [focal_init if (focal_init and not known) else f0]

@@ -184,10 +184,36 @@ def _status_rows(p, store) -> list[list[str]]:
         state = "cached" if st.cached else st.reason
         if not st.cached and store.is_locked(p.dataset, folder, st.key):
             state = "running now (locked by another process)"
+        if not st.cached and _preview(store, p.dataset, folder, st.key):
+            pre, _ = _preview(store, p.dataset, folder, st.key)
+            state += f"; preview at step {pre.get('step')}/{pre.get('planned_steps')} (below)"
         secs = f"{man['wall_seconds']:.1f}s" if man else "-"
         outs = ", ".join(sorted({f.split('/')[0] for f in man.get("files", {})} - {"manifest.json", "log.txt"})[:6]) if man else ""
         rows.append([st.name, st.key, state, secs, outs])
     return rows
+
+
+def _preview(store, dataset: str, folder: str, key: str):
+    """(preview.json, its folder) of a training stage at work (train/preview.py), or None."""
+    from .train.preview import PREVIEW_DIR, read_preview
+
+    work = store.work_dir(dataset, folder, key)
+    pre = read_preview(work)
+    return (pre, work / PREVIEW_DIR) if pre else None
+
+
+def _preview_lines(p, store) -> list[str]:
+    """One line per stage at work with a preview: where it is and what it shows."""
+    out = []
+    for st in p.steps:
+        got = None if st.cached else _preview(store, p.dataset, st.name, st.key)
+        if got:
+            pre, where = got
+            psnr = pre.get("heldout_psnr") or pre.get("train_psnr")
+            out.append(f"{st.name} preview (step {pre.get('step')} of {pre.get('planned_steps')}, "
+                       f"{pre.get('seconds')} s, {pre.get('gaussians')} Gaussians"
+                       + (f", {psnr:.2f} dB" if isinstance(psnr, (int, float)) else "") + f"): {where}")
+    return out
 
 
 def _table(rows, header) -> str:
@@ -255,6 +281,8 @@ def cmd_status(args) -> int:
         print(_table(rows, ["stage", "key", "state", "job", "time", "outputs"]))
     else:
         print(_table(rows, ["stage", "key", "state", "time", "outputs"]))
+    for line in _preview_lines(p, store):
+        print(line)
     for stage, rec, st in failures:
         print(f"\n{stage}: job {rec['job_id']} {st['state']}; stderr tail:\n{st.get('stderr', '')}")
         print(f"resubmit: dshgs submit {p.source_path} --executor {rec['executor']} (finished stages are skipped)"

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from dshgs.static.config import StaticConfig
-from dshgs.static.train import distinct_views, early_stop_due
+from dshgs.static.train import distinct_views, early_stop_due, growth_end
 from dshgs.train.schedule import planned_iterations
 from test_static_resume import small  # noqa: F401  (the 12-frame 64x36 courtyard fixture)
 
@@ -97,6 +97,25 @@ class Log:
 
     def info(self, msg):
         self.lines.append(msg)
+
+
+def test_growth_rule_ends_densification_when_held_out_psnr_stops_rising():
+    """growth_end: the first evaluation after the first densification whose best held-out
+    PSNR is less than growth_gain_db above the best `growth_window` evaluations before."""
+    cfg = StaticConfig(growth_gain_db=0.1, growth_window=2)
+    steps = [100, 200, 300, 400, 500, 600]
+    assert growth_end(StaticConfig(), steps, [20, 20, 20, 20, 20, 20], 100) is None   # off by default
+    # still rising by >= 0.1 dB every two evaluations: growth goes on
+    assert growth_end(cfg, steps, [20.0, 21.0, 22.0, 22.2, 22.3, 22.45], 100) is None
+    # 22.25 at 500 against 22.2 at 300 (two back): +0.05 < 0.1 -> ends at step 500
+    assert growth_end(cfg, steps, [20.0, 21.0, 22.2, 22.22, 22.25, 23.0], 100) == 500
+    # a dip does not end growth early: the best so far is compared, not the last value
+    assert growth_end(cfg, steps, [20.0, 21.0, 22.0, 21.0, 22.3, 22.5], 100) is None
+    # only evaluations after the first densification (start) decide, both ends of the window
+    assert growth_end(cfg, steps, [20.0, 20.0, 20.0, 21.0, 22.0, 23.0], 250) is None
+    assert growth_end(cfg, steps, [20.0, 20.0, 20.0, 20.0, 20.0, 20.0], 250) == 500
+    # NaN (no held-out static pixel): no measure, no decision
+    assert growth_end(cfg, steps, [20.0, math.nan, 20.0, 20.0, 20.0, 20.0], 100) is None
 
 
 def test_steps_per_frame_and_early_stop_in_a_run(small):
@@ -216,3 +235,37 @@ def test_densification_rounds_follow_the_steps_per_frame_not_the_frame_rate():
     # a 600-frame clip at the cpu defaults (4000 steps, 525 training frames): 5 rounds, not 25
     assert _densify_rounds(StaticConfig(), 525) == 5
     assert _densify_rounds(StaticConfig(densify_epochs=0), 525) == 25
+
+
+def test_preview_hook_runs_once_early_and_renders_the_model_of_that_step(small, tmp_path):
+    """preview_after_s: the hook is called once, at the first step past it, with the model as it
+    is then; 05's previewer writes what render_frames gives at the training size."""
+    from dshgs import io
+    from dshgs.static.run import _previewer
+    from dshgs.static.train import eval_background, render_frames, train_static
+    from dshgs.train.preview import Preview
+
+    torch.set_num_threads(1)
+    data, xyz, rgb = small
+    calls = []
+
+    def hook(model, poses, info):
+        calls.append(dict(info, means=model.means.detach().clone()))
+
+    cfg = StaticConfig(iterations=12, steps_per_frame=0, eval_every=0, densify_start=100, pose_opt=False,
+                       preview_after_s=1e-9)
+    res = train_static(data, xyz, rgb, cfg, preview=hook)
+    assert len(calls) == 1 and calls[0]["step"] == 1 and calls[0]["planned_steps"] == 12
+    assert not torch.equal(calls[0]["means"], res.model.means)   # the model of step 1, not the final one
+    shown = Preview(tmp_path, "05_static", 1e-9)
+    _previewer(shown, data, replace_cfg(cfg, preview_frames=2))(res.model, None, {"step": 12})
+    want, _ = render_frames(res.model, data.cams, [0, len(data.cams.frame_ids) - 1], cfg.sh_degree,
+                            eval_background(cfg.background))
+    last = data.cams.frame_ids[-1]
+    got = io.read_image(tmp_path / "preview" / "render" / f"{last:05d}.png").astype(np.float64) / 255
+    assert np.abs(got - want[1].numpy()).max() <= 0.5 / 255 + 1e-6
+
+
+def replace_cfg(cfg, **kw):
+    from dataclasses import replace
+    return replace(cfg, **kw)

@@ -83,4 +83,8 @@ class DynamicConfig:
     threads: int = param(2, "torch CPU threads while the stage runs (restored after). 2: with 60k 4D Gaussians "
                          "DAVIS car-roundabout's 06 took 269 s against 312-411 s on one thread (1 suits a machine "
                          "already loaded past its cores)", lo=1)
+    preview_after_s: float = param(60.0, "after this many seconds, write a preview (render, background and "
+                                   "foreground of `preview_frames` frames) into the running stage's folder for "
+                                   "`dshgs status` to list; the final outputs replace it (0 = off)", lo=0)
+    preview_frames: int = param(4, "frames in the preview, evenly spread over the clip", lo=1)
     checkpoint_every: int = param(300, "steps between resumable checkpoints (0 = off; the runner reads it)", lo=0)

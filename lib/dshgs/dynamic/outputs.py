@@ -56,6 +56,13 @@ def render_all(model: Gaussians4D, static_full: StaticLayer | None, scene: Dynam
         yield i, composite(c, a, bg).clamp(0, 1).cpu(), bg.cpu(), c.cpu(), a.cpu()
 
 
+def foreground_rgba(c: torch.Tensor, a: torch.Tensor) -> np.ndarray:
+    """uint8 [H,W,4]: the premultiplied colour c [H,W,3] un-premultiplied (0 where the alpha
+    a [H,W,1] is under 1/255), and a."""
+    fg = torch.where(a > 1.0 / 255, c / a.clamp_min(1e-6), torch.zeros_like(c))
+    return np.concatenate([_u8(fg), _u8(a)], -1)
+
+
 def write_frames(out: Path, model: Gaussians4D, static_full: StaticLayer | None,
                  scene: DynamicScene, frames: list[Path], backend: str, progress=None,
                  device: str = "cpu", train_ids: list[int] | None = None) -> dict:
@@ -68,8 +75,7 @@ def write_frames(out: Path, model: Gaussians4D, static_full: StaticLayer | None,
         name = f"{i:05d}.png"
         io.write_image(out / "render" / name, _u8(img))
         io.write_image(out / "background" / name, _u8(bg))
-        fg = torch.where(a > 1.0 / 255, c / a.clamp_min(1e-6), torch.zeros_like(c))
-        io.write_rgba(out / "foreground" / name, np.concatenate([_u8(fg), _u8(a)], -1))
+        io.write_rgba(out / "foreground" / name, foreground_rgba(c, a))
         io.write_image(out / "alpha" / name, _u8(a[..., 0]))
         gt = io.read_image(frames[i]).astype(np.float64) / 255.0
         rend = _u8(img).astype(np.float64) / 255.0  # what was written, as `dshgs eval` reads it

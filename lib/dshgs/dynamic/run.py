@@ -18,6 +18,7 @@ from .train import DynamicResult, train_dynamic
 from ..train.cameras import refined_cameras_json
 from .training_views import load_scene
 from .outputs import empty_npz, npz_arrays, write_frames
+from ..train.preview import Preview, preview_frames
 
 
 def _same_norm(d: dict, norm) -> bool:
@@ -37,6 +38,36 @@ def cpu_threads(n: int):
         yield
     finally:
         torch.set_num_threads(old)
+
+
+def _previewer(shown: Preview, scene, cfg: DynamicConfig):
+    """The training loop's preview hook: render, background and foreground (RGBA) of a few
+    frames at the training size, as outputs.py writes them at the end."""
+    @torch.no_grad()
+    def write(model, i_static, info: dict) -> None:
+        from ..gaussians4d.render import composite, render_dynamic
+        from .outputs import foreground_rgba
+        from .train import static_frame
+
+        dev = model.device
+        imgs = {"render": {}, "background": {}, "foreground": {}}
+        for i in preview_frames(scene.n_frames, cfg.preview_frames):
+            if not bool(scene.registered[i]):
+                continue
+            r = render_dynamic(model, float(scene.times[i]), scene.viewmats[i].to(dev), scene.K.to(dev),
+                               scene.width, scene.height, cfg.backend)
+            c, a = r["color"].clamp_min(0), r["alpha"].clamp(0, 1)
+            bg = static_frame(i_static, i, dev)
+            name = f"{i:05d}"
+            imgs["render"][name] = _u8(composite(c, a, bg))
+            imgs["background"][name] = _u8(bg)
+            imgs["foreground"][name] = foreground_rgba(c.cpu(), a.cpu())
+        shown.write(imgs, info)
+    return write
+
+
+def _u8(img) -> np.ndarray:
+    return (img.clamp(0, 1).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
 
 
 def run(inputs: dict[str, Path], out: Path, cfg: DynamicConfig, ctx) -> dict:
@@ -97,7 +128,9 @@ def _run(frames, sfm, static_dir, mask_dir, out, cfg, log, progress, checkpoint,
                                 "train_seconds": 0.0, "refinements": [], "skipped": True})
         npz = empty_npz(scene.n_frames, scene.norm, cfg.sh_degree, cfg.time_degree, cfg.mode)
     else:
-        result = train_dynamic(scene, static, cfg, log, progress, checkpoint, device)
+        shown = Preview(out, "06_dynamic", cfg.preview_after_s, log)
+        result = train_dynamic(scene, static, cfg, log, progress, checkpoint, device,
+                               preview=_previewer(shown, scene, cfg))
         result.stats["skipped"] = False
         npz = npz_arrays(result.model, scene, cfg.mode)
 
@@ -131,6 +164,7 @@ def _run(frames, sfm, static_dir, mask_dir, out, cfg, log, progress, checkpoint,
         "refine_stop": stats.get("refine_stop"),
         "refinements": stats.get("refinements", []),
     })
+    Preview(out, "06_dynamic", 0).remove()  # the final outputs replace the preview
     io.write_json(out / "metrics.json", metrics)
     io.write_json(out / "curves.json", result.curves)
     return {"dynamic_gaussians": len(model), "demoted_gaussians": int(stats.get("demoted", 0)),

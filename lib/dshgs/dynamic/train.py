@@ -232,11 +232,13 @@ def _psnr(a: Tensor, b: Tensor) -> float:
 
 
 def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicConfig,
-                  log, progress=None, checkpoint=None, device: str = "cpu") -> DynamicResult:
+                  log, progress=None, checkpoint=None, device: str = "cpu",
+                  preview=None) -> DynamicResult:
     """Train the dynamic layer; see the module docstring. `progress(iterable, total, desc)`
     wraps the step loop (a tqdm); `checkpoint` is the runner's Checkpoint (or None);
     `device` "cpu" or "cuda" (the scene stays on the CPU, one frame at a time goes over).
-    The returned model and demoted layer are on the CPU."""
+    The returned model and demoted layer are on the CPU. `preview(model, i_static, info)` is
+    called once after `preview_after_s` seconds (train/preview.py)."""
     keep_freed_memory()
     dev = torch.device(device)
     torch.manual_seed(cfg.seed)
@@ -372,6 +374,12 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
             if hasattr(bar, "set_postfix"):
                 bar.set_postfix(loss=f"{curves['loss'][-1]:.4f}", psnr=f"{curves['psnr'][-1]:.2f}",
                                 n=len(model))
+        if preview is not None and cfg.preview_after_s > 0 and step + 1 < total \
+                and time.perf_counter() - t_start >= cfg.preview_after_s:
+            preview(model, i_static, {"step": step + 1, "planned_steps": total, "gaussians": len(model),
+                                      "seconds": round(time.perf_counter() - t_start, 1),
+                                      "train_psnr": curves["psnr"][-1] if curves["psnr"] else None})
+            preview = None
         if checkpoint is not None and checkpoint.due(step + 1):
             checkpoint.save({"model": model.state_dict(), "opt": opt.state_dict(),
                              "strategy": {k: (v.cpu() if isinstance(v, Tensor) else v) for k, v in sstate.items()},

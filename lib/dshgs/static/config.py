@@ -58,6 +58,11 @@ class StaticConfig:
     early_stop_patience: int = param(0, "> 0: stop once this many held-out evaluations in a row have not beaten "
                                      "the best by `early_stop_delta` dB (0 = off; needs held-out frames)", lo=0)
     early_stop_delta: float = param(0.05, "the gain (dB) an evaluation must bring to count as an improvement", lo=0)
+    growth_gain_db: float = param(0.0, "> 0: densification ends once the best held-out PSNR rose by less than this "
+                                  "over the last `growth_window` evaluations: the model stops growing when more "
+                                  "Gaussians no longer buy held-out quality, so its size follows the scene, not "
+                                  "`max_gaussians` (0 = grow on schedule; needs held-out frames)", lo=0)
+    growth_window: int = param(3, "evaluations (`eval_every` steps each) the growth rule looks back over", lo=1)
     holdout_every: int = param(8, "hold out one frame in this many (index % this == this // 2, never the first or "
                                "last frame; train/holdout.py says why) (0 = none)", lo=0)
     mask_dilate_px: int = param(2, "grow the dynamic masks by this many pixels (full size) before excluding them",
@@ -85,4 +90,9 @@ class StaticConfig:
     polish_worst: float = param(0.1, "... and as many steps for this fraction of the trained frames, those the "
                                 "model fits worst (lowest static PSNR after training: the clip's ends, content "
                                 "few frames see; 0 = held-out frames only)", lo=0, hi=1)
+    preview_after_s: float = param(60.0, "after this many seconds of training, write a preview (renders of "
+                                   "`preview_frames` frames, preview.json) into the running stage's folder for "
+                                   "`dshgs status` to list; the final outputs replace it (0 = off; train/preview.py)",
+                                   lo=0)
+    preview_frames: int = param(4, "frames in the preview, evenly spread over the clip", lo=1)
     checkpoint_every: int = param(500, "steps between resumable checkpoints (0 = off; the runner reads it)", lo=0)

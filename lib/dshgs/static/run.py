@@ -28,6 +28,7 @@ from .outputs import frame_metrics, plot_curves, summarize, world_model
 from ..train.holdout import split_holdout
 from .config import StaticConfig
 from .polish import polish, worst_trained
+from ..train.preview import Preview, preview_frames
 from .train import TrainData, eval_background, render_frames, train_static
 
 def _normalization(sfm_dir: Path, cams_json: Path, n_frames: int, xyz: np.ndarray, log) -> Normalization:
@@ -142,6 +143,23 @@ def train_size(width: int, height: int, render_scale: float) -> tuple[int, int]:
     return max(16, int(round(width * render_scale))), max(16, int(round(height * render_scale)))
 
 
+def _previewer(shown: Preview, data: TrainData, cfg: StaticConfig) -> Callable:
+    """The training loop's preview hook: renders of a few frames at the training size, from
+    the cameras as they are refined so far."""
+    def write(model, poses, info: dict) -> None:
+        bg = eval_background(cfg.background).to(model.means.device)
+        cams = data.cams
+        if poses is not None:
+            with torch.no_grad():
+                cams = replace(cams, viewmats=poses.refined(cams.viewmats.to(poses.xi.device)).cpu())
+        picks = preview_frames(len(cams.frame_ids), cfg.preview_frames)
+        imgs, _ = render_frames(model, cams, picks, cfg.sh_degree, bg)
+        frames = {f"{cams.frame_ids[k]:05d}": (imgs[j].numpy() * 255).round().astype(np.uint8)
+                  for j, k in enumerate(picks)}
+        shown.write({"render": frames}, info)
+    return write
+
+
 def run(inputs: dict[str, Path], out: Path, cfg: StaticConfig, ctx) -> dict:
     """Stage 05 (the one contract, dshgs.stage): inputs source, 04_sfm and 03_classify (whose
     masks stand in for a 04 artifact without masks/); trains and writes the artifact."""
@@ -193,8 +211,9 @@ def _run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: P
         log.info(f"05_static: {len(xyz)} SfM points, {len(train)} training and {len(hold)} held-out "
                  f"frames at {Wt}x{Ht}, mean dynamic fraction {np.mean(dyn_frac):.3f}")
 
+    shown = Preview(out, "05_static", cfg.preview_after_s, log)
     res = train_static(data, norm.apply(xyz), rgb, cfg, checkpoint=checkpoint, progress=progress,
-                       log=log, device=device)
+                       log=log, device=device, preview=_previewer(shown, data, cfg))
     model = res.model
     cams, posed, pose_report = refine_cameras(model, res, data, cams, posed, frames, mask_dir, cfg, log)
     tcams = cams.at_size(Wt, Ht)
@@ -267,6 +286,7 @@ def _run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: P
         "train": block("train"), "holdout": holdout, "interpolated": block("interpolated"),
         "gaussians": len(model),
         "steps": res.steps, "planned_steps": res.planned_steps, "stopped_early_at": res.stopped_early,
+        "growth_ended_at": res.growth_ended,
         "training_views": res.views,
         "densify_every": res.densify_every, "relocated": res.relocated,
         "resumed_from": res.resumed_from,
@@ -280,6 +300,7 @@ def _run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: P
     }
     metrics["pose_refinement"] = pose_report
     metrics["polish"] = polish_report or {"steps_per_frame": cfg.polish_steps, "frames": 0, "steps": 0}
+    shown.remove()  # the final outputs are written: the preview goes
     io.write_json(out / "metrics.json", metrics)
     write_refined_cameras(cams_json, out / "cameras.json", posed, norm, pose_report)
     io.write_json(out / "curves.json", res.curves)

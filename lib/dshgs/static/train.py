@@ -74,6 +74,7 @@ class TrainResult:
     stopped_early: int | None = None  # the step an early stop ended the run at, if it did
     relocated: int = 0                # Gaussians retired at the cap for growth (relocate_at_cap)
     poses: "PoseDeltas | None" = None  # the learned pose deltas of data.cams (pose_opt), else None
+    growth_ended: int | None = None   # the step the growth rule (growth_gain_db) ended densification at
 
 
 class StepTimer:
@@ -148,6 +149,29 @@ def early_stop_due(cfg: StaticConfig, eval_steps: list[int], eval_psnr: list[flo
         return False
     best_before = max(eval_psnr[:-n])
     return max(eval_psnr[-n:]) < best_before + cfg.early_stop_delta
+
+
+def growth_end(cfg: StaticConfig, eval_steps: list[int], eval_psnr: list[float], start: int) -> int | None:
+    """The step at which densification ends by the growth rule, or None while it goes on.
+
+    After the first densification (`start`), at each held-out evaluation: if the best
+    held-out PSNR so far is less than `growth_gain_db` above the best of `growth_window`
+    evaluations before, growth has stopped paying and ends at that evaluation's step. A
+    held-out frame is the one measure of whether a Gaussian adds detail or only fits the
+    training views; training PSNR keeps rising with the count. Read from the curves, so a
+    resumed run ends growth where an uninterrupted one did."""
+    g, n = cfg.growth_gain_db, cfg.growth_window
+    if g <= 0:
+        return None
+    best = []
+    for s, p in zip(eval_steps, eval_psnr):
+        if not math.isfinite(p):
+            return None  # no held-out measure to decide by
+        best.append(max(best[-1], p) if best else p)
+        i = len(best) - 1
+        if s > start and i >= n and eval_steps[i - n] > start and best[i] < best[i - n] + g:
+            return s
+    return None
 
 
 def scale_intrinsics(Ks: Tensor, sx: float, sy: float) -> Tensor:
@@ -311,12 +335,13 @@ def _state(model, optimizers, sstate, curves, wall, poses=None) -> dict[str, Any
 def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: StaticConfig,
                  checkpoint=None, progress: Callable | None = None, log=None,
                  device: str | torch.device = "cpu",
-                 stop_after: int | None = None) -> TrainResult:
+                 stop_after: int | None = None, preview: Callable | None = None) -> TrainResult:
     """Train the static model. points [M,3] normalised, colors uint8 [M,3].
 
     checkpoint: the runner's Checkpoint (due/save/load) or None; a saved state is resumed.
     progress: like ctx.progress (iterable, total, desc) -> tqdm. stop_after: return after
-    this many steps in total (for tests that simulate a kill).
+    this many steps in total (for tests that simulate a kill). preview: called once as
+    preview(model, poses, info) after `preview_after_s` seconds of training (train/preview.py).
     """
     keep_freed_memory()
     if not data.train:
@@ -371,6 +396,10 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
     end = total if stop_after is None else min(total, stop_after)
     stopped_early = None
     eval_frames = eval_subset(data.holdout, cfg.eval_frames)
+    # the growth rule replayed on a resumed run's curves (it ends growth as the first run did)
+    growth_stopped = growth_end(cfg, curves["eval_step"], curves["eval_psnr"], strategy.refine_start_iter)
+    if growth_stopped is not None:
+        strategy.refine_stop_iter = min(strategy.refine_stop_iter, growth_stopped + 1)
 
     todo = range(start, end)
     bar = progress(todo, total=len(todo), desc="05_static") if progress else todo
@@ -438,6 +467,14 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
             curves["eval_psnr"].append(_holdout_psnr(model, data, deg, eval_background(cfg.background),
                                                      eval_frames))
             curves["eval_gaussians"].append(len(model))
+            if growth_stopped is None and done < strategy.refine_stop_iter:
+                growth_stopped = growth_end(cfg, curves["eval_step"], curves["eval_psnr"], strategy.refine_start_iter)
+                if growth_stopped is not None:
+                    strategy.refine_stop_iter = growth_stopped + 1
+                    if log:
+                        log.info(f"05_static: growth ends at step {done} with {len(model)} Gaussians: the best "
+                                 f"held-out PSNR ({max(curves['eval_psnr']):.2f} dB) rose less than "
+                                 f"{cfg.growth_gain_db} dB over {cfg.growth_window} evaluations")
             if early_stop_due(cfg, curves["eval_step"], curves["eval_psnr"]):
                 stopped_early = done
                 if log:
@@ -445,6 +482,12 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
                              f"{curves['eval_psnr'][-1]:.2f} dB, best {max(curves['eval_psnr']):.2f} dB, "
                              f"no gain of {cfg.early_stop_delta} dB in {cfg.early_stop_patience} evaluations")
                 break
+        if preview is not None and cfg.preview_after_s > 0 and wall >= cfg.preview_after_s and done < end:
+            held = [p for p in curves["eval_psnr"] if math.isfinite(p)]
+            preview(model, poses, {"step": done, "planned_steps": total, "seconds": round(wall, 1),
+                                   "gaussians": len(model), "heldout_psnr": held[-1] if held else None,
+                                   "train_psnr": float(np.mean(recent))})
+            preview = None
         if hasattr(bar, "set_postfix") and (done % 10 == 0 or done == end):
             bar.set_postfix(loss=f"{curves['loss'][-1]:.4f}", psnr=f"{np.mean(recent):.2f}", n=len(model))
         if checkpoint is not None and checkpoint.due(done) and done < total:
@@ -454,4 +497,5 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
         log.info(f"05_static: ms per step {timer.summary()}")
     steps = stopped_early if stopped_early is not None else end
     return TrainResult(model, steps, wall, curves, resumed, timer.ms_per_step(), total, n_views,
-                       strategy.refine_every, stopped_early, int(sstate.get("relocated", 0)), poses)
+                       strategy.refine_every, stopped_early, int(sstate.get("relocated", 0)), poses,
+                       growth_stopped)

@@ -269,3 +269,21 @@ def test_preview_hook_runs_once_early_and_renders_the_model_of_that_step(small, 
 def replace_cfg(cfg, **kw):
     from dataclasses import replace
     return replace(cfg, **kw)
+
+
+def test_significance_pruning_when_densification_ends(small):
+    """prune_blend_share: once, at the step densification ends, the least significant
+    Gaussians go (their count in the result and metrics), and the run goes on training the
+    smaller model; off, nothing is pruned that way."""
+    from dshgs.static.train import train_static
+
+    torch.set_num_threads(1)
+    data, xyz, rgb = small
+    base = dict(iterations=40, steps_per_frame=0, eval_every=0, densify_start=5, densify_every=10,
+                densify_until=0.5, pose_opt=False)
+    off = train_static(data, xyz, rgb, StaticConfig(**base))
+    on = train_static(data, xyz, rgb, StaticConfig(**base, prune_blend_share=0.05))
+    assert off.significance_pruned == 0
+    assert on.significance_pruned > 0
+    assert len(on.model) == len(off.model) - on.significance_pruned   # same run up to step 21, then pruned
+    assert on.steps == off.steps == 40

@@ -40,40 +40,42 @@ def sh_to_rgb(sh0: Tensor) -> Tensor:
     return sh0 * C0 + 0.5
 
 
+def sh_basis(degree: int, dirs: Tensor) -> Tensor:
+    """The real SH basis of `degree` at directions dirs [...,3] (need not be unit): [..., K],
+    K = (degree + 1)^2, in 3DGS's order and signs."""
+    ones = torch.full_like(dirs[..., 0], C0)
+    if degree == 0:
+        return ones[..., None]
+    d = dirs * torch.rsqrt((dirs * dirs).sum(-1, keepdim=True).clamp_min(1e-24))
+    x, y, z = d.unbind(-1)
+    b = [ones, -C1 * y, C1 * z, -C1 * x]
+    if degree >= 2:
+        xx, yy, zz = x * x, y * y, z * z
+        xy, yz, xz = x * y, y * z, x * z
+        b += [C2[0] * xy, C2[1] * yz, C2[2] * (2.0 * zz - xx - yy), C2[3] * xz, C2[4] * (xx - yy)]
+    if degree >= 3:
+        b += [C3[0] * y * (3 * xx - yy), C3[1] * xy * z, C3[2] * y * (4 * zz - xx - yy),
+              C3[3] * z * (2 * zz - 3 * xx - 3 * yy), C3[4] * x * (4 * zz - xx - yy),
+              C3[5] * z * (xx - yy), C3[6] * x * (xx - 3 * yy)]
+    return torch.stack(b, -1)
+
+
 def eval_sh(degree: int, coeffs: Tensor, dirs: Tensor) -> Tensor:
     """Evaluate SH of `degree` (0..3) at directions dirs [...,3] (need not be unit).
 
     coeffs [..., K, 3] with K >= (degree+1)^2 (higher bands are ignored), broadcastable
     against dirs[..., None, :]. Returns [..., 3] (without the +0.5 offset).
+
+    One batched product of the basis [..., 1, K] with the coefficients [..., K, 3]: a term
+    per coefficient (coeffs[..., k, :] * basis_k, summed) made ~25 elementwise passes over
+    [N,3] and, in the backward, one full-size zero tensor per selected coefficient, a third
+    of a CPU training step at 120k Gaussians (sh_basis's [N,K] terms are 3x smaller).
     """
     if not 0 <= degree <= 3:
         raise ValueError(f"sh degree must be 0..3, got {degree}")
-    if coeffs.shape[-2] < num_sh_bases(degree):
-        raise ValueError(f"sh degree {degree} needs {num_sh_bases(degree)} coefficients, "
-                         f"got {coeffs.shape[-2]}")
-    result = C0 * coeffs[..., 0, :]
-    if degree == 0:
-        return result
-    d = dirs * torch.rsqrt((dirs * dirs).sum(-1, keepdim=True).clamp_min(1e-24))
-    x, y, z = (d[..., i:i + 1] for i in range(3))
-    result = result - C1 * y * coeffs[..., 1, :] + C1 * z * coeffs[..., 2, :] - C1 * x * coeffs[..., 3, :]
-    if degree == 1:
-        return result
-    xx, yy, zz = x * x, y * y, z * z
-    xy, yz, xz = x * y, y * z, x * z
-    result = (result
-              + C2[0] * xy * coeffs[..., 4, :]
-              + C2[1] * yz * coeffs[..., 5, :]
-              + C2[2] * (2.0 * zz - xx - yy) * coeffs[..., 6, :]
-              + C2[3] * xz * coeffs[..., 7, :]
-              + C2[4] * (xx - yy) * coeffs[..., 8, :])
-    if degree == 2:
-        return result
-    return (result
-            + C3[0] * y * (3 * xx - yy) * coeffs[..., 9, :]
-            + C3[1] * xy * z * coeffs[..., 10, :]
-            + C3[2] * y * (4 * zz - xx - yy) * coeffs[..., 11, :]
-            + C3[3] * z * (2 * zz - 3 * xx - 3 * yy) * coeffs[..., 12, :]
-            + C3[4] * x * (4 * zz - xx - yy) * coeffs[..., 13, :]
-            + C3[5] * z * (xx - yy) * coeffs[..., 14, :]
-            + C3[6] * x * (xx - 3 * yy) * coeffs[..., 15, :])
+    k = num_sh_bases(degree)
+    if coeffs.shape[-2] < k:
+        raise ValueError(f"sh degree {degree} needs {k} coefficients, got {coeffs.shape[-2]}")
+    basis = sh_basis(degree, dirs).to(coeffs.dtype)
+    c = coeffs if coeffs.shape[-2] == k else coeffs[..., :k, :]
+    return torch.matmul(basis[..., None, :], c)[..., 0, :]

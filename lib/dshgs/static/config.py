@@ -62,6 +62,10 @@ class StaticConfig:
                                   "over the last `growth_window` evaluations: the model stops growing when more "
                                   "Gaussians no longer buy held-out quality, so its size follows the scene, not "
                                   "`max_gaussians` (0 = grow on schedule; needs held-out frames)", lo=0)
+    prune_blend_share: float = param(0.0, "when densification ends, drop the Gaussians of least blending weight "
+                                     "over the training views' static pixels that together make at most this "
+                                     "share of it (gaussians/significance.py; LightGaussian); the rest of the "
+                                     "steps fine-tune the smaller model (0 = off)", lo=0, hi=0.5)
     growth_window: int = param(3, "evaluations (`eval_every` steps each) the growth rule looks back over", lo=1)
     holdout_every: int = param(8, "hold out one frame in this many (index % this == this // 2, never the first or "
                                "last frame; train/holdout.py says why) (0 = none)", lo=0)

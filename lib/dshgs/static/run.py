@@ -286,7 +286,7 @@ def _run_static(frames: list[Path], sfm_dir: Path, mask_dir: Path | None, out: P
         "train": block("train"), "holdout": holdout, "interpolated": block("interpolated"),
         "gaussians": len(model),
         "steps": res.steps, "planned_steps": res.planned_steps, "stopped_early_at": res.stopped_early,
-        "growth_ended_at": res.growth_ended,
+        "growth_ended_at": res.growth_ended, "significance_pruned": res.significance_pruned,
         "training_views": res.views,
         "densify_every": res.densify_every, "relocated": res.relocated,
         "resumed_from": res.resumed_from,

@@ -75,6 +75,7 @@ class TrainResult:
     relocated: int = 0                # Gaussians retired at the cap for growth (relocate_at_cap)
     poses: "PoseDeltas | None" = None  # the learned pose deltas of data.cams (pose_opt), else None
     growth_ended: int | None = None   # the step the growth rule (growth_gain_db) ended densification at
+    significance_pruned: int = 0      # Gaussians dropped when densification ended (prune_blend_share)
 
 
 class StepTimer:
@@ -172,6 +173,31 @@ def growth_end(cfg: StaticConfig, eval_steps: list[int], eval_psnr: list[float],
         if s > start and i >= n and eval_steps[i - n] > start and best[i] < best[i - n] + g:
             return s
     return None
+
+
+@torch.no_grad()
+def _refined_viewmats(data: TrainData, poses, device) -> Tensor:
+    vm = data.cams.viewmats.to(device)
+    return poses.refined(vm) if poses is not None else vm
+
+
+def prune_insignificant(model: GaussianModel, optimizers, sstate, data: TrainData, poses,
+                        cfg: StaticConfig, device) -> int:
+    """Drop the Gaussians of least blending weight over the training views (at the poses as
+    refined so far, static pixels only) that make at most prune_blend_share of it; returns
+    how many (gaussians/significance.py)."""
+    from ..gaussians.ops import remove
+    from ..gaussians.significance import blend_weights, least_significant
+
+    idx = torch.as_tensor(data.train, dtype=torch.long)
+    vm = _refined_viewmats(data, poses, device)[idx.to(device)]
+    w = blend_weights(model.means, model.params["quats"], model.scales, model.opacities, vm,
+                      data.cams.Ks[idx].to(device), data.cams.width, data.cams.height,
+                      [data.weight(k, device) for k in data.train])
+    drop = least_significant(w, cfg.prune_blend_share).to(model.means.device)
+    if int(drop.sum()):
+        remove(model.params, optimizers, sstate, drop)
+    return int(drop.sum())
 
 
 def scale_intrinsics(Ks: Tensor, sx: float, sy: float) -> Tensor:
@@ -450,6 +476,12 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
             poses.remove_mean_motion(viewmats, train_index)
         timer.lap("optimizer")
         strategy.step_post_backward(model.params, gaussian_opts, sstate, step, meta)
+        if cfg.prune_blend_share > 0 and step + 1 == strategy.refine_stop_iter:
+            pruned = prune_insignificant(model, gaussian_opts, sstate, data, poses, cfg, device)
+            sstate["significance_pruned"] = pruned  # kept in checkpoints with the strategy's state
+            if log:
+                log.info(f"05_static: densification over at step {step + 1}: pruned {pruned} Gaussians holding "
+                         f"{100 * cfg.prune_blend_share:g} % of the blending weight, {len(model)} left")
         timer.lap("densify")
 
         now = time.perf_counter()
@@ -498,4 +530,4 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
     steps = stopped_early if stopped_early is not None else end
     return TrainResult(model, steps, wall, curves, resumed, timer.ms_per_step(), total, n_views,
                        strategy.refine_every, stopped_early, int(sstate.get("relocated", 0)), poses,
-                       growth_stopped)
+                       growth_stopped, int(sstate.get("significance_pruned", 0)))

@@ -74,7 +74,7 @@ def _reference_depth(meta: dict, K, w2c, W, H, frame: int, moving: bool = True):
             continue
         poses = np.array(b["object_to_world"])
         pose = poses[frame] if len(poses) > 1 else poses[0]
-        half = np.array(b["half_extents"])
+        half = np.array(b.get("half_extents_per_frame", [b["half_extents"]] * (frame + 1))[frame])
         R, c = pose[:3, :3], pose[:3, 3]
         o_l = (origin - c) @ R
         d_l = d @ R
@@ -321,7 +321,8 @@ def test_masks_lie_inside_projected_movers(scenes):
     for i in range(FRAMES):
         allowed = np.zeros((H, W), bool)
         for b in [b for b in meta["boxes"] if b["moving"]]:
-            pose, half = np.array(b["object_to_world"][i]), np.array(b["half_extents"])
+            pose = np.array(b["object_to_world"][i])
+            half = np.array(b.get("half_extents_per_frame", [b["half_extents"]] * (i + 1))[i])
             corners = (signs * half) @ pose[:3, :3].T + pose[:3, 3]
             uv, z = project(K, w2c[i], corners)
             assert (z > 0).all()

@@ -63,14 +63,17 @@ def scene_description(spec: SceneSpec) -> dict:
     """The scene.json content: what was rendered, in world coordinates (z up, metres).
 
     boxes: {"name", "moving", "half_extents" [3], "object_to_world": [F or 1][4][4],
-    "texture"}; planes: {"name", "point", "normal", "u_axis", "v_axis", "texture", "z_max"
+    "texture", and for a deforming box "half_extents_per_frame" [F][3]}; planes: {"name", "point", "normal", "u_axis", "v_axis", "texture", "z_max"
     (a wall's height; null: infinite)}; sky: RGB [3] of a ray that hits nothing, or null;
     light_direction: unit vector towards the light; radiance = albedo * (ambient +
     diffuse * max(n . light, 0) * lit), averaged over samples_per_side**2 supersamples.
     """
     def box(b):
-        return {"name": b.name, "moving": b.moving, "half_extents": b.half.tolist(),
-                "object_to_world": b.poses.tolist(), "texture": b.texture.describe()}
+        d = {"name": b.name, "moving": b.moving, "half_extents": b.half.tolist(),
+             "object_to_world": b.poses.tolist(), "texture": b.texture.describe()}
+        if b.halves is not None:
+            d["half_extents_per_frame"] = b.halves.tolist()
+        return d
     return {
         "generator": GENERATOR, "format_version": FORMAT_VERSION, "scene": spec.name,
         "seed": spec.seed, "frames": spec.frames, "width": spec.width,

@@ -114,8 +114,9 @@ def inside_moving_boxes(points: np.ndarray, scene_json: Path, shrink: float = 0.
     for box in d["boxes"]:
         if not box["moving"]:
             continue
-        half = np.asarray(box["half_extents"], np.float64) * shrink
-        for T in np.asarray(box["object_to_world"], np.float64):
+        poses = np.asarray(box["object_to_world"], np.float64)
+        halves = np.asarray(box.get("half_extents_per_frame", [box["half_extents"]] * len(poses)), np.float64)
+        for T, half in zip(poses, halves * shrink):
             Ti = np.linalg.inv(T)
             local = pts @ Ti[:3, :3].T + Ti[:3, 3]
             inside |= np.all(np.abs(local) <= half, axis=1)
@@ -130,9 +131,10 @@ def swept_volume(scene_json: Path, shrink: float = 0.85, samples: int = 200_000,
     for box in d["boxes"]:
         if not box["moving"]:
             continue
-        half = np.asarray(box["half_extents"]) * shrink
-        c = np.array(np.meshgrid(*[[-h, h] for h in half])).reshape(3, -1).T
-        for T in np.asarray(box["object_to_world"], np.float64):
+        poses = np.asarray(box["object_to_world"], np.float64)
+        halves = np.asarray(box.get("half_extents_per_frame", [box["half_extents"]] * len(poses))) * shrink
+        for T, half in zip(poses, halves):
+            c = np.array(np.meshgrid(*[[-h, h] for h in half])).reshape(3, -1).T
             corners.append(c @ T[:3, :3].T + T[:3, 3])
     if not corners:
         return 0.0

@@ -89,7 +89,8 @@ def object_ids(spec: SceneSpec, index: int) -> np.ndarray:
                          origin, dirs)
     ids = np.where(id_s >= 0, id_s + 1, 0)
     if spec.movers:
-        t_m, id_m = _nearest(spec.movers, [m.pose(index) for m in spec.movers], origin, dirs)
+        movers = [m.at(index) for m in spec.movers]
+        t_m, id_m = _nearest(movers, [m.pose(0) for m in movers], origin, dirs)
         ids = np.where(t_m < t_s, id_m + 1 + len(statics), ids)
     return ids.reshape(H, W).astype(np.int32)
 
@@ -107,7 +108,8 @@ def _render_rays(spec: SceneSpec, index: int, origin: np.ndarray, dirs: np.ndarr
     light = spec.light
     statics: list[Plane | Box] = [*spec.planes, *spec.static_boxes]
     static_poses = [None] * len(spec.planes) + [b.pose(index) for b in spec.static_boxes]
-    mover_poses = [m.pose(index) for m in spec.movers]
+    movers = [m.at(index) for m in spec.movers]  # this frame's pose and half extents
+    mover_poses = [m.pose(0) for m in movers]
     sample_dirs = dirs[:, :S].reshape(-1, 3)
 
     # --- static scene (the background); centre rays ride along for depth -------------
@@ -119,7 +121,7 @@ def _render_rays(spec: SceneSpec, index: int, origin: np.ndarray, dirs: np.ndarr
     albedo, normal = _surface(statics, static_poses, id_static, points)
     ndotl = np.maximum(normal @ light, 0.0)
     # one pass of shadow rays answers both: does a static box / a moving box block?
-    blocked_by = _blocked(points, normal, light, [spec.static_boxes, spec.movers], index,
+    blocked_by = _blocked(points, normal, light, [spec.static_boxes, movers], index,
                           ndotl > 0)
     lit_static = ~blocked_by[0]
     background = albedo * (spec.ambient + spec.diffuse * (ndotl * lit_static))[:, None]
@@ -129,11 +131,11 @@ def _render_rays(spec: SceneSpec, index: int, origin: np.ndarray, dirs: np.ndarr
     covered = np.zeros(len(sample_dirs), dtype=bool)
     shadowed = np.zeros(len(sample_dirs), dtype=bool)
     depth = bg_depth
-    if not spec.movers:
+    if not movers:
         return frame, background, covered, shadowed, depth, bg_depth
 
     # --- moving objects: samples that see one ---------------------------------------
-    t_all, id_all = _nearest(spec.movers, mover_poses, origin, dirs.reshape(-1, 3))
+    t_all, id_all = _nearest(movers, mover_poses, origin, dirs.reshape(-1, 3))
     t_all, id_all = t_all.reshape(P, S + 1), id_all.reshape(P, S + 1)
     t_mover, id_mover = t_all[:, :S].ravel(), id_all[:, :S].ravel()
     depth = np.minimum(bg_depth, t_all[:, S])
@@ -141,9 +143,9 @@ def _render_rays(spec: SceneSpec, index: int, origin: np.ndarray, dirs: np.ndarr
     if covered.any():
         m_dirs = sample_dirs[covered]
         m_points = origin + t_mover[covered][:, None] * m_dirs
-        m_albedo, m_normal = _surface(spec.movers, mover_poses, id_mover[covered], m_points)
+        m_albedo, m_normal = _surface(movers, mover_poses, id_mover[covered], m_points)
         m_ndotl = np.maximum(m_normal @ light, 0.0)
-        m_lit = ~_blocked(m_points, m_normal, light, [[*spec.static_boxes, *spec.movers]],
+        m_lit = ~_blocked(m_points, m_normal, light, [[*spec.static_boxes, *movers]],
                           index, m_ndotl > 0)[0]
         frame[covered] = m_albedo * (spec.ambient + spec.diffuse * m_ndotl * m_lit)[:, None]
     # --- static samples, otherwise lit, that a moving object shades from the light -----

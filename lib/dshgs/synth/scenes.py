@@ -23,6 +23,10 @@ Hard cases for the motion classifier (motion-notes.md), same room and light:
   openair   the still scene with walls OPENAIR_WALL_M high under a clear sky: a uniform,
             textureless colour at infinity over the top of every frame. Nothing moves;
             the sky gives no matches to judge, and that must never read as motion.
+  rigidbox  the courtyard's camera; a textured box ("cart") slides 4.5 m across the ground
+            turning 60 deg (a rigid mover), and beside it a box ("blob") that squashes and
+            stretches in place (per-frame half extents: a non-rigid mover). The rigidity fit's
+            case (motion/rigid): one SE(3) per frame explains the cart, none the blob.
 """
 from __future__ import annotations
 
@@ -34,7 +38,7 @@ from ..errors import DshgsError
 from .geometry import intrinsics, look_at, yaw_pose
 from .textures import LATTICE, Texture, random_texture
 
-SCENES = ("courtyard", "still", "tripod", "parallel", "parallax", "street", "openair")
+SCENES = ("courtyard", "still", "tripod", "parallel", "parallax", "street", "openair", "rigidbox")
 FPS = 10.0
 HFOV_DEG = 60.0
 STREET_FOCAL = 0.67  # x the width: the wide lens of a dash or phone camera (~74 deg across)
@@ -72,7 +76,9 @@ class Box:
 
     half [3]: half extents (metres). poses [F,4,4]: object_to_world per frame (a static
     box has F = 1, the same pose in every frame). The texture is in the box frame,
-    so it moves rigidly with the box.
+    so it moves rigidly with the box. halves [F,3]: per-frame half extents of a box
+    that deforms (None: `half` in every frame); its texture stays in box-frame metres.
+    part_of: the name of the mover this box is a part of (the matches' instances merge them).
     """
 
     name: str
@@ -80,9 +86,18 @@ class Box:
     poses: np.ndarray
     texture: Texture
     moving: bool = False
+    halves: np.ndarray | None = None
+    part_of: str | None = None  # the mover this box is a part of (one object, one instance)
 
     def pose(self, frame: int) -> np.ndarray:
         return self.poses[0] if len(self.poses) == 1 else self.poses[frame]
+
+    def half_at(self, frame: int) -> np.ndarray:
+        return self.half if self.halves is None else self.halves[frame]
+
+    def at(self, frame: int) -> "Box":
+        """This box as it is in `frame` (one pose, that frame's half extents)."""
+        return Box(self.name, self.half_at(frame), self.pose(frame)[None], self.texture, self.moving)
 
 
 @dataclass
@@ -137,7 +152,8 @@ def build_scene(name: str, frames: int = 40, size: tuple[int, int] = (256, 144),
     planes = _room(rng, table)
     static_boxes = _static_boxes(rng, table)
     movers = _movers(rng, table, s, count={"courtyard": 2, "still": 0, "tripod": 1, "parallel": 2,
-                                           "parallax": 2, "street": 0, "openair": 0}[name])
+                                           "parallax": 2, "street": 0, "openair": 0,
+                                           "rigidbox": 0}[name])
     sky = None
     if name == "openair":
         planes = [p if p.name == "ground" else replace(p, z_max=OPENAIR_WALL_M) for p in planes]
@@ -147,6 +163,8 @@ def build_scene(name: str, frames: int = 40, size: tuple[int, int] = (256, 144),
     elif name == "parallax":
         movers = movers[1:]
         static_boxes = static_boxes + _rocks(rng, table)
+    elif name == "rigidbox":
+        movers = _rigidbox_movers(rng, table, s)
     elif name == "street":
         movers = _street_cars(rng, table, s)
         static_boxes = static_boxes + _parked(rng, table)
@@ -188,6 +206,30 @@ def _parallel_mover(rng: np.random.Generator, table: np.ndarray, s: np.ndarray) 
     yaw = float(np.arctan2(travel[1], travel[0]))
     poses = np.stack([yaw_pose(np.array([*(start + travel * si), half[2]]), yaw) for si in s])
     return Box("parallel_box", half, poses, tex, moving=True)
+
+
+def _rigidbox_movers(rng: np.random.Generator, table: np.ndarray, s: np.ndarray) -> list[Box]:
+    """cart: a box sliding 4.5 m diagonally in the foreground while it turns 60 degrees
+    about z (rigid). blob: one object of two parts (`part_of`), a base whose half extents
+    pulse (width and depth out of phase with the height, +-25 %) and a head on it that
+    sways +-0.35 m sideways and turns +-25 deg: articulated and deforming, so no single
+    SE(3) maps it from one frame to the next (a person's or an animal's kind of motion)."""
+    cart_tex = random_texture(rng, table, kind="tiles", cell=0.25, hue=0.1)    # orange
+    blob_tex = random_texture(rng, table, kind="stripes", cell=0.2, hue=0.75)  # purple
+    cart_half = np.array([0.6, 0.4, 0.45])
+    cart = np.stack([yaw_pose(np.array([-3.0 + 4.5 * si, 0.5 + 1.0 * si, cart_half[2]]),
+                              0.2 + np.radians(60.0) * si) for si in s])
+    base = np.array([0.55, 0.55, 0.45])
+    phase = 2 * np.pi * 1.5 * s
+    halves = np.stack([base * [1 + 0.25 * np.sin(p), 1 + 0.25 * np.sin(p), 1 - 0.25 * np.sin(p)]
+                       for p in phase])
+    body = np.stack([yaw_pose(np.array([2.2, 5.0, h[2]]), 0.4) for h in halves])
+    head_half = np.array([0.35, 0.35, 0.35])
+    head = np.stack([yaw_pose(np.array([2.2 + 0.35 * np.sin(p), 5.0, 2 * h[2] + head_half[2]]),
+                              0.4 + np.radians(25.0) * np.sin(p)) for p, h in zip(phase, halves)])
+    return [Box("cart", cart_half, cart, cart_tex, moving=True),
+            Box("blob", base, body, blob_tex, moving=True, halves=halves),
+            Box("blob_head", head_half, head, blob_tex, moving=True, part_of="blob")]
 
 
 def _rocks(rng: np.random.Generator, table: np.ndarray) -> list[Box]:

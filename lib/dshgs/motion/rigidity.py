@@ -1,0 +1,181 @@
+"""Is a moving object rigid? One SE(3) per frame fitted to its tracks, judged against the
+noise of the static matches in the same pairs, and put in the world at the scale where it
+stands on the ground.
+
+    noise = static_noise(pairs, world_to_camera, K, dynamic_masks)
+    res = fit_rigid(tracks, object_id, object_pairs, K, world_to_camera, ground, noise, ...)
+    res.verdict ("rigid" | "non-rigid" | "undecided"), res.object_to_world [F,4,4], ...
+
+The pose fit (object_sfm.py) treats the object as its own scene. The test: for every pair
+(i, j) with a pose at both ends, the fitted motion M_j M_i^-1 is an essential matrix for
+the object's matches (paper Eq. 1's Sampson distance, the object in place of the static
+scene). The static matches of the same pairs under the registered cameras' motion give
+the matcher's noise on this clip. A rigid object's matches fit its model as well as the
+static ones fit theirs; a deforming one's fit worse by its deformation, whatever its
+size. Rigid when the object's median Sampson distance is at most `max_noise_ratio` times
+the static median (a moving object may be blurred: 2 lets its matches be twice as noisy,
+where a deformation of d px adds ~d px to the median).
+
+Scale (monocular: a moving object's size and distance trade off exactly, every scale is
+an equally rigid motion). It is fixed by the ground contact: the object rests on the
+ground, so its lowest triangulated point is at height 0 in every frame. At scale s a point
+seen at unit-scale camera coordinates Y in frame f has height h = hc_f + s n.(R_f^T Y)
+(hc_f the camera's height over the plane n.X + d = 0 of motion/multiview/contact.py), so
+s_f = hc_f / max_points(-n.(R_f^T Y)); the median over frames is the scale. A lowest point
+at height e above the true contact makes s too large by hc / (hc - e): the object's
+lowest observed point should be near its base (a box's, a car's sill). Without a ground
+plane the object stays `undecided` (4D): no scale is guessed.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from .object_sfm import ObjectFit, object_poses, reprojection_residuals
+
+VERDICTS = ("rigid", "non-rigid", "undecided")
+
+
+@dataclass
+class RigidResult:
+    object_id: int
+    verdict: str
+    why: str
+    residual_px: float | None = None        # the object's median reprojection residual (rigid fit)
+    noise_px: float | None = None           # the static tracks' median (known cameras)
+    ratio: float | None = None
+    scale: float | None = None              # object units -> world units (ground contact)
+    fitted_frames: list[int] = field(default_factory=list)
+    object_to_world: np.ndarray | None = None   # [F,4,4], every frame (interpolated between fits)
+    points: np.ndarray | None = None        # [M,3] object-frame points (world units)
+    tracks: int = 0
+
+    def to_json(self) -> dict:
+        r = lambda x: None if x is None or not np.isfinite(x) else round(float(x), 6)  # noqa: E731
+        return {"object_id": int(self.object_id), "verdict": self.verdict, "why": self.why,
+                "residual_px": r(self.residual_px), "noise_px": r(self.noise_px), "ratio": r(self.ratio),
+                "scale": r(self.scale), "tracks": int(self.tracks), "fitted_frames": list(map(int, self.fitted_frames)),
+                "object_to_world": None if self.object_to_world is None else
+                np.round(self.object_to_world, 7).tolist()}
+
+
+def static_noise(xy: np.ndarray, frame: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray,
+                 max_tracks: int = 2000, seed: int = 0) -> float | None:
+    """Median reprojection residual (px) of static tracks xy [N,L,2] / frame [N,L] (NaN / -1
+    after their end) triangulated under the registered cameras world_to_camera [F,4,4]: the
+    noise of this clip's matches and chaining, the yardstick of a rigid fit."""
+    keep = np.flatnonzero((frame >= 0).sum(1) >= 2)
+    if len(keep) > max_tracks:
+        keep = np.sort(np.random.default_rng(seed).choice(keep, max_tracks, replace=False))
+    r = reprojection_residuals(xy[keep], frame[keep], world_to_camera, K)
+    return float(np.median(r)) if len(r) else None
+
+
+def ground_scale(fit: ObjectFit, world_to_camera: np.ndarray, normal: np.ndarray,
+                 offset: float) -> float | None:
+    """The scale at which the object's lowest triangulated point touches the ground plane
+    normal . X + offset = 0 (module docstring); None when no frame gives a positive one."""
+    X = fit.points[np.isfinite(fit.points[:, 0])]
+    if len(X) == 0:
+        return None
+    s = []
+    for f, T in fit.poses.items():
+        Y = X @ T[:3, :3].T + T[:3, 3]
+        Rc, tc = world_to_camera[f][:3, :3], world_to_camera[f][:3, 3]
+        centre = -Rc.T @ tc
+        hc = float(normal @ centre + offset)
+        down = float(np.max(-(Y @ Rc) @ normal))  # rows Y @ Rc = (R_c^T Y)^T
+        if hc > 0 and down > 0:
+            s.append(hc / down)
+    return float(np.median(s)) if s else None
+
+
+def _world_track(fit: ObjectFit, world_to_camera: np.ndarray, scale: float, n_frames: int
+                 ) -> tuple[np.ndarray, list[int], np.ndarray]:
+    """object_to_world [F,4,4] at `scale`: fitted frames exactly, the frames between two fits
+    by SLERP / linear centre, the frames outside held at the nearest fit. The object frame
+    is re-based to the world axes, its origin at the points' centroid in the first fit;
+    the third value maps the fit's (scaled) object coordinates to the re-based ones."""
+    frames = sorted(fit.poses)
+    P = {}
+    for f in frames:
+        T = fit.poses[f].copy()
+        T[:3, 3] *= scale
+        P[f] = np.linalg.inv(world_to_camera[f]) @ T
+    X = fit.points[np.isfinite(fit.points[:, 0])] * scale
+    c0 = X.mean(0) @ P[frames[0]][:3, :3].T + P[frames[0]][:3, 3]
+    target = np.eye(4)
+    target[:3, 3] = c0
+    base = np.linalg.inv(P[frames[0]]) @ target  # P_f0 @ base = [I | c0]
+    P = {f: T @ base for f, T in P.items()}
+    rots = Rotation.from_matrix(np.stack([P[f][:3, :3] for f in frames]))
+    out = np.zeros((n_frames, 4, 4))
+    out[:, 3, 3] = 1
+    fr = np.asarray(frames, np.float64)
+    q = np.clip(np.arange(n_frames, dtype=np.float64), fr[0], fr[-1])
+    out[:, :3, :3] = (Slerp(fr, rots)(q).as_matrix() if len(frames) > 1 else
+                      np.repeat(P[frames[0]][None, :3, :3], n_frames, 0))
+    for k in range(3):
+        out[:, k, 3] = np.interp(q, fr, [P[f][k, 3] for f in frames])
+    return out, frames, np.linalg.inv(base)
+
+
+def _longest(xy: np.ndarray, frame: np.ndarray, n_max: int, seed: int):
+    """At most n_max tracks, the longest first (ties drawn at random): the bundle adjustment's
+    cost grows with the tracks, its information with their length."""
+    if len(xy) <= n_max:
+        return xy, frame
+    L = (frame >= 0).sum(1) + np.random.default_rng(seed).uniform(0, 0.5, len(xy))
+    keep = np.sort(np.argsort(-L, kind="stable")[:n_max])
+    return xy[keep], frame[keep]
+
+
+def fit_rigid(object_id: int, xy: np.ndarray, frame: np.ndarray, K: np.ndarray,
+              world_to_camera: np.ndarray, ground: tuple[np.ndarray, float] | None,
+              noise_px: float | None, *, max_noise_ratio: float = 2.0, noise_floor_px: float = 0.05,
+              threshold_px: float = 2.0, min_tracks: int = 30, min_coverage: float = 0.5,
+              max_tracks: int = 400, seed: int = 0) -> RigidResult:
+    """One object's verdict and pose track. xy [N,L,2] / frame [N,L]: its tracks (stage 02's
+    pairs chained, motion/multiview/tracks.py); world_to_camera [F,4,4]; ground (normal [3],
+    offset) or None; noise_px: static_noise (None: unknown -> undecided)."""
+    res = RigidResult(object_id, "undecided", "", tracks=len(xy))
+    if len(xy) < min_tracks:
+        res.why = f"{len(xy)} tracks (< {min_tracks}): too few to fit"
+        return res
+    if noise_px is None:
+        res.why = "no static tracks to measure the noise against"
+        return res
+    seen = sorted({int(f) for f in frame[frame >= 0]})
+    xy, frame = _longest(xy, frame, max_tracks, seed)
+    fit = object_poses(xy, frame, K, threshold_px)
+    res.fitted_frames = sorted(fit.poses)
+    if not fit.ok or len(fit.poses) < min_coverage * len(seen) or len(fit.residuals_px) == 0:
+        res.verdict = "non-rigid"
+        res.why = (f"one rigid motion poses {len(fit.poses)} of the {len(seen)} frames it is tracked in "
+                   f"(< {min_coverage:g} of them)")
+        return res
+    res.residual_px = float(np.median(fit.residuals_px))
+    res.noise_px = float(noise_px)
+    res.ratio = res.residual_px / max(noise_px, noise_floor_px)
+    if res.ratio > max_noise_ratio:
+        res.verdict = "non-rigid"
+        res.why = (f"median reprojection {res.residual_px:.3g} px under one rigid motion = {res.ratio:.2f} x "
+                   f"the static tracks' {noise_px:.3g} px (> {max_noise_ratio:g})")
+        return res
+    if ground is None:
+        res.why = "rigid to the noise, but no ground plane to fix its scale"
+        return res
+    s = ground_scale(fit, world_to_camera, np.asarray(ground[0], np.float64), float(ground[1]))
+    if s is None:
+        res.why = "rigid to the noise, but its points do not reach below the cameras: no ground scale"
+        return res
+    res.scale = s
+    res.object_to_world, _, to_obj = _world_track(fit, world_to_camera, s, len(world_to_camera))
+    X = fit.points[np.isfinite(fit.points[:, 0])] * s
+    res.points = X @ to_obj[:3, :3].T + to_obj[:3, 3]
+    res.verdict = "rigid"
+    res.why = (f"median reprojection {res.residual_px:.3g} px = {res.ratio:.2f} x the static tracks' "
+               f"{noise_px:.3g} px (<= {max_noise_ratio:g}); scale {s:.4g} from the ground contact")
+    return res

@@ -152,7 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
     y = add("synth", help="make a synthetic scene with exact ground truth")
     y.add_argument("scene", help="courtyard, still, tripod, parallel (a mover along the epipolar lines), "
                    "parallax (near static structure, sideways dolly), street (a wide lens driving down "
-                   "a street) or openair (the still scene under a clear sky)")
+                   "a street), openair (the still scene under a clear sky) or rigidbox (a rigid "
+                   "cart sliding and turning beside an articulated, deforming blob)")
     y.add_argument("--out", required=True)
     y.add_argument("--frames", type=int, default=40)
     y.add_argument("--size", default="256x144", help="WxH")

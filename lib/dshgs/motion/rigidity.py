@@ -1,20 +1,24 @@
 """Is a moving object rigid? One SE(3) per frame fitted to its tracks, judged against the
-noise of the static matches in the same pairs, and put in the world at the scale where it
-stands on the ground.
+noise of the static tracks of the same clip, and put in the world at the scale where it
+rests on the ground.
 
-    noise = static_noise(pairs, world_to_camera, K, dynamic_masks)
-    res = fit_rigid(tracks, object_id, object_pairs, K, world_to_camera, ground, noise, ...)
-    res.verdict ("rigid" | "non-rigid" | "undecided"), res.object_to_world [F,4,4], ...
+    noise = static_noise(static_xy, static_frame, world_to_camera, K)
+    res = fit_rigid(object_id, xy, frame, K, world_to_camera, ground, noise)
+    res.verdict ("rigid" | "non-rigid" | "undecided"), res.object_to_world [F,4,4], res.points
 
-The pose fit (object_sfm.py) treats the object as its own scene. The test: for every pair
-(i, j) with a pose at both ends, the fitted motion M_j M_i^-1 is an essential matrix for
-the object's matches (paper Eq. 1's Sampson distance, the object in place of the static
-scene). The static matches of the same pairs under the registered cameras' motion give
-the matcher's noise on this clip. A rigid object's matches fit its model as well as the
-static ones fit theirs; a deforming one's fit worse by its deformation, whatever its
-size. Rigid when the object's median Sampson distance is at most `max_noise_ratio` times
-the static median (a moving object may be blurred: 2 lets its matches be twice as noisy,
-where a deformation of d px adds ~d px to the median).
+The pose fit (object_sfm.py) treats the object as its own scene and bundle-adjusts one
+pose per frame and one point per track. The test compares like with like: the median
+reprojection residual of the object's tracks under that one rigid model against the
+median residual of the static tracks triangulated under the registered cameras (the
+matcher's and the chaining's noise on this clip), both over tracks of object_sfm's
+MIN_JUDGED_LENGTH or more observations. A rigid object's tracks fit its model as well as
+the static ones fit theirs; a deforming or articulated one's fit worse by its deformation.
+Rigid when the ratio is at most `max_noise_ratio` (2: a moving object's matches may be
+blurred, twice as noisy as the static ones); the static median is floored at
+`noise_floor_px` (0.05 px: below any matcher's accuracy; it keeps the ratio of exact,
+synthetic matches defined). Pairwise Sampson distances were tried first and do not
+separate: between two neighbouring frames a slow deformation is nearly a rigid motion
+(synth rigidbox blob: median 0.07 px, like the cart's).
 
 Scale (monocular: a moving object's size and distance trade off exactly, every scale is
 an equally rigid motion). It is fixed by the ground contact: the object rests on the

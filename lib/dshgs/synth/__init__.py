@@ -3,7 +3,7 @@
 Independent of the Gaussian rasterizer, so tests of later stages are not circular.
 
     generate(scene, out, frames=40, size=(256, 144), seed=0) -> Path   # writes the layout
-    SCENES                                # courtyard, still, tripod, parallel, parallax, street, openair
+    SCENES                                # courtyard, still, tripod, parallel, parallax, street, openair, rigidbox
     build_scene(...) -> SceneSpec; render_frame(spec, i) -> FrameRender   # in memory
 
 Scenes: `courtyard` (moving camera with parallax, two moving boxes that cast shadows),

@@ -16,9 +16,10 @@ the static ones fit theirs; a deforming or articulated one's fit worse by its de
 Rigid when the ratio is at most `max_noise_ratio` (2: a moving object's matches may be
 blurred, twice as noisy as the static ones); the static median is floored at
 `noise_floor_px` (0.05 px: below any matcher's accuracy; it keeps the ratio of exact,
-synthetic matches defined). Pairwise Sampson distances were tried first and do not
-separate: between two neighbouring frames a slow deformation is nearly a rigid motion
-(synth rigidbox blob: median 0.07 px, like the cart's).
+synthetic matches defined). Pairwise Sampson distances of each pair's matches under the
+fitted motion were tried first and did not separate: between two neighbouring frames a
+slow deformation is nearly a rigid motion (a pulsing box, exact matches: median 0.066 px,
+1.3 x the floor, judged rigid).
 
 Scale (monocular: a moving object's size and distance trade off exactly, every scale is
 an equally rigid motion). It is fixed by the ground contact: the object rests on the

@@ -24,9 +24,10 @@ Hard cases for the motion classifier (motion-notes.md), same room and light:
             textureless colour at infinity over the top of every frame. Nothing moves;
             the sky gives no matches to judge, and that must never read as motion.
   rigidbox  the courtyard's camera; a textured box ("cart") slides 4.5 m across the ground
-            turning 60 deg (a rigid mover), and beside it a box ("blob") that squashes and
-            stretches in place (per-frame half extents: a non-rigid mover). The rigidity fit's
-            case (motion/rigid): one SE(3) per frame explains the cart, none the blob.
+            turning 60 deg (a rigid mover), and beside it a "blob": a base that squashes and
+            stretches in place (per-frame half extents) with a head swaying and turning on it
+            (a part, `part_of`): a non-rigid mover. The rigidity fit's case
+            (motion/rigidity.py): one SE(3) per frame explains the cart, none the blob.
 """
 from __future__ import annotations
 

@@ -18,11 +18,12 @@ run --static-tag names), so a 06 candidate on today's 05 differs from today's 06
 
 A run's stage goes through its checkout's own `stages/NN/stage.py` with that checkout's
 defaults plus --set, on the threads given by --threads (the JSON records them and the load
-average). "Reaches today's PSNR in t": the first point of a candidate's curve at or above
-today's final value (05: the held-out curve every `eval_every` steps, training wall only,
-at the poses 04 gave; metrics.json's held-out PSNR, after each held-out camera is fitted to
-the model, is kept beside it;
-06: one point per run, its final dynamic-pixel PSNR over every frame against 06's wall).
+average). "Reaches today's PSNR in t" (05): today's held-out PSNR is metrics.json's (each held-out
+camera fitted to the final model); a candidate reaches it at the first point of its held-out
+curve (every `eval_every` steps, training wall only) at or above it, when its curve places
+the held-out cameras by their trained neighbours' pose deltas (within 0.05 dB of the fit);
+today's code's curve renders them at 04's poses, which reads the pose drift, so for such a
+run only its final value counts. 06: one point per run, its final dynamic-pixel PSNR over every frame against 06's wall).
 Results: bench/results/time_to_quality.json (runs[scene][stage][tag]).
 """
 from __future__ import annotations
@@ -92,7 +93,8 @@ def prep(scene: str) -> dict:
         sys.path.insert(0, str(ROOT / "bench"))
         from eval_davis_e2e import _run_keys
         keys = _run_keys(log)
-        inputs = {k: str(store / clip / k / keys[k]) for k in ("source", "03_classify", "04_sfm")}
+        folder = {"source": "00_source"}  # the store's folder of each stage
+        inputs = {k: str(store / clip / folder.get(k, k) / keys[k]) for k in ("source", "03_classify", "04_sfm")}
     else:
         raise SystemExit(f"unknown scene {scene!r}: courtyard, still or davis-<clip>")
     done.write_text(json.dumps(inputs, indent=1))
@@ -150,6 +152,11 @@ def run(a) -> dict:
            "load_avg": round(os.getloadavg()[0], 2), "stage_seconds": round(stage_s, 1), "counts": counts}
     if stage == "05_static":
         c = json.loads((out / "curves.json").read_text())
+        # how the curve places a held-out camera: at 04's pose, or moved by its trained
+        # neighbours' pose deltas (static/train.py neighbour_deltas; within 0.05 dB of the fit
+        # that metrics.json's held-out PSNR makes)
+        src = (repo / "lib" / "dshgs" / "static" / "train.py").read_text()
+        row["curve_protocol"] = "neighbour deltas" if "def neighbour_deltas" in src else "04 pose"
         row.update({"heldout_psnr": m["holdout"]["psnr"], "train_psnr": m["train"]["psnr"],
                     "steps": m["steps"], "planned_steps": m.get("planned_steps"),
                     "stopped_early_at": m.get("stopped_early_at"), "gaussians": m["gaussians"],
@@ -192,10 +199,17 @@ def summary(_a=None) -> dict:
             if today is None:
                 continue
             for tag, r in runs.items():
-                if st == "05":  # the curve's protocol (the same frames and poses every run)
-                    target, t0 = today["curve"]["psnr"][-1], today["train_wall_seconds"]
-                    t = reach_time(r, target)
-                    final, val = r["curve"]["psnr"][-1], "heldout_psnr_curve"
+                if st == "05":
+                    # today's held-out PSNR as metrics.json gives it (each held-out camera fitted
+                    # to the model: the same in every code version); a curve that places the
+                    # held-out cameras by their neighbours' deltas reads the same quantity at
+                    # every evaluation, one at 04's poses does not (then only the final counts)
+                    target, t0 = today["heldout_psnr"], today["train_wall_seconds"]
+                    if r.get("curve_protocol") == "neighbour deltas":
+                        t = reach_time(r, target)
+                    else:
+                        t = r["train_wall_seconds"] if r["heldout_psnr"] >= target - 1e-9 else None
+                    final, val = r["heldout_psnr"], "heldout_psnr"
                     n = r["gaussians"]
                 else:
                     target, t0 = today["psnr_dynamic"], today["stage_seconds"]
@@ -230,12 +244,19 @@ def _plot(res: dict) -> None:
     fig, axes = plt.subplots(2, max(len(scenes), 1), figsize=(4 * max(len(scenes), 1), 7), squeeze=False)
     for j, scene in enumerate(scenes):
         ax = axes[0, j]
-        for tag, r in (res["runs"][scene].get("05") or {}).items():
+        runs05 = res["runs"][scene].get("05") or {}
+        for tag, r in runs05.items():
             c = r.get("curve") or {}
             if c.get("wall"):
-                ax.plot(c["wall"], c["psnr"], label=f"{tag} ({r['gaussians'] // 1000}k)",
-                        lw=2.0 if tag == "today" else 1.2)
-        ax.set_title(f"05 {scene}")
+                old = r.get("curve_protocol") != "neighbour deltas"  # held-out at 04's poses
+                ax.plot(c["wall"], c["psnr"], ls="--" if old else "-", lw=2.0 if tag == "today" else 1.2,
+                        label=f"{tag} ({r['gaussians'] // 1000}k){' at 04 poses' if old else ''}")
+                ax.plot([r["train_wall_seconds"]], [r["heldout_psnr"]], "o", ms=4,
+                        color=ax.lines[-1].get_color())
+        if "today" in runs05:
+            ax.axhline(runs05["today"]["heldout_psnr"], color="k", lw=0.6, ls=":")
+            ax.axvline(runs05["today"]["train_wall_seconds"] / 3, color="k", lw=0.6, ls=":")
+        ax.set_title(f"05 {scene} (dots: metrics.json; dotted: today's, 1/3 its time)", fontsize=8)
         ax.set_xlabel("training wall (s)")
         ax.set_ylabel("held-out PSNR (dB)")
         ax.grid(alpha=.3)

@@ -287,3 +287,20 @@ def test_significance_pruning_when_densification_ends(small):
     assert on.significance_pruned > 0
     assert len(on.model) == len(off.model) - on.significance_pruned   # same run up to step 21, then pruned
     assert on.steps == off.steps == 40
+
+
+def test_held_out_cameras_take_their_trained_neighbours_pose_deltas():
+    """neighbour_deltas: the mean delta of the nearest trained camera on each side (one side at
+    a clip's end); the held-out evaluation renders at those poses (a gauge drift the loss
+    cannot see moves neighbouring cameras alike)."""
+    from dshgs.static.train import neighbour_deltas
+
+    xi = torch.zeros(8, 6)
+    for k in range(8):
+        xi[k] = torch.tensor([k, 2.0 * k, 0, 0, 0, -k])
+    train = [0, 1, 2, 4, 5, 7]
+    got = neighbour_deltas(xi, train, [3, 6])
+    torch.testing.assert_close(got, torch.stack([(xi[2] + xi[4]) / 2, (xi[5] + xi[7]) / 2]))
+    # before the first / after the last trained camera: the one neighbour there is
+    got = neighbour_deltas(xi, [2, 3, 4], [0, 7])
+    torch.testing.assert_close(got, torch.stack([xi[2], xi[4]]))

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -342,7 +342,37 @@ def frame_psnr(model, data: TrainData, k: int, sh_degree: int, bg: Tensor) -> fl
     return masked_psnr(img[0], data.image(k), w)
 
 
-def _holdout_psnr(model, data: TrainData, sh_degree: int, bg: Tensor, frames: list[int]) -> float:
+def neighbour_deltas(xi: Tensor, train: list[int], positions: list[int]) -> Tensor:
+    """[len(positions), 6]: for each camera position not trained on, the mean pose delta of
+    the nearest trained camera before and after it (one of them at a clip's end).
+
+    Why: with pose_opt the Gaussians and the trained cameras drift together in a gauge the
+    loss cannot see (the mean rigid motion is removed, a similarity-like bend is not), so a
+    held-out frame rendered at 04's pose measures that drift, not the model: on the synth
+    courtyard (exact poses) frame 4 read 26.9 dB at its own pose, 32.4 dB with its
+    neighbours' deltas, 32.4 dB fitted to the model (40 Adam steps). The neighbours share the
+    drift; the evaluation takes theirs for free."""
+    tr = sorted(train)
+    out = torch.zeros(len(positions), 6, dtype=xi.dtype, device=xi.device)
+    for j, k in enumerate(positions):
+        i = int(np.searchsorted(tr, k))
+        nb = [tr[m] for m in (i - 1, i) if 0 <= m < len(tr)]
+        if nb:
+            out[j] = xi[nb].mean(0)
+    return out
+
+
+def _holdout_psnr(model, data: TrainData, sh_degree: int, bg: Tensor, frames: list[int], poses=None) -> float:
+    """Mean static-pixel PSNR of held-out positions `frames`, each at 04's pose moved by its
+    neighbours' learned deltas when the poses are refined (neighbour_deltas)."""
+    if poses is not None and frames:
+        from ..train.pose_opt import delta_matrix
+
+        with torch.no_grad():
+            d = delta_matrix(neighbour_deltas(poses.xi.detach(), data.train, frames)).cpu()
+            vm = data.cams.viewmats.clone()
+            vm[frames] = d @ vm[frames]
+        data = TrainData(data.images, data.weights, replace(data.cams, viewmats=vm), data.train, data.holdout)
     psnrs = [p for p in (frame_psnr(model, data, k, sh_degree, bg) for k in frames) if p is not None]
     return float(np.mean(psnrs)) if psnrs else math.nan
 
@@ -497,7 +527,7 @@ def train_static(data: TrainData, points: np.ndarray, colors: np.ndarray, cfg: S
             curves["eval_step"].append(done)
             curves["eval_wall"].append(round(wall, 4))
             curves["eval_psnr"].append(_holdout_psnr(model, data, deg, eval_background(cfg.background),
-                                                     eval_frames))
+                                                     eval_frames, poses))
             curves["eval_gaussians"].append(len(model))
             if growth_stopped is None and done < strategy.refine_stop_iter:
                 growth_stopped = growth_end(cfg, curves["eval_step"], curves["eval_psnr"], strategy.refine_start_iter)

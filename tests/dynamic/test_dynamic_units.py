@@ -57,6 +57,49 @@ def test_background_loss_is_minus_log_one_minus_alpha_outside_masks():
     assert float(background_loss(a, torch.ones(4, 5, dtype=torch.bool), 0.99).detach()) == 0.0
 
 
+def _tiny_scene():
+    from dshgs.dynamic.training_views import DynamicScene
+    from dshgs.train.cameras import Normalization
+
+    F, h, w = 4, 24, 32
+    Kn = torch.tensor([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]])
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand(F, h, w, 3, generator=g) * 0.2
+    masks = torch.zeros(F, h, w, dtype=torch.bool)
+    for i in range(F):
+        masks[i, 8:16, 6 + 3 * i:14 + 3 * i] = True
+        images[i][masks[i]] = torch.tensor([0.9, 0.3, 0.1])
+    wall = StaticLayer(torch.cat([torch.rand(400, 2, generator=g) * 4 - 2, torch.full((400, 1), 4.0)], 1),
+                       torch.full((400, 3), math.log(0.08)), torch.tensor([[1.0, 0, 0, 0]]).repeat(400, 1),
+                       torch.full((400,), 2.0), (torch.rand(400, 1, 3, generator=g) - 0.5))
+    scene = DynamicScene(images, masks, torch.eye(4).repeat(F, 1, 1), torch.ones(F, dtype=torch.bool),
+                         Kn, w, h, w, h, Kn.clone(), torch.linspace(0, 1, F),
+                         Normalization(np.zeros(3), 1.0))
+    return scene, wall
+
+
+def test_significance_pruning_of_the_4d_layer_when_densification_ends():
+    """prune_blend_share in 06: at refine_stop the least significant 4D Gaussians (blending
+    weight over the training frames' slices) go, counted in the stats; the same run without
+    it keeps them (the runs agree up to that step)."""
+    import logging
+
+    from dshgs.dynamic.train import train_dynamic
+
+    torch.set_num_threads(1)
+    scene, wall = _tiny_scene()
+    base = dict(iterations=24, refine_start=5, refine_every=5, refine_stop=20, demote=False,
+                init_points_per_frame=30, log_every=4)
+    log = logging.getLogger("test")
+    off = train_dynamic(scene, wall, DynamicConfig(**base), log)
+    on = train_dynamic(scene, wall, DynamicConfig(**base, prune_blend_share=0.2), log)
+    assert "significance_pruned" not in off.stats
+    n = on.stats["significance_pruned"]
+    assert n > 0
+    # the never-visible pruning at the end may drop more in either run, never fewer in `on`
+    assert len(on.model) <= len(off.model) - n + (off.stats["pruned_never_visible"] - on.stats["pruned_never_visible"])
+
+
 @pytest.mark.parametrize("visible_adam", [False, True])
 def test_training_resumes_from_a_checkpoint_to_the_same_model(tmp_path, visible_adam):
     """Kill a run after its checkpoint at step 10, resume it: the same model as a run that

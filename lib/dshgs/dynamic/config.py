@@ -67,6 +67,10 @@ class DynamicConfig:
                                  "tried cost PSNR inside the masks; 1.5 is the tested rule)", lo=1)
     budget_gain_db: float = param(0.1, "... once the dynamic pixels' PSNR trend over the last refinement "
                                   "intervals is under this many dB per interval (the error stalled at this size)")
+    prune_blend_share: float = param(0.0, "when densification ends, drop the 4D Gaussians of least blending "
+                                     "weight over the training frames (each sliced at its time) that together "
+                                     "make at most this share of it (05's significance pruning; 0 = off)",
+                                     lo=0, hi=0.5)
     demote: bool = param(True, "demote time-invariant 4D Gaussians to the static layer")
     demote_at: float = param(0.75, "when to demote, as a fraction of the schedule", lo=0, hi=1)
     demote_time_scale: float = param(1.0, "temporal std (x the clip span) from which a Gaussian counts as "

@@ -37,7 +37,7 @@ from ..gaussians4d.densify import Strategy4D, visible_somewhen
 from ..gaussians4d.init import (MaskInitConfig, component_velocities, points_from_masks,
                                 points_from_sfm)
 from ..gaussians4d.model import PARAM_NAMES, Gaussians4D
-from ..gaussians4d.render import composite, render_dynamic, render_joint, render_static
+from ..gaussians4d.render import composite, raster_sliced, render_dynamic, render_joint, render_static
 from ..gaussians4d.static_layer import StaticLayer
 from ..progress import LogProgress
 from .budget import ErrorDrivenBudget, refine_stop_step
@@ -352,6 +352,11 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         done = strategy.step_post_backward(model.params, opt, sstate, step, {
             "means2d": r["means2d"], "radii": r["radii"][None], "index": r["index"],
             "width": scene.width, "height": scene.height, "n_cameras": 1})
+        if cfg.prune_blend_share > 0 and step + 1 == strategy.refine_stop_iter:
+            n_drop = prune_insignificant_4d(model, opt, sstate, scene, ids, cfg)
+            stats["significance_pruned"] = n_drop
+            log.info("06_dynamic: densification over at step %d: pruned %d 4D Gaussians holding %g %% of the "
+                     "blending weight, %d left", step + 1, n_drop, 100 * cfg.prune_blend_share, len(model))
         if strategy.refines_at(step):
             info = {k: done[k] for k in ("cloned", "split", "pruned", "capped")}
             info["step"], info["gaussians"] = step, len(model)
@@ -405,6 +410,34 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     stats["refine_stop"] = refine_stop
     stats["train_frames"] = list(ids)
     return DynamicResult(model.to("cpu"), demoted.to("cpu"), curves, stats)
+
+
+def prune_insignificant_4d(model: Gaussians4D, opt, sstate, scene: DynamicScene, ids: list[int],
+                           cfg: DynamicConfig) -> int:
+    """Drop the 4D Gaussians of least blending weight summed over the training frames, each
+    frame's slice at its time, that together make at most prune_blend_share of it (the 3D
+    rule of gaussians/significance.py on the sliced layer); returns how many."""
+    from ..gaussians.significance import least_significant, render_weights
+
+    dev = model.device
+    total = torch.zeros(len(model), dtype=torch.float64)
+    K = scene.K.to(dev)
+    for i in ids:
+        with torch.no_grad():
+            s = model.at_time(float(scene.times[i]))
+        if s["index"].numel() == 0:
+            continue
+        V = scene.viewmats[i].to(dev)
+
+        def render(ones, s=s, V=V):
+            img, _, _ = raster_sliced(s["means"], s["covars"], s["opacities"], ones, V, K, scene.width,
+                                scene.height, cfg.backend)
+            return img[0, ..., 0]
+        total.index_add_(0, s["index"].cpu(), render_weights(render, int(s["index"].numel()), dev))
+    drop = least_significant(total, cfg.prune_blend_share).to(dev)
+    if int(drop.sum()):
+        remove(model.params, opt, sstate, drop)
+    return int(drop.sum())
 
 
 def _demote(model, opt, demoted, layer, scene, cfg, stats, log):

@@ -33,14 +33,22 @@ def blend_weights(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tenso
     total = torch.zeros(n, dtype=torch.float64)
     args = [t.detach() for t in (means, quats, scales, opacities)]
     for v in range(viewmats.shape[0]):
-        ones = torch.ones(n, 1, dtype=means.dtype, device=means.device, requires_grad=True)
-        out, _, _ = rasterize(*args, ones, viewmats[v:v + 1], Ks[v:v + 1], width, height)
-        img = out[0, ..., 0]
-        if pixel_weights is not None:
-            img = img * pixel_weights[v].to(img.dtype).to(img.device)
-        img.sum().backward()
-        total += ones.grad[:, 0].double().cpu()
+        def render(ones: Tensor) -> Tensor:
+            return rasterize(*args, ones, viewmats[v:v + 1], Ks[v:v + 1], width, height)[0][0, ..., 0]
+        total += render_weights(render, n, means.device, None if pixel_weights is None else pixel_weights[v])
     return total
+
+
+def render_weights(render, m: int, device, pixel_weight: Tensor | None = None) -> Tensor:
+    """[m] float64 (CPU): sum over pixels of each of the m Gaussians' blending weight in one
+    render. render(colors [m,1]) -> image [H,W] of those constant colours (any layer: the 3D
+    model, or 4D Gaussians sliced at a time); pixel_weight [H,W] or None."""
+    ones = torch.ones(m, 1, device=device, requires_grad=True)
+    img = render(ones)
+    if pixel_weight is not None:
+        img = img * pixel_weight.to(img.dtype).to(img.device)
+    img.sum().backward()
+    return ones.grad[:, 0].double().cpu()
 
 
 def least_significant(weights: Tensor, share: float) -> Tensor:

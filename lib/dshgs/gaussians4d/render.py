@@ -35,6 +35,12 @@ def shade(sh: Tensor, means: Tensor, center: Tensor) -> Tensor:
     return torch.clamp_min(eval_sh(deg, sh, means - center) + 0.5, 0.0)
 
 
+def raster_sliced(means, covars, opacities, colors, viewmat, K, width, height, backend, mode="RGB"):
+    """Rasterize 3D Gaussians given by covariances (a slice of the 4D ones, or the static
+    layer), one camera: (colors [1,H,W,D], alphas [1,H,W,1], meta)."""
+    return _raster(means, covars, opacities, colors, viewmat, K, width, height, backend, mode)
+
+
 def _raster(means, covars, opacities, colors, viewmat, K, width, height, backend, mode="RGB"):
     return rasterize(means, None, None, opacities, colors, viewmat[None], K[None], width,
                      height, covars=covars, render_mode=mode, backend=backend)

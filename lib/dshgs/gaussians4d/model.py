@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from . import sh4d, slicing
+from . import sh4d, slice_cpp, slicing
 
 PARAM_NAMES = ("means", "times", "log_scales", "q_left", "q_right", "opacity_logits", "sh")
 
@@ -121,13 +121,22 @@ class Gaussians4D:
         Returns means [M,3], covars [M,3,3], opacities [M] (sigmoid * p(t)), sh [M,K,3],
         index [M] (long, into this model), marginal [M]."""
         p = self.params
-        with torch.no_grad():
-            var = slicing.time_variance(p["log_scales"], p["q_left"], p["q_right"])
-            keep = slicing.marginal(t, p["times"], var) >= cull
-            index = torch.nonzero(keep).flatten()
-        sel = {k: p[k][index] for k in PARAM_NAMES}
-        mean, cov, marg = slicing.slice_at(means4d(sel), sel["log_scales"], sel["q_left"],
-                                           sel["q_right"], t)
+        geo = (p["means"], p["times"], p["log_scales"], p["q_left"], p["q_right"])
+        if slice_cpp.usable(*geo, t=t):
+            # the compiled path: the cull in one pass over all N, then the slice of the
+            # kept rows gathered inside the op (its backward writes the dense gradients
+            # directly instead of a gather / index_put_ pair per parameter)
+            index = slice_cpp.cull_index(*geo[1:], t, slicing.MIN_TIME_STD, cull)
+            mean, cov, marg = slice_cpp.slice_rows(*geo, index, t, slicing.MIN_TIME_STD)
+            sel = {k: p[k][index] for k in ("times", "opacity_logits", "sh")}
+        else:
+            with torch.no_grad():
+                var = slicing.time_variance(p["log_scales"], p["q_left"], p["q_right"])
+                keep = slicing.marginal(t, p["times"], var) >= cull
+                index = torch.nonzero(keep).flatten()
+            sel = {k: p[k][index] for k in PARAM_NAMES}
+            mean, cov, marg = slicing.slice_at(means4d(sel), sel["log_scales"], sel["q_left"],
+                                               sel["q_right"], t)
         sh = sh4d.coefficients_at(sel["sh"], sel["times"], t, self.sh_degree,
                                   self.time_degree, self.time_period)
         return {"means": mean, "covars": cov, "opacities": torch.sigmoid(sel["opacity_logits"]) * marg,

@@ -28,6 +28,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from . import slice_cpp
+
 # Gaussians whose marginal p(t) falls below this at time t are not rendered at t (4DGS).
 CULL_THRESHOLD = 0.05
 # |l_t| (the temporal standard deviation) is clamped to this before dividing by it.
@@ -113,7 +115,21 @@ def slice_at(means4d: Tensor, log_scales: Tensor, q_left: Tensor, q_right: Tenso
     means4d [N,4] (x, y, z, t), log_scales [N,4], q_left [N,4], q_right [N,4] (wxyz, any
     norm), t a float or a 0-d tensor (normalised time).
     Returns mean [N,3], covariance [N,3,3] (symmetric PSD) and marginal p(t) [N].
+    On the CPU this is the compiled op (slice_cpp, the same maths fused into one loop
+    with a hand-written backward, ~5x faster); elsewhere, or with slice_cpp.ENABLED off,
+    `slice_at_torch`, the reference.
     """
+    xyz, mu_t = means4d[..., :3], means4d[..., 3]
+    if slice_cpp.usable(xyz, mu_t, log_scales, q_left, q_right, t):
+        return slice_cpp.slice_rows(xyz, mu_t, log_scales, q_left, q_right, None, float(t),
+                                    MIN_TIME_STD)
+    return slice_at_torch(means4d, log_scales, q_left, q_right, t)
+
+
+def slice_at_torch(means4d: Tensor, log_scales: Tensor, q_left: Tensor, q_right: Tensor,
+                   t: float | Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """slice_at in PyTorch ops (any device, batched shapes, t differentiable): the
+    reference the compiled op is tested against."""
     L = scale_rotation_4d(log_scales, q_left, q_right)
     Lx, lt = L[..., :3, :], L[..., 3, :]  # [N,3,4], [N,4]
     std_t = torch.sqrt((lt * lt).sum(-1).clamp_min(MIN_TIME_STD ** 2))  # [N]

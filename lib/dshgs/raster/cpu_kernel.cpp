@@ -30,6 +30,7 @@
 //   kernel/composite_simd.h    compositing, float32 SIMD over pixels
 //   kernel/projection.h        projection and covariance, forward and backward
 //   kernel/blur.h              separable zero-padded blur (the SSIM loss's window sums)
+//   kernel/slice4d.h           4D Gaussians sliced at time t (stage 06), fwd, bwd, cull
 //   this file                  the PyTorch glue and the bindings
 #include <torch/extension.h>
 
@@ -59,6 +60,7 @@ namespace {
 #include "kernel/composite_simd.h"
 #include "kernel/projection.h"
 #include "kernel/blur.h"
+#include "kernel/slice4d.h"
 
 void check_inputs(const torch::Tensor& means2d, const torch::Tensor& conics,
                   const torch::Tensor& colors, const torch::Tensor& opacities,
@@ -305,6 +307,114 @@ torch::Tensor blur_separable(torch::Tensor x, torch::Tensor taps) {
     return out;
 }
 
+// ---------------------------------------------------------------------------------
+// 4D Gaussians sliced at time t (gaussians4d/slicing.py's slice_at), kernel/slice4d.h.
+// xyz [N,3] (rows may be strided, e.g. means4d[:, :3]), times [N] (any stride),
+// log_scales, q_left, q_right contiguous [N,4], one dtype; index int64 [M] of distinct
+// rows, or None for all N.
+// ---------------------------------------------------------------------------------
+
+namespace {
+void check_slice_inputs(const torch::Tensor& xyz, const torch::Tensor& times,
+                        const torch::Tensor& ls, const torch::Tensor& ql, const torch::Tensor& qr,
+                        const c10::optional<torch::Tensor>& index) {
+    TORCH_CHECK(xyz.device().is_cpu(), "slice4d needs CPU tensors");
+    const int64_t N = xyz.size(0);
+    TORCH_CHECK(xyz.dim() == 2 && xyz.size(1) == 3 && xyz.stride(1) == 1, "xyz must be [N,3] with unit column stride");
+    TORCH_CHECK(times.dim() == 1 && times.size(0) == N, "times must be [N]");
+    for (const auto* q : {&ls, &ql, &qr})
+        TORCH_CHECK(q->dim() == 2 && q->size(0) == N && q->size(1) == 4 && q->is_contiguous() &&
+                        q->scalar_type() == xyz.scalar_type(),
+                    "log_scales, q_left, q_right must be contiguous [N,4] of xyz's dtype");
+    TORCH_CHECK(times.scalar_type() == xyz.scalar_type(), "times must have xyz's dtype");
+    if (index.has_value()) {
+        TORCH_CHECK(index->dim() == 1 && index->scalar_type() == torch::kInt64 && index->is_contiguous(),
+                    "index must be contiguous int64 [M]");
+        const int64_t* idx = index->data_ptr<int64_t>();
+        for (int64_t m = 0; m < index->size(0); ++m)
+            TORCH_CHECK(idx[m] >= 0 && idx[m] < N, "index out of range [0, N)");
+    }
+}
+}  // namespace
+
+// -> mean [M,3], cov [M,3,3], p [M]
+std::vector<torch::Tensor> slice4d_forward(torch::Tensor xyz, torch::Tensor times,
+                                           torch::Tensor log_scales, torch::Tensor q_left,
+                                           torch::Tensor q_right, c10::optional<torch::Tensor> index,
+                                           double t, double min_std) {
+    check_slice_inputs(xyz, times, log_scales, q_left, q_right, index);
+    const int64_t M = index.has_value() ? index->size(0) : xyz.size(0);
+    const int64_t* idx = index.has_value() ? index->data_ptr<int64_t>() : nullptr;
+    auto opts = xyz.options();
+    auto mean = torch::empty({M, 3}, opts), cov = torch::empty({M, 3, 3}, opts), p = torch::empty({M}, opts);
+    AT_DISPATCH_FLOATING_TYPES(xyz.scalar_type(), "dshgs_slice4d_forward", [&] {
+        slice4d_forward_cpu<scalar_t>(
+            xyz.data_ptr<scalar_t>(), xyz.stride(0), times.data_ptr<scalar_t>(), times.stride(0),
+            log_scales.data_ptr<scalar_t>(), q_left.data_ptr<scalar_t>(), q_right.data_ptr<scalar_t>(),
+            idx, M, t, min_std * min_std, mean.data_ptr<scalar_t>(), cov.data_ptr<scalar_t>(),
+            p.data_ptr<scalar_t>(), num_threads());
+    });
+    return {mean, cov, p};
+}
+
+// -> gradients of xyz [N,3], times [N], log_scales, q_left, q_right [N,4] (contiguous;
+// zero outside index's rows) from those of mean [M,3], cov [M,3,3], p [M].
+std::vector<torch::Tensor> slice4d_backward(torch::Tensor xyz, torch::Tensor times,
+                                            torch::Tensor log_scales, torch::Tensor q_left,
+                                            torch::Tensor q_right, c10::optional<torch::Tensor> index,
+                                            double t, double min_std, torch::Tensor g_mean,
+                                            torch::Tensor g_cov, torch::Tensor g_p) {
+    check_slice_inputs(xyz, times, log_scales, q_left, q_right, index);
+    const int64_t N = xyz.size(0);
+    const int64_t M = index.has_value() ? index->size(0) : N;
+    const int64_t* idx = index.has_value() ? index->data_ptr<int64_t>() : nullptr;
+    g_mean = g_mean.to(xyz.scalar_type()).contiguous();
+    g_cov = g_cov.to(xyz.scalar_type()).contiguous();
+    g_p = g_p.to(xyz.scalar_type()).contiguous();
+    TORCH_CHECK(g_mean.numel() == 3 * M && g_cov.numel() == 9 * M && g_p.numel() == M,
+                "gradients must be [M,3], [M,3,3], [M]");
+    auto opts = xyz.options();
+    // every row is written when there is no index; otherwise only the indexed ones
+    auto make = [&](std::initializer_list<int64_t> shape) {
+        return idx ? torch::zeros(shape, opts) : torch::empty(shape, opts);
+    };
+    auto gx = make({N, 3}), gt = make({N}), gl = make({N, 4}), ga = make({N, 4}), gb = make({N, 4});
+    AT_DISPATCH_FLOATING_TYPES(xyz.scalar_type(), "dshgs_slice4d_backward", [&] {
+        slice4d_backward_cpu<scalar_t>(
+            xyz.data_ptr<scalar_t>(), xyz.stride(0), times.data_ptr<scalar_t>(), times.stride(0),
+            log_scales.data_ptr<scalar_t>(), q_left.data_ptr<scalar_t>(), q_right.data_ptr<scalar_t>(),
+            idx, M, t, min_std * min_std, g_mean.data_ptr<scalar_t>(), g_cov.data_ptr<scalar_t>(),
+            g_p.data_ptr<scalar_t>(), gx.data_ptr<scalar_t>(), gt.data_ptr<scalar_t>(),
+            gl.data_ptr<scalar_t>(), ga.data_ptr<scalar_t>(), gb.data_ptr<scalar_t>(), num_threads());
+    });
+    return {gx, gt, gl, ga, gb};
+}
+
+// -> int64 [K], ascending: the Gaussians with p(t) >= cull (Gaussians4D.at_time's cull).
+torch::Tensor slice4d_cull(torch::Tensor times, torch::Tensor log_scales, torch::Tensor q_left,
+                           torch::Tensor q_right, double t, double min_std, double cull) {
+    const int64_t N = times.size(0);
+    TORCH_CHECK(times.device().is_cpu() && times.dim() == 1, "times must be CPU [N]");
+    for (const auto* q : {&log_scales, &q_left, &q_right})
+        TORCH_CHECK(q->dim() == 2 && q->size(0) == N && q->size(1) == 4 && q->is_contiguous() &&
+                        q->scalar_type() == times.scalar_type(),
+                    "log_scales, q_left, q_right must be contiguous [N,4] of times' dtype");
+    std::vector<uint8_t> keep(static_cast<size_t>(N));
+    AT_DISPATCH_FLOATING_TYPES(times.scalar_type(), "dshgs_slice4d_cull", [&] {
+        slice4d_cull_cpu<scalar_t>(times.data_ptr<scalar_t>(), times.stride(0),
+                                   log_scales.data_ptr<scalar_t>(), q_left.data_ptr<scalar_t>(),
+                                   q_right.data_ptr<scalar_t>(), N, t, min_std * min_std, cull,
+                                   keep.data(), num_threads());
+    });
+    int64_t K = 0;
+    for (int64_t n = 0; n < N; ++n) K += keep[n];
+    auto out = torch::empty({K}, times.options().dtype(torch::kInt64));
+    int64_t* o = out.data_ptr<int64_t>();
+    for (int64_t n = 0, k = 0; n < N; ++n)
+        if (keep[n]) o[k++] = n;
+    return out;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
     m.def("forward", &forward, "tile-based Gaussian compositing (forward)");
     m.def("backward", &backward, "tile-based Gaussian compositing (backward)");
@@ -313,4 +423,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
     m.def("covar_forward", &covar_forward, "covariance from quaternion and scale (forward)");
     m.def("covar_backward", &covar_backward, "covariance from quaternion and scale (backward)");
     m.def("blur_separable", &blur_separable, "separable zero-padded blur of [..., H, W] planes");
+    m.def("slice4d_forward", &slice4d_forward, "4D Gaussians sliced at time t (forward)");
+    m.def("slice4d_backward", &slice4d_backward, "4D Gaussians sliced at time t (backward)");
+    m.def("slice4d_cull", &slice4d_cull, "indices of the 4D Gaussians with p(t) >= cull");
 }

@@ -27,7 +27,9 @@ def _inputs(n: int, seed: int) -> tuple[torch.Tensor, ...]:
     k = n // 8
     ql[0:k] *= 1e-14            # norm ~1e-14: below normalize_quat's 1e-12 floor
     qr[k:2 * k] *= 1e-11        # norm ~1e-11: just above it
-    ls[2 * k:3 * k] = -18.0     # tiny scales (s ~ 1.5e-8)
+    # tiny scales (s ~ 1e-8; anisotropic: an isotropic Gaussian's covariance does not depend
+    # on its rotation, so its quaternion gradients would be rounding noise in both codes)
+    ls[2 * k:3 * k] = -18.0 + torch.randn(k, 4, generator=g)
     ls[3 * k:4 * k, :3] = 6.0   # huge spatial scales (s ~ 400)
     m4[4 * k:5 * k, 3] = torch.where(torch.arange(k) % 2 == 0, 4.0, -3.0)  # dt far from mu_t
     # time std at the floor: identity rotation, log time scale -30 (|l_t| ~ 1e-13 < 1e-6)
@@ -161,7 +163,10 @@ def _model(n: int, seed: int) -> Gaussians4D:
 def test_at_time_fused_equals_reference(monkeypatch):
     t = 0.45
     m = _model(3000, seed=11)
+    # the reference on the same values in float64, so the comparison measures the fused
+    # op's error, not float32 PyTorch's (which cancels digits in M = L_x - w u^T)
     ref = _model(3000, seed=11)
+    ref.params = {k: v.detach().double().requires_grad_(True) for k, v in ref.params.items()}
     out = m.at_time(t)
     monkeypatch.setattr(slice_cpp, "ENABLED", False)
     want = ref.at_time(t)
@@ -170,13 +175,15 @@ def test_at_time_fused_equals_reference(monkeypatch):
         assert _close(out[k], want[k].double(), 1e-5, floor=1e-12) <= 1, k
     g = torch.Generator().manual_seed(1)
     for model, o in ((m, out), (ref, want)):
-        sum((o[k] * torch.randn(o[k].shape, generator=g)).sum()
+        sum((o[k] * torch.randn(o[k].shape, generator=g).to(o[k].dtype)).sum()
             for k in ("means", "covars", "opacities", "sh")).backward()
         g.manual_seed(1)
     for k in PARAM_NAMES:
         a, b = m.params[k].grad, ref.params[k].grad
         assert a.shape == b.shape, k
-        assert _close(a, b, 1e-4, floor=1e-12) <= 1, k
+        # sh's gradient never passes through the fused op: there the float64 reference
+        # differs from any float32 evaluation of the time basis by ~1e-4
+        assert _close(a, b, 1e-3 if k == "sh" else 1e-4, floor=1e-12) <= 1, k
 
 
 def test_fallbacks(monkeypatch):

@@ -8,7 +8,7 @@ interleaved, min over repeats (the machine is shared; the min is the least distu
   - a whole render_dynamic training step (at_time, rasterize 480x270, backward, fused Adam).
 One thread (06's default).
 
-    .venv/bin/python bench/bench_slice4d.py [--n 59000] [--frames 28] [--repeats 9]
+    .venv/bin/python bench/bench_slice4d.py [--n 59000] [--frames 56] [--repeats 9]
 
 Results: bench/results/slice4d.json.
 """
@@ -28,6 +28,8 @@ OUT = ROOT / "bench" / "results" / "slice4d.json"
 sys.path.insert(0, str(ROOT / "lib"))
 
 import torch  # noqa: E402
+
+from dshgs import runtime  # noqa: E402
 
 from dshgs.gaussians4d import slice_cpp, slicing  # noqa: E402
 from dshgs.gaussians4d.model import PARAM_NAMES, Gaussians4D, means4d  # noqa: E402
@@ -77,11 +79,12 @@ def compare(name: str, fn, repeats: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=59000)
-    ap.add_argument("--frames", type=int, default=28)
+    ap.add_argument("--frames", type=int, default=56)
     ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--t", type=float, default=0.5)
     a = ap.parse_args()
     torch.set_num_threads(1)
+    runtime.keep_freed_memory()  # as both trainers do: full-size fills reuse warm pages
     model = make_model(a.n, a.frames)
     t = a.t
     visible = int(model.at_time(t)["index"].numel())
@@ -127,7 +130,15 @@ def main() -> None:
                      "(~5-8x slower than a quiet core, noisy): old and new run interleaved, "
                      "compare the two, not against other files' absolute numbers",
             "threads": 1, "repeats": a.repeats, "n": a.n, "frames": a.frames, "visible": visible,
-            "runs": runs}
+            "runs": runs,
+            "table_rows": [{"stage": "06_dynamic", "backend": f"cpu {label}", "case": r["case"],
+                            "seconds": ms / 1000, "metric": "speedup_min", "value": r["speedup_min"],
+                            "notes": f"seconds: median of {a.repeats}; speed-up of the mins "
+                                     f"(old {r['old_ms_min']} ms, new {r['new_ms_min']} ms), "
+                                     f"interleaved; 1 thread on a shared core",
+                            "device": "cpu"}
+                           for r in runs for label, ms in (("slice torch", r["old_ms_median"]),
+                                                           ("slice fused", r["new_ms_median"]))]}
     OUT.write_text(json.dumps(blob, indent=1))
 
 

@@ -125,16 +125,18 @@ class Gaussians4D:
         if slice_cpp.usable(*geo, t=t):
             # the compiled path: the cull in one pass over all N, then the slice of the
             # kept rows gathered inside the op (its backward writes the dense gradients
-            # directly instead of a gather / index_put_ pair per parameter)
+            # directly instead of a gather / index_put_ pair per parameter). index_select,
+            # not p[k][index]: the same rows, and its gather and backward (index_add_ of
+            # distinct rows into zeros, so the same sums) are ~1.7x faster on [N,K,3] sh.
             index = slice_cpp.cull_index(*geo[1:], t, slicing.MIN_TIME_STD, cull)
             mean, cov, marg = slice_cpp.slice_rows(*geo, index, t, slicing.MIN_TIME_STD)
-            sel = {k: p[k][index] for k in ("times", "opacity_logits", "sh")}
+            sel = {k: p[k].index_select(0, index) for k in ("times", "opacity_logits", "sh")}
         else:
             with torch.no_grad():
                 var = slicing.time_variance(p["log_scales"], p["q_left"], p["q_right"])
                 keep = slicing.marginal(t, p["times"], var) >= cull
                 index = torch.nonzero(keep).flatten()
-            sel = {k: p[k][index] for k in PARAM_NAMES}
+            sel = {k: p[k].index_select(0, index) for k in PARAM_NAMES}
             mean, cov, marg = slicing.slice_at(means4d(sel), sel["log_scales"], sel["q_left"],
                                                sel["q_right"], t)
         sh = sh4d.coefficients_at(sel["sh"], sel["times"], t, self.sh_degree,

@@ -234,30 +234,37 @@ void slice4d_backward_cpu(const scalar_t* xyz, int64_t xs, const scalar_t* tm, i
 }
 
 // keep[n] = 1 where p(t) >= cull: Sigma_tt from the time row of R alone (slicing.time_row:
-// row 3 of M_l(a) times M_r(b)), in double; the caller compacts keep into indices.
+// row 3 of M_l(a) times M_r(b)), in double; the caller compacts keep into indices. Written
+// without a square root, division or the final exp (it runs over every Gaussian each step):
+// R's row is bilinear in (q_l, q_r), so with the raw quaternions
+//   Sigma_tt = sum_k (row3(M_l(q_l) M_r(q_r))_k s_k)^2 / (|q_l|^2 |q_r|^2)   (floored norms)
+// and p(t) >= cull  <=>  (t - mu_t)^2 / 2 <= -log(cull) max(Sigma_tt, min_var).
 template <typename scalar_t>
 void slice4d_cull_cpu(const scalar_t* tm, int64_t ts, const scalar_t* ls, const scalar_t* ql,
                       const scalar_t* qr, int64_t N, double t, double min_var, double cull,
                       uint8_t* keep, int nthr) {
+    const double neg_log_cull = -std::log(cull);
 #pragma omp parallel for num_threads(nthr) schedule(static)
     for (int64_t n = 0; n < N; ++n) {
-        double qa[4], qb[4], a[4], b[4], inv;
-        bool cl;
+        double a[4], b[4], na = 0, nb = 0;
         for (int i = 0; i < 4; ++i) {
-            qa[i] = ql[4 * n + i];
-            qb[i] = qr[4 * n + i];
+            a[i] = ql[4 * n + i];
+            b[i] = qr[4 * n + i];
+            na += a[i] * a[i];
+            nb += b[i] * b[i];
         }
-        slice_normalize(qa, a, inv, cl);
-        slice_normalize(qb, b, inv, cl);
+        na = na < SLICE_QUAT_MIN_NORM2 ? SLICE_QUAT_MIN_NORM2 : na;
+        nb = nb < SLICE_QUAT_MIN_NORM2 ? SLICE_QUAT_MIN_NORM2 : nb;
         double var = 0;
         for (int k = 0; k < 4; ++k) {
             double r = 0;
-            for (int j = 0; j < 4; ++j) r += SLICE_SIGN_L[12 + j] * a[3 ^ j] * SLICE_SIGN_R[4 * j + k] * b[j ^ k];
-            const double lt = r * std::exp(static_cast<double>(ls[4 * n + k]));
-            var += lt * lt;
+            for (int j = 0; j < 4; ++j)
+                r += SLICE_SIGN_L[12 + j] * a[3 ^ j] * SLICE_SIGN_R[4 * j + k] * b[j ^ k];
+            var += r * r * std::exp(2.0 * static_cast<double>(ls[4 * n + k]));
         }
+        var /= na * nb;
         const double d = t - static_cast<double>(tm[n * ts]);
         const double v = var < min_var ? min_var : var;  // marginal's clamp_min (NaN stays NaN)
-        keep[n] = std::exp(-0.5 * d * d / v) >= cull ? 1 : 0;
+        keep[n] = 0.5 * d * d <= neg_log_cull * v ? 1 : 0;  // false for NaN, as p >= cull is
     }
 }

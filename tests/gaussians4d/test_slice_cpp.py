@@ -198,3 +198,11 @@ def test_fallbacks(monkeypatch):
     monkeypatch.delenv("DSHGS_RASTER")
     monkeypatch.setattr(slice_cpp, "ENABLED", False)
     assert not slice_cpp.usable(*args, t=0.5)
+
+
+def test_empty_model_and_empty_index():
+    m = _model(50, seed=2)
+    out = m.at_time(50.0)  # far past every Gaussian's time: nothing passes the cull
+    assert out["index"].numel() == 0 and out["means"].shape == (0, 3) and out["covars"].shape == (0, 3, 3)
+    e = Gaussians4D.empty()
+    assert e.at_time(0.5)["index"].numel() == 0

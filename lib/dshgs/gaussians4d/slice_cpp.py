@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from ..raster import cpu as raster_cpu
 from ..raster import cpu_ext
@@ -51,6 +52,7 @@ class _Slice4D(torch.autograd.Function):
         return mean, cov, p
 
     @staticmethod
+    @once_differentiable  # the kernel's backward has no backward: say so, not a silent 0
     def backward(ctx, g_mean, g_cov, g_p):
         xyz, times, ls, ql, qr, index = ctx.saved_tensors
         M = xyz.shape[0] if index is None else index.shape[0]

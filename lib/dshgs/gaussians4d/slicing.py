@@ -115,8 +115,9 @@ def slice_at(means4d: Tensor, log_scales: Tensor, q_left: Tensor, q_right: Tenso
     means4d [N,4] (x, y, z, t), log_scales [N,4], q_left [N,4], q_right [N,4] (wxyz, any
     norm), t a float or a 0-d tensor (normalised time).
     Returns mean [N,3], covariance [N,3,3] (symmetric PSD) and marginal p(t) [N].
-    On the CPU this is the compiled op (slice_cpp, the same maths fused into one loop
-    with a hand-written backward, ~5x faster); elsewhere, or with slice_cpp.ENABLED off,
+    On the CPU this is the compiled op (slice_cpp: the same maths in one loop over
+    Gaussians with a hand-written backward; ~17x faster forward + backward at M = 5k,
+    bench/results/slice4d.json); elsewhere, or with slice_cpp.ENABLED off,
     `slice_at_torch`, the reference.
     """
     xyz, mu_t = means4d[..., :3], means4d[..., 3]

@@ -8,9 +8,12 @@ rotation), the dense gradients of the gathered rows and Adam. This measures ms p
 into cull / raster (slice, rasterize, loss, backward) / optimizer for N 4D Gaussians spread
 evenly over F frames (temporal std one frame interval, so a frame renders ~N/F x 2.5 of
 them), at 480x270 on one thread (06's default `threads`), with the cull's temporal variance
-computed two ways: `full_R` (the whole 4x4 rotation, as before) and `time_row` (its time row
-alone, slicing.time_variance now). Both give the same numbers to float64 rounding
-(tests/gaussians4d/test_slicing.py); only the time differs.
+computed two ways in PyTorch: `full_R` (the whole 4x4 rotation, as before) and `time_row`
+(its time row alone, slicing.time_variance), both with the PyTorch slice
+(slice_cpp.ENABLED off); and `fused`, today's CPU path: the compiled cull and slice
+(gaussians4d/slice_cpp.py, bench/bench_slice4d.py for the slice alone). All give the same
+numbers to float32 rounding (tests/gaussians4d/test_slicing.py, test_slice_cpp.py); only the
+time differs.
 
     .venv/bin/python bench/bench_dynamic_step.py [--sizes 20000:100 40000:200 80000:400]
         [--steps 30]
@@ -37,11 +40,12 @@ sys.path.insert(0, str(ROOT / "lib"))
 
 import torch  # noqa: E402
 
-from dshgs.gaussians4d import slicing  # noqa: E402
+from dshgs.gaussians4d import slice_cpp, slicing  # noqa: E402
 from dshgs.gaussians4d.model import PARAM_NAMES, Gaussians4D  # noqa: E402
 from dshgs.gaussians4d.render import render_dynamic  # noqa: E402
 
 W, H = 480, 270
+VARIANTS = ("full_R", "time_row", "fused")
 K = torch.tensor([[400.0, 0, W / 2], [0, 400.0, H / 2], [0, 0, 1]])
 
 
@@ -62,6 +66,7 @@ def measure(n: int, frames: int, steps: int, variant: str) -> dict:
     keep = slicing.time_variance
     if variant == "full_R":
         slicing.time_variance = full_r_time_variance
+    slice_cpp.ENABLED = variant == "fused"
     parts = {"cull": 0.0, "raster": 0.0, "optimizer": 0.0}
     visible = []
     try:
@@ -70,8 +75,12 @@ def measure(n: int, frames: int, steps: int, variant: str) -> dict:
             t0 = time.perf_counter()
             with torch.no_grad():  # the cull alone, as at_time does it first
                 p = model.params
-                var = slicing.time_variance(p["log_scales"], p["q_left"], p["q_right"])
-                torch.nonzero(slicing.marginal(t, p["times"], var) >= slicing.CULL_THRESHOLD)
+                if variant == "fused":
+                    slice_cpp.cull_index(p["times"], p["log_scales"], p["q_left"], p["q_right"], t,
+                                         slicing.MIN_TIME_STD, slicing.CULL_THRESHOLD)
+                else:
+                    var = slicing.time_variance(p["log_scales"], p["q_left"], p["q_right"])
+                    torch.nonzero(slicing.marginal(t, p["times"], var) >= slicing.CULL_THRESHOLD)
             t1 = time.perf_counter()
             r = render_dynamic(model, t, torch.eye(4), K, W, H, "cpu")
             (r["color"].mean() + r["alpha"].mean()).backward()
@@ -86,6 +95,7 @@ def measure(n: int, frames: int, steps: int, variant: str) -> dict:
                 visible.append(r["index"].numel())
     finally:
         slicing.time_variance = keep
+        slice_cpp.ENABLED = True
     ms = {k: round(1000 * v / steps, 2) for k, v in parts.items()}
     # a training step culls once (inside render_dynamic); the timed cull above is a copy of it
     ms["total"] = round(ms["cull"] + ms["raster"] + ms["optimizer"], 2)
@@ -109,13 +119,13 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     runs = []
-    for variant in ("full_R", "time_row"):
+    for variant in VARIANTS:
         for nf in a.sizes:
             n, f = (int(v) for v in nf.split(":"))
             runs.append(measure(n, f, a.steps, variant))
             print(json.dumps(runs[-1]), flush=True)
     fits = {}
-    for variant in ("full_R", "time_row"):
+    for variant in VARIANTS:
         rs = [r for r in runs if r["variant"] == variant]
         fits[variant] = round(exponent([r["gaussians"] for r in rs], [r["ms_per_step"]["total"] for r in rs]), 3)
     rows = [{"stage": "06_dynamic", "backend": f"step ({r['variant']})",

@@ -2,6 +2,8 @@
 PyTorch reference slicing.slice_at_torch, forward and backward, on random and hard inputs."""
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 
@@ -11,9 +13,11 @@ from dshgs.raster import cpu_ext
 
 torch.set_num_threads(2)
 
-_EXT = cpu_ext.load()
+_EXT = None if os.environ.get("DSHGS_RASTER", "").lower() == "torch" else cpu_ext.load()
 pytestmark = pytest.mark.skipif(
-    _EXT is None, reason=f"the CPU kernel does not compile here ({cpu_ext.failure_reason()})")
+    _EXT is None, reason="DSHGS_RASTER=torch turns the compiled op off" if
+    os.environ.get("DSHGS_RASTER", "").lower() == "torch" else
+    f"the CPU kernel does not compile here ({cpu_ext.failure_reason()})")
 
 
 def _inputs(n: int, seed: int) -> tuple[torch.Tensor, ...]:
@@ -195,7 +199,7 @@ def test_fallbacks(monkeypatch):
     assert not slice_cpp.usable(*(a.half() for a in args))
     monkeypatch.setenv("DSHGS_RASTER", "torch")
     assert not slice_cpp.usable(*args, t=0.5)
-    monkeypatch.delenv("DSHGS_RASTER")
+    monkeypatch.setenv("DSHGS_RASTER", "auto")
     monkeypatch.setattr(slice_cpp, "ENABLED", False)
     assert not slice_cpp.usable(*args, t=0.5)
 

@@ -10,7 +10,8 @@ from ..params import param
 @dataclass
 class MatchConfig:
     backend: str = param("auto", "`auto`: RoMa when `romatch` imports and both weight paths are set, "
-                         "else classical", choices=("auto", "roma", "classical"))
+                         "else classical (`xfeat` is never picked by auto: bench/results/match.md)",
+                         choices=("auto", "roma", "xfeat", "classical"))
     mode: str = param("dense", "classical backend: `dense` (DIS optical flow, FB certainty) or `sparse` (SIFT)",
                       choices=("dense", "sparse"))
     delta: object = param("auto", "Δt in frames, or `auto`: the interval whose median probe-flow motion is "
@@ -25,7 +26,7 @@ class MatchConfig:
     stride: int = param(1, "a pair starts every `stride` frames", lo=1)
     num_matches: int = param(5000, "per pair: drawn by certainty (dense, roma), at most this many (sparse)", lo=1)
     ratio: float = param(0.8, "sparse: Lowe's ratio test", lo=0, hi=1, lo_open=True)
-    max_side: int = param(1024, "classical: match on a copy downscaled to this side (0 = full size)", lo=0)
+    max_side: int = param(1024, "classical, xfeat: match on a copy downscaled to this side (0 = full size)", lo=0)
     fb_sigma: float = param(0.25, "dense: FB error (px at the matching size) where certainty = 0.61",
                             lo=0, lo_open=True)
     chain: bool = param(True, "dense: compose consecutive frames' flows for Δt > 1")
@@ -34,6 +35,9 @@ class MatchConfig:
     dinov2_weights: str = param("", "dinov2_vitl14_pretrain.pth; empty = not configured")
     roma_coarse_res: int = param(560, "RoMa's coarse working resolution (a multiple of 14)", lo=14)
     roma_upsample_res: int = param(864, "RoMa's upsampling resolution", lo=14)
+    xfeat_method: str = param("lighterglue", "xfeat: `lighterglue` (XFeat + LighterGlue), `sparse` (mutual NN) "
+                              "or `star` (XFeat*, semi-dense)", choices=("lighterglue", "sparse", "star"))
+    xfeat_top_k: int = param(4096, "xfeat: keypoints per frame", lo=1)
     seed: int = param(0, "sampling seed; pair (i, j) uses seed + i")
 
     def matcher_conf(self, name: str, device: str) -> dict:
@@ -43,6 +47,9 @@ class MatchConfig:
         if name == "dense":
             return {"max_side": self.max_side, "num_matches": self.num_matches, "fb_sigma": self.fb_sigma,
                     "warp_side": self.warp_side, "seed": self.seed, "chain": bool(self.chain)}
+        if name == "xfeat":
+            return {"method": self.xfeat_method, "max_side": self.max_side, "top_k": self.xfeat_top_k,
+                    "num_matches": self.num_matches, "device": device}
         return {"roma_weights": self.roma_weights, "dinov2_weights": self.dinov2_weights,
                 "num_matches": self.num_matches, "coarse_res": self.roma_coarse_res,
                 "upsample_res": self.roma_upsample_res, "warp_side": self.warp_side,

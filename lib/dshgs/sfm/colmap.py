@@ -1,4 +1,5 @@
-"""pycolmap steps: SIFT extraction (with masks), matching, and incremental or global mapping.
+"""pycolmap steps: SIFT extraction (with masks), matching, and incremental or global mapping;
+the import and verification around features made outside COLMAP (learned.py).
 
 Every function takes the COLMAP database path and plain options, runs on the CPU, and
 returns what it made; none of them decides anything (that is `reconstruction.py`'s job).
@@ -52,6 +53,23 @@ def extract(database: Path, image_dir: Path, image_names: list[str], spec: Camer
         pycolmap.extract_features(str(database), str(image_dir), image_names=list(image_names),
                                   camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                   extraction_options=extraction, device=pycolmap.Device.cpu)
+    _finish_import(database, image_names, spec)
+
+
+def import_images(database: Path, image_dir: Path, image_names: list[str], spec: CameraSpec) -> None:
+    """`image_names` into a new database without features, one shared camera: for features
+    made outside COLMAP (learned.py writes their keypoints and matches)."""
+    pycolmap.Database.open(str(database)).close()  # import_images wants the file to exist
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = spec.model
+    reader.camera_params = spec.params_string()
+    with quiet():
+        pycolmap.import_images(str(database), str(image_dir), camera_mode=pycolmap.CameraMode.SINGLE,
+                               image_names=list(image_names), options=reader)
+    _finish_import(database, image_names, spec)
+
+
+def _finish_import(database: Path, image_names: list[str], spec: CameraSpec) -> None:
     renumber_images(database, image_names)
     if not spec.known:
         # COLMAP treats a camera with camera_params as calibrated (prior focal length) and
@@ -63,6 +81,18 @@ def extract(database: Path, image_dir: Path, image_names: list[str], spec: Camer
                 db.update_camera(cam)
         finally:
             db.close()
+
+
+def verify_matches(database: Path, num_threads: int, seed: int) -> None:
+    """Geometric verification (two-view geometries) of every pair with matches in the
+    database: what COLMAP's matchers do after matching, for matches written from outside."""
+    verifier = pycolmap.GeometricVerifierOptions()
+    verifier.num_threads = num_threads
+    geometry = pycolmap.TwoViewGeometryOptions()
+    geometry.ransac.random_seed = seed
+    with quiet():
+        pycolmap.geometric_verification(str(database), verifier_options=verifier,
+                                        two_view_geometry_options=geometry)
 
 
 def renumber_images(database: Path, image_names: list[str]) -> None:

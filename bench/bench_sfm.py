@@ -98,7 +98,8 @@ def _run(frames_dir: Path, camera: dict, work: Path, dynamic: Path | None, param
            "focal_px": reg["camera"]["K"][0][0],
            "s_per_frame": {"extract": tm["extract"] / n, "match": tm["match"] / n,
                            "map_" + (res.mode if res.mode != "incremental" else "incremental"): tm.get("map", 0.0) / n},
-           "total_s": total, "warnings": reg["warnings"]}
+           "total_s": total, "warnings": reg["warnings"], "features": reg.get("features"),
+           "mapping_attempts": len(reg.get("mapping_attempts") or [None])}
     if gt is not None:
         out["pose"] = _errors(res.world_to_camera, gt)
     if masks_for_check is not None:

@@ -173,7 +173,10 @@ def _sfm(frames_dir: Path, camera: dict, work: Path, dynamic: Path | None, featu
     out["s_per_frame"] = {k: _r(v) for k, v in r["s_per_frame"].items()}
     if "pose" in r:
         out["rot_err_deg"], out["ate_rel"] = _r(r["pose"]["rot_err_deg"]), _r(r["pose"]["ate_rel"], 5)
-    out["held_K"] = any("held" in w for w in r["warnings"])
+    out["held_K"] = any("guessed K was held" in w for w in r["warnings"])
+    out["mapping_attempts"] = r.get("mapping_attempts")
+    if "features" in r:
+        out["features"] = r["features"]
     return out
 
 
@@ -230,7 +233,7 @@ def _clip_davis(tmp: Path, seq: str):
     return src / "frames", cam, masks, None
 
 
-def bench_sfm(tmp: Path, clips: list[str], features: list[str]) -> dict:
+def bench_sfm(tmp: Path, clips: list[str], features: list[str], lg_max_pairs: int = LG_MAX_PAIRS) -> dict:
     from dshgs.sfm import colmap, frame_select
 
     makers = {"courtyard": (_clip_courtyard, lambda: True), "kitti": (_clip_kitti, (DATA / "kitti06").is_dir),
@@ -248,8 +251,9 @@ def bench_sfm(tmp: Path, clips: list[str], features: list[str]) -> dict:
         pairs = len(frame_select.match_pairs(n, list(range(n)), colmap.resolve_matcher("auto", n), 10, 2))
         out[clip] = {"frames": n, "size": f"{cam['width']}x{cam['height']}", "pairs": pairs}
         for feat in features:
-            if feat == "xfeat-lighterglue" and pairs > LG_MAX_PAIRS:
-                out[clip][feat] = {"skipped": f"{pairs} pairs > {LG_MAX_PAIRS} (~0.7 s a pair on one core)"}
+            if feat == "xfeat-lighterglue" and pairs > lg_max_pairs:
+                out[clip][feat] = {"skipped": f"{pairs} pairs > {lg_max_pairs} (about 1 s a pair on one core): "
+                                              "the bench's time budget"}
                 continue
             log.info("04 %s: %s", clip, feat)
             try:
@@ -292,6 +296,10 @@ def main(argv=None) -> Path:
     ap.add_argument("--skip", nargs="*", default=[], choices=["homography", "kitti", "synth", "pairs", "sfm"])
     ap.add_argument("--clips", nargs="*", default=["courtyard", "kitti", "fox", "davis-car-shadow", "davis-dog"])
     ap.add_argument("--rebuild", action="store_true", help="only re-derive summaries and table_rows of --out")
+    ap.add_argument("--features", nargs="*", default=list(FEATURES), choices=list(FEATURES))
+    ap.add_argument("--merge", action="store_true", help="keep the sections and clips of --out not run now")
+    ap.add_argument("--lg-max-pairs", type=int, default=LG_MAX_PAIRS,
+                    help="04: clips with more pairs run without xfeat-lighterglue")
     args = ap.parse_args(argv)
     if args.rebuild:
         res = json.loads(args.out.read_text())
@@ -307,8 +315,9 @@ def main(argv=None) -> Path:
         return args.out
     import torch
 
-    res = {"date": time.strftime("%Y-%m-%d"), "torch_threads": torch.get_num_threads(),
-           "cpus": len(os.sched_getaffinity(0))}
+    res = json.loads(args.out.read_text()) if args.merge and args.out.exists() else {}
+    res.update({"date": time.strftime("%Y-%m-%d"), "torch_threads": torch.get_num_threads(),
+                "cpus": len(os.sched_getaffinity(0))})
 
     def save():
         res["table_rows"] = table_rows(res)
@@ -327,9 +336,11 @@ def main(argv=None) -> Path:
         save()
     if "sfm" not in args.skip:
         with tempfile.TemporaryDirectory(prefix="dshgs-learned-") as tmp:
-            res["sfm"] = {}
+            res["sfm"] = res.get("sfm", {}) if args.merge else {}
             for clip in args.clips:
-                res["sfm"].update(bench_sfm(Path(tmp), [clip], list(FEATURES)))
+                new = bench_sfm(Path(tmp), [clip], args.features, args.lg_max_pairs)
+                for c, per in new.items():  # with --merge, a clip keeps the features not run now
+                    res["sfm"][c] = {**res["sfm"].get(c, {}), **per}
                 save()
     save()
     print(json.dumps(res["table_rows"], indent=1))

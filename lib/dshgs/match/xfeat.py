@@ -181,10 +181,13 @@ class XFeatMatcher:
                                   "image_size": torch.tensor([f.size], dtype=torch.float32, device=dev)}
                 out = self._lg({"image0": side(fa), "image1": side(fb)})
                 idx, cert = out["matches"][0].cpu().numpy(), out["scores"][0].cpu().numpy()
-            else:
-                i0, i1 = self._xf.match(fa.desc, fb.desc, min_cossim=-1)
+            else:  # mutual nearest neighbours of one similarity matrix (XFeat's match() makes two)
+                sim = fa.desc @ fb.desc.t()
+                best_b, best_a = sim.argmax(1), sim.argmax(0)
+                i0 = torch.nonzero(best_a[best_b] == torch.arange(len(best_b), device=sim.device))[:, 0]
+                i1 = best_b[i0]
                 idx = torch.stack([i0, i1], 1).cpu().numpy()
-                cert = (fa.desc[i0] * fb.desc[i1]).sum(-1).clamp(0, 1).cpu().numpy()
+                cert = sim[i0, i1].clamp(0, 1).cpu().numpy()
         return idx.astype(np.int64), cert.astype(np.float32)
 
     def match_features(self, fa: Features, fb: Features) -> MatchResult:

@@ -178,7 +178,7 @@ def reconstruct(frames: list[Path], camera: dict, cfg: SfmConfig, work: Path,
         stats = extract_and_match(database, image_dir, names, spec, mask_dir, pairs, features,
                                   p.max_num_features, p.num_threads, p.seed)
         reg["features"].update(keypoints_per_frame=stats["keypoints"], matches_per_pair=stats["matches"],
-                               pairs=len(pairs))
+                               pairs=len(pairs), timings_s=stats["seconds"])
         timings["extract"] = stats["seconds"]["extract"]
         timings["match"] = stats["seconds"]["match"] + stats["seconds"]["verify"]
     if mask_dir is not None:

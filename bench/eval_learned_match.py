@@ -51,7 +51,7 @@ MATCHERS = {"dense": ("dense", {}), "sift": ("sift", {}),
             "xfeat-sparse": ("xfeat", {"method": "sparse"}), "xfeat-star": ("xfeat", {"method": "star"}),
             "xfeat-lighterglue": ("xfeat", {"method": "lighterglue"})}
 FEATURES = ("sift", "xfeat", "xfeat-lighterglue")
-LG_MAX_PAIRS = 800  # LighterGlue costs ~0.7 s a pair on one core: larger clips are left out
+LG_MAX_PAIRS = 500  # LighterGlue costs about 1 s a pair on one core: larger clips are left out (fox: 497)
 
 
 def _r(v, nd=4):
@@ -285,8 +285,9 @@ def table_rows(res: dict) -> list[dict]:
             if isinstance(v, dict) and "registered" in v:
                 rows.append({"stage": "04_sfm", "backend": feat, "case": f"{clip} {per['frames']} fr. {per['size']}",
                              "seconds": _r(v["total_s"], 1), "metric": "reproj_px", "value": _r(v["reproj_px"], 3),
-                             "notes": f"{v['registered']}/{v['frames']} registered, {v['points']} points"
-                                      + (f", rot err {v['rot_err_deg']} deg" if "rot_err_deg" in v else "")})
+                             "notes": f"{v['registered']}/{v['frames']} registered, {v['points']} points, "
+                                      f"mapping attempts {v.get('mapping_attempts')}"
+                                      + (f", rot err {v['rot_err_deg']} deg, ATE {v['ate_rel']}" if "rot_err_deg" in v else "")})
     return rows
 
 

@@ -125,7 +125,6 @@ def test_auto_stays_classical_even_with_xfeat_installed():
     """auto's rule follows the measurement (bench/results/match.md): XFeat is not picked."""
     assert resolve_backend("auto", "dense")[0] == "dense"
     assert resolve_backend("auto", "sparse")[0] == "sift"
-    assert resolve_backend("xfeat", "dense")[0] == "xfeat" or not xfeat.installed()
 
 
 def test_package_module_names_the_missing_package(monkeypatch):

@@ -58,7 +58,7 @@ def resolve_backend(backend: str, mode: str, roma_weights: str = "",
     """Stage params -> (matcher name, why it was picked).
 
     backend: "auto" (roma when romatch imports and both weight paths are set, else
-             classical), "roma" or "classical"; mode: "dense" | "sparse" (classical only).
+             classical), "roma", "xfeat" or "classical"; mode: "dense" | "sparse" (classical only).
     A weight path that is set but missing is an error even under "auto": the user meant
     to use RoMa."""
     from .roma import check_weights, romatch_available
@@ -86,4 +86,6 @@ def resolve_backend(backend: str, mode: str, roma_weights: str = "",
             return "roma", "backend=auto: romatch is installed and the weights are set"
         return classical, ("backend=auto: weights are set but the romatch package is not "
                            f"installed (pip install -e '.[roma]'); using classical {mode}")
+    # xfeat is never auto's pick: on video pairs dense flow is both more accurate and faster
+    # (bench/results/match.md, learned matchers)
     return classical, f"backend=auto: no RoMa weights configured; using classical {mode}"

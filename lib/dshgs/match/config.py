@@ -24,7 +24,7 @@ class MatchConfig:
     chain_step: float = param(0.01, "auto, dense: a Δt beyond `delta_max` is chained in hops of the frames "
                               "that move this fraction of the longer side", lo=0, hi=1, lo_open=True)
     stride: int = param(1, "a pair starts every `stride` frames", lo=1)
-    num_matches: int = param(5000, "per pair: drawn by certainty (dense, roma), at most this many (sparse)", lo=1)
+    num_matches: int = param(5000, "per pair: drawn by certainty (dense, roma), at most this many (sparse, xfeat)", lo=1)
     ratio: float = param(0.8, "sparse: Lowe's ratio test", lo=0, hi=1, lo_open=True)
     max_side: int = param(1024, "classical, xfeat: match on a copy downscaled to this side (0 = full size)", lo=0)
     fb_sigma: float = param(0.25, "dense: FB error (px at the matching size) where certainty = 0.61",

@@ -142,7 +142,6 @@ class XFeatMatcher:
     num_matches: int = 5000
     min_conf: float = 0.1
     device: str = "cpu"
-    seed: int = 0
     name: str = "xfeat"
     dense: bool = False
 
@@ -176,9 +175,12 @@ class XFeatMatcher:
         with torch.inference_mode():
             if self._lg is not None:
                 dev = next(self._lg.parameters()).device
-                side = lambda f: {"keypoints": torch.from_numpy(f.xy * np.array(f.scale)).float()[None].to(dev),  # noqa: E731
-                                  "descriptors": f.desc[None].to(dev),
-                                  "image_size": torch.tensor([f.size], dtype=torch.float32, device=dev)}
+
+                def side(f: Features) -> dict:  # LightGlue's input: pixels of the matched copy
+                    return {"keypoints": torch.from_numpy(f.xy * np.array(f.scale)).float()[None].to(dev),
+                            "descriptors": f.desc[None].to(dev),
+                            "image_size": torch.tensor([f.size], dtype=torch.float32, device=dev)}
+
                 out = self._lg({"image0": side(fa), "image1": side(fb)})
                 idx, cert = out["matches"][0].cpu().numpy(), out["scores"][0].cpu().numpy()
             else:  # mutual nearest neighbours of one similarity matrix (XFeat's match() makes two)

@@ -47,15 +47,8 @@ PREP = Path(os.environ.get("DSHGS_TTQ_STORE", "/tmp/dshgs-ttq"))
 DATA = Path(os.environ.get("DSHGS_DATA", ROOT.parent / "shared" / "data"))
 SYNTH = {"courtyard": dict(frames=40, size=(384, 216)), "still": dict(frames=40, size=(384, 216))}
 STAGES = {"05": "05_static", "06": "06_dynamic"}
-
-
-def _value(v: str):
-    for cast in (int, float):
-        try:
-            return cast(v)
-        except ValueError:
-            pass
-    return {"true": True, "false": False}.get(v.lower(), v)
+sys.path.insert(0, str(ROOT / "bench"))
+from bench_static_budget import _value  # noqa: E402  (key=value as int, float, bool or str)
 
 
 def _commit(repo: Path) -> str:
@@ -90,7 +83,6 @@ def prep(scene: str) -> dict:
                                   "--until", "04_sfm", "--no-progress"], stdout=f, stderr=subprocess.STDOUT)
         if rc != 0:
             raise SystemExit(f"prep {scene}: dshgs run failed (see {log})")
-        sys.path.insert(0, str(ROOT / "bench"))
         from eval_davis_e2e import _run_keys
         keys = _run_keys(log)
         folder = {"source": "00_source"}  # the store's folder of each stage
@@ -191,6 +183,12 @@ def reach_time(row: dict, target: float) -> float | None:
 
 
 def summary(_a=None) -> dict:
+    with open(OUT.with_suffix(".lock"), "w") as lock:  # a run may be writing its row
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return _summary()
+
+
+def _summary() -> dict:
     res = json.loads(OUT.read_text())
     table, rows = {}, []
     for scene, stages in res["runs"].items():

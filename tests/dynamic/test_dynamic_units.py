@@ -109,23 +109,8 @@ def test_training_resumes_from_a_checkpoint_to_the_same_model(tmp_path, visible_
 
     from dshgs.pipeline.store import Checkpoint
     from dshgs.dynamic.train import train_dynamic
-    from dshgs.dynamic.training_views import DynamicScene
-    from dshgs.train.cameras import Normalization
 
-    F, h, w = 4, 24, 32
-    Kn = torch.tensor([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]])
-    g = torch.Generator().manual_seed(0)
-    images = torch.rand(F, h, w, 3, generator=g) * 0.2
-    masks = torch.zeros(F, h, w, dtype=torch.bool)
-    for i in range(F):
-        masks[i, 8:16, 6 + 3 * i:14 + 3 * i] = True
-        images[i][masks[i]] = torch.tensor([0.9, 0.3, 0.1])
-    wall = StaticLayer(torch.cat([torch.rand(400, 2, generator=g) * 4 - 2, torch.full((400, 1), 4.0)], 1),
-                       torch.full((400, 3), math.log(0.08)), torch.tensor([[1.0, 0, 0, 0]]).repeat(400, 1),
-                       torch.full((400,), 2.0), (torch.rand(400, 1, 3, generator=g) - 0.5))
-    scene = DynamicScene(images, masks, torch.eye(4).repeat(F, 1, 1), torch.ones(F, dtype=torch.bool),
-                         Kn, w, h, w, h, Kn.clone(), torch.linspace(0, 1, F),
-                         Normalization(np.zeros(3), 1.0))
+    scene, wall = _tiny_scene()
     cfg = DynamicConfig(iterations=24, refine_start=5, refine_every=5, refine_stop=20,
                         demote_at=0.5, init_points_per_frame=30, log_every=4, visible_adam=visible_adam)
     log = logging.getLogger("test")

@@ -30,3 +30,23 @@ def test_preview_is_written_once_whole_and_removed(tmp_path):
     p.remove()
     assert not where.exists() and read_preview(tmp_path) is None
     assert not Preview(tmp_path, "x", after_s=0).due(1e9)  # 0 = off
+
+
+def test_dshgs_status_lists_the_preview_of_a_stage_at_work(tmp_path):
+    """cli._preview_lines: a stage not cached whose work folder holds a preview gets one line
+    with its step, Gaussians, PSNR and folder; a cached stage or one without a preview none."""
+    from types import SimpleNamespace
+
+    from dshgs.cli import _preview_lines
+    from dshgs.pipeline.store import Store
+
+    store = Store(tmp_path)
+    work = store.work_dir("demo", "05_static", "abc123")
+    Preview(work, "05_static", 1.0).write({"render": {"00000": np.zeros((2, 2, 3), np.uint8)}},
+                                          {"step": 40, "planned_steps": 3500, "seconds": 61.2,
+                                           "gaussians": 5000, "heldout_psnr": 24.5})
+    steps = [SimpleNamespace(name="04_sfm", key="k4", cached=True),
+             SimpleNamespace(name="05_static", key="abc123", cached=False),
+             SimpleNamespace(name="06_dynamic", key="k6", cached=False)]
+    lines = _preview_lines(SimpleNamespace(steps=steps, dataset="demo"), store)
+    assert lines == [f"05_static preview (step 40 of 3500, 61.2 s, 5000 Gaussians, 24.50 dB): {work / PREVIEW_DIR}"]

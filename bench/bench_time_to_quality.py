@@ -274,7 +274,9 @@ def _plot(res: dict) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    # no command (as `make bench` runs it): the summary of the runs recorded so far; a sweep
+    # takes an hour or more of one core and a worktree of the code to compare against
+    sub = ap.add_subparsers(dest="cmd")
     p = sub.add_parser("prep")
     p.add_argument("--scene", action="append", required=True)
     r = sub.add_parser("run")
@@ -293,8 +295,10 @@ def main() -> None:
             print(s, prep(s))
     elif a.cmd == "run":
         run(a)
-    else:
+    elif OUT.is_file():
         summary()
+    else:
+        print(f"no runs yet ({OUT}); see this script's docstring for prep / run / summary")
 
 
 if __name__ == "__main__":

@@ -54,7 +54,7 @@ def run_case(spec, noise_px: float, seed: int) -> dict:
         sel = tracks.region == oid
         t0 = time.perf_counter()
         res = fit_rigid(oid, tracks.xy[sel], tracks.frame[sel], spec.K, spec.world_to_camera, GROUND, noise)
-        row = {"verdict": res.verdict, "why": res.why, "residual_px": res.residual_px, "ratio": res.ratio,
+        row = {"verdict": res.verdict, "model": res.model, "bic": res.bic, "why": res.why, "residual_px": res.residual_px, "ratio": res.ratio,
                "tracks": res.tracks, "fitted_frames": len(res.fitted_frames),
                "fit_seconds": time.perf_counter() - t0}
         if res.object_to_world is not None:
@@ -78,7 +78,7 @@ def main() -> None:
             case = f"synth rigidbox {name}, {a.size[0]}x{a.size[1]}, {a.frames} frames, match noise {c['noise_px_matches']:g} px"
             rows.append({"stage": "rigidity fit", "backend": "object SfM", "case": case,
                          "seconds": [round(r["fit_seconds"], 2)], "metric": "verdict", "value": r["verdict"],
-                         "notes": (f"ratio {r['ratio']:.2f}" if r["ratio"] is not None else r["why"])
+                         "notes": (f"{r['model']}, ratio {r['ratio']:.2f}" if r["ratio"] is not None else r["why"])
                          + (f"; rot max {r['rot_max_deg']:.2f} deg, trans max {100 * r['trans_max_frac_path']:.2f} "
                             f"% path" if "rot_max_deg" in r else ""),
                          "repeats": 1, "device": "cpu"})

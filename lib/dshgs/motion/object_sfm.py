@@ -37,6 +37,15 @@ class ObjectFit:
     points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # [N,3], NaN: none
     residuals_px: np.ndarray = field(default_factory=lambda: np.zeros(0))  # every observation, after BA
     reference: tuple[int, int] | None = None
+    # The BA's robust cost over all its observations (2 x least_squares' cost: the sum of
+    # squared residuals, Huber beyond threshold_px), their count and the free parameters:
+    # what an information criterion compares against another model of the same tracks.
+    cost_px2: float = float("nan")
+    n_obs: int = 0
+    n_params: int = 0
+    # every start's bundle-adjusted fit, this one included: a stricter model (planar_motion.py)
+    # re-ranks them, as a depth-reversed start may fit six dof best and a planar motion worst
+    starts: list = field(default_factory=list, repr=False)
 
     @property
     def ok(self) -> bool:
@@ -128,22 +137,32 @@ def object_poses(xy: np.ndarray, frame: np.ndarray, K: np.ndarray, threshold_px:
     (-1 after the end), K [3,3]. Returns an ObjectFit (no poses when no pair qualifies)."""
     K = np.asarray(K, np.float64)
     N = len(xy)
+    by_frame = observations(xy, frame)
+    best = ObjectFit(points=np.full((N, 3), np.nan))
+    done = []
+    for start in _starts(by_frame, K, threshold_px, n_starts):
+        fit = _grow(start, by_frame, K, threshold_px, N)
+        if fit.ok:
+            _bundle_adjust(fit, by_frame, K, threshold_px, ba_iterations)
+        if fit.ok and len(fit.residuals_px):
+            done.append(fit)
+            if not best.ok or _better(fit, best):
+                best = fit
+    best.starts = done
+    return best
+
+
+def observations(xy: np.ndarray, frame: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """{frame: (track ids [n] ascending, xy [n,2] float64)}, one observation per track and frame."""
     by_frame: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     tr, col = np.nonzero(frame >= 0)
     for f in np.unique(frame[tr, col]):
         sel = frame[tr, col] == f
         order = np.argsort(tr[sel], kind="stable")
         t_ids, xs = tr[sel][order], xy[tr[sel], col[sel]][order]
-        t_ids, first = np.unique(t_ids, return_index=True)  # one observation per track and frame
+        t_ids, first = np.unique(t_ids, return_index=True)
         by_frame[int(f)] = (t_ids, xs[first].astype(np.float64))
-    best = ObjectFit(points=np.full((N, 3), np.nan))
-    for start in _starts(by_frame, K, threshold_px, n_starts):
-        fit = _grow(start, by_frame, K, threshold_px, N)
-        if fit.ok:
-            _bundle_adjust(fit, by_frame, K, threshold_px, ba_iterations)
-        if fit.ok and len(fit.residuals_px) and (not best.ok or _better(fit, best)):
-            best = fit
-    return best
+    return by_frame
 
 
 def _better(a: ObjectFit, b: ObjectFit) -> bool:
@@ -256,3 +275,5 @@ def _bundle_adjust(fit: ObjectFit, by_frame, K, threshold_px, iterations) -> Non
     fit.points[pts] = P
     r = np.linalg.norm(residual(sol.x).reshape(-1, 2), axis=1)
     fit.residuals_px = r[long_obs]
+    fit.cost_px2, fit.n_obs = 2.0 * float(sol.cost), len(obs_x)
+    fit.n_params = len(x0) - 1  # the overall scale is a gauge of the monocular object frame

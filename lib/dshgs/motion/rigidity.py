@@ -38,7 +38,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from .object_sfm import ObjectFit, object_poses, reprojection_residuals
+from .object_sfm import ObjectFit, object_poses, observations, reprojection_residuals
+from .planar_motion import planar_poses
 
 VERDICTS = ("rigid", "non-rigid", "undecided")
 
@@ -56,12 +57,15 @@ class RigidResult:
     object_to_world: np.ndarray | None = None   # [F,4,4], every frame (interpolated between fits)
     points: np.ndarray | None = None        # [M,3] object-frame points (world units)
     tracks: int = 0
+    model: str | None = None                # "planar" (on the ground) | "6-dof": the one judged
+    bic: dict | None = None                 # {"planar", "6-dof"}: the models compared (ground known)
 
     def to_json(self) -> dict:
         r = lambda x: None if x is None or not np.isfinite(x) else round(float(x), 6)  # noqa: E731
         return {"object_id": int(self.object_id), "verdict": self.verdict, "why": self.why,
                 "residual_px": r(self.residual_px), "noise_px": r(self.noise_px), "ratio": r(self.ratio),
-                "scale": r(self.scale), "tracks": int(self.tracks), "fitted_frames": list(map(int, self.fitted_frames)),
+                "scale": r(self.scale), "model": self.model,
+                "bic": None if self.bic is None else {k: r(v) for k, v in self.bic.items()}, "tracks": int(self.tracks), "fitted_frames": list(map(int, self.fitted_frames)),
                 "object_to_world": None if self.object_to_world is None else
                 np.round(self.object_to_world, 7).tolist()}
 
@@ -97,19 +101,14 @@ def ground_scale(fit: ObjectFit, world_to_camera: np.ndarray, normal: np.ndarray
     return float(np.median(s)) if s else None
 
 
-def _world_track(fit: ObjectFit, world_to_camera: np.ndarray, scale: float, n_frames: int
+def _world_track(P: dict[int, np.ndarray], X: np.ndarray, n_frames: int
                  ) -> tuple[np.ndarray, list[int], np.ndarray]:
-    """object_to_world [F,4,4] at `scale`: fitted frames exactly, the frames between two fits
-    by SLERP / linear centre, the frames outside held at the nearest fit. The object frame
-    is re-based to the world axes, its origin at the points' centroid in the first fit;
-    the third value maps the fit's (scaled) object coordinates to the re-based ones."""
-    frames = sorted(fit.poses)
-    P = {}
-    for f in frames:
-        T = fit.poses[f].copy()
-        T[:3, 3] *= scale
-        P[f] = np.linalg.inv(world_to_camera[f]) @ T
-    X = fit.points[np.isfinite(fit.points[:, 0])] * scale
+    """object_to_world [F,4,4] from the fitted frames' P {frame: object_to_world} (world
+    units): fitted frames exactly, the frames between two fits by SLERP / linear centre, the
+    frames outside held at the nearest fit. The object frame is re-based to the world axes,
+    its origin at the points' X [M,3] centroid in the first fit; the third value maps the
+    fit's object coordinates to the re-based ones."""
+    frames = sorted(P)
     c0 = X.mean(0) @ P[frames[0]][:3, :3].T + P[frames[0]][:3, 3]
     target = np.eye(4)
     target[:3, 3] = c0
@@ -125,6 +124,38 @@ def _world_track(fit: ObjectFit, world_to_camera: np.ndarray, scale: float, n_fr
     for k in range(3):
         out[:, k, 3] = np.interp(q, fr, [P[f][k, 3] for f in frames])
     return out, frames, np.linalg.inv(base)
+
+
+def _six_dof_world(fit: ObjectFit, world_to_camera: np.ndarray, scale: float) -> dict[int, np.ndarray]:
+    P = {}
+    for f, T in fit.poses.items():
+        T = T.copy()
+        T[:3, 3] *= scale
+        P[f] = np.linalg.inv(world_to_camera[f]) @ T
+    return P
+
+
+def _best_planar(fit: ObjectFit, by_frame, K, world_to_camera, normal, offset, threshold_px):
+    """(planar fit, its 6-dof start): the planar refit of each 6-dof start (at its own contact
+    scale) with the smallest median residual, as object_sfm ranks its starts; a start posing
+    fewer frames than the best 6-dof one is left out. (None, None) when none refits."""
+    best, start = None, None
+    for f6 in fit.starts or [fit]:
+        if len(f6.poses) < len(fit.poses):
+            continue
+        s = ground_scale(f6, world_to_camera, normal, offset)
+        if s is None:
+            continue
+        p = planar_poses(f6, by_frame, K, world_to_camera, normal, offset, s, threshold_px)
+        if len(p.residuals_px) and (best is None or np.median(p.residuals_px) < np.median(best.residuals_px)):
+            best, start = p, f6
+    return best, start
+
+
+def bic(cost_px2: float, n_obs: int, n_params: int, sigma_px: float) -> float:
+    """Bayesian information criterion of a reprojection model: its robust sum of squares in
+    units of the per-coordinate noise variance plus k ln(n), n the scalar residuals."""
+    return cost_px2 / sigma_px ** 2 + n_params * np.log(2 * n_obs)
 
 
 def _longest(xy: np.ndarray, frame: np.ndarray, n_max: int, seed: int):
@@ -161,26 +192,50 @@ def fit_rigid(object_id: int, xy: np.ndarray, frame: np.ndarray, K: np.ndarray,
         res.why = (f"one rigid motion poses {len(fit.poses)} of the {len(seen)} frames it is tracked in "
                    f"(< {min_coverage:g} of them)")
         return res
-    res.residual_px = float(np.median(fit.residuals_px))
     res.noise_px = float(noise_px)
-    res.ratio = res.residual_px / max(noise_px, noise_floor_px)
+    yard = max(noise_px, noise_floor_px)
+    s = None
+    if ground is not None:
+        normal, offset = np.asarray(ground[0], np.float64), float(ground[1])
+        s = ground_scale(fit, world_to_camera, normal, offset)
+    med6 = float(np.median(fit.residuals_px))
+    model, med, planar = "6-dof", med6, None
+    if s is not None:
+        planar, start = _best_planar(fit, observations(xy, frame), K, world_to_camera, normal, offset,
+                              threshold_px)
+    if planar is not None:
+        # the same observations (its start's) under both models: the planar one is kept unless its extra
+        # misfit outweighs the 3 dof per frame it saves (BIC, sigma from the static noise)
+        sigma = yard / np.sqrt(2 * np.log(2))  # median |r| of 2D Gaussian noise = 1.177 sigma
+        res.bic = {"planar": bic(planar.cost_px2, planar.n_obs, planar.n_params, sigma),
+                   "6-dof": bic(start.cost_px2, start.n_obs, start.n_params, sigma)}
+        if res.bic["planar"] <= res.bic["6-dof"]:
+            model, med = "planar", float(np.median(planar.residuals_px))
+    res.model, res.residual_px = model, med
+    res.ratio = med / yard
     if res.ratio > max_noise_ratio:
         res.verdict = "non-rigid"
-        res.why = (f"median reprojection {res.residual_px:.3g} px under one rigid motion = {res.ratio:.2f} x "
+        res.why = (f"median reprojection {med:.3g} px under one rigid motion ({model}) = {res.ratio:.2f} x "
                    f"the static tracks' {noise_px:.3g} px (> {max_noise_ratio:g})")
         return res
     if ground is None:
         res.why = "rigid to the noise, but no ground plane to fix its scale"
         return res
-    s = ground_scale(fit, world_to_camera, np.asarray(ground[0], np.float64), float(ground[1]))
     if s is None:
         res.why = "rigid to the noise, but its points do not reach below the cameras: no ground scale"
         return res
-    res.scale = s
-    res.object_to_world, _, to_obj = _world_track(fit, world_to_camera, s, len(world_to_camera))
-    X = fit.points[np.isfinite(fit.points[:, 0])] * s
+    if model == "planar":
+        P, X = planar.object_to_world, planar.points[np.isfinite(planar.points[:, 0])]
+        s = ground_scale(start, world_to_camera, normal, offset)
+        X6 = start.points[np.isfinite(start.points[:, 0])] * s
+        # the planar BA moves the scale off the 6-dof contact's: report the size it settled at
+        res.scale = s * float(np.sqrt(X.var(0).sum() / max(X6.var(0).sum(), 1e-300)))
+    else:
+        P, X = _six_dof_world(fit, world_to_camera, s), fit.points[np.isfinite(fit.points[:, 0])] * s
+        res.scale = s
+    res.object_to_world, _, to_obj = _world_track(P, X, len(world_to_camera))
     res.points = X @ to_obj[:3, :3].T + to_obj[:3, 3]
     res.verdict = "rigid"
-    res.why = (f"median reprojection {res.residual_px:.3g} px = {res.ratio:.2f} x the static tracks' "
-               f"{noise_px:.3g} px (<= {max_noise_ratio:g}); scale {s:.4g} from the ground contact")
+    res.why = (f"median reprojection {med:.3g} px ({model}) = {res.ratio:.2f} x the static tracks' "
+               f"{noise_px:.3g} px (<= {max_noise_ratio:g}); scale {res.scale:.4g} from the ground contact")
     return res

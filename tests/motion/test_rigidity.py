@@ -21,10 +21,9 @@ from dshgs.synth.matches import exact_pairs, mover_ids
 GROUND = (np.array([0.0, 0.0, 1.0]), 0.0)  # the synth ground z = 0
 
 
-@pytest.fixture(scope="module")
-def rigidbox():
+def _fit_scene(noise_px: float = 0.0):
     spec = build_scene("rigidbox", frames=24, size=(320, 180))
-    pairs, ids = exact_pairs(spec, per_box=600, ground=600)
+    pairs, ids = exact_pairs(spec, per_box=600, ground=600, noise_px=noise_px, seed=0)
     tracks = chain_tracks(pairs, ids, (spec.width, spec.height), max_len=5, per_start=1500)
     movers = set(mover_ids(spec))
     static = ~np.isin(tracks.region, list(movers))
@@ -35,6 +34,29 @@ def rigidbox():
         out[name] = fit_rigid(oid, tracks.xy[sel], tracks.frame[sel], spec.K, spec.world_to_camera,
                               GROUND, noise)
     return spec, noise, out
+
+
+@pytest.fixture(scope="module")
+def rigidbox():
+    return _fit_scene()
+
+
+@pytest.fixture(scope="module")
+def rigidbox_noisy():
+    """Matches with 0.1 px Gaussian jitter per coordinate (bench/eval_rigid.py's middle case)."""
+    return _fit_scene(0.1)
+
+
+def _pose_errors(spec, P):
+    """(rotation since frame 0 per frame (deg), the GT box centre carried by the fitted
+    poses: error per frame / the path length)."""
+    gt = spec.movers[0].poses
+    rot = [rotation_error_deg(P[f][:3, :3] @ P[0][:3, :3].T, gt[f][:3, :3] @ gt[0][:3, :3].T)
+           for f in range(spec.frames)]
+    centre0 = np.linalg.inv(P[0]) @ gt[0][:, 3]
+    track = np.stack([P[f] @ centre0 for f in range(spec.frames)])[:, :3]
+    path = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum()
+    return np.asarray(rot), np.linalg.norm(track - gt[:, :3, 3], axis=1) / path
 
 
 def test_cart_is_rigid_with_its_pose_track(rigidbox):
@@ -53,10 +75,37 @@ def test_cart_is_rigid_with_its_pose_track(rigidbox):
     track = np.stack([P[f] @ centre0 for f in range(spec.frames)])[:, :3]
     path = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum()
     err = np.linalg.norm(track - gt[:, :3, 3], axis=1)
-    # measured 1.06 % at the worst frame, 0.6 % on average: the ground-contact scale rests on
-    # the lowest tracked point, a few cm above the box's base (rigidity.py's bias, hc/(hc-e))
-    assert err.max() < 0.0125 * path
-    assert err.mean() < 0.01 * path
+    # planar on the ground (measured 0.83 % worst, 0.43 % mean; the 6-dof fit alone: 1.06 %):
+    # what is left is the contact's bias, the lowest tracked point a few cm above the base
+    assert cart.model == "planar", cart.bic
+    assert err.max() < 0.01 * path
+    assert err.mean() < 0.006 * path
+
+
+def test_noisy_matches_cart_planar_within_one_percent(rigidbox_noisy):
+    """0.1 px jitter: the 6-dof fit alone was 1.37 % of the path off at its worst frame
+    (2.0 deg); on the ground the planar motion (3 dof per frame) is kept by the BIC and
+    brings the translation under the issue's 1 %."""
+    spec, noise, res = rigidbox_noisy
+    cart = res["cart"]
+    assert 0.08 < noise < 0.15
+    assert cart.verdict == "rigid", cart.why
+    assert cart.model == "planar" and cart.bic["planar"] < cart.bic["6-dof"]
+    rot, err = _pose_errors(spec, cart.object_to_world)
+    assert err.max() < 0.01  # measured 0.58 %
+    # the yaw drifts along the sequence (measured 2.5 deg at the last frame): each chained
+    # track spans 5 frames at most, so the yaw is handed from track to track, a random walk
+    # that the planar model does not anchor. Not yet the issue's 1 deg.
+    assert rot.max() < 3.0
+    # a planar pose turns about the ground's normal only
+    for f in range(spec.frames):
+        assert abs(cart.object_to_world[f][2, 2] - 1.0) < 1e-9
+
+
+def test_noisy_matches_blob_is_not_rigid(rigidbox_noisy):
+    _, _, res = rigidbox_noisy
+    assert res["blob"].verdict == "non-rigid", res["blob"].why
+    assert res["blob"].ratio > 2.0
 
 
 def test_cart_points_rest_on_the_ground(rigidbox):

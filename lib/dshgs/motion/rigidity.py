@@ -30,6 +30,13 @@ s_f = hc_f / max_points(-n.(R_f^T Y)); the median over frames is the scale. A lo
 at height e above the true contact makes s too large by hc / (hc - e): the object's
 lowest observed point should be near its base (a box's, a car's sill). Without a ground
 plane the object stays `undecided` (4D): no scale is guessed.
+
+With the ground known, the fit is also re-done as a planar motion on it (planar_motion.py:
+3 dof per frame, what cars, carts and sliding boxes do), from each 6-dof start. The planar
+model is kept unless the Bayesian information criterion over the same observations, sigma
+the static noise (median |r| / 1.177, 2D Gaussian), prefers the 6-dof one; the verdict then
+judges the kept model's residual against the same yardstick. Synth rigidbox cart, 0.1 px
+jitter: translation 1.37 -> 0.58 % of the path at its worst frame (bench/results/rigid.md).
 """
 from __future__ import annotations
 

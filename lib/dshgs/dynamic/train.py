@@ -201,8 +201,9 @@ def static_renders(layer: StaticLayer | None, scene: DynamicScene, backend: str,
     if layer is None or len(layer) == 0:
         cols[:] = _to_u8(bg.expand(h, w, 3)).cpu()
         return cols, depths
+    covars = layer.covars  # the same for every view
     for i in range(F):
-        r = render_static(layer, scene.viewmats[i].to(dev), K, w, h, backend)
+        r = render_static(layer, scene.viewmats[i].to(dev), K, w, h, backend, covars=covars)
         cols[i] = _to_u8(r["color"] + (1 - r["alpha"]) * bg).cpu()
         depths[i] = r["depth"].reshape(h, w).cpu()
     return cols, depths

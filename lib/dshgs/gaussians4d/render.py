@@ -65,16 +65,18 @@ def render_dynamic(model: Gaussians4D, t: float, viewmat: Tensor, K: Tensor, wid
 
 @torch.no_grad()
 def render_static(layer: StaticLayer, viewmat: Tensor, K: Tensor, width: int, height: int,
-                  backend: str = "auto") -> dict:
+                  backend: str = "auto", covars: Tensor | None = None) -> dict:
     """{"color" [H,W,3] (over black), "alpha" [H,W,1], "depth" [H,W] expected camera z
-    (0 where alpha < 1e-3)}; no gradients."""
+    (0 where alpha < 1e-3)}; no gradients. `covars`: layer.covars computed once by a caller
+    that renders many views of the same layer (per view they were a third of 06's static
+    renders: 62 ms a view at 120k Gaussians)."""
     dev = viewmat.device
     if len(layer) == 0:
         z = torch.zeros(height, width, 3, device=dev)
         return {"color": z, "alpha": z[..., :1], "depth": z[..., 0]}
     colors = shade(layer.sh, layer.means, camera_center(viewmat))
-    out, alpha, _ = _raster(layer.means, layer.covars, layer.opacities, colors, viewmat, K,
-                            width, height, backend, mode="RGB+ED")
+    out, alpha, _ = _raster(layer.means, layer.covars if covars is None else covars, layer.opacities, colors,
+                            viewmat, K, width, height, backend, mode="RGB+ED")
     depth = torch.where(alpha[0, ..., 0] > 1e-3, out[0, ..., 3], torch.zeros_like(alpha[0, ..., 0]))
     return {"color": out[0, ..., :3], "alpha": alpha[0], "depth": depth}
 

@@ -84,9 +84,10 @@ def render_views(scene: HybridScene, viewmats, times: list[float], layer: str = 
     w, h = size or (scene.width, scene.height)
     K = intrinsics(scene, w, h) if (w, h) != (scene.width, scene.height) else scene.K
     bg = scene.background.reshape(1, 1, 3).float()
+    covars = scene.static.covars if layer in ("composite", "static") and len(scene.static) else None
     for V, t in zip(torch.as_tensor(np.asarray(viewmats), dtype=torch.float32), times):
         if layer in ("composite", "static"):
-            r = render_static(scene.static, V, K, w, h, backend)
+            r = render_static(scene.static, V, K, w, h, backend, covars=covars)
             img = (r["color"] + (1 - r["alpha"]) * bg).clamp(0, 1)
         else:
             img = torch.full((h, w, 3), GREY)

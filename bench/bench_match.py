@@ -57,25 +57,38 @@ def timed(matcher, a, b, seed=0):
     return res, time.perf_counter() - t0
 
 
+KITTI_PAIRS = [(12, 13), (13, 14), (12, 14), (14, 17)]
+
+
+def kitti_frames(d: Path) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The shared KITTI frames' poses, K and images (by frame number)."""
+    return (np.loadtxt(d / "06.txt"), kitti_K(),
+            {k: io.read_image(d / f"kitti06-{k}-color.png") for k in (12, 13, 14, 17)})
+
+
+def kitti_pair(m, imgs: dict, poses: np.ndarray, K: np.ndarray, a: int, b: int):
+    """Match KITTI frames a, b: (result, seconds, pose_errors at 1 px, Sampson distance of each
+    match to the true epipolar geometry)."""
+    res, s = timed(m, imgs[a], imgs[b])
+    Ta, Tb = kitti_world_to_camera(poses[a]), kitti_world_to_camera(poses[b])
+    R, t = ep.relative_motion(Ta, Tb)
+    dist = ep.sampson_distance(ep.fundamental_from_essential(ep.essential_from_pose(R, t), K),
+                               res.ptsA, res.ptsB)
+    return res, s, pose_errors(res.ptsA, res.ptsB, K, Ta, Tb, threshold_px=1.0), dist
+
+
 def bench_kitti(names):
     d = DATA / "kitti06"
     if not d.is_dir():
         return {"skipped": f"{d} absent"}
-    poses = np.loadtxt(d / "06.txt")
-    K = kitti_K()
-    imgs = {k: io.read_image(d / f"kitti06-{k}-color.png") for k in (12, 13, 14, 17)}
+    poses, K, imgs = kitti_frames(d)
     out = {"K_note": "KITTI cx, cy are pixel-index convention; +0.5 for COLMAP", "backends": {}}
     for name, conf in names.items():
         m = make_matcher(name, **conf)
         rows, secs = {}, []
-        for a, b in [(12, 13), (13, 14), (12, 14), (14, 17)]:
-            res, s = timed(m, imgs[a], imgs[b])
+        for a, b in KITTI_PAIRS:
+            res, s, e, dist = kitti_pair(m, imgs, poses, K, a, b)
             secs.append(s)
-            Ta, Tb = kitti_world_to_camera(poses[a]), kitti_world_to_camera(poses[b])
-            R, t = ep.relative_motion(Ta, Tb)
-            dist = ep.sampson_distance(ep.fundamental_from_essential(ep.essential_from_pose(R, t), K),
-                                       res.ptsA, res.ptsB)
-            e = pose_errors(res.ptsA, res.ptsB, K, Ta, Tb, threshold_px=1.0)
             rows[f"{a}-{b}"] = {"matches": len(res), **{k: _r(v) for k, v in e.items()},
                                 "true_epipolar_lt1px": _r(np.mean(dist < 1)),
                                 "true_epipolar_lt3px": _r(np.mean(dist < 3)), "seconds": _r(s)}

@@ -43,8 +43,9 @@ BENCH_TIMEOUT_S = 3600
 from dshgs import io  # noqa: E402
 from dshgs.geometry import epipolar as ep  # noqa: E402
 from dshgs.match import make_matcher  # noqa: E402
-from dshgs.match.accuracy import kitti_K, kitti_world_to_camera, pose_errors  # noqa: E402
+from dshgs.match.accuracy import kitti_K, kitti_world_to_camera  # noqa: E402
 from dshgs.match.xfeat import installed  # noqa: E402
+from bench_match import KITTI_PAIRS, kitti_frames, kitti_pair, timed  # noqa: E402
 
 log = logging.getLogger("eval_learned_match")
 MATCHERS = {"dense": ("dense", {}), "sift": ("sift", {}),
@@ -56,12 +57,6 @@ LG_MAX_PAIRS = 500  # LighterGlue costs about 1 s a pair on one core: larger cli
 
 def _r(v, nd=4):
     return None if v is None else round(float(v), nd)
-
-
-def _timed(m, a, b):
-    t0 = time.perf_counter()
-    res = m.match(a, b, seed=0)
-    return res, time.perf_counter() - t0
 
 
 def homography_pair():
@@ -87,7 +82,7 @@ def bench_homography(matchers):
     A, B, H = pair
     out = {}
     for label, m in matchers.items():
-        res, s = _timed(m, A, B)
+        res, s = timed(m, A, B)
         e = homography_error(res, H)
         out[label] = {"matches": len(res), "within_1px": _r(np.mean(e < 1)), "within_3px": _r(np.mean(e < 3)),
                       "median_px": _r(np.median(e)), "seconds": _r(s)}
@@ -98,19 +93,13 @@ def bench_kitti(matchers):
     d = DATA / "kitti06"
     if not d.is_dir():
         return {"skipped": f"{d} absent"}
-    poses, K = np.loadtxt(d / "06.txt"), kitti_K()
-    imgs = {k: io.read_image(d / f"kitti06-{k}-color.png") for k in (12, 13, 14, 17)}
+    poses, K, imgs = kitti_frames(d)
     out = {}
     for label, m in matchers.items():
         rows, secs = {}, []
-        for a, b in [(12, 13), (13, 14), (12, 14), (14, 17)]:
-            res, s = _timed(m, imgs[a], imgs[b])
+        for a, b in KITTI_PAIRS:
+            res, s, e, dist = kitti_pair(m, imgs, poses, K, a, b)
             secs.append(s)
-            Ta, Tb = kitti_world_to_camera(poses[a]), kitti_world_to_camera(poses[b])
-            R, t = ep.relative_motion(Ta, Tb)
-            dist = ep.sampson_distance(ep.fundamental_from_essential(ep.essential_from_pose(R, t), K),
-                                       res.ptsA, res.ptsB)
-            e = pose_errors(res.ptsA, res.ptsB, K, Ta, Tb, threshold_px=1.0)
             rows[f"{a}-{b}"] = {"matches": len(res), "rot_err_deg": _r(e["rot_err_deg"]),
                                 "t_err_deg": _r(e["t_err_deg"]), "true_epipolar_lt1px": _r(np.mean(dist < 1))}
         out[label] = {"pairs": rows, **kitti_summary(rows), "seconds_per_pair": _r(np.mean(secs))}
@@ -150,7 +139,7 @@ def bench_pairs(matchers):
         A, B = io.read_image(d / f"{scene}_A.jpg"), io.read_image(d / f"{scene}_B.jpg")
         out[scene], found = {}, {}
         for label, m in matchers.items():
-            res, s = _timed(m, A, B)
+            res, s = timed(m, A, B)
             F, inl = ep.estimate_fundamental(res.ptsA, res.ptsB, threshold_px=2.0)
             found[label] = res
             out[scene][label] = {"matches": len(res), "inliers_F_2px": int(inl.sum()),

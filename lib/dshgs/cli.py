@@ -185,9 +185,9 @@ def _status_rows(p, store) -> list[list[str]]:
         state = "cached" if st.cached else st.reason
         if not st.cached and store.is_locked(p.dataset, folder, st.key):
             state = "running now (locked by another process)"
-        if not st.cached and _preview(store, p.dataset, folder, st.key):
-            pre, _ = _preview(store, p.dataset, folder, st.key)
-            state += f"; preview {pre.get('step')}/{pre.get('planned_steps')}"
+        got = None if st.cached else _preview(store, p.dataset, folder, st.key)
+        if got:
+            state += f"; preview {got[0].get('step')}/{got[0].get('planned_steps')}"
         secs = f"{man['wall_seconds']:.1f}s" if man else "-"
         outs = ", ".join(sorted({f.split('/')[0] for f in man.get("files", {})} - {"manifest.json", "log.txt"})[:6]) if man else ""
         rows.append([st.name, st.key, state, secs, outs])

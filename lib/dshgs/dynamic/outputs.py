@@ -40,7 +40,7 @@ def render_all(model: Gaussians4D, static_full: StaticLayer | None, scene: Dynam
                backend: str, progress=None, device: str = "cpu"):
     """Yield (i, composite [H,W,3], i_static, c_dyn, a_dyn [H,W,1]) at full size, per frame
     (CPU tensors; rendered on `device`)."""
-    from .train import static_frame, static_renders  # circular at import time otherwise
+    from .train import static_renders  # circular at import time otherwise
 
     dev = torch.device(device)
     w, h = scene.full_width, scene.full_height
@@ -50,10 +50,22 @@ def render_all(model: Gaussians4D, static_full: StaticLayer | None, scene: Dynam
                                  scene, backend, w, h)
     frames = range(scene.n_frames)
     for i in (progress(frames, total=len(frames), desc="06 render") if progress else frames):
-        r = render_dynamic(model, float(scene.times[i]), scene.viewmats[i].to(dev), K, w, h, backend)
-        c, a = r["color"].clamp_min(0), r["alpha"].clamp(0, 1)
-        bg = static_frame(i_static, i, dev)
-        yield i, composite(c, a, bg).clamp(0, 1).cpu(), bg.cpu(), c.cpu(), a.cpu()
+        yield (i, *composite_frame(model, scene, i, i_static, K, w, h, backend))
+
+
+@torch.no_grad()
+def composite_frame(model: Gaussians4D, scene: DynamicScene, i: int, i_static, K, w: int, h: int,
+                    backend: str):
+    """Frame i at w x h (K for that size, on the model's device): composite [H,W,3], I_static,
+    premultiplied C_dyn [H,W,3] and A_dyn [H,W,1], CPU tensors; i_static from static_renders
+    at the same size."""
+    from .train import static_frame  # circular at import time otherwise
+
+    dev = K.device
+    r = render_dynamic(model, float(scene.times[i]), scene.viewmats[i].to(dev), K, w, h, backend)
+    c, a = r["color"].clamp_min(0), r["alpha"].clamp(0, 1)
+    bg = static_frame(i_static, i, dev)
+    return composite(c, a, bg).clamp(0, 1).cpu(), bg.cpu(), c.cpu(), a.cpu()
 
 
 def foreground_rgba(c: torch.Tensor, a: torch.Tensor) -> np.ndarray:

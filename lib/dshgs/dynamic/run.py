@@ -43,31 +43,20 @@ def cpu_threads(n: int):
 def _previewer(shown: Preview, scene, cfg: DynamicConfig):
     """The training loop's preview hook: render, background and foreground (RGBA) of a few
     frames at the training size, as outputs.py writes them at the end."""
-    @torch.no_grad()
     def write(model, i_static, info: dict) -> None:
-        from ..gaussians4d.render import composite, render_dynamic
-        from .outputs import foreground_rgba
-        from .train import static_frame
+        from .outputs import _u8, composite_frame, foreground_rgba
 
-        dev = model.device
+        K = scene.K.to(model.device)
         imgs = {"render": {}, "background": {}, "foreground": {}}
         for i in preview_frames(scene.n_frames, cfg.preview_frames):
             if not bool(scene.registered[i]):
                 continue
-            r = render_dynamic(model, float(scene.times[i]), scene.viewmats[i].to(dev), scene.K.to(dev),
-                               scene.width, scene.height, cfg.backend)
-            c, a = r["color"].clamp_min(0), r["alpha"].clamp(0, 1)
-            bg = static_frame(i_static, i, dev)
+            img, bg, c, a = composite_frame(model, scene, i, i_static, K, scene.width, scene.height, cfg.backend)
             name = f"{i:05d}"
-            imgs["render"][name] = _u8(composite(c, a, bg))
-            imgs["background"][name] = _u8(bg)
-            imgs["foreground"][name] = foreground_rgba(c.cpu(), a.cpu())
+            imgs["render"][name], imgs["background"][name] = _u8(img), _u8(bg)
+            imgs["foreground"][name] = foreground_rgba(c, a)
         shown.write(imgs, info)
     return write
-
-
-def _u8(img) -> np.ndarray:
-    return (img.clamp(0, 1).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
 
 
 def run(inputs: dict[str, Path], out: Path, cfg: DynamicConfig, ctx) -> dict:

@@ -38,10 +38,6 @@ def shade(sh: Tensor, means: Tensor, center: Tensor) -> Tensor:
 def raster_sliced(means, covars, opacities, colors, viewmat, K, width, height, backend, mode="RGB"):
     """Rasterize 3D Gaussians given by covariances (a slice of the 4D ones, or the static
     layer), one camera: (colors [1,H,W,D], alphas [1,H,W,1], meta)."""
-    return _raster(means, covars, opacities, colors, viewmat, K, width, height, backend, mode)
-
-
-def _raster(means, covars, opacities, colors, viewmat, K, width, height, backend, mode="RGB"):
     return rasterize(means, None, None, opacities, colors, viewmat[None], K[None], width,
                      height, covars=covars, render_mode=mode, backend=backend)
 
@@ -57,7 +53,7 @@ def render_dynamic(model: Gaussians4D, t: float, viewmat: Tensor, K: Tensor, wid
         return {"color": z, "alpha": z[..., :1], "means2d": None,
                 "radii": torch.zeros(0, 2, dtype=torch.int32), "index": s["index"]}
     colors = shade(s["sh"], s["means"], camera_center(viewmat))
-    img, alpha, meta = _raster(s["means"], s["covars"], s["opacities"], colors, viewmat, K,
+    img, alpha, meta = raster_sliced(s["means"], s["covars"], s["opacities"], colors, viewmat, K,
                                width, height, backend)
     return {"color": img[0], "alpha": alpha[0], "means2d": meta["means2d"],
             "radii": meta["radii"][0], "index": s["index"]}
@@ -75,7 +71,7 @@ def render_static(layer: StaticLayer, viewmat: Tensor, K: Tensor, width: int, he
         z = torch.zeros(height, width, 3, device=dev)
         return {"color": z, "alpha": z[..., :1], "depth": z[..., 0]}
     colors = shade(layer.sh, layer.means, camera_center(viewmat))
-    out, alpha, _ = _raster(layer.means, layer.covars if covars is None else covars, layer.opacities, colors,
+    out, alpha, _ = raster_sliced(layer.means, layer.covars if covars is None else covars, layer.opacities, colors,
                             viewmat, K, width, height, backend, mode="RGB+ED")
     depth = torch.where(alpha[0, ..., 0] > 1e-3, out[0, ..., 3], torch.zeros_like(alpha[0, ..., 0]))
     return {"color": out[0, ..., :3], "alpha": alpha[0], "depth": depth}
@@ -102,7 +98,7 @@ def render_joint(model: Gaussians4D, t: float, layer: StaticLayer, viewmat: Tens
     means = torch.cat([s["means"], layer.means])
     covars = torch.cat([s["covars"], st_cov])
     opac = torch.cat([s["opacities"], layer.opacities])
-    img, alpha, meta = _raster(means, covars, opac, colors, viewmat, K, width, height, backend)
+    img, alpha, meta = raster_sliced(means, covars, opac, colors, viewmat, K, width, height, backend)
     return {"color": img[0, ..., :3], "alpha": alpha[0], "dyn_share": img[0, ..., 3:4],
             "means2d": meta["means2d"], "radii": meta["radii"][0, :m], "index": s["index"]}
 

@@ -29,7 +29,7 @@ from ..train.holdout import split_holdout
 from .config import StaticConfig
 from .polish import polish, worst_trained
 from ..train.preview import Preview, preview_frames
-from .train import TrainData, eval_background, render_frames, train_static
+from .train import TrainData, eval_background, refined_viewmats, render_frames, train_static
 
 def _normalization(sfm_dir: Path, cams_json: Path, n_frames: int, xyz: np.ndarray, log) -> Normalization:
     f = sfm_dir / "normalization.json"
@@ -148,15 +148,10 @@ def _previewer(shown: Preview, data: TrainData, cfg: StaticConfig) -> Callable:
     the cameras as they are refined so far."""
     def write(model, poses, info: dict) -> None:
         bg = eval_background(cfg.background).to(model.means.device)
-        cams = data.cams
-        if poses is not None:
-            with torch.no_grad():
-                cams = replace(cams, viewmats=poses.refined(cams.viewmats.to(poses.xi.device)).cpu())
+        cams = replace(data.cams, viewmats=refined_viewmats(data, poses, "cpu"))
         picks = preview_frames(len(cams.frame_ids), cfg.preview_frames)
         imgs, _ = render_frames(model, cams, picks, cfg.sh_degree, bg)
-        frames = {f"{cams.frame_ids[k]:05d}": (imgs[j].numpy() * 255).round().astype(np.uint8)
-                  for j, k in enumerate(picks)}
-        shown.write({"render": frames}, info)
+        shown.write({"render": {f"{cams.frame_ids[k]:05d}": imgs[j].numpy() for j, k in enumerate(picks)}}, info)
     return write
 
 

@@ -176,9 +176,10 @@ def growth_end(cfg: StaticConfig, eval_steps: list[int], eval_psnr: list[float],
 
 
 @torch.no_grad()
-def _refined_viewmats(data: TrainData, poses, device) -> Tensor:
+def refined_viewmats(data: TrainData, poses, device) -> Tensor:
+    """data.cams' world_to_camera [C,4,4] on `device`, with the learned pose deltas if any."""
     vm = data.cams.viewmats.to(device)
-    return poses.refined(vm) if poses is not None else vm
+    return poses.refined(vm.to(poses.xi.device)).to(device) if poses is not None else vm
 
 
 def prune_insignificant(model: GaussianModel, optimizers, sstate, data: TrainData, poses,
@@ -190,7 +191,7 @@ def prune_insignificant(model: GaussianModel, optimizers, sstate, data: TrainDat
     from ..gaussians.significance import blend_weights, least_significant
 
     idx = torch.as_tensor(data.train, dtype=torch.long)
-    vm = _refined_viewmats(data, poses, device)[idx.to(device)]
+    vm = refined_viewmats(data, poses, device)[idx.to(device)]
     w = blend_weights(model.means, model.params["quats"], model.scales, model.opacities, vm,
                       data.cams.Ks[idx].to(device), data.cams.width, data.cams.height,
                       [data.weight(k, device) for k in data.train])

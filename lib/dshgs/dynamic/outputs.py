@@ -23,7 +23,7 @@ from .. import io
 from ..eval.metrics import psnr as np_psnr
 from ..eval.metrics import ssim as np_ssim
 from ..gaussians4d.model import Gaussians4D
-from ..gaussians4d.render import composite, render_dynamic
+from ..gaussians4d.render import composite, premultiplied, render_dynamic
 from ..gaussians4d.slicing import CULL_THRESHOLD
 from ..gaussians4d.static_layer import StaticLayer
 from .training_views import DynamicScene
@@ -63,7 +63,7 @@ def composite_frame(model: Gaussians4D, scene: DynamicScene, i: int, i_static, K
 
     dev = K.device
     r = render_dynamic(model, float(scene.times[i]), scene.viewmats[i].to(dev), K, w, h, backend)
-    c, a = r["color"].clamp_min(0), r["alpha"].clamp(0, 1)
+    c, a = premultiplied(r["color"], r["alpha"])
     bg = static_frame(i_static, i, dev)
     return composite(c, a, bg).clamp(0, 1).cpu(), bg.cpu(), c.cpu(), a.cpu()
 

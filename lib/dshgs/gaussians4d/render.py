@@ -103,6 +103,15 @@ def render_joint(model: Gaussians4D, t: float, layer: StaticLayer, viewmat: Tens
             "means2d": meta["means2d"], "radii": meta["radii"][0, :m], "index": s["index"]}
 
 
+def premultiplied(color: Tensor, alpha: Tensor) -> tuple[Tensor, Tensor]:
+    """(c, a) that an 8-bit RGBA layer can hold: a in [0, 1] and 0 <= c <= a per channel.
+    Gaussian colours are only clamped below, so an over-bright splat can give c > a, a
+    straight colour over 1 that no PNG stores; clamping it here keeps the written render
+    equal to Eq. 7 of the written layers."""
+    a = alpha.clamp(0, 1)
+    return torch.minimum(color.clamp_min(0), a), a
+
+
 def composite(c_dyn: Tensor, a_dyn: Tensor, i_static: Tensor) -> Tensor:
     """Eq. 7: I = C_dyn + (1 - A_dyn) I_static ([H,W,3], premultiplied C_dyn)."""
     return c_dyn + (1.0 - a_dyn) * i_static

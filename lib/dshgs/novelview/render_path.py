@@ -77,7 +77,7 @@ def parse_times(spec: str, scene: HybridScene, n: int, path: str) -> list[float]
 def render_views(scene: HybridScene, viewmats, times: list[float], layer: str = "composite",
                  size: tuple[int, int] | None = None, backend: str = "auto"):
     """Yield uint8 [H,W,3] RGB per pose (viewmats [N,4,4] normalised world_to_camera)."""
-    from ..gaussians4d.render import composite, render_dynamic, render_static
+    from ..gaussians4d.render import composite, premultiplied, render_dynamic, render_static
 
     if layer not in LAYERS:
         raise DshgsError(f"--layer {layer!r}: use one of {', '.join(LAYERS)}")
@@ -93,7 +93,7 @@ def render_views(scene: HybridScene, viewmats, times: list[float], layer: str = 
             img = torch.full((h, w, 3), GREY)
         if layer in ("composite", "dynamic") and scene.dynamic is not None:
             d = render_dynamic(scene.dynamic, float(t), V, K, w, h, backend)
-            img = composite(d["color"].clamp_min(0), d["alpha"].clamp(0, 1), img).clamp(0, 1)
+            img = composite(*premultiplied(d["color"], d["alpha"]), img).clamp(0, 1)
         yield (img.cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
 
 

@@ -27,6 +27,9 @@ class SfmConfig:
     camera_model: str = param("auto", "`auto`: PINHOLE if K is known, else SIMPLE_RADIAL; or a COLMAP model",
                               choices=CAMERA_MODELS)
     refine_intrinsics: bool = param(False, "refine a known K too (a guessed K is refined unless that comes out bogus)")
+    focal_check: bool = param(True, "a refined guessed focal: profile bundle adjustment's cost over it "
+                              "(sfm/focal_profile.py); when the clip does not determine it (1-sigma over 10 %: "
+                              "the camera hardly turns) hold K at the guess and say so")
     poses: str = param("auto", "`auto`: known when the source has poses; `estimate`; `known`",
                        choices=("auto", "estimate", "known"))
     features: str = param("auto", "`sift` (COLMAP's); `xfeat` (mutual NN) or `xfeat-lighterglue`: learned, "

@@ -617,6 +617,24 @@ def _finish(mode, points_from, rec, w2c, frames, size, camera, spec, reg, log) -
                      fps=camera.get("fps"), registration=reg, normalization=norm)
 
 
+def sync_with_model(result: SfmResult) -> None:
+    """result's poses, camera description, reprojection statistics and normalisation from its
+    reconstruction, after the reconstruction changed."""
+    rec = result.reconstruction
+    poses = poses_by_name(rec)
+    names = [f.split("/")[-1] for f in result.frame_files]
+    result.world_to_camera = [poses.get(n) if T is not None else None
+                              for n, T in zip(names, result.world_to_camera)]
+    summary, per_image = reprojection_report(rec)
+    result.registration.update(summary)
+    result.registration["camera"].update(describe(next(iter(rec.cameras.values()))))
+    for row in result.registration.get("frames", []):
+        row.update(per_image.get(row["file"].split("/")[-1], {}))
+    points, _ = io.colmap_points(rec)
+    centers = np.array([-T[:3, :3].T @ T[:3, 3] for T in result.world_to_camera if T is not None])
+    result.normalization = scene_normalization(centers.reshape(-1, 3), points)
+
+
 def complete_poses(result: SfmResult) -> tuple[list[np.ndarray | None], list[str | None]]:
     """(a world_to_camera for every frame, how it was obtained: "sfm", "registered" or
     "interpolated"; see register.complete_poses)."""

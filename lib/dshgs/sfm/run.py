@@ -21,6 +21,7 @@ def run(inputs: dict[str, Path], out: Path, cfg: SfmConfig, ctx) -> dict:
     """Reconstruct, verify the masks, write the artifact into `out`; returns the counts."""
     from ..motion.twoview.config import ClassifyConfig
     from . import write_outputs
+    from .focal_profile import judge_focal
     from .reconstruction import split_timings
     from .verified import reconstruct_verified, write_masks
 
@@ -40,6 +41,8 @@ def run(inputs: dict[str, Path], out: Path, cfg: SfmConfig, ctx) -> dict:
     with tempfile.TemporaryDirectory(prefix="dshgs-sfm-") as work:
         res = reconstruct_verified(frames, camera, cfg, Path(work), dynamic_dir, id_maps, pairs, log,
                                    focal_init=focal, regions=regions)
+        attempts = res.report.get("focal_attempts") or [{}]
+        judge_focal(res.result, cfg, log, attempts[-1].get("focal_init_px"))
         counts = write_outputs(res.result, out)
     write_masks(out / "masks", res.masks)
     report, timings = split_timings(io.json_safe(res.report))  # timings to the manifest: files reproducible

@@ -101,8 +101,7 @@ def rerun_bundle_adjustment(res: SfmResult) -> dict:
     {"filtered_observations" (degenerate points removed first), "ba_seconds"}."""
     import pycolmap
 
-    from .colmap_model import poses_by_name, reprojection_report
-    from ..geometry.normalization import scene_normalization
+    from .reconstruction import sync_with_model
 
     rec = res.reconstruction
     # what the mapping did (_finish records it): a known K only with refine_intrinsics, a
@@ -139,14 +138,7 @@ def rerun_bundle_adjustment(res: SfmResult) -> dict:
     t0 = time.perf_counter()
     pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
     info = {"filtered_observations": int(filtered), "ba_seconds": round(time.perf_counter() - t0, 2)}
-    poses = poses_by_name(rec)
-    res.world_to_camera = [poses.get(name) if T is not None else None
-                           for name, T in zip(names_of(res), res.world_to_camera)]
-    summary, _ = reprojection_report(rec)
-    res.registration.update(summary)
-    points, _ = io.colmap_points(rec)
-    centers = np.array([-T[:3, :3].T @ T[:3, 3] for T in res.world_to_camera if T is not None])
-    res.normalization = scene_normalization(centers.reshape(-1, 3), points)
+    sync_with_model(res)
     return info
 
 

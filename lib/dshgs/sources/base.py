@@ -36,6 +36,10 @@ class SourceOptions:
     max_side: if set, frames are resized (cv2.INTER_AREA) so the longer side is at most
         max_side pixels; K is scaled by exactly the same per-axis factors.
     camera: which camera of a multi-camera layout (Waymo: 0 = front).
+    focal: the lens's focal length as a multiple of the frames' longer side (e.g. 0.6 for a
+        wide phone or dashcam lens, 1.2 for a normal one), for a source without intrinsics
+        (a video, a folder of frames): K gets it, with the principal point at the centre,
+        and counts as given. 04 says when a clip does not determine its focal and names this.
     """
 
     start: int = 0
@@ -43,6 +47,7 @@ class SourceOptions:
     stride: int = 1
     max_side: int | None = None
     camera: int = 0
+    focal: float | None = None
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any] | None) -> "SourceOptions":
@@ -70,6 +75,11 @@ class SourceOptions:
         _int("stride", self.stride, 1)
         _int("max_side", self.max_side, 2, allow_none=True)
         _int("camera", self.camera, 0)
+        if self.focal is not None:
+            ok = isinstance(self.focal, (int, float, np.integer, np.floating)) and not isinstance(self.focal, bool)
+            if not ok or not 0.05 <= float(self.focal) <= 20.0:
+                raise DshgsError(f"source.focal={self.focal!r} must be a number in [0.05, 20]: the "
+                                 "focal length as a multiple of the longer side (0.6: a wide lens)")
         if self.end is not None and self.end <= self.start:
             raise DshgsError(f"source.end={self.end} must be greater than "
                              f"source.start={self.start}")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..errors import DshgsError
 from ..io import write_image, write_json
 from .base import Source, guess_K
 
@@ -28,6 +29,14 @@ def ingest(source: Source, out_dir: Path, progress: bool = True) -> dict:
     """
     from tqdm.auto import tqdm
 
+    K, K_source = (source.K, "source") if source.K is not None else (
+        guess_K(source.width, source.height), "guess")
+    focal = source.options.focal
+    if focal is not None:
+        if source.K is not None:
+            raise DshgsError(f"source.focal={focal}: {source.root} gives its own intrinsics (K); "
+                             "drop source.focal (it is for sources without them)")
+        K, K_source = guess_K(source.width, source.height, float(focal)), "source"
     out_dir = Path(out_dir)
     frames = out_dir / "frames"
     frames.mkdir(parents=True, exist_ok=True)
@@ -35,8 +44,6 @@ def ingest(source: Source, out_dir: Path, progress: bool = True) -> dict:
                   dynamic_ncols=True, leave=False):
         write_image(frames / f"{i:05d}.png", source.read_frame(i))
 
-    K, K_source = (source.K, "source") if source.K is not None else (
-        guess_K(source.width, source.height), "guess")
     distortion = getattr(source, "distortion", None)
     write_json(out_dir / "camera.json", {
         "width": source.width,

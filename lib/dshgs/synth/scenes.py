@@ -16,7 +16,7 @@ Hard cases for the motion classifier (motion-notes.md), same room and light:
             epipolar lines (a two-view test cannot see it); the orbiter moves as usual.
   parallax  the camera dollies sideways without turning, 2.5 m past two small static blocks
             ("rocks") that sweep across the view (strong parallax); only the orbiter moves.
-  street    a wide lens (focal 0.67 x the width, ~74 deg) driving 10 m straight down the
+  street    a wide lens (focal 0.67 x the width, ~74 deg) driving 10 m down the
             room, the static boxes parked along it: a car ahead drives away in the camera's
             lane (its motion is along the epipolar lines through the epipole at the image
             centre) and a car in the other lane comes towards the camera.
@@ -251,9 +251,15 @@ def _dolly_camera(s: float) -> np.ndarray:
 
 def _street_camera(s: float) -> np.ndarray:
     """Driving 10 m forward along y at 1.3 m height in the right lane, looking ahead and a
-    little down, with a slight sway (a real car is not on rails)."""
+    little down, with a slight sway (a real car is not on rails): 0.15 m sideways, and the
+    car's heading follows its path as a car's does (yaw atan(dx/dy), +-2.7 deg). A camera
+    that never turns would leave its focal undetermined (sfm/focal_profile.py)."""
     eye = np.array([1.2 + 0.15 * np.sin(np.pi * s), -13.0 + 10.0 * s, 1.3])
-    return look_at(eye, eye + np.array([-0.05, 10.0, -0.8]))
+    yaw = np.arctan2(0.15 * np.pi * np.cos(np.pi * s), 10.0)  # heading from +y towards +x
+    c, si = np.cos(yaw), np.sin(yaw)
+    ahead = np.array([-0.05, 10.0, -0.8])
+    look = np.array([c * ahead[0] + si * ahead[1], -si * ahead[0] + c * ahead[1], ahead[2]])
+    return look_at(eye, eye + look)
 
 
 def _street_cars(rng: np.random.Generator, table: np.ndarray, s: np.ndarray) -> list[Box]:

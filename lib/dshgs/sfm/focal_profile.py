@@ -43,7 +43,8 @@ PROFILE_MAX_ITERATIONS = 50
 class FocalProfile:
     """focal_px: the adjusted focal; rel_sigma: its 1-sigma relative uncertainty (inf: the
     cost does not rise); determined: rel_sigma <= REL_SIGMA_MAX; rows: per step
-    {"scale", "focal_px", "sse", "delta_chi2"}; noise_px: the observations' rms error."""
+    {"scale", "focal_px", "sse", "delta_chi2"}; noise_px: the observations' rms error;
+    model: the model adjusted with its focal free (the profile's centre)."""
 
     focal_px: float
     rel_sigma: float
@@ -51,6 +52,7 @@ class FocalProfile:
     noise_px: float
     rows: list[dict] = field(default_factory=list)
     seconds: float = 0.0
+    model: pycolmap.Reconstruction | None = field(default=None, repr=False)
 
     def summary(self) -> dict:
         return {"focal_px": round(self.focal_px, 3),
@@ -71,14 +73,16 @@ def _sse(rec: pycolmap.Reconstruction) -> tuple[float, int]:
     return float(np.sum(e.astype(np.float64) ** 2)), int(e.size)
 
 
-def _adjust_with_focal(rec: pycolmap.Reconstruction, focal: float, num_threads: int) -> None:
-    """Bundle adjustment of `rec` in place, its (one shared) camera's focal held at `focal`."""
+def _adjust_with_focal(rec: pycolmap.Reconstruction, focal: float | None, num_threads: int) -> None:
+    """Bundle adjustment of `rec` in place, its (one shared) camera's focal held at `focal`
+    (None: refined with the rest)."""
     cam = next(iter(rec.cameras.values()))
-    params = np.array(cam.params, np.float64)
-    params[list(cam.focal_length_idxs())] = focal
-    cam.params = params
+    if focal is not None:
+        params = np.array(cam.params, np.float64)
+        params[list(cam.focal_length_idxs())] = focal
+        cam.params = params
     opts = pycolmap.BundleAdjustmentOptions()
-    opts.refine_focal_length = False
+    opts.refine_focal_length = focal is None
     opts.refine_extra_params = bool(len(cam.extra_params_idxs()))
     opts.refine_principal_point = False
     opts.print_summary = False
@@ -97,8 +101,13 @@ def _adjust_with_focal(rec: pycolmap.Reconstruction, focal: float, num_threads: 
 
 def profile_focal(rec: pycolmap.Reconstruction, steps=STEPS, num_threads: int = 1,
                   log: logging.Logger | None = None) -> FocalProfile:
-    """The focal profile of an adjusted model `rec` (one shared camera; `rec` is not changed)."""
+    """The focal profile of model `rec` (one shared camera; `rec` is not changed). The model
+    is first adjusted with its focal free (frames registered after mapping carry only their
+    PnP poses, so the mapper's model is not yet at the cost's minimum); that model is the
+    profile's `model`."""
     t0 = time.perf_counter()
+    rec = pycolmap.Reconstruction(rec)
+    _adjust_with_focal(rec, None, num_threads)
     cam = next(iter(rec.cameras.values()))
     f0 = float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
     sse0, n_obs = _sse(rec)
@@ -121,7 +130,7 @@ def profile_focal(rec: pycolmap.Reconstruction, steps=STEPS, num_threads: int = 
     curvature = float(np.polyfit(x, y, 2)[0])
     rel_sigma = 1.0 / math.sqrt(curvature) if curvature > 0 else math.inf
     prof = FocalProfile(f0, rel_sigma, rel_sigma <= REL_SIGMA_MAX, math.sqrt(sse0 / max(n_obs, 1)),
-                        rows, time.perf_counter() - t0)
+                        rows, time.perf_counter() - t0, rec)
     if log:
         log.info("04_sfm: focal profile: %s; delta chi2 %s at x %s (%.1f s)", prof.describe(),
                  " / ".join(f"{r['delta_chi2']:.3g}" for r in rows),
@@ -147,6 +156,9 @@ def judge_focal(result, cfg, log: logging.Logger, focal_guess: float | None) -> 
     info = {"source": "estimated" if prof.determined else "guessed", **prof.summary()}
     cam = next(iter(rec.cameras.values()))
     side = float(max(cam.width, cam.height))
+    # the model adjusted as a whole (the profile's centre): frames registered after mapping
+    # are refined with the rest
+    result.reconstruction = rec = prof.model
     if not prof.determined and focal_guess:
         _adjust_with_focal(rec, float(focal_guess), max(1, int(cfg.num_threads or 1)))
         info["held_at_px"] = round(float(focal_guess), 3)
@@ -157,10 +169,10 @@ def judge_focal(result, cfg, log: logging.Logger, focal_guess: float | None) -> 
                "wide phone or dashcam lens) when it is known")
         log.warning("04_sfm: %s", msg)
         result.registration.setdefault("warnings", []).append(msg)
-        sync_with_model(result)
     elif prof.determined:
         log.info("04_sfm: focal estimated: %s (%.2f x the longer side)", prof.describe(),
                  prof.focal_px / side)
+    sync_with_model(result)
     cam_info["focal"] = info
     return info
 

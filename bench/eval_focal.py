@@ -2,8 +2,14 @@
 known lens, given to the pipeline as a plain folder of frames (no intrinsics), run through
 04_sfm; the recovered cameras against the exact ground truth.
 
-    .venv/bin/python bench/eval_focal.py                        # street at 0.6 / 0.8, courtyard at 0.6
+    .venv/bin/python bench/eval_focal.py                        # street at 0.6 / 0.8, courtyard at 0.6, fox, kitti
     .venv/bin/python bench/eval_focal.py --cases street:0.6 --frames 24
+    .venv/bin/python bench/eval_focal.py --cases fox kitti     # real: $DSHGS_DATA's fox and KITTI frames
+
+Real cases (fox: 50 photos around an object, 480 px; KITTI: the 4 shared frames of sequence
+06, 480 px) run twice: intrinsics withheld (the images alone) and given (`source.focal` at
+the true focal, principal point at the centre); the ask is the focal within 5 % and the
+rotation error within 1.5 x of the run given it.
 
 Per case: frames registered (and how: cameras.json's pose_source and confidence), K_source,
 the focal error (04's K against the truth) and 03's self-calibrated focal, rotation error
@@ -24,7 +30,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH_TIMEOUT_S = 3600
-CASES = ("street:0.6", "street:0.8", "courtyard:0.6")
+CASES = ("street:0.6", "street:0.8", "courtyard:0.6", "fox", "kitti")
+DATA = Path(os.environ.get("DSHGS_DATA", ROOT.parent / "shared" / "data"))
 
 
 def dshgs(*args: str) -> None:
@@ -62,8 +69,73 @@ def run_case(scene: str, focal: float, frames: int, size: str, work: Path) -> di
             "interpolated": srcs.count("interpolated"), "weak": conf.count("weak"),
             "K_source": est.get("K_source"), "focal_true_px": f_true, "focal_px": float(est["K"][0][0]),
             "focal_rel_err": float(est["K"][0][0]) / f_true - 1.0,
+            "focal_rel_sigma": _focal_info(store, name).get("rel_sigma"),
             "focal_03_px": calib.get("focal"), "focal_03_reason": calib.get("reason"),
             "rot_err_deg": err["rot_err_deg"], "ate_rel": err["ate_rel"], "seconds_01_04": round(seconds, 1)}
+
+
+def _focal_info(store: Path, name: str) -> dict:
+    """registration.json's camera.focal (the focal profile; {} when the focal was given)."""
+    from dshgs import io
+
+    reg = io.read_json(artifact(store, name, "04_sfm") / "registration.json")
+    return reg.get("camera", {}).get("focal") or {}
+
+
+def real_case(which: str, work: Path) -> dict:
+    """fox or kitti, withheld and given: focal error, rotation error, ATE, seconds."""
+    import numpy as np
+
+    from dshgs import io
+    from dshgs.eval.pose import pose_errors
+    from dshgs.match.accuracy import kitti_world_to_camera
+
+    src = work / f"{which}_frames"
+    src.mkdir(parents=True, exist_ok=True)
+    if which == "fox":
+        root = DATA / "fox"
+        if not (root / "transforms.json").is_file():
+            return {"scene": which, "skipped": f"{root} absent (set DSHGS_DATA)"}
+        tj = io.read_json(root / "transforms.json")
+        c2w = {Path(f["file_path"]).stem: np.asarray(f["transform_matrix"]) for f in tj["frames"]}
+        for p in sorted((root / "images").glob("*.jpg")):
+            shutil.copy(p, src / p.name)
+        gl_to_cv = np.diag([1.0, -1.0, -1.0, 1.0])
+        names = sorted(p.stem for p in src.iterdir())
+        gt = [np.linalg.inv(c2w[n] @ gl_to_cv) for n in names]
+        f_ratio = float(tj["fl_x"]) / max(float(tj["w"]), float(tj["h"]))
+    else:
+        root = DATA / "kitti06"
+        if not (root / "06.txt").is_file():
+            return {"scene": which, "skipped": f"{root} absent (set DSHGS_DATA)"}
+        poses = np.loadtxt(root / "06.txt")
+        ks = (12, 13, 14, 17)
+        for k in ks:
+            shutil.copy(root / f"kitti06-{k}-color.png", src / f"{k:05d}.png")
+        gt = [kitti_world_to_camera(poses[k]) for k in ks]
+        f_ratio = 707.0912 / 1226.0
+    out = {"scene": which, "frames": len(gt), "focal_true_x_side": round(f_ratio, 4)}
+    store = work / "art"
+    for how, extra in (("withheld", ()), ("given", ("--set", f"source.focal={f_ratio:.6f}"))):
+        name = f"{which}-{how}"
+        t0 = time.perf_counter()
+        dshgs("run", str(src), "--name", name, "--artifacts", str(store), "--until", "04_sfm", *extra)
+        seconds = time.perf_counter() - t0
+        est = io.read_json(artifact(store, name, "04_sfm") / "cameras.json")
+        by_name = {Path(f["file"]).name: f["world_to_camera"] for f in est["frames"]}
+        err = pose_errors([f["world_to_camera"] for f in est["frames"]], gt)
+        side = max(est["width"], est["height"])
+        focal = _focal_info(store, name)
+        out[how] = {"K_source": est.get("K_source"), "focal_x_side": round(est["K"][0][0] / side, 4),
+                    "focal_rel_err": est["K"][0][0] / side / f_ratio - 1.0,
+                    "focal_rel_sigma": focal.get("rel_sigma"), "focal_determined": focal.get("determined"),
+                    "registered_sfm": [f.get("pose_source") for f in est["frames"]].count("sfm"),
+                    "rot_err_deg": err["rot_err_deg"], "ate_rel": err["ate_rel"],
+                    "seconds_01_04": round(seconds, 1), "frames_posed": len(by_name)}
+        print(json.dumps({"case": name, **out[how]}), flush=True)
+    out["rot_err_ratio_withheld_vs_given"] = (out["withheld"]["rot_err_deg"] /
+                                             max(out["given"]["rot_err_deg"], 1e-9))
+    return out
 
 
 def main() -> int:
@@ -73,9 +145,12 @@ def main() -> int:
     ap.add_argument("--size", default="384x216")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "focal.json"))
     a = ap.parse_args()
-    rows = []
+    rows, real = [], []
     with tempfile.TemporaryDirectory(prefix="dshgs-focal-") as tmp:
         for case in a.cases:
+            if ":" not in case:
+                real.append(real_case(case, Path(tmp) / case))
+                continue
             scene, focal = case.split(":")
             r = run_case(scene, float(focal), a.frames, a.size, Path(tmp))
             print(json.dumps(r), flush=True)
@@ -85,8 +160,17 @@ def main() -> int:
               "value": f"{100 * r['focal_rel_err']:+.1f}% / {r['rot_err_deg']:.2f}",
               "notes": f"K {r['K_source']}, ATE {100 * r['ate_rel']:.2f}%, {r['registered_sfm']}+"
                        f"{r['registered_after']} registered, {r['interpolated']} interpolated"} for r in rows]
+    for r in real:
+        for how in ("withheld", "given"):
+            if how in r:
+                w = r[how]
+                table.append({"stage": "04_sfm", "backend": "sift", "case": f"{r['scene']} ({r['frames']} frames), K {how}",
+                              "seconds": w["seconds_01_04"], "metric": "focal err / rot deg",
+                              "value": f"{100 * w['focal_rel_err']:+.1f}% / {w['rot_err_deg']:.2f}",
+                              "notes": f"K {w['K_source']}, ATE {100 * w['ate_rel']:.2f}%, "
+                                       f"{w['registered_sfm']}/{r['frames']} by SfM"})
     Path(a.out).write_text(json.dumps({"what": __doc__.splitlines()[0], "date": time.strftime("%Y-%m-%d %H:%M"),
-                                       "cpus": os.cpu_count(), "cases": rows, "table_rows": table}, indent=1) + "\n")
+                                       "cpus": os.cpu_count(), "cases": rows, "real": real, "table_rows": table}, indent=1) + "\n")
     return 0
 
 

@@ -332,7 +332,7 @@ def test_ingest_scene_writes_frames_camera_and_source(tmp_path):
     assert cam["frame_names"] == ["00000", "00002"]
     meta = json.loads((out / "source.json").read_text())
     assert meta["kind"] == "scene" and meta["root"] == str((tmp_path / "scene").resolve())
-    assert meta["options"] == {"start": 0, "end": None, "stride": 2, "max_side": 20, "camera": 0}
+    assert meta["options"] == {"start": 0, "end": None, "stride": 2, "max_side": 20, "camera": 0, "focal": None}
     assert meta["native_size"] == [40, 24]
 
 

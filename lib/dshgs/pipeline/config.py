@@ -20,8 +20,8 @@ from ..errors import DshgsError
 from .loader import StageModule, load_stage
 
 SOURCE = "source"
-SOURCE_PARAMS = {"start": 0, "end": None, "stride": 1, "max_side": None, "camera": 0}
-SOURCE_TYPES = {"end": 100, "max_side": 480}  # the type (and an example) of the params whose default is None
+SOURCE_PARAMS = {"start": 0, "end": None, "stride": 1, "max_side": None, "camera": 0, "focal": None}
+SOURCE_TYPES = {"end": 100, "max_side": 480, "focal": 0.6}  # the type (and an example) of the params whose default is None
 TOP_KEYS = {"version", "stages", "source", "profiles", "datasets", "default_profile"}
 STAGE_KEYS = {"needs", "params", "resources"}
 RESOURCE_KEYS = {"cpus", "mem_gb", "gpus", "timeout_min", "partition", "account"}

@@ -551,3 +551,22 @@ def test_two_sources_under_one_derived_name_are_refused(tmp_path):
         check_same_source("libby", folder, latest, named=False)
     msg = str(e.value)
     assert "libby.mp4" in msg and str(folder) in msg and "--name" in msg and "\n" not in msg
+
+
+def test_source_focal_gives_a_video_without_intrinsics_its_lens(tmp_path):
+    folder = tmp_path / "clip"
+    folder.mkdir()
+    for i, img in enumerate(_images(2, 24, 40, seed=4)):
+        io.write_image(folder / f"{i:03d}.png", img)
+    ingest(open_source(folder, {"focal": 0.6, "max_side": 20}), tmp_path / "a", progress=False)
+    cam = json.loads((tmp_path / "a" / "camera.json").read_text())
+    # 0.6 x the longer side of the kept frames (20 px), principal point at the centre: given
+    assert cam["K"] == [[12.0, 0.0, 10.0], [0.0, 12.0, 6.0], [0.0, 0.0, 1.0]]
+    assert cam["K_source"] == "source"
+    with pytest.raises(DshgsError, match=r"source.focal=0 must be a number in \[0.05, 20\]"):
+        SourceOptions.from_dict({"focal": 0})
+    # a source with its own K: the option is refused before anything is written
+    make_waymo(tmp_path / "016")
+    with pytest.raises(DshgsError, match="gives its own intrinsics"):
+        ingest(open_source(tmp_path / "016", {"focal": 0.6}), tmp_path / "b", progress=False)
+    assert not (tmp_path / "b" / "frames").exists()

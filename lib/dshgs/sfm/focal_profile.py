@@ -37,6 +37,7 @@ STEPS = (0.86, 0.93, 1.075, 1.16)
 # +-10 % moves a 480-px frame's corner by over 20 px at the edge of a wide view
 REL_SIGMA_MAX = 0.10
 PROFILE_MAX_ITERATIONS = 50
+MIN_POINTS = 20  # fewer points seen twice: nothing to profile (the focal is not determined)
 
 
 @dataclass
@@ -88,7 +89,7 @@ def _adjust_with_focal(rec: pycolmap.Reconstruction, focal: float | None, num_th
     opts.print_summary = False
     so = opts.ceres.solver_options
     so.max_num_iterations = PROFILE_MAX_ITERATIONS
-    so.function_tolerance = 1e-8
+    so.function_tolerance = 1e-7  # delta chi2 needs a few digits of a cost of thousands
     so.num_threads = num_threads
     config = pycolmap.BundleAdjustmentConfig()
     for image in rec.images.values():
@@ -107,8 +108,14 @@ def profile_focal(rec: pycolmap.Reconstruction, steps=STEPS, num_threads: int = 
     profile's `model`."""
     t0 = time.perf_counter()
     rec = pycolmap.Reconstruction(rec)
-    _adjust_with_focal(rec, None, num_threads)
+    # a point seen once constrains nothing (and Ceres' bundle adjuster refuses it)
+    for pid in [pid for pid, pt in rec.points3D.items() if pt.track.length() < 2]:
+        rec.delete_point3D(pid)
     cam = next(iter(rec.cameras.values()))
+    if rec.num_points3D() < MIN_POINTS:
+        f = float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
+        return FocalProfile(f, math.inf, False, 0.0, [], time.perf_counter() - t0, rec)
+    _adjust_with_focal(rec, None, num_threads)
     f0 = float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
     sse0, n_obs = _sse(rec)
     n_reg = sum(1 for im in rec.images.values() if im.has_pose)

@@ -138,6 +138,26 @@ def real_case(which: str, work: Path) -> dict:
     return out
 
 
+def table_rows(rows: list[dict], real: list[dict]) -> list[dict]:
+    """bench/results/README.md rows: the focal error (%) as the value, rotation and ATE in notes."""
+    out = [{"stage": "04_sfm", "backend": "sift", "case": f"synth {r['scene']} f={r['focal_x_width']}w "
+            f"{r['frames']}x{r['size']}, K unknown", "seconds": r["seconds_01_04"], "metric": "focal error %",
+            "value": round(100 * r["focal_rel_err"], 2),
+            "notes": f"K {r['K_source']}, rot {r['rot_err_deg']:.2f} deg, ATE {100 * r['ate_rel']:.2f}%, "
+                     f"{r['registered_sfm']}+{r['registered_after']} registered, {r['interpolated']} interpolated"}
+           for r in rows]
+    for r in real:
+        for how in ("withheld", "given"):
+            if how in r:
+                w = r[how]
+                out.append({"stage": "04_sfm", "backend": "sift", "case": f"{r['scene']} ({r['frames']} frames), K {how}",
+                            "seconds": w["seconds_01_04"], "metric": "focal error %",
+                            "value": round(100 * w["focal_rel_err"], 2),
+                            "notes": f"K {w['K_source']}, rot {w['rot_err_deg']:.2f} deg, ATE {100 * w['ate_rel']:.2f}%, "
+                                     f"{w['registered_sfm']}/{r['frames']} by SfM"})
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", nargs="+", default=list(CASES), help="scene:focal (x the width)")
@@ -155,20 +175,7 @@ def main() -> int:
             r = run_case(scene, float(focal), a.frames, a.size, Path(tmp))
             print(json.dumps(r), flush=True)
             rows.append(r)
-    table = [{"stage": "04_sfm", "backend": "sift", "case": f"synth {r['scene']} f={r['focal_x_width']}w "
-              f"{r['frames']}x{r['size']}, K unknown", "seconds": r["seconds_01_04"], "metric": "focal err / rot deg",
-              "value": f"{100 * r['focal_rel_err']:+.1f}% / {r['rot_err_deg']:.2f}",
-              "notes": f"K {r['K_source']}, ATE {100 * r['ate_rel']:.2f}%, {r['registered_sfm']}+"
-                       f"{r['registered_after']} registered, {r['interpolated']} interpolated"} for r in rows]
-    for r in real:
-        for how in ("withheld", "given"):
-            if how in r:
-                w = r[how]
-                table.append({"stage": "04_sfm", "backend": "sift", "case": f"{r['scene']} ({r['frames']} frames), K {how}",
-                              "seconds": w["seconds_01_04"], "metric": "focal err / rot deg",
-                              "value": f"{100 * w['focal_rel_err']:+.1f}% / {w['rot_err_deg']:.2f}",
-                              "notes": f"K {w['K_source']}, ATE {100 * w['ate_rel']:.2f}%, "
-                                       f"{w['registered_sfm']}/{r['frames']} by SfM"})
+    table = table_rows(rows, real)
     Path(a.out).write_text(json.dumps({"what": __doc__.splitlines()[0], "date": time.strftime("%Y-%m-%d %H:%M"),
                                        "cpus": os.cpu_count(), "cases": rows, "real": real, "table_rows": table}, indent=1) + "\n")
     return 0

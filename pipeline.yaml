@@ -29,7 +29,10 @@ stages:
     resources: {cpus: 4, mem_gb: 16, gpus: 1, timeout_min: 240}
 
 profiles:
-  cpu: {}               # the defaults: small and fast, what this repository's CPU-only CI and demo run
+  cpu:                  # the defaults: small and fast, what this repository's CPU-only CI and demo run
+    # 03: no motion from wrong matches (issue 41; stages/03_classify/README.md): judged across
+    # the image structure, a threshold per motion bin, evidence from two independent pairs
+    03_classify: {aperture_frac: 0.006, motion_bins: 5, min_evidence_pairs: 2}
   paper:                # the paper's settings (§3.1, §3.3)
     source: {max_side: 1000000}    # no resize: the source's full resolution (the cpu profile: 480 px)
     01_sam2: {points_per_side: 64}

@@ -65,6 +65,34 @@ def test_sampson_distance_rectified_stereo_is_half_the_vertical_disparity_over_s
                                atol=1e-9)
 
 
+def test_sampson_distance_across_the_image_structure_only():
+    """Rectified stereo (epipolar lines = rows). A point on horizontal stripes (measured
+    across them, vertically) keeps its vertical offset; on vertical stripes (measured only
+    horizontally) the same offset is along the stripes, unmeasured, and shrinks by
+    sqrt(floor). The identity gives the plain distance; so does the homography's."""
+    Kq = np.array([[400.0, 0, 200], [0, 400.0, 150], [0, 0, 1]])
+    F = ep.fundamental_from_essential(ep.essential_from_pose(np.eye(3), [1.0, 0, 0]), Kq)
+    a = np.array([[10.0, 20.0], [100.0, 50.0]])
+    b = a + np.array([[5.0, 3.0], [-4.0, 3.0]])
+    plain = ep.sampson_distance(F, a, b)
+    eye = np.broadcast_to(np.eye(2), (2, 2, 2))
+    np.testing.assert_allclose(ep.sampson_distance(F, a, b, eye, eye), plain, atol=1e-12)
+    q = 0.01
+    horizontal_stripes = np.diag([q, 1.0])  # intensity varies along y: y is measured
+    vertical_stripes = np.diag([1.0, q])    # varies along x only: y is not
+    W = np.stack([horizontal_stripes, vertical_stripes])
+    d = ep.sampson_distance(F, a, b, W, W)
+    assert d[0] == pytest.approx(plain[0])
+    assert d[1] == pytest.approx(plain[1] * np.sqrt(q))
+    H = np.eye(3)
+    e = ep.homography_transfer_error(H, a, b, W)
+    np.testing.assert_allclose(e, [np.hypot(5.0 * np.sqrt(q), 3.0), np.hypot(4.0, 3.0 * np.sqrt(q))])
+    np.testing.assert_allclose(ep.homography_transfer_error(H, a, b, eye),
+                               ep.homography_transfer_error(H, a, b))
+    with pytest.raises(DshgsError, match="infoA"):
+        ep.sampson_distance(F, a, b, np.eye(2), None)
+
+
 @pytest.mark.parametrize("method", ["magsac", "ransac"])
 def test_essential_recovers_pose_and_flags_the_outliers(method):
     rng = np.random.default_rng(1)

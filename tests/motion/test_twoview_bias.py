@@ -92,7 +92,8 @@ def test_the_bias_set_vetoes_a_low_ratio_unless_turned_off():
 
     from dshgs.motion.twoview import decide
 
-    d = SimpleNamespace(pairs_used=4, n_all=200, n_cons=20, density_rel=0.1, ratio=0.1)
+    d = SimpleNamespace(pairs_used=4, pairs_inconsistent=4, evidence_pairs=2, n_all=200, n_cons=20,
+                        density_rel=0.1, ratio=0.1)
     p = configure(ClassifyConfig, **{"criterion": "ratio"})
     assert decide(d, False, p)[0] == "dynamic"
     verdict, why = decide(d, True, p)

@@ -1,4 +1,6 @@
 """Eq. 1 on hand-made matches and masks: exact densities, ratios and verdicts."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -51,6 +53,9 @@ def test_density_and_ratio_exact_over_two_pairs():
     assert d[1].ratio == pytest.approx(5 / 7)
     assert d[2].ratio == pytest.approx(1 / 6)
     assert (d[1].pairs_used, d[1].n_all, d[1].n_cons) == (2, 7, 5)
+    # inconsistent matches: inst 1 in pair (0,1) only, inst 2 in both
+    assert (d[1].pairs_inconsistent, d[2].pairs_inconsistent) == (1, 2)
+    assert (d[1].evidence_pairs, d[2].evidence_pairs) == (1, 2)  # (0, 1) and (1, 2) touch
 
 
 def test_instance_absent_from_a_frame_is_averaged_over_the_pairs_where_it_is_seen():
@@ -68,7 +73,7 @@ def test_instance_absent_from_a_frame_is_averaged_over_the_pairs_where_it_is_see
 def test_verdicts_per_criterion():
     from dshgs.motion.twoview.density import InstanceDensity
 
-    moving = InstanceDensity(1, 0.001, 0.05, 0.1, 4, 40, 4)
+    moving = InstanceDensity(1, 0.001, 0.05, 0.1, 4, 40, 4, pairs_inconsistent=4, evidence_pairs=2)
     textureless = InstanceDensity(2, 0.0001, 0.01, 1.0, 4, 3, 3)  # few matches, all fine
     textured_static = InstanceDensity(3, 0.02, 1.2, 0.95, 4, 400, 380)
     for crit, expect in {
@@ -86,6 +91,27 @@ def test_verdicts_per_criterion():
                   ClassifyConfig())[0] == "undecided"
 
 
+def test_a_low_ratio_from_one_flow_is_no_verdict():
+    """36 of 40 matches inconsistent, but from pairs that overlap in time (one chained flow's
+    failure, as the near floor of the synth still scene): with min_evidence_pairs=2 (the cpu
+    profile) undecided under ratio and both; from two disjoint pairs it is evidence; the
+    library default 1 takes any."""
+    from dshgs.motion.twoview.density import InstanceDensity, independent_pairs
+
+    assert independent_pairs([(30, 35), (31, 36), (32, 37)]) == 1
+    assert independent_pairs([(0, 5), (5, 10), (1, 6)]) == 2  # touching at a frame is apart
+    assert independent_pairs([(6, 1), (0, 2), (2, 4), (4, 6)]) == 3
+    assert independent_pairs([]) == 0
+    one = InstanceDensity(1, 0.001, 0.05, 0.1, 3, 40, 4, pairs_inconsistent=3, evidence_pairs=1)
+    two = dataclasses.replace(one, evidence_pairs=2)
+    for crit in ("ratio", "both"):
+        p = configure(ClassifyConfig, **{"criterion": crit, "min_evidence_pairs": 2})
+        verdict, why = decide(one, False, p)
+        assert verdict == "undecided" and "min_evidence_pairs" in why, why
+        assert decide(two, False, p)[0] == "dynamic"
+        assert decide(one, False, dataclasses.replace(p, min_evidence_pairs=1))[0] == "dynamic"
+
+
 def test_ratio_upper_bound_is_the_wilson_bound():
     from dshgs.motion.twoview.classify import ratio_upper
 
@@ -98,7 +124,8 @@ def test_ratio_upper_bound_is_the_wilson_bound():
     from dshgs.motion.twoview.density import InstanceDensity
 
     assert decide(InstanceDensity(1, 0.0, 0.0, 22 / 51, 2, 51, 22), False, p)[0] == "static"
-    assert decide(InstanceDensity(1, 0.0, 0.0, 0.3, 2, 510, 153), False, p)[0] == "dynamic"
+    assert decide(InstanceDensity(1, 0.0, 0.0, 0.3, 2, 510, 153, pairs_inconsistent=2,
+                                  evidence_pairs=2), False, p)[0] == "dynamic"
 
 
 def test_low_ratio_pools_the_least_consistent_observations():

@@ -106,6 +106,10 @@ def test_fine_masks_shrink_towards_the_instance_ratio():
     stat = fine_masks([ids], [[(pts, np.ones(3, bool))]], 2, lambda t: img, (1.0, 1.0),
                       shrink=1.0, **kw)[0][0]
     assert not stat.any()
+    # an instance without replicated evidence (classify's min_evidence_pairs) stays static
+    none = fine_masks([ids], [[(pts, np.zeros(3, bool))]], 2, lambda t: img, (1.0, 1.0),
+                      shrink=1.0, evidenced=np.zeros(2, bool), **kw)[0][0]
+    assert not none.any()
 
 
 def test_check_params_rejects_out_of_range_thresholds():

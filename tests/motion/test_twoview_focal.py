@@ -76,7 +76,8 @@ def _scene(f=222.0, T=5, seed=0, wrong_uncertain=0):
 def test_unknown_K_self_calibrates_and_classifies():
     ids, pairs = _scene()
     res = classify_sequence(ids, pairs, None, K_known=False, frame_size=(W, H),
-                            cfg=configure(ClassifyConfig, **{"bias": "none", "candidates": "instances", "refine": "none"}))
+                            cfg=configure(ClassifyConfig, **{"bias": "none", "candidates": "instances",
+                                                             "refine": "none", "aperture_frac": 0.0}))
     assert res.focal is not None and abs(res.focal["focal"] / 222.0 - 1) < 0.08
     assert "self-calibrated focal" in res.notes[0]
     assert res.dynamic == {2}
@@ -88,7 +89,7 @@ def test_uncertain_matches_are_not_evidence_of_motion():
     ids, pairs = _scene(wrong_uncertain=420)
     kw = dict(K_known=True, frame_size=(W, H))
     K = np.array([[222.0, 0, W / 2], [0, 222.0, H / 2], [0, 0, 1]])
-    base = {"bias": "none", "candidates": "instances", "refine": "none"}
+    base = {"bias": "none", "candidates": "instances", "refine": "none", "aperture_frac": 0.0}
     assert classify_sequence(ids, pairs, K, cfg=configure(ClassifyConfig, **base), **kw).dynamic == {2}
     assert classify_sequence(ids, pairs, K, cfg=configure(ClassifyConfig, **{**base, "min_certainty": 0.0}),
                              **kw).dynamic == {1, 2}

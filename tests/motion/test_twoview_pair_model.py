@@ -84,3 +84,25 @@ def test_parallax_quantile_tolerates_static_parallax_on_homography_pairs():
     assert abs(tol.stats["threshold_px"] - 1.5 * np.quantile(h, 0.7)) < 1e-9
     assert plain.consistent[static].mean() < 0.8 and tol.consistent[static].mean() > 0.85
     assert tol.consistent[movers].sum() == 0
+
+
+def test_motion_bins_only_widen_where_the_image_moves_most():
+    """Static matches whose noise grows with their image motion (a dense matcher on the
+    near floor): with one threshold the fastest ones are called inconsistent; a threshold
+    per motion bin, never under the pair's, accepts them and still rejects the movers."""
+    a, b, rng = _scene(_yaw(2.0), np.array([0.4, 0.05, 0.1]), n=2000)
+    disp = np.linalg.norm(b - a, axis=1)
+    fast = disp > np.quantile(disp, 0.8)
+    b = b + rng.normal(0, 1, b.shape) * np.where(fast, 0.4, 0.05)[:, None]
+    movers = np.arange(0, 2000, 10)
+    b[movers] += np.array([0.0, 10.0])
+    static = np.setdiff1d(np.arange(2000), movers)
+    one = fit_pair_model(a, b, K, threshold_px=1.5)
+    binned = fit_pair_model(a, b, K, threshold_px=1.5, motion_bins=5)
+    assert one.kind == binned.kind == "essential"
+    rows = binned.stats["threshold_px_by_motion"]
+    assert len(rows) == 5 and min(r["threshold_px"] for r in rows) >= binned.stats["threshold_px"]
+    fs = np.intersect1d(static, np.flatnonzero(fast))
+    assert binned.consistent[fs].mean() > one.consistent[fs].mean() + 0.1
+    assert binned.consistent[static].mean() >= one.consistent[static].mean()
+    assert binned.consistent[movers].mean() < 0.1

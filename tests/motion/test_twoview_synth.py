@@ -7,6 +7,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 
 from dshgs import synth
 
@@ -50,3 +51,29 @@ def test_a_clear_sky_in_a_still_scene_is_never_dynamic(tmp_path):
     few matches on the sky is no evidence of motion: not one dynamic pixel."""
     _, dyn = _run("openair", tmp_path)
     assert dyn == 0, f"{dyn} dynamic pixels on the open-air still scene"
+
+
+@pytest.mark.parametrize("scene", ["openair", "still"])
+def test_the_pipeline_calls_nothing_dynamic_in_a_still_scene(tmp_path, scene):
+    """Issue 41: a still scene through the pipeline's own stages and profile (`dshgs synth`,
+    then 01's classical instances, 02's dense matches at its own delta, 03 with the `cpu`
+    profile of pipeline.yaml) at 256x144, 40 frames: not one dynamic pixel in 03's masks.
+    Before: 204 (openair) and 6106 (still) px, from matches that are wrong, not from motion:
+    a box face seen at a grazing angle (its texture squeezed into stripes, the matches slide
+    along them across the epipolar lines: now judged across the image structure only) and
+    the near floor at the bottom (matched a few px off where the image moves most, in one
+    chained flow: now a threshold per motion bin, and evidence from two pairs with disjoint
+    frame intervals). 384x216 gave 8553 / 14896 px in 03 and in 04's final masks."""
+    from pathlib import Path
+
+    from dshgs.pipeline import Store, execute, load_pipeline, plan
+
+    d = synth.generate(scene, tmp_path / scene, frames=40, size=(256, 144), seed=0, progress=False)
+    pipe = load_pipeline(Path(__file__).resolve().parents[2] / "pipeline.yaml")
+    store = Store(tmp_path / "art")
+    p, src = plan(pipe, str(d), store, name=scene, until="03_classify")
+    execute(p, src, store, progress=False)
+    masks = sorted((tmp_path / "art" / scene / "03_classify").glob("*/masks/*.png"))
+    assert len(masks) == 40
+    dyn = [int((cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) > 127).sum()) for f in masks]
+    assert sum(dyn) == 0, f"{sum(dyn)} dynamic pixels on {scene} (per frame {dyn})"

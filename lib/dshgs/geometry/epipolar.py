@@ -128,29 +128,76 @@ def _signed_sampson(F: np.ndarray, ha: np.ndarray, hb: np.ndarray) -> np.ndarray
     return num / np.maximum(den, 1e-300)
 
 
-def sampson_distance(F: np.ndarray, ptsA: np.ndarray, ptsB: np.ndarray) -> np.ndarray:
+def _inverse_2x2(M: np.ndarray) -> np.ndarray:
+    """[N,2,2] inverses of symmetric positive-definite [N,2,2] matrices (closed form)."""
+    a, b, c = M[:, 0, 0], M[:, 0, 1], M[:, 1, 1]
+    det = np.maximum(a * c - b * b, 1e-300)
+    out = np.empty_like(M, dtype=np.float64)
+    out[:, 0, 0], out[:, 1, 1] = c / det, a / det
+    out[:, 0, 1] = out[:, 1, 0] = -b / det
+    return out
+
+
+def _info(info: np.ndarray | None, n: int, name: str) -> np.ndarray | None:
+    if info is None:
+        return None
+    W = np.asarray(info, dtype=np.float64)
+    if W.shape != (n, 2, 2):
+        raise DshgsError(f"{name} must be [N,2,2] for N={n} matches, got {W.shape}")
+    return W
+
+
+def sampson_distance(F: np.ndarray, ptsA: np.ndarray, ptsB: np.ndarray,
+                     infoA: np.ndarray | None = None, infoB: np.ndarray | None = None
+                     ) -> np.ndarray:
     """Sampson distance [N] in pixels of each match to the epipolar geometry F.
 
     d = |x_B^T F x_A| / sqrt((F x_A)_1^2 + (F x_A)_2^2 + (F^T x_B)_1^2 + (F^T x_B)_2^2),
     the first-order approximation of the smallest total 2D displacement (both images
     together) that makes the match satisfy x_B^T F x_A = 0. Invariant to the scale of F.
+
+    infoA, infoB [N,2,2] (optional): how well each point is measured in each direction
+    (the aperture weight of motion/multiview/aperture.py, trace 2; the identity = isotropic).
+    Then the point's error covariance is info^-1 and the distance is the Mahalanobis one,
+    d = |x_B^T F x_A| / sqrt(l_B^T infoB^-1 l_B + l_A^T infoA^-1 l_A) with l_B, l_A the
+    first two entries of F x_A, F^T x_B: a match on a stripe that the epipolar line crosses
+    along the stripe was never measured in that direction, and its distance shrinks by as
+    much. The identity gives the plain distance.
     """
     a, b = _pair(ptsA, ptsB)
-    return np.abs(_signed_sampson(np.asarray(F, dtype=np.float64), _homogeneous(a),
-                                  _homogeneous(b)))
+    WA, WB = _info(infoA, len(a), "infoA"), _info(infoB, len(b), "infoB")
+    F = np.asarray(F, dtype=np.float64)
+    if WA is None and WB is None:
+        return np.abs(_signed_sampson(F, _homogeneous(a), _homogeneous(b)))
+    ha, hb = _homogeneous(a), _homogeneous(b)
+    lB = (ha @ F.T)[:, :2]   # F x_A: d(residual)/d(x_B)
+    lA = (hb @ F)[:, :2]     # F^T x_B: d(residual)/d(x_A)
+    num = np.einsum("ij,ij->i", hb, ha @ F.T)
+    den = np.zeros(len(a))
+    for l, W in ((lA, WA), (lB, WB)):
+        den += (np.einsum("ni,nij,nj->n", l, _inverse_2x2(W), l) if W is not None
+                else np.einsum("ij,ij->i", l, l))
+    return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
 
 
-def homography_transfer_error(H: np.ndarray, ptsA: np.ndarray, ptsB: np.ndarray
-                              ) -> np.ndarray:
+def homography_transfer_error(H: np.ndarray, ptsA: np.ndarray, ptsB: np.ndarray,
+                              infoB: np.ndarray | None = None) -> np.ndarray:
     """|H x_A - x_B| [N] in pixels (one-sided transfer error into image B).
 
+    infoB [N,2,2] (optional, as in sampson_distance): the error e = H x_A - x_B measured as
+    sqrt(e^T infoB e), i.e. across the image structure at x_B only.
     A point that H sends to infinity gets +inf."""
     a, b = _pair(ptsA, ptsB)
+    WB = _info(infoB, len(b), "infoB")
     p = _homogeneous(a) @ np.asarray(H, dtype=np.float64).T
     w = p[:, 2]
     out = np.full(len(a), np.inf)
     ok = np.abs(w) > 1e-12
-    out[ok] = np.linalg.norm(p[ok, :2] / w[ok, None] - b[ok], axis=1)
+    e = p[ok, :2] / w[ok, None] - b[ok]
+    if WB is None:
+        out[ok] = np.linalg.norm(e, axis=1)
+    else:
+        out[ok] = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", e, WB[ok], e), 0.0))
     return out
 
 

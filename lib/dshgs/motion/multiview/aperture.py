@@ -18,6 +18,14 @@ each observation's residual by W (r^T W r), for the reference tracks and for the
 tested alike.
 
     info = aperture_weights(tracks.xy, tracks.frame, gray, sigma_px)   # [N,L,2,2]
+    W = weights_at(structure_tensor(gray, sigma_px), pts, trace2=False)   # [N,2,2] (stage 03)
+
+Stage 03 judges each match's epipolar residual with these weights (pair_model.py,
+geometry/epipolar.py's sampson_distance with infoA/infoB: a Mahalanobis Sampson distance),
+without the trace-2 scaling: W <= I, so a residual is only ever discounted along a
+direction the image did not measure, never inflated across an edge (a dense matcher is not
+more precise across an edge than at a corner, and 03 must not find motion the plain
+distance does not show).
 """
 from __future__ import annotations
 
@@ -38,10 +46,12 @@ def structure_tensor(gray: np.ndarray, sigma_px: float) -> np.ndarray:
     return np.stack([cv2.GaussianBlur(c, (0, 0), sigma_px) for c in comps], -1)
 
 
-def normalised_weight(S: np.ndarray, floor: float = 0.01) -> np.ndarray:
+def normalised_weight(S: np.ndarray, floor: float = 0.01, trace2: bool = True) -> np.ndarray:
     """[...,3] (Sxx, Sxy, Syy) -> [...,2,2] W = (e1 e1^T + q e2 e2^T) x 2 / (1 + q), q = the
     eigenvalue ratio, at least `floor`; the identity where the image is flat (no structure:
-    no direction favoured)."""
+    no direction favoured). trace2=False leaves out the factor 2 / (1 + q): W's largest
+    eigenvalue is 1, so an edge is measured across as well as a corner is, never better, and
+    r^T W r never exceeds |r|^2 (stage 03: the weights only discount unmeasured directions)."""
     a, b, c = S[..., 0].astype(np.float64), S[..., 1].astype(np.float64), S[..., 2].astype(np.float64)
     half_tr = 0.5 * (a + c)
     disc = np.sqrt(np.maximum(0.25 * (a - c) ** 2 + b * b, 0.0))
@@ -59,7 +69,7 @@ def normalised_weight(S: np.ndarray, floor: float = 0.01) -> np.ndarray:
     W[..., 0, 0] = ex * ex + ratio * ey * ey
     W[..., 1, 1] = ey * ey + ratio * ex * ex
     W[..., 0, 1] = W[..., 1, 0] = (1.0 - ratio) * ex * ey
-    return W * (2.0 / (1.0 + ratio))[..., None, None]
+    return W * (2.0 / (1.0 + ratio))[..., None, None] if trace2 else W
 
 
 def aperture_weights(xy: np.ndarray, frame: np.ndarray, gray: Callable[[int], np.ndarray],
@@ -70,11 +80,16 @@ def aperture_weights(xy: np.ndarray, frame: np.ndarray, gray: Callable[[int], np
     out = np.broadcast_to(np.eye(2), (N, L, 2, 2)).copy()
     for f in np.unique(frame[frame >= 0]):
         at = frame == f
-        img = gray(int(f))
-        h, w = img.shape[:2]
-        S = structure_tensor(img, sigma_px)
-        p = xy[at]
-        col = np.clip(np.floor(p[:, 0]).astype(np.int64), 0, w - 1)   # COLMAP: pixel centres at +0.5
-        row = np.clip(np.floor(p[:, 1]).astype(np.int64), 0, h - 1)
-        out[at] = normalised_weight(S[row, col], floor)
+        out[at] = weights_at(structure_tensor(gray(int(f)), sigma_px), xy[at], floor)
     return out
+
+
+def weights_at(S: np.ndarray, pts: np.ndarray, floor: float = 0.01, trace2: bool = True
+               ) -> np.ndarray:
+    """[N,2,2] W at points pts [N,2] (COLMAP pixels of S's image) from its structure tensor
+    S [H,W,3] (structure_tensor); trace2 as in normalised_weight (stage 03: False)."""
+    h, w = S.shape[:2]
+    pts = np.asarray(pts, np.float64).reshape(-1, 2)
+    col = np.clip(np.floor(pts[:, 0]).astype(np.int64), 0, w - 1)   # COLMAP: pixel centres at +0.5
+    row = np.clip(np.floor(pts[:, 1]).astype(np.int64), 0, h - 1)
+    return normalised_weight(S[row, col], floor, trace2)

@@ -145,15 +145,58 @@ def _decide(d, bias_hit: bool, p: ClassifyConfig) -> tuple[str, str]:
     if crit == "ratio":
         if not enough:
             return "undecided", f"only {d.n_all} matches inside (< {p.min_instance_matches})"
+        if low_r and d.evidence_pairs < p.min_evidence_pairs:
+            return "undecided", ratio_txt + f" ({d.n_cons}/{d.n_all}), " + _unreplicated(d, p)
         return ("dynamic" if low_r else "static"), ratio_txt + f" ({d.n_cons}/{d.n_all})"
     # both
     if not low_d:
         return "static", dens_txt
     if enough:
+        if low_r and d.evidence_pairs < p.min_evidence_pairs:
+            return "undecided", dens_txt + "; " + ratio_txt + ", " + _unreplicated(d, p)
         return ("dynamic" if low_r else "static"), dens_txt + "; " + ratio_txt
     if bias_hit:
         return "static", dens_txt + f"; few matches ({d.n_all}) and in the bias set"
     return "dynamic", dens_txt + f"; few matches ({d.n_all}), not in the bias set"
+
+
+def _aperture_sampler(image: Callable[[int], np.ndarray], W: int, H: int, sigma_px: float
+                      ) -> Callable[[int, np.ndarray], np.ndarray]:
+    """(t, pts [N,2] frame pixels) -> [N,2,2] aperture weights of frame t at the points
+    (motion/multiview/aperture.py, as 04 weighs its tracks, but W <= I: a residual is only
+    discounted along what the image did not measure, never inflated). The structure tensors of the
+    last few frames are kept: the pairs of a clip slide along it, (t, t + dt) in order."""
+    from functools import lru_cache
+
+    import cv2
+
+    from ..multiview.aperture import structure_tensor, weights_at
+
+    @lru_cache(maxsize=24)
+    def tensor(t: int) -> np.ndarray:
+        img = np.asarray(image(t))
+        g = cv2.cvtColor(img[..., :3], cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+        if g.shape != (H, W):
+            g = cv2.resize(g, (W, H), interpolation=cv2.INTER_AREA)
+        return structure_tensor(g, sigma_px)
+
+    return lambda t, pts: weights_at(tensor(int(t)), pts, trace2=False)
+
+
+def _evidenced(dens: dict, n_ids: int, min_pairs: int) -> np.ndarray:
+    """[n_ids] bool: the instances with inconsistent matches in at least `min_pairs` pair
+    sides over their track, the only ones whose fine candidates may be dynamic."""
+    out = np.zeros(n_ids, bool)
+    for k, d in dens.items():
+        out[k] = d.evidence_pairs >= min_pairs
+    return out
+
+
+def _unreplicated(d, p: ClassifyConfig) -> str:
+    """Why a low ratio from too few pair sides is no verdict (decide)."""
+    return (f"but its inconsistent matches come from {d.evidence_pairs} pair(s) with disjoint frame "
+            f"intervals (< min_evidence_pairs {p.min_evidence_pairs}; {d.pairs_inconsistent} pair "
+            "sides in all): one flow failure, not replicated evidence of motion")
 
 
 def _refine_masks(masks, id_maps, image, p, progress) -> list[np.ndarray]:
@@ -242,6 +285,14 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
                      f"of {p.threshold_side}, scaled to {max(W, H)})")
         log.info(notes[-1])
 
+    aperture = None
+    if p.aperture_frac > 0:
+        if image is None:
+            raise DshgsError("03_classify: aperture_frac > 0 needs the frames (give image=...)")
+        aperture = _aperture_sampler(image, W, H, p.aperture_frac * max(W, H))
+        notes.append(f"matches judged across the image structure (aperture weights, Gaussian "
+                     f"{p.aperture_frac * max(W, H):.1f} px)")
+
     n_ids = int(max(int(np.asarray(m).max(initial=0)) for m in id_maps)) + 1
     obs: list[Observation] = []
     sides: list[list] = [[] for _ in range(T)]  # per frame: (points, consistent) of each side
@@ -264,6 +315,9 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
             keep = np.asarray(cert, np.float64).reshape(-1) >= p.min_certainty
             if len(keep) == len(ptsA):
                 ptsA, ptsB = ptsA[keep], ptsB[keep]
+        infoA = infoB = None
+        if aperture is not None:
+            infoA, infoB = aperture(i, ptsA), aperture(j, ptsB)
         model: PairModel = fit_pair_model(
             ptsA, ptsB, K_use, threshold_px=thr_px, method=p.method,
             min_matches=p.min_matches,
@@ -271,7 +325,8 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
             adaptive_k=p.adaptive_k, min_threshold_px=p.min_threshold_px,
             max_threshold_px=p.threshold_px,
             parallax_quantile=p.parallax_quantile,
-            parallax_factor=p.parallax_factor)
+            parallax_factor=p.parallax_factor, infoA=infoA, infoB=infoB,
+            motion_bins=p.motion_bins)
         if model.usable:
             obs.append(observe(i, (i, j), ptsA, model.consistent, np.asarray(id_maps[i]),
                                n_ids, scale_xy))
@@ -330,7 +385,8 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
         fine, dyn_area, inst_area, sure_static = fine_masks(
             id_maps, sides, n_ids, image, scale_xy, superpixel_px=p.superpixel_px,
             window=p.window, shrink=p.shrink, tau_ratio=p.tau_ratio,
-            gate=p.fine_gate, static_ratio=p.union_static_ratio)
+            gate=p.fine_gate, static_ratio=p.union_static_ratio,
+            evidenced=_evidenced(dens, n_ids, p.min_evidence_pairs))
         notes.append(f"fine candidates: superpixels of {p.superpixel_px} px inside each "
                      f"instance, ratio shrunk towards the instance's over +-{p.window} frames")
 
@@ -339,7 +395,9 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
         d = dens[k]
         bh = bool(bias_hit[k])
         row = {"id": k, "density": d.density, "density_rel": d.density_rel,
-               "ratio": d.ratio, "pairs_used": d.pairs_used, "matches": d.n_all,
+               "ratio": d.ratio, "pairs_used": d.pairs_used,
+               "pairs_inconsistent": d.pairs_inconsistent, "evidence_pairs": d.evidence_pairs,
+               "matches": d.n_all,
                "consistent": d.n_cons, "bias_frac": float(bias_frac[k]), "bias_hit": bh}
         verdict, why = decide(d, bh, p)
         test = f"two-view {p.criterion}"

@@ -25,9 +25,18 @@ class ClassifyConfig:
     adaptive_k: float = param(3.0, "final threshold = k x the inlier noise, in [min_threshold_px, "
                               "threshold_px] (0 = keep threshold_px)", lo=0)
     min_threshold_px: float = param(0.3, "the adaptive threshold's floor", lo=0)
+    motion_bins: int = param(1, "epipolar pairs: the adaptive threshold per quantile bin of the matches' image "
+                             "motion, each from its own inliers, never under the pair's (a dense matcher errs more "
+                             "where the image moves more; 04's verify_motion_bins; 1 = one threshold per pair, the "
+                             "default: a fast mover fills the top bin and widens it, README)", lo=1)
     method: str = param("magsac", "robust estimator", choices=("magsac", "ransac"))
     unknown_K: str = param("self", "`self`: E with a self-calibrated focal, else the guess; `guess`: E with "
                            "focal = 1.2 x max side; `fundamental`", choices=("self", "guess", "fundamental"))
+    aperture_frac: float = param(0.0, "matches judged across the image structure only (the aperture "
+                                 "problem: a dense match on a stripe or an edge may slide along it): each "
+                                 "residual weighted by the structure tensor over a Gaussian of this fraction of "
+                                 "the longer side, as 04's verify_aperture_frac (0 = isotropic, the default: "
+                                 "0.006 also discounts a small mover's evidence, README)", lo=0)
     min_certainty: float = param(0.5, "matches under this certainty (02's) are not used", lo=0, hi=1, hi_open=True)
     min_matches: int = param(30, "a pair with fewer matches is unusable", lo=1)
     homography_explains: float = param(0.6, "degenerate when H accepts at least this fraction of E's inliers",
@@ -36,6 +45,11 @@ class ClassifyConfig:
                                      "all residuals (static parallax; 0 = off)", lo=0, hi=1)
     parallax_factor: float = param(1.5, "see parallax_quantile", lo=0)
     min_instance_matches: int = param(8, "pooled matches an instance needs for its ratio to count", lo=0)
+    min_evidence_pairs: int = param(1, "an instance (or its fine candidates) is dynamic only when its "
+                                    "inconsistent matches come from at least this many pairs whose frame "
+                                    "intervals do not overlap: a matcher's failure spreads over many matches "
+                                    "of one flow (and every chained pair through it), one piece of evidence, "
+                                    "not many (1 = any, the default: README)", lo=1)
     ratio_quantile: float = param(1.0, "an instance's ratio pools its lowest-ratio pairs holding this fraction "
                                   "of its matches (1 = all)", lo=0, hi=1, lo_open=True)
     ratio_z: float = param(0.0, "ratio test on the Wilson upper bound at z sigmas (0 = off)", lo=0)

@@ -105,6 +105,12 @@ class InstanceDensity:
     density_rel: mean over observations of density / frame_density (1 = as dense as the frame).
     ratio:       pooled consistent / all matches inside the mask (nan when no match at all).
     pairs_used:  observations (pair sides) where the instance was seen.
+    pairs_inconsistent: observations with at least one inconsistent match inside.
+    evidence_pairs: of those, the most whose pairs' frame intervals [i, j] do not overlap
+                 (they may touch): the independent pieces of evidence. A dense matcher
+                 chains its flow through the frames between i and j, so the pairs (30, 35),
+                 (31, 36), (32, 37) share the step flows 32 -> 35 and one failure there is
+                 wrong in all three: one piece of evidence, not three (independent_pairs).
     """
 
     id: int
@@ -115,6 +121,8 @@ class InstanceDensity:
     n_all: int
     n_cons: int
     per_pair: list = field(default_factory=list)
+    pairs_inconsistent: int = 0
+    evidence_pairs: int = 0
 
 
 def low_ratio(n_all: np.ndarray, n_cons: np.ndarray, quantile: float) -> tuple[float, float]:
@@ -137,6 +145,17 @@ def low_ratio(n_all: np.ndarray, n_cons: np.ndarray, quantile: float) -> tuple[f
     last = int(np.searchsorted(cum, quantile * cum[-1]))  # first index reaching the quantile
     take = order[: last + 1]
     return float(n_cons[take].sum()), float(n_all[take].sum())
+
+
+def independent_pairs(pairs) -> int:
+    """The most pairs (i, j) whose frame intervals [min, max] do not overlap (touching at a
+    frame is allowed: (0, 5) and (5, 10) share no step flow); greedy by interval end, which
+    is optimal for interval scheduling."""
+    count, end = 0, -np.inf
+    for lo, hi in sorted(((min(i, j), max(i, j)) for i, j in pairs), key=lambda x: x[1]):
+        if lo >= end:
+            count, end = count + 1, hi
+    return count
 
 
 def aggregate(observations: list[Observation], ids: list[int], quantile: float = 1.0
@@ -176,5 +195,8 @@ def aggregate(observations: list[Observation], ids: list[int], quantile: float =
             density=float(np.mean(dens_e[a:b])) if b > a else float("nan"),
             density_rel=float(np.mean(rel_e[a:b])) if b > a else float("nan"),
             ratio=float(n_cons / n_all) if n_all > 0 else float("nan"),
-            pairs_used=int(b - a), n_all=int(n_all), n_cons=int(n_cons), per_pair=per)
+            pairs_used=int(b - a), n_all=int(n_all), n_cons=int(n_cons), per_pair=per,
+            pairs_inconsistent=int(np.sum(n_all_e[a:b] > n_cons_e[a:b])) if b > a else 0,
+            evidence_pairs=independent_pairs([observations[o].pair for o, bad in
+                                              zip(ob_of[a:b], n_all_e[a:b] > n_cons_e[a:b]) if bad]))
     return out

@@ -14,7 +14,9 @@ Eq. 1 ratio, made local in time so that a drifting id is judged where it is now)
 and the candidate is dynamic when ratio_c < tau_ratio and its instance's windowed ratio is
 under `gate` (a few inconsistent matches at a textureless or border spot of an instance that
 is static everywhere else do not make a moving part). An instance with no match in the
-window has ratio_k = 1 (static: nothing is called dynamic without evidence).
+window has ratio_k = 1 (static: nothing is called dynamic without evidence), and with
+`evidenced` (classify.py: inconsistent matches in at least `min_evidence_pairs` pair sides
+over the track) only the candidates of an evidenced instance can be dynamic.
 The decision still comes only from the background model's verdict on matches (epipolar or,
 in degenerate pairs, homography), aggregated per mask as in Eq. 1; the superpixels only
 choose the masks.
@@ -69,7 +71,8 @@ def window_ratio(n_all: np.ndarray, n_cons: np.ndarray, window: int) -> np.ndarr
 def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
                image: Callable[[int], np.ndarray], scale_xy: tuple[float, float], *,
                superpixel_px: int, window: int, shrink: float, tau_ratio: float,
-               gate: float = 1.0, static_ratio: float = 1.01, static_matches: int = 5
+               gate: float = 1.0, static_ratio: float = 1.01, static_matches: int = 5,
+               evidenced: np.ndarray | None = None
                ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, list[np.ndarray]]:
     """Dynamic masks from fine candidates.
 
@@ -79,7 +82,8 @@ def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
     Returns (masks: T bool [h,w], dyn_area [K] dynamic pixels per instance over the video,
     area [K] pixels per instance over the video, static: T bool [h,w] candidates whose own matches (at least
     static_matches) are at least static_ratio consistent: clearly static whatever their
-    instance says).
+    instance says). evidenced [K] bool (optional): the instances whose candidates may be
+    dynamic at all (None: every instance).
     """
     T = len(id_maps)
     # per frame, the match counts of the ids present only (sparse: ids accumulate over a
@@ -114,6 +118,8 @@ def fine_masks(id_maps: Sequence[np.ndarray], sides: Sequence[list], n_ids: int,
         r = (cc + shrink * prior_c) / (ca + shrink) if shrink > 0 else \
             np.where(ca > 0, cc / np.maximum(ca, 1), prior_c)
         dyn = (r < tau_ratio) & (inst > 0) & (prior_c < gate)
+        if evidenced is not None:
+            dyn &= evidenced[inst]
         m = dyn[cand]
         masks.append(m)
         sure = (ca >= static_matches) & (cc >= static_ratio * np.maximum(ca, 1))

@@ -34,8 +34,9 @@ class PairModel:
 
     kind:       "essential" | "fundamental" | "homography" | "unusable".
     consistent: bool [N], True where the match agrees with the background model.
-    residual_px: float [N] pixels (Sampson distance, or homography transfer error); inf when
-                unusable.
+    residual_px: float [N] pixels (Sampson distance, or homography transfer error; across the
+                image structure when aperture weights are given): what `consistent`
+                thresholds; inf when unusable.
     reason:     one line saying why this model was chosen (goes to the log and scores).
     stats:      small numbers behind the decision (inlier counts, median parallax, ...).
     """
@@ -87,7 +88,9 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
                    min_parallax_px: float = 1.0, adaptive_k: float = 3.0,
                    min_threshold_px: float = 0.3, max_iters: int = 5000,
                    fit_points: int = 2000, max_threshold_px: float | None = None,
-                   parallax_quantile: float = 0.0, parallax_factor: float = 1.5) -> PairModel:
+                   parallax_quantile: float = 0.0, parallax_factor: float = 1.5,
+                   infoA: np.ndarray | None = None, infoB: np.ndarray | None = None,
+                   motion_bins: int = 1, bin_matches: int = 50) -> PairModel:
     """Pick the background model of a pair and mark the matches it accepts.
 
     ptsA, ptsB:  [N,2] pixels (COLMAP convention) in the two frames.
@@ -111,6 +114,20 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
                  by its residual. 5000 dense matches cost ~4x the time for the same model.
     still_px:    when the median displacement of the homography's inliers is under this, the
                  camera did not move at all (reported as "fixed camera").
+    infoA, infoB: [N,2,2] aperture weights of the points (motion/multiview/aperture.py), or
+                 None (isotropic). The models are fitted and chosen on the plain residuals;
+                 the matches are *judged* (the adaptive threshold and `consistent`) on the
+                 residuals measured across the image structure only: a dense match on a
+                 stripe or an edge is pinned down across it and may slide along it by
+                 pixels, so its error along the stripe is no evidence of motion (a static
+                 box face seen at a grazing angle, its texture squeezed into stripes, was
+                 called dynamic on the synth openair and still scenes).
+    motion_bins, bin_matches: epipolar pairs: the adaptive threshold per quantile bin of the
+                 matches' image motion |x_B - x_A| (each bin from its own inliers, at least
+                 `bin_matches`, else the pair's threshold), as 04 bins its noise: a dense
+                 matcher errs more where the image moves more (the near floor moving 30 px
+                 is matched less precisely than the far wall), and one threshold at the
+                 pair's typical noise calls the near floor dynamic. 1 = one threshold.
     """
     ptsA = np.asarray(ptsA, np.float64).reshape(-1, 2)
     ptsB = np.asarray(ptsB, np.float64).reshape(-1, 2)
@@ -144,6 +161,10 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
     H, _ = _safe(ep.estimate_homography, ptsA, ptsB, threshold_px, method,
                  max_iters=max_iters)
     ptsA, ptsB = allA, allB  # from here on: every match
+    aniso = infoA is not None or infoB is not None
+
+    def judged_epi(M_F):  # the residual a match is judged on (across the image structure)
+        return ep.sampson_distance(M_F, ptsA, ptsB, infoA, infoB)
 
     epi_res = ep.sampson_distance(F, ptsA, ptsB) if F is not None else inf
     h_res = ep.homography_transfer_error(H, ptsA, ptsB) if H is not None else inf
@@ -179,6 +200,9 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
         else:
             why = (f"planar background: homography explains {n_h} matches, "
                    f"epipolar {n_epi}")
+        if aniso and H is not None:
+            h_res = ep.homography_transfer_error(H, ptsA, ptsB, infoB)
+            h_in = h_res < threshold_px
         thr = _tight(h_res, h_in, adaptive_k, min_threshold_px, hi)
         if parallax_quantile > 0 and np.isfinite(h_res).any():
             # the homography leaves the static scene's parallax as residual (a camera that
@@ -189,6 +213,9 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
         stats["threshold_px"] = thr
         return PairModel("homography", h_res < thr, h_res,
                          why + f"; classifying by homography residual < {thr:.2f} px", stats)
+    if aniso:
+        epi_res = judged_epi(F)
+        epi_in = epi_res < threshold_px
     thr = _tight(epi_res, epi_in, adaptive_k, min_threshold_px, hi)
     if thr != threshold_px:  # re-fit on the matches the adapted threshold keeps
         to_F = (lambda M: ep.fundamental_from_essential(M, K)) if K is not None else (lambda M: M)
@@ -197,12 +224,42 @@ def fit_pair_model(ptsA: np.ndarray, ptsB: np.ndarray, K: np.ndarray | None, *,
                if K is not None else
                (lambda a, b: _safe(ep.estimate_fundamental, a, b, thr, "lmeds")[0]))
         M2 = _refine(E if K is not None else F, ptsA, ptsB, thr, fit, to_F)
-        epi_res = ep.sampson_distance(to_F(M2), ptsA, ptsB)
+        epi_res = judged_epi(to_F(M2))
     stats["threshold_px"] = thr
-    cons = epi_res < thr
+    per_match = thr
+    binned = _tight_by_motion(epi_res, epi_res < threshold_px, disp, thr, motion_bins, bin_matches,
+                              adaptive_k, min_threshold_px, hi)
+    if binned is not None:
+        per_match, stats["threshold_px_by_motion"] = binned
+    cons = epi_res < per_match
     return PairModel(epi_kind, cons, epi_res,
                      f"{epi_kind} matrix: {int(cons.sum())}/{n} consistent under {thr:.2f} px "
                      f"(homography {n_h}, parallax {parallax:.1f} px)", stats)
+
+
+def _tight_by_motion(res: np.ndarray, inliers: np.ndarray, disp: np.ndarray, thr: float,
+                     bins: int, min_matches: int, k: float, lo: float, hi: float):
+    """(threshold [N] per match, [{"motion_px_from", "threshold_px"}] per bin) with the
+    adaptive threshold (_tight) of each quantile bin of the image motion `disp` [N], from
+    the bin's own inliers, never under the pair's `thr`: the bins are there to discount the
+    matcher's larger errors where the image moves more, not to find motion the pair's own
+    noise did not show (stricter low-motion bins called 3 more static regions of the synth
+    courtyard dynamic); a bin with fewer than `min_matches` inliers keeps `thr`. None
+    when binning is off (bins <= 1, k = 0) or too few matches for two bins."""
+    nb = min(int(bins), int(inliers.sum()) // max(int(min_matches), 1))
+    if k <= 0 or nb <= 1:
+        return None
+    edges = np.quantile(disp[inliers], np.linspace(0, 1, nb + 1)[1:-1])
+    b_all = np.digitize(disp, edges)
+    out = np.full(len(res), float(thr))
+    rows = []
+    for b in range(nb):
+        sel = b_all == b
+        t_b = _tight(res[sel], inliers[sel], k, lo, hi) if (inliers & sel).sum() >= min_matches else thr
+        t_b = max(t_b, float(thr))  # a bin only widens the pair's threshold (see above)
+        out[sel] = t_b
+        rows.append({"motion_px_from": 0.0 if b == 0 else float(edges[b - 1]), "threshold_px": t_b})
+    return out, rows
 
 
 def _tight(res: np.ndarray, inliers: np.ndarray, k: float, lo: float, hi: float) -> float:

@@ -14,6 +14,8 @@ import pycolmap
 
 from dshgs import io
 from dshgs.motion.twoview import classify_sequence
+from dshgs.motion.twoview.config import ClassifyConfig
+from dshgs.params import configure
 from dshgs.eval.metrics import jaccard
 from dshgs.masks import get_backend, load_frames
 from dshgs.match.delta import auto_delta
@@ -69,6 +71,15 @@ def exact_sfm(scene: Path, n_points: int = 6000, seed: int = 0) -> SfmResult:
     return SfmResult("known", rec, w2c, [f["file"] for f in cams["frames"]], (W, H), None, {})
 
 
+def pipeline_03_config() -> ClassifyConfig:
+    """03's params as `dshgs run` resolves them (pipeline.yaml's default profile): the
+    evidence rules the pipeline runs with (issue 41), not the bare library defaults."""
+    from dshgs.pipeline.config import load_pipeline
+
+    params = load_pipeline(Path(__file__).resolve().parents[1] / "pipeline.yaml").resolve()["03_classify"]
+    return configure(ClassifyConfig, **params)
+
+
 def run_scene(root: Path, name: str, frames: int, size: tuple[int, int],
               instances: str = "classical") -> MotionRun:
     """instances: `classical` (stage 01's weights-free backend, the default) or `objects`
@@ -95,7 +106,7 @@ def run_scene(root: Path, name: str, frames: int, size: tuple[int, int],
     log = logging.getLogger("test.motion")
     K = np.asarray(json.loads((scene / "cameras.json").read_text())["K"], np.float64)
     res03 = classify_sequence(list(ids), pairs, K, K_known=True, frame_size=(W, H),
-                              image=lambda t: imgs[t], log=log)
+                              image=lambda t: imgs[t], log=log, cfg=pipeline_03_config())
     first = [res03.mask(t) for t in range(len(imgs))]
     sfm = exact_sfm(scene)
     verified, rep, _ = verify_masks(sfm, first, list(ids), pairs, SfmConfig(), log,

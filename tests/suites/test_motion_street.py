@@ -1,7 +1,8 @@
 """Issue 18's third hard case: `dshgs synth street`, a wide lens (focal 0.67 x the width)
 driving forward, a car ahead driving away in the camera's lane and an oncoming car. Under
 forward motion every image point moves along its epipolar line through the epipole (the
-image centre), so the paper's two-view test sees neither car; the multi-view verification
+image centre; the camera turns by +-2.7 deg with its path, which hardly changes that), so the
+paper's two-view test sees neither car; the multi-view verification
 (exact cameras and static depth, motion_scene.py) must find them."""
 from __future__ import annotations
 
@@ -43,8 +44,8 @@ def test_two_view_pass_sees_neither_car(run):
 
 def test_verification_finds_the_car_ahead_without_flooding_the_frame(run):
     J0, J1 = run.J(run.first, run.gt), run.J(run.verified, run.gt)
-    assert J1 > J0 + 0.3, (J0, J1)                # measured 0.000 -> 0.456
-    assert run.fp(run.verified, run.gt) < 0.04    # measured 2.85 % of the frame
+    assert J1 > J0 + 0.3, (J0, J1)                # measured 0.000 -> 0.610 (the turning street, the pipeline's 03 params)
+    assert run.fp(run.verified, run.gt) < 0.04    # measured 0.53 % of the frame
     assert run.report.counts["dynamic"] >= 1
 
 
@@ -53,15 +54,15 @@ def test_with_whole_object_instances_both_cars_are_found(run_objects):
     order and the oncoming car fails contact (its lower edge, carried down from its tracks,
     reads (1 - k) x 1.3 m over the road, k = v_cam / (v_cam + v_car)); nothing static does."""
     r = run_objects
-    assert r.J(r.verified, r.gt) >= 0.8            # measured 0.995 (24 frames 320x180)
-    assert r.fp(r.verified, r.gt) < 0.005          # measured 0.06 % of the frame
+    assert r.J(r.verified, r.gt) >= 0.8            # measured 0.975 (24 frames 320x180)
+    assert r.fp(r.verified, r.gt) < 0.005          # measured 0.39 % of the frame
     rows = {row["id"]: row for row in r.report.rows}
     decided = sorted(row["decided_by"] for row in rows.values() if row["verdict"] == "dynamic")
     assert decided == ["contact", "depth_order"], decided
 
 
 @pytest.mark.xfail(strict=True, reason="issue 18 asks J >= 0.8 for the street scene's cars: with stage 01's "
-                   "classical instances J is 0.456 (0.995 with one instance per object, the test above): the "
+                   "classical instances J is 0.610 (0.975 with one instance per object, the test above): the "
                    "oncoming car, dark and plain, has 44 tracks, cut into three ids that cover road and walls "
                    "in other frames; choosing every (instance, frame) by the ground truth would reach 0.82")
 def test_street_cars_reach_the_issues_target(run):

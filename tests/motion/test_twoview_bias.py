@@ -88,12 +88,11 @@ def test_low_texture_bias_finds_flat_sky_and_says_nothing_on_a_blurred_frame():
 
 
 def test_the_bias_set_vetoes_a_low_ratio_unless_turned_off():
-    from types import SimpleNamespace
-
     from dshgs.motion.twoview import decide
 
-    d = SimpleNamespace(pairs_used=4, pairs_inconsistent=4, evidence_pairs=2, n_all=200, n_cons=20,
-                        density_rel=0.1, ratio=0.1)
+    from dshgs.motion.twoview.density import InstanceDensity
+
+    d = InstanceDensity(1, 0.001, 0.1, 0.1, 4, 200, 20, pairs_inconsistent=4, evidence_pairs=2, seen_pairs=2)
     p = configure(ClassifyConfig, **{"criterion": "ratio"})
     assert decide(d, False, p)[0] == "dynamic"
     verdict, why = decide(d, True, p)

@@ -56,6 +56,7 @@ def test_density_and_ratio_exact_over_two_pairs():
     # inconsistent matches: inst 1 in pair (0,1) only, inst 2 in both
     assert (d[1].pairs_inconsistent, d[2].pairs_inconsistent) == (1, 2)
     assert (d[1].evidence_pairs, d[2].evidence_pairs) == (1, 2)  # (0, 1) and (1, 2) touch
+    assert (d[1].seen_pairs, d[2].seen_pairs) == (2, 2)          # both seen by both pairs
 
 
 def test_instance_absent_from_a_frame_is_averaged_over_the_pairs_where_it_is_seen():
@@ -94,21 +95,29 @@ def test_verdicts_per_criterion():
 def test_a_low_ratio_from_one_flow_is_no_verdict():
     """36 of 40 matches inconsistent, but from pairs that overlap in time (one chained flow's
     failure, as the near floor of the synth still scene): with min_evidence_pairs=2 (the cpu
-    profile) undecided under ratio and both; from two disjoint pairs it is evidence; the
-    library default 1 takes any."""
+    profile) undecided under ratio and both when disjoint pairs that saw it found nothing;
+    from two disjoint pairs it is evidence, and so is the one reading of an instance only one
+    disjoint pair could see; the library default 1 takes any."""
     from dshgs.motion.twoview.density import InstanceDensity, independent_pairs
 
     assert independent_pairs([(30, 35), (31, 36), (32, 37)]) == 1
     assert independent_pairs([(0, 5), (5, 10), (1, 6)]) == 2  # touching at a frame is apart
     assert independent_pairs([(6, 1), (0, 2), (2, 4), (4, 6)]) == 3
     assert independent_pairs([]) == 0
-    one = InstanceDensity(1, 0.001, 0.05, 0.1, 3, 40, 4, pairs_inconsistent=3, evidence_pairs=1)
+    # seen by 3 disjoint pairs, inconsistent in 1 of them
+    one = InstanceDensity(1, 0.001, 0.05, 0.1, 3, 40, 4, pairs_inconsistent=3, evidence_pairs=1, seen_pairs=3)
     two = dataclasses.replace(one, evidence_pairs=2)
+    # a short-lived instance seen by one disjoint pair only: its one reading is all there is
+    short = dataclasses.replace(one, seen_pairs=1)
     for crit in ("ratio", "both"):
         p = configure(ClassifyConfig, **{"criterion": crit, "min_evidence_pairs": 2})
         verdict, why = decide(one, False, p)
-        assert verdict == "undecided" and "min_evidence_pairs" in why, why
+        assert verdict == "undecided" and "min_evidence_pairs" in why and "1 of the 3" in why, why
         assert decide(two, False, p)[0] == "dynamic"
+        assert decide(short, False, p)[0] == "dynamic"      # 4 of 40: Wilson bound 0.23 < 0.5
+        tiny = dataclasses.replace(short, n_all=12, n_cons=3)  # 3 of 12: bound 0.54, chance
+        verdict, why = decide(tiny, False, p)
+        assert verdict == "undecided" and "one reading" in why, why
         assert decide(one, False, dataclasses.replace(p, min_evidence_pairs=1))[0] == "dynamic"
 
 

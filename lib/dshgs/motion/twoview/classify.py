@@ -145,14 +145,14 @@ def _decide(d, bias_hit: bool, p: ClassifyConfig) -> tuple[str, str]:
     if crit == "ratio":
         if not enough:
             return "undecided", f"only {d.n_all} matches inside (< {p.min_instance_matches})"
-        if low_r and d.evidence_pairs < p.min_evidence_pairs:
+        if low_r and not evidenced(d, p):
             return "undecided", ratio_txt + f" ({d.n_cons}/{d.n_all}), " + _unreplicated(d, p)
         return ("dynamic" if low_r else "static"), ratio_txt + f" ({d.n_cons}/{d.n_all})"
     # both
     if not low_d:
         return "static", dens_txt
     if enough:
-        if low_r and d.evidence_pairs < p.min_evidence_pairs:
+        if low_r and not evidenced(d, p):
             return "undecided", dens_txt + "; " + ratio_txt + ", " + _unreplicated(d, p)
         return ("dynamic" if low_r else "static"), dens_txt + "; " + ratio_txt
     if bias_hit:
@@ -183,20 +183,42 @@ def _aperture_sampler(image: Callable[[int], np.ndarray], W: int, H: int, sigma_
     return lambda t, pts: weights_at(tensor(int(t)), pts, trace2=False)
 
 
-def _evidenced(dens: dict, n_ids: int, min_pairs: int) -> np.ndarray:
-    """[n_ids] bool: the instances with inconsistent matches in at least `min_pairs` pair
-    sides over their track, the only ones whose fine candidates may be dynamic."""
+# a reading that cannot be replicated (a short-lived instance) counts when its ratio is low
+# beyond chance at this many standard deviations (the Wilson bound, ratio_upper): 3 of 12
+# consistent (0.25) is not (bound 0.54), 10 of 60 (0.17) is (0.28)
+SINGLE_READING_Z = 2.0
+
+
+def evidenced(d, p: ClassifyConfig) -> bool:
+    """Whether instance density `d`'s inconsistent matches are evidence of motion: replicated
+    in min_evidence_pairs independent pairs; or, for a short-lived instance that no more
+    independent pairs ever saw, a ratio low beyond chance (SINGLE_READING_Z). A long-lived
+    region wrong in one stretch of flow is one failure; a short-lived fragment of a mover
+    (stage 01's classical ids switch on fast motion: DAVIS breakdance) has one reading only."""
+    if d.replicated(p.min_evidence_pairs):
+        return True
+    return d.short_lived(p.min_evidence_pairs) and \
+        ratio_upper(d.n_cons, d.n_all, SINGLE_READING_Z) < p.tau_ratio
+
+
+def _evidenced(dens: dict, n_ids: int, p: ClassifyConfig) -> np.ndarray:
+    """[n_ids] bool: the instances with evidence of motion (evidenced), the only ones whose
+    fine candidates may be dynamic."""
     out = np.zeros(n_ids, bool)
     for k, d in dens.items():
-        out[k] = d.evidence_pairs >= min_pairs
+        out[k] = evidenced(d, p)
     return out
 
 
 def _unreplicated(d, p: ClassifyConfig) -> str:
     """Why a low ratio from too few pair sides is no verdict (decide)."""
-    return (f"but its inconsistent matches come from {d.evidence_pairs} pair(s) with disjoint frame "
-            f"intervals (< min_evidence_pairs {p.min_evidence_pairs}; {d.pairs_inconsistent} pair "
-            "sides in all): one flow failure, not replicated evidence of motion")
+    if d.short_lived(p.min_evidence_pairs):
+        return (f"but it is one reading (seen by {d.seen_pairs} pair(s) with disjoint frame intervals) whose "
+                f"ratio is not low beyond chance (Wilson bound at {SINGLE_READING_Z:g} sigma "
+                f"{ratio_upper(d.n_cons, d.n_all, SINGLE_READING_Z):.2f} >= {p.tau_ratio})")
+    return (f"but its inconsistent matches come from {d.evidence_pairs} of the {d.seen_pairs} pair(s) "
+            f"with disjoint frame intervals that saw it (< min_evidence_pairs {p.min_evidence_pairs}; "
+            f"{d.pairs_inconsistent} pair sides in all): one flow failure, not replicated evidence of motion")
 
 
 def _refine_masks(masks, id_maps, image, p, progress) -> list[np.ndarray]:
@@ -386,7 +408,7 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
             id_maps, sides, n_ids, image, scale_xy, superpixel_px=p.superpixel_px,
             window=p.window, shrink=p.shrink, tau_ratio=p.tau_ratio,
             gate=p.fine_gate, static_ratio=p.union_static_ratio,
-            evidenced=_evidenced(dens, n_ids, p.min_evidence_pairs))
+            evidenced=_evidenced(dens, n_ids, p))
         notes.append(f"fine candidates: superpixels of {p.superpixel_px} px inside each "
                      f"instance, ratio shrunk towards the instance's over +-{p.window} frames")
 
@@ -397,6 +419,7 @@ def classify_sequence(id_maps: Sequence[np.ndarray], pairs: Sequence[dict], K: n
         row = {"id": k, "density": d.density, "density_rel": d.density_rel,
                "ratio": d.ratio, "pairs_used": d.pairs_used,
                "pairs_inconsistent": d.pairs_inconsistent, "evidence_pairs": d.evidence_pairs,
+               "seen_pairs": d.seen_pairs,
                "matches": d.n_all,
                "consistent": d.n_cons, "bias_frac": float(bias_frac[k]), "bias_hit": bh}
         verdict, why = decide(d, bh, p)

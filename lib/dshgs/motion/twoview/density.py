@@ -111,6 +111,9 @@ class InstanceDensity:
                  chains its flow through the frames between i and j, so the pairs (30, 35),
                  (31, 36), (32, 37) share the step flows 32 -> 35 and one failure there is
                  wrong in all three: one piece of evidence, not three (independent_pairs).
+    seen_pairs:  the most pairs with disjoint intervals that saw the instance with a match at
+                 all: how many independent readings it could have had (a short-lived
+                 instance, seen by one, can only ever give one).
     """
 
     id: int
@@ -123,7 +126,16 @@ class InstanceDensity:
     per_pair: list = field(default_factory=list)
     pairs_inconsistent: int = 0
     evidence_pairs: int = 0
+    seen_pairs: int = 0
 
+    def replicated(self, min_pairs: int) -> bool:
+        """Inconsistent matches in at least min_pairs independent pairs."""
+        return self.evidence_pairs >= min_pairs
+
+    def short_lived(self, min_pairs: int) -> bool:
+        """Seen by fewer independent pairs than min_pairs, and inconsistent in all of them:
+        replication is not possible, its one reading is all the evidence there is."""
+        return 0 < self.evidence_pairs >= self.seen_pairs and self.seen_pairs < min_pairs
 
 def low_ratio(n_all: np.ndarray, n_cons: np.ndarray, quantile: float) -> tuple[float, float]:
     """(consistent, all) pooled over the observations with the lowest ratios that hold
@@ -198,5 +210,7 @@ def aggregate(observations: list[Observation], ids: list[int], quantile: float =
             pairs_used=int(b - a), n_all=int(n_all), n_cons=int(n_cons), per_pair=per,
             pairs_inconsistent=int(np.sum(n_all_e[a:b] > n_cons_e[a:b])) if b > a else 0,
             evidence_pairs=independent_pairs([observations[o].pair for o, bad in
-                                              zip(ob_of[a:b], n_all_e[a:b] > n_cons_e[a:b]) if bad]))
+                                              zip(ob_of[a:b], n_all_e[a:b] > n_cons_e[a:b]) if bad]),
+            seen_pairs=independent_pairs([observations[o].pair for o, seen in
+                                          zip(ob_of[a:b], n_all_e[a:b] > 0) if seen]))
     return out

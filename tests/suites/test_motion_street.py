@@ -44,8 +44,8 @@ def test_two_view_pass_sees_neither_car(run):
 
 def test_verification_finds_the_car_ahead_without_flooding_the_frame(run):
     J0, J1 = run.J(run.first, run.gt), run.J(run.verified, run.gt)
-    assert J1 > J0 + 0.3, (J0, J1)                # measured 0.000 -> 0.610 (the turning street, the pipeline's 03 params)
-    assert run.fp(run.verified, run.gt) < 0.04    # measured 0.53 % of the frame
+    assert J1 > J0 + 0.3, (J0, J1)                # measured 0.000 -> 0.579 (the turning street, the pipeline's 03 params)
+    assert run.fp(run.verified, run.gt) < 0.04    # measured 1.45 % of the frame
     assert run.report.counts["dynamic"] >= 1
 
 
@@ -62,7 +62,7 @@ def test_with_whole_object_instances_both_cars_are_found(run_objects):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 18 asks J >= 0.8 for the street scene's cars: with stage 01's "
-                   "classical instances J is 0.610 (0.975 with one instance per object, the test above): the "
+                   "classical instances J is 0.579 (0.975 with one instance per object, the test above): the "
                    "oncoming car, dark and plain, has 44 tracks, cut into three ids that cover road and walls "
                    "in other frames; choosing every (instance, frame) by the ground truth would reach 0.82")
 def test_street_cars_reach_the_issues_target(run):

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -29,8 +30,13 @@ def data_root() -> Path:
     return Path(os.environ.get("DSHGS_DATA", ROOT.parent / "shared" / "data")) / "davis"
 
 
-def artifact(store: Path, name: str, stage: str) -> Path:
-    return next(p for p in (store / name / stage).iterdir() if (p / "manifest.json").is_file())
+def artifact(store: Path, name: str, stage: str, keys: dict | None = None) -> Path:
+    """The artifact of `stage` that the run used (`keys`: stage -> key from its summary table);
+    else the newest finished one (a store kept between runs of changed code holds several)."""
+    if keys and stage in keys and (store / name / stage / keys[stage] / "manifest.json").is_file():
+        return store / name / stage / keys[stage]
+    done = [p for p in (store / name / stage).iterdir() if (p / "manifest.json").is_file()]
+    return max(done, key=lambda p: (p / "manifest.json").stat().st_mtime)
 
 
 def mean_j(mask_dir: Path, gt_dir: Path) -> tuple[float, list[float]]:
@@ -47,16 +53,17 @@ def mean_j(mask_dir: Path, gt_dir: Path) -> tuple[float, list[float]]:
 def run_clip(clip: str, backend: str, store: Path) -> dict:
     exe = Path(sys.executable).with_name("dshgs")
     name = f"davis-{clip}-{backend}"
-    subprocess.run([str(exe), "run", str(data_root() / clip), "--name", name, "--artifacts", str(store),
-                    "--until", "04_sfm", "--no-progress", "--set", f"sam2.backend={backend}"],
-                   check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    out = subprocess.run([str(exe), "run", str(data_root() / clip), "--name", name, "--artifacts", str(store),
+                          "--until", "04_sfm", "--no-progress", "--set", f"sam2.backend={backend}"],
+                         check=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True).stdout
+    keys = dict(re.findall(r"^(\d\d_\w+)\s+([0-9a-f]{16})\s", out, re.M))
     # the stages' own seconds (their manifests): a re-run that finds them cached reports the same
-    seconds = sum(json.loads((artifact(store, name, s) / "manifest.json").read_text())["wall_seconds"]
+    seconds = sum(json.loads((artifact(store, name, s, keys) / "manifest.json").read_text())["wall_seconds"]
                   for s in ("01_sam2", "02_roma", "03_classify", "04_sfm"))
     gt = data_root() / clip / "masks"
-    a01 = artifact(store, name, "01_sam2")
-    j03, _ = mean_j(artifact(store, name, "03_classify") / "masks", gt)
-    j04, per_frame = mean_j(artifact(store, name, "04_sfm") / "masks", gt)
+    a01 = artifact(store, name, "01_sam2", keys)
+    j03, _ = mean_j(artifact(store, name, "03_classify", keys) / "masks", gt)
+    j04, per_frame = mean_j(artifact(store, name, "04_sfm", keys) / "masks", gt)
     m01 = json.loads((a01 / "manifest.json").read_text())
     return {"clip": clip, "backend": m01["result"].get("backend", backend), "frames": len(per_frame),
             "J_final": j04, "J_two_view": j03, "J_worst_frame": min(per_frame),

@@ -97,3 +97,15 @@ def reprojection_report(rec: pycolmap.Reconstruction) -> tuple[dict, dict[str, d
                      "reprojection_error_px_median": float(np.median(e)) if e.size else None}
               for name, e in per_image.items()}
     return summary, images
+
+
+def solve_bundle_adjustment(rec: pycolmap.Reconstruction, options: pycolmap.BundleAdjustmentOptions) -> None:
+    """Bundle adjustment of `rec` in place over every posed image, the gauge fixed by two
+    cameras (a free gauge left every step singular on long clips: verified.py)."""
+    config = pycolmap.BundleAdjustmentConfig()
+    for image in rec.images.values():
+        if image.has_pose:
+            config.add_image(image.image_id)
+    if len(config.images) >= 2:
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    pycolmap.create_default_bundle_adjuster(options, config, rec).solve()

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pycolmap
 
-from .colmap_model import observation_errors
+from .colmap_model import observation_errors, solve_bundle_adjustment
 
 # multiplicative steps of the focal on either side of the adjusted one: +-8 % is well inside
 # a lens's basin (the model stays the same model), +-16 % shows whether the curve is a parabola
@@ -68,6 +68,10 @@ class FocalProfile:
         return f"focal {self.focal_px:.1f} px +- {100 * self.rel_sigma:.1f} % (1 sigma)"
 
 
+def _focal(cam: pycolmap.Camera) -> float:
+    return float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
+
+
 def _sse(rec: pycolmap.Reconstruction) -> tuple[float, int]:
     errs = [e for e in observation_errors(rec).values() if e.size]
     e = np.concatenate(errs) if errs else np.zeros(0)
@@ -91,13 +95,7 @@ def _adjust_with_focal(rec: pycolmap.Reconstruction, focal: float | None, num_th
     so.max_num_iterations = PROFILE_MAX_ITERATIONS
     so.function_tolerance = 1e-7  # delta chi2 needs a few digits of a cost of thousands
     so.num_threads = num_threads
-    config = pycolmap.BundleAdjustmentConfig()
-    for image in rec.images.values():
-        if image.has_pose:
-            config.add_image(image.image_id)
-    if len(config.images) >= 2:
-        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
+    solve_bundle_adjustment(rec, opts)
 
 
 def profile_focal(rec: pycolmap.Reconstruction, steps=STEPS, num_threads: int = 1,
@@ -113,10 +111,9 @@ def profile_focal(rec: pycolmap.Reconstruction, steps=STEPS, num_threads: int = 
         rec.delete_point3D(pid)
     cam = next(iter(rec.cameras.values()))
     if rec.num_points3D() < MIN_POINTS:
-        f = float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
-        return FocalProfile(f, math.inf, False, 0.0, [], time.perf_counter() - t0, rec)
+        return FocalProfile(_focal(cam), math.inf, False, 0.0, [], time.perf_counter() - t0, rec)
     _adjust_with_focal(rec, None, num_threads)
-    f0 = float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
+    f0 = _focal(cam)
     sse0, n_obs = _sse(rec)
     n_reg = sum(1 for im in rec.images.values() if im.has_pose)
     n_params = 3 * rec.num_points3D() + 6 * n_reg + len(cam.params)
@@ -158,8 +155,9 @@ def judge_focal(result, cfg, log: logging.Logger, focal_guess: float | None) -> 
         return None
     if result.mode not in ("incremental", "global"):
         return None  # a fixed / rotating camera: rotation_ba decides the focal
+    threads = max(1, int(cfg.num_threads or 1))
     rec = result.reconstruction
-    prof = profile_focal(rec, num_threads=max(1, int(cfg.num_threads or 1)), log=log)
+    prof = profile_focal(rec, num_threads=threads, log=log)
     info = {"source": "estimated" if prof.determined else "guessed", **prof.summary()}
     cam = next(iter(rec.cameras.values()))
     side = float(max(cam.width, cam.height))
@@ -167,7 +165,7 @@ def judge_focal(result, cfg, log: logging.Logger, focal_guess: float | None) -> 
     # are refined with the rest
     result.reconstruction = rec = prof.model
     if not prof.determined and focal_guess:
-        _adjust_with_focal(rec, float(focal_guess), max(1, int(cfg.num_threads or 1)))
+        _adjust_with_focal(rec, float(focal_guess), threads)
         info["held_at_px"] = round(float(focal_guess), 3)
         cam_info["refined"] = False
         msg = (f"the clip does not determine the focal length ({prof.describe()}: the camera hardly "

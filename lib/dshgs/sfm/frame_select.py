@@ -60,13 +60,17 @@ def registration_pairs(n: int, keep: list[int], per_side: int) -> list[tuple[int
     return sorted(set(out))
 
 
+def mapped_pairs(keep: list[int], matcher: str, overlap: int) -> list[tuple[int, int]]:
+    """The pairs of the mapped frames `keep` as COLMAP's matchers pick them: "exhaustive"
+    (all of them) or "sequential" (mapping_pairs)."""
+    return (mapping_pairs(keep, overlap) if matcher == "sequential" else
+            [(a, b) for k, a in enumerate(keep) for b in keep[k + 1:]])
+
+
 def match_pairs(n: int, keep: list[int], matcher: str, overlap: int, per_side: int) -> list[tuple[int, int]]:
-    """Every pair stage 04 matches, as COLMAP's matchers would pick them: "exhaustive" (all
-    pairs of the mapped frames) or "sequential" (mapping_pairs), plus each left-out frame
-    with its nearest mapped ones (registration_pairs)."""
-    pairs = (mapping_pairs(keep, overlap) if matcher == "sequential" else
-             [(a, b) for k, a in enumerate(keep) for b in keep[k + 1:]])
-    return sorted(set(pairs) | set(registration_pairs(n, keep, per_side)))
+    """Every pair stage 04 matches: mapped_pairs, plus each left-out frame with its nearest
+    mapped ones (registration_pairs)."""
+    return sorted(set(mapped_pairs(keep, matcher, overlap)) | set(registration_pairs(n, keep, per_side)))
 
 
 def write_pair_list(path: Path, names: list[str], pairs: list[tuple[int, int]]) -> Path:

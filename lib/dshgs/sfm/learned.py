@@ -17,14 +17,13 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pycolmap
 
 from .. import io
 from . import colmap
 from .camera import CameraSpec
-from .masks import colmap_mask_path
+from .masks import kept_by_mask
 
 FEATURES = ("sift", "xfeat", "xfeat-lighterglue")
 
@@ -43,15 +42,8 @@ def make_matcher(features: str, max_num_features: int, device: str = "cpu"):
 def static_keypoints(xy: np.ndarray, mask_dir: Path | None, name: str) -> np.ndarray:
     """[K] bool: the keypoint (COLMAP pixels) is on a pixel the COLMAP mask keeps (255), or
     there is no mask."""
-    if mask_dir is None:
-        return np.ones(len(xy), bool)
-    mask = cv2.imread(str(colmap_mask_path(mask_dir, name)), cv2.IMREAD_GRAYSCALE)
-    if mask is None:
-        return np.ones(len(xy), bool)
-    # COLMAP convention: pixel (col, row) spans [col, col+1) x [row, row+1)
-    col = np.clip(np.floor(xy[:, 0]).astype(int), 0, mask.shape[1] - 1)
-    row = np.clip(np.floor(xy[:, 1]).astype(int), 0, mask.shape[0] - 1)
-    return mask[row, col] > 0
+    kept = kept_by_mask(mask_dir, name, xy) if mask_dir is not None else None
+    return np.ones(len(xy), bool) if kept is None else kept
 
 
 def extract_and_match(database: Path, image_dir: Path, names: list[str], spec: CameraSpec,

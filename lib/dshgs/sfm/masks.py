@@ -54,6 +54,18 @@ def write_colmap_masks(dynamic_dir: Path, image_names: list[str], size: tuple[in
     return fractions
 
 
+def kept_by_mask(mask_dir: Path, image_name: str, xy: np.ndarray) -> np.ndarray | None:
+    """[K] bool: the points xy [K,2] (COLMAP pixels) lie on pixels the image's COLMAP mask
+    keeps (non-zero); None when the image has no mask file."""
+    mask = cv2.imread(str(colmap_mask_path(mask_dir, image_name)), cv2.IMREAD_GRAYSCALE)
+    if mask is None:
+        return None
+    # COLMAP convention: pixel (col, row) spans [col, col+1) x [row, row+1)
+    col = np.clip(np.floor(xy[:, 0]).astype(int), 0, mask.shape[1] - 1)
+    row = np.clip(np.floor(xy[:, 1]).astype(int), 0, mask.shape[0] - 1)
+    return mask[row, col] > 0
+
+
 def keypoints_on_masked_pixels(database: Path, mask_dir: Path) -> dict[str, int]:
     """Per image name, how many stored keypoints sit on a pixel the COLMAP mask ignores.
 
@@ -64,14 +76,9 @@ def keypoints_on_masked_pixels(database: Path, mask_dir: Path) -> dict[str, int]
     db = pycolmap.Database.open(str(database))
     try:
         for image in db.read_all_images():
-            mask = cv2.imread(str(colmap_mask_path(mask_dir, image.name)), cv2.IMREAD_GRAYSCALE)
-            if mask is None:
-                continue
-            xy = db.read_keypoints(image.image_id)[:, :2]
-            # COLMAP convention: pixel (col,row) spans [col, col+1) x [row, row+1).
-            col = np.clip(np.floor(xy[:, 0]).astype(int), 0, mask.shape[1] - 1)
-            row = np.clip(np.floor(xy[:, 1]).astype(int), 0, mask.shape[0] - 1)
-            counts[image.name] = int((mask[row, col] == 0).sum())
+            kept = kept_by_mask(mask_dir, image.name, db.read_keypoints(image.image_id)[:, :2])
+            if kept is not None:
+                counts[image.name] = int((~kept).sum())
     finally:
         db.close()
     return counts

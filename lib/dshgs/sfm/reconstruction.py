@@ -188,20 +188,9 @@ def reconstruct(frames: list[Path], camera: dict, cfg: SfmConfig, work: Path,
             raise DshgsError(f"04_sfm: COLMAP kept {sum(leaked.values())} keypoints on masked pixels "
                              f"(e.g. {max(leaked, key=leaked.get)}); the mask files were not applied; "
                              "report this with the pycolmap version")
-    t0 = time.perf_counter()
-    if features != "sift":
-        pass  # matched and verified with the features, above
-    elif len(keep) == n:
-        colmap.match(database, matcher, p.overlap, p.num_threads, p.seed)
-    else:
-        # linear: sequential among the mapped frames, each left-out frame with a few of them
-        kept = (frame_select.mapping_pairs(keep, p.overlap) if matcher == "sequential" else
-                [(a, b) for k, a in enumerate(keep) for b in keep[k + 1:]])
-        more = frame_select.registration_pairs(n, keep, p.register_pairs)
-        colmap.match_pairs(database, frame_select.write_pair_list(work / "pairs.txt", names, kept + more),
-                           p.num_threads, p.seed)
-        reg["selection"]["pairs"] = {"mapped": len(kept), "left_out": len(more)}
-    if features == "sift":
+    if features == "sift":  # a learned backend matched and verified with its features, above
+        t0 = time.perf_counter()
+        _match_sift(database, work, names, keep, matcher, p, reg)
         timings["match"] = time.perf_counter() - t0
     log.info("04_sfm: features %.1fs, %s matching %.1fs", timings["extract"], matcher, timings["match"])
 
@@ -291,6 +280,22 @@ def reconstruct(frames: list[Path], camera: dict, cfg: SfmConfig, work: Path,
         result.registration["against_source_poses"] = _pose_errors(w2c, source_poses)
         log.info("04_sfm: against the source's poses: %s", result.registration["against_source_poses"])
     return result
+
+
+def _match_sift(database: Path, work: Path, names: list[str], keep: list[int], matcher: str,
+                p: SfmConfig, reg: dict) -> None:
+    """COLMAP's matching of the SIFT features: its own matcher over every frame, or, when
+    only `keep` is mapped, linear: the mapped pairs plus each left-out frame with a few
+    mapped ones (the counts into reg["selection"]["pairs"])."""
+    n = len(names)
+    if len(keep) == n:
+        colmap.match(database, matcher, p.overlap, p.num_threads, p.seed)
+        return
+    kept = frame_select.mapped_pairs(keep, matcher, p.overlap)
+    more = frame_select.registration_pairs(n, keep, p.register_pairs)
+    colmap.match_pairs(database, frame_select.write_pair_list(work / "pairs.txt", names, kept + more),
+                       p.num_threads, p.seed)
+    reg["selection"]["pairs"] = {"mapped": len(kept), "left_out": len(more)}
 
 
 def resolve_features(features: str) -> tuple[str, str]:
@@ -622,14 +627,14 @@ def sync_with_model(result: SfmResult) -> None:
     reconstruction, after the reconstruction changed."""
     rec = result.reconstruction
     poses = poses_by_name(rec)
-    names = [f.split("/")[-1] for f in result.frame_files]
+    names = [Path(f).name for f in result.frame_files]
     result.world_to_camera = [poses.get(n) if T is not None else None
                               for n, T in zip(names, result.world_to_camera)]
     summary, per_image = reprojection_report(rec)
     result.registration.update(summary)
     result.registration["camera"].update(describe(next(iter(rec.cameras.values()))))
     for row in result.registration.get("frames", []):
-        row.update(per_image.get(row["file"].split("/")[-1], {}))
+        row.update(per_image.get(Path(row["file"]).name, {}))
     points, _ = io.colmap_points(rec)
     centers = np.array([-T[:3, :3].T @ T[:3, 3] for T in result.world_to_camera if T is not None])
     result.normalization = scene_normalization(centers.reshape(-1, 3), points)

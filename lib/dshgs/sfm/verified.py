@@ -101,6 +101,7 @@ def rerun_bundle_adjustment(res: SfmResult) -> dict:
     {"filtered_observations" (degenerate points removed first), "ba_seconds"}."""
     import pycolmap
 
+    from .colmap_model import solve_bundle_adjustment
     from .reconstruction import sync_with_model
 
     rec = res.reconstruction
@@ -129,14 +130,8 @@ def rerun_bundle_adjustment(res: SfmResult) -> dict:
     # points seen from most of a long clip's frames make the reduced camera system dense:
     # factorising it took 39 s a step at 600 frames, the iterative Schur solver 8 s
     opts.ceres.max_num_images_direct_sparse_cpu_solver = BA_MAX_DIRECT_IMAGES
-    config = pycolmap.BundleAdjustmentConfig()
-    for image in rec.images.values():
-        if image.has_pose:
-            config.add_image(image.image_id)
-    if len(config.images) >= 2:  # a fixed gauge: the free one left every step singular
-        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     t0 = time.perf_counter()
-    pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
+    solve_bundle_adjustment(rec, opts)
     info = {"filtered_observations": int(filtered), "ba_seconds": round(time.perf_counter() - t0, 2)}
     sync_with_model(res)
     return info

@@ -35,6 +35,13 @@ import cv2
 import numpy as np
 
 
+def gray_at(image: np.ndarray, W: int, H: int) -> np.ndarray:
+    """A frame (RGB uint8, or already grey) in grey at W x H, the size its points are in."""
+    img = np.asarray(image)
+    g = cv2.cvtColor(img[..., :3], cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+    return g if g.shape == (H, W) else cv2.resize(g, (W, H), interpolation=cv2.INTER_AREA)
+
+
 def structure_tensor(gray: np.ndarray, sigma_px: float) -> np.ndarray:
     """[H,W,3] (Sxx, Sxy, Syy) of a grey image (any dtype), smoothed by a Gaussian of sigma_px."""
     g = gray.astype(np.float32)

@@ -19,7 +19,7 @@ from ...errors import DshgsError
 from ...sfm.config import SfmConfig
 from ..twoview.config import ClassifyConfig
 from ..twoview.fine import fine_masks
-from .aperture import aperture_weights
+from .aperture import aperture_weights, gray_at
 from .tracks import chain_tracks
 from .verify import VerifyReport, verify_regions
 
@@ -124,12 +124,6 @@ def _at(m: np.ndarray, H: int, W: int) -> np.ndarray:
     return cv2.resize(m.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
 
 
-def _gray(rgb: np.ndarray, W: int, H: int) -> np.ndarray:
-    """A frame in grey at the tracks' size W x H."""
-    g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-    return g if g.shape == (H, W) else cv2.resize(g, (W, H), interpolation=cv2.INTER_AREA)
-
-
 def verify_masks(result, first: list[np.ndarray], id_maps, pairs: list[dict], cfg: SfmConfig,
                  log: logging.Logger, image=None, translating: bool = True,
                  regions: ClassifyConfig | None = None
@@ -161,7 +155,7 @@ def verify_masks(result, first: list[np.ndarray], id_maps, pairs: list[dict], cf
     t1 = time.perf_counter()
     info = None
     if float(p.verify_aperture_frac) > 0 and image is not None and len(tracks):
-        info = aperture_weights(tracks.xy, tracks.frame, lambda f: _gray(image(f), W, H),
+        info = aperture_weights(tracks.xy, tracks.frame, lambda f: gray_at(image(f), W, H),
                                 float(p.verify_aperture_frac) * max(W, H))
     rep = verify_regions(tracks, poses, cam, points, regions, first_dyn, (W, H), p, id_maps, info=info)
     t_test = time.perf_counter() - t1

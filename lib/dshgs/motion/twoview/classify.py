@@ -168,17 +168,11 @@ def _aperture_sampler(image: Callable[[int], np.ndarray], W: int, H: int, sigma_
     last few frames are kept: the pairs of a clip slide along it, (t, t + dt) in order."""
     from functools import lru_cache
 
-    import cv2
-
-    from ..multiview.aperture import structure_tensor, weights_at
+    from ..multiview.aperture import gray_at, structure_tensor, weights_at
 
     @lru_cache(maxsize=24)
     def tensor(t: int) -> np.ndarray:
-        img = np.asarray(image(t))
-        g = cv2.cvtColor(img[..., :3], cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
-        if g.shape != (H, W):
-            g = cv2.resize(g, (W, H), interpolation=cv2.INTER_AREA)
-        return structure_tensor(g, sigma_px)
+        return structure_tensor(gray_at(image(t), W, H), sigma_px)
 
     return lambda t, pts: weights_at(tensor(int(t)), pts, trace2=False)
 

@@ -135,7 +135,8 @@ class InstanceDensity:
     def short_lived(self, min_pairs: int) -> bool:
         """Seen by fewer independent pairs than min_pairs, and inconsistent in all of them:
         replication is not possible, its one reading is all the evidence there is."""
-        return 0 < self.evidence_pairs >= self.seen_pairs and self.seen_pairs < min_pairs
+        # evidence_pairs counts a subset of the pairs seen_pairs counts: never more
+        return 0 < self.evidence_pairs == self.seen_pairs < min_pairs
 
 def low_ratio(n_all: np.ndarray, n_cons: np.ndarray, quantile: float) -> tuple[float, float]:
     """(consistent, all) pooled over the observations with the lowest ratios that hold

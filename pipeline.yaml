@@ -25,7 +25,7 @@ stages:
     needs: [source, 03_classify, 04_sfm]
     resources: {cpus: 4, mem_gb: 16, gpus: 1, timeout_min: 240}
   06_dynamic:
-    needs: [source, 03_classify, 04_sfm, 05_static]
+    needs: [source, 01_sam2, 03_classify, 04_sfm, 05_static]
     resources: {cpus: 4, mem_gb: 16, gpus: 1, timeout_min: 240}
 
 profiles:

@@ -83,7 +83,7 @@ def run_variant(inputs: dict, out: Path, params: dict, log) -> dict:
     p = dict(st.PARAMS)
     p.update(params)
     out.mkdir(parents=True)
-    ctx = Context(out=out, inputs={k: inputs[k] for k in st.INPUTS}, params=p, log=log,
+    ctx = Context(out=out, inputs={k: inputs[k] for k in st.INPUTS if k in inputs}, params=p, log=log,
                   show_progress=False)
     t = time.perf_counter()
     counts = st.run(ctx)

@@ -78,7 +78,7 @@ def main() -> None:
                   "04_sfm": o.sfm_from_scene(scene, root / "04_sfm", n_points=4000, seed=0)}
         out = root / "05_static"
         out.mkdir()
-        ctx = Context(out=out, inputs={k: inputs[k] for k in stage.INPUTS}, params=params, log=log,
+        ctx = Context(out=out, inputs={k: inputs[k] for k in stage.INPUTS if k in inputs}, params=params, log=log,
                       show_progress=False)
         t = time.perf_counter()
         counts = stage.run(ctx)

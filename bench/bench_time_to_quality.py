@@ -132,7 +132,7 @@ def run(a) -> dict:
             raise SystemExit(f"06 on {a.scene} needs 05 {a.static_tag!r} first (run --stage 05 --tag "
                              f"{a.static_tag})")
         inputs = {**inputs, "05_static": str(base)}
-    ctx = Context(out=out, inputs={k: Path(inputs[k]) for k in mod.INPUTS}, params=params, log=log,
+    ctx = Context(out=out, inputs={k: Path(inputs[k]) for k in mod.INPUTS if k in inputs}, params=params, log=log,
                   show_progress=False)
     t = time.perf_counter()
     counts = mod.run(ctx)

@@ -10,7 +10,7 @@ from dshgs.dynamic.config import DynamicConfig
 from dshgs.params import check, defaults
 
 VERSION = 1
-INPUTS = ["source", "03_classify", "04_sfm", "05_static"]
+INPUTS = ["source", "01_sam2", "03_classify", "04_sfm", "05_static"]
 OUTPUTS = ["checkpoint.pt", "dynamic.npz", "static_demoted.ply", "render/", "background/",
            "foreground/", "alpha/", "metrics.json", "curves.json"]
 CONFIG = DynamicConfig

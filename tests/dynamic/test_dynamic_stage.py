@@ -35,7 +35,7 @@ def _run(inputs: dict, out: Path, **params) -> tuple[dict, dict]:
     p = dict(st.PARAMS)
     p.update(params)
     out.mkdir(parents=True)
-    ctx = Context(out=out, inputs={k: inputs[k] for k in st.INPUTS}, params=p,
+    ctx = Context(out=out, inputs={k: inputs[k] for k in st.INPUTS if k in inputs}, params=p,
                   log=logging.getLogger("test06"), show_progress=False)
     counts = st.run(ctx)
     for rel in st.OUTPUTS:

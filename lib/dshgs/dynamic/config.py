@@ -77,6 +77,15 @@ class DynamicConfig:
                                      "time-invariant", lo=0, lo_open=True)
     demote_motion: float = param(0.5, "most motion of its sliced mean over the clip (x its spatial std) a "
                                  "demoted Gaussian may have", lo=0)
+    rigid: bool = param(True, "model the objects 04 found rigid (its rigid.json) as 3D Gaussians in their own "
+                        "frame on their fitted pose track, refined with them (hybrid, alpha composite); 4D "
+                        "Gaussians for the dynamic rest")
+    rigid_time_degree: int = param(2, "cosine bands in time of the rigid movers' colour (cos(pi k t) over the "
+                                   "clip): shading that changes as an object turns under a fixed light", lo=0)
+    rigid_lr_rot: float = param(5e-4, "Adam rate of the rigid poses' rotation corrections (rad)", lo=0)
+    rigid_lr_trans: float = param(1.6e-4, "Adam rate of their translation corrections (x extent)", lo=0)
+    rigid_smooth: float = param(1.0, "weight of the pose corrections' squared second difference in time "
+                                "(a track smoothed in time)", lo=0)
     min_dynamic_pixels: int = param(1, "fewer dynamic pixels than this in all registered frames: no training", lo=0)
     log_every: int = param(10, "curves sampling (steps)", lo=1)
     holdout_every: int = param(0, "leave one frame in this many out of training, by 05's rule (0 = train on "

@@ -5,7 +5,7 @@
     foreground/00000.png  RGBA 8-bit: colour C_dyn / A_dyn (un-premultiplied; 0 where
                           A_dyn < 1/255), alpha A_dyn
     alpha/00000.png       A_dyn as 8-bit gray
-    dynamic.npz           the 4D Gaussians (fields in stages/06_dynamic/README.md)
+    dynamic.npz           the 4D Gaussians and the rigid movers (fields in docs/formats.md)
     static_demoted.ply    3DGS PLY of the Gaussians demoted to 3D (possibly 0 vertices)
     checkpoint.pt         {"model": Gaussians4D.state_dict(), "demoted": arrays, "config",
                           "normalization", "n_frames"}
@@ -24,6 +24,7 @@ from ..eval.metrics import psnr as np_psnr
 from ..eval.metrics import ssim as np_ssim
 from ..gaussians4d.model import Gaussians4D
 from ..gaussians4d.render import composite, premultiplied, render_dynamic
+from ..gaussians4d.rigid import RigidLayer
 from ..gaussians4d.slicing import CULL_THRESHOLD
 from ..gaussians4d.static_layer import StaticLayer
 from .training_views import DynamicScene
@@ -37,7 +38,7 @@ def _u8(img: torch.Tensor) -> np.ndarray:
 
 @torch.no_grad()
 def render_all(model: Gaussians4D, static_full: StaticLayer | None, scene: DynamicScene,
-               backend: str, progress=None, device: str = "cpu"):
+               backend: str, progress=None, device: str = "cpu", rigid=None):
     """Yield (i, composite [H,W,3], i_static, c_dyn, a_dyn [H,W,1]) at full size, per frame
     (CPU tensors; rendered on `device`)."""
     from .train import static_renders  # circular at import time otherwise
@@ -46,23 +47,25 @@ def render_all(model: Gaussians4D, static_full: StaticLayer | None, scene: Dynam
     w, h = scene.full_width, scene.full_height
     K = scene.K_at(w, h).to(dev)
     model = model.to(dev)
+    rigid = rigid.to(dev) if rigid is not None else None
     i_static, _ = static_renders(static_full.to(dev) if static_full is not None else None,
                                  scene, backend, w, h)
     frames = range(scene.n_frames)
     for i in (progress(frames, total=len(frames), desc="06 render") if progress else frames):
-        yield (i, *composite_frame(model, scene, i, i_static, K, w, h, backend))
+        yield (i, *composite_frame(model, scene, i, i_static, K, w, h, backend, rigid))
 
 
 @torch.no_grad()
 def composite_frame(model: Gaussians4D, scene: DynamicScene, i: int, i_static, K, w: int, h: int,
-                    backend: str):
+                    backend: str, rigid=None):
     """Frame i at w x h (K for that size, on the model's device): composite [H,W,3], I_static,
     premultiplied C_dyn [H,W,3] and A_dyn [H,W,1], CPU tensors; i_static from static_renders
-    at the same size."""
+    at the same size; `rigid` the rigid movers (drawn with the 4D layer) or None."""
     from .train import static_frame  # circular at import time otherwise
 
     dev = K.device
-    r = render_dynamic(model, float(scene.times[i]), scene.viewmats[i].to(dev), K, w, h, backend)
+    r = render_dynamic(model, float(scene.times[i]), scene.viewmats[i].to(dev), K, w, h, backend, rigid=rigid,
+                       frame=i)
     c, a = premultiplied(r["color"], r["alpha"])
     bg = static_frame(i_static, i, dev)
     return composite(c, a, bg).clamp(0, 1).cpu(), bg.cpu(), c.cpu(), a.cpu()
@@ -77,13 +80,13 @@ def foreground_rgba(c: torch.Tensor, a: torch.Tensor) -> np.ndarray:
 
 def write_frames(out: Path, model: Gaussians4D, static_full: StaticLayer | None,
                  scene: DynamicScene, frames: list[Path], backend: str, progress=None,
-                 device: str = "cpu", train_ids: list[int] | None = None) -> dict:
+                 device: str = "cpu", train_ids: list[int] | None = None, rigid=None) -> dict:
     """Write render/, background/, foreground/, alpha/; return full-size metrics vs frames
     (all frames, and split into trained / held-out frames when `train_ids` is given)."""
     for sub in ("render", "background", "foreground", "alpha"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     per = {"psnr": [], "ssim": [], "psnr_dynamic": [], "psnr_static": []}
-    for i, img, bg, c, a in render_all(model, static_full, scene, backend, progress, device):
+    for i, img, bg, c, a in render_all(model, static_full, scene, backend, progress, device, rigid):
         name = f"{i:05d}.png"
         io.write_image(out / "render" / name, _u8(img))
         io.write_image(out / "background" / name, _u8(bg))
@@ -124,9 +127,11 @@ def _full_mask(scene: DynamicScene, i: int, hw: tuple[int, int]) -> np.ndarray:
     return m.astype(bool)
 
 
-def npz_arrays(model: Gaussians4D, scene: DynamicScene, mode: str) -> dict:
-    """dynamic.npz content: the model (see Gaussians4D.to_npz) plus how to read it."""
+def npz_arrays(model: Gaussians4D, scene: DynamicScene, mode: str, rigid: RigidLayer | None = None) -> dict:
+    """dynamic.npz content: the model (see Gaussians4D.to_npz), the rigid movers' section
+    (RigidLayer.to_npz; no rows without movers) plus how to read it."""
     d = model.to_npz()
+    d.update((rigid if rigid is not None else RigidLayer.empty(scene.n_frames, model.sh_degree)).to_npz())
     d.update({
         "format": np.int32(NPZ_FORMAT),
         "mode": np.array(mode),
@@ -146,6 +151,7 @@ def empty_npz(n_frames: int, norm, sh_degree: int, time_degree: int, mode: str) 
     from ..gaussians4d.sh4d import num_coefficients
 
     d = Gaussians4D.empty(sh_degree, time_degree).to_npz()
+    d.update(RigidLayer.empty(n_frames, sh_degree).to_npz())
     assert d["sh"].shape[1:] == (num_coefficients(sh_degree, time_degree), 3)
     d.update({"format": np.int32(NPZ_FORMAT), "mode": np.array(mode),
               "n_frames": np.int32(n_frames), "t0_frame": np.int32(0),

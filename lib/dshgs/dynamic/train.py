@@ -38,6 +38,7 @@ from ..gaussians4d.init import (MaskInitConfig, component_velocities, points_fro
                                 points_from_sfm)
 from ..gaussians4d.model import PARAM_NAMES, Gaussians4D
 from ..gaussians4d.render import composite, raster_sliced, render_dynamic, render_joint, render_static
+from ..gaussians4d.rigid import RigidLayer
 from ..gaussians4d.static_layer import StaticLayer
 from ..progress import LogProgress
 from .budget import ErrorDrivenBudget, refine_stop_step
@@ -55,6 +56,7 @@ from ..train.visible_adam import VisibleAdam
 class DynamicResult:
     model: Gaussians4D
     demoted: StaticLayer                      # 3D Gaussians demoted from the 4D layer
+    rigid: RigidLayer | None = None           # rigid movers on their pose tracks (rigid.py)
     curves: dict = field(default_factory=dict)
     stats: dict = field(default_factory=dict)
 
@@ -76,10 +78,27 @@ def training_frames(scene: DynamicScene, holdout_every: int) -> list[int]:
 
 
 def dynamic_area(scene: DynamicScene, ids: list[int], mode: str) -> int:
-    """Dynamic pixels of the training frames (every pixel in all4d)."""
+    """Dynamic pixels of the training frames the 4D layer covers (every pixel in all4d; not
+    the rigid movers' pixels)."""
     if mode == "all4d":
         return len(ids) * scene.width * scene.height
-    return int(scene.masks[ids].sum())
+    return int(four_d_masks(scene)[ids].sum())
+
+
+def four_d_masks(scene: DynamicScene) -> Tensor:
+    """[F,H,W] bool: the dynamic pixels the 4D layer covers (the rigid movers' left out)."""
+    if scene.rigid_labels is None:
+        return scene.masks
+    return scene.masks & (scene.rigid_labels == 0)
+
+
+def _rigid_optimizer(rigid: RigidLayer, cfg: DynamicConfig, extent: float) -> torch.optim.Adam:
+    lrs = {"means": cfg.lr_means * extent, "log_scales": cfg.lr_scales, "quats": cfg.lr_quats,
+           "opacity_logits": cfg.lr_opacity, "sh": cfg.lr_sh, "pose_rot": cfg.rigid_lr_rot,
+           "pose_trans": cfg.rigid_lr_trans * extent}
+    rigid.requires_grad_(True)
+    return torch.optim.Adam([{"params": [rigid.params[k]], "lr": lr, "name": k} for k, lr in lrs.items()],
+                            eps=1e-15)
 
 
 def _optimizer(model: Gaussians4D, cfg: DynamicConfig, extent: float) -> torch.optim.Optimizer:
@@ -130,7 +149,8 @@ def _initial_model(scene: DynamicScene, cfg: DynamicConfig, static_depth: list |
                      len(pts["xyz"]), depth)
         time_std = cfg.all4d_time_std
     else:
-        masks = [scene.masks[i].numpy() if bool(scene.registered[i]) else
+        four_d = four_d_masks(scene)
+        masks = [four_d[i].numpy() if bool(scene.registered[i]) else
                  np.zeros((scene.height, scene.width), bool) for i in range(scene.n_frames)]
         pts = points_from_masks(masks, static_depth, _images(scene), scene.viewmats.numpy(),
                                 scene.K.numpy().astype(np.float64), scene.times.numpy(),
@@ -234,12 +254,14 @@ def _psnr(a: Tensor, b: Tensor) -> float:
 
 def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicConfig,
                   log, progress=None, checkpoint=None, device: str = "cpu",
-                  preview=None) -> DynamicResult:
+                  preview=None, rigid: RigidLayer | None = None) -> DynamicResult:
     """Train the dynamic layer; see the module docstring. `progress(iterable, total, desc)`
     wraps the step loop (a tqdm); `checkpoint` is the runner's Checkpoint (or None);
     `device` "cpu" or "cuda" (the scene stays on the CPU, one frame at a time goes over).
     The returned model and demoted layer are on the CPU. `preview(model, i_static, info)` is
-    called once after `preview_after_s` seconds (train/preview.py)."""
+    called once after `preview_after_s` seconds (train/preview.py). `rigid`: the rigid movers
+    (rigid_init.py; their pixels in scene.rigid_labels), trained with the 4D layer, their
+    poses refined (smoothed by `rigid_smooth`); None or empty: none."""
     keep_freed_memory()
     dev = torch.device(device)
     torch.manual_seed(cfg.seed)
@@ -269,12 +291,18 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         model = Gaussians4D.from_state_dict(state["model"]).to(dev)
         demoted = StaticLayer.from_arrays(state["demoted"]).to(dev)
         gen.set_state(state["gen"])
+        if state.get("rigid") is not None:
+            rigid = RigidLayer.from_state_dict(state["rigid"])
         log.info("06_dynamic: resumed at step %d with %d 4D Gaussians", start_step, len(model))
     else:
         model = _initial_model(scene, cfg, depth_list, log).to(dev)
     del depth, depth_list  # only the initialisation needs the static depth
     n_init = len(model) if resumed is None else int(state["stats"]["initial"])
     opt = _optimizer(model, cfg, extent)
+    rigid = rigid.to(dev) if rigid is not None and len(rigid) else None
+    ropt = _rigid_optimizer(rigid, cfg, extent) if rigid is not None else None
+    if ropt is not None and resumed is not None and state.get("rigid_opt") is not None:
+        ropt.load_state_dict(state["rigid_opt"])
     budget = ErrorDrivenBudget.from_config(cfg, dynamic_area(scene, ids, cfg.mode), n_init)
     if resumed is not None and "budget" in state:
         budget.load_state_dict(state["budget"])
@@ -309,7 +337,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     # without a progress function (off a terminal) log lines still say how training goes
     bar = (progress or partial(LogProgress, log=log))(steps, total=total - start_step, desc="06_dynamic")
     for step in bar:
-        if len(model) == 0:
+        if len(model) == 0 and rigid is None:
             log.info("06_dynamic: no 4D Gaussian left at step %d; stopping", step)
             break
         if not order:
@@ -318,6 +346,8 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         t = float(scene.times[i])
         V = scene.viewmats[i].to(dev)
         _step_lrs(opt, model, cfg, extent, step, iterations)
+        if ropt is not None:
+            _step_lrs(ropt, model, cfg, extent, step, iterations)
         gt = scene.image(i).to(dev)
         if cfg.composite == "joint" and full_static is not None and len(full_static):
             r = render_joint(model, t, full_static, V, Kt, scene.width, scene.height, cfg.backend)
@@ -325,7 +355,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
             a_dyn = r["dyn_share"]
             loss, _ = photometric_loss(pred, gt, ones, cfg.ssim_lambda)
         else:
-            r = render_dynamic(model, t, V, Kt, scene.width, scene.height, cfg.backend)
+            r = render_dynamic(model, t, V, Kt, scene.width, scene.height, cfg.backend, rigid=rigid, frame=i)
             pred, a_dyn = composite(r["color"], r["alpha"], static_frame(i_static, i, dev)), r["alpha"]
             # outside the layer's footprint the image is the frozen static render: the loss
             # there has no gradient, so it is computed on the footprint only (exact)
@@ -339,14 +369,23 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         if hybrid and w_bg > 0:
             l_bg = background_loss(a_dyn, scene.masks[i].to(dev), cfg.bg_alpha_max)
             loss = loss + w_bg * l_bg
+        if rigid is not None and cfg.rigid_smooth > 0:
+            loss = loss + cfg.rigid_smooth * rigid.smoothness()
         if r["means2d"] is None or not loss.requires_grad:
             continue
         loss.backward()
-        if cfg.visible_adam:  # the rows this frame rendered (in the view, radius > 0)
+        if len(model) == 0:
+            pass  # rigid movers only: nothing 4D to step or densify
+        elif cfg.visible_adam:  # the rows this frame rendered (in the view, radius > 0)
             opt.step(r["index"][(r["radii"] > 0).all(-1).to(r["index"].device)])
         else:
             opt.step()
         opt.zero_grad(set_to_none=True)
+        if ropt is not None:
+            ropt.step()
+            ropt.zero_grad(set_to_none=True)
+        if len(model) == 0:
+            continue
 
         # the render drew the rows r["index"] (its means2d's first entries); the retraining
         # pass (step >= iterations) is past refine_stop, so it does not densify
@@ -384,14 +423,16 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
                 and time.perf_counter() - t_start >= cfg.preview_after_s:
             preview(model, i_static, {"step": step + 1, "planned_steps": total, "gaussians": len(model),
                                       "seconds": round(time.perf_counter() - t_start, 1),
-                                      "train_psnr": curves["psnr"][-1] if curves["psnr"] else None})
+                                      "train_psnr": curves["psnr"][-1] if curves["psnr"] else None}, rigid)
             preview = None
         if checkpoint is not None and checkpoint.due(step + 1):
             checkpoint.save({"model": model.state_dict(), "opt": opt.state_dict(),
                              "strategy": {k: (v.cpu() if isinstance(v, Tensor) else v) for k, v in sstate.items()},
                              "split_rng": strategy.generator.get_state(), "gen": gen.get_state(),
                              "demoted": demoted.arrays(), "curves": curves,
-                             "stats": stats, "order": list(order), "budget": budget.state_dict()},
+                             "stats": stats, "order": list(order), "budget": budget.state_dict(),
+                             "rigid": rigid.state_dict() if rigid is not None else None,
+                             "rigid_opt": ropt.state_dict() if ropt is not None else None},
                             step + 1)
 
     # never-visible Gaussians cost parameters and render nothing
@@ -401,6 +442,13 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
             stats["pruned_never_visible"] += int((~seen).sum())
             remove(model.params, None, None, ~seen)
     model.requires_grad_(False)
+    if rigid is not None:
+        rigid.requires_grad_(False)
+        keep = torch.sigmoid(rigid.params["opacity_logits"]) >= cfg.prune_opacity
+        stats["rigid_pruned"] = int((~keep).sum())
+        rigid.keep_rows(keep)
+        stats["rigid_gaussians"] = len(rigid)
+        rigid = rigid.to("cpu")
     stats["train_seconds"] = time.perf_counter() - t_start
     stats["final"] = len(model)
     stats["extent"] = extent
@@ -410,7 +458,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     stats["planned_steps"] = iterations
     stats["refine_stop"] = refine_stop
     stats["train_frames"] = list(ids)
-    return DynamicResult(model.to("cpu"), demoted.to("cpu"), curves, stats)
+    return DynamicResult(model.to("cpu"), demoted.to("cpu"), rigid, curves, stats)
 
 
 def prune_insignificant_4d(model: Gaussians4D, opt, sstate, scene: DynamicScene, ids: list[int],

@@ -47,6 +47,7 @@ class DynamicScene:
     sfm_xyz: np.ndarray | None = None  # [M,3] normalised
     sfm_rgb: np.ndarray | None = None  # [M,3] uint8
     background: Tensor = field(default_factory=lambda: torch.zeros(3))  # behind every Gaussian
+    rigid_labels: Tensor | None = None  # [F,H,W] int16: k + 1 on rigid mover k (dynamic/rigid_init.py)
 
     @property
     def n_frames(self) -> int:

@@ -1,7 +1,8 @@
 """Rendering the layers of the hybrid scene through the core rasterizer, one camera at a time.
 
-- `render_dynamic`: the 4D Gaussians sliced at time t (culled where p(t) < 0.05), giving
-  the premultiplied dynamic colour C_dyn [H,W,3] and its alpha A_dyn [H,W,1].
+- `render_dynamic`: the 4D Gaussians sliced at time t (culled where p(t) < 0.05), and the
+  rigid movers posed at that frame (rigid.py), giving the premultiplied dynamic colour
+  C_dyn [H,W,3] and its alpha A_dyn [H,W,1].
 - `render_static`: the frozen 3D layer, colour and expected depth (camera z).
 - `render_joint`: static and sliced dynamic Gaussians in one depth-sorted rasterization;
   an extra colour channel (1 for dynamic Gaussians, 0 for static ones) composites to the
@@ -14,6 +15,8 @@ Cameras: viewmat [4,4] world_to_camera in the Gaussians' frame, K [3,3] COLMAP c
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import Tensor
 
@@ -21,6 +24,9 @@ from ..raster.sh import degree_from_bases, eval_sh
 from ..raster import rasterize
 from .model import Gaussians4D
 from .static_layer import StaticLayer
+
+if TYPE_CHECKING:
+    from .rigid import RigidLayer
 
 
 def camera_center(viewmat: Tensor) -> Tensor:
@@ -42,21 +48,40 @@ def raster_sliced(means, covars, opacities, colors, viewmat, K, width, height, b
                      height, covars=covars, render_mode=mode, backend=backend)
 
 
+def with_rigid(s: dict, rigid: "RigidLayer | None", t: float, frame: int | None) -> tuple[dict, int]:
+    """The 4D slice `s` with the rigid layer's posed Gaussians appended (after the slice's M
+    rows, which stay first for the densification's index): (the joined means, covars,
+    opacities, sh, plus "rigid_index" into the rigid layer; M). `frame`: the training frame
+    (its pose exactly), else the pose at time t (interpolated between frames)."""
+    m = int(s["index"].numel())
+    if rigid is None or len(rigid) == 0:
+        return {**s, "rigid_index": torch.zeros(0, dtype=torch.long)}, m
+    r = rigid.at_frame(frame) if frame is not None else rigid.at_time(t)
+    k = max(s["sh"].shape[1], r["sh"].shape[1])
+    pad = lambda sh: torch.cat([sh, sh.new_zeros(len(sh), k - sh.shape[1], 3)], 1)  # noqa: E731
+    out = {key: torch.cat([s[key], r[key]]) for key in ("means", "covars", "opacities")}
+    out.update(sh=torch.cat([pad(s["sh"]), pad(r["sh"])]), index=s["index"], rigid_index=r["index"])
+    return out, m
+
+
 def render_dynamic(model: Gaussians4D, t: float, viewmat: Tensor, K: Tensor, width: int,
-                   height: int, backend: str = "auto") -> dict:
-    """{"color" [H,W,3] premultiplied C_dyn, "alpha" [H,W,1], "means2d" [1,M,2] (grad
-    retained), "radii" [M,2], "index" [M] into the model}."""
-    s = model.at_time(t)
+                   height: int, backend: str = "auto", rigid=None, frame: int | None = None) -> dict:
+    """{"color" [H,W,3] premultiplied C_dyn, "alpha" [H,W,1], "means2d" [1,M+R,2] (grad
+    retained; the M sliced 4D Gaussians first), "radii" [M,2], "index" [M] into the model,
+    "rigid_index" [R] into `rigid` (a RigidLayer: rigid movers drawn with the slice, posed at
+    `frame`, else at time t)}."""
+    s, m = with_rigid(model.at_time(t), rigid, t, frame)
     dev = viewmat.device
-    if s["index"].numel() == 0:
+    if s["means"].shape[0] == 0:
         z = torch.zeros(height, width, 3, device=dev)
         return {"color": z, "alpha": z[..., :1], "means2d": None,
-                "radii": torch.zeros(0, 2, dtype=torch.int32), "index": s["index"]}
+                "radii": torch.zeros(0, 2, dtype=torch.int32), "index": s["index"],
+                "rigid_index": s["rigid_index"]}
     colors = shade(s["sh"], s["means"], camera_center(viewmat))
     img, alpha, meta = raster_sliced(s["means"], s["covars"], s["opacities"], colors, viewmat, K,
                                width, height, backend)
     return {"color": img[0], "alpha": alpha[0], "means2d": meta["means2d"],
-            "radii": meta["radii"][0], "index": s["index"]}
+            "radii": meta["radii"][0, :m], "index": s["index"], "rigid_index": s["rigid_index"]}
 
 
 @torch.no_grad()

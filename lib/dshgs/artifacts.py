@@ -6,9 +6,9 @@ writers stay with their producers.
     read_id_maps(inputs["01_sam2"])                            01: uint32 instance ids per frame
     read_pairs(inputs["02_roma"])                              02: the pair matches
     two_view_masks_dir(d03), focal_self_calibration(d03)       03
-    final_masks_dir(d04, d03), read_points(d04)                04
+    final_masks_dir(d04, d03), read_points(d04), read_rigid(d04)  04
     stage_params(d, ClassifyConfig)                            any: the params it ran with
-    describe_masks / describe_matches / describe_classify      the report's tolerant views
+    describe_masks / describe_matches / describe_classify / describe_rigid   the report's tolerant views
 
 Readers of files a stage needs raise a one-line DshgsError naming the file and the stage to
 re-run; `describe_*` never raise (a damaged artifact still gets a report).
@@ -190,6 +190,43 @@ def read_points(sparse_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     """xyz [M,3] float64 (world units) and rgb [M,3] uint8 of a COLMAP sparse model's finite
     points, in point-id order (a fixed order: a Gaussian init must not depend on a dict's)."""
     return io.colmap_points(io.read_colmap(sparse_dir))
+
+
+RIGID_FORMAT = 1  # rigid.json's "format" this reader knows
+
+
+def read_rigid(sfm_dir: Path) -> dict:
+    """04's rigid.json (docs/formats.md, 04_sfm rigid.json): the JSON object, with each rigid
+    object's `object_to_world` as F entries of a [4,4] float64 array or None and its `points`
+    as a [M,3] float64 array (object coordinates, model-frame units); other objects keep
+    None there. Poses and points are in the model frame, not normalised."""
+    f = Path(sfm_dir) / "rigid.json"
+    if not f.is_file():
+        raise DshgsError(f"{f} is missing: this 04_sfm artifact predates the rigidity fit; re-run 04_sfm")
+    d = io.read_json(f)
+    if not isinstance(d, dict) or d.get("format") != RIGID_FORMAT or not isinstance(d.get("objects"), list):
+        raise DshgsError(f"{f}: not a rigid.json of format {RIGID_FORMAT} (an 'objects' list); re-run 04_sfm")
+    n = int(d["n_frames"])
+    for o in d["objects"]:
+        P = o.get("object_to_world")
+        if P is not None:
+            if len(P) != n:
+                raise DshgsError(f"{f}: object {o.get('object_id')} has {len(P)} poses for {n} frames; "
+                                 "re-run 04_sfm")
+            o["object_to_world"] = [None if T is None else np.asarray(T, np.float64).reshape(4, 4) for T in P]
+        if o.get("points") is not None:
+            o["points"] = np.asarray(o["points"], np.float64).reshape(-1, 3)
+    return d
+
+
+def describe_rigid(sfm_dir: Path) -> list[dict]:
+    """[{object_id, verdict, model, ratio, frames (count), why}] of 04's rigid.json, [] when
+    it is missing or unreadable; never raises."""
+    d = io.read_json_record(Path(sfm_dir) / "rigid.json") or {}
+    rows = d.get("objects") if isinstance(d.get("objects"), list) else []
+    return [{"object_id": o.get("object_id"), "verdict": _text(o, "verdict"), "model": _text(o, "model"),
+             "ratio": o.get("ratio"), "frames": len(o.get("frames") or []), "why": _text(o, "why")}
+            for o in rows if isinstance(o, dict)]
 
 
 def _text(d: dict, key: str) -> str | None:

@@ -15,7 +15,7 @@ from dshgs.params import check, defaults
 VERSION = 3
 INPUTS = ["source", "01_sam2", "02_roma", "03_classify"]
 OUTPUTS = ["sparse/", "cameras.json", "normalization.json", "registration.json", "trajectory.png",
-           "masks/", "verify.json"]
+           "masks/", "verify.json", "rigid.json"]
 CONFIG = SfmConfig
 PARAMS = defaults(CONFIG)
 

@@ -424,6 +424,12 @@ def _sfm(r: _Report) -> str:
                      "dynamic).</p>")
     elif isinstance(ver, dict) and isinstance(ver.get("skipped"), str):
         parts.append(f"<h3>Multi-view verification</h3><p>skipped: {esc(ver['skipped'])}</p>")
+    rigid = artifacts.describe_rigid(a04)
+    if rigid:
+        parts.append("<h3>Rigidity per dynamic region (rigid.json)</h3>" + table(
+            ["object", "verdict", "model", "ratio to static noise", "frames fitted", "why"],
+            [[o["object_id"], o["verdict"], o["model"] or "", fmt(o["ratio"], 2), o["frames"], o["why"] or ""]
+             for o in rigid]))
     norm = read_json_or_none(a04 / "normalization.json")
     if isinstance(norm, dict):
         parts.append("<h3>normalization.json</h3>" + table(["field", "value"], _scalars(norm)))

@@ -102,6 +102,11 @@ class SfmConfig:
     verify_remap_change: float = param(0.05, "re-run SfM when the masks changed by this share of pixels (of the "
                                        "first pass's dynamic pixels, at least 0.1 % of all)", lo=0)
 
+    # the rigidity fit of the finally dynamic regions (dshgs.motion.multiview.rigid_movers)
+    rigid_fit: bool = param(True, "fit every region the verification finally calls dynamic as one rigid "
+                            "body (motion/rigidity.py): its verdict, pose per frame and points in rigid.json "
+                            "(off: no objects in it)")
+
     @staticmethod
     def check_rules(p: dict) -> None:
         """The rules across params (`p`: every param, defaults filled in); DshgsError naming them."""

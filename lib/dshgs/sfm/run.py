@@ -6,7 +6,8 @@ Inputs by role: the source frames and its camera.json, the two-view classificati
 (03_classify: masks/, its focal self-calibration and, for verify_regions=fine, the params it
 ran with; absent: nothing counts as dynamic), the instance masks (01_sam2) and the matches
 (02_roma) the multi-view verification reads. Outputs (docs/formats.md): sparse/,
-cameras.json, normalization.json, registration.json, trajectory.png, masks/, verify.json.
+cameras.json, normalization.json, registration.json, trajectory.png, masks/, verify.json,
+rigid.json.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from .config import SfmConfig
 
 def run(inputs: dict[str, Path], out: Path, cfg: SfmConfig, ctx) -> dict:
     """Reconstruct, verify the masks, write the artifact into `out`; returns the counts."""
+    from ..motion.multiview import rigid_movers
     from ..motion.twoview.config import ClassifyConfig
     from . import write_outputs
     from .focal_profile import judge_focal
@@ -45,11 +47,15 @@ def run(inputs: dict[str, Path], out: Path, cfg: SfmConfig, ctx) -> dict:
         judge_focal(res.result, cfg, log, attempts[-1].get("focal_init_px"))
         counts = write_outputs(res.result, out)
     write_masks(out / "masks", res.masks)
+    # always written: a consumer (06) needs no existence check; no objects when none was fitted
+    rigid = res.rigid or rigid_movers.empty(len(frames))
+    rigid_movers.write_rigid(out / "rigid.json", rigid)
     report, timings = split_timings(io.json_safe(res.report))  # timings to the manifest: files reproducible
     io.write_json(out / "verify.json", report)
-    counts["timings_s"] = {**counts.get("timings_s", {}), "verify": timings}
+    counts["timings_s"] = {**counts.get("timings_s", {}), "verify": timings, "rigid": rigid["seconds"]}
     vc = res.report.get("counts", {})
     counts.update({"verified_dynamic_regions": vc.get("dynamic"),
                    "verified_static_regions": vc.get("static"),
-                   "mask_change": res.report.get("mask_change", {}).get("relative")})
+                   "mask_change": res.report.get("mask_change", {}).get("relative"),
+                   "rigid_objects": sum(o["verdict"] == "rigid" for o in rigid["objects"])})
     return counts

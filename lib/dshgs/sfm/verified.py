@@ -51,6 +51,7 @@ class VerifiedSfm:
     result: SfmResult
     masks: list[np.ndarray]
     report: dict
+    rigid: dict | None = None  # rigid.json's content (fit_movers); None: no objects
 
 
 def read_masks(folder: Path, n: int) -> list[np.ndarray]:
@@ -295,4 +296,30 @@ def reconstruct_verified(frames: list[Path], camera: dict, cfg: SfmConfig, work:
                  ba["ba_seconds"])
     final.registration["verify"] = {k: report[k] for k in ("counts", "noise", "mask_change",
                                                            "timings_s", "kept")}
-    return VerifiedSfm(final, masks, report)
+    return VerifiedSfm(final, masks, report, fit_movers(final, rep, cfg, log))
+
+
+def fit_movers(final: SfmResult, rep, cfg: SfmConfig, log: logging.Logger) -> dict | None:
+    """rigid.json's content (motion/multiview/rigid_movers.py) for the kept model `final`:
+    the verification's tracks (`rep`, a VerifyReport) of every finally dynamic region, fitted
+    under the kept poses, the pinhole K of its camera and the ground plane of its points (the
+    verification's plane when the first poses were kept; refitted the same way on a re-mapped
+    or re-adjusted model, whose frame moved). None when the fit is off or cannot run."""
+    from ..motion.multiview.contact import ground_under_cameras
+    from ..motion.multiview.rigid_movers import finally_dynamic, pinhole_tracks, rigid_objects
+
+    why = ("rigid_fit is off" if not cfg.rigid_fit else
+           f"the camera does not translate (mode {final.mode}): no depth to fit a body with"
+           if final.mode not in TRANSLATING_MODES else
+           "no tracks" if rep.tracks is None or len(rep.tracks) == 0 else None)
+    if why:
+        log.info("04_sfm rigid: skipped: %s", why)
+        return None
+    rec = final.reconstruction
+    tracks, K = pinhole_tracks(rep.tracks, next(iter(rec.cameras.values())))
+    poses = {t: T for t, T in enumerate(final.world_to_camera) if T is not None}
+    # the points in the model's own order, as the verification read them (point_regions)
+    points = np.array([p.xyz for p in rec.points3D.values()], np.float64).reshape(-1, 3)
+    g = ground_under_cameras(points, poses, seed=cfg.seed)
+    return rigid_objects(tracks, finally_dynamic(rep.rows), final.world_to_camera, K,
+                         None if g is None else (g.normal, g.offset), seed=cfg.seed, log=log)

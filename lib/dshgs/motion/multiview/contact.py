@@ -6,6 +6,7 @@ in the image floats above the ground in 3D (a point at height h reads as hc + k 
 hc the camera's height: a wheel at h = 0 floats at (1 - k) hc).
 
     ground = fit_ground_plane(points, centres, ups)          # None without a clear ground
+    ground = ground_under_cameras(points, poses)              # ... the cameras' {frame: world_to_camera}
     band = contact_band(id_map, ground_ids, gap_px)           # pixels just above the ground
     below = contact_below(id_map, band)                       # each pixel's contact row, -1
     flat = flat_ground_map(px, on_plane, shape, cell)         # ground instance on the plane
@@ -111,6 +112,18 @@ def fit_ground_plane(points: np.ndarray, centres: np.ndarray, ups: np.ndarray,
         return None
     inl = np.abs(pts @ n2 + d2) < thr
     return GroundPlane(n2, d2, hc, inl, thr)
+
+
+def ground_under_cameras(points: np.ndarray, poses: dict[int, np.ndarray],
+                         seed: int = 0) -> GroundPlane | None:
+    """fit_ground_plane for the cameras of `poses` {frame: world_to_camera [4,4]}: their
+    centres and up directions (image y points down: the up is -R^T e_y)."""
+    if len(poses) < 2:
+        return None
+    Rs = np.stack([poses[f][:3, :3] for f in sorted(poses)])
+    ts = np.stack([poses[f][:3, 3] for f in sorted(poses)])
+    centres = -np.einsum("cji,cj->ci", Rs, ts)
+    return fit_ground_plane(points, centres, -Rs[:, 1, :], seed=seed)
 
 
 def ground_regions(point_region: np.ndarray, on_ground: np.ndarray, min_points: int = 5) -> set[int]:

@@ -158,6 +158,7 @@ def verify_masks(result, first: list[np.ndarray], id_maps, pairs: list[dict], cf
         info = aperture_weights(tracks.xy, tracks.frame, lambda f: gray_at(image(f), W, H),
                                 float(p.verify_aperture_frac) * max(W, H))
     rep = verify_regions(tracks, poses, cam, points, regions, first_dyn, (W, H), p, id_maps, info=info)
+    rep.tracks = tracks
     t_test = time.perf_counter() - t1
     if p.verify_regions == "fine" and image is not None and rep.fails is not None:
         if regions is None:

@@ -66,7 +66,8 @@ GEOMETRIC = ("depth_order", "contact")  # tests a static region can never fail: 
 @dataclass
 class VerifyReport:
     """rows: per region; noise: the reference statistics; counts: totals. Per judged track
-    (for the fine candidates): xy [N,L,2], valid [N,L], fails [N] (any test failed)."""
+    (for the fine candidates): xy [N,L,2], valid [N,L], fails [N] (any test failed). tracks:
+    every chained track, as refine.verify_masks chained them (the rigidity fit's input)."""
 
     rows: list[dict]
     noise: dict
@@ -75,6 +76,7 @@ class VerifyReport:
     frame: np.ndarray | None = None
     valid: np.ndarray | None = None
     fails: np.ndarray | None = None
+    tracks: Tracks | None = None
 
     def verdicts(self) -> dict[int, str]:
         return {r["id"]: r["verdict"] for r in self.rows}
@@ -513,11 +515,7 @@ def _contact_test(p, fit, rho_med, sigma_rho, points, poses, camera, xy, fr, val
     fails, judged = np.zeros(N, bool), np.zeros(N, bool)
     if not p.verify_contact or len(points) < 50 or len(poses) < 2:
         return fails, judged, None
-    Rs = np.stack([poses[f][:3, :3] for f in sorted(poses)])
-    ts = np.stack([poses[f][:3, 3] for f in sorted(poses)])
-    centres = -np.einsum("cji,cj->ci", Rs, ts)
-    ups = -Rs[:, 1, :]  # image y points down: the camera's up in the world is -R^T e_y
-    ground = contact_cue.fit_ground_plane(points, centres, ups, seed=p.seed)
+    ground = contact_cue.ground_under_cameras(points, poses, seed=p.seed)
     if ground is None:
         return fails, judged, None
     W, H = size

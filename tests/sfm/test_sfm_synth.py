@@ -129,6 +129,9 @@ def test_outputs_follow_the_agreed_formats(courtyard):
     assert courtyard["counts"]["deterministic"] is True and reg["determinism"]["num_threads"] == 1
     img = cv2.imread(str(out / "trajectory.png"))
     assert img is not None and img.shape[0] >= 400
+    # rigid.json is written without the verification too (01/02 absent here): no objects
+    rigid = io.read_json(out / "rigid.json")
+    assert (rigid["format"], rigid["n_frames"], rigid["objects"]) == (1, FRAMES, [])
 
 
 def test_incremental_mapper_stops_when_asked_and_returns_the_model_so_far(courtyard, tmp_path):

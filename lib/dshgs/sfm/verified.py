@@ -302,9 +302,10 @@ def reconstruct_verified(frames: list[Path], camera: dict, cfg: SfmConfig, work:
 def fit_movers(final: SfmResult, rep, cfg: SfmConfig, log: logging.Logger) -> dict | None:
     """rigid.json's content (motion/multiview/rigid_movers.py) for the kept model `final`:
     the verification's tracks (`rep`, a VerifyReport) of every finally dynamic region, fitted
-    under the kept poses, the pinhole K of its camera and the ground plane of its points (the
-    verification's plane when the first poses were kept; refitted the same way on a re-mapped
-    or re-adjusted model, whose frame moved). None when the fit is off or cannot run."""
+    under the kept poses, the pinhole K of its camera and the ground plane of its points under
+    its cameras, fitted as the contact test fits it (the same plane when the first poses were
+    kept; a re-mapped or re-adjusted model's frame moved). None when the fit is off or cannot
+    run (a camera that does not translate: its points sit at a guessed depth)."""
     from ..motion.multiview.contact import ground_under_cameras
     from ..motion.multiview.rigid_movers import finally_dynamic, pinhole_tracks, rigid_objects
 

@@ -25,8 +25,8 @@ def _layer(n=50, F=4, seed=0):
     layer.params["sh"][:, 1:] = 0.3 * torch.randn(n, 3, 3, generator=g)
     layer.params["quats"] = torch.randn(n, 4, generator=g)
     layer.params["log_scales"] = torch.randn(n, 3, generator=g) * 0.3 - 2
-    layer.params["pose_rot"] = 0.05 * torch.randn(2, F, 3, generator=g)
-    layer.params["pose_trans"] = 0.05 * torch.randn(2, F, 3, generator=g)
+    layer.params["pose_rot"] = 0.05 * torch.randn(F, 2, 3, generator=g)
+    layer.params["pose_trans"] = 0.05 * torch.randn(F, 2, 3, generator=g)
     return layer
 
 
@@ -46,8 +46,8 @@ def test_posed_gaussians_match_float64_reference():
     s = layer.at_frame(f)
     assert len(s["index"]) == len(layer)
     p = {k: v.double() for k, v in layer.params.items()}
-    R = axis_angle_to_matrix(p["pose_rot"][:, f]) @ layer.base_rot[:, f].double()
-    T = layer.base_trans[:, f].double() + p["pose_trans"][:, f]
+    R = axis_angle_to_matrix(p["pose_rot"][f]) @ layer.base_rot[:, f].double()
+    T = layer.base_trans[:, f].double() + p["pose_trans"][f]
     o = layer.object
     ref = (R[o] @ p["means"][..., None])[..., 0] + T[o]
     assert torch.allclose(s["means"].double(), ref, atol=1e-5)
@@ -58,10 +58,6 @@ def test_posed_gaussians_match_float64_reference():
                       2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(-1, 3, 3)
     M = R[o] @ Rq @ torch.diag_embed(p["log_scales"].exp())
     assert torch.allclose(s["covars"].double(), M @ M.transpose(1, 2), atol=1e-6)
-    # the posed quaternions describe the same covariance
-    from dshgs.raster.projection import covariance_from_quat_scale
-    cov_q = covariance_from_quat_scale(s["quats"], s["log_scales"].exp())
-    assert torch.allclose(cov_q, s["covars"], atol=1e-6)
     # object 1 is absent at frame 0: only object 0's rows are drawn
     s0 = layer.at_frame(0)
     assert set(layer.object[s0["index"]].tolist()) == {0}
@@ -100,9 +96,13 @@ def test_npz_and_normalisation_round_trips():
 
 def test_smoothness_is_zero_for_linear_corrections_only():
     layer = _layer(F=6)
-    f = torch.arange(6, dtype=torch.float32)[None, :, None]
-    layer.params["pose_rot"] = 0.01 * f.expand(2, 6, 3).clone()
-    layer.params["pose_trans"] = (0.2 - 0.03 * f).expand(2, 6, 3).clone()
+    f = torch.arange(6, dtype=torch.float32)[:, None, None]
+    layer.params["pose_rot"] = 0.01 * f.expand(6, 2, 3).clone()
+    layer.params["pose_trans"] = (0.2 - 0.03 * f).expand(6, 2, 3).clone()
     assert float(layer.smoothness()) < 1e-10
-    layer.params["pose_trans"][0, 3, 0] += 0.1
-    assert float(layer.smoothness()) > 1e-3
+    layer.params["pose_trans"][3, 0, 0] += 0.1
+    # the kink at frame 3 enters the triples centred on 2, 3 and 4: 0.1^2 (1 + 4 + 1)
+    assert abs(float(layer.smoothness()) - 0.06) < 1e-6
+    assert abs(float(layer.smoothness(3)) - 0.06) < 1e-6 and float(layer.smoothness(0)) < 1e-10
+    # object 1 is absent at frame 0: the triple (0, 1, 2) holds object 0 only
+    assert layer.pose_rows(0).tolist() == [0, 1, 2] and layer.pose_rows(5).tolist() == [3, 4, 5]

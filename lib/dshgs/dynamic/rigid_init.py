@@ -21,20 +21,18 @@ import cv2
 import numpy as np
 import torch
 
-from .. import io
+from .. import artifacts
 from ..gaussians4d.rigid import RigidLayer
 from .training_views import DynamicScene
 
 
 def read_rigid(sfm_dir: Path | None) -> list[dict]:
-    """The rigid objects of 04's rigid.json (verdict rigid, with a pose track and points); []
-    when 04 wrote none (an older 04 artifact, or nothing rigid)."""
-    path = Path(sfm_dir) / "rigid.json" if sfm_dir is not None else None
-    if path is None or not path.is_file():
+    """The rigid objects of 04's rigid.json (verdict rigid, with a pose track and points;
+    artifacts.read_rigid); [] when 04 wrote none (an artifact from before the rigidity fit)."""
+    if sfm_dir is None or not (Path(sfm_dir) / "rigid.json").is_file():
         return []
-    d = io.read_json(path)
-    return [o for o in d.get("objects", []) if o.get("verdict") == "rigid"
-            and o.get("object_to_world") is not None and o.get("points")]
+    return [o for o in artifacts.read_rigid(Path(sfm_dir))["objects"] if o.get("verdict") == "rigid"
+            and o.get("object_to_world") is not None and o.get("points") is not None and len(o["points"])]
 
 
 def object_labels(objects: list[dict], id_maps: list[np.ndarray], scene: DynamicScene) -> np.ndarray:

@@ -33,7 +33,7 @@ from ..errors import DshgsError
 from ..gaussians4d.demote import DemoteConfig, time_invariant, to_static
 from ..gaussians.ops import remove
 from ..gaussians.strategy import NEVER
-from ..gaussians4d.densify import Strategy4D, visible_somewhen
+from ..gaussians4d.densify import RigidStrategy, RowGradient, Strategy4D, visible_somewhen
 from ..gaussians4d.init import (MaskInitConfig, component_velocities, points_from_masks,
                                 points_from_sfm)
 from ..gaussians4d.model import PARAM_NAMES, Gaussians4D
@@ -92,13 +92,22 @@ def four_d_masks(scene: DynamicScene) -> Tensor:
     return scene.masks & (scene.rigid_labels == 0)
 
 
-def _rigid_optimizer(rigid: RigidLayer, cfg: DynamicConfig, extent: float) -> torch.optim.Adam:
+def _rigid_optimizers(rigid: RigidLayer, cfg: DynamicConfig, extent: float) -> tuple:
+    """(Adam over the rigid Gaussians, VisibleAdam over the pose corrections). Why the poses
+    apart: a frame's pose has a gradient only on the steps that render that frame, and a
+    dense Adam step goes on moving it on its momentum in between (from the ground-truth
+    track of the synth rigidbox cart, 1200 steps: 2.6 deg and 3 % of the path off); stepping
+    only the rows of the frame rendered (and of its smoothness term) moves it only on its
+    own evidence."""
     lrs = {"means": cfg.lr_means * extent, "log_scales": cfg.lr_scales, "quats": cfg.lr_quats,
-           "opacity_logits": cfg.lr_opacity, "sh": cfg.lr_sh, "pose_rot": cfg.rigid_lr_rot,
-           "pose_trans": cfg.rigid_lr_trans * extent}
+           "opacity_logits": cfg.lr_opacity, "sh": cfg.lr_sh, "dc_time": cfg.lr_sh}
     rigid.requires_grad_(True)
-    return torch.optim.Adam([{"params": [rigid.params[k]], "lr": lr, "name": k} for k, lr in lrs.items()],
-                            eps=1e-15)
+    gauss = torch.optim.Adam([{"params": [rigid.params[k]], "lr": lr, "name": k} for k, lr in lrs.items()],
+                             eps=1e-15)
+    poses = VisibleAdam([{"params": [rigid.params["pose_rot"]], "lr": cfg.rigid_lr_rot, "name": "pose_rot"},
+                         {"params": [rigid.params["pose_trans"]], "lr": cfg.rigid_lr_trans * extent,
+                          "name": "pose_trans"}], eps=1e-15)
+    return gauss, poses
 
 
 def _optimizer(model: Gaussians4D, cfg: DynamicConfig, extent: float) -> torch.optim.Optimizer:
@@ -119,6 +128,18 @@ def make_strategy(cfg: DynamicConfig, times: Tensor, cap: int, refine_stop: int)
                       prune_scale3d=cfg.prune_scale3d, refine_start_iter=cfg.refine_start,
                       refine_stop_iter=refine_stop, reset_every=NEVER, refine_every=cfg.refine_every,
                       cap_max=cap, generator=torch.Generator().manual_seed(cfg.seed), times=times)
+
+
+def rigid_strategy(cfg: DynamicConfig, rigid: RigidLayer, scene: DynamicScene, ids: list[int],
+                   refine_stop: int) -> RigidStrategy:
+    """The rigid movers' densification: 06's rules, capped at rigid_gaussians_per_pixel per
+    rigid pixel of the training frames (at least the initial count, at most max_gaussians)."""
+    px = int((scene.rigid_labels[ids] > 0).sum()) if scene.rigid_labels is not None else 0
+    cap = min(max(len(rigid), round(cfg.rigid_gaussians_per_pixel * px)), cfg.max_gaussians)
+    return RigidStrategy(prune_opa=cfg.prune_opacity, grow_grad2d=cfg.grad2d, grow_scale3d=cfg.grow_scale3d,
+                         prune_scale3d=cfg.prune_scale3d, refine_start_iter=cfg.refine_start,
+                         refine_stop_iter=refine_stop, reset_every=NEVER, refine_every=cfg.refine_every,
+                         cap_max=cap, generator=torch.Generator().manual_seed(cfg.seed + 1))
 
 
 def _step_lrs(opt: torch.optim.Adam, model: Gaussians4D, cfg: DynamicConfig, extent: float,
@@ -300,9 +321,10 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     n_init = len(model) if resumed is None else int(state["stats"]["initial"])
     opt = _optimizer(model, cfg, extent)
     rigid = rigid.to(dev) if rigid is not None and len(rigid) else None
-    ropt = _rigid_optimizer(rigid, cfg, extent) if rigid is not None else None
+    ropt, popt = _rigid_optimizers(rigid, cfg, extent) if rigid is not None else (None, None)
     if ropt is not None and resumed is not None and state.get("rigid_opt") is not None:
         ropt.load_state_dict(state["rigid_opt"])
+        popt.load_state_dict(state["pose_opt"])
     budget = ErrorDrivenBudget.from_config(cfg, dynamic_area(scene, ids, cfg.mode), n_init)
     if resumed is not None and "budget" in state:
         budget.load_state_dict(state["budget"])
@@ -317,6 +339,14 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     times = scene.times.to(dev)
     strategy = make_strategy(cfg, times, budget.cap, refine_stop)
     sstate = strategy.initialize_state(scene_scale=extent)
+    rstrat = rigid_strategy(cfg, rigid, scene, ids, refine_stop) if rigid is not None else None
+    rsstate = rstrat.initialize_state(scene_scale=extent) if rstrat is not None else None
+    if rstrat is not None:
+        log.info("06_dynamic: %d rigid movers, %d 3D Gaussians in their frames, capped at %d",
+                 rigid.n_objects, len(rigid), rstrat.cap_max)
+        if resumed is not None and state.get("rigid_strategy") is not None:
+            rsstate = {k: (v.to(dev) if isinstance(v, Tensor) else v) for k, v in state["rigid_strategy"].items()}
+            rstrat.generator.set_state(state["rigid_split_rng"])
     curves = {"step": [], "loss": [], "l_bg": [], "psnr": [], "gaussians": [], "seconds": []}
     stats = {"initial": n_init, "demoted": 0, "pruned_never_visible": 0, "refinements": []}
     if resumed is not None:
@@ -370,7 +400,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
             l_bg = background_loss(a_dyn, scene.masks[i].to(dev), cfg.bg_alpha_max)
             loss = loss + w_bg * l_bg
         if rigid is not None and cfg.rigid_smooth > 0:
-            loss = loss + cfg.rigid_smooth * rigid.smoothness()
+            loss = loss + cfg.rigid_smooth * rigid.smoothness(i)
         if r["means2d"] is None or not loss.requires_grad:
             continue
         loss.backward()
@@ -384,6 +414,14 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         if ropt is not None:
             ropt.step()
             ropt.zero_grad(set_to_none=True)
+            popt.step(rigid.pose_rows(i))
+            popt.zero_grad(set_to_none=True)
+            rows, m = rigid.rows(), len(r["index"])
+            rstrat.step_post_backward(rows, ropt, rsstate, step, {
+                "means2d": RowGradient(r["means2d"], m, m + len(r["rigid_index"])),
+                "radii": r["rigid_radii"][None], "index": r["rigid_index"], "width": scene.width,
+                "height": scene.height, "n_cameras": 1})
+            rigid.set_rows(rows)
         if len(model) == 0:
             continue
 
@@ -432,7 +470,11 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
                              "demoted": demoted.arrays(), "curves": curves,
                              "stats": stats, "order": list(order), "budget": budget.state_dict(),
                              "rigid": rigid.state_dict() if rigid is not None else None,
-                             "rigid_opt": ropt.state_dict() if ropt is not None else None},
+                             "rigid_opt": ropt.state_dict() if ropt is not None else None,
+                             "pose_opt": popt.state_dict() if popt is not None else None,
+                             "rigid_strategy": ({k: (v.cpu() if isinstance(v, Tensor) else v) for k, v in
+                                                 rsstate.items()} if rsstate is not None else None),
+                             "rigid_split_rng": rstrat.generator.get_state() if rstrat is not None else None},
                             step + 1)
 
     # never-visible Gaussians cost parameters and render nothing

@@ -28,6 +28,8 @@ from .. import io
 from ..gaussians4d import slicing
 from ..gaussians4d.demote import rotmat_to_quat
 from ..gaussians4d.model import Gaussians4D
+from ..gaussians4d.render import slice_with_rigid
+from ..gaussians4d.rigid import RigidLayer
 from ..gaussians4d.static_layer import StaticLayer
 from ..train.cameras import Normalization
 
@@ -94,7 +96,10 @@ def dynamic_to_world(model: Gaussians4D, norm: Normalization) -> Gaussians4D:
         ls, ql, qr = covariance_to_params_4d(d[:, None] * cov * d[None, :])
         out.update(log_scales=ls.float(), q_left=ql.float(), q_right=qr.float(),
                    means=torch.from_numpy(norm.undo(p["means"].double().numpy())).float())
-    return Gaussians4D(out, model.sh_degree, model.time_degree, model.time_period)
+    world = Gaussians4D(out, model.sh_degree, model.time_degree, model.time_period)
+    if model.rigid is not None:
+        world.extra["rigid"] = model.rigid.transformed(-norm.center * norm.scale, 1.0 / norm.scale)
+    return world
 
 
 def world_npz(npz_path: Path, fps: float | None) -> dict | None:
@@ -109,6 +114,8 @@ def world_npz(npz_path: Path, fps: float | None) -> dict | None:
     world = dynamic_to_world(Gaussians4D.from_npz(d), norm)
     out = dict(d)
     out.update(world.to_npz())
+    rigid = RigidLayer.from_npz(d, int(d.get("n_frames", 0)), world.sh_degree)
+    out.update(rigid.transformed(-norm.center * norm.scale, 1.0 / norm.scale).to_npz())
     out.update({"format": np.int32(DYNAMIC_NPZ_FORMAT), "coords": np.array("world"),
                 "fps": np.float32(fps or 0.0)})
     return out
@@ -118,8 +125,8 @@ def slice_to_3d(model: Gaussians4D, t: float) -> StaticLayer:
     """The 3D Gaussians `model` renders at normalised time t (p(t) >= the cull threshold),
     as a StaticLayer: opacity sigmoid x p(t), SH at time t, covariance factored."""
     with torch.no_grad():
-        s = model.at_time(t)
-    if s["index"].numel() == 0:
+        s = slice_with_rigid(model, t)
+    if s["means"].shape[0] == 0:
         return StaticLayer.empty(model.sh_degree)
     quats, log_scales = covariance_to_quat_scale(s["covars"])
     op = s["opacities"].clamp(1e-6, 1 - 1e-6)

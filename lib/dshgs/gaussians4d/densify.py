@@ -21,6 +21,7 @@ from torch import Tensor
 from ..errors import DshgsError
 from ..gaussians.ops import normal
 from ..gaussians.strategy import DefaultStrategy
+from ..raster.projection import quat_to_rotmat
 from . import slicing
 from .model import means4d
 
@@ -68,3 +69,30 @@ def visible_somewhen(params: dict[str, Tensor], times: Tensor,
     near = torch.where((ts[hi] - mu).abs() < (ts[lo] - mu).abs(), ts[hi], ts[lo])
     var = slicing.time_variance(params["log_scales"], params["q_left"], params["q_right"]).detach()
     return slicing.marginal(near, mu, var) >= cull
+
+
+@dataclass
+class RigidStrategy(DefaultStrategy):
+    """The 3DGS rules for the rigid movers' Gaussians (rigid.py), in their objects' frames:
+    the params are RigidLayer.rows() (the object index is carried along as a row); the
+    statistics come from the rigid rows of the joint render (render_dynamic's means2d after
+    the 4D slice's M rows, radii and rigid_index). No opacity reset."""
+
+    LOG_SCALES: ClassVar[str] = "log_scales"
+    OPACITIES: ClassVar[str] = "opacity_logits"
+
+    def split_children(self, params, sel: Tensor) -> dict[str, Tensor]:
+        scales = torch.exp(params["log_scales"].detach()[sel])
+        R = quat_to_rotmat(params["quats"].detach()[sel])
+        noise = normal((2, len(sel), 3), self.generator, scales)
+        samples = torch.einsum("nij,nj,bnj->bni", R, scales, noise)  # [2,S,3]
+        return {"means": (params["means"].detach()[sel] + samples).reshape(-1, 3),
+                "log_scales": torch.log(scales / self.split_factor).repeat(2, 1)}
+
+
+class RowGradient:
+    """means2d's gradient rows [lo, hi) as the `means2d` a strategy reads (.grad only): the
+    rigid rows of a render that drew the 4D slice first."""
+
+    def __init__(self, means2d: Tensor, lo: int, hi: int):
+        self.grad = None if means2d.grad is None else means2d.grad[:, lo:hi]

@@ -177,5 +177,20 @@ class Gaussians4D:
         m4 = np.asarray(d["means4d"], np.float32).reshape(-1, 4)
         params = {"means": m4[:, :3], "times": m4[:, 3], "log_scales": d["scales4d"], "q_left": d["q_left"],
                   "q_right": d["q_right"], "opacity_logits": d["opacity"], "sh": d["sh"]}
-        return cls({k: torch.from_numpy(np.ascontiguousarray(v, np.float32)) for k, v in params.items()},
-                   int(d["sh_degree"]), int(d["time_degree"]), float(d["time_period"]))
+        model = cls({k: torch.from_numpy(np.ascontiguousarray(v, np.float32)) for k, v in params.items()},
+                    int(d["sh_degree"]), int(d["time_degree"]), float(d["time_period"]))
+        if len(np.asarray(d.get("rigid_means", np.zeros((0, 3))))):
+            from .rigid import RigidLayer  # the rigid movers travel with the 4D layer they are drawn with
+
+            model.extra["rigid"] = RigidLayer.from_npz(d, int(d["n_frames"]), model.sh_degree)
+        return model
+
+    @property
+    def rigid(self):
+        """The rigid movers (gaussians4d/rigid.py) a file or checkpoint brought along, or None;
+        render_dynamic and `slice_with_rigid` draw them with the slice."""
+        return self.extra.get("rigid")
+
+    def has_content(self) -> bool:
+        """4D Gaussians or rigid movers to draw."""
+        return len(self) > 0 or (self.rigid is not None and len(self.rigid) > 0)

@@ -64,24 +64,31 @@ def with_rigid(s: dict, rigid: "RigidLayer | None", t: float, frame: int | None)
     return out, m
 
 
+def slice_with_rigid(model: Gaussians4D, t: float) -> dict:
+    """What the dynamic layer draws at normalised time t: the 4D slice and the model's rigid
+    movers (Gaussians4D.rigid) posed at t, joined (means, covars, opacities, sh [M+R,K,3])."""
+    return with_rigid(model.at_time(t), model.rigid, t, None)[0]
+
+
 def render_dynamic(model: Gaussians4D, t: float, viewmat: Tensor, K: Tensor, width: int,
                    height: int, backend: str = "auto", rigid=None, frame: int | None = None) -> dict:
     """{"color" [H,W,3] premultiplied C_dyn, "alpha" [H,W,1], "means2d" [1,M+R,2] (grad
     retained; the M sliced 4D Gaussians first), "radii" [M,2], "index" [M] into the model,
     "rigid_index" [R] into `rigid` (a RigidLayer: rigid movers drawn with the slice, posed at
     `frame`, else at time t)}."""
-    s, m = with_rigid(model.at_time(t), rigid, t, frame)
+    s, m = with_rigid(model.at_time(t), rigid if rigid is not None else model.rigid, t, frame)
     dev = viewmat.device
     if s["means"].shape[0] == 0:
         z = torch.zeros(height, width, 3, device=dev)
         return {"color": z, "alpha": z[..., :1], "means2d": None,
                 "radii": torch.zeros(0, 2, dtype=torch.int32), "index": s["index"],
-                "rigid_index": s["rigid_index"]}
+                "rigid_index": s["rigid_index"], "rigid_radii": torch.zeros(0, 2, dtype=torch.int32)}
     colors = shade(s["sh"], s["means"], camera_center(viewmat))
     img, alpha, meta = raster_sliced(s["means"], s["covars"], s["opacities"], colors, viewmat, K,
                                width, height, backend)
     return {"color": img[0], "alpha": alpha[0], "means2d": meta["means2d"],
-            "radii": meta["radii"][0, :m], "index": s["index"], "rigid_index": s["rigid_index"]}
+            "radii": meta["radii"][0, :m], "index": s["index"], "rigid_index": s["rigid_index"],
+            "rigid_radii": meta["radii"][0, m:]}
 
 
 @torch.no_grad()

@@ -10,12 +10,14 @@ Parameters (raw, as optimised; all in the normalised frame 05 and 06 train in):
     log_scales     [N,3]   (exp) standard deviations
     quats          [N,4]   (normalised) wxyz rotation in the object's frame
     opacity_logits [N]     (sigmoid) opacity
-    sh             [N,K*(T+1),3] SH in the object's frame, degree <= 1 (why: below), times a
-                   cosine series in time: block k multiplies cos(pi k t) over the clip's
-                   t in [0, 1] (sh4d's basis at mu_t = 0, period 2), so an object that turns
-                   under a fixed light can change its shading while its shape stays rigid
-    pose_rot       [O,F,3] axis-angle correction w of the object's rotation at frame f
-    pose_trans     [O,F,3] correction v of its translation
+    sh             [N,K,3] SH in the object's frame, degree <= 1 (why: below)
+    dc_time        [N,T,3] the DC term's change in time: at t in [0, 1] (frame f of F at
+                   f / (F - 1)) the DC is sh[:, 0] + sum_k dc_time[:, k-1] cos(pi k t), so
+                   an object turning under a fixed light changes its shading while its shape
+                   stays rigid (diffuse shading: the DC alone, 3 T numbers a Gaussian)
+    pose_rot       [F,O,3] axis-angle correction w of object o's rotation at frame f
+    pose_trans     [F,O,3] correction v of its translation (frame-major: a training step
+                   updates the rows of the frames it saw, train/visible_adam.py)
 Fixed: object [N] (each Gaussian's object, 0..O-1), base_rot [O,F,3,3] / base_trans [O,F,3]
 (the fitted track), present [O,F] (frames the object is in view and posed).
 Pose at frame f: R = exp(w) R0, T = T0 + v, so x_world = R x_object + T.
@@ -35,16 +37,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..raster.projection import covariance_from_quat_scale, quat_to_rotmat
+from ..raster.projection import covariance_from_quat_scale
 from ..raster.sh import num_sh_bases
-from ..train.pose_opt import axis_angle_to_matrix, quat_multiply
-from .demote import rotmat_to_quat
-from .sh4d import coefficients_at
+from ..train.pose_opt import axis_angle_to_matrix
 
-GAUSS_PARAMS = ("means", "log_scales", "quats", "opacity_logits", "sh")
+GAUSS_PARAMS = ("means", "log_scales", "quats", "opacity_logits", "sh", "dc_time")
 POSE_PARAMS = ("pose_rot", "pose_trans")
 MAX_SH_DEGREE = 1
-TIME_PERIOD = 2.0  # cos(pi k t) over t in [0, 1]: k = 1 is a monotone change across the clip
 
 
 def rotate_sh_band1(sh: Tensor, R: Tensor) -> Tensor:
@@ -65,17 +64,17 @@ class RigidLayer:
     base_rot: Tensor        # [O,F,3,3]
     base_trans: Tensor      # [O,F,3]
     present: Tensor         # [O,F] bool
-    time_degree: int = 0    # T: cosine bands of the colour in time
 
     # -- construction ------------------------------------------------------------------
     @classmethod
     def empty(cls, n_frames: int, sh_degree: int = 1, time_degree: int = 0) -> "RigidLayer":
-        k = num_sh_bases(min(sh_degree, MAX_SH_DEGREE)) * (time_degree + 1)
+        k = num_sh_bases(min(sh_degree, MAX_SH_DEGREE))
         z = torch.zeros
         return cls({"means": z(0, 3), "log_scales": z(0, 3), "quats": z(0, 4), "opacity_logits": z(0),
-                    "sh": z(0, k, 3), "pose_rot": z(0, n_frames, 3), "pose_trans": z(0, n_frames, 3)},
+                    "sh": z(0, k, 3), "dc_time": z(0, time_degree, 3), "pose_rot": z(n_frames, 0, 3),
+                    "pose_trans": z(n_frames, 0, 3)},
                    torch.zeros(0, dtype=torch.long), [], z(0, n_frames, 3, 3), z(0, n_frames, 3),
-                   torch.zeros(0, n_frames, dtype=torch.bool), time_degree)
+                   torch.zeros(0, n_frames, dtype=torch.bool))
 
     @classmethod
     def from_points(cls, object_ids: list[int], object_to_world: Tensor, present: Tensor, xyz: Tensor,
@@ -87,18 +86,18 @@ class RigidLayer:
         from .sh4d import rgb_to_dc
 
         n, (O, F) = len(xyz), present.shape
-        k = num_sh_bases(min(sh_degree, MAX_SH_DEGREE)) * (time_degree + 1)
+        k = num_sh_bases(min(sh_degree, MAX_SH_DEGREE))
         sh = torch.zeros(n, k, 3)
         sh[:, 0] = rgb_to_dc(rgb.float())
         quats = torch.zeros(n, 4)
         quats[:, 0] = 1
         P = object_to_world.float()
         return cls({"means": xyz.float().clone(), "log_scales": spacing.float().clamp_min(1e-8).log()[:, None]
-                    .expand(n, 3).clone(), "quats": quats, "sh": sh,
+                    .expand(n, 3).clone(), "quats": quats, "sh": sh, "dc_time": torch.zeros(n, time_degree, 3),
                     "opacity_logits": torch.full((n,), math.log(opacity / (1 - opacity))),
-                    "pose_rot": torch.zeros(O, F, 3), "pose_trans": torch.zeros(O, F, 3)},
+                    "pose_rot": torch.zeros(F, O, 3), "pose_trans": torch.zeros(F, O, 3)},
                    obj.long().clone(), [int(i) for i in object_ids], P[..., :3, :3].clone(),
-                   P[..., :3, 3].clone(), present.bool().clone(), int(time_degree))
+                   P[..., :3, 3].clone(), present.bool().clone())
 
     # -- views -------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -119,12 +118,11 @@ class RigidLayer:
     def to(self, device) -> "RigidLayer":
         return RigidLayer({k: v.detach().to(device) for k, v in self.params.items()}, self.object.to(device),
                           list(self.object_ids), self.base_rot.to(device), self.base_trans.to(device),
-                          self.present.to(device), self.time_degree)
+                          self.present.to(device))
 
     @property
-    def sh_degree(self) -> int:
-        k = self.params["sh"].shape[1] // (self.time_degree + 1)
-        return int(round(math.sqrt(k))) - 1
+    def time_degree(self) -> int:
+        return int(self.params["dc_time"].shape[1])
 
     def time_of(self, f: int) -> float:
         return f / max(self.n_frames - 1, 1)
@@ -142,8 +140,8 @@ class RigidLayer:
     def poses(self, f: int) -> tuple[Tensor, Tensor]:
         """(R [O,3,3], T [O,3]) object_to_world at frame f, corrections applied."""
         p = self.params
-        R = axis_angle_to_matrix(p["pose_rot"][:, f]) @ self.base_rot[:, f]
-        return R, self.base_trans[:, f] + p["pose_trans"][:, f]
+        R = axis_angle_to_matrix(p["pose_rot"][f]) @ self.base_rot[:, f]
+        return R, self.base_trans[:, f] + p["pose_trans"][f]
 
     def pose_matrices(self) -> Tensor:
         """object_to_world [O,F,4,4] of every frame (no gradient)."""
@@ -177,9 +175,7 @@ class RigidLayer:
         with torch.no_grad():
             R0, T0 = self.poses(f0)
             R1, T1 = self.poses(f1)
-            q0, q1 = rotmat_to_quat(R0), rotmat_to_quat(R1)
-            q1 = torch.where(((q0 * q1).sum(-1, keepdim=True) < 0), -q1, q1)
-            R = quat_to_rotmat(_slerp(q0, q1, s))
+            R = torch.stack([_slerp(a, b, s) for a, b in zip(R0, R1)]) if len(R0) else R0
             T = (1 - s) * T0 + s * T1
             keep = self.present[self.object, f0] & self.present[self.object, f1]
             return self._posed(torch.nonzero(keep).flatten(), R, T, x / max(F - 1, 1))
@@ -194,31 +190,47 @@ class RigidLayer:
         covars = Rn @ cov_o @ Rn.transpose(-1, -2)
         sh = p["sh"].index_select(0, index)
         if self.time_degree:
-            sh = coefficients_at(sh, sh.new_zeros(len(sh)), t, self.sh_degree, self.time_degree, TIME_PERIOD)
+            k = torch.arange(1, self.time_degree + 1, dtype=sh.dtype, device=sh.device)
+            dc = sh[:, :1] + (p["dc_time"].index_select(0, index) * torch.cos(math.pi * k * t)[:, None]).sum(
+                1, keepdim=True)
+            sh = torch.cat([dc, sh[:, 1:]], 1)
         sh = rotate_sh_band1(sh, Rn)
         return {"means": means, "covars": covars, "sh": sh, "index": index,
-                "opacities": torch.sigmoid(p["opacity_logits"].index_select(0, index)),
-                "quats": quat_multiply(rotmat_to_quat(Rn), q / q.norm(dim=-1, keepdim=True)),
-                "log_scales": p["log_scales"].index_select(0, index)}
+                "opacities": torch.sigmoid(p["opacity_logits"].index_select(0, index))}
 
-    def smoothness(self) -> Tensor:
-        """Mean squared second difference over consecutive present frames of the pose
-        corrections (rotation in rad, translation in normalised units): a track smoothed
-        in time, as the issue asks, without pulling the fitted poses to a model of motion."""
+    def smoothness(self, f: int | None = None) -> Tensor:
+        """Summed squared second differences of the pose corrections (rotation in rad,
+        translation in normalised units) over the triples of consecutive present frames, all
+        of them or (f given) those holding frame f: a track smoothed in time, as the issue
+        asks, without pulling the fitted poses to a model of motion."""
         p = self.params
-        if self.n_frames < 3 or self.n_objects == 0:
-            return p["pose_rot"].sum() * 0
-        ok = self.present[:, :-2] & self.present[:, 1:-1] & self.present[:, 2:]
-        if not bool(ok.any()):
-            return p["pose_rot"].sum() * 0
-        total = 0
-        for k in POSE_PARAMS:
-            x = p[k]
-            d2 = x[:, 2:] - 2 * x[:, 1:-1] + x[:, :-2]
-            total = total + (d2.pow(2).sum(-1))[ok].mean()
+        F = self.n_frames
+        centres = range(1, F - 1) if f is None else range(max(f - 1, 1), min(f + 1, F - 2) + 1)
+        total = p["pose_rot"].sum() * 0
+        for c in centres:
+            ok = self.present[:, c - 1] & self.present[:, c] & self.present[:, c + 1]
+            if not bool(ok.any()):
+                continue
+            for k in POSE_PARAMS:
+                x = p[k]
+                total = total + (x[c + 1] - 2 * x[c] + x[c - 1])[ok].pow(2).sum()
         return total
 
+    def pose_rows(self, f: int) -> Tensor:
+        """The frame rows [f-2, f+2] a step on frame f moves (its pose and its smoothness's)."""
+        return torch.arange(max(f - 2, 0), min(f + 2, self.n_frames - 1) + 1, device=self.device)
+
     # -- editing -----------------------------------------------------------------------
+    def rows(self) -> dict[str, Tensor]:
+        """The per-Gaussian tensors (and the object index) for a densification strategy's
+        row edits (gaussians/ops.py); `set_rows` takes the edited dict back."""
+        return {**{k: self.params[k] for k in GAUSS_PARAMS}, "object": self.object}
+
+    def set_rows(self, rows: dict[str, Tensor]) -> None:
+        for k in GAUSS_PARAMS:
+            self.params[k] = rows[k]
+        self.object = rows["object"]
+
     def keep_rows(self, keep: Tensor) -> None:
         """Keep the Gaussians where keep [N] (no optimiser: after training)."""
         for k in GAUSS_PARAMS:
@@ -230,12 +242,12 @@ class RigidLayer:
         return {"params": {k: v.detach().cpu().clone() for k, v in self.params.items()},
                 "object": self.object.cpu().clone(), "object_ids": list(self.object_ids),
                 "base_rot": self.base_rot.cpu().clone(), "base_trans": self.base_trans.cpu().clone(),
-                "present": self.present.cpu().clone(), "time_degree": self.time_degree}
+                "present": self.present.cpu().clone()}
 
     @classmethod
     def from_state_dict(cls, d: dict) -> "RigidLayer":
         return cls({k: v.float() for k, v in d["params"].items()}, d["object"].long(), list(d["object_ids"]),
-                   d["base_rot"].float(), d["base_trans"].float(), d["present"].bool(), int(d["time_degree"]))
+                   d["base_rot"].float(), d["base_trans"].float(), d["present"].bool())
 
     def to_npz(self) -> dict[str, np.ndarray]:
         """dynamic.npz's rigid section (docs/formats.md): the final poses, corrections applied,
@@ -246,8 +258,7 @@ class RigidLayer:
                 "rigid_object_to_world": a(self.pose_matrices()), "rigid_present": self.present.cpu().numpy(),
                 "rigid_object": self.object.cpu().numpy().astype(np.int32), "rigid_means": a(p["means"]),
                 "rigid_scales": a(p["log_scales"]), "rigid_quats": a(p["quats"]),
-                "rigid_opacity": a(p["opacity_logits"]), "rigid_sh": a(p["sh"]),
-                "rigid_time_degree": np.int32(self.time_degree), "rigid_time_period": np.float32(TIME_PERIOD)}
+                "rigid_opacity": a(p["opacity_logits"]), "rigid_sh": a(p["sh"]), "rigid_dc_time": a(p["dc_time"])}
 
     @classmethod
     def from_npz(cls, d: dict, n_frames: int, sh_degree: int = 1) -> "RigidLayer":
@@ -260,11 +271,11 @@ class RigidLayer:
         O, F = P.shape[:2]
         return cls({"means": f("rigid_means").reshape(-1, 3), "log_scales": f("rigid_scales").reshape(-1, 3),
                     "quats": f("rigid_quats").reshape(-1, 4), "opacity_logits": f("rigid_opacity").reshape(-1),
-                    "sh": f("rigid_sh"), "pose_rot": torch.zeros(O, F, 3), "pose_trans": torch.zeros(O, F, 3)},
+                    "sh": f("rigid_sh"), "dc_time": f("rigid_dc_time"), "pose_rot": torch.zeros(F, O, 3),
+                    "pose_trans": torch.zeros(F, O, 3)},
                    torch.from_numpy(np.asarray(d["rigid_object"], np.int64)).reshape(-1),
                    [int(i) for i in np.asarray(d["rigid_object_ids"]).reshape(-1)], P[..., :3, :3].clone(),
-                   P[..., :3, 3].clone(), torch.from_numpy(np.asarray(d["rigid_present"], bool)).reshape(O, F),
-                   int(d["rigid_time_degree"]))
+                   P[..., :3, 3].clone(), torch.from_numpy(np.asarray(d["rigid_present"], bool)).reshape(O, F))
 
     def transformed(self, center: np.ndarray, scale: float) -> "RigidLayer":
         """x -> (x - center) * scale for the world positions: the object frames keep their
@@ -278,18 +289,12 @@ class RigidLayer:
         p["pose_rot"].zero_()
         p["pose_trans"].zero_()
         return RigidLayer(p, self.object.clone(), list(self.object_ids), P[..., :3, :3].clone(),
-                          (P[..., :3, 3] - c) * scale, self.present.clone(), self.time_degree)
+                          (P[..., :3, 3] - c) * scale, self.present.clone())
 
 
-def _slerp(q0: Tensor, q1: Tensor, s: float) -> Tensor:
-    """Spherical interpolation of unit quaternions [...,4] (same hemisphere), s in [0, 1]."""
-    dot = (q0 * q1).sum(-1, keepdim=True).clamp(-1, 1)
-    theta = torch.acos(dot)
-    small = theta < 1e-4
-    st = torch.sin(theta).clamp_min(1e-12)
-    a = torch.where(small, torch.full_like(theta, 1 - s), torch.sin((1 - s) * theta) / st)
-    b = torch.where(small, torch.full_like(theta, s), torch.sin(s * theta) / st)
-    q = a * q0 + b * q1
-    return q / q.norm(dim=-1, keepdim=True)
+def _slerp(R0: Tensor, R1: Tensor, s: float) -> Tensor:
+    """The rotation a fraction s of the way from R0 to R1 [3,3] along the geodesic."""
+    from scipy.spatial.transform import Rotation, Slerp
 
-
+    key = Rotation.from_matrix(np.stack([R0.cpu().double().numpy(), R1.cpu().double().numpy()]))
+    return torch.as_tensor(Slerp([0.0, 1.0], key)([s]).as_matrix()[0], dtype=R0.dtype, device=R0.device)

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 
 from ..errors import DshgsError
+from ..gaussians4d.rigid import RigidLayer
 from ..gaussians4d.model import Gaussians4D
 from ..gaussians4d.static_layer import StaticLayer, load_static
 from ..train.cameras import Normalization, refined_cameras_json
@@ -94,7 +95,9 @@ def hybrid_from_artifacts(src: Path, sfm: Path, st: Path, dyn_dir: Path | None) 
         if isinstance(demoted, dict) and len(np.asarray(demoted.get("means", []))):
             static = static.cat(StaticLayer.from_arrays(demoted))
         model = Gaussians4D.from_state_dict(blob["model"])
-        dynamic = model if len(model) else None
+        if blob.get("rigid") is not None:  # the rigid movers, drawn with the 4D layer
+            model.extra["rigid"] = RigidLayer.from_state_dict(blob["rigid"])
+        dynamic = model if model.has_content() else None
     cam = read_json_or_none(src / "camera.json") or {}
     return HybridScene(static, dynamic, sc.norm, sc.viewmats, sc.registered, sc.full_K.float(),
                        sc.full_width, sc.full_height, sc.times, background, frames,

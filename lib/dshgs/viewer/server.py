@@ -27,6 +27,7 @@ import torch
 
 from ..errors import DshgsError
 from ..raster.sh import C0 as SH_C0
+from ..gaussians4d.render import slice_with_rigid
 from ..novelview.hybrid_scene import HybridScene
 
 log = logging.getLogger("dshgs.view")
@@ -117,11 +118,11 @@ class Viewer:
         with self._lock:
             if sc.dynamic is None:
                 return 0
-            s = sc.dynamic.at_time(sc.time_of(frame))
+            s = slice_with_rigid(sc.dynamic, sc.time_of(frame))
             visible = self.dynamic.visible if self.dynamic is not None else True
             if not visible:  # a hidden layer is not re-sent: every new splat node makes each
                 self._dynamic_stale = True  # browser re-sort all splats (static ones too)
-                return int(s["index"].numel())
+                return int(s["means"].shape[0])
             self._dynamic_stale = False
             arrays = splat_arrays(s["means"], s["covars"], s["opacities"], s["sh"])
             if len(arrays["centers"]) == 0:  # viser wants at least one splat: a transparent one

@@ -82,8 +82,8 @@ class DynamicConfig:
                         "Gaussians for the dynamic rest")
     rigid_time_degree: int = param(2, "cosine bands in time of the rigid movers' colour (cos(pi k t) over the "
                                    "clip): shading that changes as an object turns under a fixed light", lo=0)
-    rigid_gaussians_per_pixel: float = param(1.0, "the rigid movers' Gaussian cap per rigid pixel of the training "
-                                             "frames (at least the initial count)", lo=0)
+    rigid_gaussians_per_pixel: float = param(0.5, "the rigid movers' Gaussian cap per rigid pixel of the training "
+                                             "frames (at least the initial count; 06's 4D rule)", lo=0)
     rigid_lr_rot: float = param(5e-4, "Adam rate of the rigid poses' rotation corrections (rad)", lo=0)
     rigid_lr_trans: float = param(1.6e-4, "Adam rate of their translation corrections (x extent)", lo=0)
     rigid_smooth: float = param(1.0, "weight of the pose corrections' squared second difference in time "

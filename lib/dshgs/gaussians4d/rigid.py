@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..raster.projection import covariance_from_quat_scale
+from ..raster.projection import quat_to_rotmat
 from ..raster.sh import num_sh_bases
 from ..train.pose_opt import axis_angle_to_matrix
 
@@ -52,7 +52,7 @@ def rotate_sh_band1(sh: Tensor, R: Tensor) -> Tensor:
     if sh.shape[1] == 1:
         return sh
     g = torch.stack([-sh[:, 3], -sh[:, 1], sh[:, 2]], 1)          # [N,3(xyz),3(rgb)]
-    g = R @ g
+    g = _apply(R, g)
     return torch.stack([sh[:, 0], -g[:, 1], g[:, 2], -g[:, 0]], 1)
 
 
@@ -182,21 +182,24 @@ class RigidLayer:
 
     def _posed(self, index: Tensor, R: Tensor, T: Tensor, t: float) -> dict[str, Tensor]:
         p = self.params
-        o = self.object.index_select(0, index)
+        if len(index) == len(self):  # every object present (the usual case): no gathers, whose
+            rows = lambda k: p[k]  # noqa: E731  backward scatters every row into zeros
+            o = self.object
+        else:
+            rows = lambda k: p[k].index_select(0, index)  # noqa: E731
+            o = self.object.index_select(0, index)
         Rn = R.index_select(0, o)
-        means = (Rn @ p["means"].index_select(0, index)[..., None])[..., 0] + T.index_select(0, o)
-        q = p["quats"].index_select(0, index)
-        cov_o = covariance_from_quat_scale(q, torch.exp(p["log_scales"].index_select(0, index)))
-        covars = Rn @ cov_o @ Rn.transpose(-1, -2)
-        sh = p["sh"].index_select(0, index)
+        means = _apply(Rn, rows("means")[..., None])[..., 0] + T.index_select(0, o)
+        # Sigma = M M^T with M = R_pose R_q S (PSD by construction, as projection.py's)
+        M = _apply(Rn, quat_to_rotmat(rows("quats")) * torch.exp(rows("log_scales"))[..., None, :])
+        covars = (M[..., :, None, :] * M[..., None, :, :]).sum(-1)
+        sh = rows("sh")
         if self.time_degree:
             k = torch.arange(1, self.time_degree + 1, dtype=sh.dtype, device=sh.device)
-            dc = sh[:, :1] + (p["dc_time"].index_select(0, index) * torch.cos(math.pi * k * t)[:, None]).sum(
-                1, keepdim=True)
+            dc = sh[:, :1] + (rows("dc_time") * torch.cos(math.pi * k * t)[:, None]).sum(1, keepdim=True)
             sh = torch.cat([dc, sh[:, 1:]], 1)
-        sh = rotate_sh_band1(sh, Rn)
-        return {"means": means, "covars": covars, "sh": sh, "index": index,
-                "opacities": torch.sigmoid(p["opacity_logits"].index_select(0, index))}
+        return {"means": means, "covars": covars, "sh": rotate_sh_band1(sh, Rn), "index": index,
+                "opacities": torch.sigmoid(rows("opacity_logits"))}
 
     def smoothness(self, f: int | None = None) -> Tensor:
         """Summed squared second differences of the pose corrections (rotation in rad,
@@ -290,6 +293,13 @@ class RigidLayer:
         p["pose_trans"].zero_()
         return RigidLayer(p, self.object.clone(), list(self.object_ids), P[..., :3, :3].clone(),
                           (P[..., :3, 3] - c) * scale, self.present.clone())
+
+
+def _apply(R: Tensor, X: Tensor) -> Tensor:
+    """R @ X for [N,3,3] and [N,3,K], as a broadcast sum: batched 3x3 matmuls (and their
+    backward) are slow on the CPU (with them the rigid layer's posing cost 7 ms a step at 4k
+    Gaussians, more than its rasterization)."""
+    return (R[:, :, :, None] * X[:, None, :, :]).sum(2)
 
 
 def _slerp(R0: Tensor, R1: Tensor, s: float) -> Tensor:

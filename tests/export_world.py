@@ -76,7 +76,7 @@ def write_pipeline(root: Path, scene: Path, k1: float = K1) -> Path:
                                 'PARAMS = {"scene": "", "k1": 0.0}\nimport shutil\n' + F.COMMON + GT_SFM)
     lines.append(f"  04_sfm:\n    needs: [source, 03_classify]\n    params: {{scene: '{scene}', k1: {k1}}}")
     for name, needs in (("05_static", "[source, 03_classify, 04_sfm]"),
-                        ("06_dynamic", "[source, 03_classify, 04_sfm, 05_static]")):
+                        ("06_dynamic", "[source, 01_sam2, 03_classify, 04_sfm, 05_static]")):
         shutil.copytree(REPO / "stages" / name, root / "stages" / name)
         lines.append(f"  {name}:\n    needs: {needs}")
     lines += ["profiles:", "  cpu: {}"]

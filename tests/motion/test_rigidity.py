@@ -156,3 +156,18 @@ def test_undecided_without_a_ground_or_tracks(rigidbox):
     spec, noise, res = rigidbox
     r = fit_rigid(7, np.zeros((3, 5, 2)), np.full((3, 5), -1), spec.K, spec.world_to_camera, GROUND, noise)
     assert r.verdict == "undecided" and "too few" in r.why
+
+
+def test_every_other_frame_fitted_covers_the_clip_at_the_tracks_step():
+    """Pairs at t and t + 2: tracks hold every other frame, one fit poses the odd frames only
+    (DAVIS car-shadow: 19 of 40); the even ones between two fits are covered (interpolated)."""
+    from dshgs.motion.rigidity import covered_frames, track_step
+
+    frame = np.array([[1, 3, 5, -1], [2, 4, 6, 8], [7, 9, -1, -1]])
+    assert track_step(frame) == 2
+    assert track_step(np.array([[0, 1, 2], [4, 5, -1]])) == 1
+    seen, fitted = list(range(40)), list(range(1, 38, 2))
+    assert covered_frames(seen, fitted, 2) == list(range(1, 38))  # 0, 38, 39 lie outside the fits
+    assert covered_frames(seen, fitted, 1) == list(range(1, 38))
+    assert covered_frames(seen, [1, 9], 2) == [1, 2, 3, 7, 8, 9]  # a gap of 8 frames is not covered
+    assert covered_frames(seen, [], 2) == []

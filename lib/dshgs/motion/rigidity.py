@@ -175,6 +175,35 @@ def _longest(xy: np.ndarray, frame: np.ndarray, n_max: int, seed: int):
     return xy[keep], frame[keep]
 
 
+def track_step(frame: np.ndarray) -> int:
+    """The frame step of the tracks' consecutive observations (the pairs' delta t: matched at
+    t and t + 2, a track holds every other frame), their median; 1 without any."""
+    f = np.asarray(frame)
+    if f.ndim != 2 or f.shape[1] < 2:
+        return 1
+    ok = (f[:, 1:] >= 0) & (f[:, :-1] >= 0)
+    d = (f[:, 1:] - f[:, :-1])[ok]
+    d = d[d > 0]
+    return int(np.median(d)) if len(d) else 1
+
+
+def covered_frames(seen: list[int], fitted: list[int], step: int) -> list[int]:
+    """The frames of `seen` with a fitted frame within `step` frames, between the first and
+    the last fit. Why not the fitted frames alone: with pairs at t and t + 2 the tracks of
+    odd and even frames never meet, so one object fit poses every other frame, and the
+    frames between two fits take the interpolated pose (_world_track) of a motion sampled
+    at the matcher's own step (DAVIS car-shadow, delta t 2: 19 of 40 frames posed, median
+    residual 0.12 px)."""
+    if not fitted:
+        return []
+    fit = np.asarray(sorted(fitted))
+    out = []
+    for f in seen:
+        if fit[0] <= f <= fit[-1] and np.min(np.abs(fit - f)) <= step:
+            out.append(f)
+    return out
+
+
 def fit_rigid(object_id: int, xy: np.ndarray, frame: np.ndarray, K: np.ndarray,
               world_to_camera: np.ndarray, ground: tuple[np.ndarray, float] | None,
               noise_px: float | None, *, max_noise_ratio: float = 2.0, noise_floor_px: float = 0.05,
@@ -194,10 +223,11 @@ def fit_rigid(object_id: int, xy: np.ndarray, frame: np.ndarray, K: np.ndarray,
     xy, frame = _longest(xy, frame, max_tracks, seed)
     fit = object_poses(xy, frame, K, threshold_px)
     res.fitted_frames = sorted(fit.poses)
-    if not fit.ok or len(fit.poses) < min_coverage * len(seen) or len(fit.residuals_px) == 0:
+    covered = covered_frames(seen, sorted(fit.poses), track_step(frame))
+    if not fit.ok or len(covered) < min_coverage * len(seen) or len(fit.residuals_px) == 0:
         res.verdict = "non-rigid"
-        res.why = (f"one rigid motion poses {len(fit.poses)} of the {len(seen)} frames it is tracked in "
-                   f"(< {min_coverage:g} of them)")
+        res.why = (f"one rigid motion poses {len(fit.poses)} of the {len(seen)} frames it is tracked in, "
+                   f"{len(covered)} within a track step of one (< {min_coverage:g} of them)")
         return res
     res.noise_px = float(noise_px)
     yard = max(noise_px, noise_floor_px)

@@ -204,3 +204,55 @@ def test_higher_sh_and_time_degrees_match_our_render(tmp_path):
     p = psnr(shot, reference(static, dynamic, T1))
     print(f"PSNR against our render, SH degree 3, time degree 2: {p:.1f} dB")
     assert p >= 30.0
+
+
+def rigid_mover(sh_degree: int = 1, time_degree: int = 2):
+    """A rigid object (gaussians4d/rigid.py) of 30 Gaussians at depth ~3, sliding and turning
+    about its vertical axis over the F frames, with band-1 SH and a DC that changes in time."""
+    from dshgs.gaussians4d.rigid import RigidLayer
+    from dshgs.train.pose_opt import axis_angle_to_matrix
+
+    g = torch.Generator().manual_seed(3)
+    n = 30
+    P = torch.eye(4).repeat(1, F, 1, 1)
+    for f in range(F):
+        P[0, f, :3, :3] = axis_angle_to_matrix(torch.tensor([0.0, 0.35 * f, 0.1 * f]))
+        P[0, f, :3, 3] = torch.tensor([-0.6 + 0.3 * f, 0.1, 3.0])
+    layer = RigidLayer.from_points([5], P, torch.ones(1, F, dtype=torch.bool),
+                                   torch.randn(n, 3, generator=g) * torch.tensor([0.25, 0.15, 0.1]),
+                                   torch.zeros(n), torch.rand(n, 3, generator=g), torch.full((n,), 0.06),
+                                   opacity=0.8, sh_degree=sh_degree, time_degree=time_degree)
+    layer.params["sh"][:, 1:] = (torch.rand(n, 3, 3, generator=g) - 0.5) * 0.6
+    layer.params["dc_time"] = (torch.rand(n, time_degree, 3, generator=g) - 0.5) * 0.8
+    layer.params["quats"] = torch.randn(n, 4, generator=g)
+    layer.params["log_scales"] = torch.log(torch.rand(n, 3, generator=g) * 0.08 + 0.02)
+    return layer
+
+
+def test_rigid_movers_are_posed_as_our_render_poses_them(tmp_path):
+    """The viewer draws 06's rigid movers (dynamic.npz's rigid section) with the 4D layer: at a
+    frame time and between two frames (slerped pose) its image matches our render."""
+    from headless_browser import devtools_page
+
+    static, dynamic = tiny_scene()
+    dynamic.extra["rigid"] = rigid_mover()
+    d = tmp_path / "export"
+    d.mkdir()
+    write_layer_ply(d / "static.ply", static)
+    io.write_npz(d / "dynamic.npz", {**dynamic.to_npz(), **dynamic.rigid.to_npz(), "format": np.int32(2),
+                                     "coords": np.array("world"), "n_frames": np.int32(F)})
+    io.write_json(d / "cameras.json", {"width": W, "height": H, "fps": 5.0, "K": K.tolist(),
+                                       "frames": [{"file": f"frames/{i:05d}.png", "world_to_camera": np.eye(4).tolist()}
+                                                  for i in range(F)]})
+    web.write_web(d, tmp_path / "web")
+    times = (0.25, 0.6, 1.0)  # frame 1; between frames 2 and 3; the last frame
+    with devtools_page(tmp_path / "profile") as page:
+        open_viewer(page, tmp_path / "web" / "index.html")
+        assert page.js("window.dshgsViewer.counts") == [14 * 22, len(dynamic) + 30]
+        shots = {t: decode_png(page.js(f"window.dshgsViewer.show({t}, 0)")) for t in times}
+    for t in times:
+        p = psnr(shots[t], reference(static, dynamic, t))
+        print(f"PSNR against our render with a rigid mover at t={t}: {p:.1f} dB")
+        assert p >= 30.0
+    no_rigid = reference(static, Gaussians4D(dynamic.params, 1, 1, 1.0), 0.6)
+    assert psnr(shots[0.6], no_rigid) < 28.0  # the mover is there, and drawn

@@ -157,6 +157,30 @@ def dynamic_fields(model: Gaussians4D) -> tuple[list[dict], bytes, int]:
     return fields, gzip.compress(b"".join(b for _, b in parts), compresslevel=9, mtime=0), len(idx)
 
 
+def rigid_fields(rigid) -> tuple[dict, bytes]:
+    """The rigid movers (gaussians4d/rigid.py, world units) for the viewer: one gzipped float32
+    block, per object and frame a pose (w, x, y, z, tx, ty, tz, present), then per Gaussian
+    its object, mean, covariance (xx, xy, xz, yy, yz, zz) and opacity, its SH [K,3] and its
+    DC's time terms [T,3], all in the object's frame: the viewer poses them at t as
+    RigidLayer.at_time does (slerp between frames, band 1 rotated as a vector)."""
+    from scipy.spatial.transform import Rotation
+
+    P = rigid.pose_matrices().double().numpy()                         # [O,F,4,4]
+    O, F = P.shape[:2]
+    q = Rotation.from_matrix(P[..., :3, :3].reshape(-1, 3, 3)).as_quat().reshape(O, F, 4)  # xyzw
+    poses = np.concatenate([q[..., 3:], q[..., :3], P[..., :3, 3], rigid.present.numpy()[..., None]], -1)
+    p = {k: v.detach().double() for k, v in rigid.params.items()}
+    from ..raster.projection import covariance_from_quat_scale
+
+    cov = covariance_from_quat_scale(p["quats"], p["log_scales"].exp())
+    six = torch.stack([cov[:, 0, 0], cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 1], cov[:, 1, 2], cov[:, 2, 2]], 1)
+    rows = torch.cat([rigid.object.double()[:, None], p["means"], six, torch.sigmoid(p["opacity_logits"])[:, None],
+                      p["sh"].reshape(len(rigid), -1), p["dc_time"].reshape(len(rigid), -1)], 1)
+    data = np.concatenate([poses.reshape(-1), rows.numpy().reshape(-1)]).astype("<f4").tobytes()
+    info = {"n": len(rigid), "n_objects": O, "n_frames": F, "K": int(p["sh"].shape[1]), "T": rigid.time_degree}
+    return info, gzip.compress(data, compresslevel=9, mtime=0)
+
+
 def _cameras(cams: dict) -> list[dict]:
     out = []
     for i, f in enumerate(cams.get("frames") or []):
@@ -202,6 +226,10 @@ def scene_dict(export_dir: Path) -> tuple[dict, int, int]:
                             "time_period": model.time_period, "cull": slicing.CULL_THRESHOLD,
                             "n_frames": int(arrays.get("n_frames", len(scene["cameras"]))),
                             "fields": fields, "data": _blob(blob)}
+        if model.rigid is not None and len(model.rigid):
+            info, blob = rigid_fields(model.rigid)
+            scene["rigid"] = {**info, "data": _blob(blob)}
+            n_dyn += info["n"]
     return scene, len(static), n_dyn
 
 

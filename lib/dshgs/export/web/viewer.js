@@ -124,6 +124,32 @@
     return D;
   }
 
+  // the rigid movers (web.py, rigid_fields): poses [O,F,8] then rows [n, 11 + 3K + 3T]
+  function decodeRigid(raw, d) {
+    const a = new Float32Array(raw.buffer, raw.byteOffset, raw.byteLength / 4);
+    const O = d.n_objects, F = d.n_frames, K = d.K, T = d.T, w = 11 + 3 * K + 3 * T;
+    return { rigid: true, n: d.n, O, F, K, T, w, poses: a.subarray(0, O * F * 8), rows: a.subarray(O * F * 8) };
+  }
+  // object o's pose at time t: [R (row-major 9), t (3)] or null where it is not drawn (RigidLayer.at_time)
+  function rigidPose(L, o, t) {
+    const x = Math.min(Math.max(t, 0), 1) * Math.max(L.F - 1, 0), f0 = Math.floor(x), f1 = Math.min(f0 + 1, L.F - 1);
+    let s = x - f0;
+    const P = (f) => L.poses.subarray((o * L.F + f) * 8, (o * L.F + f + 1) * 8);
+    let a = P(f0), b = P(f1);
+    if (s < 1e-6 || f1 === f0) { b = a; s = 0; } else if (s > 1 - 1e-6) { a = b; s = 0; }
+    if (a[7] < 0.5 || b[7] < 0.5) return null;
+    let dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3], sg = 1;
+    if (dot < 0) { dot = -dot; sg = -1; }
+    const th = Math.acos(Math.min(dot, 1)), st = Math.sin(th);
+    const wa = th < 1e-4 ? 1 - s : Math.sin((1 - s) * th) / st, wb = (th < 1e-4 ? s : Math.sin(s * th) / st) * sg;
+    let [qw, qx, qy, qz] = [0, 1, 2, 3].map((k) => wa * a[k] + wb * b[k]);
+    const n = Math.hypot(qw, qx, qy, qz) || 1; qw /= n; qx /= n; qy /= n; qz /= n;
+    const R = [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy),
+               2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx),
+               2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)];
+    return [R, [0, 1, 2].map((k) => (1 - s) * a[4 + k] + s * b[4 + k])];
+  }
+
   // ---- shading (lib/dshgs/raster/sh.py) ----------------------------------------
   const C0 = 0.28209479177387814, C1 = 0.4886025119029199;
   const C2 = [1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396];
@@ -260,7 +286,7 @@
   });
 
   // ---- state --------------------------------------------------------------------
-  let stat = null, dyn = null, cam = null, time = 0, playing = true, dirty = true;
+  let stat = null, dyn = null, rig = null, cam = null, time = 0, playing = true, dirty = true;
   let staticCache = null, staticKey = "";
   function setCamera(k) {
     const c = S.cameras[k], m = c.w2c, K = c.K;
@@ -273,8 +299,54 @@
     return [-(R[0] * t[0] + R[3] * t[1] + R[6] * t[2]), -(R[1] * t[0] + R[4] * t[1] + R[7] * t[2]),
             -(R[2] * t[0] + R[5] * t[1] + R[8] * t[2])];
   }
+  // the rigid movers' instances at time t, unsorted: {rows, depth, keep}
+  function rigidRows(L, t) {
+    const C = centre(), Rc = cam.R, tr = cam.t, n = L.n, K = L.K, w = L.w;
+    const rows = new Float32Array(n * STRIDE), depth = new Float32Array(n), keep = [];
+    const poses = Array.from({ length: L.O }, (_, o) => rigidPose(L, o, t)), sh = new Float32Array(K * 3);
+    for (let i = 0; i < n; i++) {
+      const g = L.rows.subarray(i * w, (i + 1) * w), P = poses[Math.round(g[0])];
+      if (!P) continue;
+      const [R, T] = P, m = [g[1], g[2], g[3]];
+      const x = R[0] * m[0] + R[1] * m[1] + R[2] * m[2] + T[0];
+      const y = R[3] * m[0] + R[4] * m[1] + R[5] * m[2] + T[1];
+      const z = R[6] * m[0] + R[7] * m[1] + R[8] * m[2] + T[2];
+      const c = [[g[4], g[5], g[6]], [g[5], g[7], g[8]], [g[6], g[8], g[9]]];  // R C R^T
+      const RC = [0, 1, 2].map((r) => [0, 1, 2].map((k) => R[r * 3] * c[0][k] + R[r * 3 + 1] * c[1][k] + R[r * 3 + 2] * c[2][k]));
+      const cw = (r, k) => RC[r][0] * R[k * 3] + RC[r][1] * R[k * 3 + 1] + RC[r][2] * R[k * 3 + 2];
+      const r0 = i * STRIDE;
+      rows[r0] = x; rows[r0 + 1] = y; rows[r0 + 2] = z;
+      rows.set([cw(0, 0), cw(0, 1), cw(0, 2), cw(1, 1), cw(1, 2), cw(2, 2)], r0 + 3);
+      for (let j = 0; j < K * 3; j++) sh[j] = g[11 + j];
+      for (let k = 1; k <= L.T; k++) for (let ch = 0; ch < 3; ch++)
+        sh[ch] += g[11 + 3 * K + 3 * (k - 1) + ch] * Math.cos(Math.PI * k * t);
+      if (K > 1) for (let ch = 0; ch < 3; ch++) {  // band 1 is C1 g.d, g = (-c3, -c1, c2): g -> R g
+        const v = [-sh[9 + ch], -sh[3 + ch], sh[6 + ch]];
+        const gx = R[0] * v[0] + R[1] * v[1] + R[2] * v[2], gy = R[3] * v[0] + R[4] * v[1] + R[5] * v[2],
+              gz = R[6] * v[0] + R[7] * v[1] + R[8] * v[2];
+        sh[3 + ch] = -gy; sh[6 + ch] = gz; sh[9 + ch] = -gx;
+      }
+      shade(rows, r0 + 9, sh, 0, K, x - C[0], y - C[1], z - C[2]);
+      rows[r0 + 12] = g[10];
+      depth[i] = Rc[6] * x + Rc[7] * y + Rc[8] * z + tr[2];
+      keep.push(i);
+    }
+    return { rows, depth, keep };
+  }
+  // instances sorted far to near: [n * STRIDE] floats, from one or more {rows, depth, keep}
+  function sorted(parts) {
+    const all = [];
+    parts.forEach((p, k) => p.keep.forEach((i) => all.push([p.depth[i], k, i])));
+    all.sort((a, b) => b[0] - a[0]);
+    const out = new Float32Array(all.length * STRIDE);
+    all.forEach(([, k, i], j) => out.set(parts[k].rows.subarray(i * STRIDE, (i + 1) * STRIDE), j * STRIDE));
+    return out;
+  }
   // one layer's instances, sorted far to near: [n * STRIDE] floats
   function layerInstances(L, t) {
+    return sorted([layerRows(L, t)]);
+  }
+  function layerRows(L, t) {
     const C = centre(), R = cam.R, tr = cam.t, n = L.n;
     const rows = new Float32Array(n * STRIDE), depth = new Float32Array(n), keep = [];
     const K = L.K, T = L.T || 1, coeffs = new Float32Array(K * 3);
@@ -301,10 +373,7 @@
       depth[i] = R[6] * x + R[7] * y + R[8] * z + tr[2];
       keep.push(i);
     }
-    keep.sort((a, b) => depth[b] - depth[a]);
-    const out = new Float32Array(keep.length * STRIDE);
-    keep.forEach((i, j) => out.set(rows.subarray(i * STRIDE, (i + 1) * STRIDE), j * STRIDE));
-    return out;
+    return { rows, depth, keep };
   }
   function draw() {
     const parts = [];
@@ -313,7 +382,8 @@
       if (key !== staticKey) { staticCache = layerInstances(stat, 0); staticKey = key; }
       parts.push(staticCache);
     }
-    if (dyn && $("dynamic").checked) parts.push(layerInstances(dyn, time));
+    if ((dyn || rig) && $("dynamic").checked)  // 4D and rigid movers: one layer, sorted together (06)
+      parts.push(sorted([...(dyn ? [layerRows(dyn, time)] : []), ...(rig ? [rigidRows(rig, time)] : [])]));
     const total = parts.reduce((s, p) => s + p.length, 0), all = new Float32Array(total);
     let o = 0;
     for (const p of parts) { all.set(p, o); o += p.length; }
@@ -402,13 +472,14 @@
     stat = decodeSpz(await gunzip(fromAscii7(S.static_spz)));
     stat.T = 1;
     if (S.dynamic && S.dynamic.n) dyn = decodeDynamic(await gunzip(fromAscii7(S.dynamic.data)), S.dynamic);
+    if (S.rigid && S.rigid.n) rig = decodeRigid(await gunzip(fromAscii7(S.rigid.data)), S.rigid);
     const k = Math.min(Math.max(+(url.get("cam") || 0), 0), S.cameras.length - 1);
     sel.value = k; setCamera(k);
     if (url.get("static") === "0") $("static").checked = false;
     if (url.get("dynamic") === "0") $("dynamic").checked = false;
     if (url.has("t")) { time = +url.get("t"); playing = false; $("play").textContent = "play"; $("time").value = time; }
     draw();
-    body.dataset.counts = stat.n + "," + (dyn ? dyn.n : 0);
+    body.dataset.counts = stat.n + "," + ((dyn ? dyn.n : 0) + (rig ? rig.n : 0));
     if (url.get("shot") === "1") body.dataset.shot = canvas.toDataURL("image/png");
     // for scripts and tests: show(t, camera, {static, dynamic}) draws and returns a PNG data URL
     window.dshgsViewer = {
@@ -429,7 +500,7 @@
         for (let i = 0; i < n; i++) { time = (time + 0.01) % 1; draw(); gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, px); }
         return 1000 * n / (performance.now() - t0);
       },
-      counts: [stat.n, dyn ? dyn.n : 0],
+      counts: [stat.n, (dyn ? dyn.n : 0) + (rig ? rig.n : 0)],
     };
     body.dataset.ready = "1";
     if (!url.has("t") && !url.has("shot")) requestAnimationFrame((n) => { last = n; loop(n); });

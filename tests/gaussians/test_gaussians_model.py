@@ -27,7 +27,10 @@ def test_init_from_points():
     assert torch.allclose(m.opacities, torch.full((4,), 0.1))
     assert torch.equal(m.params["quats"], torch.tensor([[1.0, 0, 0, 0]]).repeat(4, 1))
     assert m.params["shN"].shape == (4, 8, 3) and (m.params["shN"] == 0).all()
-    assert torch.allclose(shmod.sh_to_rgb(m.params["sh0"][:, 0]), rgb.float() / 255, atol=1e-6)
+    # the colours, kept one 8-bit step inside (0, 1): off the renderer's clamp, where a black or
+    # a white start would get no gradient
+    want = (rgb.float() / 255).clamp(1 / 255, 254 / 255)
+    assert torch.allclose(shmod.sh_to_rgb(m.params["sh0"][:, 0]), want, atol=1e-6)
     # origin's 3 NN are at distance 1
     assert m.scales[0].tolist() == pytest.approx([1.0] * 3)
 
@@ -86,3 +89,15 @@ def test_checkpoint_round_trip(tmp_path):
         a = opts[k].state[m.params[k]]["exp_avg_sq"]
         b = opts2[k].state[m2.params[k]]["exp_avg_sq"]
         assert torch.equal(a, b)
+
+
+def test_a_black_start_still_learns_its_colour():
+    """A point coloured 0 (COLMAP's colour when none was extracted) must not start on the
+    renderer's clamp max(SH + 0.5, 0), where the colour's gradient is 0 for good."""
+    from dshgs.raster.sh import eval_sh
+
+    m = GaussianModel.from_points(torch.zeros(1, 3), torch.zeros(1, 3, dtype=torch.uint8), sh_degree=0)
+    sh0 = m.params["sh0"].detach().clone().requires_grad_(True)
+    colour = torch.clamp_min(eval_sh(0, sh0, torch.tensor([[0.0, 0.0, 1.0]])) + 0.5, 0.0)
+    (colour - 0.5).pow(2).sum().backward()
+    assert float(colour.min()) > 0 and bool((sh0.grad.abs() > 0).all())

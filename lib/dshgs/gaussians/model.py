@@ -50,6 +50,8 @@ def knn_mean_distance(points: Tensor, k: int = 3) -> Tensor:
     return out.to(dtype=points.dtype, device=points.device)
 
 
+COLOR_MARGIN = 1.0 / 255  # initial colours stay this far inside (0, 1) (from_points)
+
 class GaussianModel(torch.nn.Module):
     """A set of 3D Gaussians with SH colours up to `max_sh_degree`."""
 
@@ -73,7 +75,8 @@ class GaussianModel(torch.nn.Module):
     @classmethod
     def from_points(cls, points: Tensor, colors: Tensor | None = None, sh_degree: int = 3,
                     init_opacity: float = 0.1, init_scale: float = 1.0) -> "GaussianModel":
-        """points [N,3] world; colors [N,3] in [0,1] (or uint8 0..255), default grey.
+        """points [N,3] world; colors [N,3] in [0,1] (or uint8 0..255; kept COLOR_MARGIN off 0 and
+        1), default grey.
         Scales from the nearest-neighbour distances, identity rotations, opacity 0.1."""
         points = torch.as_tensor(points, dtype=torch.float32)
         n = points.shape[0]
@@ -81,6 +84,9 @@ class GaussianModel(torch.nn.Module):
             colors = torch.full((n, 3), 0.5)
         colors = torch.as_tensor(colors)
         colors = colors.float() / 255.0 if colors.dtype == torch.uint8 else colors.float()
+        # a colour at 0 sits on the renderer's clamp max(SH + 0.5, 0), where its gradient is 0
+        # (float rounding puts it just under): a black start would stay black for good
+        colors = colors.clamp(COLOR_MARGIN, 1 - COLOR_MARGIN)
         dist = knn_mean_distance(points)
         K = num_sh_bases(sh_degree)
         params = {

@@ -723,11 +723,18 @@ def split_timings(obj):
     return obj, {}
 
 
-def write_outputs(result: SfmResult, out: Path) -> dict:
+def write_outputs(result: SfmResult, out: Path, image_dir: Path | None = None) -> dict:
     """Write sparse/, cameras.json, normalization.json, registration.json, trajectory.png
-    into `out`; return the counts for the manifest."""
+    into `out`; return the counts for the manifest. `image_dir`: the frames, to colour every
+    point from the images that observe it (COLMAP's extract_colors) before sparse/ is written.
+    Why here: the mapper's own colours do not survive every path to the kept model (DAVIS
+    car-shadow, a model of 30 frames with 10 registered afterwards: all 998 points black),
+    and 05 starts its Gaussians from these colours: black ones stay black under the colour
+    clamp (a 05 of 4.6 dB, black renders)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    if image_dir is not None and result.reconstruction.num_points3D():
+        result.reconstruction.extract_colors_for_all_images(str(image_dir))
     io.write_colmap(out / "sparse", result.reconstruction)
     io.write_json(out / "cameras.json", cameras_json(result))
     io.write_json(out / "normalization.json", result.normalization)

@@ -45,7 +45,7 @@ def run(inputs: dict[str, Path], out: Path, cfg: SfmConfig, ctx) -> dict:
                                    focal_init=focal, regions=regions)
         attempts = res.report.get("focal_attempts") or [{}]
         judge_focal(res.result, cfg, log, attempts[-1].get("focal_init_px"))
-        counts = write_outputs(res.result, out)
+        counts = write_outputs(res.result, out, image_dir=frames[0].parent)
     write_masks(out / "masks", res.masks)
     # always written: a consumer (06) needs no existence check; no objects when none was fitted
     rigid = res.rigid or rigid_movers.empty(len(frames))

@@ -72,6 +72,18 @@ def test_fixed_camera_gets_one_shared_pose_and_depth_guess_points(tmp_path, capl
     norm = io.read_json(tmp_path / "out" / "normalization.json")
     d = np.linalg.norm((pts - norm["center"]) * norm["scale"], axis=1)
     assert (d <= 1 + 1e-9).mean() >= 0.96 and d[d <= 1 + 1e-9].max() == pytest.approx(1.0)
+    # a point left black (the mapper's colour lost on the way) takes its image's colour; the
+    # others keep the static keyframe's (reconstruction.colour_uncoloured_points)
+    from dshgs.sfm.reconstruction import colour_uncoloured_points
+
+    p0, p1 = obs[0], obs[1]
+    before = np.array(rec.points3D[p1.point3D_id].color)
+    rec.points3D[p0.point3D_id].color = np.zeros(3, np.uint8)
+    assert colour_uncoloured_points(rec, scene / "frames") == 1
+    c, r = np.floor(p0.xy).astype(int)
+    np.testing.assert_allclose(rec.points3D[p0.point3D_id].color, frames[0][r, c], atol=1)
+    np.testing.assert_array_equal(rec.points3D[p1.point3D_id].color, before)
+    assert colour_uncoloured_points(rec, scene / "frames") == 0
 
 
 def test_rotating_camera_gets_rotation_only_poses_and_a_self_calibrated_focal(tmp_path):

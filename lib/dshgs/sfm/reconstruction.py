@@ -723,18 +723,31 @@ def split_timings(obj):
     return obj, {}
 
 
+def colour_uncoloured_points(rec: pycolmap.Reconstruction, image_dir: Path) -> int:
+    """Give the points whose colour is (0, 0, 0) the mean colour of the images observing them
+    (COLMAP's extract_colors); the others keep theirs (the depth-guess points' colour comes
+    from the first keyframe where the pixel is static, not from a mover in front). Returns
+    how many were coloured. Why: the mapper's own colours do not survive every path to the
+    kept model (DAVIS car-shadow, a model of 30 frames with 10 registered afterwards: all 998
+    points black), and 05 starts its Gaussians from these colours."""
+    black = [pid for pid, p in rec.points3D.items() if not np.any(p.color)]
+    if not black:
+        return 0
+    keep = {pid: np.array(p.color) for pid, p in rec.points3D.items() if np.any(p.color)}
+    rec.extract_colors_for_all_images(str(image_dir))
+    for pid, c in keep.items():
+        rec.points3D[pid].color = c
+    return len(black)
+
+
 def write_outputs(result: SfmResult, out: Path, image_dir: Path | None = None) -> dict:
     """Write sparse/, cameras.json, normalization.json, registration.json, trajectory.png
-    into `out`; return the counts for the manifest. `image_dir`: the frames, to colour every
-    point from the images that observe it (COLMAP's extract_colors) before sparse/ is written.
-    Why here: the mapper's own colours do not survive every path to the kept model (DAVIS
-    car-shadow, a model of 30 frames with 10 registered afterwards: all 998 points black),
-    and 05 starts its Gaussians from these colours: black ones stay black under the colour
-    clamp (a 05 of 4.6 dB, black renders)."""
+    into `out`; return the counts for the manifest. `image_dir`: the frames, to colour the
+    points left without a colour (colour_uncoloured_points) before sparse/ is written."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    if image_dir is not None and result.reconstruction.num_points3D():
-        result.reconstruction.extract_colors_for_all_images(str(image_dir))
+    if image_dir is not None:
+        colour_uncoloured_points(result.reconstruction, Path(image_dir))
     io.write_colmap(out / "sparse", result.reconstruction)
     io.write_json(out / "cameras.json", cameras_json(result))
     io.write_json(out / "normalization.json", result.normalization)

@@ -36,8 +36,12 @@ def read_rigid(sfm_dir: Path | None) -> list[dict]:
 
 
 def object_labels(objects: list[dict], id_maps: list[np.ndarray], scene: DynamicScene) -> np.ndarray:
-    """int16 [F,H,W]: k + 1 on rigid object k's pixels (its instance id inside the dynamic mask)."""
+    """int16 [F,H,W]: k + 1 on rigid object k's pixels (its instance id inside the dynamic mask)
+    in the frames it is posed in (poses_normalised's `present`); elsewhere its pixels are the
+    4D layer's (DAVIS car-shadow's car has no pose in 3 of 40 frames, outside its first and
+    last fit: left unlabelled there they were drawn by nothing, 14 dB on their movers)."""
     F, H, W = scene.n_frames, scene.height, scene.width
+    _, present = poses_normalised(objects, scene)
     labels = np.zeros((F, H, W), np.int16)
     for i in range(min(F, len(id_maps))):
         ids = id_maps[i]
@@ -45,7 +49,8 @@ def object_labels(objects: list[dict], id_maps: list[np.ndarray], scene: Dynamic
             ids = cv2.resize(ids.astype(np.float32), (W, H), interpolation=cv2.INTER_NEAREST).astype(np.int64)
         dyn = scene.masks[i].numpy()
         for k, o in enumerate(objects):
-            labels[i][(ids == int(o["object_id"])) & dyn] = k + 1
+            if bool(present[k, i]):
+                labels[i][(ids == int(o["object_id"])) & dyn] = k + 1
     return labels
 
 

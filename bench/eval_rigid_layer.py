@@ -96,8 +96,8 @@ def main() -> None:
         spec, gt = inputs["spec"], inputs["gt_poses"]
         frames = sorted((Path(inputs["source"]) / "frames").glob("*.png"))
         ids, (cart, blob) = instance_maps(spec), mover_ids(spec)[:2]
-        runs = {"all-4D": {"rigid": False}, "rigid layer": {}, "rigid layer, track fixed":
-                {"rigid_lr_rot": 0.0, "rigid_lr_trans": 0.0}}
+        runs = {"all-4D": {"rigid": False}, "rigid layer": {"rigid": True}, "rigid layer, track fixed":
+                {"rigid": True, "rigid_lr_rot": 0.0, "rigid_lr_trans": 0.0}}
         if track == "exact":
             runs.pop("rigid layer, track fixed")
         for name, extra in runs.items():

@@ -30,7 +30,8 @@ STEPS = {"iterations": 1000, "refine_stop": 750}
 def _run(inputs: dict, out: Path, **params) -> dict:
     st = stage_module("06_dynamic")
     p = dict(st.PARAMS)
-    p.update(STEPS, **params)
+    p.update(STEPS, rigid=True)  # off by default (06 README): these runs turn it on ...
+    p.update(params)             # ... and the all-4D one off again
     out.mkdir(parents=True)
     st.run(Context(out=out, inputs={k: inputs[k] for k in st.INPUTS}, params=p,
                    log=logging.getLogger("test06rigid"), show_progress=False))

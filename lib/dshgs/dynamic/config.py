@@ -77,9 +77,10 @@ class DynamicConfig:
                                      "time-invariant", lo=0, lo_open=True)
     demote_motion: float = param(0.5, "most motion of its sliced mean over the clip (x its spatial std) a "
                                  "demoted Gaussian may have", lo=0)
-    rigid: bool = param(True, "model the objects 04 found rigid (its rigid.json) as 3D Gaussians in their own "
+    rigid: bool = param(False, "model the objects 04 found rigid (its rigid.json) as 3D Gaussians in their own "
                         "frame on their fitted pose track, refined with them (hybrid, alpha composite); 4D "
-                        "Gaussians for the dynamic rest")
+                        "Gaussians for the dynamic rest. Off: on DAVIS car-shadow it cost 1.5 dB on the movers "
+                        "against all 4D, at 2.3x the time (bench/results/rigid.md)")
     rigid_time_degree: int = param(2, "cosine bands in time of the rigid movers' colour (cos(pi k t) over the "
                                    "clip): shading that changes as an object turns under a fixed light", lo=0)
     rigid_gaussians_per_pixel: float = param(0.5, "the rigid movers' Gaussian cap per rigid pixel of the training "

@@ -1,7 +1,7 @@
 """Stage 06's rigid layer (issue 45) on the synth `rigidbox` scene: the cart as 3D Gaussians on
 its pose track against the all-4D dynamic layer, with the track exact or perturbed.
 
-    PYTHONPATH=lib:tests OMP_NUM_THREADS=1 taskset -c 1 python bench/eval_rigid_layer.py
+    OMP_NUM_THREADS=1 taskset -c 1 python bench/eval_rigid_layer.py      (or `make bench`)
 
 Inputs from ground truth (tests/rigid_testscene.py: GT cameras, a GT-built static layer, GT
 masks and instances, 04's rigid.json with the cart's GT track or one perturbed by a random
@@ -16,8 +16,12 @@ import argparse
 import json
 import logging
 import shutil
+import sys
 import time
 from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT / "lib"), str(ROOT / "tests")]  # the GT inputs are the tests' (rigid_testscene)
 
 import numpy as np
 import torch
@@ -27,8 +31,8 @@ from dshgs.geometry.epipolar import rotation_error_deg
 from dshgs.stage import Context
 from dshgs.synth.matches import instance_maps, mover_ids
 
-from rigid_testscene import make_rigid_inputs, perturbed
-from stage_module import stage_module
+from rigid_testscene import make_rigid_inputs, perturbed  # noqa: E402
+from stage_module import stage_module  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results" / "rigid_layer.json"
 

@@ -125,7 +125,7 @@ def test_the_rigid_section_is_written_and_exported_in_world_units(runs):
 
 def test_frames_without_the_objects_pose_leave_its_pixels_to_the_4d_layer(tmp_path):
     from dshgs import artifacts
-    from dshgs.dynamic.rigid_init import object_labels, read_rigid
+    from dshgs.dynamic.rigid_init import object_labels, poses_normalised, read_rigid
     from dshgs.dynamic.training_views import load_scene
 
     inputs = make_rigid_inputs(tmp_path, frames=5, size=(64, 36), finetune_iters=0)
@@ -134,7 +134,8 @@ def test_frames_without_the_objects_pose_leave_its_pixels_to_the_4d_layer(tmp_pa
     io.write_json(inputs["04_sfm"] / "rigid.json", rj)
     scene = load_scene(artifacts.frames(inputs["source"]), inputs["03_classify"] / "masks", inputs["04_sfm"])
     objects = read_rigid(inputs["04_sfm"])
-    labels = object_labels(objects, artifacts.read_id_maps(inputs["01_sam2"]), scene)
+    labels = object_labels(objects, artifacts.read_id_maps(inputs["01_sam2"]), scene,
+                           poses_normalised(objects, scene)[1])
     cart = instance_maps(inputs["spec"])
     assert not (labels[0] > 0).any() and (cart[0] == objects[0]["object_id"]).any()
     assert all((labels[f] == 1).any() for f in range(1, 5))

@@ -8,7 +8,7 @@
     dynamic.npz           the 4D Gaussians and the rigid movers (fields in docs/formats.md)
     static_demoted.ply    3DGS PLY of the Gaussians demoted to 3D (possibly 0 vertices)
     checkpoint.pt         {"model": Gaussians4D.state_dict(), "demoted": arrays, "config",
-                          "normalization", "n_frames"}
+                          "normalization", "n_frames", "rigid": RigidLayer.state_dict() or None}
     metrics.json, curves.json
 """
 from __future__ import annotations
@@ -38,7 +38,7 @@ def _u8(img: torch.Tensor) -> np.ndarray:
 
 @torch.no_grad()
 def render_all(model: Gaussians4D, static_full: StaticLayer | None, scene: DynamicScene,
-               backend: str, progress=None, device: str = "cpu", rigid=None):
+               backend: str, progress=None, device: str = "cpu"):
     """Yield (i, composite [H,W,3], i_static, c_dyn, a_dyn [H,W,1]) at full size, per frame
     (CPU tensors; rendered on `device`)."""
     from .train import static_renders  # circular at import time otherwise
@@ -47,25 +47,23 @@ def render_all(model: Gaussians4D, static_full: StaticLayer | None, scene: Dynam
     w, h = scene.full_width, scene.full_height
     K = scene.K_at(w, h).to(dev)
     model = model.to(dev)
-    rigid = rigid.to(dev) if rigid is not None else None
     i_static, _ = static_renders(static_full.to(dev) if static_full is not None else None,
                                  scene, backend, w, h)
     frames = range(scene.n_frames)
     for i in (progress(frames, total=len(frames), desc="06 render") if progress else frames):
-        yield (i, *composite_frame(model, scene, i, i_static, K, w, h, backend, rigid))
+        yield (i, *composite_frame(model, scene, i, i_static, K, w, h, backend))
 
 
 @torch.no_grad()
 def composite_frame(model: Gaussians4D, scene: DynamicScene, i: int, i_static, K, w: int, h: int,
-                    backend: str, rigid=None):
+                    backend: str):
     """Frame i at w x h (K for that size, on the model's device): composite [H,W,3], I_static,
     premultiplied C_dyn [H,W,3] and A_dyn [H,W,1], CPU tensors; i_static from static_renders
-    at the same size; `rigid` the rigid movers (drawn with the 4D layer) or None."""
+    at the same size. The model's rigid movers (`model.rigid`) are drawn at frame i's pose."""
     from .train import static_frame  # circular at import time otherwise
 
     dev = K.device
-    r = render_dynamic(model, float(scene.times[i]), scene.viewmats[i].to(dev), K, w, h, backend, rigid=rigid,
-                       frame=i)
+    r = render_dynamic(model, float(scene.times[i]), scene.viewmats[i].to(dev), K, w, h, backend, frame=i)
     c, a = premultiplied(r["color"], r["alpha"])
     bg = static_frame(i_static, i, dev)
     return composite(c, a, bg).clamp(0, 1).cpu(), bg.cpu(), c.cpu(), a.cpu()
@@ -80,13 +78,13 @@ def foreground_rgba(c: torch.Tensor, a: torch.Tensor) -> np.ndarray:
 
 def write_frames(out: Path, model: Gaussians4D, static_full: StaticLayer | None,
                  scene: DynamicScene, frames: list[Path], backend: str, progress=None,
-                 device: str = "cpu", train_ids: list[int] | None = None, rigid=None) -> dict:
+                 device: str = "cpu", train_ids: list[int] | None = None) -> dict:
     """Write render/, background/, foreground/, alpha/; return full-size metrics vs frames
     (all frames, and split into trained / held-out frames when `train_ids` is given)."""
     for sub in ("render", "background", "foreground", "alpha"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     per = {"psnr": [], "ssim": [], "psnr_dynamic": [], "psnr_static": []}
-    for i, img, bg, c, a in render_all(model, static_full, scene, backend, progress, device, rigid):
+    for i, img, bg, c, a in render_all(model, static_full, scene, backend, progress, device):
         name = f"{i:05d}.png"
         io.write_image(out / "render" / name, _u8(img))
         io.write_image(out / "background" / name, _u8(bg))
@@ -127,11 +125,12 @@ def _full_mask(scene: DynamicScene, i: int, hw: tuple[int, int]) -> np.ndarray:
     return m.astype(bool)
 
 
-def npz_arrays(model: Gaussians4D, scene: DynamicScene, mode: str, rigid: RigidLayer | None = None) -> dict:
-    """dynamic.npz content: the model (see Gaussians4D.to_npz), the rigid movers' section
+def npz_arrays(model: Gaussians4D, scene: DynamicScene, mode: str) -> dict:
+    """dynamic.npz content: the model (see Gaussians4D.to_npz), its rigid movers' section
     (RigidLayer.to_npz; no rows without movers) plus how to read it."""
     d = model.to_npz()
-    d.update((rigid if rigid is not None else RigidLayer.empty(scene.n_frames, model.sh_degree)).to_npz())
+    rigid = model.rigid if model.rigid is not None else RigidLayer.empty(scene.n_frames, model.sh_degree)
+    d.update(rigid.to_npz())
     d.update({
         "format": np.int32(NPZ_FORMAT),
         "mode": np.array(mode),

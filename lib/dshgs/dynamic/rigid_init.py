@@ -35,13 +35,13 @@ def read_rigid(sfm_dir: Path | None) -> list[dict]:
             and o.get("object_to_world") is not None and o.get("points") is not None and len(o["points"])]
 
 
-def object_labels(objects: list[dict], id_maps: list[np.ndarray], scene: DynamicScene) -> np.ndarray:
+def object_labels(objects: list[dict], id_maps: list[np.ndarray], scene: DynamicScene,
+                  present: torch.Tensor) -> np.ndarray:
     """int16 [F,H,W]: k + 1 on rigid object k's pixels (its instance id inside the dynamic mask)
-    in the frames it is posed in (poses_normalised's `present`); elsewhere its pixels are the
-    4D layer's (DAVIS car-shadow's car has no pose in 3 of 40 frames, outside its first and
-    last fit: left unlabelled there they were drawn by nothing, 14 dB on their movers)."""
+    in the frames it is posed in (`present` [O,F], poses_normalised's); elsewhere its pixels
+    are the 4D layer's (DAVIS car-shadow's car has no pose in 3 of 40 frames, outside its first
+    and last fit: labelled there they were drawn by nothing, 14 dB on their movers)."""
     F, H, W = scene.n_frames, scene.height, scene.width
-    _, present = poses_normalised(objects, scene)
     labels = np.zeros((F, H, W), np.int16)
     for i in range(min(F, len(id_maps))):
         ids = id_maps[i]
@@ -71,14 +71,14 @@ def poses_normalised(objects: list[dict], scene: DynamicScene) -> tuple[torch.Te
     return torch.from_numpy(P), torch.from_numpy(present)
 
 
-def initial_rigid(objects: list[dict], labels: np.ndarray, scene: DynamicScene, points_per_frame: int,
-                  pixels_per_point: float, opacity: float, sh_degree: int, time_degree: int = 0,
-                  seed: int = 0) -> RigidLayer:
-    """The first Gaussians of every rigid object (module docstring)."""
+def initial_rigid(objects: list[dict], labels: np.ndarray, scene: DynamicScene, P: torch.Tensor,
+                  present: torch.Tensor, points_per_frame: int, pixels_per_point: float, opacity: float,
+                  sh_degree: int, time_degree: int = 0, seed: int = 0) -> RigidLayer:
+    """The first Gaussians of every rigid object (module docstring); P [O,F,4,4] and present
+    [O,F] from poses_normalised."""
     from scipy.spatial import cKDTree
 
     rng = np.random.default_rng(seed)
-    P, present = poses_normalised(objects, scene)
     K = scene.K.numpy().astype(np.float64)
     f_mean = 0.5 * (K[0, 0] + K[1, 1])
     xyz, obj, rgb, spacing = [], [], [], []

@@ -18,7 +18,7 @@ from .train import DynamicResult, train_dynamic
 from ..train.cameras import refined_cameras_json
 from .training_views import load_scene
 from .outputs import empty_npz, npz_arrays, write_frames
-from .rigid_init import initial_rigid, object_labels, read_rigid
+from .rigid_init import initial_rigid, object_labels, poses_normalised, read_rigid
 from ..gaussians4d.rigid import RigidLayer
 from ..train.preview import Preview, preview_frames
 
@@ -42,15 +42,15 @@ def cpu_threads(n: int):
         torch.set_num_threads(old)
 
 
-def dynamic_parameters(model: Gaussians4D, rigid: RigidLayer | None) -> dict:
+def dynamic_parameters(model: Gaussians4D) -> dict:
     """Learned numbers of the dynamic layers: the 4D Gaussians', the rigid movers' (their
     Gaussians and one 6-dof pose per object and frame) and the sum."""
     four_d = model.parameter_bytes() // 4
-    r = rigid.parameter_count() if rigid is not None else 0
+    r = model.rigid.parameter_count() if model.rigid is not None else 0
     return {"four_d": int(four_d), "rigid": int(r), "total": int(four_d + r)}
 
 
-def rigid_summary(rigid: RigidLayer | None, scene, initial: RigidLayer | None) -> dict:
+def rigid_summary(rigid: RigidLayer | None, scene, init_seconds: float) -> dict:
     """metrics.json's rigid section: each mover's instance id, Gaussians and frames posed, and
     how far 06 moved its fitted track (the corrections' largest rotation and translation)."""
     if rigid is None:
@@ -68,13 +68,13 @@ def rigid_summary(rigid: RigidLayer | None, scene, initial: RigidLayer | None) -
                         "pose_correction_max_world": float((T - T0).norm(dim=-1).max() / scene.norm.scale)
                         if len(T) else 0.0})
     return {"objects": objects, "gaussians": len(rigid),
-            "init_seconds": float(getattr(initial, "seconds", 0.0))}
+            "init_seconds": float(init_seconds)}
 
 
 def _previewer(shown: Preview, scene, cfg: DynamicConfig):
     """The training loop's preview hook: render, background and foreground (RGBA) of a few
     frames at the training size, as outputs.py writes them at the end."""
-    def write(model, i_static, info: dict, rigid=None) -> None:
+    def write(model, i_static, info: dict) -> None:
         from .outputs import _u8, composite_frame, foreground_rgba
 
         K = scene.K.to(model.device)
@@ -82,8 +82,7 @@ def _previewer(shown: Preview, scene, cfg: DynamicConfig):
         for i in preview_frames(scene.n_frames, cfg.preview_frames):
             if not bool(scene.registered[i]):
                 continue
-            img, bg, c, a = composite_frame(model, scene, i, i_static, K, scene.width, scene.height, cfg.backend,
-                                            rigid)
+            img, bg, c, a = composite_frame(model, scene, i, i_static, K, scene.width, scene.height, cfg.backend)
             name = f"{i:05d}"
             imgs["render"][name], imgs["background"][name] = _u8(img), _u8(bg)
             imgs["foreground"][name] = foreground_rgba(c, a)
@@ -149,10 +148,11 @@ def rigid_movers(scene, sfm: Path, sam_dir: Path | None, cfg: DynamicConfig, log
         log.warning("06_dynamic: 04 found %d rigid movers but 01_sam2's ids are not an input; all 4D",
                     len(objects))
         return None
-    t0 = time.perf_counter()
-    labels = object_labels(objects, artifacts.read_id_maps(Path(sam_dir)), scene)
-    layer = initial_rigid(objects, labels, scene, cfg.init_points_per_frame, cfg.init_pixels_per_point,
-                          cfg.init_opacity, cfg.sh_degree, cfg.rigid_time_degree, cfg.seed)
+    P, present = poses_normalised(objects, scene)
+    labels = object_labels(objects, artifacts.read_id_maps(Path(sam_dir)), scene, present)
+    layer = initial_rigid(objects, labels, scene, P, present, cfg.init_points_per_frame,
+                          cfg.init_pixels_per_point, cfg.init_opacity, cfg.sh_degree, cfg.rigid_time_degree,
+                          cfg.seed)
     if len(layer) == 0:
         log.info("06_dynamic: the rigid movers of 04 cover no pixel of a posed frame; all 4D")
         return None
@@ -161,7 +161,6 @@ def rigid_movers(scene, sfm: Path, sam_dir: Path | None, cfg: DynamicConfig, log
         log.info("06_dynamic: rigid mover %d (01 instance %d, %s): %d px over %d frames, %d initial 3D Gaussians",
                  k, int(o["object_id"]), o.get("model"), int((labels == k + 1).sum()),
                  int((labels == k + 1).any((1, 2)).sum()), int((layer.object == k).sum()))
-    layer.seconds = time.perf_counter() - t0
     return layer
 
 
@@ -169,13 +168,15 @@ def _run(frames, sfm, static_dir, mask_dir, out, cfg, log, progress, checkpoint,
     hybrid = cfg.mode == "hybrid"
     t0 = time.perf_counter()
     scene, static = load_inputs(frames, mask_dir, sfm, static_dir, cfg.max_side, hybrid, log)
+    t_rigid = time.perf_counter()
     rigid = rigid_movers(scene, sfm, sam_dir, cfg, log)
+    t_rigid = time.perf_counter() - t_rigid
     dyn_px = int(scene.masks[scene.registered].sum()) if hybrid else scene.masks.numel()
     if hybrid and dyn_px < max(cfg.min_dynamic_pixels, 1):
         log.info("06_dynamic: no dynamic pixel in any registered frame (03 found nothing "
                  "moving): no 4D Gaussians, no training")
         model = Gaussians4D.empty(cfg.sh_degree, cfg.time_degree)
-        result = DynamicResult(model, StaticLayer.empty(cfg.sh_degree), None, {},
+        result = DynamicResult(model, StaticLayer.empty(cfg.sh_degree), {},
                                {"initial": 0, "final": 0, "demoted": 0, "pruned_never_visible": 0,
                                 "train_seconds": 0.0, "refinements": [], "skipped": True})
         npz = empty_npz(scene.n_frames, scene.norm, cfg.sh_degree, cfg.time_degree, cfg.mode)
@@ -184,7 +185,7 @@ def _run(frames, sfm, static_dir, mask_dir, out, cfg, log, progress, checkpoint,
         result = train_dynamic(scene, static, cfg, log, progress, checkpoint, device,
                                preview=_previewer(shown, scene, cfg), rigid=rigid)
         result.stats["skipped"] = False
-        npz = npz_arrays(result.model, scene, cfg.mode, result.rigid)
+        npz = npz_arrays(result.model, scene, cfg.mode)
 
     model, demoted = result.model, result.demoted
     static_full = static
@@ -195,9 +196,9 @@ def _run(frames, sfm, static_dir, mask_dir, out, cfg, log, progress, checkpoint,
     torch.save({"model": model.state_dict(), "demoted": demoted.arrays(),
                 "config": asdict(cfg), "normalization": scene.norm.to_json(),
                 "n_frames": scene.n_frames,
-                "rigid": result.rigid.state_dict() if result.rigid is not None else None}, out / "checkpoint.pt")
+                "rigid": model.rigid.state_dict() if model.rigid is not None else None}, out / "checkpoint.pt")
     metrics = write_frames(out, model, static_full, scene, frames, cfg.backend, progress, device,
-                           result.stats.get("train_frames"), rigid=result.rigid)
+                           result.stats.get("train_frames"))
     stats = result.stats
     metrics.update({
         "mode": cfg.mode, "composite": cfg.composite,
@@ -207,8 +208,8 @@ def _run(frames, sfm, static_dir, mask_dir, out, cfg, log, progress, checkpoint,
         "pruned_never_visible": stats.get("pruned_never_visible", 0),
         "static_gaussians": len(static_full) if static_full is not None else 0,
         "parameter_bytes": model.parameter_bytes(),
-        "dynamic_parameters": dynamic_parameters(model, result.rigid),
-        "rigid": rigid_summary(result.rigid, scene, rigid),
+        "dynamic_parameters": dynamic_parameters(model),
+        "rigid": rigid_summary(model.rigid, scene, t_rigid if rigid is not None else 0.0),
         "train_seconds": float(stats.get("train_seconds", 0.0)),
         "stage_seconds": time.perf_counter() - t0,
         "trained": not stats.get("skipped", False),

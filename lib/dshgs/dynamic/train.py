@@ -33,7 +33,7 @@ from ..errors import DshgsError
 from ..gaussians4d.demote import DemoteConfig, time_invariant, to_static
 from ..gaussians.ops import remove
 from ..gaussians.strategy import NEVER
-from ..gaussians4d.densify import RigidStrategy, RowGradient, Strategy4D, visible_somewhen
+from ..gaussians4d.densify import Strategy4D, visible_somewhen
 from ..gaussians4d.init import (MaskInitConfig, component_velocities, points_from_masks,
                                 points_from_sfm)
 from ..gaussians4d.model import PARAM_NAMES, Gaussians4D
@@ -42,6 +42,7 @@ from ..gaussians4d.rigid import RigidLayer
 from ..gaussians4d.static_layer import StaticLayer
 from ..progress import LogProgress
 from .budget import ErrorDrivenBudget, refine_stop_step
+from .rigid_train import RigidTraining
 from .config import DynamicConfig
 from .training_views import DynamicScene
 from ..train.schedule import planned_iterations
@@ -56,7 +57,6 @@ from ..train.visible_adam import VisibleAdam
 class DynamicResult:
     model: Gaussians4D
     demoted: StaticLayer                      # 3D Gaussians demoted from the 4D layer
-    rigid: RigidLayer | None = None           # rigid movers on their pose tracks (rigid.py)
     curves: dict = field(default_factory=dict)
     stats: dict = field(default_factory=dict)
 
@@ -92,24 +92,6 @@ def four_d_masks(scene: DynamicScene) -> Tensor:
     return scene.masks & (scene.rigid_labels == 0)
 
 
-def _rigid_optimizers(rigid: RigidLayer, cfg: DynamicConfig, extent: float) -> tuple:
-    """(Adam over the rigid Gaussians, VisibleAdam over the pose corrections). Why the poses
-    apart: a frame's pose has a gradient only on the steps that render that frame, and a
-    dense Adam step goes on moving it on its momentum in between (from the ground-truth
-    track of the synth rigidbox cart, 1200 steps: 2.6 deg and 3 % of the path off); stepping
-    only the rows of the frame rendered (and of its smoothness term) moves it only on its
-    own evidence."""
-    lrs = {"means": cfg.lr_means * extent, "log_scales": cfg.lr_scales, "quats": cfg.lr_quats,
-           "opacity_logits": cfg.lr_opacity, "sh": cfg.lr_sh, "dc_time": cfg.lr_sh}
-    rigid.requires_grad_(True)
-    gauss = torch.optim.Adam([{"params": [rigid.params[k]], "lr": lr, "name": k} for k, lr in lrs.items()],
-                             eps=1e-15)
-    poses = VisibleAdam([{"params": [rigid.params["pose_rot"]], "lr": cfg.rigid_lr_rot, "name": "pose_rot"},
-                         {"params": [rigid.params["pose_trans"]], "lr": cfg.rigid_lr_trans * extent,
-                          "name": "pose_trans"}], eps=1e-15)
-    return gauss, poses
-
-
 def _optimizer(model: Gaussians4D, cfg: DynamicConfig, extent: float) -> torch.optim.Optimizer:
     lrs = {"means": cfg.lr_means * extent, "times": cfg.lr_time, "log_scales": cfg.lr_scales, "q_left": cfg.lr_quats,
            "q_right": cfg.lr_quats, "opacity_logits": cfg.lr_opacity, "sh": cfg.lr_sh}
@@ -128,18 +110,6 @@ def make_strategy(cfg: DynamicConfig, times: Tensor, cap: int, refine_stop: int)
                       prune_scale3d=cfg.prune_scale3d, refine_start_iter=cfg.refine_start,
                       refine_stop_iter=refine_stop, reset_every=NEVER, refine_every=cfg.refine_every,
                       cap_max=cap, generator=torch.Generator().manual_seed(cfg.seed), times=times)
-
-
-def rigid_strategy(cfg: DynamicConfig, rigid: RigidLayer, scene: DynamicScene, ids: list[int],
-                   refine_stop: int) -> RigidStrategy:
-    """The rigid movers' densification: 06's rules, capped at rigid_gaussians_per_pixel per
-    rigid pixel of the training frames (at least the initial count, at most max_gaussians)."""
-    px = int((scene.rigid_labels[ids] > 0).sum()) if scene.rigid_labels is not None else 0
-    cap = min(max(len(rigid), round(cfg.rigid_gaussians_per_pixel * px)), cfg.max_gaussians)
-    return RigidStrategy(prune_opa=cfg.prune_opacity, grow_grad2d=cfg.grad2d, grow_scale3d=cfg.grow_scale3d,
-                         prune_scale3d=cfg.prune_scale3d, refine_start_iter=cfg.refine_start,
-                         refine_stop_iter=refine_stop, reset_every=NEVER, refine_every=cfg.refine_every,
-                         cap_max=cap, generator=torch.Generator().manual_seed(cfg.seed + 1))
 
 
 def _step_lrs(opt: torch.optim.Adam, model: Gaussians4D, cfg: DynamicConfig, extent: float,
@@ -281,8 +251,8 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     `device` "cpu" or "cuda" (the scene stays on the CPU, one frame at a time goes over).
     The returned model and demoted layer are on the CPU. `preview(model, i_static, info)` is
     called once after `preview_after_s` seconds (train/preview.py). `rigid`: the rigid movers
-    (rigid_init.py; their pixels in scene.rigid_labels), trained with the 4D layer, their
-    poses refined (smoothed by `rigid_smooth`); None or empty: none."""
+    (rigid_init.py; their pixels in scene.rigid_labels), trained with the 4D layer
+    (rigid_train.py) and returned with it as `model.rigid`; None or empty: none."""
     keep_freed_memory()
     dev = torch.device(device)
     torch.manual_seed(cfg.seed)
@@ -313,18 +283,13 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         demoted = StaticLayer.from_arrays(state["demoted"]).to(dev)
         gen.set_state(state["gen"])
         if state.get("rigid") is not None:
-            rigid = RigidLayer.from_state_dict(state["rigid"])
+            rigid = RigidLayer.from_state_dict(state["rigid"]["layer"])
         log.info("06_dynamic: resumed at step %d with %d 4D Gaussians", start_step, len(model))
     else:
         model = _initial_model(scene, cfg, depth_list, log).to(dev)
     del depth, depth_list  # only the initialisation needs the static depth
     n_init = len(model) if resumed is None else int(state["stats"]["initial"])
     opt = _optimizer(model, cfg, extent)
-    rigid = rigid.to(dev) if rigid is not None and len(rigid) else None
-    ropt, popt = _rigid_optimizers(rigid, cfg, extent) if rigid is not None else (None, None)
-    if ropt is not None and resumed is not None and state.get("rigid_opt") is not None:
-        ropt.load_state_dict(state["rigid_opt"])
-        popt.load_state_dict(state["pose_opt"])
     budget = ErrorDrivenBudget.from_config(cfg, dynamic_area(scene, ids, cfg.mode), n_init)
     if resumed is not None and "budget" in state:
         budget.load_state_dict(state["budget"])
@@ -339,14 +304,14 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     times = scene.times.to(dev)
     strategy = make_strategy(cfg, times, budget.cap, refine_stop)
     sstate = strategy.initialize_state(scene_scale=extent)
-    rstrat = rigid_strategy(cfg, rigid, scene, ids, refine_stop) if rigid is not None else None
-    rsstate = rstrat.initialize_state(scene_scale=extent) if rstrat is not None else None
-    if rstrat is not None:
+    rt = None
+    if rigid is not None and len(rigid):
+        rt = RigidTraining(rigid, cfg, scene, ids, extent, refine_stop, dev)
+        if resumed is not None and state.get("rigid") is not None:
+            rt.load_state_dict(state["rigid"])
+        model.extra["rigid"] = rt.layer  # drawn with the slice by every render of the model
         log.info("06_dynamic: %d rigid movers, %d 3D Gaussians in their frames, capped at %d",
-                 rigid.n_objects, len(rigid), rstrat.cap_max)
-        if resumed is not None and state.get("rigid_strategy") is not None:
-            rsstate = {k: (v.to(dev) if isinstance(v, Tensor) else v) for k, v in state["rigid_strategy"].items()}
-            rstrat.generator.set_state(state["rigid_split_rng"])
+                 rt.layer.n_objects, len(rt.layer), rt.strategy.cap_max)
     curves = {"step": [], "loss": [], "l_bg": [], "psnr": [], "gaussians": [], "seconds": []}
     stats = {"initial": n_init, "demoted": 0, "pruned_never_visible": 0, "refinements": []}
     if resumed is not None:
@@ -367,7 +332,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     # without a progress function (off a terminal) log lines still say how training goes
     bar = (progress or partial(LogProgress, log=log))(steps, total=total - start_step, desc="06_dynamic")
     for step in bar:
-        if len(model) == 0 and rigid is None:
+        if not model.has_content():
             log.info("06_dynamic: no 4D Gaussian left at step %d; stopping", step)
             break
         if not order:
@@ -376,8 +341,8 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         t = float(scene.times[i])
         V = scene.viewmats[i].to(dev)
         _step_lrs(opt, model, cfg, extent, step, iterations)
-        if ropt is not None:
-            _step_lrs(ropt, model, cfg, extent, step, iterations)
+        if rt is not None:
+            _step_lrs(rt.opt, model, cfg, extent, step, iterations)
         gt = scene.image(i).to(dev)
         if cfg.composite == "joint" and full_static is not None and len(full_static):
             r = render_joint(model, t, full_static, V, Kt, scene.width, scene.height, cfg.backend)
@@ -385,7 +350,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
             a_dyn = r["dyn_share"]
             loss, _ = photometric_loss(pred, gt, ones, cfg.ssim_lambda)
         else:
-            r = render_dynamic(model, t, V, Kt, scene.width, scene.height, cfg.backend, rigid=rigid, frame=i)
+            r = render_dynamic(model, t, V, Kt, scene.width, scene.height, cfg.backend, frame=i)
             pred, a_dyn = composite(r["color"], r["alpha"], static_frame(i_static, i, dev)), r["alpha"]
             # outside the layer's footprint the image is the frozen static render: the loss
             # there has no gradient, so it is computed on the footprint only (exact)
@@ -399,31 +364,20 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
         if hybrid and w_bg > 0:
             l_bg = background_loss(a_dyn, scene.masks[i].to(dev), cfg.bg_alpha_max)
             loss = loss + w_bg * l_bg
-        if rigid is not None and cfg.rigid_smooth > 0:
-            loss = loss + cfg.rigid_smooth * rigid.smoothness(i)
+        if rt is not None:
+            loss = loss + rt.smoothness_loss(i)
         if r["means2d"] is None or not loss.requires_grad:
             continue
         loss.backward()
-        if len(model) == 0:
-            pass  # rigid movers only: nothing 4D to step or densify
-        elif cfg.visible_adam:  # the rows this frame rendered (in the view, radius > 0)
+        if rt is not None:
+            rt.step(r, i, step)
+        if len(model) == 0:  # rigid movers only: nothing 4D to step or densify
+            continue
+        if cfg.visible_adam:  # the rows this frame rendered (in the view, radius > 0)
             opt.step(r["index"][(r["radii"] > 0).all(-1).to(r["index"].device)])
         else:
             opt.step()
         opt.zero_grad(set_to_none=True)
-        if ropt is not None:
-            ropt.step()
-            ropt.zero_grad(set_to_none=True)
-            popt.step(rigid.pose_rows(i))
-            popt.zero_grad(set_to_none=True)
-            rows, m = rigid.rows(), len(r["index"])
-            rstrat.step_post_backward(rows, ropt, rsstate, step, {
-                "means2d": RowGradient(r["means2d"], m, m + len(r["rigid_index"])),
-                "radii": r["rigid_radii"][None], "index": r["rigid_index"], "width": scene.width,
-                "height": scene.height, "n_cameras": 1})
-            rigid.set_rows(rows)
-        if len(model) == 0:
-            continue
 
         # the render drew the rows r["index"] (its means2d's first entries); the retraining
         # pass (step >= iterations) is past refine_stop, so it does not densify
@@ -461,7 +415,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
                 and time.perf_counter() - t_start >= cfg.preview_after_s:
             preview(model, i_static, {"step": step + 1, "planned_steps": total, "gaussians": len(model),
                                       "seconds": round(time.perf_counter() - t_start, 1),
-                                      "train_psnr": curves["psnr"][-1] if curves["psnr"] else None}, rigid)
+                                      "train_psnr": curves["psnr"][-1] if curves["psnr"] else None})
             preview = None
         if checkpoint is not None and checkpoint.due(step + 1):
             checkpoint.save({"model": model.state_dict(), "opt": opt.state_dict(),
@@ -469,12 +423,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
                              "split_rng": strategy.generator.get_state(), "gen": gen.get_state(),
                              "demoted": demoted.arrays(), "curves": curves,
                              "stats": stats, "order": list(order), "budget": budget.state_dict(),
-                             "rigid": rigid.state_dict() if rigid is not None else None,
-                             "rigid_opt": ropt.state_dict() if ropt is not None else None,
-                             "pose_opt": popt.state_dict() if popt is not None else None,
-                             "rigid_strategy": ({k: (v.cpu() if isinstance(v, Tensor) else v) for k, v in
-                                                 rsstate.items()} if rsstate is not None else None),
-                             "rigid_split_rng": rstrat.generator.get_state() if rstrat is not None else None},
+                             "rigid": rt.state_dict() if rt is not None else None},
                             step + 1)
 
     # never-visible Gaussians cost parameters and render nothing
@@ -484,13 +433,10 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
             stats["pruned_never_visible"] += int((~seen).sum())
             remove(model.params, None, None, ~seen)
     model.requires_grad_(False)
-    if rigid is not None:
-        rigid.requires_grad_(False)
-        keep = torch.sigmoid(rigid.params["opacity_logits"]) >= cfg.prune_opacity
-        stats["rigid_pruned"] = int((~keep).sum())
-        rigid.keep_rows(keep)
-        stats["rigid_gaussians"] = len(rigid)
-        rigid = rigid.to("cpu")
+    out = model.to("cpu")
+    if rt is not None:
+        out.extra["rigid"], stats["rigid_pruned"] = rt.finish()
+        stats["rigid_gaussians"] = len(out.rigid)
     stats["train_seconds"] = time.perf_counter() - t_start
     stats["final"] = len(model)
     stats["extent"] = extent
@@ -500,7 +446,7 @@ def train_dynamic(scene: DynamicScene, static: StaticLayer | None, cfg: DynamicC
     stats["planned_steps"] = iterations
     stats["refine_stop"] = refine_stop
     stats["train_frames"] = list(ids)
-    return DynamicResult(model.to("cpu"), demoted.to("cpu"), rigid, curves, stats)
+    return DynamicResult(out, demoted.to("cpu"), curves, stats)
 
 
 def prune_insignificant_4d(model: Gaussians4D, opt, sstate, scene: DynamicScene, ids: list[int],

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 from .. import io
 from ..errors import DshgsError
@@ -35,6 +36,7 @@ from ..gaussians4d import slicing
 from ..gaussians4d.model import Gaussians4D
 from . import spz
 from ..gaussians4d.static_layer import StaticLayer
+from ..raster.projection import covariance_from_quat_scale
 from .splats import covariance_to_quat_scale, read_ply_layer
 
 ASSETS = ("index.html", "viewer.js")
@@ -163,15 +165,11 @@ def rigid_fields(rigid) -> tuple[dict, bytes]:
     its object, mean, covariance (xx, xy, xz, yy, yz, zz) and opacity, its SH [K,3] and its
     DC's time terms [T,3], all in the object's frame: the viewer poses them at t as
     RigidLayer.at_time does (slerp between frames, band 1 rotated as a vector)."""
-    from scipy.spatial.transform import Rotation
-
     P = rigid.pose_matrices().double().numpy()                         # [O,F,4,4]
     O, F = P.shape[:2]
     q = Rotation.from_matrix(P[..., :3, :3].reshape(-1, 3, 3)).as_quat().reshape(O, F, 4)  # xyzw
     poses = np.concatenate([q[..., 3:], q[..., :3], P[..., :3, 3], rigid.present.numpy()[..., None]], -1)
     p = {k: v.detach().double() for k, v in rigid.params.items()}
-    from ..raster.projection import covariance_from_quat_scale
-
     cov = covariance_from_quat_scale(p["quats"], p["log_scales"].exp())
     six = torch.stack([cov[:, 0, 0], cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 1], cov[:, 1, 2], cov[:, 2, 2]], 1)
     rows = torch.cat([rigid.object.double()[:, None], p["means"], six, torch.sigmoid(p["opacity_logits"])[:, None],

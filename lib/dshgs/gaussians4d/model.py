@@ -96,8 +96,11 @@ class Gaussians4D:
         return torch.sigmoid(self.params["opacity_logits"])
 
     def to(self, device) -> "Gaussians4D":
+        extra = dict(self.extra)
+        if self.rigid is not None:  # the rigid movers go where the layer they are drawn with goes
+            extra["rigid"] = self.rigid.to(device)
         return Gaussians4D({k: v.detach().to(device) for k, v in self.params.items()},
-                           self.sh_degree, self.time_degree, self.time_period, dict(self.extra))
+                           self.sh_degree, self.time_degree, self.time_period, extra)
 
     def requires_grad_(self, flag: bool = True) -> "Gaussians4D":
         for k in PARAM_NAMES:

@@ -52,7 +52,7 @@ def rotate_sh_band1(sh: Tensor, R: Tensor) -> Tensor:
     if sh.shape[1] == 1:
         return sh
     g = torch.stack([-sh[:, 3], -sh[:, 1], sh[:, 2]], 1)          # [N,3(xyz),3(rgb)]
-    g = _apply(R, g)
+    g = R @ g
     return torch.stack([sh[:, 0], -g[:, 1], g[:, 2], -g[:, 0]], 1)
 
 
@@ -146,9 +146,10 @@ class RigidLayer:
     def pose_matrices(self) -> Tensor:
         """object_to_world [O,F,4,4] of every frame (no gradient)."""
         with torch.no_grad():
+            p = self.params
             out = torch.zeros(self.n_objects, self.n_frames, 4, 4, device=self.device)
-            for f in range(self.n_frames):
-                out[:, f, :3, :3], out[:, f, :3, 3] = self.poses(f)
+            out[..., :3, :3] = axis_angle_to_matrix(p["pose_rot"]).transpose(0, 1) @ self.base_rot
+            out[..., :3, 3] = self.base_trans + p["pose_trans"].transpose(0, 1)
             out[..., 3, 3] = 1
         return out
 
@@ -189,10 +190,10 @@ class RigidLayer:
             rows = lambda k: p[k].index_select(0, index)  # noqa: E731
             o = self.object.index_select(0, index)
         Rn = R.index_select(0, o)
-        means = _apply(Rn, rows("means")[..., None])[..., 0] + T.index_select(0, o)
+        means = (Rn @ rows("means")[..., None])[..., 0] + T.index_select(0, o)
         # Sigma = M M^T with M = R_pose R_q S (PSD by construction, as projection.py's)
-        M = _apply(Rn, quat_to_rotmat(rows("quats")) * torch.exp(rows("log_scales"))[..., None, :])
-        covars = (M[..., :, None, :] * M[..., None, :, :]).sum(-1)
+        M = Rn @ (quat_to_rotmat(rows("quats")) * torch.exp(rows("log_scales"))[..., None, :])
+        covars = M @ M.transpose(-1, -2)
         sh = rows("sh")
         if self.time_degree:
             k = torch.arange(1, self.time_degree + 1, dtype=sh.dtype, device=sh.device)
@@ -293,13 +294,6 @@ class RigidLayer:
         p["pose_trans"].zero_()
         return RigidLayer(p, self.object.clone(), list(self.object_ids), P[..., :3, :3].clone(),
                           (P[..., :3, 3] - c) * scale, self.present.clone())
-
-
-def _apply(R: Tensor, X: Tensor) -> Tensor:
-    """R @ X for [N,3,3] and [N,3,K], as a broadcast sum: batched 3x3 matmuls (and their
-    backward) are slow on the CPU (with them the rigid layer's posing cost 7 ms a step at 4k
-    Gaussians, more than its rasterization)."""
-    return (R[:, :, :, None] * X[:, None, :, :]).sum(2)
 
 
 def _slerp(R0: Tensor, R1: Tensor, s: float) -> Tensor:
